@@ -1,0 +1,90 @@
+"""Face geometry from articulatory parameters and pose (paper eq. 1-2), and its inverse.
+
+Conventions (frames, units, rotation vector) are those of :mod:`proto.camera`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from proto.camera import camera_from_head
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["fit_alpha_least_squares", "posed_shape", "shape_from_alpha"]
+
+
+def shape_from_alpha(*, X0: ArrayLike, M_X: ArrayLike, alpha: ArrayLike) -> FloatArray:
+    """Head-frame shape ``X = X0 + M_X @ alpha`` (paper eq. 2).
+
+    Parameters
+    ----------
+    X0
+        ``(n_points, 3)`` mean shape, cm.
+    M_X
+        ``(n_points, 3, n_params)`` modes.
+    alpha
+        ``(n_params,)`` or ``(n_frames, n_params)`` parameters.
+
+    Returns
+    -------
+    ``(n_points, 3)`` or ``(n_frames, n_points, 3)`` points, cm.
+    """
+    x0 = np.asarray(X0, dtype=np.float64)
+    modes = np.asarray(M_X, dtype=np.float64)
+    a = np.asarray(alpha, dtype=np.float64)
+    if a.ndim == 1:
+        return x0 + modes @ a
+    return x0[None] + np.einsum("pck,fk->fpc", modes, a)
+
+
+def posed_shape(
+    *, X0: ArrayLike, M_X: ArrayLike, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike
+) -> FloatArray:
+    """Camera-frame model points for ``p = [alpha, t, r]`` (paper eq. 1): ``(n_points, 3)`` cm."""
+    return camera_from_head(
+        shape_from_alpha(X0=X0, M_X=M_X, alpha=alpha), translation=translation, rotation=rotation
+    )
+
+
+def fit_alpha_least_squares(
+    *,
+    X0: ArrayLike,
+    M_X: ArrayLike,
+    shape: ArrayLike,
+    point_mask: ArrayLike | None = None,
+) -> FloatArray:
+    """Least-squares inversion ``alpha = argmin ||X - X0 - M_X alpha||`` of the geometric model.
+
+    ``M_X`` is not orthogonal, so this is a least-squares solve, not a projection (method notes,
+    section 1.2). Used for the "known" parameters of training and evaluation data: the paper's
+    "direct inversion of the geometric model" from 3D points.
+
+    Parameters
+    ----------
+    X0, M_X
+        The geometric model, ``(n_points, 3)`` and ``(n_points, 3, n_params)``.
+    shape
+        ``(n_points, 3)`` or ``(n_frames, n_points, 3)`` head-frame points, cm. Points outside
+        ``point_mask`` may be NaN.
+    point_mask
+        ``(n_points,)`` booleans: only these points enter the fit (e.g. beads). Default: all.
+
+    Returns
+    -------
+    ``(n_params,)`` or ``(n_frames, n_params)``.
+    """
+    x0 = np.asarray(X0, dtype=np.float64)
+    modes = np.asarray(M_X, dtype=np.float64)
+    target = np.asarray(shape, dtype=np.float64)
+    mask = np.ones(x0.shape[0], dtype=bool) if point_mask is None else np.asarray(point_mask, bool)
+    a_mat = modes[mask].reshape(-1, modes.shape[2])
+    single = target.ndim == 2
+    frames = target[None] if single else target
+    rhs = (frames[:, mask] - x0[mask][None]).reshape(frames.shape[0], -1).T
+    if not np.all(np.isfinite(rhs)):
+        raise ValueError("fit_alpha_least_squares: selected points contain NaN or infinite values")
+    solution, *_ = np.linalg.lstsq(a_mat, rhs, rcond=None)
+    alpha: FloatArray = solution.T
+    return alpha[0] if single else alpha

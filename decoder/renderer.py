@@ -1,0 +1,289 @@
+"""The project's one renderer: a textured, optionally Lambert-shaded triangle mesh seen by a
+calibrated pinhole camera, drawn with moderngl on a headless EGL context (Mesa llvmpipe on CPU).
+
+Used by the demo-speaker generator (the synthetic camera), by the decoder (delegates) and by the
+texture-mapping appearance models. Conventions are those of :mod:`proto.camera`: vertices are in
+the camera frame (cm), the image has its origin at the centre of the top-left pixel, and lens
+distortion is assumed removed. Texture coordinates ``(u, v)`` are in ``[0, 1]``, ``u`` across
+texture columns and ``v`` down the rows (row 0 is ``v = 0``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from proto.camera import Intrinsics
+
+__all__ = ["Lighting", "MeshRenderer", "RendererUnavailableError", "Rendering", "vertex_normals"]
+
+DEBIAN_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
+
+_VERTEX_SHADER = """
+#version 330
+uniform mat4 projection;
+in vec3 in_position;
+in vec2 in_uv;
+in vec3 in_normal;
+out vec2 v_uv;
+out vec3 v_normal;
+void main() {
+    gl_Position = projection * vec4(in_position, 1.0);
+    v_uv = in_uv;
+    v_normal = in_normal;
+}
+"""
+
+_FRAGMENT_SHADER = """
+#version 330
+uniform sampler2D albedo;
+uniform vec3 light_direction;
+uniform float ambient;
+uniform float diffuse;
+uniform int lit;
+in vec2 v_uv;
+in vec3 v_normal;
+out vec4 colour;
+void main() {
+    vec3 rgb = texture(albedo, v_uv).rgb;
+    if (lit == 1) {
+        vec3 n = normalize(v_normal);
+        if (n.z > 0.0) n = -n;  // face the camera whatever the winding
+        rgb *= ambient + diffuse * max(dot(n, light_direction), 0.0);
+    }
+    colour = vec4(rgb, 1.0);
+}
+"""
+
+
+class RendererUnavailableError(RuntimeError):
+    """No headless OpenGL context could be created."""
+
+
+@dataclass(frozen=True, slots=True)
+class Lighting:
+    """Lambertian lighting: ``albedo * (ambient + diffuse * max(n . l, 0))``.
+
+    ``direction`` is the unit vector from the surface towards the light, in the camera frame.
+    """
+
+    direction: tuple[float, float, float]
+    ambient: float
+    diffuse: float
+
+
+@dataclass(frozen=True, slots=True)
+class Rendering:
+    """A rendered frame.
+
+    Attributes
+    ----------
+    image
+        ``(height, width, 3)`` float32 RGB in ``[0, 255]``.
+    coverage
+        ``(height, width)`` float32 in ``[0, 1]``: fraction of each pixel covered by the mesh
+        (the paper's set S of rendered pixels is ``coverage == 1``).
+    """
+
+    image: NDArray[np.float32]
+    coverage: NDArray[np.float32]
+
+
+def vertex_normals(vertices: ArrayLike, triangles: ArrayLike) -> NDArray[np.float32]:
+    """Area-weighted vertex normals ``(n_vertices, 3)`` (unit length, float32) of a mesh."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles)
+    face = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    normals = np.zeros_like(v)
+    flat = t.ravel()
+    for axis in range(3):
+        normals[:, axis] = np.bincount(flat, weights=np.repeat(face[:, axis], 3), minlength=len(v))
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    return (normals / np.maximum(length, 1e-12)).astype(np.float32)
+
+
+def projection_matrix(intrinsics: Intrinsics, *, near: float, far: float) -> NDArray[np.float64]:
+    """OpenGL clip matrix reproducing :func:`proto.camera.project_points` (without distortion).
+
+    Window coordinates have pixel centres at half-integers and ``y`` up; image rows are flipped
+    after read-back, so image pixel centre ``(u, v)`` lands on window ``(u + 0.5, H - v - 0.5)``.
+    """
+    w, h = intrinsics.width, intrinsics.height
+    return np.array(
+        [
+            [2.0 * intrinsics.fx / w, 0.0, 2.0 * (intrinsics.cx + 0.5) / w - 1.0, 0.0],
+            [0.0, -2.0 * intrinsics.fy / h, 1.0 - 2.0 * (intrinsics.cy + 0.5) / h, 0.0],
+            [0.0, 0.0, (far + near) / (far - near), -2.0 * far * near / (far - near)],
+            [0.0, 0.0, 1.0, 0.0],
+        ]
+    )
+
+
+def _create_context() -> Any:
+    import moderngl
+
+    errors = []
+    for kwargs in ({}, {"libgl": "libGL.so.1", "libegl": "libEGL.so.1"}):
+        try:
+            return moderngl.create_standalone_context(backend="egl", **kwargs)
+        except Exception as exc:  # moderngl raises bare Exception for a missing library
+            errors.append(str(exc))
+    raise RendererUnavailableError(
+        f"no headless OpenGL (EGL) context: install the Debian packages {DEBIAN_PACKAGES} "
+        f"({'; '.join(errors)})"
+    )
+
+
+class MeshRenderer:
+    """Render a textured triangle mesh into an image of the given camera.
+
+    The mesh topology and texture are set once (``set_mesh``, ``set_texture``); each frame then
+    passes only vertex positions (and normals when lit). Use as a context manager, or call
+    :meth:`close`.
+
+    Parameters
+    ----------
+    intrinsics
+        Output camera; distortion is ignored.
+    supersample
+        Render at this factor and average down (anti-aliasing), e.g. 2 or 3.
+    near, far
+        Clipping depths, cm.
+    background
+        RGB in ``[0, 255]`` for pixels the mesh does not cover.
+    """
+
+    def __init__(
+        self,
+        intrinsics: Intrinsics,
+        *,
+        supersample: int = 1,
+        near: float = 1.0,
+        far: float = 500.0,
+        background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    ) -> None:
+        import moderngl
+
+        self.intrinsics = intrinsics
+        self.supersample = int(supersample)
+        dense = intrinsics.scaled(self.supersample)
+        self._size = (dense.width, dense.height)
+        self._background = tuple(c / 255.0 for c in background)
+        self._ctx = _create_context()
+        self._ctx.enable(moderngl.DEPTH_TEST)
+        self._program = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        self._program["projection"].write(projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes())
+        self._fbo = self._ctx.framebuffer(
+            color_attachments=[self._ctx.renderbuffer(self._size, components=4)],
+            depth_attachment=self._ctx.depth_renderbuffer(self._size),
+        )
+        self._vao: Any = None
+        self._buffers: dict[str, Any] = {}
+        self._texture: Any = None
+        self._n_vertices = 0
+
+    def __enter__(self) -> MeshRenderer:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release the OpenGL context."""
+        if self._ctx is not None:
+            self._ctx.release()
+            self._ctx = None
+
+    def set_mesh(self, *, triangles: ArrayLike, uv: ArrayLike) -> None:
+        """Set the topology ``(n_triangles, 3)`` and texture coordinates ``(n_vertices, 2)``."""
+        tri = np.ascontiguousarray(triangles, dtype=np.int32)
+        uv_f = np.ascontiguousarray(uv, dtype=np.float32)
+        if tri.ndim != 2 or tri.shape[1] != 3:
+            raise ValueError(f"triangles: expected shape (n, 3), got {tri.shape}")
+        if uv_f.ndim != 2 or uv_f.shape[1] != 2:
+            raise ValueError(f"uv: expected shape (n, 2), got {uv_f.shape}")
+        if tri.size and (tri.min() < 0 or tri.max() >= len(uv_f)):
+            raise ValueError("triangles: index out of range of the vertices")
+        for buffer in self._buffers.values():
+            buffer.release()
+        self._n_vertices = len(uv_f)
+        self._buffers = {
+            "position": self._ctx.buffer(reserve=self._n_vertices * 12),
+            "normal": self._ctx.buffer(np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()),
+            "uv": self._ctx.buffer(uv_f.tobytes()),
+            "index": self._ctx.buffer(tri.tobytes()),
+        }
+        self._vao = self._ctx.vertex_array(
+            self._program,
+            [
+                (self._buffers["position"], "3f", "in_position"),
+                (self._buffers["uv"], "2f", "in_uv"),
+                (self._buffers["normal"], "3f", "in_normal"),
+            ],
+            index_buffer=self._buffers["index"],
+        )
+
+    def set_texture(self, texture: ArrayLike) -> None:
+        """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB (row 0 is ``v = 0``)."""
+        import moderngl
+
+        tex = np.ascontiguousarray(texture, dtype=np.uint8)
+        if tex.ndim != 3 or tex.shape[2] != 3:
+            raise ValueError(f"texture: expected shape (rows, cols, 3), got {tex.shape}")
+        size = (tex.shape[1], tex.shape[0])
+        if self._texture is None or self._texture.size != size:
+            if self._texture is not None:
+                self._texture.release()
+            self._texture = self._ctx.texture(size, 3, alignment=1)
+            self._texture.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+            self._texture.repeat_x = False
+            self._texture.repeat_y = False
+        self._texture.write(tex.tobytes())
+        self._texture.build_mipmaps()
+
+    def render(
+        self,
+        *,
+        vertices: ArrayLike,
+        normals: ArrayLike | None = None,
+        lighting: Lighting | None = None,
+    ) -> Rendering:
+        """Draw the mesh with these camera-frame vertex positions ``(n_vertices, 3)`` (cm).
+
+        With ``lighting`` the texture is Lambert-shaded with ``normals`` (computed from the mesh
+        when omitted); without it the texture is drawn as is (texture mapping).
+        """
+        if self._vao is None or self._texture is None:
+            raise RuntimeError("MeshRenderer: call set_mesh() and set_texture() before render()")
+        pos = np.ascontiguousarray(vertices, dtype=np.float32)
+        if pos.shape != (self._n_vertices, 3):
+            raise ValueError(f"vertices: expected shape ({self._n_vertices}, 3), got {pos.shape}")
+        self._buffers["position"].write(pos.tobytes())
+        self._program["lit"].value = 0 if lighting is None else 1
+        if lighting is not None:
+            if normals is None:
+                tri = np.frombuffer(self._buffers["index"].read(), dtype=np.int32).reshape(-1, 3)
+                normals = vertex_normals(pos, tri)
+            self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
+            direction = np.asarray(lighting.direction, dtype=np.float64)
+            self._program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
+            self._program["ambient"].value = lighting.ambient
+            self._program["diffuse"].value = lighting.diffuse
+        self._fbo.use()
+        self._fbo.clear(*self._background, 0.0)
+        self._texture.use(0)
+        self._vao.render()
+        raw = np.frombuffer(self._fbo.read(components=4, dtype="f1"), dtype=np.uint8)
+        rgba = raw.reshape(self._size[1], self._size[0], 4)[::-1].astype(np.float32)
+        if self.supersample > 1:
+            rgba = cv2.resize(
+                rgba, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
+            )
+        return Rendering(image=np.ascontiguousarray(rgba[..., :3]), coverage=rgba[..., 3] / 255.0)

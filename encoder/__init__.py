@@ -1,0 +1,1 @@
+"""Analysis: enrolment corpora, the demo speaker, appearance descriptors and trackers."""

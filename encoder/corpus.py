@@ -1,0 +1,632 @@
+"""The enrolment corpus: reader (with full validation) and writer.
+
+The format is specified in ``docs/enrolment-corpus.md``; this module is its one implementation.
+Every consumer (the service, the experiments, the benchmarks) reads corpora only through
+:func:`read_corpus`, and the demo generator writes them only through :class:`CorpusWriter`.
+
+This is an I/O adapter (files, image decoding); the numeric core never imports it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from proto._arrays import frozen_array
+from proto.camera import Intrinsics
+
+__all__ = [
+    "FORMAT_NAME",
+    "FORMAT_VERSION",
+    "MIN_VISEMES",
+    "CorpusError",
+    "CorpusPoint",
+    "CorpusSequence",
+    "CorpusWriter",
+    "EnrolmentCorpus",
+    "VisemeSet",
+    "load_image",
+    "read_corpus",
+]
+
+FORMAT_NAME = "facecodec-enrolment-corpus"
+FORMAT_VERSION = 1
+MIN_VISEMES = 12
+MAX_POINTS = 10_000
+MAX_FRAMES = 100_000
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+_NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
+
+
+class CorpusError(ValueError):
+    """An enrolment corpus is malformed; the message names the file and the problem."""
+
+
+@dataclass(frozen=True, slots=True)
+class CorpusPoint:
+    """One model point: its name, the groups it belongs to, its MPEG-4 feature point if any."""
+
+    name: str
+    groups: tuple[str, ...] = ()
+    feature_point: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class VisemeSet:
+    """The labelled viseme postures.
+
+    Attributes
+    ----------
+    labels
+        ``n_visemes`` labels (``"a"``, ``"apa"``, ...).
+    points
+        ``(n_visemes, n_points, 3)`` head-frame points, cm.
+    poses
+        ``(n_visemes, 6)`` head poses ``[t (cm), r (rotation vector)]``, camera from head.
+    image_paths
+        One front-view image per viseme.
+    """
+
+    labels: tuple[str, ...]
+    points: NDArray[np.float64]
+    poses: NDArray[np.float64]
+    image_paths: tuple[Path, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class CorpusSequence:
+    """An image sequence with per-frame 3D points of the marked points and head poses.
+
+    Attributes
+    ----------
+    name
+        Sequence name (``"headmotion"``, ``"teleconference"``).
+    fps
+        Frame rate, Hz.
+    frame_paths
+        One image per frame.
+    points
+        ``(n_frames, n_points, 3)`` head-frame points, cm; NaN outside ``marked_points``.
+    poses
+        ``(n_frames, 6)`` head poses, camera from head.
+    marked_points
+        Indices of the points measured in every frame (beads), sorted.
+    extras
+        Optional per-frame arrays (``n_frames`` rows each), e.g. the demo's latent ``controls``.
+    """
+
+    name: str
+    fps: float
+    frame_paths: tuple[Path, ...]
+    points: NDArray[np.float64]
+    poses: NDArray[np.float64]
+    marked_points: tuple[int, ...]
+    extras: Mapping[str, NDArray[np.float64]] = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.frame_paths)
+
+
+@dataclass(frozen=True, slots=True)
+class EnrolmentCorpus:
+    """A validated enrolment corpus (see ``docs/enrolment-corpus.md``)."""
+
+    root: Path
+    speaker_id: str
+    intrinsics: Intrinsics
+    points: tuple[CorpusPoint, ...]
+    visemes: VisemeSet
+    sequences: tuple[CorpusSequence, ...] = ()
+    triangles: NDArray[np.int32] | None = None
+    uv: NDArray[np.float64] | None = None
+    fapu_cm: Mapping[str, float] = field(default_factory=dict)
+    generator: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_points(self) -> int:
+        return len(self.points)
+
+    @property
+    def point_names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.points)
+
+    @property
+    def point_groups(self) -> dict[str, tuple[int, ...]]:
+        """Group name -> sorted point indices."""
+        groups: dict[str, list[int]] = {}
+        for i, point in enumerate(self.points):
+            for group in point.groups:
+                groups.setdefault(group, []).append(i)
+        return {k: tuple(v) for k, v in sorted(groups.items())}
+
+    @property
+    def feature_points(self) -> dict[str, int]:
+        """MPEG-4 feature point label -> point index."""
+        return {p.feature_point: i for i, p in enumerate(self.points) if p.feature_point}
+
+    def sequence(self, name: str) -> CorpusSequence:
+        for seq in self.sequences:
+            if seq.name == name:
+                return seq
+        raise KeyError(f"corpus {self.speaker_id}: no sequence named {name!r}")
+
+
+def load_image(path: Path) -> NDArray[np.uint8]:
+    """Read an image file as ``(height, width, 3)`` uint8 RGB.
+
+    Raises
+    ------
+    CorpusError
+        When the file is missing or does not decode.
+    """
+    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    if data is None:
+        raise CorpusError(f"{path}: image file is missing")
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if image is None:
+        raise CorpusError(f"{path}: image does not decode")
+    return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+class _Reader:
+    def __init__(self, root: Path, *, check_images: bool) -> None:
+        self.root = root
+        self.check_images = check_images
+        self.manifest_path = root / "manifest.json"
+
+    def fail(self, where: str, problem: str) -> CorpusError:
+        return CorpusError(f"{where}: {problem}")
+
+    def resolve(self, relative: Any, where: str) -> Path:
+        if not isinstance(relative, str) or not relative:
+            raise self.fail("manifest.json", f"{where} must be a relative file path")
+        pure = Path(relative)
+        if pure.is_absolute() or ".." in pure.parts or "\\" in relative:
+            raise self.fail("manifest.json", f"{where}: path {relative!r} leaves the corpus folder")
+        path = self.root / pure
+        if path.is_symlink():
+            raise self.fail(relative, "symbolic links are not allowed in a corpus")
+        if not path.is_file():
+            raise self.fail(relative, "file is missing")
+        return path
+
+    def array(
+        self, relative: Any, where: str, *, shape: tuple[int | None, ...], dtype: Any, allow_nan: bool = False
+    ) -> NDArray[Any]:
+        path = self.resolve(relative, where)
+        try:
+            raw = np.load(path, allow_pickle=False)
+        except (ValueError, OSError, EOFError) as exc:
+            raise self.fail(str(relative), f"not a valid .npy array ({exc})") from None
+        if not isinstance(raw, np.ndarray):
+            raise self.fail(str(relative), "expected a single .npy array")
+        kind = np.dtype(dtype).kind
+        if kind == "f" and raw.dtype.kind not in "fiu" or kind == "i" and raw.dtype.kind not in "iu":
+            raise self.fail(str(relative), f"expected {np.dtype(dtype).name} values, got {raw.dtype}")
+        try:
+            return frozen_array(raw, dtype=dtype, shape=shape, name=str(relative), finite=not allow_nan)
+        except ValueError as exc:
+            raise CorpusError(str(exc)) from None
+
+    def image(self, relative: Any, where: str, intrinsics: Intrinsics) -> Path:
+        path = self.resolve(relative, where)
+        if path.suffix.lower() not in IMAGE_SUFFIXES:
+            raise self.fail(str(relative), f"image must be one of {', '.join(IMAGE_SUFFIXES)}")
+        if self.check_images:
+            image = load_image(path)
+            if image.shape[:2] != (intrinsics.height, intrinsics.width):
+                raise self.fail(
+                    str(relative),
+                    f"image is {image.shape[1]}x{image.shape[0]}, camera is "
+                    f"{intrinsics.width}x{intrinsics.height}",
+                )
+        return path
+
+
+def _require(mapping: Any, key: str, where: str, kind: type | tuple[type, ...]) -> Any:
+    if not isinstance(mapping, dict) or key not in mapping:
+        raise CorpusError(f"manifest.json: {where} is missing {key!r}")
+    value = mapping[key]
+    if not isinstance(value, kind) or isinstance(value, bool) and kind is not bool:
+        raise CorpusError(f"manifest.json: {where}.{key} has the wrong type")
+    return value
+
+
+def _check_keys(mapping: dict[str, Any], allowed: set[str], where: str) -> None:
+    unknown = set(mapping) - allowed
+    if unknown:
+        raise CorpusError(f"manifest.json: {where} has unknown fields {sorted(unknown)}")
+
+
+def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> EnrolmentCorpus:
+    """Read and validate an enrolment corpus folder.
+
+    Parameters
+    ----------
+    root
+        The corpus folder (holding ``manifest.json``).
+    check_images
+        Decode every image to check that it is readable and of the camera's size.
+
+    Raises
+    ------
+    CorpusError
+        One clear message naming the file and the problem: a missing or undecodable file, a
+        wrong shape, NaN values, too few visemes, inconsistent point counts, unknown fields.
+    """
+    root_path = Path(root)
+    reader = _Reader(root_path, check_images=check_images)
+    if not root_path.is_dir():
+        raise CorpusError(f"{root_path}: corpus folder does not exist")
+    if not reader.manifest_path.is_file():
+        raise CorpusError("manifest.json: file is missing")
+    try:
+        manifest = json.loads(reader.manifest_path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CorpusError(f"manifest.json: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict):
+        raise CorpusError("manifest.json: must hold a JSON object")
+    if manifest.get("format") != FORMAT_NAME:
+        raise CorpusError(f"manifest.json: format must be {FORMAT_NAME!r}, got {manifest.get('format')!r}")
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise CorpusError(
+            f"manifest.json: unsupported format_version {manifest.get('format_version')!r} "
+            f"(this build reads {FORMAT_VERSION})"
+        )
+    _check_keys(
+        manifest,
+        {"format", "format_version", "speaker_id", "units", "camera", "points", "mesh", "fapu_cm",
+         "visemes", "sequences", "generator"},
+        "the top level",
+    )
+    if manifest.get("units") != "cm":
+        raise CorpusError(f"manifest.json: units must be 'cm', got {manifest.get('units')!r}")
+    speaker_id = _require(manifest, "speaker_id", "the top level", str)
+    if not speaker_id or len(speaker_id) > 128 or not set(speaker_id) <= _NAME_CHARS:
+        raise CorpusError("manifest.json: speaker_id must be 1-128 letters, digits, '_', '-' or '.'")
+    try:
+        intrinsics = Intrinsics.from_dict(_require(manifest, "camera", "the top level", dict))
+    except ValueError as exc:
+        raise CorpusError(f"manifest.json: {exc}") from None
+
+    points = _read_points(_require(manifest, "points", "the top level", list))
+    n_points = len(points)
+
+    triangles = uv = None
+    mesh = manifest.get("mesh")
+    if mesh is not None:
+        if not isinstance(mesh, dict):
+            raise CorpusError("manifest.json: mesh must be an object or null")
+        _check_keys(mesh, {"triangles", "uv"}, "mesh")
+        triangles = reader.array(mesh.get("triangles"), "mesh.triangles", shape=(None, 3), dtype=np.int32)
+        if triangles.size and (triangles.min() < 0 or triangles.max() >= n_points):
+            raise CorpusError(f"{mesh['triangles']}: triangle indices must be in [0, {n_points})")
+        uv = reader.array(mesh.get("uv"), "mesh.uv", shape=(n_points, 2), dtype=np.float64)
+
+    fapu = manifest.get("fapu_cm", {})
+    if not isinstance(fapu, dict):
+        raise CorpusError("manifest.json: fapu_cm must be an object")
+    for key, value in fapu.items():
+        if key not in {"ES0", "ENS0", "MNS0", "MW0", "IRISD0"}:
+            raise CorpusError(f"manifest.json: fapu_cm has unknown FAPU {key!r}")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+            raise CorpusError(f"manifest.json: fapu_cm.{key} must be a positive number of cm")
+
+    visemes = _read_visemes(reader, _require(manifest, "visemes", "the top level", dict), n_points, intrinsics)
+
+    sequences = []
+    names = set()
+    for k, spec in enumerate(manifest.get("sequences", [])):
+        seq = _read_sequence(reader, spec, k, n_points, intrinsics)
+        if seq.name in names:
+            raise CorpusError(f"manifest.json: sequence name {seq.name!r} appears twice")
+        names.add(seq.name)
+        sequences.append(seq)
+
+    generator = manifest.get("generator", {})
+    if not isinstance(generator, dict):
+        raise CorpusError("manifest.json: generator must be an object")
+    return EnrolmentCorpus(
+        root=root_path,
+        speaker_id=speaker_id,
+        intrinsics=intrinsics,
+        points=points,
+        visemes=visemes,
+        sequences=tuple(sequences),
+        triangles=triangles,
+        uv=uv,
+        fapu_cm=MappingProxyType({k: float(v) for k, v in fapu.items()}),
+        generator=MappingProxyType(generator),
+    )
+
+
+def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
+    if not specs:
+        raise CorpusError("manifest.json: points is empty")
+    if len(specs) > MAX_POINTS:
+        raise CorpusError(f"manifest.json: {len(specs)} points exceeds the limit of {MAX_POINTS}")
+    points = []
+    seen_names: set[str] = set()
+    seen_fps: set[str] = set()
+    for i, spec in enumerate(specs):
+        where = f"points[{i}]"
+        if not isinstance(spec, dict):
+            raise CorpusError(f"manifest.json: {where} must be an object")
+        _check_keys(spec, {"name", "groups", "feature_point"}, where)
+        name = _require(spec, "name", where, str)
+        if not name or not set(name) <= _NAME_CHARS:
+            raise CorpusError(f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'")
+        if name in seen_names:
+            raise CorpusError(f"manifest.json: point name {name!r} appears twice")
+        seen_names.add(name)
+        groups = spec.get("groups", [])
+        if not isinstance(groups, list) or not all(isinstance(g, str) and g for g in groups):
+            raise CorpusError(f"manifest.json: {where}.groups must be a list of names")
+        fp = spec.get("feature_point")
+        if fp is not None:
+            parts = fp.split(".") if isinstance(fp, str) else []
+            if len(parts) != 2 or not all(p.isdigit() for p in parts):
+                raise CorpusError(f"manifest.json: {where}.feature_point must look like '8.3', got {fp!r}")
+            if fp in seen_fps:
+                raise CorpusError(f"manifest.json: feature point {fp} is given to two points")
+            seen_fps.add(fp)
+        points.append(CorpusPoint(name=name, groups=tuple(dict.fromkeys(groups)), feature_point=fp))
+    return tuple(points)
+
+
+def _read_visemes(reader: _Reader, spec: dict[str, Any], n_points: int, intrinsics: Intrinsics) -> VisemeSet:
+    _check_keys(spec, {"labels", "points", "poses", "images"}, "visemes")
+    labels = _require(spec, "labels", "visemes", list)
+    if not all(isinstance(label, str) and label for label in labels):
+        raise CorpusError("manifest.json: visemes.labels must be non-empty strings")
+    n = len(labels)
+    if n < MIN_VISEMES:
+        raise CorpusError(f"manifest.json: too few visemes ({n}); at least {MIN_VISEMES} are needed")
+    points = reader.array(spec.get("points"), "visemes.points", shape=(None, None, 3), dtype=np.float64)
+    if points.shape[1] != n_points:
+        raise CorpusError(
+            f"{spec['points']}: has {points.shape[1]} points per viseme, the manifest lists {n_points}"
+        )
+    if points.shape[0] != n:
+        raise CorpusError(f"{spec['points']}: has {points.shape[0]} visemes, visemes.labels has {n}")
+    poses = reader.array(spec.get("poses"), "visemes.poses", shape=(n, 6), dtype=np.float64)
+    images = _require(spec, "images", "visemes", list)
+    if len(images) != n:
+        raise CorpusError(f"manifest.json: visemes.images lists {len(images)} images for {n} visemes")
+    paths = tuple(reader.image(p, f"visemes.images[{i}]", intrinsics) for i, p in enumerate(images))
+    return VisemeSet(labels=tuple(labels), points=points, poses=poses, image_paths=paths)
+
+
+def _read_sequence(
+    reader: _Reader, spec: Any, k: int, n_points: int, intrinsics: Intrinsics
+) -> CorpusSequence:
+    where = f"sequences[{k}]"
+    if not isinstance(spec, dict):
+        raise CorpusError(f"manifest.json: {where} must be an object")
+    _check_keys(spec, {"name", "fps", "frames", "points", "poses", "marked_points", "extras"}, where)
+    name = _require(spec, "name", where, str)
+    if not name or not set(name) <= _NAME_CHARS:
+        raise CorpusError(f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'")
+    fps = _require(spec, "fps", where, (int, float))
+    if not (math.isfinite(fps) and 0 < fps <= 1000):
+        raise CorpusError(f"manifest.json: {where}.fps must be in (0, 1000]")
+    frames = _require(spec, "frames", where, list)
+    n = len(frames)
+    if n == 0 or n > MAX_FRAMES:
+        raise CorpusError(f"manifest.json: {where}.frames must list 1 to {MAX_FRAMES} images")
+    points = reader.array(spec.get("points"), f"{where}.points", shape=(None, None, 3), dtype=np.float64, allow_nan=True)
+    if points.shape[1] != n_points:
+        raise CorpusError(f"{spec['points']}: has {points.shape[1]} points per frame, the manifest lists {n_points}")
+    if points.shape[0] != n:
+        raise CorpusError(f"{spec['points']}: has {points.shape[0]} frames, {where}.frames lists {n}")
+    poses = reader.array(spec.get("poses"), f"{where}.poses", shape=(n, 6), dtype=np.float64)
+    marked = spec.get("marked_points")
+    if marked is None:
+        marked_idx = tuple(range(n_points))
+    else:
+        if not isinstance(marked, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in marked):
+            raise CorpusError(f"manifest.json: {where}.marked_points must be a list of point indices")
+        if not marked or min(marked) < 0 or max(marked) >= n_points or len(set(marked)) != len(marked):
+            raise CorpusError(f"manifest.json: {where}.marked_points must be distinct indices in [0, {n_points})")
+        marked_idx = tuple(sorted(marked))
+    if not np.all(np.isfinite(points[:, list(marked_idx)])):
+        raise CorpusError(f"{spec['points']}: NaN or infinite values at marked points")
+    extras = {}
+    extra_specs = spec.get("extras", {})
+    if not isinstance(extra_specs, dict):
+        raise CorpusError(f"manifest.json: {where}.extras must be an object")
+    for key, path in extra_specs.items():
+        array = reader.array(path, f"{where}.extras.{key}", shape=(n, None), dtype=np.float64)
+        extras[key] = array
+    paths = tuple(reader.image(p, f"{where}.frames[{i}]", intrinsics) for i, p in enumerate(frames))
+    return CorpusSequence(
+        name=name,
+        fps=float(fps),
+        frame_paths=paths,
+        points=points,
+        poses=poses,
+        marked_points=marked_idx,
+        extras=MappingProxyType(extras),
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+@dataclass
+class _SequenceBuffer:
+    fps: float
+    marked_points: tuple[int, ...] | None
+    frames: list[str] = field(default_factory=list)
+    points: list[NDArray[np.float64]] = field(default_factory=list)
+    poses: list[NDArray[np.float64]] = field(default_factory=list)
+    extras: dict[str, list[NDArray[np.float64]]] = field(default_factory=dict)
+
+
+class CorpusWriter:
+    """Write an enrolment corpus folder, atomically.
+
+    Images are written as they are added; arrays and ``manifest.json`` on :meth:`finish`, which
+    validates the result with :func:`read_corpus` and only then moves the folder into place.
+    Until then everything lives in ``<root>.partial``; nothing half-written is ever at ``root``.
+    """
+
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        *,
+        speaker_id: str,
+        intrinsics: Intrinsics,
+        points: Sequence[CorpusPoint],
+        triangles: ArrayLike | None = None,
+        uv: ArrayLike | None = None,
+        fapu_cm: Mapping[str, float] | None = None,
+        generator: Mapping[str, Any] | None = None,
+        jpeg_quality: int | None = 90,
+    ) -> None:
+        self.root = Path(root)
+        if self.root.exists():
+            raise FileExistsError(f"{self.root}: already exists")
+        self._tmp = self.root.with_name(self.root.name + ".partial")
+        if self._tmp.exists():
+            shutil.rmtree(self._tmp)
+        self._tmp.mkdir(parents=True)
+        self.speaker_id = speaker_id
+        self.intrinsics = intrinsics
+        self.points = tuple(points)
+        self.triangles = None if triangles is None else np.asarray(triangles, dtype=np.int32)
+        self.uv = None if uv is None else np.asarray(uv, dtype=np.float64)
+        self.fapu_cm = dict(fapu_cm or {})
+        self.generator = dict(generator or {})
+        self.jpeg_quality = jpeg_quality
+        self._viseme_labels: list[str] = []
+        self._viseme_points: list[NDArray[np.float64]] = []
+        self._viseme_poses: list[NDArray[np.float64]] = []
+        self._viseme_images: list[str] = []
+        self._sequences: dict[str, _SequenceBuffer] = {}
+
+    def _write_image(self, relative: str, image: NDArray[np.uint8]) -> str:
+        if image.dtype != np.uint8 or image.shape != (self.intrinsics.height, self.intrinsics.width, 3):
+            raise ValueError(
+                f"{relative}: expected a ({self.intrinsics.height}, {self.intrinsics.width}, 3) uint8 image"
+            )
+        suffix = ".png" if self.jpeg_quality is None else ".jpg"
+        params = [] if self.jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)]
+        ok, encoded = cv2.imencode(suffix, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), params)
+        if not ok:
+            raise ValueError(f"{relative}: image could not be encoded")
+        path = self._tmp / (relative + suffix)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(encoded.tobytes())
+        return relative + suffix
+
+    def add_viseme(self, *, label: str, points: ArrayLike, pose: ArrayLike, image: NDArray[np.uint8]) -> None:
+        """Add one viseme: ``(n_points, 3)`` head-frame points, ``(6,)`` pose, its image."""
+        index = len(self._viseme_labels)
+        safe = "".join(c if c.isalnum() else "_" for c in label)
+        self._viseme_images.append(self._write_image(f"visemes/images/{index:03d}_{safe}", image))
+        self._viseme_labels.append(label)
+        self._viseme_points.append(np.asarray(points, dtype=np.float64))
+        self._viseme_poses.append(np.asarray(pose, dtype=np.float64))
+
+    def add_frame(
+        self,
+        sequence: str,
+        *,
+        fps: float,
+        points: ArrayLike,
+        pose: ArrayLike,
+        image: NDArray[np.uint8],
+        marked_points: Sequence[int] | None = None,
+        extras: Mapping[str, ArrayLike] | None = None,
+    ) -> None:
+        """Append one frame to ``sequence`` (created on its first frame)."""
+        buffer = self._sequences.get(sequence)
+        if buffer is None:
+            buffer = _SequenceBuffer(fps=fps, marked_points=None if marked_points is None else tuple(marked_points))
+            self._sequences[sequence] = buffer
+        index = len(buffer.frames)
+        buffer.frames.append(self._write_image(f"sequences/{sequence}/frames/{index:05d}", image))
+        buffer.points.append(np.asarray(points, dtype=np.float64))
+        buffer.poses.append(np.asarray(pose, dtype=np.float64))
+        for key, value in (extras or {}).items():
+            buffer.extras.setdefault(key, []).append(np.asarray(value, dtype=np.float64).reshape(-1))
+
+    def _save(self, relative: str, array: NDArray[Any]) -> str:
+        path = self._tmp / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, np.ascontiguousarray(array), allow_pickle=False)
+        return relative
+
+    def finish(self, *, check_images: bool = True) -> EnrolmentCorpus:
+        """Write arrays and manifest, validate, and move the corpus to ``root``."""
+        manifest: dict[str, Any] = {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "speaker_id": self.speaker_id,
+            "units": "cm",
+            "camera": self.intrinsics.to_dict(),
+            "points": [
+                {"name": p.name, "groups": list(p.groups), "feature_point": p.feature_point} for p in self.points
+            ],
+            "mesh": None,
+            "fapu_cm": self.fapu_cm,
+            "visemes": {
+                "labels": self._viseme_labels,
+                "points": self._save("visemes/points.npy", np.stack(self._viseme_points)),
+                "poses": self._save("visemes/poses.npy", np.stack(self._viseme_poses)),
+                "images": self._viseme_images,
+            },
+            "sequences": [],
+            "generator": self.generator,
+        }
+        if self.triangles is not None and self.uv is not None:
+            manifest["mesh"] = {
+                "triangles": self._save("mesh/triangles.npy", self.triangles),
+                "uv": self._save("mesh/uv.npy", self.uv),
+            }
+        for name, buffer in self._sequences.items():
+            base = f"sequences/{name}"
+            spec: dict[str, Any] = {
+                "name": name,
+                "fps": buffer.fps,
+                "frames": buffer.frames,
+                "points": self._save(f"{base}/points.npy", np.stack(buffer.points)),
+                "poses": self._save(f"{base}/poses.npy", np.stack(buffer.poses)),
+                "marked_points": None if buffer.marked_points is None else list(buffer.marked_points),
+            }
+            if buffer.extras:
+                spec["extras"] = {
+                    key: self._save(f"{base}/{key}.npy", np.stack(rows)) for key, rows in buffer.extras.items()
+                }
+            manifest["sequences"].append(spec)
+        text = json.dumps(manifest, indent=1, allow_nan=False)
+        (self._tmp / "manifest.json").write_text(text, encoding="utf-8")
+        read_corpus(self._tmp, check_images=check_images)
+        for dirpath, _, filenames in os.walk(self._tmp):
+            for filename in filenames:
+                with open(os.path.join(dirpath, filename), "rb+") as handle:
+                    os.fsync(handle.fileno())
+        os.replace(self._tmp, self.root)
+        return read_corpus(self.root, check_images=False)
+
+    def abort(self) -> None:
+        """Remove everything written so far."""
+        shutil.rmtree(self._tmp, ignore_errors=True)

@@ -1,0 +1,83 @@
+"""Accuracy measures of the paper (section 5), pure numpy.
+
+``rms_3d_error``
+    The paper's measure: RMS over all model points of the 3D distance between estimated and
+    true positions, in cm, in the camera frame (so pose errors count). The mouth interior is not
+    a model point.
+``lip_measures``
+    Lip width (outer corners, MPEG-4 points 8.3-8.4) and lip aperture (inner mid points
+    2.2-2.3), cm.
+``oracle_floor``
+    The error of the best parameters the linear model allows: the least-squares ``alpha`` of the
+    true 3D points, posed with the true pose. No tracker can beat it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from decoder.geometry import fit_alpha_least_squares, posed_shape
+from proto.camera import camera_from_head
+
+FloatArray = NDArray[np.float64]
+
+__all__ = ["lip_measures", "oracle_floor", "rms_3d_error"]
+
+
+def rms_3d_error(estimated: ArrayLike, truth: ArrayLike) -> FloatArray:
+    """RMS 3D error ``sqrt(mean_i |X_i - X*_i|^2)`` in cm.
+
+    Parameters
+    ----------
+    estimated, truth
+        ``(..., n_points, 3)`` points in the same frame, cm.
+
+    Returns
+    -------
+    ``(...)`` array (a 0-d array for a single frame).
+    """
+    diff = np.asarray(estimated, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
+    return np.sqrt((diff**2).sum(axis=-1).mean(axis=-1))
+
+
+def lip_measures(points: ArrayLike, *, feature_points: Mapping[str, int]) -> tuple[float, float]:
+    """Lip width (8.3-8.4) and lip aperture (2.2-2.3) of one shape ``(n_points, 3)``, cm."""
+    p = np.asarray(points, dtype=np.float64)
+    width = float(np.linalg.norm(p[feature_points["8.3"]] - p[feature_points["8.4"]]))
+    aperture = float(np.linalg.norm(p[feature_points["2.3"]] - p[feature_points["2.2"]]))
+    return width, aperture
+
+
+def oracle_floor(
+    *, X0: ArrayLike, M_X: ArrayLike, points_head: ArrayLike, poses: ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """Per-frame oracle floor of the linear model.
+
+    Parameters
+    ----------
+    X0, M_X
+        The geometric model.
+    points_head
+        ``(n_frames, n_points, 3)`` true head-frame points, cm.
+    poses
+        ``(n_frames, 6)`` true poses ``[t, r]``.
+
+    Returns
+    -------
+    rms
+        ``(n_frames,)`` RMS 3D error (cm, camera frame) of the best parameters.
+    alpha
+        ``(n_frames, n_params)`` those parameters (least squares).
+    """
+    truth = np.asarray(points_head, dtype=np.float64)
+    pose = np.asarray(poses, dtype=np.float64)
+    alpha = fit_alpha_least_squares(X0=X0, M_X=M_X, shape=truth)
+    rms = np.empty(len(truth))
+    for f in range(len(truth)):
+        estimate = posed_shape(X0=X0, M_X=M_X, alpha=alpha[f], translation=pose[f, :3], rotation=pose[f, 3:])
+        true_cam = camera_from_head(truth[f], translation=pose[f, :3], rotation=pose[f, 3:])
+        rms[f] = rms_3d_error(estimate, true_cam)
+    return rms, alpha
