@@ -21,6 +21,7 @@ under a slowly drifting light, with sensor noise and JPEG compression.
 from __future__ import annotations
 
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,14 +29,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from decoder.renderer import Lighting, MeshRenderer
-from encoder.corpus import CorpusPoint, CorpusWriter, EnrolmentCorpus
+from encoder.corpus import CorpusError, CorpusPoint, CorpusWriter, EnrolmentCorpus, read_corpus
 from encoder.demo import face, speech
 from encoder.metrics import lip_measures
 from proto.camera import Intrinsics, camera_from_head
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["DEMO_CAMERA", "DemoSpeaker", "generate_demo_corpus"]
+__all__ = ["DEMO_CAMERA", "GENERATOR_VERSION", "DemoSpeaker", "ensure_demo_corpus", "generate_demo_corpus"]
+
+# Bump whenever the generated data change, so cached corpora are regenerated.
+GENERATOR_VERSION = 1
 
 DEMO_CAMERA = Intrinsics(width=640, height=480, fx=800.0, fy=800.0, cx=319.5, cy=239.5)
 REST_TRANSLATION = (0.0, -2.0, 28.0)
@@ -202,6 +206,7 @@ def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None
             fapu_cm=DEMO_FAPU_CM,
             generator={
                 "name": "facecodec demo speaker",
+                "version": GENERATOR_VERSION,
                 "seed": cfg.seed,
                 "deformation_cm": cfg.deformation_cm,
                 "control_names": list(face.CONTROL_NAMES),
@@ -267,6 +272,21 @@ def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None
             raise
 
 
-def default_demo_root(data_dir: str | os.PathLike[str], seed: int = 0) -> Path:
-    """Where the demo corpus of ``seed`` lives under a data folder."""
-    return Path(data_dir) / f"demo-{'abcdefghijklmnopqrstuvwxyz'[seed % 26]}" / "corpus"
+DEMO_SPEAKERS = {"demo-a": 0, "demo-b": 1}
+
+
+def ensure_demo_corpus(data_dir: str | os.PathLike[str], speaker_id: str = "demo-a") -> EnrolmentCorpus:
+    """The demo corpus of ``speaker_id`` under ``data_dir``, generated unless an up-to-date one
+    (same :data:`GENERATOR_VERSION`) is already there."""
+    if speaker_id not in DEMO_SPEAKERS:
+        raise ValueError(f"unknown demo speaker {speaker_id!r}; choose from {sorted(DEMO_SPEAKERS)}")
+    root = Path(data_dir) / speaker_id / "corpus"
+    if root.exists():
+        try:
+            corpus = read_corpus(root, check_images=False)
+            if corpus.generator.get("version") == GENERATOR_VERSION:
+                return corpus
+        except CorpusError:
+            pass
+        shutil.rmtree(root)
+    return generate_demo_corpus(root, DemoConfig(seed=DEMO_SPEAKERS[speaker_id], speaker_id=speaker_id))

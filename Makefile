@@ -1,0 +1,44 @@
+# facecodec: the two commands a new user needs are `make demo` and `make test`.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+DATA   ?= data
+# Modules that form the pure numeric core: checked with mypy --strict.
+PURE   := proto decoder/geometry.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
+          service/modelling
+# Benchmarks and timings run on one thread (the llvmpipe renderer too).
+ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
+
+.PHONY: demo test lint typecheck pytest bench-geometry clean
+
+$(VENV)/.runtime: pyproject.toml
+	@PYTHON=$(PYTHON) deploy/check-system.sh
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e .
+	@touch $@
+
+$(VENV)/.dev: $(VENV)/.runtime
+	$(BIN)/pip install --quiet -e '.[dev]'
+	@touch $@
+
+demo: $(VENV)/.runtime
+	$(BIN)/python -m service.demo --data $(DATA)
+
+lint: $(VENV)/.dev
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: $(VENV)/.dev
+	$(BIN)/mypy $(PURE)
+
+pytest: $(VENV)/.dev
+	$(BIN)/python -m pytest -q
+
+test: lint typecheck pytest
+
+bench-geometry: $(VENV)/.runtime
+	$(ONE_THREAD) $(BIN)/python bench/geometry.py --data $(DATA) --out results/geometry.json
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,135 @@
+"""Build a speaker model from an enrolment corpus: guided PCA geometry (appearance comes with
+the tracking work). Pure computation over an already-read corpus; no file I/O here."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
+from encoder.corpus import EnrolmentCorpus
+from encoder.metrics import rms_3d_error
+from proto.artifact import SpeakerModel
+from service.modelling.alignment import align_rigidly
+from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
+
+__all__ = ["GeometryReport", "build_geometric_model", "model_mesh"]
+
+BUILDER_VERSION = "geometry-1"
+
+
+@dataclass(frozen=True, slots=True)
+class GeometryReport:
+    """Quality figures of a geometric model build.
+
+    Attributes
+    ----------
+    parameter_names
+        The guided steps.
+    variance_explained
+        Cumulative fraction of the training variance explained after each parameter.
+    training_rms_cm
+        RMS 3D reconstruction error of the training visemes by least-squares inversion, cm.
+    n_visemes
+        Training postures used.
+    """
+
+    parameter_names: tuple[str, ...]
+    variance_explained: tuple[float, ...]
+    training_rms_cm: float
+    n_visemes: int
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "parameter_names": list(self.parameter_names),
+            "variance_explained": [round(v, 6) for v in self.variance_explained],
+            "training_rms_cm": round(self.training_rms_cm, 6),
+            "n_visemes": self.n_visemes,
+        }
+
+
+def model_mesh(corpus: EnrolmentCorpus, mean_shape: NDArray[np.float64]) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
+    """Triangles and UVs: the corpus mesh, or a Delaunay triangulation of the frontal view of
+    the mean shape when the corpus has none (UVs then span the mean shape's x-y extent)."""
+    if corpus.triangles is not None and corpus.uv is not None:
+        return corpus.triangles, corpus.uv
+    from scipy.spatial import Delaunay
+
+    xy = mean_shape[:, :2]
+    triangles = Delaunay(xy).simplices.astype(np.int32)
+    uv = (xy - xy.min(axis=0)) / np.maximum(np.ptp(xy, axis=0), 1e-9)
+    return triangles, uv
+
+
+def build_geometric_model(
+    corpus: EnrolmentCorpus,
+    *,
+    steps: Sequence[GuidedStep] = DEFAULT_STEPS,
+    viseme_indices: Sequence[int] | None = None,
+    align: bool = False,
+) -> tuple[SpeakerModel, GeometryReport]:
+    """Guided-PCA speaker model of ``corpus`` (paper section 2).
+
+    Parameters
+    ----------
+    corpus
+        A validated enrolment corpus.
+    steps
+        Guided PCA steps (default ``jaw1, lips1, lips2, lips3, jaw2, lar1``).
+    viseme_indices
+        Train on these visemes only (e.g. a 44/11 split); default all.
+    align
+        Rigidly align the visemes on the ``rigid`` point group first (for corpora whose points
+        are in a capture frame rather than exactly in the head frame).
+
+    Returns
+    -------
+    model, report
+    """
+    index = np.arange(len(corpus.visemes.labels)) if viseme_indices is None else np.asarray(viseme_indices)
+    shapes = corpus.visemes.points[index]
+    groups = corpus.point_groups
+    if align:
+        if len(groups.get("rigid", ())) < 3:
+            raise ValueError("align=True needs a point group 'rigid' with at least 3 points")
+        shapes, _, _ = align_rigidly(shapes, rigid_points=groups["rigid"])
+    gpca = fit_guided_pca(shapes, point_groups=groups, steps=steps)
+    alpha = fit_alpha_least_squares(X0=gpca.X0, M_X=gpca.M_X, shape=shapes)
+    rebuilt = shape_from_alpha(X0=gpca.X0, M_X=gpca.M_X, alpha=alpha)
+    training_rms = float(np.sqrt(np.mean(rms_3d_error(rebuilt, shapes) ** 2)))
+    report = GeometryReport(
+        parameter_names=gpca.parameter_names,
+        variance_explained=tuple(float(v) for v in gpca.variance_explained),
+        training_rms_cm=training_rms,
+        n_visemes=len(index),
+    )
+    triangles, uv = model_mesh(corpus, gpca.X0)
+    model = SpeakerModel(
+        speaker_id=corpus.speaker_id,
+        intrinsics=corpus.intrinsics,
+        point_names=corpus.point_names,
+        point_groups=groups,
+        feature_points=corpus.feature_points,
+        triangles=triangles,
+        uv=uv,
+        X0=gpca.X0,
+        M_X=gpca.M_X,
+        parameter_names=gpca.parameter_names,
+        alpha_training=alpha,
+        fapu_cm=dict(corpus.fapu_cm),
+        metadata={
+            "builder": BUILDER_VERSION,
+            "geometry": report.to_dict(),
+            "steps": [
+                {"name": s.name, "groups": list(s.groups), "axes": s.axes, "sign_axis": s.sign_axis, "sign": s.sign}
+                for s in steps
+            ],
+            "aligned": align,
+            "viseme_labels": [corpus.visemes.labels[i] for i in index],
+        },
+    )
+    return model, report
