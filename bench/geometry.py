@@ -57,7 +57,9 @@ def main() -> None:
     split_model, _ = build_geometric_model(corpus, viseme_indices=train)
     truth = corpus.visemes.points[test]
     alpha = fit_alpha_least_squares(X0=split_model.X0, M_X=split_model.M_X, shape=truth)
-    heldout = rms_3d_error(shape_from_alpha(X0=split_model.X0, M_X=split_model.M_X, alpha=alpha), truth)
+    heldout = rms_3d_error(
+        shape_from_alpha(X0=split_model.X0, M_X=split_model.M_X, alpha=alpha), truth
+    )
 
     floors = {}
     for seq in corpus.sequences:
@@ -77,7 +79,9 @@ def main() -> None:
         "training_rms_cm": round(report.training_rms_cm, 5),
         "heldout_rms_cm": round(float(heldout.mean()), 5),
         "heldout_rms_max_cm": round(float(heldout.max()), 5),
-        "heldout_visemes": {corpus.visemes.labels[i]: round(float(e), 5) for i, e in zip(test, heldout, strict=True)},
+        "heldout_visemes": {
+            corpus.visemes.labels[i]: round(float(e), 5) for i, e in zip(test, heldout, strict=True)
+        },
         "oracle_floor_rms_cm": {k: v["mean"] for k, v in floors.items()},
         "oracle_floor": floors,
         "n_points": corpus.n_points,
@@ -88,7 +92,8 @@ def main() -> None:
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(
         f"geometry: variance explained {100 * report.variance_explained[-1]:.1f} % "
-        f"({100 * result['variance_explained_without_random_deformation'][-1]:.1f} % without random deformation), "
+        f"({100 * result['variance_explained_without_random_deformation'][-1]:.1f} % "
+        "without random deformation), "
         f"held-out RMS {result['heldout_rms_cm']:.3f} cm, oracle floor "
         + ", ".join(f"{k} {v:.3f} cm" for k, v in result["oracle_floor_rms_cm"].items())
         + f" -> {args.out}"

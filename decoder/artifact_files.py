@@ -10,7 +10,13 @@ import os
 import tempfile
 from pathlib import Path
 
-from proto.artifact import MAX_ARTIFACT_BYTES, ArtifactError, SpeakerModel, artifact_from_bytes, artifact_to_bytes
+from proto.artifact import (
+    MAX_ARTIFACT_BYTES,
+    ArtifactError,
+    SpeakerModel,
+    artifact_from_bytes,
+    artifact_to_bytes,
+)
 
 __all__ = ["load_artifact", "save_artifact", "write_atomically"]
 
@@ -58,5 +64,7 @@ def load_artifact(path: str | os.PathLike[str]) -> SpeakerModel:
     except FileNotFoundError:
         raise ArtifactError(f"{source}: artifact file does not exist") from None
     if size > MAX_ARTIFACT_BYTES:
-        raise ArtifactError(f"{source}: {size} bytes exceeds the artifact limit of {MAX_ARTIFACT_BYTES}")
+        raise ArtifactError(
+            f"{source}: {size} bytes exceeds the artifact limit of {MAX_ARTIFACT_BYTES}"
+        )
     return artifact_from_bytes(source.read_bytes())

@@ -176,8 +176,12 @@ class MeshRenderer:
         self._background = tuple(c / 255.0 for c in background)
         self._ctx = _create_context()
         self._ctx.enable(moderngl.DEPTH_TEST)
-        self._program = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-        self._program["projection"].write(projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes())
+        self._program = self._ctx.program(
+            vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER
+        )
+        self._program["projection"].write(
+            projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
+        )
         self._fbo = self._ctx.framebuffer(
             color_attachments=[self._ctx.renderbuffer(self._size, components=4)],
             depth_attachment=self._ctx.depth_renderbuffer(self._size),
@@ -191,7 +195,10 @@ class MeshRenderer:
         return self
 
     def __exit__(
-        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
     ) -> None:
         self.close()
 
@@ -216,7 +223,9 @@ class MeshRenderer:
         self._n_vertices = len(uv_f)
         self._buffers = {
             "position": self._ctx.buffer(reserve=self._n_vertices * 12),
-            "normal": self._ctx.buffer(np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()),
+            "normal": self._ctx.buffer(
+                np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()
+            ),
             "uv": self._ctx.buffer(uv_f.tobytes()),
             "index": self._ctx.buffer(tri.tobytes()),
         }

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
 from proto.camera import Intrinsics
+from proto.npy import NpyError, parse_npy
 
 __all__ = [
     "FORMAT_NAME",
@@ -45,6 +46,7 @@ FORMAT_VERSION = 1
 MIN_VISEMES = 12
 MAX_POINTS = 10_000
 MAX_FRAMES = 100_000
+MAX_ARRAY_BYTES = 1 << 30
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 
@@ -207,20 +209,35 @@ class _Reader:
         return path
 
     def array(
-        self, relative: Any, where: str, *, shape: tuple[int | None, ...], dtype: Any, allow_nan: bool = False
+        self,
+        relative: Any,
+        where: str,
+        *,
+        shape: tuple[int | None, ...],
+        dtype: Any,
+        allow_nan: bool = False,
     ) -> NDArray[Any]:
         path = self.resolve(relative, where)
+        if path.stat().st_size > MAX_ARRAY_BYTES:
+            raise self.fail(str(relative), f"array file is larger than {MAX_ARRAY_BYTES} bytes")
         try:
-            raw = np.load(path, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
+            raw = parse_npy(path.read_bytes())
+        except NpyError as exc:
             raise self.fail(str(relative), f"not a valid .npy array ({exc})") from None
-        if not isinstance(raw, np.ndarray):
-            raise self.fail(str(relative), "expected a single .npy array")
         kind = np.dtype(dtype).kind
-        if kind == "f" and raw.dtype.kind not in "fiu" or kind == "i" and raw.dtype.kind not in "iu":
-            raise self.fail(str(relative), f"expected {np.dtype(dtype).name} values, got {raw.dtype}")
+        if (
+            kind == "f"
+            and raw.dtype.kind not in "fiu"
+            or kind == "i"
+            and raw.dtype.kind not in "iu"
+        ):
+            raise self.fail(
+                str(relative), f"expected {np.dtype(dtype).name} values, got {raw.dtype}"
+            )
         try:
-            return frozen_array(raw, dtype=dtype, shape=shape, name=str(relative), finite=not allow_nan)
+            return frozen_array(
+                raw, dtype=dtype, shape=shape, name=str(relative), finite=not allow_nan
+            )
         except ValueError as exc:
             raise CorpusError(str(exc)) from None
 
@@ -283,7 +300,9 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
     if not isinstance(manifest, dict):
         raise CorpusError("manifest.json: must hold a JSON object")
     if manifest.get("format") != FORMAT_NAME:
-        raise CorpusError(f"manifest.json: format must be {FORMAT_NAME!r}, got {manifest.get('format')!r}")
+        raise CorpusError(
+            f"manifest.json: format must be {FORMAT_NAME!r}, got {manifest.get('format')!r}"
+        )
     if manifest.get("format_version") != FORMAT_VERSION:
         raise CorpusError(
             f"manifest.json: unsupported format_version {manifest.get('format_version')!r} "
@@ -291,15 +310,28 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
         )
     _check_keys(
         manifest,
-        {"format", "format_version", "speaker_id", "units", "camera", "points", "mesh", "fapu_cm",
-         "visemes", "sequences", "generator"},
+        {
+            "format",
+            "format_version",
+            "speaker_id",
+            "units",
+            "camera",
+            "points",
+            "mesh",
+            "fapu_cm",
+            "visemes",
+            "sequences",
+            "generator",
+        },
         "the top level",
     )
     if manifest.get("units") != "cm":
         raise CorpusError(f"manifest.json: units must be 'cm', got {manifest.get('units')!r}")
     speaker_id = _require(manifest, "speaker_id", "the top level", str)
     if not speaker_id or len(speaker_id) > 128 or not set(speaker_id) <= _NAME_CHARS:
-        raise CorpusError("manifest.json: speaker_id must be 1-128 letters, digits, '_', '-' or '.'")
+        raise CorpusError(
+            "manifest.json: speaker_id must be 1-128 letters, digits, '_', '-' or '.'"
+        )
     try:
         intrinsics = Intrinsics.from_dict(_require(manifest, "camera", "the top level", dict))
     except ValueError as exc:
@@ -314,7 +346,9 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
         if not isinstance(mesh, dict):
             raise CorpusError("manifest.json: mesh must be an object or null")
         _check_keys(mesh, {"triangles", "uv"}, "mesh")
-        triangles = reader.array(mesh.get("triangles"), "mesh.triangles", shape=(None, 3), dtype=np.int32)
+        triangles = reader.array(
+            mesh.get("triangles"), "mesh.triangles", shape=(None, 3), dtype=np.int32
+        )
         if triangles.size and (triangles.min() < 0 or triangles.max() >= n_points):
             raise CorpusError(f"{mesh['triangles']}: triangle indices must be in [0, {n_points})")
         uv = reader.array(mesh.get("uv"), "mesh.uv", shape=(n_points, 2), dtype=np.float64)
@@ -325,10 +359,16 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
     for key, value in fapu.items():
         if key not in {"ES0", "ENS0", "MNS0", "MW0", "IRISD0"}:
             raise CorpusError(f"manifest.json: fapu_cm has unknown FAPU {key!r}")
-        if isinstance(value, bool) or not isinstance(value, int | float) or not (math.isfinite(value) and value > 0):
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not (math.isfinite(value) and value > 0)
+        ):
             raise CorpusError(f"manifest.json: fapu_cm.{key} must be a positive number of cm")
 
-    visemes = _read_visemes(reader, _require(manifest, "visemes", "the top level", dict), n_points, intrinsics)
+    visemes = _read_visemes(
+        reader, _require(manifest, "visemes", "the top level", dict), n_points, intrinsics
+    )
 
     sequences = []
     names = set()
@@ -371,7 +411,9 @@ def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
         _check_keys(spec, {"name", "groups", "feature_point"}, where)
         name = _require(spec, "name", where, str)
         if not name or not set(name) <= _NAME_CHARS:
-            raise CorpusError(f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'")
+            raise CorpusError(
+                f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'"
+            )
         if name in seen_names:
             raise CorpusError(f"manifest.json: point name {name!r} appears twice")
         seen_names.add(name)
@@ -382,7 +424,9 @@ def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
         if fp is not None:
             parts = fp.split(".") if isinstance(fp, str) else []
             if len(parts) != 2 or not all(p.isdigit() for p in parts):
-                raise CorpusError(f"manifest.json: {where}.feature_point must look like '8.3', got {fp!r}")
+                raise CorpusError(
+                    f"manifest.json: {where}.feature_point must look like '8.3', got {fp!r}"
+                )
             if fp in seen_fps:
                 raise CorpusError(f"manifest.json: feature point {fp} is given to two points")
             seen_fps.add(fp)
@@ -390,25 +434,36 @@ def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
     return tuple(points)
 
 
-def _read_visemes(reader: _Reader, spec: dict[str, Any], n_points: int, intrinsics: Intrinsics) -> VisemeSet:
+def _read_visemes(
+    reader: _Reader, spec: dict[str, Any], n_points: int, intrinsics: Intrinsics
+) -> VisemeSet:
     _check_keys(spec, {"labels", "points", "poses", "images"}, "visemes")
     labels = _require(spec, "labels", "visemes", list)
     if not all(isinstance(label, str) and label for label in labels):
         raise CorpusError("manifest.json: visemes.labels must be non-empty strings")
     n = len(labels)
     if n < MIN_VISEMES:
-        raise CorpusError(f"manifest.json: too few visemes ({n}); at least {MIN_VISEMES} are needed")
-    points = reader.array(spec.get("points"), "visemes.points", shape=(None, None, 3), dtype=np.float64)
+        raise CorpusError(
+            f"manifest.json: too few visemes ({n}); at least {MIN_VISEMES} are needed"
+        )
+    points = reader.array(
+        spec.get("points"), "visemes.points", shape=(None, None, 3), dtype=np.float64
+    )
     if points.shape[1] != n_points:
         raise CorpusError(
-            f"{spec['points']}: has {points.shape[1]} points per viseme, the manifest lists {n_points}"
+            f"{spec['points']}: has {points.shape[1]} points per viseme, "
+            f"the manifest lists {n_points}"
         )
     if points.shape[0] != n:
-        raise CorpusError(f"{spec['points']}: has {points.shape[0]} visemes, visemes.labels has {n}")
+        raise CorpusError(
+            f"{spec['points']}: has {points.shape[0]} visemes, visemes.labels has {n}"
+        )
     poses = reader.array(spec.get("poses"), "visemes.poses", shape=(n, 6), dtype=np.float64)
     images = _require(spec, "images", "visemes", list)
     if len(images) != n:
-        raise CorpusError(f"manifest.json: visemes.images lists {len(images)} images for {n} visemes")
+        raise CorpusError(
+            f"manifest.json: visemes.images lists {len(images)} images for {n} visemes"
+        )
     paths = tuple(reader.image(p, f"visemes.images[{i}]", intrinsics) for i, p in enumerate(images))
     return VisemeSet(labels=tuple(labels), points=points, poses=poses, image_paths=paths)
 
@@ -419,7 +474,9 @@ def _read_sequence(
     where = f"sequences[{k}]"
     if not isinstance(spec, dict):
         raise CorpusError(f"manifest.json: {where} must be an object")
-    _check_keys(spec, {"name", "fps", "frames", "points", "poses", "marked_points", "extras"}, where)
+    _check_keys(
+        spec, {"name", "fps", "frames", "points", "poses", "marked_points", "extras"}, where
+    )
     name = _require(spec, "name", where, str)
     if not name or not set(name) <= _NAME_CHARS:
         raise CorpusError(f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'")
@@ -430,20 +487,42 @@ def _read_sequence(
     n = len(frames)
     if n == 0 or n > MAX_FRAMES:
         raise CorpusError(f"manifest.json: {where}.frames must list 1 to {MAX_FRAMES} images")
-    points = reader.array(spec.get("points"), f"{where}.points", shape=(None, None, 3), dtype=np.float64, allow_nan=True)
+    points = reader.array(
+        spec.get("points"),
+        f"{where}.points",
+        shape=(None, None, 3),
+        dtype=np.float64,
+        allow_nan=True,
+    )
     if points.shape[1] != n_points:
-        raise CorpusError(f"{spec['points']}: has {points.shape[1]} points per frame, the manifest lists {n_points}")
+        raise CorpusError(
+            f"{spec['points']}: has {points.shape[1]} points per frame, "
+            f"the manifest lists {n_points}"
+        )
     if points.shape[0] != n:
-        raise CorpusError(f"{spec['points']}: has {points.shape[0]} frames, {where}.frames lists {n}")
+        raise CorpusError(
+            f"{spec['points']}: has {points.shape[0]} frames, {where}.frames lists {n}"
+        )
     poses = reader.array(spec.get("poses"), f"{where}.poses", shape=(n, 6), dtype=np.float64)
     marked = spec.get("marked_points")
     if marked is None:
         marked_idx = tuple(range(n_points))
     else:
-        if not isinstance(marked, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in marked):
-            raise CorpusError(f"manifest.json: {where}.marked_points must be a list of point indices")
-        if not marked or min(marked) < 0 or max(marked) >= n_points or len(set(marked)) != len(marked):
-            raise CorpusError(f"manifest.json: {where}.marked_points must be distinct indices in [0, {n_points})")
+        if not isinstance(marked, list) or not all(
+            isinstance(i, int) and not isinstance(i, bool) for i in marked
+        ):
+            raise CorpusError(
+                f"manifest.json: {where}.marked_points must be a list of point indices"
+            )
+        if (
+            not marked
+            or min(marked) < 0
+            or max(marked) >= n_points
+            or len(set(marked)) != len(marked)
+        ):
+            raise CorpusError(
+                f"manifest.json: {where}.marked_points must be distinct indices in [0, {n_points})"
+            )
         marked_idx = tuple(sorted(marked))
     if not np.all(np.isfinite(points[:, list(marked_idx)])):
         raise CorpusError(f"{spec['points']}: NaN or infinite values at marked points")
@@ -478,6 +557,15 @@ class _SequenceBuffer:
     points: list[NDArray[np.float64]] = field(default_factory=list)
     poses: list[NDArray[np.float64]] = field(default_factory=list)
     extras: dict[str, list[NDArray[np.float64]]] = field(default_factory=dict)
+
+
+def _stack(rows: list[NDArray[np.float64]], shape: tuple[int, ...]) -> NDArray[np.float64]:
+    if not rows:
+        return np.zeros((0, *shape))
+    try:
+        return np.stack(rows)
+    except ValueError as exc:
+        raise ValueError(f"corpus writer: rows of different shapes ({exc})") from None
 
 
 class CorpusWriter:
@@ -523,12 +611,19 @@ class CorpusWriter:
         self._sequences: dict[str, _SequenceBuffer] = {}
 
     def _write_image(self, relative: str, image: NDArray[np.uint8]) -> str:
-        if image.dtype != np.uint8 or image.shape != (self.intrinsics.height, self.intrinsics.width, 3):
+        if image.dtype != np.uint8 or image.shape != (
+            self.intrinsics.height,
+            self.intrinsics.width,
+            3,
+        ):
             raise ValueError(
-                f"{relative}: expected a ({self.intrinsics.height}, {self.intrinsics.width}, 3) uint8 image"
+                f"{relative}: expected a ({self.intrinsics.height}, "
+                f"{self.intrinsics.width}, 3) uint8 image"
             )
         suffix = ".png" if self.jpeg_quality is None else ".jpg"
-        params = [] if self.jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)]
+        params = (
+            [] if self.jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)]
+        )
         ok, encoded = cv2.imencode(suffix, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), params)
         if not ok:
             raise ValueError(f"{relative}: image could not be encoded")
@@ -537,7 +632,9 @@ class CorpusWriter:
         path.write_bytes(encoded.tobytes())
         return relative + suffix
 
-    def add_viseme(self, *, label: str, points: ArrayLike, pose: ArrayLike, image: NDArray[np.uint8]) -> None:
+    def add_viseme(
+        self, *, label: str, points: ArrayLike, pose: ArrayLike, image: NDArray[np.uint8]
+    ) -> None:
         """Add one viseme: ``(n_points, 3)`` head-frame points, ``(6,)`` pose, its image."""
         index = len(self._viseme_labels)
         safe = "".join(c if c.isalnum() else "_" for c in label)
@@ -560,14 +657,18 @@ class CorpusWriter:
         """Append one frame to ``sequence`` (created on its first frame)."""
         buffer = self._sequences.get(sequence)
         if buffer is None:
-            buffer = _SequenceBuffer(fps=fps, marked_points=None if marked_points is None else tuple(marked_points))
+            buffer = _SequenceBuffer(
+                fps=fps, marked_points=None if marked_points is None else tuple(marked_points)
+            )
             self._sequences[sequence] = buffer
         index = len(buffer.frames)
         buffer.frames.append(self._write_image(f"sequences/{sequence}/frames/{index:05d}", image))
         buffer.points.append(np.asarray(points, dtype=np.float64))
         buffer.poses.append(np.asarray(pose, dtype=np.float64))
         for key, value in (extras or {}).items():
-            buffer.extras.setdefault(key, []).append(np.asarray(value, dtype=np.float64).reshape(-1))
+            buffer.extras.setdefault(key, []).append(
+                np.asarray(value, dtype=np.float64).reshape(-1)
+            )
 
     def _save(self, relative: str, array: NDArray[Any]) -> str:
         path = self._tmp / relative
@@ -584,14 +685,17 @@ class CorpusWriter:
             "units": "cm",
             "camera": self.intrinsics.to_dict(),
             "points": [
-                {"name": p.name, "groups": list(p.groups), "feature_point": p.feature_point} for p in self.points
+                {"name": p.name, "groups": list(p.groups), "feature_point": p.feature_point}
+                for p in self.points
             ],
             "mesh": None,
             "fapu_cm": self.fapu_cm,
             "visemes": {
                 "labels": self._viseme_labels,
-                "points": self._save("visemes/points.npy", np.stack(self._viseme_points)),
-                "poses": self._save("visemes/poses.npy", np.stack(self._viseme_poses)),
+                "points": self._save(
+                    "visemes/points.npy", _stack(self._viseme_points, (len(self.points), 3))
+                ),
+                "poses": self._save("visemes/poses.npy", _stack(self._viseme_poses, (6,))),
                 "images": self._viseme_images,
             },
             "sequences": [],
@@ -610,16 +714,23 @@ class CorpusWriter:
                 "frames": buffer.frames,
                 "points": self._save(f"{base}/points.npy", np.stack(buffer.points)),
                 "poses": self._save(f"{base}/poses.npy", np.stack(buffer.poses)),
-                "marked_points": None if buffer.marked_points is None else list(buffer.marked_points),
+                "marked_points": None
+                if buffer.marked_points is None
+                else list(buffer.marked_points),
             }
             if buffer.extras:
                 spec["extras"] = {
-                    key: self._save(f"{base}/{key}.npy", np.stack(rows)) for key, rows in buffer.extras.items()
+                    key: self._save(f"{base}/{key}.npy", np.stack(rows))
+                    for key, rows in buffer.extras.items()
                 }
             manifest["sequences"].append(spec)
         text = json.dumps(manifest, indent=1, allow_nan=False)
         (self._tmp / "manifest.json").write_text(text, encoding="utf-8")
-        read_corpus(self._tmp, check_images=check_images)
+        try:
+            read_corpus(self._tmp, check_images=check_images)
+        except CorpusError:
+            self.abort()
+            raise
         for dirpath, _, filenames in os.walk(self._tmp):
             for filename in filenames:
                 with open(os.path.join(dirpath, filename), "rb+") as handle:

@@ -40,7 +40,8 @@ def rms_3d_error(estimated: ArrayLike, truth: ArrayLike) -> FloatArray:
     ``(...)`` array (a 0-d array for a single frame).
     """
     diff = np.asarray(estimated, dtype=np.float64) - np.asarray(truth, dtype=np.float64)
-    return np.sqrt((diff**2).sum(axis=-1).mean(axis=-1))
+    rms: FloatArray = np.sqrt((diff**2).sum(axis=-1).mean(axis=-1))
+    return rms
 
 
 def lip_measures(points: ArrayLike, *, feature_points: Mapping[str, int]) -> tuple[float, float]:
@@ -77,7 +78,9 @@ def oracle_floor(
     alpha = fit_alpha_least_squares(X0=X0, M_X=M_X, shape=truth)
     rms = np.empty(len(truth))
     for f in range(len(truth)):
-        estimate = posed_shape(X0=X0, M_X=M_X, alpha=alpha[f], translation=pose[f, :3], rotation=pose[f, 3:])
+        estimate = posed_shape(
+            X0=X0, M_X=M_X, alpha=alpha[f], translation=pose[f, :3], rotation=pose[f, 3:]
+        )
         true_cam = camera_from_head(truth[f], translation=pose[f, :3], rotation=pose[f, 3:])
         rms[f] = rms_3d_error(estimate, true_cam)
     return rms, alpha

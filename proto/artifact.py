@@ -25,6 +25,7 @@ import hashlib
 import io
 import json
 import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -35,6 +36,7 @@ from numpy.typing import NDArray
 
 from proto._arrays import frozen_array
 from proto.camera import Intrinsics
+from proto.npy import NpyError, parse_npy
 
 __all__ = [
     "FORMAT_NAME",
@@ -96,10 +98,15 @@ class AppearanceModel:
             _check_array_name(key)
             array = np.asarray(value)
             frozen[key] = frozen_array(
-                array, dtype=array.dtype, shape=tuple(array.shape), name=f"appearance/{key}",
+                array,
+                dtype=array.dtype,
+                shape=tuple(array.shape),
+                name=f"appearance/{key}",
                 finite=False,
             )
-        object.__setattr__(self, "params", _frozen_mapping(json.loads(_canonical_json(dict(self.params)))))
+        object.__setattr__(
+            self, "params", _frozen_mapping(json.loads(_canonical_json(dict(self.params))))
+        )
         object.__setattr__(self, "arrays", _frozen_mapping(frozen))
 
 
@@ -174,16 +181,26 @@ class SpeakerModel:
         if k == 0 or len(set(self.parameter_names)) != k:
             raise ArtifactError("parameter_names must be non-empty and unique")
         try:
-            object.__setattr__(self, "X0", frozen_array(self.X0, dtype=np.float64, shape=(n, 3), name="X0"))
-            object.__setattr__(self, "M_X", frozen_array(self.M_X, dtype=np.float64, shape=(n, 3, k), name="M_X"))
-            object.__setattr__(self, "uv", frozen_array(self.uv, dtype=np.float64, shape=(n, 2), name="uv"))
             object.__setattr__(
-                self, "triangles", frozen_array(self.triangles, dtype=np.int32, shape=(None, 3), name="triangles")
+                self, "X0", frozen_array(self.X0, dtype=np.float64, shape=(n, 3), name="X0")
+            )
+            object.__setattr__(
+                self, "M_X", frozen_array(self.M_X, dtype=np.float64, shape=(n, 3, k), name="M_X")
+            )
+            object.__setattr__(
+                self, "uv", frozen_array(self.uv, dtype=np.float64, shape=(n, 2), name="uv")
+            )
+            object.__setattr__(
+                self,
+                "triangles",
+                frozen_array(self.triangles, dtype=np.int32, shape=(None, 3), name="triangles"),
             )
             object.__setattr__(
                 self,
                 "alpha_training",
-                frozen_array(self.alpha_training, dtype=np.float64, shape=(None, k), name="alpha_training"),
+                frozen_array(
+                    self.alpha_training, dtype=np.float64, shape=(None, k), name="alpha_training"
+                ),
             )
         except ValueError as exc:
             raise ArtifactError(str(exc)) from None
@@ -247,7 +264,11 @@ def _canonical_parts(model: SpeakerModel) -> tuple[dict[str, Any], dict[str, NDA
     appearance: dict[str, Any] = {}
     for slot in sorted(model.appearance):
         app = model.appearance[slot]
-        appearance[slot] = {"kind": app.kind, "params": dict(app.params), "arrays": sorted(app.arrays)}
+        appearance[slot] = {
+            "kind": app.kind,
+            "params": dict(app.params),
+            "arrays": sorted(app.arrays),
+        }
         for key, value in app.arrays.items():
             arrays[f"appearance.{slot}.{key}"] = value
     groups_of: list[list[str]] = [[] for _ in model.point_names]
@@ -270,7 +291,8 @@ def _canonical_parts(model: SpeakerModel) -> tuple[dict[str, Any], dict[str, NDA
         "appearance": appearance,
         "metadata": dict(model.metadata),
         "arrays": {
-            name: {"dtype": _dtype_str(a), "shape": list(a.shape)} for name, a in sorted(arrays.items())
+            name: {"dtype": _dtype_str(a), "shape": list(a.shape)}
+            for name, a in sorted(arrays.items())
         },
     }
     return manifest, arrays
@@ -303,7 +325,9 @@ def artifact_to_bytes(model: SpeakerModel) -> bytes:
         for name in sorted(arrays):
             a = arrays[name]
             npy = io.BytesIO()
-            np.lib.format.write_array(npy, a.astype(a.dtype.newbyteorder("<"), copy=False), allow_pickle=False)
+            np.lib.format.write_array(
+                npy, a.astype(a.dtype.newbyteorder("<"), copy=False), allow_pickle=False
+            )
             info = zipfile.ZipInfo(f"arrays/{name}.npy", date_time=_ZIP_DATE)
             info.compress_type = zipfile.ZIP_DEFLATED
             archive.writestr(info, npy.getvalue())
@@ -317,8 +341,19 @@ def _read_member(archive: zipfile.ZipFile, name: str, budget: list[int]) -> byte
         raise ArtifactError(f"artifact: missing member {name}") from None
     if info.file_size > budget[0]:
         raise ArtifactError(f"artifact: member {name} is too large ({info.file_size} bytes)")
-    with archive.open(info) as handle:
-        data = handle.read(budget[0] + 1)
+    try:
+        with archive.open(info) as handle:
+            data = handle.read(budget[0] + 1)
+    except (
+        zipfile.BadZipFile,
+        zlib.error,
+        EOFError,
+        OSError,
+        NotImplementedError,
+        RuntimeError,
+        ValueError,
+    ) as exc:
+        raise ArtifactError(f"artifact: member {name} is corrupt ({exc})") from None
     if len(data) > budget[0]:
         raise ArtifactError(f"artifact: member {name} is larger than declared")
     budget[0] -= len(data)
@@ -338,7 +373,7 @@ def artifact_from_bytes(data: bytes, *, max_bytes: int = MAX_ARTIFACT_BYTES) -> 
         raise ArtifactError(f"artifact: {len(data)} bytes exceeds the limit of {max_bytes}")
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile:
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, NotImplementedError, RuntimeError):
         raise ArtifactError("artifact: not a zip file") from None
     budget = [max_bytes]
     with archive:
@@ -346,21 +381,24 @@ def artifact_from_bytes(data: bytes, *, max_bytes: int = MAX_ARTIFACT_BYTES) -> 
             manifest = json.loads(_read_member(archive, "manifest.json", budget))
         except (UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ArtifactError(f"artifact: manifest.json is not valid JSON ({exc})") from None
-        except zipfile.BadZipFile as exc:
-            raise ArtifactError(f"artifact: corrupt zip ({exc})") from None
         if not isinstance(manifest, dict):
             raise ArtifactError("artifact: manifest.json must be an object")
         if manifest.get("format") != FORMAT_NAME:
-            raise ArtifactError(f"artifact: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
+            raise ArtifactError(
+                f"artifact: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}"
+            )
         version = manifest.get("format_version")
         if version not in _SUPPORTED_VERSIONS:
             raise ArtifactError(
-                f"artifact: unsupported format_version {version!r} (this build reads {list(_SUPPORTED_VERSIONS)})"
+                f"artifact: unsupported format_version {version!r} "
+                f"(this build reads {list(_SUPPORTED_VERSIONS)})"
             )
         return _parse_v1(archive, manifest, budget)
 
 
-def _parse_v1(archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[int]) -> SpeakerModel:
+def _parse_v1(
+    archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[int]
+) -> SpeakerModel:
     try:
         table = manifest["arrays"]
         if not isinstance(table, dict):
@@ -371,14 +409,14 @@ def _parse_v1(archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[i
                 raise ArtifactError(f"artifact: bad array name {name!r}")
             raw = _read_member(archive, f"arrays/{name}.npy", budget)
             try:
-                array = np.lib.format.read_array(io.BytesIO(raw), allow_pickle=False)
-            except (ValueError, OSError, EOFError) as exc:
+                array = parse_npy(raw, allowed_dtypes=_ALLOWED_DTYPES)
+            except NpyError as exc:
                 raise ArtifactError(f"artifact: array {name} is not a valid .npy ({exc})") from None
-            if array.dtype.str not in _ALLOWED_DTYPES:
-                raise ArtifactError(f"artifact: array {name} has disallowed dtype {array.dtype.str}")
-            if not isinstance(spec, dict) or spec.get("dtype") != array.dtype.str or spec.get(
-                "shape"
-            ) != list(array.shape):
+            if (
+                not isinstance(spec, dict)
+                or spec.get("dtype") != array.dtype.str
+                or spec.get("shape") != list(array.shape)
+            ):
                 raise ArtifactError(f"artifact: array {name} does not match its manifest entry")
             arrays[name] = array
         if manifest.get("units") != "cm":

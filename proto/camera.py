@@ -74,12 +74,16 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
+            raise ValueError(
+                f"intrinsics: image size must be positive, got {self.width}x{self.height}"
+            )
         values = (self.fx, self.fy, self.cx, self.cy, *self.distortion)
         if not all(np.isfinite(v) for v in values):
             raise ValueError("intrinsics: fx, fy, cx, cy and distortion must be finite")
         if self.fx <= 0 or self.fy <= 0:
-            raise ValueError(f"intrinsics: focal lengths must be positive, got {self.fx}, {self.fy}")
+            raise ValueError(
+                f"intrinsics: focal lengths must be positive, got {self.fx}, {self.fy}"
+            )
         if len(self.distortion) != 5:
             raise ValueError("intrinsics: distortion must have 5 coefficients (k1, k2, p1, p2, k3)")
 
@@ -138,7 +142,7 @@ class Intrinsics:
             width, height = data["width"], data["height"]
             if not (isinstance(width, int) and isinstance(height, int)):
                 raise ValueError(f"{where}: width and height must be integers")
-            floats = [float(data[k]) for k in ("fx", "fy", "cx", "cy")]
+            fx, fy, cx, cy = (float(data[k]) for k in ("fx", "fy", "cx", "cy"))
             distortion = tuple(float(c) for c in data.get("distortion", [0.0] * 5))
         except KeyError as exc:
             raise ValueError(f"{where}: missing field {exc.args[0]!r}") from None
@@ -149,7 +153,7 @@ class Intrinsics:
         if len(distortion) != 5:
             raise ValueError(f"{where}: distortion must have 5 coefficients (k1, k2, p1, p2, k3)")
         try:
-            return cls(width, height, *floats, distortion=distortion)  # type: ignore[arg-type]
+            return cls(width, height, fx, fy, cx, cy, distortion=distortion)
         except ValueError as exc:
             raise ValueError(f"{where}: {exc}") from None
 
@@ -171,17 +175,19 @@ def rotation_matrix(rotation_vector: ArrayLike) -> FloatArray:
         return np.eye(3) + k + 0.5 * (k @ k)
     a = np.sin(theta) / theta
     b = (1.0 - np.cos(theta)) / (theta * theta)
-    return np.eye(3) + a * k + b * (k @ k)
+    matrix: FloatArray = np.eye(3) + a * k + b * (k @ k)
+    return matrix
 
 
 def rotation_vector(matrix: ArrayLike) -> FloatArray:
-    """Logarithm map: 3x3 rotation matrix to a rotation vector ``(3,)`` with angle in ``[0, pi]``."""
+    """Logarithm map: 3x3 rotation matrix to a rotation vector ``(3,)``, angle in ``[0, pi]``."""
     m = np.asarray(matrix, dtype=np.float64).reshape(3, 3)
     cos_theta = np.clip((np.trace(m) - 1.0) / 2.0, -1.0, 1.0)
     theta = float(np.arccos(cos_theta))
     w = np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]])
     if theta < 1e-6:
-        return 0.5 * w
+        small: FloatArray = 0.5 * w
+        return small
     if np.pi - theta < 1e-4:
         # Near pi the antisymmetric part vanishes: read the axis from the symmetric part.
         b = (m + np.eye(3)) / 2.0
@@ -189,11 +195,15 @@ def rotation_vector(matrix: ArrayLike) -> FloatArray:
         axis = axis / np.linalg.norm(axis)
         if w @ axis < 0:
             axis = -axis
-        return theta * axis
-    return theta / (2.0 * np.sin(theta)) * w
+        result: FloatArray = theta * axis
+        return result
+    vector: FloatArray = theta / (2.0 * np.sin(theta)) * w
+    return vector
 
 
-def camera_from_head(points_head: ArrayLike, *, translation: ArrayLike, rotation: ArrayLike) -> FloatArray:
+def camera_from_head(
+    points_head: ArrayLike, *, translation: ArrayLike, rotation: ArrayLike
+) -> FloatArray:
     """Apply the pose: ``X_cam = R(rotation) @ X_head + translation``.
 
     Parameters

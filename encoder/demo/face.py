@@ -78,7 +78,11 @@ class FaceAnatomy:
             return cls()
         rng = np.random.default_rng([seed, 7])
         tone = rng.uniform(-1.0, 1.0)
-        skin = (196.0 - 40.0 * max(tone, 0), 148.0 - 38.0 * max(tone, 0), 124.0 - 30.0 * max(tone, 0))
+        skin = (
+            196.0 - 40.0 * max(tone, 0),
+            148.0 - 38.0 * max(tone, 0),
+            124.0 - 30.0 * max(tone, 0),
+        )
         return cls(
             mouth_half_width=float(rng.uniform(2.3, 2.7)),
             upper_lip_height=float(rng.uniform(0.7, 0.9)),
@@ -116,7 +120,9 @@ def lip_outer_heights(anatomy: FaceAnatomy, x: FloatArray) -> tuple[FloatArray, 
     """Heights (cm, positive) of the upper and lower vermilion above / below the slit at ``x``."""
     a = anatomy.mouth_half_width
     u = np.clip(1.0 - (x / a) ** 2, 0.0, 1.0)
-    bow = 1.0 + 0.18 * np.exp(-(((np.abs(x) - 0.45) / 0.28) ** 2)) - 0.12 * np.exp(-((x / 0.2) ** 2))
+    bow = (
+        1.0 + 0.18 * np.exp(-(((np.abs(x) - 0.45) / 0.28) ** 2)) - 0.12 * np.exp(-((x / 0.2) ** 2))
+    )
     upper = anatomy.upper_lip_height * u**0.6 * bow
     lower = anatomy.lower_lip_height * u**0.5
     return upper, lower
@@ -259,7 +265,9 @@ def _articulate_without_contact(
     opening = max(jaw, 0.0)
     disp[:, 0] -= x * lip_zone * (0.16 * rounding + 0.07 * rounding**2) * (1.0 + 1.0 * opening)
     # Protrusion is smaller when the lips are stretched over an open jaw (interaction).
-    disp[:, 2] -= lip_zone * vermilion * (0.35 * rounding + 0.25 * rounding**2) * (1.0 - 0.5 * opening)
+    disp[:, 2] -= (
+        lip_zone * vermilion * (0.35 * rounding + 0.25 * rounding**2) * (1.0 - 0.5 * opening)
+    )
     # Rounding an open mouth makes the opening rounder: the lips part vertically (interaction).
     part = 0.08 * rounding**2 + 0.5 * max(rounding, 0.0) * opening
     disp[:, 1] += part * lip_zone * np.tanh(y / 0.5)
@@ -309,7 +317,8 @@ def _articulate_without_contact(
     bump_rest = np.exp(-(((y - anatomy.larynx_y) / 0.9) ** 2))
     moved[:, 2] -= 0.9 * lateral * (bump_now - bump_rest)
     moved[:, 1] += 0.45 * shift * lateral * np.exp(-(((y - anatomy.larynx_y) / 1.8) ** 2))
-    return moved
+    result: FloatArray = moved
+    return result
 
 
 def _contact_hinge(gap: FloatArray, softness: float) -> FloatArray:
@@ -342,7 +351,10 @@ def articulate(
     moved = _articulate_without_contact(anatomy, points, controls)
     # Lips never interpenetrate: evaluate the two inner-lip edges at each point's x and compress
     # both lips back onto the contact line where they would cross.
-    near_slit = _band(anatomy, points.x) * np.exp(-((points.y / 0.8) ** 2)) * (points.layer == 0)
+    # The push vanishes continuously at the inner corners (the two edges coincide there), so it
+    # can act with full weight along the whole slit.
+    in_slit = np.abs(points.x) < anatomy.inner_half_width
+    near_slit = in_slit * np.exp(-((points.y / 0.8) ** 2)) * (points.layer == 0)
     active = np.nonzero(near_slit > 1e-6)[0]
     if active.size:
         edge_x = points.x[active]
@@ -368,12 +380,18 @@ def articulate(
     return moved
 
 
-def random_deformation(rng: np.random.Generator, *, amplitude_cm: float, n_bumps: int = 6) -> FloatArray:
-    """Random smooth non-articulatory deformation: ``(n_bumps, 7)`` bumps, see :func:`articulate`."""
+def random_deformation(
+    rng: np.random.Generator, *, amplitude_cm: float, n_bumps: int = 6
+) -> FloatArray:
+    """Random smooth non-articulatory deformation, ``(n_bumps, 7)``, for :func:`articulate`."""
     if amplitude_cm <= 0:
         return np.zeros((0, 7))
     centres = np.stack(
-        [rng.uniform(-6.0, 6.0, n_bumps), rng.uniform(-5.0, 9.0, n_bumps), rng.uniform(-1.0, 2.0, n_bumps)],
+        [
+            rng.uniform(-6.0, 6.0, n_bumps),
+            rng.uniform(-5.0, 9.0, n_bumps),
+            rng.uniform(-1.0, 2.0, n_bumps),
+        ],
         axis=1,
     )
     displacement = rng.normal(0.0, amplitude_cm, (n_bumps, 3))
@@ -423,8 +441,12 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         sides.append(side)
 
     # Lip points (upper and lower outer contour, inner contour on both sides of the slit).
-    up_h = lambda v: float(lip_outer_heights(anatomy, np.array([v]))[0][0])  # noqa: E731
-    lo_h = lambda v: float(lip_outer_heights(anatomy, np.array([v]))[1][0])  # noqa: E731
+    def up_h(v: float) -> float:
+        return float(lip_outer_heights(anatomy, np.array([v]))[0][0])
+
+    def lo_h(v: float) -> float:
+        return float(lip_outer_heights(anatomy, np.array([v]))[1][0])
+
     add("lip_corner_left", a, 0.0, 0, "8.3")
     add("lip_corner_right", -a, 0.0, 0, "8.4")
     for label, x, fp in [
@@ -449,7 +471,10 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         add(label, x, lo_h(x), 0, fp)
     add("inner_corner_left", a_in, 0.0, 0, "2.4")
     add("inner_corner_right", -a_in, 0.0, 0, "2.5")
-    for side, prefix, fps_side in [(-1, "upper_inner", ("2.2", "2.6", "2.7")), (1, "lower_inner", ("2.3", "2.8", "2.9"))]:
+    for side_sign, prefix, fps_side in [
+        (-1, "upper_inner", ("2.2", "2.6", "2.7")),
+        (1, "lower_inner", ("2.3", "2.8", "2.9")),
+    ]:
         for label, x, fp in [
             ("mid", 0.0, fps_side[0]),
             ("left", a_in / 2, fps_side[1]),
@@ -457,7 +482,7 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
             ("far_left", 0.8 * a_in, None),
             ("far_right", -0.8 * a_in, None),
         ]:
-            add(f"{prefix}_{label}", x, 0.0, side, fp)
+            add(f"{prefix}_{label}", x, 0.0, side_sign, fp)
     n_lip = len(names)
 
     # Named fleshpoints that are MPEG-4 feature points.
@@ -506,7 +531,9 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         "lips": tuple(idx[lips]),
         "lip_upper": tuple(idx[upper | corners]),
         "lip_lower": tuple(idx[lower | corners]),
-        "lip_outer": tuple(i for i in idx[lips] if "outer" in names[i] or names[i].startswith("lip_corner")),
+        "lip_outer": tuple(
+            i for i in idx[lips] if "outer" in names[i] or names[i].startswith("lip_corner")
+        ),
         "lip_inner": tuple(i for i in idx[lips] if "inner" in names[i]),
         "jaw": tuple(idx[jaw]),
         "throat": tuple(idx[throat]),
@@ -542,7 +569,8 @@ def _triangulate_model(
     edges = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 1], p[:, 0] - p[:, 2]], axis=1)
     longest = np.linalg.norm(edges, axis=2).max(axis=1)
     keep = ~crosses & (longest < 2.3 * spacing)
-    return tri[keep].astype(np.int32)
+    kept: NDArray[np.int32] = tri[keep].astype(np.int32)
+    return kept
 
 
 # --------------------------------------------------------------------------------------------
@@ -565,7 +593,9 @@ def _grid_mesh(
     nr, nc = gx.shape
     index = np.arange(nr * nc).reshape(nr, nc)
     a, b, c, d = index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]
-    tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    tris = np.concatenate(
+        [np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)]
+    )
     pts = SurfacePoints(
         gx.ravel().astype(np.float64),
         gy.ravel().astype(np.float64),
@@ -584,7 +614,9 @@ def dense_mesh(anatomy: FaceAnatomy, *, spacing: float = 0.18) -> DenseMesh:
     xs = np.unique(np.concatenate([xs, [-a_in, a_in]]))
     n_above = int(np.ceil(-Y_RANGE[0] / spacing))
     n_below = int(np.ceil(Y_RANGE[1] / spacing))
-    ys = np.concatenate([np.linspace(Y_RANGE[0], 0.0, n_above + 1), np.linspace(0.0, Y_RANGE[1], n_below + 1)[1:]])
+    ys = np.concatenate(
+        [np.linspace(Y_RANGE[0], 0.0, n_above + 1), np.linspace(0.0, Y_RANGE[1], n_below + 1)[1:]]
+    )
     gx, gy = np.meshgrid(xs, ys)
     mask = inside_outline(anatomy, gx, gy)
     skin, tris = _grid_mesh(xs, ys, layer=0, mask=mask)
@@ -596,7 +628,7 @@ def dense_mesh(anatomy: FaceAnatomy, *, spacing: float = 0.18) -> DenseMesh:
     new = len(skin) + np.arange(len(slit_cols))
     remap = np.arange(len(skin) + len(slit_cols))
     remap[old] = new
-    lower_rows = (skin.y[tris] > 1e-9).any(axis=1)
+    lower_rows: NDArray[np.bool_] = np.any(skin.y[tris] > 1e-9, axis=1)
     tris = np.where(lower_rows[:, None], remap[tris], tris)
     side = skin.side.copy()
     side[old] = -1
@@ -637,7 +669,9 @@ TEETH_UV = (1.0 - 64.0 / TEXTURE_COLS, 0.25)
 CAVITY_UV = (1.0 - 64.0 / TEXTURE_COLS, 0.75)
 
 
-def _fractal_noise(rng: np.random.Generator, shape: tuple[int, int], scales: list[float]) -> FloatArray:
+def _fractal_noise(
+    rng: np.random.Generator, shape: tuple[int, int], scales: list[float]
+) -> FloatArray:
     import cv2
 
     out = np.zeros(shape)
@@ -683,7 +717,9 @@ def face_texture(
     lip_weight = np.where(in_mouth, 1.0 - _smoothstep((inside - 0.85) / 0.3), 0.0)
     lip_colour = lip[None, None, :] * (1.0 + 0.03 * coarse + 0.025 * fine)[..., None]
     colour = colour * (1.0 - lip_weight[..., None]) + lip_colour * lip_weight[..., None]
-    nostril = np.exp(-(((np.abs(x) - 0.75) / 0.3) ** 2) - ((y - anatomy.nose_tip_y - 0.75) / 0.18) ** 2)
+    nostril = np.exp(
+        -(((np.abs(x) - 0.75) / 0.3) ** 2) - ((y - anatomy.nose_tip_y - 0.75) / 0.18) ** 2
+    )
     colour *= (1.0 - 0.45 * nostril)[..., None]
     under_chin = _smoothstep((y - jaw_line_y(anatomy, x) - 0.2) / 1.5)
     colour *= (1.0 - 0.08 * under_chin)[..., None]

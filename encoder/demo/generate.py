@@ -36,7 +36,13 @@ from proto.camera import Intrinsics, camera_from_head
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["DEMO_CAMERA", "GENERATOR_VERSION", "DemoSpeaker", "ensure_demo_corpus", "generate_demo_corpus"]
+__all__ = [
+    "DEMO_CAMERA",
+    "GENERATOR_VERSION",
+    "DemoSpeaker",
+    "ensure_demo_corpus",
+    "generate_demo_corpus",
+]
 
 # Bump whenever the generated data change, so cached corpora are regenerated.
 GENERATOR_VERSION = 1
@@ -77,7 +83,9 @@ class DemoSpeaker:
         Rendering supersampling factor.
     """
 
-    def __init__(self, seed: int = 0, *, intrinsics: Intrinsics = DEMO_CAMERA, supersample: int = 2) -> None:
+    def __init__(
+        self, seed: int = 0, *, intrinsics: Intrinsics = DEMO_CAMERA, supersample: int = 2
+    ) -> None:
         self.seed = seed
         self.intrinsics = intrinsics
         self.anatomy = face.FaceAnatomy.from_seed(seed)
@@ -89,7 +97,9 @@ class DemoSpeaker:
         self._current_texture: str | None = None
 
     # -- ground truth --------------------------------------------------------------------------
-    def model_shape(self, controls: FloatArray, *, deformation: FloatArray | None = None) -> FloatArray:
+    def model_shape(
+        self, controls: FloatArray, *, deformation: FloatArray | None = None
+    ) -> FloatArray:
         """Head-frame model points ``(n_points, 3)`` for latent controls ``(6,)``."""
         return face.articulate(self.anatomy, self.model.points, controls, deformation=deformation)
 
@@ -137,7 +147,9 @@ class DemoSpeaker:
 
     def _get_renderer(self) -> MeshRenderer:
         if self._renderer is None:
-            self._renderer = MeshRenderer(self.intrinsics, supersample=self.supersample, background=BACKGROUND_RGB)
+            self._renderer = MeshRenderer(
+                self.intrinsics, supersample=self.supersample, background=BACKGROUND_RGB
+            )
             self._renderer.set_mesh(triangles=self.dense.triangles, uv=self.dense.uv)
         return self._renderer
 
@@ -186,7 +198,9 @@ class DemoSpeaker:
         return np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
-def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None = None) -> EnrolmentCorpus:
+def generate_demo_corpus(
+    root: str | os.PathLike[str], config: DemoConfig | None = None
+) -> EnrolmentCorpus:
     """Generate the demo speaker's enrolment corpus into the new folder ``root``.
 
     Returns the corpus as read back (validated) from disk.
@@ -219,10 +233,17 @@ def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None
             indices = speaker.model.feature_points
             for k, (label, controls) in enumerate(zip(labels, viseme_controls, strict=True)):
                 deformation = face.random_deformation(rng, amplitude_cm=cfg.deformation_cm)
-                pose = np.concatenate([REST_TRANSLATION + rng.normal(0.0, 0.25, 3), rng.normal(0.0, 0.025, 3)])
+                pose = np.concatenate(
+                    [REST_TRANSLATION + rng.normal(0.0, 0.25, 3), rng.normal(0.0, 0.025, 3)]
+                )
                 points = speaker.model_shape(controls, deformation=deformation)
                 image = speaker.render(
-                    controls, pose, time_s=3.0 * k, rng=rng, deformation=deformation, noise_sigma=cfg.noise_sigma
+                    controls,
+                    pose,
+                    time_s=3.0 * k,
+                    rng=rng,
+                    deformation=deformation,
+                    noise_sigma=cfg.noise_sigma,
                 )
                 writer.add_viseme(label=label, points=points, pose=pose, image=image)
             sequences = [
@@ -275,11 +296,15 @@ def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None
 DEMO_SPEAKERS = {"demo-a": 0, "demo-b": 1}
 
 
-def ensure_demo_corpus(data_dir: str | os.PathLike[str], speaker_id: str = "demo-a") -> EnrolmentCorpus:
+def ensure_demo_corpus(
+    data_dir: str | os.PathLike[str], speaker_id: str = "demo-a"
+) -> EnrolmentCorpus:
     """The demo corpus of ``speaker_id`` under ``data_dir``, generated unless an up-to-date one
     (same :data:`GENERATOR_VERSION`) is already there."""
     if speaker_id not in DEMO_SPEAKERS:
-        raise ValueError(f"unknown demo speaker {speaker_id!r}; choose from {sorted(DEMO_SPEAKERS)}")
+        raise ValueError(
+            f"unknown demo speaker {speaker_id!r}; choose from {sorted(DEMO_SPEAKERS)}"
+        )
     root = Path(data_dir) / speaker_id / "corpus"
     if root.exists():
         try:
@@ -289,4 +314,6 @@ def ensure_demo_corpus(data_dir: str | os.PathLike[str], speaker_id: str = "demo
         except CorpusError:
             pass
         shutil.rmtree(root)
-    return generate_demo_corpus(root, DemoConfig(seed=DEMO_SPEAKERS[speaker_id], speaker_id=speaker_id))
+    return generate_demo_corpus(
+        root, DemoConfig(seed=DEMO_SPEAKERS[speaker_id], speaker_id=speaker_id)
+    )

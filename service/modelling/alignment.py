@@ -24,7 +24,9 @@ def fit_rigid_transform(source: ArrayLike, target: ArrayLike) -> tuple[FloatArra
     src = np.asarray(source, dtype=np.float64)
     dst = np.asarray(target, dtype=np.float64)
     if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or src.shape[0] < 3:
-        raise ValueError(f"fit_rigid_transform: need two (n >= 3, 3) point sets, got {src.shape}, {dst.shape}")
+        raise ValueError(
+            f"fit_rigid_transform: need two (n >= 3, 3) point sets, got {src.shape}, {dst.shape}"
+        )
     mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
     h = (src - mu_s).T @ (dst - mu_d)
     u, _, vt = np.linalg.svd(h)

@@ -52,7 +52,9 @@ class GeometryReport:
         }
 
 
-def model_mesh(corpus: EnrolmentCorpus, mean_shape: NDArray[np.float64]) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
+def model_mesh(
+    corpus: EnrolmentCorpus, mean_shape: NDArray[np.float64]
+) -> tuple[NDArray[np.int32], NDArray[np.float64]]:
     """Triangles and UVs: the corpus mesh, or a Delaunay triangulation of the frontal view of
     the mean shape when the corpus has none (UVs then span the mean shape's x-y extent)."""
     if corpus.triangles is not None and corpus.uv is not None:
@@ -90,7 +92,11 @@ def build_geometric_model(
     -------
     model, report
     """
-    index = np.arange(len(corpus.visemes.labels)) if viseme_indices is None else np.asarray(viseme_indices)
+    index = (
+        np.arange(len(corpus.visemes.labels))
+        if viseme_indices is None
+        else np.asarray(viseme_indices)
+    )
     shapes = corpus.visemes.points[index]
     groups = corpus.point_groups
     if align:
@@ -125,7 +131,13 @@ def build_geometric_model(
             "builder": BUILDER_VERSION,
             "geometry": report.to_dict(),
             "steps": [
-                {"name": s.name, "groups": list(s.groups), "axes": s.axes, "sign_axis": s.sign_axis, "sign": s.sign}
+                {
+                    "name": s.name,
+                    "groups": list(s.groups),
+                    "axes": s.axes,
+                    "sign_axis": s.sign_axis,
+                    "sign": s.sign,
+                }
                 for s in steps
             ],
             "aligned": align,

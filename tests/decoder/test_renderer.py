@@ -1,0 +1,97 @@
+import numpy as np
+import pytest
+
+from decoder.renderer import Lighting, MeshRenderer, vertex_normals
+from proto.camera import Intrinsics, project_points
+
+K = Intrinsics(160, 120, 200.0, 200.0, 79.5, 59.5)
+QUAD = np.array([[-2.0, -2.0, 30.0], [2.0, -2.0, 30.0], [2.0, 2.0, 30.0], [-2.0, 2.0, 30.0]])
+TRIS = np.array([[0, 1, 2], [0, 2, 3]])
+UV = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    with MeshRenderer(K, supersample=4, background=(10, 20, 30)) as r:
+        yield r
+
+
+def half_texture():
+    tex = np.zeros((64, 64, 3), np.uint8)
+    tex[:32] = (255, 0, 0)  # top half (v < 0.5) red
+    tex[32:] = (0, 0, 255)
+    return tex
+
+
+def test_coverage_matches_the_projection_of_the_corners(renderer):
+    renderer.set_mesh(triangles=TRIS, uv=UV)
+    renderer.set_texture(half_texture())
+    out = renderer.render(vertices=QUAD)
+    (u0, v0), (u1, v1) = project_points(QUAD[[0, 2]], K)
+    # The mesh covers [u0, u1] x [v0, v1]; each pixel [c - 0.5, c + 0.5] is covered by its overlap.
+    cols = np.arange(K.width)
+    expected_col = np.clip(np.minimum(cols + 0.5, u1) - np.maximum(cols - 0.5, u0), 0, 1)
+    row = int(round((v0 + v1) / 2))
+    np.testing.assert_allclose(out.coverage[row], expected_col, atol=0.13)
+    rows = np.arange(K.height)
+    expected_row = np.clip(np.minimum(rows + 0.5, v1) - np.maximum(rows - 0.5, v0), 0, 1)
+    np.testing.assert_allclose(out.coverage[:, K.width // 2], expected_row, atol=0.13)
+    assert out.coverage.sum() == pytest.approx((u1 - u0) * (v1 - v0), rel=0.02)
+
+
+def test_texture_orientation_and_background(renderer):
+    renderer.set_mesh(triangles=TRIS, uv=UV)
+    renderer.set_texture(half_texture())
+    out = renderer.render(vertices=QUAD)
+    (u0, v0), (u1, v1) = project_points(QUAD[[0, 2]], K)
+    top = out.image[int(v0) + 3, int((u0 + u1) / 2)]
+    bottom = out.image[int(v1) - 3, int((u0 + u1) / 2)]
+    np.testing.assert_allclose(top, [255, 0, 0], atol=1)
+    np.testing.assert_allclose(bottom, [0, 0, 255], atol=1)
+    np.testing.assert_allclose(out.image[2, 2], [10, 20, 30], atol=1)
+    assert out.coverage[2, 2] == 0.0
+
+
+def test_lambert_shading(renderer):
+    renderer.set_mesh(triangles=TRIS, uv=UV)
+    renderer.set_texture(np.full((8, 8, 3), 200, np.uint8))
+    centre = (K.height // 2, K.width // 2)
+    for direction, expected in [
+        ((0.0, 0.0, -1.0), 0.2 + 0.7),
+        ((0.0, 0.6, -0.8), 0.2 + 0.7 * 0.8),
+        ((0.0, 0.0, 1.0), 0.2),
+    ]:
+        out = renderer.render(
+            vertices=QUAD, lighting=Lighting(direction=direction, ambient=0.2, diffuse=0.7)
+        )
+        assert out.image[centre][0] == pytest.approx(200 * expected, abs=1.5)
+
+
+def test_depth_test_keeps_the_nearer_surface(renderer):
+    near = QUAD.copy()
+    near[:, 2] = 20.0
+    far = QUAD * [3, 3, 1]
+    verts = np.concatenate([far, near])
+    tris = np.concatenate([TRIS, TRIS + 4])
+    uv = np.concatenate([np.full((4, 2), 0.25), np.full((4, 2), 0.75)])
+    renderer.set_mesh(triangles=tris, uv=uv)
+    renderer.set_texture(half_texture())
+    out = renderer.render(vertices=verts)
+    np.testing.assert_allclose(
+        out.image[K.height // 2, K.width // 2], [0, 0, 255], atol=1
+    )  # the near quad's blue
+
+
+def test_bad_inputs(renderer):
+    with pytest.raises(ValueError, match="index out of range"):
+        renderer.set_mesh(triangles=[[0, 1, 9]], uv=UV)
+    renderer.set_mesh(triangles=TRIS, uv=UV)
+    with pytest.raises(ValueError, match=r"vertices: expected shape \(4, 3\)"):
+        renderer.render(vertices=QUAD[:3])
+    with pytest.raises(ValueError, match="texture: expected shape"):
+        renderer.set_texture(np.zeros((4, 4), np.uint8))
+
+
+def test_vertex_normals_of_a_plane():
+    normals = vertex_normals(QUAD, TRIS)
+    np.testing.assert_allclose(np.abs(normals[:, 2]), 1.0, atol=1e-6)

@@ -1,0 +1,169 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from encoder.corpus import CorpusError, CorpusWriter, load_image, read_corpus
+from tests.factories import TINY_CAMERA, write_tiny_corpus
+
+
+@pytest.fixture()
+def corpus_dir(tmp_path):
+    write_tiny_corpus(tmp_path / "c")
+    return tmp_path / "c"
+
+
+def edit_manifest(root, change):
+    path = root / "manifest.json"
+    manifest = json.loads(path.read_text())
+    change(manifest)
+    path.write_text(json.dumps(manifest))
+
+
+def test_round_trip(corpus_dir):
+    corpus = read_corpus(corpus_dir)
+    assert corpus.speaker_id == "tiny"
+    assert corpus.n_points == 5
+    assert corpus.intrinsics == TINY_CAMERA
+    assert corpus.point_groups == {"jaw": (2, 3, 4), "lips": (0, 1)}
+    assert corpus.feature_points == {"8.3": 0}
+    assert corpus.visemes.points.shape == (12, 5, 3)
+    seq = corpus.sequence("seq")
+    assert seq.n_frames == 3 and seq.marked_points == (0, 1, 2, 3)
+    assert np.isnan(seq.points[:, 4]).all()
+    assert seq.extras["controls"].shape == (3, 6)
+    assert load_image(seq.frame_paths[0]).shape == (48, 64, 3)
+    assert corpus.fapu_cm == {"ES0": 6.0}
+    assert not corpus.visemes.points.flags.writeable
+    with pytest.raises(KeyError, match="no sequence named 'nope'"):
+        corpus.sequence("nope")
+
+
+def test_png_images_are_lossless(tmp_path):
+    corpus = write_tiny_corpus(tmp_path / "c", seed=4)
+    rng = np.random.default_rng(4)
+    first = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)  # the writer's first image
+    rng.normal(size=(5, 3))
+    np.testing.assert_array_equal(load_image(corpus.visemes.image_paths[0]), first)
+
+
+def test_writer_never_leaves_a_partial_corpus(tmp_path):
+    writer = CorpusWriter(tmp_path / "c", speaker_id="x", intrinsics=TINY_CAMERA, points=[])
+    with pytest.raises(CorpusError, match="points is empty"):
+        writer.finish()
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda m: m.update(format_version=2), "unsupported format_version 2"),
+        (lambda m: m.update(format="zip"), "format must be 'facecodec-enrolment-corpus'"),
+        (lambda m: m.update(units="mm"), "units must be 'cm'"),
+        (lambda m: m.update(colour="red"), r"unknown fields \['colour'\]"),
+        (
+            lambda m: m["visemes"].update(
+                labels=m["visemes"]["labels"][:11], images=m["visemes"]["images"][:11]
+            ),
+            r"too few visemes \(11\); at least 12",
+        ),
+        (lambda m: m["visemes"]["labels"].append("extra"), "has 12 visemes, visemes.labels has 13"),
+        (lambda m: m["points"].pop(), "has 5 points per viseme, the manifest lists 4"),
+        (lambda m: m["points"][1].update(name="p0"), "point name 'p0' appears twice"),
+        (
+            lambda m: m["points"][1].update(feature_point="8.3"),
+            "feature point 8.3 is given to two points",
+        ),
+        (lambda m: m["points"][1].update(feature_point="lip"), "must look like '8.3'"),
+        (lambda m: m["visemes"].update(points="../outside.npy"), "leaves the corpus folder"),
+        (lambda m: m["visemes"].update(points="/etc/passwd"), "leaves the corpus folder"),
+        (
+            lambda m: m["visemes"].update(points="visemes/missing.npy"),
+            "visemes/missing.npy: file is missing",
+        ),
+        (lambda m: m["visemes"]["images"].pop(), "lists 11 images for 12 visemes"),
+        (
+            lambda m: m["sequences"][0].update(marked_points=[0, 1, 2, 3, 4]),
+            "NaN or infinite values at marked points",
+        ),
+        (lambda m: m["sequences"][0].update(marked_points=[0, 9]), "distinct indices in"),
+        (lambda m: m["sequences"][0].update(fps=-1), "fps must be in"),
+        (
+            lambda m: m["sequences"].append(dict(m["sequences"][0])),
+            "sequence name 'seq' appears twice",
+        ),
+        (
+            lambda m: m["sequences"][0]["frames"].pop(),
+            "has 3 frames, sequences\\[0\\].frames lists 2",
+        ),
+        (lambda m: m.update(fapu_cm={"XX": 1.0}), "unknown FAPU 'XX'"),
+        (lambda m: m.update(fapu_cm={"ES0": -1}), "fapu_cm.ES0 must be a positive number"),
+        (lambda m: m["camera"].update(fx=0), "focal lengths must be positive"),
+        (lambda m: m.update(speaker_id="a/b"), "speaker_id must be"),
+    ],
+)
+def test_manifest_errors(corpus_dir, change, message):
+    edit_manifest(corpus_dir, change)
+    with pytest.raises(CorpusError, match=message):
+        read_corpus(corpus_dir)
+
+
+def test_wrong_shape_nan_and_bad_array_files(corpus_dir):
+    np.save(corpus_dir / "visemes/poses.npy", np.zeros((12, 5)))
+    with pytest.raises(
+        CorpusError, match=r"visemes/poses.npy: expected shape \(12, 6\), got \(12, 5\)"
+    ):
+        read_corpus(corpus_dir)
+    poses = np.zeros((12, 6))
+    poses[3, 2] = np.nan
+    np.save(corpus_dir / "visemes/poses.npy", poses)
+    with pytest.raises(CorpusError, match="visemes/poses.npy: contains NaN"):
+        read_corpus(corpus_dir)
+    (corpus_dir / "visemes/poses.npy").write_bytes(b"\x80\x04\x95 not an array")
+    with pytest.raises(CorpusError, match="visemes/poses.npy: not a valid .npy array"):
+        read_corpus(corpus_dir)
+    np.save(corpus_dir / "visemes/poses.npy", np.array([{"a": 1}] * 12), allow_pickle=True)
+    with pytest.raises(CorpusError, match=r"dtype \|O is not allowed"):
+        read_corpus(corpus_dir)
+
+
+def test_image_errors(corpus_dir):
+    corpus = read_corpus(corpus_dir)
+    image = corpus.visemes.image_paths[4]
+    image.write_bytes(b"not a png")
+    with pytest.raises(CorpusError, match=r"000_v0.png|004_v4.png: image does not decode"):
+        read_corpus(corpus_dir)
+    assert read_corpus(corpus_dir, check_images=False).speaker_id == "tiny"
+    import cv2
+
+    cv2.imwrite(str(image), np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(CorpusError, match="image is 10x10, camera is 64x48"):
+        read_corpus(corpus_dir)
+    image.unlink()
+    with pytest.raises(CorpusError, match="004_v4.png: file is missing"):
+        read_corpus(corpus_dir)
+
+
+def test_missing_folder_and_manifest(tmp_path):
+    with pytest.raises(CorpusError, match="corpus folder does not exist"):
+        read_corpus(tmp_path / "nope")
+    with pytest.raises(CorpusError, match="manifest.json: file is missing"):
+        read_corpus(tmp_path)
+    (tmp_path / "manifest.json").write_text("[1, 2")
+    with pytest.raises(CorpusError, match="manifest.json: not valid JSON"):
+        read_corpus(tmp_path)
+
+
+def test_symlinks_are_refused(corpus_dir, tmp_path):
+    outside = tmp_path / "secret.npy"
+    shutil.copy(corpus_dir / "visemes/poses.npy", outside)
+    (corpus_dir / "visemes/poses.npy").unlink()
+    (corpus_dir / "visemes/poses.npy").symlink_to(outside)
+    with pytest.raises(CorpusError, match="symbolic links are not allowed"):
+        read_corpus(corpus_dir)
+
+
+def test_writer_refuses_an_existing_target(corpus_dir):
+    with pytest.raises(FileExistsError):
+        CorpusWriter(corpus_dir, speaker_id="x", intrinsics=TINY_CAMERA, points=[])
