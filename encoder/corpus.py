@@ -39,6 +39,7 @@ __all__ = [
     "VisemeSet",
     "load_image",
     "read_corpus",
+    "unpack_corpus_archive",
 ]
 
 FORMAT_NAME = "facecodec-enrolment-corpus"
@@ -741,3 +742,128 @@ class CorpusWriter:
     def abort(self) -> None:
         """Remove everything written so far."""
         shutil.rmtree(self._tmp, ignore_errors=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Archives
+
+MAX_ARCHIVE_MEMBERS = 200_000
+MAX_ARCHIVE_BYTES = 4 << 30
+MAX_COMPRESSION_RATIO = 200
+
+
+def unpack_corpus_archive(
+    archive: str | os.PathLike[str],
+    destination: str | os.PathLike[str],
+    *,
+    max_members: int = MAX_ARCHIVE_MEMBERS,
+    max_bytes: int = MAX_ARCHIVE_BYTES,
+    max_ratio: int = MAX_COMPRESSION_RATIO,
+) -> Path:
+    """Safely unpack a zip or tar (optionally gzip/bzip2/xz) corpus archive, then validate it.
+
+    The archive holds the corpus folder's contents, either at its top level or inside one top
+    folder. Members are never trusted: absolute paths, ``..``, links, devices, more than
+    ``max_members`` entries, more than ``max_bytes`` unpacked (counted while reading, not from the
+    headers) or more than ``max_ratio`` times the archive's size (at least 1 MiB) are refused.
+    The corpus is unpacked into ``<destination>.partial`` and renamed into place only once
+    :func:`read_corpus` accepts it.
+
+    Returns
+    -------
+    The corpus folder (``destination``).
+
+    Raises
+    ------
+    CorpusError
+        The archive is not a zip or tar, is unsafe, too large, or holds an invalid corpus.
+    """
+    import tarfile
+    import zipfile
+
+    source = Path(archive)
+    target = Path(destination)
+    if target.exists():
+        raise FileExistsError(f"{target}: already exists")
+    tmp = target.with_name(target.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    compressed = source.stat().st_size
+    budget = [max_bytes, max_members]
+
+    def place(name: str) -> Path | None:
+        parts = [p for p in name.replace("\\", "/").split("/") if p not in ("", ".")]
+        if not parts:
+            return None
+        if name.startswith(("/", "\\")) or ".." in parts or ":" in parts[0]:
+            raise CorpusError(f"{source.name}: member {name!r} leaves the corpus folder")
+        budget[1] -= 1
+        if budget[1] < 0:
+            raise CorpusError(f"{source.name}: more than {max_members} members")
+        return tmp.joinpath(*parts)
+
+    def copy(stream: Any, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as out:
+            while chunk := stream.read(1 << 20):
+                budget[0] -= len(chunk)
+                if budget[0] < 0:
+                    raise CorpusError(f"{source.name}: unpacks to more than {max_bytes} bytes")
+                if max_bytes - budget[0] > max_ratio * max(compressed, 1 << 20):
+                    raise CorpusError(
+                        f"{source.name}: compression ratio above {max_ratio} (archive bomb)"
+                    )
+                out.write(chunk)
+
+    try:
+        if zipfile.is_zipfile(source):
+            with zipfile.ZipFile(source) as zf:
+                for info in zf.infolist():
+                    path = place(info.filename)
+                    mode = info.external_attr >> 16
+                    if path is None or info.is_dir():
+                        continue
+                    if mode and (mode & 0o170000) not in (0, 0o100000):
+                        raise CorpusError(
+                            f"{source.name}: member {info.filename!r} is not a regular file"
+                        )
+                    with zf.open(info) as stream:
+                        copy(stream, path)
+        elif tarfile.is_tarfile(source):
+            with tarfile.open(source) as tf:
+                for member in tf:
+                    path = place(member.name)
+                    if path is None or member.isdir():
+                        continue
+                    if not member.isfile():
+                        raise CorpusError(
+                            f"{source.name}: member {member.name!r} is not a regular file"
+                        )
+                    stream = tf.extractfile(member)
+                    if stream is None:
+                        raise CorpusError(f"{source.name}: member {member.name!r} cannot be read")
+                    with stream:
+                        copy(stream, path)
+        else:
+            raise CorpusError(f"{source.name}: not a zip or tar archive")
+        entries = list(tmp.iterdir())
+        root = tmp
+        if not (tmp / "manifest.json").exists() and len(entries) == 1 and entries[0].is_dir():
+            root = entries[0]
+        read_corpus(root)
+        if root != tmp:
+            inner = tmp.with_name(tmp.name + ".inner")
+            os.replace(root, inner)
+            shutil.rmtree(tmp)
+            os.replace(inner, target)
+        else:
+            os.replace(tmp, target)
+        return target
+    except CorpusError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    except (OSError, EOFError, RuntimeError, NotImplementedError, ValueError) as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, FileExistsError):
+            raise
+        raise CorpusError(f"{source.name}: corrupt archive ({exc})") from None

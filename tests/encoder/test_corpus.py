@@ -167,3 +167,80 @@ def test_symlinks_are_refused(corpus_dir, tmp_path):
 def test_writer_refuses_an_existing_target(corpus_dir):
     with pytest.raises(FileExistsError):
         CorpusWriter(corpus_dir, speaker_id="x", intrinsics=TINY_CAMERA, points=[])
+
+
+def make_zip(path, members):
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return path
+
+
+def corpus_members(root, prefix=""):
+    return {
+        prefix + str(p.relative_to(root)): p.read_bytes()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_unpack_zip_and_tar_archives(corpus_dir, tmp_path):
+    import tarfile
+
+    from encoder.corpus import unpack_corpus_archive
+
+    archive = make_zip(tmp_path / "c.zip", corpus_members(corpus_dir))
+    out = unpack_corpus_archive(archive, tmp_path / "from-zip")
+    assert read_corpus(out).speaker_id == "tiny"
+    tar_path = tmp_path / "c.tar.gz"
+    with tarfile.open(tar_path, "w:gz") as tf:
+        tf.add(corpus_dir, arcname="tiny-corpus")  # inside one top folder
+    out = unpack_corpus_archive(tar_path, tmp_path / "from-tar")
+    assert read_corpus(out).visemes.points.shape == (12, 5, 3)
+    assert not (tmp_path / "from-tar.partial").exists()
+
+
+@pytest.mark.parametrize(
+    ("members", "message"),
+    [
+        ({"../evil.txt": b"x"}, "leaves the corpus folder"),
+        ({"/etc/evil": b"x"}, "leaves the corpus folder"),
+        ({"big.bin": b"\0" * (12 << 20)}, "compression ratio above 10"),
+    ],
+)
+def test_unsafe_archives_are_refused_and_leave_nothing(tmp_path, members, message):
+    from encoder.corpus import unpack_corpus_archive
+
+    archive = make_zip(tmp_path / "bad.zip", members)
+    with pytest.raises(CorpusError, match=message):
+        unpack_corpus_archive(archive, tmp_path / "out", max_ratio=10)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.zip"]
+
+
+def test_archive_limits_and_bad_archives(corpus_dir, tmp_path):
+    import tarfile
+
+    from encoder.corpus import unpack_corpus_archive
+
+    archive = make_zip(tmp_path / "c.zip", corpus_members(corpus_dir))
+    with pytest.raises(CorpusError, match="more than 5 members"):
+        unpack_corpus_archive(archive, tmp_path / "o1", max_members=5)
+    with pytest.raises(CorpusError, match="unpacks to more than 1000 bytes"):
+        unpack_corpus_archive(archive, tmp_path / "o2", max_bytes=1000)
+    (tmp_path / "junk.zip").write_bytes(b"PK not really")
+    with pytest.raises(CorpusError, match="not a zip or tar archive"):
+        unpack_corpus_archive(tmp_path / "junk.zip", tmp_path / "o3")
+    tar_path = tmp_path / "link.tar"
+    with tarfile.open(tar_path, "w") as tf:
+        info = tarfile.TarInfo("manifest.json")
+        info.type = tarfile.SYMTYPE
+        info.linkname = "/etc/passwd"
+        tf.addfile(info)
+    with pytest.raises(CorpusError, match="is not a regular file"):
+        unpack_corpus_archive(tar_path, tmp_path / "o4")
+    broken = make_zip(tmp_path / "broken.zip", {"manifest.json": b"{}"})
+    with pytest.raises(CorpusError, match="format must be"):
+        unpack_corpus_archive(broken, tmp_path / "o5")
+    assert not any(p.name.startswith("o") for p in tmp_path.iterdir())
