@@ -1,0 +1,351 @@
+"""Texture-mapping (``tex``) appearance models (paper section 3.1, eq. 3).
+
+The normalised-shape texture referential is a fixed set of surface samples on the model mesh:
+each triangle gets ``L^2`` samples (the centroids of its ``L``-fold regular subdivision, in
+barycentric coordinates), with ``L`` chosen so that at the neutral posture ``p0`` one sample
+covers about ``density_px^2`` image pixels. The referential depends only on ``p0``. A sample's
+3D position is linear in ``alpha`` (``S0 + S_M alpha``), like the mesh vertices.
+
+Texture: ``I_tex = I0 + M_I @ alpha`` over the samples, RGB (``tex_lin``), or ``I0`` alone
+(``tex_cst``: the mean of the training textures, or a single image such as the first frame).
+Descriptors are luminance-normalised RGB, ``(R, G, B) / (R + G + B)``, as in the paper.
+
+Synthesis and comparison use an *inverse mapping* rather than rendering (documented choice):
+instead of rendering the textured mesh and comparing over the set S of rendered pixels, each
+texture sample is projected into the analysed image, the (slightly pre-smoothed) image is
+sampled there, and the squared differences are averaged with weights equal to the projected
+image area each sample stands for (its triangle's projected area over ``L^2``). This is the same
+sum over the face's image area as the paper's sum over S, discretised on the texture grid
+instead of the pixel grid, and it needs no render per evaluation. Triangles that face away from
+the camera get zero weight; occlusion by other parts of the face (the nose, at large head
+rotations) is not modelled. The moderngl renderer (``decoder.renderer``) draws the same texture
+for the decoder's delegates.
+
+Pure: numpy and OpenCV array functions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from encoder.appearance.image_ops import bilinear_sample
+from proto._arrays import frozen_array
+from proto.artifact import AppearanceModel
+from proto.camera import Intrinsics, camera_from_head, project_points
+
+F64 = NDArray[np.float64]
+
+__all__ = [
+    "TextureAppearance",
+    "TextureLayout",
+    "luminance_normalised",
+    "sample_texture",
+    "smooth_for_texture",
+    "texture_layout",
+    "train_texture_appearance",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class TextureLayout:
+    """The texture referential: which triangle and where in it each sample lies.
+
+    Attributes
+    ----------
+    triangles
+        ``(n_triangles, 3)`` model mesh.
+    sample_triangle
+        ``(n_samples,)`` triangle of each sample.
+    barycentric
+        ``(n_samples, 3)`` barycentric coordinates.
+    samples_per_triangle
+        ``(n_triangles,)`` ``L^2`` (0 for triangles without samples).
+    orientation
+        +1 or -1: the sign of a front-facing triangle's projected signed area.
+    """
+
+    triangles: NDArray[np.int32]
+    sample_triangle: NDArray[np.intp]
+    barycentric: F64
+    samples_per_triangle: F64
+    orientation: float
+
+    @property
+    def n_samples(self) -> int:
+        return len(self.sample_triangle)
+
+    def positions(self, shape: ArrayLike) -> F64:
+        """``(n_samples, 3)`` sample positions on a mesh shape ``(n_points, 3)``."""
+        corners = np.asarray(shape, dtype=np.float64)[self.triangles[self.sample_triangle]]
+        out: F64 = np.einsum("sc,scx->sx", self.barycentric, corners)
+        return out
+
+    def sample_weights(self, uv_vertices: ArrayLike) -> F64:
+        """Image-area weight of each sample from projected mesh vertices ``(n_points, 2)``:
+        projected triangle area over ``L^2``, zero for back-facing triangles."""
+        uv = np.asarray(uv_vertices, dtype=np.float64)
+        a, b, c = (uv[self.triangles[:, k]] for k in range(3))
+        signed = 0.5 * (
+            (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        )
+        area = np.where(signed * self.orientation > 0, np.abs(signed), 0.0)
+        per_sample = np.divide(
+            area,
+            self.samples_per_triangle,
+            out=np.zeros_like(area),
+            where=self.samples_per_triangle > 0,
+        )
+        weights: F64 = np.nan_to_num(per_sample[self.sample_triangle], nan=0.0)
+        return weights
+
+
+def _subdivision_centroids(level: int) -> F64:
+    """Barycentric centroids of the ``level^2`` sub-triangles of a regular subdivision."""
+    points = []
+    for i in range(level):
+        for j in range(level - i):
+            points.append(((i + 1.0 / 3.0) / level, (j + 1.0 / 3.0) / level))
+            if i + j <= level - 2:
+                points.append(((i + 2.0 / 3.0) / level, (j + 2.0 / 3.0) / level))
+    ij = np.array(points)
+    return np.column_stack([1.0 - ij.sum(axis=1), ij[:, 0], ij[:, 1]])
+
+
+def texture_layout(
+    *,
+    neutral_shape: ArrayLike,
+    triangles: ArrayLike,
+    neutral_pose: ArrayLike,
+    intrinsics: Intrinsics,
+    density_px: float = 4.0,
+) -> TextureLayout:
+    """The referential at the neutral posture ``p0`` (shape ``(n_points, 3)``, pose ``(6,)``)."""
+    tris = np.asarray(triangles, dtype=np.int32)
+    pose = np.asarray(neutral_pose, dtype=np.float64)
+    cam = camera_from_head(neutral_shape, translation=pose[:3], rotation=pose[3:])
+    uv = project_points(cam, intrinsics)
+    a, b, c = (uv[tris[:, k]] for k in range(3))
+    signed = 0.5 * (
+        (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    )
+    orientation = 1.0 if np.median(signed) > 0 else -1.0
+    front = signed * orientation > 0
+    levels = np.where(
+        front, np.maximum(1, np.rint(np.sqrt(np.abs(signed)) / density_px)), 0
+    ).astype(int)
+    sample_triangle = []
+    barycentric = []
+    for t, level in enumerate(levels):
+        if level == 0:
+            continue
+        bary = _subdivision_centroids(int(level))
+        sample_triangle.append(np.full(len(bary), t))
+        barycentric.append(bary)
+    return TextureLayout(
+        triangles=tris,
+        sample_triangle=np.concatenate(sample_triangle).astype(np.intp),
+        barycentric=np.concatenate(barycentric),
+        samples_per_triangle=(levels**2).astype(np.float64),
+        orientation=orientation,
+    )
+
+
+def smooth_for_texture(image_rgb: ArrayLike, *, density_px: float) -> NDArray[np.float32]:
+    """Pre-smooth an RGB image before sampling it on the texture grid (anti-aliasing:
+    Gaussian with ``sigma = density_px / 2``)."""
+    img = np.asarray(image_rgb, dtype=np.float32)
+    out: NDArray[np.float32] = cv2.GaussianBlur(img, (0, 0), density_px / 2.0)
+    return out
+
+
+def luminance_normalised(rgb: ArrayLike) -> F64:
+    """``(..., 3)`` RGB to ``(R, G, B) / (R + G + B)`` (paper section 3.2, last paragraph)."""
+    c = np.asarray(rgb, dtype=np.float64)
+    out: F64 = c / np.maximum(c.sum(axis=-1, keepdims=True), 1.0)
+    return out
+
+
+def sample_texture(
+    smoothed_image: ArrayLike,
+    layout: TextureLayout,
+    *,
+    shape_head: ArrayLike,
+    pose: ArrayLike,
+    intrinsics: Intrinsics,
+) -> tuple[F64, F64]:
+    """Warp an image into the referential: RGB ``(n_samples, 3)`` and area weights ``(n_samples,)``
+    for a model shape ``(n_points, 3)`` seen with ``pose`` ``(6,)``."""
+    p = np.asarray(pose, dtype=np.float64)
+    cam = camera_from_head(shape_head, translation=p[:3], rotation=p[3:])
+    uv_vertices = project_points(cam, intrinsics)
+    uv = project_points(layout.positions(cam), intrinsics)
+    inside = (
+        (uv[:, 0] >= 0)
+        & (uv[:, 0] <= intrinsics.width - 1)
+        & (uv[:, 1] >= 0)
+        & (uv[:, 1] <= intrinsics.height - 1)
+    )
+    weights = layout.sample_weights(uv_vertices) * inside
+    return bilinear_sample(smoothed_image, uv[:, 0], uv[:, 1]), weights
+
+
+@dataclass(frozen=True, slots=True)
+class TextureAppearance:
+    """A trained texture model over a :class:`TextureLayout`.
+
+    Attributes
+    ----------
+    kind
+        ``"tex_lin"`` or ``"tex_cst"``.
+    layout
+        The referential.
+    density_px
+        Sample spacing at ``p0`` (pixels); the image is smoothed with ``sigma = density_px / 2``.
+    I0
+        ``(n_samples, 3)`` mean texture, RGB.
+    M_I
+        ``(n_samples, 3, n_params)`` linear dependence on ``alpha`` (zeros for ``tex_cst``).
+    training_cost
+        Weighted mean squared residual of the normalised descriptors on the training images.
+    explained_variance
+        Fraction of the training textures' variance the model explains (paper: about 50 %).
+    """
+
+    kind: str
+    layout: TextureLayout
+    density_px: float
+    I0: F64
+    M_I: F64
+    training_cost: float
+    explained_variance: float
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("tex_lin", "tex_cst"):
+            raise ValueError(f"texture kind must be tex_lin or tex_cst, got {self.kind!r}")
+        m = self.layout.n_samples
+        k = np.asarray(self.M_I).shape[-1]
+        object.__setattr__(
+            self, "I0", frozen_array(self.I0, dtype=np.float64, shape=(m, 3), name="I0")
+        )
+        object.__setattr__(
+            self, "M_I", frozen_array(self.M_I, dtype=np.float64, shape=(m, 3, k), name="M_I")
+        )
+
+    def synthesize(self, alpha: ArrayLike) -> F64:
+        """``I_tex = I0 + M_I alpha``, ``(n_samples, 3)`` RGB."""
+        out: F64 = self.I0 + self.M_I @ np.asarray(alpha, dtype=np.float64)
+        return out
+
+    def to_slot(self) -> AppearanceModel:
+        """The artifact slot form."""
+        layout = self.layout
+        return AppearanceModel(
+            kind=self.kind,
+            params={
+                "density_px": self.density_px,
+                "training_cost": self.training_cost,
+                "explained_variance": self.explained_variance,
+                "orientation": layout.orientation,
+            },
+            arrays={
+                "sample_triangle": layout.sample_triangle.astype(np.int64),
+                "barycentric": layout.barycentric,
+                "samples_per_triangle": layout.samples_per_triangle,
+                "I0": self.I0,
+                "M_I": self.M_I,
+            },
+        )
+
+    @classmethod
+    def from_slot(cls, slot: AppearanceModel, *, triangles: ArrayLike) -> TextureAppearance:
+        """Rebuild from an artifact slot and the model mesh."""
+        layout = TextureLayout(
+            triangles=np.asarray(triangles, dtype=np.int32),
+            sample_triangle=np.asarray(slot.arrays["sample_triangle"], dtype=np.intp),
+            barycentric=np.asarray(slot.arrays["barycentric"]),
+            samples_per_triangle=np.asarray(slot.arrays["samples_per_triangle"]),
+            orientation=float(slot.params["orientation"]),
+        )
+        return cls(
+            kind=slot.kind,
+            layout=layout,
+            density_px=float(slot.params["density_px"]),
+            I0=slot.arrays["I0"],
+            M_I=slot.arrays["M_I"],
+            training_cost=float(slot.params["training_cost"]),
+            explained_variance=float(slot.params["explained_variance"]),
+        )
+
+
+def train_texture_appearance(
+    images: Sequence[ArrayLike],
+    *,
+    layout: TextureLayout,
+    shapes_head: ArrayLike,
+    poses: ArrayLike,
+    alpha: ArrayLike,
+    intrinsics: Intrinsics,
+    linear: bool = True,
+    density_px: float = 4.0,
+    ridge: float = 1e-6,
+) -> TextureAppearance:
+    """Warp training images into the referential and fit ``tex_lin`` or ``tex_cst``.
+
+    Parameters
+    ----------
+    images
+        RGB training images.
+    layout
+        The referential (:func:`texture_layout`).
+    shapes_head, poses, alpha
+        Model shapes ``(n, n_points, 3)`` at the known parameters, their poses ``(n, 6)`` and the
+        parameters ``(n, k)``.
+    linear
+        ``tex_lin`` when true; ``tex_cst`` (visibility-weighted mean texture) otherwise. A
+        ``tex_cst`` from a single image is the paper's "first image" model.
+    """
+    shapes = np.asarray(shapes_head, dtype=np.float64)
+    pose = np.asarray(poses, dtype=np.float64)
+    a = np.asarray(alpha, dtype=np.float64)
+    n, k = a.shape
+    textures = np.empty((n, layout.n_samples, 3))
+    visible = np.empty((n, layout.n_samples))
+    for f, image in enumerate(images):
+        smoothed = smooth_for_texture(image, density_px=density_px)
+        textures[f], w = sample_texture(
+            smoothed, layout, shape_head=shapes[f], pose=pose[f], intrinsics=intrinsics
+        )
+        visible[f] = w > 0
+    weight_sum = np.maximum(visible.sum(axis=0), 1e-12)
+    mean = np.einsum("fs,fsc->sc", visible, textures) / weight_sum[:, None]
+    if linear:
+        if n <= k + 1:
+            raise ValueError(f"tex_lin needs more than {k + 1} training images, got {n}")
+        design = np.hstack([np.ones((n, 1)), a])  # (n, k+1)
+        normal = np.einsum("fs,fi,fj->sij", visible, design, design) + ridge * np.eye(k + 1)
+        rhs = np.einsum("fs,fi,fsc->sic", visible, design, textures)
+        coef = np.linalg.solve(normal, rhs)  # (s, k+1, 3)
+        i0 = coef[:, 0, :]
+        m_i = coef[:, 1:, :].transpose(0, 2, 1)
+    else:
+        i0 = mean
+        m_i = np.zeros((layout.n_samples, 3, k))
+    predicted = i0[None] + np.einsum("sck,fk->fsc", m_i, a)
+    total = (visible[..., None] * (textures - mean[None]) ** 2).sum()
+    resid = (visible[..., None] * (textures - predicted) ** 2).sum()
+    diff = luminance_normalised(textures) - luminance_normalised(predicted)
+    cost = float((visible[..., None] * diff**2).sum() / max(3.0 * visible.sum(), 1.0))
+    return TextureAppearance(
+        kind="tex_lin" if linear else "tex_cst",
+        layout=layout,
+        density_px=float(density_px),
+        I0=i0,
+        M_I=m_i,
+        training_cost=cost,
+        explained_variance=float(1.0 - resid / max(total, 1e-12)),
+    )

@@ -1,0 +1,133 @@
+"""Training the four appearance models of the paper from images with known parameters.
+
+"Known" parameters are always the least-squares ``alpha`` of the true 3D points (the paper's
+direct inversion of the geometric model, from the beads when only beads are measured), never a
+generator's latent controls; descriptors and textures are sampled at the *model* shape for that
+``alpha`` under the true pose, which is where the tracker samples them at the right answer.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
+from encoder.appearance.local import (
+    LocalAppearance,
+    descriptors_of_training_images,
+    train_local_appearance,
+)
+from encoder.appearance.texture import TextureAppearance, texture_layout, train_texture_appearance
+from proto.artifact import SpeakerModel
+
+F64 = NDArray[np.float64]
+
+__all__ = ["APPEARANCE_KINDS", "bead_exclusion_candidates", "known_parameters", "train_appearance"]
+
+APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
+DEFAULT_SIGMA0_PX = 3.0
+DEFAULT_TEXTURE_DENSITY_PX = 4.0
+
+
+def known_parameters(
+    model: SpeakerModel, points_head: ArrayLike, *, marked_points: Sequence[int] | None = None
+) -> F64:
+    """Least-squares ``alpha`` ``(n, k)`` of true head-frame points ``(n, n_points, 3)``, from
+    the ``marked_points`` only when given (e.g. beads)."""
+    mask = None
+    if marked_points is not None:
+        mask = np.zeros(model.n_points, dtype=bool)
+        mask[list(marked_points)] = True
+    return fit_alpha_least_squares(X0=model.X0, M_X=model.M_X, shape=points_head, point_mask=mask)
+
+
+def bead_exclusion_candidates(
+    model: SpeakerModel, *, beads: Sequence[int], radius_cm: float = 0.8
+) -> NDArray[np.intp]:
+    """Points farther than ``radius_cm`` (mean shape) from every bead: the la candidates of the
+    paper's teleconference setting ("points in the neighborhood of a bead have been removed")."""
+    x0 = np.asarray(model.X0)
+    bead_pos = x0[list(beads)]
+    distance = np.linalg.norm(x0[:, None, :] - bead_pos[None, :, :], axis=2).min(axis=1)
+    return np.nonzero(distance > radius_cm)[0].astype(np.intp)
+
+
+def train_appearance(
+    kind: str,
+    *,
+    model: SpeakerModel,
+    images: Sequence[ArrayLike],
+    poses: ArrayLike,
+    alpha: ArrayLike,
+    neutral_alpha: ArrayLike,
+    neutral_pose: ArrayLike,
+    sigma0: float = DEFAULT_SIGMA0_PX,
+    n_points: int = 63,
+    candidates: Sequence[int] | None = None,
+    point_indices: Sequence[int] | None = None,
+    density_px: float = DEFAULT_TEXTURE_DENSITY_PX,
+) -> LocalAppearance | TextureAppearance:
+    """Train one of ``la_lin``, ``la_cst``, ``tex_lin``, ``tex_cst``.
+
+    Parameters
+    ----------
+    kind
+        Which model.
+    model
+        The speaker's geometric model.
+    images, poses, alpha
+        Training images (RGB), their poses ``(n, 6)`` and known parameters ``(n, k)``.
+    neutral_alpha, neutral_pose
+        The neutral posture ``p0`` that defines the texture referential.
+    sigma0
+        Local-appearance filter scale, pixels.
+    n_points, candidates, point_indices
+        Local-appearance point selection (see :func:`train_local_appearance`). ``la_cst`` uses
+        ``la_lin``'s selection when ``point_indices`` is not given.
+    density_px
+        Texture sample spacing at ``p0``, pixels.
+    """
+    if kind not in APPEARANCE_KINDS:
+        raise ValueError(f"unknown appearance model {kind!r}; choose from {APPEARANCE_KINDS}")
+    a = np.asarray(alpha, dtype=np.float64)
+    shapes = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=a)
+    if kind.startswith("la"):
+        descriptors = descriptors_of_training_images(
+            images, shapes_head=shapes, poses=poses, intrinsics=model.intrinsics, sigma0=sigma0
+        )
+        chosen = point_indices
+        if chosen is None and kind == "la_cst":
+            chosen = list(
+                train_local_appearance(
+                    descriptors, a, sigma0=sigma0, n_points=n_points, candidates=candidates
+                ).point_indices
+            )
+        return train_local_appearance(
+            descriptors,
+            a,
+            sigma0=sigma0,
+            n_points=n_points,
+            linear=kind == "la_lin",
+            candidates=candidates,
+            point_indices=chosen,
+        )
+    neutral_shape = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=neutral_alpha)
+    layout = texture_layout(
+        neutral_shape=neutral_shape,
+        triangles=model.triangles,
+        neutral_pose=neutral_pose,
+        intrinsics=model.intrinsics,
+        density_px=density_px,
+    )
+    return train_texture_appearance(
+        images,
+        layout=layout,
+        shapes_head=shapes,
+        poses=poses,
+        alpha=a,
+        intrinsics=model.intrinsics,
+        linear=kind == "tex_lin",
+        density_px=density_px,
+    )

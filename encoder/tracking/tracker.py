@@ -1,0 +1,376 @@
+"""Analysis-by-synthesis tracking (paper section 4).
+
+For a frame ``I^a`` the tracker minimises over ``p = [alpha, t, r]``
+
+    eps(p) = 1 / (N N_d) sum_i sum_j (D^a_ij(p) - D^s_ij(p))^2 + A(alpha)
+
+where ``D^a`` are the descriptors of the analysed image at the model's projection and ``D^s`` those
+the appearance model synthesises for ``alpha`` (local appearance: ``d0 + M_D alpha`` at the
+selected points; texture: ``I0 + M_I alpha`` over the texture samples, luminance-normalised and
+weighted by image area). ``A`` is the exponential penalty of :class:`ArticulatoryPrior`.
+
+The paper-faithful solver is Nelder-Mead's downhill simplex (``scipy.optimize.minimize``), its
+initial simplex centred on the start (for a sequence, the previous frame's answer). The public
+entry point is :meth:`Tracker.track`: image and start in, an immutable :class:`TrackResult` out;
+the tracker keeps no per-frame state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.optimize import minimize
+
+from encoder.appearance.image_ops import (
+    GaussianDerivativeFilter,
+    Region,
+    bilinear_sample,
+    rgb_to_paper_ycbcr,
+)
+from encoder.appearance.local import LocalAppearance
+from encoder.appearance.texture import TextureAppearance, luminance_normalised, smooth_for_texture
+from proto._arrays import frozen_array
+from proto.artifact import SpeakerModel
+from proto.camera import camera_from_head, project_points, rotation_matrix
+
+F64 = NDArray[np.float64]
+Appearance = LocalAppearance | TextureAppearance
+
+__all__ = [
+    "ArticulatoryPrior",
+    "FaceParameters",
+    "NelderMeadOptions",
+    "TrackResult",
+    "Tracker",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class FaceParameters:
+    """``p = [alpha, t, r]`` (paper eq. 1): articulatory parameters, translation (cm) and rotation
+    vector (radians), camera from head (see :mod:`proto.camera`)."""
+
+    alpha: F64
+    translation: F64
+    rotation: F64
+
+    def __post_init__(self) -> None:
+        a = np.asarray(self.alpha)
+        object.__setattr__(
+            self, "alpha", frozen_array(a, dtype=np.float64, shape=(a.size,), name="alpha")
+        )
+        object.__setattr__(
+            self,
+            "translation",
+            frozen_array(self.translation, dtype=np.float64, shape=(3,), name="translation"),
+        )
+        object.__setattr__(
+            self,
+            "rotation",
+            frozen_array(self.rotation, dtype=np.float64, shape=(3,), name="rotation"),
+        )
+
+    @property
+    def pose(self) -> F64:
+        """``(6,)`` ``[t, r]``."""
+        return np.concatenate([self.translation, self.rotation])
+
+    @classmethod
+    def from_pose(cls, alpha: ArrayLike, pose: ArrayLike) -> FaceParameters:
+        p = np.asarray(pose, dtype=np.float64)
+        return cls(alpha=np.asarray(alpha, dtype=np.float64), translation=p[:3], rotation=p[3:])
+
+
+@dataclass(frozen=True, slots=True)
+class TrackResult:
+    """The answer for one frame.
+
+    Attributes
+    ----------
+    parameters
+        The fitted ``p``.
+    cost
+        ``eps(p)``, data term plus prior.
+    data_cost, prior_cost
+        Its two parts.
+    n_evaluations
+        Evaluations of ``eps`` (Nelder-Mead) for this frame.
+    converged
+        Whether the solver met its tolerances within its evaluation budget.
+    """
+
+    parameters: FaceParameters
+    cost: float
+    data_cost: float
+    prior_cost: float
+    n_evaluations: int
+    converged: bool
+
+
+@dataclass(frozen=True, slots=True)
+class ArticulatoryPrior:
+    """``A(alpha) = weight * sum_k exp(beta * (sqrt(z_k^2 + eps) - tau))``, ``z = (alpha - mean) / std``
+    (method notes section 6): negligible inside ``|z| < tau - 1`` (``< 0.2 %`` of ``weight`` per
+    parameter at ``z = 0``), one ``weight`` per parameter at ``|z| = tau``, growing by ``e^beta``
+    per further standard deviation."""
+
+    mean: F64
+    std: F64
+    weight: float
+    tau: float = 2.5
+    beta: float = 2.0
+    eps: float = 1e-3
+
+    def cost(self, alpha: ArrayLike) -> float:
+        z = (np.asarray(alpha, dtype=np.float64) - self.mean) / self.std
+        return float(self.weight * np.exp(self.beta * (np.sqrt(z * z + self.eps) - self.tau)).sum())
+
+    @classmethod
+    def from_model(cls, model: SpeakerModel, *, weight: float) -> ArticulatoryPrior:
+        """The prior of the model's training distribution ``alpha_training``."""
+        a = np.asarray(model.alpha_training)
+        return cls(mean=a.mean(axis=0), std=np.maximum(a.std(axis=0), 1e-9), weight=weight)
+
+
+@dataclass(frozen=True, slots=True)
+class NelderMeadOptions:
+    """Downhill-simplex settings. Steps (method notes section 6) define the initial simplex and
+    the scaled coordinates in which ``xatol`` applies; ``fatol`` is relative to the appearance
+    model's training cost. The tolerances are 10x looser than the method notes' defaults: on the
+    demo ``headmotion`` sequence (30 frames, tex_lin and la_lin) that cut evaluations by 30 %
+    for the same RMS 3D error (0.058 vs 0.058 cm, 0.194 vs 0.192 cm)."""
+
+    step_alpha_std: float = 0.5
+    step_rotation_rad: float = float(np.radians(2.0))
+    step_translation_cm: float = 0.3
+    xatol: float = 1e-2
+    fatol_relative: float = 1e-3
+    max_evaluations_per_parameter: int = 200
+    adaptive: bool = True
+
+
+def _frozen(x: F64) -> F64:
+    x.setflags(write=False)
+    return x
+
+
+@dataclass
+class _Objective:
+    """Per-frame data term: closes over the prepared image (one frame only)."""
+
+    residuals: Callable[[F64, F64, F64], F64]
+
+
+class Tracker:
+    """Analysis-by-synthesis tracker for one speaker model and one appearance model.
+
+    Parameters
+    ----------
+    model
+        Geometry ``X0``, ``M_X``, intrinsics and the training distribution of ``alpha``.
+    appearance
+        A :class:`LocalAppearance` (``la_lin``/``la_cst``) or :class:`TextureAppearance`
+        (``tex_lin``/``tex_cst``).
+    fix_pose
+        Hold the pose at the start's (the paper's viseme experiment); only ``alpha`` is fitted.
+    prior_weight
+        Weight of ``A(alpha)``; default ``0.1 * appearance.training_cost``.
+    options
+        Nelder-Mead settings.
+    region_margin_px
+        Extra pixels around the start's projection filtered for local appearance.
+    weighted
+        Divide local-appearance residuals by their training standard deviation per point and
+        component (Gaussian maximum likelihood; method notes section 3). Not in the paper: a
+        variant reported separately.
+    """
+
+    def __init__(
+        self,
+        model: SpeakerModel,
+        appearance: Appearance,
+        *,
+        fix_pose: bool = False,
+        prior_weight: float | None = None,
+        options: NelderMeadOptions | None = None,
+        region_margin_px: float = 40.0,
+        weighted: bool = False,
+    ) -> None:
+        self.model = model
+        self.appearance = appearance
+        self.fix_pose = fix_pose
+        self.options = options or NelderMeadOptions()
+        self.region_margin_px = region_margin_px
+        if weighted and not isinstance(appearance, LocalAppearance):
+            raise ValueError("weighted residuals are defined for local appearance models only")
+        self.weighted = weighted
+        # The data term at the training answers: 1 per component when weighted (whitened).
+        self._typical_cost = 1.0 if weighted else appearance.training_cost
+        weight = 0.1 * self._typical_cost if prior_weight is None else prior_weight
+        self.prior = ArticulatoryPrior.from_model(model, weight=weight)
+        self._k = model.n_params
+        if isinstance(appearance, LocalAppearance):
+            idx = np.asarray(appearance.point_indices)
+            self._x0 = _frozen(np.asarray(model.X0)[idx].copy())
+            self._mx = _frozen(np.asarray(model.M_X)[idx].copy())
+            self._filter = GaussianDerivativeFilter(appearance.sigma0)
+        else:
+            self._x0 = _frozen(np.asarray(model.X0).copy())
+            self._mx = _frozen(np.asarray(model.M_X).copy())
+            # Texture samples are linear in alpha, like the vertices: S = S0 + S_M alpha.
+            layout = appearance.layout
+            self._s0 = _frozen(layout.positions(model.X0))
+            corners = np.asarray(model.M_X)[
+                layout.triangles[layout.sample_triangle]
+            ]  # (m, 3, 3, k)
+            self._sm = _frozen(
+                np.einsum("sc,scxk->sxk", layout.barycentric, corners).reshape(-1, model.n_params)
+            )
+
+    # -- objective -----------------------------------------------------------------------------
+    def _objective(self, image: NDArray[np.generic], start: FaceParameters) -> _Objective:
+        intrinsics = self.model.intrinsics
+        app = self.appearance
+        if isinstance(app, LocalAppearance):
+            shape = self._x0 + self._mx @ start.alpha
+            uv = project_points(
+                camera_from_head(shape, translation=start.translation, rotation=start.rotation),
+                intrinsics,
+            )
+            region = Region.around(
+                uv,
+                margin=self.region_margin_px + self._filter.radius,
+                image_width=intrinsics.width,
+                image_height=intrinsics.height,
+            )
+            stack = GaussianDerivativeFilter.descriptors(
+                self._filter.filter(rgb_to_paper_ycbcr(image), region)
+            )
+            offset = np.array([region.x0, region.y0], dtype=np.float64)
+            x0, mx, d0, md = self._x0, self._mx, np.asarray(app.d0), np.asarray(app.M_D)
+            inv_std = (
+                1.0 / np.maximum(np.asarray(app.residual_std), 1e-6) if self.weighted else None
+            )
+
+            def la_residuals(alpha: F64, t: F64, r: F64) -> F64:
+                cam = (x0 + mx @ alpha) @ rotation_matrix(r).T + t
+                uv = project_points(cam, intrinsics) - offset
+                observed = bilinear_sample(stack, uv[:, 0], uv[:, 1])
+                diff = observed - (d0 + md @ alpha)
+                out: F64 = (diff if inv_std is None else diff * inv_std).ravel()
+                return out
+
+            return _Objective(la_residuals)
+
+        smoothed = smooth_for_texture(image, density_px=app.density_px)
+        layout = app.layout
+        x0_all, mx_all, s0, sm = self._x0, self._mx, self._s0, self._sm
+        i0, mi = np.asarray(app.I0), np.asarray(app.M_I).reshape(-1, self._k)
+        w_img, h_img = intrinsics.width, intrinsics.height
+
+        def tex_residuals(alpha: F64, t: F64, r: F64) -> F64:
+            rot = rotation_matrix(r).T
+            uv_vertices = project_points((x0_all + mx_all @ alpha) @ rot + t, intrinsics)
+            uv = project_points((s0 + (sm @ alpha).reshape(-1, 3)) @ rot + t, intrinsics)
+            inside = (
+                (uv[:, 0] >= 0)
+                & (uv[:, 0] <= w_img - 1)
+                & (uv[:, 1] >= 0)
+                & (uv[:, 1] <= h_img - 1)
+            )
+            weights = layout.sample_weights(uv_vertices) * inside
+            total = weights.sum()
+            if total <= 0:
+                return np.full(3, 10.0)
+            observed = luminance_normalised(bilinear_sample(smoothed, uv[:, 0], uv[:, 1]))
+            synthetic = luminance_normalised(i0 + (mi @ alpha).reshape(-1, 3))
+            scale = np.sqrt(weights * (len(weights) / total))[:, None]
+            out: F64 = (scale * (observed - synthetic)).ravel()
+            return out
+
+        return _Objective(tex_residuals)
+
+    def cost(self, image: ArrayLike, parameters: FaceParameters) -> tuple[float, float]:
+        """``(data cost, prior cost)`` of ``parameters`` on ``image`` (the objective, once)."""
+        objective = self._objective(np.asarray(image), parameters)
+        r = objective.residuals(
+            np.asarray(parameters.alpha),
+            np.asarray(parameters.translation),
+            np.asarray(parameters.rotation),
+        )
+        return float(np.mean(r * r)), self.prior.cost(parameters.alpha)
+
+    # -- the per-frame entry point --------------------------------------------------------------
+    def track(self, image: ArrayLike, *, start: FaceParameters) -> TrackResult:
+        """Fit ``p`` to one RGB frame ``(height, width, 3)`` from ``start`` (Nelder-Mead).
+
+        With ``fix_pose`` the pose stays at ``start``'s; otherwise all 12 parameters are fitted.
+        """
+        frame = np.asarray(image)
+        expected = (self.model.intrinsics.height, self.model.intrinsics.width, 3)
+        if frame.shape != expected:
+            raise ValueError(f"image: expected shape {expected}, got {frame.shape}")
+        objective = self._objective(frame, start)
+        opts = self.options
+        alpha_scale = np.asarray(self.prior.std) * opts.step_alpha_std
+        scale = (
+            alpha_scale
+            if self.fix_pose
+            else np.concatenate(
+                [
+                    alpha_scale,
+                    np.full(3, opts.step_translation_cm),
+                    np.full(3, opts.step_rotation_rad),
+                ]
+            )
+        )
+        x_start = (
+            np.asarray(start.alpha)
+            if self.fix_pose
+            else np.concatenate([start.alpha, start.translation, start.rotation])
+        )
+        k = self._k
+        t_fixed, r_fixed = np.asarray(start.translation), np.asarray(start.rotation)
+
+        def unpack(z: F64) -> tuple[F64, F64, F64]:
+            x = x_start + scale * z
+            if self.fix_pose:
+                return x, t_fixed, r_fixed
+            return x[:k], x[k : k + 3], x[k + 3 :]
+
+        def eps(z: F64) -> float:
+            alpha, t, r = unpack(z)
+            res = objective.residuals(alpha, t, r)
+            return float(np.mean(res * res)) + self.prior.cost(alpha)
+
+        n = len(x_start)
+        simplex = np.vstack([np.zeros(n), np.eye(n)])
+        simplex -= simplex.mean(axis=0)  # centroid at the start (the previous frame's answer)
+        fatol = opts.fatol_relative * max(self._typical_cost, 1e-12)
+        result = minimize(
+            eps,
+            np.zeros(n),
+            method="Nelder-Mead",
+            options={
+                "initial_simplex": simplex,
+                "xatol": opts.xatol,
+                "fatol": fatol,
+                "maxfev": opts.max_evaluations_per_parameter * n,
+                "adaptive": opts.adaptive,
+            },
+        )
+        alpha, t, r = unpack(np.asarray(result.x))
+        res = objective.residuals(alpha, t, r)
+        data_cost = float(np.mean(res * res))
+        prior_cost = self.prior.cost(alpha)
+        return TrackResult(
+            parameters=FaceParameters(alpha=alpha, translation=t, rotation=r),
+            cost=data_cost + prior_cost,
+            data_cost=data_cost,
+            prior_cost=prior_cost,
+            n_evaluations=int(result.nfev) + 1,
+            converged=bool(result.success),
+        )
