@@ -5,11 +5,11 @@ BIN    := $(VENV)/bin
 DATA   ?= data
 # Modules that form the pure numeric core: checked with mypy --strict.
 PURE   := proto decoder/geometry.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
-          service/modelling
+          encoder/appearance encoder/tracking service/modelling
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: demo test lint typecheck pytest bench-geometry clean
+.PHONY: demo test lint typecheck pytest bench-geometry bench-paper paper clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -20,6 +20,10 @@ $(VENV)/.runtime: pyproject.toml
 
 $(VENV)/.dev: $(VENV)/.runtime
 	$(BIN)/pip install --quiet -e '.[dev]'
+	@touch $@
+
+$(VENV)/.bench: $(VENV)/.runtime
+	$(BIN)/pip install --quiet -e '.[bench]'
 	@touch $@
 
 demo: $(VENV)/.runtime
@@ -39,6 +43,11 @@ test: lint typecheck pytest
 
 bench-geometry: $(VENV)/.runtime
 	$(ONE_THREAD) $(BIN)/python bench/geometry.py --data $(DATA) --out results/geometry.json
+
+bench-paper: $(VENV)/.bench
+	$(ONE_THREAD) $(BIN)/python bench/paper.py --data $(DATA) --out results/paper.json --figures results/paper
+
+paper: bench-paper
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

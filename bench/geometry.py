@@ -57,9 +57,7 @@ def main() -> None:
     split_model, _ = build_geometric_model(corpus, viseme_indices=train)
     truth = corpus.visemes.points[test]
     alpha = fit_alpha_least_squares(X0=split_model.X0, M_X=split_model.M_X, shape=truth)
-    heldout = rms_3d_error(
-        shape_from_alpha(X0=split_model.X0, M_X=split_model.M_X, alpha=alpha), truth
-    )
+    heldout = rms_3d_error(shape_from_alpha(X0=split_model.X0, M_X=split_model.M_X, alpha=alpha), truth)
 
     floors = {}
     for seq in corpus.sequences:

@@ -64,7 +64,5 @@ def load_artifact(path: str | os.PathLike[str]) -> SpeakerModel:
     except FileNotFoundError:
         raise ArtifactError(f"{source}: artifact file does not exist") from None
     if size > MAX_ARTIFACT_BYTES:
-        raise ArtifactError(
-            f"{source}: {size} bytes exceeds the artifact limit of {MAX_ARTIFACT_BYTES}"
-        )
+        raise ArtifactError(f"{source}: {size} bytes exceeds the artifact limit of {MAX_ARTIFACT_BYTES}")
     return artifact_from_bytes(source.read_bytes())

@@ -34,9 +34,7 @@ def shape_from_alpha(*, X0: ArrayLike, M_X: ArrayLike, alpha: ArrayLike) -> Floa
     x0 = np.asarray(X0, dtype=np.float64)
     modes = np.asarray(M_X, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
-    shape: FloatArray = (
-        x0 + modes @ a if a.ndim == 1 else x0[None] + np.einsum("pck,fk->fpc", modes, a)
-    )
+    shape: FloatArray = x0 + modes @ a if a.ndim == 1 else x0[None] + np.einsum("pck,fk->fpc", modes, a)
     return shape
 
 

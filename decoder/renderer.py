@@ -176,9 +176,7 @@ class MeshRenderer:
         self._background = tuple(c / 255.0 for c in background)
         self._ctx = _create_context()
         self._ctx.enable(moderngl.DEPTH_TEST)
-        self._program = self._ctx.program(
-            vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER
-        )
+        self._program = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
         self._program["projection"].write(
             projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
         )
@@ -223,9 +221,7 @@ class MeshRenderer:
         self._n_vertices = len(uv_f)
         self._buffers = {
             "position": self._ctx.buffer(reserve=self._n_vertices * 12),
-            "normal": self._ctx.buffer(
-                np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()
-            ),
+            "normal": self._ctx.buffer(np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()),
             "uv": self._ctx.buffer(uv_f.tobytes()),
             "index": self._ctx.buffer(tri.tobytes()),
         }

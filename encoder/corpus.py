@@ -226,19 +226,10 @@ class _Reader:
         except NpyError as exc:
             raise self.fail(str(relative), f"not a valid .npy array ({exc})") from None
         kind = np.dtype(dtype).kind
-        if (
-            kind == "f"
-            and raw.dtype.kind not in "fiu"
-            or kind == "i"
-            and raw.dtype.kind not in "iu"
-        ):
-            raise self.fail(
-                str(relative), f"expected {np.dtype(dtype).name} values, got {raw.dtype}"
-            )
+        if kind == "f" and raw.dtype.kind not in "fiu" or kind == "i" and raw.dtype.kind not in "iu":
+            raise self.fail(str(relative), f"expected {np.dtype(dtype).name} values, got {raw.dtype}")
         try:
-            return frozen_array(
-                raw, dtype=dtype, shape=shape, name=str(relative), finite=not allow_nan
-            )
+            return frozen_array(raw, dtype=dtype, shape=shape, name=str(relative), finite=not allow_nan)
         except ValueError as exc:
             raise CorpusError(str(exc)) from None
 
@@ -301,9 +292,7 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
     if not isinstance(manifest, dict):
         raise CorpusError("manifest.json: must hold a JSON object")
     if manifest.get("format") != FORMAT_NAME:
-        raise CorpusError(
-            f"manifest.json: format must be {FORMAT_NAME!r}, got {manifest.get('format')!r}"
-        )
+        raise CorpusError(f"manifest.json: format must be {FORMAT_NAME!r}, got {manifest.get('format')!r}")
     if manifest.get("format_version") != FORMAT_VERSION:
         raise CorpusError(
             f"manifest.json: unsupported format_version {manifest.get('format_version')!r} "
@@ -330,9 +319,7 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
         raise CorpusError(f"manifest.json: units must be 'cm', got {manifest.get('units')!r}")
     speaker_id = _require(manifest, "speaker_id", "the top level", str)
     if not speaker_id or len(speaker_id) > 128 or not set(speaker_id) <= _NAME_CHARS:
-        raise CorpusError(
-            "manifest.json: speaker_id must be 1-128 letters, digits, '_', '-' or '.'"
-        )
+        raise CorpusError("manifest.json: speaker_id must be 1-128 letters, digits, '_', '-' or '.'")
     try:
         intrinsics = Intrinsics.from_dict(_require(manifest, "camera", "the top level", dict))
     except ValueError as exc:
@@ -347,9 +334,7 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
         if not isinstance(mesh, dict):
             raise CorpusError("manifest.json: mesh must be an object or null")
         _check_keys(mesh, {"triangles", "uv"}, "mesh")
-        triangles = reader.array(
-            mesh.get("triangles"), "mesh.triangles", shape=(None, 3), dtype=np.int32
-        )
+        triangles = reader.array(mesh.get("triangles"), "mesh.triangles", shape=(None, 3), dtype=np.int32)
         if triangles.size and (triangles.min() < 0 or triangles.max() >= n_points):
             raise CorpusError(f"{mesh['triangles']}: triangle indices must be in [0, {n_points})")
         uv = reader.array(mesh.get("uv"), "mesh.uv", shape=(n_points, 2), dtype=np.float64)
@@ -412,9 +397,7 @@ def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
         _check_keys(spec, {"name", "groups", "feature_point"}, where)
         name = _require(spec, "name", where, str)
         if not name or not set(name) <= _NAME_CHARS:
-            raise CorpusError(
-                f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'"
-            )
+            raise CorpusError(f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'")
         if name in seen_names:
             raise CorpusError(f"manifest.json: point name {name!r} appears twice")
         seen_names.add(name)
@@ -425,9 +408,7 @@ def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
         if fp is not None:
             parts = fp.split(".") if isinstance(fp, str) else []
             if len(parts) != 2 or not all(p.isdigit() for p in parts):
-                raise CorpusError(
-                    f"manifest.json: {where}.feature_point must look like '8.3', got {fp!r}"
-                )
+                raise CorpusError(f"manifest.json: {where}.feature_point must look like '8.3', got {fp!r}")
             if fp in seen_fps:
                 raise CorpusError(f"manifest.json: feature point {fp} is given to two points")
             seen_fps.add(fp)
@@ -435,36 +416,25 @@ def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
     return tuple(points)
 
 
-def _read_visemes(
-    reader: _Reader, spec: dict[str, Any], n_points: int, intrinsics: Intrinsics
-) -> VisemeSet:
+def _read_visemes(reader: _Reader, spec: dict[str, Any], n_points: int, intrinsics: Intrinsics) -> VisemeSet:
     _check_keys(spec, {"labels", "points", "poses", "images"}, "visemes")
     labels = _require(spec, "labels", "visemes", list)
     if not all(isinstance(label, str) and label for label in labels):
         raise CorpusError("manifest.json: visemes.labels must be non-empty strings")
     n = len(labels)
     if n < MIN_VISEMES:
-        raise CorpusError(
-            f"manifest.json: too few visemes ({n}); at least {MIN_VISEMES} are needed"
-        )
-    points = reader.array(
-        spec.get("points"), "visemes.points", shape=(None, None, 3), dtype=np.float64
-    )
+        raise CorpusError(f"manifest.json: too few visemes ({n}); at least {MIN_VISEMES} are needed")
+    points = reader.array(spec.get("points"), "visemes.points", shape=(None, None, 3), dtype=np.float64)
     if points.shape[1] != n_points:
         raise CorpusError(
-            f"{spec['points']}: has {points.shape[1]} points per viseme, "
-            f"the manifest lists {n_points}"
+            f"{spec['points']}: has {points.shape[1]} points per viseme, the manifest lists {n_points}"
         )
     if points.shape[0] != n:
-        raise CorpusError(
-            f"{spec['points']}: has {points.shape[0]} visemes, visemes.labels has {n}"
-        )
+        raise CorpusError(f"{spec['points']}: has {points.shape[0]} visemes, visemes.labels has {n}")
     poses = reader.array(spec.get("poses"), "visemes.poses", shape=(n, 6), dtype=np.float64)
     images = _require(spec, "images", "visemes", list)
     if len(images) != n:
-        raise CorpusError(
-            f"manifest.json: visemes.images lists {len(images)} images for {n} visemes"
-        )
+        raise CorpusError(f"manifest.json: visemes.images lists {len(images)} images for {n} visemes")
     paths = tuple(reader.image(p, f"visemes.images[{i}]", intrinsics) for i, p in enumerate(images))
     return VisemeSet(labels=tuple(labels), points=points, poses=poses, image_paths=paths)
 
@@ -475,9 +445,7 @@ def _read_sequence(
     where = f"sequences[{k}]"
     if not isinstance(spec, dict):
         raise CorpusError(f"manifest.json: {where} must be an object")
-    _check_keys(
-        spec, {"name", "fps", "frames", "points", "poses", "marked_points", "extras"}, where
-    )
+    _check_keys(spec, {"name", "fps", "frames", "points", "poses", "marked_points", "extras"}, where)
     name = _require(spec, "name", where, str)
     if not name or not set(name) <= _NAME_CHARS:
         raise CorpusError(f"manifest.json: {where}.name must be letters, digits, '_', '-' or '.'")
@@ -497,13 +465,10 @@ def _read_sequence(
     )
     if points.shape[1] != n_points:
         raise CorpusError(
-            f"{spec['points']}: has {points.shape[1]} points per frame, "
-            f"the manifest lists {n_points}"
+            f"{spec['points']}: has {points.shape[1]} points per frame, the manifest lists {n_points}"
         )
     if points.shape[0] != n:
-        raise CorpusError(
-            f"{spec['points']}: has {points.shape[0]} frames, {where}.frames lists {n}"
-        )
+        raise CorpusError(f"{spec['points']}: has {points.shape[0]} frames, {where}.frames lists {n}")
     poses = reader.array(spec.get("poses"), f"{where}.poses", shape=(n, 6), dtype=np.float64)
     marked = spec.get("marked_points")
     if marked is None:
@@ -512,15 +477,8 @@ def _read_sequence(
         if not isinstance(marked, list) or not all(
             isinstance(i, int) and not isinstance(i, bool) for i in marked
         ):
-            raise CorpusError(
-                f"manifest.json: {where}.marked_points must be a list of point indices"
-            )
-        if (
-            not marked
-            or min(marked) < 0
-            or max(marked) >= n_points
-            or len(set(marked)) != len(marked)
-        ):
+            raise CorpusError(f"manifest.json: {where}.marked_points must be a list of point indices")
+        if not marked or min(marked) < 0 or max(marked) >= n_points or len(set(marked)) != len(marked):
             raise CorpusError(
                 f"manifest.json: {where}.marked_points must be distinct indices in [0, {n_points})"
             )
@@ -618,13 +576,10 @@ class CorpusWriter:
             3,
         ):
             raise ValueError(
-                f"{relative}: expected a ({self.intrinsics.height}, "
-                f"{self.intrinsics.width}, 3) uint8 image"
+                f"{relative}: expected a ({self.intrinsics.height}, {self.intrinsics.width}, 3) uint8 image"
             )
         suffix = ".png" if self.jpeg_quality is None else ".jpg"
-        params = (
-            [] if self.jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)]
-        )
+        params = [] if self.jpeg_quality is None else [cv2.IMWRITE_JPEG_QUALITY, int(self.jpeg_quality)]
         ok, encoded = cv2.imencode(suffix, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), params)
         if not ok:
             raise ValueError(f"{relative}: image could not be encoded")
@@ -633,9 +588,7 @@ class CorpusWriter:
         path.write_bytes(encoded.tobytes())
         return relative + suffix
 
-    def add_viseme(
-        self, *, label: str, points: ArrayLike, pose: ArrayLike, image: NDArray[np.uint8]
-    ) -> None:
+    def add_viseme(self, *, label: str, points: ArrayLike, pose: ArrayLike, image: NDArray[np.uint8]) -> None:
         """Add one viseme: ``(n_points, 3)`` head-frame points, ``(6,)`` pose, its image."""
         index = len(self._viseme_labels)
         safe = "".join(c if c.isalnum() else "_" for c in label)
@@ -667,9 +620,7 @@ class CorpusWriter:
         buffer.points.append(np.asarray(points, dtype=np.float64))
         buffer.poses.append(np.asarray(pose, dtype=np.float64))
         for key, value in (extras or {}).items():
-            buffer.extras.setdefault(key, []).append(
-                np.asarray(value, dtype=np.float64).reshape(-1)
-            )
+            buffer.extras.setdefault(key, []).append(np.asarray(value, dtype=np.float64).reshape(-1))
 
     def _save(self, relative: str, array: NDArray[Any]) -> str:
         path = self._tmp / relative
@@ -715,9 +666,7 @@ class CorpusWriter:
                 "frames": buffer.frames,
                 "points": self._save(f"{base}/points.npy", np.stack(buffer.points)),
                 "poses": self._save(f"{base}/poses.npy", np.stack(buffer.poses)),
-                "marked_points": None
-                if buffer.marked_points is None
-                else list(buffer.marked_points),
+                "marked_points": None if buffer.marked_points is None else list(buffer.marked_points),
             }
             if buffer.extras:
                 spec["extras"] = {
@@ -810,9 +759,7 @@ def unpack_corpus_archive(
                 if budget[0] < 0:
                     raise CorpusError(f"{source.name}: unpacks to more than {max_bytes} bytes")
                 if max_bytes - budget[0] > max_ratio * max(compressed, 1 << 20):
-                    raise CorpusError(
-                        f"{source.name}: compression ratio above {max_ratio} (archive bomb)"
-                    )
+                    raise CorpusError(f"{source.name}: compression ratio above {max_ratio} (archive bomb)")
                 out.write(chunk)
 
     try:
@@ -824,9 +771,7 @@ def unpack_corpus_archive(
                     if path is None or info.is_dir():
                         continue
                     if mode and (mode & 0o170000) not in (0, 0o100000):
-                        raise CorpusError(
-                            f"{source.name}: member {info.filename!r} is not a regular file"
-                        )
+                        raise CorpusError(f"{source.name}: member {info.filename!r} is not a regular file")
                     with zf.open(info) as stream:
                         copy(stream, path)
         elif tarfile.is_tarfile(source):
@@ -836,14 +781,12 @@ def unpack_corpus_archive(
                     if path is None or member.isdir():
                         continue
                     if not member.isfile():
-                        raise CorpusError(
-                            f"{source.name}: member {member.name!r} is not a regular file"
-                        )
-                    stream = tf.extractfile(member)
-                    if stream is None:
+                        raise CorpusError(f"{source.name}: member {member.name!r} is not a regular file")
+                    extracted = tf.extractfile(member)
+                    if extracted is None:
                         raise CorpusError(f"{source.name}: member {member.name!r} cannot be read")
-                    with stream:
-                        copy(stream, path)
+                    with extracted:
+                        copy(extracted, path)
         else:
             raise CorpusError(f"{source.name}: not a zip or tar archive")
         entries = list(tmp.iterdir())

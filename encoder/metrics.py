@@ -78,9 +78,7 @@ def oracle_floor(
     alpha = fit_alpha_least_squares(X0=X0, M_X=M_X, shape=truth)
     rms = np.empty(len(truth))
     for f in range(len(truth)):
-        estimate = posed_shape(
-            X0=X0, M_X=M_X, alpha=alpha[f], translation=pose[f, :3], rotation=pose[f, 3:]
-        )
+        estimate = posed_shape(X0=X0, M_X=M_X, alpha=alpha[f], translation=pose[f, :3], rotation=pose[f, 3:])
         true_cam = camera_from_head(truth[f], translation=pose[f, :3], rotation=pose[f, 3:])
         rms[f] = rms_3d_error(estimate, true_cam)
     return rms, alpha

@@ -104,9 +104,7 @@ class AppearanceModel:
                 name=f"appearance/{key}",
                 finite=False,
             )
-        object.__setattr__(
-            self, "params", _frozen_mapping(json.loads(_canonical_json(dict(self.params))))
-        )
+        object.__setattr__(self, "params", _frozen_mapping(json.loads(_canonical_json(dict(self.params)))))
         object.__setattr__(self, "arrays", _frozen_mapping(frozen))
 
 
@@ -181,15 +179,11 @@ class SpeakerModel:
         if k == 0 or len(set(self.parameter_names)) != k:
             raise ArtifactError("parameter_names must be non-empty and unique")
         try:
-            object.__setattr__(
-                self, "X0", frozen_array(self.X0, dtype=np.float64, shape=(n, 3), name="X0")
-            )
+            object.__setattr__(self, "X0", frozen_array(self.X0, dtype=np.float64, shape=(n, 3), name="X0"))
             object.__setattr__(
                 self, "M_X", frozen_array(self.M_X, dtype=np.float64, shape=(n, 3, k), name="M_X")
             )
-            object.__setattr__(
-                self, "uv", frozen_array(self.uv, dtype=np.float64, shape=(n, 2), name="uv")
-            )
+            object.__setattr__(self, "uv", frozen_array(self.uv, dtype=np.float64, shape=(n, 2), name="uv"))
             object.__setattr__(
                 self,
                 "triangles",
@@ -198,9 +192,7 @@ class SpeakerModel:
             object.__setattr__(
                 self,
                 "alpha_training",
-                frozen_array(
-                    self.alpha_training, dtype=np.float64, shape=(None, k), name="alpha_training"
-                ),
+                frozen_array(self.alpha_training, dtype=np.float64, shape=(None, k), name="alpha_training"),
             )
         except ValueError as exc:
             raise ArtifactError(str(exc)) from None
@@ -291,8 +283,7 @@ def _canonical_parts(model: SpeakerModel) -> tuple[dict[str, Any], dict[str, NDA
         "appearance": appearance,
         "metadata": dict(model.metadata),
         "arrays": {
-            name: {"dtype": _dtype_str(a), "shape": list(a.shape)}
-            for name, a in sorted(arrays.items())
+            name: {"dtype": _dtype_str(a), "shape": list(a.shape)} for name, a in sorted(arrays.items())
         },
     }
     return manifest, arrays
@@ -384,9 +375,7 @@ def artifact_from_bytes(data: bytes, *, max_bytes: int = MAX_ARTIFACT_BYTES) -> 
         if not isinstance(manifest, dict):
             raise ArtifactError("artifact: manifest.json must be an object")
         if manifest.get("format") != FORMAT_NAME:
-            raise ArtifactError(
-                f"artifact: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}"
-            )
+            raise ArtifactError(f"artifact: format is {manifest.get('format')!r}, expected {FORMAT_NAME!r}")
         version = manifest.get("format_version")
         if version not in _SUPPORTED_VERSIONS:
             raise ArtifactError(
@@ -396,9 +385,7 @@ def artifact_from_bytes(data: bytes, *, max_bytes: int = MAX_ARTIFACT_BYTES) -> 
         return _parse_v1(archive, manifest, budget)
 
 
-def _parse_v1(
-    archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[int]
-) -> SpeakerModel:
+def _parse_v1(archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[int]) -> SpeakerModel:
     try:
         table = manifest["arrays"]
         if not isinstance(table, dict):

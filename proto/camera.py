@@ -74,25 +74,19 @@ class Intrinsics:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise ValueError(
-                f"intrinsics: image size must be positive, got {self.width}x{self.height}"
-            )
+            raise ValueError(f"intrinsics: image size must be positive, got {self.width}x{self.height}")
         values = (self.fx, self.fy, self.cx, self.cy, *self.distortion)
         if not all(np.isfinite(v) for v in values):
             raise ValueError("intrinsics: fx, fy, cx, cy and distortion must be finite")
         if self.fx <= 0 or self.fy <= 0:
-            raise ValueError(
-                f"intrinsics: focal lengths must be positive, got {self.fx}, {self.fy}"
-            )
+            raise ValueError(f"intrinsics: focal lengths must be positive, got {self.fx}, {self.fy}")
         if len(self.distortion) != 5:
             raise ValueError("intrinsics: distortion must have 5 coefficients (k1, k2, p1, p2, k3)")
 
     @property
     def matrix(self) -> FloatArray:
         """The 3x3 matrix ``K``."""
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
-        )
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64)
 
     @property
     def has_distortion(self) -> bool:
@@ -201,9 +195,7 @@ def rotation_vector(matrix: ArrayLike) -> FloatArray:
     return vector
 
 
-def camera_from_head(
-    points_head: ArrayLike, *, translation: ArrayLike, rotation: ArrayLike
-) -> FloatArray:
+def camera_from_head(points_head: ArrayLike, *, translation: ArrayLike, rotation: ArrayLike) -> FloatArray:
     """Apply the pose: ``X_cam = R(rotation) @ X_head + translation``.
 
     Parameters

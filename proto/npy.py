@@ -15,9 +15,7 @@ from numpy.typing import NDArray
 
 __all__ = ["NpyError", "parse_npy"]
 
-SAFE_DTYPES = frozenset(
-    {"<f8", "<f4", "<i4", "<i8", "<i2", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"}
-)
+SAFE_DTYPES = frozenset({"<f8", "<f4", "<i4", "<i8", "<i2", "|i1", "|u1", "<u2", "<u4", "<u8", "|b1"})
 
 
 class NpyError(ValueError):
@@ -55,8 +53,6 @@ def parse_npy(raw: bytes, *, allowed_dtypes: Collection[str] = SAFE_DTYPES) -> N
         count *= n
     offset = buffer.tell()
     if count * dtype.itemsize != len(raw) - offset:
-        raise NpyError(
-            f"data length {len(raw) - offset} does not match shape {shape} of {dtype.str}"
-        )
+        raise NpyError(f"data length {len(raw) - offset} does not match shape {shape} of {dtype.str}")
     array = np.frombuffer(raw, dtype=dtype, count=count, offset=offset)
     return array.reshape(shape, order="F" if fortran else "C").copy(order="C")

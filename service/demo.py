@@ -21,15 +21,11 @@ from service.modelling.build import build_geometric_model
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m service.demo", description=__doc__)
-    parser.add_argument(
-        "--data", type=Path, default=Path("data"), help="data folder (default: data)"
-    )
+    parser.add_argument("--data", type=Path, default=Path("data"), help="data folder (default: data)")
     parser.add_argument("--speaker", default="demo-a", help="demo speaker id (demo-a or demo-b)")
     args = parser.parse_args(argv)
 
-    print(
-        f"demo speaker {args.speaker}: generating or reusing the enrolment corpus ...", flush=True
-    )
+    print(f"demo speaker {args.speaker}: generating or reusing the enrolment corpus ...", flush=True)
     corpus = ensure_demo_corpus(args.data, args.speaker)
     print(
         f"  {corpus.root}: {corpus.n_points} points, {len(corpus.visemes.labels)} visemes, "
@@ -44,9 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {name:6s} +{100 * (cumulative - previous):5.1f} %   {100 * cumulative:5.1f} %")
         previous = cumulative
     print(f"  training reconstruction RMS {report.training_rms_cm:.3f} cm")
-    print(
-        "\noracle floor (best alpha for the true points, true pose), RMS 3D error over all points"
-    )
+    print("\noracle floor (best alpha for the true points, true pose), RMS 3D error over all points")
     for seq in corpus.sequences:
         rms, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
         print(

@@ -16,9 +16,7 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 def shared_dir() -> Path:
     """``../shared`` beside the checkout (reference material and fixtures), or skip."""
     if not SHARED.is_dir():
-        pytest.skip(
-            f"the shared reference folder {SHARED} is absent; tests that read it are skipped"
-        )
+        pytest.skip(f"the shared reference folder {SHARED} is absent; tests that read it are skipped")
     return SHARED
 
 

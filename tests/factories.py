@@ -43,9 +43,7 @@ def random_speaker_model(
 TINY_CAMERA = Intrinsics(64, 48, 80.0, 80.0, 31.5, 23.5)
 
 
-def write_tiny_corpus(
-    root, *, n_visemes: int = 12, n_points: int = 5, n_frames: int = 3, seed: int = 0
-):
+def write_tiny_corpus(root, *, n_visemes: int = 12, n_points: int = 5, n_frames: int = 3, seed: int = 0):
     """A small valid corpus written through the real writer (64x48 images)."""
     from encoder.corpus import CorpusPoint, CorpusWriter
 

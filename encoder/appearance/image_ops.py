@@ -43,9 +43,9 @@ _STACK_INDEX = np.array([3, 6, 1, 4, 7, 2, 5, 8])
 
 
 def rgb_to_paper_ycbcr(image: ArrayLike) -> F32:
-    """``(h, w, 3)`` RGB (any numeric dtype, 0-255) to float32 ``(Y, Cb, Cr)`` with the paper's matrix."""
+    """``(h, w, 3)`` RGB (0-255, any numeric dtype) to float32 ``(Y, Cb, Cr)``, the paper's matrix."""
     rgb = np.asarray(image, dtype=np.float32)
-    out: F32 = cv2.transform(rgb, PAPER_YCBCR.astype(np.float32))
+    out: F32 = np.asarray(cv2.transform(rgb, PAPER_YCBCR.astype(np.float32)), dtype=np.float32)
     return out
 
 
@@ -135,9 +135,7 @@ class GaussianDerivativeFilter:
         if self._stack.shape[:2] != (region.height, region.width):
             self._stack = np.empty((region.height, region.width, 9), dtype=np.float32)
         for i, plane in enumerate(self._planes):
-            self._stack[:, :, 3 * i : 3 * i + 3] = plane[
-                oy : oy + region.height, ox : ox + region.width
-            ]
+            self._stack[:, :, 3 * i : 3 * i + 3] = plane[oy : oy + region.height, ox : ox + region.width]
         return self._stack
 
     @staticmethod

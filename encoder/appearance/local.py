@@ -90,12 +90,8 @@ class LocalAppearance:
             "point_indices",
             frozen_array(self.point_indices, dtype=np.intp, shape=(n,), name="point_indices"),
         )
-        object.__setattr__(
-            self, "d0", frozen_array(self.d0, dtype=np.float64, shape=(n, 8), name="d0")
-        )
-        object.__setattr__(
-            self, "M_D", frozen_array(self.M_D, dtype=np.float64, shape=(n, 8, k), name="M_D")
-        )
+        object.__setattr__(self, "d0", frozen_array(self.d0, dtype=np.float64, shape=(n, 8), name="d0"))
+        object.__setattr__(self, "M_D", frozen_array(self.M_D, dtype=np.float64, shape=(n, 8, k), name="M_D"))
         object.__setattr__(
             self,
             "residual_std",
@@ -169,9 +165,9 @@ def _fit_linear(descriptors: F64, alpha: F64) -> tuple[F64, F64, F64]:
     n_samples, n_points, n_d = descriptors.shape
     design = np.hstack([np.ones((n_samples, 1)), alpha])
     coef, *_ = np.linalg.lstsq(design, descriptors.reshape(n_samples, -1), rcond=None)
-    d0 = coef[0].reshape(n_points, n_d)
-    m_d = coef[1:].reshape(alpha.shape[1], n_points, n_d).transpose(1, 2, 0)
-    residual = descriptors - (d0[None] + np.einsum("pdk,sk->spd", m_d, alpha))
+    d0: F64 = np.asarray(coef[0].reshape(n_points, n_d), dtype=np.float64)
+    m_d: F64 = np.ascontiguousarray(coef[1:].reshape(alpha.shape[1], n_points, n_d).transpose(1, 2, 0))
+    residual: F64 = descriptors - (d0[None] + np.einsum("pdk,sk->spd", m_d, alpha))
     return d0, m_d, residual
 
 
@@ -202,9 +198,7 @@ def select_points(
     m = np.asarray(M_D, dtype=np.float64)
     var = np.asarray(alpha_variance, dtype=np.float64)
     allowed = (
-        np.arange(m.shape[0])
-        if candidates is None
-        else np.asarray(sorted(set(candidates)), dtype=np.intp)
+        np.arange(m.shape[0]) if candidates is None else np.asarray(sorted(set(candidates)), dtype=np.intp)
     )
     if n_points > len(allowed):
         raise ValueError(f"cannot select {n_points} points from {len(allowed)} candidates")
@@ -257,9 +251,7 @@ def train_local_appearance(
     d = np.asarray(descriptors, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
     if d.ndim != 3 or d.shape[2] != N_DESCRIPTOR or a.shape != (d.shape[0], a.shape[1]):
-        raise ValueError(
-            f"descriptors (n, points, 8) and alpha (n, k) disagree: {d.shape}, {a.shape}"
-        )
+        raise ValueError(f"descriptors (n, points, 8) and alpha (n, k) disagree: {d.shape}, {a.shape}")
     if d.shape[0] <= a.shape[1] + 1:
         raise ValueError(f"need more than {a.shape[1] + 1} training images, got {d.shape[0]}")
     d0_all, m_all, _ = _fit_linear(d, a)

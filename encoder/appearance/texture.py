@@ -90,9 +90,7 @@ class TextureLayout:
         projected triangle area over ``L^2``, zero for back-facing triangles."""
         uv = np.asarray(uv_vertices, dtype=np.float64)
         a, b, c = (uv[self.triangles[:, k]] for k in range(3))
-        signed = 0.5 * (
-            (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-        )
+        signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
         area = np.where(signed * self.orientation > 0, np.abs(signed), 0.0)
         per_sample = np.divide(
             area,
@@ -130,14 +128,10 @@ def texture_layout(
     cam = camera_from_head(neutral_shape, translation=pose[:3], rotation=pose[3:])
     uv = project_points(cam, intrinsics)
     a, b, c = (uv[tris[:, k]] for k in range(3))
-    signed = 0.5 * (
-        (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    )
+    signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
     orientation = 1.0 if np.median(signed) > 0 else -1.0
     front = signed * orientation > 0
-    levels = np.where(
-        front, np.maximum(1, np.rint(np.sqrt(np.abs(signed)) / density_px)), 0
-    ).astype(int)
+    levels = np.where(front, np.maximum(1, np.rint(np.sqrt(np.abs(signed)) / density_px)), 0).astype(int)
     sample_triangle = []
     barycentric = []
     for t, level in enumerate(levels):
@@ -159,7 +153,7 @@ def smooth_for_texture(image_rgb: ArrayLike, *, density_px: float) -> NDArray[np
     """Pre-smooth an RGB image before sampling it on the texture grid (anti-aliasing:
     Gaussian with ``sigma = density_px / 2``)."""
     img = np.asarray(image_rgb, dtype=np.float32)
-    out: NDArray[np.float32] = cv2.GaussianBlur(img, (0, 0), density_px / 2.0)
+    out: NDArray[np.float32] = np.asarray(cv2.GaussianBlur(img, (0, 0), density_px / 2.0), dtype=np.float32)
     return out
 
 
@@ -229,12 +223,8 @@ class TextureAppearance:
             raise ValueError(f"texture kind must be tex_lin or tex_cst, got {self.kind!r}")
         m = self.layout.n_samples
         k = np.asarray(self.M_I).shape[-1]
-        object.__setattr__(
-            self, "I0", frozen_array(self.I0, dtype=np.float64, shape=(m, 3), name="I0")
-        )
-        object.__setattr__(
-            self, "M_I", frozen_array(self.M_I, dtype=np.float64, shape=(m, 3, k), name="M_I")
-        )
+        object.__setattr__(self, "I0", frozen_array(self.I0, dtype=np.float64, shape=(m, 3), name="I0"))
+        object.__setattr__(self, "M_I", frozen_array(self.M_I, dtype=np.float64, shape=(m, 3, k), name="M_I"))
 
     def synthesize(self, alpha: ArrayLike) -> F64:
         """``I_tex = I0 + M_I alpha``, ``(n_samples, 3)`` RGB."""

@@ -120,9 +120,7 @@ def lip_outer_heights(anatomy: FaceAnatomy, x: FloatArray) -> tuple[FloatArray, 
     """Heights (cm, positive) of the upper and lower vermilion above / below the slit at ``x``."""
     a = anatomy.mouth_half_width
     u = np.clip(1.0 - (x / a) ** 2, 0.0, 1.0)
-    bow = (
-        1.0 + 0.18 * np.exp(-(((np.abs(x) - 0.45) / 0.28) ** 2)) - 0.12 * np.exp(-((x / 0.2) ** 2))
-    )
+    bow = 1.0 + 0.18 * np.exp(-(((np.abs(x) - 0.45) / 0.28) ** 2)) - 0.12 * np.exp(-((x / 0.2) ** 2))
     upper = anatomy.upper_lip_height * u**0.6 * bow
     lower = anatomy.lower_lip_height * u**0.5
     return upper, lower
@@ -265,9 +263,7 @@ def _articulate_without_contact(
     opening = max(jaw, 0.0)
     disp[:, 0] -= x * lip_zone * (0.16 * rounding + 0.07 * rounding**2) * (1.0 + 1.0 * opening)
     # Protrusion is smaller when the lips are stretched over an open jaw (interaction).
-    disp[:, 2] -= (
-        lip_zone * vermilion * (0.35 * rounding + 0.25 * rounding**2) * (1.0 - 0.5 * opening)
-    )
+    disp[:, 2] -= lip_zone * vermilion * (0.35 * rounding + 0.25 * rounding**2) * (1.0 - 0.5 * opening)
     # Rounding an open mouth makes the opening rounder: the lips part vertically (interaction).
     part = 0.08 * rounding**2 + 0.5 * max(rounding, 0.0) * opening
     disp[:, 1] += part * lip_zone * np.tanh(y / 0.5)
@@ -380,9 +376,7 @@ def articulate(
     return moved
 
 
-def random_deformation(
-    rng: np.random.Generator, *, amplitude_cm: float, n_bumps: int = 6
-) -> FloatArray:
+def random_deformation(rng: np.random.Generator, *, amplitude_cm: float, n_bumps: int = 6) -> FloatArray:
     """Random smooth non-articulatory deformation, ``(n_bumps, 7)``, for :func:`articulate`."""
     if amplitude_cm <= 0:
         return np.zeros((0, 7))
@@ -531,9 +525,7 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         "lips": tuple(idx[lips]),
         "lip_upper": tuple(idx[upper | corners]),
         "lip_lower": tuple(idx[lower | corners]),
-        "lip_outer": tuple(
-            i for i in idx[lips] if "outer" in names[i] or names[i].startswith("lip_corner")
-        ),
+        "lip_outer": tuple(i for i in idx[lips] if "outer" in names[i] or names[i].startswith("lip_corner")),
         "lip_inner": tuple(i for i in idx[lips] if "inner" in names[i]),
         "jaw": tuple(idx[jaw]),
         "throat": tuple(idx[throat]),
@@ -593,9 +585,7 @@ def _grid_mesh(
     nr, nc = gx.shape
     index = np.arange(nr * nc).reshape(nr, nc)
     a, b, c, d = index[:-1, :-1], index[:-1, 1:], index[1:, :-1], index[1:, 1:]
-    tris = np.concatenate(
-        [np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)]
-    )
+    tris = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
     pts = SurfacePoints(
         gx.ravel().astype(np.float64),
         gy.ravel().astype(np.float64),
@@ -669,9 +659,7 @@ TEETH_UV = (1.0 - 64.0 / TEXTURE_COLS, 0.25)
 CAVITY_UV = (1.0 - 64.0 / TEXTURE_COLS, 0.75)
 
 
-def _fractal_noise(
-    rng: np.random.Generator, shape: tuple[int, int], scales: list[float]
-) -> FloatArray:
+def _fractal_noise(rng: np.random.Generator, shape: tuple[int, int], scales: list[float]) -> FloatArray:
     import cv2
 
     out = np.zeros(shape)
@@ -717,9 +705,7 @@ def face_texture(
     lip_weight = np.where(in_mouth, 1.0 - _smoothstep((inside - 0.85) / 0.3), 0.0)
     lip_colour = lip[None, None, :] * (1.0 + 0.03 * coarse + 0.025 * fine)[..., None]
     colour = colour * (1.0 - lip_weight[..., None]) + lip_colour * lip_weight[..., None]
-    nostril = np.exp(
-        -(((np.abs(x) - 0.75) / 0.3) ** 2) - ((y - anatomy.nose_tip_y - 0.75) / 0.18) ** 2
-    )
+    nostril = np.exp(-(((np.abs(x) - 0.75) / 0.3) ** 2) - ((y - anatomy.nose_tip_y - 0.75) / 0.18) ** 2)
     colour *= (1.0 - 0.45 * nostril)[..., None]
     under_chin = _smoothstep((y - jaw_line_y(anatomy, x) - 0.2) / 1.5)
     colour *= (1.0 - 0.08 * under_chin)[..., None]

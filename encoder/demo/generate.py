@@ -83,9 +83,7 @@ class DemoSpeaker:
         Rendering supersampling factor.
     """
 
-    def __init__(
-        self, seed: int = 0, *, intrinsics: Intrinsics = DEMO_CAMERA, supersample: int = 2
-    ) -> None:
+    def __init__(self, seed: int = 0, *, intrinsics: Intrinsics = DEMO_CAMERA, supersample: int = 2) -> None:
         self.seed = seed
         self.intrinsics = intrinsics
         self.anatomy = face.FaceAnatomy.from_seed(seed)
@@ -97,9 +95,7 @@ class DemoSpeaker:
         self._current_texture: str | None = None
 
     # -- ground truth --------------------------------------------------------------------------
-    def model_shape(
-        self, controls: FloatArray, *, deformation: FloatArray | None = None
-    ) -> FloatArray:
+    def model_shape(self, controls: FloatArray, *, deformation: FloatArray | None = None) -> FloatArray:
         """Head-frame model points ``(n_points, 3)`` for latent controls ``(6,)``."""
         return face.articulate(self.anatomy, self.model.points, controls, deformation=deformation)
 
@@ -198,9 +194,7 @@ class DemoSpeaker:
         return np.clip(np.rint(image), 0, 255).astype(np.uint8)
 
 
-def generate_demo_corpus(
-    root: str | os.PathLike[str], config: DemoConfig | None = None
-) -> EnrolmentCorpus:
+def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None = None) -> EnrolmentCorpus:
     """Generate the demo speaker's enrolment corpus into the new folder ``root``.
 
     Returns the corpus as read back (validated) from disk.
@@ -296,15 +290,11 @@ def generate_demo_corpus(
 DEMO_SPEAKERS = {"demo-a": 0, "demo-b": 1}
 
 
-def ensure_demo_corpus(
-    data_dir: str | os.PathLike[str], speaker_id: str = "demo-a"
-) -> EnrolmentCorpus:
+def ensure_demo_corpus(data_dir: str | os.PathLike[str], speaker_id: str = "demo-a") -> EnrolmentCorpus:
     """The demo corpus of ``speaker_id`` under ``data_dir``, generated unless an up-to-date one
     (same :data:`GENERATOR_VERSION`) is already there."""
     if speaker_id not in DEMO_SPEAKERS:
-        raise ValueError(
-            f"unknown demo speaker {speaker_id!r}; choose from {sorted(DEMO_SPEAKERS)}"
-        )
+        raise ValueError(f"unknown demo speaker {speaker_id!r}; choose from {sorted(DEMO_SPEAKERS)}")
     root = Path(data_dir) / speaker_id / "corpus"
     if root.exists():
         try:
@@ -314,6 +304,4 @@ def ensure_demo_corpus(
         except CorpusError:
             pass
         shutil.rmtree(root)
-    return generate_demo_corpus(
-        root, DemoConfig(seed=DEMO_SPEAKERS[speaker_id], speaker_id=speaker_id)
-    )
+    return generate_demo_corpus(root, DemoConfig(seed=DEMO_SPEAKERS[speaker_id], speaker_id=speaker_id))

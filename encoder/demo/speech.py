@@ -74,9 +74,7 @@ def viseme_target(label: str) -> FloatArray:
     raise ValueError(f"unknown viseme label {label!r}")
 
 
-def viseme_controls(
-    rng: np.random.Generator, *, jitter: float = 0.06
-) -> tuple[tuple[str, ...], FloatArray]:
+def viseme_controls(rng: np.random.Generator, *, jitter: float = 0.06) -> tuple[tuple[str, ...], FloatArray]:
     """Labels and latent controls ``(55, 6)`` of the enrolment postures, with natural variation
     (``jitter``, in control units; the neutral posture is exact)."""
     labels = viseme_labels()
@@ -149,7 +147,5 @@ def head_motion(
         for _ in range(2):
             freq = rng.uniform(0.1, 0.6)
             phase = rng.uniform(0.0, 2.0 * np.pi)
-            poses[:, axis] += (
-                0.5 * amplitude * (np.sin(2.0 * np.pi * freq * t + phase) - np.sin(phase))
-            )
+            poses[:, axis] += 0.5 * amplitude * (np.sin(2.0 * np.pi * freq * t + phase) - np.sin(phase))
     return poses

@@ -59,9 +59,7 @@ class FaceParameters:
 
     def __post_init__(self) -> None:
         a = np.asarray(self.alpha)
-        object.__setattr__(
-            self, "alpha", frozen_array(a, dtype=np.float64, shape=(a.size,), name="alpha")
-        )
+        object.__setattr__(self, "alpha", frozen_array(a, dtype=np.float64, shape=(a.size,), name="alpha"))
         object.__setattr__(
             self,
             "translation",
@@ -223,9 +221,7 @@ class Tracker:
             # Texture samples are linear in alpha, like the vertices: S = S0 + S_M alpha.
             layout = appearance.layout
             self._s0 = _frozen(layout.positions(model.X0))
-            corners = np.asarray(model.M_X)[
-                layout.triangles[layout.sample_triangle]
-            ]  # (m, 3, 3, k)
+            corners = np.asarray(model.M_X)[layout.triangles[layout.sample_triangle]]  # (m, 3, 3, k)
             self._sm = _frozen(
                 np.einsum("sc,scxk->sxk", layout.barycentric, corners).reshape(-1, model.n_params)
             )
@@ -251,9 +247,7 @@ class Tracker:
             )
             offset = np.array([region.x0, region.y0], dtype=np.float64)
             x0, mx, d0, md = self._x0, self._mx, np.asarray(app.d0), np.asarray(app.M_D)
-            inv_std = (
-                1.0 / np.maximum(np.asarray(app.residual_std), 1e-6) if self.weighted else None
-            )
+            inv_std = 1.0 / np.maximum(np.asarray(app.residual_std), 1e-6) if self.weighted else None
 
             def la_residuals(alpha: F64, t: F64, r: F64) -> F64:
                 cam = (x0 + mx @ alpha) @ rotation_matrix(r).T + t
@@ -275,12 +269,7 @@ class Tracker:
             rot = rotation_matrix(r).T
             uv_vertices = project_points((x0_all + mx_all @ alpha) @ rot + t, intrinsics)
             uv = project_points((s0 + (sm @ alpha).reshape(-1, 3)) @ rot + t, intrinsics)
-            inside = (
-                (uv[:, 0] >= 0)
-                & (uv[:, 0] <= w_img - 1)
-                & (uv[:, 1] >= 0)
-                & (uv[:, 1] <= h_img - 1)
-            )
+            inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w_img - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h_img - 1)
             weights = layout.sample_weights(uv_vertices) * inside
             total = weights.sum()
             if total <= 0:

@@ -92,11 +92,7 @@ def build_geometric_model(
     -------
     model, report
     """
-    index = (
-        np.arange(len(corpus.visemes.labels))
-        if viseme_indices is None
-        else np.asarray(viseme_indices)
-    )
+    index = np.arange(len(corpus.visemes.labels)) if viseme_indices is None else np.asarray(viseme_indices)
     shapes = corpus.visemes.points[index]
     groups = corpus.point_groups
     if align:

@@ -96,12 +96,8 @@ class GuidedPCAModel:
     def __post_init__(self) -> None:
         n = np.asarray(self.X0).shape[0]
         k = len(self.parameter_names)
-        object.__setattr__(
-            self, "X0", frozen_array(self.X0, dtype=np.float64, shape=(n, 3), name="X0")
-        )
-        object.__setattr__(
-            self, "M_X", frozen_array(self.M_X, dtype=np.float64, shape=(n, 3, k), name="M_X")
-        )
+        object.__setattr__(self, "X0", frozen_array(self.X0, dtype=np.float64, shape=(n, 3), name="X0"))
+        object.__setattr__(self, "M_X", frozen_array(self.M_X, dtype=np.float64, shape=(n, 3, k), name="M_X"))
         object.__setattr__(
             self,
             "scores",
@@ -110,9 +106,7 @@ class GuidedPCAModel:
         object.__setattr__(
             self,
             "variance_explained",
-            frozen_array(
-                self.variance_explained, dtype=np.float64, shape=(k,), name="variance_explained"
-            ),
+            frozen_array(self.variance_explained, dtype=np.float64, shape=(k,), name="variance_explained"),
         )
 
 
@@ -187,9 +181,7 @@ def fit_guided_pca(
     )
 
 
-def _subset_columns(
-    step: GuidedStep, groups: Mapping[str, Sequence[int]], n_points: int
-) -> NDArray[np.intp]:
+def _subset_columns(step: GuidedStep, groups: Mapping[str, Sequence[int]], n_points: int) -> NDArray[np.intp]:
     indices: set[int] = set()
     for group in step.groups:
         if group not in groups:

@@ -61,9 +61,7 @@ def test_lambert_shading(renderer):
         ((0.0, 0.6, -0.8), 0.2 + 0.7 * 0.8),
         ((0.0, 0.0, 1.0), 0.2),
     ]:
-        out = renderer.render(
-            vertices=QUAD, lighting=Lighting(direction=direction, ambient=0.2, diffuse=0.7)
-        )
+        out = renderer.render(vertices=QUAD, lighting=Lighting(direction=direction, ambient=0.2, diffuse=0.7))
         assert out.image[centre][0] == pytest.approx(200 * expected, abs=1.5)
 
 

@@ -111,9 +111,7 @@ def test_manifest_errors(corpus_dir, change, message):
 
 def test_wrong_shape_nan_and_bad_array_files(corpus_dir):
     np.save(corpus_dir / "visemes/poses.npy", np.zeros((12, 5)))
-    with pytest.raises(
-        CorpusError, match=r"visemes/poses.npy: expected shape \(12, 6\), got \(12, 5\)"
-    ):
+    with pytest.raises(CorpusError, match=r"visemes/poses.npy: expected shape \(12, 6\), got \(12, 5\)"):
         read_corpus(corpus_dir)
     poses = np.zeros((12, 6))
     poses[3, 2] = np.nan
@@ -179,11 +177,7 @@ def make_zip(path, members):
 
 
 def corpus_members(root, prefix=""):
-    return {
-        prefix + str(p.relative_to(root)): p.read_bytes()
-        for p in sorted(root.rglob("*"))
-        if p.is_file()
-    }
+    return {prefix + str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_unpack_zip_and_tar_archives(corpus_dir, tmp_path):

@@ -23,18 +23,14 @@ def test_model_point_set_matches_the_paper(anatomy_points):
     rest = points.points.rest_positions(anatomy)
     width, _ = lip_measures(rest, feature_points=points.feature_points)
     assert 4.5 <= width <= 5.5  # mouth about 5 cm wide
-    assert (
-        rest[:, 1].min() < anatomy.nose_tip_y and rest[:, 1].max() > anatomy.larynx_y
-    )  # nose to throat
+    assert rest[:, 1].min() < anatomy.nose_tip_y and rest[:, 1].max() > anatomy.larynx_y  # nose to throat
     assert np.ptp(rest[:, 0]) > 11.0  # cheek to cheek
 
 
 def test_neutral_mouth_is_closed_and_jaw_opening_opens_it(anatomy_points):
     anatomy, points = anatomy_points
     fp = points.feature_points
-    _, closed = lip_measures(
-        face.articulate(anatomy, points.points, np.zeros(6)), feature_points=fp
-    )
+    _, closed = lip_measures(face.articulate(anatomy, points.points, np.zeros(6)), feature_points=fp)
     _, open_ = lip_measures(
         face.articulate(anatomy, points.points, speech.viseme_target("a")), feature_points=fp
     )
@@ -77,9 +73,7 @@ def test_rendered_frame_shows_the_face_where_the_model_projects():
         pose = np.array([0.0, -2.0, 28.0, 0.0, 0.0, 0.0])
         image = speaker.render(speech.viseme_target("a"), pose, time_s=0.0, rng=rng)
         shape = speaker.model_shape(speech.viseme_target("a"))
-    uv = project_points(
-        camera_from_head(shape, translation=pose[:3], rotation=pose[3:]), speaker.intrinsics
-    )
+    uv = project_points(camera_from_head(shape, translation=pose[:3], rotation=pose[3:]), speaker.intrinsics)
     assert np.all((uv > 0) & (uv < [640, 480]))
     fp = speaker.model.feature_points
     inside = np.round((uv[fp["2.2"]] + uv[fp["2.3"]]) / 2).astype(int)

@@ -16,9 +16,7 @@ from proto.artifact import (
 from tests.factories import random_speaker_model
 
 
-def rewrite(
-    data: bytes, *, manifest=None, replace: dict[str, bytes] | None = None, drop=()
-) -> bytes:
+def rewrite(data: bytes, *, manifest=None, replace: dict[str, bytes] | None = None, drop=()) -> bytes:
     """Re-zip an artifact with an edited manifest and/or members."""
     src = zipfile.ZipFile(io.BytesIO(data))
     out = io.BytesIO()
@@ -77,18 +75,14 @@ def test_unknown_future_version_is_refused():
         artifact_to_bytes(random_speaker_model()),
         manifest=lambda m: m | {"format_version": FORMAT_VERSION + 1},
     )
-    with pytest.raises(
-        ArtifactError, match=r"unsupported format_version 2 \(this build reads \[1\]\)"
-    ):
+    with pytest.raises(ArtifactError, match=r"unsupported format_version 2 \(this build reads \[1\]\)"):
         artifact_from_bytes(data)
 
 
 def test_wrong_format_name_and_not_a_zip():
     with pytest.raises(ArtifactError, match="not a zip file"):
         artifact_from_bytes(b"\x80\x04K\x01.")  # a pickle is just bytes that are not a zip
-    data = rewrite(
-        artifact_to_bytes(random_speaker_model()), manifest=lambda m: m | {"format": "other"}
-    )
+    data = rewrite(artifact_to_bytes(random_speaker_model()), manifest=lambda m: m | {"format": "other"})
     with pytest.raises(ArtifactError, match="format is 'other'"):
         artifact_from_bytes(data)
 
@@ -140,9 +134,7 @@ def test_shape_validation_in_constructor():
 @given(seed=st.integers(0, 2**16), n_points=st.integers(9, 40), n_params=st.integers(1, 8))
 @settings(max_examples=25, deadline=None)
 def test_round_trip_property(seed, n_points, n_params):
-    model = random_speaker_model(
-        seed, n_points=n_points, n_params=n_params, appearance=seed % 2 == 0
-    )
+    model = random_speaker_model(seed, n_points=n_points, n_params=n_params, appearance=seed % 2 == 0)
     back = artifact_from_bytes(artifact_to_bytes(model))
     assert back.version_id == model.version_id
     np.testing.assert_array_equal(back.alpha_training, model.alpha_training)

@@ -37,9 +37,7 @@ def test_rotation_matches_opencv_rodrigues():
 
 
 def test_projection_matches_opencv_with_distortion():
-    k = Intrinsics(
-        640, 480, 810.0, 790.0, 322.0, 236.5, distortion=(-0.21, 0.08, 0.001, -0.002, 0.01)
-    )
+    k = Intrinsics(640, 480, 810.0, 790.0, 322.0, 236.5, distortion=(-0.21, 0.08, 0.001, -0.002, 0.01))
     rng = np.random.default_rng(1)
     head = rng.uniform(-6, 6, (50, 3))
     t, r = np.array([0.5, -1.0, 30.0]), np.array([0.05, -0.1, 0.02])

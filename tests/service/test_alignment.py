@@ -24,13 +24,9 @@ def test_alignment_undoes_planted_capture_misalignment():
     shapes = np.repeat(base[None], 8, axis=0)
     shapes[:, 10:] += rng.normal(0, 0.3, (8, 20, 3))  # articulation moves only the other points
     truth = shapes.copy()
-    moved = np.stack(
-        [s @ rotation_matrix(rng.normal(0, 0.05, 3)).T + rng.normal(0, 0.5, 3) for s in shapes]
-    )
+    moved = np.stack([s @ rotation_matrix(rng.normal(0, 0.05, 3)).T + rng.normal(0, 0.5, 3) for s in shapes])
     aligned, rotations, translations = align_rigidly(moved, rigid_points=rigid)
     # Up to one common rigid transform (the frame of the moved data's mean), the truth returns.
     r, t = fit_rigid_transform(aligned[:, rigid].reshape(-1, 3), truth[:, rigid].reshape(-1, 3))
     np.testing.assert_allclose(aligned @ r.T + t, truth, atol=1e-9)
-    np.testing.assert_allclose(
-        np.einsum("kij,kpj->kpi", rotations, moved) + translations[:, None], aligned
-    )
+    np.testing.assert_allclose(np.einsum("kij,kpj->kpi", rotations, moved) + translations[:, None], aligned)

@@ -27,9 +27,7 @@ def planted_model(seed=0, n_samples=40, per_group=5):
     loadings = rng.normal(size=(n_points, 3, k))
     for j, step in enumerate(steps):
         for later in range(j + 1, k):
-            loadings[list(groups[step.groups[0]]), :, later] = (
-                0.0  # later parameters leave S_j alone
-            )
+            loadings[list(groups[step.groups[0]]), :, later] = 0.0  # later parameters leave S_j alone
     scores = rng.normal(size=(n_samples, k))
     scores -= scores.mean(axis=0)
     q, _ = np.linalg.qr(scores)
@@ -130,9 +128,7 @@ def test_least_squares_inversion_recovers_parameters_and_honours_masks():
 def test_errors_name_the_problem():
     shapes, groups, steps, *_ = planted_model()
     with pytest.raises(ValueError, match="unknown point group 'nose'"):
-        fit_guided_pca(
-            shapes, point_groups=groups, steps=[GuidedStep("x", ("nose",), "xyz", "y", 1)]
-        )
+        fit_guided_pca(shapes, point_groups=groups, steps=[GuidedStep("x", ("nose",), "xyz", "y", 1)])
     with pytest.raises(ValueError, match="needs more than 6 samples"):
         fit_guided_pca(shapes[:6], point_groups=groups, steps=steps)
     with pytest.raises(ValueError, match="NaN"):
