@@ -1,0 +1,343 @@
+"""MPEG-4 face animation parameters: the 68-FAP table, FAPUs, and the linear map between the
+articulatory model and the jaw, lip and head-rotation FAPs (``../shared/reference/mpeg4-fap.md``).
+
+MPEG-4 axes are +x to the face's left, +y up, +z forward; facecodec's head frame
+(:mod:`proto.camera`) has y down and z into the head, so ``x_mpeg = x``, ``y_mpeg = -y``,
+``z_mpeg = -z``. That flip happens here and nowhere else.
+
+A translational FAP is the displacement of its feature point from the neutral face along its
+axis, in FAPU (a FAPU is ``FAPU0 / 1024``): ``FAP_k = s_k (p_k[a_k] - p0_k[a_k]) 1024 / U0_k``.
+Because the geometric model is linear, ``FAP = M (alpha - alpha_neutral)`` with a precomputed
+matrix ``M``. Lip FAPs are absolute (jaw contribution included), as real encoders write them.
+Head rotation FAPs 48-50 are pitch, yaw, roll in 1e-5 rad from the Euler decomposition
+``R_mpeg = Rz(roll) Ry(yaw) Rx(pitch)`` of the head rotation relative to the frontal pose (the
+order is an assumption; no source fixes it).
+
+Pure: numpy and the standard library.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from proto._arrays import frozen_array
+from proto.camera import rotation_matrix, rotation_vector
+
+F64 = NDArray[np.float64]
+
+__all__ = [
+    "FAP_BY_NUMBER",
+    "FAP_TABLE",
+    "TRACKED_FAPS",
+    "FapMapping",
+    "FapSpec",
+    "compute_fapu",
+    "fap_mapping",
+    "faps_from_parameters",
+    "parameters_from_faps",
+    "quantise_faps",
+]
+
+AU_RAD = 1e-5
+
+
+@dataclass(frozen=True, slots=True)
+class FapSpec:
+    """One row of the FAP table: number, name, unit (MNS, MW, ENS, ES, IRISD, AU), whether
+    unidirectional, positive direction, feature point, quantiser step ``QP`` and the default
+    quantised ranges ``I max`` (absolute) and ``P max`` (differences)."""
+
+    number: int
+    name: str
+    fapu: str | None
+    unidirectional: bool
+    direction: str | None
+    feature_point: str | None
+    qp: int
+    i_max: int
+    p_max: int
+
+
+FAP_TABLE: tuple[FapSpec, ...] = (
+    FapSpec(1, "viseme", None, False, None, None, 1, 0, 0),
+    FapSpec(2, "expression", None, False, None, None, 1, 0, 0),
+    FapSpec(3, "open_jaw", "MNS", True, "down", "2.1", 4, 1080, 360),
+    FapSpec(4, "lower_t_midlip", "MNS", False, "down", "2.2", 2, 600, 180),
+    FapSpec(5, "raise_b_midlip", "MNS", False, "up", "2.3", 2, 1860, 600),
+    FapSpec(6, "stretch_l_cornerlip", "MW", False, "left", "2.4", 2, 600, 180),
+    FapSpec(7, "stretch_r_cornerlip", "MW", False, "right", "2.5", 2, 600, 180),
+    FapSpec(8, "lower_t_lip_lm", "MNS", False, "down", "2.6", 2, 600, 180),
+    FapSpec(9, "lower_t_lip_rm", "MNS", False, "down", "2.7", 2, 600, 180),
+    FapSpec(10, "raise_b_lip_lm", "MNS", False, "up", "2.8", 2, 1860, 600),
+    FapSpec(11, "raise_b_lip_rm", "MNS", False, "up", "2.9", 2, 1860, 600),
+    FapSpec(12, "raise_l_cornerlip", "MNS", False, "up", "2.4", 2, 600, 180),
+    FapSpec(13, "raise_r_cornerlip", "MNS", False, "up", "2.5", 2, 600, 180),
+    FapSpec(14, "thrust_jaw", "MNS", True, "forward", "2.1", 1, 600, 180),
+    FapSpec(15, "shift_jaw", "MW", False, "right", "2.1", 1, 1080, 360),
+    FapSpec(16, "push_b_lip", "MNS", False, "forward", "2.3", 1, 1080, 360),
+    FapSpec(17, "push_t_lip", "MNS", False, "forward", "2.2", 1, 1080, 360),
+    FapSpec(18, "depress_chin", "MNS", False, "up", "2.10", 1, 420, 180),
+    FapSpec(19, "close_t_l_eyelid", "IRISD", False, "down", "3.1", 1, 1080, 600),
+    FapSpec(20, "close_t_r_eyelid", "IRISD", False, "down", "3.2", 1, 1080, 600),
+    FapSpec(21, "close_b_l_eyelid", "IRISD", False, "up", "3.3", 1, 600, 240),
+    FapSpec(22, "close_b_r_eyelid", "IRISD", False, "up", "3.4", 1, 600, 240),
+    FapSpec(23, "yaw_l_eyeball", "AU", False, "left", "3.5", 128, 1200, 420),
+    FapSpec(24, "yaw_r_eyeball", "AU", False, "left", "3.6", 128, 1200, 420),
+    FapSpec(25, "pitch_l_eyeball", "AU", False, "down", "3.5", 128, 900, 300),
+    FapSpec(26, "pitch_r_eyeball", "AU", False, "down", "3.6", 128, 900, 300),
+    FapSpec(27, "thrust_l_eyeball", "ES", False, "forward", "3.5", 1, 600, 180),
+    FapSpec(28, "thrust_r_eyeball", "ES", False, "forward", "3.6", 1, 600, 180),
+    FapSpec(29, "dilate_l_pupil", "IRISD", False, "growing", "3.5", 1, 420, 120),
+    FapSpec(30, "dilate_r_pupil", "IRISD", False, "growing", "3.6", 1, 420, 120),
+    FapSpec(31, "raise_l_i_eyebrow", "ENS", False, "up", "4.1", 2, 900, 360),
+    FapSpec(32, "raise_r_i_eyebrow", "ENS", False, "up", "4.2", 2, 900, 360),
+    FapSpec(33, "raise_l_m_eyebrow", "ENS", False, "up", "4.3", 2, 900, 360),
+    FapSpec(34, "raise_r_m_eyebrow", "ENS", False, "up", "4.4", 2, 900, 360),
+    FapSpec(35, "raise_l_o_eyebrow", "ENS", False, "up", "4.5", 2, 900, 360),
+    FapSpec(36, "raise_r_o_eyebrow", "ENS", False, "up", "4.6", 2, 900, 360),
+    FapSpec(37, "squeeze_l_eyebrow", "ES", False, "right", "4.1", 1, 900, 300),
+    FapSpec(38, "squeeze_r_eyebrow", "ES", False, "left", "4.2", 1, 900, 300),
+    FapSpec(39, "puff_l_cheek", "ES", False, "left", "5.1", 2, 900, 300),
+    FapSpec(40, "puff_r_cheek", "ES", False, "right", "5.2", 2, 900, 300),
+    FapSpec(41, "lift_l_cheek", "ENS", True, "up", "5.3", 2, 600, 180),
+    FapSpec(42, "lift_r_cheek", "ENS", True, "up", "5.4", 2, 600, 180),
+    FapSpec(43, "shift_tongue_tip", "MW", False, "right", "6.1", 1, 1080, 420),
+    FapSpec(44, "raise_tongue_tip", "MNS", False, "up", "6.1", 1, 1080, 420),
+    FapSpec(45, "thrust_tongue_tip", "MW", False, "forward", "6.1", 1, 1080, 420),
+    FapSpec(46, "raise_tongue", "MNS", False, "up", "6.2", 1, 1080, 420),
+    FapSpec(47, "tongue_roll", "AU", True, "concave upward", "6.3", 512, 1080, 420),
+    FapSpec(48, "head_pitch", "AU", False, "down", "7.1", 170, 1860, 600),
+    FapSpec(49, "head_yaw", "AU", False, "left", "7.1", 170, 1860, 600),
+    FapSpec(50, "head_roll", "AU", False, "right", "7.1", 170, 1860, 600),
+    FapSpec(51, "lower_t_midlip_o", "MNS", False, "down", "8.1", 2, 600, 180),
+    FapSpec(52, "raise_b_midlip_o", "MNS", False, "up", "8.2", 2, 1860, 600),
+    FapSpec(53, "stretch_l_cornerlip_o", "MW", False, "left", "8.3", 2, 600, 180),
+    FapSpec(54, "stretch_r_cornerlip_o", "MW", False, "right", "8.4", 2, 600, 180),
+    FapSpec(55, "lower_t_lip_lm_o", "MNS", False, "down", "8.5", 2, 600, 180),
+    FapSpec(56, "lower_t_lip_rm_o", "MNS", False, "down", "8.6", 2, 600, 180),
+    FapSpec(57, "raise_b_lip_lm_o", "MNS", False, "up", "8.7", 2, 1860, 600),
+    FapSpec(58, "raise_b_lip_rm_o", "MNS", False, "up", "8.8", 2, 1860, 600),
+    FapSpec(59, "raise_l_cornerlip_o", "MNS", False, "up", "8.3", 2, 600, 180),
+    FapSpec(60, "raise_r_cornerlip_o", "MNS", False, "up", "8.4", 2, 600, 180),
+    FapSpec(61, "stretch_l_nose", "ENS", False, "left", "9.1", 1, 540, 120),
+    FapSpec(62, "stretch_r_nose", "ENS", False, "right", "9.2", 1, 540, 120),
+    FapSpec(63, "raise_nose", "ENS", False, "up", "9.3", 1, 680, 180),
+    FapSpec(64, "bend_nose", "ENS", False, "right", "9.3", 1, 900, 180),
+    FapSpec(65, "raise_l_ear", "ENS", False, "up", "10.1", 1, 900, 240),
+    FapSpec(66, "raise_r_ear", "ENS", False, "up", "10.2", 1, 900, 240),
+    FapSpec(67, "pull_l_ear", "ENS", False, "left", "10.3", 1, 900, 300),
+    FapSpec(68, "pull_r_ear", "ENS", False, "right", "10.4", 1, 900, 300),
+)
+FAP_BY_NUMBER: Mapping[int, FapSpec] = {spec.number: spec for spec in FAP_TABLE}
+
+# Translational FAPs facecodec derives from its model: feature point, MPEG axis, sign, FAPU
+# (reference section 8.2). FAP 15 (lateral jaw) and 18 (chin boss) are not tracked.
+_DISPLACEMENT = {
+    3: ("2.1", "y", -1, "MNS"),
+    4: ("2.2", "y", -1, "MNS"),
+    5: ("2.3", "y", +1, "MNS"),
+    6: ("2.4", "x", +1, "MW"),
+    7: ("2.5", "x", -1, "MW"),
+    8: ("2.6", "y", -1, "MNS"),
+    9: ("2.7", "y", -1, "MNS"),
+    10: ("2.8", "y", +1, "MNS"),
+    11: ("2.9", "y", +1, "MNS"),
+    12: ("2.4", "y", +1, "MNS"),
+    13: ("2.5", "y", +1, "MNS"),
+    14: ("2.1", "z", +1, "MNS"),
+    16: ("2.3", "z", +1, "MNS"),
+    17: ("2.2", "z", +1, "MNS"),
+    51: ("8.1", "y", -1, "MNS"),
+    52: ("8.2", "y", +1, "MNS"),
+    53: ("8.3", "x", +1, "MW"),
+    54: ("8.4", "x", -1, "MW"),
+    55: ("8.5", "y", -1, "MNS"),
+    56: ("8.6", "y", -1, "MNS"),
+    57: ("8.7", "y", +1, "MNS"),
+    58: ("8.8", "y", +1, "MNS"),
+    59: ("8.3", "y", +1, "MNS"),
+    60: ("8.4", "y", +1, "MNS"),
+}
+ROTATION_FAPS = (48, 49, 50)
+TRACKED_FAPS: tuple[int, ...] = tuple(sorted((*_DISPLACEMENT, *ROTATION_FAPS)))
+# facecodec head axis -> (index, factor) of the MPEG axis.
+_AXIS = {"x": (0, 1.0), "y": (1, -1.0), "z": (2, -1.0)}
+_FLIP = np.diag([1.0, -1.0, -1.0])
+
+
+def compute_fapu(
+    neutral_points: ArrayLike, *, feature_points: Mapping[str, int], given_cm: Mapping[str, float]
+) -> dict[str, float]:
+    """FAPU0 distances in cm from the neutral face (reference section 2).
+
+    ``MNS0 = y(9.15) - y(2.2)`` and ``MW0 = x(8.3) - x(8.4)`` in MPEG axes, from the points;
+    ``ES0``, ``ENS0``, ``IRISD0`` from eye points when present (3.5, 3.6, 3.1, 3.3), else from
+    ``given_cm`` (the corpus manifest's ``fapu_cm``), which also overrides the computed ones.
+
+    Raises
+    ------
+    ValueError
+        A FAPU that can be computed neither from points nor from ``given_cm``, or is not positive.
+    """
+    p = np.asarray(neutral_points, dtype=np.float64)
+
+    def mp(label: str) -> F64 | None:
+        if label not in feature_points:
+            return None
+        out: F64 = p[feature_points[label]] * np.array([1.0, -1.0, -1.0])
+        return out
+
+    fapu: dict[str, float] = {}
+    pairs = {
+        "MNS0": ("9.15", "2.2", 1),
+        "MW0": ("8.3", "8.4", 0),
+        "ENS0": ("3.5", "9.15", 1),
+        "ES0": ("3.5", "3.6", 0),
+        "IRISD0": ("3.1", "3.3", 1),
+    }
+    for name, (a, b, axis) in pairs.items():
+        pa, pb = mp(a), mp(b)
+        if pa is not None and pb is not None:
+            fapu[name] = float(pa[axis] - pb[axis])
+    for name, value in given_cm.items():
+        fapu[name] = float(value)
+    for name in pairs:
+        if name not in fapu:
+            raise ValueError(f"FAPU {name} cannot be computed: no feature points and no fapu_cm value")
+        if not fapu[name] > 0:
+            raise ValueError(f"FAPU {name} must be positive, got {fapu[name]:.4g} cm")
+    return fapu
+
+
+@dataclass(frozen=True, slots=True)
+class FapMapping:
+    """The precomputed linear map of one speaker model.
+
+    Attributes
+    ----------
+    numbers
+        ``(n,)`` translational FAP numbers (ascending).
+    matrix
+        ``(n, n_params)``: FAP units per unit of each articulatory parameter.
+    neutral_alpha
+        ``(n_params,)`` the neutral face's parameters (FAPs are 0 there).
+    fapu_cm
+        The FAPU0 distances used (cm).
+    """
+
+    numbers: tuple[int, ...]
+    matrix: F64
+    neutral_alpha: F64
+    fapu_cm: Mapping[str, float]
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.neutral_alpha).size
+        object.__setattr__(
+            self,
+            "matrix",
+            frozen_array(self.matrix, dtype=np.float64, shape=(len(self.numbers), k), name="matrix"),
+        )
+        object.__setattr__(
+            self,
+            "neutral_alpha",
+            frozen_array(self.neutral_alpha, dtype=np.float64, shape=(k,), name="neutral_alpha"),
+        )
+
+
+def fap_mapping(
+    *,
+    X0: ArrayLike,
+    M_X: ArrayLike,
+    feature_points: Mapping[str, int],
+    neutral_alpha: ArrayLike,
+    given_fapu_cm: Mapping[str, float],
+    numbers: Sequence[int] | None = None,
+) -> FapMapping:
+    """Build ``M[k, j] = s_k * axisflip * M_X[f_k, a_k, j] * 1024 / U0_k`` (reference 8.4) for the
+    translational FAPs whose feature points the model has."""
+    x0 = np.asarray(X0, dtype=np.float64)
+    modes = np.asarray(M_X, dtype=np.float64)
+    a_n = np.asarray(neutral_alpha, dtype=np.float64)
+    neutral = x0 + modes @ a_n
+    fapu = compute_fapu(neutral, feature_points=feature_points, given_cm=given_fapu_cm)
+    wanted = sorted(_DISPLACEMENT) if numbers is None else sorted(n for n in numbers if n in _DISPLACEMENT)
+    rows, used = [], []
+    for number in wanted:
+        fp, axis, sign, unit = _DISPLACEMENT[number]
+        if fp not in feature_points:
+            continue
+        index, factor = _AXIS[axis]
+        rows.append(sign * factor * modes[feature_points[fp], index, :] * 1024.0 / fapu[f"{unit}0"])
+        used.append(number)
+    matrix = np.array(rows) if rows else np.zeros((0, modes.shape[2]))
+    return FapMapping(numbers=tuple(used), matrix=matrix, neutral_alpha=a_n, fapu_cm=fapu)
+
+
+def _euler_from_rotation(rotation: ArrayLike) -> F64:
+    r = _FLIP @ rotation_matrix(rotation) @ _FLIP
+    pitch = np.arctan2(r[2, 1], r[2, 2])
+    yaw = -np.arcsin(np.clip(r[2, 0], -1.0, 1.0))
+    roll = np.arctan2(r[1, 0], r[0, 0])
+    return np.array([pitch, yaw, roll])
+
+
+def _rotation_from_euler(pitch: float, yaw: float, roll: float) -> F64:
+    cx, sx, cy, sy, cz, sz = (
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(yaw),
+        np.sin(yaw),
+        np.cos(roll),
+        np.sin(roll),
+    )
+    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return rotation_vector(_FLIP @ (rz @ ry @ rx) @ _FLIP)
+
+
+def faps_from_parameters(mapping: FapMapping, *, alpha: ArrayLike, rotation: ArrayLike) -> dict[int, float]:
+    """FAP values (FAP units, unclamped floats) for ``alpha`` and the head rotation vector."""
+    values = mapping.matrix @ (np.asarray(alpha, dtype=np.float64) - mapping.neutral_alpha)
+    out = {n: float(v) for n, v in zip(mapping.numbers, values, strict=True)}
+    for number, angle in zip(ROTATION_FAPS, _euler_from_rotation(rotation), strict=True):
+        out[number] = float(angle / AU_RAD)
+    return out
+
+
+def quantise_faps(faps: Mapping[int, float]) -> dict[int, int]:
+    """Integer FAP values as files carry them: rounded, unidirectional FAPs clamped at 0, all
+    clamped to ``I max * QP``."""
+    out = {}
+    for number, value in faps.items():
+        spec = FAP_BY_NUMBER[number]
+        v = int(round(value))
+        if spec.unidirectional:
+            v = max(v, 0)
+        limit = spec.i_max * spec.qp
+        out[number] = int(np.clip(v, -limit, limit))
+    return out
+
+
+def parameters_from_faps(mapping: FapMapping, faps: Mapping[int, float]) -> tuple[F64, F64]:
+    """The reverse path: least-squares ``alpha`` from the translational FAPs present, and the
+    rotation vector from FAPs 48-50 (missing angles are 0).
+
+    Raises
+    ------
+    ValueError
+        When no translational FAP of the mapping is present.
+    """
+    rows = [i for i, n in enumerate(mapping.numbers) if n in faps]
+    if not rows:
+        raise ValueError("no jaw or lip FAP present")
+    a = np.asarray(mapping.matrix)[rows]
+    b = np.array([faps[mapping.numbers[i]] for i in rows], dtype=np.float64)
+    delta, *_ = np.linalg.lstsq(a, b, rcond=None)
+    alpha: F64 = np.asarray(mapping.neutral_alpha) + delta
+    angles = [float(faps.get(n, 0.0)) * AU_RAD for n in ROTATION_FAPS]
+    return alpha, _rotation_from_euler(*angles)
