@@ -14,6 +14,7 @@ from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import rms_3d_error
 from proto.artifact import SpeakerModel
+from proto.quantisation import derive_steps
 from service.modelling.alignment import align_rigidly
 from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 
@@ -110,6 +111,8 @@ def build_geometric_model(
         n_visemes=len(index),
     )
     triangles, uv = model_mesh(corpus, gpca.X0)
+    labels = [corpus.visemes.labels[i] for i in index]
+    neutral_alpha = alpha[labels.index("neutral")] if "neutral" in labels else np.zeros(len(steps))
     model = SpeakerModel(
         speaker_id=corpus.speaker_id,
         intrinsics=corpus.intrinsics,
@@ -137,7 +140,10 @@ def build_geometric_model(
                 for s in steps
             ],
             "aligned": align,
-            "viseme_labels": [corpus.visemes.labels[i] for i in index],
+            "viseme_labels": labels,
+            # The rest posture (FAPs are displacements from it) and the wire quantisation steps.
+            "neutral_alpha": [round(float(a), 9) for a in neutral_alpha],
+            "wire": {"steps": list(derive_steps(X0=gpca.X0, M_X=gpca.M_X))},
         },
     )
     return model, report

@@ -1,0 +1,164 @@
+"""MPEG-4 ``.fap`` text files: a reader as tolerant as real players and a writer they accept.
+
+Grammar (``../shared/fap-samples/README.md``, reference section 5.1): ``#`` comment lines; a
+header ``version name... fps nframes`` (version = first token, frame count = last, frame rate =
+the one before, the name may contain spaces or a Windows path); then per frame a mask line of 68
+``0``/``1`` tokens (some writers add a 69th, ignored) and a value line: the frame number, then
+one integer per masked FAP in FAP order, where a masked FAP 1 (viseme) takes 4 tokens (Xface:
+select1 select2 blend def) or 1 (Greta), and a masked FAP 2 (expression) takes 6. Separators are
+spaces or tabs, line endings CRLF or LF, trailing spaces allowed; values written as floats are
+rounded.
+
+The writer emits ``2.1 <name> <fps> <n>``, LF endings, single spaces, 68-token masks, FAPs 1 and
+2 unmasked, integer values and frames numbered from 0: what Xface, Greta, VREng and the visage
+tools read.
+
+Pure text in, text out: the caller reads and writes the files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+__all__ = ["FapFile", "FapFileError", "FapFrame", "format_fap", "parse_fap"]
+
+N_FAPS = 68
+VERSIONS = ("2.0", "2.1", "2.2")
+
+
+class FapFileError(ValueError):
+    """A malformed ``.fap`` file; the message starts with ``line N:``."""
+
+
+@dataclass(frozen=True, slots=True)
+class FapFrame:
+    """One frame: its number, the low-level FAPs 3-68 present, and FAP 1 / FAP 2 tokens if masked."""
+
+    number: int
+    values: Mapping[int, int]
+    viseme: tuple[int, ...] | None = None
+    expression: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "values", MappingProxyType(dict(sorted(self.values.items()))))
+
+
+@dataclass(frozen=True, slots=True)
+class FapFile:
+    """A parsed ``.fap`` file."""
+
+    version: str
+    name: str
+    fps: float
+    n_frames_declared: int
+    frames: tuple[FapFrame, ...] = field(default_factory=tuple)
+
+
+def _int(token: str, line: int, what: str) -> int:
+    try:
+        return int(token)
+    except ValueError:
+        try:
+            value = float(token)
+        except ValueError:
+            raise FapFileError(f"line {line}: {what} {token!r} is not a number") from None
+        if value != value or value in (float("inf"), float("-inf")):
+            raise FapFileError(f"line {line}: {what} {token!r} is not a finite number")
+        return int(round(value))
+
+
+def parse_fap(text: str) -> FapFile:
+    """Parse the text of a ``.fap`` file.
+
+    Raises
+    ------
+    FapFileError
+        ``line N: <reason>`` for a missing or bad header, an unsupported version, a mask line that
+        is not 68 (or 69) zeros and ones, a value line with the wrong number of values for its
+        mask, or a token that is not a number.
+    """
+    lines = [
+        (i + 1, raw.split())
+        for i, raw in enumerate(text.splitlines())
+        if raw.strip() and not raw.lstrip().startswith("#")
+    ]
+    if not lines:
+        raise FapFileError("line 1: no header (version name fps nframes)")
+    header_line, header = lines[0]
+    if len(header) < 3:
+        raise FapFileError(f"line {header_line}: header needs 'version name fps nframes', got {len(header)} tokens")
+    version = header[0]
+    if version not in VERSIONS:
+        raise FapFileError(f"line {header_line}: unsupported version {version} (expected 2.0, 2.1 or 2.2)")
+    try:
+        fps = float(header[-2])
+    except ValueError:
+        raise FapFileError(f"line {header_line}: frame rate {header[-2]!r} is not a number") from None
+    if not (fps > 0 and fps < 10_000):
+        raise FapFileError(f"line {header_line}: frame rate must be positive, got {header[-2]}")
+    declared = _int(header[-1], header_line, "frame count")
+    if declared < 0:
+        raise FapFileError(f"line {header_line}: frame count must not be negative")
+    name = " ".join(header[1:-2])
+    frames = []
+    body = lines[1:]
+    k = 0
+    while k < len(body):
+        mask_line, mask_tokens = body[k]
+        if len(mask_tokens) not in (N_FAPS, N_FAPS + 1) or any(t not in ("0", "1") for t in mask_tokens):
+            raise FapFileError(
+                f"line {mask_line}: mask needs {N_FAPS} tokens of 0 or 1, got {len(mask_tokens)} tokens"
+            )
+        mask = [number for number, t in enumerate(mask_tokens[:N_FAPS], start=1) if t == "1"]
+        if k + 1 >= len(body):
+            break  # a mask with no values at the end of the file: players stop there too
+        value_line, tokens = body[k + 1]
+        frames.append(_parse_values(value_line, tokens, mask))
+        k += 2
+    return FapFile(version=version, name=name, fps=fps, n_frames_declared=declared, frames=tuple(frames))
+
+
+def _parse_values(line: int, tokens: Sequence[str], mask: Sequence[int]) -> FapFrame:
+    if not tokens:
+        raise FapFileError(f"line {line}: value line is empty")
+    number = _int(tokens[0], line, "frame number")
+    values = list(tokens[1:])
+    low_level = [n for n in mask if n >= 3]
+    fixed = len(low_level) + (6 if 2 in mask else 0)
+    viseme_tokens = 0
+    if 1 in mask:
+        if len(values) == fixed + 4:
+            viseme_tokens = 4
+        elif len(values) == fixed + 1:
+            viseme_tokens = 1
+        else:
+            raise FapFileError(
+                f"line {line}: expected {fixed + 4} (or {fixed + 1}) values for the masked FAPs, got {len(values)}"
+            )
+    elif len(values) != fixed:
+        raise FapFileError(f"line {line}: expected {fixed} values for the masked FAPs, got {len(values)}")
+    pos = 0
+    viseme = expression = None
+    if viseme_tokens:
+        viseme = tuple(_int(t, line, "FAP 1 value") for t in values[:viseme_tokens])
+        pos = viseme_tokens
+    if 2 in mask:
+        expression = tuple(_int(t, line, "FAP 2 value") for t in values[pos : pos + 6])
+        pos += 6
+    parsed = {n: _int(t, line, f"FAP {n} value") for n, t in zip(low_level, values[pos:], strict=True)}
+    return FapFrame(number=number, values=parsed, viseme=viseme, expression=expression)
+
+
+def format_fap(fap: FapFile) -> str:
+    """The text of ``fap`` as real players read it (see the module docstring)."""
+    name = "_".join(fap.name.split()) or "facecodec"
+    fps = str(int(fap.fps)) if float(fap.fps).is_integer() else repr(float(fap.fps))
+    out = [f"{fap.version if fap.version in VERSIONS else '2.1'} {name} {fps} {len(fap.frames)}"]
+    for index, frame in enumerate(fap.frames):
+        numbers = [n for n in sorted(frame.values) if 3 <= n <= N_FAPS]
+        present = set(numbers)
+        out.append(" ".join("1" if n in present else "0" for n in range(1, N_FAPS + 1)))
+        out.append(" ".join([str(index), *(str(int(frame.values[n])) for n in numbers)]))
+    return "\n".join(out) + "\n"
