@@ -48,7 +48,9 @@ KEY_INTERVAL = 25
 TCP_IP_HEADER_BYTES = 52  # IPv4 20 + TCP 20 + timestamp option 12, per segment
 
 
-def tracked_parameters(corpus: EnrolmentCorpus, model: SpeakerModel, data_dir: Path, kind: str) -> dict[str, np.ndarray]:
+def tracked_parameters(
+    corpus: EnrolmentCorpus, model: SpeakerModel, data_dir: Path, kind: str
+) -> dict[str, np.ndarray]:
     cache = data_dir / corpus.speaker_id / "tracks" / f"{kind}_{model.version_id[:16]}.npz"
     if cache.exists():
         with np.load(cache, allow_pickle=False) as z:
@@ -57,8 +59,13 @@ def tracked_parameters(corpus: EnrolmentCorpus, model: SpeakerModel, data_dir: P
     alpha = known_parameters(model, v.points)
     neutral = v.labels.index("neutral")
     app = train_appearance(
-        kind, model=model, images=[load_image(p) for p in v.image_paths], poses=v.poses, alpha=alpha,
-        neutral_alpha=alpha[neutral], neutral_pose=v.poses[neutral],
+        kind,
+        model=model,
+        images=[load_image(p) for p in v.image_paths],
+        poses=v.poses,
+        alpha=alpha,
+        neutral_alpha=alpha[neutral],
+        neutral_pose=v.poses[neutral],
     )
     tracker = Tracker(model, app)
     out = {}
@@ -79,8 +86,11 @@ def tracked_parameters(corpus: EnrolmentCorpus, model: SpeakerModel, data_dir: P
 def encode_stream(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -> tuple[list[bytes], float]:
     steps = quantisation_steps(model)
     mapping = fap_mapping(
-        X0=model.X0, M_X=model.M_X, feature_points=model.feature_points,
-        neutral_alpha=np.asarray(model.metadata["neutral_alpha"]), given_fapu_cm=model.fapu_cm,
+        X0=model.X0,
+        M_X=model.M_X,
+        feature_points=model.feature_points,
+        neutral_alpha=np.asarray(model.metadata["neutral_alpha"]),
+        given_fapu_cm=model.fapu_cm,
     )
     k = model.n_params
     model_id = bytes.fromhex(model.version_id[:16])
@@ -95,17 +105,33 @@ def encode_stream(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -
             f = faps_from_parameters(mapping, alpha=p[:k], rotation=p[k + 3 :])
             fap_numbers = tuple(sorted(f))
             faps = tuple(
-                int(np.clip(round(f[n] / FAP_BY_NUMBER[n].qp), 0 if FAP_BY_NUMBER[n].unidirectional else -FAP_BY_NUMBER[n].i_max, FAP_BY_NUMBER[n].i_max))
+                int(
+                    np.clip(
+                        round(f[n] / FAP_BY_NUMBER[n].qp),
+                        0 if FAP_BY_NUMBER[n].unidirectional else -FAP_BY_NUMBER[n].i_max,
+                        FAP_BY_NUMBER[n].i_max,
+                    )
+                )
                 for n in fap_numbers
             )
         frame = QuantisedFrame(
-            key=i % KEY_INTERVAL == 0, sequence=i, timestamp_us=t0 + int(i * 1e6 / FPS), period_100us=400,
-            confidence=255, model_id=model_id, values=values, n_alpha=k, fap_numbers=fap_numbers, faps=faps,
+            key=i % KEY_INTERVAL == 0,
+            sequence=i,
+            timestamp_us=t0 + int(i * 1e6 / FPS),
+            period_100us=400,
+            confidence=255,
+            model_id=model_id,
+            values=values,
+            n_alpha=k,
+            fap_numbers=fap_numbers,
+            faps=faps,
         )
         data, state = encode_frame(frame, state)
         frames.append(data)
         a, t, r = dequantise(values, steps)
-        exact = posed_shape(X0=model.X0, M_X=model.M_X, alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :])
+        exact = posed_shape(
+            X0=model.X0, M_X=model.M_X, alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :]
+        )
         rebuilt = posed_shape(X0=model.X0, M_X=model.M_X, alpha=a, translation=t, rotation=r)
         errors.append(float(rms_3d_error(rebuilt, exact)))
     return frames, float(np.sqrt(np.mean(np.square(errors))))
@@ -235,9 +261,15 @@ def summarise(frames: list[bytes], transport: dict[str, float], quant_rms: float
         "kbit_per_s": round(8 * payload / duration / 1000, 4),
         "kbit_per_s_with_transport": round(8 * zenoh_bytes / duration / 1000, 4),
         "zenoh_overhead_bytes_per_frame": round(transport["zenoh_bytes_per_frame"] - payload / n, 2),
-        "tcp_ip_header_bytes_per_frame_estimate": round(TCP_IP_HEADER_BYTES * transport["tcp_segments_per_frame"], 1),
+        "tcp_ip_header_bytes_per_frame_estimate": round(
+            TCP_IP_HEADER_BYTES * transport["tcp_segments_per_frame"], 1
+        ),
         "kbit_per_s_with_transport_and_tcp_ip": round(
-            8 * (zenoh_bytes + TCP_IP_HEADER_BYTES * transport["tcp_segments_per_frame"] * n) / duration / 1000, 3
+            8
+            * (zenoh_bytes + TCP_IP_HEADER_BYTES * transport["tcp_segments_per_frame"] * n)
+            / duration
+            / 1000,
+            3,
         ),
         "reverse_bytes_per_frame": round(transport["reverse_bytes_per_frame"], 2),
         "quantisation_rms_cm": round(quant_rms, 5),
@@ -252,7 +284,9 @@ def h264_kbit_per_s(seq: CorpusSequence, crf: int) -> float:
 
     buffer = io.BytesIO()
     container = av.open(buffer, "w", format="mp4")
-    stream = container.add_stream("libx264", rate=int(FPS), options={"crf": str(crf), "preset": "veryfast", "tune": "zerolatency"})
+    stream = container.add_stream(
+        "libx264", rate=int(FPS), options={"crf": str(crf), "preset": "veryfast", "tune": "zerolatency"}
+    )
     first = load_image(seq.frame_paths[0])
     stream.width, stream.height, stream.pix_fmt = first.shape[1], first.shape[0], "yuv420p"
     total = 0
@@ -306,7 +340,8 @@ def main() -> None:
         + ", ".join(
             f"{s} params {result[s]['params']['kbit_per_s']:.2f} kbit/s "
             f"(+zenoh {result[s]['params']['kbit_per_s_with_transport']:.2f}), "
-            f"with FAPs {result[s]['params_faps']['kbit_per_s']:.2f}, quantisation {result[s]['quantisation_rms_cm']:.4f} cm"
+            f"with FAPs {result[s]['params_faps']['kbit_per_s']:.2f}, "
+            f"quantisation {result[s]['quantisation_rms_cm']:.4f} cm"
             for s in ("headmotion", "teleconference")
         )
         + f" -> {args.out}"

@@ -22,7 +22,15 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
-__all__ = ["FapFile", "FapFileError", "FapFrame", "format_fap", "parse_fap"]
+__all__ = [
+    "FapFile",
+    "FapFileError",
+    "FapFrame",
+    "format_fap",
+    "format_fap_frame",
+    "format_fap_header",
+    "parse_fap",
+]
 
 N_FAPS = 68
 VERSIONS = ("2.0", "2.1", "2.2")
@@ -60,13 +68,14 @@ def _int(token: str, line: int, what: str) -> int:
     try:
         return int(token)
     except ValueError:
-        try:
-            value = float(token)
-        except ValueError:
-            raise FapFileError(f"line {line}: {what} {token!r} is not a number") from None
-        if value != value or value in (float("inf"), float("-inf")):
-            raise FapFileError(f"line {line}: {what} {token!r} is not a finite number")
-        return int(round(value))
+        pass
+    try:
+        value = float(token)
+    except ValueError:
+        raise FapFileError(f"line {line}: {what} {token!r} is not a number") from None
+    if value != value or value in (float("inf"), float("-inf")):
+        raise FapFileError(f"line {line}: {what} {token!r} is not a finite number")
+    return int(round(value))
 
 
 def parse_fap(text: str) -> FapFile:
@@ -88,7 +97,9 @@ def parse_fap(text: str) -> FapFile:
         raise FapFileError("line 1: no header (version name fps nframes)")
     header_line, header = lines[0]
     if len(header) < 3:
-        raise FapFileError(f"line {header_line}: header needs 'version name fps nframes', got {len(header)} tokens")
+        raise FapFileError(
+            f"line {header_line}: header needs 'version name fps nframes', got {len(header)} tokens"
+        )
     version = header[0]
     if version not in VERSIONS:
         raise FapFileError(f"line {header_line}: unsupported version {version} (expected 2.0, 2.1 or 2.2)")
@@ -135,7 +146,8 @@ def _parse_values(line: int, tokens: Sequence[str], mask: Sequence[int]) -> FapF
             viseme_tokens = 1
         else:
             raise FapFileError(
-                f"line {line}: expected {fixed + 4} (or {fixed + 1}) values for the masked FAPs, got {len(values)}"
+                f"line {line}: expected {fixed + 4} (or {fixed + 1}) values for the masked FAPs, "
+                f"got {len(values)}"
             )
     elif len(values) != fixed:
         raise FapFileError(f"line {line}: expected {fixed} values for the masked FAPs, got {len(values)}")
@@ -151,14 +163,23 @@ def _parse_values(line: int, tokens: Sequence[str], mask: Sequence[int]) -> FapF
     return FapFrame(number=number, values=parsed, viseme=viseme, expression=expression)
 
 
+def format_fap_frame(index: int, values: Mapping[int, int]) -> str:
+    """One frame as a mask line and a value line (``\n``-terminated): the unit of the standard
+    FAP stream for MPEG-4 players, and of :func:`format_fap`. FAPs outside 3-68 are left out."""
+    numbers = [n for n in sorted(values) if 3 <= n <= N_FAPS]
+    present = set(numbers)
+    mask = " ".join("1" if n in present else "0" for n in range(1, N_FAPS + 1))
+    return mask + "\n" + " ".join([str(int(index)), *(str(int(values[n])) for n in numbers)]) + "\n"
+
+
+def format_fap_header(*, name: str, fps: float, n_frames: int, version: str = "2.1") -> str:
+    """The header line ``version name fps nframes`` (spaces in the name become ``_``)."""
+    clean = "_".join(name.split()) or "facecodec"
+    rate = str(int(fps)) if float(fps).is_integer() else repr(float(fps))
+    return f"{version if version in VERSIONS else '2.1'} {clean} {rate} {int(n_frames)}\n"
+
+
 def format_fap(fap: FapFile) -> str:
     """The text of ``fap`` as real players read it (see the module docstring)."""
-    name = "_".join(fap.name.split()) or "facecodec"
-    fps = str(int(fap.fps)) if float(fap.fps).is_integer() else repr(float(fap.fps))
-    out = [f"{fap.version if fap.version in VERSIONS else '2.1'} {name} {fps} {len(fap.frames)}"]
-    for index, frame in enumerate(fap.frames):
-        numbers = [n for n in sorted(frame.values) if 3 <= n <= N_FAPS]
-        present = set(numbers)
-        out.append(" ".join("1" if n in present else "0" for n in range(1, N_FAPS + 1)))
-        out.append(" ".join([str(index), *(str(int(frame.values[n])) for n in numbers)]))
-    return "\n".join(out) + "\n"
+    header = format_fap_header(name=fap.name, fps=fap.fps, n_frames=len(fap.frames), version=fap.version)
+    return header + "".join(format_fap_frame(i, frame.values) for i, frame in enumerate(fap.frames))

@@ -36,7 +36,10 @@ def demo_mapping(small_demo_corpus):
     model, _ = build_geometric_model(small_demo_corpus)
     neutral = np.asarray(model.metadata["neutral_alpha"])
     mapping = fap_mapping(
-        X0=model.X0, M_X=model.M_X, feature_points=model.feature_points, neutral_alpha=neutral,
+        X0=model.X0,
+        M_X=model.M_X,
+        feature_points=model.feature_points,
+        neutral_alpha=neutral,
         given_fapu_cm=model.fapu_cm,
     )
     return model, mapping
@@ -58,15 +61,23 @@ def test_fap_matrix_matches_the_displacement_formula(demo_mapping):
     rng = np.random.default_rng(0)
     flip = np.array([1.0, -1.0, -1.0])  # facecodec head axes -> MPEG axes
     neutral = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=mapping.neutral_alpha) * flip
-    table = {3: ("2.1", 1, -1, "MNS0"), 5: ("2.3", 1, +1, "MNS0"), 6: ("2.4", 0, +1, "MW0"),
-             14: ("2.1", 2, +1, "MNS0"), 17: ("2.2", 2, +1, "MNS0"), 54: ("8.4", 0, -1, "MW0"),
-             59: ("8.3", 1, +1, "MNS0")}
+    table = {
+        3: ("2.1", 1, -1, "MNS0"),
+        5: ("2.3", 1, +1, "MNS0"),
+        6: ("2.4", 0, +1, "MW0"),
+        14: ("2.1", 2, +1, "MNS0"),
+        17: ("2.2", 2, +1, "MNS0"),
+        54: ("8.4", 0, -1, "MW0"),
+        59: ("8.3", 1, +1, "MNS0"),
+    }
     for _ in range(5):
         alpha = rng.normal(size=model.n_params)
         shape = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha) * flip
         faps = faps_from_parameters(mapping, alpha=alpha, rotation=np.zeros(3))
         for number, (label, axis, sign, unit) in table.items():
-            expected = sign * (shape[fp[label], axis] - neutral[fp[label], axis]) * 1024 / mapping.fapu_cm[unit]
+            expected = (
+                sign * (shape[fp[label], axis] - neutral[fp[label], axis]) * 1024 / mapping.fapu_cm[unit]
+            )
             assert faps[number] == pytest.approx(expected, rel=1e-9, abs=1e-9)
     at_neutral = faps_from_parameters(mapping, alpha=mapping.neutral_alpha, rotation=np.zeros(3))
     assert all(abs(v) < 1e-9 for v in at_neutral.values())
@@ -121,7 +132,12 @@ def test_quantise_faps_clamps_unidirectional_and_range():
 )
 def test_reads_the_real_sample_files(shared_dir, name, version, fps, declared, n_frames):
     fap = parse_fap((shared_dir / "fap-samples" / name).read_bytes().decode("latin-1"))
-    assert (fap.version, fap.fps, fap.n_frames_declared, len(fap.frames)) == (version, fps, declared, n_frames)
+    assert (fap.version, fap.fps, fap.n_frames_declared, len(fap.frames)) == (
+        version,
+        fps,
+        declared,
+        n_frames,
+    )
     assert fap.frames[0].number == 0
     if name == "xface_anger.fap":
         assert fap.name == "C:\\Users\\balci\\Work\\FACE\\exml2fap\\files\\TempFile"
@@ -175,8 +191,14 @@ def test_real_sample_round_trips_through_the_writer(shared_dir):
         ("3.1 body.bap 25 1\n", "line 1: unsupported version 3.1"),
         ("2.1 x fast 1\n", "line 1: frame rate 'fast' is not a number"),
         ("2.1 x 25 1\n0 1 0\n0 1\n", "line 2: mask needs 68 tokens of 0 or 1, got 3 tokens"),
-        ("2.1 x 25 1\n" + " ".join(["0", "0", "1"] + ["0"] * 65) + "\n0 1 2\n", "line 3: expected 1 values for the masked FAPs, got 2"),
-        ("2.1 x 25 1\n" + " ".join(["0", "0", "1"] + ["0"] * 65) + "\n0 abc\n", "line 3: FAP 3 value 'abc' is not a number"),
+        (
+            "2.1 x 25 1\n" + " ".join(["0", "0", "1"] + ["0"] * 65) + "\n0 1 2\n",
+            "line 3: expected 1 values for the masked FAPs, got 2",
+        ),
+        (
+            "2.1 x 25 1\n" + " ".join(["0", "0", "1"] + ["0"] * 65) + "\n0 abc\n",
+            "line 3: FAP 3 value 'abc' is not a number",
+        ),
         ("2.1 x 25 1\n" + " ".join(["1"] + ["0"] * 67) + "\n0 1 2\n", r"line 3: expected 4 \(or 1\) values"),
         ("2.1 x 25 1\n" + " ".join(["2"] * 68) + "\n0\n", "line 2: mask needs"),
     ],

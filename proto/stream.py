@@ -1,0 +1,197 @@
+"""Parameter streams: the sender's and the receiver's side of the v1 wire format.
+
+:class:`StreamEncoder` quantises each frame's ``alpha``, pose and FAPs, decides key frames (the
+first frame, at least every ``key_interval_s``, and whenever one is requested, e.g. by a late
+joiner), and predicts from what the decoder reconstructs. :class:`StreamDecoder` turns bytes
+back into :class:`ParameterFrame` values; after a lost frame it reports the gap and waits for
+the next key frame (``needs_key_frame``), so it never drifts and never shows a wrong face.
+
+Pure: no clocks (timestamps are passed in), no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from proto.fap import FAP_BY_NUMBER
+from proto.quantisation import dequantise, quantise
+from proto.wire import (
+    DecoderState,
+    QuantisedFrame,
+    StreamGapError,
+    WireFormatError,
+    decode_frame,
+    encode_frame,
+)
+
+F64 = NDArray[np.float64]
+
+__all__ = ["ParameterFrame", "StreamDecoder", "StreamEncoder"]
+
+
+@dataclass(frozen=True, slots=True)
+class ParameterFrame:
+    """A decoded frame in physical units.
+
+    Attributes
+    ----------
+    sequence, timestamp_us, key, confidence, model_id
+        As on the wire (confidence scaled to ``[0, 1]``).
+    alpha, translation, rotation
+        Dequantised parameters (``translation`` cm, ``rotation`` rotation vector, rad).
+    faps
+        FAP number -> value in FAP units (FAPU or 1e-5 rad), empty without a FAP section.
+    """
+
+    sequence: int
+    timestamp_us: int
+    key: bool
+    confidence: float
+    model_id: bytes
+    alpha: F64
+    translation: F64
+    rotation: F64
+    faps: Mapping[int, float] = field(default_factory=dict)
+
+
+class StreamEncoder:
+    """Encode one speaker's frames.
+
+    Parameters
+    ----------
+    model_id
+        First 8 bytes of the speaker-model version id.
+    steps
+        The model's quantisation steps (``K + 6``).
+    fps
+        Nominal frame rate.
+    key_interval_s
+        Longest time between key frames.
+    fap_numbers
+        FAPs to carry in every frame (empty: no FAP section).
+    """
+
+    def __init__(
+        self,
+        *,
+        model_id: bytes,
+        steps: Sequence[float],
+        fps: float,
+        key_interval_s: float = 1.0,
+        fap_numbers: Sequence[int] = (),
+        first_sequence: int = 0,
+    ) -> None:
+        if len(model_id) != 8:
+            raise ValueError("model_id must be 8 bytes")
+        if not 0 < fps <= 1000:
+            raise ValueError(f"fps must be in (0, 1000], got {fps}")
+        self.model_id = bytes(model_id)
+        self.steps = tuple(float(s) for s in steps)
+        self.n_alpha = len(self.steps) - 6
+        self.period_100us = max(1, round(1e4 / fps))
+        self.key_every = max(1, int(round(key_interval_s * fps)))
+        self.fap_numbers = tuple(sorted(fap_numbers))
+        self._state: DecoderState | None = None
+        self._sequence = first_sequence % (1 << 32)
+        self._since_key = 0
+        self._key_requested = True
+
+    def request_key_frame(self) -> None:
+        """Make the next frame a key frame (a receiver joined late or lost frames)."""
+        self._key_requested = True
+
+    def encode(
+        self,
+        *,
+        alpha: ArrayLike,
+        translation: ArrayLike,
+        rotation: ArrayLike,
+        timestamp_us: int,
+        confidence: float = 1.0,
+        faps: Mapping[int, float] | None = None,
+    ) -> bytes:
+        """The next frame's bytes."""
+        values = quantise(alpha=alpha, translation=translation, rotation=rotation, steps=self.steps)
+        q_faps: tuple[int, ...] = ()
+        if self.fap_numbers:
+            if faps is None:
+                raise ValueError("this stream carries FAPs: pass faps")
+            q = []
+            for n in self.fap_numbers:
+                spec = FAP_BY_NUMBER[n]
+                low = 0 if spec.unidirectional else -spec.i_max
+                q.append(int(np.clip(round(float(faps[n]) / spec.qp), low, spec.i_max)))
+            q_faps = tuple(q)
+        key = self._key_requested or self._state is None or self._since_key >= self.key_every
+        frame = QuantisedFrame(
+            key=key,
+            sequence=self._sequence,
+            timestamp_us=int(timestamp_us),
+            period_100us=self.period_100us,
+            confidence=int(round(float(np.clip(confidence, 0.0, 1.0)) * 255)),
+            model_id=self.model_id,
+            values=values,
+            n_alpha=self.n_alpha,
+            fap_numbers=self.fap_numbers,
+            faps=q_faps,
+        )
+        data, self._state = encode_frame(frame, None if key else self._state)
+        self._sequence = (self._sequence + 1) % (1 << 32)
+        self._since_key = 1 if key else self._since_key + 1
+        self._key_requested = False
+        return data
+
+
+class StreamDecoder:
+    """Decode one speaker's frames; ``steps`` are the model's quantisation steps."""
+
+    def __init__(self, *, steps: Sequence[float]) -> None:
+        self.steps = tuple(float(s) for s in steps)
+        self._state: DecoderState | None = None
+        self.frames_lost = 0
+
+    @property
+    def needs_key_frame(self) -> bool:
+        """True until a key frame has been decoded (and again after a gap)."""
+        return self._state is None
+
+    def decode(self, data: bytes) -> ParameterFrame | None:
+        """The frame, or ``None`` when it cannot be shown (predicted frame before a key frame or
+        after a gap: ask the sender for a key frame).
+
+        Raises
+        ------
+        WireFormatError
+            Malformed bytes (the stream state is kept: the next valid frame may still decode).
+        """
+        try:
+            frame, state = decode_frame(data, self._state)
+        except StreamGapError as exc:
+            if self._state is not None and "frames lost" in str(exc):
+                self.frames_lost += int(str(exc).rsplit(", ", 1)[1].split()[0])
+            self._state = None
+            return None
+        if len(frame.values) != len(self.steps):
+            self._state = None
+            raise WireFormatError(
+                f"value out of range: {frame.n_alpha} parameters, the model has {len(self.steps) - 6}"
+            )
+        self._state = state
+        alpha, translation, rotation = dequantise(frame.values, self.steps)
+        return ParameterFrame(
+            sequence=frame.sequence,
+            timestamp_us=frame.timestamp_us,
+            key=frame.key,
+            confidence=frame.confidence / 255.0,
+            model_id=frame.model_id,
+            alpha=alpha,
+            translation=translation,
+            rotation=rotation,
+            faps={
+                n: float(q * FAP_BY_NUMBER[n].qp) for n, q in zip(frame.fap_numbers, frame.faps, strict=True)
+            },
+        )
