@@ -33,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from decoder.geometry import posed_shape, shape_from_alpha
+from decoder.geometry import shape_from_alpha
 from encoder.appearance.training import (
     APPEARANCE_KINDS,
     bead_exclusion_candidates,
@@ -42,10 +42,9 @@ from encoder.appearance.training import (
 )
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
-from encoder.metrics import lip_measures, oracle_floor, rms_3d_error
+from encoder.metrics import lip_measures, oracle_floor, rms_3d_error, tracking_error
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
-from proto.camera import camera_from_head
 from service.modelling.build import build_geometric_model
 
 SPLIT_SEED = 0
@@ -79,15 +78,18 @@ def track_sequence(
         ms.append(1000.0 * (time.perf_counter() - t0))
         start = result.parameters
         p = result.parameters
-        estimate = posed_shape(
-            X0=model.X0,
-            M_X=model.M_X,
-            alpha=p.alpha,
-            translation=p.translation,
-            rotation=p.rotation,
+        rms.append(
+            tracking_error(
+                X0=model.X0,
+                M_X=model.M_X,
+                alpha=p.alpha,
+                translation=p.translation,
+                rotation=p.rotation,
+                points_head=seq.points[f],
+                pose=seq.poses[f],
+            )
         )
-        truth = camera_from_head(seq.points[f], translation=seq.poses[f, :3], rotation=seq.poses[f, 3:])
-        rms.append(float(rms_3d_error(estimate, truth)))
+        estimate = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=p.alpha)
         evals.append(result.n_evaluations)
         w, a = lip_measures(estimate, feature_points=fp)
         width.append(w)

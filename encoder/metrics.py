@@ -24,7 +24,7 @@ from proto.camera import camera_from_head
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["lip_measures", "oracle_floor", "rms_3d_error"]
+__all__ = ["lip_measures", "oracle_floor", "rms_3d_error", "tracking_error"]
 
 
 def rms_3d_error(estimated: ArrayLike, truth: ArrayLike) -> FloatArray:
@@ -82,3 +82,21 @@ def oracle_floor(
         true_cam = camera_from_head(truth[f], translation=pose[f, :3], rotation=pose[f, 3:])
         rms[f] = rms_3d_error(estimate, true_cam)
     return rms, alpha
+
+
+def tracking_error(
+    *,
+    X0: ArrayLike,
+    M_X: ArrayLike,
+    alpha: ArrayLike,
+    translation: ArrayLike,
+    rotation: ArrayLike,
+    points_head: ArrayLike,
+    pose: ArrayLike,
+) -> float:
+    """RMS 3D error (cm, camera frame) of estimated ``p = [alpha, t, r]`` against the true
+    head-frame points ``(n_points, 3)`` seen with the true ``pose`` ``(6,)``."""
+    true_pose = np.asarray(pose, dtype=np.float64)
+    estimate = posed_shape(X0=X0, M_X=M_X, alpha=alpha, translation=translation, rotation=rotation)
+    truth = camera_from_head(points_head, translation=true_pose[:3], rotation=true_pose[3:])
+    return float(rms_3d_error(estimate, truth))

@@ -5,9 +5,8 @@ from decoder.geometry import posed_shape, shape_from_alpha
 from encoder.appearance.local import sample_descriptors
 from encoder.appearance.training import APPEARANCE_KINDS, known_parameters, train_appearance
 from encoder.corpus import load_image
-from encoder.metrics import oracle_floor, rms_3d_error
+from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
 from encoder.tracking.tracker import ArticulatoryPrior, FaceParameters, Tracker
-from proto.camera import camera_from_head
 from service.modelling.build import build_geometric_model
 
 
@@ -112,15 +111,17 @@ def test_recovers_pose_and_parameters_on_an_unseen_sequence(setting, trained, ki
     for f in (4, 10):
         start = perturbed(rng, model, truth_alpha[f], seq.poses[f])
         p = tracker.track(load_image(seq.frame_paths[f]), start=start).parameters
-        estimate = posed_shape(
-            X0=model.X0,
-            M_X=model.M_X,
-            alpha=p.alpha,
-            translation=p.translation,
-            rotation=p.rotation,
+        errors.append(
+            tracking_error(
+                X0=model.X0,
+                M_X=model.M_X,
+                alpha=p.alpha,
+                translation=p.translation,
+                rotation=p.rotation,
+                points_head=seq.points[f],
+                pose=seq.poses[f],
+            )
         )
-        truth = camera_from_head(seq.points[f], translation=seq.poses[f, :3], rotation=seq.poses[f, 3:])
-        errors.append(float(rms_3d_error(estimate, truth)))
     assert np.mean(errors) <= floor[[4, 10]].mean() + 0.05, errors
 
 
