@@ -38,6 +38,7 @@ from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import rms_3d_error
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
+from proto.bits import RiceState, zigzag
 from proto.fap import FAP_BY_NUMBER, fap_mapping, faps_from_parameters
 from proto.quantisation import dequantise, quantisation_steps, quantise
 from proto.wire import QuantisedFrame, encode_frame
@@ -247,6 +248,56 @@ def transport_bytes(frames: list[bytes]) -> dict[str, float]:
     }
 
 
+def ue_bits(u: int) -> int:
+    return 2 * (u + 1).bit_length() - 1
+
+
+def breakdown(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -> dict[str, Any]:
+    """Where the bits of the predicted frames go, against the entropy of the first-order residuals
+    (the lower bound of any code of them without a better predictor)."""
+    steps = quantisation_steps(model)
+    k = model.n_params
+    q = np.array(
+        [quantise(alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :], steps=steps) for p in params]
+    )
+    residuals = np.diff(q, axis=0)
+    predicted = np.array([i % KEY_INTERVAL != 0 for i in range(1, len(q))])
+    coded = np.zeros(residuals.shape[1])
+    states = [RiceState() for _ in range(residuals.shape[1])]
+    for i, row in enumerate(residuals):
+        if not predicted[i]:
+            states = [RiceState() for _ in range(residuals.shape[1])]
+            continue
+        for j, r in enumerate(row):
+            u = zigzag(int(r))
+            kk = states[j].k
+            coded[j] += (u >> kk) + 1 + kk if (u >> kk) < 12 else 12 + ue_bits(u)
+            states[j].update(u)
+    n_p = int(predicted.sum())
+
+    def entropy(x: np.ndarray) -> float:
+        _, counts = np.unique(x, return_counts=True)
+        prob = counts / counts.sum()
+        return float(-(prob * np.log2(prob)).sum())
+
+    names = [*model.parameter_names, "tx", "ty", "tz", "rx", "ry", "rz"]
+    return {
+        "predicted_header_bits_per_frame": 8 + 3 + 6 + 1,
+        "coded_bits_per_frame": {n: round(float(c / n_p), 2) for n, c in zip(names, coded, strict=True)},
+        "entropy_bits_per_frame": {
+            n: round(entropy(residuals[predicted, j]), 2) for j, n in enumerate(names)
+        },
+        "alpha_bits_per_frame": round(float(coded[:k].sum() / n_p), 1),
+        "pose_bits_per_frame": round(float(coded[k:].sum() / n_p), 1),
+        "entropy_total_bits_per_frame": round(
+            sum(entropy(residuals[predicted, j]) for j in range(len(names))), 1
+        ),
+        "residual_std_steps": {
+            n: round(float(residuals[predicted, j].std()), 2) for j, n in enumerate(names)
+        },
+    }
+
+
 def summarise(frames: list[bytes], transport: dict[str, float], quant_rms: float) -> dict[str, Any]:
     n = len(frames)
     duration = n / FPS
@@ -321,6 +372,7 @@ def main() -> None:
                 frames, quant = encode_stream(model, params, with_faps=with_faps)
                 block[name] = summarise(frames, transport_bytes(frames), quant)
                 block["quantisation_rms_cm"] = block[name]["quantisation_rms_cm"]
+            block["breakdown"] = breakdown(model, params, with_faps=False)
             if label == "tracked":
                 entry.update(block)
             else:
