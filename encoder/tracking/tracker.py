@@ -157,9 +157,44 @@ def _frozen(x: F64) -> F64:
 
 @dataclass
 class _Objective:
-    """Per-frame data term: closes over the prepared image (one frame only)."""
+    """Per-frame data term: closes over the prepared image (one frame only). ``jacobian`` gives
+    ``d residuals / d [alpha, t, r]`` when it is known analytically."""
 
     residuals: Callable[[F64, F64, F64], F64]
+    jacobian: Callable[[F64, F64, F64], F64] | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class LevenbergMarquardtOptions:
+    """``scipy.optimize.least_squares(method="lm")`` settings for the fast solver."""
+
+    xtol: float = 1e-6
+    ftol: float = 1e-6
+    max_evaluations: int = 60
+
+
+def _skew_rows(v: F64) -> F64:
+    """``(n, 3, 3)`` cross-product matrices of ``(n, 3)`` vectors."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def left_jacobian(r: ArrayLike) -> F64:
+    """The left Jacobian ``J_l`` of SO(3) at rotation vector ``r``:
+    ``d/dr (exp([r]x) y) = -[exp([r]x) y]x J_l(r)``."""
+    v = np.asarray(r, dtype=np.float64)
+    theta = float(np.sqrt(v @ v))
+    k = _skew_rows(v[None])[0]
+    if theta < 1e-6:
+        series: F64 = np.eye(3) + 0.5 * k + (k @ k) / 6.0
+        return series
+    a = (1.0 - np.cos(theta)) / theta**2
+    b = (theta - np.sin(theta)) / theta**3
+    out: F64 = np.eye(3) + a * k + b * (k @ k)
+    return out
 
 
 class Tracker:
@@ -180,6 +215,12 @@ class Tracker:
         Nelder-Mead settings.
     region_margin_px
         Extra pixels around the start's projection filtered for local appearance.
+    solver
+        ``"nelder_mead"`` (the paper's downhill simplex) or ``"lm"`` (Levenberg-Marquardt on the
+        residuals, with the analytic Jacobian for local appearance and finite differences for
+        texture).
+    lm_options
+        Levenberg-Marquardt settings.
     weighted
         Divide local-appearance residuals by their training standard deviation per point and
         component (Gaussian maximum likelihood; method notes section 3). Not in the paper: a
@@ -196,6 +237,8 @@ class Tracker:
         options: NelderMeadOptions | None = None,
         region_margin_px: float = 40.0,
         weighted: bool = False,
+        solver: str = "nelder_mead",
+        lm_options: LevenbergMarquardtOptions | None = None,
     ) -> None:
         self.model = model
         self.appearance = appearance
@@ -205,6 +248,10 @@ class Tracker:
         if weighted and not isinstance(appearance, LocalAppearance):
             raise ValueError("weighted residuals are defined for local appearance models only")
         self.weighted = weighted
+        if solver not in ("nelder_mead", "lm"):
+            raise ValueError(f"solver must be 'nelder_mead' or 'lm', got {solver!r}")
+        self.solver = solver
+        self.lm_options = lm_options or LevenbergMarquardtOptions()
         # The data term at the training answers: 1 per component when weighted (whitened).
         self._typical_cost = 1.0 if weighted else appearance.training_cost
         weight = 0.1 * self._typical_cost if prior_weight is None else prior_weight
@@ -257,7 +304,41 @@ class Tracker:
                 out: F64 = (diff if inv_std is None else diff * inv_std).ravel()
                 return out
 
-            return _Objective(la_residuals)
+            fx, fy = intrinsics.fx, intrinsics.fy
+            half = 0.5
+
+            def la_jacobian(alpha: F64, t: F64, r: F64) -> F64:
+                # d r_i / d theta = grad F(u_i) . du/dX . dX/dtheta - dD^s_i/dtheta (method notes 4):
+                # image gradients by central differences of the bilinear samples (+-0.5 px), the
+                # pinhole Jacobian, dX/dalpha = R M_X, dX/dt = I, dX/dr = -[R X]x J_l(r).
+                rot = rotation_matrix(r)
+                head = x0 + mx @ alpha
+                rotated = head @ rot.T
+                cam = rotated + t
+                uv = project_points(cam, intrinsics) - offset
+                u, v = uv[:, 0], uv[:, 1]
+                gx = (bilinear_sample(stack, u + half, v) - bilinear_sample(stack, u - half, v)) / (2 * half)
+                gy = (bilinear_sample(stack, u, v + half) - bilinear_sample(stack, u, v - half)) / (2 * half)
+                z = cam[:, 2]
+                du_dx = np.zeros((len(cam), 2, 3))
+                du_dx[:, 0, 0] = fx / z
+                du_dx[:, 0, 2] = -fx * cam[:, 0] / z**2
+                du_dx[:, 1, 1] = fy / z
+                du_dx[:, 1, 2] = -fy * cam[:, 1] / z**2
+                grad = np.stack([gx, gy], axis=2)  # (n, 8, 2)
+                dF_dX = np.einsum("ndc,ncx->ndx", grad, du_dx)  # (n, 8, 3)
+                dX_dalpha = np.einsum("xy,nyk->nxk", rot, mx)  # (n, 3, k)
+                dX_dr = -_skew_rows(rotated) @ left_jacobian(r)  # (n, 3, 3)
+                j_alpha = np.einsum("ndx,nxk->ndk", dF_dX, dX_dalpha) - md
+                j_t = dF_dX
+                j_r = np.einsum("ndx,nxy->ndy", dF_dX, dX_dr)
+                jac = np.concatenate([j_alpha, j_t, j_r], axis=2)
+                if inv_std is not None:
+                    jac = jac * inv_std[..., None]
+                out: F64 = jac.reshape(-1, jac.shape[2])
+                return out
+
+            return _Objective(la_residuals, la_jacobian)
 
         smoothed = smooth_for_texture(image, density_px=app.density_px)
         layout = app.layout
@@ -335,6 +416,8 @@ class Tracker:
             res = objective.residuals(alpha, t, r)
             return float(np.mean(res * res)) + self.prior.cost(alpha)
 
+        if self.solver == "lm":
+            return self._track_lm(objective, x_start, scale, t_fixed, r_fixed)
         n = len(x_start)
         simplex = np.vstack([np.zeros(n), np.eye(n)])
         simplex -= simplex.mean(axis=0)  # centroid at the start (the previous frame's answer)
@@ -363,3 +446,78 @@ class Tracker:
             n_evaluations=int(result.nfev) + 1,
             converged=bool(result.success),
         )
+
+    # -- Levenberg-Marquardt ----------------------------------------------------------------------
+    def prior_residuals(self, alpha: ArrayLike, n_data: int) -> tuple[F64, F64]:
+        """Residuals ``rho_k`` with ``sum rho_k^2 = n_data * A(alpha)``, and ``d rho / d alpha``
+        (diagonal, returned as a vector)."""
+        prior = self.prior
+        z = (np.asarray(alpha, dtype=np.float64) - prior.mean) / prior.std
+        s = np.sqrt(z * z + prior.eps)
+        rho = np.sqrt(n_data * prior.weight) * np.exp(0.5 * prior.beta * (s - prior.tau))
+        d_rho = rho * 0.5 * prior.beta * (z / s) / prior.std
+        return rho, d_rho
+
+    def _track_lm(
+        self, objective: _Objective, x_start: F64, scale: F64, t_fixed: F64, r_fixed: F64
+    ) -> TrackResult:
+        from scipy.optimize import least_squares
+
+        k = self._k
+        probe = objective.residuals(x_start[:k], *(self._split_pose(x_start, t_fixed, r_fixed)))
+        n_data = probe.size
+
+        def unpack(x: F64) -> tuple[F64, F64, F64]:
+            t, r = self._split_pose(x, t_fixed, r_fixed)
+            return x[:k], t, r
+
+        def fun(x: F64) -> F64:
+            alpha, t, r = unpack(x)
+            rho, _ = self.prior_residuals(alpha, n_data)
+            return np.concatenate([objective.residuals(alpha, t, r), rho])
+
+        jac: Callable[[F64], F64] | str = "2-point"
+        if objective.jacobian is not None:
+            jacobian = objective.jacobian
+
+            def jac_fn(x: F64) -> F64:
+                alpha, t, r = unpack(x)
+                j = jacobian(alpha, t, r)
+                if self.fix_pose:
+                    j = j[:, :k]
+                _, d_rho = self.prior_residuals(alpha, n_data)
+                j_prior = np.zeros((k, j.shape[1]))
+                j_prior[np.arange(k), np.arange(k)] = d_rho
+                return np.vstack([j, j_prior])
+
+            jac = jac_fn
+        opts = self.lm_options
+        result = least_squares(
+            fun,
+            x_start,
+            jac=jac,
+            method="lm",
+            x_scale=scale,
+            xtol=opts.xtol,
+            ftol=opts.ftol,
+            max_nfev=opts.max_evaluations,
+        )
+        alpha, t, r = unpack(np.asarray(result.x))
+        res = objective.residuals(alpha, t, r)
+        data_cost = float(np.mean(res * res))
+        prior_cost = self.prior.cost(alpha)
+        njev = int(result.njev or 0) if objective.jacobian is not None else 0
+        return TrackResult(
+            parameters=FaceParameters(alpha=alpha, translation=t, rotation=r),
+            cost=data_cost + prior_cost,
+            data_cost=data_cost,
+            prior_cost=prior_cost,
+            n_evaluations=int(result.nfev) + njev + 1,
+            converged=bool(result.status > 0),
+        )
+
+    def _split_pose(self, x: F64, t_fixed: F64, r_fixed: F64) -> tuple[F64, F64]:
+        if self.fix_pose:
+            return t_fixed, r_fixed
+        k = self._k
+        return x[k : k + 3], x[k + 3 : k + 6]

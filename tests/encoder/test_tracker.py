@@ -167,3 +167,85 @@ def test_bad_image_shape_is_refused(setting, trained):
         tracker.track(np.zeros((10, 10, 3)), start=start)
     with pytest.raises(ValueError, match="weighted residuals are defined for local appearance"):
         Tracker(model, trained["tex_lin"], weighted=True)
+
+
+def test_left_jacobian_matches_finite_differences():
+    from encoder.tracking.tracker import left_jacobian
+    from proto.camera import rotation_matrix
+
+    rng = np.random.default_rng(4)
+    for r in [np.zeros(3), rng.normal(0, 0.3, 3), rng.normal(0, 1.0, 3)]:
+        y = rng.normal(size=3)
+        w = rotation_matrix(r) @ y
+        skew = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+        analytic = -skew @ left_jacobian(r)
+        numeric = np.zeros((3, 3))
+        for j in range(3):
+            d = np.zeros(3)
+            d[j] = 1e-6
+            numeric[:, j] = (rotation_matrix(r + d) @ y - rotation_matrix(r - d) @ y) / 2e-6
+        np.testing.assert_allclose(analytic, numeric, atol=1e-8)
+
+
+def test_local_appearance_jacobian_matches_finite_differences(setting, trained):
+    """Columns agree to about 10 %: finite differences of a bilinear interpolant are piecewise
+    constant (method notes section 4 measured 7 %)."""
+    corpus, model, images, alpha, _ = setting
+    seq = corpus.sequence("headmotion")
+    truth_alpha = known_parameters(model, seq.points)
+    tracker = Tracker(model, trained["la_lin"], solver="lm")
+    image = load_image(seq.frame_paths[6])
+    objective = tracker._objective(image, FaceParameters.from_pose(truth_alpha[6], seq.poses[6]))
+    x = np.concatenate([truth_alpha[6] + 0.05, seq.poses[6] + [0.02, -0.02, 0.03, 0.004, -0.003, 0.002]])
+    analytic = objective.jacobian(x[:6], x[6:9], x[9:])
+    steps = np.concatenate([np.full(6, 1e-3), np.full(3, 1e-3), np.full(3, 1e-4)])
+    numeric = np.zeros_like(analytic)
+    for j in range(12):
+        d = np.zeros(12)
+        d[j] = steps[j]
+        plus, minus = x + d, x - d
+        numeric[:, j] = (
+            objective.residuals(plus[:6], plus[6:9], plus[9:])
+            - objective.residuals(minus[:6], minus[6:9], minus[9:])
+        ) / (2 * steps[j])
+    relative = np.linalg.norm(analytic - numeric, axis=0) / np.linalg.norm(numeric, axis=0)
+    assert np.all(relative < 0.2), relative
+    assert np.median(relative) < 0.12, relative
+
+
+def test_prior_residuals_and_their_jacobian(setting, trained):
+    _, model, _, alpha, _ = setting
+    tracker = Tracker(model, trained["la_lin"], solver="lm")
+    a = alpha[3] * 2.5
+    rho, d_rho = tracker.prior_residuals(a, n_data=504)
+    assert (rho**2).sum() == pytest.approx(504 * tracker.prior.cost(a))
+    for j in range(6):
+        d = np.zeros(6)
+        d[j] = 1e-6
+        numeric = (
+            tracker.prior_residuals(a + d, 504)[0][j] - tracker.prior_residuals(a - d, 504)[0][j]
+        ) / 2e-6
+        assert d_rho[j] == pytest.approx(numeric, rel=1e-5, abs=1e-9)
+
+
+def test_levenberg_marquardt_matches_nelder_mead_with_far_fewer_evaluations(setting, trained):
+    corpus, model, images, alpha, _ = setting
+    v = corpus.visemes
+    chosen = np.random.default_rng(1).choice(len(v.labels), 4, replace=False)
+    results = {}
+    for solver in ("nelder_mead", "lm"):
+        tracker = Tracker(model, trained["la_lin"], fix_pose=True, solver=solver)
+        rng = np.random.default_rng(2)
+        errors, evals = [], []
+        for i in chosen:
+            start = FaceParameters.from_pose(
+                perturbed(rng, model, alpha[i], v.poses[i], alpha_std=0.5).alpha, v.poses[i]
+            )
+            result = tracker.track(images[i], start=start)
+            estimate = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=result.parameters.alpha)
+            errors.append(float(rms_3d_error(estimate, v.points[i])))
+            evals.append(result.n_evaluations)
+        results[solver] = (np.mean(errors), np.mean(evals))
+    assert results["lm"][0] <= results["nelder_mead"][0] + 0.01, results
+    assert results["lm"][1] < results["nelder_mead"][1] / 5, results
+    assert results["lm"][1] <= 40, results
