@@ -39,9 +39,9 @@ from encoder.metrics import rms_3d_error
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from proto.bits import RiceState, zigzag
-from proto.fap import FAP_BY_NUMBER, fap_mapping, faps_from_parameters
+from proto.fap import TRACKED_FAPS, fap_mapping, faps_from_parameters
 from proto.quantisation import dequantise, quantisation_steps, quantise
-from proto.wire import QuantisedFrame, encode_frame
+from proto.stream import StreamEncoder
 from service.modelling.build import build_geometric_model
 
 FPS = 25.0
@@ -85,6 +85,8 @@ def tracked_parameters(
 
 
 def encode_stream(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -> tuple[list[bytes], float]:
+    """Encode per-frame ``[alpha, t, r]`` with the product's stream encoder; also return the RMS
+    3D error that quantisation adds (camera frame, cm)."""
     steps = quantisation_steps(model)
     mapping = fap_mapping(
         X0=model.X0,
@@ -94,46 +96,26 @@ def encode_stream(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -
         given_fapu_cm=model.fapu_cm,
     )
     k = model.n_params
-    model_id = bytes.fromhex(model.version_id[:16])
+    encoder = StreamEncoder(
+        model_id=bytes.fromhex(model.version_id[:16]),
+        steps=steps,
+        fps=FPS,
+        key_interval_s=KEY_INTERVAL / FPS,
+        fap_numbers=TRACKED_FAPS if with_faps else (),
+    )
     t0 = 1_765_000_000_000_000
-    state = None
     frames, errors = [], []
     for i, p in enumerate(params):
-        values = quantise(alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :], steps=steps)
-        fap_numbers: tuple[int, ...] = ()
-        faps: tuple[int, ...] = ()
-        if with_faps:
-            f = faps_from_parameters(mapping, alpha=p[:k], rotation=p[k + 3 :])
-            fap_numbers = tuple(sorted(f))
-            faps = tuple(
-                int(
-                    np.clip(
-                        round(f[n] / FAP_BY_NUMBER[n].qp),
-                        0 if FAP_BY_NUMBER[n].unidirectional else -FAP_BY_NUMBER[n].i_max,
-                        FAP_BY_NUMBER[n].i_max,
-                    )
-                )
-                for n in fap_numbers
+        alpha, t, r = p[:k], p[k : k + 3], p[k + 3 :]
+        faps = faps_from_parameters(mapping, alpha=alpha, rotation=r) if with_faps else None
+        frames.append(
+            encoder.encode(
+                alpha=alpha, translation=t, rotation=r, timestamp_us=t0 + int(i * 1e6 / FPS), faps=faps
             )
-        frame = QuantisedFrame(
-            key=i % KEY_INTERVAL == 0,
-            sequence=i,
-            timestamp_us=t0 + int(i * 1e6 / FPS),
-            period_100us=400,
-            confidence=255,
-            model_id=model_id,
-            values=values,
-            n_alpha=k,
-            fap_numbers=fap_numbers,
-            faps=faps,
         )
-        data, state = encode_frame(frame, state)
-        frames.append(data)
-        a, t, r = dequantise(values, steps)
-        exact = posed_shape(
-            X0=model.X0, M_X=model.M_X, alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :]
-        )
-        rebuilt = posed_shape(X0=model.X0, M_X=model.M_X, alpha=a, translation=t, rotation=r)
+        a, tq, rq = dequantise(quantise(alpha=alpha, translation=t, rotation=r, steps=steps), steps)
+        exact = posed_shape(X0=model.X0, M_X=model.M_X, alpha=alpha, translation=t, rotation=r)
+        rebuilt = posed_shape(X0=model.X0, M_X=model.M_X, alpha=a, translation=tq, rotation=rq)
         errors.append(float(rms_3d_error(rebuilt, exact)))
     return frames, float(np.sqrt(np.mean(np.square(errors))))
 

@@ -188,6 +188,7 @@ class MeshRenderer:
         self._buffers: dict[str, Any] = {}
         self._texture: Any = None
         self._n_vertices = 0
+        self._triangles = np.zeros((0, 3), dtype=np.int32)
 
     def __enter__(self) -> MeshRenderer:
         return self
@@ -219,6 +220,7 @@ class MeshRenderer:
         for buffer in self._buffers.values():
             buffer.release()
         self._n_vertices = len(uv_f)
+        self._triangles = tri
         self._buffers = {
             "position": self._ctx.buffer(reserve=self._n_vertices * 12),
             "normal": self._ctx.buffer(np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()),
@@ -274,8 +276,7 @@ class MeshRenderer:
         self._program["lit"].value = 0 if lighting is None else 1
         if lighting is not None:
             if normals is None:
-                tri = np.frombuffer(self._buffers["index"].read(), dtype=np.int32).reshape(-1, 3)
-                normals = vertex_normals(pos, tri)
+                normals = vertex_normals(pos, self._triangles)
             self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
             direction = np.asarray(lighting.direction, dtype=np.float64)
             self._program["light_direction"].value = tuple(direction / np.linalg.norm(direction))

@@ -171,8 +171,7 @@ class StreamDecoder:
         try:
             frame, state = decode_frame(data, self._state)
         except StreamGapError as exc:
-            if self._state is not None and "frames lost" in str(exc):
-                self.frames_lost += int(str(exc).rsplit(", ", 1)[1].split()[0])
+            self.frames_lost += exc.frames_lost
             self._state = None
             return None
         if len(frame.values) != len(self.steps):

@@ -44,7 +44,12 @@ class WireFormatError(ValueError):
 
 class StreamGapError(WireFormatError):
     """A predicted frame cannot be decoded: no key frame yet, or frames were lost. Ask for a key
-    frame; the stream recovers at the next one."""
+    frame; the stream recovers at the next one. ``frames_lost`` counts the missing frames (mod 64)
+    when a gap was seen, else 0."""
+
+    def __init__(self, message: str, *, frames_lost: int = 0) -> None:
+        super().__init__(message)
+        self.frames_lost = frames_lost
 
 
 @dataclass(frozen=True, slots=True)
@@ -290,7 +295,9 @@ def _decode_body(r: BitReader, state: DecoderState | None) -> tuple[QuantisedFra
     if seq_low != expected % (1 << SEQ_BITS_P):
         step = (seq_low - expected) % (1 << SEQ_BITS_P)
         want = expected % (1 << SEQ_BITS_P)
-        raise StreamGapError(f"sequence gap: expected {want} (mod 64), got {seq_low}, {step} frames lost")
+        raise StreamGapError(
+            f"sequence gap: expected {want} (mod 64), got {seq_low}, {step} frames lost", frames_lost=step
+        )
     deviation_ms = r.se()
     expected_us = last.timestamp_us + 100 * last.period_100us
     timestamp = expected_us + 1000 * deviation_ms
