@@ -9,7 +9,7 @@ PURE   := proto decoder/geometry.py encoder/metrics.py encoder/demo/face.py enco
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate clean
+.PHONY: demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-tracker clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -48,6 +48,9 @@ bench-paper: $(VENV)/.bench
 	$(ONE_THREAD) $(BIN)/python bench/paper.py --data $(DATA) --out results/paper.json --figures results/paper
 
 paper: bench-paper
+
+bench-tracker: $(VENV)/.runtime
+	$(ONE_THREAD) $(BIN)/python bench/tracker.py --data $(DATA) --out results/tracker.json
 
 bench-bitrate: $(VENV)/.bench
 	$(ONE_THREAD) $(BIN)/python bench/bitrate.py --data $(DATA) --out results/bitrate.json

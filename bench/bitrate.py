@@ -5,7 +5,7 @@ enrolment visemes: the product setting; tracks are cached under the data folder)
 25 fps with a key frame every second:
 
 - ``params``: parameter frames (alpha and pose) only;
-- ``params_faps``: the same frames with the 27 jaw, lip and head FAPs in the FAP section;
+- ``params_faps``: the same frames with the 29 jaw, lip and head FAPs (3-18, 48-50, 51-60) in the FAP section;
 - ``ground_truth``: the same two encodings of the ground-truth parameters (least squares of the
   true points, true pose), as an extra entry.
 

@@ -135,7 +135,8 @@ FAP_TABLE: tuple[FapSpec, ...] = (
 FAP_BY_NUMBER: Mapping[int, FapSpec] = {spec.number: spec for spec in FAP_TABLE}
 
 # Translational FAPs facecodec derives from its model: feature point, MPEG axis, sign, FAPU
-# (reference section 8.2). FAP 15 (lateral jaw) and 18 (chin boss) are not tracked.
+# (reference section 8.2): the jaw and lip groups 3-18 and 51-60. A model only yields those whose
+# feature point it has (the demo speaker has all, including the chin boss 2.10).
 _DISPLACEMENT = {
     3: ("2.1", "y", -1, "MNS"),
     4: ("2.2", "y", -1, "MNS"),
@@ -149,8 +150,10 @@ _DISPLACEMENT = {
     12: ("2.4", "y", +1, "MNS"),
     13: ("2.5", "y", +1, "MNS"),
     14: ("2.1", "z", +1, "MNS"),
+    15: ("2.1", "x", -1, "MW"),
     16: ("2.3", "z", +1, "MNS"),
     17: ("2.2", "z", +1, "MNS"),
+    18: ("2.10", "y", +1, "MNS"),
     51: ("8.1", "y", -1, "MNS"),
     52: ("8.2", "y", +1, "MNS"),
     53: ("8.3", "x", +1, "MW"),

@@ -26,7 +26,7 @@ def test_table_has_the_68_faps_with_their_units():
     assert (jaw.name, jaw.fapu, jaw.unidirectional, jaw.qp, jaw.i_max) == ("open_jaw", "MNS", True, 4, 1080)
     assert FAP_BY_NUMBER[48].fapu == "AU" and FAP_BY_NUMBER[48].qp == 170
     assert FAP_BY_NUMBER[53].fapu == "MW" and FAP_BY_NUMBER[53].direction == "left"
-    assert TRACKED_FAPS == (*range(3, 15), 16, 17, 48, 49, 50, *range(51, 61))
+    assert TRACKED_FAPS == (*range(3, 19), 48, 49, 50, *range(51, 61))
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,9 @@ def test_fap_matrix_matches_the_displacement_formula(demo_mapping):
         5: ("2.3", 1, +1, "MNS0"),
         6: ("2.4", 0, +1, "MW0"),
         14: ("2.1", 2, +1, "MNS0"),
+        15: ("2.1", 0, -1, "MW0"),
         17: ("2.2", 2, +1, "MNS0"),
+        18: ("2.10", 1, +1, "MNS0"),
         54: ("8.4", 0, -1, "MW0"),
         59: ("8.3", 1, +1, "MNS0"),
     }
