@@ -1,0 +1,1 @@
+"""Persistent storage of the enrolment service (adapters: files and the database)."""

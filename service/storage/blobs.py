@@ -1,0 +1,138 @@
+"""Content-addressed blob store: corpora and artifacts under one data directory.
+
+A blob is named by the sha256 of its bytes and lives at ``<root>/<aa>/<bb>/<sha256>``. Every
+write is atomic: the bytes go to a temporary file in the same directory, are fsynced, renamed
+into place and the directory is fsynced, so a crash never leaves a half-written blob visible.
+Which blobs are still referenced is the database's business; :meth:`BlobStore.delete` removes
+one for good (faces are biometric data: deleting a speaker must leave nothing behind).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from collections.abc import Iterable, Iterator
+from pathlib import Path
+from typing import BinaryIO
+
+__all__ = ["BlobStore", "BlobTooLargeError"]
+
+CHUNK = 1 << 20
+
+
+class BlobTooLargeError(ValueError):
+    """A stream is longer than the limit it was written with."""
+
+
+def _is_digest(value: str) -> bool:
+    return len(value) == 64 and all(c in "0123456789abcdef" for c in value)
+
+
+class BlobStore:
+    """Blobs by sha256 under ``root`` (created if missing)."""
+
+    def __init__(self, root: str | os.PathLike[str]) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, digest: str) -> Path:
+        """Where blob ``digest`` lives (whether or not it exists)."""
+        if not _is_digest(digest):
+            raise ValueError(f"not a sha256 hex digest: {digest!r}")
+        return self.root / digest[:2] / digest[2:4] / digest
+
+    def put_bytes(self, data: bytes) -> str:
+        """Store ``data``; returns its sha256 (storing the same bytes twice keeps one copy)."""
+        return self.put_stream(iter([data]), max_bytes=len(data))
+
+    def put_stream(self, chunks: Iterable[bytes] | BinaryIO, *, max_bytes: int) -> str:
+        """Store a stream of chunks (or a binary file object) of at most ``max_bytes``.
+
+        Raises
+        ------
+        BlobTooLargeError
+            When the stream exceeds ``max_bytes``; nothing is stored.
+        """
+        iterator = _chunks(chunks)
+        digest = hashlib.sha256()
+        fd, tmp_name = tempfile.mkstemp(prefix=".incoming-", dir=self.root)
+        tmp = Path(tmp_name)
+        try:
+            size = 0
+            with os.fdopen(fd, "wb") as handle:
+                for chunk in iterator:
+                    size += len(chunk)
+                    if size > max_bytes:
+                        raise BlobTooLargeError(f"stream exceeds the limit of {max_bytes} bytes")
+                    digest.update(chunk)
+                    handle.write(chunk)
+                handle.flush()
+                os.fsync(handle.fileno())
+            name = digest.hexdigest()
+            target = self.path(name)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            if target.exists():
+                tmp.unlink()
+            else:
+                os.replace(tmp, target)
+                _fsync_dir(target.parent)
+            return name
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def exists(self, digest: str) -> bool:
+        return self.path(digest).is_file()
+
+    def read(self, digest: str) -> bytes:
+        """The blob's bytes; ``FileNotFoundError`` when it is not stored."""
+        return self.path(digest).read_bytes()
+
+    def delete(self, digest: str) -> bool:
+        """Remove a blob; returns whether it existed. Empty fan-out directories are removed too."""
+        target = self.path(digest)
+        try:
+            target.unlink()
+        except FileNotFoundError:
+            return False
+        _fsync_dir(target.parent)
+        for directory in (target.parent, target.parent.parent):
+            try:
+                directory.rmdir()
+            except OSError:
+                break
+        return True
+
+    def digests(self) -> Iterator[str]:
+        """Every stored blob (for consistency checks and garbage collection)."""
+        for path in self.root.glob("??/??/*"):
+            if path.is_file() and _is_digest(path.name):
+                yield path.name
+
+    def remove_incomplete(self) -> int:
+        """Delete temporary files left by a crash during a write; returns how many."""
+        count = 0
+        for path in self.root.glob(".incoming-*"):
+            path.unlink(missing_ok=True)
+            count += 1
+        return count
+
+
+def _chunks(source: Iterable[bytes] | BinaryIO) -> Iterator[bytes]:
+    if hasattr(source, "read"):
+        reader = source
+        while chunk := reader.read(CHUNK):  # type: ignore[union-attr]
+            yield chunk
+    else:
+        for chunk in source:  # type: ignore[union-attr]
+            if chunk:
+                yield bytes(chunk)
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
