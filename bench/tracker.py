@@ -3,7 +3,8 @@ results/tracker.json (baseline for the real-time tracker issue).
 
 la_lin is trained on the enrolment visemes (the product setting) and tracks ``teleconference``
 and ``headmotion`` with Nelder-Mead and with Levenberg-Marquardt (analytic Jacobian), in one
-process on one thread, each frame warm-started from the previous answer. Per solver and sequence:
+process on one thread, each frame warm-started from the previous answer (``lm_predicted``: from
+the damped constant-velocity prediction instead). Per solver and sequence:
 fps and ms per frame (p50, p99) from the decoded RGB frame to the result, evaluations per frame
 (function + Jacobian), RMS 3D error (mean, max), and, apart, the cost of the colour conversion and
 the filtering alone, so that the limit is visible.
@@ -25,7 +26,7 @@ from encoder.appearance.training import known_parameters, train_appearance
 from encoder.corpus import load_image
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import oracle_floor, tracking_error
-from encoder.tracking.tracker import FaceParameters, Tracker
+from encoder.tracking.tracker import FaceParameters, Tracker, predict_start
 from proto.camera import camera_from_head, project_points
 from service.modelling.build import build_geometric_model
 
@@ -57,15 +58,22 @@ def main() -> None:
         images = [load_image(p) for p in seq.frame_paths]
         floor, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
         entry: dict[str, Any] = {"oracle_floor_rms_cm": round(float(floor.mean()), 4)}
-        for solver in ("nelder_mead", "lm"):
+        for label, solver, predict in (
+            ("nelder_mead", "nelder_mead", False),
+            ("lm", "lm", False),
+            ("lm_predicted", "lm", True),
+        ):
             tracker = Tracker(model, app, solver=solver)
-            start = FaceParameters.from_pose(alpha[neutral], v.poses.mean(axis=0))
-            ms, evals, rms = [], [], []
+            previous = FaceParameters.from_pose(alpha[neutral], v.poses.mean(axis=0))
+            before: FaceParameters | None = None
+            ms, evals, rms, confidence = [], [], [], []
             for f, image in enumerate(images):
+                start = predict_start(previous, before) if predict else previous
                 t0 = time.perf_counter()
                 res = tracker.track(image, start=start)
                 ms.append(1000.0 * (time.perf_counter() - t0))
-                start = res.parameters
+                before, previous = previous, res.parameters
+                confidence.append(res.confidence)
                 p = res.parameters
                 rms.append(
                     tracking_error(
@@ -79,7 +87,7 @@ def main() -> None:
                     )
                 )
                 evals.append(res.n_evaluations)
-            entry[solver] = {
+            entry[label] = {
                 "fps": round(1000.0 / float(np.mean(ms)), 2),
                 "ms_per_frame_p50": round(float(np.percentile(ms, 50)), 2),
                 "ms_per_frame_p99": round(float(np.percentile(ms, 99)), 2),
@@ -87,8 +95,9 @@ def main() -> None:
                 "rms_cm": round(float(np.mean(rms)), 4),
                 "rms_max_cm": round(float(np.max(rms)), 4),
                 "recovered_failures": 0,
+                "frames_below_confidence_0_5": int(np.sum(np.array(confidence) < 0.5)),
             }
-            print(f"{name} {solver}: {entry[solver]}", flush=True)
+            print(f"{name} {label}: {entry[label]}", flush=True)
         # The per-frame cost of colour conversion and filtering alone, over the same region.
         bank = GaussianDerivativeFilter(app.sigma0)
         shape = np.asarray(model.X0)[np.asarray(app.point_indices)]

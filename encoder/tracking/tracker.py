@@ -40,6 +40,7 @@ F64 = NDArray[np.float64]
 Appearance = LocalAppearance | TextureAppearance
 
 __all__ = [
+    "predict_start",
     "ArticulatoryPrior",
     "FaceParameters",
     "NelderMeadOptions",
@@ -95,9 +96,13 @@ class TrackResult:
     data_cost, prior_cost
         Its two parts.
     n_evaluations
-        Evaluations of ``eps`` (Nelder-Mead) for this frame.
+        Evaluations of ``eps`` for this frame (function plus Jacobian evaluations for LM).
     converged
         Whether the solver met its tolerances within its evaluation budget.
+    confidence
+        ``min(1, 1.5 c / data_cost)`` with ``c`` the appearance model's data term at its training
+        answers: 1 while the fit is as good as on training images (up to 1.5 times their residual),
+        falling as ``1 / ratio`` beyond. A score for "is this frame still tracked", not a probability.
     """
 
     parameters: FaceParameters
@@ -106,6 +111,7 @@ class TrackResult:
     prior_cost: float
     n_evaluations: int
     converged: bool
+    confidence: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -445,7 +451,12 @@ class Tracker:
             prior_cost=prior_cost,
             n_evaluations=int(result.nfev) + 1,
             converged=bool(result.success),
+            confidence=self.confidence(data_cost),
         )
+
+    def confidence(self, data_cost: float) -> float:
+        """The :attr:`TrackResult.confidence` of a data term."""
+        return float(min(1.0, 1.5 * self._typical_cost / max(data_cost, 1e-300)))
 
     # -- Levenberg-Marquardt ----------------------------------------------------------------------
     def prior_residuals(self, alpha: ArrayLike, n_data: int) -> tuple[F64, F64]:
@@ -514,6 +525,7 @@ class Tracker:
             prior_cost=prior_cost,
             n_evaluations=int(result.nfev) + njev + 1,
             converged=bool(result.status > 0),
+            confidence=self.confidence(data_cost),
         )
 
     def _split_pose(self, x: F64, t_fixed: F64, r_fixed: F64) -> tuple[F64, F64]:
@@ -521,3 +533,20 @@ class Tracker:
             return t_fixed, r_fixed
         k = self._k
         return x[k : k + 3], x[k + 3 : k + 6]
+
+
+def predict_start(
+    previous: FaceParameters, before: FaceParameters | None = None, *, damping: float = 0.5
+) -> FaceParameters:
+    """Damped constant-velocity start for the next frame (method notes section 4):
+    ``p_t = p_{t-1} + damping (p_{t-1} - p_{t-2})``; the previous answer alone when there is no
+    frame before it. Adds no latency: it uses past answers only."""
+    if before is None:
+        return previous
+    return FaceParameters(
+        alpha=np.asarray(previous.alpha) + damping * (np.asarray(previous.alpha) - np.asarray(before.alpha)),
+        translation=np.asarray(previous.translation)
+        + damping * (np.asarray(previous.translation) - np.asarray(before.translation)),
+        rotation=np.asarray(previous.rotation)
+        + damping * (np.asarray(previous.rotation) - np.asarray(before.rotation)),
+    )

@@ -249,3 +249,26 @@ def test_levenberg_marquardt_matches_nelder_mead_with_far_fewer_evaluations(sett
     assert results["lm"][0] <= results["nelder_mead"][0] + 0.01, results
     assert results["lm"][1] < results["nelder_mead"][1] / 5, results
     assert results["lm"][1] <= 40, results
+
+
+def test_confidence_is_high_on_a_tracked_frame_and_low_on_a_black_one(setting, trained):
+    corpus, model, images, alpha, _ = setting
+    v = corpus.visemes
+    tracker = Tracker(model, trained["la_lin"], solver="lm")
+    good = tracker.track(images[7], start=FaceParameters.from_pose(alpha[7], v.poses[7]))
+    lost = tracker.track(np.zeros_like(images[7]), start=FaceParameters.from_pose(alpha[7], v.poses[7]))
+    assert good.confidence == pytest.approx(1.0)
+    assert lost.confidence < 0.2
+    assert tracker.confidence(10 * trained["la_lin"].training_cost) == pytest.approx(0.15)
+
+
+def test_damped_constant_velocity_prediction():
+    from encoder.tracking.tracker import predict_start
+
+    before = FaceParameters(alpha=np.zeros(6), translation=[0.0, 0.0, 28.0], rotation=np.zeros(3))
+    previous = FaceParameters(alpha=np.ones(6), translation=[0.2, 0.0, 28.0], rotation=[0.01, 0.0, 0.0])
+    predicted = predict_start(previous, before)
+    np.testing.assert_allclose(predicted.alpha, 1.5)
+    np.testing.assert_allclose(predicted.translation, [0.3, 0.0, 28.0])
+    np.testing.assert_allclose(predicted.rotation, [0.015, 0.0, 0.0])
+    assert predict_start(previous) is previous
