@@ -18,7 +18,7 @@ the tracker keeps no per-frame state.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -40,6 +40,7 @@ F64 = NDArray[np.float64]
 Appearance = LocalAppearance | TextureAppearance
 
 __all__ = [
+    "CoarseToFineTracker",
     "predict_start",
     "ArticulatoryPrior",
     "FaceParameters",
@@ -550,3 +551,34 @@ def predict_start(
         rotation=np.asarray(previous.rotation)
         + damping * (np.asarray(previous.rotation) - np.asarray(before.rotation)),
     )
+
+
+class CoarseToFineTracker:
+    """Track with a sequence of appearance models from coarse to fine scale (method notes 4: for
+    frames that start far from the answer, e.g. sigma 12 -> 6 -> 3 px), each stage starting from
+    the previous stage's answer; the result is the finest stage's, with the evaluations summed.
+
+    Parameters
+    ----------
+    model
+        The speaker model.
+    appearances
+        Appearance models ordered coarse to fine (typically la_lin at decreasing ``sigma0``).
+    **options
+        Passed to every stage's :class:`Tracker` (``solver``, ``fix_pose``, ...).
+    """
+
+    def __init__(self, model: SpeakerModel, appearances: list[Appearance], **options: object) -> None:
+        if not appearances:
+            raise ValueError("coarse-to-fine needs at least one appearance model")
+        self.stages = [Tracker(model, app, **options) for app in appearances]  # type: ignore[arg-type]
+
+    def track(self, image: ArrayLike, *, start: FaceParameters) -> TrackResult:
+        """One frame, coarse to fine; see :meth:`Tracker.track`."""
+        total = 0
+        result: TrackResult | None = None
+        for stage in self.stages:
+            result = stage.track(image, start=start if result is None else result.parameters)
+            total += result.n_evaluations
+        assert result is not None
+        return replace(result, n_evaluations=total)

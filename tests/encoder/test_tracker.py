@@ -272,3 +272,52 @@ def test_damped_constant_velocity_prediction():
     np.testing.assert_allclose(predicted.translation, [0.3, 0.0, 28.0])
     np.testing.assert_allclose(predicted.rotation, [0.015, 0.0, 0.0])
     assert predict_start(previous) is previous
+
+
+def test_coarse_to_fine_converges_from_far_starts_where_one_scale_does_not(setting):
+    """Starts 1.5 std away in alpha, about 5 degrees and 8 mm off (the issue's robustness setting)."""
+    from encoder.tracking.tracker import CoarseToFineTracker
+
+    corpus, model, images, alpha, neutral = setting
+    v = corpus.visemes
+    apps = {
+        s: train_appearance(
+            "la_lin",
+            model=model,
+            images=images,
+            poses=v.poses,
+            alpha=alpha,
+            neutral_alpha=alpha[neutral],
+            neutral_pose=v.poses[neutral],
+            sigma0=s,
+        )
+        for s in (12.0, 6.0, 3.0)
+    }
+    single = Tracker(model, apps[3.0], solver="lm")
+    c2f = CoarseToFineTracker(model, [apps[12.0], apps[6.0], apps[3.0]], solver="lm")
+    seq = corpus.sequence("headmotion")
+    truth_alpha = known_parameters(model, seq.points)
+    std = np.asarray(model.alpha_training).std(axis=0)
+    converged = {"single": 0, "c2f": 0}
+    for f in range(0, 12, 2):
+        rng = np.random.default_rng(f)
+        start = FaceParameters(
+            alpha=truth_alpha[f] + 1.5 * std * np.sign(rng.normal(size=6)),
+            translation=seq.poses[f, :3] + rng.normal(0, 0.8 / np.sqrt(3), 3),
+            rotation=seq.poses[f, 3:] + rng.normal(0, np.radians(5) / np.sqrt(3), 3),
+        )
+        image = load_image(seq.frame_paths[f])
+        for name, tracker in (("single", single), ("c2f", c2f)):
+            p = tracker.track(image, start=start).parameters
+            error = tracking_error(
+                X0=model.X0,
+                M_X=model.M_X,
+                alpha=p.alpha,
+                translation=p.translation,
+                rotation=p.rotation,
+                points_head=seq.points[f],
+                pose=seq.poses[f],
+            )
+            converged[name] += error < 0.3
+    assert converged["c2f"] >= 4, converged
+    assert converged["c2f"] > converged["single"], converged
