@@ -182,10 +182,11 @@ def rotation_vector(matrix: ArrayLike) -> FloatArray:
     if theta < 1e-6:
         small: FloatArray = 0.5 * w
         return small
-    if np.pi - theta < 1e-4:
-        # Near pi the antisymmetric part vanishes: read the axis from the symmetric part.
-        b = (m + np.eye(3)) / 2.0
-        axis = b[int(np.argmax(np.diag(b)))]
+    if np.pi - theta < 1e-2:
+        # Near pi the antisymmetric part vanishes: read the axis from the symmetric part, which is
+        # exactly cos(theta) I + (1 - cos(theta)) a a^T for a rotation about the unit axis a.
+        outer = ((m + m.T) / 2.0 - cos_theta * np.eye(3)) / (1.0 - cos_theta)
+        axis = outer[int(np.argmax(np.diag(outer)))]
         axis = axis / np.linalg.norm(axis)
         if w @ axis < 0:
             axis = -axis
