@@ -29,10 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _common import track_sequence
 
 from decoder.geometry import posed_shape
 from decoder.transport import zenoh_config
-from encoder.appearance.training import known_parameters, train_appearance
+from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import rms_3d_error
@@ -57,27 +58,19 @@ def tracked_parameters(
         with np.load(cache, allow_pickle=False) as z:
             return {k: z[k] for k in z.files}
     v = corpus.visemes
-    alpha = known_parameters(model, v.points)
-    neutral = v.labels.index("neutral")
-    app = train_appearance(
+    app = train_on_visemes(
         kind,
         model=model,
         images=[load_image(p) for p in v.image_paths],
+        points=v.points,
         poses=v.poses,
-        alpha=alpha,
-        neutral_alpha=alpha[neutral],
-        neutral_pose=v.poses[neutral],
+        labels=v.labels,
     )
-    tracker = Tracker(model, app)
+    alpha = known_parameters(model, v.points)
+    start = FaceParameters.from_pose(alpha[v.labels.index("neutral")], v.poses.mean(axis=0))
     out = {}
     for seq in corpus.sequences:
-        start = FaceParameters.from_pose(alpha[neutral], v.poses.mean(axis=0))
-        rows = []
-        for path in seq.frame_paths:
-            p = tracker.track(load_image(path), start=start).parameters
-            start = p
-            rows.append(np.concatenate([p.alpha, p.translation, p.rotation]))
-        out[seq.name] = np.array(rows)
+        out[seq.name] = track_sequence(model, Tracker(model, app), seq, start)["params"]
         print(f"tracked {seq.name} with {kind}", flush=True)
     cache.parent.mkdir(parents=True, exist_ok=True)
     np.savez(cache, **out)

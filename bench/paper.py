@@ -32,6 +32,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from _common import track_sequence
 
 from decoder.geometry import shape_from_alpha
 from encoder.appearance.training import (
@@ -39,10 +40,11 @@ from encoder.appearance.training import (
     bead_exclusion_candidates,
     known_parameters,
     train_appearance,
+    train_on_visemes,
 )
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
-from encoder.metrics import lip_measures, oracle_floor, rms_3d_error, tracking_error
+from encoder.metrics import lip_measures, oracle_floor, rms_3d_error
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from service.modelling.build import build_geometric_model
@@ -63,43 +65,6 @@ def summarise(rms: np.ndarray, evals: list[int], ms: list[float]) -> dict[str, f
         "evals_per_frame": round(float(np.mean(evals)), 1),
         "ms_per_frame": round(float(np.mean(ms)), 2),
         "n_frames": len(rms),
-    }
-
-
-def track_sequence(
-    model: SpeakerModel, tracker: Tracker, seq: CorpusSequence, start: FaceParameters
-) -> dict[str, Any]:
-    fp = model.feature_points
-    rms, evals, ms, width, aperture = [], [], [], [], []
-    for f, path in enumerate(seq.frame_paths):
-        image = load_image(path)
-        t0 = time.perf_counter()
-        result = tracker.track(image, start=start)
-        ms.append(1000.0 * (time.perf_counter() - t0))
-        start = result.parameters
-        p = result.parameters
-        rms.append(
-            tracking_error(
-                X0=model.X0,
-                M_X=model.M_X,
-                alpha=p.alpha,
-                translation=p.translation,
-                rotation=p.rotation,
-                points_head=seq.points[f],
-                pose=seq.poses[f],
-            )
-        )
-        estimate = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=p.alpha)
-        evals.append(result.n_evaluations)
-        w, a = lip_measures(estimate, feature_points=fp)
-        width.append(w)
-        aperture.append(a)
-    return {
-        "rms": np.array(rms),
-        "evals": evals,
-        "ms": ms,
-        "lip_width": width,
-        "lip_aperture": aperture,
     }
 
 
@@ -196,16 +161,15 @@ def run(
     order = np.random.default_rng(SPLIT_SEED).permutation(len(visemes.labels))
     test, train = np.sort(order[:N_TEST]), np.sort(order[N_TEST:])
 
-    def train_kind(kind: str, idx: np.ndarray, **kw: Any) -> Any:
-        return train_appearance(
+    def train_kind(kind: str, idx: np.ndarray) -> Any:
+        return train_on_visemes(
             kind,
             model=model,
-            images=[images[i] for i in idx],
-            poses=visemes.poses[idx],
-            alpha=alpha[idx],
-            neutral_alpha=neutral_alpha,
-            neutral_pose=neutral_pose,
-            **kw,
+            images=images,
+            points=visemes.points,
+            poses=visemes.poses,
+            labels=visemes.labels,
+            indices=idx,
         )
 
     def seq_of(name: str) -> CorpusSequence:

@@ -20,13 +20,14 @@ from typing import Any
 
 import cv2
 import numpy as np
+from _common import track_sequence
 
 from encoder.appearance.image_ops import GaussianDerivativeFilter, Region, rgb_to_paper_ycbcr
-from encoder.appearance.training import known_parameters, train_appearance
+from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import load_image
 from encoder.demo.generate import ensure_demo_corpus
-from encoder.metrics import oracle_floor, tracking_error
-from encoder.tracking.tracker import FaceParameters, Tracker, predict_start
+from encoder.metrics import oracle_floor
+from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.camera import camera_from_head, project_points
 from service.modelling.build import build_geometric_model
 
@@ -43,19 +44,17 @@ def main() -> None:
     v = corpus.visemes
     alpha = known_parameters(model, v.points)
     neutral = v.labels.index("neutral")
-    app = train_appearance(
+    app = train_on_visemes(
         "la_lin",
         model=model,
         images=[load_image(p) for p in v.image_paths],
+        points=v.points,
         poses=v.poses,
-        alpha=alpha,
-        neutral_alpha=alpha[neutral],
-        neutral_pose=v.poses[neutral],
+        labels=v.labels,
     )
     result: dict[str, Any] = {}
     for name in ("teleconference", "headmotion"):
         seq = corpus.sequence(name)
-        images = [load_image(p) for p in seq.frame_paths]
         floor, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
         entry: dict[str, Any] = {"oracle_floor_rms_cm": round(float(floor.mean()), 4)}
         for label, solver, predict in (
@@ -64,29 +63,9 @@ def main() -> None:
             ("lm_predicted", "lm", True),
         ):
             tracker = Tracker(model, app, solver=solver)
-            previous = FaceParameters.from_pose(alpha[neutral], v.poses.mean(axis=0))
-            before: FaceParameters | None = None
-            ms, evals, rms, confidence = [], [], [], []
-            for f, image in enumerate(images):
-                start = predict_start(previous, before) if predict else previous
-                t0 = time.perf_counter()
-                res = tracker.track(image, start=start)
-                ms.append(1000.0 * (time.perf_counter() - t0))
-                before, previous = previous, res.parameters
-                confidence.append(res.confidence)
-                p = res.parameters
-                rms.append(
-                    tracking_error(
-                        X0=model.X0,
-                        M_X=model.M_X,
-                        alpha=p.alpha,
-                        translation=p.translation,
-                        rotation=p.rotation,
-                        points_head=seq.points[f],
-                        pose=seq.poses[f],
-                    )
-                )
-                evals.append(res.n_evaluations)
+            start = FaceParameters.from_pose(alpha[neutral], v.poses.mean(axis=0))
+            run = track_sequence(model, tracker, seq, start, predict=predict)
+            ms, evals, rms, confidence = run["ms"], run["evals"], run["rms"], run["confidence"]
             entry[label] = {
                 "fps": round(1000.0 / float(np.mean(ms)), 2),
                 "ms_per_frame_p50": round(float(np.percentile(ms, 50)), 2),
@@ -94,7 +73,6 @@ def main() -> None:
                 "evals_per_frame": round(float(np.mean(evals)), 1),
                 "rms_cm": round(float(np.mean(rms)), 4),
                 "rms_max_cm": round(float(np.max(rms)), 4),
-                "recovered_failures": 0,
                 "frames_below_confidence_0_5": int(np.sum(np.array(confidence) < 0.5)),
             }
             print(f"{name} {label}: {entry[label]}", flush=True)
@@ -111,7 +89,7 @@ def main() -> None:
             image_height=model.intrinsics.height,
         )
         colour, filtering = [], []
-        for image in images:
+        for image in (load_image(p) for p in seq.frame_paths):
             t0 = time.perf_counter()
             ycc = rgb_to_paper_ycbcr(image)
             t1 = time.perf_counter()

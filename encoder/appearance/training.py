@@ -9,6 +9,7 @@ generator's latent controls; descriptors and textures are sampled at the *model*
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -24,7 +25,13 @@ from proto.artifact import SpeakerModel
 
 F64 = NDArray[np.float64]
 
-__all__ = ["APPEARANCE_KINDS", "bead_exclusion_candidates", "known_parameters", "train_appearance"]
+__all__ = [
+    "APPEARANCE_KINDS",
+    "bead_exclusion_candidates",
+    "known_parameters",
+    "train_appearance",
+    "train_on_visemes",
+]
 
 APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
 DEFAULT_SIGMA0_PX = 3.0
@@ -130,4 +137,39 @@ def train_appearance(
         intrinsics=model.intrinsics,
         linear=kind == "tex_lin",
         density_px=density_px,
+    )
+
+
+def train_on_visemes(
+    kind: str,
+    *,
+    model: SpeakerModel,
+    images: Sequence[ArrayLike],
+    points: ArrayLike,
+    poses: ArrayLike,
+    labels: Sequence[str],
+    indices: Sequence[int] | None = None,
+    **options: Any,
+) -> LocalAppearance | TextureAppearance:
+    """Train ``kind`` on an enrolment corpus's visemes (all, or ``indices``): known parameters by
+    least squares of the true points, the texture referential at the ``neutral`` viseme (the mean
+    posture when there is none). ``options`` go to :func:`train_appearance`."""
+    all_points = np.asarray(points, dtype=np.float64)
+    all_poses = np.asarray(poses, dtype=np.float64)
+    alpha = known_parameters(model, all_points)
+    if "neutral" in labels:
+        n = list(labels).index("neutral")
+        neutral_alpha, neutral_pose = alpha[n], all_poses[n]
+    else:
+        neutral_alpha, neutral_pose = alpha.mean(axis=0), all_poses.mean(axis=0)
+    idx = np.arange(len(alpha)) if indices is None else np.asarray(indices, dtype=np.intp)
+    return train_appearance(
+        kind,
+        model=model,
+        images=[images[i] for i in idx],
+        poses=all_poses[idx],
+        alpha=alpha[idx],
+        neutral_alpha=neutral_alpha,
+        neutral_pose=neutral_pose,
+        **options,
     )

@@ -3,7 +3,7 @@ import pytest
 
 from decoder.geometry import posed_shape, shape_from_alpha
 from encoder.appearance.local import sample_descriptors
-from encoder.appearance.training import APPEARANCE_KINDS, known_parameters, train_appearance
+from encoder.appearance.training import APPEARANCE_KINDS, known_parameters, train_appearance, train_on_visemes
 from encoder.corpus import load_image
 from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
 from encoder.tracking.tracker import ArticulatoryPrior, FaceParameters, Tracker
@@ -26,14 +26,8 @@ def trained(setting):
     corpus, model, images, alpha, neutral = setting
     v = corpus.visemes
     return {
-        kind: train_appearance(
-            kind,
-            model=model,
-            images=images,
-            poses=v.poses,
-            alpha=alpha,
-            neutral_alpha=alpha[neutral],
-            neutral_pose=v.poses[neutral],
+        kind: train_on_visemes(
+            kind, model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
         )
         for kind in APPEARANCE_KINDS
     }
