@@ -3,40 +3,61 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from decoder.geometry import shape_from_alpha
 from encoder.corpus import CorpusSequence, load_image
 from encoder.metrics import lip_measures, tracking_error
+from encoder.tracking.sequence import SequenceTracker
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker, predict_start
 from proto.artifact import SpeakerModel
+
+Corrupt = Callable[[int, NDArray[np.uint8]], NDArray[np.uint8]]
 
 
 def track_sequence(
     model: SpeakerModel,
-    tracker: Tracker | CoarseToFineTracker,
+    tracker: Tracker | CoarseToFineTracker | SequenceTracker,
     seq: CorpusSequence,
-    start: FaceParameters,
+    start: FaceParameters | None = None,
     *,
     predict: bool = False,
+    corrupt: Corrupt | None = None,
 ) -> dict[str, Any]:
-    """Track every frame, each started from the previous answer (or from the damped
-    constant-velocity prediction with ``predict``). Times only ``tracker.track`` (decoded RGB frame
-    to result). Returns per-frame ``rms`` (cm, camera frame), ``evals``, ``ms``, ``confidence``,
-    ``params`` (``[alpha, t, r]``), ``lip_width`` and ``lip_aperture`` (cm)."""
-    out: dict[str, list[Any]] = {
-        k: [] for k in ("rms", "evals", "ms", "confidence", "params", "lip_width", "lip_aperture")
-    }
+    """Track every frame. A :class:`SequenceTracker` keeps its own starts (prediction,
+    re-initialisation); a per-frame tracker starts each frame from the previous answer (or from the
+    damped constant-velocity prediction with ``predict``), the first from ``start``. ``corrupt(f,
+    image)`` may replace frames (simulated tracking loss). Times only the tracking call (decoded
+    RGB frame to result). Returns per-frame ``rms`` (cm, camera frame), ``evals``, ``ms``,
+    ``confidence``, ``reinitialised``, ``recovered``, ``lost``, ``params`` (``[alpha, t, r]``),
+    ``lip_width`` and ``lip_aperture`` (cm)."""
+    keys = ("rms", "evals", "ms", "confidence", "reinitialised", "recovered", "lost", "params")
+    out: dict[str, list[Any]] = {k: [] for k in (*keys, "lip_width", "lip_aperture")}
+    if not isinstance(tracker, SequenceTracker) and start is None:
+        raise ValueError("a per-frame tracker needs the first frame's start")
     previous, before = start, None
     for f, path in enumerate(seq.frame_paths):
         image = load_image(path)
-        begin = predict_start(previous, before) if predict else previous
-        t0 = time.perf_counter()
-        result = tracker.track(image, start=begin)
-        out["ms"].append(1000.0 * (time.perf_counter() - t0))
-        before, previous = previous, result.parameters
+        if corrupt is not None:
+            image = corrupt(f, image)
+        if isinstance(tracker, SequenceTracker):
+            t0 = time.perf_counter()
+            streamed = tracker.track(image)
+            out["ms"].append(1000.0 * (time.perf_counter() - t0))
+            result, evals = streamed.result, streamed.n_evaluations
+            flags = (streamed.reinitialised, streamed.recovered, streamed.lost)
+        else:
+            assert previous is not None
+            begin = predict_start(previous, before) if predict else previous
+            t0 = time.perf_counter()
+            result = tracker.track(image, start=begin)
+            out["ms"].append(1000.0 * (time.perf_counter() - t0))
+            before, previous = previous, result.parameters
+            evals, flags = result.n_evaluations, (False, False, False)
         p = result.parameters
         out["rms"].append(
             tracking_error(
@@ -49,8 +70,10 @@ def track_sequence(
                 pose=seq.poses[f],
             )
         )
-        out["evals"].append(result.n_evaluations)
+        out["evals"].append(evals)
         out["confidence"].append(result.confidence)
+        for key, flag in zip(("reinitialised", "recovered", "lost"), flags, strict=True):
+            out[key].append(flag)
         out["params"].append(np.concatenate([p.alpha, p.translation, p.rotation]))
         width, aperture = lip_measures(
             shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=p.alpha), feature_points=model.feature_points

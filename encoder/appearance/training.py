@@ -31,11 +31,21 @@ __all__ = [
     "known_parameters",
     "train_appearance",
     "train_on_visemes",
+    "train_tracking_ladder",
+    "TRACKING_LADDER",
+    "PRODUCT_LA_POINTS",
 ]
 
 APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
 DEFAULT_SIGMA0_PX = 3.0
 DEFAULT_TEXTURE_DENSITY_PX = 4.0
+# The product's la_lin: more points than the paper's N = 63 (bench-tracker, headmotion with the
+# stream tracker: 63 points 0.15 cm with recovery, max 0.53; 150 points 0.065 cm, max 0.15, for
+# +15 % time, the filtering of the face region dominating either way).
+PRODUCT_LA_POINTS = 150
+# Slot name -> filter scale (px) of the la_lin models the stream tracker uses, fine first; the
+# coarser ones serve coarse-to-fine re-initialisation (method notes 4).
+TRACKING_LADDER = {"la_lin": 3.0, "la_lin_sigma6": 6.0, "la_lin_sigma12": 12.0}
 
 
 def known_parameters(
@@ -173,3 +183,44 @@ def train_on_visemes(
         neutral_pose=neutral_pose,
         **options,
     )
+
+
+def train_tracking_ladder(
+    *,
+    model: SpeakerModel,
+    images: Sequence[ArrayLike],
+    points: ArrayLike,
+    poses: ArrayLike,
+    labels: Sequence[str],
+    n_points: int = PRODUCT_LA_POINTS,
+) -> dict[str, LocalAppearance]:
+    """The la_lin models of :data:`TRACKING_LADDER` trained on the enrolment visemes, one point
+    selection (the fine model's) shared by all scales."""
+    fine = train_on_visemes(
+        "la_lin",
+        model=model,
+        images=images,
+        points=points,
+        poses=poses,
+        labels=labels,
+        n_points=n_points,
+        sigma0=TRACKING_LADDER["la_lin"],
+    )
+    assert isinstance(fine, LocalAppearance)
+    ladder = {"la_lin": fine}
+    for slot, sigma in TRACKING_LADDER.items():
+        if slot == "la_lin":
+            continue
+        coarse = train_on_visemes(
+            "la_lin",
+            model=model,
+            images=images,
+            points=points,
+            poses=poses,
+            labels=labels,
+            point_indices=list(np.asarray(fine.point_indices)),
+            sigma0=sigma,
+        )
+        assert isinstance(coarse, LocalAppearance)
+        ladder[slot] = coarse
+    return ladder

@@ -1,0 +1,182 @@
+"""Tracking a stream of frames: temporal prediction, confidence and failure recovery.
+
+:class:`Tracker` is stateless (one frame, one start). :class:`SequenceTracker` holds the little
+state a live stream needs: the last two answers (for the damped constant-velocity start, which
+uses past answers only and so adds no latency) and the last *good* answer (confidence at or above
+``min_confidence``). When a frame's confidence falls below that threshold the tracker
+re-initialises within the same frame: coarse-to-fine from several starts (the last good answer,
+the neutral posture at the last good pose, the neutral posture at the enrolment's mean pose) and
+keeps the one with the lowest data term. The per-frame :class:`StreamTrackResult` says whether it
+re-initialised, whether that recovered the face, and whether the face is lost; while it is lost
+the next frame starts again from the last good answer, never from the lost one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from encoder.appearance.local import LocalAppearance
+from encoder.appearance.training import TRACKING_LADDER
+from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker, TrackResult, predict_start
+from proto.artifact import SpeakerModel
+
+__all__ = ["StreamTrackResult", "SequenceTracker", "stream_tracker"]
+
+
+@dataclass(frozen=True, slots=True)
+class StreamTrackResult:
+    """One frame of a stream.
+
+    Attributes
+    ----------
+    result
+        The answer kept for this frame (from the ordinary fit, or from re-initialisation).
+    reinitialised
+        The ordinary fit's confidence was below the threshold, so re-initialisation ran.
+    recovered
+        Re-initialisation ran and its answer is above the threshold.
+    lost
+        The kept answer is below the threshold (the face is not tracked in this frame).
+    n_evaluations
+        All evaluations spent on the frame (ordinary fit plus every re-initialisation start).
+    """
+
+    result: TrackResult
+    reinitialised: bool
+    recovered: bool
+    lost: bool
+    n_evaluations: int
+
+    @property
+    def parameters(self) -> FaceParameters:
+        return self.result.parameters
+
+    @property
+    def confidence(self) -> float:
+        return self.result.confidence
+
+
+class SequenceTracker:
+    """Frame-to-frame tracking with prediction and re-initialisation.
+
+    Parameters
+    ----------
+    tracker
+        The per-frame tracker (typically la_lin with ``solver="lm"``).
+    neutral
+        The neutral posture at the enrolment's mean pose: the first frame's start and one of the
+        re-initialisation starts.
+    recovery
+        The coarse-to-fine tracker used to re-initialise; ``None`` disables recovery.
+    min_confidence
+        Below this a frame is re-initialised (and, if that fails, reported lost).
+    predict
+        Start each frame from the damped constant-velocity prediction instead of the previous answer.
+    damping
+        Of the prediction (see :func:`predict_start`).
+    """
+
+    def __init__(
+        self,
+        tracker: Tracker,
+        *,
+        neutral: FaceParameters,
+        recovery: CoarseToFineTracker | None = None,
+        min_confidence: float = 0.3,
+        predict: bool = True,
+        damping: float = 0.5,
+    ) -> None:
+        if not 0.0 < min_confidence <= 1.0:
+            raise ValueError(f"min_confidence must be in (0, 1], got {min_confidence}")
+        self.tracker = tracker
+        self.recovery = recovery
+        self.neutral = neutral
+        self.min_confidence = min_confidence
+        self.predict = predict
+        self.damping = damping
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the stream: the next frame starts from the neutral posture."""
+        self._previous: FaceParameters | None = None
+        self._before: FaceParameters | None = None
+        self._last_good: FaceParameters | None = None
+
+    def _start(self) -> FaceParameters:
+        if self._previous is None:
+            return self._last_good or self.neutral
+        if self.predict:
+            return predict_start(self._previous, self._before, damping=self.damping)
+        return self._previous
+
+    def _recovery_starts(self) -> list[FaceParameters]:
+        starts = [self.neutral]
+        good = self._last_good
+        if good is not None:
+            starts = [
+                good,
+                FaceParameters(
+                    alpha=self.neutral.alpha, translation=good.translation, rotation=good.rotation
+                ),
+                self.neutral,
+            ]
+        return starts
+
+    def track(self, image: ArrayLike) -> StreamTrackResult:
+        """Track the next frame of the stream (RGB ``(height, width, 3)``)."""
+        frame = np.asarray(image)
+        result = self.tracker.track(frame, start=self._start())
+        evaluations = result.n_evaluations
+        reinitialised = recovered = False
+        if result.confidence < self.min_confidence and self.recovery is not None:
+            reinitialised = True
+            for start in self._recovery_starts():
+                candidate = self.recovery.track(frame, start=start)
+                evaluations += candidate.n_evaluations
+                if candidate.data_cost < result.data_cost:
+                    result = candidate
+                if candidate.confidence >= self.min_confidence:
+                    break  # good enough: spend no more of the frame's budget
+            recovered = result.confidence >= self.min_confidence
+        lost = result.confidence < self.min_confidence
+        if lost:
+            # Do not extrapolate from a lost answer: the next frame starts from the last good one.
+            self._previous = self._before = None
+        else:
+            self._before, self._previous = self._previous, result.parameters
+            self._last_good = result.parameters
+        return StreamTrackResult(
+            result=result,
+            reinitialised=reinitialised,
+            recovered=recovered,
+            lost=lost,
+            n_evaluations=evaluations,
+        )
+
+
+def stream_tracker(
+    model: SpeakerModel,
+    ladder: Mapping[str, LocalAppearance],
+    *,
+    neutral: FaceParameters,
+    solver: str = "lm",
+    min_confidence: float = 0.3,
+    predict: bool = True,
+) -> SequenceTracker:
+    """The product's stream tracker from the slots of :data:`TRACKING_LADDER`: la_lin at the
+    finest scale frame to frame, coarse-to-fine over all scales to re-initialise."""
+    missing = [slot for slot in TRACKING_LADDER if slot not in ladder]
+    if missing:
+        raise ValueError(f"tracking ladder lacks the appearance slots {missing}")
+    coarse_to_fine = sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
+    return SequenceTracker(
+        Tracker(model, ladder["la_lin"], solver=solver),
+        neutral=neutral,
+        recovery=CoarseToFineTracker(model, [ladder[s] for s in coarse_to_fine], solver=solver),
+        min_confidence=min_confidence,
+        predict=predict,
+    )

@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+
+from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
+from encoder.corpus import load_image
+from encoder.metrics import tracking_error
+from encoder.tracking.sequence import SequenceTracker, stream_tracker
+from encoder.tracking.tracker import FaceParameters, Tracker
+from service.modelling.build import build_geometric_model
+
+
+@pytest.fixture(scope="module")
+def product(small_demo_corpus):
+    corpus = small_demo_corpus
+    model, _ = build_geometric_model(corpus)
+    v = corpus.visemes
+    images = [load_image(p) for p in v.image_paths]
+    ladder = train_tracking_ladder(model=model, images=images, points=v.points, poses=v.poses, labels=v.labels)
+    alpha = known_parameters(model, v.points)
+    neutral = FaceParameters.from_pose(alpha[v.labels.index("neutral")], v.poses.mean(axis=0))
+    return corpus, model, ladder, neutral
+
+
+def error_of(model, seq, f, p):
+    return tracking_error(
+        X0=model.X0,
+        M_X=model.M_X,
+        alpha=p.alpha,
+        translation=p.translation,
+        rotation=p.rotation,
+        points_head=seq.points[f],
+        pose=seq.poses[f],
+    )
+
+
+def test_ladder_shares_one_point_selection_across_scales(product):
+    _, _, ladder, _ = product
+    assert set(ladder) == set(TRACKING_LADDER)
+    for slot, sigma in TRACKING_LADDER.items():
+        assert ladder[slot].sigma0 == sigma
+        np.testing.assert_array_equal(ladder[slot].point_indices, ladder["la_lin"].point_indices)
+
+
+def test_stream_flags_black_frames_lost_and_recovers_within_three_frames(product):
+    corpus, model, ladder, neutral = product
+    seq = corpus.sequence("headmotion")
+    tracker = stream_tracker(model, ladder, neutral=neutral)
+    black = {4, 5}
+    frames = []
+    for f, path in enumerate(seq.frame_paths):
+        image = load_image(path)
+        frames.append(tracker.track(np.zeros_like(image) if f in black else image))
+    errors = [error_of(model, seq, f, r.parameters) for f, r in enumerate(frames)]
+    for f in black:
+        assert frames[f].reinitialised and frames[f].lost and not frames[f].recovered
+        assert frames[f].n_evaluations > frames[f].result.n_evaluations  # the re-initialisation's too
+    assert all(not r.lost for f, r in enumerate(frames) if f not in black)
+    assert max(errors[f] for f in range(4)) < 0.3, errors
+    # Back under 0.3 cm within three frames of the image returning, and staying there.
+    assert min(errors[6:9]) < 0.3, errors
+    assert max(errors[9:]) < 0.3, errors
+
+
+def test_reinitialisation_recovers_a_frame_that_starts_far_away(product):
+    corpus, model, ladder, neutral = product
+    seq = corpus.sequence("headmotion")
+    far = FaceParameters(
+        alpha=neutral.alpha,
+        translation=np.asarray(neutral.translation) + [0.8, -0.5, 0.0],
+        rotation=np.asarray(neutral.rotation) + np.radians([4.0, -3.0, 0.0]),
+    )
+    image = load_image(seq.frame_paths[3])
+    plain = Tracker(model, ladder["la_lin"], solver="lm").track(image, start=far)
+    assert plain.confidence < 0.3  # the fine scale alone does not get there from this start
+    tracker = stream_tracker(model, ladder, neutral=far)
+    result = tracker.track(image)
+    assert result.reinitialised and result.recovered and not result.lost
+    assert error_of(model, seq, 3, result.parameters) < 0.3
+
+
+def test_stream_tracker_needs_every_ladder_slot_and_a_sane_threshold(product):
+    _, model, ladder, neutral = product
+    with pytest.raises(ValueError, match="la_lin_sigma12"):
+        stream_tracker(model, {k: v for k, v in ladder.items() if k != "la_lin_sigma12"}, neutral=neutral)
+    with pytest.raises(ValueError, match="min_confidence"):
+        SequenceTracker(Tracker(model, ladder["la_lin"], solver="lm"), neutral=neutral, min_confidence=0.0)
