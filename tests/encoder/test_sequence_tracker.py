@@ -15,7 +15,9 @@ def product(small_demo_corpus):
     model, _ = build_geometric_model(corpus)
     v = corpus.visemes
     images = [load_image(p) for p in v.image_paths]
-    ladder = train_tracking_ladder(model=model, images=images, points=v.points, poses=v.poses, labels=v.labels)
+    ladder = train_tracking_ladder(
+        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
+    )
     alpha = known_parameters(model, v.points)
     neutral = FaceParameters.from_pose(alpha[v.labels.index("neutral")], v.poses.mean(axis=0))
     return corpus, model, ladder, neutral
