@@ -708,6 +708,7 @@ def unpack_corpus_archive(
     max_members: int = MAX_ARCHIVE_MEMBERS,
     max_bytes: int = MAX_ARCHIVE_BYTES,
     max_ratio: int = MAX_COMPRESSION_RATIO,
+    label: str | None = None,
 ) -> Path:
     """Safely unpack a zip or tar (optionally gzip/bzip2/xz) corpus archive, then validate it.
 
@@ -716,7 +717,8 @@ def unpack_corpus_archive(
     ``max_members`` entries, more than ``max_bytes`` unpacked (counted while reading, not from the
     headers) or more than ``max_ratio`` times the archive's size (at least 1 MiB) are refused.
     The corpus is unpacked into ``<destination>.partial`` and renamed into place only once
-    :func:`read_corpus` accepts it.
+    :func:`read_corpus` accepts it. Error messages name the archive ``label`` (default: its file
+    name).
 
     Returns
     -------
@@ -727,8 +729,10 @@ def unpack_corpus_archive(
     CorpusError
         The archive is not a zip or tar, is unsafe, too large, or holds an invalid corpus.
     """
+    import lzma
     import tarfile
     import zipfile
+    import zlib
 
     source = Path(archive)
     target = Path(destination)
@@ -739,16 +743,17 @@ def unpack_corpus_archive(
     tmp.mkdir(parents=True)
     compressed = source.stat().st_size
     budget = [max_bytes, max_members]
+    name_of_source = label or source.name
 
     def place(name: str) -> Path | None:
         parts = [p for p in name.replace("\\", "/").split("/") if p not in ("", ".")]
         if not parts:
             return None
         if name.startswith(("/", "\\")) or ".." in parts or ":" in parts[0]:
-            raise CorpusError(f"{source.name}: member {name!r} leaves the corpus folder")
+            raise CorpusError(f"{name_of_source}: member {name!r} leaves the corpus folder")
         budget[1] -= 1
         if budget[1] < 0:
-            raise CorpusError(f"{source.name}: more than {max_members} members")
+            raise CorpusError(f"{name_of_source}: more than {max_members} members")
         return tmp.joinpath(*parts)
 
     def copy(stream: Any, path: Path) -> None:
@@ -757,9 +762,9 @@ def unpack_corpus_archive(
             while chunk := stream.read(1 << 20):
                 budget[0] -= len(chunk)
                 if budget[0] < 0:
-                    raise CorpusError(f"{source.name}: unpacks to more than {max_bytes} bytes")
+                    raise CorpusError(f"{name_of_source}: unpacks to more than {max_bytes} bytes")
                 if max_bytes - budget[0] > max_ratio * max(compressed, 1 << 20):
-                    raise CorpusError(f"{source.name}: compression ratio above {max_ratio} (archive bomb)")
+                    raise CorpusError(f"{name_of_source}: compression ratio above {max_ratio} (archive bomb)")
                 out.write(chunk)
 
     try:
@@ -771,7 +776,7 @@ def unpack_corpus_archive(
                     if path is None or info.is_dir():
                         continue
                     if mode and (mode & 0o170000) not in (0, 0o100000):
-                        raise CorpusError(f"{source.name}: member {info.filename!r} is not a regular file")
+                        raise CorpusError(f"{name_of_source}: member {info.filename!r} is not a regular file")
                     with zf.open(info) as stream:
                         copy(stream, path)
         elif tarfile.is_tarfile(source):
@@ -781,14 +786,14 @@ def unpack_corpus_archive(
                     if path is None or member.isdir():
                         continue
                     if not member.isfile():
-                        raise CorpusError(f"{source.name}: member {member.name!r} is not a regular file")
+                        raise CorpusError(f"{name_of_source}: member {member.name!r} is not a regular file")
                     extracted = tf.extractfile(member)
                     if extracted is None:
-                        raise CorpusError(f"{source.name}: member {member.name!r} cannot be read")
+                        raise CorpusError(f"{name_of_source}: member {member.name!r} cannot be read")
                     with extracted:
                         copy(extracted, path)
         else:
-            raise CorpusError(f"{source.name}: not a zip or tar archive")
+            raise CorpusError(f"{name_of_source}: not a zip or tar archive")
         entries = list(tmp.iterdir())
         root = tmp
         if not (tmp / "manifest.json").exists() and len(entries) == 1 and entries[0].is_dir():
@@ -805,8 +810,18 @@ def unpack_corpus_archive(
     except CorpusError:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    except (OSError, EOFError, RuntimeError, NotImplementedError, ValueError) as exc:
+    except (
+        OSError,
+        EOFError,
+        RuntimeError,
+        NotImplementedError,
+        ValueError,
+        zipfile.BadZipFile,
+        tarfile.TarError,
+        zlib.error,
+        lzma.LZMAError,
+    ) as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, FileExistsError):
             raise
-        raise CorpusError(f"{source.name}: corrupt archive ({exc})") from None
+        raise CorpusError(f"{name_of_source}: corrupt archive ({exc})") from None

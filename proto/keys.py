@@ -1,0 +1,76 @@
+"""zenoh key expressions: the one place where facecodec names them.
+
+Every key starts with ``facecodec/<tenant>/`` so that zenoh's access control at the router can
+confine a tenant's sessions to ``facecodec/<tenant>/**``.
+
+============================================  ===============================================
+``facecodec/<tenant>/models/<speaker>/<ver>``  queryable (service): artifact bytes of a version
+``facecodec/<tenant>/models/<speaker>/current`` queryable (service): the current version's bytes
+``facecodec/<tenant>/service/<instance>``      liveliness token of a running service
+``facecodec/<tenant>/rooms/<room>/<speaker>/…`` meetings (encoder/decoder issue)
+============================================  ===============================================
+
+Tenants, speakers and rooms are names of 1-64 characters from ``a-z 0-9 _ -`` starting with a
+letter or digit (:func:`check_name`): never a ``/``, ``*``, ``$``, ``?`` or ``#``, so a name can
+never widen a key expression. Model versions are 64 lower-case hex digits (the artifact's
+version id). The service's own liveliness token lives under the reserved tenant ``_service``
+(``facecodec/_service/<instance>``) because it serves every tenant.
+"""
+
+from __future__ import annotations
+
+import re
+
+__all__ = [
+    "ROOT",
+    "CURRENT",
+    "MODELS_QUERYABLE",
+    "SERVICE_LIVELINESS",
+    "check_name",
+    "model_key",
+    "parse_model_key",
+    "service_liveliness_key",
+]
+
+ROOT = "facecodec"
+CURRENT = "current"
+_NAME = re.compile(r"[a-z0-9][a-z0-9_-]{0,63}")
+_VERSION = re.compile(r"[0-9a-f]{64}")
+#: What the service declares its model queryable on.
+MODELS_QUERYABLE = f"{ROOT}/*/models/*/*"
+#: What clients watch to know a service is up.
+SERVICE_LIVELINESS = f"{ROOT}/_service/*"
+
+
+def check_name(value: str, *, what: str = "name") -> str:
+    """``value`` when it is a valid tenant, speaker or room name; ``ValueError`` naming it otherwise."""
+    if not isinstance(value, str) or not _NAME.fullmatch(value):
+        raise ValueError(
+            f"{what} {value!r}: expected 1-64 characters from a-z 0-9 _ -, starting with a letter or digit"
+        )
+    return value
+
+
+def model_key(tenant: str, speaker: str, version: str = CURRENT) -> str:
+    """The key of one model version (or of ``current``)."""
+    check_name(tenant, what="tenant")
+    check_name(speaker, what="speaker")
+    if version != CURRENT and not _VERSION.fullmatch(version):
+        raise ValueError(f"model version {version!r}: expected 64 hex digits or {CURRENT!r}")
+    return f"{ROOT}/{tenant}/models/{speaker}/{version}"
+
+
+def parse_model_key(key: str) -> tuple[str, str, str]:
+    """``(tenant, speaker, version)`` of a concrete model key; ``ValueError`` if it is not one."""
+    parts = key.split("/")
+    if len(parts) != 5 or parts[0] != ROOT or parts[2] != "models":
+        raise ValueError(f"not a model key: {key!r}")
+    _, tenant, _, speaker, version = parts
+    model_key(tenant, speaker, version)  # validates every part
+    return tenant, speaker, version
+
+
+def service_liveliness_key(instance: str) -> str:
+    """The liveliness token of one service instance."""
+    check_name(instance, what="service instance")
+    return f"{ROOT}/_service/{instance}"

@@ -1,0 +1,121 @@
+"""``facecodec-service``: run the enrolment service with uvicorn.
+
+The admin key comes from ``--admin-key-file``, else ``FACECODEC_ADMIN_KEY_FILE``, else
+``FACECODEC_ADMIN_KEY``; a missing or trivially weak key refuses to start unless ``--dev``, which
+generates one and prints it. ``DATABASE_URL`` (or ``--database-url``) selects PostgreSQL instead
+of SQLite in the data directory. This module is the only one that reads the environment.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+from service.settings import (
+    ServiceSettings,
+    WeakAdminKeyError,
+    ZenohSettings,
+    check_admin_key,
+    development_admin_key,
+)
+
+log = logging.getLogger("facecodec.service")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="facecodec-service", description="facecodec enrolment service (REST + zenoh)"
+    )
+    p.add_argument(
+        "--data-dir", type=Path, default=Path("data/service"), help="database, blobs (default data/service)"
+    )
+    p.add_argument("--host", default="127.0.0.1", help="HTTP listen address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8750, help="HTTP port (default 8750)")
+    p.add_argument("--admin-key-file", type=Path, help="file holding the admin key (one line)")
+    p.add_argument(
+        "--database-url", help="SQLAlchemy URL (default: SQLite in the data dir; env DATABASE_URL)"
+    )
+    p.add_argument("--dev", action="store_true", help="development: accept a weak admin key, or generate one")
+    p.add_argument("--workers", type=int, default=2, help="concurrent model builds (default 2)")
+    p.add_argument("--queue-size", type=int, default=8, help="builds that may wait (default 8)")
+    p.add_argument("--max-upload-mb", type=int, default=512, help="corpus upload limit in MiB (default 512)")
+    p.add_argument(
+        "--zenoh-mode", choices=("peer", "client", "router"), default="peer", help="zenoh session mode"
+    )
+    p.add_argument(
+        "--zenoh-listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)"
+    )
+    p.add_argument(
+        "--zenoh-connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)"
+    )
+    p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
+    p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    return p
+
+
+def _admin_key(args: argparse.Namespace) -> str | None:
+    path = args.admin_key_file or (
+        Path(os.environ["FACECODEC_ADMIN_KEY_FILE"]) if os.environ.get("FACECODEC_ADMIN_KEY_FILE") else None
+    )
+    if path is not None:
+        try:
+            return path.read_text(encoding="utf-8").strip()
+        except OSError as exc:
+            raise WeakAdminKeyError(f"cannot read the admin key file {path}: {exc.strerror}") from None
+    return os.environ.get("FACECODEC_ADMIN_KEY") or None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        key = _admin_key(args)
+        if args.dev:
+            if not key:
+                key = development_admin_key()
+                print(
+                    f"facecodec-service: --dev without an admin key; generated one: {key}",
+                    file=sys.stderr,
+                    flush=True,
+                )
+        else:
+            check_admin_key(key)
+        assert key is not None
+        zenoh = None
+        if not args.no_zenoh:
+            zenoh = ZenohSettings(
+                mode=args.zenoh_mode, listen=tuple(args.zenoh_listen), connect=tuple(args.zenoh_connect)
+            )
+        settings = ServiceSettings(
+            data_dir=args.data_dir,
+            admin_key=key,
+            database_url=args.database_url or os.environ.get("DATABASE_URL") or None,
+            dev=args.dev,
+            max_upload_bytes=args.max_upload_mb << 20,
+            workers=args.workers,
+            queue_size=args.queue_size,
+            zenoh=zenoh,
+            instance=args.instance,
+        )
+    except (WeakAdminKeyError, ValueError) as exc:
+        print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)
+        return 2
+
+    import uvicorn
+
+    from service.api import create_app
+
+    uvicorn.run(
+        create_app(settings), host=args.host, port=args.port, log_level=args.log_level, access_log=False
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,96 @@
+"""Model distribution over zenoh: a queryable answering model keys with artifact bytes, and a
+liveliness token while the service is up (key expressions: :mod:`proto.keys`).
+
+The zenoh side trusts its network: anyone who can reach the session may fetch any tenant's
+models. Confining a tenant to ``facecodec/<tenant>/**`` is the router's access control, configured
+in the deployment (see README).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from proto.keys import MODELS_QUERYABLE, model_key, parse_model_key, service_liveliness_key
+from service.metrics import Metrics
+from service.settings import ZenohSettings
+from service.store import NotFoundError, Store
+
+__all__ = ["MODEL_ENCODING", "ModelDistributor"]
+
+MODEL_ENCODING = "application/vnd.facecodec.model+zip"
+log = logging.getLogger("facecodec.service.zenoh")
+
+
+class ModelDistributor:
+    """Serves ``facecodec/<tenant>/models/<speaker>/<version|current>`` from ``store``."""
+
+    def __init__(
+        self, store: Store, settings: ZenohSettings, *, instance: str, metrics: Metrics | None = None
+    ) -> None:
+        self.store = store
+        self.settings = settings
+        self.instance = instance
+        self.metrics = metrics
+        self._session: Any = None
+        self._queryable: Any = None
+        self._token: Any = None
+
+    def start(self) -> None:
+        import zenoh
+
+        from decoder.transport import zenoh_config
+
+        conf = zenoh_config(
+            mode=self.settings.mode, listen=self.settings.listen, connect=self.settings.connect
+        )
+        self._session = zenoh.open(conf)
+        try:
+            self._queryable = self._session.declare_queryable(MODELS_QUERYABLE, self._on_query)
+            self._token = self._session.liveliness().declare_token(service_liveliness_key(self.instance))
+        except BaseException:
+            self._session.close()
+            self._session = None
+            raise
+
+    def close(self) -> None:
+        for thing in (self._token, self._queryable):
+            if thing is not None:
+                thing.undeclare()
+        if self._session is not None:
+            self._session.close()
+        self._session = self._queryable = self._token = None
+
+    def _count(self, outcome: str) -> None:
+        if self.metrics is not None:
+            self.metrics.zenoh_query(outcome)
+
+    def _on_query(self, query: Any) -> None:
+        with query:
+            key = str(query.key_expr)
+            try:
+                tenant, speaker, version = parse_model_key(key)
+            except ValueError as exc:
+                self._count("bad_key")
+                query.reply_err(
+                    f"{exc}; ask for a concrete key facecodec/<tenant>/models/<speaker>/<version|current>"
+                )
+                return
+            try:
+                record, data = self.store.read_model(tenant, speaker, version)
+            except NotFoundError as exc:
+                self._count("not_found")
+                query.reply_err(str(exc))
+                return
+            except Exception:
+                log.exception("zenoh model query %s failed", key)
+                self._count("error")
+                query.reply_err("the service could not read this model")
+                return
+            self._count("ok")
+            query.reply(
+                model_key(tenant, speaker, version),
+                data,
+                encoding=MODEL_ENCODING,
+                attachment=record.version_id.encode("ascii"),
+            )

@@ -1,0 +1,262 @@
+"""The whole speaker-model build the service runs for an enrolment: geometry, appearance, quality.
+
+:func:`build_speaker_model` turns a validated :class:`~encoder.corpus.EnrolmentCorpus` and its
+decoded viseme images into a :class:`~proto.artifact.SpeakerModel` carrying
+
+- the guided-PCA geometry (paper section 2, :func:`build_geometric_model`);
+- the appearance slots the product uses: the tracking ladder ``la_lin``, ``la_lin_sigma6``,
+  ``la_lin_sigma12`` (encoder) and ``tex_lin`` (decoder re-synthesis; its ``I0`` is tex_cst);
+- ``metadata["quality"]``: the :class:`QualityReport`, and ``metadata["neutral_pose"]``, the
+  mean enrolment pose, where tracking starts.
+
+A build whose report falls below :data:`QUALITY_THRESHOLDS` raises :class:`BuildQualityError`
+naming every failed figure, rather than producing a model that tracks badly. Pure computation:
+progress and cancellation come in as callbacks, no I/O here.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
+from encoder.appearance.training import train_on_visemes, train_tracking_ladder
+from encoder.corpus import EnrolmentCorpus
+from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
+from encoder.tracking.tracker import FaceParameters, Tracker
+from proto.artifact import SpeakerModel
+from service.modelling.build import build_geometric_model
+
+__all__ = [
+    "BuildCancelledError",
+    "BuildQualityError",
+    "QUALITY_THRESHOLDS",
+    "QualityReport",
+    "build_speaker_model",
+]
+
+SPEAKER_BUILDER_VERSION = "speaker-1"
+
+#: Documented in docs/service.md. Demo speaker figures for scale: 0.974, 0.038 cm, 0.17 cm.
+QUALITY_THRESHOLDS: dict[str, float] = {
+    "min_variance_explained": 0.90,
+    "max_held_out_rms_cm": 0.10,
+    "max_appearance_fit_rms_cm": 0.25,
+}
+HELD_OUT_FOLDS = 5
+
+Progress = Callable[[str, float], None]
+
+
+class BuildCancelledError(RuntimeError):
+    """The build was cancelled between two steps."""
+
+
+class BuildQualityError(ValueError):
+    """The model's quality report falls below the thresholds; ``report`` says by how much."""
+
+    def __init__(self, reasons: Sequence[str], report: QualityReport) -> None:
+        super().__init__("; ".join(reasons))
+        self.reasons = tuple(reasons)
+        self.report = report
+
+
+@dataclass(frozen=True, slots=True)
+class QualityReport:
+    """Quality figures of one build (all errors are RMS 3D errors over all model points, cm).
+
+    Attributes
+    ----------
+    parameter_names, variance_explained_per_parameter
+        The guided steps and the fraction of the viseme variance each one adds.
+    variance_explained
+        Their total.
+    training_rms_cm
+        Reconstruction of the training visemes by least squares: the oracle floor on them.
+    held_out_rms_cm
+        Mean reconstruction error of visemes left out of the build (``HELD_OUT_FOLDS``-fold).
+    appearance_fit_rms_cm, appearance_fit_max_cm
+        la_lin tracking (LM, pose free, from the neutral posture at the image's pose) of every
+        fifth enrolment image: whether the appearance model finds the face it was trained on.
+    appearance_training_cost
+        la_lin's data term at the known parameters (its confidence reference).
+    sequence_oracle_floor_cm
+        Oracle floor on each corpus sequence with complete ground truth.
+    """
+
+    parameter_names: tuple[str, ...]
+    variance_explained_per_parameter: tuple[float, ...]
+    variance_explained: float
+    training_rms_cm: float
+    held_out_rms_cm: float
+    appearance_fit_rms_cm: float
+    appearance_fit_max_cm: float
+    appearance_training_cost: float
+    sequence_oracle_floor_cm: dict[str, float]
+    n_visemes: int
+
+    def failures(self, thresholds: dict[str, float] = QUALITY_THRESHOLDS) -> list[str]:
+        """The reasons this report fails ``thresholds`` (empty when it passes)."""
+        out = []
+        if self.variance_explained < thresholds["min_variance_explained"]:
+            out.append(
+                f"the geometric model explains {self.variance_explained:.1%} of the viseme variance, "
+                f"below {thresholds['min_variance_explained']:.0%}"
+            )
+        if not self.held_out_rms_cm <= thresholds["max_held_out_rms_cm"]:
+            out.append(
+                f"held-out viseme reconstruction error {self.held_out_rms_cm:.3f} cm exceeds "
+                f"{thresholds['max_held_out_rms_cm']} cm"
+            )
+        if not self.appearance_fit_rms_cm <= thresholds["max_appearance_fit_rms_cm"]:
+            out.append(
+                f"la_lin tracks its own enrolment images at {self.appearance_fit_rms_cm:.3f} cm, "
+                f"above {thresholds['max_appearance_fit_rms_cm']} cm"
+            )
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        def r(x: float) -> float:
+            return round(float(x), 6)
+
+        return {
+            "parameter_names": list(self.parameter_names),
+            "variance_explained_per_parameter": [r(v) for v in self.variance_explained_per_parameter],
+            "variance_explained": r(self.variance_explained),
+            "training_rms_cm": r(self.training_rms_cm),
+            "oracle_floor_cm": r(self.training_rms_cm),
+            "held_out_rms_cm": r(self.held_out_rms_cm),
+            "appearance_fit_rms_cm": r(self.appearance_fit_rms_cm),
+            "appearance_fit_max_cm": r(self.appearance_fit_max_cm),
+            "appearance_training_cost": r(self.appearance_training_cost),
+            "sequence_oracle_floor_cm": {k: r(v) for k, v in self.sequence_oracle_floor_cm.items()},
+            "n_visemes": self.n_visemes,
+            "thresholds": dict(QUALITY_THRESHOLDS),
+        }
+
+
+def _held_out_rms(corpus: EnrolmentCorpus) -> float:
+    n = len(corpus.visemes.labels)
+    folds = np.arange(n) % HELD_OUT_FOLDS
+    errors: list[float] = []
+    for fold in range(HELD_OUT_FOLDS):
+        test = np.flatnonzero(folds == fold)
+        train = np.flatnonzero(folds != fold)
+        model, _ = build_geometric_model(corpus, viseme_indices=list(train))
+        truth = corpus.visemes.points[test]
+        alpha = fit_alpha_least_squares(X0=model.X0, M_X=model.M_X, shape=truth)
+        rebuilt = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha)
+        errors.extend(np.atleast_1d(rms_3d_error(rebuilt, truth)).tolist())
+    return float(np.mean(errors))
+
+
+def build_speaker_model(
+    corpus: EnrolmentCorpus,
+    images: Sequence[ArrayLike],
+    *,
+    progress: Progress | None = None,
+    cancelled: Callable[[], bool] | None = None,
+    thresholds: dict[str, float] = QUALITY_THRESHOLDS,
+) -> tuple[SpeakerModel, QualityReport]:
+    """Build the speaker model of an enrolment.
+
+    Parameters
+    ----------
+    corpus
+        A validated corpus.
+    images
+        Its viseme images, decoded RGB ``(height, width, 3)`` uint8, in viseme order.
+    progress
+        Called as ``progress(stage, fraction)`` with ``fraction`` in [0, 1] at each step.
+    cancelled
+        Polled between steps; when it returns true the build stops with
+        :class:`BuildCancelledError`.
+    thresholds
+        Quality thresholds (default :data:`QUALITY_THRESHOLDS`).
+
+    Raises
+    ------
+    BuildQualityError
+        The model falls below ``thresholds``.
+    BuildCancelledError
+        ``cancelled()`` became true.
+    """
+    v = corpus.visemes
+    if len(images) != len(v.labels):
+        raise ValueError(f"images: expected {len(v.labels)} viseme images, got {len(images)}")
+
+    def step(stage: str, fraction: float) -> None:
+        if cancelled is not None and cancelled():
+            raise BuildCancelledError(f"cancelled before {stage}")
+        if progress is not None:
+            progress(stage, fraction)
+
+    step("geometry", 0.05)
+    model, geometry = build_geometric_model(corpus)
+    step("held-out reconstruction", 0.15)
+    held_out = _held_out_rms(corpus)
+    step("appearance: tracking ladder", 0.25)
+    ladder = train_tracking_ladder(
+        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
+    )
+    step("appearance: texture", 0.7)
+    texture = train_on_visemes(
+        "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
+    )
+    step("appearance fit", 0.8)
+    neutral_alpha = np.asarray(model.metadata["neutral_alpha"], dtype=np.float64)
+    tracker = Tracker(model, ladder["la_lin"], solver="lm")
+    fit: list[float] = []
+    for i in range(0, len(v.labels), 5):
+        start = FaceParameters.from_pose(neutral_alpha, v.poses[i])
+        p = tracker.track(images[i], start=start).parameters
+        fit.append(
+            tracking_error(
+                X0=model.X0,
+                M_X=model.M_X,
+                alpha=p.alpha,
+                translation=p.translation,
+                rotation=p.rotation,
+                points_head=v.points[i],
+                pose=v.poses[i],
+            )
+        )
+    step("oracle floor", 0.9)
+    floors: dict[str, float] = {}
+    for seq in corpus.sequences:
+        if np.all(np.isfinite(seq.points)):
+            rms, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
+            floors[seq.name] = float(np.mean(rms))
+    cumulative = np.asarray(geometry.variance_explained, dtype=np.float64)
+    per_parameter: NDArray[np.float64] = np.diff(np.concatenate([[0.0], cumulative]))
+    report = QualityReport(
+        parameter_names=geometry.parameter_names,
+        variance_explained_per_parameter=tuple(float(x) for x in per_parameter),
+        variance_explained=float(cumulative[-1]),
+        training_rms_cm=geometry.training_rms_cm,
+        held_out_rms_cm=held_out,
+        appearance_fit_rms_cm=float(np.mean(fit)),
+        appearance_fit_max_cm=float(np.max(fit)),
+        appearance_training_cost=float(ladder["la_lin"].training_cost),
+        sequence_oracle_floor_cm=floors,
+        n_visemes=len(v.labels),
+    )
+    reasons = report.failures(thresholds)
+    if reasons:
+        raise BuildQualityError(reasons, report)
+    step("packaging", 0.95)
+    slots = {name: app.to_slot() for name, app in ladder.items()}
+    slots["tex_lin"] = texture.to_slot()
+    metadata = dict(model.metadata)
+    metadata.update(
+        {
+            "builder": SPEAKER_BUILDER_VERSION,
+            "quality": report.to_dict(),
+            "neutral_pose": [round(float(x), 9) for x in np.asarray(v.poses).mean(axis=0)],
+        }
+    )
+    return replace(model, appearance=slots, metadata=metadata), report

@@ -1,0 +1,89 @@
+"""The HTTP edge's request and response bodies (pydantic; nowhere else in the code base)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+NAME_PATTERN = r"^[a-z0-9][a-z0-9_-]{0,63}$"
+VERSION_PATTERN = r"^([0-9a-f]{64}|current)$"
+Name = Annotated[
+    str, Field(pattern=NAME_PATTERN, description="1-64 of a-z 0-9 _ -, starting with a letter or digit")
+]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class TenantCreate(Strict):
+    name: Name
+
+
+class Tenant(Strict):
+    name: str
+    created_at: float
+
+
+class KeyIssued(Strict):
+    id: str
+    tenant: str
+    key: str = Field(description="The bearer token; shown once, stored only as a hash")
+    created_at: float
+
+
+class Key(Strict):
+    id: str
+    tenant: str
+    created_at: float
+    revoked_at: float | None
+
+
+class SpeakerCreate(Strict):
+    name: Name
+
+
+class Speaker(Strict):
+    name: str
+    created_at: float
+    current_version: str | None
+
+
+class Job(Strict):
+    id: str
+    speaker: str
+    state: str = Field(description="queued, running, succeeded, failed or cancelled")
+    stage: str
+    percent: float
+    error: str | None
+    version_id: str | None
+    report: dict[str, Any] | None
+    log: str
+    created_at: float
+    updated_at: float
+
+
+class Model(Strict):
+    version_id: str
+    sha256: str = Field(description="sha256 of the artifact bytes")
+    size_bytes: int
+    created_at: float
+    current: bool
+    job_id: str | None
+    report: dict[str, Any]
+
+
+class CurrentVersion(Strict):
+    version_id: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
+class Health(Strict):
+    status: str
+    database: bool
+    zenoh: bool
+    queued_builds: int
+
+
+class Problem(Strict):
+    detail: str

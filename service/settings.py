@@ -1,0 +1,106 @@
+"""Service settings: one frozen value built by the command line (``service/cli.py``), the only
+place that reads the environment. Everything else receives a :class:`ServiceSettings`."""
+
+from __future__ import annotations
+
+import secrets
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = [
+    "ServiceSettings",
+    "WeakAdminKeyError",
+    "ZenohSettings",
+    "check_admin_key",
+    "development_admin_key",
+]
+
+MIN_ADMIN_KEY_CHARS = 32
+MIN_DISTINCT_CHARS = 12
+_TRIVIAL = ("password", "changeme", "admin", "secret", "facecodec", "letmein", "123456", "qwerty")
+
+
+class WeakAdminKeyError(ValueError):
+    """The admin key is missing or trivially weak."""
+
+
+def check_admin_key(key: str | None) -> str:
+    """``key`` if it is acceptable as the admin key; :class:`WeakAdminKeyError` saying why not."""
+    if not key:
+        raise WeakAdminKeyError(
+            "no admin key: set FACECODEC_ADMIN_KEY or FACECODEC_ADMIN_KEY_FILE, or pass --admin-key-file "
+            "(generate one with: python -c 'import secrets; print(secrets.token_urlsafe(32))')"
+        )
+    if len(key) < MIN_ADMIN_KEY_CHARS:
+        raise WeakAdminKeyError(
+            f"the admin key is {len(key)} characters long; at least {MIN_ADMIN_KEY_CHARS} are needed"
+        )
+    if len(set(key)) < MIN_DISTINCT_CHARS:
+        raise WeakAdminKeyError(
+            f"the admin key uses only {len(set(key))} distinct characters; "
+            f"at least {MIN_DISTINCT_CHARS} are needed"
+        )
+    lowered = key.lower()
+    for word in _TRIVIAL:
+        if word in lowered:
+            raise WeakAdminKeyError(f"the admin key contains the guessable word {word!r}")
+    return key
+
+
+def development_admin_key() -> str:
+    """A random admin key for ``--dev`` runs without one."""
+    return secrets.token_urlsafe(32)
+
+
+@dataclass(frozen=True, slots=True)
+class ZenohSettings:
+    """Where the service's zenoh session connects or listens (explicit endpoints only)."""
+
+    mode: str = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceSettings:
+    """Everything the service needs to run.
+
+    Attributes
+    ----------
+    data_dir
+        SQLite database, blobs and job working directories.
+    admin_key
+        The admin bearer token (checked by :func:`check_admin_key` unless ``dev``).
+    database_url
+        SQLAlchemy URL; ``None`` for SQLite in ``data_dir``.
+    dev
+        Development mode: a weak or generated admin key is accepted.
+    max_upload_bytes, max_unpacked_bytes, max_archive_members
+        Corpus upload limits.
+    workers, queue_size
+        Concurrent builds and waiting jobs.
+    zenoh
+        Model distribution over zenoh; ``None`` disables it.
+    instance
+        This service's name in its liveliness token.
+    """
+
+    data_dir: Path
+    admin_key: str = field(repr=False)
+    database_url: str | None = field(default=None, repr=False)
+    dev: bool = False
+    max_upload_bytes: int = 512 << 20
+    max_unpacked_bytes: int = 2 << 30
+    max_archive_members: int = 20_000
+    workers: int = 2
+    queue_size: int = 8
+    zenoh: ZenohSettings | None = None
+    instance: str = "main"
+
+    def __post_init__(self) -> None:
+        if not self.dev:
+            check_admin_key(self.admin_key)
+        elif not self.admin_key:
+            raise WeakAdminKeyError("an admin key is needed even with --dev (the CLI generates one)")
+        if self.max_upload_bytes < 1 or self.workers < 1 or self.queue_size < 1:
+            raise ValueError("max_upload_bytes, workers and queue_size must be positive")
