@@ -44,7 +44,9 @@ def parse_npy(raw: bytes, *, allowed_dtypes: Collection[str] = SAFE_DTYPES) -> N
         raise
     except Exception as exc:  # numpy raises ValueError, SyntaxError, EOFError, ... on bad headers
         raise NpyError(f"not a valid .npy header ({exc})") from None
-    if dtype.hasobject or dtype.str not in allowed_dtypes:
+    if dtype.hasobject:
+        raise NpyError(f"dtype {dtype.str} holds Python objects (a pickle), which are never loaded")
+    if dtype.str not in allowed_dtypes:
         raise NpyError(f"dtype {dtype.str} is not allowed")
     if not all(isinstance(n, int) and n >= 0 for n in shape):
         raise NpyError(f"bad shape {shape}")

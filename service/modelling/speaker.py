@@ -99,8 +99,11 @@ class QualityReport:
     sequence_oracle_floor_cm: dict[str, float]
     n_visemes: int
 
-    def failures(self, thresholds: dict[str, float] = QUALITY_THRESHOLDS) -> list[str]:
-        """The reasons this report fails ``thresholds`` (empty when it passes)."""
+    def failures(
+        self, thresholds: dict[str, float] = QUALITY_THRESHOLDS, *, appearance: bool = True
+    ) -> list[str]:
+        """The reasons this report fails ``thresholds`` (empty when it passes); the geometry
+        figures only without ``appearance``."""
         out = []
         if self.variance_explained < thresholds["min_variance_explained"]:
             out.append(
@@ -112,7 +115,7 @@ class QualityReport:
                 f"held-out viseme reconstruction error {self.held_out_rms_cm:.3f} cm exceeds "
                 f"{thresholds['max_held_out_rms_cm']} cm"
             )
-        if not self.appearance_fit_rms_cm <= thresholds["max_appearance_fit_rms_cm"]:
+        if appearance and not self.appearance_fit_rms_cm <= thresholds["max_appearance_fit_rms_cm"]:
             out.append(
                 f"la_lin tracks its own enrolment images at {self.appearance_fit_rms_cm:.3f} cm, "
                 f"above {thresholds['max_appearance_fit_rms_cm']} cm"
@@ -199,6 +202,28 @@ def build_speaker_model(
     model, geometry = build_geometric_model(corpus)
     step("held-out reconstruction", 0.15)
     held_out = _held_out_rms(corpus)
+    cumulative = np.asarray(geometry.variance_explained, dtype=np.float64)
+    per_parameter: NDArray[np.float64] = np.diff(np.concatenate([[0.0], cumulative]))
+
+    def report_with(fit: Sequence[float], training_cost: float, floors: dict[str, float]) -> QualityReport:
+        return QualityReport(
+            parameter_names=geometry.parameter_names,
+            variance_explained_per_parameter=tuple(float(x) for x in per_parameter),
+            variance_explained=float(cumulative[-1]),
+            training_rms_cm=geometry.training_rms_cm,
+            held_out_rms_cm=held_out,
+            appearance_fit_rms_cm=float(np.mean(fit)) if len(fit) else float("nan"),
+            appearance_fit_max_cm=float(np.max(fit)) if len(fit) else float("nan"),
+            appearance_training_cost=training_cost,
+            sequence_oracle_floor_cm=floors,
+            n_visemes=len(v.labels),
+        )
+
+    # Fail a bad geometry before spending time on appearance.
+    early = report_with([], float("nan"), {})
+    reasons = early.failures(thresholds, appearance=False)
+    if reasons:
+        raise BuildQualityError(reasons, early)
     step("appearance: tracking ladder", 0.25)
     ladder = train_tracking_ladder(
         model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
@@ -231,20 +256,7 @@ def build_speaker_model(
         if np.all(np.isfinite(seq.points)):
             rms, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
             floors[seq.name] = float(np.mean(rms))
-    cumulative = np.asarray(geometry.variance_explained, dtype=np.float64)
-    per_parameter: NDArray[np.float64] = np.diff(np.concatenate([[0.0], cumulative]))
-    report = QualityReport(
-        parameter_names=geometry.parameter_names,
-        variance_explained_per_parameter=tuple(float(x) for x in per_parameter),
-        variance_explained=float(cumulative[-1]),
-        training_rms_cm=geometry.training_rms_cm,
-        held_out_rms_cm=held_out,
-        appearance_fit_rms_cm=float(np.mean(fit)),
-        appearance_fit_max_cm=float(np.max(fit)),
-        appearance_training_cost=float(ladder["la_lin"].training_cost),
-        sequence_oracle_floor_cm=floors,
-        n_visemes=len(v.labels),
-    )
+    report = report_with(fit, float(ladder["la_lin"].training_cost), floors)
     reasons = report.failures(thresholds)
     if reasons:
         raise BuildQualityError(reasons, report)

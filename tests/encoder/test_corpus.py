@@ -122,7 +122,7 @@ def test_wrong_shape_nan_and_bad_array_files(corpus_dir):
     with pytest.raises(CorpusError, match="visemes/poses.npy: not a valid .npy array"):
         read_corpus(corpus_dir)
     np.save(corpus_dir / "visemes/poses.npy", np.array([{"a": 1}] * 12), allow_pickle=True)
-    with pytest.raises(CorpusError, match=r"dtype \|O is not allowed"):
+    with pytest.raises(CorpusError, match=r"dtype \|O holds Python objects \(a pickle\)"):
         read_corpus(corpus_dir)
 
 

@@ -41,7 +41,7 @@ def test_header_claiming_a_huge_shape_is_refused_without_allocating():
 
 
 def test_object_and_big_endian_arrays_are_refused():
-    with pytest.raises(NpyError, match=r"dtype \|O is not allowed"):
+    with pytest.raises(NpyError, match=r"dtype \|O holds Python objects \(a pickle\)"):
         parse_npy(npy(np.array([None, 1], dtype=object), allow_pickle=True))
     with pytest.raises(NpyError, match="dtype >f8 is not allowed"):
         parse_npy(npy(np.zeros(3, dtype=">f8")))

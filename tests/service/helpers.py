@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import shutil
 import socket
 import tarfile
@@ -38,13 +39,11 @@ def zip_folder(folder: Path, *, visemes_only: bool = True) -> bytes:
 
 
 def tar_folder(folder: Path) -> bytes:
+    """The whole corpus folder (sequences too) as a .tar.gz with one top folder."""
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w:gz") as tf:
         for path in sorted(folder.rglob("*")):
-            rel = path.relative_to(folder).as_posix()
-            if rel.startswith("sequences"):
-                continue
-            tf.add(path, arcname=f"corpus/{rel}", recursive=False)
+            tf.add(path, arcname=f"corpus/{path.relative_to(folder).as_posix()}", recursive=False)
     return buffer.getvalue()
 
 
@@ -70,4 +69,5 @@ def wait_for(predicate: Callable[[], object], *, timeout: float, interval: float
 
 
 def files_under(root: Path) -> list[Path]:
-    return sorted(p for p in root.rglob("*") if p.is_file())
+    """Every file below ``root`` (os.walk tolerates directories vanishing meanwhile)."""
+    return sorted(Path(d) / f for d, _, names in os.walk(root) for f in names)
