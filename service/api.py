@@ -29,7 +29,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Response, status
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import PlainTextResponse, StreamingResponse
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, PlainTextResponse, StreamingResponse
 
 from encoder.corpus import CorpusError, unpack_corpus_archive
 from service import schemas
@@ -587,6 +588,22 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             request.method, template, response.status_code, time.perf_counter() - started
         )
         return response
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's own handler echoes the offending input, and fails (500) when that input is
+        # bytes that are not UTF-8 (found by tests/service/test_fuzz.py). Say where and what
+        # is wrong, without echoing the input.
+        errors = [
+            {
+                "loc": [str(part) for part in e.get("loc", ())],
+                "msg": str(e.get("msg", "")),
+                "type": str(e.get("type", "")),
+            }
+            for e in exc.errors()
+        ]
+        detail = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors) or "invalid request"
+        return JSONResponse(status_code=422, content={"detail": detail, "errors": errors})
 
     app.include_router(admin)
     app.include_router(v1)
