@@ -129,12 +129,18 @@ def test_enrol_download_restart_and_delete(tmp_path, enrolment_zip):
         assert unchanged.status_code == 304 and unchanged.content == b""
         listed = c.get("/v1/speakers/demo-a/models", headers=tenant).json()
         assert [(m["version_id"], m["current"]) for m in listed] == [(parsed.version_id, True)]
-        assert c.put(
-            "/v1/speakers/demo-a/models/current", json={"version_id": "0" * 64}, headers=tenant
-        ).status_code == 404
-        assert c.put(
-            "/v1/speakers/demo-a/models/current", json={"version_id": parsed.version_id}, headers=tenant
-        ).json()["current_version"] == parsed.version_id
+        assert (
+            c.put(
+                "/v1/speakers/demo-a/models/current", json={"version_id": "0" * 64}, headers=tenant
+            ).status_code
+            == 404
+        )
+        assert (
+            c.put(
+                "/v1/speakers/demo-a/models/current", json={"version_id": parsed.version_id}, headers=tenant
+            ).json()["current_version"]
+            == parsed.version_id
+        )
         metrics = c.get("/metrics").text
         assert 'facecodec_builds_total{state="succeeded"} 1' in metrics
         assert "facecodec_speakers 1.0" in metrics
@@ -311,9 +317,13 @@ def test_oversized_uploads_and_wrong_content_types_are_refused(service):
     c.post("/v1/speakers", json={"name": "eve"}, headers=tenant)
     big = c.post("/v1/speakers/eve/enrolments", content=bytes((32 << 20) + 1), headers={**tenant, **ZIP})
     assert big.status_code == 413 and "limit" in big.json()["detail"]
-    typed = c.post("/v1/speakers/eve/enrolments", content=b"x", headers={**tenant, "Content-Type": "text/plain"})
+    typed = c.post(
+        "/v1/speakers/eve/enrolments", content=b"x", headers={**tenant, "Content-Type": "text/plain"}
+    )
     assert typed.status_code == 415
-    assert c.post("/v1/speakers/nobody/enrolments", content=b"x", headers={**tenant, **ZIP}).status_code == 404
+    assert (
+        c.post("/v1/speakers/nobody/enrolments", content=b"x", headers={**tenant, **ZIP}).status_code == 404
+    )
     assert_nothing_kept(service, tenant, "eve")
 
 

@@ -23,7 +23,9 @@ pytestmark = pytest.mark.slow
 
 JSON = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=20),
-    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4),
+    lambda children: (
+        st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=8), children, max_size=4)
+    ),
     max_leaves=12,
 )
 TEXT = st.text(alphabet=string.printable + "é/%.", max_size=70)
@@ -98,7 +100,12 @@ def fuzz_target(tmp_path_factory):
 def test_openapi_lists_every_route(fuzz_target):
     _, spec, operations, _ = fuzz_target
     paths = {p for _, p, _ in operations}
-    assert {"/v1/speakers", "/v1/speakers/{speaker}/enrolments", "/v1/jobs/{job_id}/events", "/metrics"} <= paths
+    assert {
+        "/v1/speakers",
+        "/v1/speakers/{speaker}/enrolments",
+        "/v1/jobs/{job_id}/events",
+        "/metrics",
+    } <= paths
 
 
 @settings(
@@ -118,7 +125,9 @@ def test_no_request_produces_a_server_error(fuzz_target, caplog, data):
         if not isinstance(value, str) or not value:
             value = "x"
         url = url.replace("{" + param["name"] + "}", quote(value, safe=""))
-    query = data.draw(st.dictionaries(st.sampled_from(["version", "limit", "x"]), TEXT, max_size=2), label="query")
+    query = data.draw(
+        st.dictionaries(st.sampled_from(["version", "limit", "x"]), TEXT, max_size=2), label="query"
+    )
     headers = dict(data.draw(st.sampled_from(credentials), label="credential"))
     body = op.get("requestBody", {}).get("content", {})
     kwargs: dict = {}
