@@ -1,0 +1,215 @@
+"""`make bench-service`: the enrolment service under uvicorn, measured from outside ->
+results/service.json.
+
+Starts ``facecodec-service`` (SQLite, loopback HTTP and zenoh ports, 2 build workers) in a
+subprocess and measures
+
+- ``enrol_build_s``: wall clock from the start of the upload of the demo speaker's visemes (zip)
+  to the job's ``succeeded``, polled every 0.1 s;
+- ``model_fetch_ms_p50`` (and p99) of the current model, over HTTP (one keep-alive connection)
+  and over zenoh (a peer session connected to the service's), 50 fetches each;
+- ``requests_per_s`` of ``GET /v1/speakers/{id}`` with 16 concurrent clients (threads with a
+  keep-alive connection each) for 5 s, in this same process: on 2 cores the clients compete with
+  the server for CPU, so this is a lower bound.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import io
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from decoder.transport import zenoh_config
+from encoder.demo.generate import ensure_demo_corpus
+from proto.keys import model_key
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def visemes_zip(folder: Path) -> bytes:
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["sequences"] = []
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as zf:
+        for path in sorted(folder.rglob("*")):
+            rel = path.relative_to(folder).as_posix()
+            if path.is_file() and rel != "manifest.json" and not rel.startswith("sequences/"):
+                zf.write(path, rel)
+        zf.writestr("manifest.json", json.dumps(manifest))
+    return buffer.getvalue()
+
+
+class Client:
+    def __init__(self, port: int, token: str) -> None:
+        self.conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+        self.auth = {"Authorization": f"Bearer {token}"}
+
+    def call(
+        self, method: str, path: str, body: bytes | None = None, ctype: str | None = None
+    ) -> tuple[int, bytes]:
+        headers = dict(self.auth)
+        if ctype:
+            headers["Content-Type"] = ctype
+        self.conn.request(method, path, body=body, headers=headers)
+        r = self.conn.getresponse()
+        return r.status, r.read()
+
+    def json(self, method: str, path: str, value: Any = None) -> Any:
+        status, body = self.call(
+            method, path, None if value is None else json.dumps(value).encode(), "application/json"
+        )
+        if status >= 300:
+            raise RuntimeError(f"{method} {path}: {status} {body[:200]!r}")
+        return json.loads(body) if body else None
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--data", type=Path, default=Path("data"))
+    parser.add_argument("--out", type=Path, default=Path("results/service.json"))
+    args = parser.parse_args()
+    corpus = ensure_demo_corpus(args.data, "demo-a")
+    upload = visemes_zip(Path(corpus.root))
+    http_port, zenoh_port = free_port(), free_port()
+    admin_key = secrets.token_urlsafe(32)
+    with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}
+        env["FACECODEC_ADMIN_KEY"] = admin_key
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "service",
+                "--data-dir",
+                str(Path(tmp) / "data"),
+                "--port",
+                str(http_port),
+                "--zenoh-listen",
+                f"tcp/127.0.0.1:{zenoh_port}",
+                "--log-level",
+                "warning",
+            ],
+            env=env,
+        )
+        try:
+            result = run(http_port, zenoh_port, admin_key, upload)
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=30)
+    result["upload_bytes"] = len(upload)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    fetch = result["model_fetch_ms_p50"]
+    print(
+        f"service: enrol+build {result['enrol_build_s']:.1f} s, model fetch p50 HTTP "
+        f"{fetch['http']:.1f} ms / zenoh {fetch['zenoh']:.1f} ms, "
+        f"{result['requests_per_s']:.0f} GET/s with 16 clients -> {args.out}"
+    )
+
+
+def run(http_port: int, zenoh_port: int, admin_key: str, upload: bytes) -> dict[str, Any]:
+    import zenoh
+
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            with socket.create_connection(("127.0.0.1", http_port), timeout=1):
+                break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise RuntimeError("the service did not start") from None
+            time.sleep(0.2)
+    admin = Client(http_port, admin_key)
+    admin.json("POST", "/v1/tenants", {"name": "bench"})
+    key = admin.json("POST", "/v1/tenants/bench/keys")["key"]
+    tenant = Client(http_port, key)
+    tenant.json("POST", "/v1/speakers", {"name": "demo-a"})
+
+    t0 = time.perf_counter()
+    status, body = tenant.call("POST", "/v1/speakers/demo-a/enrolments", upload, "application/zip")
+    if status != 202:
+        raise RuntimeError(f"enrolment refused: {status} {body[:300]!r}")
+    job = json.loads(body)["id"]
+    for _ in range(6000):  # bounded: 10 minutes
+        state = tenant.json("GET", f"/v1/jobs/{job}")
+        if state["state"] not in ("queued", "running"):
+            break
+        time.sleep(0.1)
+    enrol_build_s = time.perf_counter() - t0
+    if state["state"] != "succeeded":
+        raise RuntimeError(f"build {state['state']}: {state['error']}")
+
+    http_ms = []
+    for _ in range(50):
+        t = time.perf_counter()
+        status, artifact = tenant.call("GET", "/v1/speakers/demo-a/models/current")
+        http_ms.append(1000 * (time.perf_counter() - t))
+    zenoh_ms = []
+    with zenoh.open(zenoh_config(mode="peer", connect=[f"tcp/127.0.0.1:{zenoh_port}"])) as session:
+        time.sleep(0.5)
+        key_expr = model_key("bench", "demo-a", "current")
+        for _ in range(50):
+            t = time.perf_counter()
+            replies = [r for r in session.get(key_expr, timeout=10.0) if r.ok]
+            zenoh_ms.append(1000 * (time.perf_counter() - t))
+            if not replies or replies[0].ok.payload.to_bytes() != artifact:
+                raise RuntimeError("zenoh fetch returned a different model")
+
+    counts = [0] * 16
+    stop = threading.Event()
+
+    def hammer(i: int) -> None:
+        client = Client(http_port, key)
+        while not stop.is_set():
+            status, _ = client.call("GET", "/v1/speakers/demo-a")
+            if status != 200:
+                raise RuntimeError(f"GET speaker: {status}")
+            counts[i] += 1
+
+    threads = [threading.Thread(target=hammer, args=(i,)) for i in range(16)]
+    t = time.perf_counter()
+    for th in threads:
+        th.start()
+    time.sleep(5.0)
+    stop.set()
+    for th in threads:
+        th.join(timeout=30)
+    elapsed = time.perf_counter() - t
+    return {
+        "enrol_build_s": round(enrol_build_s, 2),
+        "model_bytes": len(artifact),
+        "model_fetch_ms_p50": {
+            "http": round(float(np.median(http_ms)), 2),
+            "zenoh": round(float(np.median(zenoh_ms)), 2),
+        },
+        "model_fetch_ms_p99": {
+            "http": round(float(np.percentile(http_ms, 99)), 2),
+            "zenoh": round(float(np.percentile(zenoh_ms, 99)), 2),
+        },
+        "requests_per_s": round(sum(counts) / elapsed, 1),
+        "concurrent_clients": 16,
+        "quality": state["report"],
+    }
+
+
+if __name__ == "__main__":
+    main()
