@@ -7,8 +7,14 @@ confine a tenant's sessions to ``facecodec/<tenant>/**``.
 ``facecodec/<tenant>/models/<speaker>/<ver>``  queryable (service): artifact bytes of a version
 ``facecodec/<tenant>/models/<speaker>/current`` queryable (service): the current version's bytes
 ``facecodec/<tenant>/service/<instance>``      liveliness token of a running service
-``facecodec/<tenant>/rooms/<room>/<speaker>/…`` meetings (encoder/decoder issue)
+``…/rooms/<room>/<speaker>/params``           publication: binary parameter frames (proto/SPEC.md)
+``…/rooms/<room>/<speaker>/fap``              publication: the standard FAP stream, one text frame each
+``…/rooms/<room>/<speaker>/presence``         liveliness token while the speaker's encoder runs
+``…/rooms/<room>/<speaker>/info``             queryable (encoder): JSON, the model version and stream
+``…/rooms/<room>/<speaker>/keyframe``         queryable (encoder): a query makes the next frame a key frame
 ============================================  ===============================================
+
+(``…`` is ``facecodec/<tenant>``.)
 
 Tenants, speakers and rooms are names of 1-64 characters from ``a-z 0-9 _ -`` starting with a
 letter or digit (:func:`check_name`): never a ``/``, ``*``, ``$``, ``?`` or ``#``, so a name can
@@ -20,6 +26,7 @@ version id). The service's own liveliness token lives under the reserved tenant 
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 __all__ = [
     "ROOT",
@@ -30,6 +37,7 @@ __all__ = [
     "model_key",
     "parse_model_key",
     "service_liveliness_key",
+    "RoomKeys",
 ]
 
 ROOT = "facecodec"
@@ -74,3 +82,53 @@ def service_liveliness_key(instance: str) -> str:
     """The liveliness token of one service instance."""
     check_name(instance, what="service instance")
     return f"{ROOT}/_service/{instance}"
+
+
+@dataclass(frozen=True, slots=True)
+class RoomKeys:
+    """The keys of one room of one tenant."""
+
+    tenant: str
+    room: str
+
+    def __post_init__(self) -> None:
+        check_name(self.tenant, what="tenant")
+        check_name(self.room, what="room")
+
+    @property
+    def prefix(self) -> str:
+        return f"{ROOT}/{self.tenant}/rooms/{self.room}"
+
+    def _speaker(self, speaker: str, leaf: str) -> str:
+        check_name(speaker, what="speaker")
+        return f"{self.prefix}/{speaker}/{leaf}"
+
+    def params(self, speaker: str) -> str:
+        return self._speaker(speaker, "params")
+
+    def fap(self, speaker: str) -> str:
+        return self._speaker(speaker, "fap")
+
+    def presence(self, speaker: str) -> str:
+        return self._speaker(speaker, "presence")
+
+    def info(self, speaker: str) -> str:
+        return self._speaker(speaker, "info")
+
+    def keyframe(self, speaker: str) -> str:
+        return self._speaker(speaker, "keyframe")
+
+    @property
+    def all_presence(self) -> str:
+        """What a decoder watches to see who is in the room."""
+        return f"{self.prefix}/*/presence"
+
+    def speaker_of(self, key: str) -> str:
+        """The speaker of a concrete key in this room; ``ValueError`` otherwise."""
+        head = self.prefix + "/"
+        if not key.startswith(head):
+            raise ValueError(f"{key!r} is not a key of room {self.room!r}")
+        parts = key[len(head) :].split("/")
+        if len(parts) != 2:
+            raise ValueError(f"{key!r} is not a speaker key")
+        return check_name(parts[0], what="speaker")

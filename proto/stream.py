@@ -104,6 +104,11 @@ class StreamEncoder:
         """Make the next frame a key frame (a receiver joined late or lost frames)."""
         self._key_requested = True
 
+    @property
+    def next_sequence(self) -> int:
+        """The sequence number the next encoded frame will carry."""
+        return self._sequence
+
     def encode(
         self,
         *,

@@ -1,0 +1,404 @@
+"""``facecodec-decoder``: join a meeting room and re-synthesise every speaker's delegate.
+
+Examples::
+
+    facecodec-decoder --tenant acme --room standup --connect tcp/127.0.0.1:7447 --http-port 8760
+    facecodec-decoder --tenant acme --room standup --connect tcp/127.0.0.1:7447 --video m.mp4 --duration 10
+    facecodec-decoder play-fap --model-file alice.fcmodel --fap talk.fap --video talk.mp4
+
+Outputs (any combination): ``--video`` the meeting layout (one tile per speaker), ``--record-dir``
+one delegate video and one JSON line per rendered frame for each speaker, ``--snapshot-dir`` PNG
+snapshots, ``--http-port`` the live view in a browser. Glass-to-glass latency per frame is the
+time from the capture timestamp in the frame to the end of its rendering. Statistics once a second
+on stderr; ``--summary`` writes the totals as JSON at the end. SIGINT/SIGTERM: clean exit 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, TextIO
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from decoder.delegate import DelegateRenderer
+from decoder.meeting import Meeting, RemoteSpeaker, received_now_us
+from decoder.models import ModelCache
+from decoder.transport import zenoh_config
+from proto.keys import RoomKeys, check_name
+
+TILE = (640, 480)
+
+
+def compose(tiles: dict[str, NDArray[np.uint8]], *, tile_size: tuple[int, int] = TILE) -> NDArray[np.uint8]:
+    """The meeting layout: one tile per speaker (sorted by name) in a near-square grid."""
+    w, h = tile_size
+    if not tiles:
+        canvas = np.full((h, w, 3), 30, dtype=np.uint8)
+        cv2.putText(
+            canvas, "waiting for speakers", (20, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (200, 200, 200), 2
+        )
+        return canvas
+    names = sorted(tiles)
+    cols = math.ceil(math.sqrt(len(names)))
+    rows = math.ceil(len(names) / cols)
+    canvas = np.full((rows * h, cols * w, 3), 30, dtype=np.uint8)
+    for i, name in enumerate(names):
+        r, c = divmod(i, cols)
+        tile = tiles[name]
+        if tile.shape[:2] != (h, w):
+            tile = cv2.resize(tile, (w, h), interpolation=cv2.INTER_AREA)
+        canvas[r * h : (r + 1) * h, c * w : (c + 1) * w] = tile
+        cv2.putText(canvas, name, (c * w + 12, r * h + 32), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (255, 255, 255), 2)
+    return canvas
+
+
+class VideoFile:
+    """An MPEG-4 (mp4v) video written with OpenCV (no H.264 encoder in the OpenCV wheel)."""
+
+    def __init__(self, path: Path, *, fps: float) -> None:
+        self.path, self.fps = path, fps
+        self._writer: cv2.VideoWriter | None = None
+        self.frames = 0
+
+    def write(self, image_rgb: NDArray[np.uint8]) -> None:
+        if self._writer is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            h, w = image_rgb.shape[:2]
+            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            if not self._writer.isOpened():
+                raise OSError(f"{self.path}: OpenCV cannot write this video")
+        self._writer.write(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.release()
+            self._writer = None
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 2) if values else None
+
+
+class SpeakerOutput:
+    """Per-speaker state of the render loop: renderer, statistics, recordings."""
+
+    def __init__(self, spk: RemoteSpeaker, record_dir: Path | None, fps: float) -> None:
+        self.renderer = DelegateRenderer(spk.model)
+        self.latency_ms: list[float] = []
+        self.rendered = 0
+        self.first_us: int | None = None
+        self.video = VideoFile(record_dir / f"{spk.name}.mp4", fps=fps) if record_dir else None
+        self.log: TextIO | None = (
+            open(record_dir / f"{spk.name}.jsonl", "w", encoding="utf-8") if record_dir else None  # noqa: SIM115
+        )
+
+    def close(self) -> None:
+        self.renderer.close()
+        if self.video is not None:
+            self.video.close()
+        if self.log is not None:
+            self.log.close()
+
+
+def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
+    import zenoh
+
+    keys = RoomKeys(args.tenant, args.room)
+    record_dir: Path | None = args.record_dir
+    if record_dir is not None:
+        record_dir.mkdir(parents=True, exist_ok=True)
+    outputs: dict[str, SpeakerOutput] = {}
+    tiles: dict[str, NDArray[np.uint8]] = {}
+    left: dict[str, dict[str, Any]] = {}
+    summary_speakers: dict[str, dict[str, Any]] = {}
+
+    def say(message: str) -> None:
+        print(f"facecodec-decoder [{args.room}]: {message}", file=sys.stderr, flush=True)
+
+    def speaker_summary(name: str, spk: RemoteSpeaker | None, out: SpeakerOutput) -> dict[str, Any]:
+        seconds = max((received_now_us() - (out.first_us or received_now_us())) / 1e6, 1e-9)
+        entry = {
+            "frames_rendered": out.rendered,
+            "latency_ms_p50": _percentile(out.latency_ms, 50),
+            "latency_ms_p99": _percentile(out.latency_ms, 99),
+        }
+        if spk is not None:
+            entry.update(
+                {
+                    "frames_received": spk.received,
+                    "frames_decoded": spk.frames_decoded,
+                    "frames_lost": spk.decoder.frames_lost + spk.frames_dropped_by_ring,
+                    "kbit_per_s": round(8 * spk.bytes_received / seconds / 1000, 3),
+                    "first_frame_after_join_ms": None
+                    if spk.first_frame_us is None
+                    else round((spk.first_frame_us - spk.joined_us) / 1000, 1),
+                }
+            )
+        return entry
+
+    def on_join(spk: RemoteSpeaker) -> None:
+        say(f"{spk.name} joined (model {spk.model.version_id[:12]})")
+        outputs[spk.name] = SpeakerOutput(spk, record_dir, args.fps)
+
+    def on_leave(name: str) -> None:
+        say(f"{name} left")
+        out = outputs.pop(name, None)
+        tiles.pop(name, None)
+        if out is not None:
+            left[name] = speaker_summary(name, None, out)
+            out.close()
+
+    cache = ModelCache(args.cache_dir)
+    meeting_video = VideoFile(args.video, fps=args.fps) if args.video else None
+    view = None
+    if args.http_port is not None:
+        from decoder.liveview import LiveView
+
+        view = LiveView(port=args.http_port, room=args.room)
+        say(f"live view on {view.url}")
+    if args.snapshot_dir is not None:
+        args.snapshot_dir.mkdir(parents=True, exist_ok=True)
+    conf = zenoh_config(mode=args.mode, connect=args.connect, listen=args.listen)
+    started = time.monotonic()
+    rendered_total = 0
+    render_ms: list[float] = []
+    with zenoh.open(conf) as session:
+        meeting = Meeting(session, keys, cache=cache, ring_size=args.ring, on_join=on_join, on_leave=on_leave)
+        meeting.start()
+        say("joined; waiting for speakers")
+        period = 1.0 / args.fps
+        next_video = time.monotonic()
+        next_snapshot = time.monotonic()
+        last_stats = time.monotonic()
+        layout_dirty = True
+        composite = compose({})
+        try:
+            while not stop.is_set():
+                now = time.monotonic()
+                if args.duration is not None and now - started >= args.duration:
+                    break
+                before = set(meeting.speakers)
+                updates = meeting.pump()
+                layout_dirty |= set(meeting.speakers) != before
+                for name, frames in updates.items():
+                    if not frames or name not in outputs:
+                        continue
+                    out = outputs[name]
+                    frame, _arrived = frames[-1]  # render the newest; older ones in the batch are superseded
+                    t0 = time.perf_counter()
+                    image = out.renderer.render(
+                        alpha=frame.alpha, translation=frame.translation, rotation=frame.rotation
+                    )
+                    done = received_now_us()
+                    render_ms.append(1000 * (time.perf_counter() - t0))
+                    latency = (done - frame.timestamp_us) / 1000
+                    out.latency_ms.append(latency)
+                    out.rendered += 1
+                    out.first_us = out.first_us or done
+                    rendered_total += 1
+                    tiles[name] = image
+                    layout_dirty = True
+                    if out.video is not None:
+                        out.video.write(image)
+                    if out.log is not None:
+                        for f, arrived in frames:
+                            out.log.write(
+                                json.dumps(
+                                    {
+                                        "sequence": f.sequence,
+                                        "timestamp_us": f.timestamp_us,
+                                        "arrived_us": arrived,
+                                        "rendered": f is frame,
+                                        "rendered_us": done if f is frame else None,
+                                        "latency_ms": round(latency, 3) if f is frame else None,
+                                        "key": f.key,
+                                        "confidence": round(f.confidence, 4),
+                                        "alpha": [round(float(x), 6) for x in f.alpha],
+                                        "translation": [round(float(x), 6) for x in f.translation],
+                                        "rotation": [round(float(x), 6) for x in f.rotation],
+                                    }
+                                )
+                                + "\n"
+                            )
+                if layout_dirty:
+                    composite = compose(tiles)
+                    layout_dirty = False
+                    if view is not None:
+                        view.update(
+                            composite,
+                            [
+                                {
+                                    "name": n,
+                                    "frames": outputs[n].rendered if n in outputs else 0,
+                                    "latency_ms": _percentile(outputs[n].latency_ms[-50:], 50)
+                                    if n in outputs
+                                    else None,
+                                }
+                                for n in sorted(meeting.speakers)
+                            ],
+                        )
+                now = time.monotonic()
+                if meeting_video is not None and now >= next_video:
+                    meeting_video.write(composite)
+                    next_video = max(next_video + period, now - period)
+                if args.snapshot_dir is not None and now >= next_snapshot:
+                    cv2.imwrite(
+                        str(args.snapshot_dir / f"meeting-{int(now - started):05d}.png"),
+                        cv2.cvtColor(composite, cv2.COLOR_RGB2BGR),
+                    )
+                    next_snapshot = now + args.snapshot_every
+                if now - last_stats >= 1.0:
+                    parts = [
+                        f"{n}: {o.rendered} frames, latency p50 {_percentile(o.latency_ms[-50:], 50)} ms"
+                        for n, o in sorted(outputs.items())
+                    ]
+                    say(f"{len(outputs)} speakers; " + ("; ".join(parts) or "none"))
+                    last_stats = now
+                if not any(updates.values()):
+                    stop.wait(0.002)
+        finally:
+            for name, spk in list(meeting.speakers.items()):
+                if name in outputs:
+                    summary_speakers[name] = speaker_summary(name, spk, outputs[name])
+            meeting.close()
+            for out in outputs.values():
+                out.close()
+            outputs.clear()
+            if meeting_video is not None:
+                meeting_video.close()
+            if view is not None:
+                view.close()
+    elapsed = time.monotonic() - started
+    summary = {
+        "room": args.room,
+        "seconds": round(elapsed, 2),
+        "decoder_fps": round(rendered_total / elapsed, 2) if elapsed > 0 else None,
+        "render_ms_p50": _percentile(render_ms, 50),
+        "speakers": {**left, **summary_speakers},
+    }
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        args.summary.write_text(json.dumps(summary, indent=2) + "\n")
+    say(f"left the room after {elapsed:.1f} s, {rendered_total} delegate frames")
+    return 0
+
+
+def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
+    """Render a ``.fap`` file onto a speaker model's delegate."""
+    from decoder.artifact_files import load_artifact
+    from proto.artifact import ArtifactError
+    from proto.fap import fap_mapping, parameters_from_faps
+    from proto.fap_file import FapFileError, parse_fap
+
+    try:
+        model = load_artifact(args.model_file)
+        fap = parse_fap(Path(args.fap).read_text(encoding="latin-1"))
+    except (ArtifactError, FapFileError, OSError) as exc:
+        print(f"facecodec-decoder play-fap: {exc}", file=sys.stderr)
+        return 2
+    neutral_alpha = np.asarray(
+        model.metadata.get("neutral_alpha", np.zeros(model.n_params)), dtype=np.float64
+    )
+    pose = np.asarray(model.metadata.get("neutral_pose", [0.0, -2.0, 28.0, 0.0, 0.0, 0.0]), dtype=np.float64)
+    mapping = fap_mapping(
+        X0=model.X0,
+        M_X=model.M_X,
+        feature_points=model.feature_points,
+        neutral_alpha=neutral_alpha,
+        given_fapu_cm=model.fapu_cm,
+    )
+    video = VideoFile(args.video, fps=fap.fps or 25.0) if args.video else None
+    if args.snapshot_dir is not None:
+        args.snapshot_dir.mkdir(parents=True, exist_ok=True)
+    frames = 0
+    with DelegateRenderer(model) as renderer:
+        for i, frame in enumerate(fap.frames):
+            if stop.is_set():
+                break
+            usable = {
+                n: float(v) for n, v in frame.values.items() if n in mapping.numbers or n in (48, 49, 50)
+            }
+            try:
+                alpha, rotation = parameters_from_faps(mapping, usable)
+            except ValueError:
+                alpha, rotation = neutral_alpha, pose[3:]
+            image = renderer.render(alpha=alpha, translation=pose[:3], rotation=rotation)
+            if video is not None:
+                video.write(image)
+            if args.snapshot_dir is not None and i % max(1, int(fap.fps or 25)) == 0:
+                cv2.imwrite(
+                    str(args.snapshot_dir / f"fap-{i:05d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+                )
+            frames += 1
+    if video is not None:
+        video.close()
+    print(f"facecodec-decoder play-fap: rendered {frames} frames of {args.fap}", file=sys.stderr)
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="facecodec-decoder", description="facecodec decoder (zenoh -> delegates)"
+    )
+    sub = p.add_subparsers(dest="command")
+    room = sub.add_parser("room", help="join a meeting room (the default command)")
+    for q in (p, room):
+        q.add_argument("--tenant")
+        q.add_argument("--room")
+        q.add_argument(
+            "--mode", choices=("client", "peer"), default="client", help="zenoh mode (default client)"
+        )
+        q.add_argument("--connect", action="append", default=[], help="zenoh endpoint (repeatable)")
+        q.add_argument(
+            "--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)"
+        )
+        q.add_argument("--fps", type=float, default=25.0, help="output video frame rate")
+        q.add_argument("--ring", type=int, default=16, help="frames buffered per speaker")
+        q.add_argument(
+            "--cache-dir", type=Path, default=Path("data/decoder-cache"), help="verified models by version"
+        )
+        q.add_argument("--video", type=Path, help="write the meeting layout to this .mp4")
+        q.add_argument("--record-dir", type=Path, help="per speaker: delegate .mp4 and per-frame .jsonl")
+        q.add_argument("--snapshot-dir", type=Path, help="PNG snapshots of the meeting")
+        q.add_argument("--snapshot-every", type=float, default=1.0, help="seconds between snapshots")
+        q.add_argument("--http-port", type=int, help="serve the live view on 127.0.0.1:PORT (0: any)")
+        q.add_argument("--duration", type=float, help="leave after this many seconds")
+        q.add_argument("--summary", type=Path, help="write the totals as JSON here at the end")
+    fap = sub.add_parser("play-fap", help="render a .fap file onto a speaker's delegate")
+    fap.add_argument("--model-file", type=Path, required=True)
+    fap.add_argument("--fap", type=Path, required=True)
+    fap.add_argument("--video", type=Path)
+    fap.add_argument("--snapshot-dir", type=Path)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    if args.command == "play-fap":
+        return play_fap(args, stop)
+    try:
+        if args.tenant is None or args.room is None:
+            raise ValueError("--tenant and --room are required")
+        check_name(args.tenant, what="tenant")
+        check_name(args.room, what="room")
+    except ValueError as exc:
+        print(f"facecodec-decoder: {exc}", file=sys.stderr)
+        return 2
+    return run_room(args, stop)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

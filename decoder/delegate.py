@@ -1,0 +1,114 @@
+"""Re-synthesis of a speaker's textured 3D delegate from ``alpha`` and the pose.
+
+Geometry: ``X = X0 + M_X alpha`` posed into the camera frame (:mod:`decoder.geometry`).
+Texture: the model's ``tex_lin`` slot (``I0 + M_I alpha`` over its surface samples), ``tex_cst``
+when that is all the model has (``I0`` alone), splatted into a UV texture image through a
+texel -> nearest-sample map computed once per model from the samples' UV coordinates (the
+barycentric combination of their triangle's vertex UVs). A model without a texture slot is drawn
+in a flat skin tone, Lambert-shaded, so that the geometry still shows. Rendering is the one
+renderer, :class:`decoder.renderer.MeshRenderer`.
+"""
+
+from __future__ import annotations
+
+from types import TracebackType
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial import cKDTree
+
+from decoder.geometry import posed_shape
+from decoder.renderer import Lighting, MeshRenderer
+from proto.artifact import SpeakerModel
+
+__all__ = ["DelegateRenderer", "TEXTURE_SLOTS"]
+
+TEXTURE_SLOTS = ("tex_lin", "tex_cst")
+TEXTURE_SIZE = 256
+FLAT_SKIN = (205, 160, 140)
+
+
+class DelegateRenderer:
+    """Renders one speaker's delegate at the model camera's resolution.
+
+    Parameters
+    ----------
+    model
+        The speaker model (mesh, UVs, and ideally a ``tex_lin`` slot).
+    texture_size
+        Side of the UV texture image, texels.
+    background
+        RGB of pixels the face does not cover.
+    """
+
+    def __init__(
+        self,
+        model: SpeakerModel,
+        *,
+        texture_size: int = TEXTURE_SIZE,
+        background: tuple[float, float, float] = (40.0, 44.0, 52.0),
+    ) -> None:
+        self.model = model
+        self._renderer = MeshRenderer(model.intrinsics, background=background)
+        self._renderer.set_mesh(triangles=model.triangles, uv=model.uv)
+        self.texture_kind = next((k for k in TEXTURE_SLOTS if k in model.appearance), None)
+        self._I0: NDArray[np.float64] | None = None
+        self._M_I: NDArray[np.float64] | None = None
+        if self.texture_kind is None:
+            self._renderer.set_texture(np.full((4, 4, 3), FLAT_SKIN, dtype=np.uint8))
+            self._texel_sample: NDArray[np.intp] | None = None
+            return
+        slot = model.appearance[self.texture_kind]
+        triangles = np.asarray(model.triangles)
+        sample_triangle = np.asarray(slot.arrays["sample_triangle"], dtype=np.intp)
+        barycentric = np.asarray(slot.arrays["barycentric"], dtype=np.float64)
+        corners = np.asarray(model.uv, dtype=np.float64)[triangles[sample_triangle]]  # (m, 3, 2)
+        sample_uv = np.einsum("sc,scx->sx", barycentric, corners)
+        centres = (np.arange(texture_size) + 0.5) / texture_size
+        grid = np.stack(np.meshgrid(centres, centres), axis=-1).reshape(-1, 2)  # (u, v), row = v
+        _, nearest = cKDTree(sample_uv).query(grid)
+        self._texel_sample = np.asarray(nearest, dtype=np.intp).reshape(texture_size, texture_size)
+        self._I0 = np.asarray(slot.arrays["I0"], dtype=np.float64)
+        self._M_I = (
+            np.asarray(slot.arrays["M_I"], dtype=np.float64) if self.texture_kind == "tex_lin" else None
+        )
+        self._renderer.set_texture(
+            self.texture(np.asarray(model.metadata.get("neutral_alpha", [0.0] * model.n_params)))
+        )
+
+    def __enter__(self) -> DelegateRenderer:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._renderer.close()
+
+    def texture(self, alpha: ArrayLike) -> NDArray[np.uint8]:
+        """The UV texture image ``(size, size, 3)`` for ``alpha`` (the constant one for tex_cst)."""
+        if self._texel_sample is None or self._I0 is None:
+            raise RuntimeError("this model has no texture slot")
+        colours = (
+            self._I0 if self._M_I is None else self._I0 + self._M_I @ np.asarray(alpha, dtype=np.float64)
+        )
+        out: NDArray[np.uint8] = np.clip(colours, 0, 255).astype(np.uint8)[self._texel_sample]
+        return out
+
+    def render(self, *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> NDArray[np.uint8]:
+        """The delegate's RGB image ``(height, width, 3)`` for these parameters."""
+        vertices = posed_shape(
+            X0=self.model.X0, M_X=self.model.M_X, alpha=alpha, translation=translation, rotation=rotation
+        )
+        if self._M_I is not None:
+            self._renderer.set_texture(self.texture(alpha))
+        lighting = (
+            Lighting(direction=(0.3, -0.4, -1.0), ambient=0.4, diffuse=0.6)
+            if self.texture_kind is None
+            else None
+        )
+        image = self._renderer.render(vertices=vertices, lighting=lighting).image
+        out: NDArray[np.uint8] = np.clip(image, 0, 255).astype(np.uint8)
+        return out

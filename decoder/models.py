@@ -1,0 +1,92 @@
+"""Getting speaker models to encoders and decoders: over zenoh from the service, from a local
+artifact file, and a cache of verified artifacts by version id.
+
+Bytes from the network are parsed (:func:`proto.artifact.artifact_from_bytes` verifies the content
+hash), never trusted; a model asked for by version must have that version id.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from decoder.artifact_files import ARTIFACT_SUFFIX, load_artifact, save_artifact
+from proto.artifact import ArtifactError, SpeakerModel, artifact_from_bytes
+from proto.keys import CURRENT, model_key
+
+__all__ = ["ModelCache", "ModelUnavailableError", "fetch_model"]
+
+
+class ModelUnavailableError(RuntimeError):
+    """No model could be had (service absent, unknown speaker or version, bad bytes)."""
+
+
+def fetch_model(
+    session: Any,
+    *,
+    tenant: str,
+    speaker: str,
+    version: str = CURRENT,
+    timeout_s: float = 5.0,
+    attempts: int = 1,
+    backoff_s: float = 0.5,
+) -> SpeakerModel:
+    """Query the service's model queryable (``facecodec/<tenant>/models/<speaker>/<version>``).
+
+    Tries ``attempts`` times, waiting ``backoff_s``, doubling up to 5 s, between tries (bounded).
+
+    Raises
+    ------
+    ModelUnavailableError
+        With the service's error message, or "no reply" when nobody answered.
+    """
+    key = model_key(tenant, speaker, version)
+    reason = "no reply (is the service running and reachable?)"
+    wait = backoff_s
+    for attempt in range(max(1, attempts)):
+        if attempt:
+            time.sleep(wait)
+            wait = min(2 * wait, 5.0)
+        for reply in session.get(key, timeout=timeout_s):
+            if reply.ok is None:
+                reason = reply.err.payload.to_string()
+                continue
+            try:
+                model = artifact_from_bytes(reply.ok.payload.to_bytes())
+            except ArtifactError as exc:
+                reason = f"the reply is not a valid artifact: {exc}"
+                continue
+            if version != CURRENT and model.version_id != version:
+                reason = f"asked for version {version}, got {model.version_id}"
+                continue
+            return model
+    raise ModelUnavailableError(f"{key}: {reason}")
+
+
+class ModelCache:
+    """Verified artifacts under ``root``, one file per version id (atomic writes)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def path(self, version: str) -> Path:
+        if len(version) != 64 or any(c not in "0123456789abcdef" for c in version):
+            raise ValueError(f"not a model version id: {version!r}")
+        return self.root / f"{version}{ARTIFACT_SUFFIX}"
+
+    def get(self, version: str) -> SpeakerModel | None:
+        """The cached model of this version, or None (a corrupt file is removed)."""
+        path = self.path(version)
+        if not path.exists():
+            return None
+        try:
+            model = load_artifact(path)
+        except ArtifactError:
+            path.unlink(missing_ok=True)
+            return None
+        return model if model.version_id == version else None
+
+    def put(self, model: SpeakerModel) -> Path:
+        return save_artifact(self.path(model.version_id), model)

@@ -1,0 +1,41 @@
+"""``facecodec-router``: a zenoh router in a Python process (the meeting's hub).
+
+Encoders, decoders and the service connect to it as clients (``--connect tcp/HOST:PORT``). It
+routes between them and adds timestamps; it loads no plugins. To use the Rust ``zenohd`` instead
+(``cargo install zenohd --locked``; about 6.5 min to build on 2 cores), run
+``zenohd --no-multicast-scouting -l tcp/127.0.0.1:7447``: the clients do not change. SIGINT or
+SIGTERM closes it (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from decoder.transport import zenoh_config
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="facecodec-router", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--listen", action="append", default=[], help="endpoint (repeatable; default tcp/127.0.0.1:7447)"
+    )
+    p.add_argument("--connect", action="append", default=[], help="other routers to connect to")
+    args = p.parse_args(argv)
+    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    import zenoh
+
+    with zenoh.open(zenoh_config(mode="router", listen=listen, connect=args.connect)):
+        print(f"facecodec-router: routing on {', '.join(listen)}", file=sys.stderr, flush=True)
+        stop.wait()
+    print("facecodec-router: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""``facecodec-encoder``: track a speaker's camera feed and publish the parameter frames over zenoh.
+
+Examples::
+
+    facecodec-encoder --tenant acme --room standup --speaker demo-a --source demo \\
+        --connect tcp/127.0.0.1:7447            # model from the service over zenoh
+    facecodec-encoder --tenant acme --room standup --speaker alice --source 0 --model-file alice.fcmodel
+
+Statistics once a second on stderr (``--stats-json``: the same as JSON lines on stdout). SIGINT or
+SIGTERM stops cleanly (everything undeclared, exit 0). Exit 2: bad arguments or no model; exit 1:
+the source gave up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from decoder.artifact_files import load_artifact
+from decoder.models import ModelUnavailableError, fetch_model
+from decoder.transport import zenoh_config
+from encoder.process import EncoderOptions, run_encoder
+from encoder.sources import ResilientSource, open_source
+from proto.artifact import ArtifactError
+from proto.keys import check_name
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="facecodec-encoder", description="facecodec encoder (camera -> zenoh)")
+    p.add_argument("--tenant", required=True)
+    p.add_argument("--room", required=True)
+    p.add_argument("--speaker", required=True, help="speaker name (as enrolled in the service)")
+    p.add_argument(
+        "--source",
+        default="demo",
+        help="'demo', a camera index, a video file, a stream URL or an image folder",
+    )
+    p.add_argument("--demo-speaker", default=None, help="demo camera: demo-a or demo-b (default: --speaker)")
+    p.add_argument("--demo-sequence", default="headmotion", help="demo camera: corpus sequence to play")
+    p.add_argument("--data", type=Path, default=Path("data"), help="demo corpora folder (default data)")
+    p.add_argument("--model-file", type=Path, help="a local .fcmodel instead of the service")
+    p.add_argument("--appearance", default="la_lin", help="tracking appearance slot (default la_lin)")
+    p.add_argument("--fps", type=float, default=25.0)
+    p.add_argument("--key-interval", type=float, default=1.0, help="longest time between key frames, s")
+    p.add_argument("--faps", action="store_true", help="also carry FAPs and publish the standard FAP stream")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--mode", choices=("client", "peer"), default="client", help="zenoh mode (default client)")
+    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint (repeatable)")
+    p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)")
+    p.add_argument("--stats-json", action="store_true", help="statistics as JSON lines on stdout")
+    p.add_argument("--record", type=Path, help="write one JSON line per frame to this file")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
+            check_name(value, what=what)
+    except ValueError as exc:
+        print(f"facecodec-encoder: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def say(message: str) -> None:
+        print(f"facecodec-encoder [{args.speaker}]: {message}", file=sys.stderr, flush=True)
+
+    def report(stats: dict[str, Any]) -> None:
+        if args.stats_json:
+            print(json.dumps({"speaker": args.speaker, **stats}), flush=True)
+        else:
+            say(
+                f"{stats['fps']:.1f} fps, {stats['ms_per_frame_p50'] or 0:.1f} ms/frame, confidence "
+                f"{stats['confidence'] or 0:.2f}, {stats['kbit_per_s']:.2f} kbit/s, "
+                f"{stats['frames_skipped']} skipped"
+            )
+
+    import zenoh
+
+    conf = zenoh_config(mode=args.mode, connect=args.connect, listen=args.listen)
+    with zenoh.open(conf) as session:
+        try:
+            if args.model_file is not None:
+                model = load_artifact(args.model_file)
+            else:
+                model = fetch_model(session, tenant=args.tenant, speaker=args.speaker, attempts=10)
+        except (ArtifactError, ModelUnavailableError) as exc:
+            say(f"no model: {exc}")
+            return 2
+        demo_sequence = None
+        if args.source == "demo":
+            from encoder.demo.generate import ensure_demo_corpus
+
+            demo = args.demo_speaker or args.speaker
+            try:
+                demo_sequence = ensure_demo_corpus(args.data, demo).sequence(args.demo_sequence)
+            except (ValueError, KeyError) as exc:
+                say(f"demo camera: {exc}")
+                return 2
+        source = ResilientSource(
+            open_source(args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence),
+            stop=stop,
+            report=say,
+        )
+        options = EncoderOptions(
+            tenant=args.tenant,
+            room=args.room,
+            speaker=args.speaker,
+            fps=args.fps,
+            key_interval_s=args.key_interval,
+            faps=args.faps,
+            appearance=args.appearance,
+            duration_s=args.duration,
+            record=args.record,
+        )
+        say(f"model {model.version_id[:12]}, source {source.description}, room {args.room}")
+        try:
+            stats = run_encoder(
+                session,
+                model=model,
+                source=source,
+                options=options,
+                stop=stop,
+                report=report,
+                ready=lambda: say("publishing"),
+            )
+        except ValueError as exc:
+            say(str(exc))
+            return 2
+        finally:
+            source.close()
+    say(f"stopped after {stats.total_frames} frames")
+    gave_up = not stop.is_set() and args.duration is None
+    return 1 if gave_up else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

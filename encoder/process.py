@@ -1,0 +1,248 @@
+"""The encoder process's core loop: frames in, tracked parameters out over zenoh.
+
+Per frame: track (the stream tracker by default), encode a v1 parameter frame (key frames on the
+stream's timer and whenever a decoder asks), publish it on ``…/rooms/<room>/<speaker>/params``
+and, with FAPs, the standard FAP stream frame on ``…/fap``. While it runs the encoder holds a
+liveliness token ``…/<speaker>/presence`` and answers ``…/<speaker>/info`` (model version,
+stream settings) and ``…/<speaker>/keyframe`` (a query makes the next frame a key frame). Keys
+come from :class:`proto.keys.RoomKeys`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from encoder.appearance.local import LocalAppearance
+from encoder.appearance.texture import TextureAppearance
+from encoder.appearance.training import TRACKING_LADDER
+from encoder.sources import CapturedFrame, ResilientSource, now_us
+from encoder.tracking.sequence import SequenceTracker, stream_tracker
+from encoder.tracking.tracker import FaceParameters, Tracker
+from proto.artifact import SpeakerModel
+from proto.fap import TRACKED_FAPS, fap_mapping, faps_from_parameters, quantise_faps
+from proto.fap_file import format_fap_frame
+from proto.keys import RoomKeys
+from proto.stream import StreamEncoder
+
+__all__ = ["EncoderOptions", "EncoderStats", "build_tracker", "run_encoder"]
+
+log = logging.getLogger("facecodec.encoder")
+PARAMS_ENCODING = "application/vnd.facecodec.params"
+FAP_ENCODING = "text/x-mpeg4-fap"
+
+
+def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTracker:
+    """The stream tracker for ``appearance``: la_lin uses the tracking ladder (re-initialisation
+    coarse to fine); any other slot tracks with LM frame to frame, without re-initialisation."""
+    neutral = FaceParameters.from_pose(
+        np.asarray(model.metadata.get("neutral_alpha", np.zeros(model.n_params)), dtype=np.float64),
+        np.asarray(model.metadata.get("neutral_pose", [0.0, -2.0, 28.0, 0.0, 0.0, 0.0]), dtype=np.float64),
+    )
+    if appearance not in model.appearance:
+        raise ValueError(
+            f"the model has no {appearance!r} appearance (it has {sorted(model.appearance) or 'none'}); "
+            "enrol the speaker with the service to get one"
+        )
+    if appearance == "la_lin" and all(slot in model.appearance for slot in TRACKING_LADDER):
+        ladder = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
+        return stream_tracker(model, ladder, neutral=neutral)
+    slot = model.appearance[appearance]
+    app: LocalAppearance | TextureAppearance = (
+        LocalAppearance.from_slot(slot)
+        if slot.kind.startswith("la")
+        else TextureAppearance.from_slot(slot, triangles=model.triangles)
+    )
+    return SequenceTracker(Tracker(model, app, solver="lm"), neutral=neutral)
+
+
+@dataclass(frozen=True, slots=True)
+class EncoderOptions:
+    tenant: str
+    room: str
+    speaker: str
+    fps: float = 25.0
+    key_interval_s: float = 1.0
+    faps: bool = False
+    appearance: str = "la_lin"
+    duration_s: float | None = None
+    record: Path | None = None
+
+
+@dataclass(slots=True)
+class EncoderStats:
+    """Counters of the last reporting second and of the whole run."""
+
+    frames: int = 0
+    bytes: int = 0
+    ms: list[float] = field(default_factory=list)
+    confidence: list[float] = field(default_factory=list)
+    skipped: int = 0
+    total_frames: int = 0
+    total_bytes: int = 0
+    key_frames_requested: int = 0
+
+    def line(self, seconds: float) -> dict[str, Any]:
+        out = {
+            "fps": round(self.frames / seconds, 2),
+            "ms_per_frame_p50": round(float(np.median(self.ms)), 2) if self.ms else None,
+            "confidence": round(float(np.mean(self.confidence)), 3) if self.confidence else None,
+            "kbit_per_s": round(8 * self.bytes / seconds / 1000, 3),
+            "frames_skipped": self.skipped,
+            "frames_total": self.total_frames,
+            "key_frames_requested": self.key_frames_requested,
+        }
+        self.frames = self.bytes = self.skipped = 0
+        self.ms, self.confidence = [], []
+        return out
+
+
+def run_encoder(
+    session: Any,
+    *,
+    model: SpeakerModel,
+    source: ResilientSource,
+    options: EncoderOptions,
+    stop: threading.Event,
+    report: Callable[[dict[str, Any]], None],
+    ready: Callable[[], None] | None = None,
+) -> EncoderStats:
+    """Track and publish until ``stop`` is set, the duration elapses or the source gives up.
+
+    ``report`` receives the statistics once a second. Everything declared on ``session`` is
+    undeclared before returning.
+    """
+    keys = RoomKeys(options.tenant, options.room)
+    speaker = options.speaker
+    tracker = build_tracker(model, options.appearance)
+    steps = model.metadata["wire"]["steps"]
+    mapping = fap_mapping(
+        X0=model.X0,
+        M_X=model.M_X,
+        feature_points=model.feature_points,
+        neutral_alpha=tracker.neutral.alpha,
+        given_fapu_cm=model.fapu_cm,
+    )
+    fap_numbers = (
+        tuple(n for n in TRACKED_FAPS if n in mapping.numbers or n in (48, 49, 50)) if options.faps else ()
+    )
+    stream = StreamEncoder(
+        model_id=bytes.fromhex(model.version_id)[:8],
+        steps=steps,
+        fps=options.fps,
+        key_interval_s=options.key_interval_s,
+        fap_numbers=fap_numbers,
+    )
+    key_wanted = threading.Event()
+    stats = EncoderStats()
+    info = json.dumps(
+        {
+            "tenant": options.tenant,
+            "room": options.room,
+            "speaker": speaker,
+            "model_version": model.version_id,
+            "fps": options.fps,
+            "key_interval_s": options.key_interval_s,
+            "faps": list(fap_numbers),
+            "appearance": options.appearance,
+        }
+    )
+
+    def on_keyframe(query: Any) -> None:
+        with query:
+            key_wanted.set()
+            query.reply(keys.keyframe(speaker), b"ok")
+
+    def on_info(query: Any) -> None:
+        with query:
+            query.reply(keys.info(speaker), info, encoding="application/json")
+
+    declared: list[Any] = []
+    record: TextIO | None = open(options.record, "w", encoding="utf-8") if options.record else None  # noqa: SIM115
+    try:
+        params_pub = session.declare_publisher(keys.params(speaker), encoding=PARAMS_ENCODING)
+        declared.append(params_pub)
+        fap_pub = (
+            session.declare_publisher(keys.fap(speaker), encoding=FAP_ENCODING) if options.faps else None
+        )
+        if fap_pub is not None:
+            declared.append(fap_pub)
+        declared.append(session.declare_queryable(keys.keyframe(speaker), on_keyframe))
+        declared.append(session.declare_queryable(keys.info(speaker), on_info))
+        declared.append(session.liveliness().declare_token(keys.presence(speaker)))
+        if ready is not None:
+            ready()
+        started = last_report = time.monotonic()
+        last_index: int | None = None
+        while not stop.is_set():
+            if options.duration_s is not None and time.monotonic() - started >= options.duration_s:
+                break
+            frame: CapturedFrame | None = source.read()
+            if frame is None:
+                break
+            if last_index is not None and frame.index > last_index + 1:
+                stats.skipped += frame.index - last_index - 1
+            last_index = frame.index
+            t0 = time.perf_counter()
+            result = tracker.track(frame.image)
+            p = result.parameters
+            if key_wanted.is_set():
+                key_wanted.clear()
+                stats.key_frames_requested += 1
+                stream.request_key_frame()
+            faps = faps_from_parameters(mapping, alpha=p.alpha, rotation=p.rotation) if fap_numbers else None
+            sequence = stream.next_sequence
+            data = stream.encode(
+                alpha=p.alpha,
+                translation=p.translation,
+                rotation=p.rotation,
+                timestamp_us=frame.capture_us,
+                confidence=result.confidence,
+                faps=faps,
+            )
+            params_pub.put(data)
+            if fap_pub is not None and faps is not None:
+                fap_pub.put(format_fap_frame(stats.total_frames, quantise_faps(faps)))
+            elapsed_ms = 1000 * (time.perf_counter() - t0)
+            stats.frames += 1
+            stats.total_frames += 1
+            stats.bytes += len(data)
+            stats.total_bytes += len(data)
+            stats.ms.append(elapsed_ms)
+            stats.confidence.append(result.confidence)
+            if record is not None:
+                record.write(
+                    json.dumps(
+                        {
+                            "sequence": sequence,
+                            "capture_us": frame.capture_us,
+                            "published_us": now_us(),
+                            "source_index": frame.index,
+                            "ms": round(elapsed_ms, 3),
+                            "bytes": len(data),
+                            "confidence": round(result.confidence, 4),
+                            "lost": result.lost,
+                            "alpha": [round(float(x), 6) for x in p.alpha],
+                            "pose": [round(float(x), 6) for x in p.pose],
+                        }
+                    )
+                    + "\n"
+                )
+            now = time.monotonic()
+            if now - last_report >= 1.0:
+                report(stats.line(now - last_report))
+                last_report = now
+        return stats
+    finally:
+        for thing in reversed(declared):
+            thing.undeclare()
+        if record is not None:
+            record.close()

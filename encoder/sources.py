@@ -1,0 +1,265 @@
+"""Camera-side frame sources for the encoder: anything OpenCV's VideoCapture opens (a device
+index, a video file, a stream URL), a folder of images, and the built-in demo camera.
+
+Every source yields :class:`CapturedFrame` values (RGB uint8, the capture time in microseconds
+since the Unix epoch, and the frame's index in the source) and returns ``None`` when it fails or
+stops delivering. :class:`ResilientSource` reports that and reopens with back-off; the encoder
+never stops silently.
+
+The demo camera plays the demo speaker's rendered sequence (``headmotion`` by default) in real
+time: at time ``t`` after it opens it delivers frame ``floor(t * fps)``, so a slow consumer skips
+frames exactly as with a live camera. The frames come from the generated demo corpus, rendered
+once by the one renderer: rendering them live costs about 90 ms a frame on these 2-core CPU
+machines, more than the 40 ms a 25 fps camera allows.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from encoder.corpus import IMAGE_SUFFIXES, CorpusSequence, load_image
+
+__all__ = [
+    "CapturedFrame",
+    "DemoCamera",
+    "FrameSource",
+    "ImageFolderSource",
+    "ResilientSource",
+    "VideoCaptureSource",
+    "now_us",
+    "open_source",
+]
+
+log = logging.getLogger("facecodec.encoder.source")
+
+
+def now_us() -> int:
+    """Wall-clock time in microseconds since the Unix epoch (the wire's capture timestamps)."""
+    return time.time_ns() // 1000
+
+
+@dataclass(frozen=True, slots=True)
+class CapturedFrame:
+    image: NDArray[np.uint8]
+    capture_us: int
+    index: int
+
+
+class FrameSource(Protocol):
+    description: str
+
+    def open(self) -> None: ...
+
+    def read(self) -> CapturedFrame | None: ...
+
+    def close(self) -> None: ...
+
+
+class _Pacer:
+    """Real-time frame clock: which frame index is due now, and waiting for the next one."""
+
+    def __init__(self, fps: float, stop: threading.Event) -> None:
+        if not 0 < fps <= 240:
+            raise ValueError(f"fps must be in (0, 240], got {fps}")
+        self.period = 1.0 / fps
+        self.stop = stop
+        self.start = time.monotonic()
+        self.last = -1
+
+    def next_index(self) -> int | None:
+        """Block until a frame after the last one is due; its index (None when stopped)."""
+        while True:
+            due = int((time.monotonic() - self.start) / self.period)
+            if due > self.last:
+                self.last = due
+                return due
+            wait = self.start + (self.last + 1) * self.period - time.monotonic()
+            if self.stop.wait(max(wait, 0.0)):
+                return None
+
+
+class DemoCamera:
+    """The demo speaker's sequence played in real time (looping)."""
+
+    def __init__(self, sequence: CorpusSequence, *, fps: float | None = None, stop: threading.Event) -> None:
+        self.sequence = sequence
+        self.fps = float(fps or sequence.fps)
+        self.stop = stop
+        self.description = (
+            f"demo camera ({sequence.name}, {len(sequence.frame_paths)} frames at {self.fps:g} fps)"
+        )
+        self._pacer: _Pacer | None = None
+
+    def open(self) -> None:
+        self._pacer = _Pacer(self.fps, self.stop)
+
+    def read(self) -> CapturedFrame | None:
+        if self._pacer is None:
+            raise RuntimeError("open() the source first")
+        due = self._pacer.next_index()
+        if due is None:
+            return None
+        captured = now_us()
+        index = due % len(self.sequence.frame_paths)
+        return CapturedFrame(load_image(self.sequence.frame_paths[index]), captured, index)
+
+    def close(self) -> None:
+        self._pacer = None
+
+
+class ImageFolderSource:
+    """The images of a folder (sorted by name) at ``fps``, looping when ``loop``."""
+
+    def __init__(self, folder: Path, *, fps: float, loop: bool, stop: threading.Event) -> None:
+        self.folder = Path(folder)
+        self.fps, self.loop, self.stop = fps, loop, stop
+        self.description = f"image folder {self.folder}"
+        self._paths: list[Path] = []
+        self._pacer: _Pacer | None = None
+
+    def open(self) -> None:
+        if not self.folder.is_dir():
+            raise OSError(f"{self.folder}: not a folder")
+        self._paths = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not self._paths:
+            raise OSError(f"{self.folder}: no {', '.join(IMAGE_SUFFIXES)} images")
+        self._pacer = _Pacer(self.fps, self.stop)
+
+    def read(self) -> CapturedFrame | None:
+        if self._pacer is None:
+            return None
+        due = self._pacer.next_index()
+        if due is None or (not self.loop and due >= len(self._paths)):
+            return None
+        index = due % len(self._paths)
+        try:
+            image = load_image(self._paths[index])
+        except Exception as exc:  # a bad image is a failed read, reported by ResilientSource
+            log.warning("%s: %s", self._paths[index], exc)
+            return None
+        return CapturedFrame(image, now_us(), index)
+
+    def close(self) -> None:
+        self._pacer = None
+
+
+class VideoCaptureSource:
+    """A camera device index, a video file or a stream URL, through ``cv2.VideoCapture``."""
+
+    def __init__(self, spec: str) -> None:
+        self.spec = spec
+        self.description = f"video capture {spec!r}"
+        self._capture: cv2.VideoCapture | None = None
+        self._index = 0
+
+    def open(self) -> None:
+        target: int | str = int(self.spec) if re.fullmatch(r"\d+", self.spec) else self.spec
+        capture = cv2.VideoCapture(target)
+        if not capture.isOpened():
+            capture.release()
+            raise OSError(f"OpenCV cannot open {self.spec!r}")
+        self._capture = capture
+        self._index = 0
+
+    def read(self) -> CapturedFrame | None:
+        if self._capture is None:
+            return None
+        ok, bgr = self._capture.read()
+        captured = now_us()
+        if not ok or bgr is None:
+            return None
+        self._index += 1
+        return CapturedFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), captured, self._index - 1)
+
+    def close(self) -> None:
+        if self._capture is not None:
+            self._capture.release()
+            self._capture = None
+
+
+class ResilientSource:
+    """Reopens a source that fails or stops delivering, with back-off (0.5 s doubling to 5 s),
+    reporting each failure through ``report``; gives up only when ``stop`` is set or after
+    ``max_failures`` consecutive failures (0: never)."""
+
+    def __init__(
+        self,
+        source: FrameSource,
+        *,
+        stop: threading.Event,
+        report: Callable[[str], None],
+        max_failures: int = 0,
+    ) -> None:
+        self.source, self.stop, self.report, self.max_failures = source, stop, report, max_failures
+        self._open = False
+        self.failures = 0
+
+    @property
+    def description(self) -> str:
+        return self.source.description
+
+    def read(self) -> CapturedFrame | None:
+        """The next frame; None only when stopped or out of retries."""
+        wait = 0.5
+        while not self.stop.is_set():
+            if not self._open:
+                try:
+                    self.source.open()
+                    self._open = True
+                except Exception as exc:  # any failure to open is reported and retried
+                    self._fail(f"{self.source.description}: cannot open ({exc})", wait)
+                    wait = min(2 * wait, 5.0)
+                    if self._gave_up():
+                        return None
+                    continue
+            frame = self.source.read()
+            if frame is not None:
+                self.failures = 0
+                return frame
+            if self.stop.is_set():
+                return None
+            self.source.close()
+            self._open = False
+            self._fail(f"{self.source.description}: stopped delivering frames", wait)
+            wait = min(2 * wait, 5.0)
+            if self._gave_up():
+                return None
+        return None
+
+    def _fail(self, message: str, wait: float) -> None:
+        self.failures += 1
+        self.report(f"{message}; retrying in {wait:g} s (failure {self.failures})")
+        self.stop.wait(wait)
+
+    def _gave_up(self) -> bool:
+        return bool(self.max_failures) and self.failures >= self.max_failures
+
+    def close(self) -> None:
+        if self._open:
+            self.source.close()
+            self._open = False
+
+
+def open_source(
+    spec: str, *, fps: float, stop: threading.Event, demo_sequence: CorpusSequence | None = None
+) -> FrameSource:
+    """The source a ``--source`` argument names: ``demo`` (needs ``demo_sequence``), a folder of
+    images, or anything VideoCapture opens (device index, file, URL)."""
+    if spec == "demo":
+        if demo_sequence is None:
+            raise ValueError("the demo camera needs the demo corpus sequence")
+        return DemoCamera(demo_sequence, fps=fps, stop=stop)
+    if Path(spec).is_dir():
+        return ImageFolderSource(Path(spec), fps=fps, loop=True, stop=stop)
+    return VideoCaptureSource(spec)
