@@ -26,8 +26,8 @@ $(VENV)/.bench: $(VENV)/.runtime
 	$(BIN)/pip install --quiet -e '.[bench]'
 	@touch $@
 
-demo: $(VENV)/.runtime
-	$(BIN)/python -m service.demo --data $(DATA)
+demo: $(VENV)/.bench
+	$(BIN)/python -m service.demo --data $(DATA) --out results/demo
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check .

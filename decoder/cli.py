@@ -150,12 +150,12 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         say(f"{spk.name} joined (model {spk.model.version_id[:12]})")
         outputs[spk.name] = SpeakerOutput(spk, record_dir, args.fps)
 
-    def on_leave(name: str) -> None:
-        say(f"{name} left")
-        out = outputs.pop(name, None)
-        tiles.pop(name, None)
+    def on_leave(spk: RemoteSpeaker) -> None:
+        say(f"{spk.name} left")
+        out = outputs.pop(spk.name, None)
+        tiles.pop(spk.name, None)
         if out is not None:
-            left[name] = speaker_summary(name, None, out)
+            left[spk.name] = speaker_summary(spk.name, spk, out)
             out.close()
 
     cache = ModelCache(args.cache_dir)

@@ -90,7 +90,7 @@ class Meeting:
         ring_size: int = 16,
         model_timeout_s: float = 5.0,
         on_join: Callable[[RemoteSpeaker], None] | None = None,
-        on_leave: Callable[[str], None] | None = None,
+        on_leave: Callable[[RemoteSpeaker], None] | None = None,
     ) -> None:
         self.session = session
         self.keys = keys
@@ -193,7 +193,7 @@ class Meeting:
         if spk.subscriber is not None:
             spk.subscriber.undeclare()
         if self._on_leave is not None:
-            self._on_leave(name)
+            self._on_leave(spk)
 
     def request_key_frame(self, spk: RemoteSpeaker) -> None:
         now = time.monotonic()

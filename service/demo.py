@@ -1,53 +1,437 @@
-"""`make demo`: generate the demo speaker, build its geometric model, print what it explains.
+"""`make demo`: the product end to end on one machine, in about a minute.
 
-For now (foundation) this is the model-building half of the product: it writes the demo
-corpus and the speaker-model artifact under the data folder and prints the variance table and
-the oracle floor (the best 3D error the linear model allows) on the demo sequences.
+1. Generates (or reuses) the two demo speakers' corpora under ``data/``.
+2. Starts a zenoh router (``facecodec-router``) and the enrolment service (``facecodec-service``,
+   SQLite in ``data/demo-service``, a generated admin key, loopback ports).
+3. Enrols ``demo-a`` and ``demo-b`` over REST, with a progress bar.
+4. Starts a decoder and two encoders (each on the demo camera playing its speaker's
+   ``headmotion`` sequence) in one room, for about 10 s.
+5. Leaves in ``results/demo/``: ``side_by_side.mp4`` (camera input | re-synthesised delegate, one
+   row per speaker), ``lips.png`` (lip aperture and width of the delegate against ground truth),
+   ``summary.json`` (``frames``, ``rms_cm`` beside the oracle floor, ``latency_ms_p50``/``p99``,
+   ``kbit_per_s``, ``encoder_fps``, ``decoder_fps``, per speaker too), and the processes' logs.
+
+Everything it starts is stopped at the end, also on Ctrl-C.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import json
+import os
+import secrets
+import signal
+import socket
+import subprocess
 import sys
+import time
+import urllib.error
+import urllib.request
+import zipfile
 from pathlib import Path
+from typing import Any
 
+import cv2
 import numpy as np
 
-from decoder.artifact_files import ARTIFACT_SUFFIX, save_artifact
+from decoder.geometry import shape_from_alpha
+from encoder.corpus import EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
-from encoder.metrics import oracle_floor
-from service.modelling.build import build_geometric_model
+from encoder.metrics import lip_measures, oracle_floor, tracking_error
+
+SPEAKERS = ("demo-a", "demo-b")
+TENANT, ROOM = "demo", "demo-room"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def visemes_zip(corpus: EnrolmentCorpus) -> bytes:
+    folder = Path(corpus.root)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["sequences"] = []
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as zf:
+        for path in sorted(folder.rglob("*")):
+            rel = path.relative_to(folder).as_posix()
+            if path.is_file() and rel != "manifest.json" and not rel.startswith("sequences/"):
+                zf.write(path, rel)
+        zf.writestr("manifest.json", json.dumps(manifest))
+    return buffer.getvalue()
+
+
+class Processes:
+    """The subprocesses this demo started; all stopped (SIGTERM, then SIGKILL) on exit."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.procs: list[tuple[str, subprocess.Popen[bytes]]] = []
+
+    def start(self, name: str, args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+        log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env)
+        log.close()
+        self.procs.append((name, proc))
+        return proc
+
+    def stop(self, proc: subprocess.Popen[bytes], timeout: float = 15.0) -> int:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        return int(proc.returncode)
+
+    def stop_all(self) -> dict[str, int]:
+        return {name: self.stop(proc) for name, proc in reversed(self.procs)}
+
+
+class Http:
+    def __init__(self, port: int, token: str) -> None:
+        self.base, self.token = f"http://127.0.0.1:{port}", token
+
+    def call(self, method: str, path: str, *, body: bytes | None = None, ctype: str | None = None) -> Any:
+        headers = {"Authorization": f"Bearer {self.token}"}
+        if ctype:
+            headers["Content-Type"] = ctype
+        req = urllib.request.Request(self.base + path, data=body, method=method, headers=headers)
+        try:
+            with urllib.request.urlopen(req, timeout=60) as r:
+                data = r.read()
+        except urllib.error.HTTPError as e:
+            raise RuntimeError(f"{method} {path}: {e.code} {e.read()[:300]!r}") from None
+        return json.loads(data) if data else None
+
+    def json(self, method: str, path: str, value: Any = None) -> Any:
+        return self.call(
+            method,
+            path,
+            body=json.dumps(value).encode() if value is not None else None,
+            ctype="application/json",
+        )
+
+
+def wait_healthy(port: int, proc: subprocess.Popen[bytes], timeout: float = 60) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError("the service exited during start-up; see its log")
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.2)
+    raise RuntimeError("the service did not become healthy")
+
+
+def progress_bar(states: dict[str, dict[str, Any]]) -> str:
+    parts = []
+    for name, s in states.items():
+        filled = int(s["percent"] / 5)
+        parts.append(
+            f"{name} [{'#' * filled}{'.' * (20 - filled)}] {s['percent']:5.1f}% {s['stage'][:24]:24s}"
+        )
+    return "\r" + "  ".join(parts)
+
+
+def enrol(http: Http, corpora: dict[str, EnrolmentCorpus]) -> None:
+    jobs = {}
+    for name, corpus in corpora.items():
+        http.json("POST", "/v1/speakers", {"name": name})
+        jobs[name] = http.call(
+            "POST", f"/v1/speakers/{name}/enrolments", body=visemes_zip(corpus), ctype="application/zip"
+        )["id"]
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline:
+        states = {name: http.json("GET", f"/v1/jobs/{job}") for name, job in jobs.items()}
+        print(progress_bar(states), end="", flush=True)
+        if all(s["state"] not in ("queued", "running") for s in states.values()):
+            print()
+            failed = {n: s["error"] for n, s in states.items() if s["state"] != "succeeded"}
+            if failed:
+                raise RuntimeError(f"enrolment failed: {failed}")
+            return
+        time.sleep(0.3)
+    raise RuntimeError("enrolment did not finish within 10 minutes")
+
+
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float) -> dict[str, Any]:
+    """Side-by-side video, lip plot and summary from the encoders' and the decoder's records."""
+    from decoder.artifact_files import load_artifact
+
+    rec = out_dir / "rec"
+    decoder_summary = json.loads((out_dir / "decoder-summary.json").read_text())
+    per_speaker: dict[str, Any] = {}
+    rows: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    lips: dict[str, dict[str, list[float]]] = {}
+    all_latency: list[float] = []
+    all_rms: list[float] = []
+    cache = {p.stem: p for p in (out_dir / "cache").glob("*.fcmodel")}
+    for name, corpus in corpora.items():
+        seq = corpus.sequence("headmotion")
+        encoded = {e["sequence"]: e for e in read_jsonl(out_dir / f"encoder-{name}.jsonl")}
+        decoded = read_jsonl(rec / f"{name}.jsonl")
+        rendered = [d for d in decoded if d["rendered"]]
+        model = None
+        for path in cache.values():
+            candidate = load_artifact(path)
+            if candidate.speaker_id == corpus.speaker_id:
+                model = candidate
+        if model is None or not rendered:
+            per_speaker[name] = {"frames": 0}
+            continue
+        capture = cv2.VideoCapture(str(rec / f"{name}.mp4"))
+        rms, floors, latency = [], [], []
+        width_track, aperture_track, width_true, aperture_true, times = [], [], [], [], []
+        pairs = []
+        for d in rendered:
+            ok, delegate_bgr = capture.read()
+            e = encoded.get(d["sequence"])
+            if e is None:
+                continue
+            f = e["source_index"]
+            alpha = np.asarray(d["alpha"])
+            rms.append(
+                tracking_error(
+                    X0=model.X0,
+                    M_X=model.M_X,
+                    alpha=alpha,
+                    translation=d["translation"],
+                    rotation=d["rotation"],
+                    points_head=seq.points[f],
+                    pose=seq.poses[f],
+                )
+            )
+            floor, _ = oracle_floor(
+                X0=model.X0, M_X=model.M_X, points_head=seq.points[f : f + 1], poses=seq.poses[f : f + 1]
+            )
+            floors.append(float(floor[0]))
+            latency.append(d["latency_ms"])
+            w, a = lip_measures(
+                shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha), feature_points=model.feature_points
+            )
+            wt, at = lip_measures(seq.points[f], feature_points=model.feature_points)
+            times.append(f / seq.fps)
+            width_track.append(w)
+            aperture_track.append(a)
+            width_true.append(wt)
+            aperture_true.append(at)
+            if ok:
+                pairs.append((load_image(seq.frame_paths[f]), cv2.cvtColor(delegate_bgr, cv2.COLOR_BGR2RGB)))
+        capture.release()
+        rows[name] = pairs
+        lips[name] = {
+            "time_s": times,
+            "width": width_track,
+            "aperture": aperture_track,
+            "width_true": width_true,
+            "aperture_true": aperture_true,
+        }
+        encoder_frames = len(encoded)
+        dec = decoder_summary["speakers"].get(name, {})
+        per_speaker[name] = {
+            "frames": len(rms),
+            "rms_cm": round(float(np.mean(rms)), 4),
+            "oracle_floor_cm": round(float(np.mean(floors)), 4),
+            "latency_ms_p50": round(float(np.percentile(latency, 50)), 2),
+            "latency_ms_p99": round(float(np.percentile(latency, 99)), 2),
+            "kbit_per_s": dec.get("kbit_per_s"),
+            "frames_lost": dec.get("frames_lost"),
+            "encoder_fps": round(encoder_frames / duration, 2),
+        }
+        all_latency += latency
+        all_rms += rms
+
+    # Side by side: one row per speaker, camera | delegate, frames paired by order.
+    n = min((len(p) for p in rows.values()), default=0)
+    if n:
+        writer = cv2.VideoWriter(
+            str(out_dir / "side_by_side.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (1280, 480 * len(rows))
+        )
+        for i in range(n):
+            frame = np.vstack([np.hstack(rows[name][i]) for name in sorted(rows)])
+            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        writer.release()
+    _plot_lips(out_dir / "lips.png", lips)
+    valid = [s for s in per_speaker.values() if s.get("frames")]
+    return {
+        "frames": int(sum(s["frames"] for s in valid)),
+        "rms_cm": round(float(np.mean(all_rms)), 4) if all_rms else None,
+        "oracle_floor_cm": round(float(np.mean([s["oracle_floor_cm"] for s in valid])), 4) if valid else None,
+        "latency_ms_p50": round(float(np.percentile(all_latency, 50)), 2) if all_latency else None,
+        "latency_ms_p99": round(float(np.percentile(all_latency, 99)), 2) if all_latency else None,
+        "kbit_per_s": round(float(np.mean([s["kbit_per_s"] or 0 for s in valid])), 3) if valid else None,
+        "encoder_fps": round(float(np.mean([s["encoder_fps"] for s in valid])), 2) if valid else None,
+        "decoder_fps": decoder_summary.get("decoder_fps"),
+        "speakers": per_speaker,
+    }
+
+
+def _plot_lips(path: Path, lips: dict[str, dict[str, list[float]]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(lips) or 1, 1, figsize=(9, 3.2 * max(1, len(lips))), squeeze=False)
+    for ax, (name, v) in zip(axes[:, 0], sorted(lips.items()), strict=False):
+        t = v["time_s"]
+        ax.plot(t, v["aperture_true"], "k.-", lw=1, ms=3, label="aperture, ground truth")
+        ax.plot(t, v["aperture"], "r.-", lw=1, ms=3, label="aperture, delegate")
+        ax.plot(t, v["width_true"], "k.--", lw=1, ms=3, label="width, ground truth")
+        ax.plot(t, v["width"], "b.--", lw=1, ms=3, label="width, delegate")
+        ax.set_title(name)
+        ax.set_xlabel("time in the headmotion sequence (s); one point per decoded frame")
+        ax.set_ylabel("cm")
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m service.demo", description=__doc__)
-    parser.add_argument("--data", type=Path, default=Path("data"), help="data folder (default: data)")
-    parser.add_argument("--speaker", default="demo-a", help="demo speaker id (demo-a or demo-b)")
+    parser = argparse.ArgumentParser(prog="python -m service.demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("data"))
+    parser.add_argument("--out", type=Path, default=Path("results/demo"))
+    parser.add_argument("--seconds", type=float, default=10.0, help="how long the encoders run")
     args = parser.parse_args(argv)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in ("rec", "cache"):
+        for p in (out / stale).glob("*"):
+            p.unlink()
+    bin_dir = Path(sys.executable).parent
+    print("facecodec demo: preparing the demo speakers' corpora (generated once) ...", flush=True)
+    corpora = {name: ensure_demo_corpus(args.data, name) for name in SPEAKERS}
+    router_port, http_port = free_port(), free_port()
+    router = f"tcp/127.0.0.1:{router_port}"
+    admin_key = secrets.token_urlsafe(32)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}
+    procs = Processes(out)
+    interrupted = False
 
-    print(f"demo speaker {args.speaker}: generating or reusing the enrolment corpus ...", flush=True)
-    corpus = ensure_demo_corpus(args.data, args.speaker)
-    print(
-        f"  {corpus.root}: {corpus.n_points} points, {len(corpus.visemes.labels)} visemes, "
-        + ", ".join(f"{s.name} {s.n_frames} frames" for s in corpus.sequences)
-    )
-    model, report = build_geometric_model(corpus)
-    path = save_artifact(args.data / args.speaker / f"model{ARTIFACT_SUFFIX}", model)
-    print(f"  speaker model {model.version_id[:16]} -> {path}")
-    print("\nguided PCA, cumulative variance explained")
-    previous = 0.0
-    for name, cumulative in zip(report.parameter_names, report.variance_explained, strict=True):
-        print(f"  {name:6s} +{100 * (cumulative - previous):5.1f} %   {100 * cumulative:5.1f} %")
-        previous = cumulative
-    print(f"  training reconstruction RMS {report.training_rms_cm:.3f} cm")
-    print("\noracle floor (best alpha for the true points, true pose), RMS 3D error over all points")
-    for seq in corpus.sequences:
-        rms, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
-        print(
-            f"  {seq.name:15s} mean {rms.mean():.3f} cm   p95 {np.percentile(rms, 95):.3f} cm   "
-            f"max {rms.max():.3f} cm"
+    def on_signal(*_: Any) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        procs.start("router", [str(bin_dir / "facecodec-router"), "--listen", router])
+        service = procs.start(
+            "service",
+            [
+                str(bin_dir / "facecodec-service"),
+                "--data-dir",
+                str(args.data / "demo-service"),
+                "--port",
+                str(http_port),
+                "--zenoh-mode",
+                "client",
+                "--zenoh-connect",
+                router,
+                "--log-level",
+                "warning",
+            ],
+            env={**env, "FACECODEC_ADMIN_KEY": admin_key},
         )
-    return 0
+        wait_healthy(http_port, service)
+        print(f"router {router}, service http://127.0.0.1:{http_port} (data {args.data / 'demo-service'})")
+        admin = Http(http_port, admin_key)
+        tenants = {t["name"] for t in admin.json("GET", "/v1/tenants")}
+        if TENANT not in tenants:
+            admin.json("POST", "/v1/tenants", {"name": TENANT})
+        tenant = Http(http_port, admin.json("POST", f"/v1/tenants/{TENANT}/keys")["key"])
+        for s in tenant.json("GET", "/v1/speakers"):
+            tenant.call("DELETE", f"/v1/speakers/{s['name']}")
+        print("enrolling demo-a and demo-b over REST:")
+        enrol(tenant, corpora)
+        decoder = procs.start(
+            "decoder",
+            [
+                str(bin_dir / "facecodec-decoder"),
+                "--tenant",
+                TENANT,
+                "--room",
+                ROOM,
+                "--connect",
+                router,
+                "--record-dir",
+                str(out / "rec"),
+                "--cache-dir",
+                str(out / "cache"),
+                "--video",
+                str(out / "meeting.mp4"),
+                "--summary",
+                str(out / "decoder-summary.json"),
+            ],
+        )
+        time.sleep(1.0)
+        encoders = [
+            procs.start(
+                f"encoder-{name}",
+                [
+                    str(bin_dir / "facecodec-encoder"),
+                    "--tenant",
+                    TENANT,
+                    "--room",
+                    ROOM,
+                    "--speaker",
+                    name,
+                    "--source",
+                    "demo",
+                    "--data",
+                    str(args.data),
+                    "--connect",
+                    router,
+                    "--duration",
+                    str(args.seconds),
+                    "--record",
+                    str(out / f"encoder-{name}.jsonl"),
+                ],
+            )
+            for name in SPEAKERS
+        ]
+        print(
+            f"meeting: two encoders (demo camera, headmotion) and a decoder in room {ROOM!r}, "
+            f"{args.seconds:g} s ..."
+        )
+        for proc in encoders:
+            proc.wait(timeout=args.seconds + 120)
+        time.sleep(0.5)
+        codes = {"decoder": procs.stop(decoder)}
+        codes.update({f"encoder-{n}": int(p.returncode) for n, p in zip(SPEAKERS, encoders, strict=True)})
+    except KeyboardInterrupt:
+        interrupted = True
+        print("\ninterrupted: stopping everything", flush=True)
+        codes = {}
+    finally:
+        codes_all = procs.stop_all()
+    if interrupted:
+        return 130
+    codes.update({k: v for k, v in codes_all.items() if k in ("router", "service")})
+    summary = analyse(out, corpora, args.seconds)
+    summary["exit_codes"] = codes
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(
+        f"\nsummary ({out / 'summary.json'}): {summary['frames']} frames, "
+        f"RMS 3D error {summary['rms_cm']} cm (oracle floor {summary['oracle_floor_cm']} cm), "
+        f"glass-to-glass latency p50 {summary['latency_ms_p50']} ms / p99 {summary['latency_ms_p99']} ms, {summary['kbit_per_s']} kbit/s per speaker, encoder "
+        f"{summary['encoder_fps']} fps, decoder {summary['decoder_fps']} fps"
+    )
+    print(f"video {out / 'side_by_side.mp4'}, lips {out / 'lips.png'}, exit codes {codes}")
+    return 0 if all(c == 0 for c in codes.values()) else 1
 
 
 if __name__ == "__main__":
