@@ -427,8 +427,9 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"\nsummary ({out / 'summary.json'}): {summary['frames']} frames, "
         f"RMS 3D error {summary['rms_cm']} cm (oracle floor {summary['oracle_floor_cm']} cm), "
-        f"glass-to-glass latency p50 {summary['latency_ms_p50']} ms / p99 {summary['latency_ms_p99']} ms, {summary['kbit_per_s']} kbit/s per speaker, encoder "
-        f"{summary['encoder_fps']} fps, decoder {summary['decoder_fps']} fps"
+        f"glass-to-glass latency p50 {summary['latency_ms_p50']} ms / p99 {summary['latency_ms_p99']} ms, "
+        f"{summary['kbit_per_s']} kbit/s per speaker, "
+        f"encoder {summary['encoder_fps']} fps, decoder {summary['decoder_fps']} fps"
     )
     print(f"video {out / 'side_by_side.mp4'}, lips {out / 'lips.png'}, exit codes {codes}")
     return 0 if all(c == 0 for c in codes.values()) else 1
