@@ -97,10 +97,17 @@ class SpeakerOutput:
         self.latency_ms: list[float] = []
         self.rendered = 0
         self.first_us: int | None = None
-        self.video = VideoFile(record_dir / f"{spk.name}.mp4", fps=fps) if record_dir else None
-        self.log: TextIO | None = (
-            open(record_dir / f"{spk.name}.jsonl", "w", encoding="utf-8") if record_dir else None  # noqa: SIM115
-        )
+        self.video: VideoFile | None = None
+        self.log: TextIO | None = None
+        if record_dir is not None:
+            # A speaker who leaves and comes back gets a new video (name-1.mp4, ...); the
+            # per-frame log is appended to, one JSON line per decoded frame.
+            path, n = record_dir / f"{spk.name}.mp4", 0
+            while path.exists():
+                n += 1
+                path = record_dir / f"{spk.name}-{n}.mp4"
+            self.video = VideoFile(path, fps=fps)
+            self.log = open(record_dir / f"{spk.name}.jsonl", "a", encoding="utf-8", buffering=1)  # noqa: SIM115
 
     def close(self) -> None:
         self.renderer.close()

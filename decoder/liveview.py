@@ -26,7 +26,7 @@ PAGE = """<!doctype html>
 li{margin:.2em 0}img{max-width:100%;border:1px solid #444}</style></head>
 <body><h1>facecodec meeting <span id="room"></span></h1>
 <ul id="speakers"><li>waiting for speakers...</li></ul>
-<img id="view" src="/stream.mjpg" alt="meeting">
+<img id="view" alt="meeting">
 <script>
 async function refresh() {
   try {
@@ -45,6 +45,8 @@ async function refresh() {
   } catch (e) {}
 }
 setInterval(refresh, 500); refresh();
+// The stream never ends: start it after the page's load event.
+window.addEventListener('load', () => { document.getElementById('view').src = '/stream.mjpg'; });
 </script></body></html>
 """
 

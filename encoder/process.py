@@ -166,7 +166,9 @@ def run_encoder(
             query.reply(keys.info(speaker), info, encoding="application/json")
 
     declared: list[Any] = []
-    record: TextIO | None = open(options.record, "w", encoding="utf-8") if options.record else None  # noqa: SIM115
+    record: TextIO | None = (
+        open(options.record, "w", encoding="utf-8", buffering=1) if options.record else None  # noqa: SIM115
+    )
     try:
         params_pub = session.declare_publisher(keys.params(speaker), encoding=PARAMS_ENCODING)
         declared.append(params_pub)

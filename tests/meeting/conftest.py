@@ -1,0 +1,99 @@
+"""Processes of a meeting for the end-to-end tests: each a real console program in a subprocess
+on loopback ports, with its output in a log file, stopped at the end whatever happens."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from tests.service.helpers import free_port, wait_for
+
+__all__ = ["Procs", "free_port", "wait_for"]
+
+
+class Procs:
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = log_dir
+        self.started: list[tuple[str, subprocess.Popen[bytes]]] = []
+
+    def start(
+        self, name: str, module: str, *args: str, env: dict[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
+        log = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115
+        base = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}
+        proc = subprocess.Popen(
+            [sys.executable, "-m", module, *args],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            env={**base, **(env or {})},
+        )
+        log.close()
+        self.started.append((name, proc))
+        return proc
+
+    def log(self, name: str) -> str:
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    @staticmethod
+    def terminate(proc: subprocess.Popen[bytes], timeout: float = 20.0) -> int:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=timeout)
+        return int(proc.returncode)
+
+    def stop_all(self) -> None:
+        for _, proc in reversed(self.started):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+                try:
+                    proc.wait(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait(timeout=5)
+
+
+@pytest.fixture
+def procs(tmp_path) -> Iterator[Procs]:
+    p = Procs(tmp_path)
+    try:
+        yield p
+    finally:
+        p.stop_all()
+
+
+def get_json(url: str) -> object:
+    with urllib.request.urlopen(url, timeout=5) as r:
+        return json.loads(r.read())
+
+
+def demo_data_dir(small_demo_corpus, tmp_path) -> Path:
+    """A data folder where ``ensure_demo_corpus(data, "demo-a")`` finds the small demo corpus."""
+    data = tmp_path / "data"
+    (data / "demo-a").mkdir(parents=True)
+    (data / "demo-a" / "corpus").symlink_to(Path(small_demo_corpus.root).resolve())
+    return data
+
+
+def wait_speakers(url: str, predicate, *, timeout: float) -> dict:
+    def check():
+        try:
+            state = get_json(url + "speakers.json")
+        except OSError:
+            return None
+        return state if predicate(state) else None
+
+    return wait_for(check, timeout=timeout, interval=0.05)
+
+
+def now() -> float:
+    return time.monotonic()

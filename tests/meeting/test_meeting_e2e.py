@@ -1,0 +1,302 @@
+"""The product as its users meet it: router, service, encoder on the demo camera and decoders,
+each a real process on loopback ports."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.service.helpers import ADMIN_KEY, zip_folder
+
+from .conftest import demo_data_dir, free_port, get_json, wait_for, wait_speakers
+
+pytestmark = pytest.mark.slow
+
+
+def _rest(base, method, path, *, token, body=None, ctype=None):
+    headers = {"Authorization": f"Bearer {token}"}
+    if ctype:
+        headers["Content-Type"] = ctype
+    req = urllib.request.Request(base + path, data=body, method=method, headers=headers)
+    with urllib.request.urlopen(req, timeout=60) as r:
+        data = r.read()
+    return json.loads(data) if data else None
+
+
+def _records(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus):
+    data = demo_data_dir(small_demo_corpus, tmp_path)
+    router = f"tcp/127.0.0.1:{free_port()}"
+    http_port = free_port()
+    base = f"http://127.0.0.1:{http_port}"
+    r = procs.start("router", "decoder.router", "--listen", router)
+    service = procs.start(
+        "service",
+        "service",
+        "--data-dir",
+        str(tmp_path / "service"),
+        "--port",
+        str(http_port),
+        "--zenoh-mode",
+        "client",
+        "--zenoh-connect",
+        router,
+        env={"FACECODEC_ADMIN_KEY": ADMIN_KEY},
+    )
+
+    def healthy():
+        try:
+            return get_json(base + "/healthz")
+        except OSError:
+            assert service.poll() is None, procs.log("service")
+            return None
+
+    wait_for(healthy, timeout=60)
+    _rest(
+        base,
+        "POST",
+        "/v1/tenants",
+        token=ADMIN_KEY,
+        body=json.dumps({"name": "acme"}).encode(),
+        ctype="application/json",
+    )
+    key = _rest(base, "POST", "/v1/tenants/acme/keys", token=ADMIN_KEY)["key"]
+    _rest(
+        base,
+        "POST",
+        "/v1/speakers",
+        token=key,
+        body=json.dumps({"name": "demo-a"}).encode(),
+        ctype="application/json",
+    )
+    job = _rest(
+        base,
+        "POST",
+        "/v1/speakers/demo-a/enrolments",
+        token=key,
+        body=zip_folder(Path(small_demo_corpus.root)),
+        ctype="application/zip",
+    )
+    wait_for(
+        lambda: _rest(base, "GET", f"/v1/jobs/{job['id']}", token=key)["state"] == "succeeded", timeout=120
+    )
+    steps = None
+
+    # Decoder A: joins first, live view, records every decoded frame.
+    view_port = free_port()
+    view = f"http://127.0.0.1:{view_port}/"
+    common = ["--tenant", "acme", "--room", "r1", "--connect", router]
+    decoder_a = procs.start(
+        "decoder-a",
+        "decoder.cli",
+        *common,
+        "--http-port",
+        str(view_port),
+        "--record-dir",
+        str(tmp_path / "rec-a"),
+        "--cache-dir",
+        str(tmp_path / "cache-a"),
+        "--summary",
+        str(tmp_path / "summary-a.json"),
+    )
+    wait_for(lambda: decoder_a.poll() is None and _up(view), timeout=30)
+    encoder_args = [*common, "--speaker", "demo-a", "--source", "demo", "--data", str(data)]
+    encoder = procs.start(
+        "encoder-1", "encoder.cli", *encoder_args, "--record", str(tmp_path / "enc-1.jsonl")
+    )
+    wait_speakers(
+        view, lambda s: any(p["name"] == "demo-a" and p["frames"] >= 25 for p in s["speakers"]), timeout=60
+    )
+
+    # A late joiner shows the speaker within one key-frame interval (1 s).
+    decoder_b = procs.start(
+        "decoder-b",
+        "decoder.cli",
+        *common,
+        "--cache-dir",
+        str(tmp_path / "cache-b"),
+        "--summary",
+        str(tmp_path / "summary-b.json"),
+        "--duration",
+        "30",
+    )
+    wait_for(lambda: "demo-a joined" in procs.log("decoder-b"), timeout=30)
+    time.sleep(2.0)
+    assert procs.terminate(decoder_b) == 0, procs.log("decoder-b")
+    late = json.loads((tmp_path / "summary-b.json").read_text())["speakers"]["demo-a"]
+    assert late["frames_decoded"] > 10, late
+    assert late["first_frame_after_join_ms"] <= 1000, late
+
+    # A clean stop undeclares everything: the delegate goes at once.
+    assert procs.terminate(encoder) == 0, procs.log("encoder-1")
+    wait_speakers(view, lambda s: not s["speakers"], timeout=5)
+
+    # A killed encoder disappears within the liveliness lease (10 s).
+    killed = procs.start("encoder-2", "encoder.cli", *encoder_args)
+    wait_speakers(
+        view, lambda s: any(p["name"] == "demo-a" and p["frames"] > 0 for p in s["speakers"]), timeout=60
+    )
+    killed.send_signal(signal.SIGKILL)
+    killed.wait(timeout=10)
+    t0 = time.monotonic()
+    wait_speakers(view, lambda s: not s["speakers"], timeout=12)
+    assert time.monotonic() - t0 < 10.0
+
+    assert procs.terminate(decoder_a) == 0, procs.log("decoder-a")
+    assert procs.terminate(service) == 0, procs.log("service")
+    assert procs.terminate(r) == 0, procs.log("router")
+    for name in ("decoder-a", "decoder-b", "encoder-1", "service", "router"):
+        assert "Traceback" not in procs.log(name), procs.log(name)
+
+    # The decoded parameters are the encoder's within quantisation.
+    from decoder.models import ModelCache
+
+    cache = ModelCache(tmp_path / "cache-a")
+    versions = [p.stem for p in (tmp_path / "cache-a").glob("*.fcmodel")]
+    model = cache.get(versions[0])
+    assert model is not None
+    steps = np.asarray(model.metadata["wire"]["steps"])
+    k = model.n_params
+    sent = _records(tmp_path / "enc-1.jsonl")
+    by_sequence = {e["sequence"]: e for e in sent}
+    decoded = _records(tmp_path / "rec-a" / "demo-a.jsonl")
+    matched = 0
+    for d in decoded:
+        e = by_sequence.get(d["sequence"])
+        # Predicted frames carry their timestamp to the millisecond (proto/SPEC.md).
+        if e is None or abs(d["timestamp_us"] - e["capture_us"]) > 1000:
+            continue  # a frame of the second encoder run
+        matched += 1
+        np.testing.assert_array_less(np.abs(np.asarray(d["alpha"]) - e["alpha"]), steps[:k] / 2 + 1e-6)
+        pose = np.concatenate([d["translation"], d["rotation"]])
+        np.testing.assert_array_less(np.abs(pose - np.asarray(e["pose"])), steps[k:] / 2 + 1e-6)
+    assert matched >= 0.8 * len(sent) > 20, (matched, len(sent))
+
+
+def _up(url: str) -> bool:
+    try:
+        get_json(url + "speakers.json")
+        return True
+    except OSError:
+        return False
+
+
+def _chromium() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def test_live_view_in_headless_chromium(procs, tmp_path, small_demo_corpus):
+    """Peer-to-peer (no router, no service): an encoder with a local model, a decoder whose cache
+    holds it; the live view is opened in a real headless Chromium."""
+    browser = _chromium()
+    if browser is None:
+        pytest.skip("Chromium is not installed (.ci/run installs Debian's chromium)")
+    from decoder.artifact_files import save_artifact
+    from decoder.models import ModelCache
+    from encoder.corpus import load_image
+    from service.modelling.speaker import build_speaker_model
+
+    corpus = small_demo_corpus
+    model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
+    save_artifact(tmp_path / "demo-a.fcmodel", model)
+    ModelCache(tmp_path / "cache").put(model)
+    data = demo_data_dir(small_demo_corpus, tmp_path)
+    peer = f"tcp/127.0.0.1:{free_port()}"
+    view_port = free_port()
+    view = f"http://127.0.0.1:{view_port}/"
+    room = ["--tenant", "acme", "--room", "r2", "--mode", "peer"]
+    procs.start(
+        "encoder",
+        "encoder.cli",
+        *room,
+        "--listen",
+        peer,
+        "--speaker",
+        "demo-a",
+        "--source",
+        "demo",
+        "--data",
+        str(data),
+        "--model-file",
+        str(tmp_path / "demo-a.fcmodel"),
+    )
+    decoder = procs.start(
+        "decoder",
+        "decoder.cli",
+        *room,
+        "--connect",
+        peer,
+        "--http-port",
+        str(view_port),
+        "--cache-dir",
+        str(tmp_path / "cache"),
+    )
+    wait_speakers(view, lambda s: any(p["frames"] > 5 for p in s["speakers"]), timeout=60)
+
+    profile = tempfile.mkdtemp(dir=tmp_path)
+    flags = [
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={profile}",
+        "--window-size=1000,800",
+    ]
+
+    def dom() -> str:
+        out = subprocess.run(
+            [browser, *flags, "--virtual-time-budget=3000", "--dump-dom", view],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        return out.stdout
+
+    first = dom()
+    assert 'class="speaker"' in first and "demo-a" in first, first[-2000:]
+    frame_1 = int(first.split('data-frame="', 1)[1].split('"', 1)[0])
+    time.sleep(1.0)
+    second = dom()
+    frame_2 = int(second.split('data-frame="', 1)[1].split('"', 1)[0])
+    assert frame_2 > frame_1, (frame_1, frame_2)  # frames keep arriving
+    shot = tmp_path / "liveview.png"
+    subprocess.run(
+        [browser, *flags, "--virtual-time-budget=3000", f"--screenshot={shot}", view],
+        capture_output=True,
+        timeout=60,
+    )
+    assert shot.exists() and shot.stat().st_size > 5000
+    results = Path(__file__).resolve().parents[2] / "results" / "liveview.png"
+    results.parent.mkdir(exist_ok=True)
+    shutil.copyfile(shot, results)
+    # The MJPEG stream itself delivers successive JPEG frames.
+    with urllib.request.urlopen(view + "stream.mjpg", timeout=10) as stream:
+        seen = 0
+        while seen < 3:
+            line = stream.readline()
+            if line.startswith(b"Content-Length:"):
+                size = int(line.split(b":")[1])
+                stream.readline()
+                assert stream.read(size)[:2] == b"\xff\xd8"
+                seen += 1
+    assert procs.terminate(decoder) == 0
