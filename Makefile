@@ -9,7 +9,7 @@ PURE   := proto decoder/geometry.py encoder/metrics.py encoder/demo/face.py enco
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-tracker bench-service clean
+.PHONY: demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-tracker bench-service bench-meeting clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -37,6 +37,7 @@ typecheck: $(VENV)/.dev
 	$(BIN)/mypy $(PURE)
 
 pytest: $(VENV)/.dev
+	-@deploy/install-browser.sh
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck pytest
@@ -53,7 +54,10 @@ bench-tracker: $(VENV)/.runtime
 	$(ONE_THREAD) $(BIN)/python bench/tracker.py --data $(DATA) --out results/tracker.json
 
 bench-service: $(VENV)/.runtime
-	$(BIN)/python bench/service.py --data $(DATA) --out results/service.json
+	$(BIN)/python bench/enrolment_service.py --data $(DATA) --out results/service.json
+
+bench-meeting: $(VENV)/.runtime
+	$(BIN)/python bench/meeting.py --data $(DATA) --out results/meeting.json
 
 bench-bitrate: $(VENV)/.bench
 	$(ONE_THREAD) $(BIN)/python bench/bitrate.py --data $(DATA) --out results/bitrate.json

@@ -94,7 +94,8 @@ class DelegateRenderer:
         colours = (
             self._I0 if self._M_I is None else self._I0 + self._M_I @ np.asarray(alpha, dtype=np.float64)
         )
-        out: NDArray[np.uint8] = np.clip(colours, 0, 255).astype(np.uint8)[self._texel_sample]
+        samples = np.clip(colours, 0, 255).astype(np.uint8)
+        out: NDArray[np.uint8] = np.take(samples, self._texel_sample, axis=0)
         return out
 
     def render(self, *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> NDArray[np.uint8]:
@@ -103,12 +104,10 @@ class DelegateRenderer:
             X0=self.model.X0, M_X=self.model.M_X, alpha=alpha, translation=translation, rotation=rotation
         )
         if self._M_I is not None:
-            self._renderer.set_texture(self.texture(alpha))
+            self._renderer.set_texture(self.texture(alpha), mipmaps=False)
         lighting = (
             Lighting(direction=(0.3, -0.4, -1.0), ambient=0.4, diffuse=0.6)
             if self.texture_kind is None
             else None
         )
-        image = self._renderer.render(vertices=vertices, lighting=lighting).image
-        out: NDArray[np.uint8] = np.clip(image, 0, 255).astype(np.uint8)
-        return out
+        return self._renderer.render_rgb8(vertices=vertices, lighting=lighting)

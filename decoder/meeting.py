@@ -209,6 +209,14 @@ class Meeting:
 
         Returns, per speaker, the decoded frames with their arrival times (microseconds).
         """
+        # Speakers whose model could not be had are tried again every 2 s while present.
+        now = time.monotonic()
+        for name, failed_at in list(self._failed.items()):
+            if now - failed_at > 2.0:
+                del self._failed[name]
+                self._events.put(("join", name))
+        # At most one join per call: a join fetches a model and builds a renderer (a few hundred
+        # ms), and the other speakers' rings must be drained in between or they overflow.
         while True:
             try:
                 kind, name = self._events.get_nowait()
@@ -216,7 +224,10 @@ class Meeting:
                 break
             if kind == "join":
                 self._add(name)
+                if name in self.speakers:
+                    break
             else:
+                self._failed.pop(name, None)
                 self._remove(name)
         out: dict[str, list[tuple[ParameterFrame, int]]] = {}
         for spk in list(self.speakers.values()):

@@ -237,8 +237,9 @@ class MeshRenderer:
             index_buffer=self._buffers["index"],
         )
 
-    def set_texture(self, texture: ArrayLike) -> None:
-        """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB (row 0 is ``v = 0``)."""
+    def set_texture(self, texture: ArrayLike, *, mipmaps: bool = True) -> None:
+        """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB (row 0 is ``v = 0``); without
+        ``mipmaps`` it is sampled bilinearly (cheaper to update every frame)."""
         import moderngl
 
         tex = np.ascontiguousarray(texture, dtype=np.uint8)
@@ -249,24 +250,17 @@ class MeshRenderer:
             if self._texture is not None:
                 self._texture.release()
             self._texture = self._ctx.texture(size, 3, alignment=1)
-            self._texture.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
             self._texture.repeat_x = False
             self._texture.repeat_y = False
+        self._texture.filter = (
+            moderngl.LINEAR_MIPMAP_LINEAR if mipmaps else moderngl.LINEAR,
+            moderngl.LINEAR,
+        )
         self._texture.write(tex.tobytes())
-        self._texture.build_mipmaps()
+        if mipmaps:
+            self._texture.build_mipmaps()
 
-    def render(
-        self,
-        *,
-        vertices: ArrayLike,
-        normals: ArrayLike | None = None,
-        lighting: Lighting | None = None,
-    ) -> Rendering:
-        """Draw the mesh with these camera-frame vertex positions ``(n_vertices, 3)`` (cm).
-
-        With ``lighting`` the texture is Lambert-shaded with ``normals`` (computed from the mesh
-        when omitted); without it the texture is drawn as is (texture mapping).
-        """
+    def _draw(self, vertices: ArrayLike, normals: ArrayLike | None, lighting: Lighting | None) -> None:
         if self._vao is None or self._texture is None:
             raise RuntimeError("MeshRenderer: call set_mesh() and set_texture() before render()")
         pos = np.ascontiguousarray(vertices, dtype=np.float32)
@@ -286,6 +280,20 @@ class MeshRenderer:
         self._fbo.clear(*self._background, 0.0)
         self._texture.use(0)
         self._vao.render()
+
+    def render(
+        self,
+        *,
+        vertices: ArrayLike,
+        normals: ArrayLike | None = None,
+        lighting: Lighting | None = None,
+    ) -> Rendering:
+        """Draw the mesh with these camera-frame vertex positions ``(n_vertices, 3)`` (cm).
+
+        With ``lighting`` the texture is Lambert-shaded with ``normals`` (computed from the mesh
+        when omitted); without it the texture is drawn as is (texture mapping).
+        """
+        self._draw(vertices, normals, lighting)
         raw = np.frombuffer(self._fbo.read(components=4, dtype="f1"), dtype=np.uint8)
         rgba = raw.reshape(self._size[1], self._size[0], 4)[::-1].astype(np.float32)
         if self.supersample > 1:
@@ -293,3 +301,21 @@ class MeshRenderer:
                 rgba, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
             )
         return Rendering(image=np.ascontiguousarray(rgba[..., :3]), coverage=rgba[..., 3] / 255.0)
+
+    def render_rgb8(
+        self,
+        *,
+        vertices: ArrayLike,
+        normals: ArrayLike | None = None,
+        lighting: Lighting | None = None,
+    ) -> NDArray[np.uint8]:
+        """As :meth:`render`, but only the image, as ``(height, width, 3)`` uint8 RGB: the
+        decoder's fast path (no float conversion, no coverage)."""
+        self._draw(vertices, normals, lighting)
+        raw = np.frombuffer(self._fbo.read(components=3, dtype="f1", alignment=1), dtype=np.uint8)
+        rgb = raw.reshape(self._size[1], self._size[0], 3)[::-1]
+        if self.supersample > 1:
+            rgb = cv2.resize(
+                rgb, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
+            )
+        return np.ascontiguousarray(rgb)

@@ -1,0 +1,507 @@
+"""`make bench-meeting`: transport and decoding at meeting scale -> results/meeting.json.
+
+Roles (this script runs them as separate processes, through one ``facecodec-router``):
+
+- ``replay``: N speakers' pre-tracked parameter streams (the demo speaker's ``headmotion``
+  ground-truth parameters, one phase per speaker) encoded and published at 25 fps with real
+  capture timestamps, each speaker with its presence token, info and key-frame queryables: they
+  stand in for encoders, so that the 2 cores measure transport and decoding, not tracking.
+- the real ``facecodec-decoder`` joins the room (its model cache pre-filled) and records every
+  frame; latency is capture timestamp to end of rendering.
+- ``count``: a bare subscriber counting messages and sequence gaps (the 200-speaker router load).
+
+Measured: for N = 1, 4, 16 replayed speakers and one decoder, ``latency_ms_p50``/``p99``,
+``frames_lost``, ``decoder_fps`` and CPU per process; one router carrying 200 replayed speakers to
+a subscriber for 10 s (messages per second, loss); the decoder's delegate rendering throughput
+alone; and glass-to-glass latency for one speaker with tracking included (a real encoder on the
+demo camera), broken down into tracking, transport and decoding+rendering.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+TENANT = "bench"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (from /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+# -- roles run as subprocesses ---------------------------------------------------------------------
+def role_replay(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from decoder.artifact_files import load_artifact
+    from decoder.transport import zenoh_config
+    from proto.keys import RoomKeys
+    from proto.stream import StreamEncoder
+
+    model = load_artifact(args.model_file)
+    params = np.load(args.params)  # (frames, k + 6)
+    k = model.n_params
+    keys = RoomKeys(TENANT, args.room)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    names = [f"spk-{i:03d}" for i in range(args.n)]
+    with zenoh.open(zenoh_config(mode="client", connect=[args.connect])) as session:
+        speakers = []
+        declared: list[Any] = []
+        for i, name in enumerate(names):
+            stream = StreamEncoder(
+                model_id=bytes.fromhex(model.version_id)[:8], steps=model.metadata["wire"]["steps"], fps=25.0
+            )
+            wanted = threading.Event()
+
+            def on_key(query: Any, wanted: threading.Event = wanted, name: str = name) -> None:
+                with query:
+                    wanted.set()
+                    query.reply(keys.keyframe(name), b"ok")
+
+            info = json.dumps(
+                {"tenant": TENANT, "speaker": name, "model_version": model.version_id, "fps": 25.0}
+            )
+
+            def on_info(query: Any, info: str = info, name: str = name) -> None:
+                with query:
+                    query.reply(keys.info(name), info)
+
+            pub = session.declare_publisher(keys.params(name))
+            declared += [pub]
+            if not args.bare:
+                declared += [
+                    session.declare_queryable(keys.keyframe(name), on_key),
+                    session.declare_queryable(keys.info(name), on_info),
+                    session.liveliness().declare_token(keys.presence(name)),
+                ]
+            speakers.append((stream, wanted, pub, (7 * i) % len(params)))
+        time.sleep(args.warmup)
+        period = 1 / 25.0
+        start = time.monotonic()
+        frame = 0
+        while not stop.is_set() and time.monotonic() - start < args.duration:
+            due = start + frame * period
+            delay = due - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            now_us = time.time_ns() // 1000
+            for stream, wanted, pub, phase in speakers:
+                if wanted.is_set():
+                    wanted.clear()
+                    stream.request_key_frame()
+                p = params[(phase + frame) % len(params)]
+                pub.put(
+                    stream.encode(
+                        alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :], timestamp_us=now_us
+                    )
+                )
+            frame += 1
+        for thing in reversed(declared):
+            thing.undeclare()
+    print(json.dumps({"frames_per_speaker": frame, "speakers": args.n}), flush=True)
+    return 0
+
+
+def role_count(args: argparse.Namespace) -> int:
+    import zenoh
+
+    from decoder.transport import zenoh_config
+
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    counts: dict[str, int] = {}
+    lock = threading.Lock()
+
+    def on_sample(sample: Any) -> None:
+        key = str(sample.key_expr)
+        with lock:
+            counts[key] = counts.get(key, 0) + 1
+
+    with zenoh.open(zenoh_config(mode="client", connect=[args.connect])) as session:
+        sub = session.declare_subscriber(f"facecodec/{TENANT}/rooms/{args.room}/*/params", on_sample)
+        stop.wait(args.duration)
+        sub.undeclare()
+    with lock:
+        total = sum(counts.values())
+    print(json.dumps({"messages": total, "speakers_seen": len(counts)}), flush=True)
+    return 0
+
+
+# -- the benchmark ----------------------------------------------------------------------------------
+class Run:
+    def __init__(self, tmp: Path) -> None:
+        self.tmp = tmp
+        self.procs: list[subprocess.Popen[bytes]] = []
+
+    def start(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
+        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        log.close()
+        self.procs.append(proc)
+        return proc
+
+    def stop(self, proc: subprocess.Popen[bytes]) -> int:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(timeout=30)
+        return int(proc.returncode)
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+
+
+def _bin(name: str) -> str:
+    return str(Path(sys.executable).parent / name)
+
+
+def decoder_run(
+    tmp: Path, *, n: int, model_file: Path, params: Path, cache: Path, seconds: float
+) -> dict[str, Any]:
+    run = Run(tmp)
+    router = f"tcp/127.0.0.1:{free_port()}"
+    room = f"n{n}"
+    rec = tmp / f"rec-{n}"
+    try:
+        run.start(f"router-{n}", [_bin("facecodec-router"), "--listen", router])
+        time.sleep(0.5)
+        decoder = run.start(
+            f"decoder-{n}",
+            [
+                _bin("facecodec-decoder"),
+                "--tenant",
+                TENANT,
+                "--room",
+                room,
+                "--connect",
+                router,
+                "--cache-dir",
+                str(cache),
+                "--record-dir",
+                str(rec),
+                "--summary",
+                str(tmp / f"summary-{n}.json"),
+            ],
+        )
+        time.sleep(1.0)
+        replay = run.start(
+            f"replay-{n}",
+            [
+                sys.executable,
+                __file__,
+                "replay",
+                "--n",
+                str(n),
+                "--room",
+                room,
+                "--connect",
+                router,
+                "--model-file",
+                str(model_file),
+                "--params",
+                str(params),
+                "--duration",
+                str(seconds),
+                "--warmup",
+                "2",
+            ],
+        )
+        time.sleep(2.5)  # warm-up: joins, model, key frames
+        c0 = {
+            "decoder": cpu_seconds(decoder.pid),
+            "replay": cpu_seconds(replay.pid),
+            "router": cpu_seconds(run.procs[0].pid),
+        }
+        t0 = time.monotonic()
+        replay.wait(timeout=seconds + 60)
+        wall = time.monotonic() - t0
+        c1 = {"decoder": cpu_seconds(decoder.pid), "router": cpu_seconds(run.procs[0].pid)}
+        cpu = {k: round((c1[k] - c0[k]) / wall, 3) for k in c1}
+        time.sleep(0.5)
+        run.stop(decoder)
+        run.stop(run.procs[0])
+    finally:
+        run.close()
+    summary = json.loads((tmp / f"summary-{n}.json").read_text())
+    latency: list[float] = []
+    for path in rec.glob("*.jsonl"):
+        latency += [d["latency_ms"] for d in map(json.loads, path.read_text().splitlines()) if d["rendered"]]
+    spk = summary["speakers"]
+    return {
+        "speakers": n,
+        "speakers_seen": len(spk),
+        "latency_ms_p50": round(float(np.percentile(latency, 50)), 2) if latency else None,
+        "latency_ms_p99": round(float(np.percentile(latency, 99)), 2) if latency else None,
+        "frames_received": int(sum(s.get("frames_received", 0) for s in spk.values())),
+        "frames_lost": int(sum(s.get("frames_lost", 0) for s in spk.values())),
+        "decoder_fps": summary["decoder_fps"],
+        "render_ms_p50": summary["render_ms_p50"],
+        "cpu_cores": {**cpu, "replay": "not measured (exits at the end)"},
+    }
+
+
+def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: float) -> dict[str, Any]:
+    run = Run(tmp)
+    router = f"tcp/127.0.0.1:{free_port()}"
+    try:
+        r = run.start("router-load", [_bin("facecodec-router"), "--listen", router])
+        time.sleep(0.5)
+        counter = run.start(
+            "count",
+            [
+                sys.executable,
+                __file__,
+                "count",
+                "--room",
+                "big",
+                "--connect",
+                router,
+                "--duration",
+                str(seconds + 6),
+            ],
+        )
+        time.sleep(1.0)
+        replay = run.start(
+            "replay-load",
+            [
+                sys.executable,
+                __file__,
+                "replay",
+                "--n",
+                str(n),
+                "--room",
+                "big",
+                "--connect",
+                router,
+                "--model-file",
+                str(model_file),
+                "--params",
+                str(params),
+                "--duration",
+                str(seconds),
+                "--warmup",
+                "1",
+                "--bare",
+            ],
+        )
+        c0 = cpu_seconds(r.pid)
+        t0 = time.monotonic()
+        replay.wait(timeout=seconds + 60)
+        wall = time.monotonic() - t0
+        router_cpu = (cpu_seconds(r.pid) - c0) / wall
+        counter.wait(timeout=seconds + 30)
+        run.stop(r)
+    finally:
+        run.close()
+    sent = json.loads((tmp / "replay-load.log").read_text().strip().splitlines()[-1])
+    got = json.loads((tmp / "count.log").read_text().strip().splitlines()[-1])
+    expected = sent["frames_per_speaker"] * n
+    return {
+        "speakers": n,
+        "seconds": seconds,
+        "messages_sent": expected,
+        "messages_received": got["messages"],
+        "messages_per_s": round(got["messages"] / seconds, 1),
+        "loss_fraction": round(1 - got["messages"] / expected, 5) if expected else None,
+        "router_cpu_cores": round(router_cpu, 3),
+    }
+
+
+def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds: float) -> dict[str, Any]:
+    """One real encoder (demo camera, tracking) and one decoder through a router."""
+    run = Run(tmp)
+    router = f"tcp/127.0.0.1:{free_port()}"
+    rec = tmp / "rec-tracked"
+    try:
+        run.start("router-tracked", [_bin("facecodec-router"), "--listen", router])
+        time.sleep(0.5)
+        common = ["--tenant", TENANT, "--room", "tracked", "--connect", router]
+        decoder = run.start(
+            "decoder-tracked",
+            [
+                _bin("facecodec-decoder"),
+                *common,
+                "--cache-dir",
+                str(cache),
+                "--record-dir",
+                str(rec),
+                "--summary",
+                str(tmp / "summary-tracked.json"),
+            ],
+        )
+        time.sleep(1.0)
+        encoder = run.start(
+            "encoder-tracked",
+            [
+                _bin("facecodec-encoder"),
+                *common,
+                "--speaker",
+                "demo-a",
+                "--source",
+                "demo",
+                "--data",
+                str(data),
+                "--model-file",
+                str(model_file),
+                "--duration",
+                str(seconds),
+                "--record",
+                str(tmp / "encoder-tracked.jsonl"),
+            ],
+        )
+        encoder.wait(timeout=seconds + 60)
+        time.sleep(0.5)
+        run.stop(decoder)
+        run.stop(run.procs[0])
+    finally:
+        run.close()
+    sent = {
+        e["sequence"]: e for e in map(json.loads, (tmp / "encoder-tracked.jsonl").read_text().splitlines())
+    }
+    rows = [d for d in map(json.loads, (rec / "demo-a.jsonl").read_text().splitlines()) if d["rendered"]]
+    total, tracking, transport, decoding = [], [], [], []
+    for d in rows:
+        e = sent.get(d["sequence"])
+        if e is None or abs(e["capture_us"] - d["timestamp_us"]) > 1000:
+            continue
+        total.append(d["latency_ms"])
+        tracking.append((e["published_us"] - e["capture_us"]) / 1000)
+        transport.append((d["arrived_us"] - e["published_us"]) / 1000)
+        decoding.append((d["rendered_us"] - d["arrived_us"]) / 1000)
+
+    def p(values: list[float], q: float) -> float | None:
+        return round(float(np.percentile(values, q)), 2) if values else None
+
+    return {
+        "frames": len(total),
+        "latency_ms_p50": p(total, 50),
+        "latency_ms_p99": p(total, 99),
+        "tracking_and_encoding_ms_p50": p(tracking, 50),
+        "transport_ms_p50": p(transport, 50),
+        "transport_ms_p99": p(transport, 99),
+        "decode_and_render_ms_p50": p(decoding, 50),
+        "encoder_fps": round(len(sent) / seconds, 2),
+    }
+
+
+def render_throughput(model_file: Path, params: Path, *, frames: int = 200) -> dict[str, Any]:
+    from decoder.artifact_files import load_artifact
+    from decoder.delegate import DelegateRenderer
+
+    model = load_artifact(model_file)
+    p = np.load(params)
+    k = model.n_params
+    with DelegateRenderer(model) as renderer:
+        for i in range(10):
+            renderer.render(alpha=p[i, :k], translation=p[i, k : k + 3], rotation=p[i, k + 3 :])
+        times = []
+        for i in range(frames):
+            q = p[i % len(p)]
+            t = time.perf_counter()
+            renderer.render(alpha=q[:k], translation=q[k : k + 3], rotation=q[k + 3 :])
+            times.append(time.perf_counter() - t)
+    return {
+        "delegate_frames_per_s": round(1 / float(np.mean(times)), 1),
+        "render_ms_p50": round(1000 * float(np.median(times)), 2),
+        "size": [model.intrinsics.width, model.intrinsics.height],
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("role", nargs="?", default="bench", choices=("bench", "replay", "count"))
+    parser.add_argument("--data", type=Path, default=Path("data"))
+    parser.add_argument("--out", type=Path, default=Path("results/meeting.json"))
+    parser.add_argument("--n", type=int, default=1)
+    parser.add_argument("--room", default="r")
+    parser.add_argument("--connect", default="")
+    parser.add_argument("--model-file", type=Path)
+    parser.add_argument("--params", type=Path)
+    parser.add_argument("--duration", type=float, default=10.0)
+    parser.add_argument("--warmup", type=float, default=1.0)
+    parser.add_argument(
+        "--bare", action="store_true", help="replay: publishers only (no presence, queryables)"
+    )
+    args = parser.parse_args()
+    if args.role == "replay":
+        return role_replay(args)
+    if args.role == "count":
+        return role_count(args)
+
+    import tempfile
+
+    from decoder.artifact_files import save_artifact
+    from decoder.models import ModelCache
+    from encoder.appearance.training import known_parameters
+    from encoder.corpus import load_image
+    from encoder.demo.generate import ensure_demo_corpus
+    from service.modelling.speaker import build_speaker_model
+
+    corpus = ensure_demo_corpus(args.data, "demo-a")
+    model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
+    seq = corpus.sequence("headmotion")
+    params = np.hstack([known_parameters(model, seq.points), seq.poses])
+    result: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="bench-meeting-") as name:
+        tmp = Path(name)
+        model_file = tmp / "demo-a.fcmodel"
+        save_artifact(model_file, model)
+        np.save(tmp / "params.npy", params)
+        cache = tmp / "cache"
+        ModelCache(cache).put(model)
+        result["render"] = render_throughput(model_file, tmp / "params.npy")
+        print(f"render: {result['render']}", flush=True)
+        result["one_speaker_tracked"] = tracked_run(
+            tmp, data=args.data, model_file=model_file, cache=cache, seconds=10
+        )
+        print(f"one speaker with tracking: {result['one_speaker_tracked']}", flush=True)
+        result["replayed"] = {}
+        for n in (1, 4, 16):
+            result["replayed"][str(n)] = decoder_run(
+                tmp, n=n, model_file=model_file, params=tmp / "params.npy", cache=cache, seconds=10
+            )
+            print(f"replayed N={n}: {result['replayed'][str(n)]}", flush=True)
+        result["router_200"] = router_load(
+            tmp, model_file=model_file, params=tmp / "params.npy", n=200, seconds=10
+        )
+        print(f"router, 200 speakers: {result['router_200']}", flush=True)
+    result["targets"] = {
+        "glass_to_glass_p99_ms_one_speaker_tracked": {
+            "target": 15,
+            "measured": result["one_speaker_tracked"]["latency_ms_p99"],
+        },
+        "frames_lost_16_speakers": {"target": 0, "measured": result["replayed"]["16"]["frames_lost"]},
+        "delegate_frames_per_s": {"target": 100, "measured": result["render"]["delegate_frames_per_s"]},
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"meeting -> {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

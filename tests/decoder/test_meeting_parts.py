@@ -1,0 +1,144 @@
+"""The decoder's and encoder's parts that need no network: keys, layout, delegate texture,
+model cache, live view HTTP, resilient sources."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+import urllib.request
+
+import cv2
+import numpy as np
+import pytest
+
+from decoder.cli import compose
+from decoder.delegate import DelegateRenderer
+from decoder.liveview import LiveView
+from decoder.models import ModelCache
+from encoder.sources import ImageFolderSource, ResilientSource
+from proto.artifact import artifact_to_bytes
+from proto.keys import RoomKeys, model_key, parse_model_key
+from tests.factories import random_speaker_model
+
+
+def test_room_keys_are_scoped_by_tenant_and_room_and_refuse_wildcards():
+    keys = RoomKeys("acme", "standup")
+    assert keys.params("alice") == "facecodec/acme/rooms/standup/alice/params"
+    assert keys.all_presence == "facecodec/acme/rooms/standup/*/presence"
+    assert keys.speaker_of("facecodec/acme/rooms/standup/alice/presence") == "alice"
+    for bad in ("*", "a/b", "$x", "", "A"):
+        with pytest.raises(ValueError):
+            keys.params(bad)
+    with pytest.raises(ValueError):
+        keys.speaker_of("facecodec/other/rooms/standup/alice/presence")
+    assert parse_model_key(model_key("acme", "alice", "current")) == ("acme", "alice", "current")
+    with pytest.raises(ValueError):
+        parse_model_key("facecodec/acme/models/alice/v1")
+
+
+def test_layout_has_one_tile_per_speaker():
+    red = np.zeros((480, 640, 3), np.uint8)
+    red[..., 0] = 255
+    assert compose({}).shape == (480, 640, 3)
+    assert compose({"a": red}).shape == (480, 640, 3)
+    four = compose({n: red for n in "abcd"})
+    assert four.shape == (960, 1280, 3)
+    assert compose({n: red for n in "abcde"}).shape == (960, 1920, 3)
+    assert four[400, 300, 0] == 255 and four[400, 300, 1] == 0  # a tile's pixel, away from the label
+
+
+def test_delegate_texture_follows_alpha_and_renders_the_face(small_demo_corpus):
+    from encoder.corpus import load_image
+    from service.modelling.speaker import build_speaker_model
+
+    corpus = small_demo_corpus
+    model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
+    seq = corpus.sequence("headmotion")
+    with DelegateRenderer(model) as delegate:
+        assert delegate.texture_kind == "tex_lin"
+        a0 = np.zeros(model.n_params)
+        a1 = a0.copy()
+        a1[0] = 2 * np.asarray(model.alpha_training)[:, 0].std()  # jaw open
+        t0, t1 = delegate.texture(a0), delegate.texture(a1)
+        assert t0.shape == (256, 256, 3) and np.abs(t0.astype(int) - t1).mean() > 0.5
+        image = delegate.render(alpha=a0, translation=seq.poses[0, :3], rotation=seq.poses[0, 3:])
+    # The delegate covers the face region of the camera image (skin, not background).
+    camera = load_image(seq.frame_paths[0])
+    face = np.abs(camera.astype(int) - [40, 44, 52]).sum(axis=2) > 60
+    drawn = np.abs(image.astype(int) - [40, 44, 52]).sum(axis=2) > 60
+    assert (face & drawn).sum() / face.sum() > 0.8
+
+
+def test_model_cache_verifies_and_drops_corrupt_files(tmp_path):
+    model = random_speaker_model()
+    cache = ModelCache(tmp_path)
+    assert cache.get(model.version_id) is None
+    path = cache.put(model)
+    assert cache.get(model.version_id).version_id == model.version_id
+    data = bytearray(artifact_to_bytes(model))
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    assert cache.get(model.version_id) is None and not path.exists()
+    with pytest.raises(ValueError):
+        cache.path("../../etc/passwd")
+
+
+def test_live_view_serves_page_speakers_and_an_mjpeg_stream():
+    view = LiveView(port=0, room="r1")
+    try:
+        page = urllib.request.urlopen(view.url, timeout=5).read().decode()
+        assert "speakers.json" in page and "stream.mjpg" in page
+        image = np.full((48, 64, 3), 128, np.uint8)
+        view.update(image, [{"name": "alice", "frames": 3, "latency_ms": 12.0}])
+        state = json.loads(urllib.request.urlopen(view.url + "speakers.json", timeout=5).read())
+        assert state["speakers"][0]["name"] == "alice" and state["frame"] == 1
+        jpeg = urllib.request.urlopen(view.url + "snapshot.jpg", timeout=5).read()
+        assert cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).shape == (48, 64, 3)
+
+        def feed():
+            for _ in range(20):
+                time.sleep(0.05)
+                view.update(image, [])
+
+        threading.Thread(target=feed, daemon=True).start()
+        with urllib.request.urlopen(view.url + "stream.mjpg", timeout=5) as stream:
+            assert stream.headers["Content-Type"].startswith("multipart/x-mixed-replace")
+            frames = 0
+            while frames < 3:
+                line = stream.readline()
+                if line.startswith(b"Content-Length:"):
+                    stream.readline()
+                    assert stream.read(int(line.split(b":")[1]))[:2] == b"\xff\xd8"
+                    frames += 1
+        assert urllib.request.urlopen(view.url + "nothing", timeout=5).status == 404
+    except urllib.error.HTTPError as exc:
+        assert exc.code == 404
+    finally:
+        view.close()
+
+
+def test_a_failing_source_is_reported_and_retried_until_it_delivers(tmp_path):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    stop = threading.Event()
+    reports: list[str] = []
+    source = ResilientSource(
+        ImageFolderSource(folder, fps=50, loop=True, stop=stop), stop=stop, report=reports.append
+    )
+
+    def appear():
+        time.sleep(0.8)
+        cv2.imwrite(str(folder / "000.png"), np.full((8, 8, 3), 200, np.uint8))
+
+    threading.Thread(target=appear, daemon=True).start()
+    frame = source.read()
+    assert frame is not None and frame.image.shape == (8, 8, 3)
+    assert reports and "cannot open" in reports[0] and "retrying in" in reports[0]
+    gives_up = ResilientSource(
+        ImageFolderSource(tmp_path / "missing", fps=50, loop=True, stop=stop),
+        stop=stop,
+        report=reports.append,
+        max_failures=2,
+    )
+    assert gives_up.read() is None and gives_up.failures == 2
