@@ -396,7 +396,14 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
     def p(values: list[float], q: float) -> float | None:
         return round(float(np.percentile(values, q)), 2) if values else None
 
+    records = list(sent.values())
+    reinit = [e["ms"] for e in records if e.get("reinitialised")]
+    normal = [e["ms"] for e in records if not e.get("reinitialised")]
     return {
+        "encoder_ms_p50": p(normal, 50),
+        "encoder_ms_p99": p(normal, 99),
+        "reinitialised_frames": len(reinit),
+        "reinitialised_ms_p50": p(reinit, 50),
         "frames": len(total),
         "latency_ms_p50": p(total, 50),
         "latency_ms_p99": p(total, 99),

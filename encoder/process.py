@@ -232,6 +232,7 @@ def run_encoder(
                             "bytes": len(data),
                             "confidence": round(result.confidence, 4),
                             "lost": result.lost,
+                            "reinitialised": result.reinitialised,
                             "alpha": [round(float(x), 6) for x in p.alpha],
                             "pose": [round(float(x), 6) for x in p.pose],
                         }
