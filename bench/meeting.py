@@ -119,7 +119,17 @@ def role_replay(args: argparse.Namespace) -> int:
             frame += 1
         for thing in reversed(declared):
             thing.undeclare()
-    print(json.dumps({"frames_per_speaker": frame, "speakers": args.n}), flush=True)
+    elapsed = time.monotonic() - start
+    print(
+        json.dumps(
+            {
+                "frames_per_speaker": frame,
+                "speakers": args.n,
+                "cpu_cores": round(time.process_time() / elapsed, 3),
+            }
+        ),
+        flush=True,
+    )
     return 0
 
 
@@ -247,6 +257,7 @@ def decoder_run(
     finally:
         run.close()
     summary = json.loads((tmp / f"summary-{n}.json").read_text())
+    replayed = json.loads((tmp / f"replay-{n}.log").read_text().strip().splitlines()[-1])
     latency: list[float] = []
     for path in rec.glob("*.jsonl"):
         latency += [d["latency_ms"] for d in map(json.loads, path.read_text().splitlines()) if d["rendered"]]
@@ -260,7 +271,7 @@ def decoder_run(
         "frames_lost": int(sum(s.get("frames_lost", 0) for s in spk.values())),
         "decoder_fps": summary["decoder_fps"],
         "render_ms_p50": summary["render_ms_p50"],
-        "cpu_cores": {**cpu, "replay": "not measured (exits at the end)"},
+        "cpu_cores": {**cpu, "replay": replayed["cpu_cores"]},
     }
 
 

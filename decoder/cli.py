@@ -188,6 +188,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         next_snapshot = time.monotonic()
         last_stats = time.monotonic()
         layout_dirty = True
+        last_compose = 0.0
         composite = compose({})
         try:
             while not stop.is_set():
@@ -237,9 +238,12 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                                 )
                                 + "\n"
                             )
-                if layout_dirty:
+                # The layout is composed only for an output that shows it, at most at --fps.
+                wants_layout = view is not None or meeting_video is not None or args.snapshot_dir is not None
+                if layout_dirty and wants_layout and time.monotonic() - last_compose >= period:
                     composite = compose(tiles)
                     layout_dirty = False
+                    last_compose = time.monotonic()
                     if view is not None:
                         view.update(
                             composite,

@@ -285,10 +285,7 @@ def test_live_view_in_headless_chromium(procs, tmp_path, small_demo_corpus):
         capture_output=True,
         timeout=60,
     )
-    assert shot.exists() and shot.stat().st_size > 5000
-    results = Path(__file__).resolve().parents[2] / "results" / "liveview.png"
-    results.parent.mkdir(exist_ok=True)
-    shutil.copyfile(shot, results)
+    assert shot.exists() and shot.stat().st_size > 5000  # kept in the test's tmp_path
     # The MJPEG stream itself delivers successive JPEG frames.
     with urllib.request.urlopen(view + "stream.mjpg", timeout=10) as stream:
         seen = 0
