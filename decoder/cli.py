@@ -304,17 +304,63 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
+def _fap_frames_from_stream(args: argparse.Namespace, stop: threading.Event) -> Any:
+    """FAP frames from a speaker's standard FAP stream (``…/<speaker>/fap``) for ``--duration`` s."""
+    import queue
+
+    import zenoh
+
+    from proto.fap_file import FapFileError, format_fap_header, parse_fap
+
+    keys = RoomKeys(args.tenant, args.room)
+    inbox: queue.Queue[str] = queue.Queue(maxsize=256)
+
+    def on_sample(sample: Any) -> None:
+        try:
+            inbox.put_nowait(sample.payload.to_string())
+        except queue.Full:
+            pass  # bounded: a slow renderer drops FAP frames
+
+    deadline = time.monotonic() + (args.duration or 10.0)
+    with zenoh.open(zenoh_config(mode=args.mode, connect=args.connect, listen=args.listen)) as session:
+        sub = session.declare_subscriber(keys.fap(args.speaker), on_sample)
+        try:
+            while not stop.is_set() and time.monotonic() < deadline:
+                try:
+                    text = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    continue
+                try:
+                    parsed = parse_fap(format_fap_header(name=args.speaker, fps=25, n_frames=1) + text)
+                except FapFileError as exc:
+                    print(f"facecodec-decoder play-fap: bad FAP frame ({exc})", file=sys.stderr)
+                    continue
+                yield from parsed.frames
+        finally:
+            sub.undeclare()
+
+
 def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
-    """Render a ``.fap`` file onto a speaker model's delegate."""
+    """Render a ``.fap`` file, or a speaker's FAP stream, onto a speaker model's delegate."""
     from decoder.artifact_files import load_artifact
     from proto.artifact import ArtifactError
     from proto.fap import fap_mapping, parameters_from_faps
     from proto.fap_file import FapFileError, parse_fap
 
+    fps = 25.0
     try:
         model = load_artifact(args.model_file)
-        fap = parse_fap(Path(args.fap).read_text(encoding="latin-1"))
-    except (ArtifactError, FapFileError, OSError) as exc:
+        if args.fap is not None:
+            fap = parse_fap(Path(args.fap).read_text(encoding="latin-1"))
+            frames: Any = fap.frames
+            fps = fap.fps or 25.0
+        else:
+            if not (args.tenant and args.room and args.speaker):
+                raise ValueError("give --fap FILE, or --tenant, --room and --speaker for a FAP stream")
+            for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
+                check_name(value, what=what)
+            frames = _fap_frames_from_stream(args, stop)
+    except (ArtifactError, FapFileError, OSError, ValueError) as exc:
         print(f"facecodec-decoder play-fap: {exc}", file=sys.stderr)
         return 2
     neutral_alpha = np.asarray(
@@ -328,12 +374,12 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
         neutral_alpha=neutral_alpha,
         given_fapu_cm=model.fapu_cm,
     )
-    video = VideoFile(args.video, fps=fap.fps or 25.0) if args.video else None
+    video = VideoFile(args.video, fps=fps) if args.video else None
     if args.snapshot_dir is not None:
         args.snapshot_dir.mkdir(parents=True, exist_ok=True)
-    frames = 0
+    rendered = 0
     with DelegateRenderer(model) as renderer:
-        for i, frame in enumerate(fap.frames):
+        for frame in frames:
             if stop.is_set():
                 break
             usable = {
@@ -341,19 +387,19 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
             }
             try:
                 alpha, rotation = parameters_from_faps(mapping, usable)
-            except ValueError:
+            except ValueError:  # no FAP this model can use: the neutral face
                 alpha, rotation = neutral_alpha, pose[3:]
             image = renderer.render(alpha=alpha, translation=pose[:3], rotation=rotation)
             if video is not None:
                 video.write(image)
-            if args.snapshot_dir is not None and i % max(1, int(fap.fps or 25)) == 0:
+            if args.snapshot_dir is not None and rendered % max(1, int(fps)) == 0:
                 cv2.imwrite(
-                    str(args.snapshot_dir / f"fap-{i:05d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+                    str(args.snapshot_dir / f"fap-{rendered:05d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
                 )
-            frames += 1
+            rendered += 1
     if video is not None:
         video.close()
-    print(f"facecodec-decoder play-fap: rendered {frames} frames of {args.fap}", file=sys.stderr)
+    print(f"facecodec-decoder play-fap: rendered {rendered} frames", file=sys.stderr)
     return 0
 
 
@@ -385,9 +431,16 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--http-port", type=int, help="serve the live view on 127.0.0.1:PORT (0: any)")
         q.add_argument("--duration", type=float, help="leave after this many seconds")
         q.add_argument("--summary", type=Path, help="write the totals as JSON here at the end")
-    fap = sub.add_parser("play-fap", help="render a .fap file onto a speaker's delegate")
-    fap.add_argument("--model-file", type=Path, required=True)
-    fap.add_argument("--fap", type=Path, required=True)
+    fap = sub.add_parser("play-fap", help="render a .fap file or a speaker's FAP stream onto a delegate")
+    fap.add_argument("--model-file", type=Path, required=True, help="the speaker model to animate")
+    fap.add_argument("--fap", type=Path, help="a .fap file (else: the FAP stream of --speaker)")
+    fap.add_argument("--tenant")
+    fap.add_argument("--room")
+    fap.add_argument("--speaker", help="whose FAP stream (…/rooms/<room>/<speaker>/fap) to play")
+    fap.add_argument("--mode", choices=("client", "peer"), default="client")
+    fap.add_argument("--connect", action="append", default=[])
+    fap.add_argument("--listen", action="append", default=[])
+    fap.add_argument("--duration", type=float, help="stream: stop after this many seconds (default 10)")
     fap.add_argument("--video", type=Path)
     fap.add_argument("--snapshot-dir", type=Path)
     return p

@@ -201,20 +201,20 @@ def _chromium() -> str | None:
     return None
 
 
-def test_live_view_in_headless_chromium(procs, tmp_path, small_demo_corpus):
-    """Peer-to-peer (no router, no service): an encoder with a local model, a decoder whose cache
-    holds it; the live view is opened in a real headless Chromium."""
+def test_live_view_in_headless_chromium_and_the_fap_stream(
+    procs, tmp_path, small_demo_corpus, built_model_file
+):
+    """Peer-to-peer (no router, no service): an encoder with a local model and FAPs, a decoder whose
+    cache holds the model; the live view is opened in a real headless Chromium, and the FAP stream
+    is played onto a delegate."""
     browser = _chromium()
     if browser is None:
         pytest.skip("Chromium is not installed (.ci/run installs Debian's chromium)")
-    from decoder.artifact_files import save_artifact
+    from decoder.artifact_files import load_artifact
     from decoder.models import ModelCache
-    from encoder.corpus import load_image
-    from service.modelling.speaker import build_speaker_model
 
-    corpus = small_demo_corpus
-    model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
-    save_artifact(tmp_path / "demo-a.fcmodel", model)
+    model = load_artifact(built_model_file)
+    shutil.copyfile(built_model_file, tmp_path / "demo-a.fcmodel")
     ModelCache(tmp_path / "cache").put(model)
     data = demo_data_dir(small_demo_corpus, tmp_path)
     peer = f"tcp/127.0.0.1:{free_port()}"
@@ -235,6 +235,7 @@ def test_live_view_in_headless_chromium(procs, tmp_path, small_demo_corpus):
         str(data),
         "--model-file",
         str(tmp_path / "demo-a.fcmodel"),
+        "--faps",
     )
     decoder = procs.start(
         "decoder",
@@ -297,3 +298,59 @@ def test_live_view_in_headless_chromium(procs, tmp_path, small_demo_corpus):
                 assert stream.read(size)[:2] == b"\xff\xd8"
                 seen += 1
     assert procs.terminate(decoder) == 0
+
+    # The standard FAP stream, played onto the delegate by another peer.
+    player = procs.start(
+        "play-fap",
+        "decoder.cli",
+        "play-fap",
+        "--model-file",
+        str(tmp_path / "demo-a.fcmodel"),
+        *room,
+        "--speaker",
+        "demo-a",
+        "--connect",
+        peer,
+        "--duration",
+        "3",
+        "--video",
+        str(tmp_path / "fap-stream.mp4"),
+    )
+    assert player.wait(timeout=60) == 0, procs.log("play-fap")
+    rendered = int(procs.log("play-fap").rsplit("rendered ", 1)[1].split()[0])
+    assert rendered >= 20, procs.log("play-fap")
+
+
+def test_play_a_fap_file_onto_a_delegate(procs, tmp_path, shared_dir, built_model_file):
+    from proto.fap_file import parse_fap
+
+    sample = shared_dir / "fap-samples" / "xface_anger.fap"
+    n_frames = len(parse_fap(sample.read_bytes().decode("latin-1")).frames)
+    video = tmp_path / "anger.mp4"
+    player = procs.start(
+        "play-fap",
+        "decoder.cli",
+        "play-fap",
+        "--model-file",
+        str(built_model_file),
+        "--fap",
+        str(sample),
+        "--video",
+        str(video),
+    )
+    assert player.wait(timeout=120) == 0, procs.log("play-fap")
+    import cv2
+
+    capture = cv2.VideoCapture(str(video))
+    assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == n_frames
+    capture.release()
+    bad = procs.start(
+        "play-bad",
+        "decoder.cli",
+        "play-fap",
+        "--model-file",
+        str(built_model_file),
+        "--fap",
+        str(tmp_path / "none.fap"),
+    )
+    assert bad.wait(timeout=60) == 2 and "none.fap" in procs.log("play-bad")
