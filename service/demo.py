@@ -327,6 +327,7 @@ def main(argv: list[str] | None = None) -> int:
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)  # also when started with SIGINT ignored (a background job)
     try:
         procs.start("router", [str(bin_dir / "facecodec-router"), "--listen", router])
         service = procs.start(
