@@ -134,8 +134,8 @@ class GaussianDerivativeFilter:
         oy, ox = region.y0 - py0, region.x0 - px0
         if self._stack.shape[:2] != (region.height, region.width):
             self._stack = np.empty((region.height, region.width, 9), dtype=np.float32)
-        for i, plane in enumerate(self._planes):
-            self._stack[:, :, 3 * i : 3 * i + 3] = plane[oy : oy + region.height, ox : ox + region.width]
+        crop = [plane[oy : oy + region.height, ox : ox + region.width] for plane in self._planes]
+        cv2.merge(crop, dst=self._stack)  # one C pass (strided numpy copies cost 2.5x more)
         return self._stack
 
     @staticmethod

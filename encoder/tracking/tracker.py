@@ -296,9 +296,10 @@ class Tracker:
                 image_width=intrinsics.width,
                 image_height=intrinsics.height,
             )
-            stack = GaussianDerivativeFilter.descriptors(
-                self._filter.filter(rgb_to_paper_ycbcr(image), region)
-            )
+            # The float32 9-channel stack is sampled as is; the 8 descriptor components are
+            # selected from the samples (converting the whole region first cost 5 ms a frame).
+            stack = self._filter.filter(rgb_to_paper_ycbcr(image), region)
+            select = GaussianDerivativeFilter.descriptors
             offset = np.array([region.x0, region.y0], dtype=np.float64)
             x0, mx, d0, md = self._x0, self._mx, np.asarray(app.d0), np.asarray(app.M_D)
             inv_std = 1.0 / np.maximum(np.asarray(app.residual_std), 1e-6) if self.weighted else None
@@ -306,7 +307,7 @@ class Tracker:
             def la_residuals(alpha: F64, t: F64, r: F64) -> F64:
                 cam = (x0 + mx @ alpha) @ rotation_matrix(r).T + t
                 uv = project_points(cam, intrinsics) - offset
-                observed = bilinear_sample(stack, uv[:, 0], uv[:, 1])
+                observed = select(bilinear_sample(stack, uv[:, 0], uv[:, 1]))
                 diff = observed - (d0 + md @ alpha)
                 out: F64 = (diff if inv_std is None else diff * inv_std).ravel()
                 return out
@@ -324,8 +325,12 @@ class Tracker:
                 cam = rotated + t
                 uv = project_points(cam, intrinsics) - offset
                 u, v = uv[:, 0], uv[:, 1]
-                gx = (bilinear_sample(stack, u + half, v) - bilinear_sample(stack, u - half, v)) / (2 * half)
-                gy = (bilinear_sample(stack, u, v + half) - bilinear_sample(stack, u, v - half)) / (2 * half)
+                gx = select(bilinear_sample(stack, u + half, v) - bilinear_sample(stack, u - half, v)) / (
+                    2 * half
+                )
+                gy = select(bilinear_sample(stack, u, v + half) - bilinear_sample(stack, u, v - half)) / (
+                    2 * half
+                )
                 z = cam[:, 2]
                 du_dx = np.zeros((len(cam), 2, 3))
                 du_dx[:, 0, 0] = fx / z
