@@ -223,7 +223,7 @@ def main() -> None:
     print(
         "tracker: "
         + ", ".join(
-            f"{s} LM {result[s]['lm']['fps']:.1f} fps {result[s]['lm']['evals_per_frame']:.0f} evals "
+            f"{s} LM {result[s]['lm']['fps']:.1f} fps {result[s]['lm']['evals_per_frame']} evals "
             f"{result[s]['lm']['rms_cm']:.3f} cm vs NM {result[s]['nelder_mead']['fps']:.1f} fps "
             f"{result[s]['nelder_mead']['evals_per_frame']:.0f} evals "
             f"{result[s]['nelder_mead']['rms_cm']:.3f} cm (floor {result[s]['oracle_floor_rms_cm']:.3f})"
