@@ -134,9 +134,10 @@ def wait_healthy(port: int, proc: subprocess.Popen[bytes], timeout: float = 60) 
 def progress_bar(states: dict[str, dict[str, Any]]) -> str:
     parts = []
     for name, s in states.items():
-        filled = int(s["percent"] / 5)
+        filled = int(s["percent"] / 10)
+        # Both speakers on one line of at most 80 columns, redrawn in place with \r.
         parts.append(
-            f"{name} [{'#' * filled}{'.' * (20 - filled)}] {s['percent']:5.1f}% {s['stage'][:24]:24s}"
+            f"{name} [{'#' * filled}{'.' * (10 - filled)}] {s['percent']:3.0f}% {s['stage'][:13]:13s}"
         )
     return "\r" + "  ".join(parts)
 
