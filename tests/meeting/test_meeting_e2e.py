@@ -236,6 +236,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
         "--model-file",
         str(tmp_path / "demo-a.fcmodel"),
         "--faps",
+        "--stats-json",
     )
     decoder = procs.start(
         "decoder",
@@ -298,6 +299,11 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
                 assert stream.read(size)[:2] == b"\xff\xd8"
                 seen += 1
     assert procs.terminate(decoder) == 0
+
+    # Live statistics once a second, as JSON lines with --stats-json.
+    stats = [json.loads(line) for line in procs.log("encoder").splitlines() if line.startswith("{")]
+    assert stats and stats[-1]["speaker"] == "demo-a" and stats[-1]["fps"] > 0, procs.log("encoder")
+    assert {"ms_per_frame_p50", "confidence", "kbit_per_s", "frames_skipped"} <= set(stats[-1])
 
     # The standard FAP stream, played onto the delegate by another peer.
     player = procs.start(
