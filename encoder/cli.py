@@ -38,7 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--source",
         default="demo",
-        help="'demo', a camera index, a video file, a stream URL or an image folder",
+        help="'demo' (recorded demo camera), 'demo-live' (the demo speaker rendered live), "
+        "a camera index, a video file, a stream URL or an image folder",
     )
     p.add_argument("--demo-speaker", default=None, help="demo camera: demo-a or demo-b (default: --speaker)")
     p.add_argument("--demo-sequence", default="headmotion", help="demo camera: corpus sequence to play")
@@ -94,9 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         except (ArtifactError, ModelUnavailableError) as exc:
             say(f"no model: {exc}")
             return 2
-        demo_sequence = None
-        if args.source == "demo":
-            from encoder.demo.generate import ensure_demo_corpus
+        demo_sequence, demo_seed = None, 0
+        if args.source in ("demo", "demo-live"):
+            from encoder.demo.generate import DEMO_SPEAKERS, ensure_demo_corpus
 
             demo = args.demo_speaker or args.speaker
             try:
@@ -104,11 +105,15 @@ def main(argv: list[str] | None = None) -> int:
             except (ValueError, KeyError) as exc:
                 say(f"demo camera: {exc}")
                 return 2
-        source = ResilientSource(
-            open_source(args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence),
-            stop=stop,
-            report=say,
-        )
+            demo_seed = DEMO_SPEAKERS[demo]
+        try:
+            raw_source = open_source(
+                args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_seed=demo_seed
+            )
+        except ValueError as exc:
+            say(f"source: {exc}")
+            return 2
+        source = ResilientSource(raw_source, stop=stop, report=say)
         options = EncoderOptions(
             tenant=args.tenant,
             room=args.room,

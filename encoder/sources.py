@@ -8,9 +8,10 @@ never stops silently.
 
 The demo camera plays the demo speaker's rendered sequence (``headmotion`` by default) in real
 time: at time ``t`` after it opens it delivers frame ``floor(t * fps)``, so a slow consumer skips
-frames exactly as with a live camera. The frames come from the generated demo corpus, rendered
-once by the one renderer: rendering them live costs about 90 ms a frame on these 2-core CPU
-machines, more than the 40 ms a 25 fps camera allows.
+frames exactly as with a live camera. ``demo`` plays the frames the generator rendered once
+(with 2x supersampling and JPEG, as in the corpus); ``demo-live`` renders the demo speaker live
+from the sequence's latent controls and poses (no supersampling, no JPEG) in a camera thread of
+its own and delivers the newest frame: about 41 ms a frame on these 2-core CPU machines.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from encoder.corpus import IMAGE_SUFFIXES, CorpusSequence, load_image
 __all__ = [
     "CapturedFrame",
     "DemoCamera",
+    "LiveDemoCamera",
     "FrameSource",
     "ImageFolderSource",
     "ResilientSource",
@@ -116,6 +118,81 @@ class DemoCamera:
 
     def close(self) -> None:
         self._pacer = None
+
+
+class LiveDemoCamera:
+    """The demo speaker rendered live in a thread of its own (see the module docstring)."""
+
+    def __init__(
+        self, sequence: CorpusSequence, *, seed: int, fps: float | None = None, stop: threading.Event
+    ) -> None:
+        if "controls" not in sequence.extras:
+            raise ValueError(f"sequence {sequence.name!r} has no latent controls: not a demo-corpus sequence")
+        self.sequence, self.seed, self.stop = sequence, seed, stop
+        self.fps = float(fps or sequence.fps)
+        self.beads = "few" if sequence.name == "teleconference" else "all"
+        self.description = f"live demo camera ({sequence.name}, rendered at up to {self.fps:g} fps)"
+        self._cond = threading.Condition()
+        self._latest: CapturedFrame | None = None
+        self._delivered = -1
+        self._error: BaseException | None = None
+        self._halt = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def open(self) -> None:
+        self._halt.clear()
+        self._error = None
+        self._thread = threading.Thread(target=self._run, name="demo-camera", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        from encoder.demo.generate import DemoSpeaker  # the renderer's GL context lives in this thread
+
+        try:
+            controls, poses = self.sequence.extras["controls"], self.sequence.poses
+            rng = np.random.default_rng(self.seed)
+            pacer = _Pacer(self.fps, self._halt)
+            with DemoSpeaker(self.seed, supersample=1) as speaker:
+                while not (self._halt.is_set() or self.stop.is_set()):
+                    due = pacer.next_index()
+                    if due is None:
+                        break
+                    index = due % len(poses)
+                    captured = now_us()
+                    image = speaker.render(
+                        controls[index], poses[index], time_s=index / self.fps, rng=rng, beads=self.beads
+                    )
+                    with self._cond:
+                        self._latest = CapturedFrame(image, captured, due)
+                        self._cond.notify_all()
+        except Exception as exc:  # reported through read() returning None, then retried
+            log.warning("live demo camera failed: %s", exc)
+            self._error = exc
+        finally:
+            with self._cond:
+                self._cond.notify_all()
+
+    def read(self) -> CapturedFrame | None:
+        """The newest rendered frame not delivered yet (its index is the sequence frame)."""
+        with self._cond:
+            while True:
+                latest = self._latest
+                if latest is not None and latest.index > self._delivered:
+                    self._delivered = latest.index
+                    return CapturedFrame(
+                        latest.image, latest.capture_us, latest.index % len(self.sequence.poses)
+                    )
+                alive = self._thread is not None and self._thread.is_alive()
+                if self._error is not None or self.stop.is_set() or not alive:
+                    return None
+                self._cond.wait(timeout=0.5)
+
+    def close(self) -> None:
+        self._halt.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+        self._latest, self._delivered = None, -1
 
 
 class ImageFolderSource:
@@ -252,13 +329,20 @@ class ResilientSource:
 
 
 def open_source(
-    spec: str, *, fps: float, stop: threading.Event, demo_sequence: CorpusSequence | None = None
+    spec: str,
+    *,
+    fps: float,
+    stop: threading.Event,
+    demo_sequence: CorpusSequence | None = None,
+    demo_seed: int = 0,
 ) -> FrameSource:
-    """The source a ``--source`` argument names: ``demo`` (needs ``demo_sequence``), a folder of
-    images, or anything VideoCapture opens (device index, file, URL)."""
-    if spec == "demo":
+    """The source a ``--source`` argument names: ``demo`` or ``demo-live`` (need
+    ``demo_sequence``), a folder of images, or anything VideoCapture opens (device index, file, URL)."""
+    if spec in ("demo", "demo-live"):
         if demo_sequence is None:
             raise ValueError("the demo camera needs the demo corpus sequence")
+        if spec == "demo-live":
+            return LiveDemoCamera(demo_sequence, seed=demo_seed, fps=fps, stop=stop)
         return DemoCamera(demo_sequence, fps=fps, stop=stop)
     if Path(spec).is_dir():
         return ImageFolderSource(Path(spec), fps=fps, loop=True, stop=stop)

@@ -142,3 +142,33 @@ def test_a_failing_source_is_reported_and_retried_until_it_delivers(tmp_path):
         max_failures=2,
     )
     assert gives_up.read() is None and gives_up.failures == 2
+
+
+def test_live_demo_camera_renders_the_sequence_in_real_time(small_demo_corpus):
+    from dataclasses import replace
+
+    from encoder.sources import LiveDemoCamera
+
+    seq = small_demo_corpus.sequence("headmotion")
+    stop = threading.Event()
+    camera = LiveDemoCamera(seq, seed=0, fps=25, stop=stop)
+    camera.open()
+    try:
+        frames = [camera.read() for _ in range(4)]
+    finally:
+        camera.close()
+    assert all(f is not None and f.image.shape == (480, 640, 3) for f in frames)
+    stamps = [f.capture_us for f in frames]
+    assert stamps == sorted(stamps) and len(set(stamps)) == 4
+    assert all(0 <= f.index < seq.n_frames for f in frames)
+    # The live frame looks like the recorded one (same face, pose and articulation; no JPEG).
+    recorded = load_image_of(seq, frames[0].index)
+    assert np.abs(frames[0].image.astype(int) - recorded).mean() < 12
+    with pytest.raises(ValueError, match="latent controls"):
+        LiveDemoCamera(replace(seq, extras={}), seed=0, stop=stop)
+
+
+def load_image_of(seq, index):
+    from encoder.corpus import load_image
+
+    return load_image(seq.frame_paths[index]).astype(int)
