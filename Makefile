@@ -37,7 +37,7 @@ typecheck: $(VENV)/.dev
 	$(BIN)/mypy $(PURE)
 
 pytest: $(VENV)/.dev
-	-@deploy/install-browser.sh
+	-@deploy/install-test-deps.sh
 	$(BIN)/python -m pytest -q
 
 test: lint typecheck pytest

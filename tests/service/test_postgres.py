@@ -1,0 +1,130 @@
+"""The same service code on a real PostgreSQL (Debian's postgresql, a throwaway cluster started
+for this module on a loopback port; skipped with a message when the server binaries are absent)."""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from proto.artifact import artifact_from_bytes
+from service.api import create_app
+from service.store import ConflictError, NotFoundError, Store
+
+from .conftest import settings_for
+from .helpers import ADMIN_KEY, files_under, free_port, wait_for
+
+pytestmark = pytest.mark.slow
+
+
+def _pg_bin() -> Path | None:
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    return Path(found[-1]).parent if found else None
+
+
+@pytest.fixture(scope="module")
+def postgres_url() -> Iterator[str]:
+    bindir = _pg_bin()
+    if bindir is None or shutil.which("runuser") is None and os.geteuid() == 0:
+        pytest.skip("PostgreSQL server binaries are absent (.ci/run installs Debian's postgresql)")
+    root = Path(tempfile.mkdtemp(prefix="facecodec-pg-"))
+    data = root / "data"
+    port = free_port()
+    # initdb refuses to run as root: run the server as the 'postgres' user then.
+    as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+    if as_user:
+        shutil.chown(root, user="postgres")
+    run = {"check": True, "capture_output": True, "timeout": 120}
+    subprocess.run(
+        [*as_user, str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"], **run
+    )
+    subprocess.run(
+        [
+            *as_user,
+            str(bindir / "pg_ctl"),
+            "-D",
+            str(data),
+            "-l",
+            str(root / "log"),
+            "-o",
+            f"-p {port} -h 127.0.0.1 -k {root}",
+            "-w",
+            "start",
+        ],
+        **run,
+    )
+    try:
+        subprocess.run(
+            [str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", "facecodec"],
+            **run,
+        )
+        yield f"postgresql+psycopg://postgres@127.0.0.1:{port}/facecodec"
+    finally:
+        subprocess.run(
+            [*as_user, str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "stop"], capture_output=True
+        )
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def test_store_on_postgres(postgres_url, tmp_path):
+    store = Store(tmp_path / "data", database_url=postgres_url)
+    try:
+        assert not store.is_sqlite
+        store.create_tenant("acme")
+        with pytest.raises(ConflictError):
+            store.create_tenant("acme")
+        key, secret = store.issue_key("acme")
+        assert store.tenant_for_key(secret) == "acme"
+        store.revoke_key("acme", key.id)
+        assert store.tenant_for_key(secret) is None
+        store.create_speaker("acme", "bob")
+        job = store.create_job("acme", "bob", "ab" * 32)
+        assert store.update_job(job.id, state="running", stage="geometry", percent=5.0, log_line="started")
+        assert store.fail_interrupted_jobs() == [job.id]
+        failed = store.get_job("acme", job.id)
+        assert failed.state == "failed" and "restart" in failed.error and "started" in failed.log
+        record = store.add_model(
+            "acme", "bob", artifact=b"model bytes", version_id="cd" * 32, report={"x": 1}, job_id=job.id
+        )
+        assert store.get_speaker("acme", "bob").current_version == record.version_id
+        assert store.read_model("acme", "bob", "current")[1] == b"model bytes"
+        assert store.counts()["models"] == 1
+        store.delete_speaker("acme", "bob")
+        with pytest.raises(NotFoundError):
+            store.get_speaker("acme", "bob")
+        assert files_under(tmp_path / "data" / "blobs") == []
+    finally:
+        store.close()
+
+
+def test_enrolment_through_the_api_on_postgres(postgres_url, tmp_path, enrolment_zip):
+    admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
+    settings = settings_for(tmp_path / "data", database_url=postgres_url)
+    with TestClient(create_app(settings), raise_server_exceptions=True) as c:
+        assert c.post("/v1/tenants", json={"name": "pg"}, headers=admin).status_code == 201
+        tenant = {"Authorization": f"Bearer {c.post('/v1/tenants/pg/keys', headers=admin).json()['key']}"}
+        assert c.post("/v1/speakers", json={"name": "demo-a"}, headers=tenant).status_code == 201
+        job = c.post(
+            "/v1/speakers/demo-a/enrolments",
+            content=enrolment_zip,
+            headers={**tenant, "Content-Type": "application/zip"},
+        ).json()
+
+        def done():
+            state = c.get(f"/v1/jobs/{job['id']}", headers=tenant).json()
+            return state if state["state"] not in ("queued", "running") else None
+
+        assert wait_for(done, timeout=120)["state"] == "succeeded"
+        model = c.get("/v1/speakers/demo-a/models/current", headers=tenant)
+        assert hashlib.sha256(model.content).hexdigest() == model.headers["x-content-sha256"]
+        assert model.headers["etag"] == f'"{artifact_from_bytes(model.content).version_id}"'
+        assert c.delete("/v1/speakers/demo-a", headers=tenant).status_code == 204
+        assert files_under(tmp_path / "data" / "blobs") == []
