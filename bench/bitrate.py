@@ -32,7 +32,7 @@ import numpy as np
 from _common import track_sequence
 
 from decoder.geometry import posed_shape
-from decoder.transport import zenoh_config
+from decoder.transport import free_loopback_port, zenoh_config
 from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
@@ -174,16 +174,10 @@ class CountingRelay:
         self.server.close()
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def transport_bytes(frames: list[bytes]) -> dict[str, float]:
     import zenoh
 
-    sub_port = free_port()
+    sub_port = free_loopback_port()
     relay = CountingRelay(sub_port)
     received: list[int] = []
     arrived = threading.Event()

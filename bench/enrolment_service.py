@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import http.client
-import io
 import json
 import os
 import secrets
@@ -28,34 +27,15 @@ import sys
 import tempfile
 import threading
 import time
-import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from decoder.transport import zenoh_config
+from decoder.transport import free_loopback_port, zenoh_config
+from encoder.corpus import pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from proto.keys import model_key
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def visemes_zip(folder: Path) -> bytes:
-    manifest = json.loads((folder / "manifest.json").read_text())
-    manifest["sequences"] = []
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as zf:
-        for path in sorted(folder.rglob("*")):
-            rel = path.relative_to(folder).as_posix()
-            if path.is_file() and rel != "manifest.json" and not rel.startswith("sequences/"):
-                zf.write(path, rel)
-        zf.writestr("manifest.json", json.dumps(manifest))
-    return buffer.getvalue()
 
 
 class Client:
@@ -88,8 +68,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("results/service.json"))
     args = parser.parse_args()
     corpus = ensure_demo_corpus(args.data, "demo-a")
-    upload = visemes_zip(Path(corpus.root))
-    http_port, zenoh_port = free_port(), free_port()
+    upload = pack_corpus_archive(corpus.root, sequences=False)
+    http_port, zenoh_port = free_loopback_port(), free_loopback_port()
     admin_key = secrets.token_urlsafe(32)
     with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
         env = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}

@@ -23,7 +23,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -33,14 +32,10 @@ from typing import Any
 
 import numpy as np
 
+from decoder.transport import free_loopback_port
+
 ROOT = Path(__file__).resolve().parents[1]
 TENANT = "bench"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def cpu_seconds(pid: int) -> float:
@@ -193,7 +188,7 @@ def decoder_run(
     tmp: Path, *, n: int, model_file: Path, params: Path, cache: Path, seconds: float
 ) -> dict[str, Any]:
     run = Run(tmp)
-    router = f"tcp/127.0.0.1:{free_port()}"
+    router = f"tcp/127.0.0.1:{free_loopback_port()}"
     room = f"n{n}"
     rec = tmp / f"rec-{n}"
     try:
@@ -277,7 +272,7 @@ def decoder_run(
 
 def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: float) -> dict[str, Any]:
     run = Run(tmp)
-    router = f"tcp/127.0.0.1:{free_port()}"
+    router = f"tcp/127.0.0.1:{free_loopback_port()}"
     try:
         r = run.start("router-load", [_bin("facecodec-router"), "--listen", router])
         time.sleep(0.5)
@@ -345,7 +340,7 @@ def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: f
 def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds: float) -> dict[str, Any]:
     """One real encoder (demo camera, tracking) and one decoder through a router."""
     run = Run(tmp)
-    router = f"tcp/127.0.0.1:{free_port()}"
+    router = f"tcp/127.0.0.1:{free_loopback_port()}"
     rec = tmp / "rec-tracked"
     try:
         run.start("router-tracked", [_bin("facecodec-router"), "--listen", router])

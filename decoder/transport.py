@@ -9,10 +9,11 @@ that processes never hang at exit.
 from __future__ import annotations
 
 import json
+import socket
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-__all__ = ["zenoh_config"]
+__all__ = ["free_loopback_port", "zenoh_config"]
 
 
 def zenoh_config(
@@ -37,3 +38,11 @@ def zenoh_config(
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf
+
+
+def free_loopback_port() -> int:
+    """A TCP port free on 127.0.0.1 right now (for tests, benchmarks and ``make demo``, which start
+    every server on a loopback port of its own)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])

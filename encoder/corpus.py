@@ -39,6 +39,7 @@ __all__ = [
     "VisemeSet",
     "load_image",
     "read_corpus",
+    "pack_corpus_archive",
     "unpack_corpus_archive",
 ]
 
@@ -825,3 +826,31 @@ def unpack_corpus_archive(
         if isinstance(exc, FileExistsError):
             raise
         raise CorpusError(f"{name_of_source}: corrupt archive ({exc})") from None
+
+
+def pack_corpus_archive(root: str | os.PathLike[str], *, sequences: bool = True) -> bytes:
+    """A corpus folder as a zip archive in memory (the enrolment upload the service takes).
+
+    Without ``sequences`` the archive holds the visemes, the mesh and a manifest that lists no
+    sequences: what enrolment needs, a fraction of the bytes.
+    """
+    import io
+    import zipfile
+
+    folder = Path(root)
+    manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
+    if not sequences:
+        manifest["sequences"] = []
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as zf:
+        for path in sorted(folder.rglob("*")):
+            rel = path.relative_to(folder).as_posix()
+            if (
+                not path.is_file()
+                or rel == "manifest.json"
+                or (not sequences and rel.startswith("sequences/"))
+            ):
+                continue
+            zf.write(path, rel)
+        zf.writestr("manifest.json", json.dumps(manifest))
+    return buffer.getvalue()

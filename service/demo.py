@@ -17,18 +17,15 @@ Everything it starts is stopped at the end, also on Ctrl-C.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
 import urllib.error
 import urllib.request
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -36,32 +33,13 @@ import cv2
 import numpy as np
 
 from decoder.geometry import shape_from_alpha
-from encoder.corpus import EnrolmentCorpus, load_image
+from decoder.transport import free_loopback_port
+from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
 
 SPEAKERS = ("demo-a", "demo-b")
 TENANT, ROOM = "demo", "demo-room"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def visemes_zip(corpus: EnrolmentCorpus) -> bytes:
-    folder = Path(corpus.root)
-    manifest = json.loads((folder / "manifest.json").read_text())
-    manifest["sequences"] = []
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as zf:
-        for path in sorted(folder.rglob("*")):
-            rel = path.relative_to(folder).as_posix()
-            if path.is_file() and rel != "manifest.json" and not rel.startswith("sequences/"):
-                zf.write(path, rel)
-        zf.writestr("manifest.json", json.dumps(manifest))
-    return buffer.getvalue()
 
 
 class Processes:
@@ -147,7 +125,10 @@ def enrol(http: Http, corpora: dict[str, EnrolmentCorpus]) -> None:
     for name, corpus in corpora.items():
         http.json("POST", "/v1/speakers", {"name": name})
         jobs[name] = http.call(
-            "POST", f"/v1/speakers/{name}/enrolments", body=visemes_zip(corpus), ctype="application/zip"
+            "POST",
+            f"/v1/speakers/{name}/enrolments",
+            body=pack_corpus_archive(corpus.root, sequences=False),
+            ctype="application/zip",
         )["id"]
     deadline = time.monotonic() + 600
     while time.monotonic() < deadline:
@@ -317,7 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     bin_dir = Path(sys.executable).parent
     print("facecodec demo: preparing the demo speakers' corpora (generated once) ...", flush=True)
     corpora = {name: ensure_demo_corpus(args.data, name) for name in SPEAKERS}
-    router_port, http_port = free_port(), free_port()
+    router_port, http_port = free_loopback_port(), free_loopback_port()
     router = f"tcp/127.0.0.1:{router_port}"
     admin_key = secrets.token_urlsafe(32)
     env = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}

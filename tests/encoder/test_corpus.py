@@ -238,3 +238,17 @@ def test_archive_limits_and_bad_archives(corpus_dir, tmp_path):
     with pytest.raises(CorpusError, match="format must be"):
         unpack_corpus_archive(broken, tmp_path / "o5")
     assert not any(p.name.startswith("o") for p in tmp_path.iterdir())
+
+
+def test_packed_corpus_archives_unpack_to_the_same_corpus(small_demo_corpus, tmp_path):
+    from encoder.corpus import pack_corpus_archive, unpack_corpus_archive
+
+    for sequences in (True, False):
+        archive = tmp_path / f"corpus-{sequences}.zip"
+        archive.write_bytes(pack_corpus_archive(small_demo_corpus.root, sequences=sequences))
+        unpacked = read_corpus(unpack_corpus_archive(archive, tmp_path / f"unpacked-{sequences}"))
+        assert unpacked.visemes.labels == small_demo_corpus.visemes.labels
+        np.testing.assert_array_equal(unpacked.visemes.points, small_demo_corpus.visemes.points)
+        assert [s.name for s in unpacked.sequences] == (
+            [s.name for s in small_demo_corpus.sequences] if sequences else []
+        )

@@ -6,36 +6,23 @@ import io
 import json
 import os
 import shutil
-import socket
 import tarfile
 import time
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
+
+from decoder.transport import free_loopback_port
+from encoder.corpus import pack_corpus_archive
 
 ADMIN_KEY = "tk-Jq8vR2mXw7LpZ4sKd9TbN6yHc3FgA5eU"
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+free_port = free_loopback_port
 
 
 def zip_folder(folder: Path, *, visemes_only: bool = True) -> bytes:
     """The corpus folder as a zip (without its sequences by default: enrolment needs visemes)."""
-    manifest = json.loads((folder / "manifest.json").read_text())
-    if visemes_only:
-        manifest["sequences"] = []
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as zf:
-        for path in sorted(folder.rglob("*")):
-            rel = path.relative_to(folder).as_posix()
-            if path.is_dir() or rel == "manifest.json" or (visemes_only and rel.startswith("sequences/")):
-                continue
-            zf.write(path, rel)
-        zf.writestr("manifest.json", json.dumps(manifest))
-    return buffer.getvalue()
+    return pack_corpus_archive(folder, sequences=not visemes_only)
 
 
 def tar_folder(folder: Path) -> bytes:
