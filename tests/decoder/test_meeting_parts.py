@@ -172,3 +172,26 @@ def load_image_of(seq, index):
     from encoder.corpus import load_image
 
     return load_image(seq.frame_paths[index]).astype(int)
+
+
+def test_a_video_file_source_reads_frames_and_reopens_at_the_end(tmp_path):
+    from encoder.sources import VideoCaptureSource
+
+    path = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (64, 48))
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    stop = threading.Event()
+    reports: list[str] = []
+    source = ResilientSource(VideoCaptureSource(str(path)), stop=stop, report=reports.append)
+    frames = [source.read() for _ in range(7)]
+    source.close()
+    assert all(f is not None and f.image.shape == (48, 64, 3) for f in frames)
+    assert [f.index for f in frames] == [0, 1, 2, 3, 4, 0, 1]  # reopened after the end
+    assert abs(int(frames[2].image.mean()) - 80) <= 3
+    assert any("stopped delivering" in r for r in reports)
+    missing = ResilientSource(
+        VideoCaptureSource(str(tmp_path / "none.mp4")), stop=stop, report=reports.append, max_failures=1
+    )
+    assert missing.read() is None and "cannot open" in reports[-1]
