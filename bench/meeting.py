@@ -167,6 +167,32 @@ class Run:
         self.procs.append(proc)
         return proc
 
+    def router(self, name: str) -> tuple[subprocess.Popen[bytes], str]:
+        """Start a ``facecodec-router`` on a loopback port of its own: the process and its endpoint."""
+        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        proc = self.start(name, [_bin("facecodec-router"), "--listen", endpoint])
+        time.sleep(0.5)
+        return proc, endpoint
+
+    def replay(
+        self,
+        name: str,
+        *,
+        n: int,
+        room: str,
+        router: str,
+        model_file: Path,
+        params: Path,
+        seconds: float,
+        warmup: float,
+        bare: bool = False,
+    ) -> subprocess.Popen[bytes]:
+        """Start the ``replay`` role of this script (see the module docstring)."""
+        args = [sys.executable, __file__, "replay", "--n", str(n), "--room", room, "--connect", router]
+        args += ["--model-file", str(model_file), "--params", str(params)]
+        args += ["--duration", str(seconds), "--warmup", str(warmup)]
+        return self.start(name, args + (["--bare"] if bare else []))
+
     def stop(self, proc: subprocess.Popen[bytes]) -> int:
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
@@ -188,12 +214,10 @@ def decoder_run(
     tmp: Path, *, n: int, model_file: Path, params: Path, cache: Path, seconds: float
 ) -> dict[str, Any]:
     run = Run(tmp)
-    router = f"tcp/127.0.0.1:{free_loopback_port()}"
     room = f"n{n}"
     rec = tmp / f"rec-{n}"
     try:
-        run.start(f"router-{n}", [_bin("facecodec-router"), "--listen", router])
-        time.sleep(0.5)
+        router_proc, router = run.router(f"router-{n}")
         decoder = run.start(
             f"decoder-{n}",
             [
@@ -213,42 +237,30 @@ def decoder_run(
             ],
         )
         time.sleep(1.0)
-        replay = run.start(
+        replay = run.replay(
             f"replay-{n}",
-            [
-                sys.executable,
-                __file__,
-                "replay",
-                "--n",
-                str(n),
-                "--room",
-                room,
-                "--connect",
-                router,
-                "--model-file",
-                str(model_file),
-                "--params",
-                str(params),
-                "--duration",
-                str(seconds),
-                "--warmup",
-                "2",
-            ],
+            n=n,
+            room=room,
+            router=router,
+            model_file=model_file,
+            params=params,
+            seconds=seconds,
+            warmup=2,
         )
         time.sleep(2.5)  # warm-up: joins, model, key frames
         c0 = {
             "decoder": cpu_seconds(decoder.pid),
             "replay": cpu_seconds(replay.pid),
-            "router": cpu_seconds(run.procs[0].pid),
+            "router": cpu_seconds(router_proc.pid),
         }
         t0 = time.monotonic()
         replay.wait(timeout=seconds + 60)
         wall = time.monotonic() - t0
-        c1 = {"decoder": cpu_seconds(decoder.pid), "router": cpu_seconds(run.procs[0].pid)}
+        c1 = {"decoder": cpu_seconds(decoder.pid), "router": cpu_seconds(router_proc.pid)}
         cpu = {k: round((c1[k] - c0[k]) / wall, 3) for k in c1}
         time.sleep(0.5)
         run.stop(decoder)
-        run.stop(run.procs[0])
+        run.stop(router_proc)
     finally:
         run.close()
     summary = json.loads((tmp / f"summary-{n}.json").read_text())
@@ -272,10 +284,8 @@ def decoder_run(
 
 def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: float) -> dict[str, Any]:
     run = Run(tmp)
-    router = f"tcp/127.0.0.1:{free_loopback_port()}"
     try:
-        r = run.start("router-load", [_bin("facecodec-router"), "--listen", router])
-        time.sleep(0.5)
+        r, router = run.router("router-load")
         counter = run.start(
             "count",
             [
@@ -291,28 +301,16 @@ def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: f
             ],
         )
         time.sleep(1.0)
-        replay = run.start(
+        replay = run.replay(
             "replay-load",
-            [
-                sys.executable,
-                __file__,
-                "replay",
-                "--n",
-                str(n),
-                "--room",
-                "big",
-                "--connect",
-                router,
-                "--model-file",
-                str(model_file),
-                "--params",
-                str(params),
-                "--duration",
-                str(seconds),
-                "--warmup",
-                "1",
-                "--bare",
-            ],
+            n=n,
+            room="big",
+            router=router,
+            model_file=model_file,
+            params=params,
+            seconds=seconds,
+            warmup=1,
+            bare=True,
         )
         c0 = cpu_seconds(r.pid)
         t0 = time.monotonic()
@@ -340,11 +338,9 @@ def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: f
 def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds: float) -> dict[str, Any]:
     """One real encoder (demo camera, tracking) and one decoder through a router."""
     run = Run(tmp)
-    router = f"tcp/127.0.0.1:{free_loopback_port()}"
     rec = tmp / "rec-tracked"
     try:
-        run.start("router-tracked", [_bin("facecodec-router"), "--listen", router])
-        time.sleep(0.5)
+        router_proc, router = run.router("router-tracked")
         common = ["--tenant", TENANT, "--room", "tracked", "--connect", router]
         decoder = run.start(
             "decoder-tracked",
@@ -382,7 +378,7 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
         encoder.wait(timeout=seconds + 60)
         time.sleep(0.5)
         run.stop(decoder)
-        run.stop(run.procs[0])
+        run.stop(router_proc)
     finally:
         run.close()
     sent = {

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from decoder.delegate import DelegateRenderer
+from decoder.geometry import neutral_posture
 from decoder.meeting import Meeting, RemoteSpeaker, received_now_us
 from decoder.models import ModelCache
 from decoder.transport import zenoh_config
@@ -132,26 +133,19 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     def say(message: str) -> None:
         print(f"facecodec-decoder [{args.room}]: {message}", file=sys.stderr, flush=True)
 
-    def speaker_summary(name: str, spk: RemoteSpeaker | None, out: SpeakerOutput) -> dict[str, Any]:
+    def speaker_summary(spk: RemoteSpeaker, out: SpeakerOutput) -> dict[str, Any]:
         seconds = max((received_now_us() - (out.first_us or received_now_us())) / 1e6, 1e-9)
-        entry = {
+        first = None if spk.first_frame_us is None else round((spk.first_frame_us - spk.joined_us) / 1000, 1)
+        return {
             "frames_rendered": out.rendered,
             "latency_ms_p50": _percentile(out.latency_ms, 50),
             "latency_ms_p99": _percentile(out.latency_ms, 99),
+            "frames_received": spk.received,
+            "frames_decoded": spk.frames_decoded,
+            "frames_lost": spk.decoder.frames_lost + spk.frames_dropped_by_ring,
+            "kbit_per_s": round(8 * spk.bytes_received / seconds / 1000, 3),
+            "first_frame_after_join_ms": first,
         }
-        if spk is not None:
-            entry.update(
-                {
-                    "frames_received": spk.received,
-                    "frames_decoded": spk.frames_decoded,
-                    "frames_lost": spk.decoder.frames_lost + spk.frames_dropped_by_ring,
-                    "kbit_per_s": round(8 * spk.bytes_received / seconds / 1000, 3),
-                    "first_frame_after_join_ms": None
-                    if spk.first_frame_us is None
-                    else round((spk.first_frame_us - spk.joined_us) / 1000, 1),
-                }
-            )
-        return entry
 
     def on_join(spk: RemoteSpeaker) -> None:
         say(f"{spk.name} joined (model {spk.model.version_id[:12]})")
@@ -162,7 +156,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         out = outputs.pop(spk.name, None)
         tiles.pop(spk.name, None)
         if out is not None:
-            left[spk.name] = speaker_summary(spk.name, spk, out)
+            left[spk.name] = speaker_summary(spk, out)
             out.close()
 
     cache = ModelCache(args.cache_dir)
@@ -280,7 +274,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         finally:
             for name, spk in list(meeting.speakers.items()):
                 if name in outputs:
-                    summary_speakers[name] = speaker_summary(name, spk, outputs[name])
+                    summary_speakers[name] = speaker_summary(spk, outputs[name])
             meeting.close()
             for out in outputs.values():
                 out.close()
@@ -344,7 +338,7 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
     """Render a ``.fap`` file, or a speaker's FAP stream, onto a speaker model's delegate."""
     from decoder.artifact_files import load_artifact
     from proto.artifact import ArtifactError
-    from proto.fap import fap_mapping, parameters_from_faps
+    from proto.fap import ROTATION_FAPS, fap_mapping, parameters_from_faps
     from proto.fap_file import FapFileError, parse_fap
 
     fps = 25.0
@@ -363,10 +357,7 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
     except (ArtifactError, FapFileError, OSError, ValueError) as exc:
         print(f"facecodec-decoder play-fap: {exc}", file=sys.stderr)
         return 2
-    neutral_alpha = np.asarray(
-        model.metadata.get("neutral_alpha", np.zeros(model.n_params)), dtype=np.float64
-    )
-    pose = np.asarray(model.metadata.get("neutral_pose", [0.0, -2.0, 28.0, 0.0, 0.0, 0.0]), dtype=np.float64)
+    neutral_alpha, pose = neutral_posture(model)
     mapping = fap_mapping(
         X0=model.X0,
         M_X=model.M_X,
@@ -383,7 +374,7 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
             if stop.is_set():
                 break
             usable = {
-                n: float(v) for n, v in frame.values.items() if n in mapping.numbers or n in (48, 49, 50)
+                n: float(v) for n, v in frame.values.items() if n in mapping.numbers or n in ROTATION_FAPS
             }
             try:
                 alpha, rotation = parameters_from_faps(mapping, usable)

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from decoder.geometry import posed_shape
+from decoder.geometry import neutral_posture, posed_shape
 from decoder.renderer import Lighting, MeshRenderer
 from proto.artifact import SpeakerModel
 
@@ -72,9 +72,7 @@ class DelegateRenderer:
         self._M_I = (
             np.asarray(slot.arrays["M_I"], dtype=np.float64) if self.texture_kind == "tex_lin" else None
         )
-        self._renderer.set_texture(
-            self.texture(np.asarray(model.metadata.get("neutral_alpha", [0.0] * model.n_params)))
-        )
+        self._renderer.set_texture(self.texture(neutral_posture(model)[0]))
 
     def __enter__(self) -> DelegateRenderer:
         return self

@@ -8,11 +8,24 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["fit_alpha_least_squares", "posed_shape", "shape_from_alpha"]
+__all__ = ["fit_alpha_least_squares", "neutral_posture", "posed_shape", "shape_from_alpha"]
+
+#: The pose assumed for models built before ``neutral_pose`` was stored (the demo camera's rest).
+DEFAULT_NEUTRAL_POSE = (0.0, -2.0, 28.0, 0.0, 0.0, 0.0)
+
+
+def neutral_posture(model: SpeakerModel) -> tuple[FloatArray, FloatArray]:
+    """The model's neutral ``alpha`` ``(n_params,)`` and enrolment pose ``(6,)`` (from the build's
+    metadata; zeros and :data:`DEFAULT_NEUTRAL_POSE` for models that lack them): where tracking
+    starts, where FAPs are zero, and the pose a FAP-driven delegate is shown in."""
+    alpha = np.asarray(model.metadata.get("neutral_alpha", np.zeros(model.n_params)), dtype=np.float64)
+    pose = np.asarray(model.metadata.get("neutral_pose", DEFAULT_NEUTRAL_POSE), dtype=np.float64)
+    return alpha, pose
 
 
 def shape_from_alpha(*, X0: ArrayLike, M_X: ArrayLike, alpha: ArrayLike) -> FloatArray:

@@ -20,11 +20,10 @@ from __future__ import annotations
 import json
 import logging
 import queue
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 from decoder.models import ModelCache, ModelUnavailableError, fetch_model
@@ -61,7 +60,6 @@ class RemoteSpeaker:
     malformed: int = 0
     last_keyframe_request: float = 0.0
     received: int = 0
-    pending: list[tuple[ParameterFrame, int]] = field(default_factory=list)
 
 
 class Meeting:
@@ -102,7 +100,6 @@ class Meeting:
         self._on_join, self._on_leave = on_join, on_leave
         self._watch: Any = None
         self._failed: dict[str, float] = {}
-        self._lock = threading.Lock()
 
     def start(self) -> None:
         import zenoh

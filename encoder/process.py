@@ -21,6 +21,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
+from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.appearance.training import TRACKING_LADDER
@@ -28,7 +29,7 @@ from encoder.sources import CapturedFrame, ResilientSource, now_us
 from encoder.tracking.sequence import SequenceTracker, stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
-from proto.fap import TRACKED_FAPS, fap_mapping, faps_from_parameters, quantise_faps
+from proto.fap import ROTATION_FAPS, TRACKED_FAPS, fap_mapping, faps_from_parameters, quantise_faps
 from proto.fap_file import format_fap_frame
 from proto.keys import RoomKeys
 from proto.stream import StreamEncoder
@@ -43,10 +44,7 @@ FAP_ENCODING = "text/x-mpeg4-fap"
 def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTracker:
     """The stream tracker for ``appearance``: la_lin uses the tracking ladder (re-initialisation
     coarse to fine); any other slot tracks with LM frame to frame, without re-initialisation."""
-    neutral = FaceParameters.from_pose(
-        np.asarray(model.metadata.get("neutral_alpha", np.zeros(model.n_params)), dtype=np.float64),
-        np.asarray(model.metadata.get("neutral_pose", [0.0, -2.0, 28.0, 0.0, 0.0, 0.0]), dtype=np.float64),
-    )
+    neutral = FaceParameters.from_pose(*neutral_posture(model))
     if appearance not in model.appearance:
         raise ValueError(
             f"the model has no {appearance!r} appearance (it has {sorted(model.appearance) or 'none'}); "
@@ -87,7 +85,6 @@ class EncoderStats:
     confidence: list[float] = field(default_factory=list)
     skipped: int = 0
     total_frames: int = 0
-    total_bytes: int = 0
     key_frames_requested: int = 0
 
     def line(self, seconds: float) -> dict[str, Any]:
@@ -132,7 +129,7 @@ def run_encoder(
         given_fapu_cm=model.fapu_cm,
     )
     fap_numbers = (
-        tuple(n for n in TRACKED_FAPS if n in mapping.numbers or n in (48, 49, 50)) if options.faps else ()
+        tuple(n for n in TRACKED_FAPS if n in mapping.numbers or n in ROTATION_FAPS) if options.faps else ()
     )
     stream = StreamEncoder(
         model_id=bytes.fromhex(model.version_id)[:8],
@@ -217,7 +214,6 @@ def run_encoder(
             stats.frames += 1
             stats.total_frames += 1
             stats.bytes += len(data)
-            stats.total_bytes += len(data)
             stats.ms.append(elapsed_ms)
             stats.confidence.append(result.confidence)
             if record is not None:

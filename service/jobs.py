@@ -68,9 +68,6 @@ class BuildRunner:
         for thread in self._threads:
             thread.start()
 
-    def work_dir(self, job_id: str) -> str:
-        return str(self.store.work_dir / job_id)
-
     def submit(self, job_id: str) -> None:
         """Queue a job whose corpus is unpacked at ``store.work_dir / job_id / "corpus"``."""
         with self._lock:

@@ -20,7 +20,6 @@ removes at start-up. A speaker never points at a missing file.
 from __future__ import annotations
 
 import hashlib
-import hmac
 import json
 import secrets
 import shutil
@@ -322,7 +321,7 @@ class Store:
                 sa.text("SELECT tenant, key_hash FROM api_keys WHERE key_hash = :h AND revoked_at IS NULL"),
                 {"h": digest},
             ).first()
-        if row is None or not hmac.compare_digest(row[1], digest):
+        if row is None:
             return None
         return str(row[0])
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+import urllib.error
 import urllib.request
 
 import cv2
@@ -111,9 +112,10 @@ def test_live_view_serves_page_speakers_and_an_mjpeg_stream():
                     stream.readline()
                     assert stream.read(int(line.split(b":")[1]))[:2] == b"\xff\xd8"
                     frames += 1
-        assert urllib.request.urlopen(view.url + "nothing", timeout=5).status == 404
-    except urllib.error.HTTPError as exc:
-        assert exc.code == 404
+        with pytest.raises(urllib.error.HTTPError) as missing:
+            urllib.request.urlopen(view.url + "nothing", timeout=5)
+        assert missing.value.code == 404
+        missing.value.close()
     finally:
         view.close()
 

@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
@@ -93,10 +92,6 @@ def wait_speakers(url: str, predicate, *, timeout: float) -> dict:
         return state if predicate(state) else None
 
     return wait_for(check, timeout=timeout, interval=0.05)
-
-
-def now() -> float:
-    return time.monotonic()
 
 
 @pytest.fixture(scope="module")

@@ -92,7 +92,6 @@ def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus):
     wait_for(
         lambda: _rest(base, "GET", f"/v1/jobs/{job['id']}", token=key)["state"] == "succeeded", timeout=120
     )
-    steps = None
 
     # Decoder A: joins first, live view, records every decoded frame.
     view_port = free_port()
