@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import signal
 import sys
 import threading
@@ -31,59 +30,11 @@ from numpy.typing import NDArray
 
 from decoder.delegate import DelegateRenderer
 from decoder.geometry import neutral_posture
+from decoder.layout import CANVAS, VideoFile, VideoWriteError, compose
 from decoder.meeting import Meeting, RemoteSpeaker, received_now_us
 from decoder.models import ModelCache
 from decoder.transport import zenoh_config
 from proto.keys import RoomKeys, check_name
-
-TILE = (640, 480)
-
-
-def compose(tiles: dict[str, NDArray[np.uint8]], *, tile_size: tuple[int, int] = TILE) -> NDArray[np.uint8]:
-    """The meeting layout: one tile per speaker (sorted by name) in a near-square grid."""
-    w, h = tile_size
-    if not tiles:
-        canvas = np.full((h, w, 3), 30, dtype=np.uint8)
-        cv2.putText(
-            canvas, "waiting for speakers", (20, h // 2), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (200, 200, 200), 2
-        )
-        return canvas
-    names = sorted(tiles)
-    cols = math.ceil(math.sqrt(len(names)))
-    rows = math.ceil(len(names) / cols)
-    canvas = np.full((rows * h, cols * w, 3), 30, dtype=np.uint8)
-    for i, name in enumerate(names):
-        r, c = divmod(i, cols)
-        tile = tiles[name]
-        if tile.shape[:2] != (h, w):
-            tile = cv2.resize(tile, (w, h), interpolation=cv2.INTER_AREA)
-        canvas[r * h : (r + 1) * h, c * w : (c + 1) * w] = tile
-        cv2.putText(canvas, name, (c * w + 12, r * h + 32), cv2.FONT_HERSHEY_SIMPLEX, 0.9, (255, 255, 255), 2)
-    return canvas
-
-
-class VideoFile:
-    """An MPEG-4 (mp4v) video written with OpenCV (no H.264 encoder in the OpenCV wheel)."""
-
-    def __init__(self, path: Path, *, fps: float) -> None:
-        self.path, self.fps = path, fps
-        self._writer: cv2.VideoWriter | None = None
-        self.frames = 0
-
-    def write(self, image_rgb: NDArray[np.uint8]) -> None:
-        if self._writer is None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            h, w = image_rgb.shape[:2]
-            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
-            if not self._writer.isOpened():
-                raise OSError(f"{self.path}: OpenCV cannot write this video")
-        self._writer.write(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
-        self.frames += 1
-
-    def close(self) -> None:
-        if self._writer is not None:
-            self._writer.release()
-            self._writer = None
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -183,7 +134,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         last_stats = time.monotonic()
         layout_dirty = True
         last_compose = 0.0
-        composite = compose({})
+        composite = compose({}, canvas=args.video_size)
         try:
             while not stop.is_set():
                 now = time.monotonic()
@@ -235,7 +186,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                 # The layout is composed only for an output that shows it, at most at --fps.
                 wants_layout = view is not None or meeting_video is not None or args.snapshot_dir is not None
                 if layout_dirty and wants_layout and time.monotonic() - last_compose >= period:
-                    composite = compose(tiles)
+                    composite = compose(tiles, canvas=args.video_size)
                     layout_dirty = False
                     last_compose = time.monotonic()
                     if view is not None:
@@ -394,6 +345,16 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected WIDTHxHEIGHT, e.g. 1280x720") from None
+    if not (64 <= w <= 7680 and 64 <= h <= 4320) or w % 2 or h % 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: width and height must be even, 64-7680 x 64-4320")
+    return w, h
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="facecodec-decoder", description="facecodec decoder (zenoh -> delegates)"
@@ -416,6 +377,13 @@ def _parser() -> argparse.ArgumentParser:
             "--cache-dir", type=Path, default=Path("data/decoder-cache"), help="verified models by version"
         )
         q.add_argument("--video", type=Path, help="write the meeting layout to this .mp4")
+        q.add_argument(
+            "--video-size",
+            type=_size,
+            default=CANVAS,
+            metavar="WxH",
+            help="size of the meeting layout, whoever joins (default 1280x720)",
+        )
         q.add_argument("--record-dir", type=Path, help="per speaker: delegate .mp4 and per-frame .jsonl")
         q.add_argument("--snapshot-dir", type=Path, help="PNG snapshots of the meeting")
         q.add_argument("--snapshot-every", type=float, default=1.0, help="seconds between snapshots")
@@ -442,17 +410,20 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    if args.command == "play-fap":
-        return play_fap(args, stop)
+    if args.command != "play-fap":
+        try:
+            if args.tenant is None or args.room is None:
+                raise ValueError("--tenant and --room are required")
+            check_name(args.tenant, what="tenant")
+            check_name(args.room, what="room")
+        except ValueError as exc:
+            print(f"facecodec-decoder: {exc}", file=sys.stderr)
+            return 2
     try:
-        if args.tenant is None or args.room is None:
-            raise ValueError("--tenant and --room are required")
-        check_name(args.tenant, what="tenant")
-        check_name(args.room, what="room")
-    except ValueError as exc:
+        return play_fap(args, stop) if args.command == "play-fap" else run_room(args, stop)
+    except VideoWriteError as exc:  # a video that cannot be written is an error, not a warning per frame
         print(f"facecodec-decoder: {exc}", file=sys.stderr)
-        return 2
-    return run_room(args, stop)
+        return 1
 
 
 if __name__ == "__main__":

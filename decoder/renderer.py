@@ -146,6 +146,12 @@ class MeshRenderer:
     passes only vertex positions (and normals when lit). Use as a context manager, or call
     :meth:`close`.
 
+    Each renderer owns its OpenGL context, and every method makes that context current for the
+    duration of its OpenGL calls (restoring the previous one after): any number of renderers
+    (one delegate per speaker, the synthetic camera, the texture models) can be used in any
+    order in one thread. OpenGL object names are per context, so a draw issued while another
+    renderer's context is current would write this renderer's vertices into that one's buffers.
+
     Parameters
     ----------
     intrinsics
@@ -175,15 +181,16 @@ class MeshRenderer:
         self._size = (dense.width, dense.height)
         self._background = tuple(c / 255.0 for c in background)
         self._ctx = _create_context()
-        self._ctx.enable(moderngl.DEPTH_TEST)
-        self._program = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-        self._program["projection"].write(
-            projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
-        )
-        self._fbo = self._ctx.framebuffer(
-            color_attachments=[self._ctx.renderbuffer(self._size, components=4)],
-            depth_attachment=self._ctx.depth_renderbuffer(self._size),
-        )
+        with self._ctx:
+            self._ctx.enable(moderngl.DEPTH_TEST)
+            self._program = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+            self._program["projection"].write(
+                projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
+            )
+            self._fbo = self._ctx.framebuffer(
+                color_attachments=[self._ctx.renderbuffer(self._size, components=4)],
+                depth_attachment=self._ctx.depth_renderbuffer(self._size),
+            )
         self._vao: Any = None
         self._buffers: dict[str, Any] = {}
         self._texture: Any = None
@@ -202,10 +209,16 @@ class MeshRenderer:
         self.close()
 
     def close(self) -> None:
-        """Release the OpenGL context."""
+        """Release the OpenGL context (and with it every object of this renderer)."""
         if self._ctx is not None:
             self._ctx.release()
             self._ctx = None
+
+    def _current(self) -> Any:
+        """Make this renderer's context current for a ``with`` block (the previous one after)."""
+        if self._ctx is None:
+            raise RuntimeError("MeshRenderer: used after close()")
+        return self._ctx
 
     def set_mesh(self, *, triangles: ArrayLike, uv: ArrayLike) -> None:
         """Set the topology ``(n_triangles, 3)`` and texture coordinates ``(n_vertices, 2)``."""
@@ -217,25 +230,28 @@ class MeshRenderer:
             raise ValueError(f"uv: expected shape (n, 2), got {uv_f.shape}")
         if tri.size and (tri.min() < 0 or tri.max() >= len(uv_f)):
             raise ValueError("triangles: index out of range of the vertices")
-        for buffer in self._buffers.values():
-            buffer.release()
-        self._n_vertices = len(uv_f)
-        self._triangles = tri
-        self._buffers = {
-            "position": self._ctx.buffer(reserve=self._n_vertices * 12),
-            "normal": self._ctx.buffer(np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()),
-            "uv": self._ctx.buffer(uv_f.tobytes()),
-            "index": self._ctx.buffer(tri.tobytes()),
-        }
-        self._vao = self._ctx.vertex_array(
-            self._program,
-            [
-                (self._buffers["position"], "3f", "in_position"),
-                (self._buffers["uv"], "2f", "in_uv"),
-                (self._buffers["normal"], "3f", "in_normal"),
-            ],
-            index_buffer=self._buffers["index"],
-        )
+        with self._current() as ctx:
+            if self._vao is not None:
+                self._vao.release()
+            for buffer in self._buffers.values():
+                buffer.release()
+            self._n_vertices = len(uv_f)
+            self._triangles = tri
+            self._buffers = {
+                "position": ctx.buffer(reserve=self._n_vertices * 12),
+                "normal": ctx.buffer(np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()),
+                "uv": ctx.buffer(uv_f.tobytes()),
+                "index": ctx.buffer(tri.tobytes()),
+            }
+            self._vao = ctx.vertex_array(
+                self._program,
+                [
+                    (self._buffers["position"], "3f", "in_position"),
+                    (self._buffers["uv"], "2f", "in_uv"),
+                    (self._buffers["normal"], "3f", "in_normal"),
+                ],
+                index_buffer=self._buffers["index"],
+            )
 
     def set_texture(self, texture: ArrayLike, *, mipmaps: bool = True) -> None:
         """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB (row 0 is ``v = 0``); without
@@ -246,40 +262,49 @@ class MeshRenderer:
         if tex.ndim != 3 or tex.shape[2] != 3:
             raise ValueError(f"texture: expected shape (rows, cols, 3), got {tex.shape}")
         size = (tex.shape[1], tex.shape[0])
-        if self._texture is None or self._texture.size != size:
-            if self._texture is not None:
-                self._texture.release()
-            self._texture = self._ctx.texture(size, 3, alignment=1)
-            self._texture.repeat_x = False
-            self._texture.repeat_y = False
-        self._texture.filter = (
-            moderngl.LINEAR_MIPMAP_LINEAR if mipmaps else moderngl.LINEAR,
-            moderngl.LINEAR,
-        )
-        self._texture.write(tex.tobytes())
-        if mipmaps:
-            self._texture.build_mipmaps()
+        with self._current() as ctx:
+            if self._texture is None or self._texture.size != size:
+                if self._texture is not None:
+                    self._texture.release()
+                self._texture = ctx.texture(size, 3, alignment=1)
+                self._texture.repeat_x = False
+                self._texture.repeat_y = False
+            self._texture.filter = (
+                moderngl.LINEAR_MIPMAP_LINEAR if mipmaps else moderngl.LINEAR,
+                moderngl.LINEAR,
+            )
+            self._texture.write(tex.tobytes())
+            if mipmaps:
+                self._texture.build_mipmaps()
 
-    def _draw(self, vertices: ArrayLike, normals: ArrayLike | None, lighting: Lighting | None) -> None:
+    def _draw_and_read(
+        self, vertices: ArrayLike, normals: ArrayLike | None, lighting: Lighting | None, *, components: int
+    ) -> NDArray[np.uint8]:
+        """Draw, then read back the framebuffer: ``(dense height, dense width, components)``
+        uint8, rows top to bottom."""
         if self._vao is None or self._texture is None:
             raise RuntimeError("MeshRenderer: call set_mesh() and set_texture() before render()")
         pos = np.ascontiguousarray(vertices, dtype=np.float32)
         if pos.shape != (self._n_vertices, 3):
             raise ValueError(f"vertices: expected shape ({self._n_vertices}, 3), got {pos.shape}")
-        self._buffers["position"].write(pos.tobytes())
-        self._program["lit"].value = 0 if lighting is None else 1
-        if lighting is not None:
-            if normals is None:
-                normals = vertex_normals(pos, self._triangles)
-            self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
-            direction = np.asarray(lighting.direction, dtype=np.float64)
-            self._program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
-            self._program["ambient"].value = lighting.ambient
-            self._program["diffuse"].value = lighting.diffuse
-        self._fbo.use()
-        self._fbo.clear(*self._background, 0.0)
-        self._texture.use(0)
-        self._vao.render()
+        if lighting is not None and normals is None:
+            normals = vertex_normals(pos, self._triangles)
+        with self._current():
+            self._buffers["position"].write(pos.tobytes())
+            self._program["lit"].value = 0 if lighting is None else 1
+            if lighting is not None:
+                self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
+                direction = np.asarray(lighting.direction, dtype=np.float64)
+                self._program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
+                self._program["ambient"].value = lighting.ambient
+                self._program["diffuse"].value = lighting.diffuse
+            self._fbo.use()
+            self._fbo.clear(*self._background, 0.0)
+            self._texture.use(0)
+            self._vao.render()
+            data = self._fbo.read(components=components, dtype="f1", alignment=1)
+        raw = np.frombuffer(data, dtype=np.uint8)
+        return raw.reshape(self._size[1], self._size[0], components)[::-1]
 
     def render(
         self,
@@ -293,9 +318,7 @@ class MeshRenderer:
         With ``lighting`` the texture is Lambert-shaded with ``normals`` (computed from the mesh
         when omitted); without it the texture is drawn as is (texture mapping).
         """
-        self._draw(vertices, normals, lighting)
-        raw = np.frombuffer(self._fbo.read(components=4, dtype="f1"), dtype=np.uint8)
-        rgba = raw.reshape(self._size[1], self._size[0], 4)[::-1].astype(np.float32)
+        rgba = self._draw_and_read(vertices, normals, lighting, components=4).astype(np.float32)
         if self.supersample > 1:
             rgba = cv2.resize(
                 rgba, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
@@ -311,9 +334,7 @@ class MeshRenderer:
     ) -> NDArray[np.uint8]:
         """As :meth:`render`, but only the image, as ``(height, width, 3)`` uint8 RGB: the
         decoder's fast path (no float conversion, no coverage)."""
-        self._draw(vertices, normals, lighting)
-        raw = np.frombuffer(self._fbo.read(components=3, dtype="f1", alignment=1), dtype=np.uint8)
-        rgb = raw.reshape(self._size[1], self._size[0], 3)[::-1]
+        rgb = self._draw_and_read(vertices, normals, lighting, components=3)
         if self.supersample > 1:
             rgb = cv2.resize(
                 rgb, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA

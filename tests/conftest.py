@@ -25,3 +25,19 @@ def small_demo_corpus(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorp
     """A real demo corpus with all 55 visemes and short sequences (rendered once per session)."""
     root = tmp_path_factory.mktemp("demo") / "corpus"
     return generate_demo_corpus(root, DemoConfig(n_headmotion_frames=12, n_teleconference_frames=6))
+
+
+@pytest.fixture(scope="session")
+def three_demo_delegates(tmp_path_factory: pytest.TempPathFactory):
+    """Delegate models (geometry and tex_lin) of three different demo speakers (seeds 0, 1, 2:
+    different anatomies, so different meshes and textures), keyed by speaker id."""
+    from tests.factories import delegate_model
+
+    models = {}
+    for seed, name in enumerate(("demo-a", "demo-b", "demo-c")):
+        root = tmp_path_factory.mktemp(name) / "corpus"
+        corpus = generate_demo_corpus(
+            root, DemoConfig(seed=seed, speaker_id=name, n_headmotion_frames=2, n_teleconference_frames=2)
+        )
+        models[name] = delegate_model(corpus)
+    return models

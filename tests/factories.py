@@ -85,3 +85,22 @@ def write_tiny_corpus(root, *, n_visemes: int = 12, n_points: int = 5, n_frames:
             extras={"controls": rng.normal(size=6)},
         )
     return writer.finish()
+
+
+def delegate_model(corpus):
+    """What a decoder needs of a speaker, built fast from a corpus: the guided-PCA geometry and
+    the ``tex_lin`` slot (no tracking ladder, no quality gate)."""
+    from dataclasses import replace
+
+    from encoder.appearance.training import train_on_visemes
+    from encoder.corpus import load_image
+    from service.modelling.build import build_geometric_model
+
+    model, _ = build_geometric_model(corpus)
+    v = corpus.visemes
+    images = [load_image(p) for p in v.image_paths]
+    texture = train_on_visemes(
+        "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
+    )
+    metadata = {**model.metadata, "neutral_pose": np.asarray(v.poses).mean(axis=0).tolist()}
+    return replace(model, appearance={"tex_lin": texture.to_slot()}, metadata=metadata)

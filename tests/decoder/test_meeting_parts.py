@@ -13,7 +13,6 @@ import cv2
 import numpy as np
 import pytest
 
-from decoder.cli import compose
 from decoder.delegate import DelegateRenderer
 from decoder.liveview import LiveView
 from decoder.models import ModelCache
@@ -36,17 +35,6 @@ def test_room_keys_are_scoped_by_tenant_and_room_and_refuse_wildcards():
     assert parse_model_key(model_key("acme", "alice", "current")) == ("acme", "alice", "current")
     with pytest.raises(ValueError):
         parse_model_key("facecodec/acme/models/alice/v1")
-
-
-def test_layout_has_one_tile_per_speaker():
-    red = np.zeros((480, 640, 3), np.uint8)
-    red[..., 0] = 255
-    assert compose({}).shape == (480, 640, 3)
-    assert compose({"a": red}).shape == (480, 640, 3)
-    four = compose({n: red for n in "abcd"})
-    assert four.shape == (960, 1280, 3)
-    assert compose({n: red for n in "abcde"}).shape == (960, 1920, 3)
-    assert four[400, 300, 0] == 255 and four[400, 300, 1] == 0  # a tile's pixel, away from the label
 
 
 def test_delegate_texture_follows_alpha_and_renders_the_face(small_demo_corpus):

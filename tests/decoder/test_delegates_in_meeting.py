@@ -1,0 +1,131 @@
+"""Several delegates in one decoder: each renders as it would alone, whatever the join and leave
+order (every renderer owns an OpenGL context; drawing with another one current shreds the face)."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from decoder.delegate import DelegateRenderer
+from decoder.geometry import neutral_posture
+from decoder.layout import VideoFile, VideoWriteError, compose, layout_cells
+
+# Two renders of one delegate at the same parameters are identical on llvmpipe; a little slack
+# for a driver that is not bit-exact, far below what a torn mesh does (whole triangles off).
+MAX_PIXEL_DIFFERENCE = 2
+MAX_DIFFERENT_PIXELS = 0.001
+
+
+def postures(model, n=2):
+    """``n`` different parameter sets of one speaker: neutral, then jaw and lips moved."""
+    alpha0, pose = neutral_posture(model)
+    spread = np.asarray(model.alpha_training).std(axis=0)
+    out = []
+    for k in range(n):
+        alpha = alpha0 + (k / max(n - 1, 1)) * spread * np.array([1.5, -1.0, 1.0, 0.5, -0.5, 0.5])
+        rotation = pose[3:] + np.array([0.02, -0.03, 0.01]) * k
+        out.append({"alpha": alpha, "translation": pose[:3] + [0.2 * k, 0.0, 0.0], "rotation": rotation})
+    return out
+
+
+@pytest.fixture(scope="module")
+def alone(three_demo_delegates):
+    """Each speaker's delegate rendered alone (no other renderer alive), per posture."""
+    images = {}
+    for name, model in three_demo_delegates.items():
+        with DelegateRenderer(model) as delegate:
+            images[name] = [delegate.render(**p) for p in postures(model)]
+    return images
+
+
+def assert_same_render(got, expected, what):
+    diff = np.abs(got.astype(np.int16) - expected.astype(np.int16)).max(axis=2)
+    off = float((diff > MAX_PIXEL_DIFFERENCE).mean())
+    assert off <= MAX_DIFFERENT_PIXELS, f"{what}: {off:.2%} of the pixels differ (max {diff.max()})"
+
+
+def test_the_three_demo_speakers_differ(three_demo_delegates, alone):
+    models = list(three_demo_delegates.values())
+    assert len({m.version_id for m in models}) == 3
+    for a, b in itertools.combinations(models, 2):
+        assert a.X0.shape != b.X0.shape or not np.allclose(a.X0, b.X0)
+    names = sorted(alone)
+    for name in names:
+        background = np.array([40, 44, 52])
+        face = (np.abs(alone[name][1].astype(int) - background).sum(axis=2) > 30).mean()
+        assert face > 0.1, f"{name}: the delegate covers {face:.1%} of the image"
+    for a, b in itertools.combinations(names, 2):
+        assert np.abs(alone[a][1].astype(int) - alone[b][1]).mean() > 3, (a, b)
+
+
+@pytest.mark.parametrize("join_order", list(itertools.permutations(range(3))))
+def test_every_delegate_renders_as_alone_whatever_the_join_and_leave_order(
+    join_order, three_demo_delegates, alone
+):
+    names = sorted(three_demo_delegates)
+    for round_, leave_order in enumerate(itertools.permutations(range(3))):
+        live: dict[str, DelegateRenderer] = {}
+
+        def check(step):
+            # Draw everyone present in one order, then in the other, each posture in turn.
+            for k in range(len(alone[names[0]])):
+                order = sorted(live) if k % 2 == 0 else sorted(live, reverse=True)
+                tiles = {}
+                for name in order:
+                    model = three_demo_delegates[name]
+                    tiles[name] = live[name].render(**postures(model)[k])
+                    assert_same_render(tiles[name], alone[name][k], f"{name}, posture {k}, {step}")
+                # The layout places each tile where the speaker's own render goes.
+                canvas = compose(tiles, labels=False)
+                reference = compose({n: alone[n][k] for n in tiles}, labels=False)
+                for name, cell in zip(sorted(tiles), layout_cells(len(tiles)), strict=True):
+                    got = canvas[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width]
+                    want = reference[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width]
+                    assert_same_render(got, want, f"tile of {name}, posture {k}, {step}")
+
+        try:
+            for i in join_order:
+                live[names[i]] = DelegateRenderer(three_demo_delegates[names[i]])
+                if round_ == 0:  # the same joins again before each leave order
+                    check(f"after {names[i]} joined (join order {join_order})")
+            for i in leave_order:
+                live.pop(names[i]).close()
+                if live:
+                    check(f"after {names[i]} left (leave order {leave_order})")
+        finally:
+            for delegate in live.values():
+                delegate.close()
+
+
+def test_layout_keeps_one_size_and_shows_everyone():
+    red = np.zeros((480, 640, 3), np.uint8)
+    red[..., 0] = 255
+    assert compose({}).shape == (720, 1280, 3)
+    for n in (1, 2, 3, 4, 5, 9, 16):
+        names = [f"s{i:02d}" for i in range(n)]
+        canvas = compose({name: red for name in names}, labels=False)
+        assert canvas.shape == (720, 1280, 3)
+        cells = layout_cells(n)
+        assert len(cells) == n
+        for cell in cells:
+            assert cell.x >= 0 and cell.y >= 0 and cell.x + cell.width <= 1280 and cell.y + cell.height <= 720
+            assert abs(cell.width / cell.height - 4 / 3) < 0.02
+            inner = canvas[cell.y + 2 : cell.y + cell.height - 2, cell.x + 2 : cell.x + cell.width - 2]
+            assert (inner[..., 0] == 255).all() and (inner[..., 1] == 0).all()
+        # No two tiles overlap, and the red area is the tiles' area.
+        area = sum(c.width * c.height for c in cells)
+        assert (canvas[..., 0] == 255).sum() == area
+    assert layout_cells(1)[0].height == 720  # one speaker fills the canvas's height
+    assert layout_cells(16)[0].height >= 180
+    assert compose({"a": red}, canvas=(640, 360)).shape == (360, 640, 3)
+
+
+def test_a_video_refuses_a_frame_of_another_size(tmp_path):
+    video = VideoFile(tmp_path / "m.mp4", fps=25.0)
+    video.write(np.zeros((720, 1280, 3), np.uint8))
+    with pytest.raises(VideoWriteError, match=r"frame 1 is 640x480 but the video was opened at 1280x720"):
+        video.write(np.zeros((480, 640, 3), np.uint8))
+    video.close()
+    assert video.frames == 1 and (tmp_path / "m.mp4").stat().st_size > 0
