@@ -46,6 +46,24 @@ def assert_same_render(got, expected, what):
     assert off <= MAX_DIFFERENT_PIXELS, f"{what}: {off:.2%} of the pixels differ (max {diff.max()})"
 
 
+def check_meeting(live, models, alone, step):
+    """Draw everyone present in one order, then in the other, one posture each time; compare
+    every delegate and every layout tile with the speaker rendered alone."""
+    for k in range(len(next(iter(alone.values())))):
+        order = sorted(live) if k % 2 == 0 else sorted(live, reverse=True)
+        tiles = {}
+        for name in order:
+            tiles[name] = live[name].render(**postures(models[name])[k])
+            assert_same_render(tiles[name], alone[name][k], f"{name}, posture {k}, {step}")
+        # The layout places each tile where the speaker's own render goes.
+        canvas = compose(tiles, labels=False)
+        reference = compose({n: alone[n][k] for n in tiles}, labels=False)
+        for name, cell in zip(sorted(tiles), layout_cells(len(tiles)), strict=True):
+            got = canvas[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width]
+            want = reference[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width]
+            assert_same_render(got, want, f"tile of {name}, posture {k}, {step}")
+
+
 def test_the_three_demo_speakers_differ(three_demo_delegates, alone):
     models = list(three_demo_delegates.values())
     assert len({m.version_id for m in models}) == 3
@@ -68,32 +86,15 @@ def test_every_delegate_renders_as_alone_whatever_the_join_and_leave_order(
     for round_, leave_order in enumerate(itertools.permutations(range(3))):
         live: dict[str, DelegateRenderer] = {}
 
-        def check(step):
-            # Draw everyone present in one order, then in the other, each posture in turn.
-            for k in range(len(alone[names[0]])):
-                order = sorted(live) if k % 2 == 0 else sorted(live, reverse=True)
-                tiles = {}
-                for name in order:
-                    model = three_demo_delegates[name]
-                    tiles[name] = live[name].render(**postures(model)[k])
-                    assert_same_render(tiles[name], alone[name][k], f"{name}, posture {k}, {step}")
-                # The layout places each tile where the speaker's own render goes.
-                canvas = compose(tiles, labels=False)
-                reference = compose({n: alone[n][k] for n in tiles}, labels=False)
-                for name, cell in zip(sorted(tiles), layout_cells(len(tiles)), strict=True):
-                    got = canvas[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width]
-                    want = reference[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width]
-                    assert_same_render(got, want, f"tile of {name}, posture {k}, {step}")
-
         try:
             for i in join_order:
                 live[names[i]] = DelegateRenderer(three_demo_delegates[names[i]])
                 if round_ == 0:  # the same joins again before each leave order
-                    check(f"after {names[i]} joined (join order {join_order})")
+                    check_meeting(live, three_demo_delegates, alone, f"after {names[i]} joined (join order {join_order})")
             for i in leave_order:
                 live.pop(names[i]).close()
                 if live:
-                    check(f"after {names[i]} left (leave order {leave_order})")
+                    check_meeting(live, three_demo_delegates, alone, f"after {names[i]} left (leave order {leave_order})")
         finally:
             for delegate in live.values():
                 delegate.close()
