@@ -90,11 +90,13 @@ def test_every_delegate_renders_as_alone_whatever_the_join_and_leave_order(
             for i in join_order:
                 live[names[i]] = DelegateRenderer(three_demo_delegates[names[i]])
                 if round_ == 0:  # the same joins again before each leave order
-                    check_meeting(live, three_demo_delegates, alone, f"after {names[i]} joined (join order {join_order})")
+                    step = f"after {names[i]} joined (join order {join_order})"
+                    check_meeting(live, three_demo_delegates, alone, step)
             for i in leave_order:
                 live.pop(names[i]).close()
                 if live:
-                    check_meeting(live, three_demo_delegates, alone, f"after {names[i]} left (leave order {leave_order})")
+                    step = f"after {names[i]} left (leave order {leave_order})"
+                    check_meeting(live, three_demo_delegates, alone, step)
         finally:
             for delegate in live.values():
                 delegate.close()
