@@ -21,11 +21,13 @@ from decoder.geometry import neutral_posture, posed_shape
 from decoder.renderer import Lighting, MeshRenderer
 from proto.artifact import SpeakerModel
 
-__all__ = ["DelegateRenderer", "TEXTURE_SLOTS"]
+__all__ = ["BACKGROUND", "DelegateRenderer", "TEXTURE_SLOTS"]
 
 TEXTURE_SLOTS = ("tex_lin", "tex_cst")
 TEXTURE_SIZE = 256
 FLAT_SKIN = (205, 160, 140)
+#: RGB of the pixels a delegate does not cover (an empty tile).
+BACKGROUND = (40.0, 44.0, 52.0)
 
 
 class DelegateRenderer:
@@ -46,7 +48,7 @@ class DelegateRenderer:
         model: SpeakerModel,
         *,
         texture_size: int = TEXTURE_SIZE,
-        background: tuple[float, float, float] = (40.0, 44.0, 52.0),
+        background: tuple[float, float, float] = BACKGROUND,
     ) -> None:
         self.model = model
         self._renderer = MeshRenderer(model.intrinsics, background=background)

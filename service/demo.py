@@ -29,7 +29,6 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from decoder.geometry import shape_from_alpha
@@ -144,15 +143,11 @@ def enrol(http: Http, corpora: dict[str, EnrolmentCorpus]) -> None:
     raise RuntimeError("enrolment did not finish within 10 minutes")
 
 
-def read_jsonl(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-
-
 def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float) -> dict[str, Any]:
     """Side-by-side video, lip plot and summary from the encoders' and the decoder's records."""
     from decoder.artifact_files import load_artifact
+    from decoder.layout import VideoFile
+    from decoder.recording import check_delegates, read_records, recorded_delegate_frames
 
     rec = out_dir / "rec"
     decoder_summary = json.loads((out_dir / "decoder-summary.json").read_text())
@@ -162,25 +157,25 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
     all_latency: list[float] = []
     all_rms: list[float] = []
     cache = {p.stem: p for p in (out_dir / "cache").glob("*.fcmodel")}
+    models: dict[str, Any] = {}
+    recorded: dict[str, list[tuple[dict[str, Any], np.ndarray]]] = {}
     for name, corpus in corpora.items():
         seq = corpus.sequence("headmotion")
-        encoded = {e["sequence"]: e for e in read_jsonl(out_dir / f"encoder-{name}.jsonl")}
-        decoded = read_jsonl(rec / f"{name}.jsonl")
-        rendered = [d for d in decoded if d["rendered"]]
+        encoded = {e["sequence"]: e for e in read_records(out_dir / f"encoder-{name}.jsonl")}
+        frames = list(recorded_delegate_frames(rec, name))
         model = None
         for path in cache.values():
             candidate = load_artifact(path)
             if candidate.speaker_id == corpus.speaker_id:
                 model = candidate
-        if model is None or not rendered:
+        if model is None or not frames:
             per_speaker[name] = {"frames": 0}
             continue
-        capture = cv2.VideoCapture(str(rec / f"{name}.mp4"))
+        models[name], recorded[name] = model, frames
         rms, floors, latency = [], [], []
         width_track, aperture_track, width_true, aperture_true, times = [], [], [], [], []
         pairs = []
-        for d in rendered:
-            ok, delegate_bgr = capture.read()
+        for d, delegate in frames:
             e = encoded.get(d["sequence"])
             if e is None:
                 continue
@@ -211,9 +206,7 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
             aperture_track.append(a)
             width_true.append(wt)
             aperture_true.append(at)
-            if ok:
-                pairs.append((load_image(seq.frame_paths[f]), cv2.cvtColor(delegate_bgr, cv2.COLOR_BGR2RGB)))
-        capture.release()
+            pairs.append((load_image(seq.frame_paths[f]), delegate))
         rows[name] = pairs
         lips[name] = {
             "time_s": times,
@@ -240,16 +233,21 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
     # Side by side: one row per speaker, camera | delegate, frames paired by order.
     n = min((len(p) for p in rows.values()), default=0)
     if n:
-        writer = cv2.VideoWriter(
-            str(out_dir / "side_by_side.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 25.0, (1280, 480 * len(rows))
-        )
+        video = VideoFile(out_dir / "side_by_side.mp4", fps=25.0)
         for i in range(n):
-            frame = np.vstack([np.hstack(rows[name][i]) for name in sorted(rows)])
-            writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        writer.release()
+            video.write(np.vstack([np.hstack(rows[name][i]) for name in sorted(rows)]))
+        video.close()
     _plot_lips(out_dir / "lips.png", lips)
+    # The delegates of the side-by-side video, checked: each matches a fresh render at its
+    # recorded parameters, shows a face, and is not another speaker's.
+    checks = check_delegates(models, recorded)
+    for name in per_speaker:
+        if name in checks:
+            per_speaker[name]["delegate_check"] = checks[name].to_dict()
     valid = [s for s in per_speaker.values() if s.get("frames")]
     return {
+        "delegate_problems": {n: list(c.problems) for n, c in checks.items() if c.problems}
+        | {n: ["no delegate frame was recorded"] for n in corpora if n not in checks},
         "frames": int(sum(s["frames"] for s in valid)),
         "rms_cm": round(float(np.mean(all_rms)), 4) if all_rms else None,
         "oracle_floor_cm": round(float(np.mean([s["oracle_floor_cm"] for s in valid])), 4) if valid else None,
@@ -414,8 +412,26 @@ def main(argv: list[str] | None = None) -> int:
         f"{summary['kbit_per_s']} kbit/s per speaker, "
         f"encoder {summary['encoder_fps']} fps, decoder {summary['decoder_fps']} fps"
     )
-    print(f"video {out / 'side_by_side.mp4'}, lips {out / 'lips.png'}, exit codes {codes}")
-    return 0 if all(c == 0 for c in codes.values()) else 1
+    print(
+        f"look at: {out / 'side_by_side.mp4'} (camera | delegate, one row per speaker), "
+        f"{out / 'lips.png'} (lips against ground truth), {out / 'meeting.mp4'} (the decoder's layout)"
+    )
+    print(f"exit codes {codes}")
+    problems = summary["delegate_problems"]
+    for name, reasons in sorted(problems.items()):
+        for reason in reasons:
+            print(f"DEMO FAILED: {name}'s delegate: {reason}", file=sys.stderr)
+    if not problems:
+        print(
+            "delegates checked: every recorded frame matches a fresh render at its parameters "
+            + ", ".join(
+                f"({n}: {s['delegate_check']['frames']} frames, median difference "
+                f"{s['delegate_check']['median_difference']} grey levels)"
+                for n, s in sorted(summary["speakers"].items())
+                if "delegate_check" in s
+            )
+        )
+    return 0 if all(c == 0 for c in codes.values()) and not problems else 1
 
 
 if __name__ == "__main__":

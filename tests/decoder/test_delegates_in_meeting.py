@@ -132,3 +132,50 @@ def test_a_video_refuses_a_frame_of_another_size(tmp_path):
         video.write(np.zeros((480, 640, 3), np.uint8))
     video.close()
     assert video.frames == 1 and (tmp_path / "m.mp4").stat().st_size > 0
+
+
+def test_the_recording_check_passes_right_delegates_and_names_broken_ones(tmp_path, three_demo_delegates):
+    """What ``make demo`` checks: a decoder-style record (mp4 + JSON lines) read back and compared
+    with fresh renders; a torn, empty or swapped delegate frame is named."""
+    import json
+
+    from decoder.delegate import BACKGROUND
+    from decoder.recording import check_delegates, recorded_delegate_frames
+
+    names = ["demo-a", "demo-b"]
+    (tmp_path / "good").mkdir()
+    for name in names:
+        model = three_demo_delegates[name]
+        video = VideoFile(tmp_path / "good" / f"{name}.mp4", fps=25.0)
+        with DelegateRenderer(model) as delegate, open(tmp_path / "good" / f"{name}.jsonl", "w") as log:
+            for p in postures(model, 4):
+                video.write(delegate.render(**p))
+                record = {k: np.asarray(v).tolist() for k, v in p.items()}
+                log.write(json.dumps({"rendered": True, **record}) + "\n")
+        video.close()
+    models = {n: three_demo_delegates[n] for n in names}
+    frames = {n: list(recorded_delegate_frames(tmp_path / "good", n)) for n in names}
+    assert [len(f) for f in frames.values()] == [4, 4]
+    checks = check_delegates(models, frames)
+    for name in names:
+        assert checks[name].problems == (), checks[name]
+        assert checks[name].worst_difference < 4.0  # mp4v compression only
+
+    torn = {n: list(f) for n, f in frames.items()}
+    record, image = torn["demo-a"][2]
+    broken = image.copy()
+    broken[150:330, 200:440] = broken[150:330, 200:440][::-1, ::-1]  # a scrambled face region
+    torn["demo-a"][2] = (record, broken)
+    empty = np.empty_like(image)
+    empty[...] = np.asarray(BACKGROUND, dtype=np.uint8)
+    torn["demo-b"][1] = (torn["demo-b"][1][0], empty)
+    checks = check_delegates(models, torn)
+    assert any("1 of 4 delegate frames differ from a fresh render" in p for p in checks["demo-a"].problems)
+    assert any("nearly empty" in p for p in checks["demo-b"].problems), checks["demo-b"]
+
+    swapped = {
+        "demo-a": frames["demo-a"],
+        "demo-b": [(r, frames["demo-a"][i][1]) for i, (r, _) in enumerate(frames["demo-b"])],
+    }
+    checks = check_delegates(models, swapped)
+    assert any("the same as another speaker's" in p for p in checks["demo-b"].problems), checks["demo-b"]
