@@ -28,6 +28,14 @@ def small_demo_corpus(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorp
 
 
 @pytest.fixture(scope="session")
+def small_demo_corpus_b(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorpus:
+    """The second demo speaker (``demo-b``, another anatomy) as :func:`small_demo_corpus`."""
+    root = tmp_path_factory.mktemp("demo-b") / "corpus"
+    config = DemoConfig(seed=1, speaker_id="demo-b", n_headmotion_frames=12, n_teleconference_frames=6)
+    return generate_demo_corpus(root, config)
+
+
+@pytest.fixture(scope="session")
 def three_demo_delegates(tmp_path_factory: pytest.TempPathFactory):
     """Delegate models (geometry and tex_lin) of three different demo speakers (seeds 0, 1, 2:
     different anatomies, so different meshes and textures), keyed by speaker id."""

@@ -75,11 +75,13 @@ def get_json(url: str) -> object:
         return json.loads(r.read())
 
 
-def demo_data_dir(small_demo_corpus, tmp_path) -> Path:
-    """A data folder where ``ensure_demo_corpus(data, "demo-a")`` finds the small demo corpus."""
+def demo_data_dir(tmp_path, *corpora) -> Path:
+    """A data folder where ``ensure_demo_corpus(data, name)`` finds each of these small demo
+    corpora under its speaker id."""
     data = tmp_path / "data"
-    (data / "demo-a").mkdir(parents=True)
-    (data / "demo-a" / "corpus").symlink_to(Path(small_demo_corpus.root).resolve())
+    for corpus in corpora:
+        (data / corpus.speaker_id).mkdir(parents=True)
+        (data / corpus.speaker_id / "corpus").symlink_to(Path(corpus.root).resolve())
     return data
 
 

@@ -36,8 +36,10 @@ def _records(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus):
-    data = demo_data_dir(small_demo_corpus, tmp_path)
+def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus, small_demo_corpus_b):
+    """Two different speakers (demo-a, demo-b: other meshes and textures) enrolled over REST, their
+    encoders on the demo camera, decoders joining early and late."""
+    data = demo_data_dir(tmp_path, small_demo_corpus, small_demo_corpus_b)
     router = f"tcp/127.0.0.1:{free_port()}"
     http_port = free_port()
     base = f"http://127.0.0.1:{http_port}"
@@ -73,25 +75,28 @@ def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus):
         ctype="application/json",
     )
     key = _rest(base, "POST", "/v1/tenants/acme/keys", token=ADMIN_KEY)["key"]
-    _rest(
-        base,
-        "POST",
-        "/v1/speakers",
-        token=key,
-        body=json.dumps({"name": "demo-a"}).encode(),
-        ctype="application/json",
-    )
-    job = _rest(
-        base,
-        "POST",
-        "/v1/speakers/demo-a/enrolments",
-        token=key,
-        body=zip_folder(Path(small_demo_corpus.root)),
-        ctype="application/zip",
-    )
-    wait_for(
-        lambda: _rest(base, "GET", f"/v1/jobs/{job['id']}", token=key)["state"] == "succeeded", timeout=120
-    )
+    for corpus in (small_demo_corpus, small_demo_corpus_b):
+        name = corpus.speaker_id
+        _rest(
+            base,
+            "POST",
+            "/v1/speakers",
+            token=key,
+            body=json.dumps({"name": name}).encode(),
+            ctype="application/json",
+        )
+        job = _rest(
+            base,
+            "POST",
+            f"/v1/speakers/{name}/enrolments",
+            token=key,
+            body=zip_folder(Path(corpus.root)),
+            ctype="application/zip",
+        )
+        wait_for(
+            lambda job=job: _rest(base, "GET", f"/v1/jobs/{job['id']}", token=key)["state"] == "succeeded",
+            timeout=180,
+        )
 
     # Decoder A: joins first, live view, records every decoded frame.
     view_port = free_port()
@@ -115,8 +120,21 @@ def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus):
     encoder = procs.start(
         "encoder-1", "encoder.cli", *encoder_args, "--record", str(tmp_path / "enc-1.jsonl")
     )
+    encoder_b = procs.start(
+        "encoder-b",
+        "encoder.cli",
+        *common,
+        "--speaker",
+        "demo-b",
+        "--source",
+        "demo",
+        "--data",
+        str(data),
+    )
     wait_speakers(
-        view, lambda s: any(p["name"] == "demo-a" and p["frames"] >= 25 for p in s["speakers"]), timeout=60
+        view,
+        lambda s: {p["name"] for p in s["speakers"] if p["frames"] >= 25} == {"demo-a", "demo-b"},
+        timeout=90,
     )
 
     # A late joiner shows the speaker within one key-frame interval (1 s).
@@ -139,6 +157,8 @@ def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus):
     assert late["first_frame_after_join_ms"] <= 1000, late
 
     # A clean stop undeclares everything: the delegate goes at once.
+    assert procs.terminate(encoder_b) == 0, procs.log("encoder-b")
+    wait_speakers(view, lambda s: [p["name"] for p in s["speakers"]] == ["demo-a"], timeout=5)
     assert procs.terminate(encoder) == 0, procs.log("encoder-1")
     wait_speakers(view, lambda s: not s["speakers"], timeout=5)
 
@@ -156,16 +176,24 @@ def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus):
     assert procs.terminate(decoder_a) == 0, procs.log("decoder-a")
     assert procs.terminate(service) == 0, procs.log("service")
     assert procs.terminate(r) == 0, procs.log("router")
-    for name in ("decoder-a", "decoder-b", "encoder-1", "service", "router"):
+    for name in ("decoder-a", "decoder-b", "encoder-1", "encoder-b", "service", "router"):
         assert "Traceback" not in procs.log(name), procs.log(name)
 
-    # The decoded parameters are the encoder's within quantisation.
     from decoder.models import ModelCache
+    from decoder.recording import check_delegates, recorded_delegate_frames
 
     cache = ModelCache(tmp_path / "cache-a")
-    versions = [p.stem for p in (tmp_path / "cache-a").glob("*.fcmodel")]
-    model = cache.get(versions[0])
-    assert model is not None
+    models = {m.speaker_id: m for m in (cache.get(p.stem) for p in (tmp_path / "cache-a").glob("*.fcmodel"))}
+    assert set(models) == {"demo-a", "demo-b"}
+    # Both delegates were drawn right in the one decoder: each recorded frame is a fresh render
+    # of its own speaker at its parameters, shows a face and is not the other speaker's.
+    frames = {n: list(recorded_delegate_frames(tmp_path / "rec-a", n)) for n in models}
+    checks = check_delegates(models, frames)
+    for name, check in checks.items():
+        assert check.frames >= 25 and not check.problems, (name, check)
+
+    # The decoded parameters are the encoder's within quantisation.
+    model = models["demo-a"]
     steps = np.asarray(model.metadata["wire"]["steps"])
     k = model.n_params
     sent = _records(tmp_path / "enc-1.jsonl")
@@ -215,7 +243,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     model = load_artifact(built_model_file)
     shutil.copyfile(built_model_file, tmp_path / "demo-a.fcmodel")
     ModelCache(tmp_path / "cache").put(model)
-    data = demo_data_dir(small_demo_corpus, tmp_path)
+    data = demo_data_dir(tmp_path, small_demo_corpus)
     peer = f"tcp/127.0.0.1:{free_port()}"
     view_port = free_port()
     view = f"http://127.0.0.1:{view_port}/"
