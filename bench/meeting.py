@@ -2,8 +2,9 @@
 
 Roles (this script runs them as separate processes, through one ``facecodec-router``):
 
-- ``replay``: N speakers' pre-tracked parameter streams (the demo speaker's ``headmotion``
-  ground-truth parameters, one phase per speaker) encoded and published at 25 fps with real
+- ``replay``: N speakers' pre-tracked parameter streams (the demo speakers' ``headmotion``
+  ground-truth parameters; speaker i is demo-a, demo-b, demo-a, ... with its own model, one
+  phase per speaker) encoded and published at 25 fps with real
   capture timestamps, each speaker with its presence token, info and key-frame queryables: they
   stand in for encoders, so that the 2 cores measure transport and decoding, not tracking.
 - the real ``facecodec-decoder`` joins the room (its model cache pre-filled) and records every
@@ -36,6 +37,9 @@ from decoder.transport import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
 TENANT = "bench"
+DEMO_SPEAKERS = ("demo-a", "demo-b")
+#: (model file, parameters .npy of shape (frames, k + 6)) per replayed speaker model.
+Sources = list[tuple[Path, Path]]
 
 
 def cpu_seconds(pid: int) -> float:
@@ -53,9 +57,9 @@ def role_replay(args: argparse.Namespace) -> int:
     from proto.keys import RoomKeys
     from proto.stream import StreamEncoder
 
-    model = load_artifact(args.model_file)
-    params = np.load(args.params)  # (frames, k + 6)
-    k = model.n_params
+    if len(args.model_file) != len(args.params) or not args.model_file:
+        raise SystemExit("replay: give --model-file and --params in pairs")
+    sources = [(load_artifact(m), np.load(p)) for m, p in zip(args.model_file, args.params, strict=True)]
     keys = RoomKeys(TENANT, args.room)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -64,6 +68,7 @@ def role_replay(args: argparse.Namespace) -> int:
         speakers = []
         declared: list[Any] = []
         for i, name in enumerate(names):
+            model, params = sources[i % len(sources)]  # params: (frames, k + 6)
             stream = StreamEncoder(
                 model_id=bytes.fromhex(model.version_id)[:8], steps=model.metadata["wire"]["steps"], fps=25.0
             )
@@ -90,7 +95,7 @@ def role_replay(args: argparse.Namespace) -> int:
                     session.declare_queryable(keys.info(name), on_info),
                     session.liveliness().declare_token(keys.presence(name)),
                 ]
-            speakers.append((stream, wanted, pub, (7 * i) % len(params)))
+            speakers.append((stream, wanted, pub, params, model.n_params, (7 * i) % len(params)))
         time.sleep(args.warmup)
         period = 1 / 25.0
         start = time.monotonic()
@@ -101,7 +106,7 @@ def role_replay(args: argparse.Namespace) -> int:
             if delay > 0:
                 stop.wait(delay)
             now_us = time.time_ns() // 1000
-            for stream, wanted, pub, phase in speakers:
+            for stream, wanted, pub, params, k, phase in speakers:
                 if wanted.is_set():
                     wanted.clear()
                     stream.request_key_frame()
@@ -181,15 +186,15 @@ class Run:
         n: int,
         room: str,
         router: str,
-        model_file: Path,
-        params: Path,
+        sources: Sources,
         seconds: float,
         warmup: float,
         bare: bool = False,
     ) -> subprocess.Popen[bytes]:
         """Start the ``replay`` role of this script (see the module docstring)."""
         args = [sys.executable, __file__, "replay", "--n", str(n), "--room", room, "--connect", router]
-        args += ["--model-file", str(model_file), "--params", str(params)]
+        for model_file, params in sources:
+            args += ["--model-file", str(model_file), "--params", str(params)]
         args += ["--duration", str(seconds), "--warmup", str(warmup)]
         return self.start(name, args + (["--bare"] if bare else []))
 
@@ -211,8 +216,10 @@ def _bin(name: str) -> str:
 
 
 def decoder_run(
-    tmp: Path, *, n: int, model_file: Path, params: Path, cache: Path, seconds: float
+    tmp: Path, *, n: int, sources: Sources, cache: Path, seconds: float, check_delegates_of_n: int = 4
 ) -> dict[str, Any]:
+    """N replayed speakers and the real decoder; at N = ``check_delegates_of_n`` every recorded
+    delegate frame is checked against a fresh render (:mod:`decoder.recording`)."""
     run = Run(tmp)
     room = f"n{n}"
     rec = tmp / f"rec-{n}"
@@ -242,8 +249,7 @@ def decoder_run(
             n=n,
             room=room,
             router=router,
-            model_file=model_file,
-            params=params,
+            sources=sources,
             seconds=seconds,
             warmup=2,
         )
@@ -269,7 +275,23 @@ def decoder_run(
     for path in rec.glob("*.jsonl"):
         latency += [d["latency_ms"] for d in map(json.loads, path.read_text().splitlines()) if d["rendered"]]
     spk = summary["speakers"]
+    checked: dict[str, Any] = {}
+    if check_delegates_of_n == n:
+        from decoder.artifact_files import load_artifact
+        from decoder.recording import check_delegates, recorded_delegate_frames
+
+        models = {f"spk-{i:03d}": load_artifact(sources[i % len(sources)][0]) for i in range(n)}
+        frames = {name: list(recorded_delegate_frames(rec, name)) for name in models}
+        checks = check_delegates(models, frames)
+        checked = {
+            "delegates_checked": {
+                "frames": int(sum(c.frames for c in checks.values())),
+                "worst_difference": round(max(c.worst_difference for c in checks.values()), 3),
+                "problems": {name: list(c.problems) for name, c in checks.items() if c.problems},
+            }
+        }
     return {
+        **checked,
         "speakers": n,
         "speakers_seen": len(spk),
         "latency_ms_p50": round(float(np.percentile(latency, 50)), 2) if latency else None,
@@ -282,7 +304,7 @@ def decoder_run(
     }
 
 
-def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: float) -> dict[str, Any]:
+def router_load(tmp: Path, *, sources: Sources, n: int, seconds: float) -> dict[str, Any]:
     run = Run(tmp)
     try:
         r, router = run.router("router-load")
@@ -306,8 +328,7 @@ def router_load(tmp: Path, *, model_file: Path, params: Path, n: int, seconds: f
             n=n,
             room="big",
             router=router,
-            model_file=model_file,
-            params=params,
+            sources=sources,
             seconds=seconds,
             warmup=1,
             bare=True,
@@ -448,8 +469,8 @@ def main() -> int:
     parser.add_argument("--n", type=int, default=1)
     parser.add_argument("--room", default="r")
     parser.add_argument("--connect", default="")
-    parser.add_argument("--model-file", type=Path)
-    parser.add_argument("--params", type=Path)
+    parser.add_argument("--model-file", type=Path, action="append", default=[])
+    parser.add_argument("--params", type=Path, action="append", default=[])
     parser.add_argument("--duration", type=float, default=10.0)
     parser.add_argument("--warmup", type=float, default=1.0)
     parser.add_argument(
@@ -470,33 +491,33 @@ def main() -> int:
     from encoder.demo.generate import ensure_demo_corpus
     from service.modelling.speaker import build_speaker_model
 
-    corpus = ensure_demo_corpus(args.data, "demo-a")
-    model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
-    seq = corpus.sequence("headmotion")
-    params = np.hstack([known_parameters(model, seq.points), seq.poses])
     result: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="bench-meeting-") as name:
         tmp = Path(name)
-        model_file = tmp / "demo-a.fcmodel"
-        save_artifact(model_file, model)
-        np.save(tmp / "params.npy", params)
         cache = tmp / "cache"
-        ModelCache(cache).put(model)
-        result["render"] = render_throughput(model_file, tmp / "params.npy")
+        sources: Sources = []
+        for speaker in DEMO_SPEAKERS:
+            corpus = ensure_demo_corpus(args.data, speaker)
+            model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
+            seq = corpus.sequence("headmotion")
+            model_file = save_artifact(tmp / f"{speaker}.fcmodel", model)
+            np.save(
+                tmp / f"{speaker}-params.npy", np.hstack([known_parameters(model, seq.points), seq.poses])
+            )
+            ModelCache(cache).put(model)
+            sources.append((model_file, tmp / f"{speaker}-params.npy"))
+        result["replayed_models"] = list(DEMO_SPEAKERS)
+        result["render"] = render_throughput(*sources[0])
         print(f"render: {result['render']}", flush=True)
         result["one_speaker_tracked"] = tracked_run(
-            tmp, data=args.data, model_file=model_file, cache=cache, seconds=10
+            tmp, data=args.data, model_file=sources[0][0], cache=cache, seconds=10
         )
         print(f"one speaker with tracking: {result['one_speaker_tracked']}", flush=True)
         result["replayed"] = {}
         for n in (1, 4, 16):
-            result["replayed"][str(n)] = decoder_run(
-                tmp, n=n, model_file=model_file, params=tmp / "params.npy", cache=cache, seconds=10
-            )
+            result["replayed"][str(n)] = decoder_run(tmp, n=n, sources=sources, cache=cache, seconds=10)
             print(f"replayed N={n}: {result['replayed'][str(n)]}", flush=True)
-        result["router_200"] = router_load(
-            tmp, model_file=model_file, params=tmp / "params.npy", n=200, seconds=10
-        )
+        result["router_200"] = router_load(tmp, sources=sources, n=200, seconds=10)
         print(f"router, 200 speakers: {result['router_200']}", flush=True)
     result["targets"] = {
         "glass_to_glass_p99_ms_one_speaker_tracked": {
