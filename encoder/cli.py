@@ -42,7 +42,9 @@ def _parser() -> argparse.ArgumentParser:
         "a camera index, a video file, a stream URL or an image folder",
     )
     p.add_argument("--demo-speaker", default=None, help="demo camera: demo-a or demo-b (default: --speaker)")
-    p.add_argument("--demo-sequence", default="headmotion", help="demo camera: corpus sequence to play")
+    p.add_argument(
+        "--demo-sequence", help="demo camera: corpus sequence to play (default: the corpus's first)"
+    )
     p.add_argument("--data", type=Path, default=Path("data"), help="demo corpora folder (default data)")
     p.add_argument("--model-file", type=Path, help="a local .fcmodel instead of the service")
     p.add_argument("--appearance", default="la_lin", help="tracking appearance slot (default la_lin)")
@@ -95,20 +97,21 @@ def main(argv: list[str] | None = None) -> int:
         except (ArtifactError, ModelUnavailableError) as exc:
             say(f"no model: {exc}")
             return 2
-        demo_sequence, demo_seed = None, 0
+        demo_sequence, generator = None, None
         if args.source in ("demo", "demo-live"):
-            from encoder.demo.generate import DEMO_SPEAKERS, ensure_demo_corpus
+            from encoder.demo.generate import demo_config, ensure_demo_corpus
 
             demo = args.demo_speaker or args.speaker
             try:
-                demo_sequence = ensure_demo_corpus(args.data, demo).sequence(args.demo_sequence)
+                generator = demo_config(demo)
+                demo_corpus = ensure_demo_corpus(args.data, demo)
+                demo_sequence = demo_corpus.sequence(args.demo_sequence or demo_corpus.sequences[0].name)
             except (ValueError, KeyError) as exc:
                 say(f"demo camera: {exc}")
                 return 2
-            demo_seed = DEMO_SPEAKERS[demo]
         try:
             raw_source = open_source(
-                args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_seed=demo_seed
+                args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_config=generator
             )
         except ValueError as exc:
             say(f"source: {exc}")

@@ -23,13 +23,16 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from encoder.corpus import IMAGE_SUFFIXES, CorpusSequence, load_image
+
+if TYPE_CHECKING:
+    from encoder.demo.generate import DemoConfig
 
 __all__ = [
     "CapturedFrame",
@@ -124,13 +127,13 @@ class LiveDemoCamera:
     """The demo speaker rendered live in a thread of its own (see the module docstring)."""
 
     def __init__(
-        self, sequence: CorpusSequence, *, seed: int, fps: float | None = None, stop: threading.Event
+        self, sequence: CorpusSequence, *, config: DemoConfig, fps: float | None = None, stop: threading.Event
     ) -> None:
         if "controls" not in sequence.extras:
             raise ValueError(f"sequence {sequence.name!r} has no latent controls: not a demo-corpus sequence")
-        self.sequence, self.seed, self.stop = sequence, seed, stop
+        self.sequence, self.config, self.stop = sequence, config, stop
         self.fps = float(fps or sequence.fps)
-        self.beads = "few" if sequence.name == "teleconference" else "all"
+        self.beads = config.sequence_beads(sequence.name)
         self.description = f"live demo camera ({sequence.name}, rendered at up to {self.fps:g} fps)"
         self._cond = threading.Condition()
         self._latest: CapturedFrame | None = None
@@ -150,9 +153,10 @@ class LiveDemoCamera:
 
         try:
             controls, poses = self.sequence.extras["controls"], self.sequence.poses
-            rng = np.random.default_rng(self.seed)
+            cfg = self.config
+            rng = np.random.default_rng(cfg.seed)
             pacer = _Pacer(self.fps, self._halt)
-            with DemoSpeaker(self.seed, supersample=1) as speaker:
+            with DemoSpeaker(cfg.seed, supersample=1, look=cfg.look, noise_sigma=cfg.noise_sigma) as speaker:
                 while not (self._halt.is_set() or self.stop.is_set()):
                     due = pacer.next_index()
                     if due is None:
@@ -334,7 +338,7 @@ def open_source(
     fps: float,
     stop: threading.Event,
     demo_sequence: CorpusSequence | None = None,
-    demo_seed: int = 0,
+    demo_config: DemoConfig | None = None,
 ) -> FrameSource:
     """The source a ``--source`` argument names: ``demo`` or ``demo-live`` (need
     ``demo_sequence``), a folder of images, or anything VideoCapture opens (device index, file, URL)."""
@@ -342,7 +346,9 @@ def open_source(
         if demo_sequence is None:
             raise ValueError("the demo camera needs the demo corpus sequence")
         if spec == "demo-live":
-            return LiveDemoCamera(demo_sequence, seed=demo_seed, fps=fps, stop=stop)
+            if demo_config is None:
+                raise ValueError("the live demo camera needs the demo speaker's generator configuration")
+            return LiveDemoCamera(demo_sequence, config=demo_config, fps=fps, stop=stop)
         return DemoCamera(demo_sequence, fps=fps, stop=stop)
     if Path(spec).is_dir():
         return ImageFolderSource(Path(spec), fps=fps, loop=True, stop=stop)

@@ -24,14 +24,18 @@ def shared_dir() -> Path:
 def small_demo_corpus(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorpus:
     """A real demo corpus with all 55 visemes and short sequences (rendered once per session)."""
     root = tmp_path_factory.mktemp("demo") / "corpus"
-    return generate_demo_corpus(root, DemoConfig(n_headmotion_frames=12, n_teleconference_frames=6))
+    return generate_demo_corpus(
+        root, DemoConfig(n_headmotion_frames=12, n_teleconference_frames=6, beads="paper")
+    )
 
 
 @pytest.fixture(scope="session")
 def small_demo_corpus_b(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorpus:
     """The second demo speaker (``demo-b``, another anatomy) as :func:`small_demo_corpus`."""
     root = tmp_path_factory.mktemp("demo-b") / "corpus"
-    config = DemoConfig(seed=1, speaker_id="demo-b", n_headmotion_frames=12, n_teleconference_frames=6)
+    config = DemoConfig(
+        seed=1, speaker_id="demo-b", n_headmotion_frames=12, n_teleconference_frames=6, beads="paper"
+    )
     return generate_demo_corpus(root, config)
 
 
@@ -45,7 +49,10 @@ def three_demo_delegates(tmp_path_factory: pytest.TempPathFactory):
     for seed, name in enumerate(("demo-a", "demo-b", "demo-c")):
         root = tmp_path_factory.mktemp(name) / "corpus"
         corpus = generate_demo_corpus(
-            root, DemoConfig(seed=seed, speaker_id=name, n_headmotion_frames=2, n_teleconference_frames=2)
+            root,
+            DemoConfig(
+                seed=seed, speaker_id=name, n_headmotion_frames=2, n_teleconference_frames=2, beads="paper"
+            ),
         )
         models[name] = delegate_model(corpus)
     return models

@@ -39,7 +39,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
@@ -95,6 +95,105 @@ class FaceAnatomy:
             larynx_y=float(rng.uniform(7.4, 8.2)),
             skin_rgb=skin,
             lip_rgb=(skin[0] - 26.0, skin[1] - 56.0, skin[2] - 28.0),
+        )
+
+    @classmethod
+    def for_family(cls, seed: int) -> FaceAnatomy:
+        """A member of the seeded speaker family: face width, height and mouth width within
+        about 10 % of the reference face, a skin tone drawn across the published range of facial
+        CIELAB values (``L*`` 28-68, ``a*`` 12-22, ``b*`` 10-22: every ITA class of
+        ``skin-appearance.md``), lips redder in hue than the skin and darker unless the skin is
+        dark."""
+        rng = np.random.default_rng([seed, 2026, 7])
+        ref = cls()
+
+        def around(value: float, fraction: float = 0.1) -> float:
+            return float(value * rng.uniform(1.0 - fraction, 1.0 + fraction))
+
+        L = float(rng.uniform(28.0, 68.0))
+        a = float(rng.uniform(12.0, 22.0))
+        b = float(rng.uniform(10.0, 22.0))
+        dark = L < 40.0
+        lip_lab = (
+            L + (rng.uniform(-2.0, 3.0) if dark else -rng.uniform(4.0, 10.0)),
+            a + rng.uniform(8.0, 16.0),
+            b - rng.uniform(3.0, 8.0),
+        )
+        height = rng.uniform(0.9, 1.1)
+        return cls(
+            mouth_half_width=around(ref.mouth_half_width),
+            upper_lip_height=around(ref.upper_lip_height, 0.15),
+            lower_lip_height=around(ref.lower_lip_height, 0.15),
+            nose_protrusion=around(ref.nose_protrusion),
+            nose_tip_y=float(ref.nose_tip_y * height),
+            chin_y=float(ref.chin_y * height),
+            face_half_width=around(ref.face_half_width),
+            neck_half_width=around(ref.neck_half_width),
+            larynx_y=float(ref.larynx_y * rng.uniform(0.95, 1.05)),
+            skin_rgb=lab_to_rgb((L, a, b)),
+            lip_rgb=lab_to_rgb(lip_lab),
+        )
+
+
+def lab_to_rgb(lab: tuple[float, float, float]) -> tuple[float, float, float]:
+    """sRGB ``[0, 255]`` (D65) of a CIELAB colour."""
+    import cv2
+
+    pixel = np.array([[lab]], dtype=np.float32)
+    rgb = cv2.cvtColor(pixel, cv2.COLOR_Lab2RGB)[0, 0]
+    r, g, b = (float(np.clip(255.0 * c, 0.0, 255.0)) for c in rgb)
+    return r, g, b
+
+
+def rgb_to_lab(rgb: ArrayLike) -> FloatArray:
+    """CIELAB (D65) of sRGB values ``(..., 3)`` in ``[0, 255]``."""
+    import cv2
+
+    pixels = np.asarray(rgb, dtype=np.float32).reshape(-1, 1, 3) / 255.0
+    lab = cv2.cvtColor(pixels, cv2.COLOR_RGB2Lab).reshape(np.shape(rgb))
+    return lab.astype(np.float64)
+
+
+@dataclass(frozen=True, slots=True)
+class SkinLook:
+    """Procedural skin and lip structure of a family speaker (the "photographic" look), at
+    several scales; the texture atlas has about 74 texels per cm, the camera about 28 px per cm.
+
+    Attributes
+    ----------
+    pore_density_per_cm2, pore_contrast
+        Dark pores (0.1-0.3 mm) on cheeks, nose and chin, and how much they darken.
+    wrinkle_contrast
+        Fine lines: horizontal on chin and neck, vertical above the upper lip.
+    fold_depth
+        Darkening of the nasolabial folds (nose wing to beyond the mouth corner).
+    mottling
+        Amplitude of the melanin and haemoglobin fields (optical density), cm-scale unevenness.
+    stubble_density_per_cm2
+        Beard hairs on the upper lip, chin, jaw and neck (0: clean-shaven).
+    lip_furrow_contrast
+        Vertical lip-print furrows on the vermilion.
+    """
+
+    pore_density_per_cm2: float
+    pore_contrast: float
+    wrinkle_contrast: float
+    fold_depth: float
+    mottling: float
+    stubble_density_per_cm2: float
+    lip_furrow_contrast: float
+
+    @classmethod
+    def from_seed(cls, seed: int) -> SkinLook:
+        rng = np.random.default_rng([seed, 2026, 11])
+        return cls(
+            pore_density_per_cm2=float(rng.uniform(40.0, 150.0)),
+            pore_contrast=float(rng.uniform(0.06, 0.16)),
+            wrinkle_contrast=float(rng.uniform(0.03, 0.09)),
+            fold_depth=float(rng.uniform(0.08, 0.25)),
+            mottling=float(rng.uniform(0.04, 0.10)),
+            stubble_density_per_cm2=float(rng.uniform(20.0, 80.0)) if rng.random() < 0.35 else 0.0,
+            lip_furrow_contrast=float(rng.uniform(0.05, 0.12)),
         )
 
 
@@ -669,6 +768,89 @@ def _fractal_noise(rng: np.random.Generator, shape: tuple[int, int], scales: lis
     return out / len(scales)
 
 
+def _oriented_lines(
+    rng: np.random.Generator, shape: tuple[int, int], *, along: float, across: float
+) -> FloatArray:
+    """Thin random line segments: ridges of noise blurred ``along`` texels in one direction and
+    ``across`` in the other (``along > across``: lines along x), normalised to ``[0, 1]``."""
+    import cv2
+
+    noise = cv2.GaussianBlur(rng.normal(0.0, 1.0, shape), (0, 0), sigmaX=along, sigmaY=across)
+    ridges = np.clip(np.asarray(noise, dtype=np.float64) / (noise.std() + 1e-12) - 1.2, 0.0, None)
+    out: FloatArray = ridges / (ridges.max() + 1e-12)
+    return out
+
+
+def _photographic_skin(
+    anatomy: FaceAnatomy,
+    look: SkinLook,
+    rng: np.random.Generator,
+    x: FloatArray,
+    y: FloatArray,
+    skin: FloatArray,
+    lip: FloatArray,
+    lip_weight: FloatArray,
+) -> tuple[FloatArray, FloatArray]:
+    """Skin and lip colours ``(rows, cols, 3)`` with structure at several scales (see
+    :class:`SkinLook`); ``x, y`` are the rest coordinates of every texel (cm)."""
+    import cv2
+
+    shape = x.shape
+    texels_per_cm2 = shape[0] / (Y_RANGE[1] - Y_RANGE[0]) * shape[1] / (X_RANGE[1] - X_RANGE[0])
+    # Mottling in optical density: melanin absorbs blue most, haemoglobin green (Tsumura 2003).
+    melanin = _fractal_noise(rng, shape, [25.0, 60.0, 140.0])
+    haemoglobin = _fractal_noise(rng, shape, [12.0, 35.0])
+    density = look.mottling * (
+        melanin[..., None] * np.array([0.5, 0.75, 1.0]) + haemoglobin[..., None] * np.array([0.1, 0.6, 0.35])
+    )
+    skin = skin * np.exp(-density)
+    # Pores: sparse dark dots of 1-3 texels (0.1-0.4 mm) away from the lips.
+    pores = (rng.random(shape) < look.pore_density_per_cm2 / texels_per_cm2).astype(np.float64)
+    pores = cv2.GaussianBlur(pores, (0, 0), float(rng.uniform(0.8, 1.3)))
+    pores /= pores.max() + 1e-12
+    cheeks = 1.0 - np.exp(-((x / 1.2) ** 2) - ((y + 0.1) / 1.0) ** 2)  # fewer pores around the mouth
+    skin = skin * (1.0 - look.pore_contrast * np.clip(2.0 * pores * cheeks, 0.0, 1.0))[..., None]
+    # Fine wrinkles: horizontal on chin and neck, vertical above the upper lip.
+    neck = _smoothstep((y - anatomy.chin_y + 1.5) / 1.5)
+    horizontal = _oriented_lines(rng, shape, along=14.0, across=1.0)
+    perioral = np.exp(-((x / (anatomy.mouth_half_width + 0.3)) ** 4)) * np.exp(-(((y + 0.9) / 0.7) ** 2))
+    vertical = _oriented_lines(rng, shape, along=1.0, across=9.0)
+    lines = np.clip(horizontal * (0.4 + 0.6 * neck) + vertical * perioral, 0.0, 1.0)
+    skin = skin * (1.0 - look.wrinkle_contrast * lines)[..., None]
+    # Nasolabial folds: a dark crease from the nose wing to beyond the mouth corner, lit above.
+    tip = anatomy.nose_tip_y
+    t = np.linspace(0.0, 1.0, 40)
+    for side in (-1.0, 1.0):
+        p0 = np.array([side * 1.4, tip + 0.8])
+        p1 = np.array([side * (anatomy.mouth_half_width + 0.3), tip + 1.6])
+        p2 = np.array([side * (anatomy.mouth_half_width + 0.45), 1.4])
+        curve = (1 - t)[:, None] ** 2 * p0 + 2 * ((1 - t) * t)[:, None] * p1 + (t**2)[:, None] * p2
+        d = np.full(shape, np.inf)
+        for cx, cy in curve:
+            d = np.minimum(d, np.hypot(x - cx, y - cy))
+        crease = np.exp(-((d / 0.22) ** 2)) * (0.35 + 0.65 * _smoothstep(1.0 - (y - tip) / 4.5))
+        skin = skin * (1.0 - look.fold_depth * crease)[..., None]
+    # Lips: vertical furrows, the lower lip a little lighter and redder than the upper.
+    furrows = _oriented_lines(rng, shape, along=0.8, across=4.0)
+    lower = (y > 0).astype(np.float64)
+    lip = lip * (1.0 - look.lip_furrow_contrast * furrows)[..., None]
+    lip = lip * (1.0 + 0.05 * lower[..., None] * np.array([1.0, 0.6, 0.7]))
+    # Stubble: dark hairs of 1-2 texels on the beard area (not on the lips).
+    if look.stubble_density_per_cm2 > 0:
+        beard = (
+            _smoothstep((y - tip - 0.7) / 0.5)
+            * (1.0 - _smoothstep((y - jaw_line_y(anatomy, x) - 2.5) / 1.0))
+            * (1.0 - _smoothstep((np.abs(x) - anatomy.face_half_width + 1.0) / 1.0))
+            * (1.0 - lip_weight)
+        )
+        hairs = (rng.random(shape) < look.stubble_density_per_cm2 / texels_per_cm2).astype(np.float64)
+        hairs = cv2.GaussianBlur(hairs, (0, 0), sigmaX=0.7, sigmaY=1.2)
+        hairs = np.clip(hairs / (hairs.max() + 1e-12) * 2.5, 0.0, 1.0) * beard
+        hair_rgb = np.array([48.0, 36.0, 30.0])
+        skin = skin * (1.0 - 0.6 * hairs[..., None]) + 0.6 * hairs[..., None] * hair_rgb
+    return skin, lip
+
+
 def face_texture(
     anatomy: FaceAnatomy,
     *,
@@ -676,12 +858,15 @@ def face_texture(
     seed: int,
     bead_rgb: tuple[float, float, float] = (40.0, 90.0, 205.0),
     bead_radius_cm: float = 0.13,
+    look: SkinLook | None = None,
 ) -> NDArray[np.uint8]:
     """The albedo atlas ``(TEXTURE_ROWS, TEXTURE_COLS, 3)`` uint8.
 
     Skin with low-contrast multi-scale texture and pores, lips in their own colour with a soft
     border, slightly darker nostrils, and coloured beads at the rest positions ``bead_xy``
-    ``(n, 2)``.
+    ``(n, 2)``. With ``look`` (the family's photographic skin) also melanin and haemoglobin
+    mottling, pores, fine wrinkles, nasolabial folds, lip furrows and optional stubble
+    (:func:`_photographic_skin`).
     """
     rng = np.random.default_rng([seed, 99])
     rows, cols = TEXTURE_ROWS, TEXTURE_FACE_COLS
@@ -704,6 +889,8 @@ def face_texture(
     in_mouth = np.abs(x) < anatomy.mouth_half_width
     lip_weight = np.where(in_mouth, 1.0 - _smoothstep((inside - 0.85) / 0.3), 0.0)
     lip_colour = lip[None, None, :] * (1.0 + 0.03 * coarse + 0.025 * fine)[..., None]
+    if look is not None:
+        colour, lip_colour = _photographic_skin(anatomy, look, rng, x, y, colour, lip_colour, lip_weight)
     colour = colour * (1.0 - lip_weight[..., None]) + lip_colour * lip_weight[..., None]
     nostril = np.exp(-(((np.abs(x) - 0.75) / 0.3) ** 2) - ((y - anatomy.nose_tip_y - 0.75) / 0.18) ** 2)
     colour *= (1.0 - 0.45 * nostril)[..., None]

@@ -126,6 +126,13 @@ def speech_trajectory(
     return Trajectory(controls=controls, labels=tuple(frame_labels))
 
 
+def count_closures(trajectory: Trajectory) -> int:
+    """Lip closures in a trajectory: runs of frames moving towards a bilabial or labiodental
+    target (``apa``, ``umu``, ``ifi``, ...)."""
+    closing = [len(label) == 3 and label[1] in CLOSURES for label in trajectory.labels]
+    return sum(1 for i, c in enumerate(closing) if c and (i == 0 or not closing[i - 1]))
+
+
 def head_motion(
     rng: np.random.Generator,
     *,

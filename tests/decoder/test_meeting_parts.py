@@ -137,11 +137,12 @@ def test_a_failing_source_is_reported_and_retried_until_it_delivers(tmp_path):
 def test_live_demo_camera_renders_the_sequence_in_real_time(small_demo_corpus):
     from dataclasses import replace
 
+    from encoder.demo.generate import DEMO_SPEAKERS
     from encoder.sources import LiveDemoCamera
 
     seq = small_demo_corpus.sequence("headmotion")
     stop = threading.Event()
-    camera = LiveDemoCamera(seq, seed=0, fps=25, stop=stop)
+    camera = LiveDemoCamera(seq, config=DEMO_SPEAKERS["demo-a"], fps=25, stop=stop)
     camera.open()
     try:
         frames = [camera.read() for _ in range(4)]
@@ -155,7 +156,7 @@ def test_live_demo_camera_renders_the_sequence_in_real_time(small_demo_corpus):
     recorded = load_image_of(seq, frames[0].index)
     assert np.abs(frames[0].image.astype(int) - recorded).mean() < 12
     with pytest.raises(ValueError, match="latent controls"):
-        LiveDemoCamera(replace(seq, extras={}), seed=0, stop=stop)
+        LiveDemoCamera(replace(seq, extras={}), config=DEMO_SPEAKERS["demo-a"], stop=stop)
 
 
 def load_image_of(seq, index):

@@ -105,3 +105,47 @@ def test_generated_corpus_is_valid_and_deterministic(small_demo_corpus, tmp_path
         np.testing.assert_allclose(
             speaker.model_shape(controls[0], deformation=deformation), corpus.visemes.points[0]
         )
+
+
+def test_the_family_is_split_bead_free_and_varied(tmp_path):
+    from encoder.demo import face, speech
+    from encoder.demo.generate import (
+        FAMILY_DEV_SEEDS,
+        FAMILY_TEST_SEEDS,
+        MIN_CLOSURES,
+        _trajectory,
+        demo_config,
+        family_config,
+        generate_demo_corpus,
+    )
+
+    assert not set(FAMILY_DEV_SEEDS) & set(FAMILY_TEST_SEEDS) and len(FAMILY_TEST_SEEDS) >= 6
+    assert demo_config("test-5101").speaker_id == "test-5101" and demo_config("demo-a").beads == "paper"
+    with pytest.raises(ValueError, match="unknown demo speaker 'test-1'"):
+        demo_config("test-1")
+    with pytest.raises(ValueError, match="neither"):
+        family_config(7)
+    # Faces within about 10 % of the reference; skin tones across the range.
+    ref = face.FaceAnatomy()
+    lightness = []
+    for seed in FAMILY_DEV_SEEDS + FAMILY_TEST_SEEDS:
+        anatomy = face.FaceAnatomy.for_family(seed)
+        for field in ("mouth_half_width", "face_half_width", "chin_y"):
+            assert abs(getattr(anatomy, field) / getattr(ref, field) - 1) <= 0.1 + 1e-9, (seed, field)
+        skin_lab, lip_lab = face.rgb_to_lab(anatomy.skin_rgb), face.rgb_to_lab(anatomy.lip_rgb)
+        assert lip_lab[1] > skin_lab[1] + 5  # lips redder than the skin
+        lightness.append(skin_lab[0])
+    assert max(lightness) - min(lightness) > 15
+    # Conversations have their lip closures.
+    cfg = family_config(FAMILY_TEST_SEEDS[0])
+    trajectory = _trajectory(cfg, np.random.default_rng(0), 250)
+    assert speech.count_closures(trajectory) >= MIN_CLOSURES
+    # A family corpus: no bead, enrolment poses within 4 degrees and 0.5 cm of their mean.
+    corpus = generate_demo_corpus(tmp_path / "c", family_config(FAMILY_DEV_SEEDS[0], n_conversation_frames=3))
+    assert corpus.generator["beads"] == "none" and corpus.generator["look"] == "photographic"
+    poses = corpus.visemes.poses
+    rest = poses.mean(axis=0)
+    assert np.abs(poses[:, :3] - rest[:3]).max() <= 0.5
+    assert np.degrees(np.abs(poses[:, 3:]).max()) <= 4.0
+    assert [s.name for s in corpus.sequences] == ["conversation"]
+    assert 24.0 <= rest[2] <= 32.0
