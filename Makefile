@@ -9,7 +9,7 @@ PURE   := proto decoder/geometry.py encoder/metrics.py encoder/demo/face.py enco
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-tracker bench-service bench-meeting clean
+.PHONY: demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-tracker bench-service bench-meeting bench-speakers clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -52,6 +52,9 @@ paper: bench-paper
 
 bench-tracker: $(VENV)/.runtime
 	$(ONE_THREAD) $(BIN)/python bench/tracker.py --data $(DATA) --out results/tracker.json
+
+bench-speakers: $(VENV)/.runtime
+	$(ONE_THREAD) $(BIN)/python bench/speakers.py --data $(DATA) --out results/speakers.json
 
 bench-service: $(VENV)/.runtime
 	$(BIN)/python bench/enrolment_service.py --data $(DATA) --out results/service.json

@@ -1,0 +1,257 @@
+"""`make bench-speakers`: the trackers on speakers nobody tuned on -> results/speakers.json.
+
+The test speakers are the family's :data:`~encoder.demo.generate.FAMILY_TEST_SEEDS` (bead-free,
+photographic skin, cluttered background; ``encoder/demo/generate.py``). Rules, so that a figure
+here means something:
+
+- Nobody tunes on these speakers: thresholds, point selections and tracker options are chosen
+  on the development speakers (``FAMILY_DEV_SEEDS``, ``--speakers dev``) only.
+- The generator version and the test seeds were frozen in commit 4b0cdf0 ("Demo generator
+  v2 ..."), before any tracker change. Any later change to the generator that changes the test
+  speakers' data must bump ``GENERATOR_VERSION`` and replace ``FAMILY_TEST_SEEDS`` with seeds
+  never used before; this docstring then names the new freezing commit.
+
+Per test speaker: the enrolment (``build_speaker_model`` over the corpus, as the service runs it;
+the quality gate's verdict with the default thresholds is reported, and the model is measured
+even when the gate refuses it), then the 250-frame ``conversation`` tracked by
+
+- ``product``: the encoder's stream tracker (``encoder.process.build_tracker(model, "la_lin")``:
+  la_lin, LM, coarse-to-fine re-initialisation), every frame, flagged frames included as published;
+- ``la_lin_paper``: the paper's la_lin with Nelder-Mead, warm-started frame to frame, on the first
+  ``--paper-frames`` frames (about 0.4 s a frame);
+- ``tex_lin``: ``build_tracker(model, "tex_lin")`` (LM), on the first ``--tex-frames`` frames
+  (about 1 s a frame).
+
+Figures (RMS 3D error over all model points, camera frame, cm): mean / p95 / max, the oracle floor
+(best parameters of the linear model) and the neutral baseline (the neutral posture on every
+frame) on the same frames, lip width and aperture RMSE, the tracked aperture at true closures
+(true aperture below 0.1 cm), loss-flag precision and recall against "lost = error above 0.3 cm"
+and the ROC AUC of the confidence for that, ms per frame. The ablation table lists each tracker
+variant measured on the same frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from _common import track_sequence
+
+from decoder.geometry import neutral_posture
+from encoder.appearance.local import LocalAppearance
+from encoder.corpus import CorpusSequence, load_image
+from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
+from encoder.metrics import lip_measures, oracle_floor, tracking_error
+from encoder.process import build_tracker
+from encoder.tracking.tracker import FaceParameters, Tracker
+from service.modelling.speaker import QUALITY_THRESHOLDS, build_speaker_model
+
+LOST_CM = 0.3
+CLOSED_CM = 0.1
+PERMISSIVE = {"min_variance_explained": 0.0, "max_held_out_rms_cm": 1e9, "max_appearance_fit_rms_cm": 1e9}
+
+
+def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float | None:
+    """Area under the ROC curve of ``scores`` (higher = more likely positive), ties counted half."""
+    pos, neg = scores[positive], scores[~positive]
+    if len(pos) == 0 or len(neg) == 0:
+        return None
+    greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
+    return float(greater / (len(pos) * len(neg)))
+
+
+def first_frames(seq: CorpusSequence, n: int) -> CorpusSequence:
+    return replace(
+        seq,
+        frame_paths=seq.frame_paths[:n],
+        points=seq.points[:n],
+        poses=seq.poses[:n],
+        extras={k: v[:n] for k, v in seq.extras.items()},
+    )
+
+
+def truth(model: Any, seq: CorpusSequence) -> dict[str, np.ndarray]:
+    """Per frame: oracle floor, neutral baseline, true lip width and aperture."""
+    floor, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
+    alpha0, pose0 = neutral_posture(model)
+    neutral = np.array(
+        [
+            tracking_error(
+                X0=model.X0,
+                M_X=model.M_X,
+                alpha=alpha0,
+                translation=pose0[:3],
+                rotation=pose0[3:],
+                points_head=seq.points[f],
+                pose=seq.poses[f],
+            )
+            for f in range(len(seq.poses))
+        ]
+    )
+    lips = np.array([lip_measures(p, feature_points=model.feature_points) for p in seq.points])
+    return {"floor": floor, "neutral": neutral, "width": lips[:, 0], "aperture": lips[:, 1]}
+
+
+def score(run: dict[str, Any], gt: dict[str, np.ndarray], *, flagged_by: str) -> dict[str, Any]:
+    n = len(run["rms"])
+    rms = np.asarray(run["rms"])
+    width, aperture = np.asarray(run["lip_width"]), np.asarray(run["lip_aperture"])
+    confidence = np.asarray(run["confidence"], dtype=np.float64)
+    lost_truth = rms > LOST_CM
+    flagged = np.asarray(run["lost"], dtype=bool) if flagged_by == "lost" else np.zeros(n, dtype=bool)
+    closed = gt["aperture"][:n] < CLOSED_CM
+    ms = np.asarray(run["ms"])
+
+    def r(x: float | None, d: int = 4) -> float | None:
+        return None if x is None or not np.isfinite(x) else round(float(x), d)
+
+    return {
+        "frames": n,
+        "rms_mean_cm": r(rms.mean()),
+        "rms_p95_cm": r(np.percentile(rms, 95)),
+        "rms_max_cm": r(rms.max()),
+        "oracle_floor_cm": r(gt["floor"][:n].mean()),
+        "neutral_baseline_cm": r(gt["neutral"][:n].mean()),
+        "lip_width_rmse_cm": r(np.sqrt(np.mean((width - gt["width"][:n]) ** 2))),
+        "lip_aperture_rmse_cm": r(np.sqrt(np.mean((aperture - gt["aperture"][:n]) ** 2))),
+        "aperture_at_true_closures_cm": r(aperture[closed].mean()) if closed.any() else None,
+        "true_closure_frames": int(closed.sum()),
+        "lost_frames": int(lost_truth.sum()),
+        "flagged_frames": int(flagged.sum()),
+        "unflagged_lost_frames": int((lost_truth & ~flagged).sum()),
+        "flag_precision": r((lost_truth & flagged).sum() / flagged.sum()) if flagged.any() else None,
+        "flag_recall": r((lost_truth & flagged).sum() / lost_truth.sum()) if lost_truth.any() else None,
+        "confidence_roc_auc": r(roc_auc(-confidence, lost_truth)),
+        "ms_per_frame_p50": r(np.percentile(ms, 50), 2),
+        "ms_per_frame_p99": r(np.percentile(ms, 99), 2),
+        "reinitialised_frames": int(np.sum(run["reinitialised"])),
+    }
+
+
+def enrol(corpus: Any) -> tuple[Any, dict[str, Any]]:
+    images = [load_image(p) for p in corpus.visemes.image_paths]
+    t0 = time.perf_counter()
+    model, report = build_speaker_model(corpus, images, thresholds=PERMISSIVE)
+    build_s = time.perf_counter() - t0
+    reasons = report.failures(QUALITY_THRESHOLDS)
+    return model, {
+        "gate_accepts": not reasons,
+        "gate_reasons": reasons,
+        "variance_explained": round(report.variance_explained, 4),
+        "held_out_rms_cm": round(report.held_out_rms_cm, 4),
+        "appearance_fit_rms_cm": round(report.appearance_fit_rms_cm, 4),
+        "build_s": round(build_s, 1),
+    }
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("data"))
+    parser.add_argument("--out", type=Path, default=Path("results/speakers.json"))
+    parser.add_argument("--speakers", choices=("test", "dev"), default="test")
+    parser.add_argument("--paper-frames", type=int, default=40)
+    parser.add_argument("--tex-frames", type=int, default=15)
+    parser.add_argument("--limit", type=int, help="only the first N speakers (a quick look)")
+    args = parser.parse_args()
+    cv2.setNumThreads(1)
+    seeds = FAMILY_TEST_SEEDS if args.speakers == "test" else FAMILY_DEV_SEEDS
+    seeds = seeds[: args.limit] if args.limit else seeds
+    started = time.monotonic()
+    speakers: dict[str, Any] = {}
+    for seed in seeds:
+        name = f"{args.speakers}-{seed}"
+        corpus = ensure_demo_corpus(args.data, name)
+        model, enrolment = enrol(corpus)
+        seq = corpus.sequence("conversation")
+        gt = truth(model, seq)
+        entry: dict[str, Any] = {"enrolment": enrolment, "sequence_frames": len(seq.poses)}
+        entry["product"] = score(
+            track_sequence(model, build_tracker(model, "la_lin"), seq), gt, flagged_by="lost"
+        )
+        neutral = FaceParameters.from_pose(*neutral_posture(model))
+        fine = LocalAppearance.from_slot(model.appearance["la_lin"])
+        paper_seq = first_frames(seq, args.paper_frames)
+        entry["la_lin_paper"] = score(
+            track_sequence(model, Tracker(model, fine, solver="nelder_mead"), paper_seq, neutral),
+            gt,
+            flagged_by="none",
+        )
+        tex_seq = first_frames(seq, args.tex_frames)
+        entry["tex_lin"] = score(
+            track_sequence(model, build_tracker(model, "tex_lin"), tex_seq), gt, flagged_by="lost"
+        )
+        speakers[name] = entry
+        p = entry["product"]
+        print(
+            f"{name}: gate {'accepts' if enrolment['gate_accepts'] else 'refuses'}; product "
+            f"{p['rms_mean_cm']} cm (p95 {p['rms_p95_cm']}, floor {p['oracle_floor_cm']}, neutral "
+            f"{p['neutral_baseline_cm']}), aperture RMSE {p['lip_aperture_rmse_cm']}, unflagged lost "
+            f"{p['unflagged_lost_frames']}/{p['lost_frames']}, AUC {p['confidence_roc_auc']}; la_lin paper "
+            f"{entry['la_lin_paper']['rms_mean_cm']}, tex_lin {entry['tex_lin']['rms_mean_cm']}",
+            flush=True,
+        )
+
+    def mean_of(tracker: str, key: str) -> float | None:
+        values = [s[tracker][key] for s in speakers.values() if s[tracker][key] is not None]
+        return round(float(np.mean(values)), 4) if values else None
+
+    keys = (
+        "rms_mean_cm",
+        "rms_p95_cm",
+        "oracle_floor_cm",
+        "neutral_baseline_cm",
+        "lip_aperture_rmse_cm",
+        "ms_per_frame_p50",
+    )
+    ablation = [
+        {
+            "tracker": "product: la_lin 150 points, LM, coarse-to-fine re-initialisation (today's)",
+            "frames": "all",
+        }
+        | {k: mean_of("product", k) for k in keys},
+        {
+            "tracker": "la_lin as in the paper (Nelder-Mead, warm start)",
+            "frames": f"first {args.paper_frames}",
+        }
+        | {k: mean_of("la_lin_paper", k) for k in keys},
+        {"tracker": "tex_lin, LM, no re-initialisation", "frames": f"first {args.tex_frames}"}
+        | {k: mean_of("tex_lin", k) for k in keys},
+    ]
+    targets = {
+        "mean_rms_at_most_2x_floor_and_0.12_cm_and_0.3x_neutral": all(
+            s["product"]["rms_mean_cm"]
+            <= min(2 * s["product"]["oracle_floor_cm"], 0.12, 0.3 * s["product"]["neutral_baseline_cm"])
+            for s in speakers.values()
+        ),
+        "p95_at_most_0.2_cm": all(s["product"]["rms_p95_cm"] <= 0.2 for s in speakers.values()),
+        "no_unflagged_lost_frame": all(s["product"]["unflagged_lost_frames"] == 0 for s in speakers.values()),
+        "aperture_rmse_at_most_0.08_cm": all(
+            s["product"]["lip_aperture_rmse_cm"] <= 0.08 for s in speakers.values()
+        ),
+        "gate_accepts_every_speaker": all(s["enrolment"]["gate_accepts"] for s in speakers.values()),
+    }
+    result = {
+        "generator_version": GENERATOR_VERSION,
+        "split": args.speakers,
+        "seeds": list(seeds),
+        "lost_definition_cm": LOST_CM,
+        "speakers": speakers,
+        "ablation": ablation,
+        "targets_met": targets,
+        "seconds": round(time.monotonic() - started, 1),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"speakers -> {args.out} ({result['seconds']} s); targets met: {targets}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
