@@ -121,15 +121,22 @@ def run_encoder(
     speaker = options.speaker
     tracker = build_tracker(model, options.appearance)
     steps = model.metadata["wire"]["steps"]
-    mapping = fap_mapping(
-        X0=model.X0,
-        M_X=model.M_X,
-        feature_points=model.feature_points,
-        neutral_alpha=tracker.neutral.alpha,
-        given_fapu_cm=model.fapu_cm,
+    # FAPUs are needed only for the FAP stream: a model without eye FAPUs still streams parameters.
+    mapping = (
+        fap_mapping(
+            X0=model.X0,
+            M_X=model.M_X,
+            feature_points=model.feature_points,
+            neutral_alpha=tracker.neutral.alpha,
+            given_fapu_cm=model.fapu_cm,
+        )
+        if options.faps
+        else None
     )
     fap_numbers = (
-        tuple(n for n in TRACKED_FAPS if n in mapping.numbers or n in ROTATION_FAPS) if options.faps else ()
+        tuple(n for n in TRACKED_FAPS if n in mapping.numbers or n in ROTATION_FAPS)
+        if mapping is not None
+        else ()
     )
     stream = StreamEncoder(
         model_id=bytes.fromhex(model.version_id)[:8],
@@ -197,7 +204,11 @@ def run_encoder(
                 key_wanted.clear()
                 stats.key_frames_requested += 1
                 stream.request_key_frame()
-            faps = faps_from_parameters(mapping, alpha=p.alpha, rotation=p.rotation) if fap_numbers else None
+            faps = (
+                faps_from_parameters(mapping, alpha=p.alpha, rotation=p.rotation)
+                if mapping is not None and fap_numbers
+                else None
+            )
             sequence = stream.next_sequence
             data = stream.encode(
                 alpha=p.alpha,

@@ -208,9 +208,17 @@ def compute_fapu(
             fapu[name] = float(pa[axis] - pb[axis])
     for name, value in given_cm.items():
         fapu[name] = float(value)
+    missing = [
+        f"{name} (feature points {pairs[name][0]} and {pairs[name][1]}, or fapu_cm.{name})"
+        for name in pairs
+        if name not in fapu
+    ]
+    if missing:
+        raise ValueError(
+            "FAPU " + ", ".join(missing) + " cannot be computed: the model has neither those feature "
+            "points nor a fapu_cm value; give them in the corpus manifest's fapu_cm (cm) and enrol again"
+        )
     for name in pairs:
-        if name not in fapu:
-            raise ValueError(f"FAPU {name} cannot be computed: no feature points and no fapu_cm value")
         if not fapu[name] > 0:
             raise ValueError(f"FAPU {name} must be positive, got {fapu[name]:.4g} cm")
     return fapu

@@ -51,8 +51,10 @@ def test_fapu_of_the_demo_face(demo_mapping):
     assert 4.5 < fapu["MW0"] < 5.5  # outer lip corners about 5 cm apart
     assert 0.8 < fapu["MNS0"] < 2.0  # nose-lip junction to the upper inner lip
     assert fapu["ES0"] == pytest.approx(6.4)  # given by the corpus: the mesh has no eyes
-    with pytest.raises(ValueError, match="FAPU ENS0 cannot be computed"):
+    with pytest.raises(ValueError, match="FAPU ENS0 .*ES0 .*IRISD0 .*cannot be computed") as error:
         compute_fapu(np.asarray(model.X0), feature_points=model.feature_points, given_cm={})
+    assert "fapu_cm.ES0" in str(error.value) and "3.5 and 3.6" in str(error.value)
+    assert "MW0" not in str(error.value)  # the lip corners are there
 
 
 def test_fap_matrix_matches_the_displacement_formula(demo_mapping):
