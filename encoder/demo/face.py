@@ -101,18 +101,25 @@ class FaceAnatomy:
     def for_family(cls, seed: int) -> FaceAnatomy:
         """A member of the seeded speaker family: face width, height and mouth width within
         about 10 % of the reference face, a skin tone drawn across the published range of facial
-        CIELAB values (``L*`` 28-68, ``a*`` 12-22, ``b*`` 10-22: every ITA class of
-        ``skin-appearance.md``), lips redder in hue than the skin and darker unless the skin is
-        dark."""
+        CIELAB values (ITA -50 to 60 degrees, every class of ``skin-appearance.md``; ``L*``
+        25-68, ``a*`` 12-22, ``b*`` 10-22), lips redder in hue than the skin and darker unless the
+        skin is dark."""
         rng = np.random.default_rng([seed, 2026, 7])
         ref = cls()
 
         def around(value: float, fraction: float = 0.1) -> float:
             return float(value * rng.uniform(1.0 - fraction, 1.0 + fraction))
 
-        L = float(rng.uniform(28.0, 68.0))
+        # The individual typology angle ITA = atan((L* - 50) / b*) uniform over -50..60 degrees
+        # (every COLIPA class), b* 10-22, L* within the facial range 25-68; a* nearly flat.
+        slope = float(np.tan(np.radians(rng.uniform(-50.0, 60.0))))
+        if abs(slope) < 1e-3:
+            L, b = 50.0, float(rng.uniform(10.0, 22.0))
+        else:
+            lo, hi = sorted((50.0 + 10.0 * slope, 50.0 + 22.0 * slope))
+            L = float(rng.uniform(max(lo, 25.0), max(min(hi, 68.0), max(lo, 25.0))))
+            b = float(np.clip((L - 50.0) / slope, 8.0, 24.0))
         a = float(rng.uniform(12.0, 22.0))
-        b = float(rng.uniform(10.0, 22.0))
         dark = L < 40.0
         lip_lab = (
             L + (rng.uniform(-2.0, 3.0) if dark else -rng.uniform(4.0, 10.0)),

@@ -66,8 +66,9 @@ __all__ = [
 ]
 
 # Bump whenever the generated data change, so cached corpora are regenerated. Version 2: the
-# seeded bead-free family with the photographic look (the classic speakers are unchanged).
-GENERATOR_VERSION = 2
+# seeded bead-free family with the photographic look (the classic speakers are unchanged);
+# version 3: family skin tones uniform in ITA over every class (version 2 lacked light skins).
+GENERATOR_VERSION = 3
 
 DEMO_CAMERA = Intrinsics(width=640, height=480, fx=800.0, fy=800.0, cx=319.5, cy=239.5)
 REST_TRANSLATION = (0.0, -2.0, 28.0)
@@ -460,12 +461,13 @@ DEMO_SPEAKERS: dict[str, DemoConfig] = {
     "demo-b": DemoConfig(seed=1, speaker_id="demo-b", beads="paper"),
 }
 
-#: The seeded family, split once and frozen with GENERATOR_VERSION 2. Development speakers may
+#: The seeded family, split once and frozen with GENERATOR_VERSION 3. Development speakers may
 #: be looked at and tuned on; test speakers are only measured (``make bench-speakers``). Any
 #: change to the generator that changes their data must bump GENERATOR_VERSION and draw new
-#: test seeds (replace FAMILY_TEST_SEEDS with seeds never used before).
+#: test seeds (replace FAMILY_TEST_SEEDS with seeds never used before). Used before, never to
+#: be test seeds again: 5101-5106 (version 2).
 FAMILY_DEV_SEEDS: tuple[int, ...] = (1001, 1002, 1003, 1004)
-FAMILY_TEST_SEEDS: tuple[int, ...] = (5101, 5102, 5103, 5104, 5105, 5106)
+FAMILY_TEST_SEEDS: tuple[int, ...] = (5201, 5202, 5203, 5204, 5205, 5206)
 
 
 def family_config(seed: int, **overrides: object) -> DemoConfig:

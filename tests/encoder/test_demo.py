@@ -120,22 +120,26 @@ def test_the_family_is_split_bead_free_and_varied(tmp_path):
     )
 
     assert not set(FAMILY_DEV_SEEDS) & set(FAMILY_TEST_SEEDS) and len(FAMILY_TEST_SEEDS) >= 6
-    assert demo_config("test-5101").speaker_id == "test-5101" and demo_config("demo-a").beads == "paper"
+    assert demo_config("test-5201").speaker_id == "test-5201" and demo_config("demo-a").beads == "paper"
     with pytest.raises(ValueError, match="unknown demo speaker 'test-1'"):
         demo_config("test-1")
     with pytest.raises(ValueError, match="neither"):
         family_config(7)
     # Faces within about 10 % of the reference; skin tones across the range.
     ref = face.FaceAnatomy()
-    lightness = []
+    ita = []
+    for seed in range(200):
+        L, _, b = face.rgb_to_lab(face.FaceAnatomy.for_family(seed).skin_rgb)
+        ita.append(np.degrees(np.arctan2(L - 50, b)))
+    # Every ITA class of skin-appearance.md: > 55, 41-55, 28-41, 10-28, -30 to 10, < -30 degrees.
+    classes = np.digitize(ita, [-30, 10, 28, 41, 55])
+    assert set(classes.tolist()) == {0, 1, 2, 3, 4, 5}, np.bincount(classes)
     for seed in FAMILY_DEV_SEEDS + FAMILY_TEST_SEEDS:
         anatomy = face.FaceAnatomy.for_family(seed)
         for field in ("mouth_half_width", "face_half_width", "chin_y"):
             assert abs(getattr(anatomy, field) / getattr(ref, field) - 1) <= 0.1 + 1e-9, (seed, field)
         skin_lab, lip_lab = face.rgb_to_lab(anatomy.skin_rgb), face.rgb_to_lab(anatomy.lip_rgb)
         assert lip_lab[1] > skin_lab[1] + 5  # lips redder than the skin
-        lightness.append(skin_lab[0])
-    assert max(lightness) - min(lightness) > 15
     # Conversations have their lip closures.
     cfg = family_config(FAMILY_TEST_SEEDS[0])
     trajectory = _trajectory(cfg, np.random.default_rng(0), 250)
