@@ -6,8 +6,8 @@ here means something:
 
 - Nobody tunes on these speakers: thresholds, point selections and tracker options are chosen
   on the development speakers (``FAMILY_DEV_SEEDS``, ``--speakers dev``) only.
-- The generator version and the test seeds were frozen in commit 4b0cdf0 ("Demo generator
-  v2 ..."), before any tracker change. Any later change to the generator that changes the test
+- The generator version (3) and the test seeds were frozen in commit 94effde ("Demo generator v3
+  (freezing commit of the family) ..."), before any tracker change. Any later change to the generator that changes the test
   speakers' data must bump ``GENERATOR_VERSION`` and replace ``FAMILY_TEST_SEEDS`` with seeds
   never used before; this docstring then names the new freezing commit.
 
