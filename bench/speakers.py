@@ -7,9 +7,10 @@ here means something:
 - Nobody tunes on these speakers: thresholds, point selections and tracker options are chosen
   on the development speakers (``FAMILY_DEV_SEEDS``, ``--speakers dev``) only.
 - The generator version (3) and the test seeds were frozen in commit 94effde ("Demo generator v3
-  (freezing commit of the family) ..."), before any tracker change. Any later change to the generator that changes the test
-  speakers' data must bump ``GENERATOR_VERSION`` and replace ``FAMILY_TEST_SEEDS`` with seeds
-  never used before; this docstring then names the new freezing commit.
+  (freezing commit of the family) ..."), before any tracker change. Any later change to the
+  generator that changes the test speakers' data must bump ``GENERATOR_VERSION`` and replace
+  ``FAMILY_TEST_SEEDS`` with seeds never used before; this docstring then names the new
+  freezing commit.
 
 Per test speaker: the enrolment (``build_speaker_model`` over the corpus, as the service runs it;
 the quality gate's verdict with the default thresholds is reported, and the model is measured
