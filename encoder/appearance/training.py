@@ -39,10 +39,12 @@ __all__ = [
 APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
 DEFAULT_SIGMA0_PX = 3.0
 DEFAULT_TEXTURE_DENSITY_PX = 4.0
-# The product's la_lin: more points than the paper's N = 63 (bench-tracker, headmotion with the
-# stream tracker: 63 points 0.15 cm with recovery, max 0.53; 150 points 0.065 cm, max 0.15, for
-# +15 % time, the filtering of the face region dominating either way).
-PRODUCT_LA_POINTS = 150
+# The product's la_lin: more points than the paper's N = 63. On the beaded demo speaker
+# (bench-tracker, headmotion): 63 points 0.15 cm with recovery, 150 points 0.065 cm. On the
+# bead-free development speakers of the family (4 speakers, 120 frames, weighted residuals):
+# 150 points 0.068 cm mean, 250 points 0.059, all 314 0.058 for +15 % time; the filtering of the
+# face region dominates the time either way.
+PRODUCT_LA_POINTS = 250
 # Slot name -> filter scale (px) of the la_lin models the stream tracker uses, fine first; the
 # coarser ones serve coarse-to-fine re-initialisation (method notes 4).
 TRACKING_LADDER = {"la_lin": 3.0, "la_lin_sigma6": 6.0, "la_lin_sigma12": 12.0}

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -24,7 +25,16 @@ from encoder.appearance.training import TRACKING_LADDER
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker, TrackResult, predict_start
 from proto.artifact import SpeakerModel
 
-__all__ = ["StreamTrackResult", "SequenceTracker", "stream_tracker"]
+__all__ = ["PRODUCT_TRACKER_OPTIONS", "StreamTrackResult", "SequenceTracker", "stream_tracker"]
+
+#: How the product's trackers differ from the paper's (each measured on the development speakers
+#: of the family, ``make bench-speakers`` reports the ablation on the test speakers):
+#: ``weighted``: residuals divided by their training standard deviation per point and component
+#: (Gaussian maximum likelihood). Unweighted, the high-variance lip descriptors dominate and LM
+#: started at the truth slides to a pose 0.6 degrees and 1 mm off where the unweighted cost is
+#: half that at the truth (dev-1002: 0.038 -> 0.133 cm; weighted 0.078); over 120 frames of the 4
+#: development speakers 0.172 -> 0.068 cm mean, p95 0.39 -> 0.12 cm (150 points).
+PRODUCT_TRACKER_OPTIONS: dict[str, Any] = {"weighted": True}
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,17 +176,21 @@ def stream_tracker(
     solver: str = "lm",
     min_confidence: float = 0.3,
     predict: bool = True,
+    **tracker_options: Any,
 ) -> SequenceTracker:
     """The product's stream tracker from the slots of :data:`TRACKING_LADDER`: la_lin at the
-    finest scale frame to frame, coarse-to-fine over all scales to re-initialise."""
+    finest scale frame to frame, coarse-to-fine over all scales to re-initialise, with
+    :data:`PRODUCT_TRACKER_OPTIONS` (``tracker_options`` override them: ``weighted=False`` is the
+    paper's objective)."""
     missing = [slot for slot in TRACKING_LADDER if slot not in ladder]
     if missing:
         raise ValueError(f"tracking ladder lacks the appearance slots {missing}")
     coarse_to_fine = sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
+    options = {**PRODUCT_TRACKER_OPTIONS, **tracker_options}
     return SequenceTracker(
-        Tracker(model, ladder["la_lin"], solver=solver),
+        Tracker(model, ladder["la_lin"], solver=solver, **options),
         neutral=neutral,
-        recovery=CoarseToFineTracker(model, [ladder[s] for s in coarse_to_fine], solver=solver),
+        recovery=CoarseToFineTracker(model, [ladder[s] for s in coarse_to_fine], solver=solver, **options),
         min_confidence=min_confidence,
         predict=predict,
     )

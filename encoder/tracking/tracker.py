@@ -141,6 +141,38 @@ class ArticulatoryPrior:
 
 
 @dataclass(frozen=True, slots=True)
+class PosePrior:
+    """``P(t, r) = weight * sum_j ((pose_j - mean_j) / std_j)^2`` over ``pose = [t, r]``: a
+    Gaussian prior on the head pose relative to the camera. Not in the paper. Why: a head-mounted
+    camera moves with the head, so the pose stays near the enrolment poses (the family's within
+    4 degrees and 0.5 cm); without it, LM on a bead-free face slides in depth (``t_z`` 1-8 cm
+    towards the camera on enrolment images, issue 12), which the local descriptors hardly see.
+
+    ``mean``: the enrolment mean pose (``metadata["neutral_pose"]``); ``std``: the enrolment
+    poses' spread (``metadata["pose_std"]``), floored at 0.3 cm and 1.5 degrees so that a camera
+    re-mounted slightly differently is still reachable."""
+
+    mean: F64
+    std: F64
+    weight: float
+
+    def cost(self, translation: ArrayLike, rotation: ArrayLike) -> float:
+        z = (np.concatenate([translation, rotation]) - self.mean) / self.std
+        return float(self.weight * (z * z).sum())
+
+    @classmethod
+    def from_model(cls, model: SpeakerModel, *, weight: float) -> PosePrior:
+        mean = np.asarray(
+            model.metadata.get("neutral_pose", (0.0, -2.0, 28.0, 0.0, 0.0, 0.0)), dtype=np.float64
+        )
+        spread = np.asarray(
+            model.metadata.get("pose_std", (0.3,) * 3 + (np.radians(1.5),) * 3), dtype=np.float64
+        )
+        floor = np.array([0.3] * 3 + [np.radians(1.5)] * 3)
+        return cls(mean=mean, std=np.maximum(spread, floor), weight=weight)
+
+
+@dataclass(frozen=True, slots=True)
 class NelderMeadOptions:
     """Downhill-simplex settings. Steps (method notes section 6) define the initial simplex and
     the scaled coordinates in which ``xatol`` applies; ``fatol`` is relative to the appearance
@@ -232,6 +264,10 @@ class Tracker:
         Divide local-appearance residuals by their training standard deviation per point and
         component (Gaussian maximum likelihood; method notes section 3). Not in the paper: a
         variant reported separately.
+    pose_prior_weight
+        Weight of the :class:`PosePrior` relative to the data term at the training answers
+        (``pose_prior_weight * training cost`` per squared standard deviation); 0 (the paper)
+        turns it off.
     """
 
     def __init__(
@@ -246,6 +282,7 @@ class Tracker:
         weighted: bool = False,
         solver: str = "nelder_mead",
         lm_options: LevenbergMarquardtOptions | None = None,
+        pose_prior_weight: float = 0.0,
     ) -> None:
         self.model = model
         self.appearance = appearance
@@ -263,6 +300,11 @@ class Tracker:
         self._typical_cost = 1.0 if weighted else appearance.training_cost
         weight = 0.1 * self._typical_cost if prior_weight is None else prior_weight
         self.prior = ArticulatoryPrior.from_model(model, weight=weight)
+        self.pose_prior = (
+            PosePrior.from_model(model, weight=pose_prior_weight * self._typical_cost)
+            if pose_prior_weight > 0 and not fix_pose
+            else None
+        )
         self._k = model.n_params
         if isinstance(appearance, LocalAppearance):
             idx = np.asarray(appearance.point_indices)
@@ -383,7 +425,9 @@ class Tracker:
             np.asarray(parameters.translation),
             np.asarray(parameters.rotation),
         )
-        return float(np.mean(r * r)), self.prior.cost(parameters.alpha)
+        return float(np.mean(r * r)), self.prior_cost(
+            parameters.alpha, parameters.translation, parameters.rotation
+        )
 
     # -- the per-frame entry point --------------------------------------------------------------
     def track(self, image: ArrayLike, *, start: FaceParameters) -> TrackResult:
@@ -426,7 +470,7 @@ class Tracker:
         def eps(z: F64) -> float:
             alpha, t, r = unpack(z)
             res = objective.residuals(alpha, t, r)
-            return float(np.mean(res * res)) + self.prior.cost(alpha)
+            return float(np.mean(res * res)) + self.prior_cost(alpha, t, r)
 
         if self.solver == "lm":
             return self._track_lm(objective, x_start, scale, t_fixed, r_fixed)
@@ -449,7 +493,7 @@ class Tracker:
         alpha, t, r = unpack(np.asarray(result.x))
         res = objective.residuals(alpha, t, r)
         data_cost = float(np.mean(res * res))
-        prior_cost = self.prior.cost(alpha)
+        prior_cost = self.prior_cost(alpha, t, r)
         return TrackResult(
             parameters=FaceParameters(alpha=alpha, translation=t, rotation=r),
             cost=data_cost + prior_cost,
@@ -459,6 +503,13 @@ class Tracker:
             converged=bool(result.success),
             confidence=self.confidence(data_cost),
         )
+
+    def prior_cost(self, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> float:
+        """``A(alpha)`` plus the pose prior's cost (when on)."""
+        cost = self.prior.cost(alpha)
+        if self.pose_prior is not None:
+            cost += self.pose_prior.cost(translation, rotation)
+        return cost
 
     def confidence(self, data_cost: float) -> float:
         """The :attr:`TrackResult.confidence` of a data term."""
@@ -488,10 +539,16 @@ class Tracker:
             t, r = self._split_pose(x, t_fixed, r_fixed)
             return x[:k], t, r
 
+        pose = self.pose_prior
+        pose_scale = None if pose is None else np.sqrt(n_data * pose.weight) / pose.std
+
         def fun(x: F64) -> F64:
             alpha, t, r = unpack(x)
             rho, _ = self.prior_residuals(alpha, n_data)
-            return np.concatenate([objective.residuals(alpha, t, r), rho])
+            parts = [objective.residuals(alpha, t, r), rho]
+            if pose is not None and pose_scale is not None:  # sum of squares = n_data * P(t, r)
+                parts.append(pose_scale * (np.concatenate([t, r]) - pose.mean))
+            return np.concatenate(parts)
 
         jac: Callable[[F64], F64] | str = "2-point"
         if objective.jacobian is not None:
@@ -505,7 +562,12 @@ class Tracker:
                 _, d_rho = self.prior_residuals(alpha, n_data)
                 j_prior = np.zeros((k, j.shape[1]))
                 j_prior[np.arange(k), np.arange(k)] = d_rho
-                return np.vstack([j, j_prior])
+                blocks = [j, j_prior]
+                if pose_scale is not None:
+                    j_pose = np.zeros((6, j.shape[1]))
+                    j_pose[np.arange(6), k + np.arange(6)] = pose_scale
+                    blocks.append(j_pose)
+                return np.vstack(blocks)
 
             jac = jac_fn
         opts = self.lm_options
@@ -522,7 +584,7 @@ class Tracker:
         alpha, t, r = unpack(np.asarray(result.x))
         res = objective.residuals(alpha, t, r)
         data_cost = float(np.mean(res * res))
-        prior_cost = self.prior.cost(alpha)
+        prior_cost = self.prior_cost(alpha, t, r)
         njev = int(result.njev or 0) if objective.jacobian is not None else 0
         return TrackResult(
             parameters=FaceParameters(alpha=alpha, translation=t, rotation=r),

@@ -27,6 +27,7 @@ from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.appearance.training import train_on_visemes, train_tracking_ladder
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
+from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from service.modelling.build import build_geometric_model
@@ -234,7 +235,7 @@ def build_speaker_model(
     )
     step("appearance fit", 0.8)
     neutral_alpha = np.asarray(model.metadata["neutral_alpha"], dtype=np.float64)
-    tracker = Tracker(model, ladder["la_lin"], solver="lm")
+    tracker = Tracker(model, ladder["la_lin"], solver="lm", **PRODUCT_TRACKER_OPTIONS)
     fit: list[float] = []
     for i in range(0, len(v.labels), 5):
         start = FaceParameters.from_pose(neutral_alpha, v.poses[i])
