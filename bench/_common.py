@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -29,8 +30,9 @@ def track_sequence(
     corrupt: Corrupt | None = None,
 ) -> dict[str, Any]:
     """Track every frame. A :class:`SequenceTracker` keeps its own starts (prediction,
-    re-initialisation); a per-frame tracker starts each frame from the previous answer (or from the
-    damped constant-velocity prediction with ``predict``), the first from ``start``. ``corrupt(f,
+    re-initialisation) and is scored as published (a lost frame: the held posture); a per-frame
+    tracker starts each frame from the previous answer (or from the damped constant-velocity
+    prediction with ``predict``), the first from ``start``. ``corrupt(f,
     image)`` may replace frames (simulated tracking loss). Times only the tracking call (decoded
     RGB frame to result). Returns per-frame ``rms`` (cm, camera frame), ``evals``, ``ms``,
     ``confidence``, ``reinitialised``, ``recovered``, ``lost``, ``params`` (``[alpha, t, r]``),
@@ -48,7 +50,9 @@ def track_sequence(
             t0 = time.perf_counter()
             streamed = tracker.track(image)
             out["ms"].append(1000.0 * (time.perf_counter() - t0))
-            result, evals = streamed.result, streamed.n_evaluations
+            # Scored as published: a lost frame carries the held posture, not the failed fit.
+            result = replace(streamed.result, parameters=streamed.published)
+            evals = streamed.n_evaluations
             flags = (streamed.reinitialised, streamed.recovered, streamed.lost)
         else:
             assert previous is not None

@@ -59,6 +59,60 @@ CLOSED_CM = 0.1
 PERMISSIVE = {"min_variance_explained": 0.0, "max_held_out_rms_cm": 1e9, "max_appearance_fit_rms_cm": 1e9}
 
 
+#: Injected loss (frame ranges of the 250-frame conversation): ``black`` frames; a hand-like
+#: ``occluder`` over mouth and jaw; the head ``leaving`` the frame (the image shifted 380 px
+#: sideways, edges smeared in); ``other``: frames of another speaker.
+INJECTED = {
+    "black": range(40, 43),
+    "occluder": range(90, 96),
+    "leaving": range(140, 145),
+    "other": range(190, 192),
+}
+
+
+def hand_occluder(image: np.ndarray, *, seed: int) -> np.ndarray:
+    """A hand over the lower face: a skin-coloured blob with knuckle shading and fingers' edges,
+    covering the mouth and jaw (the lower-middle part of the image)."""
+    rng = np.random.default_rng(seed)
+    h, w = image.shape[:2]
+    out = image.astype(np.float32)
+    mask = np.zeros((h, w), np.float32)
+    centre = (w // 2 + int(rng.integers(-20, 20)), int(h * 0.62))
+    cv2.ellipse(mask, centre, (int(w * 0.22), int(h * 0.2)), float(rng.uniform(-15, 15)), 0, 360, 1.0, -1)
+    for k in range(4):  # fingers
+        x = centre[0] - int(w * 0.16) + k * int(w * 0.1)
+        cv2.ellipse(mask, (x, centre[1] - int(h * 0.2)), (int(w * 0.04), int(h * 0.12)), 0, 0, 360, 1.0, -1)
+    mask = cv2.GaussianBlur(mask, (0, 0), 3.0)[..., None]
+    skin = np.array([205.0, 150.0, 125.0]) * rng.uniform(0.7, 1.1)
+    yy, xx = np.mgrid[0:h, 0:w]
+    shading = 1.0 + 0.12 * np.sin(xx / 9.0)[..., None] - 0.1 * ((yy - centre[1]) / h)[..., None]
+    hand = skin * shading + rng.normal(0.0, 3.0, image.shape)
+    return np.clip(out * (1 - mask) + hand * mask, 0, 255).astype(np.uint8)
+
+
+def inject_loss(f: int, image: np.ndarray, *, other: list[np.ndarray]) -> np.ndarray:
+    """Frame ``f`` with the injected loss of :data:`INJECTED` (unchanged outside its ranges)."""
+    if f in INJECTED["black"]:
+        return np.zeros_like(image)
+    if f in INJECTED["occluder"]:
+        return hand_occluder(image, seed=f)
+    if f in INJECTED["leaving"]:
+        shift = np.float32([[1, 0, 380], [0, 1, 0]])
+        return cv2.warpAffine(image, shift, (image.shape[1], image.shape[0]), borderMode=cv2.BORDER_REPLICATE)
+    if f in INJECTED["other"]:
+        return other[f % len(other)]
+    return image
+
+
+def frames_to_recover(rms: np.ndarray, after: int) -> int | None:
+    """Frames after ``after`` (the first frame with the face visible again) until the error is
+    back under :data:`LOST_CM` (0: at once)."""
+    for k in range(after, len(rms)):
+        if rms[k] < LOST_CM:
+            return k - after
+    return None
+
+
 def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float | None:
     """Area under the ROC curve of ``scores`` (higher = more likely positive), ties counted half."""
     pos, neg = scores[positive], scores[~positive]

@@ -48,6 +48,7 @@ class SpeakerOutput:
         self.renderer = DelegateRenderer(spk.model)
         self.latency_ms: list[float] = []
         self.rendered = 0
+        self.held = 0  # frames the encoder sent as held (confidence 0: it lost the face)
         self.first_us: int | None = None
         self.video: VideoFile | None = None
         self.log: TextIO | None = None
@@ -78,6 +79,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         record_dir.mkdir(parents=True, exist_ok=True)
     outputs: dict[str, SpeakerOutput] = {}
     tiles: dict[str, NDArray[np.uint8]] = {}
+    held: set[str] = set()  # speakers whose newest frame is held (shown marked)
     left: dict[str, dict[str, Any]] = {}
     summary_speakers: dict[str, dict[str, Any]] = {}
 
@@ -89,6 +91,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         first = None if spk.first_frame_us is None else round((spk.first_frame_us - spk.joined_us) / 1000, 1)
         return {
             "frames_rendered": out.rendered,
+            "frames_held": out.held,
             "latency_ms_p50": _percentile(out.latency_ms, 50),
             "latency_ms_p99": _percentile(out.latency_ms, 99),
             "frames_received": spk.received,
@@ -106,6 +109,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         say(f"{spk.name} left")
         out = outputs.pop(spk.name, None)
         tiles.pop(spk.name, None)
+        held.discard(spk.name)
         if out is not None:
             left[spk.name] = speaker_summary(spk, out)
             out.close()
@@ -160,6 +164,11 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                     out.first_us = out.first_us or done
                     rendered_total += 1
                     tiles[name] = image
+                    if frame.confidence == 0.0:  # held: the encoder lost the face
+                        out.held += 1
+                        held.add(name)
+                    else:
+                        held.discard(name)
                     layout_dirty = True
                     if out.video is not None:
                         out.video.write(image)
@@ -176,6 +185,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                                         "latency_ms": round(latency, 3) if f is frame else None,
                                         "key": f.key,
                                         "confidence": round(f.confidence, 4),
+                                        "held": f.confidence == 0.0,
                                         "alpha": [round(float(x), 6) for x in f.alpha],
                                         "translation": [round(float(x), 6) for x in f.translation],
                                         "rotation": [round(float(x), 6) for x in f.rotation],
@@ -186,7 +196,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                 # The layout is composed only for an output that shows it, at most at --fps.
                 wants_layout = view is not None or meeting_video is not None or args.snapshot_dir is not None
                 if layout_dirty and wants_layout and time.monotonic() - last_compose >= period:
-                    composite = compose(tiles, canvas=args.video_size)
+                    composite = compose(tiles, canvas=args.video_size, held=held)
                     layout_dirty = False
                     last_compose = time.monotonic()
                     if view is not None:

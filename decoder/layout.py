@@ -10,6 +10,7 @@ and shows every speaker present.
 from __future__ import annotations
 
 import math
+from collections.abc import Collection
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,6 +22,7 @@ __all__ = ["CANVAS", "Cell", "VideoFile", "VideoWriteError", "compose", "layout_
 
 CANVAS = (1280, 720)
 CANVAS_GREY = 30
+HELD_RGB = (255, 176, 0)
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,10 +61,16 @@ def layout_cells(n: int, *, canvas: tuple[int, int] = CANVAS, tile_aspect: float
 
 
 def compose(
-    tiles: dict[str, NDArray[np.uint8]], *, canvas: tuple[int, int] = CANVAS, labels: bool = True
+    tiles: dict[str, NDArray[np.uint8]],
+    *,
+    canvas: tuple[int, int] = CANVAS,
+    labels: bool = True,
+    held: Collection[str] = (),
 ) -> NDArray[np.uint8]:
     """The meeting layout ``(height, width, 3)`` uint8 RGB of the delegate images ``tiles``
-    (speaker name -> ``(h, w, 3)`` uint8 RGB), names written in each tile's corner."""
+    (speaker name -> ``(h, w, 3)`` uint8 RGB), names written in each tile's corner. The tiles of
+    ``held`` speakers (the encoder lost the face; the delegate holds its last good posture) get
+    an amber frame and "held" after the name."""
     width, height = canvas
     out = np.full((height, width, 3), CANVAS_GREY, dtype=np.uint8)
     if not tiles:
@@ -78,11 +86,20 @@ def compose(
         if tile.shape[:2] != (cell.height, cell.width):
             tile = cv2.resize(tile, (cell.width, cell.height), interpolation=cv2.INTER_AREA)
         out[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width] = tile
+        if name in held:
+            # Inset by half the line width: the frame stays inside the tile.
+            cv2.rectangle(
+                out,
+                (cell.x + 2, cell.y + 2),
+                (cell.x + cell.width - 3, cell.y + cell.height - 3),
+                HELD_RGB,
+                4,
+            )
         if labels:
             scale = max(0.4, min(0.9, cell.height / 500))
             cv2.putText(
                 out,
-                name,
+                f"{name} (held)" if name in held else name,
                 (cell.x + 8, cell.y + int(34 * scale)),
                 cv2.FONT_HERSHEY_SIMPLEX,
                 scale,

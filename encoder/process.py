@@ -199,7 +199,10 @@ def run_encoder(
             last_index = frame.index
             t0 = time.perf_counter()
             result = tracker.track(frame.image)
-            p = result.parameters
+            # A lost frame goes out as the held last good posture with confidence 0 ("held",
+            # proto/SPEC.md): never as if it were tracked.
+            p = result.published
+            confidence = 0.0 if result.lost else max(result.confidence, 1.0 / 255.0)
             if key_wanted.is_set():
                 key_wanted.clear()
                 stats.key_frames_requested += 1
@@ -215,7 +218,7 @@ def run_encoder(
                 translation=p.translation,
                 rotation=p.rotation,
                 timestamp_us=frame.capture_us,
-                confidence=result.confidence,
+                confidence=confidence,
                 faps=faps,
             )
             params_pub.put(data)

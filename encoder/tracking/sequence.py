@@ -53,6 +53,9 @@ class StreamTrackResult:
         The kept answer is below the threshold (the face is not tracked in this frame).
     n_evaluations
         All evaluations spent on the frame (ordinary fit plus every re-initialisation start).
+    held
+        What to publish for a lost frame: the last good answer of the stream (the neutral
+        posture before any); ``None`` when the frame is tracked.
     """
 
     result: TrackResult
@@ -60,6 +63,13 @@ class StreamTrackResult:
     recovered: bool
     lost: bool
     n_evaluations: int
+    held: FaceParameters | None = None
+
+    @property
+    def published(self) -> FaceParameters:
+        """The parameters to publish: the fit, or the held posture of a lost frame (a lost
+        frame is never published as if it were tracked)."""
+        return self.held if self.held is not None else self.result.parameters
 
     @property
     def parameters(self) -> FaceParameters:
@@ -165,6 +175,7 @@ class SequenceTracker:
             recovered=recovered,
             lost=lost,
             n_evaluations=evaluations,
+            held=(self._last_good or self.neutral) if lost else None,
         )
 
 

@@ -125,6 +125,18 @@ def test_layout_keeps_one_size_and_shows_everyone():
     assert compose({"a": red}, canvas=(640, 360)).shape == (360, 640, 3)
 
 
+def test_a_held_speaker_is_marked_in_the_layout():
+    grey = np.full((480, 640, 3), 120, np.uint8)
+    plain = compose({"a": grey, "b": grey}, labels=False)
+    marked = compose({"a": grey, "b": grey}, labels=False, held={"b"})
+    a, b = layout_cells(2)
+    assert np.array_equal(
+        plain[a.y : a.y + a.height, a.x : a.x + a.width], marked[a.y : a.y + a.height, a.x : a.x + a.width]
+    )
+    edge = marked[b.y + 1, b.x + b.width // 2]
+    assert tuple(edge) == (255, 176, 0) and tuple(plain[b.y + 1, b.x + b.width // 2]) == (120, 120, 120)
+
+
 def test_a_video_refuses_a_frame_of_another_size(tmp_path):
     video = VideoFile(tmp_path / "m.mp4", fps=25.0)
     video.write(np.zeros((720, 1280, 3), np.uint8))

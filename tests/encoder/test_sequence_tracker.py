@@ -61,6 +61,12 @@ def test_stream_flags_black_frames_lost_and_recovers_within_three_frames(product
     # Back under 0.3 cm within three frames of the image returning, and staying there.
     assert min(errors[6:9]) < 0.3, errors
     assert max(errors[9:]) < 0.3, errors
+    # A lost frame is published as the held last good posture, never as the failed fit.
+    for f in black:
+        assert frames[f].held is not None and frames[f].published is frames[f].held
+        np.testing.assert_array_equal(frames[f].held.alpha, frames[3].parameters.alpha)
+        assert not np.array_equal(frames[f].published.alpha, frames[f].parameters.alpha)
+    assert all(r.held is None and r.published is r.parameters for f, r in enumerate(frames) if f not in black)
 
 
 def test_reinitialisation_recovers_a_frame_that_starts_far_away(product):
