@@ -34,10 +34,11 @@ def track_sequence(
     tracker starts each frame from the previous answer (or from the damped constant-velocity
     prediction with ``predict``), the first from ``start``. ``corrupt(f,
     image)`` may replace frames (simulated tracking loss). Times only the tracking call (decoded
-    RGB frame to result). Returns per-frame ``rms`` (cm, camera frame), ``evals``, ``ms``,
+    RGB frame to result). Returns per-frame ``rms`` (cm, camera frame, as published), ``rms_fit``
+    (the fit's error, also for a lost frame), ``evals``, ``ms``,
     ``confidence``, ``reinitialised``, ``recovered``, ``lost``, ``params`` (``[alpha, t, r]``),
     ``lip_width`` and ``lip_aperture`` (cm)."""
-    keys = ("rms", "evals", "ms", "confidence", "reinitialised", "recovered", "lost", "params")
+    keys = ("rms", "rms_fit", "evals", "ms", "confidence", "reinitialised", "recovered", "lost", "params")
     out: dict[str, list[Any]] = {k: [] for k in (*keys, "lip_width", "lip_aperture")}
     if not isinstance(tracker, SequenceTracker) and start is None:
         raise ValueError("a per-frame tracker needs the first frame's start")
@@ -51,6 +52,7 @@ def track_sequence(
             streamed = tracker.track(image)
             out["ms"].append(1000.0 * (time.perf_counter() - t0))
             # Scored as published: a lost frame carries the held posture, not the failed fit.
+            fit = streamed.result.parameters
             result = replace(streamed.result, parameters=streamed.published)
             evals = streamed.n_evaluations
             flags = (streamed.reinitialised, streamed.recovered, streamed.lost)
@@ -62,6 +64,7 @@ def track_sequence(
             out["ms"].append(1000.0 * (time.perf_counter() - t0))
             before, previous = previous, result.parameters
             evals, flags = result.n_evaluations, (False, False, False)
+            fit = result.parameters
         p = result.parameters
         out["rms"].append(
             tracking_error(
@@ -70,6 +73,17 @@ def track_sequence(
                 alpha=p.alpha,
                 translation=p.translation,
                 rotation=p.rotation,
+                points_head=seq.points[f],
+                pose=seq.poses[f],
+            )
+        )
+        out["rms_fit"].append(
+            tracking_error(
+                X0=model.X0,
+                M_X=model.M_X,
+                alpha=fit.alpha,
+                translation=fit.translation,
+                rotation=fit.rotation,
                 points_head=seq.points[f],
                 pose=seq.poses[f],
             )

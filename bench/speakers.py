@@ -38,6 +38,7 @@ import json
 import sys
 import time
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -47,10 +48,12 @@ from _common import track_sequence
 
 from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
+from encoder.appearance.training import TRACKING_LADDER, train_tracking_ladder
 from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
 from encoder.process import build_tracker
+from encoder.tracking.sequence import stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
 from service.modelling.speaker import QUALITY_THRESHOLDS, build_speaker_model
 
@@ -159,7 +162,7 @@ def score(run: dict[str, Any], gt: dict[str, np.ndarray], *, flagged_by: str) ->
     rms = np.asarray(run["rms"])
     width, aperture = np.asarray(run["lip_width"]), np.asarray(run["lip_aperture"])
     confidence = np.asarray(run["confidence"], dtype=np.float64)
-    lost_truth = rms > LOST_CM
+    lost_truth = np.asarray(run["rms_fit"]) > LOST_CM  # the fit's error, whatever was published
     flagged = np.asarray(run["lost"], dtype=bool) if flagged_by == "lost" else np.zeros(n, dtype=bool)
     closed = gt["aperture"][:n] < CLOSED_CM
     ms = np.asarray(run["ms"])
@@ -206,6 +209,56 @@ def enrol(corpus: Any) -> tuple[Any, dict[str, Any]]:
     }
 
 
+def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
+    """The tracker variants of the ablation, each a stream tracker on the same frames: what the
+    product was before issue 12 (150 points, the paper's unweighted objective), each addition
+    alone, and the product (``encoder.process.build_tracker``)."""
+    v = corpus.visemes
+    ladder_150 = train_tracking_ladder(
+        model=model,
+        images=[load_image(p) for p in v.image_paths],
+        points=v.points,
+        poses=v.poses,
+        labels=v.labels,
+        n_points=150,
+    )
+    product = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
+    neutral = FaceParameters.from_pose(*neutral_posture(model))
+    return {
+        "before: 150 points, unweighted": stream_tracker(model, ladder_150, neutral=neutral, weighted=False),
+        "+ weighted residuals (150 points)": stream_tracker(model, ladder_150, neutral=neutral),
+        f"+ {len(product['la_lin'].point_indices)} points, unweighted": stream_tracker(
+            model, product, neutral=neutral, weighted=False
+        ),
+        "+ head-pose prior 0.05 (product + prior)": stream_tracker(
+            model, product, neutral=neutral, pose_prior_weight=0.05
+        ),
+        "product": build_tracker(model, "la_lin"),
+    }
+
+
+def loss_figures(run: dict[str, Any], clean: dict[str, Any]) -> dict[str, Any]:
+    """Loss detection with injected loss (``run``) and on the clean sequence (``clean``)."""
+    rms = np.asarray(run["rms_fit"])
+    flagged = np.asarray(run["lost"], dtype=bool)
+    lost = rms > LOST_CM
+    confidence = np.asarray(run["confidence"], dtype=np.float64)
+    published = np.asarray(run["rms"])
+    return {
+        "lost_frames": int(lost.sum()),
+        "flagged_frames": int(flagged.sum()),
+        "unflagged_lost_frames": int((lost & ~flagged).sum()),
+        "flag_recall": round(float((lost & flagged).sum() / lost.sum()), 4) if lost.any() else None,
+        "flag_precision": round(float((lost & flagged).sum() / flagged.sum()), 4) if flagged.any() else None,
+        "confidence_roc_auc": roc_auc(-confidence, lost),
+        "flagged_fraction_clean": round(float(np.mean(clean["lost"])), 4),
+        "frames_to_recover": {name: frames_to_recover(published, r.stop) for name, r in INJECTED.items()},
+        "published_rms_in_injected_frames_cm": round(
+            float(np.mean([published[f] for r in INJECTED.values() for f in r])), 4
+        ),
+    }
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("data"))
@@ -220,76 +273,110 @@ def main() -> int:
     seeds = seeds[: args.limit] if args.limit else seeds
     started = time.monotonic()
     speakers: dict[str, Any] = {}
-    for seed in seeds:
+    ablation: dict[str, list[dict[str, Any]]] = {}
+    corpora = {seed: ensure_demo_corpus(args.data, f"{args.speakers}-{seed}") for seed in seeds}
+    for i, seed in enumerate(seeds):
         name = f"{args.speakers}-{seed}"
-        corpus = ensure_demo_corpus(args.data, name)
+        corpus = corpora[seed]
         model, enrolment = enrol(corpus)
         seq = corpus.sequence("conversation")
         gt = truth(model, seq)
         entry: dict[str, Any] = {"enrolment": enrolment, "sequence_frames": len(seq.poses)}
-        entry["product"] = score(
-            track_sequence(model, build_tracker(model, "la_lin"), seq), gt, flagged_by="lost"
+        for label, tracker in ablation_trackers(model, corpus).items():
+            run = track_sequence(model, tracker, seq)
+            scored = score(run, gt, flagged_by="lost")
+            ablation.setdefault(label, []).append(scored)
+            if label == "product":
+                entry["product"], clean = scored, run
+        # Injected loss; frames of another speaker come from the next speaker's conversation.
+        other_seq = corpora[seeds[(i + 1) % len(seeds)]].sequence("conversation")
+        other = [
+            load_image(p) for p in other_seq.frame_paths[INJECTED["other"].start : INJECTED["other"].stop]
+        ]
+        injected = track_sequence(
+            model, build_tracker(model, "la_lin"), seq, corrupt=partial(inject_loss, other=other)
         )
+        entry["injected_loss"] = loss_figures(injected, clean)
         neutral = FaceParameters.from_pose(*neutral_posture(model))
         fine = LocalAppearance.from_slot(model.appearance["la_lin"])
-        paper_seq = first_frames(seq, args.paper_frames)
         entry["la_lin_paper"] = score(
-            track_sequence(model, Tracker(model, fine, solver="nelder_mead"), paper_seq, neutral),
+            track_sequence(
+                model,
+                Tracker(model, fine, solver="nelder_mead"),
+                first_frames(seq, args.paper_frames),
+                neutral,
+            ),
             gt,
             flagged_by="none",
         )
-        tex_seq = first_frames(seq, args.tex_frames)
         entry["tex_lin"] = score(
-            track_sequence(model, build_tracker(model, "tex_lin"), tex_seq), gt, flagged_by="lost"
+            track_sequence(model, build_tracker(model, "tex_lin"), first_frames(seq, args.tex_frames)),
+            gt,
+            flagged_by="lost",
         )
         speakers[name] = entry
-        p = entry["product"]
+        p, loss = entry["product"], entry["injected_loss"]
         print(
             f"{name}: gate {'accepts' if enrolment['gate_accepts'] else 'refuses'}; product "
             f"{p['rms_mean_cm']} cm (p95 {p['rms_p95_cm']}, floor {p['oracle_floor_cm']}, neutral "
-            f"{p['neutral_baseline_cm']}), aperture RMSE {p['lip_aperture_rmse_cm']}, unflagged lost "
-            f"{p['unflagged_lost_frames']}/{p['lost_frames']}, AUC {p['confidence_roc_auc']}; la_lin paper "
-            f"{entry['la_lin_paper']['rms_mean_cm']}, tex_lin {entry['tex_lin']['rms_mean_cm']}",
+            f"{p['neutral_baseline_cm']}), aperture RMSE {p['lip_aperture_rmse_cm']}, "
+            f"{p['ms_per_frame_p50']} ms; "
+            f"injected loss: recall {loss['flag_recall']}, AUC {loss['confidence_roc_auc']}, "
+            f"recover {loss['frames_to_recover']}; la_lin paper {entry['la_lin_paper']['rms_mean_cm']}, "
+            f"tex_lin {entry['tex_lin']['rms_mean_cm']}",
             flush=True,
         )
-
-    def mean_of(tracker: str, key: str) -> float | None:
-        values = [s[tracker][key] for s in speakers.values() if s[tracker][key] is not None]
-        return round(float(np.mean(values)), 4) if values else None
 
     keys = (
         "rms_mean_cm",
         "rms_p95_cm",
+        "rms_max_cm",
         "oracle_floor_cm",
         "neutral_baseline_cm",
         "lip_aperture_rmse_cm",
+        "unflagged_lost_frames",
         "ms_per_frame_p50",
+        "ms_per_frame_p99",
     )
-    ablation = [
-        {
-            "tracker": "product: la_lin 150 points, LM, coarse-to-fine re-initialisation (today's)",
-            "frames": "all",
-        }
-        | {k: mean_of("product", k) for k in keys},
+
+    def mean_over(rows: list[dict[str, Any]], key: str) -> float | None:
+        values = [r[key] for r in rows if r[key] is not None]
+        return round(float(np.mean(values)), 4) if values else None
+
+    table = [
+        {"tracker": label, "frames": "all 250"} | {k: mean_over(rows, k) for k in keys}
+        for label, rows in ablation.items()
+    ]
+    table.append(
         {
             "tracker": "la_lin as in the paper (Nelder-Mead, warm start)",
             "frames": f"first {args.paper_frames}",
         }
-        | {k: mean_of("la_lin_paper", k) for k in keys},
-        {"tracker": "tex_lin, LM, no re-initialisation", "frames": f"first {args.tex_frames}"}
-        | {k: mean_of("tex_lin", k) for k in keys},
-    ]
+        | {k: mean_over([s["la_lin_paper"] for s in speakers.values()], k) for k in keys}
+    )
+    table.append(
+        {"tracker": "tex_lin (LM, no re-initialisation)", "frames": f"first {args.tex_frames}"}
+        | {k: mean_over([s["tex_lin"] for s in speakers.values()], k) for k in keys}
+    )
+    products = [s["product"] for s in speakers.values()]
+    losses = [s["injected_loss"] for s in speakers.values()]
+    before_ms = mean_over(ablation["before: 150 points, unweighted"], "ms_per_frame_p50")
     targets = {
         "mean_rms_at_most_2x_floor_and_0.12_cm_and_0.3x_neutral": all(
-            s["product"]["rms_mean_cm"]
-            <= min(2 * s["product"]["oracle_floor_cm"], 0.12, 0.3 * s["product"]["neutral_baseline_cm"])
-            for s in speakers.values()
+            p["rms_mean_cm"] <= min(2 * p["oracle_floor_cm"], 0.12, 0.3 * p["neutral_baseline_cm"])
+            for p in products
         ),
-        "p95_at_most_0.2_cm": all(s["product"]["rms_p95_cm"] <= 0.2 for s in speakers.values()),
-        "no_unflagged_lost_frame": all(s["product"]["unflagged_lost_frames"] == 0 for s in speakers.values()),
-        "aperture_rmse_at_most_0.08_cm": all(
-            s["product"]["lip_aperture_rmse_cm"] <= 0.08 for s in speakers.values()
+        "p95_at_most_0.2_cm": all(p["rms_p95_cm"] <= 0.2 for p in products),
+        "no_unflagged_lost_frame": all(p["unflagged_lost_frames"] == 0 for p in products)
+        and all(x["unflagged_lost_frames"] == 0 for x in losses),
+        "aperture_rmse_at_most_0.08_cm": all(p["lip_aperture_rmse_cm"] <= 0.08 for p in products),
+        "roc_auc_at_least_0.95": all((x["confidence_roc_auc"] or 0) >= 0.95 for x in losses),
+        "recall_at_least_0.95": all((x["flag_recall"] or 0) >= 0.95 for x in losses),
+        "at_most_2_percent_flagged_clean": all(x["flagged_fraction_clean"] <= 0.02 for x in losses),
+        "recovery_within_3_frames": all(
+            v is not None and v <= 3 for x in losses for v in x["frames_to_recover"].values()
         ),
+        "speed_not_below_before": (mean_over(products, "ms_per_frame_p50") or 0) <= (before_ms or 0) * 1.05,
         "gate_accepts_every_speaker": all(s["enrolment"]["gate_accepts"] for s in speakers.values()),
     }
     result = {
@@ -297,8 +384,9 @@ def main() -> int:
         "split": args.speakers,
         "seeds": list(seeds),
         "lost_definition_cm": LOST_CM,
+        "injected": {k: [r.start, r.stop - 1] for k, r in INJECTED.items()},
         "speakers": speakers,
-        "ablation": ablation,
+        "ablation": table,
         "targets_met": targets,
         "seconds": round(time.monotonic() - started, 1),
     }
