@@ -325,7 +325,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/bitrate.json"))
-    parser.add_argument("--speaker", default="demo-a")
+    parser.add_argument("--speaker", default="paper-a")  # the paper's beaded setting
     parser.add_argument("--tracker-model", default="tex_lin")
     args = parser.parse_args()
     corpus = ensure_demo_corpus(args.data, args.speaker)

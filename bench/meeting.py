@@ -2,7 +2,7 @@
 
 Roles (this script runs them as separate processes, through one ``facecodec-router``):
 
-- ``replay``: N speakers' pre-tracked parameter streams (the demo speakers' ``headmotion``
+- ``replay``: N speakers' pre-tracked parameter streams (the demo speakers' ``conversation``
   ground-truth parameters; speaker i is demo-a, demo-b, demo-a, ... with its own model, one
   phase per speaker) encoded and published at 25 fps with real
   capture timestamps, each speaker with its presence token, info and key-frame queryables: they
@@ -499,7 +499,7 @@ def main() -> int:
         for speaker in DEMO_SPEAKERS:
             corpus = ensure_demo_corpus(args.data, speaker)
             model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
-            seq = corpus.sequence("headmotion")
+            seq = corpus.sequences[0]  # the bead-free conversation
             model_file = save_artifact(tmp / f"{speaker}.fcmodel", model)
             np.save(
                 tmp / f"{speaker}-params.npy", np.hstack([known_parameters(model, seq.points), seq.poses])

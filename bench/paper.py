@@ -338,7 +338,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/paper.json"))
     parser.add_argument("--figures", type=Path, default=Path("results/paper"))
-    parser.add_argument("--speaker", default="demo-a")
+    parser.add_argument("--speaker", default="paper-a")  # the paper's beaded setting
     parser.add_argument("--models", default=",".join(APPEARANCE_KINDS))
     parser.add_argument("--max-frames", type=int, default=None, help="truncate sequences (quick runs)")
     args = parser.parse_args()

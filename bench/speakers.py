@@ -59,7 +59,15 @@ from service.modelling.speaker import QUALITY_THRESHOLDS, build_speaker_model
 
 LOST_CM = 0.3
 CLOSED_CM = 0.1
-PERMISSIVE = {"min_variance_explained": 0.0, "max_held_out_rms_cm": 1e9, "max_appearance_fit_rms_cm": 1e9}
+PERMISSIVE = {
+    "min_variance_explained": 0.0,
+    "max_held_out_rms_cm": 1e9,
+    "max_appearance_fit_rms_cm": 1e9,
+    "max_alignment_offset_px": 1e9,
+    "max_misaligned_images": 1.0,
+    "min_sharpness": 0.0,
+    "max_label_disagreement": 1.0,
+}
 
 
 #: Injected loss (frame ranges of the 250-frame conversation): ``black`` frames; a hand-like

@@ -96,7 +96,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/tracker.json"))
-    parser.add_argument("--speaker", default="demo-a")
+    parser.add_argument("--speaker", default="paper-a")  # the paper's beaded setting
     args = parser.parse_args()
     cv2.setNumThreads(1)
     corpus = ensure_demo_corpus(args.data, args.speaker)

@@ -4,8 +4,8 @@
 2. Starts a zenoh router (``facecodec-router``) and the enrolment service (``facecodec-service``,
    SQLite in ``data/demo-service``, a generated admin key, loopback ports).
 3. Enrols ``demo-a`` and ``demo-b`` over REST, with a progress bar.
-4. Starts a decoder and two encoders (each on the demo camera playing its speaker's
-   ``headmotion`` sequence) in one room, for about 10 s.
+4. Starts a decoder and two encoders (each on the demo camera playing its speaker's bead-free
+   ``conversation`` sequence) in one room, for about 10 s.
 5. Leaves in ``results/demo/``: ``side_by_side.mp4`` (camera input | re-synthesised delegate, one
    row per speaker), ``lips.png`` (lip aperture and width of the delegate against ground truth),
    ``summary.json`` (``frames``, ``rms_cm`` beside the oracle floor, ``latency_ms_p50``/``p99``,
@@ -160,7 +160,7 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
     models: dict[str, Any] = {}
     recorded: dict[str, list[tuple[dict[str, Any], np.ndarray]]] = {}
     for name, corpus in corpora.items():
-        seq = corpus.sequence("headmotion")
+        seq = corpus.sequences[0]  # what the demo camera plays
         encoded = {e["sequence"]: e for e in read_records(out_dir / f"encoder-{name}.jsonl")}
         frames = list(recorded_delegate_frames(rec, name))
         model = None
@@ -274,7 +274,7 @@ def _plot_lips(path: Path, lips: dict[str, dict[str, list[float]]]) -> None:
         ax.plot(t, v["width_true"], "k.--", lw=1, ms=3, label="width, ground truth")
         ax.plot(t, v["width"], "b.--", lw=1, ms=3, label="width, delegate")
         ax.set_title(name)
-        ax.set_xlabel("time in the headmotion sequence (s); one point per decoded frame")
+        ax.set_xlabel("time in the demo camera's sequence (s); one point per decoded frame")
         ax.set_ylabel("cm")
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -385,7 +385,7 @@ def main(argv: list[str] | None = None) -> int:
             for name in SPEAKERS
         ]
         print(
-            f"meeting: two encoders (demo camera, headmotion) and a decoder in room {ROOM!r}, "
+            f"meeting: two encoders (demo camera, bead-free conversation) and a decoder in room {ROOM!r}, "
             f"{args.seconds:g} s ..."
         )
         for proc in encoders:

@@ -39,6 +39,28 @@ def small_demo_corpus_b(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCo
     return generate_demo_corpus(root, config)
 
 
+def _small_product_corpus(tmp_path_factory: pytest.TempPathFactory, name: str) -> EnrolmentCorpus:
+    from dataclasses import replace
+
+    from encoder.demo.generate import DEMO_SPEAKERS
+
+    root = tmp_path_factory.mktemp(name) / "corpus"
+    return generate_demo_corpus(root, replace(DEMO_SPEAKERS[name], n_conversation_frames=12))
+
+
+@pytest.fixture(scope="session")
+def small_product_corpus(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorpus:
+    """``demo-a`` as the product meets people: bead-free, photographic skin, cluttered background,
+    all 55 visemes and a 12-frame ``conversation``."""
+    return _small_product_corpus(tmp_path_factory, "demo-a")
+
+
+@pytest.fixture(scope="session")
+def small_product_corpus_b(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorpus:
+    """``demo-b`` as :func:`small_product_corpus`."""
+    return _small_product_corpus(tmp_path_factory, "demo-b")
+
+
 @pytest.fixture(scope="session")
 def three_demo_delegates(tmp_path_factory: pytest.TempPathFactory):
     """Delegate models (geometry and tex_lin) of three different demo speakers (seeds 0, 1, 2:

@@ -2,14 +2,15 @@
 
 Everything is deterministic from the seed. Two kinds of speaker:
 
-- ``demo-a`` and ``demo-b`` (:data:`DEMO_SPEAKERS`), the *classic* look the paper's experiments
-  were run on: smooth skin, a flat background, beads on the fleshpoints (``beads="paper"``).
-- The seeded *family* (:func:`family_config`): bead-free, a photographic skin
-  (:class:`~encoder.demo.face.SkinLook`: mottling, pores, wrinkles, folds, lip furrows, optional
-  stubble), a skin tone across the published range, light within 30 degrees of frontal and 30 %
-  of the reference intensity, a cluttered background, the camera at 24-32 cm, intensity-dependent
-  sensor noise and JPEG quality 75-92. Its seeds are split (:data:`FAMILY_DEV_SEEDS`,
-  :data:`FAMILY_TEST_SEEDS`): tune only on the development speakers.
+- ``paper-a`` (:data:`DEMO_SPEAKERS`), the *classic* look the paper's experiments were run on:
+  smooth skin, a flat background, beads on the fleshpoints (``beads="paper"``).
+- The seeded *family* (:func:`family_config`) and the meeting's ``demo-a`` and ``demo-b``:
+  bead-free, a photographic skin (:class:`~encoder.demo.face.SkinLook`: mottling, pores,
+  wrinkles, folds, lip furrows, optional stubble), a skin tone across the published range,
+  light within 30 degrees of frontal and 30 % of the reference intensity, a cluttered
+  background, the camera at 24-32 cm, intensity-dependent sensor noise and JPEG quality 75-92.
+  The family's seeds are split (:data:`FAMILY_DEV_SEEDS`, :data:`FAMILY_TEST_SEEDS`): tune
+  only on the development speakers.
 
 A classic corpus holds
 
@@ -453,12 +454,15 @@ def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None
             raise
 
 
-#: The two classic demo speakers of ``make demo``, the paper's experiments and the tests. They
-#: keep the paper's beads until the bead-free tracker (issue 12) lands: the product's la_lin
-#: cannot yet track a bead-free face, and the enrolment gate would refuse it.
+#: The named demo speakers. ``demo-a`` and ``demo-b`` (``make demo``, the meeting benchmarks)
+#: are bead-free with the family's photographic look (seeds 0 and 1, outside the dev/test
+#: split), as people in a meeting are. ``paper-a`` is the classic beaded speaker of the paper's
+#: experiments (``make bench-paper``, ``bench-tracker``, ``bench-geometry``, ``bench-bitrate``),
+#: which keep their settings: ``headmotion`` and ``teleconference`` with the paper's beads.
 DEMO_SPEAKERS: dict[str, DemoConfig] = {
-    "demo-a": DemoConfig(seed=0, speaker_id="demo-a", beads="paper"),
-    "demo-b": DemoConfig(seed=1, speaker_id="demo-b", beads="paper"),
+    "demo-a": DemoConfig(seed=0, speaker_id="demo-a", look="photographic"),
+    "demo-b": DemoConfig(seed=1, speaker_id="demo-b", look="photographic"),
+    "paper-a": DemoConfig(seed=0, speaker_id="paper-a", beads="paper"),
 }
 
 #: The seeded family, split once and frozen with GENERATOR_VERSION 3. Development speakers may
@@ -497,13 +501,19 @@ def demo_config(speaker_id: str) -> DemoConfig:
 
 def ensure_demo_corpus(data_dir: str | os.PathLike[str], speaker_id: str = "demo-a") -> EnrolmentCorpus:
     """The demo corpus of ``speaker_id`` (see :func:`demo_config`) under ``data_dir``, generated
-    unless an up-to-date one (same :data:`GENERATOR_VERSION`) is already there."""
+    unless an up-to-date one (same :data:`GENERATOR_VERSION`, seed, look and beads) is there."""
     config = demo_config(speaker_id)
     root = Path(data_dir) / speaker_id / "corpus"
     if root.exists():
         try:
             corpus = read_corpus(root, check_images=False)
-            if corpus.generator.get("version") == GENERATOR_VERSION:
+            made = corpus.generator
+            if (made.get("version"), made.get("seed"), made.get("look"), made.get("beads")) == (
+                GENERATOR_VERSION,
+                config.seed,
+                config.look,
+                config.beads,
+            ):
                 return corpus
         except CorpusError:
             pass

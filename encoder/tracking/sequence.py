@@ -22,7 +22,14 @@ from numpy.typing import ArrayLike
 
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import TRACKING_LADDER
-from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker, TrackResult, predict_start
+from encoder.tracking.tracker import (
+    CoarseToFineTracker,
+    FaceParameters,
+    LevenbergMarquardtOptions,
+    Tracker,
+    TrackResult,
+    predict_start,
+)
 from proto.artifact import SpeakerModel
 
 __all__ = ["PRODUCT_TRACKER_OPTIONS", "StreamTrackResult", "SequenceTracker", "stream_tracker"]
@@ -34,7 +41,13 @@ __all__ = ["PRODUCT_TRACKER_OPTIONS", "StreamTrackResult", "SequenceTracker", "s
 #: started at the truth slides to a pose 0.6 degrees and 1 mm off where the unweighted cost is
 #: half that at the truth (dev-1002: 0.038 -> 0.133 cm; weighted 0.078); over 120 frames of the 4
 #: development speakers 0.172 -> 0.068 cm mean, p95 0.39 -> 0.12 cm (150 points).
-PRODUCT_TRACKER_OPTIONS: dict[str, Any] = {"weighted": True}
+#: ``lm_options``: LM stops at relative changes of 1e-4 instead of 1e-6: the same accuracy to
+#: 0.0001 cm on the development speakers (150 frames each: 0.0579 cm both) in about two thirds
+#: of the time (17.7 against 27.3 ms per frame, median over the speakers, one run).
+PRODUCT_TRACKER_OPTIONS: dict[str, Any] = {
+    "weighted": True,
+    "lm_options": LevenbergMarquardtOptions(xtol=1e-4, ftol=1e-4),
+}
 
 
 @dataclass(frozen=True, slots=True)

@@ -16,8 +16,8 @@ progress and cancellation come in as callbacks, no I/O here.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -31,6 +31,7 @@ from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from service.modelling.build import build_geometric_model
+from service.modelling.corpus_checks import CorpusChecks, check_corpus
 
 __all__ = [
     "BuildCancelledError",
@@ -42,11 +43,22 @@ __all__ = [
 
 SPEAKER_BUILDER_VERSION = "speaker-1"
 
-#: Documented in docs/service.md. Demo speaker figures for scale: 0.974, 0.038 cm, 0.17 cm.
+#: Documented in docs/service.md. Set on the family's development speakers (bead-free,
+#: ``make bench-speakers --speakers dev``), good corpora against corrupted ones: variance
+#: 0.971-0.974, held-out 0.036-0.040 cm, self-fit 0.046-0.084 cm; image-to-points offset 0 px
+#: for every good corpus, 8-28 px for images shifted 20 px or of another speaker; images whose
+#: own best offset is more than 6 px: 0-0.42 of the images of a good corpus (0.42 for dev-1002,
+#: a far camera), 0.58-1.0 with another speaker's images (the margin is thin); fine detail
+#: 0.54-0.57 against 0.13-0.17 for images blurred by 3 px; label disagreements 0 of 10 against
+#: 7-8 of 10 with shuffled labels.
 QUALITY_THRESHOLDS: dict[str, float] = {
     "min_variance_explained": 0.90,
     "max_held_out_rms_cm": 0.10,
     "max_appearance_fit_rms_cm": 0.25,
+    "max_alignment_offset_px": 6.0,
+    "max_misaligned_images": 0.5,
+    "min_sharpness": 0.30,
+    "max_label_disagreement": 0.30,
 }
 HELD_OUT_FOLDS = 5
 
@@ -87,6 +99,10 @@ class QualityReport:
         la_lin's data term at the known parameters (its confidence reference).
     sequence_oracle_floor_cm
         Oracle floor on each corpus sequence with complete ground truth.
+    checks
+        Whether images, points and labels belong together (:mod:`service.modelling.corpus_checks`).
+    thresholds
+        The thresholds this report was judged against.
     """
 
     parameter_names: tuple[str, ...]
@@ -99,13 +115,56 @@ class QualityReport:
     appearance_training_cost: float
     sequence_oracle_floor_cm: dict[str, float]
     n_visemes: int
+    checks: CorpusChecks | None = None
+    thresholds: Mapping[str, float] = field(default_factory=lambda: dict(QUALITY_THRESHOLDS))
 
     def failures(
-        self, thresholds: dict[str, float] = QUALITY_THRESHOLDS, *, appearance: bool = True
+        self, thresholds: Mapping[str, float] | None = None, *, appearance: bool = True
     ) -> list[str]:
-        """The reasons this report fails ``thresholds`` (empty when it passes); the geometry
-        figures only without ``appearance``."""
+        """The reasons this report fails ``thresholds`` (its own by default; empty when it
+        passes), each naming the likely cause and the remedy; the geometry and corpus checks only
+        without ``appearance``."""
+        thresholds = {**QUALITY_THRESHOLDS, **(self.thresholds if thresholds is None else thresholds)}
         out = []
+        c = self.checks
+        if c is not None and c.alignment_offset_px is not None:
+            dx, dy = c.alignment_offset_px
+            if np.hypot(dx, dy) > thresholds["max_alignment_offset_px"]:
+                out.append(
+                    f"the images do not line up with their points: the lip contour fits the images best "
+                    f"{dx:+.0f} px, {dy:+.0f} px away (at most {thresholds['max_alignment_offset_px']:g} px "
+                    "expected); the images may be shifted or cropped, the camera intrinsics or the poses "
+                    "wrong, or the images of another speaker: check that each image was taken with its "
+                    "points and pose by the calibrated camera"
+                )
+        if (
+            c is not None
+            and c.misaligned_images is not None
+            and (c.misaligned_images > thresholds["max_misaligned_images"])
+        ):
+            out.append(
+                f"the images do not match their points one by one: in {c.misaligned_images:.0%} of them the "
+                f"lip contour fits best somewhere else (at most {thresholds['max_misaligned_images']:.0%} "
+                "expected); the images may be of another speaker or paired with the wrong visemes: check "
+                "that each image shows this speaker in the posture of its own points"
+            )
+        if c is not None and c.sharpness is not None and not c.sharpness >= thresholds["min_sharpness"]:
+            out.append(
+                f"the images are blurred: fine detail around the mouth is {c.sharpness:.2f} of the "
+                f"coarse detail (at least {thresholds['min_sharpness']:g} expected); focus the camera, "
+                "shorten the exposure, or export the images without smoothing or resizing"
+            )
+        if (
+            c is not None
+            and c.labels_checked
+            and (c.label_violations / c.labels_checked > thresholds["max_label_disagreement"])
+        ):
+            out.append(
+                f"the viseme labels disagree with their points: {c.label_violations} of {c.labels_checked} "
+                f"checkable labels (neutral, bilabials, 'a') have the wrong lip aperture, e.g. "
+                f"{', '.join(c.label_examples)}; the labels may be shuffled against the points: check "
+                "that each label is paired with its own points and image"
+            )
         if self.variance_explained < thresholds["min_variance_explained"]:
             out.append(
                 f"the geometric model explains {self.variance_explained:.1%} of the viseme variance, "
@@ -139,7 +198,23 @@ class QualityReport:
             "appearance_training_cost": r(self.appearance_training_cost),
             "sequence_oracle_floor_cm": {k: r(v) for k, v in self.sequence_oracle_floor_cm.items()},
             "n_visemes": self.n_visemes,
-            "thresholds": dict(QUALITY_THRESHOLDS),
+            "corpus_checks": None
+            if self.checks is None
+            else {
+                "alignment_offset_px": None
+                if self.checks.alignment_offset_px is None
+                else list(self.checks.alignment_offset_px),
+                "alignment_contrast": None
+                if self.checks.alignment_contrast is None
+                else r(self.checks.alignment_contrast),
+                "sharpness": None if self.checks.sharpness is None else r(self.checks.sharpness),
+                "label_disagreements": self.checks.label_violations,
+                "labels_checked": self.checks.labels_checked,
+                "misaligned_images": None
+                if self.checks.misaligned_images is None
+                else r(self.checks.misaligned_images),
+            },
+            "thresholds": {**QUALITY_THRESHOLDS, **self.thresholds},
         }
 
 
@@ -164,7 +239,7 @@ def build_speaker_model(
     *,
     progress: Progress | None = None,
     cancelled: Callable[[], bool] | None = None,
-    thresholds: dict[str, float] = QUALITY_THRESHOLDS,
+    thresholds: Mapping[str, float] = QUALITY_THRESHOLDS,
 ) -> tuple[SpeakerModel, QualityReport]:
     """Build the speaker model of an enrolment.
 
@@ -199,6 +274,16 @@ def build_speaker_model(
         if progress is not None:
             progress(stage, fraction)
 
+    step("corpus checks", 0.02)
+    checks = check_corpus(
+        images=images,
+        points=v.points,
+        poses=v.poses,
+        labels=v.labels,
+        intrinsics=corpus.intrinsics,
+        point_groups=corpus.point_groups,
+        feature_points=corpus.feature_points,
+    )
     step("geometry", 0.05)
     model, geometry = build_geometric_model(corpus)
     step("held-out reconstruction", 0.15)
@@ -218,11 +303,14 @@ def build_speaker_model(
             appearance_training_cost=training_cost,
             sequence_oracle_floor_cm=floors,
             n_visemes=len(v.labels),
+            checks=checks,
+            thresholds=dict(thresholds),
         )
 
-    # Fail a bad geometry before spending time on appearance.
+    # Fail a bad geometry or a corpus whose parts do not belong together before spending time on
+    # appearance.
     early = report_with([], float("nan"), {})
-    reasons = early.failures(thresholds, appearance=False)
+    reasons = early.failures(appearance=False)
     if reasons:
         raise BuildQualityError(reasons, early)
     step("appearance: tracking ladder", 0.25)
@@ -258,10 +346,11 @@ def build_speaker_model(
             rms, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
             floors[seq.name] = float(np.mean(rms))
     report = report_with(fit, float(ladder["la_lin"].training_cost), floors)
-    reasons = report.failures(thresholds)
+    reasons = report.failures()
     if reasons:
         raise BuildQualityError(reasons, report)
     step("packaging", 0.95)
+    poses = np.asarray(v.poses)
     slots = {name: app.to_slot() for name, app in ladder.items()}
     slots["tex_lin"] = texture.to_slot()
     metadata = dict(model.metadata)
@@ -269,7 +358,8 @@ def build_speaker_model(
         {
             "builder": SPEAKER_BUILDER_VERSION,
             "quality": report.to_dict(),
-            "neutral_pose": [round(float(x), 9) for x in np.asarray(v.poses).mean(axis=0)],
+            "neutral_pose": [round(float(x), 9) for x in poses.mean(axis=0)],
+            "pose_std": [round(float(x), 9) for x in poses.std(axis=0)],
         }
     )
     return replace(model, appearance=slots, metadata=metadata), report
