@@ -25,7 +25,7 @@ from decoder.artifact_files import load_artifact
 from decoder.models import ModelUnavailableError, fetch_model
 from decoder.transport import zenoh_config
 from encoder.process import EncoderOptions, run_encoder
-from encoder.sources import ResilientSource, open_source
+from encoder.sources import OfflineSource, ResilientSource, open_source
 from proto.artifact import ArtifactError
 from proto.keys import check_name
 
@@ -57,6 +57,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)")
     p.add_argument("--stats-json", action="store_true", help="statistics as JSON lines on stdout")
     p.add_argument("--record", type=Path, help="write one JSON line per frame to this file")
+    p.add_argument(
+        "--offline",
+        action="store_true",
+        help="image folder or video file: every frame exactly once, as fast as possible, then exit 0 "
+        "(score the --record with facecodec-score)",
+    )
     return p
 
 
@@ -109,14 +115,19 @@ def main(argv: list[str] | None = None) -> int:
             except (ValueError, KeyError) as exc:
                 say(f"demo camera: {exc}")
                 return 2
+        source: ResilientSource | OfflineSource
         try:
-            raw_source = open_source(
-                args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_config=generator
-            )
-        except ValueError as exc:
+            if args.offline:
+                source = OfflineSource(args.source, fps=args.fps)
+                source.open()
+            else:
+                raw_source = open_source(
+                    args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_config=generator
+                )
+                source = ResilientSource(raw_source, stop=stop, report=say)
+        except (ValueError, OSError) as exc:
             say(f"source: {exc}")
             return 2
-        source = ResilientSource(raw_source, stop=stop, report=say)
         options = EncoderOptions(
             tenant=args.tenant,
             room=args.room,
@@ -145,7 +156,8 @@ def main(argv: list[str] | None = None) -> int:
         finally:
             source.close()
     say(f"stopped after {stats.total_frames} frames")
-    gave_up = not stop.is_set() and args.duration is None
+    # Offline, the end of the input is the normal end; live, a source that stops has given up.
+    gave_up = not stop.is_set() and args.duration is None and not args.offline
     return 1 if gave_up else 0
 
 

@@ -25,7 +25,7 @@ from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.appearance.training import TRACKING_LADDER
-from encoder.sources import CapturedFrame, ResilientSource, now_us
+from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
 from encoder.tracking.sequence import SequenceTracker, stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
@@ -106,7 +106,7 @@ def run_encoder(
     session: Any,
     *,
     model: SpeakerModel,
-    source: ResilientSource,
+    source: ResilientSource | OfflineSource,
     options: EncoderOptions,
     stop: threading.Event,
     report: Callable[[dict[str, Any]], None],

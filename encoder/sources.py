@@ -40,6 +40,7 @@ __all__ = [
     "LiveDemoCamera",
     "FrameSource",
     "ImageFolderSource",
+    "OfflineSource",
     "ResilientSource",
     "VideoCaptureSource",
     "now_us",
@@ -267,6 +268,65 @@ class VideoCaptureSource:
         if self._capture is not None:
             self._capture.release()
             self._capture = None
+
+
+class OfflineSource:
+    """Every frame of an image folder (sorted by name) or of a video file exactly once, as fast as
+    the consumer takes them: no pacing, no loop, no frame skipped (``--offline``, for scoring a
+    capture against its ground truth). ``read`` returns ``None`` at the end. Capture timestamps
+    are on the nominal timeline ``start + index / fps``, so a stream recorded offline plays at its
+    real speed."""
+
+    def __init__(self, spec: str, *, fps: float) -> None:
+        if not 0 < fps <= 240:
+            raise ValueError(f"fps must be in (0, 240], got {fps}")
+        if re.fullmatch(r"\d+", spec) or "://" in spec:
+            raise ValueError(f"--offline reads an image folder or a video file, not {spec!r}")
+        self.spec, self.fps = spec, fps
+        self.description = f"offline {spec} (every frame once)"
+        self._paths: list[Path] | None = None
+        self._capture: cv2.VideoCapture | None = None
+        self._index = 0
+        self._start_us = 0
+
+    def open(self) -> None:
+        path = Path(self.spec)
+        if path.is_dir():
+            self._paths = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            if not self._paths:
+                raise OSError(f"{path}: no {', '.join(IMAGE_SUFFIXES)} images")
+        elif path.is_file():
+            capture = cv2.VideoCapture(str(path))
+            if not capture.isOpened():
+                capture.release()
+                raise OSError(f"OpenCV cannot open the video {path}")
+            self._capture = capture
+        else:
+            raise OSError(f"{path}: no such folder or file")
+        self._index = 0
+        self._start_us = now_us()
+
+    def read(self) -> CapturedFrame | None:
+        index = self._index
+        if self._paths is not None:
+            if index >= len(self._paths):
+                return None
+            image = load_image(self._paths[index])
+        elif self._capture is not None:
+            ok, bgr = self._capture.read()
+            if not ok or bgr is None:
+                return None
+            image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        else:
+            raise RuntimeError("open() the source first")
+        self._index += 1
+        return CapturedFrame(image, self._start_us + round(index * 1e6 / self.fps), index)
+
+    def close(self) -> None:
+        if self._capture is not None:
+            self._capture.release()
+            self._capture = None
+        self._paths = None
 
 
 class ResilientSource:

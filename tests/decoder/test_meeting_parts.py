@@ -37,13 +37,15 @@ def test_room_keys_are_scoped_by_tenant_and_room_and_refuse_wildcards():
         parse_model_key("facecodec/acme/models/alice/v1")
 
 
-def test_delegate_texture_follows_alpha_and_renders_the_face(small_demo_corpus):
+def test_delegate_texture_follows_alpha_and_renders_the_face(small_product_corpus):
+    from decoder.delegate import BACKGROUND
     from encoder.corpus import load_image
+    from proto.camera import camera_from_head, project_points
     from service.modelling.speaker import build_speaker_model
 
-    corpus = small_demo_corpus
+    corpus = small_product_corpus
     model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
-    seq = corpus.sequence("headmotion")
+    seq = corpus.sequences[0]
     with DelegateRenderer(model) as delegate:
         assert delegate.texture_kind == "tex_lin"
         a0 = np.zeros(model.n_params)
@@ -52,11 +54,20 @@ def test_delegate_texture_follows_alpha_and_renders_the_face(small_demo_corpus):
         t0, t1 = delegate.texture(a0), delegate.texture(a1)
         assert t0.shape == (256, 256, 3) and np.abs(t0.astype(int) - t1).mean() > 0.5
         image = delegate.render(alpha=a0, translation=seq.poses[0, :3], rotation=seq.poses[0, 3:])
-    # The delegate covers the face region of the camera image (skin, not background).
-    camera = load_image(seq.frame_paths[0])
-    face = np.abs(camera.astype(int) - [40, 44, 52]).sum(axis=2) > 60
-    drawn = np.abs(image.astype(int) - [40, 44, 52]).sum(axis=2) > 60
+    # The delegate covers the face of the camera image (the hull of the true points' projection)
+    # with the speaker's colours.
+    uv = project_points(
+        camera_from_head(seq.points[0], translation=seq.poses[0, :3], rotation=seq.poses[0, 3:]),
+        model.intrinsics,
+    )
+    face = np.zeros(image.shape[:2], np.uint8)
+    cv2.fillConvexPoly(face, cv2.convexHull(np.round(uv).astype(np.int32)), 1)
+    face = face.astype(bool)
+    drawn = np.abs(image.astype(int) - np.array(BACKGROUND)).sum(axis=2) > 30
     assert (face & drawn).sum() / face.sum() > 0.8
+    camera = load_image(seq.frame_paths[0])
+    both = face & drawn
+    assert np.abs(camera[both].astype(int) - image[both]).mean() < 25
 
 
 def test_model_cache_verifies_and_drops_corrupt_files(tmp_path):
@@ -142,7 +153,7 @@ def test_live_demo_camera_renders_the_sequence_in_real_time(small_demo_corpus):
 
     seq = small_demo_corpus.sequence("headmotion")
     stop = threading.Event()
-    camera = LiveDemoCamera(seq, config=DEMO_SPEAKERS["demo-a"], fps=25, stop=stop)
+    camera = LiveDemoCamera(seq, config=DEMO_SPEAKERS["paper-a"], fps=25, stop=stop)
     camera.open()
     try:
         frames = [camera.read() for _ in range(4)]
@@ -156,7 +167,7 @@ def test_live_demo_camera_renders_the_sequence_in_real_time(small_demo_corpus):
     recorded = load_image_of(seq, frames[0].index)
     assert np.abs(frames[0].image.astype(int) - recorded).mean() < 12
     with pytest.raises(ValueError, match="latent controls"):
-        LiveDemoCamera(replace(seq, extras={}), config=DEMO_SPEAKERS["demo-a"], stop=stop)
+        LiveDemoCamera(replace(seq, extras={}), config=DEMO_SPEAKERS["paper-a"], stop=stop)
 
 
 def load_image_of(seq, index):

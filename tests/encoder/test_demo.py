@@ -120,7 +120,8 @@ def test_the_family_is_split_bead_free_and_varied(tmp_path):
     )
 
     assert not set(FAMILY_DEV_SEEDS) & set(FAMILY_TEST_SEEDS) and len(FAMILY_TEST_SEEDS) >= 6
-    assert demo_config("test-5201").speaker_id == "test-5201" and demo_config("demo-a").beads == "paper"
+    assert demo_config("test-5201").speaker_id == "test-5201" and demo_config("paper-a").beads == "paper"
+    assert demo_config("demo-a").beads == "none" and demo_config("demo-a").look == "photographic"
     with pytest.raises(ValueError, match="unknown demo speaker 'test-1'"):
         demo_config("test-1")
     with pytest.raises(ValueError, match="neither"):

@@ -36,10 +36,10 @@ def _records(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus, small_demo_corpus_b):
+def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product_corpus_b):
     """Two different speakers (demo-a, demo-b: other meshes and textures) enrolled over REST, their
     encoders on the demo camera, decoders joining early and late."""
-    data = demo_data_dir(tmp_path, small_demo_corpus, small_demo_corpus_b)
+    data = demo_data_dir(tmp_path, small_product_corpus, small_product_corpus_b)
     router = f"tcp/127.0.0.1:{free_port()}"
     http_port = free_port()
     base = f"http://127.0.0.1:{http_port}"
@@ -75,7 +75,7 @@ def test_meeting_end_to_end(procs, tmp_path, small_demo_corpus, small_demo_corpu
         ctype="application/json",
     )
     key = _rest(base, "POST", "/v1/tenants/acme/keys", token=ADMIN_KEY)["key"]
-    for corpus in (small_demo_corpus, small_demo_corpus_b):
+    for corpus in (small_product_corpus, small_product_corpus_b):
         name = corpus.speaker_id
         _rest(
             base,
@@ -229,7 +229,7 @@ def _chromium() -> str | None:
 
 
 def test_live_view_in_headless_chromium_and_the_fap_stream(
-    procs, tmp_path, small_demo_corpus, built_model_file
+    procs, tmp_path, small_product_corpus, built_model_file
 ):
     """Peer-to-peer (no router, no service): an encoder with a local model and FAPs, a decoder whose
     cache holds the model; the live view is opened in a real headless Chromium, and the FAP stream
@@ -243,7 +243,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     model = load_artifact(built_model_file)
     shutil.copyfile(built_model_file, tmp_path / "demo-a.fcmodel")
     ModelCache(tmp_path / "cache").put(model)
-    data = demo_data_dir(tmp_path, small_demo_corpus)
+    data = demo_data_dir(tmp_path, small_product_corpus)
     peer = f"tcp/127.0.0.1:{free_port()}"
     view_port = free_port()
     view = f"http://127.0.0.1:{view_port}/"

@@ -14,9 +14,9 @@ from .helpers import ADMIN_KEY, zip_folder
 
 
 @pytest.fixture(scope="session")
-def enrolment_zip(small_demo_corpus) -> bytes:
-    """The small demo corpus's visemes as an enrolment upload."""
-    return zip_folder(Path(small_demo_corpus.root))
+def enrolment_zip(small_product_corpus) -> bytes:
+    """The small bead-free demo corpus's visemes as an enrolment upload."""
+    return zip_folder(Path(small_product_corpus.root))
 
 
 @dataclass

@@ -191,14 +191,14 @@ def test_cancel_stops_a_build(service, enrolment_zip):
     assert c.get(f"/v1/jobs/{job['id']}", headers=tenant).json()["state"] == "cancelled"
 
 
-def test_a_build_below_the_quality_thresholds_fails_with_the_reason(service, small_demo_corpus, tmp_path):
+def test_a_build_below_the_quality_thresholds_fails_with_the_reason(service, small_product_corpus, tmp_path):
     def scramble(folder, manifest):
         points = np.load(folder / "visemes" / "points.npy")
         rng = np.random.default_rng(0)
         points = points + rng.normal(0, 0.5, points.shape)  # 5 mm of noise on every point
         np.save(folder / "visemes" / "points.npy", points)
 
-    upload = mutated_corpus(small_demo_corpus.root, tmp_path / "noisy", scramble)
+    upload = mutated_corpus(small_product_corpus.root, tmp_path / "noisy", scramble)
     c = service.client
     tenant = service.tenant("acme")
     c.post("/v1/speakers", json={"name": "noisy"}, headers=tenant)
@@ -210,13 +210,13 @@ def test_a_build_below_the_quality_thresholds_fails_with_the_reason(service, sma
     assert c.get("/v1/speakers/noisy/models", headers=tenant).json() == []
 
 
-def test_a_tar_gz_upload_is_accepted(service, small_demo_corpus):
+def test_a_tar_gz_upload_is_accepted(service, small_product_corpus):
     c = service.client
     tenant = service.tenant("acme")
     c.post("/v1/speakers", json={"name": "tarred"}, headers=tenant)
     r = c.post(
         "/v1/speakers/tarred/enrolments",
-        content=tar_folder(small_demo_corpus.root),
+        content=tar_folder(small_product_corpus.root),
         headers={**tenant, "Content-Type": "application/gzip"},
     )
     assert r.status_code == 202, r.text
