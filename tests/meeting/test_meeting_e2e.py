@@ -7,6 +7,7 @@ import json
 import shutil
 import signal
 import subprocess
+import sys
 import tempfile
 import time
 import urllib.request
@@ -393,3 +394,82 @@ def test_play_a_fap_file_onto_a_delegate(procs, tmp_path, shared_dir, built_mode
         str(tmp_path / "none.fap"),
     )
     assert bad.wait(timeout=60) == 2 and "none.fap" in procs.log("play-bad")
+
+
+def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
+    procs, tmp_path, small_product_corpus, built_model_file
+):
+    """What people with capture rigs do: every frame of a folder once (``--offline``), the record
+    scored by ``facecodec-score`` against the corpus sequence's 3D truth."""
+    seq = small_product_corpus.sequence("conversation")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for path in seq.frame_paths:
+        shutil.copyfile(path, frames / Path(path).name)
+    record = tmp_path / "enc.jsonl"
+    encoder = procs.start(
+        "encoder",
+        "encoder.cli",
+        "--tenant",
+        "acme",
+        "--room",
+        "offline",
+        "--speaker",
+        "demo-a",
+        "--mode",
+        "peer",
+        "--listen",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--model-file",
+        str(built_model_file),
+        "--source",
+        str(frames),
+        "--offline",
+        "--record",
+        str(record),
+    )
+    assert encoder.wait(timeout=120) == 0, procs.log("encoder")
+    lines = _records(record)
+    assert [e["source_index"] for e in lines] == list(range(len(seq.frame_paths)))  # each frame once
+    out = tmp_path / "score"
+    scorer = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "encoder.score",
+            "--record",
+            str(record),
+            "--corpus",
+            str(small_product_corpus.root),
+        ]
+        + ["--sequence", "conversation", "--model", str(built_model_file), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert scorer.returncode == 0, scorer.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames_scored"] == len(seq.frame_paths) and summary["frames_missing"] == 0
+    assert summary["ground_truth"] == "all points" and summary["oracle_floor_cm"] < summary["rms_mean_cm"]
+    assert summary["rms_mean_cm"] < 0.15 and summary["rms_mean_cm"] < 0.5 * summary["neutral_baseline_cm"]
+    rows = (out / "frames.csv").read_text().splitlines()
+    assert rows[0].startswith("frame,rms_cm,") and len(rows) == len(seq.frame_paths) + 1
+    assert (out / "plot.png").stat().st_size > 2000
+    # A bad record is refused with the line that is wrong.
+    record.write_text('{"source_index": 0}\n')
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "encoder.score",
+            "--record",
+            str(record),
+            "--corpus",
+            str(small_product_corpus.root),
+        ]
+        + ["--sequence", "conversation", "--model", str(built_model_file), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert bad.returncode == 2 and "enc.jsonl:1: not an encoder record line" in bad.stderr
