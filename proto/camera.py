@@ -40,6 +40,8 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "Intrinsics",
     "camera_from_head",
+    "left_jacobian",
+    "skew_rows",
     "project_points",
     "rotation_matrix",
     "rotation_vector",
@@ -245,3 +247,27 @@ def project_points(points_camera: ArrayLike, intrinsics: Intrinsics) -> FloatArr
             y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y,
         )
     return np.stack([intrinsics.fx * x + intrinsics.cx, intrinsics.fy * y + intrinsics.cy], axis=1)
+
+
+def skew_rows(v: FloatArray) -> FloatArray:
+    """``(n, 3, 3)`` cross-product matrices of ``(n, 3)`` vectors."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def left_jacobian(r: ArrayLike) -> FloatArray:
+    """The left Jacobian ``J_l`` of SO(3) at rotation vector ``r``:
+    ``d/dr (exp([r]x) y) = -[exp([r]x) y]x J_l(r)``."""
+    v = np.asarray(r, dtype=np.float64)
+    theta = float(np.sqrt(v @ v))
+    k = skew_rows(v[None])[0]
+    if theta < 1e-6:
+        series: FloatArray = np.eye(3) + 0.5 * k + (k @ k) / 6.0
+        return series
+    a = (1.0 - np.cos(theta)) / theta**2
+    b = (theta - np.sin(theta)) / theta**3
+    out: FloatArray = np.eye(3) + a * k + b * (k @ k)
+    return out

@@ -22,10 +22,10 @@ from numpy.typing import ArrayLike
 
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import TRACKING_LADDER
+from encoder.tracking.solvers import LevenbergMarquardtOptions
 from encoder.tracking.tracker import (
     CoarseToFineTracker,
     FaceParameters,
-    LevenbergMarquardtOptions,
     Tracker,
     TrackResult,
     predict_start,

@@ -315,3 +315,43 @@ def test_coarse_to_fine_converges_from_far_starts_where_one_scale_does_not(setti
             converged[name] += error < 0.3
     assert converged["c2f"] >= 4, converged
     assert converged["c2f"] > converged["single"], converged
+
+
+def test_a_new_appearance_model_is_one_registered_data_term():
+    """The seam: a data term registered for a new appearance type is tracked by the same tracker
+    and solvers, with no change to them; an unregistered type is refused by name."""
+    from encoder.tracking.terms import Objective, register
+    from tests.factories import random_speaker_model
+
+    class ToyAppearance:  # a stand-in appearance model: it "sees" a known alpha in every image
+        training_cost = 1.0
+
+    target = np.array([0.3, -0.2, 0.1, 0.0, 0.05, -0.1])
+
+    @register(ToyAppearance)
+    class ToyTerm:
+        def __init__(self, model, appearance, **options):
+            self.typical_cost = 1.0
+
+        def frame(self, image, start):
+            def residuals(alpha, t, r):
+                return np.concatenate([alpha - target, t - [0.0, 0.0, 30.0], r])
+
+            def jacobian(alpha, t, r):
+                return np.eye(12)
+
+            return Objective(residuals, jacobian)
+
+    model = random_speaker_model(3)
+    image = np.zeros((model.intrinsics.height, model.intrinsics.width, 3), np.uint8)
+    start = FaceParameters(alpha=np.zeros(6), translation=np.array([0.5, 0.0, 29.0]), rotation=np.zeros(3))
+    for solver in ("lm", "nelder_mead"):
+        result = Tracker(model, ToyAppearance(), solver=solver, prior_weight=0.0).track(image, start=start)
+        np.testing.assert_allclose(result.parameters.alpha, target, atol=2e-3)
+        np.testing.assert_allclose(result.parameters.translation, [0.0, 0.0, 30.0], atol=2e-3)
+
+    class Unknown:
+        training_cost = 1.0
+
+    with pytest.raises(TypeError, match="no tracker data term for Unknown"):
+        Tracker(model, Unknown())

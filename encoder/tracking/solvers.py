@@ -1,0 +1,166 @@
+"""Solvers of the tracker: one class per method, behind :class:`Solver`.
+
+A solver minimises one frame's :class:`Problem` (built by
+:class:`encoder.tracking.tracker.Tracker` from a data term and the priors) and returns the
+answer with its evaluation count. A new solver is one new class here registered in
+:data:`SOLVERS`; the tracker selects it by name.
+
+- ``nelder_mead``: the paper's downhill simplex (``scipy.optimize.minimize``) on ``eps`` in
+  scaled coordinates, its initial simplex centred on the start.
+- ``lm``: Levenberg-Marquardt (``scipy.optimize.least_squares(method="lm")``, MINPACK) on the
+  stacked residuals, with the data term's Jacobian when it has one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+__all__ = [
+    "SOLVERS",
+    "LevenbergMarquardt",
+    "LevenbergMarquardtOptions",
+    "NelderMead",
+    "NelderMeadOptions",
+    "Problem",
+    "Solution",
+    "Solver",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class NelderMeadOptions:
+    """Downhill-simplex settings. Steps (method notes section 6) define the initial simplex and
+    the scaled coordinates in which ``xatol`` applies; ``fatol`` is relative to the appearance
+    model's training cost. The tolerances are 10x looser than the method notes' defaults: on the
+    demo ``headmotion`` sequence (30 frames, tex_lin and la_lin) that cut evaluations by 30 %
+    for the same RMS 3D error (0.058 vs 0.058 cm, 0.194 vs 0.192 cm)."""
+
+    step_alpha_std: float = 0.5
+    step_rotation_rad: float = float(np.radians(2.0))
+    step_translation_cm: float = 0.3
+    xatol: float = 1e-2
+    fatol_relative: float = 1e-3
+    max_evaluations_per_parameter: int = 200
+    adaptive: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class LevenbergMarquardtOptions:
+    """``scipy.optimize.least_squares(method="lm")`` settings for the fast solver."""
+
+    xtol: float = 1e-6
+    ftol: float = 1e-6
+    max_evaluations: int = 60
+
+
+@dataclass(frozen=True, slots=True)
+class Problem:
+    """One frame's minimisation over the fitted parameters ``x`` (``alpha``, or ``[alpha, t, r]``).
+
+    Attributes
+    ----------
+    x_start, scale
+        The start and the typical step of each parameter.
+    eps
+        ``eps(x)``: mean squared data residual plus the priors (the paper's objective).
+    residuals
+        ``residuals(x)``: data residuals stacked with prior residuals, whose sum of squares is
+        ``n_data * eps(x)``.
+    jacobian
+        ``d residuals / d x``, or ``None`` (finite differences).
+    typical_cost
+        The data term at the training answers (the scale of ``eps``).
+    """
+
+    x_start: F64
+    scale: F64
+    eps: Callable[[F64], float]
+    residuals: Callable[[F64], F64]
+    jacobian: Callable[[F64], F64] | None
+    typical_cost: float
+
+
+@dataclass(frozen=True, slots=True)
+class Solution:
+    x: F64
+    n_evaluations: int
+    converged: bool
+
+
+class Solver(Protocol):
+    def solve(self, problem: Problem) -> Solution: ...
+
+
+class NelderMead:
+    def __init__(self, *, nelder_mead: NelderMeadOptions | None = None, **_other: object) -> None:
+        self.options = nelder_mead or NelderMeadOptions()
+
+    def solve(self, problem: Problem) -> Solution:
+        from scipy.optimize import minimize
+
+        opts = self.options
+        n = len(problem.x_start)
+        simplex = np.vstack([np.zeros(n), np.eye(n)])
+        simplex -= simplex.mean(axis=0)  # centroid at the start (the previous frame's answer)
+
+        def scaled(z: F64) -> float:
+            return problem.eps(problem.x_start + problem.scale * z)
+
+        result = minimize(
+            scaled,
+            np.zeros(n),
+            method="Nelder-Mead",
+            options={
+                "initial_simplex": simplex,
+                "xatol": opts.xatol,
+                "fatol": opts.fatol_relative * max(problem.typical_cost, 1e-12),
+                "maxfev": opts.max_evaluations_per_parameter * n,
+                "adaptive": opts.adaptive,
+            },
+        )
+        x = problem.x_start + problem.scale * np.asarray(result.x)
+        return Solution(x=x, n_evaluations=int(result.nfev) + 1, converged=bool(result.success))
+
+
+class LevenbergMarquardt:
+    def __init__(
+        self, *, levenberg_marquardt: LevenbergMarquardtOptions | None = None, **_other: object
+    ) -> None:
+        self.options = levenberg_marquardt or LevenbergMarquardtOptions()
+
+    def solve(self, problem: Problem) -> Solution:
+        from scipy.optimize import least_squares
+
+        opts = self.options
+        jac: Callable[[F64], F64] | str = problem.jacobian if problem.jacobian is not None else "2-point"
+        result = least_squares(
+            problem.residuals,
+            problem.x_start,
+            jac=jac,
+            method="lm",
+            x_scale=problem.scale,
+            xtol=opts.xtol,
+            ftol=opts.ftol,
+            max_nfev=opts.max_evaluations,
+        )
+        njev = int(result.njev or 0) if problem.jacobian is not None else 0
+        return Solution(
+            x=np.asarray(result.x),
+            n_evaluations=int(result.nfev) + njev + 1,
+            converged=bool(result.status > 0),
+        )
+
+
+#: Solver name (``Tracker(solver=...)``) -> class; each takes the options of every solver by
+#: keyword (``nelder_mead=``, ``levenberg_marquardt=``) and keeps its own.
+SOLVERS: dict[str, type[NelderMead] | type[LevenbergMarquardt]] = {
+    "nelder_mead": NelderMead,
+    "lm": LevenbergMarquardt,
+}
