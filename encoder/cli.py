@@ -24,7 +24,7 @@ from typing import Any
 from decoder.artifact_files import load_artifact
 from decoder.models import ModelUnavailableError, fetch_model
 from decoder.transport import zenoh_config
-from encoder.process import EncoderOptions, run_encoder
+from encoder.process import APPEARANCE_SLOTS, EncoderOptions, run_encoder
 from encoder.sources import OfflineSource, ResilientSource, open_source
 from proto.artifact import ArtifactError
 from proto.keys import check_name
@@ -47,7 +47,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--data", type=Path, default=Path("data"), help="demo corpora folder (default data)")
     p.add_argument("--model-file", type=Path, help="a local .fcmodel instead of the service")
-    p.add_argument("--appearance", default="la_lin", help="tracking appearance slot (default la_lin)")
+    p.add_argument(
+        "--appearance",
+        default="la_lin",
+        choices=APPEARANCE_SLOTS,
+        help="tracking appearance (default la_lin; the texture models are about 1 s a frame)",
+    )
     p.add_argument("--fps", type=float, default=25.0)
     p.add_argument("--key-interval", type=float, default=1.0, help="longest time between key frames, s")
     p.add_argument("--faps", action="store_true", help="also carry FAPs and publish the standard FAP stream")

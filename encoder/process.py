@@ -15,7 +15,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -26,8 +26,8 @@ from encoder.appearance.local import LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.appearance.training import TRACKING_LADDER
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
-from encoder.tracking.sequence import SequenceTracker, stream_tracker
-from encoder.tracking.tracker import FaceParameters, Tracker
+from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, SequenceTracker, stream_tracker
+from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from proto.fap import ROTATION_FAPS, TRACKED_FAPS, fap_mapping, faps_from_parameters, quantise_faps
 from proto.fap_file import format_fap_frame
@@ -41,25 +41,42 @@ PARAMS_ENCODING = "application/vnd.facecodec.params"
 FAP_ENCODING = "text/x-mpeg4-fap"
 
 
+#: The appearance slots the encoder tracks with (``--appearance``): the ones the service builds,
+#: and ``tex_cst``, which is ``tex_lin``'s constant part.
+APPEARANCE_SLOTS = ("la_lin", "tex_lin", "tex_cst")
+
+
 def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTracker:
-    """The stream tracker for ``appearance``: la_lin uses the tracking ladder (re-initialisation
-    coarse to fine); any other slot tracks with LM frame to frame, without re-initialisation."""
+    """The stream tracker for ``appearance`` (one of :data:`APPEARANCE_SLOTS`), every slot with the
+    same recovery: when a frame's confidence drops, re-initialise coarse to fine over the la_lin
+    ladder (sigma 12, 6, 3 px), then, for a texture slot, refine with the texture model from
+    there. ``tex_cst`` comes from the model's ``tex_lin`` slot (its ``I0``, ``M_I = 0``) when the
+    model has no slot of its own."""
+    if appearance not in APPEARANCE_SLOTS:
+        raise ValueError(f"--appearance: one of {', '.join(APPEARANCE_SLOTS)}, not {appearance!r}")
     neutral = FaceParameters.from_pose(*neutral_posture(model))
-    if appearance not in model.appearance:
+    missing = [slot for slot in TRACKING_LADDER if slot not in model.appearance]
+    if missing:
         raise ValueError(
-            f"the model has no {appearance!r} appearance (it has {sorted(model.appearance) or 'none'}); "
-            "enrol the speaker with the service to get one"
+            f"the model lacks the tracking slots {missing} (it has {sorted(model.appearance) or 'none'}): "
+            "it was not built by the enrolment service; enrol the speaker again to rebuild it"
         )
-    if appearance == "la_lin" and all(slot in model.appearance for slot in TRACKING_LADDER):
-        ladder = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
+    ladder = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
+    if appearance == "la_lin":
         return stream_tracker(model, ladder, neutral=neutral)
-    slot = model.appearance[appearance]
-    app: LocalAppearance | TextureAppearance = (
-        LocalAppearance.from_slot(slot)
-        if slot.kind.startswith("la")
-        else TextureAppearance.from_slot(slot, triangles=model.triangles)
-    )
-    return SequenceTracker(Tracker(model, app, solver="lm"), neutral=neutral)
+    source = appearance if appearance in model.appearance else "tex_lin"
+    if source not in model.appearance:
+        raise ValueError(f"the model has no {appearance!r} or tex_lin appearance; enrol the speaker again")
+    texture = TextureAppearance.from_slot(model.appearance[source], triangles=model.triangles)
+    if appearance == "tex_cst" and source == "tex_lin":
+        texture = replace(texture, M_I=np.zeros_like(np.asarray(texture.M_I)))
+    fine = Tracker(model, texture, solver="lm")
+    coarse = [Tracker(model, ladder[s], solver="lm", **PRODUCT_TRACKER_OPTIONS) for s in _coarse_to_fine()]
+    return SequenceTracker(fine, neutral=neutral, recovery=CoarseToFineTracker.from_stages([*coarse, fine]))
+
+
+def _coarse_to_fine() -> list[str]:
+    return sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
 
 
 @dataclass(frozen=True, slots=True)

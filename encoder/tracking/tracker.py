@@ -410,6 +410,15 @@ class CoarseToFineTracker:
             raise ValueError("coarse-to-fine needs at least one appearance model")
         self.stages = [Tracker(model, app, **options) for app in appearances]  # type: ignore[arg-type]
 
+    @classmethod
+    def from_stages(cls, stages: list[Tracker]) -> CoarseToFineTracker:
+        """Chain ready-made trackers (e.g. la_lin coarse to fine, then a texture model's)."""
+        if not stages:
+            raise ValueError("coarse-to-fine needs at least one stage")
+        chained = cls.__new__(cls)
+        chained.stages = list(stages)
+        return chained
+
     def track(self, image: ArrayLike, *, start: FaceParameters) -> TrackResult:
         """One frame, coarse to fine; see :meth:`Tracker.track`."""
         total = 0

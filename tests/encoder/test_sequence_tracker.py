@@ -92,3 +92,43 @@ def test_stream_tracker_needs_every_ladder_slot_and_a_sane_threshold(product):
         stream_tracker(model, {k: v for k, v in ladder.items() if k != "la_lin_sigma12"}, neutral=neutral)
     with pytest.raises(ValueError, match="min_confidence"):
         SequenceTracker(Tracker(model, ladder["la_lin"], solver="lm"), neutral=neutral, min_confidence=0.0)
+
+
+@pytest.fixture(scope="module")
+def product_model(small_product_corpus):
+    from service.modelling.speaker import build_speaker_model
+
+    corpus = small_product_corpus
+    model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
+    return corpus, model
+
+
+@pytest.mark.parametrize("appearance", ["tex_lin", "tex_cst"])
+def test_every_appearance_slot_tracks_and_recovers_the_same_way(product_model, appearance):
+    from encoder.process import build_tracker
+
+    corpus, model = product_model
+    assert "tex_cst" not in model.appearance  # derived from tex_lin's constant part
+    seq = corpus.sequence("conversation")
+    tracker = build_tracker(model, appearance)
+    results = []
+    for f in range(5):
+        image = load_image(seq.frame_paths[f])
+        results.append(tracker.track(np.zeros_like(image) if f == 2 else image))
+    assert results[2].reinitialised and results[2].lost and results[2].held is not None
+    errors = [error_of(model, seq, f, r.published) for f, r in enumerate(results)]
+    assert max(errors[f] for f in (0, 1, 3, 4)) < 0.3, errors
+    assert not any(results[f].lost for f in (0, 1, 3, 4))
+
+
+def test_an_unknown_appearance_or_a_model_without_the_ladder_is_refused_by_name(product_model):
+    from dataclasses import replace
+
+    from encoder.process import build_tracker
+
+    _, model = product_model
+    with pytest.raises(ValueError, match="one of la_lin, tex_lin, tex_cst"):
+        build_tracker(model, "la_cst")
+    bare = replace(model, appearance={"tex_lin": model.appearance["tex_lin"]})
+    with pytest.raises(ValueError, match="enrol the speaker again to rebuild it"):
+        build_tracker(bare, "la_lin")

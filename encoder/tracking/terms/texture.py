@@ -61,8 +61,8 @@ class TextureTerm:
             inside = (uv[:, 0] >= 0) & (uv[:, 0] <= w_img - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= h_img - 1)
             weights = layout.sample_weights(uv_vertices) * inside
             total = weights.sum()
-            if total <= 0:
-                return np.full(3, 10.0)
+            if total <= 0:  # the face is out of the image: a large cost, of the usual size for LM
+                return np.full(3 * len(weights), 10.0)
             observed = luminance_normalised(bilinear_sample(smoothed, uv[:, 0], uv[:, 1]))
             synthetic = luminance_normalised(i0 + (mi @ alpha).reshape(-1, 3))
             scale = np.sqrt(weights * (len(weights) / total))[:, None]
