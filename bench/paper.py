@@ -14,8 +14,10 @@ Experiments (written to ``results/paper.json`` and ``results/paper/``):
     excluded) trained on the whole 75-frame sequence, with parameters from the beads only
     (least squares on the marked points); the same sequence is tracked.
 ``product``
-    The product's setting, not in the paper: the four models trained on the enrolment visemes
-    only (all 55) track the unseen ``headmotion`` and ``teleconference`` sequences.
+    The product's setting, not in the paper: a bead-free speaker (``--product-speaker demo-a``,
+    photographic skin), the four models trained on its enrolment visemes only (all 55), tracking
+    the first ``--product-frames`` frames of its unseen ``conversation``. ``--only product``
+    re-runs just this experiment into an existing ``results/paper.json``.
 
 Every error is the RMS 3D error over all model points in the camera frame (cm), next to the
 oracle floor. Timings are per frame from the decoded RGB image to the result, on one thread.
@@ -217,13 +219,8 @@ def run(
     result["visemes"]["neutral_rms_cm"] = round(float(neutral_err.mean()), 4)
     plot_visemes(out_dir / "fig4_visemes.png", per_model, neutral_err, floor_v, labels)
 
-    # -- Fig. 5 and product -------------------------------------------------------------------
-    product_models = {kind: train_kind(kind, np.arange(len(visemes.labels))) for kind in kinds}
-    result["product"] = {}
-    for exp_name, models, seq_names in [
-        ("headmotion", fig4_models, ["headmotion"]),
-        ("product", product_models, ["headmotion", "teleconference"]),
-    ]:
+    # -- Fig. 5 ---------------------------------------------------------------------------------
+    for exp_name, models, seq_names in [("headmotion", fig4_models, ["headmotion"])]:
         runs_by_seq: dict[str, dict[str, dict[str, Any]]] = {}
         floors: dict[str, np.ndarray] = {}
         for seq_name in seq_names:
@@ -241,9 +238,8 @@ def run(
                 )
             tw, ta = true_lips(model, seq)
             plot_sequence(
-                out_dir / f"{'fig5' if exp_name == 'headmotion' else 'product'}_{seq_name}.png",
-                f"{exp_name}: {seq_name} (models trained on "
-                f"{'44' if exp_name == 'headmotion' else 'all 55'} visemes)",
+                out_dir / f"fig5_{seq_name}.png",
+                f"{exp_name}: {seq_name} (models trained on 44 visemes)",
                 runs_by_seq[seq_name],
                 tw,
                 ta,
@@ -311,6 +307,60 @@ def run(
     return result
 
 
+def run_product(
+    corpus: EnrolmentCorpus, out_dir: Path, kinds: tuple[str, ...], max_frames: int | None
+) -> dict[str, Any]:
+    """The product's setting with the paper's method: a bead-free speaker (``demo-a``), the four
+    models trained on all its enrolment visemes, tracking its unseen ``conversation`` with
+    Nelder-Mead warm-started frame to frame from the neutral posture at the mean enrolment pose."""
+    model, _ = build_geometric_model(corpus)
+    visemes = corpus.visemes
+    images = [load_image(p) for p in visemes.image_paths]
+    alpha = known_parameters(model, visemes.points)
+    neutral_alpha = alpha[visemes.labels.index("neutral")]
+    mean_pose = visemes.poses.mean(axis=0)
+    seq = corpus.sequences[0]
+    if max_frames is not None and seq.n_frames > max_frames:
+        seq = CorpusSequence(
+            name=seq.name,
+            fps=seq.fps,
+            frame_paths=seq.frame_paths[:max_frames],
+            points=seq.points[:max_frames],
+            poses=seq.poses[:max_frames],
+            marked_points=seq.marked_points,
+            extras={k: v[:max_frames] for k, v in seq.extras.items()},
+        )
+    floor, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
+    runs = {}
+    for kind in kinds:
+        app = train_on_visemes(
+            kind,
+            model=model,
+            images=images,
+            points=visemes.points,
+            poses=visemes.poses,
+            labels=visemes.labels,
+        )
+        start = FaceParameters.from_pose(neutral_alpha, mean_pose)
+        runs[kind] = track_sequence(model, Tracker(model, app), seq, start)
+        print(f"product/{seq.name} {kind}: {runs[kind]['rms'].mean():.3f} cm", flush=True)
+    tw, ta = true_lips(model, seq)
+    plot_sequence(
+        out_dir / f"product_{seq.name}.png",
+        f"product: {corpus.speaker_id} {seq.name}, bead-free (models trained on all 55 visemes)",
+        runs,
+        tw,
+        ta,
+        floor,
+    )
+    entry: dict[str, Any] = {k: summarise(v["rms"], v["evals"], v["ms"]) for k, v in runs.items()}
+    entry["oracle_floor_rms_cm"] = round(float(floor.mean()), 4)
+    entry["speaker"] = corpus.speaker_id
+    entry["sequence"] = seq.name
+    entry["frames"] = int(seq.n_frames)
+    return entry
+
+
 def markdown_table(result: dict[str, Any]) -> str:
     lines = [
         "| experiment | model | RMS 3D error, mean (cm) | p95 | max | oracle floor "
@@ -341,12 +391,26 @@ def main() -> None:
     parser.add_argument("--speaker", default="paper-a")  # the paper's beaded setting
     parser.add_argument("--models", default=",".join(APPEARANCE_KINDS))
     parser.add_argument("--max-frames", type=int, default=None, help="truncate sequences (quick runs)")
+    parser.add_argument(
+        "--product-speaker", default="demo-a", help="the bead-free speaker of the product setting"
+    )
+    parser.add_argument("--product-frames", type=int, default=100, help="frames of its conversation tracked")
+    parser.add_argument(
+        "--only", choices=("product",), help="run only this experiment, keeping the others of --out"
+    )
     args = parser.parse_args()
     cv2.setNumThreads(1)
     args.figures.mkdir(parents=True, exist_ok=True)
     corpus = ensure_demo_corpus(args.data, args.speaker)
+    kinds = tuple(args.models.split(","))
     t0 = time.perf_counter()
-    result = run(corpus, args.figures, tuple(args.models.split(",")), args.max_frames)
+    result: dict[str, Any] = {}
+    if args.only is None:
+        result = run(corpus, args.figures, kinds, args.max_frames)
+    elif args.out.exists():
+        result = json.loads(args.out.read_text())
+    product_corpus = ensure_demo_corpus(args.data, args.product_speaker)
+    result["product"] = run_product(product_corpus, args.figures, kinds, args.product_frames)
     result["meta"] = {
         "speaker": corpus.speaker_id,
         "threads": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "LP_NUM_THREADS")}
@@ -357,13 +421,15 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     table = markdown_table(result)
-    (args.figures / "table.md").write_text(table)
+    # A partial run (--only) keeps the full table and writes its own rows apart.
+    (args.figures / ("table.md" if args.only is None else f"table_{args.only}.md")).write_text(table)
     (args.figures / "paper.json").write_text(json.dumps(result, indent=2) + "\n")
     print(table)
     summary = ", ".join(
         f"{exp} "
         + "/".join(f"{k} {result[exp][k]['rms_cm']:.3f}" for k in APPEARANCE_KINDS if k in result[exp])
         for exp in ["visemes", "headmotion", "teleconference", "product"]
+        if exp in result
     )
     print(f"paper: RMS 3D error (cm) {summary} -> {args.out}")
 

@@ -154,3 +154,13 @@ def test_the_family_is_split_bead_free_and_varied(tmp_path):
     assert np.degrees(np.abs(poses[:, 3:]).max()) <= 4.0
     assert [s.name for s in corpus.sequences] == ["conversation"]
     assert 24.0 <= rest[2] <= 32.0
+
+
+def test_the_demo_speaker_command_lists_names_and_refuses_unknown_ones(capsys):
+    from encoder.demo.cli import main
+
+    assert main(["--list"]) == 0
+    names = capsys.readouterr().out.split()
+    assert {"demo-a", "demo-b", "paper-a"} <= set(names) and any(n.startswith("test-") for n in names)
+    assert main(["nobody"]) == 2
+    assert "unknown demo speaker 'nobody'" in capsys.readouterr().err
