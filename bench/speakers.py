@@ -46,9 +46,9 @@ import cv2
 import numpy as np
 from _common import track_sequence
 
-from decoder.geometry import neutral_posture
+from decoder.geometry import neutral_posture, shape_from_alpha
 from encoder.appearance.local import LocalAppearance
-from encoder.appearance.training import TRACKING_LADDER, train_tracking_ladder
+from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
 from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
@@ -162,7 +162,24 @@ def truth(model: Any, seq: CorpusSequence) -> dict[str, np.ndarray]:
         ]
     )
     lips = np.array([lip_measures(p, feature_points=model.feature_points) for p in seq.points])
-    return {"floor": floor, "neutral": neutral, "width": lips[:, 0], "aperture": lips[:, 1]}
+    # The lips of the oracle's parameters (least squares over all points): what the linear model
+    # allows, so the floor of the lip figures too.
+    oracle_alpha = known_parameters(model, seq.points)
+    oracle_lips = np.array(
+        [
+            lip_measures(
+                shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=a), feature_points=model.feature_points
+            )
+            for a in oracle_alpha
+        ]
+    )
+    return {
+        "floor": floor,
+        "neutral": neutral,
+        "width": lips[:, 0],
+        "aperture": lips[:, 1],
+        "oracle_aperture": oracle_lips[:, 1],
+    }
 
 
 def score(run: dict[str, Any], gt: dict[str, np.ndarray], *, flagged_by: str) -> dict[str, Any]:
@@ -187,6 +204,9 @@ def score(run: dict[str, Any], gt: dict[str, np.ndarray], *, flagged_by: str) ->
         "neutral_baseline_cm": r(gt["neutral"][:n].mean()),
         "lip_width_rmse_cm": r(np.sqrt(np.mean((width - gt["width"][:n]) ** 2))),
         "lip_aperture_rmse_cm": r(np.sqrt(np.mean((aperture - gt["aperture"][:n]) ** 2))),
+        "lip_aperture_rmse_oracle_cm": r(
+            np.sqrt(np.mean((gt["oracle_aperture"][:n] - gt["aperture"][:n]) ** 2))
+        ),
         "aperture_at_true_closures_cm": r(aperture[closed].mean()) if closed.any() else None,
         "true_closure_frames": int(closed.sum()),
         "lost_frames": int(lost_truth.sum()),
@@ -342,6 +362,7 @@ def main() -> int:
         "oracle_floor_cm",
         "neutral_baseline_cm",
         "lip_aperture_rmse_cm",
+        "lip_aperture_rmse_oracle_cm",
         "unflagged_lost_frames",
         "ms_per_frame_p50",
         "ms_per_frame_p99",
