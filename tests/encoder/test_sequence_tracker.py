@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
 from encoder.corpus import load_image
 from encoder.metrics import tracking_error
@@ -132,3 +133,35 @@ def test_an_unknown_appearance_or_a_model_without_the_ladder_is_refused_by_name(
     bare = replace(model, appearance={"tex_lin": model.appearance["tex_lin"]})
     with pytest.raises(ValueError, match="enrol the speaker again to rebuild it"):
         build_tracker(bare, "la_lin")
+
+
+def test_a_model_enrolled_before_the_bead_free_tracker_still_tracks(product_model):
+    """Models built before issue 12 have a 150-point ladder and no ``pose_std``: the product
+    tracker (weighted residuals) uses them as they are."""
+    from dataclasses import replace
+
+    from encoder.process import build_tracker
+
+    corpus, model = product_model
+    v = corpus.visemes
+    ladder = train_tracking_ladder(
+        model=model,
+        images=[load_image(p) for p in v.image_paths],
+        points=v.points,
+        poses=v.poses,
+        labels=v.labels,
+        n_points=150,
+    )
+    metadata = {k: val for k, val in model.metadata.items() if k != "pose_std"}
+    old = replace(
+        model,
+        appearance={**model.appearance, **{s: a.to_slot() for s, a in ladder.items()}},
+        metadata=metadata,
+    )
+    assert len(LocalAppearance.from_slot(old.appearance["la_lin"]).point_indices) == 150
+    seq = corpus.sequence("conversation")
+    tracker = build_tracker(old, "la_lin")
+    errors = [
+        error_of(old, seq, f, tracker.track(load_image(seq.frame_paths[f])).published) for f in range(6)
+    ]
+    assert max(errors) < 0.2, errors

@@ -473,3 +473,31 @@ def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
         timeout=60,
     )
     assert bad.returncode == 2 and "enc.jsonl:1: not an encoder record line" in bad.stderr
+
+
+def test_the_encoder_starts_without_eye_fapus_unless_faps_are_asked_for(
+    procs, tmp_path, small_product_corpus, built_model_file
+):
+    """A model whose corpus gave no eye FAPUs streams parameters; with --faps the encoder names
+    every missing FAPU and how to provide it."""
+    from dataclasses import replace
+
+    from decoder.artifact_files import load_artifact, save_artifact
+
+    model = load_artifact(built_model_file)
+    bare = save_artifact(tmp_path / "no-fapu.fcmodel", replace(model, fapu_cm={}))
+    seq = small_product_corpus.sequence("conversation")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for path in seq.frame_paths[:3]:
+        shutil.copyfile(path, frames / Path(path).name)
+    common = ["--tenant", "acme", "--room", "fapu", "--speaker", "demo-a", "--mode", "peer"]
+    common += ["--model-file", str(bare), "--source", str(frames), "--offline"]
+    plain = procs.start("plain", "encoder.cli", *common, "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert plain.wait(timeout=120) == 0, procs.log("plain")
+    faps = procs.start("faps", "encoder.cli", *common, "--faps", "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert faps.wait(timeout=120) == 2, procs.log("faps")
+    log = procs.log("faps")
+    for name in ("ES0", "ENS0", "IRISD0"):
+        assert f"fapu_cm.{name}" in log, log
+    assert "enrol again" in log
