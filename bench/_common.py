@@ -20,6 +20,19 @@ from proto.artifact import SpeakerModel
 Corrupt = Callable[[int, NDArray[np.uint8]], NDArray[np.uint8]]
 
 
+def first_frames(seq: CorpusSequence, n: int | None) -> CorpusSequence:
+    """The sequence cut to its first ``n`` frames (all of them for ``None``)."""
+    if n is None or seq.n_frames <= n:
+        return seq
+    return replace(
+        seq,
+        frame_paths=seq.frame_paths[:n],
+        points=seq.points[:n],
+        poses=seq.poses[:n],
+        extras={k: v[:n] for k, v in seq.extras.items()},
+    )
+
+
 def track_sequence(
     model: SpeakerModel,
     tracker: Tracker | CoarseToFineTracker | SequenceTracker,
@@ -66,28 +79,20 @@ def track_sequence(
             evals, flags = result.n_evaluations, (False, False, False)
             fit = result.parameters
         p = result.parameters
-        out["rms"].append(
-            tracking_error(
+
+        def error(q: FaceParameters, f: int = f) -> float:
+            return tracking_error(
                 X0=model.X0,
                 M_X=model.M_X,
-                alpha=p.alpha,
-                translation=p.translation,
-                rotation=p.rotation,
+                alpha=q.alpha,
+                translation=q.translation,
+                rotation=q.rotation,
                 points_head=seq.points[f],
                 pose=seq.poses[f],
             )
-        )
-        out["rms_fit"].append(
-            tracking_error(
-                X0=model.X0,
-                M_X=model.M_X,
-                alpha=fit.alpha,
-                translation=fit.translation,
-                rotation=fit.rotation,
-                points_head=seq.points[f],
-                pose=seq.poses[f],
-            )
-        )
+
+        out["rms"].append(error(p))
+        out["rms_fit"].append(error(fit))
         out["evals"].append(evals)
         out["confidence"].append(result.confidence)
         for key, flag in zip(("reinitialised", "recovered", "lost"), flags, strict=True):

@@ -34,7 +34,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from _common import track_sequence
+from _common import first_frames, track_sequence
 
 from decoder.geometry import shape_from_alpha
 from encoder.appearance.training import (
@@ -175,18 +175,7 @@ def run(
         )
 
     def seq_of(name: str) -> CorpusSequence:
-        seq = corpus.sequence(name)
-        if max_frames is None or seq.n_frames <= max_frames:
-            return seq
-        return CorpusSequence(
-            name=seq.name,
-            fps=seq.fps,
-            frame_paths=seq.frame_paths[:max_frames],
-            points=seq.points[:max_frames],
-            poses=seq.poses[:max_frames],
-            marked_points=seq.marked_points,
-            extras={k: v[:max_frames] for k, v in seq.extras.items()},
-        )
+        return first_frames(corpus.sequence(name), max_frames)
 
     result: dict[str, Any] = {}
     # -- Fig. 4 -------------------------------------------------------------------------------
@@ -319,17 +308,7 @@ def run_product(
     alpha = known_parameters(model, visemes.points)
     neutral_alpha = alpha[visemes.labels.index("neutral")]
     mean_pose = visemes.poses.mean(axis=0)
-    seq = corpus.sequences[0]
-    if max_frames is not None and seq.n_frames > max_frames:
-        seq = CorpusSequence(
-            name=seq.name,
-            fps=seq.fps,
-            frame_paths=seq.frame_paths[:max_frames],
-            points=seq.points[:max_frames],
-            poses=seq.poses[:max_frames],
-            marked_points=seq.marked_points,
-            extras={k: v[:max_frames] for k, v in seq.extras.items()},
-        )
+    seq = first_frames(corpus.sequences[0], max_frames)
     floor, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
     runs = {}
     for kind in kinds:

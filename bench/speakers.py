@@ -37,14 +37,13 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from _common import track_sequence
+from _common import first_frames, track_sequence
 
 from decoder.geometry import neutral_posture, shape_from_alpha
 from encoder.appearance.local import LocalAppearance
@@ -131,16 +130,6 @@ def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float | None:
         return None
     greater = (pos[:, None] > neg[None, :]).sum() + 0.5 * (pos[:, None] == neg[None, :]).sum()
     return float(greater / (len(pos) * len(neg)))
-
-
-def first_frames(seq: CorpusSequence, n: int) -> CorpusSequence:
-    return replace(
-        seq,
-        frame_paths=seq.frame_paths[:n],
-        points=seq.points[:n],
-        poses=seq.poses[:n],
-        extras={k: v[:n] for k, v in seq.extras.items()},
-    )
 
 
 def truth(model: Any, seq: CorpusSequence) -> dict[str, np.ndarray]:

@@ -24,7 +24,13 @@ from proto.artifact import SpeakerModel
 
 F64 = NDArray[np.float64]
 
-__all__ = ["DataTerm", "Objective", "data_term_for", "register"]
+__all__ = ["DataTerm", "Objective", "data_term_for", "frozen", "register"]
+
+
+def frozen(x: F64) -> F64:
+    """``x`` made read-only (a term's precomputed model arrays)."""
+    x.setflags(write=False)
+    return x
 
 
 @dataclass

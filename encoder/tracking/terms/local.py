@@ -16,18 +16,13 @@ from numpy.typing import NDArray
 
 from encoder.appearance.image_ops import GaussianDerivativeFilter, Region, bilinear_sample, rgb_to_paper_ycbcr
 from encoder.appearance.local import LocalAppearance
-from encoder.tracking.terms import Objective, register
+from encoder.tracking.terms import Objective, frozen, register
 from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head, left_jacobian, project_points, rotation_matrix, skew_rows
 
 F64 = NDArray[np.float64]
 
 __all__ = ["LocalAppearanceTerm"]
-
-
-def _frozen(x: F64) -> F64:
-    x.setflags(write=False)
-    return x
 
 
 @register(LocalAppearance)
@@ -57,8 +52,8 @@ class LocalAppearanceTerm:
         # The data term at the training answers: 1 per component when whitened.
         self.typical_cost = 1.0 if weighted else float(appearance.training_cost)
         idx = np.asarray(appearance.point_indices)
-        self._x0 = _frozen(np.asarray(model.X0)[idx].copy())
-        self._mx = _frozen(np.asarray(model.M_X)[idx].copy())
+        self._x0 = frozen(np.asarray(model.X0)[idx].copy())
+        self._mx = frozen(np.asarray(model.M_X)[idx].copy())
         self._filter = GaussianDerivativeFilter(appearance.sigma0)
 
     def frame(self, image: NDArray[np.generic], start: Any) -> Objective:

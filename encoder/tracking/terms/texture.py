@@ -13,18 +13,13 @@ from numpy.typing import NDArray
 
 from encoder.appearance.image_ops import bilinear_sample
 from encoder.appearance.texture import TextureAppearance, luminance_normalised, smooth_for_texture
-from encoder.tracking.terms import Objective, register
+from encoder.tracking.terms import Objective, frozen, register
 from proto.artifact import SpeakerModel
 from proto.camera import project_points, rotation_matrix
 
 F64 = NDArray[np.float64]
 
 __all__ = ["TextureTerm"]
-
-
-def _frozen(x: F64) -> F64:
-    x.setflags(write=False)
-    return x
 
 
 @register(TextureAppearance)
@@ -37,13 +32,13 @@ class TextureTerm:
         self.model, self.appearance = model, appearance
         self.typical_cost = float(appearance.training_cost)
         self._k = model.n_params
-        self._x0 = _frozen(np.asarray(model.X0).copy())
-        self._mx = _frozen(np.asarray(model.M_X).copy())
+        self._x0 = frozen(np.asarray(model.X0).copy())
+        self._mx = frozen(np.asarray(model.M_X).copy())
         # Texture samples are linear in alpha, like the vertices: S = S0 + S_M alpha.
         layout = appearance.layout
-        self._s0 = _frozen(layout.positions(model.X0))
+        self._s0 = frozen(layout.positions(model.X0))
         corners = np.asarray(model.M_X)[layout.triangles[layout.sample_triangle]]  # (m, 3, 3, k)
-        self._sm = _frozen(np.einsum("sc,scxk->sxk", layout.barycentric, corners).reshape(-1, model.n_params))
+        self._sm = frozen(np.einsum("sc,scxk->sxk", layout.barycentric, corners).reshape(-1, model.n_params))
 
     def frame(self, image: NDArray[np.generic], start: Any) -> Objective:
         intrinsics = self.model.intrinsics
