@@ -26,7 +26,12 @@ from encoder.appearance.local import LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.appearance.training import TRACKING_LADDER
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
-from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, SequenceTracker, stream_tracker
+from encoder.tracking.sequence import (
+    PRODUCT_TRACKER_OPTIONS,
+    SequenceTracker,
+    coarse_to_fine_slots,
+    stream_tracker,
+)
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from proto.fap import ROTATION_FAPS, TRACKED_FAPS, fap_mapping, faps_from_parameters, quantise_faps
@@ -71,12 +76,10 @@ def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTr
     if appearance == "tex_cst" and source == "tex_lin":
         texture = replace(texture, M_I=np.zeros_like(np.asarray(texture.M_I)))
     fine = Tracker(model, texture, solver="lm")
-    coarse = [Tracker(model, ladder[s], solver="lm", **PRODUCT_TRACKER_OPTIONS) for s in _coarse_to_fine()]
+    coarse = [
+        Tracker(model, ladder[s], solver="lm", **PRODUCT_TRACKER_OPTIONS) for s in coarse_to_fine_slots()
+    ]
     return SequenceTracker(fine, neutral=neutral, recovery=CoarseToFineTracker.from_stages([*coarse, fine]))
-
-
-def _coarse_to_fine() -> list[str]:
-    return sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
 
 
 @dataclass(frozen=True, slots=True)

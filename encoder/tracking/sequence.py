@@ -32,7 +32,13 @@ from encoder.tracking.tracker import (
 )
 from proto.artifact import SpeakerModel
 
-__all__ = ["PRODUCT_TRACKER_OPTIONS", "StreamTrackResult", "SequenceTracker", "stream_tracker"]
+__all__ = [
+    "PRODUCT_TRACKER_OPTIONS",
+    "StreamTrackResult",
+    "SequenceTracker",
+    "coarse_to_fine_slots",
+    "stream_tracker",
+]
 
 #: How the product's trackers differ from the paper's (each measured on the development speakers
 #: of the family, ``make bench-speakers`` reports the ablation on the test speakers):
@@ -192,6 +198,11 @@ class SequenceTracker:
         )
 
 
+def coarse_to_fine_slots() -> list[str]:
+    """The slots of :data:`TRACKING_LADDER`, coarsest first (the re-initialisation order)."""
+    return sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
+
+
 def stream_tracker(
     model: SpeakerModel,
     ladder: Mapping[str, LocalAppearance],
@@ -209,7 +220,7 @@ def stream_tracker(
     missing = [slot for slot in TRACKING_LADDER if slot not in ladder]
     if missing:
         raise ValueError(f"tracking ladder lacks the appearance slots {missing}")
-    coarse_to_fine = sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
+    coarse_to_fine = coarse_to_fine_slots()
     options = {**PRODUCT_TRACKER_OPTIONS, **tracker_options}
     return SequenceTracker(
         Tracker(model, ladder["la_lin"], solver=solver, **options),
