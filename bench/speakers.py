@@ -394,7 +394,7 @@ def main() -> int:
         "recovery_within_3_frames": all(
             v is not None and v <= 3 for x in losses for v in x["frames_to_recover"].values()
         ),
-        "speed_not_below_before": (mean_over(products, "ms_per_frame_p50") or 0) <= (before_ms or 0) * 1.05,
+        "speed_not_below_before": (mean_over(products, "ms_per_frame_p50") or 0) <= (before_ms or 0),
         "gate_accepts_every_speaker": all(s["enrolment"]["gate_accepts"] for s in speakers.values()),
     }
     result = {
