@@ -123,6 +123,18 @@ def frames_to_recover(rms: np.ndarray, after: int) -> int | None:
     return None
 
 
+def roc_points(confidence: np.ndarray, lost: np.ndarray) -> list[dict[str, float]]:
+    """The ROC of "confidence below the threshold" for lost frames, at a few thresholds (the
+    product's is 0.3): true-positive and false-positive rates."""
+    points = []
+    for threshold in (0.05, 0.1, 0.2, 0.3, 0.5, 0.8, 0.95):
+        flagged = confidence < threshold
+        tpr = float((flagged & lost).sum() / max(lost.sum(), 1))
+        fpr = float((flagged & ~lost).sum() / max((~lost).sum(), 1))
+        points.append({"threshold": threshold, "tpr": round(tpr, 4), "fpr": round(fpr, 4)})
+    return points
+
+
 def roc_auc(scores: np.ndarray, positive: np.ndarray) -> float | None:
     """Area under the ROC curve of ``scores`` (higher = more likely positive), ties counted half."""
     pos, neg = scores[positive], scores[~positive]
@@ -268,6 +280,7 @@ def loss_figures(run: dict[str, Any], clean: dict[str, Any]) -> dict[str, Any]:
         "flag_recall": round(float((lost & flagged).sum() / lost.sum()), 4) if lost.any() else None,
         "flag_precision": round(float((lost & flagged).sum() / flagged.sum()), 4) if flagged.any() else None,
         "confidence_roc_auc": roc_auc(-confidence, lost),
+        "confidence_roc": roc_points(confidence, lost),
         "flagged_fraction_clean": round(float(np.mean(clean["lost"])), 4),
         "frames_to_recover": {name: frames_to_recover(published, r.stop) for name, r in INJECTED.items()},
         "published_rms_in_injected_frames_cm": round(
