@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import secrets
 import shutil
 import threading
@@ -218,6 +219,10 @@ class Store:
         self.database_path = self.data_dir / "facecodec.sqlite3"
         url = database_url or f"sqlite:///{self.database_path}"
         self.is_sqlite = url.startswith("sqlite")
+        if database_url is None:
+            # Owner-only from the start (SQLite gives its journal the database file's mode).
+            os.close(os.open(self.database_path, os.O_CREAT | os.O_RDWR, 0o600))
+            os.chmod(self.database_path, 0o600)
         self.engine: Engine = sa.create_engine(
             url,
             connect_args={"check_same_thread": False, "timeout": 30} if self.is_sqlite else {},

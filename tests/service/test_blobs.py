@@ -41,3 +41,15 @@ def test_incomplete_writes_are_cleaned_and_bad_digests_refused(tmp_path):
         store.path("../../etc/passwd")
     with pytest.raises(FileNotFoundError):
         store.read("0" * 64)
+
+
+def test_the_database_and_the_blobs_are_owner_only(tmp_path):
+    import stat
+
+    from service.store import Store
+
+    store = Store(tmp_path / "data")
+    digest = store.blobs.put_bytes(b"x" * 100)
+    assert stat.S_IMODE(store.database_path.stat().st_mode) == 0o600
+    blob = next(p for p in (tmp_path / "data" / "blobs").rglob("*") if p.is_file() and digest in p.name)
+    assert stat.S_IMODE(blob.stat().st_mode) == 0o600
