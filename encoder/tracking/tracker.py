@@ -25,6 +25,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.tracking.solvers import (
@@ -37,7 +38,6 @@ from encoder.tracking.solvers import (
 from encoder.tracking.terms import Objective, data_term_for
 from proto._arrays import frozen_array
 from proto.artifact import SpeakerModel
-from proto.camera import left_jacobian  # noqa: F401  (re-exported: where it was defined before)
 
 F64 = NDArray[np.float64]
 Appearance = LocalAppearance | TextureAppearance
@@ -149,8 +149,10 @@ class PosePrior:
     """``P(t, r) = weight * sum_j ((pose_j - mean_j) / std_j)^2`` over ``pose = [t, r]``: a
     Gaussian prior on the head pose relative to the camera. Not in the paper. Why: a head-mounted
     camera moves with the head, so the pose stays near the enrolment poses (the family's within
-    4 degrees and 0.5 cm); without it, LM on a bead-free face slides in depth (``t_z`` 1-8 cm
-    towards the camera on enrolment images, issue 12), which the local descriptors hardly see.
+    4 degrees and 0.5 cm); with the paper's unweighted objective LM on a bead-free face slides in
+    depth (``t_z`` 1-8 cm towards the camera on enrolment images, issue 12). Measured: it helps the
+    unweighted objective (dev speakers 0.172 -> 0.150 cm) but not the product's weighted one
+    (test speakers 0.062 against 0.055 cm without it), so the product leaves it off.
 
     ``mean``: the enrolment mean pose (``metadata["neutral_pose"]``); ``std``: the enrolment
     poses' spread (``metadata["pose_std"]``), floored at 0.3 cm and 1.5 degrees so that a camera
@@ -166,9 +168,7 @@ class PosePrior:
 
     @classmethod
     def from_model(cls, model: SpeakerModel, *, weight: float) -> PosePrior:
-        mean = np.asarray(
-            model.metadata.get("neutral_pose", (0.0, -2.0, 28.0, 0.0, 0.0, 0.0)), dtype=np.float64
-        )
+        _, mean = neutral_posture(model)
         spread = np.asarray(
             model.metadata.get("pose_std", (0.3,) * 3 + (np.radians(1.5),) * 3), dtype=np.float64
         )
@@ -234,7 +234,6 @@ class Tracker:
         self.solver = solver
         self.lm_options = lm_options or LevenbergMarquardtOptions()
         self._solver: Solver = SOLVERS[solver](nelder_mead=self.options, levenberg_marquardt=self.lm_options)
-        self.weighted = weighted
         # The data term: one module per kind of appearance model (encoder/tracking/terms/).
         self.term = data_term_for(model, appearance, weighted=weighted, region_margin_px=region_margin_px)
         self._typical_cost = self.term.typical_cost

@@ -164,8 +164,7 @@ def test_bad_image_shape_is_refused(setting, trained):
 
 
 def test_left_jacobian_matches_finite_differences():
-    from encoder.tracking.tracker import left_jacobian
-    from proto.camera import rotation_matrix
+    from proto.camera import left_jacobian, rotation_matrix
 
     rng = np.random.default_rng(4)
     for r in [np.zeros(3), rng.normal(0, 0.3, 3), rng.normal(0, 1.0, 3)]:

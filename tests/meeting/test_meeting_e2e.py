@@ -432,21 +432,10 @@ def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
     lines = _records(record)
     assert [e["source_index"] for e in lines] == list(range(len(seq.frame_paths)))  # each frame once
     out = tmp_path / "score"
-    scorer = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "encoder.score",
-            "--record",
-            str(record),
-            "--corpus",
-            str(small_product_corpus.root),
-        ]
-        + ["--sequence", "conversation", "--model", str(built_model_file), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    command = [sys.executable, "-m", "encoder.score", "--record", str(record), "--corpus"]
+    command += [str(small_product_corpus.root), "--sequence", "conversation"]
+    command += ["--model", str(built_model_file), "--out", str(out)]
+    scorer = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert scorer.returncode == 0, scorer.stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_scored"] == len(seq.frame_paths) and summary["frames_missing"] == 0
@@ -457,21 +446,7 @@ def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
     assert (out / "plot.png").stat().st_size > 2000
     # A bad record is refused with the line that is wrong.
     record.write_text('{"source_index": 0}\n')
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "encoder.score",
-            "--record",
-            str(record),
-            "--corpus",
-            str(small_product_corpus.root),
-        ]
-        + ["--sequence", "conversation", "--model", str(built_model_file), "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    bad = subprocess.run(command, capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "enc.jsonl:1: not an encoder record line" in bad.stderr
 
 
