@@ -29,9 +29,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from encoder.appearance.image_ops import (
+    DESCRIPTOR_FILTERS,
     GaussianDerivativeFilter,
+    PyramidFilter,
     Region,
     bilinear_sample,
+    pyramid_descriptors,
     rgb_to_paper_ycbcr,
 )
 from proto._arrays import frozen_array
@@ -70,6 +73,10 @@ class LocalAppearance:
         ``(n, 8)`` standard deviation of the training residuals.
     training_cost
         Mean squared training residual (the paper's data term at the training answers).
+    descriptor
+        The descriptor filter the model was trained with, one of
+        :data:`~encoder.appearance.image_ops.DESCRIPTOR_FILTERS` (``"gaussian"``, the paper's,
+        for models stored before the filter was recorded).
     """
 
     kind: str
@@ -79,10 +86,15 @@ class LocalAppearance:
     M_D: F64
     residual_std: F64
     training_cost: float
+    descriptor: str = "gaussian"
 
     def __post_init__(self) -> None:
         if self.kind not in ("la_lin", "la_cst"):
             raise ValueError(f"local appearance kind must be la_lin or la_cst, got {self.kind!r}")
+        if self.descriptor not in DESCRIPTOR_FILTERS:
+            raise ValueError(
+                f"local appearance descriptor must be one of {DESCRIPTOR_FILTERS}, got {self.descriptor!r}"
+            )
         n = len(np.asarray(self.point_indices))
         k = np.asarray(self.M_D).shape[-1]
         object.__setattr__(
@@ -111,7 +123,11 @@ class LocalAppearance:
         """The artifact slot form (:class:`proto.artifact.AppearanceModel`)."""
         return AppearanceModel(
             kind=self.kind,
-            params={"sigma0": self.sigma0, "training_cost": self.training_cost},
+            params={
+                "sigma0": self.sigma0,
+                "training_cost": self.training_cost,
+                "descriptor": self.descriptor,
+            },
             arrays={
                 "point_indices": np.asarray(self.point_indices, dtype=np.int64),
                 "d0": self.d0,
@@ -131,6 +147,7 @@ class LocalAppearance:
             M_D=slot.arrays["M_D"],
             residual_std=slot.arrays["residual_std"],
             training_cost=float(slot.params["training_cost"]),
+            descriptor=str(slot.params.get("descriptor", "gaussian")),
         )
 
 
@@ -140,19 +157,25 @@ def sample_descriptors(
     points_camera: ArrayLike,
     intrinsics: Intrinsics,
     sigma0: float,
+    descriptor: str = "gaussian",
     margin: float = 4.0,
 ) -> F64:
-    """Descriptors ``(n, 8)`` of camera-frame points ``(n, 3)`` in one RGB image.
+    """Descriptors ``(n, 8)`` of camera-frame points ``(n, 3)`` in one RGB image, with the
+    ``descriptor`` filter (:data:`~encoder.appearance.image_ops.DESCRIPTOR_FILTERS`).
 
     Filters only the region the points project into (plus the kernel and ``margin`` pixels).
     """
     uv = project_points(points_camera, intrinsics)
-    ycbcr = rgb_to_paper_ycbcr(image_rgb)
-    bank = GaussianDerivativeFilter(sigma0)
     region = Region.around(
         uv, margin=margin + 1.0, image_width=intrinsics.width, image_height=intrinsics.height
     )
-    stack = bank.filter(ycbcr, region)
+    if descriptor == "pyramid":
+        smoothed = PyramidFilter(sigma0).smooth(image_rgb, region)
+        return pyramid_descriptors(smoothed, uv[:, 0], uv[:, 1])
+    if descriptor != "gaussian":
+        raise ValueError(f"descriptor must be one of {DESCRIPTOR_FILTERS}, got {descriptor!r}")
+    bank = GaussianDerivativeFilter(sigma0)
+    stack = bank.filter(rgb_to_paper_ycbcr(image_rgb), region)
     samples = bilinear_sample(stack, uv[:, 0] - region.x0, uv[:, 1] - region.y0)
     return GaussianDerivativeFilter.descriptors(samples)
 
@@ -228,6 +251,7 @@ def train_local_appearance(
     linear: bool = True,
     candidates: Sequence[int] | None = None,
     point_indices: Sequence[int] | None = None,
+    descriptor: str = "gaussian",
 ) -> LocalAppearance:
     """Train ``la_lin`` (``linear=True``) or ``la_cst`` from descriptors of all model points.
 
@@ -247,6 +271,8 @@ def train_local_appearance(
         Points allowed in the selection (e.g. those away from beads).
     point_indices
         Use exactly these points instead of selecting (e.g. ``la_cst`` on ``la_lin``'s points).
+    descriptor
+        The filter the descriptors were computed with (stored with the model).
     """
     d = np.asarray(descriptors, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
@@ -272,6 +298,7 @@ def train_local_appearance(
         M_D=m_d,
         residual_std=residual.std(axis=0),
         training_cost=float((residual**2).mean()),
+        descriptor=descriptor,
     )
 
 
@@ -282,13 +309,17 @@ def descriptors_of_training_images(
     poses: ArrayLike,
     intrinsics: Intrinsics,
     sigma0: float,
+    descriptor: str = "gaussian",
 ) -> F64:
     """Descriptors ``(n_images, n_points, 8)`` of all model points, from model shapes
-    ``(n_images, n_points, 3)`` (head frame) posed with ``poses`` ``(n_images, 6)``."""
+    ``(n_images, n_points, 3)`` (head frame) posed with ``poses`` ``(n_images, 6)``, with the
+    ``descriptor`` filter."""
     shapes = np.asarray(shapes_head, dtype=np.float64)
     pose = np.asarray(poses, dtype=np.float64)
     out = np.empty((len(images), shapes.shape[1], N_DESCRIPTOR))
     for f, image in enumerate(images):
         cam = camera_from_head(shapes[f], translation=pose[f, :3], rotation=pose[f, 3:])
-        out[f] = sample_descriptors(image, points_camera=cam, intrinsics=intrinsics, sigma0=sigma0)
+        out[f] = sample_descriptors(
+            image, points_camera=cam, intrinsics=intrinsics, sigma0=sigma0, descriptor=descriptor
+        )
     return out

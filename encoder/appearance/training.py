@@ -33,6 +33,7 @@ __all__ = [
     "train_on_visemes",
     "train_tracking_ladder",
     "TRACKING_LADDER",
+    "PRODUCT_DESCRIPTOR",
     "PRODUCT_LA_POINTS",
 ]
 
@@ -48,6 +49,10 @@ PRODUCT_LA_POINTS = 250
 # Slot name -> filter scale (px) of the la_lin models the stream tracker uses, fine first; the
 # coarser ones serve coarse-to-fine re-initialisation (method notes 4).
 TRACKING_LADDER = {"la_lin": 3.0, "la_lin_sigma6": 6.0, "la_lin_sigma12": 12.0}
+# The descriptor filter of the tracking ladder (issue 13): the "pyramid" filter
+# (encoder/appearance/image_ops.py), one filter on a 4x-64x smaller plane instead of nine on the
+# full-resolution region. Models enrolled before it carry "gaussian" and still track (slower).
+PRODUCT_DESCRIPTOR = "pyramid"
 
 
 def known_parameters(
@@ -87,6 +92,7 @@ def train_appearance(
     candidates: Sequence[int] | None = None,
     point_indices: Sequence[int] | None = None,
     density_px: float = DEFAULT_TEXTURE_DENSITY_PX,
+    descriptor: str = "gaussian",
 ) -> LocalAppearance | TextureAppearance:
     """Train one of ``la_lin``, ``la_cst``, ``tex_lin``, ``tex_cst``.
 
@@ -107,6 +113,10 @@ def train_appearance(
         ``la_lin``'s selection when ``point_indices`` is not given.
     density_px
         Texture sample spacing at ``p0``, pixels.
+    descriptor
+        Local-appearance descriptor filter
+        (:data:`~encoder.appearance.image_ops.DESCRIPTOR_FILTERS`; the paper's ``"gaussian"`` by
+        default, the product's tracking ladder uses ``"pyramid"``).
     """
     if kind not in APPEARANCE_KINDS:
         raise ValueError(f"unknown appearance model {kind!r}; choose from {APPEARANCE_KINDS}")
@@ -114,7 +124,12 @@ def train_appearance(
     shapes = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=a)
     if kind.startswith("la"):
         descriptors = descriptors_of_training_images(
-            images, shapes_head=shapes, poses=poses, intrinsics=model.intrinsics, sigma0=sigma0
+            images,
+            shapes_head=shapes,
+            poses=poses,
+            intrinsics=model.intrinsics,
+            sigma0=sigma0,
+            descriptor=descriptor,
         )
         chosen = point_indices
         if chosen is None and kind == "la_cst":
@@ -131,6 +146,7 @@ def train_appearance(
             linear=kind == "la_lin",
             candidates=candidates,
             point_indices=chosen,
+            descriptor=descriptor,
         )
     neutral_shape = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=neutral_alpha)
     layout = texture_layout(
@@ -195,9 +211,10 @@ def train_tracking_ladder(
     poses: ArrayLike,
     labels: Sequence[str],
     n_points: int = PRODUCT_LA_POINTS,
+    descriptor: str = PRODUCT_DESCRIPTOR,
 ) -> dict[str, LocalAppearance]:
-    """The la_lin models of :data:`TRACKING_LADDER` trained on the enrolment visemes, one point
-    selection (the fine model's) shared by all scales."""
+    """The la_lin models of :data:`TRACKING_LADDER` trained on the enrolment visemes with the
+    ``descriptor`` filter, one point selection (the fine model's) shared by all scales."""
     fine = train_on_visemes(
         "la_lin",
         model=model,
@@ -207,6 +224,7 @@ def train_tracking_ladder(
         labels=labels,
         n_points=n_points,
         sigma0=TRACKING_LADDER["la_lin"],
+        descriptor=descriptor,
     )
     assert isinstance(fine, LocalAppearance)
     ladder = {"la_lin": fine}
@@ -222,6 +240,7 @@ def train_tracking_ladder(
             labels=labels,
             point_indices=list(np.asarray(fine.point_indices)),
             sigma0=sigma,
+            descriptor=descriptor,
         )
         assert isinstance(coarse, LocalAppearance)
         ladder[slot] = coarse

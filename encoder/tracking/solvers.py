@@ -7,8 +7,11 @@ answer with its evaluation count. A new solver is one new class here registered 
 
 - ``nelder_mead``: the paper's downhill simplex (``scipy.optimize.minimize``) on ``eps`` in
   scaled coordinates, its initial simplex centred on the start.
-- ``lm``: Levenberg-Marquardt (``scipy.optimize.least_squares(method="lm")``, MINPACK) on the
-  stacked residuals, with the data term's Jacobian when it has one.
+- ``lm``: Levenberg-Marquardt on the stacked residuals. With the data term's analytic Jacobian
+  it solves the damped normal equations ``(J^T J + lambda diag(J^T J)) dx = -J^T r`` itself (12
+  unknowns: a 12x12 system per step, where MINPACK's QR of the full Jacobian and its copies cost
+  about 1 ms a frame, a quarter of the product tracker's time, issue 13); without one (texture)
+  it is MINPACK's ``lmdif`` with finite differences (``scipy.optimize.least_squares``).
 """
 
 from __future__ import annotations
@@ -53,7 +56,9 @@ class NelderMeadOptions:
 
 @dataclass(frozen=True, slots=True)
 class LevenbergMarquardtOptions:
-    """``scipy.optimize.least_squares(method="lm")`` settings for the fast solver."""
+    """Levenberg-Marquardt settings (MINPACK's meaning): stop when the scaled step is below
+    ``xtol`` relative to the scaled parameters, or the cost's relative decrease below ``ftol``,
+    or after ``max_evaluations`` residual plus Jacobian evaluations."""
 
     xtol: float = 1e-6
     ftol: float = 1e-6
@@ -136,26 +141,68 @@ class LevenbergMarquardt:
         self.options = levenberg_marquardt or LevenbergMarquardtOptions()
 
     def solve(self, problem: Problem) -> Solution:
+        if problem.jacobian is not None:
+            return self._solve_normal_equations(problem, problem.jacobian)
         from scipy.optimize import least_squares
 
         opts = self.options
-        jac: Callable[[F64], F64] | str = problem.jacobian if problem.jacobian is not None else "2-point"
         result = least_squares(
             problem.residuals,
             problem.x_start,
-            jac=jac,
+            jac="2-point",
             method="lm",
             x_scale=problem.scale,
             xtol=opts.xtol,
             ftol=opts.ftol,
             max_nfev=opts.max_evaluations,
         )
-        njev = int(result.njev or 0) if problem.jacobian is not None else 0
         return Solution(
-            x=np.asarray(result.x),
-            n_evaluations=int(result.nfev) + njev + 1,
-            converged=bool(result.status > 0),
+            x=np.asarray(result.x), n_evaluations=int(result.nfev) + 1, converged=bool(result.status > 0)
         )
+
+    def _solve_normal_equations(self, problem: Problem, jacobian: Callable[[F64], F64]) -> Solution:
+        """LM with Marquardt's scaling on the normal equations (Nocedal and Wright 10.3): the
+        damping ``lambda`` falls by 3 after an accepted step and grows by 10 after a rejected
+        one. Counts one evaluation per residual and per Jacobian call."""
+        opts = self.options
+        x = np.array(problem.x_start, dtype=np.float64)
+        scale = np.asarray(problem.scale, dtype=np.float64)
+        r = problem.residuals(x)
+        cost = float(r @ r)
+        j = jacobian(x)
+        evaluations, damping, converged = 2, 1e-3, False
+        while evaluations < opts.max_evaluations and not converged:
+            a, g = j.T @ j, j.T @ r
+            diag = np.maximum(np.diag(a), 1e-12 * max(float(np.max(np.diag(a))), 1e-300))
+            accepted = False
+            while evaluations < opts.max_evaluations:
+                try:
+                    step = np.linalg.solve(a + damping * np.diag(diag), -g)
+                except np.linalg.LinAlgError:
+                    damping *= 10.0
+                    continue
+                x_new = x + step
+                r_new = problem.residuals(x_new)
+                evaluations += 1
+                cost_new = float(r_new @ r_new)
+                if np.isfinite(cost_new) and cost_new <= cost:
+                    small_step = np.linalg.norm(step / scale) <= opts.xtol * (
+                        opts.xtol + np.linalg.norm(x_new / scale)
+                    )
+                    small_gain = cost - cost_new <= opts.ftol * cost
+                    x, r, cost = x_new, r_new, cost_new
+                    damping = max(damping / 3.0, 1e-9)
+                    accepted, converged = True, bool(small_step or small_gain)
+                    break
+                damping *= 10.0
+                if damping > 1e9:
+                    converged = True  # no step along the gradient lowers the cost: a minimum
+                    break
+            if not accepted or converged or evaluations >= opts.max_evaluations:
+                break
+            j = jacobian(x)
+            evaluations += 1
+        return Solution(x=x, n_evaluations=evaluations, converged=converged)
 
 
 #: Solver name (``Tracker(solver=...)``) -> class; each takes the options of every solver by

@@ -5,6 +5,11 @@ appearance model's ``d0 + M_D alpha``, with the analytic Jacobian (method notes 
 With ``weighted`` the residuals are divided by their training standard deviation per point and
 component (Gaussian maximum likelihood; method notes section 3); the product's trackers use it
 (:data:`encoder.tracking.sequence.PRODUCT_TRACKER_OPTIONS`).
+
+The frame is filtered with the descriptor filter the model was trained with
+(``appearance.descriptor``): the paper's ``"gaussian"`` stack, sampled with numpy below, or the
+product's ``"pyramid"`` planes, evaluated by the compiled kernel
+:func:`encoder.tracking.kernels.local_appearance_residuals` (the same mathematics in one pass).
 """
 
 from __future__ import annotations
@@ -14,8 +19,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from encoder.appearance.image_ops import GaussianDerivativeFilter, Region, bilinear_sample, rgb_to_paper_ycbcr
+from encoder.appearance.image_ops import (
+    GaussianDerivativeFilter,
+    PyramidFilter,
+    Region,
+    bilinear_sample,
+    rgb_to_paper_ycbcr,
+)
 from encoder.appearance.local import LocalAppearance
+from encoder.tracking.kernels import local_appearance_residuals
 from encoder.tracking.terms import Objective, frozen, register
 from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head, left_jacobian, project_points, rotation_matrix, skew_rows
@@ -54,22 +66,77 @@ class LocalAppearanceTerm:
         idx = np.asarray(appearance.point_indices)
         self._x0 = frozen(np.asarray(model.X0)[idx].copy())
         self._mx = frozen(np.asarray(model.M_X)[idx].copy())
+        self._pyramid = PyramidFilter(appearance.sigma0) if appearance.descriptor == "pyramid" else None
         self._filter = GaussianDerivativeFilter(appearance.sigma0)
+        std = np.maximum(np.asarray(appearance.residual_std), 1e-6)
+        self._inv_std = frozen(1.0 / std if weighted else np.ones_like(std))
+        self._d0 = frozen(np.ascontiguousarray(appearance.d0, dtype=np.float64))
+        self._md = frozen(np.ascontiguousarray(appearance.M_D, dtype=np.float64))
+        k = model.intrinsics
+        self._camera = frozen(np.array([k.fx, k.fy, k.cx, k.cy, *k.distortion], dtype=np.float64))
 
     def frame(self, image: NDArray[np.generic], start: Any) -> Objective:
         intrinsics = self.model.intrinsics
-        app = self.appearance
         shape = self._x0 + self._mx @ start.alpha
         uv = project_points(
             camera_from_head(shape, translation=start.translation, rotation=start.rotation),
             intrinsics,
         )
+        radius = self._filter.radius if self._pyramid is None else self._pyramid.padding
         region = Region.around(
             uv,
-            margin=self.region_margin_px + self._filter.radius,
+            margin=self.region_margin_px + radius,
             image_width=intrinsics.width,
             image_height=intrinsics.height,
         )
+        if self._pyramid is not None:
+            return self._pyramid_objective(image, region)
+        return self._gaussian_objective(image, region)
+
+    def _pyramid_objective(self, image: NDArray[np.generic], region: Region) -> Objective:
+        assert self._pyramid is not None
+        smoothed = self._pyramid.smooth(image, region)
+        plane, camera = smoothed.plane, self._camera
+        x0, mx, d0, md, inv_std = self._x0, self._mx, self._d0, self._md, self._inv_std
+        n_rows, n_cols = 8 * len(x0), mx.shape[2] + 6
+        no_jacobian = np.empty((0, 0))
+
+        def kernel(alpha: F64, t: F64, r: F64, jacobian: F64, with_jacobian: bool) -> F64:
+            residuals = np.empty(n_rows)
+            local_appearance_residuals(
+                plane,
+                smoothed.x0,
+                smoothed.y0,
+                float(smoothed.scale),
+                smoothed.sigma,
+                x0,
+                mx,
+                d0,
+                md,
+                inv_std,
+                np.ascontiguousarray(alpha, dtype=np.float64),
+                np.ascontiguousarray(t, dtype=np.float64),
+                np.ascontiguousarray(r, dtype=np.float64),
+                camera,
+                residuals,
+                jacobian,
+                with_jacobian,
+            )
+            return residuals
+
+        def pyramid_residuals(alpha: F64, t: F64, r: F64) -> F64:
+            return kernel(alpha, t, r, no_jacobian, False)
+
+        def pyramid_jacobian(alpha: F64, t: F64, r: F64) -> F64:
+            jacobian = np.empty((n_rows, n_cols))
+            kernel(alpha, t, r, jacobian, True)
+            return jacobian
+
+        return Objective(pyramid_residuals, pyramid_jacobian)
+
+    def _gaussian_objective(self, image: NDArray[np.generic], region: Region) -> Objective:
+        intrinsics = self.model.intrinsics
+        app = self.appearance
         # The float32 9-channel stack is sampled as is; the 8 descriptor components are
         # selected from the samples (converting the whole region first cost 5 ms a frame).
         stack = self._filter.filter(rgb_to_paper_ycbcr(image), region)
