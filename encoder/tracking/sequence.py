@@ -4,11 +4,15 @@
 state a live stream needs: the last two answers (for the damped constant-velocity start, which
 uses past answers only and so adds no latency) and the last *good* answer (confidence at or above
 ``min_confidence``). When a frame's confidence falls below that threshold the tracker
-re-initialises within the same frame: coarse-to-fine from several starts (the last good answer,
-the neutral posture at the last good pose, the neutral posture at the enrolment's mean pose) and
-keeps the one with the lowest data term. The per-frame :class:`StreamTrackResult` says whether it
-re-initialised, whether that recovered the face, and whether the face is lost; while it is lost
-the next frame starts again from the last good answer, never from the lost one.
+re-initialises: coarse-to-fine from the starts (the last good answer, the neutral posture at the
+last good pose, the neutral posture at the enrolment's mean pose) and keeps the one with the
+lowest data term. The search is spread over frames (``recovery_starts_per_frame``, 1 in the
+product): each frame tries the next start in turn, so that no frame costs more than one
+coarse-to-fine fit on top of the ordinary one, and all starts have been tried within 3 frames;
+while the face is lost the ordinary fit is skipped (recovery start 1 is the same start,
+coarse to fine) and the frame is published held. The per-frame :class:`StreamTrackResult` says
+whether it re-initialised, whether that recovered the face, and whether the face is lost; while
+it is lost the next frame starts again from the last good answer, never from the lost one.
 """
 
 from __future__ import annotations
@@ -54,6 +58,14 @@ PRODUCT_TRACKER_OPTIONS: dict[str, Any] = {
     "weighted": True,
     "lm_options": LevenbergMarquardtOptions(xtol=1e-4, ftol=1e-4),
 }
+
+#: The LM settings of each coarse-to-fine re-initialisation stage: a bounded budget of 15
+#: evaluations, so that a recovery start costs at most 3 x 15 (issue 13: the frame's p99 within
+#: 10 ms); the next frame's ordinary fit refines what a recovered frame's last stage left.
+#: Measured on the 4 development speakers with injected loss: 20 evaluations at tolerance 1e-3
+#: p99 9.0-13.7 ms, 15 at 1e-4 7.0-8.0 ms, recovery 0 frames and the same RMS (to 0.0001 cm)
+#: both ways, against 60 unbounded evaluations: p99 14-20 ms.
+RECOVERY_LM_OPTIONS = LevenbergMarquardtOptions(xtol=1e-4, ftol=1e-4, max_evaluations=15)
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +129,9 @@ class SequenceTracker:
         Start each frame from the damped constant-velocity prediction instead of the previous answer.
     damping
         Of the prediction (see :func:`predict_start`).
+    recovery_starts_per_frame
+        Re-initialisation starts tried per frame (the next ones on the following frames);
+        ``None`` tries them all in the frame that lost the face.
     """
 
     def __init__(
@@ -128,9 +143,13 @@ class SequenceTracker:
         min_confidence: float = 0.3,
         predict: bool = True,
         damping: float = 0.5,
+        recovery_starts_per_frame: int | None = 1,
     ) -> None:
         if not 0.0 < min_confidence <= 1.0:
             raise ValueError(f"min_confidence must be in (0, 1], got {min_confidence}")
+        if recovery_starts_per_frame is not None and recovery_starts_per_frame < 1:
+            raise ValueError(f"recovery_starts_per_frame must be at least 1, got {recovery_starts_per_frame}")
+        self.recovery_starts_per_frame = recovery_starts_per_frame
         self.tracker = tracker
         self.recovery = recovery
         self.neutral = neutral
@@ -144,6 +163,8 @@ class SequenceTracker:
         self._previous: FaceParameters | None = None
         self._before: FaceParameters | None = None
         self._last_good: FaceParameters | None = None
+        self._recovering = False  # the last frame was lost: go on with the recovery starts
+        self._next_start = 0
 
     def _start(self) -> FaceParameters:
         if self._previous is None:
@@ -168,26 +189,42 @@ class SequenceTracker:
     def track(self, image: ArrayLike) -> StreamTrackResult:
         """Track the next frame of the stream (RGB ``(height, width, 3)``)."""
         frame = np.asarray(image)
-        result = self.tracker.track(frame, start=self._start())
-        evaluations = result.n_evaluations
+        result: TrackResult | None = None
+        evaluations = 0
+        spread = self.recovery_starts_per_frame is not None
+        if not (self._recovering and self.recovery is not None):
+            result = self.tracker.track(frame, start=self._start())
+            evaluations = result.n_evaluations
         reinitialised = recovered = False
-        if result.confidence < self.min_confidence and self.recovery is not None:
+        # Spread: the frame whose ordinary fit failed is published held, and the starts are
+        # tried from the next frame on (so that no frame pays for both).
+        failed_now = result is not None and result.confidence < self.min_confidence
+        if self.recovery is not None and (result is None or (failed_now and not spread)):
             reinitialised = True
-            for start in self._recovery_starts():
+            starts = self._recovery_starts()
+            budget = self.recovery_starts_per_frame
+            if budget is None:
+                budget, self._next_start = len(starts), 0
+            for _ in range(budget):
+                start = starts[self._next_start % len(starts)]
+                self._next_start += 1
                 candidate = self.recovery.track(frame, start=start)
                 evaluations += candidate.n_evaluations
-                if candidate.data_cost < result.data_cost:
+                if result is None or candidate.data_cost < result.data_cost:
                     result = candidate
                 if candidate.confidence >= self.min_confidence:
                     break  # good enough: spend no more of the frame's budget
-            recovered = result.confidence >= self.min_confidence
+            recovered = result is not None and result.confidence >= self.min_confidence
+        assert result is not None
         lost = result.confidence < self.min_confidence
         if lost:
             # Do not extrapolate from a lost answer: the next frame starts from the last good one.
             self._previous = self._before = None
+            self._recovering = True
         else:
             self._before, self._previous = self._previous, result.parameters
             self._last_good = result.parameters
+            self._recovering, self._next_start = False, 0
         return StreamTrackResult(
             result=result,
             reinitialised=reinitialised,
@@ -225,7 +262,12 @@ def stream_tracker(
     return SequenceTracker(
         Tracker(model, ladder["la_lin"], solver=solver, **options),
         neutral=neutral,
-        recovery=CoarseToFineTracker(model, [ladder[s] for s in coarse_to_fine], solver=solver, **options),
+        recovery=CoarseToFineTracker(
+            model,
+            [ladder[s] for s in coarse_to_fine],
+            solver=solver,
+            **{**options, "lm_options": RECOVERY_LM_OPTIONS},
+        ),
         min_confidence=min_confidence,
         predict=predict,
     )

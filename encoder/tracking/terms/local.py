@@ -74,6 +74,32 @@ class LocalAppearanceTerm:
         self._md = frozen(np.ascontiguousarray(appearance.M_D, dtype=np.float64))
         k = model.intrinsics
         self._camera = frozen(np.array([k.fx, k.fy, k.cx, k.cy, *k.distortion], dtype=np.float64))
+        if self._pyramid is not None:
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run the kernel once with this term's argument types, so that loading (or, on a new
+        machine, compiling) it happens here and not in the first frame (340 ms measured)."""
+        n_params = self._mx.shape[2]
+        local_appearance_residuals(
+            np.zeros((4, 4, 3), dtype=np.float32),
+            0.0,
+            0.0,
+            1.0,
+            1.0,
+            self._x0,
+            self._mx,
+            self._d0,
+            self._md,
+            self._inv_std,
+            np.zeros(n_params),
+            np.array([0.0, 0.0, 50.0]),
+            np.zeros(3),
+            self._camera,
+            np.empty(8 * len(self._x0)),
+            np.empty((8 * len(self._x0), n_params + 6)),
+            True,
+        )
 
     def frame(self, image: NDArray[np.generic], start: Any) -> Objective:
         intrinsics = self.model.intrinsics
