@@ -396,6 +396,11 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
                 str(tmp / "encoder-tracked.jsonl"),
             ],
         )
+        # The encoder's CPU at 25 fps, over the run after its start-up (enrolment loading, warm-up).
+        time.sleep(5.0)
+        c0, t0 = cpu_seconds(encoder.pid), time.monotonic()
+        time.sleep(max(seconds - 8.0, 1.0))
+        encoder_cpu = (cpu_seconds(encoder.pid) - c0) / (time.monotonic() - t0)
         encoder.wait(timeout=seconds + 60)
         time.sleep(0.5)
         run.stop(decoder)
@@ -434,7 +439,11 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
         "transport_ms_p50": p(transport, 50),
         "transport_ms_p99": p(transport, 99),
         "decode_and_render_ms_p50": p(decoding, 50),
+        "decode_and_render_ms_p99": p(decoding, 99),
+        "tracking_and_encoding_ms_p99": p(tracking, 99),
         "encoder_fps": round(len(sent) / seconds, 2),
+        "encoder_cpu_cores": round(encoder_cpu, 3),
+        "seconds": seconds,
     }
 
 
@@ -509,8 +518,9 @@ def main() -> int:
         result["replayed_models"] = list(DEMO_SPEAKERS)
         result["render"] = render_throughput(*sources[0])
         print(f"render: {result['render']}", flush=True)
+        # Glass to glass over at least 60 s of the recorded demo camera (issue 13).
         result["one_speaker_tracked"] = tracked_run(
-            tmp, data=args.data, model_file=sources[0][0], cache=cache, seconds=10
+            tmp, data=args.data, model_file=sources[0][0], cache=cache, seconds=60
         )
         print(f"one speaker with tracking: {result['one_speaker_tracked']}", flush=True)
         result["replayed"] = {}
@@ -525,6 +535,12 @@ def main() -> int:
             "measured": result["one_speaker_tracked"]["latency_ms_p99"],
         },
         "frames_lost_16_speakers": {"target": 0, "measured": result["replayed"]["16"]["frames_lost"]},
+        "decoder_fps_16_speakers": {"target": 16 * 24.5, "measured": result["replayed"]["16"]["decoder_fps"]},
+        "latency_p99_ms_16_speakers": {"target": 50, "measured": result["replayed"]["16"]["latency_ms_p99"]},
+        "encoder_cpu_cores_one_speaker": {
+            "target": 0.15,
+            "measured": result["one_speaker_tracked"]["encoder_cpu_cores"],
+        },
         "delegate_frames_per_s": {"target": 100, "measured": result["render"]["delegate_frames_per_s"]},
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

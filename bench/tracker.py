@@ -1,36 +1,32 @@
-"""`make bench-tracker`: speed, accuracy and robustness of the real-time tracker ->
-results/tracker.json.
+"""`make bench-tracker`: the product tracker's speed on speakers nobody tuned on ->
+results/tracker.json (issue 13).
 
-la_lin is trained on the enrolment visemes (the product setting: 150 points, plus sigma 6 and
-12 px models for re-initialisation) and tracks ``teleconference`` and ``headmotion`` in one
-process on one thread (the Makefile sets ``OMP_NUM_THREADS=1`` etc.; OpenCV is set to one thread
-here). Solvers on the same objective:
+The speakers are the family's bead-free test speakers (``FAMILY_TEST_SEEDS``; ``--speakers dev``
+for the development ones), each enrolled as the service does (``build_speaker_model``), then the
+250-frame ``conversation`` tracked by the encoder's stream tracker
+(``encoder.process.build_tracker(model, "la_lin")``) on one thread, every frame, with the injected
+loss of ``bench/speakers.py`` (black frames, a hand over the mouth, the head leaving the frame,
+frames of another speaker): re-initialisations are in the figures.
 
-- ``nelder_mead``: the paper's downhill simplex, each frame warm-started from the previous
-  answer, no re-initialisation (it would cost seconds per frame);
-- ``lm``: the product's stream tracker (:func:`encoder.tracking.sequence.stream_tracker`):
-  Levenberg-Marquardt with the analytic Jacobian, damped constant-velocity start, coarse-to-fine
-  multi-start re-initialisation when the confidence drops.
-
-Per solver and sequence: fps and ms per frame (p50, p99) from the decoded RGB frame to the result
-(colour conversion and filtering included), evaluations per frame (function + Jacobian; frames
-that needed re-initialisation counted apart), RMS 3D error (mean, max) and the frames it
-re-initialised and recovered. Apart: the per-frame cost of colour conversion and filtering alone,
-and a cProfile of the LM tracker, so that the limit is visible.
-
-Robustness: (1) convergence rate from starts perturbed by 1.5 std in alpha, 5 degrees and 8 mm
-(single scale vs coarse-to-fine); (2) a tracking loss injected into ``headmotion`` (black frames,
-then a heavily occluded stretch): frames until the error is back under 0.3 cm after each.
+Per speaker and pooled over all frames of all speakers: ms per frame p50 / p99 / max from the
+decoded RGB frame to the result (colour conversion and filtering included; decoding the stored
+PNG is timed apart), fps, evaluations per frame, mean / p95 RMS 3D error over the frames outside
+the injected loss beside the oracle floor and beside the figure the product reached before issue
+13 (``bench-speakers`` at commit 8302afc), unflagged lost frames, frames to recover after each
+injected loss. When ``mediapipe`` is installed (``make mediapipe``), MediaPipe FaceMesh (video
+mode, 468 landmarks) on the same frames in the same run, and the ratio of the two p50 times.
+Then the per-stage profile of the tracker (cProfile over one speaker's run, grouped by stage),
+and the convergence rate from perturbed starts, single scale against coarse to fine.
 """
 
 from __future__ import annotations
 
 import argparse
 import cProfile
-import io
 import json
 import pstats
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -38,139 +34,91 @@ import cv2
 import numpy as np
 from _common import track_sequence
 from numpy.typing import NDArray
+from speakers import INJECTED, enrol, frames_to_recover, inject_loss, score, truth
 
-from encoder.appearance.image_ops import GaussianDerivativeFilter, Region, rgb_to_paper_ycbcr
-from encoder.appearance.training import known_parameters, train_tracking_ladder
+from encoder.appearance.local import LocalAppearance
+from encoder.appearance.training import known_parameters
 from encoder.corpus import load_image
-from encoder.demo.generate import ensure_demo_corpus
-from encoder.metrics import oracle_floor, tracking_error
-from encoder.tracking.sequence import stream_tracker
+from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, ensure_demo_corpus
+from encoder.metrics import tracking_error
+from encoder.process import build_tracker
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
-from proto.camera import camera_from_head, project_points
-from service.modelling.build import build_geometric_model
 
 BOUND_CM = 0.3
-BLACK = range(60, 63)  # three black frames
-OCCLUDED = range(120, 124)  # four frames with the lower half of the face covered
+#: The product's mean RMS (cm) on each test speaker's conversation before issue 13
+#: (``make bench-speakers`` at commit 8302afc, ``speakers.<id>.product.rms_mean_cm``).
+BEFORE_RMS_CM = {5201: 0.0636, 5202: 0.0557, 5203: 0.0527, 5204: 0.0606, 5205: 0.0509, 5206: 0.0459}
+TARGETS = {"ms_p50": 3.3, "ms_p99": 10.0, "rms_increase_cm": 0.005, "recovery_frames": 3}
+
+#: Profile stages: (name, functions whose time belongs to it: ``file:function`` suffixes).
+STAGES = (
+    ("colour, halving and Gaussian (term.frame)", ("local.py:frame",), "cum"),
+    ("residual and Jacobian kernel (numba)", ("kernels.py:local_appearance_residuals",), "self"),
+    ("LM normal equations (numpy)", ("solvers.py:_solve_normal_equations", "_linalg.py:solve"), "self"),
+    (
+        "priors and stacking",
+        ("tracker.py:prior_residuals", "tracker.py:jacobian", "tracker.py:residuals"),
+        "self",
+    ),
+)
 
 
-def summarise(run: dict[str, Any], *, exclude: frozenset[int] | set[int] = frozenset()) -> dict[str, Any]:
-    ms = np.array(run["ms"])
-    evals = np.array(run["evals"])
-    reinit = np.array(run["reinitialised"], dtype=bool)
-    keep = np.array([f not in exclude for f in range(len(ms))])
-    rms = run["rms"][keep]
+def mediapipe_times(frames: list[NDArray[np.uint8]]) -> dict[str, Any] | None:
+    """FaceMesh in video mode on ``frames``: ms per frame and faces found; None without mediapipe."""
+    try:
+        import mediapipe as mp  # installed by `make mediapipe` only
+    except ImportError:
+        return None
+    mesh = mp.solutions.face_mesh.FaceMesh(static_image_mode=False, max_num_faces=1, refine_landmarks=False)
+    mesh.process(frames[0])  # the graph's first run builds it
+    ms, found = [], 0
+    for frame in frames:
+        t0 = time.perf_counter()
+        result = mesh.process(frame)
+        ms.append(1000 * (time.perf_counter() - t0))
+        found += int(bool(result.multi_face_landmarks))
+    mesh.close()
+    return {"ms": ms, "faces_found": found}
+
+
+def stage_profile(tracker: Any, frames: list[NDArray[np.uint8]]) -> dict[str, Any]:
+    """Per-stage ms per frame of ``tracker`` over ``frames`` (cProfile), and the top functions."""
+    profiler = cProfile.Profile()
+    profiler.enable()
+    t0 = time.perf_counter()
+    for image in frames:
+        tracker.track(image)
+    wall = time.perf_counter() - t0
+    profiler.disable()
+    stats = pstats.Stats(profiler).stats  # type: ignore[attr-defined]
+    per_frame = 1000.0 / len(frames)
+    named = {f"{Path(file).name}:{func}": (tt, ct) for (file, _, func), (_, _, tt, ct, _) in stats.items()}
+    stages: dict[str, float] = {}
+    accounted = 0.0
+    for name, functions, which in STAGES:
+        seconds = sum(named.get(f, (0.0, 0.0))[0 if which == "self" else 1] for f in functions)
+        stages[name] = round(seconds * per_frame, 3)
+        accounted += seconds
+    total = sum(tt for tt, _ in named.values())
+    stages["everything else (Python glue, scipy, allocation)"] = round((total - accounted) * per_frame, 3)
+    top = sorted(((tt, name) for name, (tt, _) in named.items()), reverse=True)[:12]
     return {
-        "fps": round(1000.0 / float(np.mean(ms)), 2),
-        "ms_per_frame_p50": round(float(np.percentile(ms, 50)), 2),
-        "ms_per_frame_p99": round(float(np.percentile(ms, 99)), 2),
-        "evals_per_frame": round(float(np.mean(evals[~reinit])), 1) if (~reinit).any() else None,
-        "evals_per_reinitialised_frame": round(float(np.mean(evals[reinit])), 1) if reinit.any() else None,
-        "rms_cm": round(float(np.mean(rms)), 4),
-        "rms_max_cm": round(float(np.max(rms)), 4),
-        "frames_above_0_3_cm": int(np.sum(rms > BOUND_CM)),
-        "reinitialised_frames": int(reinit.sum()),
-        "recovered_failures": int(np.sum(run["recovered"])),
-        "lost_frames": int(np.sum(run["lost"])),
+        "frames": len(frames),
+        "ms_per_frame_profiled": round(total * per_frame, 3),
+        "ms_per_frame_wall_under_profiler": round(wall * per_frame, 3),
+        "stages_ms_per_frame": stages,
+        "top_self_time_ms_per_frame": {name: round(tt * per_frame, 3) for tt, name in top},
     }
 
 
-def corrupt(f: int, image: NDArray[np.uint8]) -> NDArray[np.uint8]:
-    if f in BLACK:
-        return np.zeros_like(image)
-    if f in OCCLUDED:
-        out = image.copy()
-        out[image.shape[0] // 2 - 20 :] = 90  # a grey hand over mouth and jaw
-        return out
-    return image
-
-
-def frames_to_recover(rms: NDArray[np.float64], after: int) -> int | None:
-    for k in range(after, len(rms)):
-        if rms[k] < BOUND_CM:
-            return k - after
-    return None
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser()
-    parser.add_argument("--data", type=Path, default=Path("data"))
-    parser.add_argument("--out", type=Path, default=Path("results/tracker.json"))
-    parser.add_argument("--speaker", default="paper-a")  # the paper's beaded setting
-    args = parser.parse_args()
-    cv2.setNumThreads(1)
-    corpus = ensure_demo_corpus(args.data, args.speaker)
-    model, _ = build_geometric_model(corpus)
-    v = corpus.visemes
-    alpha = known_parameters(model, v.points)
-    neutral_index = v.labels.index("neutral")
-    images = [load_image(p) for p in v.image_paths]
-    ladder = train_tracking_ladder(
-        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
-    )
-    fine = ladder["la_lin"]
-    neutral = FaceParameters.from_pose(alpha[neutral_index], v.poses.mean(axis=0))
-    result: dict[str, Any] = {"la_points": len(fine.point_indices)}
-    for name in ("teleconference", "headmotion"):
-        seq = corpus.sequence(name)
-        floor, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
-        entry: dict[str, Any] = {"oracle_floor_rms_cm": round(float(floor.mean()), 4)}
-        runs = {
-            "nelder_mead": track_sequence(model, Tracker(model, fine, solver="nelder_mead"), seq, neutral),
-            "lm": track_sequence(model, stream_tracker(model, ladder, neutral=neutral), seq),
-        }
-        for label, run in runs.items():
-            entry[label] = summarise(run)
-            if label == "nelder_mead":
-                entry[label]["recovered_failures"] = None  # no re-initialisation in the paper's solver
-            print(f"{name} {label}: {entry[label]}", flush=True)
-        # The per-frame cost of colour conversion and filtering alone, over the tracker's region.
-        bank = GaussianDerivativeFilter(fine.sigma0)
-        shape = np.asarray(model.X0)[np.asarray(fine.point_indices)]
-        uv = project_points(
-            camera_from_head(shape, translation=seq.poses[0, :3], rotation=seq.poses[0, 3:]), model.intrinsics
-        )
-        region = Region.around(
-            uv,
-            margin=40 + bank.radius,
-            image_width=model.intrinsics.width,
-            image_height=model.intrinsics.height,
-        )
-        colour, filtering = [], []
-        for image in (load_image(p) for p in seq.frame_paths):
-            t0 = time.perf_counter()
-            ycc = rgb_to_paper_ycbcr(image)
-            t1 = time.perf_counter()
-            bank.filter(ycc, region)
-            t2 = time.perf_counter()
-            colour.append(1000 * (t1 - t0))
-            filtering.append(1000 * (t2 - t1))
-        entry["colour_ms_p50"] = round(float(np.median(colour)), 3)
-        entry["filter_ms_p50"] = round(float(np.median(filtering)), 3)
-        entry["filter_region_px"] = [region.width, region.height]
-        result[name] = entry
-
-    # Tracking loss injected into headmotion.
-    seq = corpus.sequence("headmotion")
-    run = track_sequence(model, stream_tracker(model, ladder, neutral=neutral), seq, corrupt=corrupt)
-    excluded = set(BLACK) | set(OCCLUDED)
-    loss = summarise(run, exclude=excluded)
-    loss["black_frames"] = [BLACK.start, BLACK.stop - 1]
-    loss["occluded_frames"] = [OCCLUDED.start, OCCLUDED.stop - 1]
-    loss["frames_to_recover_after_black"] = frames_to_recover(run["rms"], BLACK.stop)
-    loss["frames_to_recover_after_occlusion"] = frames_to_recover(run["rms"], OCCLUDED.stop)
-    loss["rms_during_loss_cm"] = [round(float(run["rms"][f]), 3) for f in sorted(excluded)]
-    loss["lost_flagged_during_loss"] = int(sum(run["lost"][f] for f in excluded))
-    result["headmotion_with_loss"] = loss
-    print(f"headmotion with loss: {loss}", flush=True)
-
-    # Convergence from perturbed starts: single scale vs coarse-to-fine.
+def perturbed_starts(model: Any, seq: Any, ladder: list[LocalAppearance]) -> dict[str, Any]:
+    """Convergence below 0.3 cm from starts 1.5 std, 8 mm and 5 degrees off the truth."""
     truth_alpha = known_parameters(model, seq.points)
     std = np.asarray(model.alpha_training).std(axis=0)
-    single = Tracker(model, fine, solver="lm")
-    c2f = CoarseToFineTracker(model, [ladder["la_lin_sigma12"], ladder["la_lin_sigma6"], fine], solver="lm")
+    single = Tracker(model, ladder[-1], solver="lm", weighted=True)
+    c2f = CoarseToFineTracker(model, ladder, solver="lm", weighted=True)
     converged = {"single_scale": 0, "coarse_to_fine": 0}
-    trials = list(range(0, len(seq.frame_paths), 5))
+    trials = list(range(0, seq.n_frames, 10))
     for f in trials:
         rng = np.random.default_rng(f)
         start = FaceParameters(
@@ -191,45 +139,135 @@ def main() -> None:
                 pose=seq.poses[f],
             )
             converged[label] += int(error < BOUND_CM)
-    result["perturbed_starts"] = {
+    return {
         "trials": len(trials),
         "perturbation": "1.5 std in every alpha, 8 mm translation, 5 deg rotation",
         "converged_below_0_3_cm": {k: round(c / len(trials), 3) for k, c in converged.items()},
     }
-    print(f"perturbed starts: {result['perturbed_starts']}", flush=True)
 
-    # Where the LM tracker's time goes.
-    tracker = stream_tracker(model, ladder, neutral=neutral)
-    frames = [load_image(p) for p in seq.frame_paths[:60]]
-    profiler = cProfile.Profile()
-    profiler.enable()
-    for image in frames:
-        tracker.track(image)
-    profiler.disable()
-    stats = pstats.Stats(profiler, stream=io.StringIO())
-    total = stats.total_tt  # type: ignore[attr-defined]
-    rows = []
-    for (file, line, func), (_, _, tottime, cumtime, _) in stats.stats.items():  # type: ignore[attr-defined]
-        rows.append((tottime, cumtime, f"{Path(file).name}:{line}({func})"))
-    rows.sort(reverse=True)
-    result["profile_lm_headmotion"] = {
-        "ms_per_frame": round(1000 * total / len(frames), 2),
-        "top_self_time_ms_per_frame": {
-            where: round(1000 * tottime / len(frames), 2) for tottime, _, where in rows[:12]
-        },
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--data", type=Path, default=Path("data"))
+    parser.add_argument("--out", type=Path, default=Path("results/tracker.json"))
+    parser.add_argument("--speakers", choices=("test", "dev"), default="test")
+    args = parser.parse_args()
+    cv2.setNumThreads(1)
+    seeds = FAMILY_TEST_SEEDS if args.speakers == "test" else FAMILY_DEV_SEEDS
+    corpora = {seed: ensure_demo_corpus(args.data, f"{args.speakers}-{seed}") for seed in seeds}
+    injected = set().union(*INJECTED.values())
+    result: dict[str, Any] = {
+        "split": args.speakers,
+        "seeds": list(seeds),
+        "targets": TARGETS,
+        "speakers": {},
+    }
+    pooled_ms: list[float] = []
+    pooled_mp: list[float] = []
+    profiled: tuple[Any, list[NDArray[np.uint8]]] | None = None
+    for i, (seed, corpus) in enumerate(corpora.items()):
+        model, enrolment = enrol(corpus)
+        seq = corpus.sequence("conversation")
+        other_seq = corpora[seeds[(i + 1) % len(seeds)]].sequence("conversation")
+        other = [
+            load_image(p) for p in other_seq.frame_paths[INJECTED["other"].start : INJECTED["other"].stop]
+        ]
+        decode_ms, frames = [], []
+        for f, path in enumerate(seq.frame_paths):
+            t0 = time.perf_counter()
+            image = load_image(path)
+            decode_ms.append(1000 * (time.perf_counter() - t0))
+            frames.append(inject_loss(f, image, other=other))
+        tracker = build_tracker(model, "la_lin")
+        run = track_sequence(model, tracker, seq, corrupt=partial(inject_loss, other=other))
+        gt = truth(model, seq)
+        keep = np.array([f not in injected for f in range(seq.n_frames)])
+        clean = {k: np.asarray(v)[keep] for k, v in run.items()}
+        s = score(clean, {k: v[keep] for k, v in gt.items()}, flagged_by="lost")
+        whole = score(run, gt, flagged_by="lost")
+        ms = np.asarray(run["ms"])
+        pooled_ms += list(ms)
+        entry: dict[str, Any] = {
+            "enrolment": enrolment,
+            "ms_per_frame_p50": round(float(np.percentile(ms, 50)), 3),
+            "ms_per_frame_p99": round(float(np.percentile(ms, 99)), 3),
+            "ms_per_frame_max": round(float(ms.max()), 2),
+            "png_decode_ms_p50": round(float(np.median(decode_ms)), 3),
+            "evals_per_frame_p50": float(np.median(run["evals"])),
+            "rms_mean_cm": s["rms_mean_cm"],
+            "rms_p95_cm": s["rms_p95_cm"],
+            "oracle_floor_cm": s["oracle_floor_cm"],
+            "rms_mean_before_cm": BEFORE_RMS_CM.get(seed),
+            "unflagged_lost_frames": whole["unflagged_lost_frames"],
+            "flag_recall": whole["flag_recall"],
+            "reinitialised_frames": whole["reinitialised_frames"],
+            "frames_to_recover": {
+                k: frames_to_recover(np.asarray(run["rms"]), r.stop) for k, r in INJECTED.items()
+            },
+        }
+        mp = mediapipe_times(frames)
+        if mp is not None:
+            mp_ms = np.asarray(mp["ms"])
+            pooled_mp += list(mp_ms)
+            entry["mediapipe_ms_p50"] = round(float(np.percentile(mp_ms, 50)), 3)
+            entry["mediapipe_ms_p99"] = round(float(np.percentile(mp_ms, 99)), 3)
+            entry["mediapipe_faces_found"] = mp["faces_found"]
+            entry["ratio_p50_ours_to_mediapipe"] = round(
+                entry["ms_per_frame_p50"] / entry["mediapipe_ms_p50"], 3
+            )
+        result["speakers"][f"{args.speakers}-{seed}"] = entry
+        print(f"{args.speakers}-{seed}: {entry}", flush=True)
+        if profiled is None:
+            ladder = [
+                LocalAppearance.from_slot(model.appearance[s]) for s in ("la_lin_sigma12", "la_lin_sigma6")
+            ]
+            ladder.append(LocalAppearance.from_slot(model.appearance["la_lin"]))
+            result["perturbed_starts"] = perturbed_starts(model, seq, ladder)
+            profiled = (build_tracker(model, "la_lin"), frames)
+    assert profiled is not None
+    result["profile"] = stage_profile(*profiled)
+    ms = np.asarray(pooled_ms)
+    entries = list(result["speakers"].values())
+    rms_increase = [
+        e["rms_mean_cm"] - e["rms_mean_before_cm"] for e in entries if e["rms_mean_before_cm"] is not None
+    ]
+    pooled: dict[str, Any] = {
+        "frames": len(ms),
+        "ms_per_frame_p50": round(float(np.percentile(ms, 50)), 3),
+        "ms_per_frame_p99": round(float(np.percentile(ms, 99)), 3),
+        "ms_per_frame_max": round(float(ms.max()), 2),
+        "fps_mean": round(1000.0 / float(ms.mean()), 1),
+        "rms_mean_cm": round(float(np.mean([e["rms_mean_cm"] for e in entries])), 4),
+        "oracle_floor_cm": round(float(np.mean([e["oracle_floor_cm"] for e in entries])), 4),
+        "max_rms_increase_over_before_cm": round(max(rms_increase), 4) if rms_increase else None,
+        "unflagged_lost_frames": sum(e["unflagged_lost_frames"] for e in entries),
+        "max_frames_to_recover": max(
+            (v for e in entries for v in e["frames_to_recover"].values() if v is not None), default=None
+        ),
+    }
+    if pooled_mp:
+        mp_ms = np.asarray(pooled_mp)
+        pooled["mediapipe_ms_p50"] = round(float(np.percentile(mp_ms, 50)), 3)
+        pooled["mediapipe_ms_p99"] = round(float(np.percentile(mp_ms, 99)), 3)
+        pooled["ratio_p50_ours_to_mediapipe"] = round(
+            pooled["ms_per_frame_p50"] / pooled["mediapipe_ms_p50"], 3
+        )
+    else:
+        pooled["mediapipe"] = "not installed (make mediapipe)"
+    result["pooled"] = pooled
+    result["targets_met"] = {
+        "ms_p50": pooled["ms_per_frame_p50"] <= TARGETS["ms_p50"],
+        "ms_p99": pooled["ms_per_frame_p99"] <= TARGETS["ms_p99"],
+        "rms_within_0_005_cm_of_before": pooled["max_rms_increase_over_before_cm"] is None
+        or pooled["max_rms_increase_over_before_cm"] <= TARGETS["rms_increase_cm"],
+        "recovery_within_3_frames": pooled["max_frames_to_recover"] is not None
+        and pooled["max_frames_to_recover"] <= TARGETS["recovery_frames"],
+        "no_unflagged_lost_frame": pooled["unflagged_lost_frames"] == 0,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(
-        "tracker: "
-        + ", ".join(
-            f"{s} LM {result[s]['lm']['fps']:.1f} fps {result[s]['lm']['evals_per_frame']} evals "
-            f"{result[s]['lm']['rms_cm']:.3f} cm vs NM {result[s]['nelder_mead']['fps']:.1f} fps "
-            f"{result[s]['nelder_mead']['evals_per_frame']:.0f} evals "
-            f"{result[s]['nelder_mead']['rms_cm']:.3f} cm (floor {result[s]['oracle_floor_rms_cm']:.3f})"
-            for s in ("teleconference", "headmotion")
-        )
-        + f" -> {args.out}"
+        f"pooled: {pooled}\ntargets met: {result['targets_met']}\nprofile: {result['profile']} -> {args.out}"
     )
 
 

@@ -5,7 +5,7 @@ from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
 from encoder.corpus import load_image
 from encoder.metrics import tracking_error
-from encoder.tracking.sequence import SequenceTracker, stream_tracker
+from encoder.tracking.sequence import RECOVERY_LM_OPTIONS, SequenceTracker, stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
 from service.modelling.build import build_geometric_model
 
@@ -55,8 +55,12 @@ def test_stream_flags_black_frames_lost_and_recovers_within_three_frames(product
         frames.append(tracker.track(np.zeros_like(image) if f in black else image))
     errors = [error_of(model, seq, f, r.parameters) for f, r in enumerate(frames)]
     for f in black:
-        assert frames[f].reinitialised and frames[f].lost and not frames[f].recovered
-        assert frames[f].n_evaluations > frames[f].result.n_evaluations  # the re-initialisation's too
+        assert frames[f].lost and not frames[f].recovered
+    # The search is spread over frames: the frame whose fit failed is held without a search,
+    # the next one tries one recovery start (coarse to fine, each stage's budget bounded).
+    assert not frames[4].reinitialised
+    assert frames[5].reinitialised
+    assert frames[5].n_evaluations <= 3 * RECOVERY_LM_OPTIONS.max_evaluations
     assert all(not r.lost for f, r in enumerate(frames) if f not in black)
     assert max(errors[f] for f in range(4)) < 0.3, errors
     # Back under 0.3 cm within three frames of the image returning, and staying there.
@@ -68,6 +72,22 @@ def test_stream_flags_black_frames_lost_and_recovers_within_three_frames(product
         np.testing.assert_array_equal(frames[f].held.alpha, frames[3].parameters.alpha)
         assert not np.array_equal(frames[f].published.alpha, frames[f].parameters.alpha)
     assert all(r.held is None and r.published is r.parameters for f, r in enumerate(frames) if f not in black)
+
+
+def test_unspread_recovery_tries_every_start_in_the_failing_frame(product):
+    corpus, model, ladder, neutral = product
+    seq = corpus.sequence("headmotion")
+    spread = stream_tracker(model, ladder, neutral=neutral)
+    tracker = SequenceTracker(
+        spread.tracker, neutral=neutral, recovery=spread.recovery, recovery_starts_per_frame=None
+    )
+    tracker.track(load_image(seq.frame_paths[0]))
+    black = tracker.track(np.zeros_like(load_image(seq.frame_paths[1])))
+    assert black.reinitialised and black.lost
+    # The ordinary fit and all three starts (last good, neutral there, neutral): more than one.
+    assert black.n_evaluations > black.result.n_evaluations
+    with pytest.raises(ValueError, match="recovery_starts_per_frame"):
+        SequenceTracker(spread.tracker, neutral=neutral, recovery_starts_per_frame=0)
 
 
 def test_reinitialisation_recovers_a_frame_that_starts_far_away(product):
@@ -82,6 +102,8 @@ def test_reinitialisation_recovers_a_frame_that_starts_far_away(product):
     plain = Tracker(model, ladder["la_lin"], solver="lm").track(image, start=far)
     assert plain.confidence < 0.3  # the fine scale alone does not get there from this start
     tracker = stream_tracker(model, ladder, neutral=far)
+    first = tracker.track(image)
+    assert first.lost and not first.reinitialised  # held; the search starts with the next frame
     result = tracker.track(image)
     assert result.reinitialised and result.recovered and not result.lost
     assert error_of(model, seq, 3, result.parameters) < 0.3
@@ -116,7 +138,8 @@ def test_every_appearance_slot_tracks_and_recovers_the_same_way(product_model, a
     for f in range(5):
         image = load_image(seq.frame_paths[f])
         results.append(tracker.track(np.zeros_like(image) if f == 2 else image))
-    assert results[2].reinitialised and results[2].lost and results[2].held is not None
+    assert results[2].lost and results[2].held is not None
+    assert results[3].reinitialised  # the search of the frame after the lost one
     errors = [error_of(model, seq, f, r.published) for f, r in enumerate(results)]
     assert max(errors[f] for f in (0, 1, 3, 4)) < 0.3, errors
     assert not any(results[f].lost for f in (0, 1, 3, 4))
