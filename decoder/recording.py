@@ -108,7 +108,8 @@ def check_delegates(
     """Check each speaker's recorded delegate frames (``frames[name]``, as from
     :func:`recorded_delegate_frames`) against its model ``models[name]``: each must match a
     fresh render at its recorded parameters, differ from the empty tile, and differ from the
-    other speakers' frames at the same position."""
+    frames at the same position of the other speakers with a different model (two participants
+    with the same model may legitimately show the same posture at the same moment)."""
     checks = {}
     for name, pairs in frames.items():
         problems: list[str] = []
@@ -130,7 +131,7 @@ def check_delegates(
         others = [
             _mean_difference(image, frames[other][i][1])
             for other in frames
-            if other != name
+            if other != name and models[other].version_id != models[name].version_id
             for i, (_, image) in enumerate(pairs[: len(frames[other])])
         ]
         worst = int(np.argmax(differences))

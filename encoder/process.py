@@ -24,7 +24,7 @@ import numpy as np
 from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.texture import TextureAppearance
-from encoder.appearance.training import TRACKING_LADDER
+from encoder.appearance.training import PRODUCT_DESCRIPTOR, TRACKING_LADDER
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
 from encoder.tracking.sequence import (
     PRODUCT_TRACKER_OPTIONS,
@@ -68,6 +68,14 @@ def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTr
             "it was not built by the enrolment service; enrol the speaker again to rebuild it"
         )
     ladder = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
+    if ladder["la_lin"].descriptor != PRODUCT_DESCRIPTOR:
+        log.warning(
+            "speaker model %s was enrolled before the fast descriptor filter (%r, not %r): it tracks, "
+            "at several times the cost per frame; enrol the speaker again to rebuild it",
+            model.version_id,
+            ladder["la_lin"].descriptor,
+            PRODUCT_DESCRIPTOR,
+        )
     if appearance == "la_lin":
         return stream_tracker(model, ladder, neutral=neutral)
     source = appearance if appearance in model.appearance else "tex_lin"

@@ -158,12 +158,14 @@ def test_an_unknown_appearance_or_a_model_without_the_ladder_is_refused_by_name(
         build_tracker(bare, "la_lin")
 
 
-def test_a_model_enrolled_before_the_bead_free_tracker_still_tracks(product_model):
-    """Models built before issue 12 have a 150-point ladder and no ``pose_std``: the product
-    tracker (weighted residuals) uses them as they are."""
+def test_a_model_enrolled_before_the_bead_free_tracker_still_tracks(product_model, caplog):
+    """Models built before issue 12 have a 150-point ladder and no ``pose_std``, and before
+    issue 13 Gaussian-derivative descriptors with no ``descriptor`` recorded: the product tracker
+    (weighted residuals) uses them as they are, and says how to rebuild them."""
     from dataclasses import replace
 
     from encoder.process import build_tracker
+    from proto.artifact import AppearanceModel
 
     corpus, model = product_model
     v = corpus.visemes
@@ -174,16 +176,25 @@ def test_a_model_enrolled_before_the_bead_free_tracker_still_tracks(product_mode
         poses=v.poses,
         labels=v.labels,
         n_points=150,
+        descriptor="gaussian",
     )
     metadata = {k: val for k, val in model.metadata.items() if k != "pose_std"}
+
+    def as_stored_before(slot):
+        params = {k: val for k, val in slot.params.items() if k != "descriptor"}
+        return AppearanceModel(kind=slot.kind, params=params, arrays=dict(slot.arrays))
+
     old = replace(
         model,
-        appearance={**model.appearance, **{s: a.to_slot() for s, a in ladder.items()}},
+        appearance={**model.appearance, **{s: as_stored_before(a.to_slot()) for s, a in ladder.items()}},
         metadata=metadata,
     )
     assert len(LocalAppearance.from_slot(old.appearance["la_lin"]).point_indices) == 150
+    assert LocalAppearance.from_slot(old.appearance["la_lin"]).descriptor == "gaussian"
     seq = corpus.sequence("conversation")
-    tracker = build_tracker(old, "la_lin")
+    with caplog.at_level("WARNING", logger="facecodec.encoder"):
+        tracker = build_tracker(old, "la_lin")
+    assert "enrol the speaker again to rebuild it" in caplog.text
     errors = [
         error_of(old, seq, f, tracker.track(load_image(seq.frame_paths[f])).published) for f in range(6)
     ]
