@@ -37,7 +37,26 @@ from decoder.transport import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
 TENANT = "bench"
-DEMO_SPEAKERS = ("demo-a", "demo-b")
+#: The 16 different replayed speakers (speaker i of a room of N has model i): the demo speakers,
+#: then the family's development, test and meeting speakers.
+MEETING_SPEAKERS = (
+    "demo-a",
+    "demo-b",
+    "dev-1001",
+    "dev-1002",
+    "dev-1003",
+    "dev-1004",
+    "test-5201",
+    "test-5202",
+    "test-5203",
+    "test-5204",
+    "test-5205",
+    "test-5206",
+    "meet-7001",
+    "meet-7002",
+    "meet-7003",
+    "meet-7004",
+)
 #: (model file, parameters .npy of shape (frames, k + 6)) per replayed speaker model.
 Sources = list[tuple[Path, Path]]
 
@@ -124,6 +143,7 @@ def role_replay(args: argparse.Namespace) -> int:
         json.dumps(
             {
                 "frames_per_speaker": frame,
+                "seconds": round(elapsed, 3),
                 "speakers": args.n,
                 "cpu_cores": round(time.process_time() / elapsed, 3),
             }
@@ -216,13 +236,24 @@ def _bin(name: str) -> str:
 
 
 def decoder_run(
-    tmp: Path, *, n: int, sources: Sources, cache: Path, seconds: float, check_delegates_of_n: int = 4
+    tmp: Path,
+    *,
+    n: int,
+    sources: Sources,
+    cache: Path,
+    seconds: float,
+    check_delegates_of_n: int = 4,
+    record: bool = True,
 ) -> dict[str, Any]:
     """N replayed speakers and the real decoder; at N = ``check_delegates_of_n`` every recorded
-    delegate frame is checked against a fresh render (:mod:`decoder.recording`)."""
+    delegate frame is checked against a fresh render (:mod:`decoder.recording`). Without
+    ``record`` the decoder keeps no per-speaker video (which renders at the model's resolution
+    and encodes a video per speaker), only the per-frame lines, and renders at its tiles' size.
+    Latency is measured over the frames captured after the warm-up (joins, models, key frames)."""
     run = Run(tmp)
     room = f"n{n}"
     rec = tmp / f"rec-{n}"
+    recording = ["--record-dir", str(rec)] + ([] if record else ["--no-record-video"])
     try:
         router_proc, router = run.router(f"router-{n}")
         decoder = run.start(
@@ -237,8 +268,7 @@ def decoder_run(
                 router,
                 "--cache-dir",
                 str(cache),
-                "--record-dir",
-                str(rec),
+                *recording,
                 "--summary",
                 str(tmp / f"summary-{n}.json"),
             ],
@@ -253,7 +283,10 @@ def decoder_run(
             seconds=seconds,
             warmup=2,
         )
-        time.sleep(2.5)  # warm-up: joins, model, key frames
+        # Warm-up: the replayer's start-up, joins (a renderer each), models, key frames; the
+        # measurement covers the rest of the run.
+        time.sleep(5.0)
+        measured_from_us = time.time_ns() // 1000
         c0 = {
             "decoder": cpu_seconds(decoder.pid),
             "replay": cpu_seconds(replay.pid),
@@ -272,9 +305,18 @@ def decoder_run(
     summary = json.loads((tmp / f"summary-{n}.json").read_text())
     replayed = json.loads((tmp / f"replay-{n}.log").read_text().strip().splitlines()[-1])
     latency: list[float] = []
+    gaps = 0
     for path in rec.glob("*.jsonl"):
-        latency += [d["latency_ms"] for d in map(json.loads, path.read_text().splitlines()) if d["rendered"]]
+        records = list(map(json.loads, path.read_text().splitlines()))
+        latency += [
+            d["latency_ms"] for d in records if d["rendered"] and d["timestamp_us"] >= measured_from_us
+        ]
+        sequences = [d["sequence"] for d in records]
+        gaps += sum((b - a) % 65536 != 1 for a, b in zip(sequences, sequences[1:], strict=False))
     spk = summary["speakers"]
+    p50 = round(float(np.percentile(latency, 50)), 2) if latency else None
+    p99 = round(float(np.percentile(latency, 99)), 2) if latency else None
+    per_speaker_fps = [s.get("frames_rendered", 0) / replayed["seconds"] for s in spk.values()]
     checked: dict[str, Any] = {}
     if check_delegates_of_n == n:
         from decoder.artifact_files import load_artifact
@@ -294,10 +336,15 @@ def decoder_run(
         **checked,
         "speakers": n,
         "speakers_seen": len(spk),
-        "latency_ms_p50": round(float(np.percentile(latency, 50)), 2) if latency else None,
-        "latency_ms_p99": round(float(np.percentile(latency, 99)), 2) if latency else None,
+        "recorded": record,
+        "latency_ms_p50": p50,
+        "latency_ms_p99": p99,
         "frames_received": int(sum(s.get("frames_received", 0) for s in spk.values())),
         "frames_lost": int(sum(s.get("frames_lost", 0) for s in spk.values())),
+        "sequence_gaps": gaps,
+        "frames_rendered": int(sum(s.get("frames_rendered", 0) for s in spk.values())),
+        "frames_skipped": int(sum(s.get("frames_skipped", 0) for s in spk.values())),
+        "rendered_fps_per_speaker_min": round(min(per_speaker_fps), 2) if per_speaker_fps else None,
         "decoder_fps": summary["decoder_fps"],
         "render_ms_p50": summary["render_ms_p50"],
         "cpu_cores": {**cpu, "replay": replayed["cpu_cores"]},
@@ -505,7 +552,7 @@ def main() -> int:
         tmp = Path(name)
         cache = tmp / "cache"
         sources: Sources = []
-        for speaker in DEMO_SPEAKERS:
+        for speaker in MEETING_SPEAKERS:
             corpus = ensure_demo_corpus(args.data, speaker)
             model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
             seq = corpus.sequences[0]  # the bead-free conversation
@@ -515,7 +562,7 @@ def main() -> int:
             )
             ModelCache(cache).put(model)
             sources.append((model_file, tmp / f"{speaker}-params.npy"))
-        result["replayed_models"] = list(DEMO_SPEAKERS)
+        result["replayed_models"] = list(MEETING_SPEAKERS)
         result["render"] = render_throughput(*sources[0])
         print(f"render: {result['render']}", flush=True)
         # Glass to glass over at least 60 s of the recorded demo camera (issue 13).
@@ -525,7 +572,10 @@ def main() -> int:
         print(f"one speaker with tracking: {result['one_speaker_tracked']}", flush=True)
         result["replayed"] = {}
         for n in (1, 4, 16):
-            result["replayed"][str(n)] = decoder_run(tmp, n=n, sources=sources, cache=cache, seconds=10)
+            # N = 16 as a meeting runs: no per-speaker recordings, delegates at their tiles' size.
+            result["replayed"][str(n)] = decoder_run(
+                tmp, n=n, sources=sources, cache=cache, seconds=10, record=n != 16
+            )
             print(f"replayed N={n}: {result['replayed'][str(n)]}", flush=True)
         result["router_200"] = router_load(tmp, sources=sources, n=200, seconds=10)
         print(f"router, 200 speakers: {result['router_200']}", flush=True)

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from decoder.delegate import DelegateRenderer
 from decoder.geometry import neutral_posture
-from decoder.layout import CANVAS, VideoFile, VideoWriteError, compose
+from decoder.layout import CANVAS, VideoFile, VideoWriteError, compose, render_downscale
 from decoder.meeting import Meeting, RemoteSpeaker, received_now_us
 from decoder.models import ModelCache
 from decoder.transport import zenoh_config
@@ -41,13 +41,28 @@ def _percentile(values: list[float], q: float) -> float | None:
     return round(float(np.percentile(values, q)), 2) if values else None
 
 
+#: A speaker's batch of frames longer than this means the decoder fell behind: only the newest is
+#: rendered (the others are counted as skipped); shorter batches are rendered frame by frame.
+MAX_BATCH_RENDERED = 2
+
+
 class SpeakerOutput:
     """Per-speaker state of the render loop: renderer, statistics, recordings."""
 
-    def __init__(self, spk: RemoteSpeaker, record_dir: Path | None, fps: float) -> None:
-        self.renderer = DelegateRenderer(spk.model)
+    def __init__(
+        self,
+        spk: RemoteSpeaker,
+        record_dir: Path | None,
+        fps: float,
+        downscale: int = 1,
+        *,
+        record_video: bool = True,
+    ) -> None:
+        self.model = spk.model
+        self.renderer = DelegateRenderer(spk.model, downscale=downscale)
         self.latency_ms: list[float] = []
         self.rendered = 0
+        self.skipped = 0  # frames superseded in a late batch (the decoder fell behind)
         self.held = 0  # frames the encoder sent as held (confidence 0: it lost the face)
         self.first_us: int | None = None
         self.video: VideoFile | None = None
@@ -55,12 +70,19 @@ class SpeakerOutput:
         if record_dir is not None:
             # A speaker who leaves and comes back gets a new video (name-1.mp4, ...); the
             # per-frame log is appended to, one JSON line per decoded frame.
-            path, n = record_dir / f"{spk.name}.mp4", 0
-            while path.exists():
-                n += 1
-                path = record_dir / f"{spk.name}-{n}.mp4"
-            self.video = VideoFile(path, fps=fps)
+            if record_video:
+                path, n = record_dir / f"{spk.name}.mp4", 0
+                while path.exists():
+                    n += 1
+                    path = record_dir / f"{spk.name}-{n}.mp4"
+                self.video = VideoFile(path, fps=fps)
             self.log = open(record_dir / f"{spk.name}.jsonl", "a", encoding="utf-8", buffering=1)  # noqa: SIM115
+
+    def rescale(self, downscale: int) -> None:
+        """Render at another downscale from now on (the layout's tiles changed size)."""
+        if downscale != self.renderer.downscale:
+            self.renderer.close()
+            self.renderer = DelegateRenderer(self.model, downscale=downscale)
 
     def close(self) -> None:
         self.renderer.close()
@@ -91,6 +113,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         first = None if spk.first_frame_us is None else round((spk.first_frame_us - spk.joined_us) / 1000, 1)
         return {
             "frames_rendered": out.rendered,
+            "frames_skipped": out.skipped,
             "frames_held": out.held,
             "latency_ms_p50": _percentile(out.latency_ms, 50),
             "latency_ms_p99": _percentile(out.latency_ms, 99),
@@ -101,9 +124,19 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
             "first_frame_after_join_ms": first,
         }
 
+    def downscale_for(model: Any, n: int) -> int:
+        # Per-speaker videos are checked against renders at the model's resolution.
+        if record_dir is not None and args.record_video:
+            return 1
+        size = (model.intrinsics.width, model.intrinsics.height)
+        return render_downscale(n, source=size, canvas=args.video_size)
+
     def on_join(spk: RemoteSpeaker) -> None:
         say(f"{spk.name} joined (model {spk.model.version_id[:12]})")
-        outputs[spk.name] = SpeakerOutput(spk, record_dir, args.fps)
+        downscale = downscale_for(spk.model, len(outputs) + 1)
+        outputs[spk.name] = SpeakerOutput(
+            spk, record_dir, args.fps, downscale, record_video=args.record_video
+        )
 
     def on_leave(spk: RemoteSpeaker) -> None:
         say(f"{spk.name} left")
@@ -128,6 +161,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     started = time.monotonic()
     rendered_total = 0
     render_ms: list[float] = []
+    latency_ms: list[float] = []  # every rendered frame of every speaker
     with zenoh.open(conf) as session:
         meeting = Meeting(session, keys, cache=cache, ring_size=args.ring, on_join=on_join, on_leave=on_leave)
         meeting.start()
@@ -146,43 +180,64 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                     break
                 before = set(meeting.speakers)
                 updates = meeting.pump()
-                layout_dirty |= set(meeting.speakers) != before
+                if set(meeting.speakers) != before:
+                    layout_dirty = True
+                    for out in outputs.values():  # tiles changed size: render at theirs
+                        out.rescale(downscale_for(out.model, len(outputs)))
+                # Every frame is rendered while the decoder keeps up; a longer batch means it fell
+                # behind, and only the newest is (the others are superseded).
+                work: dict[str, list[tuple[Any, int]]] = {}
                 for name, frames in updates.items():
-                    if not frames or name not in outputs:
-                        continue
-                    out = outputs[name]
-                    frame, _arrived = frames[-1]  # render the newest; older ones in the batch are superseded
+                    if frames and name in outputs:
+                        work[name] = frames if len(frames) <= MAX_BATCH_RENDERED else frames[-1:]
+                        outputs[name].skipped += len(frames) - len(work[name])
+                rendered_us: dict[int, tuple[int, float]] = {}
+                for round_ in range(max((len(w) for w in work.values()), default=0)):
+                    # Draw every speaker's frame of this round, then read them back: each
+                    # renderer's commands are flushed when its context is left, so the
+                    # rasteriser draws one delegate while the next is prepared.
+                    batch = [(name, w[round_][0]) for name, w in work.items() if round_ < len(w)]
                     t0 = time.perf_counter()
-                    image = out.renderer.render(
-                        alpha=frame.alpha, translation=frame.translation, rotation=frame.rotation
-                    )
-                    done = received_now_us()
-                    render_ms.append(1000 * (time.perf_counter() - t0))
-                    latency = (done - frame.timestamp_us) / 1000
-                    out.latency_ms.append(latency)
-                    out.rendered += 1
-                    out.first_us = out.first_us or done
-                    rendered_total += 1
-                    tiles[name] = image
+                    for name, frame in batch:
+                        outputs[name].renderer.draw(
+                            alpha=frame.alpha, translation=frame.translation, rotation=frame.rotation
+                        )
+                    for name, frame in batch:
+                        out = outputs[name]
+                        image = out.renderer.read()
+                        done = received_now_us()
+                        latency = (done - frame.timestamp_us) / 1000
+                        rendered_us[id(frame)] = (done, latency)
+                        out.latency_ms.append(latency)
+                        latency_ms.append(latency)
+                        out.rendered += 1
+                        out.first_us = out.first_us or done
+                        rendered_total += 1
+                        tiles[name] = image
+                        if out.video is not None:
+                            out.video.write(image)
+                    render_ms.append(1000 * (time.perf_counter() - t0) / len(batch))
+                for name, drawn in work.items():
+                    out = outputs[name]
+                    frame = drawn[-1][0]
                     if frame.confidence == 0.0:  # held: the encoder lost the face
                         out.held += 1
                         held.add(name)
                     else:
                         held.discard(name)
                     layout_dirty = True
-                    if out.video is not None:
-                        out.video.write(image)
                     if out.log is not None:
-                        for f, arrived in frames:
+                        for f, arrived in updates[name]:
+                            drawn_at = rendered_us.get(id(f))
                             out.log.write(
                                 json.dumps(
                                     {
                                         "sequence": f.sequence,
                                         "timestamp_us": f.timestamp_us,
                                         "arrived_us": arrived,
-                                        "rendered": f is frame,
-                                        "rendered_us": done if f is frame else None,
-                                        "latency_ms": round(latency, 3) if f is frame else None,
+                                        "rendered": drawn_at is not None,
+                                        "rendered_us": None if drawn_at is None else drawn_at[0],
+                                        "latency_ms": None if drawn_at is None else round(drawn_at[1], 3),
                                         "key": f.key,
                                         "confidence": round(f.confidence, 4),
                                         "held": f.confidence == 0.0,
@@ -250,6 +305,8 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         "seconds": round(elapsed, 2),
         "decoder_fps": round(rendered_total / elapsed, 2) if elapsed > 0 else None,
         "render_ms_p50": _percentile(render_ms, 50),
+        "latency_ms_p50": _percentile(latency_ms, 50),
+        "latency_ms_p99": _percentile(latency_ms, 99),
         "speakers": {**left, **summary_speakers},
     }
     if args.summary is not None:
@@ -395,6 +452,13 @@ def _parser() -> argparse.ArgumentParser:
             help="size of the meeting layout, whoever joins (default 1280x720)",
         )
         q.add_argument("--record-dir", type=Path, help="per speaker: delegate .mp4 and per-frame .jsonl")
+        q.add_argument(
+            "--record-video",
+            action=argparse.BooleanOptionalAction,
+            default=True,
+            help="with --record-dir, also the delegate .mp4 (rendered at the model's resolution); "
+            "--no-record-video keeps the per-frame .jsonl only",
+        )
         q.add_argument("--snapshot-dir", type=Path, help="PNG snapshots of the meeting")
         q.add_argument("--snapshot-every", type=float, default=1.0, help="seconds between snapshots")
         q.add_argument("--http-port", type=int, help="serve the live view on 127.0.0.1:PORT (0: any)")

@@ -31,7 +31,8 @@ BACKGROUND = (40.0, 44.0, 52.0)
 
 
 class DelegateRenderer:
-    """Renders one speaker's delegate at the model camera's resolution.
+    """Renders one speaker's delegate at the model camera's resolution, or ``downscale`` times
+    coarser (a delegate shown in a small tile of the meeting layout).
 
     Parameters
     ----------
@@ -41,6 +42,8 @@ class DelegateRenderer:
         Side of the UV texture image, texels.
     background
         RGB of pixels the face does not cover.
+    downscale
+        Render with :meth:`proto.camera.Intrinsics.downscaled` by this integer factor.
     """
 
     def __init__(
@@ -49,9 +52,13 @@ class DelegateRenderer:
         *,
         texture_size: int = TEXTURE_SIZE,
         background: tuple[float, float, float] = BACKGROUND,
+        downscale: int = 1,
     ) -> None:
         self.model = model
-        self._renderer = MeshRenderer(model.intrinsics, background=background)
+        self.downscale = downscale
+        # A coarser delegate needs no finer texture than its pixels (256 texels at full size).
+        texture_size = max(texture_size // downscale, 64)
+        self._renderer = MeshRenderer(model.intrinsics.downscaled(downscale), background=background)
         self._renderer.set_mesh(triangles=model.triangles, uv=model.uv)
         self.texture_kind = next((k for k in TEXTURE_SLOTS if k in model.appearance), None)
         self._I0: NDArray[np.float64] | None = None
@@ -70,11 +77,17 @@ class DelegateRenderer:
         grid = np.stack(np.meshgrid(centres, centres), axis=-1).reshape(-1, 2)  # (u, v), row = v
         _, nearest = cKDTree(sample_uv).query(grid)
         self._texel_sample = np.asarray(nearest, dtype=np.intp).reshape(texture_size, texture_size)
+        # Per frame: one matrix-vector product over the flattened samples, one gather into a
+        # preallocated texture (0.8 ms a frame with the 3-D product and a fresh gather).
+        self._texel_flat = (3 * self._texel_sample[..., None] + np.arange(3)).reshape(-1)
+        self._texture_out = np.empty((texture_size, texture_size, 3), dtype=np.uint8)
         self._I0 = np.asarray(slot.arrays["I0"], dtype=np.float64)
+        m_i = np.asarray(slot.arrays["M_I"], dtype=np.float64)
         self._M_I = (
-            np.asarray(slot.arrays["M_I"], dtype=np.float64) if self.texture_kind == "tex_lin" else None
+            np.ascontiguousarray(m_i.reshape(-1, m_i.shape[-1])) if self.texture_kind == "tex_lin" else None
         )
-        self._renderer.set_texture(self.texture(neutral_posture(model)[0]))
+        # A texture replaced every frame is sampled without mipmaps; building them here is waste.
+        self._renderer.set_texture(self.texture(neutral_posture(model)[0]), mipmaps=self._M_I is None)
 
     def __enter__(self) -> DelegateRenderer:
         return self
@@ -91,23 +104,40 @@ class DelegateRenderer:
         """The UV texture image ``(size, size, 3)`` for ``alpha`` (the constant one for tex_cst)."""
         if self._texel_sample is None or self._I0 is None:
             raise RuntimeError("this model has no texture slot")
-        colours = (
-            self._I0 if self._M_I is None else self._I0 + self._M_I @ np.asarray(alpha, dtype=np.float64)
-        )
-        samples = np.clip(colours, 0, 255).astype(np.uint8)
-        out: NDArray[np.uint8] = np.take(samples, self._texel_sample, axis=0)
+        out: NDArray[np.uint8] = self._synthesise(alpha).copy()
         return out
+
+    def _synthesise(self, alpha: ArrayLike) -> NDArray[np.uint8]:
+        """:meth:`texture` into the internal buffer (valid until the next call)."""
+        if self._I0 is None:
+            raise RuntimeError("this model has no texture slot")
+        colours = self._I0.reshape(-1)
+        if self._M_I is not None:
+            colours = colours + self._M_I @ np.asarray(alpha, dtype=np.float64)
+        samples = np.clip(colours, 0, 255).astype(np.uint8)
+        np.take(samples, self._texel_flat, out=self._texture_out.reshape(-1))
+        return self._texture_out
 
     def render(self, *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> NDArray[np.uint8]:
         """The delegate's RGB image ``(height, width, 3)`` for these parameters."""
+        self.draw(alpha=alpha, translation=translation, rotation=rotation)
+        return self.read()
+
+    def read(self) -> NDArray[np.uint8]:
+        """The image of the last :meth:`draw`, ``(height, width, 3)`` uint8 RGB."""
+        return self._renderer.read_rgb8()
+
+    def draw(self, *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> None:
+        """Queue the delegate's drawing for these parameters (see :meth:`MeshRenderer.draw`);
+        :meth:`read` gives the image."""
         vertices = posed_shape(
             X0=self.model.X0, M_X=self.model.M_X, alpha=alpha, translation=translation, rotation=rotation
         )
         if self._M_I is not None:
-            self._renderer.set_texture(self.texture(alpha), mipmaps=False)
+            self._renderer.set_texture(self._synthesise(alpha), mipmaps=False)
         lighting = (
             Lighting(direction=(0.3, -0.4, -1.0), ambient=0.4, diffuse=0.6)
             if self.texture_kind is None
             else None
         )
-        return self._renderer.render_rgb8(vertices=vertices, lighting=lighting)
+        self._renderer.draw(vertices=vertices, lighting=lighting)

@@ -60,6 +60,18 @@ def layout_cells(n: int, *, canvas: tuple[int, int] = CANVAS, tile_aspect: float
     return cells
 
 
+def render_downscale(n: int, *, source: tuple[int, int], canvas: tuple[int, int] = CANVAS) -> int:
+    """The coarsest integer downscale of a ``source = (width, height)`` delegate that still has at
+    least the pixels of its tile when ``n`` speakers share the ``canvas`` (1 for a large tile):
+    rendering more pixels than the tile shows is wasted (at 16 speakers in 1280x720 the tile is
+    240x180, so a 640x480 delegate is rendered at 320x240)."""
+    cells = layout_cells(n, canvas=canvas, tile_aspect=source[0] / source[1])
+    if not cells:
+        return 1
+    cell = cells[0]
+    return max(1, min(source[0] // max(cell.width, 1), source[1] // max(cell.height, 1)))
+
+
 def compose(
     tiles: dict[str, NDArray[np.uint8]],
     *,

@@ -273,15 +273,21 @@ class MeshRenderer:
                 moderngl.LINEAR_MIPMAP_LINEAR if mipmaps else moderngl.LINEAR,
                 moderngl.LINEAR,
             )
-            self._texture.write(tex.tobytes())
+            self._texture.write(memoryview(tex))
             if mipmaps:
                 self._texture.build_mipmaps()
 
-    def _draw_and_read(
-        self, vertices: ArrayLike, normals: ArrayLike | None, lighting: Lighting | None, *, components: int
-    ) -> NDArray[np.uint8]:
-        """Draw, then read back the framebuffer: ``(dense height, dense width, components)``
-        uint8, rows top to bottom."""
+    def draw(
+        self,
+        *,
+        vertices: ArrayLike,
+        normals: ArrayLike | None = None,
+        lighting: Lighting | None = None,
+    ) -> None:
+        """Queue the drawing of the mesh with these camera-frame vertices ``(n_vertices, 3)``
+        (cm); :meth:`read_rgb8` returns the picture. Leaving this renderer's context flushes
+        the commands, so that the rasteriser's threads draw while the caller prepares the next
+        delegate (the decoder draws every speaker of a batch, then reads them back)."""
         if self._vao is None or self._texture is None:
             raise RuntimeError("MeshRenderer: call set_mesh() and set_texture() before render()")
         pos = np.ascontiguousarray(vertices, dtype=np.float32)
@@ -290,7 +296,7 @@ class MeshRenderer:
         if lighting is not None and normals is None:
             normals = vertex_normals(pos, self._triangles)
         with self._current():
-            self._buffers["position"].write(pos.tobytes())
+            self._buffers["position"].write(memoryview(pos))
             self._program["lit"].value = 0 if lighting is None else 1
             if lighting is not None:
                 self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
@@ -302,9 +308,22 @@ class MeshRenderer:
             self._fbo.clear(*self._background, 0.0)
             self._texture.use(0)
             self._vao.render()
+
+    def _read(self, *, components: int) -> NDArray[np.uint8]:
+        """The framebuffer: ``(dense height, dense width, components)`` uint8, rows top to bottom."""
+        with self._current():
             data = self._fbo.read(components=components, dtype="f1", alignment=1)
         raw = np.frombuffer(data, dtype=np.uint8)
         return raw.reshape(self._size[1], self._size[0], components)[::-1]
+
+    def read_rgb8(self) -> NDArray[np.uint8]:
+        """The last :meth:`draw` as ``(height, width, 3)`` uint8 RGB."""
+        rgb = self._read(components=3)
+        if self.supersample > 1:
+            rgb = cv2.resize(
+                rgb, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
+            )
+        return np.ascontiguousarray(rgb)
 
     def render(
         self,
@@ -318,7 +337,8 @@ class MeshRenderer:
         With ``lighting`` the texture is Lambert-shaded with ``normals`` (computed from the mesh
         when omitted); without it the texture is drawn as is (texture mapping).
         """
-        rgba = self._draw_and_read(vertices, normals, lighting, components=4).astype(np.float32)
+        self.draw(vertices=vertices, normals=normals, lighting=lighting)
+        rgba = self._read(components=4).astype(np.float32)
         if self.supersample > 1:
             rgba = cv2.resize(
                 rgba, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
@@ -334,9 +354,5 @@ class MeshRenderer:
     ) -> NDArray[np.uint8]:
         """As :meth:`render`, but only the image, as ``(height, width, 3)`` uint8 RGB: the
         decoder's fast path (no float conversion, no coverage)."""
-        rgb = self._draw_and_read(vertices, normals, lighting, components=3)
-        if self.supersample > 1:
-            rgb = cv2.resize(
-                rgb, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
-            )
-        return np.ascontiguousarray(rgb)
+        self.draw(vertices=vertices, normals=normals, lighting=lighting)
+        return self.read_rgb8()

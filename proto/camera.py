@@ -114,6 +114,24 @@ class Intrinsics:
             distortion=self.distortion,
         )
 
+    def downscaled(self, factor: int) -> Intrinsics:
+        """The same camera sampled ``factor`` times more coarsely (a delegate rendered for a
+        small tile): the inverse of :meth:`scaled`, pixel centre ``u`` maps to
+        ``(u + 0.5) / factor - 0.5``; the sides are divided and rounded down."""
+        if factor < 1:
+            raise ValueError(f"scale factor must be >= 1, got {factor}")
+        if factor == 1:
+            return self
+        return Intrinsics(
+            width=max(self.width // factor, 1),
+            height=max(self.height // factor, 1),
+            fx=self.fx / factor,
+            fy=self.fy / factor,
+            cx=(self.cx + 0.5) / factor - 0.5,
+            cy=(self.cy + 0.5) / factor - 0.5,
+            distortion=self.distortion,
+        )
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready mapping (the ``camera`` object of manifests)."""
         return {

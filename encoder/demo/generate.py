@@ -57,6 +57,7 @@ __all__ = [
     "DEMO_SPEAKERS",
     "FAMILY_DEV_SEEDS",
     "FAMILY_TEST_SEEDS",
+    "FAMILY_MEETING_SEEDS",
     "GENERATOR_VERSION",
     "DemoConfig",
     "DemoSpeaker",
@@ -472,30 +473,37 @@ DEMO_SPEAKERS: dict[str, DemoConfig] = {
 #: be test seeds again: 5101-5106 (version 2).
 FAMILY_DEV_SEEDS: tuple[int, ...] = (1001, 1002, 1003, 1004)
 FAMILY_TEST_SEEDS: tuple[int, ...] = (5201, 5202, 5203, 5204, 5205, 5206)
+#: More faces of the family for meetings of many different speakers (``meet-<seed>``; the
+#: meeting benchmark's 16 speakers): neither tuned on nor a test set, since no tracker figure is
+#: measured on them.
+FAMILY_MEETING_SEEDS: tuple[int, ...] = (7001, 7002, 7003, 7004)
 
 
 def family_config(seed: int, **overrides: object) -> DemoConfig:
-    """The corpus of family speaker ``seed``: ``dev-<seed>`` or ``test-<seed>``."""
+    """The corpus of family speaker ``seed``: ``dev-<seed>``, ``test-<seed>`` or ``meet-<seed>``."""
     if seed in FAMILY_DEV_SEEDS:
         name = f"dev-{seed}"
     elif seed in FAMILY_TEST_SEEDS:
         name = f"test-{seed}"
+    elif seed in FAMILY_MEETING_SEEDS:
+        name = f"meet-{seed}"
     else:
-        raise ValueError(f"seed {seed} is in neither FAMILY_DEV_SEEDS nor FAMILY_TEST_SEEDS")
+        raise ValueError(
+            f"seed {seed} is in none of FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, FAMILY_MEETING_SEEDS"
+        )
     return DemoConfig(seed=seed, speaker_id=name, beads="none", look="photographic", **overrides)  # type: ignore[arg-type]
 
 
 def demo_config(speaker_id: str) -> DemoConfig:
-    """The generator configuration of a demo speaker: ``demo-a``, ``demo-b``, ``dev-<seed>`` or
-    ``test-<seed>``."""
+    """The generator configuration of a demo speaker: ``demo-a``, ``demo-b``, ``dev-<seed>``,
+    ``test-<seed>`` or ``meet-<seed>``."""
     if speaker_id in DEMO_SPEAKERS:
         return DEMO_SPEAKERS[speaker_id]
     kind, _, number = speaker_id.partition("-")
-    if kind in ("dev", "test") and number.isdigit():
-        seeds = FAMILY_DEV_SEEDS if kind == "dev" else FAMILY_TEST_SEEDS
-        if int(number) in seeds:
-            return family_config(int(number))
-    family = [f"dev-{s}" for s in FAMILY_DEV_SEEDS] + [f"test-{s}" for s in FAMILY_TEST_SEEDS]
+    sets = {"dev": FAMILY_DEV_SEEDS, "test": FAMILY_TEST_SEEDS, "meet": FAMILY_MEETING_SEEDS}
+    if kind in sets and number.isdigit() and int(number) in sets[kind]:
+        return family_config(int(number))
+    family = [f"{kind}-{s}" for kind, seeds in sets.items() for s in seeds]
     raise ValueError(f"unknown demo speaker {speaker_id!r}; choose from {sorted(DEMO_SPEAKERS) + family}")
 
 
