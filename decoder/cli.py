@@ -286,7 +286,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                     say(f"{len(outputs)} speakers; " + ("; ".join(parts) or "none"))
                     last_stats = now
                 if not any(updates.values()):
-                    stop.wait(0.002)
+                    meeting.arrived.wait(0.02)  # woken by the next frame (a timer added up to 2 ms)
         finally:
             for name, spk in list(meeting.speakers.items()):
                 if name in outputs:

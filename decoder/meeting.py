@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -94,6 +95,8 @@ class Meeting:
         self.keys = keys
         self.cache = cache
         self.ring_size = ring_size
+        #: Set by the subscribers when a frame arrives (the render loop waits on it, not a timer).
+        self.arrived = threading.Event()
         self.model_timeout_s = model_timeout_s
         self.speakers: dict[str, RemoteSpeaker] = {}
         self._events: queue.SimpleQueue[tuple[str, str]] = queue.SimpleQueue()
@@ -175,6 +178,7 @@ class Meeting:
             if len(ring) == ring.maxlen:
                 s.frames_dropped_by_ring += 1
             ring.append((sample.payload.to_bytes(), received_now_us()))
+            self.arrived.set()
 
         spk.subscriber = self.session.declare_subscriber(self.keys.params(name), on_frame)
         self.speakers[name] = spk
@@ -206,6 +210,7 @@ class Meeting:
 
         Returns, per speaker, the decoded frames with their arrival times (microseconds).
         """
+        self.arrived.clear()  # frames arriving from here on wake the next wait
         # Speakers whose model could not be had are tried again every 2 s while present.
         now = time.monotonic()
         for name, failed_at in list(self._failed.items()):

@@ -106,19 +106,34 @@ class DemoCamera:
             f"demo camera ({sequence.name}, {len(sequence.frame_paths)} frames at {self.fps:g} fps)"
         )
         self._pacer: _Pacer | None = None
+        self._ahead: tuple[int, NDArray[np.uint8] | None] = (-1, None)  # (frame index, decoded)
 
     def open(self) -> None:
         self._pacer = _Pacer(self.fps, self.stop)
+        self._ahead = (-1, None)
 
     def read(self) -> CapturedFrame | None:
-        if self._pacer is None:
+        """The next due frame, stamped when it is due. Like a camera, the source delivers a frame
+        ready to use at its capture time: the recording's PNG of the next frame is decoded ahead,
+        while it is not due yet; a frame that is already late is decoded after its stamp (so
+        the decoding then counts in its latency)."""
+        pacer = self._pacer
+        if pacer is None:
             raise RuntimeError("open() the source first")
-        due = self._pacer.next_index()
+        n = len(self.sequence.frame_paths)
+        expected = pacer.last + 1
+        if time.monotonic() < pacer.start + expected * pacer.period and self._ahead[0] != expected:
+            self._ahead = (expected, load_image(self.sequence.frame_paths[expected % n]))
+        due = pacer.next_index()
         if due is None:
             return None
         captured = now_us()
-        index = due % len(self.sequence.frame_paths)
-        return CapturedFrame(load_image(self.sequence.frame_paths[index]), captured, index)
+        index = due % n
+        image = self._ahead[1] if self._ahead[0] == due else None
+        self._ahead = (-1, None)
+        if image is None:
+            image = load_image(self.sequence.frame_paths[index])
+        return CapturedFrame(image, captured, index)
 
     def close(self) -> None:
         self._pacer = None

@@ -170,6 +170,36 @@ def test_live_demo_camera_renders_the_sequence_in_real_time(small_demo_corpus):
         LiveDemoCamera(replace(seq, extras={}), config=DEMO_SPEAKERS["paper-a"], stop=stop)
 
 
+def test_the_recorded_demo_camera_delivers_each_due_frame_decoded_at_its_stamp(small_demo_corpus):
+    """Frames are decoded ahead while not due (like a camera handing over a ready frame): the
+    image is the due frame's, the stamp is taken when it is due, even when frames were skipped."""
+    import time
+
+    from encoder.sources import DemoCamera, now_us
+
+    seq = small_demo_corpus.sequence("headmotion")
+    stop = threading.Event()
+    camera = DemoCamera(seq, fps=25, stop=stop)
+    camera.open()
+    try:
+        frames = []
+        for k in range(6):
+            if k == 3:
+                time.sleep(0.1)  # late: frames are skipped, the next one is decoded after its stamp
+            before = now_us()
+            frame = camera.read()
+            frames.append((frame, before, now_us()))
+    finally:
+        camera.close()
+    for frame, before, after in frames:
+        assert frame is not None
+        np.testing.assert_array_equal(frame.image, load_image_of(seq, frame.index))
+        assert frame.capture_us <= after
+    indices = [f.index for f, _, _ in frames]
+    assert indices == sorted(indices) and len(set(indices)) == 6
+    assert indices[3] - indices[2] > 1  # the late read skipped frames, as a camera would
+
+
 def load_image_of(seq, index):
     from encoder.corpus import load_image
 
