@@ -419,6 +419,7 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
                 str(cache),
                 "--record-dir",
                 str(rec),
+                "--no-record-video",  # the per-frame lines give the breakdown; no video to encode
                 "--summary",
                 str(tmp / "summary-tracked.json"),
             ],

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from types import TracebackType
 
+import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
@@ -25,6 +26,7 @@ __all__ = ["BACKGROUND", "DelegateRenderer", "TEXTURE_SLOTS"]
 
 TEXTURE_SLOTS = ("tex_lin", "tex_cst")
 TEXTURE_SIZE = 256
+_SAMPLE_ROW = 1024
 FLAT_SKIN = (205, 160, 140)
 #: RGB of the pixels a delegate does not cover (an empty tile).
 BACKGROUND = (40.0, 44.0, 52.0)
@@ -77,9 +79,15 @@ class DelegateRenderer:
         grid = np.stack(np.meshgrid(centres, centres), axis=-1).reshape(-1, 2)  # (u, v), row = v
         _, nearest = cKDTree(sample_uv).query(grid)
         self._texel_sample = np.asarray(nearest, dtype=np.intp).reshape(texture_size, texture_size)
-        # Per frame: one matrix-vector product over the flattened samples, one gather into a
-        # preallocated texture (0.8 ms a frame with the 3-D product and a fresh gather).
-        self._texel_flat = (3 * self._texel_sample[..., None] + np.arange(3)).reshape(-1)
+        # Per frame: one matrix-vector product over the flattened samples, then a nearest-texel
+        # gather by cv2.remap into a preallocated texture (0.8 ms a frame with the 3-D product and
+        # np.take into a fresh array). The samples are laid out as an image of rows of
+        # _SAMPLE_ROW (remap's source sides must stay below 32767).
+        n_samples = int(np.asarray(slot.arrays["I0"]).shape[0])
+        self._sample_rows = -(-n_samples // _SAMPLE_ROW)
+        self._sample_image = np.zeros((self._sample_rows * _SAMPLE_ROW, 3), dtype=np.uint8)
+        self._map_x = (self._texel_sample % _SAMPLE_ROW).astype(np.float32)
+        self._map_y = (self._texel_sample // _SAMPLE_ROW).astype(np.float32)
         self._texture_out = np.empty((texture_size, texture_size, 3), dtype=np.uint8)
         self._I0 = np.asarray(slot.arrays["I0"], dtype=np.float64)
         m_i = np.asarray(slot.arrays["M_I"], dtype=np.float64)
@@ -114,8 +122,10 @@ class DelegateRenderer:
         colours = self._I0.reshape(-1)
         if self._M_I is not None:
             colours = colours + self._M_I @ np.asarray(alpha, dtype=np.float64)
-        samples = np.clip(colours, 0, 255).astype(np.uint8)
-        np.take(samples, self._texel_flat, out=self._texture_out.reshape(-1))
+        n = len(colours) // 3
+        self._sample_image[:n] = np.clip(colours, 0, 255).reshape(n, 3)
+        source = self._sample_image.reshape(self._sample_rows, _SAMPLE_ROW, 3)
+        cv2.remap(source, self._map_x, self._map_y, cv2.INTER_NEAREST, dst=self._texture_out)
         return self._texture_out
 
     def render(self, *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> NDArray[np.uint8]:
@@ -133,11 +143,10 @@ class DelegateRenderer:
         vertices = posed_shape(
             X0=self.model.X0, M_X=self.model.M_X, alpha=alpha, translation=translation, rotation=rotation
         )
-        if self._M_I is not None:
-            self._renderer.set_texture(self._synthesise(alpha), mipmaps=False)
+        texture = None if self._M_I is None else self._synthesise(alpha)
         lighting = (
             Lighting(direction=(0.3, -0.4, -1.0), ambient=0.4, diffuse=0.6)
             if self.texture_kind is None
             else None
         )
-        self._renderer.draw(vertices=vertices, lighting=lighting)
+        self._renderer.draw(vertices=vertices, lighting=lighting, texture=texture)

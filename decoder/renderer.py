@@ -256,26 +256,30 @@ class MeshRenderer:
     def set_texture(self, texture: ArrayLike, *, mipmaps: bool = True) -> None:
         """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB (row 0 is ``v = 0``); without
         ``mipmaps`` it is sampled bilinearly (cheaper to update every frame)."""
+        with self._current() as ctx:
+            self._upload_texture(ctx, texture, mipmaps=mipmaps)
+
+    def _upload_texture(self, ctx: Any, texture: ArrayLike, *, mipmaps: bool) -> None:
+        """:meth:`set_texture`, inside this renderer's current context ``ctx``."""
         import moderngl
 
         tex = np.ascontiguousarray(texture, dtype=np.uint8)
         if tex.ndim != 3 or tex.shape[2] != 3:
             raise ValueError(f"texture: expected shape (rows, cols, 3), got {tex.shape}")
         size = (tex.shape[1], tex.shape[0])
-        with self._current() as ctx:
-            if self._texture is None or self._texture.size != size:
-                if self._texture is not None:
-                    self._texture.release()
-                self._texture = ctx.texture(size, 3, alignment=1)
-                self._texture.repeat_x = False
-                self._texture.repeat_y = False
-            self._texture.filter = (
-                moderngl.LINEAR_MIPMAP_LINEAR if mipmaps else moderngl.LINEAR,
-                moderngl.LINEAR,
-            )
-            self._texture.write(memoryview(tex))
-            if mipmaps:
-                self._texture.build_mipmaps()
+        if self._texture is None or self._texture.size != size:
+            if self._texture is not None:
+                self._texture.release()
+            self._texture = ctx.texture(size, 3, alignment=1)
+            self._texture.repeat_x = False
+            self._texture.repeat_y = False
+        self._texture.filter = (
+            moderngl.LINEAR_MIPMAP_LINEAR if mipmaps else moderngl.LINEAR,
+            moderngl.LINEAR,
+        )
+        self._texture.write(memoryview(tex))
+        if mipmaps:
+            self._texture.build_mipmaps()
 
     def draw(
         self,
@@ -283,19 +287,23 @@ class MeshRenderer:
         vertices: ArrayLike,
         normals: ArrayLike | None = None,
         lighting: Lighting | None = None,
+        texture: ArrayLike | None = None,
     ) -> None:
         """Queue the drawing of the mesh with these camera-frame vertices ``(n_vertices, 3)``
-        (cm); :meth:`read_rgb8` returns the picture. Leaving this renderer's context flushes
-        the commands, so that the rasteriser's threads draw while the caller prepares the next
+        (cm), with a new ``texture`` (as :meth:`set_texture` without mipmaps) when given;
+        :meth:`read_rgb8` returns the picture. Leaving this renderer's context flushes the
+        commands, so that the rasteriser's threads draw while the caller prepares the next
         delegate (the decoder draws every speaker of a batch, then reads them back)."""
-        if self._vao is None or self._texture is None:
+        if self._vao is None or (self._texture is None and texture is None):
             raise RuntimeError("MeshRenderer: call set_mesh() and set_texture() before render()")
         pos = np.ascontiguousarray(vertices, dtype=np.float32)
         if pos.shape != (self._n_vertices, 3):
             raise ValueError(f"vertices: expected shape ({self._n_vertices}, 3), got {pos.shape}")
         if lighting is not None and normals is None:
             normals = vertex_normals(pos, self._triangles)
-        with self._current():
+        with self._current() as ctx:
+            if texture is not None:
+                self._upload_texture(ctx, texture, mipmaps=False)
             self._buffers["position"].write(memoryview(pos))
             self._program["lit"].value = 0 if lighting is None else 1
             if lighting is not None:
