@@ -16,6 +16,7 @@ on stderr; ``--summary`` writes the totals as JSON at the end. SIGINT/SIGTERM: c
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import signal
 import sys
@@ -165,6 +166,9 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     with zenoh.open(conf) as session:
         meeting = Meeting(session, keys, cache=cache, ring_size=args.ring, on_join=on_join, on_leave=on_leave)
         meeting.start()
+        # Long-lived objects (modules, session) out of the cyclic collector's full passes, which
+        # otherwise stall the render loop now and then; delegates made later are few.
+        gc.freeze()
         say("joined; waiting for speakers")
         period = 1.0 / args.fps
         next_video = time.monotonic()

@@ -21,6 +21,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
+import cv2
+
 from decoder.artifact_files import load_artifact
 from decoder.models import ModelUnavailableError, fetch_model
 from decoder.transport import zenoh_config
@@ -82,6 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    # One OpenCV thread: the tracker filters a small face region, where OpenCV's thread pool
+    # costs more than it gives and competes with the other processes (issue 13, glass to glass
+    # with the decoder on the same 2 cores: tracking p99 9.2 -> 7.2 ms, total p99 18.2 -> 15.9).
+    cv2.setNumThreads(1)
 
     def say(message: str) -> None:
         print(f"facecodec-encoder [{args.speaker}]: {message}", file=sys.stderr, flush=True)

@@ -10,6 +10,7 @@ come from :class:`proto.keys.RoomKeys`.
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import threading
@@ -214,6 +215,9 @@ def run_encoder(
         declared.append(session.liveliness().declare_token(keys.presence(speaker)))
         if ready is not None:
             ready()
+        # What exists now (modules, model, tracker) lives as long as the process: keep it out of
+        # the cyclic collector's full passes, which otherwise stall a frame now and then.
+        gc.freeze()
         started = last_report = time.monotonic()
         last_index: int | None = None
         while not stop.is_set():

@@ -194,7 +194,7 @@ def test_the_recorded_demo_camera_delivers_each_due_frame_decoded_at_its_stamp(s
     for frame, before, after in frames:
         assert frame is not None
         np.testing.assert_array_equal(frame.image, load_image_of(seq, frame.index))
-        assert frame.capture_us <= after
+        assert before <= frame.capture_us <= after
     indices = [f.index for f, _, _ in frames]
     assert indices == sorted(indices) and len(set(indices)) == 6
     assert indices[3] - indices[2] > 1  # the late read skipped frames, as a camera would
