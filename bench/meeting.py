@@ -305,14 +305,15 @@ def decoder_run(
     summary = json.loads((tmp / f"summary-{n}.json").read_text())
     replayed = json.loads((tmp / f"replay-{n}.log").read_text().strip().splitlines()[-1])
     latency: list[float] = []
-    gaps = 0
+    gaps = steady_frames = steady_skipped = 0
     for path in rec.glob("*.jsonl"):
         records = list(map(json.loads, path.read_text().splitlines()))
-        latency += [
-            d["latency_ms"] for d in records if d["rendered"] and d["timestamp_us"] >= measured_from_us
-        ]
-        sequences = [d["sequence"] for d in records]
-        gaps += sum((b - a) % 65536 != 1 for a, b in zip(sequences, sequences[1:], strict=False))
+        steady = [d for d in records if d["timestamp_us"] >= measured_from_us]
+        latency += [d["latency_ms"] for d in steady if d["rendered"]]
+        steady_frames += len(steady)
+        steady_skipped += sum(not d["rendered"] for d in steady)
+        sequences = [d["sequence"] for d in records]  # 32-bit sequence numbers (proto/SPEC.md)
+        gaps += sum((b - a) % (1 << 32) != 1 for a, b in zip(sequences, sequences[1:], strict=False))
     spk = summary["speakers"]
     p50 = round(float(np.percentile(latency, 50)), 2) if latency else None
     p99 = round(float(np.percentile(latency, 99)), 2) if latency else None
@@ -344,6 +345,9 @@ def decoder_run(
         "sequence_gaps": gaps,
         "frames_rendered": int(sum(s.get("frames_rendered", 0) for s in spk.values())),
         "frames_skipped": int(sum(s.get("frames_skipped", 0) for s in spk.values())),
+        # After the warm-up (joins build a renderer each, 40-100 ms, while frames queue up):
+        "steady_frames": steady_frames,
+        "steady_frames_skipped": steady_skipped,
         "rendered_fps_per_speaker_min": round(min(per_speaker_fps), 2) if per_speaker_fps else None,
         "decoder_fps": summary["decoder_fps"],
         "render_ms_p50": summary["render_ms_p50"],

@@ -85,10 +85,11 @@ class DelegateRenderer:
         # _SAMPLE_ROW (remap's source sides must stay below 32767).
         n_samples = int(np.asarray(slot.arrays["I0"]).shape[0])
         self._sample_rows = -(-n_samples // _SAMPLE_ROW)
-        self._sample_image = np.zeros((self._sample_rows * _SAMPLE_ROW, 3), dtype=np.uint8)
+        # RGBA: the renderer uploads 4 channels without a conversion (the 4th is opaque).
+        self._sample_image = np.full((self._sample_rows * _SAMPLE_ROW, 4), 255, dtype=np.uint8)
         self._map_x = (self._texel_sample % _SAMPLE_ROW).astype(np.float32)
         self._map_y = (self._texel_sample // _SAMPLE_ROW).astype(np.float32)
-        self._texture_out = np.empty((texture_size, texture_size, 3), dtype=np.uint8)
+        self._texture_out = np.empty((texture_size, texture_size, 4), dtype=np.uint8)
         self._I0 = np.asarray(slot.arrays["I0"], dtype=np.float64)
         m_i = np.asarray(slot.arrays["M_I"], dtype=np.float64)
         self._M_I = (
@@ -112,19 +113,19 @@ class DelegateRenderer:
         """The UV texture image ``(size, size, 3)`` for ``alpha`` (the constant one for tex_cst)."""
         if self._texel_sample is None or self._I0 is None:
             raise RuntimeError("this model has no texture slot")
-        out: NDArray[np.uint8] = self._synthesise(alpha).copy()
+        out: NDArray[np.uint8] = np.ascontiguousarray(self._synthesise(alpha)[..., :3])
         return out
 
     def _synthesise(self, alpha: ArrayLike) -> NDArray[np.uint8]:
-        """:meth:`texture` into the internal buffer (valid until the next call)."""
+        """:meth:`texture` as RGBA into the internal buffer (valid until the next call)."""
         if self._I0 is None:
             raise RuntimeError("this model has no texture slot")
         colours = self._I0.reshape(-1)
         if self._M_I is not None:
             colours = colours + self._M_I @ np.asarray(alpha, dtype=np.float64)
         n = len(colours) // 3
-        self._sample_image[:n] = np.clip(colours, 0, 255).reshape(n, 3)
-        source = self._sample_image.reshape(self._sample_rows, _SAMPLE_ROW, 3)
+        self._sample_image[:n, :3] = np.clip(colours, 0, 255).reshape(n, 3)
+        source = self._sample_image.reshape(self._sample_rows, _SAMPLE_ROW, 4)
         cv2.remap(source, self._map_x, self._map_y, cv2.INTER_NEAREST, dst=self._texture_out)
         return self._texture_out
 

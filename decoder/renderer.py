@@ -194,6 +194,7 @@ class MeshRenderer:
         self._vao: Any = None
         self._buffers: dict[str, Any] = {}
         self._texture: Any = None
+        self._spare: Any = None
         self._n_vertices = 0
         self._triangles = np.zeros((0, 3), dtype=np.int32)
 
@@ -254,8 +255,9 @@ class MeshRenderer:
             )
 
     def set_texture(self, texture: ArrayLike, *, mipmaps: bool = True) -> None:
-        """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB (row 0 is ``v = 0``); without
-        ``mipmaps`` it is sampled bilinearly (cheaper to update every frame)."""
+        """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB or ``(rows, cols, 4)`` RGBA (the
+        alpha channel is not used; row 0 is ``v = 0``); without ``mipmaps`` it is sampled
+        bilinearly (cheaper to update every frame)."""
         with self._current() as ctx:
             self._upload_texture(ctx, texture, mipmaps=mipmaps)
 
@@ -264,13 +266,19 @@ class MeshRenderer:
         import moderngl
 
         tex = np.ascontiguousarray(texture, dtype=np.uint8)
-        if tex.ndim != 3 or tex.shape[2] != 3:
-            raise ValueError(f"texture: expected shape (rows, cols, 3), got {tex.shape}")
+        if tex.ndim != 3 or tex.shape[2] not in (3, 4):
+            raise ValueError(f"texture: expected shape (rows, cols, 3) or (rows, cols, 4), got {tex.shape}")
+        if tex.shape[2] == 3:
+            # Stored as RGBA: llvmpipe uploads RGBA 10x faster than RGB (2 against 20 us, 128^2).
+            tex = cv2.cvtColor(tex, cv2.COLOR_RGB2RGBA)
         size = (tex.shape[1], tex.shape[0])
+        # Two textures used in turn: a write never waits for the rasteriser to be done with the
+        # texture of the draw before (llvmpipe waits otherwise: 0.35 against 0.02 ms a frame).
+        self._spare, self._texture = self._texture, self._spare
         if self._texture is None or self._texture.size != size:
             if self._texture is not None:
                 self._texture.release()
-            self._texture = ctx.texture(size, 3, alignment=1)
+            self._texture = ctx.texture(size, 4, alignment=1)
             self._texture.repeat_x = False
             self._texture.repeat_y = False
         self._texture.filter = (
