@@ -124,8 +124,15 @@ def test_the_family_is_split_bead_free_and_varied(tmp_path):
     assert demo_config("demo-a").beads == "none" and demo_config("demo-a").look == "photographic"
     with pytest.raises(ValueError, match="unknown demo speaker 'test-1'"):
         demo_config("test-1")
-    with pytest.raises(ValueError, match="neither"):
+    with pytest.raises(ValueError, match="none of FAMILY_DEV_SEEDS"):
         family_config(7)
+    # The meeting speakers are a third set, disjoint from both.
+    from encoder.demo.generate import FAMILY_MEETING_SEEDS
+
+    assert not set(FAMILY_MEETING_SEEDS) & (set(FAMILY_DEV_SEEDS) | set(FAMILY_TEST_SEEDS))
+    assert demo_config("meet-7001").speaker_id == "meet-7001" and demo_config("meet-7001").beads == "none"
+    with pytest.raises(ValueError, match="unknown demo speaker 'meet-5201'"):
+        demo_config("meet-5201")
     # Faces within about 10 % of the reference; skin tones across the range.
     ref = face.FaceAnatomy()
     ita = []
