@@ -49,6 +49,17 @@ MIN_VISEMES = 12
 MAX_POINTS = 10_000
 MAX_FRAMES = 100_000
 MAX_ARRAY_BYTES = 1 << 30
+# Ranges of the corpus values that size a build's allocations (issue 16): checked when the corpus
+# is read, every refusal names the field and the accepted range. Outside them a build tried to
+# allocate 12.9 GB (fx = 12000) or 96 GiB (a pose with tz = 0).
+MIN_POINTS = 4
+IMAGE_SIDE_PX = (16, 4096)
+FOCAL_PER_SIDE = (0.3, 5.0)  # fx / width and fy / height
+DISTORTION_MAX = 10.0  # |k1|, |k2|, |p1|, |p2|, |k3|
+HEAD_DEPTH_CM = (5.0, 200.0)  # t_z of every pose
+MAX_HEAD_OFFSET_CM = 200.0  # |t_x|, |t_y|
+MAX_POINT_COORDINATE_CM = 100.0  # |x|, |y|, |z| of every head-frame point
+MIN_VISEME_SPREAD_CM = 1e-3  # some point must move at least this much across the visemes
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 _NAME_CHARS = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_-.")
 
@@ -184,6 +195,72 @@ def load_image(path: Path) -> NDArray[np.uint8]:
     return np.ascontiguousarray(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
 
 
+def _check_camera(k: Intrinsics) -> None:
+    """The camera's values within the ranges that bound a build (see :data:`IMAGE_SIDE_PX`)."""
+    low, high = IMAGE_SIDE_PX
+    for name, side in (("width", k.width), ("height", k.height)):
+        if not low <= side <= high:
+            raise CorpusError(f"manifest.json: camera.{name} is {side}; accepted {low} to {high} px")
+    low_f, high_f = FOCAL_PER_SIDE
+    for name, ratio in (("fx / camera.width", k.fx / k.width), ("fy / camera.height", k.fy / k.height)):
+        if not low_f <= ratio <= high_f:
+            raise CorpusError(f"manifest.json: camera.{name} is {ratio:.3g}; accepted {low_f} to {high_f}")
+    if not (0 <= k.cx <= k.width and 0 <= k.cy <= k.height):
+        raise CorpusError("manifest.json: camera.cx and camera.cy must lie in the image")
+    if max(abs(c) for c in k.distortion) > DISTORTION_MAX:
+        raise CorpusError(f"manifest.json: camera.distortion coefficients must be within +-{DISTORTION_MAX}")
+
+
+def _check_poses(poses: NDArray[np.float64], where: str) -> None:
+    """Head poses ``(n, 6)`` within the ranges that bound a build (see :data:`HEAD_DEPTH_CM`)."""
+    low, high = HEAD_DEPTH_CM
+    tz = poses[:, 2]
+    if tz.size and not (low <= tz.min() and tz.max() <= high):
+        bad = float(tz[(tz < low) | (tz > high)][0])
+        raise CorpusError(f"{where}: a head depth t_z is {bad:g} cm; accepted {low:g} to {high:g} cm")
+    if tz.size and np.abs(poses[:, :2]).max() > MAX_HEAD_OFFSET_CM:
+        raise CorpusError(f"{where}: t_x and t_y must be within +-{MAX_HEAD_OFFSET_CM:g} cm")
+    if tz.size and np.linalg.norm(poses[:, 3:], axis=1).max() > np.pi + 1e-9:
+        raise CorpusError(f"{where}: a rotation vector is longer than pi (angle in radians)")
+
+
+def _check_points(points: NDArray[np.float64], where: str) -> None:
+    """Head-frame points within +-:data:`MAX_POINT_COORDINATE_CM` (NaN allowed where unmarked)."""
+    finite = points[np.isfinite(points)]
+    if finite.size and np.abs(finite).max() > MAX_POINT_COORDINATE_CM:
+        raise CorpusError(
+            f"{where}: a point coordinate is {float(np.abs(finite).max()):.3g} cm; accepted within "
+            f"+-{MAX_POINT_COORDINATE_CM:g} cm of the head frame's origin"
+        )
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """``(width, height)`` of a PNG or JPEG file from its header, without decoding it (bounded:
+    at most the first 1 MB is read). Raises :class:`CorpusError` for anything else."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 20)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24 and head[12:16] == b"IHDR":
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if head[:2] == b"\xff\xd8":
+        i = 2
+        while i + 9 <= len(head):
+            if head[i] != 0xFF:
+                break
+            marker = head[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+                i += 2
+                continue
+            length = int.from_bytes(head[i + 2 : i + 4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+                height = int.from_bytes(head[i + 5 : i + 7], "big")
+                width = int.from_bytes(head[i + 7 : i + 9], "big")
+                return width, height
+            if length < 2:
+                break
+            i += 2 + length
+    raise CorpusError(f"{path.name}: not a PNG or JPEG image (its header does not say its size)")
+
+
 # ---------------------------------------------------------------------------------------------
 # Reading
 
@@ -239,12 +316,18 @@ class _Reader:
         if path.suffix.lower() not in IMAGE_SUFFIXES:
             raise self.fail(str(relative), f"image must be one of {', '.join(IMAGE_SUFFIXES)}")
         if self.check_images:
-            image = load_image(path)
-            if image.shape[:2] != (intrinsics.height, intrinsics.width):
+            # The header only: bounded work per image (a corpus may list 100,000 frames); the
+            # images are decoded where they are used (the build), which says if one does not.
+            try:
+                width, height = image_size(path)
+            except OSError as exc:
+                raise self.fail(str(relative), f"image cannot be read ({exc.strerror})") from None
+            except CorpusError:
+                raise self.fail(str(relative), "image does not decode (not a PNG or JPEG)") from None
+            if (height, width) != (intrinsics.height, intrinsics.width):
                 raise self.fail(
                     str(relative),
-                    f"image is {image.shape[1]}x{image.shape[0]}, camera is "
-                    f"{intrinsics.width}x{intrinsics.height}",
+                    f"image is {width}x{height}, camera is {intrinsics.width}x{intrinsics.height}",
                 )
         return path
 
@@ -325,6 +408,7 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
         intrinsics = Intrinsics.from_dict(_require(manifest, "camera", "the top level", dict))
     except ValueError as exc:
         raise CorpusError(f"manifest.json: {exc}") from None
+    _check_camera(intrinsics)
 
     points = _read_points(_require(manifest, "points", "the top level", list))
     n_points = len(points)
@@ -386,6 +470,8 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
 def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:
     if not specs:
         raise CorpusError("manifest.json: points is empty")
+    if len(specs) < MIN_POINTS:
+        raise CorpusError(f"manifest.json: {len(specs)} points; a speaker model needs at least {MIN_POINTS}")
     if len(specs) > MAX_POINTS:
         raise CorpusError(f"manifest.json: {len(specs)} points exceeds the limit of {MAX_POINTS}")
     points = []
@@ -433,6 +519,13 @@ def _read_visemes(reader: _Reader, spec: dict[str, Any], n_points: int, intrinsi
     if points.shape[0] != n:
         raise CorpusError(f"{spec['points']}: has {points.shape[0]} visemes, visemes.labels has {n}")
     poses = reader.array(spec.get("poses"), "visemes.poses", shape=(n, 6), dtype=np.float64)
+    _check_poses(poses, str(spec["poses"]))
+    _check_points(points, str(spec["points"]))
+    if float(np.ptp(points, axis=0).max()) < MIN_VISEME_SPREAD_CM:
+        raise CorpusError(
+            f"{spec['points']}: the visemes do not differ (no point moves {MIN_VISEME_SPREAD_CM:g} cm "
+            "across them); the visemes must show different articulations"
+        )
     images = _require(spec, "images", "visemes", list)
     if len(images) != n:
         raise CorpusError(f"manifest.json: visemes.images lists {len(images)} images for {n} visemes")
@@ -471,6 +564,8 @@ def _read_sequence(
     if points.shape[0] != n:
         raise CorpusError(f"{spec['points']}: has {points.shape[0]} frames, {where}.frames lists {n}")
     poses = reader.array(spec.get("poses"), f"{where}.poses", shape=(n, 6), dtype=np.float64)
+    _check_poses(poses, str(spec["poses"]))
+    _check_points(points, str(spec["points"]))
     marked = spec.get("marked_points")
     if marked is None:
         marked_idx = tuple(range(n_points))

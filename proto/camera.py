@@ -156,8 +156,16 @@ class Intrinsics:
             width, height = data["width"], data["height"]
             if not (isinstance(width, int) and isinstance(height, int)):
                 raise ValueError(f"{where}: width and height must be integers")
-            fx, fy, cx, cy = (float(data[k]) for k in ("fx", "fy", "cx", "cy"))
-            distortion = tuple(float(c) for c in data.get("distortion", [0.0] * 5))
+            numbers = [data[k] for k in ("fx", "fy", "cx", "cy")]
+            coefficients = data.get("distortion", [0.0] * 5)
+            if not isinstance(coefficients, list | tuple):
+                raise ValueError(f"{where}: distortion must be a list of 5 numbers")
+            if not all(
+                isinstance(c, int | float) and not isinstance(c, bool) for c in [*numbers, *coefficients]
+            ):
+                raise ValueError(f"{where}: fx, fy, cx, cy and the distortion must be numbers, not strings")
+            fx, fy, cx, cy = (float(c) for c in numbers)
+            distortion = tuple(float(c) for c in coefficients)
         except KeyError as exc:
             raise ValueError(f"{where}: missing field {exc.args[0]!r}") from None
         except (TypeError, ValueError) as exc:

@@ -551,6 +551,8 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             workers=settings.workers,
             queue_size=settings.queue_size,
             on_finished=lambda _job, state, seconds: metrics_registry.build(state, seconds),
+            memory_mb=settings.build_memory_mb,
+            time_limit_s=settings.build_time_limit_s,
         )
         distributor = None
         try:

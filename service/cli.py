@@ -42,6 +42,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dev", action="store_true", help="development: accept a weak admin key, or generate one")
     p.add_argument("--workers", type=int, default=2, help="concurrent model builds (default 2)")
     p.add_argument("--queue-size", type=int, default=8, help="builds that may wait (default 8)")
+    p.add_argument(
+        "--build-memory-mb",
+        type=int,
+        default=2048,
+        help="memory limit of each build, MB (default 2048; 0: none)",
+    )
+    p.add_argument(
+        "--build-time-limit", type=float, default=120.0, help="time limit of each build, s (default 120)"
+    )
     p.add_argument("--max-upload-mb", type=int, default=512, help="corpus upload limit in MiB (default 512)")
     p.add_argument(
         "--zenoh-mode", choices=("peer", "client", "router"), default="peer", help="zenoh session mode"
@@ -101,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
             max_upload_bytes=args.max_upload_mb << 20,
             workers=args.workers,
             queue_size=args.queue_size,
+            build_memory_mb=args.build_memory_mb,
+            build_time_limit_s=args.build_time_limit,
             zenoh=zenoh,
             instance=args.instance,
         )

@@ -1,26 +1,32 @@
-"""Model builds outside the request: a bounded queue and a few worker threads.
+"""Model builds outside the request: a bounded queue, a few worker threads, one build process each.
 
 An enrolment request validates and stores the corpus, creates a ``queued`` job and hands its id
-to :meth:`BuildRunner.submit`; a worker unpacks nothing (the request already did), reads the
-corpus from the job's working directory, runs :func:`~service.modelling.speaker.build_speaker_model`
-with progress written to the job row, stores the artifact and removes the working directory.
-A full queue refuses at once (:class:`QueueFullError`), never blocks the request. Cancelling sets
-a flag the build polls between steps; a cancelled, failed or succeeded job is final. Jobs left
-active by a crash are marked failed at the next start (:meth:`Store.fail_interrupted_jobs`).
+to :meth:`BuildRunner.submit`; a worker thread starts ``python -m service.build_worker`` on the
+job's working directory (the corpus the request unpacked), with a memory limit the process sets
+on itself and a time limit this thread enforces, relays the process's progress lines to the job
+row, stores the artifact it wrote and removes the working directory. Cancelling, the time
+limit, or a deleted speaker kill the process (checked every 0.1 s); a build that reaches a limit
+fails with a message naming it, and nothing is kept. A full queue refuses at once
+(:class:`QueueFullError`), never blocks the request. A cancelled, failed or succeeded job is
+final. Jobs left active by a crash are marked failed at the next start
+(:meth:`Store.fail_interrupted_jobs`).
 """
 
 from __future__ import annotations
 
+import json
 import logging
+import os
 import queue
 import shutil
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
+from typing import Any
 
-from encoder.corpus import CorpusError, load_image, read_corpus
-from proto.artifact import artifact_to_bytes
-from service.modelling.speaker import BuildCancelledError, BuildQualityError, build_speaker_model
 from service.store import NotFoundError, Store
 
 __all__ = ["BuildRunner", "QueueFullError"]
@@ -45,6 +51,10 @@ class BuildRunner:
         Jobs that may wait beyond the running ones.
     on_finished
         Called with ``(job_id, state, seconds)`` after each build (metrics).
+    memory_mb
+        Memory limit of each build process (its heap and anonymous mappings), MB; 0: none.
+    time_limit_s
+        Wall-clock limit of each build, seconds.
     """
 
     def __init__(
@@ -54,9 +64,14 @@ class BuildRunner:
         workers: int = 2,
         queue_size: int = 8,
         on_finished: Callable[[str, str, float], None] | None = None,
+        memory_mb: int = 2048,
+        time_limit_s: float = 120.0,
     ) -> None:
         if workers < 1 or queue_size < 1:
             raise ValueError("workers and queue_size must be at least 1")
+        if memory_mb < 0 or not time_limit_s > 0:
+            raise ValueError("memory_mb must be >= 0 and time_limit_s positive")
+        self.memory_mb, self.time_limit_s = memory_mb, time_limit_s
         self.store = store
         self._queue: queue.Queue[str | None] = queue.Queue(maxsize=queue_size)
         self._cancel: dict[str, threading.Event] = {}
@@ -152,43 +167,39 @@ class BuildRunner:
         if job is None:
             return "cancelled"
         store.update_job(job_id, log_line="build started")
-        try:
-            corpus = read_corpus(store.work_dir / job_id / "corpus")
-            images = [load_image(path) for path in corpus.visemes.image_paths]
-        except CorpusError as exc:
-            store.update_job(
-                job_id, state="failed", stage="failed", error=str(exc), log_line=f"corpus: {exc}"
-            )
-            return "failed"
-
-        def progress(stage: str, fraction: float) -> None:
-            if not store.update_job(job_id, stage=stage, percent=round(100 * fraction, 1), log_line=stage):
-                event.set()  # cancelled or deleted meanwhile
-
-        try:
-            model, report = build_speaker_model(corpus, images, progress=progress, cancelled=event.is_set)
-        except BuildCancelledError:
+        work = store.work_dir / job_id
+        outcome = self._build_process(job_id, work, event)
+        if outcome == "cancelled":
+            store.update_job(job_id, log_line="build process stopped (cancelled)")
             return "cancelled"
-        except BuildQualityError as exc:
+        if isinstance(outcome, str):  # a limit, or the process died: the message says which
+            store.update_job(job_id, state="failed", stage="failed", error=outcome, log_line=outcome)
+            return "failed"
+        result = outcome
+        peak = result.get("peak_rss_mb")
+        if result.get("state") != "succeeded":
+            error = str(result.get("error") or "the build failed")
             store.update_job(
                 job_id,
                 state="failed",
-                stage="quality check",
-                error=f"quality check failed: {exc}",
-                report=exc.report.to_dict(),
-                log_line=f"quality check failed: {exc}",
+                stage="quality check" if result.get("kind") == "quality" else "failed",
+                error=error,
+                report=result.get("report"),
+                log_line=f"{error} (peak memory {peak} MB)",
             )
             return "failed"
         if event.is_set():
             return "cancelled"
-        store.update_job(job_id, stage="storing", percent=97.0, log_line="storing the artifact")
+        store.update_job(
+            job_id, stage="storing", percent=97.0, log_line=f"storing the artifact (peak memory {peak} MB)"
+        )
         try:
             record = store.add_model(
                 job.tenant,
                 job.speaker,
-                artifact=artifact_to_bytes(model),
-                version_id=model.version_id,
-                report=report.to_dict(),
+                artifact=(work / "out" / "model.fcmodel").read_bytes(),
+                version_id=str(result["version_id"]),
+                report=result["report"],
                 job_id=job_id,
             )
         except NotFoundError:
@@ -198,9 +209,100 @@ class BuildRunner:
             state="succeeded",
             stage="done",
             percent=100.0,
-            report=report.to_dict(),
+            report=result["report"],
             version_id=record.version_id,
             log_line=f"model {record.version_id} stored ({record.size_bytes} bytes)",
         ):
             return "cancelled"
         return "succeeded"
+
+    def _build_process(self, job_id: str, work: Path, event: threading.Event) -> dict[str, Any] | str:
+        """Run the build process: its ``result.json``, ``"cancelled"``, or a message saying
+        which limit stopped it or how it died."""
+        out = work / "out"
+        command = [
+            sys.executable,
+            "-m",
+            "service.build_worker",
+            "--corpus",
+            str(work / "corpus"),
+            "--out",
+            str(out),
+            "--memory-mb",
+            str(self.memory_mb),
+        ]
+        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        with open(work / "build.log", "wb") as log_file:
+            proc = subprocess.Popen(
+                command, stdout=subprocess.PIPE, stderr=log_file, env=env, start_new_session=True
+            )
+        lines: queue.Queue[bytes] = queue.Queue()
+        reader = threading.Thread(target=_read_lines, args=(proc, lines), daemon=True)
+        reader.start()
+        deadline = time.monotonic() + self.time_limit_s
+        stopped: str | None = None
+        try:
+            while proc.poll() is None:
+                if event.wait(0.1):
+                    stopped = "cancelled"
+                elif time.monotonic() > deadline:
+                    stopped = (
+                        f"the build reached its time limit of {self.time_limit_s:g} s "
+                        "(a corpus this large or this odd cannot be built)"
+                    )
+                if stopped is not None:
+                    proc.kill()
+                    proc.wait()
+                    return stopped
+                self._relay(job_id, lines, event)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            reader.join(timeout=1.0)
+            if proc.stdout is not None:
+                proc.stdout.close()
+        self._relay(job_id, lines, event)
+        result_path = out / "result.json"
+        if not result_path.is_file():
+            code = proc.returncode
+            tail = (work / "build.log").read_bytes()[-2000:].decode("utf-8", "replace")
+            log.warning("build %s: process ended with code %s without a result: %s", job_id, code, tail)
+            if code is not None and code < 0:
+                return f"the build process was stopped by signal {-code} (out of memory?)"
+            return f"internal error during the build (the build process ended with code {code})"
+        try:
+            result: dict[str, Any] = json.loads(result_path.read_text())
+        except ValueError:
+            return "internal error during the build (unreadable result)"
+        if result.get("kind") == "internal":
+            tail = (work / "build.log").read_bytes()[-4000:].decode("utf-8", "replace")
+            log.error("build %s crashed in the build process:\n%s", job_id, tail)
+        return result
+
+    def _relay(self, job_id: str, lines: queue.Queue[bytes], event: threading.Event) -> None:
+        """Copy the build process's progress lines to the job row (a deleted job cancels)."""
+        while True:
+            try:
+                line = lines.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                step = json.loads(line)
+                stage, fraction = str(step["stage"]), float(step["fraction"])
+            except (ValueError, KeyError, TypeError):
+                continue
+            if not self.store.update_job(
+                job_id, stage=stage, percent=round(100 * fraction, 1), log_line=stage
+            ):
+                event.set()  # cancelled or deleted meanwhile
+
+
+def _read_lines(proc: subprocess.Popen[bytes], lines: queue.Queue[bytes], limit: int = 10_000) -> None:
+    """Queue the process's stdout lines (at most ``limit``; the rest is read and dropped)."""
+    assert proc.stdout is not None
+    count = 0
+    for line in proc.stdout:
+        if count < limit:
+            lines.put(line[:4096])
+        count += 1

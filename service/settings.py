@@ -79,6 +79,9 @@ class ServiceSettings:
         Corpus upload limits.
     workers, queue_size
         Concurrent builds and waiting jobs.
+    build_memory_mb, build_time_limit_s
+        Limits of each build process (memory in MB, 0 for none; wall-clock seconds): a build that
+        reaches one fails with a message naming it (``service/jobs.py``).
     zenoh
         Model distribution over zenoh; ``None`` disables it.
     instance
@@ -94,6 +97,8 @@ class ServiceSettings:
     max_archive_members: int = 20_000
     workers: int = 2
     queue_size: int = 8
+    build_memory_mb: int = 2048
+    build_time_limit_s: float = 120.0
     zenoh: ZenohSettings | None = None
     instance: str = "main"
 
@@ -104,3 +109,5 @@ class ServiceSettings:
             raise WeakAdminKeyError("an admin key is needed even with --dev (the CLI generates one)")
         if self.max_upload_bytes < 1 or self.workers < 1 or self.queue_size < 1:
             raise ValueError("max_upload_bytes, workers and queue_size must be positive")
+        if self.build_memory_mb < 0 or not self.build_time_limit_s > 0:
+            raise ValueError("build_memory_mb must be >= 0 and build_time_limit_s positive")

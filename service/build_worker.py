@@ -1,0 +1,112 @@
+"""One model build in a process of its own: ``python -m service.build_worker``.
+
+:class:`service.jobs.BuildRunner` starts one per job (issue 16: a build of a hostile corpus must
+not take the service's memory, and cancelling must stop it at once). The worker limits its own
+memory (``RLIMIT_DATA``, the heap and anonymous mappings) before it reads anything, reads the
+corpus the request validated, decodes its images, builds the model and writes into ``--out``:
+
+``model.fcmodel``
+    The artifact bytes (on success only).
+``result.json``
+    ``{"state": "succeeded", "report": ..., "version_id": ..., "peak_rss_mb": ...}`` or
+    ``{"state": "failed", "kind": "quality" | "corpus" | "memory" | "internal", "error": ...,
+    "report": ... (quality only), "peak_rss_mb": ...}``.
+
+Progress goes to stdout, one JSON line per build step (``{"stage": ..., "fraction": ...}``).
+The parent enforces the time limit and cancellation by killing the process; it reads nothing
+but these files and lines (JSON, never pickle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import traceback
+from pathlib import Path
+from typing import Any
+
+
+def _peak_rss_mb() -> float:
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
+def _write_result(out: Path, result: dict[str, Any]) -> None:
+    tmp = out / "result.json.tmp"
+    tmp.write_text(json.dumps({**result, "peak_rss_mb": _peak_rss_mb()}))
+    tmp.replace(out / "result.json")
+
+
+def run(corpus_dir: Path, out: Path, *, memory_mb: int) -> int:
+    if memory_mb > 0:
+        limit = memory_mb << 20
+        resource.setrlimit(resource.RLIMIT_DATA, (limit, limit))
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        from encoder.corpus import CorpusError, load_image, read_corpus
+        from proto.artifact import artifact_to_bytes
+        from service.modelling.speaker import BuildQualityError, build_speaker_model
+    except MemoryError:
+        _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
+        return 0
+
+    def progress(stage: str, fraction: float) -> None:
+        print(json.dumps({"stage": stage, "fraction": fraction}), flush=True)
+
+    try:
+        corpus = read_corpus(corpus_dir, check_images=False)
+        progress("decoding images", 0.01)
+        images = [load_image(path) for path in corpus.visemes.image_paths]
+        model, report = build_speaker_model(corpus, images, progress=progress)
+        data = artifact_to_bytes(model)
+    except MemoryError:
+        _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
+        return 0
+    except CorpusError as exc:
+        _write_result(out, {"state": "failed", "kind": "corpus", "error": str(exc)})
+        return 0
+    except BuildQualityError as exc:
+        _write_result(
+            out,
+            {
+                "state": "failed",
+                "kind": "quality",
+                "error": f"quality check failed: {exc}",
+                "report": exc.report.to_dict(),
+            },
+        )
+        return 0
+    except Exception as exc:  # reported as an internal error; the traceback goes to the log
+        if "memory" in str(exc).lower():  # OpenCV's allocation failures are cv2.error
+            _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
+            return 0
+        traceback.print_exc(file=sys.stderr)
+        _write_result(
+            out, {"state": "failed", "kind": "internal", "error": "internal error during the build"}
+        )
+        return 0
+    (out / "model.fcmodel.tmp").write_bytes(data)
+    (out / "model.fcmodel.tmp").replace(out / "model.fcmodel")
+    _write_result(out, {"state": "succeeded", "report": report.to_dict(), "version_id": model.version_id})
+    return 0
+
+
+def _memory_message(memory_mb: int) -> str:
+    return (
+        f"the build reached its memory limit of {memory_mb} MB "
+        "(a corpus this large or this odd cannot be built)"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m service.build_worker", description=__doc__)
+    parser.add_argument("--corpus", type=Path, required=True, help="the validated corpus folder")
+    parser.add_argument("--out", type=Path, required=True, help="where model.fcmodel and result.json go")
+    parser.add_argument("--memory-mb", type=int, default=2048, help="memory limit (0: none)")
+    args = parser.parse_args(argv)
+    return run(args.corpus, args.out, memory_mb=args.memory_mb)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
