@@ -1,0 +1,154 @@
+"""Issue 16, items 1-3: corpora whose values would size a build's allocations out of bounds are
+refused at validation with the field and its range; degenerate corpora are refused by name;
+builds run in a process of their own that a memory limit, a time limit and cancellation stop,
+with a message saying which, and nothing kept."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api import create_app
+
+from .conftest import Service, settings_for
+from .helpers import ADMIN_KEY, files_under, mutated_corpus, wait_for
+from .test_api import ZIP, assert_nothing_kept, finished_job
+
+
+def _camera(**fields):
+    def mutate(folder, manifest):
+        manifest["camera"].update(fields)
+
+    return mutate
+
+
+def _poses(column, value):
+    def mutate(folder, manifest):
+        path = folder / manifest["visemes"]["poses"]
+        poses = np.load(path)
+        poses[:, column] = value
+        np.save(path, poses)
+
+    return mutate
+
+
+def _points(change):
+    def mutate(folder, manifest):
+        path = folder / manifest["visemes"]["points"]
+        np.save(path, change(np.load(path)))
+
+    return mutate
+
+
+def _one_point(folder, manifest):
+    manifest["points"] = manifest["points"][:1]
+    manifest["mesh"] = None
+    path = folder / manifest["visemes"]["points"]
+    np.save(path, np.load(path)[:, :1])
+
+
+def _huge_image(folder, manifest):
+    cv2.imwrite(str(folder / manifest["visemes"]["images"][0]), np.zeros((4000, 4000, 3), np.uint8))
+
+
+def _big_at(points):
+    out = points.copy()
+    out[0, 0, 0] = 1e300
+    return out
+
+
+BOUNDED = {
+    # name: (mutation, words the refusal must contain)
+    "focal length of 12000 px": (_camera(fx=12000.0), ["fx / camera.width", "accepted 0.3 to 5"]),
+    "camera of 100000 px": (_camera(width=100_000), ["camera.width is 100000", "accepted 16 to 4096"]),
+    "distortion given as a string": (_camera(distortion=["0.1", 0, 0, 0, 0]), ["must be numbers"]),
+    "head at the camera (tz = 0)": (_poses(2, 0.0), ["head depth t_z is 0 cm", "accepted 5 to 200 cm"]),
+    "head behind the camera (tz < 0)": (_poses(2, -30.0), ["head depth t_z is -30 cm"]),
+    "points of 1e300": (_points(_big_at), ["point coordinate", "+-100 cm"]),
+    "identical visemes": (_points(lambda p: np.repeat(p[:1], len(p), axis=0)), ["visemes do not differ"]),
+    "all-zero points": (_points(np.zeros_like), ["visemes do not differ"]),
+    "visemes of one point": (_one_point, ["1 points", "at least 4"]),
+    "a 4000x4000 image": (_huge_image, ["image is 4000x4000", "camera is"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BOUNDED))
+def test_out_of_bound_and_degenerate_corpora_are_refused_by_name_and_nothing_is_kept(
+    service, small_product_corpus, tmp_path, case
+):
+    mutate, words = BOUNDED[case]
+    upload = mutated_corpus(small_product_corpus.root, tmp_path / "bad", mutate)
+    tenant = service.tenant("acme")
+    service.client.post("/v1/speakers", json={"name": "eve"}, headers=tenant)
+    r = service.client.post("/v1/speakers/eve/enrolments", content=upload, headers={**tenant, **ZIP})
+    assert r.status_code == 422, r.text
+    for word in words:
+        assert word in r.json()["detail"], r.json()
+    assert_nothing_kept(service, tenant, "eve")
+
+
+def _service_with(tmp_path, **limits) -> TestClient:
+    return TestClient(create_app(settings_for(tmp_path / "service", **limits)), raise_server_exceptions=True)
+
+
+def _enrol(client, service_dir, upload):
+    s = Service(client, service_dir, {"Authorization": f"Bearer {ADMIN_KEY}"})
+    tenant = s.tenant("acme")
+    client.post("/v1/speakers", json={"name": "bob"}, headers=tenant)
+    r = client.post("/v1/speakers/bob/enrolments", content=upload, headers={**tenant, **ZIP})
+    assert r.status_code == 202, r.text
+    return s, tenant, r.json()["id"]
+
+
+@pytest.mark.parametrize(
+    ("limits", "message"),
+    [
+        ({"build_memory_mb": 48}, "memory limit of 48 MB"),
+        ({"build_time_limit_s": 0.5}, "time limit of 0.5 s"),
+    ],
+)
+def test_a_build_that_reaches_a_limit_fails_saying_which_and_keeps_nothing(
+    tmp_path, enrolment_zip, limits, message
+):
+    with _service_with(tmp_path, **limits) as client:
+        s, tenant, job_id = _enrol(client, tmp_path / "service", enrolment_zip)
+        done = finished_job(client, tenant, job_id)
+        assert done["state"] == "failed" and message in done["error"], done
+        assert client.get("/v1/speakers/bob/models", headers=tenant).json() == []
+        wait_for(lambda: not files_under(tmp_path / "service" / "work"), timeout=10)
+        assert message in done["log"]
+
+
+def test_cancelling_a_running_build_stops_its_process_within_a_second(tmp_path, enrolment_zip):
+    with _service_with(tmp_path) as client:
+        s, tenant, job_id = _enrol(client, tmp_path / "service", enrolment_zip)
+        # Wait until the build process is past its start-up (it reports its steps).
+        wait_for(
+            lambda: (
+                client.get(f"/v1/jobs/{job_id}", headers=tenant).json()["stage"]
+                not in ("queued", "reading corpus")
+            ),
+            timeout=60,
+            interval=0.05,
+        )
+        started = time.monotonic()
+        assert client.post(f"/v1/jobs/{job_id}/cancel", headers=tenant).status_code == 200
+        wait_for(lambda: not files_under(tmp_path / "service" / "work"), timeout=5, interval=0.05)
+        assert time.monotonic() - started < 1.5
+        assert client.get(f"/v1/jobs/{job_id}", headers=tenant).json()["state"] == "cancelled"
+        assert client.get("/v1/speakers/bob/models", headers=tenant).json() == []
+
+
+def test_a_successful_build_reports_its_peak_memory(service, enrolment_zip):
+    c = service.client
+    tenant = service.tenant("acme")
+    c.post("/v1/speakers", json={"name": "bob"}, headers=tenant)
+    job = c.post("/v1/speakers/bob/enrolments", content=enrolment_zip, headers={**tenant, **ZIP}).json()
+    done = finished_job(c, tenant, job["id"])
+    assert done["state"] == "succeeded", done
+    peak = float(done["log"].split("peak memory ")[1].split(" MB")[0])
+    assert 50 < peak < 2048, done["log"]  # the demo-sized corpus, well inside the default limit
