@@ -852,7 +852,13 @@ def unpack_corpus_archive(
             raise CorpusError(f"{name_of_source}: more than {max_members} members")
         return tmp.joinpath(*parts)
 
-    def copy(stream: Any, path: Path) -> None:
+    def copy(stream: Any, path: Path, name: str) -> None:
+        # A member named like a file before it ("a", then "a/b", or the reverse) is refused.
+        clash = path.is_dir() or any(
+            parent.exists() and not parent.is_dir() for parent in path.parents if tmp in parent.parents
+        )
+        if clash:
+            raise CorpusError(f"{name_of_source}: member {name!r} clashes with another member's name")
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(path, "wb") as out:
             while chunk := stream.read(1 << 20):
@@ -865,6 +871,11 @@ def unpack_corpus_archive(
 
     try:
         if zipfile.is_zipfile(source):
+            # The entry count from the end record, before zipfile reads every entry into memory
+            # (600,000 directory entries took 308 MB that way).
+            entries = _zip_entry_count(source)
+            if entries is not None and entries > max_members:
+                raise CorpusError(f"{name_of_source}: more than {max_members} members ({entries})")
             with zipfile.ZipFile(source) as zf:
                 for info in zf.infolist():
                     path = place(info.filename)
@@ -874,7 +885,7 @@ def unpack_corpus_archive(
                     if mode and (mode & 0o170000) not in (0, 0o100000):
                         raise CorpusError(f"{name_of_source}: member {info.filename!r} is not a regular file")
                     with zf.open(info) as stream:
-                        copy(stream, path)
+                        copy(stream, path, info.filename)
         elif tarfile.is_tarfile(source):
             with tarfile.open(source) as tf:
                 for member in tf:
@@ -887,7 +898,7 @@ def unpack_corpus_archive(
                     if extracted is None:
                         raise CorpusError(f"{name_of_source}: member {member.name!r} cannot be read")
                     with extracted:
-                        copy(extracted, path)
+                        copy(extracted, path, member.name)
         else:
             raise CorpusError(f"{name_of_source}: not a zip or tar archive")
         entries = list(tmp.iterdir())
@@ -921,6 +932,32 @@ def unpack_corpus_archive(
         if isinstance(exc, FileExistsError):
             raise
         raise CorpusError(f"{name_of_source}: corrupt archive ({exc})") from None
+
+
+def _zip_entry_count(path: Path) -> int | None:
+    """The number of entries a zip's end-of-central-directory record (zip64 too) declares, read
+    from at most the last 64 KiB plus the zip64 record; ``None`` when it cannot be found."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(0, size - (65535 + 22)))
+        tail = f.read()
+        end = tail.rfind(b"PK\x05\x06")
+        if end < 0 or end + 22 > len(tail):
+            return None
+        count = int.from_bytes(tail[end + 10 : end + 12], "little")
+        if count != 0xFFFF:
+            return count
+        locator = end - 20
+        if locator < 0 or tail[locator : locator + 4] != b"PK\x06\x07":
+            return None
+        offset = int.from_bytes(tail[locator + 8 : locator + 16], "little")
+        if offset > size - 56:
+            return None
+        f.seek(offset)
+        record = f.read(56)
+        if record[:4] != b"PK\x06\x06":
+            return None
+        return int.from_bytes(record[32:40], "little")
 
 
 def pack_corpus_archive(root: str | os.PathLike[str], *, sequences: bool = True) -> bytes:

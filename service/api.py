@@ -346,14 +346,12 @@ def _accept_upload(
         corpus_sha = store.blobs.put_stream(handle, max_bytes=archive.stat().st_size)
     job: JobRecord | None = None
     try:
-        job = store.create_job(tenant, speaker, corpus_sha)
+        accepted = f"corpus {corpus_sha} accepted ({archive.stat().st_size} bytes); queued"
+        job = store.create_job(tenant, speaker, corpus_sha, log_line=accepted)
         job_dir = store.work_dir / job.id
         job_dir.mkdir()
         os.replace(upload_dir / "corpus", job_dir / "corpus")
-        services.runner.submit(job.id)
-        store.update_job(
-            job.id, log_line=f"corpus {corpus_sha} accepted ({archive.stat().st_size} bytes); queued"
-        )
+        services.runner.submit(job.id)  # the job's first log line is written already
         return store.get_job(tenant, job.id)
     except BaseException as exc:
         if job is not None:

@@ -243,6 +243,9 @@ class Store:
         self.work_dir.mkdir(exist_ok=True)
         # Serialises the reference-counting of blobs (add/delete) within this process.
         self._blob_lock = threading.Lock()
+        # Serialises a job's read-modify-write of its log within this process (two threads
+        # appending at once lost a line); across processes PostgreSQL locks the row.
+        self._job_lock = threading.Lock()
         with self.engine.begin() as conn:
             for statement in SCHEMA:
                 conn.execute(sa.text(statement))
@@ -420,17 +423,22 @@ class Store:
             )
 
     # -- jobs --------------------------------------------------------------------------------
-    def create_job(self, tenant: str, speaker: str, corpus_sha256: str) -> JobRecord:
+    def create_job(
+        self, tenant: str, speaker: str, corpus_sha256: str, *, log_line: str | None = None
+    ) -> JobRecord:
+        """A ``queued`` job; ``log_line`` is its first log line (written before anyone can
+        start the job, so that it is always first)."""
         now = time.time()
         job_id = uuid.uuid4().hex
+        log = "" if log_line is None else f"{time.strftime('%H:%M:%S')} {log_line}\n"
         with self._tx() as conn:
             self._speaker(conn, tenant, speaker)
             conn.execute(
                 sa.text(
                     "INSERT INTO jobs (id, tenant, speaker, state, stage, percent, log, corpus_sha256, "
-                    "created_at, updated_at) VALUES (:i, :t, :s, 'queued', 'queued', 0, '', :c, :now, :now)"
+                    "created_at, updated_at) VALUES (:i, :t, :s, 'queued', 'queued', 0, :log, :c, :now, :now)"
                 ),
-                {"i": job_id, "t": tenant, "s": speaker, "c": corpus_sha256, "now": now},
+                {"i": job_id, "t": tenant, "s": speaker, "c": corpus_sha256, "now": now, "log": log},
             )
         return self.get_job(tenant, job_id)
 
@@ -479,8 +487,11 @@ class Store:
         ``only_if_active``, has already finished (e.g. cancelled meanwhile)."""
         if state is not None and state not in JOB_STATES:
             raise ValueError(f"unknown job state {state!r}")
-        with self._tx() as conn:
-            row = conn.execute(sa.text("SELECT state, log FROM jobs WHERE id = :i"), {"i": job_id}).first()
+        lock_row = "" if self.is_sqlite else " FOR UPDATE"
+        with self._job_lock, self._tx() as conn:
+            row = conn.execute(
+                sa.text(f"SELECT state, log FROM jobs WHERE id = :i{lock_row}"), {"i": job_id}
+            ).first()
             if row is None or (only_if_active and row[0] not in ACTIVE_STATES):
                 return False
             log = row[1]

@@ -152,3 +152,67 @@ def test_a_successful_build_reports_its_peak_memory(service, enrolment_zip):
     assert done["state"] == "succeeded", done
     peak = float(done["log"].split("peak memory ")[1].split(" MB")[0])
     assert 50 < peak < 2048, done["log"]  # the demo-sized corpus, well inside the default limit
+
+
+def _zip(members: dict[str, bytes]) -> bytes:
+    import io
+    import zipfile
+
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(
+    ("members", "message"),
+    [
+        ({"a": b"x", "a/b": b"y"}, "clashes with another member's name"),
+        ({"a/b": b"y", "a": b"x"}, "clashes with another member's name"),
+        # 70,000 directory entries (zip64 end record): refused from the count alone.
+        ({f"d{i}/": b"" for i in range(70_000)}, "more than 2000 members (70000)"),
+    ],
+)
+def test_archives_whose_names_clash_or_whose_entries_are_too_many_are_refused(service, members, message):
+    tenant = service.tenant("acme")
+    service.client.post("/v1/speakers", json={"name": "eve"}, headers=tenant)
+    started = time.monotonic()
+    r = service.client.post("/v1/speakers/eve/enrolments", content=_zip(members), headers={**tenant, **ZIP})
+    assert r.status_code == 422 and message in r.json()["detail"], r.text
+    assert time.monotonic() - started < 10
+    assert_nothing_kept(service, tenant, "eve")
+
+
+def test_the_accepted_line_comes_first_and_concurrent_log_lines_are_all_kept(service, enrolment_zip):
+    import threading
+
+    c = service.client
+    tenant = service.tenant("acme")
+    c.post("/v1/speakers", json={"name": "bob"}, headers=tenant)
+    job = c.post("/v1/speakers/bob/enrolments", content=enrolment_zip, headers={**tenant, **ZIP}).json()
+    assert job["log"].splitlines()[0].split(" ", 1)[1].startswith("corpus ")
+    assert "accepted" in job["log"].splitlines()[0]
+    c.post(f"/v1/jobs/{job['id']}/cancel", headers=tenant)
+    # The store's log append under 8 threads at once: no line lost.
+    from service.store import Store
+
+    store = Store(service.data_dir / "race")
+    made = store.create_tenant("t")
+    assert made.name == "t"
+    store.create_speaker("t", "s")
+    record = store.create_job("t", "s", "0" * 64, log_line="first")
+
+    def append(k: int) -> None:
+        for i in range(25):
+            store.update_job(record.id, log_line=f"line {k}-{i}")
+
+    threads = [threading.Thread(target=append, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    log = store.get_job("t", record.id).log
+    assert log.splitlines()[0].endswith("first")
+    assert all(f"line {k}-{i}" in log for k in range(8) for i in range(25))
+    store.close()
