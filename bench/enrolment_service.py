@@ -10,7 +10,13 @@ subprocess and measures
   and over zenoh (a peer session connected to the service's), 50 fetches each;
 - ``requests_per_s`` of ``GET /v1/speakers/{id}`` with 16 concurrent clients (threads with a
   keep-alive connection each) for 5 s, in this same process: on 2 cores the clients compete with
-  the server for CPU, so this is a lower bound.
+  the server for CPU, so this is a lower bound;
+- ``build_peak_rss_mb``: the build process's peak memory for the demo corpus (from the job log);
+- ``memory_bombs``: the corpora that took the service to 12.9 GB, 96 GiB or 3.1 GB before issue
+  16 (fx = 12000, a pose at tz = 0, a 4000x4000 image): the answer, its time, and the growth of
+  the service's resident memory;
+- ``cancel_s``: from the cancel request of a running build to its working directory gone (its
+  process killed).
 """
 
 from __future__ import annotations
@@ -92,6 +98,7 @@ def main() -> None:
         )
         try:
             result = run(http_port, zenoh_port, admin_key, upload)
+            result.update(hostile(http_port, admin_key, corpus.root, Path(tmp), proc.pid, upload))
         finally:
             proc.send_signal(signal.SIGTERM)
             proc.wait(timeout=30)
@@ -104,6 +111,80 @@ def main() -> None:
         f"{fetch['http']:.1f} ms / zenoh {fetch['zenoh']:.1f} ms, "
         f"{result['requests_per_s']:.0f} GET/s with 16 clients -> {args.out}"
     )
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def hostile(
+    http_port: int, admin_key: str, corpus_root: Path, tmp: Path, pid: int, upload: bytes
+) -> dict[str, Any]:
+    """The memory-bomb corpora and a cancelled build (see the module docstring)."""
+    import shutil
+
+    import cv2
+
+    def bomb(name: str, change: Any) -> bytes:
+        folder = tmp / f"bomb-{name}"
+        shutil.copytree(corpus_root, folder)
+        manifest = json.loads((folder / "manifest.json").read_text())
+        manifest["sequences"] = []
+        change(folder, manifest)
+        (folder / "manifest.json").write_text(json.dumps(manifest))
+        return pack_corpus_archive(folder, sequences=False)
+
+    def focal(folder: Path, manifest: dict[str, Any]) -> None:
+        manifest["camera"]["fx"] = 12000.0
+
+    def depth(folder: Path, manifest: dict[str, Any]) -> None:
+        path = folder / manifest["visemes"]["poses"]
+        poses = np.load(path)
+        poses[0, 2] = 0.0
+        np.save(path, poses)
+
+    def image(folder: Path, manifest: dict[str, Any]) -> None:
+        big = np.zeros((4000, 4000, 3), np.uint8)
+        for name in manifest["visemes"]["images"]:
+            cv2.imwrite(str(folder / name), big)
+
+    admin = Client(http_port, admin_key)
+    admin.json("POST", "/v1/tenants", {"name": "hostile"})
+    client = Client(http_port, admin.json("POST", "/v1/tenants/hostile/keys")["key"])
+    client.json("POST", "/v1/speakers", {"name": "eve"})
+    bombs: dict[str, Any] = {}
+    for name, change in (("fx_12000", focal), ("pose_tz_0", depth), ("image_4000x4000", image)):
+        data = bomb(name, change)
+        before = rss_mb(pid)
+        t = time.perf_counter()
+        status, body = client.call("POST", "/v1/speakers/eve/enrolments", data, "application/zip")
+        seconds = time.perf_counter() - t
+        bombs[name] = {
+            "status": status,
+            "request_s": round(seconds, 3),
+            "service_rss_growth_mb": round(rss_mb(pid) - before, 1),
+            "message": json.loads(body).get("detail") if body else None,
+        }
+    # Cancel a running build: time until its working directory is gone.
+    status, body = client.call("POST", "/v1/speakers/eve/enrolments", upload, "application/zip")
+    if status != 202:
+        raise RuntimeError(f"enrolment refused: {status} {body[:300]!r}")
+    job = json.loads(body)["id"]
+    for _ in range(600):  # bounded: 60 s
+        if client.json("GET", f"/v1/jobs/{job}")["stage"] not in ("queued", "reading corpus"):
+            break
+        time.sleep(0.1)
+    work = tmp / "data" / "work"
+    t = time.perf_counter()
+    client.json("POST", f"/v1/jobs/{job}/cancel")
+    for _ in range(1000):  # bounded: 10 s
+        if not any(work.iterdir()):
+            break
+        time.sleep(0.01)
+    return {"memory_bombs": bombs, "cancel_s": round(time.perf_counter() - t, 3)}
 
 
 def run(http_port: int, zenoh_port: int, admin_key: str, upload: bytes) -> dict[str, Any]:
@@ -187,6 +268,7 @@ def run(http_port: int, zenoh_port: int, admin_key: str, upload: bytes) -> dict[
         },
         "requests_per_s": round(sum(counts) / elapsed, 1),
         "concurrent_clients": 16,
+        "build_peak_rss_mb": float(state["log"].split("peak memory ")[1].split(" MB")[0]),
         "quality": state["report"],
     }
 

@@ -873,9 +873,9 @@ def unpack_corpus_archive(
         if zipfile.is_zipfile(source):
             # The entry count from the end record, before zipfile reads every entry into memory
             # (600,000 directory entries took 308 MB that way).
-            entries = _zip_entry_count(source)
-            if entries is not None and entries > max_members:
-                raise CorpusError(f"{name_of_source}: more than {max_members} members ({entries})")
+            declared = _zip_entry_count(source)
+            if declared is not None and declared > max_members:
+                raise CorpusError(f"{name_of_source}: more than {max_members} members ({declared})")
             with zipfile.ZipFile(source) as zf:
                 for info in zf.infolist():
                     path = place(info.filename)
