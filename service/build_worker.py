@@ -38,10 +38,13 @@ def _write_result(out: Path, result: dict[str, Any]) -> None:
     tmp.replace(out / "result.json")
 
 
-def run(corpus_dir: Path, out: Path, *, memory_mb: int) -> int:
+def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
     if memory_mb > 0:
         limit = memory_mb << 20
         resource.setrlimit(resource.RLIMIT_DATA, (limit, limit))
+    if cpu_s > 0:
+        # A backstop for a service killed with -9: its time limit dies with it, this one not.
+        resource.setrlimit(resource.RLIMIT_CPU, (cpu_s, cpu_s))
     out.mkdir(parents=True, exist_ok=True)
     try:
         from encoder.corpus import CorpusError, load_image, read_corpus
@@ -104,8 +107,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--corpus", type=Path, required=True, help="the validated corpus folder")
     parser.add_argument("--out", type=Path, required=True, help="where model.fcmodel and result.json go")
     parser.add_argument("--memory-mb", type=int, default=2048, help="memory limit (0: none)")
+    parser.add_argument("--cpu-s", type=int, default=0, help="CPU-time limit, seconds (0: none)")
     args = parser.parse_args(argv)
-    return run(args.corpus, args.out, memory_mb=args.memory_mb)
+    return run(args.corpus, args.out, memory_mb=args.memory_mb, cpu_s=args.cpu_s)
 
 
 if __name__ == "__main__":

@@ -230,6 +230,9 @@ class BuildRunner:
             str(out),
             "--memory-mb",
             str(self.memory_mb),
+            # The kernel's backstop should the service die: twice the wall-clock limit of CPU.
+            "--cpu-s",
+            str(max(1, int(2 * self.time_limit_s))),
         ]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         with open(work / "build.log", "wb") as log_file:
