@@ -30,13 +30,13 @@ from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Respons
 from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, PlainTextResponse, StreamingResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 
 from encoder.corpus import CorpusError, unpack_corpus_archive
 from service import schemas
 from service.distribution import MODEL_ENCODING, ModelDistributor
 from service.jobs import BuildRunner, QueueFullError
-from service.metrics import Metrics
+from service.metrics import CONTENT_TYPE, Metrics
 from service.settings import ServiceSettings
 from service.store import ConflictError, JobRecord, ModelRecord, NotFoundError, Store, hash_key
 
@@ -524,11 +524,22 @@ def healthz(services: ServicesDep) -> schemas.Health:
     )
 
 
-@ops.get("/metrics", response_class=PlainTextResponse)
-def metrics(services: ServicesDep) -> PlainTextResponse:
-    gauges: dict[str, float] = {f"{k}": float(v) for k, v in services.store.counts().items()}
-    gauges["build_queue_length"] = float(services.runner.queued)
-    return PlainTextResponse(services.metrics.render(gauges), media_type="text/plain; version=0.0.4")
+@ops.get(
+    "/metrics",
+    response_class=Response,
+    responses={
+        200: {"content": {CONTENT_TYPE: {}}, "description": "Prometheus text exposition"},
+        401: {"description": "no or a wrong bearer token"},
+    },
+)
+def metrics(request: Request, services: ServicesDep) -> Response:
+    """The Prometheus metrics; needs the metrics key (``--metrics-key-file``), else the admin key."""
+    header = request.headers.get("authorization", "")
+    scheme, _, token = header.partition(" ")
+    expected = request.app.state.metrics_key_hash
+    if scheme.lower() != "bearer" or not hmac.compare_digest(hash_key(token.strip()), expected):
+        raise _unauthorized("GET /metrics needs 'Authorization: Bearer <metrics key>'")
+    return Response(services.metrics.render(), media_type=CONTENT_TYPE)
 
 
 def create_app(settings: ServiceSettings) -> FastAPI:
@@ -560,6 +571,13 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                 )
                 await run_in_threadpool(distributor.start)
             app.state.services = Services(store, runner, metrics_registry, distributor)
+
+            def gauges() -> dict[str, float]:
+                values = {f"{k}": float(v) for k, v in store.counts().items()}
+                values["build_queue_length"] = float(runner.queued)
+                return values
+
+            metrics_registry.set_gauges(gauges)
             yield
         finally:
             if distributor is not None:
@@ -575,15 +593,20 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     )
     app.state.settings = settings
     app.state.admin_key_hash = hash_key(settings.admin_key)
+    app.state.metrics_key_hash = hash_key(settings.metrics_key or settings.admin_key)
 
     @app.middleware("http")
     async def count_requests(
         request: Request, call_next: Callable[[Request], Awaitable[Response]]
     ) -> Response:
         started = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        template = getattr(route, "path", "unmatched")
+        try:
+            response = await call_next(request)
+        except Exception:
+            template = getattr(request.scope.get("route"), "path", "unmatched")
+            metrics_registry.request(request.method, template, 500, time.perf_counter() - started)
+            raise
+        template = getattr(request.scope.get("route"), "path", "unmatched")
         metrics_registry.request(
             request.method, template, response.status_code, time.perf_counter() - started
         )

@@ -63,6 +63,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
+    p.add_argument(
+        "--metrics-key-file",
+        type=Path,
+        help="the bearer token of GET /metrics (else FACECODEC_METRICS_KEY; else the admin key reads them)",
+    )
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     return p
 
@@ -77,6 +82,17 @@ def _admin_key(args: argparse.Namespace) -> str | None:
         except OSError as exc:
             raise WeakAdminKeyError(f"cannot read the admin key file {path}: {exc.strerror}") from None
     return os.environ.get("FACECODEC_ADMIN_KEY") or None
+
+
+def _metrics_key(args: argparse.Namespace) -> str | None:
+    if args.metrics_key_file is not None:
+        try:
+            return str(args.metrics_key_file.read_text(encoding="utf-8").strip())
+        except OSError as exc:
+            raise WeakAdminKeyError(
+                f"cannot read the metrics key file {args.metrics_key_file}: {exc.strerror}"
+            ) from None
+    return os.environ.get("FACECODEC_METRICS_KEY") or None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -110,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
             max_upload_bytes=args.max_upload_mb << 20,
             workers=args.workers,
             queue_size=args.queue_size,
+            metrics_key=_metrics_key(args),
             build_memory_mb=args.build_memory_mb,
             build_time_limit_s=args.build_time_limit,
             zenoh=zenoh,

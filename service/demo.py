@@ -174,6 +174,7 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
         models[name], recorded[name] = model, frames
         rms, floors, latency = [], [], []
         width_track, aperture_track, width_true, aperture_true, times = [], [], [], [], []
+        first_us = 0
         pairs = []
         for d, delegate in frames:
             e = encoded.get(d["sequence"])
@@ -201,7 +202,10 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
                 shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha), feature_points=model.feature_points
             )
             wt, at = lip_measures(seq.points[f], feature_points=model.feature_points)
-            times.append(f / seq.fps)
+            # Time on the capture clock, not in the sequence: the demo camera loops its sequence,
+            # and plotting by sequence time drew lines back to its start at every loop.
+            first_us = first_us if times else d["timestamp_us"]
+            times.append((d["timestamp_us"] - first_us) / 1e6)
             width_track.append(w)
             aperture_track.append(a)
             width_true.append(wt)
@@ -274,7 +278,7 @@ def _plot_lips(path: Path, lips: dict[str, dict[str, list[float]]]) -> None:
         ax.plot(t, v["width_true"], "k.--", lw=1, ms=3, label="width, ground truth")
         ax.plot(t, v["width"], "b.--", lw=1, ms=3, label="width, delegate")
         ax.set_title(name)
-        ax.set_xlabel("time in the demo camera's sequence (s); one point per decoded frame")
+        ax.set_xlabel("time since the speaker's first decoded frame (s); one point per decoded frame")
         ax.set_ylabel("cm")
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()

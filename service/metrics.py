@@ -1,85 +1,93 @@
-"""Prometheus text exposition of the service's counters (format 0.0.4, rendered by hand: a
-dozen series do not need the client library)."""
+"""The service's metrics, through the Prometheus client library (issue 16, item 5).
+
+One :class:`prometheus_client.CollectorRegistry` per app (no process-global state, so tests and
+several apps in one process do not share counters). Every label value is from a bounded set: the
+HTTP method is one of :data:`HTTP_METHODS` or ``other`` (2,000 made-up methods made 4,000 series
+before), the route is the matched route's template or ``unmatched``, the status a number; server
+errors (500) are counted too, also when the handler raised. ``GET /metrics`` needs a key of its
+own (``--metrics-key-file``) or, without one, the admin key.
+"""
 
 from __future__ import annotations
 
-import threading
-from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
 
-__all__ = ["Metrics"]
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
+
+__all__ = ["CONTENT_TYPE", "HTTP_METHODS", "Metrics"]
+
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
 
 
-def _labels(pairs: Mapping[str, str]) -> str:
-    def esc(v: str) -> str:
-        return v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+class _Gauges(Collector):
+    """Current values read when scraped (table rows, queue length)."""
 
-    return "{" + ",".join(f'{k}="{esc(v)}"' for k, v in sorted(pairs.items())) + "}"
+    def __init__(self) -> None:
+        self.source: Callable[[], Mapping[str, float]] | None = None
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        if self.source is None:
+            return
+        for name, value in sorted(self.source().items()):
+            yield GaugeMetricFamily(f"facecodec_{name}", f"Current {name.replace('_', ' ')}.", value=value)
 
 
 class Metrics:
-    """Thread-safe counters: HTTP requests (by method, route template and status), their
-    durations, finished builds by state and their durations."""
+    """HTTP requests (by method, route template and status) and their durations, finished builds
+    by state and their durations, zenoh model queries by outcome, and scraped gauges."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._requests: dict[tuple[str, str, str], int] = defaultdict(int)
-        self._request_seconds: dict[tuple[str, str], float] = defaultdict(float)
-        self._builds: dict[str, int] = defaultdict(int)
-        self._build_seconds = 0.0
-        self._zenoh_queries: dict[str, int] = defaultdict(int)
+        self.registry = CollectorRegistry()
+        self._requests = Counter(
+            "facecodec_http_requests",
+            "HTTP requests.",
+            ["method", "route", "status"],
+            registry=self.registry,
+        )
+        self._request_seconds = Histogram(
+            "facecodec_http_request_seconds",
+            "Time spent answering HTTP requests.",
+            ["method", "route"],
+            buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0),
+            registry=self.registry,
+        )
+        self._builds = Counter(
+            "facecodec_builds", "Finished model builds.", ["state"], registry=self.registry
+        )
+        self._build_seconds = Histogram(
+            "facecodec_build_seconds",
+            "Time spent building models.",
+            buckets=(1, 2, 5, 10, 20, 60, 120, 300),
+            registry=self.registry,
+        )
+        self._zenoh_queries = Counter(
+            "facecodec_zenoh_queries",
+            "Model queries answered over zenoh.",
+            ["outcome"],
+            registry=self.registry,
+        )
+        self._gauges = _Gauges()
+        self.registry.register(self._gauges)
+
+    def set_gauges(self, source: Callable[[], Mapping[str, float]]) -> None:
+        """Where the scraped gauges come from (called at each scrape)."""
+        self._gauges.source = source
 
     def request(self, method: str, route: str, status: int, seconds: float) -> None:
-        with self._lock:
-            self._requests[(method, route, str(status))] += 1
-            self._request_seconds[(method, route)] += seconds
+        method = method if method in HTTP_METHODS else "other"
+        self._requests.labels(method=method, route=route, status=str(int(status))).inc()
+        self._request_seconds.labels(method=method, route=route).observe(seconds)
 
     def build(self, state: str, seconds: float) -> None:
-        with self._lock:
-            self._builds[state] += 1
-            self._build_seconds += seconds
+        self._builds.labels(state=state).inc()
+        self._build_seconds.observe(seconds)
 
     def zenoh_query(self, outcome: str) -> None:
-        with self._lock:
-            self._zenoh_queries[outcome] += 1
+        self._zenoh_queries.labels(outcome=outcome).inc()
 
-    def render(self, gauges: Mapping[str, float]) -> str:
-        """The exposition text; ``gauges`` are current values (rows, queue length)."""
-        lines: list[str] = []
-        with self._lock:
-            lines += [
-                "# HELP facecodec_http_requests_total HTTP requests.",
-                "# TYPE facecodec_http_requests_total counter",
-            ]
-            for (method, route, status), n in sorted(self._requests.items()):
-                lines.append(
-                    "facecodec_http_requests_total"
-                    f"{_labels({'method': method, 'route': route, 'status': status})} {n}"
-                )
-            lines += [
-                "# HELP facecodec_http_request_seconds_total Time spent answering HTTP requests.",
-                "# TYPE facecodec_http_request_seconds_total counter",
-            ]
-            for (method, route), s in sorted(self._request_seconds.items()):
-                lines.append(
-                    "facecodec_http_request_seconds_total"
-                    f"{_labels({'method': method, 'route': route})} {s:.6f}"
-                )
-            lines += [
-                "# HELP facecodec_builds_total Finished model builds.",
-                "# TYPE facecodec_builds_total counter",
-            ]
-            for state, n in sorted(self._builds.items()):
-                lines.append(f"facecodec_builds_total{_labels({'state': state})} {n}")
-            lines += [
-                "# HELP facecodec_build_seconds_total Time spent building models.",
-                "# TYPE facecodec_build_seconds_total counter",
-                f"facecodec_build_seconds_total {self._build_seconds:.6f}",
-                "# HELP facecodec_zenoh_queries_total Model queries answered over zenoh.",
-                "# TYPE facecodec_zenoh_queries_total counter",
-            ]
-            for outcome, n in sorted(self._zenoh_queries.items()):
-                lines.append(f"facecodec_zenoh_queries_total{_labels({'outcome': outcome})} {n}")
-        for name, value in sorted(gauges.items()):
-            lines += [f"# TYPE facecodec_{name} gauge", f"facecodec_{name} {value}"]
-        return "\n".join(lines) + "\n"
+    def render(self) -> bytes:
+        """The exposition (Prometheus text format 0.0.4)."""
+        return generate_latest(self.registry)

@@ -79,6 +79,9 @@ class ServiceSettings:
         Corpus upload limits.
     workers, queue_size
         Concurrent builds and waiting jobs.
+    metrics_key
+        The bearer token of ``GET /metrics`` (checked like the admin key); ``None``: the admin
+        key reads the metrics.
     build_memory_mb, build_time_limit_s
         Limits of each build process (memory in MB, 0 for none; wall-clock seconds): a build that
         reaches one fails with a message naming it (``service/jobs.py``).
@@ -99,6 +102,7 @@ class ServiceSettings:
     queue_size: int = 8
     build_memory_mb: int = 2048
     build_time_limit_s: float = 120.0
+    metrics_key: str | None = field(default=None, repr=False)
     zenoh: ZenohSettings | None = None
     instance: str = "main"
 
@@ -109,5 +113,7 @@ class ServiceSettings:
             raise WeakAdminKeyError("an admin key is needed even with --dev (the CLI generates one)")
         if self.max_upload_bytes < 1 or self.workers < 1 or self.queue_size < 1:
             raise ValueError("max_upload_bytes, workers and queue_size must be positive")
+        if self.metrics_key is not None and not self.dev:
+            check_admin_key(self.metrics_key)
         if self.build_memory_mb < 0 or not self.build_time_limit_s > 0:
             raise ValueError("build_memory_mb must be >= 0 and build_time_limit_s positive")

@@ -141,8 +141,10 @@ def test_enrol_download_restart_and_delete(tmp_path, enrolment_zip):
             ).json()["current_version"]
             == parsed.version_id
         )
-        metrics = c.get("/metrics").text
-        assert 'facecodec_builds_total{state="succeeded"} 1' in metrics
+        assert c.get("/metrics").status_code == 401  # behind a key
+        assert c.get("/metrics", headers=tenant).status_code == 401  # a tenant's key does not do
+        metrics = c.get("/metrics", headers={"Authorization": f"Bearer {ADMIN_KEY}"}).text
+        assert 'facecodec_builds_total{state="succeeded"} 1.0' in metrics
         assert "facecodec_speakers 1.0" in metrics
 
     # A restart finds everything.
