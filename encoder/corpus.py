@@ -9,6 +9,7 @@ This is an I/O adapter (files, image decoding); the numeric core never imports i
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -931,6 +932,11 @@ def unpack_corpus_archive(
         shutil.rmtree(tmp, ignore_errors=True)
         if isinstance(exc, FileExistsError):
             raise
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            # Not the archive's fault: the caller's disk is full (the service answers 507).
+            raise OSError(
+                exc.errno, f"no space left on the device while unpacking {name_of_source}"
+            ) from None
         raise CorpusError(f"{name_of_source}: corrupt archive ({exc})") from None
 
 

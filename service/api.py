@@ -12,6 +12,7 @@ key: 401; the wrong kind of key for an endpoint: 403.
 from __future__ import annotations
 
 import asyncio
+import errno
 import hashlib
 import hmac
 import json
@@ -38,6 +39,7 @@ from service.distribution import MODEL_ENCODING, ModelDistributor
 from service.jobs import BuildRunner, QueueFullError
 from service.metrics import CONTENT_TYPE, Metrics
 from service.settings import ServiceSettings
+from service.storage.blobs import CorruptBlobError
 from service.store import ConflictError, JobRecord, ModelRecord, NotFoundError, Store, hash_key
 
 __all__ = ["create_app"]
@@ -274,6 +276,7 @@ def _content_length(request: Request, limit: int) -> None:
         413: {"model": schemas.Problem},
         415: {"model": schemas.Problem},
         422: {"model": schemas.Problem},
+        507: {"model": schemas.Problem, "description": "the service's disk is full"},
     },
     openapi_extra={
         "requestBody": {
@@ -482,6 +485,13 @@ def download_model(speaker: SpeakerName, version: Version, request: Request, ten
         return Response(status_code=304, headers=headers)
     try:
         data = store.blobs.read(record.blob_sha256)
+    except CorruptBlobError as exc:
+        log.error("model %s of %s/%s: %s", record.version_id, tenant, speaker, exc)
+        raise HTTPException(
+            status.HTTP_503_SERVICE_UNAVAILABLE,
+            "the stored model file is corrupt and was quarantined; rebuild the model or make another "
+            "version current",
+        ) from None
     except FileNotFoundError:
         log.error(
             "model %s of %s/%s: blob %s is missing", record.version_id, tenant, speaker, record.blob_sha256
@@ -508,19 +518,44 @@ def set_current_model(
 ops = APIRouter(tags=["operations"])
 
 
-@ops.get("/healthz", response_model=schemas.Health)
-def healthz(services: ServicesDep) -> schemas.Health:
+@ops.get(
+    "/healthz",
+    response_model=schemas.Health,
+    responses={503: {"model": schemas.Health, "description": "degraded: problems says what"}},
+)
+def healthz(request: Request, response: Response, services: ServicesDep) -> schemas.Health:
+    """Health: the database answers, the blob store is writable, there is free space (at least
+    ``min_free_mb``), the build workers are alive. 503 when any is not, with ``problems``."""
+    settings: ServiceSettings = request.app.state.settings
+    store = services.store
+    problems = []
     try:
-        services.store.counts()
+        store.counts()
         database = True
     except Exception:  # the health check reports the database as down rather than failing
         log.exception("health check: database")
         database = False
+        problems.append("the database does not answer")
+    free_mb = shutil.disk_usage(store.data_dir).free / (1 << 20)
+    if free_mb < settings.min_free_mb:
+        problems.append(f"free space {free_mb:.1f} MB is below {settings.min_free_mb} MB")
+    blob_store = store.blobs.root.is_dir() and os.access(store.blobs.root, os.W_OK)
+    if not blob_store:
+        problems.append("the blob store is missing or not writable")
+    workers = services.runner.alive_workers
+    if workers < settings.workers:
+        problems.append(f"{settings.workers - workers} of {settings.workers} build workers are dead")
+    if problems:
+        response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
     return schemas.Health(
-        status="ok" if database else "degraded",
+        status="degraded" if problems else "ok",
         database=database,
         zenoh=services.distributor is not None,
         queued_builds=services.runner.queued,
+        free_mb=round(free_mb, 1),
+        blob_store=blob_store,
+        build_workers=workers,
+        problems=problems,
     )
 
 
@@ -611,6 +646,21 @@ def create_app(settings: ServiceSettings) -> FastAPI:
             request.method, template, response.status_code, time.perf_counter() - started
         )
         return response
+
+    @app.exception_handler(OSError)
+    async def storage_fault(request: Request, exc: OSError) -> JSONResponse:
+        # A full disk is the operator's problem, not the client's: 507, saying so; the request's
+        # own files are removed by its handler (nothing half-written is kept).
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            log.error("storage full: %s %s: %s", request.method, request.url.path, exc)
+            return JSONResponse(
+                status_code=507,
+                content={
+                    "detail": f"insufficient storage ({exc.strerror or exc}): the service's disk is full, "
+                    "so nothing new can be stored (deleting speakers still works); retry once space is freed"
+                },
+            )
+        raise exc
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -98,6 +98,10 @@ class BuildRunner:
     def queued(self) -> int:
         return self._queue.qsize()
 
+    @property
+    def alive_workers(self) -> int:
+        return sum(thread.is_alive() for thread in self._threads)
+
     def cancel(self, job_id: str) -> bool:
         """Ask a job to stop; returns whether it was still active here. The job row becomes
         ``cancelled`` at once (a running build stops at its next step)."""

@@ -79,10 +79,14 @@ class CurrentVersion(Strict):
 
 
 class Health(Strict):
-    status: str
+    status: str = Field(description="ok, or degraded (then the answer is 503 and problems says why)")
     database: bool
     zenoh: bool
     queued_builds: int
+    free_mb: float = Field(description="free space where the data directory lives, MB")
+    blob_store: bool = Field(description="the blob store is there and writable")
+    build_workers: int = Field(description="build worker threads alive")
+    problems: list[str]
 
 
 class Problem(Strict):

@@ -79,6 +79,8 @@ class ServiceSettings:
         Corpus upload limits.
     workers, queue_size
         Concurrent builds and waiting jobs.
+    min_free_mb
+        Below this much free space in the data directory ``/healthz`` answers 503 (degraded).
     metrics_key
         The bearer token of ``GET /metrics`` (checked like the admin key); ``None``: the admin
         key reads the metrics.
@@ -103,6 +105,7 @@ class ServiceSettings:
     build_memory_mb: int = 2048
     build_time_limit_s: float = 120.0
     metrics_key: str | None = field(default=None, repr=False)
+    min_free_mb: int = 64
     zenoh: ZenohSettings | None = None
     instance: str = "main"
 

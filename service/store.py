@@ -19,19 +19,21 @@ removes at start-up. A speaker never points at a missing file.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
+import logging
 import os
 import secrets
 import shutil
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection, Engine
@@ -112,6 +114,20 @@ def hash_key(secret: str) -> str:
     """How API keys are stored: sha256 hex of the secret (keys are 256-bit random, so a plain
     hash is enough; the secret itself is never stored)."""
     return hashlib.sha256(secret.encode("utf-8")).hexdigest()
+
+
+log = logging.getLogger("facecodec.service.store")
+
+#: Disk space kept in reserve for deletions on a full disk (see :meth:`Store.make_space_reserve`).
+RESERVE_BYTES = 4 << 20
+RESERVE_NAME = ".space-reserve"
+T = TypeVar("T")
+
+
+def _disk_full(exc: BaseException) -> bool:
+    if isinstance(exc, OSError):
+        return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    return "disk is full" in str(exc) or "No space left" in str(exc)
 
 
 @dataclass(frozen=True, slots=True)
@@ -249,6 +265,7 @@ class Store:
         with self.engine.begin() as conn:
             for statement in SCHEMA:
                 conn.execute(sa.text(statement))
+        self.make_space_reserve()
 
     def close(self) -> None:
         self.engine.dispose()
@@ -377,10 +394,54 @@ class Store:
             raise NotFoundError(f"no speaker {name!r}")
         return SpeakerRecord(row[0], row[1], float(row[2]), row[3])
 
+    # -- a full disk ------------------------------------------------------------------------
+    def make_space_reserve(self) -> bool:
+        """Keep :data:`RESERVE_BYTES` of the disk in a file (best effort): on a full disk,
+        deleting still needs a little room (SQLite's journal), which releasing it gives."""
+        path = self.data_dir / RESERVE_NAME
+        if path.exists():
+            return True
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_WRONLY | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(b"\0" * RESERVE_BYTES)
+                handle.flush()
+                os.fsync(handle.fileno())
+            return True
+        except OSError:
+            path.unlink(missing_ok=True)
+            return False
+
+    def _with_space(self, operation: Callable[[], T]) -> T:
+        """Run ``operation``; if the disk is full, release the space reserve and run it again."""
+        try:
+            return operation()
+        except (sa.exc.OperationalError, OSError) as exc:
+            if not _disk_full(exc):
+                raise
+            reserve = self.data_dir / RESERVE_NAME
+            if not reserve.exists():
+                raise
+            reserve.unlink()
+            log.warning("disk full: released the %d-byte space reserve to go on", RESERVE_BYTES)
+            return operation()
+
     def delete_speaker(self, tenant: str, name: str) -> None:
         """Erase a speaker: rows (overwritten on disk by ``secure_delete``), corpora and artifacts
         no other speaker references, and any job working directory. Active jobs must have been
-        cancelled first (the caller's job runner does that)."""
+        cancelled first (the caller's job runner does that). Works on a full disk (the space
+        reserve is released for it and made again when there is room)."""
+        self._with_space(lambda: self._delete_speaker(tenant, name))
+        if self.is_sqlite:
+            try:
+                with self.engine.connect() as conn:
+                    # Give freed pages back to the file system (secure_delete zeroed them already).
+                    conn.execute(sa.text("VACUUM"))
+            except sa.exc.OperationalError as exc:  # VACUUM needs room for a copy: later, then
+                log.warning("VACUUM after deleting %s/%s: %s", tenant, name, exc)
+        self.make_space_reserve()
+
+    def _delete_speaker(self, tenant: str, name: str) -> None:
         with self._blob_lock:
             with self._tx() as conn:
                 self._speaker(conn, tenant, name)
@@ -399,10 +460,6 @@ class Store:
             for digest in {j[1] for j in jobs} | {m[0] for m in models}:
                 if not self._referenced(digest):
                     self.blobs.delete(digest)
-        if self.is_sqlite:
-            with self.engine.connect() as conn:
-                # Give freed pages back to the file system too (secure_delete zeroed them already).
-                conn.execute(sa.text("VACUUM"))
 
     def discard_blob(self, digest: str) -> bool:
         """Delete a blob unless a row references it (an upload that did not become a job)."""

@@ -16,13 +16,17 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["BlobStore", "BlobTooLargeError"]
+__all__ = ["BlobStore", "BlobTooLargeError", "CorruptBlobError"]
 
 CHUNK = 1 << 20
 
 
 class BlobTooLargeError(ValueError):
     """A stream is longer than the limit it was written with."""
+
+
+class CorruptBlobError(OSError):
+    """A stored blob's bytes no longer hash to its name; it has been moved to quarantine."""
 
 
 def _is_digest(value: str) -> bool:
@@ -85,9 +89,25 @@ class BlobStore:
     def exists(self, digest: str) -> bool:
         return self.path(digest).is_file()
 
+    @property
+    def quarantine(self) -> Path:
+        """Where corrupt blobs go (beside the store, so that they are never listed or served)."""
+        return self.root.parent / "quarantine"
+
     def read(self, digest: str) -> bytes:
-        """The blob's bytes; ``FileNotFoundError`` when it is not stored."""
-        return self.path(digest).read_bytes()
+        """The blob's bytes, verified against its name. ``FileNotFoundError`` when it is not
+        stored; :class:`CorruptBlobError` when its bytes do not hash to ``digest`` (the file is
+        then moved to :attr:`quarantine`, so that it is never served)."""
+        path = self.path(digest)
+        data = path.read_bytes()
+        if hashlib.sha256(data).hexdigest() != digest:
+            self.quarantine.mkdir(mode=0o700, exist_ok=True)
+            target = self.quarantine / f"{digest}.{os.getpid()}.{len(data)}"
+            os.replace(path, target)
+            raise CorruptBlobError(
+                f"blob {digest} is corrupt (its bytes hash elsewhere); quarantined as {target.name}"
+            )
+        return data
 
     def delete(self, digest: str) -> bool:
         """Remove a blob; returns whether it existed. Empty fan-out directories are removed too."""
