@@ -24,12 +24,7 @@ from __future__ import annotations
 import argparse
 import http.client
 import json
-import os
 import secrets
-import signal
-import socket
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -42,6 +37,7 @@ from decoder.transport import free_loopback_port, zenoh_config
 from encoder.corpus import pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from proto.keys import model_key
+from service.processes import ProcessGroup
 
 
 class Client:
@@ -77,31 +73,26 @@ def main() -> None:
     upload = pack_corpus_archive(corpus.root, sequences=False)
     http_port, zenoh_port = free_loopback_port(), free_loopback_port()
     admin_key = secrets.token_urlsafe(32)
-    with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}
-        env["FACECODEC_ADMIN_KEY"] = admin_key
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service",
-                "--data-dir",
-                str(Path(tmp) / "data"),
-                "--port",
-                str(http_port),
-                "--zenoh-listen",
-                f"tcp/127.0.0.1:{zenoh_port}",
-                "--log-level",
-                "warning",
-            ],
-            env=env,
+    with (
+        tempfile.TemporaryDirectory(prefix="bench-service-") as tmp,
+        ProcessGroup(Path(tmp) / "logs", drop_env_prefix="FACECODEC_") as procs,
+    ):
+        proc = procs.start_module(
+            "service",
+            "service",
+            "--data-dir",
+            str(Path(tmp) / "data"),
+            "--port",
+            str(http_port),
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{zenoh_port}",
+            "--log-level",
+            "warning",
+            env={"FACECODEC_ADMIN_KEY": admin_key},
         )
-        try:
-            result = run(http_port, zenoh_port, admin_key, upload)
-            result.update(hostile(http_port, admin_key, corpus.root, Path(tmp), proc.pid, upload))
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=30)
+        procs.wait_http(proc, f"http://127.0.0.1:{http_port}/healthz")
+        result = run(http_port, zenoh_port, admin_key, upload)
+        result.update(hostile(http_port, admin_key, corpus.root, Path(tmp), proc.pid, upload))
     result["upload_bytes"] = len(upload)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
@@ -190,15 +181,6 @@ def hostile(
 def run(http_port: int, zenoh_port: int, admin_key: str, upload: bytes) -> dict[str, Any]:
     import zenoh
 
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            with socket.create_connection(("127.0.0.1", http_port), timeout=1):
-                break
-        except OSError:
-            if time.monotonic() > deadline:
-                raise RuntimeError("the service did not start") from None
-            time.sleep(0.2)
     admin = Client(http_port, admin_key)
     admin.json("POST", "/v1/tenants", {"name": "bench"})
     key = admin.json("POST", "/v1/tenants/bench/keys")["key"]

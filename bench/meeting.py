@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from decoder.transport import free_loopback_port
+from service.processes import ProcessGroup, executable
 
 ROOT = Path(__file__).resolve().parents[1]
 TENANT = "bench"
@@ -179,24 +180,19 @@ def role_count(args: argparse.Namespace) -> int:
 
 
 # -- the benchmark ----------------------------------------------------------------------------------
-class Run:
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.procs: list[subprocess.Popen[bytes]] = []
+class Run(ProcessGroup):
+    """This benchmark's processes (:class:`service.processes.ProcessGroup`): one thread of
+    OpenMP/BLAS each, logs in ``tmp``."""
 
-    def start(self, name: str, args: list[str]) -> subprocess.Popen[bytes]:
-        log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115
-        env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
-        log.close()
-        self.procs.append(proc)
-        return proc
+    def __init__(self, tmp: Path) -> None:
+        super().__init__(tmp, env={"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}, cwd=ROOT)
 
     def router(self, name: str) -> tuple[subprocess.Popen[bytes], str]:
         """Start a ``facecodec-router`` on a loopback port of its own: the process and its endpoint."""
-        endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+        port = free_loopback_port()
+        endpoint = f"tcp/127.0.0.1:{port}"
         proc = self.start(name, [_bin("facecodec-router"), "--listen", endpoint])
-        time.sleep(0.5)
+        self.wait_port(proc, port, timeout=30)
         return proc, endpoint
 
     def replay(
@@ -218,21 +214,11 @@ class Run:
         args += ["--duration", str(seconds), "--warmup", str(warmup)]
         return self.start(name, args + (["--bare"] if bare else []))
 
-    def stop(self, proc: subprocess.Popen[bytes]) -> int:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=30)
-        return int(proc.returncode)
-
     def close(self) -> None:
-        for p in reversed(self.procs):
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        self.stop_all(timeout=5.0)
 
 
-def _bin(name: str) -> str:
-    return str(Path(sys.executable).parent / name)
+_bin = executable
 
 
 def decoder_run(

@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import secrets
 import signal
-import subprocess
 import sys
 import time
 import urllib.error
@@ -36,37 +34,10 @@ from decoder.transport import free_loopback_port
 from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
+from service.processes import ProcessGroup
 
 SPEAKERS = ("demo-a", "demo-b")
 TENANT, ROOM = "demo", "demo-room"
-
-
-class Processes:
-    """The subprocesses this demo started; all stopped (SIGTERM, then SIGKILL) on exit."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.procs: list[tuple[str, subprocess.Popen[bytes]]] = []
-
-    def start(self, name: str, args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-        log = open(self.log_dir / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env)
-        log.close()
-        self.procs.append((name, proc))
-        return proc
-
-    def stop(self, proc: subprocess.Popen[bytes], timeout: float = 15.0) -> int:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-        return int(proc.returncode)
-
-    def stop_all(self) -> dict[str, int]:
-        return {name: self.stop(proc) for name, proc in reversed(self.procs)}
 
 
 class Http:
@@ -92,20 +63,6 @@ class Http:
             body=json.dumps(value).encode() if value is not None else None,
             ctype="application/json",
         )
-
-
-def wait_healthy(port: int, proc: subprocess.Popen[bytes], timeout: float = 60) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError("the service exited during start-up; see its log")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
-                if r.status == 200:
-                    return
-        except OSError:
-            time.sleep(0.2)
-    raise RuntimeError("the service did not become healthy")
 
 
 def progress_bar(states: dict[str, dict[str, Any]]) -> str:
@@ -303,8 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     router_port, http_port = free_loopback_port(), free_loopback_port()
     router = f"tcp/127.0.0.1:{router_port}"
     admin_key = secrets.token_urlsafe(32)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}
-    procs = Processes(out)
+    procs = ProcessGroup(out, drop_env_prefix="FACECODEC_")
     interrupted = False
 
     def on_signal(*_: Any) -> None:
@@ -329,9 +285,9 @@ def main(argv: list[str] | None = None) -> int:
                 "--log-level",
                 "warning",
             ],
-            env={**env, "FACECODEC_ADMIN_KEY": admin_key},
+            env={"FACECODEC_ADMIN_KEY": admin_key},
         )
-        wait_healthy(http_port, service)
+        procs.wait_http(service, f"http://127.0.0.1:{http_port}/healthz")
         print(f"router {router}, service http://127.0.0.1:{http_port} (data {args.data / 'demo-service'})")
         admin = Http(http_port, admin_key)
         tenants = {t["name"] for t in admin.json("GET", "/v1/tenants")}

@@ -4,61 +4,23 @@ on loopback ports, with its output in a log file, stopped at the end whatever ha
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
-import sys
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from service.processes import ProcessGroup
 from tests.service.helpers import free_port, wait_for
 
 __all__ = ["Procs", "free_port", "wait_for"]
 
 
-class Procs:
+class Procs(ProcessGroup):
+    """The tests' processes: :class:`service.processes.ProcessGroup` without ``FACECODEC_*``."""
+
     def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.started: list[tuple[str, subprocess.Popen[bytes]]] = []
-
-    def start(
-        self, name: str, module: str, *args: str, env: dict[str, str] | None = None
-    ) -> subprocess.Popen[bytes]:
-        log = open(self.log_dir / f"{name}.log", "ab")  # noqa: SIM115
-        base = {k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")}
-        proc = subprocess.Popen(
-            [sys.executable, "-m", module, *args],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            env={**base, **(env or {})},
-        )
-        log.close()
-        self.started.append((name, proc))
-        return proc
-
-    def log(self, name: str) -> str:
-        path = self.log_dir / f"{name}.log"
-        return path.read_text(errors="replace") if path.exists() else ""
-
-    @staticmethod
-    def terminate(proc: subprocess.Popen[bytes], timeout: float = 20.0) -> int:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            proc.wait(timeout=timeout)
-        return int(proc.returncode)
-
-    def stop_all(self) -> None:
-        for _, proc in reversed(self.started):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(timeout=5)
+        super().__init__(log_dir, drop_env_prefix="FACECODEC_")
 
 
 @pytest.fixture

@@ -44,8 +44,8 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     router = f"tcp/127.0.0.1:{free_port()}"
     http_port = free_port()
     base = f"http://127.0.0.1:{http_port}"
-    r = procs.start("router", "decoder.router", "--listen", router)
-    service = procs.start(
+    r = procs.start_module("router", "decoder.router", "--listen", router)
+    service = procs.start_module(
         "service",
         "service",
         "--data-dir",
@@ -103,7 +103,7 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     view_port = free_port()
     view = f"http://127.0.0.1:{view_port}/"
     common = ["--tenant", "acme", "--room", "r1", "--connect", router]
-    decoder_a = procs.start(
+    decoder_a = procs.start_module(
         "decoder-a",
         "decoder.cli",
         *common,
@@ -118,10 +118,10 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     )
     wait_for(lambda: decoder_a.poll() is None and _up(view), timeout=30)
     encoder_args = [*common, "--speaker", "demo-a", "--source", "demo", "--data", str(data)]
-    encoder = procs.start(
+    encoder = procs.start_module(
         "encoder-1", "encoder.cli", *encoder_args, "--record", str(tmp_path / "enc-1.jsonl")
     )
-    encoder_b = procs.start(
+    encoder_b = procs.start_module(
         "encoder-b",
         "encoder.cli",
         *common,
@@ -139,7 +139,7 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     )
 
     # A late joiner shows the speaker within one key-frame interval (1 s).
-    decoder_b = procs.start(
+    decoder_b = procs.start_module(
         "decoder-b",
         "decoder.cli",
         *common,
@@ -152,19 +152,19 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     )
     wait_for(lambda: "demo-a joined" in procs.log("decoder-b"), timeout=30)
     time.sleep(2.0)
-    assert procs.terminate(decoder_b) == 0, procs.log("decoder-b")
+    assert procs.stop(decoder_b) == 0, procs.log("decoder-b")
     late = json.loads((tmp_path / "summary-b.json").read_text())["speakers"]["demo-a"]
     assert late["frames_decoded"] >= 5, late
     assert late["first_frame_after_join_ms"] <= 1000, late
 
     # A clean stop undeclares everything: the delegate goes at once.
-    assert procs.terminate(encoder_b) == 0, procs.log("encoder-b")
+    assert procs.stop(encoder_b) == 0, procs.log("encoder-b")
     wait_speakers(view, lambda s: [p["name"] for p in s["speakers"]] == ["demo-a"], timeout=5)
-    assert procs.terminate(encoder) == 0, procs.log("encoder-1")
+    assert procs.stop(encoder) == 0, procs.log("encoder-1")
     wait_speakers(view, lambda s: not s["speakers"], timeout=5)
 
     # A killed encoder disappears within the liveliness lease (10 s).
-    killed = procs.start("encoder-2", "encoder.cli", *encoder_args)
+    killed = procs.start_module("encoder-2", "encoder.cli", *encoder_args)
     wait_speakers(
         view, lambda s: any(p["name"] == "demo-a" and p["frames"] > 0 for p in s["speakers"]), timeout=60
     )
@@ -174,9 +174,9 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     wait_speakers(view, lambda s: not s["speakers"], timeout=12)
     assert time.monotonic() - t0 < 10.0
 
-    assert procs.terminate(decoder_a) == 0, procs.log("decoder-a")
-    assert procs.terminate(service) == 0, procs.log("service")
-    assert procs.terminate(r) == 0, procs.log("router")
+    assert procs.stop(decoder_a) == 0, procs.log("decoder-a")
+    assert procs.stop(service) == 0, procs.log("service")
+    assert procs.stop(r) == 0, procs.log("router")
     for name in ("decoder-a", "decoder-b", "encoder-1", "encoder-b", "service", "router"):
         assert "Traceback" not in procs.log(name), procs.log(name)
 
@@ -249,7 +249,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     view_port = free_port()
     view = f"http://127.0.0.1:{view_port}/"
     room = ["--tenant", "acme", "--room", "r2", "--mode", "peer"]
-    procs.start(
+    procs.start_module(
         "encoder",
         "encoder.cli",
         *room,
@@ -266,7 +266,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
         "--faps",
         "--stats-json",
     )
-    decoder = procs.start(
+    decoder = procs.start_module(
         "decoder",
         "decoder.cli",
         *room,
@@ -326,7 +326,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
                 stream.readline()
                 assert stream.read(size)[:2] == b"\xff\xd8"
                 seen += 1
-    assert procs.terminate(decoder) == 0
+    assert procs.stop(decoder) == 0
 
     # Live statistics once a second, as JSON lines with --stats-json.
     stats = [json.loads(line) for line in procs.log("encoder").splitlines() if line.startswith("{")]
@@ -334,7 +334,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     assert {"ms_per_frame_p50", "confidence", "kbit_per_s", "frames_skipped"} <= set(stats[-1])
 
     # The standard FAP stream, played onto the delegate by another peer.
-    player = procs.start(
+    player = procs.start_module(
         "play-fap",
         "decoder.cli",
         "play-fap",
@@ -367,7 +367,7 @@ def test_play_a_fap_file_onto_a_delegate(procs, tmp_path, shared_dir, built_mode
     sample = shared_dir / "fap-samples" / "xface_anger.fap"
     n_frames = len(parse_fap(sample.read_bytes().decode("latin-1")).frames)
     video = tmp_path / "anger.mp4"
-    player = procs.start(
+    player = procs.start_module(
         "play-fap",
         "decoder.cli",
         "play-fap",
@@ -384,7 +384,7 @@ def test_play_a_fap_file_onto_a_delegate(procs, tmp_path, shared_dir, built_mode
     capture = cv2.VideoCapture(str(video))
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == n_frames
     capture.release()
-    bad = procs.start(
+    bad = procs.start_module(
         "play-bad",
         "decoder.cli",
         "play-fap",
@@ -407,7 +407,7 @@ def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
     for path in seq.frame_paths:
         shutil.copyfile(path, frames / Path(path).name)
     record = tmp_path / "enc.jsonl"
-    encoder = procs.start(
+    encoder = procs.start_module(
         "encoder",
         "encoder.cli",
         "--tenant",
@@ -468,9 +468,11 @@ def test_the_encoder_starts_without_eye_fapus_unless_faps_are_asked_for(
         shutil.copyfile(path, frames / Path(path).name)
     common = ["--tenant", "acme", "--room", "fapu", "--speaker", "demo-a", "--mode", "peer"]
     common += ["--model-file", str(bare), "--source", str(frames), "--offline"]
-    plain = procs.start("plain", "encoder.cli", *common, "--listen", f"tcp/127.0.0.1:{free_port()}")
+    plain = procs.start_module("plain", "encoder.cli", *common, "--listen", f"tcp/127.0.0.1:{free_port()}")
     assert plain.wait(timeout=120) == 0, procs.log("plain")
-    faps = procs.start("faps", "encoder.cli", *common, "--faps", "--listen", f"tcp/127.0.0.1:{free_port()}")
+    faps = procs.start_module(
+        "faps", "encoder.cli", *common, "--faps", "--listen", f"tcp/127.0.0.1:{free_port()}"
+    )
     assert faps.wait(timeout=120) == 2, procs.log("faps")
     log = procs.log("faps")
     for name in ("ES0", "ENS0", "IRISD0"):

@@ -6,7 +6,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import urllib.error
@@ -17,6 +16,7 @@ import pytest
 
 from proto.artifact import artifact_from_bytes
 from proto.keys import SERVICE_LIVELINESS, model_key
+from service.processes import ProcessGroup
 
 from .helpers import ADMIN_KEY, files_under, free_port, wait_for
 
@@ -24,41 +24,26 @@ pytestmark = pytest.mark.slow
 
 
 class Process:
-    """``facecodec-service`` in a subprocess; stderr goes to a file read at the end."""
+    """``facecodec-service`` in a subprocess, through the one process harness."""
 
     def __init__(self, data_dir: Path, key_file: Path, http_port: int, zenoh_port: int, log: Path) -> None:
         self.base = f"http://127.0.0.1:{http_port}"
-        self.log = log
-        self._stderr = open(log, "ab")
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "service",
-                "--data-dir",
-                str(data_dir),
-                "--port",
-                str(http_port),
-                "--admin-key-file",
-                str(key_file),
-                "--zenoh-listen",
-                f"tcp/127.0.0.1:{zenoh_port}",
-                "--log-level",
-                "warning",
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=self._stderr,
-            env={k: v for k, v in os.environ.items() if not k.startswith("FACECODEC_")},
+        self.group = ProcessGroup(log.parent, drop_env_prefix="FACECODEC_")
+        self.proc = self.group.start_module(
+            log.stem,
+            "service",
+            "--data-dir",
+            str(data_dir),
+            "--port",
+            str(http_port),
+            "--admin-key-file",
+            str(key_file),
+            "--zenoh-listen",
+            f"tcp/127.0.0.1:{zenoh_port}",
+            "--log-level",
+            "warning",
         )
-        wait_for(self._healthy, timeout=60)
-
-    def _healthy(self) -> bool:
-        if self.proc.poll() is not None:
-            raise RuntimeError(f"the service exited with {self.proc.returncode}: {self.log.read_text()}")
-        try:
-            return self.request("GET", "/healthz")[0] == 200
-        except OSError:
-            return False
+        self.group.wait_http(self.proc, self.base + "/healthz")
 
     def request(self, method, path, *, headers=None, body=None, json_body=None):
         data, head = body, dict(headers or {})
@@ -72,10 +57,7 @@ class Process:
             return e.code, e.headers, e.read()
 
     def stop(self) -> int:
-        self.proc.send_signal(signal.SIGTERM)
-        code = self.proc.wait(timeout=30)
-        self._stderr.close()
-        return code
+        return self.group.stop(self.proc, timeout=30)
 
 
 def test_service_process_enrols_distributes_over_zenoh_restarts_and_forgets(tmp_path, enrolment_zip):

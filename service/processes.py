@@ -1,0 +1,166 @@
+"""One process harness for everything that starts facecodec processes together: ``make demo``
+(:mod:`service.demo`), the benchmarks and the tests (issue 16, item 6).
+
+A :class:`ProcessGroup` starts processes with a log file each (stdout and stderr), waits until one
+is ready (a port that accepts connections, an HTTP URL that answers 200, or any predicate), failing
+with the tail of its log when it exits or the wait times out, and stops them: SIGTERM, then
+SIGKILL after a timeout, last started first. Every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+
+__all__ = ["ProcessGroup", "executable"]
+
+
+def executable(name: str) -> str:
+    """A console script of this installation (``facecodec-router``, ...), beside the interpreter."""
+    return str(Path(sys.executable).parent / name)
+
+
+class ProcessGroup:
+    """Processes started together and stopped together.
+
+    Parameters
+    ----------
+    log_dir
+        Where ``<name>.log`` of each process goes.
+    env
+        Variables added to (or replacing) the environment of every process.
+    drop_env_prefix
+        Variables starting with it are not inherited (the service reads ``FACECODEC_*``).
+    cwd
+        Working directory of the processes.
+    """
+
+    def __init__(
+        self,
+        log_dir: Path,
+        *,
+        env: Mapping[str, str] | None = None,
+        drop_env_prefix: str | None = None,
+        cwd: Path | None = None,
+    ) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        base = {
+            k: v for k, v in os.environ.items() if not (drop_env_prefix and k.startswith(drop_env_prefix))
+        }
+        self.env = {**base, **(env or {})}
+        self.cwd = cwd
+        self.started: list[tuple[str, subprocess.Popen[bytes]]] = []
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop_all()
+
+    # -- starting ----------------------------------------------------------------------------------
+    def start(
+        self, name: str, args: Sequence[str], *, env: Mapping[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
+        """Start ``args`` with its output appended to ``<log_dir>/<name>.log``."""
+        with open(self.log_dir / f"{name}.log", "ab") as log:
+            proc = subprocess.Popen(
+                list(args),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env={**self.env, **(env or {})},
+                cwd=self.cwd,
+            )
+        self.started.append((name, proc))
+        return proc
+
+    def start_module(
+        self, name: str, module: str, *args: str, env: Mapping[str, str] | None = None
+    ) -> subprocess.Popen[bytes]:
+        """``python -m module args`` with this interpreter."""
+        return self.start(name, [sys.executable, "-m", module, *args], env=env)
+
+    def log(self, name: str) -> str:
+        """What the process ``name`` wrote so far."""
+        path = self.log_dir / f"{name}.log"
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    # -- waiting -----------------------------------------------------------------------------------
+    def wait_until(
+        self,
+        proc: subprocess.Popen[bytes],
+        ready: Callable[[], bool],
+        *,
+        what: str,
+        timeout: float = 60.0,
+        interval: float = 0.1,
+    ) -> None:
+        """Poll ``ready()`` until true; ``RuntimeError`` (with the log's tail) when ``proc`` exits
+        first or ``timeout`` passes."""
+        name = self._name(proc)
+        deadline = time.monotonic() + timeout
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with {proc.returncode} before {what}:\n{self._tail(name)}")
+            if ready():
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{name}: not {what} within {timeout:g} s:\n{self._tail(name)}")
+            time.sleep(interval)
+
+    def wait_port(self, proc: subprocess.Popen[bytes], port: int, *, timeout: float = 60.0) -> None:
+        """Until 127.0.0.1:``port`` accepts a connection."""
+
+        def accepts() -> bool:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1):
+                    return True
+            except OSError:
+                return False
+
+        self.wait_until(proc, accepts, what=f"listening on port {port}", timeout=timeout)
+
+    def wait_http(self, proc: subprocess.Popen[bytes], url: str, *, timeout: float = 60.0) -> None:
+        """Until ``url`` answers 200."""
+
+        def answers() -> bool:
+            try:
+                with urllib.request.urlopen(url, timeout=2) as r:
+                    return bool(r.status == 200)
+            except OSError:
+                return False
+
+        self.wait_until(proc, answers, what=f"answering {url}", timeout=timeout, interval=0.2)
+
+    # -- stopping ----------------------------------------------------------------------------------
+    @staticmethod
+    def stop(proc: subprocess.Popen[bytes], timeout: float = 20.0) -> int:
+        """SIGTERM, then SIGKILL after ``timeout``; the exit code."""
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+        return int(proc.returncode)
+
+    def stop_all(self, timeout: float = 20.0) -> dict[str, int]:
+        """Stop every process, last started first; their exit codes by name."""
+        return {name: self.stop(proc, timeout) for name, proc in reversed(self.started)}
+
+    def _name(self, proc: subprocess.Popen[bytes]) -> str:
+        return next((name for name, p in self.started if p is proc), f"process {proc.pid}")
+
+    def _tail(self, name: str, chars: int = 2000) -> str:
+        return self.log(name)[-chars:]
