@@ -24,6 +24,7 @@ import uuid
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -334,17 +335,31 @@ async def enrol(speaker: SpeakerName, request: Request, tenant: Tenant) -> schem
             )
         except CorpusError as exc:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, str(exc)) from None
-        job = await run_in_threadpool(_accept_upload, services, tenant, speaker, archive, upload_dir)
+        job = await run_in_threadpool(
+            partial(_accept_upload, quota=settings.tenant_quota_mb << 20),
+            services,
+            tenant,
+            speaker,
+            archive,
+            upload_dir,
+        )
     finally:
         shutil.rmtree(upload_dir, ignore_errors=True)
     return _job_out(job)
 
 
 def _accept_upload(
-    services: Services, tenant: str, speaker: str, archive: Path, upload_dir: Path
+    services: Services, tenant: str, speaker: str, archive: Path, upload_dir: Path, *, quota: int
 ) -> JobRecord:
     """Keep a validated upload: blob, job row, working directory, queue; undo all on failure."""
     store = services.store
+    stored = store.tenant_bytes(tenant)
+    if stored + archive.stat().st_size > quota:
+        raise HTTPException(
+            status.HTTP_413_CONTENT_TOO_LARGE,
+            f"the tenant's storage quota of {quota >> 20} MB would be exceeded ({stored / 2**20:.1f} MB "
+            f"stored, this corpus {archive.stat().st_size / 2**20:.1f} MB): delete speakers or models first",
+        )
     with open(archive, "rb") as handle:
         corpus_sha = store.blobs.put_stream(handle, max_bytes=archive.stat().st_size)
     job: JobRecord | None = None
@@ -588,13 +603,21 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         if interrupted:
             log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
         cleaned = store.collect_garbage()
+        cleaned["expired_jobs"] = store.expire_finished_jobs(settings.retention_days * 86400.0)
         if any(cleaned.values()):
             log.info("start-up clean-up: %s", cleaned)
+
+        def finished(job_id: str, state: str, seconds: float) -> None:
+            metrics_registry.build(state, seconds)
+            expired = store.expire_finished_jobs(settings.retention_days * 86400.0)
+            if expired:
+                log.info("retention: removed %d failed or cancelled job(s) and their corpora", expired)
+
         runner = BuildRunner(
             store,
             workers=settings.workers,
             queue_size=settings.queue_size,
-            on_finished=lambda _job, state, seconds: metrics_registry.build(state, seconds),
+            on_finished=finished,
             memory_mb=settings.build_memory_mb,
             time_limit_s=settings.build_time_limit_s,
         )

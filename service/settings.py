@@ -79,6 +79,10 @@ class ServiceSettings:
         Corpus upload limits.
     workers, queue_size
         Concurrent builds and waiting jobs.
+    retention_days
+        Failed and cancelled jobs, with their corpora, are removed this long after they ended.
+    tenant_quota_mb
+        Storage a tenant's corpora and models may take; an upload beyond it is refused (413).
     min_free_mb
         Below this much free space in the data directory ``/healthz`` answers 503 (degraded).
     metrics_key
@@ -106,6 +110,8 @@ class ServiceSettings:
     build_time_limit_s: float = 120.0
     metrics_key: str | None = field(default=None, repr=False)
     min_free_mb: int = 64
+    retention_days: float = 7.0
+    tenant_quota_mb: int = 4096
     zenoh: ZenohSettings | None = None
     instance: str = "main"
 
@@ -118,5 +124,7 @@ class ServiceSettings:
             raise ValueError("max_upload_bytes, workers and queue_size must be positive")
         if self.metrics_key is not None and not self.dev:
             check_admin_key(self.metrics_key)
+        if self.retention_days < 0 or self.tenant_quota_mb < 1:
+            raise ValueError("retention_days must be >= 0 and tenant_quota_mb positive")
         if self.build_memory_mb < 0 or not self.build_time_limit_s > 0:
             raise ValueError("build_memory_mb must be >= 0 and build_time_limit_s positive")

@@ -513,6 +513,44 @@ class Store:
         with self._tx() as conn:
             conn.execute(sa.text("DELETE FROM jobs WHERE id = :i"), {"i": job_id})
 
+    def expire_finished_jobs(self, max_age_s: float) -> int:
+        """Retention: remove failed and cancelled jobs last updated more than ``max_age_s`` ago,
+        with their corpora when nothing else references them (a corpus that built a model stays
+        while the model's job does); returns how many jobs went."""
+        cutoff = time.time() - max_age_s
+        with self._blob_lock:
+            with self._tx() as conn:
+                rows = conn.execute(
+                    sa.text(
+                        "SELECT id, corpus_sha256 FROM jobs WHERE state IN ('failed', 'cancelled') "
+                        "AND updated_at < :c"
+                    ),
+                    {"c": cutoff},
+                ).all()
+                for job_id, _ in rows:
+                    conn.execute(sa.text("DELETE FROM jobs WHERE id = :i"), {"i": job_id})
+            for digest in {r[1] for r in rows}:
+                if not self._referenced(digest):
+                    self.blobs.delete(digest)
+        return len(rows)
+
+    def tenant_bytes(self, tenant: str) -> int:
+        """Bytes a tenant's corpora and models take in the blob store (each blob once)."""
+        with self._tx() as conn:
+            corpora = conn.execute(
+                sa.text("SELECT DISTINCT corpus_sha256 FROM jobs WHERE tenant = :t"), {"t": tenant}
+            ).all()
+            models = conn.execute(
+                sa.text("SELECT DISTINCT blob_sha256, size_bytes FROM models WHERE tenant = :t"),
+                {"t": tenant},
+            ).all()
+        sizes = {digest: int(size) for digest, size in models}
+        for (digest,) in corpora:
+            if digest not in sizes:
+                path = self.blobs.path(digest)
+                sizes[digest] = path.stat().st_size if path.is_file() else 0
+        return sum(sizes.values())
+
     def job_by_id(self, job_id: str) -> JobRecord | None:
         with self._tx() as conn:
             row = conn.execute(sa.text("SELECT * FROM jobs WHERE id = :i"), {"i": job_id}).first()

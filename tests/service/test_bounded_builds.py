@@ -216,3 +216,35 @@ def test_the_accepted_line_comes_first_and_concurrent_log_lines_are_all_kept(ser
     assert log.splitlines()[0].endswith("first")
     assert all(f"line {k}-{i}" in log for k in range(8) for i in range(25))
     store.close()
+
+
+def test_an_upload_beyond_the_tenant_quota_is_refused_and_nothing_is_kept(tmp_path, enrolment_zip):
+    with _service_with(tmp_path, tenant_quota_mb=1) as client:
+        s = Service(client, tmp_path / "service", {"Authorization": f"Bearer {ADMIN_KEY}"})
+        tenant = s.tenant("acme")
+        client.post("/v1/speakers", json={"name": "bob"}, headers=tenant)
+        r = client.post("/v1/speakers/bob/enrolments", content=enrolment_zip, headers={**tenant, **ZIP})
+        assert r.status_code == 413 and "storage quota of 1 MB would be exceeded" in r.json()["detail"], (
+            r.text
+        )
+        assert_nothing_kept(s, tenant, "bob")
+
+
+def test_failed_and_cancelled_jobs_and_their_corpora_go_after_the_retention(tmp_path, enrolment_zip):
+    with _service_with(tmp_path, retention_days=0) as client:
+        s, tenant, job_id = _enrol(client, tmp_path / "service", enrolment_zip)
+        client.post(f"/v1/jobs/{job_id}/cancel", headers=tenant)
+        # The worker's end of the cancelled build applies the retention (0 days: at once).
+        wait_for(
+            lambda: client.get(f"/v1/jobs/{job_id}", headers=tenant).status_code == 404,
+            timeout=60,
+            interval=0.1,
+        )
+        assert client.get("/v1/speakers/bob/jobs", headers=tenant).json() == []
+        wait_for(lambda: not files_under(tmp_path / "service" / "blobs"), timeout=10)
+    # A kept one (the default 7 days) is still there after a restart.
+    with _service_with(tmp_path / "second") as client:
+        s, tenant, job_id = _enrol(client, tmp_path / "second" / "service", enrolment_zip)
+        client.post(f"/v1/jobs/{job_id}/cancel", headers=tenant)
+    with _service_with(tmp_path / "second") as client:
+        assert client.get(f"/v1/jobs/{job_id}", headers=tenant).json()["state"] == "cancelled"
