@@ -164,8 +164,19 @@ def _model_out(record: ModelRecord, current: str | None) -> schemas.Model:
     )
 
 
+#: The answers every authenticated route can give (declared in the OpenAPI document; the tests
+#: validate every response they see against it).
+COMMON_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": schemas.Problem, "description": "the request body cannot be parsed"},
+    401: {"model": schemas.Problem, "description": "no, or an unknown or revoked, API key"},
+    403: {"model": schemas.Problem, "description": "the wrong kind of key for this route"},
+    404: {"model": schemas.Problem, "description": "no such tenant, speaker, job or model"},
+    409: {"model": schemas.Problem, "description": "conflicts with the current state"},
+    422: {"model": schemas.ValidationProblem, "description": "invalid request or corpus"},
+}
+
 # -- admin: tenants and keys -------------------------------------------------------------------
-admin = APIRouter(prefix="/v1/tenants", tags=["tenants (admin)"])
+admin = APIRouter(prefix="/v1/tenants", tags=["tenants (admin)"], responses=COMMON_RESPONSES)
 
 
 @admin.post("", status_code=201, response_model=schemas.Tenant)
@@ -214,7 +225,7 @@ def revoke_key(tenant: TenantName, key_id: KeyId, _: Admin, services: ServicesDe
 
 
 # -- tenants: speakers, enrolments, jobs, models ------------------------------------------------
-v1 = APIRouter(prefix="/v1", tags=["speakers"])
+v1 = APIRouter(prefix="/v1", tags=["speakers"], responses=COMMON_RESPONSES)
 
 
 @v1.post("/speakers", status_code=201, response_model=schemas.Speaker)
@@ -274,9 +285,9 @@ def _content_length(request: Request, limit: int) -> None:
     status_code=202,
     response_model=schemas.Job,
     responses={
-        413: {"model": schemas.Problem},
-        415: {"model": schemas.Problem},
-        422: {"model": schemas.Problem},
+        413: {"model": schemas.Problem, "description": "too large, or beyond the tenant's quota"},
+        415: {"model": schemas.Problem, "description": "not a zip or tar content type"},
+        503: {"model": schemas.Problem, "description": "the build queue is full (Retry-After)"},
         507: {"model": schemas.Problem, "description": "the service's disk is full"},
     },
     openapi_extra={
@@ -476,6 +487,7 @@ def list_models(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> 
     responses={
         200: {"content": {MODEL_ENCODING: {}}, "description": "the artifact"},
         304: {"description": "unchanged"},
+        503: {"model": schemas.Problem, "description": "the model file is missing or corrupt (quarantined)"},
     },
 )
 def download_model(speaker: SpeakerName, version: Version, request: Request, tenant: Tenant) -> Response:

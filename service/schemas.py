@@ -91,3 +91,18 @@ class Health(Strict):
 
 class Problem(Strict):
     detail: str
+
+
+class FieldError(Strict):
+    loc: list[str]
+    msg: str
+    type: str
+
+
+class ValidationProblem(Strict):
+    """A 422: the request (or the uploaded corpus) is invalid; ``detail`` says where and what."""
+
+    detail: str
+    errors: list[FieldError] = Field(
+        default_factory=list, description="per field, for a request that does not validate"
+    )

@@ -1,9 +1,11 @@
 from __future__ import annotations
 
+import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import jsonschema
 import pytest
 from fastapi.testclient import TestClient
 
@@ -17,6 +19,53 @@ from .helpers import ADMIN_KEY, zip_folder
 def enrolment_zip(small_product_corpus) -> bytes:
     """The small bead-free demo corpus's visemes as an enrolment upload."""
     return zip_folder(Path(small_product_corpus.root))
+
+
+class CheckedClient(TestClient):
+    """A TestClient that checks every response against the app's OpenAPI document: its status
+    is declared for the route and method, and a JSON body validates against the declared schema
+    (issue 16: the document declares every response the service can give)."""
+
+    def __init__(self, app, **kwargs) -> None:
+        super().__init__(app, **kwargs)
+        self._spec = app.openapi()
+        self._routes = [
+            (re.compile("^" + re.sub(r"\{[^/]+\}", "[^/]+", path) + "$"), path)
+            for path in self._spec["paths"]
+        ]
+        self.event_hooks["response"].append(self._check)
+        self.checked = 0
+        self.problems: list[str] = []  # what did not match (kept apart for the fuzz tests)
+        self.strict = True  # raise at once (tests) or only record (fuzzing, see test_fuzz.py)
+
+    def _check(self, response) -> None:
+        request = response.request
+        path = request.url.path
+        template = next((t for pattern, t in self._routes if pattern.match(path)), None)
+        operation = None if template is None else self._spec["paths"][template].get(request.method.lower())
+        if operation is None:
+            return  # no such route or method: FastAPI's own 404/405, not an operation of ours
+        status = str(response.status_code)
+        declared = operation["responses"]
+        problem = None
+        if status not in declared:
+            problem = f"{request.method} {template} answered {status}, not declared: {sorted(declared)}"
+        else:
+            content = declared[status].get("content", {})
+            is_json = response.headers.get("content-type", "").startswith("application/json")
+            if "application/json" in content and is_json:
+                response.read()
+                schema = dict(content["application/json"]["schema"])
+                schema["components"] = self._spec.get("components", {})
+                try:
+                    jsonschema.Draft202012Validator(schema).validate(response.json())
+                except jsonschema.ValidationError as exc:
+                    problem = f"{request.method} {template} {status}: body does not match: {exc.message}"
+        if problem is not None:
+            self.problems.append(problem)
+            if self.strict:
+                raise AssertionError(problem)
+        self.checked += 1
 
 
 @dataclass
@@ -50,5 +99,5 @@ def settings_for(data_dir: Path, **overrides) -> ServiceSettings:
 def service(tmp_path) -> Iterator[Service]:
     """The app in-process (real SQLite, real files, real build workers; no zenoh)."""
     data_dir = tmp_path / "service"
-    with TestClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as client:
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as client:
         yield Service(client, data_dir, {"Authorization": f"Bearer {ADMIN_KEY}"})

@@ -10,14 +10,13 @@ import zipfile
 
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from proto.artifact import artifact_from_bytes
 from service.api import create_app
 from service.settings import ServiceSettings, WeakAdminKeyError, check_admin_key
 from service.store import Store
 
-from .conftest import settings_for
+from .conftest import CheckedClient, settings_for
 from .helpers import ADMIN_KEY, files_under, mutated_corpus, tar_folder, wait_for
 
 ZIP = {"Content-Type": "application/zip"}
@@ -95,7 +94,7 @@ def test_admin_key_must_be_strong_outside_development():
 def test_enrol_download_restart_and_delete(tmp_path, enrolment_zip):
     data_dir = tmp_path / "service"
     admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
-    with TestClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as c:
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as c:
         assert c.post("/v1/tenants", json={"name": "acme"}, headers=admin).status_code == 201
         tenant = {"Authorization": f"Bearer {c.post('/v1/tenants/acme/keys', headers=admin).json()['key']}"}
         assert c.post("/v1/speakers", json={"name": "demo-a"}, headers=tenant).status_code == 201
@@ -148,7 +147,7 @@ def test_enrol_download_restart_and_delete(tmp_path, enrolment_zip):
         assert "facecodec_speakers 1.0" in metrics
 
     # A restart finds everything.
-    with TestClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as c:
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as c:
         again = c.get("/v1/speakers/demo-a/models/current", headers=tenant)
         assert again.content == model.content
         assert c.get(f"/v1/jobs/{job['id']}", headers=tenant).json()["state"] == "succeeded"
@@ -171,7 +170,7 @@ def test_builds_interrupted_by_a_crash_are_marked_failed_at_start(tmp_path):
     store.update_job(job.id, state="running", stage="appearance")
     (data_dir / "work" / job.id).mkdir()
     store.close()
-    with TestClient(create_app(settings_for(data_dir)), raise_server_exceptions=True):
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True):
         pass
     store = Store(data_dir)
     after = store.get_job("acme", job.id)

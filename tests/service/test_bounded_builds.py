@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from service.api import create_app
 
-from .conftest import Service, settings_for
+from .conftest import CheckedClient, Service, settings_for
 from .helpers import ADMIN_KEY, files_under, mutated_corpus, wait_for
 from .test_api import ZIP, assert_nothing_kept, finished_job
 
@@ -92,7 +92,9 @@ def test_out_of_bound_and_degenerate_corpora_are_refused_by_name_and_nothing_is_
 
 
 def _service_with(tmp_path, **limits) -> TestClient:
-    return TestClient(create_app(settings_for(tmp_path / "service", **limits)), raise_server_exceptions=True)
+    return CheckedClient(
+        create_app(settings_for(tmp_path / "service", **limits)), raise_server_exceptions=True
+    )
 
 
 def _enrol(client, service_dir, upload):

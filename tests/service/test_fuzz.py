@@ -60,15 +60,15 @@ def _value_for(spec, schema):
 
 @pytest.fixture(scope="module")
 def fuzz_target(tmp_path_factory):
-    from fastapi.testclient import TestClient
 
     from service.api import create_app
 
-    from .conftest import settings_for
+    from .conftest import CheckedClient, settings_for
     from .helpers import ADMIN_KEY
 
     data_dir = tmp_path_factory.mktemp("fuzz") / "service"
-    with TestClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as client:
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as client:
+        client.strict = False  # recorded, checked by test_every_fuzzed_response_is_declared
         admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
         client.post("/v1/tenants", json={"name": "acme"}, headers=admin)
         key = client.post("/v1/tenants/acme/keys", headers=admin).json()
@@ -152,3 +152,10 @@ def test_no_request_produces_a_server_error(fuzz_target, caplog, data):
     event(f"{method} {path} -> {response.status_code}")
     assert response.status_code < 500, (method, url, response.status_code, response.text)
     assert not [r for r in caplog.records if r.exc_info], [r.getMessage() for r in caplog.records]
+
+
+def test_every_fuzzed_response_is_declared_in_the_openapi_document(fuzz_target):
+    """After the fuzzing above: every response it saw had a declared status and body schema."""
+    client = fuzz_target[0]
+    assert client.checked > 100
+    assert client.problems == [], sorted(set(client.problems))[:20]

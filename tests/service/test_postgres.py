@@ -13,13 +13,12 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from fastapi.testclient import TestClient
 
 from proto.artifact import artifact_from_bytes
 from service.api import create_app
 from service.store import ConflictError, NotFoundError, Store
 
-from .conftest import settings_for
+from .conftest import CheckedClient, settings_for
 from .helpers import ADMIN_KEY, files_under, free_port, wait_for
 
 pytestmark = pytest.mark.slow
@@ -108,7 +107,7 @@ def test_store_on_postgres(postgres_url, tmp_path):
 def test_enrolment_through_the_api_on_postgres(postgres_url, tmp_path, enrolment_zip):
     admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
     settings = settings_for(tmp_path / "data", database_url=postgres_url)
-    with TestClient(create_app(settings), raise_server_exceptions=True) as c:
+    with CheckedClient(create_app(settings), raise_server_exceptions=True) as c:
         assert c.post("/v1/tenants", json={"name": "pg"}, headers=admin).status_code == 201
         tenant = {"Authorization": f"Bearer {c.post('/v1/tenants/pg/keys', headers=admin).json()['key']}"}
         assert c.post("/v1/speakers", json={"name": "demo-a"}, headers=tenant).status_code == 201

@@ -9,11 +9,10 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from fastapi.testclient import TestClient
 
 from service.api import create_app
 
-from .conftest import Service, settings_for
+from .conftest import CheckedClient, Service, settings_for
 from .helpers import ADMIN_KEY, files_under
 from .test_api import ZIP, finished_job
 
@@ -54,7 +53,7 @@ def fill(disk: Path, *, leave_bytes: int = 0) -> Path:
 
 def test_a_full_disk_answers_507_deletion_still_works_and_health_says_why(small_disk, enrolment_zip):
     data_dir = small_disk / "service"
-    with TestClient(create_app(settings_for(data_dir, min_free_mb=4)), raise_server_exceptions=True) as c:
+    with CheckedClient(create_app(settings_for(data_dir, min_free_mb=4)), raise_server_exceptions=True) as c:
         s = Service(c, data_dir, {"Authorization": f"Bearer {ADMIN_KEY}"})
         tenant = s.tenant("acme")
         for name in ("bob", "eve"):
@@ -80,7 +79,7 @@ def test_a_full_disk_answers_507_deletion_still_works_and_health_says_why(small_
 
 def test_running_out_of_space_while_unpacking_says_so(small_disk, enrolment_zip):
     data_dir = small_disk / "service"
-    with TestClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as c:
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as c:
         s = Service(c, data_dir, {"Authorization": f"Bearer {ADMIN_KEY}"})
         tenant = s.tenant("acme")
         c.post("/v1/speakers", json={"name": "bob"}, headers=tenant)
