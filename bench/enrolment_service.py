@@ -16,7 +16,10 @@ subprocess and measures
   16 (fx = 12000, a pose at tz = 0, a 4000x4000 image): the answer, its time, and the growth of
   the service's resident memory;
 - ``cancel_s``: from the cancel request of a running build to its working directory gone (its
-  process killed).
+  process killed);
+- ``slow_connections``: ``GET /healthz`` while 300 clients hold connections open with unfinished
+  headers, straight to uvicorn and through ``deploy/nginx/`` (when Debian's nginx is installed):
+  the answer and its time (timeout 10 s).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import argparse
 import http.client
 import json
 import secrets
+import socket
 import tempfile
 import threading
 import time
@@ -37,7 +41,7 @@ from decoder.transport import free_loopback_port, zenoh_config
 from encoder.corpus import pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from proto.keys import model_key
-from service.processes import ProcessGroup
+from service.processes import ProcessGroup, nginx_config
 
 
 class Client:
@@ -93,6 +97,7 @@ def main() -> None:
         procs.wait_http(proc, f"http://127.0.0.1:{http_port}/healthz")
         result = run(http_port, zenoh_port, admin_key, upload)
         result.update(hostile(http_port, admin_key, corpus.root, Path(tmp), proc.pid, upload))
+        result["slow_connections"] = slow_connections(procs, http_port, Path(tmp))
     result["upload_bytes"] = len(upload)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
@@ -176,6 +181,47 @@ def hostile(
             break
         time.sleep(0.01)
     return {"memory_bombs": bombs, "cancel_s": round(time.perf_counter() - t, 3)}
+
+
+def slow_connections(procs: ProcessGroup, http_port: int, tmp: Path, n: int = 300) -> dict[str, Any]:
+    """``/healthz`` with ``n`` stalled clients, direct and through nginx (see the docstring)."""
+    import shutil
+    import urllib.request
+
+    def probe(port: int) -> dict[str, Any]:
+        stalled = []
+        try:
+            for _ in range(n):
+                s = socket.create_connection(("127.0.0.1", port), timeout=5)
+                s.sendall(b"GET /healthz HTTP/1.1\r\nHost: slow\r\nX-Slow: ")
+                stalled.append(s)
+            t = time.perf_counter()
+            try:
+                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=10) as r:
+                    status: int | str = r.status
+            except OSError as exc:
+                status = f"failed: {exc}"
+            return {"status": status, "seconds": round(time.perf_counter() - t, 3)}
+        finally:
+            for s in stalled:
+                s.close()
+
+    out: dict[str, Any] = {"stalled_clients": n, "direct": probe(http_port)}
+    nginx = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+    if nginx is None:
+        out["nginx"] = "not installed"
+        return out
+    run_dir = tmp / "nginx"
+    run_dir.mkdir()
+    port = free_loopback_port()
+    proxy = procs.start(
+        "nginx",
+        [nginx, "-c", str(nginx_config(run_dir, listen=port, service=http_port)), "-g", "daemon off;"],
+    )
+    procs.wait_http(proxy, f"http://127.0.0.1:{port}/healthz", timeout=30)
+    out["through_nginx"] = probe(port)
+    procs.stop(proxy)
+    return out
 
 
 def run(http_port: int, zenoh_port: int, admin_key: str, upload: bytes) -> dict[str, Any]:

@@ -64,6 +64,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
     p.add_argument(
+        "--max-connections",
+        type=int,
+        default=1000,
+        help="concurrent connections uvicorn serves (beyond: 503; default 1000)",
+    )
+    p.add_argument(
         "--metrics-key-file",
         type=Path,
         help="the bearer token of GET /metrics (else FACECODEC_METRICS_KEY; else the admin key reads them)",
@@ -144,8 +150,19 @@ def main(argv: list[str] | None = None) -> int:
     # that was installed before it; this one lets main() return, so a requested stop exits 0.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: None)
+    # uvicorn's own bounds (it has no header or body timeout: deploy/nginx/ in front gives those):
+    # idle keep-alive connections closed after 5 s, at most 16 KB of incomplete headers, at most
+    # --max-connections at once (beyond, 503), and in-flight requests finished within 30 s of a stop.
     config = uvicorn.Config(
-        create_app(settings), host=args.host, port=args.port, log_level=args.log_level, access_log=False
+        create_app(settings),
+        host=args.host,
+        port=args.port,
+        log_level=args.log_level,
+        access_log=False,
+        timeout_keep_alive=5,
+        h11_max_incomplete_event_size=16 * 1024,
+        limit_concurrency=args.max_connections,
+        timeout_graceful_shutdown=30,
     )
     server = uvicorn.Server(config)
     server.run()

@@ -20,12 +20,33 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 
-__all__ = ["ProcessGroup", "executable"]
+__all__ = ["NGINX_TEMPLATE", "ProcessGroup", "executable", "nginx_config"]
+
+#: The reverse-proxy configuration of ``deploy/nginx/`` (in a source checkout).
+NGINX_TEMPLATE = Path(__file__).resolve().parents[1] / "deploy" / "nginx" / "facecodec-service.conf"
 
 
 def executable(name: str) -> str:
     """A console script of this installation (``facecodec-router``, ...), beside the interpreter."""
     return str(Path(sys.executable).parent / name)
+
+
+def nginx_config(run_dir: Path, *, listen: int, service: int, template: Path = NGINX_TEMPLATE) -> Path:
+    """``deploy/nginx/facecodec-service.conf`` as a complete nginx.conf in ``run_dir`` (its
+    ``@RUN_DIR@``, ``@LISTEN_PORT@`` and ``@SERVICE_PORT@`` filled in; as root, workers run as
+    root so that they can use a private temporary folder), for tests and benchmarks."""
+    text = template.read_text()
+    for key, value in (
+        ("@RUN_DIR@", str(run_dir)),
+        ("@LISTEN_PORT@", str(listen)),
+        ("@SERVICE_PORT@", str(service)),
+    ):
+        text = text.replace(key, value)
+    if os.geteuid() == 0:
+        text = "user root root;\n" + text
+    path = Path(run_dir) / "nginx.conf"
+    path.write_text(text)
+    return path
 
 
 class ProcessGroup:
