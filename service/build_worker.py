@@ -59,6 +59,19 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
 
     try:
         corpus = read_corpus(corpus_dir, check_images=False)
+        predicted = predicted_peak_mb(
+            n_images=len(corpus.visemes.image_paths),
+            width=corpus.intrinsics.width,
+            height=corpus.intrinsics.height,
+        )
+        if memory_mb > 0 and predicted > memory_mb:
+            message = (
+                f"the build would need about {predicted:.0f} MB ({len(corpus.visemes.image_paths)} images of "
+                f"{corpus.intrinsics.width}x{corpus.intrinsics.height} decoded, plus the build's own "
+                f"{BASELINE_MB} MB), more than its memory limit of {memory_mb} MB; nothing was built"
+            )
+            _write_result(out, {"state": "failed", "kind": "memory", "error": message})
+            return 0
         progress("decoding images", 0.01)
         images = [load_image(path) for path in corpus.visemes.image_paths]
         model, report = build_speaker_model(corpus, images, progress=progress)
@@ -93,6 +106,19 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
     (out / "model.fcmodel.tmp").replace(out / "model.fcmodel")
     _write_result(out, {"state": "succeeded", "report": report.to_dict(), "version_id": model.version_id})
     return 0
+
+
+#: Measured: the build process of the demo corpus peaks at 241 MB (55 images of 640x480, 50 MB
+#: of them decoded); the modules, the model and the appearance training take about this much.
+BASELINE_MB = 190
+#: Decoded images are held as uint8 RGB, with float32 copies of a few at a time in the checks.
+IMAGE_COPIES = 1.2
+
+
+def predicted_peak_mb(*, n_images: int, width: int, height: int) -> float:
+    """The build's peak memory predicted before it starts (MB): the baseline plus the viseme
+    images decoded (issue 16: a build whose prediction exceeds its limit is refused at once)."""
+    return BASELINE_MB + IMAGE_COPIES * n_images * width * height * 3 / 2**20
 
 
 def _memory_message(memory_mb: int) -> str:

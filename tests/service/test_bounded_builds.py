@@ -250,3 +250,26 @@ def test_failed_and_cancelled_jobs_and_their_corpora_go_after_the_retention(tmp_
         client.post(f"/v1/jobs/{job_id}/cancel", headers=tenant)
     with _service_with(tmp_path / "second") as client:
         assert client.get(f"/v1/jobs/{job_id}", headers=tenant).json()["state"] == "cancelled"
+
+
+def test_a_build_predicted_beyond_its_memory_limit_is_refused_before_it_starts(
+    tmp_path, small_product_corpus, enrolment_zip
+):
+    from service.build_worker import predicted_peak_mb
+
+    k = small_product_corpus.intrinsics
+    predicted = predicted_peak_mb(
+        n_images=len(small_product_corpus.visemes.image_paths), width=k.width, height=k.height
+    )
+    # The demo-sized corpus (55 images of 640x480) is predicted near its measured 241 MB peak,
+    # 55 images of 4096x4096 far beyond the default limit.
+    assert 230 < predicted_peak_mb(n_images=55, width=640, height=480) < 260
+    assert predicted_peak_mb(n_images=55, width=4096, height=4096) > 2048
+    limit = int(predicted) - 1
+    with _service_with(tmp_path, build_memory_mb=limit) as client:
+        s, tenant, job_id = _enrol(client, tmp_path / "service", enrolment_zip)
+        done = finished_job(client, tenant, job_id)
+        assert done["state"] == "failed", done
+        assert f"would need about {predicted:.0f} MB" in done["error"]
+        assert f"memory limit of {limit} MB; nothing was built" in done["error"]
+        assert client.get("/v1/speakers/bob/models", headers=tenant).json() == []
