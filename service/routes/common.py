@@ -1,0 +1,148 @@
+"""What the routers share: authentication, the services of the app, path parameters, the answers
+every route can give, record-to-schema conversions."""
+
+from __future__ import annotations
+
+import hmac
+import logging
+from dataclasses import dataclass
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Request, status
+from fastapi import Path as PathParam
+
+from service import schemas
+from service.distribution import ModelDistributor
+from service.jobs import BuildRunner
+from service.metrics import Metrics
+from service.store import JobRecord, ModelRecord, NotFoundError, Store, hash_key
+
+log = logging.getLogger("facecodec.service")
+
+ARCHIVE_TYPES = {
+    "application/zip",
+    "application/x-zip-compressed",
+    "application/x-tar",
+    "application/gzip",
+    "application/x-gzip",
+    "application/x-bzip2",
+    "application/x-xz",
+}
+UPLOAD_CHUNK = 1 << 20
+SSE_POLL_S = 0.5
+SSE_MAX_S = 3600.0
+SSE_HEARTBEAT_S = 15.0
+
+SpeakerName = Annotated[str, PathParam(pattern=schemas.NAME_PATTERN, description="speaker name")]
+TenantName = Annotated[str, PathParam(pattern=schemas.NAME_PATTERN, description="tenant name")]
+JobId = Annotated[str, PathParam(pattern=r"^[0-9a-f]{32}$", description="job id")]
+KeyId = Annotated[str, PathParam(pattern=r"^[0-9a-f]{16}$", description="key id")]
+Version = Annotated[str, PathParam(pattern=schemas.VERSION_PATTERN, description="version id or 'current'")]
+
+
+@dataclass(frozen=True, slots=True)
+class Principal:
+    """Who is calling: the admin (``tenant is None``) or a tenant."""
+
+    tenant: str | None
+
+    @property
+    def is_admin(self) -> bool:
+        return self.tenant is None
+
+
+@dataclass(slots=True)
+class Services:
+    store: Store
+    runner: BuildRunner
+    metrics: Metrics
+    distributor: ModelDistributor | None
+
+
+def _services(request: Request) -> Services:
+    services: Services = request.app.state.services
+    return services
+
+
+def _unauthorized(detail: str) -> HTTPException:
+    return HTTPException(status.HTTP_401_UNAUTHORIZED, detail, headers={"WWW-Authenticate": "Bearer"})
+
+
+def _principal(request: Request) -> Principal:
+    header = request.headers.get("authorization")
+    if not header:
+        raise _unauthorized("missing Authorization: Bearer <API key>")
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise _unauthorized("the Authorization header must be 'Bearer <API key>'")
+    token = token.strip()
+    if hmac.compare_digest(hash_key(token), request.app.state.admin_key_hash):
+        return Principal(tenant=None)
+    tenant = _services(request).store.tenant_for_key(token)
+    if tenant is None:
+        raise _unauthorized("unknown or revoked API key")
+    return Principal(tenant=tenant)
+
+
+def _admin(principal: Annotated[Principal, Depends(_principal)]) -> Principal:
+    if not principal.is_admin:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this endpoint needs the admin key")
+    return principal
+
+
+def _tenant(principal: Annotated[Principal, Depends(_principal)]) -> str:
+    if principal.tenant is None:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "the admin key manages tenants; use a tenant's key for speakers and models",
+        )
+    return principal.tenant
+
+
+Tenant = Annotated[str, Depends(_tenant)]
+Admin = Annotated[Principal, Depends(_admin)]
+ServicesDep = Annotated[Services, Depends(_services)]
+
+
+def _not_found(exc: NotFoundError) -> HTTPException:
+    return HTTPException(status.HTTP_404_NOT_FOUND, str(exc.args[0]) if exc.args else "not found")
+
+
+def _job_out(job: JobRecord) -> schemas.Job:
+    return schemas.Job(
+        id=job.id,
+        speaker=job.speaker,
+        state=job.state,
+        stage=job.stage,
+        percent=job.percent,
+        error=job.error,
+        version_id=job.version_id,
+        report=job.report,
+        log=job.log,
+        created_at=job.created_at,
+        updated_at=job.updated_at,
+    )
+
+
+def _model_out(record: ModelRecord, current: str | None) -> schemas.Model:
+    return schemas.Model(
+        version_id=record.version_id,
+        sha256=record.blob_sha256,
+        size_bytes=record.size_bytes,
+        created_at=record.created_at,
+        current=record.version_id == current,
+        job_id=record.job_id,
+        report=record.report,
+    )
+
+
+#: The answers every authenticated route can give (declared in the OpenAPI document; the tests
+#: validate every response they see against it).
+COMMON_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": schemas.Problem, "description": "the request body cannot be parsed"},
+    401: {"model": schemas.Problem, "description": "no, or an unknown or revoked, API key"},
+    403: {"model": schemas.Problem, "description": "the wrong kind of key for this route"},
+    404: {"model": schemas.Problem, "description": "no such tenant, speaker, job or model"},
+    409: {"model": schemas.Problem, "description": "conflicts with the current state"},
+    422: {"model": schemas.ValidationProblem, "description": "invalid request or corpus"},
+}
