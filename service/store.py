@@ -39,6 +39,7 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Connection, Engine
 
 from proto.keys import check_name
+from service.migrations import migrate_to_head
 from service.storage.blobs import BlobStore
 
 __all__ = [
@@ -53,50 +54,6 @@ __all__ = [
     "hash_key",
 ]
 
-SCHEMA = [
-    """CREATE TABLE IF NOT EXISTS tenants (
-        name TEXT PRIMARY KEY,
-        created_at DOUBLE PRECISION NOT NULL)""",
-    """CREATE TABLE IF NOT EXISTS api_keys (
-        id TEXT PRIMARY KEY,
-        tenant TEXT NOT NULL REFERENCES tenants(name) ON DELETE CASCADE,
-        key_hash TEXT NOT NULL UNIQUE,
-        created_at DOUBLE PRECISION NOT NULL,
-        revoked_at DOUBLE PRECISION)""",
-    """CREATE TABLE IF NOT EXISTS speakers (
-        tenant TEXT NOT NULL REFERENCES tenants(name) ON DELETE CASCADE,
-        name TEXT NOT NULL,
-        created_at DOUBLE PRECISION NOT NULL,
-        current_version TEXT,
-        PRIMARY KEY (tenant, name))""",
-    """CREATE TABLE IF NOT EXISTS jobs (
-        id TEXT PRIMARY KEY,
-        tenant TEXT NOT NULL,
-        speaker TEXT NOT NULL,
-        state TEXT NOT NULL,
-        stage TEXT NOT NULL,
-        percent DOUBLE PRECISION NOT NULL,
-        log TEXT NOT NULL,
-        error TEXT,
-        report TEXT,
-        corpus_sha256 TEXT NOT NULL,
-        version_id TEXT,
-        created_at DOUBLE PRECISION NOT NULL,
-        updated_at DOUBLE PRECISION NOT NULL,
-        FOREIGN KEY (tenant, speaker) REFERENCES speakers(tenant, name) ON DELETE CASCADE)""",
-    """CREATE TABLE IF NOT EXISTS models (
-        tenant TEXT NOT NULL,
-        speaker TEXT NOT NULL,
-        version_id TEXT NOT NULL,
-        blob_sha256 TEXT NOT NULL,
-        size_bytes BIGINT NOT NULL,
-        report TEXT NOT NULL,
-        job_id TEXT,
-        created_at DOUBLE PRECISION NOT NULL,
-        PRIMARY KEY (tenant, speaker, version_id),
-        FOREIGN KEY (tenant, speaker) REFERENCES speakers(tenant, name) ON DELETE CASCADE)""",
-    "CREATE INDEX IF NOT EXISTS jobs_by_speaker ON jobs (tenant, speaker)",
-]
 ACTIVE_STATES = ("queued", "running")
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
 MAX_LOG_CHARS = 20_000
@@ -262,9 +219,8 @@ class Store:
         # Serialises a job's read-modify-write of its log within this process (two threads
         # appending at once lost a line); across processes PostgreSQL locks the row.
         self._job_lock = threading.Lock()
-        with self.engine.begin() as conn:
-            for statement in SCHEMA:
-                conn.execute(sa.text(statement))
+        # The schema: Alembic migrations applied at start (service/migrations/).
+        self.schema_version = migrate_to_head(self.engine)
         self.make_space_reserve()
 
     def close(self) -> None:

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import sqlalchemy as sa
 
 from proto.artifact import artifact_from_bytes
 from service.api import create_app
@@ -127,3 +128,38 @@ def test_enrolment_through_the_api_on_postgres(postgres_url, tmp_path, enrolment
         assert model.headers["etag"] == f'"{artifact_from_bytes(model.content).version_id}"'
         assert c.delete("/v1/speakers/demo-a", headers=tenant).status_code == 204
         assert files_under(tmp_path / "data" / "blobs") == []
+
+
+def _fresh_database(url: str, name: str) -> str:
+    """A new empty database on the test cluster; its URL."""
+    base = url.rsplit("/", 1)[0]
+    engine = sa.create_engine(base + "/postgres", isolation_level="AUTOCOMMIT")
+    with engine.connect() as conn:
+        conn.execute(sa.text(f'CREATE DATABASE "{name}"'))
+    engine.dispose()
+    return f"{base}/{name}"
+
+
+def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postgres_url, tmp_path):
+    from .test_migrations import BEFORE_MIGRATIONS
+
+    empty = Store(tmp_path / "a", database_url=_fresh_database(postgres_url, "migrate_empty"))
+    try:
+        assert empty.schema_version == "0002"
+        assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.engine).get_indexes("jobs")}
+    finally:
+        empty.close()
+    url = _fresh_database(postgres_url, "migrate_old")
+    engine = sa.create_engine(url)
+    with engine.begin() as conn:
+        for statement in BEFORE_MIGRATIONS:
+            conn.execute(sa.text(statement))
+        conn.execute(sa.text("INSERT INTO tenants (name, created_at) VALUES ('acme', 1.0)"))
+    engine.dispose()
+    old = Store(tmp_path / "b", database_url=url)
+    try:
+        assert old.schema_version == "0002"
+        assert [t.name for t in old.list_tenants()] == ["acme"]
+        assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.engine).get_indexes("jobs")}
+    finally:
+        old.close()
