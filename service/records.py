@@ -1,0 +1,127 @@
+"""The store's records, errors and constants (shared by :mod:`service.store` and its parts)."""
+
+from __future__ import annotations
+
+import errno
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any, TypeVar
+
+ACTIVE_STATES = ("queued", "running")
+JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
+MAX_LOG_CHARS = 20_000
+
+
+class NotFoundError(LookupError):
+    """No such tenant, speaker, job, model or key (for this tenant)."""
+
+
+class ConflictError(ValueError):
+    """The thing already exists, or the request conflicts with its state."""
+
+
+def hash_key(secret: str) -> str:
+    """How API keys are stored: sha256 hex of the secret (keys are 256-bit random, so a plain
+    hash is enough; the secret itself is never stored)."""
+    return hashlib.sha256(secret.encode("utf-8")).hexdigest()
+
+
+#: Disk space kept in reserve for deletions on a full disk (see :meth:`Store.make_space_reserve`).
+RESERVE_BYTES = 4 << 20
+RESERVE_NAME = ".space-reserve"
+T = TypeVar("T")
+
+
+def _disk_full(exc: BaseException) -> bool:
+    if isinstance(exc, OSError):
+        return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    return "disk is full" in str(exc) or "No space left" in str(exc)
+
+
+@dataclass(frozen=True, slots=True)
+class TenantRecord:
+    name: str
+    created_at: float
+
+
+@dataclass(frozen=True, slots=True)
+class KeyRecord:
+    id: str
+    tenant: str
+    created_at: float
+    revoked_at: float | None
+
+
+@dataclass(frozen=True, slots=True)
+class SpeakerRecord:
+    tenant: str
+    name: str
+    created_at: float
+    current_version: str | None
+
+
+@dataclass(frozen=True, slots=True)
+class JobRecord:
+    id: str
+    tenant: str
+    speaker: str
+    state: str
+    stage: str
+    percent: float
+    log: str
+    error: str | None
+    report: dict[str, Any] | None
+    corpus_sha256: str
+    version_id: str | None
+    created_at: float
+    updated_at: float
+
+    @property
+    def finished(self) -> bool:
+        return self.state not in ACTIVE_STATES
+
+
+@dataclass(frozen=True, slots=True)
+class ModelRecord:
+    tenant: str
+    speaker: str
+    version_id: str
+    blob_sha256: str
+    size_bytes: int
+    report: dict[str, Any]
+    job_id: str | None
+    created_at: float
+
+
+def _job(row: Any) -> JobRecord:
+    m = row._mapping
+    return JobRecord(
+        id=m["id"],
+        tenant=m["tenant"],
+        speaker=m["speaker"],
+        state=m["state"],
+        stage=m["stage"],
+        percent=float(m["percent"]),
+        log=m["log"],
+        error=m["error"],
+        report=json.loads(m["report"]) if m["report"] else None,
+        corpus_sha256=m["corpus_sha256"],
+        version_id=m["version_id"],
+        created_at=float(m["created_at"]),
+        updated_at=float(m["updated_at"]),
+    )
+
+
+def _model(row: Any) -> ModelRecord:
+    m = row._mapping
+    return ModelRecord(
+        tenant=m["tenant"],
+        speaker=m["speaker"],
+        version_id=m["version_id"],
+        blob_sha256=m["blob_sha256"],
+        size_bytes=int(m["size_bytes"]),
+        report=json.loads(m["report"]),
+        job_id=m["job_id"],
+        created_at=float(m["created_at"]),
+    )

@@ -1,0 +1,1 @@
+"""The parts of :class:`service.store.Store`, one module per resource over the one schema."""

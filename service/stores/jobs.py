@@ -1,0 +1,154 @@
+"""Build jobs: their rows, log, states, retention."""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from typing import Any
+
+import sqlalchemy as sa
+
+from service.records import (
+    ACTIVE_STATES,
+    JOB_STATES,
+    MAX_LOG_CHARS,
+    JobRecord,
+    NotFoundError,
+    _job,
+)
+
+
+class JobsMixin:
+    """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
+
+    def create_job(
+        self, tenant: str, speaker: str, corpus_sha256: str, *, log_line: str | None = None
+    ) -> JobRecord:
+        """A ``queued`` job; ``log_line`` is its first log line (written before anyone can
+        start the job, so that it is always first)."""
+        now = time.time()
+        job_id = uuid.uuid4().hex
+        log = "" if log_line is None else f"{time.strftime('%H:%M:%S')} {log_line}\n"
+        with self._tx() as conn:
+            self._speaker(conn, tenant, speaker)
+            conn.execute(
+                sa.text(
+                    "INSERT INTO jobs (id, tenant, speaker, state, stage, percent, log, corpus_sha256, "
+                    "created_at, updated_at) VALUES (:i, :t, :s, 'queued', 'queued', 0, :log, :c, :now, :now)"
+                ),
+                {"i": job_id, "t": tenant, "s": speaker, "c": corpus_sha256, "now": now, "log": log},
+            )
+        return self.get_job(tenant, job_id)
+
+    def get_job(self, tenant: str, job_id: str) -> JobRecord:
+        with self._tx() as conn:
+            row = conn.execute(
+                sa.text("SELECT * FROM jobs WHERE id = :i AND tenant = :t"), {"i": job_id, "t": tenant}
+            ).first()
+        if row is None:
+            raise NotFoundError(f"no job {job_id!r}")
+        return _job(row)
+
+    def delete_job(self, job_id: str) -> None:
+        """Remove a job row (an upload that could not be queued)."""
+        with self._tx() as conn:
+            conn.execute(sa.text("DELETE FROM jobs WHERE id = :i"), {"i": job_id})
+
+    def expire_finished_jobs(self, max_age_s: float) -> int:
+        """Retention: remove failed and cancelled jobs last updated more than ``max_age_s`` ago,
+        with their corpora when nothing else references them (a corpus that built a model stays
+        while the model's job does); returns how many jobs went."""
+        cutoff = time.time() - max_age_s
+        with self._blob_lock:
+            with self._tx() as conn:
+                rows = conn.execute(
+                    sa.text(
+                        "SELECT id, corpus_sha256 FROM jobs WHERE state IN ('failed', 'cancelled') "
+                        "AND updated_at < :c"
+                    ),
+                    {"c": cutoff},
+                ).all()
+                for job_id, _ in rows:
+                    conn.execute(sa.text("DELETE FROM jobs WHERE id = :i"), {"i": job_id})
+            for digest in {r[1] for r in rows}:
+                if not self._referenced(digest):
+                    self.blobs.delete(digest)
+        return len(rows)
+
+    def job_by_id(self, job_id: str) -> JobRecord | None:
+        with self._tx() as conn:
+            row = conn.execute(sa.text("SELECT * FROM jobs WHERE id = :i"), {"i": job_id}).first()
+        return None if row is None else _job(row)
+
+    def list_jobs(self, tenant: str, speaker: str) -> list[JobRecord]:
+        with self._tx() as conn:
+            self._speaker(conn, tenant, speaker)
+            rows = conn.execute(
+                sa.text("SELECT * FROM jobs WHERE tenant = :t AND speaker = :s ORDER BY created_at"),
+                {"t": tenant, "s": speaker},
+            ).all()
+        return [_job(r) for r in rows]
+
+    def update_job(
+        self,
+        job_id: str,
+        *,
+        state: str | None = None,
+        stage: str | None = None,
+        percent: float | None = None,
+        log_line: str | None = None,
+        error: str | None = None,
+        report: dict[str, Any] | None = None,
+        version_id: str | None = None,
+        only_if_active: bool = True,
+    ) -> bool:
+        """Update a job; returns False when it no longer exists (its speaker was deleted) or, with
+        ``only_if_active``, has already finished (e.g. cancelled meanwhile)."""
+        if state is not None and state not in JOB_STATES:
+            raise ValueError(f"unknown job state {state!r}")
+        lock_row = "" if self.is_sqlite else " FOR UPDATE"
+        with self._job_lock, self._tx() as conn:
+            row = conn.execute(
+                sa.text(f"SELECT state, log FROM jobs WHERE id = :i{lock_row}"), {"i": job_id}
+            ).first()
+            if row is None or (only_if_active and row[0] not in ACTIVE_STATES):
+                return False
+            log = row[1]
+            if log_line is not None:
+                log = (log + f"{time.strftime('%H:%M:%S')} {log_line}\n")[-MAX_LOG_CHARS:]
+            conn.execute(
+                sa.text(
+                    "UPDATE jobs SET state = COALESCE(:state, state), stage = COALESCE(:stage, stage), "
+                    "percent = COALESCE(:percent, percent), log = :log, error = COALESCE(:error, error), "
+                    "report = COALESCE(:report, report), version_id = COALESCE(:version, version_id), "
+                    "updated_at = :now WHERE id = :i"
+                ),
+                {
+                    "state": state,
+                    "stage": stage,
+                    "percent": percent,
+                    "log": log,
+                    "error": error,
+                    "report": None if report is None else json.dumps(report),
+                    "version": version_id,
+                    "now": time.time(),
+                    "i": job_id,
+                },
+            )
+        return True
+
+    def fail_interrupted_jobs(self) -> list[str]:
+        """At start-up: jobs left queued or running by a crash are marked failed (never left
+        running for ever); returns their ids."""
+        with self._tx() as conn:
+            rows = conn.execute(sa.text("SELECT id FROM jobs WHERE state IN ('queued', 'running')")).all()
+        ids = [r[0] for r in rows]
+        for job_id in ids:
+            self.update_job(
+                job_id,
+                state="failed",
+                error="interrupted by a service restart; upload the corpus again",
+                log_line="marked failed at start-up: the service stopped while this job was active",
+            )
+        return ids

@@ -1,0 +1,112 @@
+"""Model versions: their rows and artifact blobs, the current version."""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import sqlalchemy as sa
+
+from service.records import (
+    ModelRecord,
+    NotFoundError,
+    SpeakerRecord,
+    _model,
+)
+
+
+class ModelsMixin:
+    """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
+
+    def add_model(
+        self,
+        tenant: str,
+        speaker: str,
+        *,
+        artifact: bytes,
+        version_id: str,
+        report: dict[str, Any],
+        job_id: str | None,
+    ) -> ModelRecord:
+        """Store an artifact (blob first, durably) and its row; the speaker's first model becomes
+        current. ``NotFoundError`` (and nothing left behind) if the speaker is gone meanwhile."""
+        with self._blob_lock:
+            digest = self.blobs.put_bytes(artifact)
+            now = time.time()
+            try:
+                with self._tx() as conn:
+                    speaker_row = self._speaker(conn, tenant, speaker)
+                    exists = conn.execute(
+                        sa.text(
+                            "SELECT 1 FROM models WHERE tenant = :t AND speaker = :s AND version_id = :v"
+                        ),
+                        {"t": tenant, "s": speaker, "v": version_id},
+                    ).first()
+                    if not exists:
+                        conn.execute(
+                            sa.text(
+                                "INSERT INTO models (tenant, speaker, version_id, blob_sha256, size_bytes, "
+                                "report, job_id, created_at) VALUES (:t, :s, :v, :b, :z, :r, :j, :c)"
+                            ),
+                            {
+                                "t": tenant,
+                                "s": speaker,
+                                "v": version_id,
+                                "b": digest,
+                                "z": len(artifact),
+                                "r": json.dumps(report),
+                                "j": job_id,
+                                "c": now,
+                            },
+                        )
+                    if speaker_row.current_version is None:
+                        conn.execute(
+                            sa.text(
+                                "UPDATE speakers SET current_version = :v WHERE tenant = :t AND name = :s"
+                            ),
+                            {"v": version_id, "t": tenant, "s": speaker},
+                        )
+            except BaseException:
+                if not self._referenced(digest):
+                    self.blobs.delete(digest)
+                raise
+        return self.get_model(tenant, speaker, version_id)
+
+    def list_models(self, tenant: str, speaker: str) -> list[ModelRecord]:
+        with self._tx() as conn:
+            self._speaker(conn, tenant, speaker)
+            rows = conn.execute(
+                sa.text("SELECT * FROM models WHERE tenant = :t AND speaker = :s ORDER BY created_at"),
+                {"t": tenant, "s": speaker},
+            ).all()
+        return [_model(r) for r in rows]
+
+    def get_model(self, tenant: str, speaker: str, version: str) -> ModelRecord:
+        """A version, or the current one with ``version="current"``."""
+        with self._tx() as conn:
+            record = self._speaker(conn, tenant, speaker)
+            if version == "current":
+                if record.current_version is None:
+                    raise NotFoundError(f"speaker {speaker!r} has no model yet")
+                version = record.current_version
+            row = conn.execute(
+                sa.text("SELECT * FROM models WHERE tenant = :t AND speaker = :s AND version_id = :v"),
+                {"t": tenant, "s": speaker, "v": version},
+            ).first()
+        if row is None:
+            raise NotFoundError(f"speaker {speaker!r} has no model version {version!r}")
+        return _model(row)
+
+    def read_model(self, tenant: str, speaker: str, version: str) -> tuple[ModelRecord, bytes]:
+        record = self.get_model(tenant, speaker, version)
+        return record, self.blobs.read(record.blob_sha256)
+
+    def set_current(self, tenant: str, speaker: str, version: str) -> SpeakerRecord:
+        record = self.get_model(tenant, speaker, version)
+        with self._tx() as conn:
+            conn.execute(
+                sa.text("UPDATE speakers SET current_version = :v WHERE tenant = :t AND name = :s"),
+                {"v": record.version_id, "t": tenant, "s": speaker},
+            )
+        return self.get_speaker(tenant, speaker)

@@ -1,0 +1,101 @@
+"""Speakers, and their erasure (rows, corpora, artifacts)."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection
+
+from proto.keys import check_name
+from service.records import (
+    ConflictError,
+    NotFoundError,
+    SpeakerRecord,
+)
+
+log = logging.getLogger("facecodec.service.store")
+
+
+class SpeakersMixin:
+    """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
+
+    def create_speaker(self, tenant: str, name: str) -> SpeakerRecord:
+        check_name(name, what="speaker")
+        now = time.time()
+        with self._tx() as conn:
+            self._require_tenant(conn, tenant)
+            exists = conn.execute(
+                sa.text("SELECT 1 FROM speakers WHERE tenant = :t AND name = :n"), {"t": tenant, "n": name}
+            ).first()
+            if exists:
+                raise ConflictError(f"speaker {name!r} already exists")
+            conn.execute(
+                sa.text("INSERT INTO speakers (tenant, name, created_at) VALUES (:t, :n, :c)"),
+                {"t": tenant, "n": name, "c": now},
+            )
+        return SpeakerRecord(tenant, name, now, None)
+
+    def list_speakers(self, tenant: str) -> list[SpeakerRecord]:
+        with self._tx() as conn:
+            rows = conn.execute(
+                sa.text(
+                    "SELECT tenant, name, created_at, current_version FROM speakers "
+                    "WHERE tenant = :t ORDER BY name"
+                ),
+                {"t": tenant},
+            ).all()
+        return [SpeakerRecord(r[0], r[1], float(r[2]), r[3]) for r in rows]
+
+    def get_speaker(self, tenant: str, name: str) -> SpeakerRecord:
+        with self._tx() as conn:
+            return self._speaker(conn, tenant, name)
+
+    def _speaker(self, conn: Connection, tenant: str, name: str) -> SpeakerRecord:
+        row = conn.execute(
+            sa.text(
+                "SELECT tenant, name, created_at, current_version FROM speakers "
+                "WHERE tenant = :t AND name = :n"
+            ),
+            {"t": tenant, "n": name},
+        ).first()
+        if row is None:
+            raise NotFoundError(f"no speaker {name!r}")
+        return SpeakerRecord(row[0], row[1], float(row[2]), row[3])
+
+    def delete_speaker(self, tenant: str, name: str) -> None:
+        """Erase a speaker: rows (overwritten on disk by ``secure_delete``), corpora and artifacts
+        no other speaker references, and any job working directory. Active jobs must have been
+        cancelled first (the caller's job runner does that). Works on a full disk (the space
+        reserve is released for it and made again when there is room)."""
+        self._with_space(lambda: self._delete_speaker(tenant, name))
+        if self.is_sqlite:
+            try:
+                with self.engine.connect() as conn:
+                    # Give freed pages back to the file system (secure_delete zeroed them already).
+                    conn.execute(sa.text("VACUUM"))
+            except sa.exc.OperationalError as exc:  # VACUUM needs room for a copy: later, then
+                log.warning("VACUUM after deleting %s/%s: %s", tenant, name, exc)
+        self.make_space_reserve()
+
+    def _delete_speaker(self, tenant: str, name: str) -> None:
+        with self._blob_lock:
+            with self._tx() as conn:
+                self._speaker(conn, tenant, name)
+                params = {"t": tenant, "n": name}
+                jobs = conn.execute(
+                    sa.text("SELECT id, corpus_sha256 FROM jobs WHERE tenant = :t AND speaker = :n"), params
+                ).all()
+                models = conn.execute(
+                    sa.text("SELECT blob_sha256 FROM models WHERE tenant = :t AND speaker = :n"), params
+                ).all()
+                conn.execute(sa.text("DELETE FROM models WHERE tenant = :t AND speaker = :n"), params)
+                conn.execute(sa.text("DELETE FROM jobs WHERE tenant = :t AND speaker = :n"), params)
+                conn.execute(sa.text("DELETE FROM speakers WHERE tenant = :t AND name = :n"), params)
+            for job_id, _ in jobs:
+                shutil.rmtree(self.work_dir / job_id, ignore_errors=True)
+            for digest in {j[1] for j in jobs} | {m[0] for m in models}:
+                if not self._referenced(digest):
+                    self.blobs.delete(digest)
