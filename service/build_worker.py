@@ -49,7 +49,7 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
     try:
         from encoder.corpus import CorpusError, load_image, read_corpus
         from proto.artifact import artifact_to_bytes
-        from service.modelling.speaker import BuildQualityError, build_speaker_model
+        from service.modelling.speaker import BuildQualityError, BuildResourceError, build_speaker_model
     except MemoryError:
         _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
         return 0
@@ -74,10 +74,14 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
             return 0
         progress("decoding images", 0.01)
         images = [load_image(path) for path in corpus.visemes.image_paths]
-        model, report = build_speaker_model(corpus, images, progress=progress)
+        budget = None if memory_mb <= 0 else memory_mb - predicted
+        model, report = build_speaker_model(corpus, images, progress=progress, memory_budget_mb=budget)
         data = artifact_to_bytes(model)
     except MemoryError:
         _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
+        return 0
+    except BuildResourceError as exc:
+        _write_result(out, {"state": "failed", "kind": "memory", "error": f"{exc}; nothing was built"})
         return 0
     except CorpusError as exc:
         _write_result(out, {"state": "failed", "kind": "corpus", "error": str(exc)})

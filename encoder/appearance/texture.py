@@ -44,6 +44,7 @@ __all__ = [
     "TextureAppearance",
     "TextureLayout",
     "luminance_normalised",
+    "predicted_texture_samples",
     "sample_texture",
     "smooth_for_texture",
     "texture_layout",
@@ -114,6 +115,49 @@ def _subdivision_centroids(level: int) -> F64:
     return np.column_stack([1.0 - ij.sum(axis=1), ij[:, 0], ij[:, 1]])
 
 
+def _subdivision_levels(
+    *,
+    neutral_shape: ArrayLike,
+    triangles: NDArray[np.int32],
+    neutral_pose: ArrayLike,
+    intrinsics: Intrinsics,
+    density_px: float,
+) -> tuple[NDArray[np.int_], float]:
+    """Per triangle, its subdivision level (``level**2`` samples; 0 for a back-facing one), and
+    the orientation (+1 or -1) of the front-facing triangles in the image."""
+    pose = np.asarray(neutral_pose, dtype=np.float64)
+    cam = camera_from_head(neutral_shape, translation=pose[:3], rotation=pose[3:])
+    uv = project_points(cam, intrinsics)
+    a, b, c = (uv[triangles[:, k]] for k in range(3))
+    signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    orientation = 1.0 if np.median(signed) > 0 else -1.0
+    front = signed * orientation > 0
+    levels: NDArray[np.int_] = np.where(
+        front, np.maximum(1, np.rint(np.sqrt(np.abs(signed)) / density_px)), 0
+    ).astype(int)
+    return levels, orientation
+
+
+def predicted_texture_samples(
+    *,
+    neutral_shape: ArrayLike,
+    triangles: ArrayLike,
+    neutral_pose: ArrayLike,
+    intrinsics: Intrinsics,
+    density_px: float = 4.0,
+) -> int:
+    """How many samples :func:`texture_layout` would make, without making them (the texture
+    stage's allocations scale with it; issue 16: bounded before the stage starts)."""
+    levels, _ = _subdivision_levels(
+        neutral_shape=neutral_shape,
+        triangles=np.asarray(triangles, dtype=np.int32),
+        neutral_pose=neutral_pose,
+        intrinsics=intrinsics,
+        density_px=density_px,
+    )
+    return int((levels.astype(np.int64) ** 2).sum())
+
+
 def texture_layout(
     *,
     neutral_shape: ArrayLike,
@@ -124,14 +168,13 @@ def texture_layout(
 ) -> TextureLayout:
     """The referential at the neutral posture ``p0`` (shape ``(n_points, 3)``, pose ``(6,)``)."""
     tris = np.asarray(triangles, dtype=np.int32)
-    pose = np.asarray(neutral_pose, dtype=np.float64)
-    cam = camera_from_head(neutral_shape, translation=pose[:3], rotation=pose[3:])
-    uv = project_points(cam, intrinsics)
-    a, b, c = (uv[tris[:, k]] for k in range(3))
-    signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
-    orientation = 1.0 if np.median(signed) > 0 else -1.0
-    front = signed * orientation > 0
-    levels = np.where(front, np.maximum(1, np.rint(np.sqrt(np.abs(signed)) / density_px)), 0).astype(int)
+    levels, orientation = _subdivision_levels(
+        neutral_shape=neutral_shape,
+        triangles=tris,
+        neutral_pose=neutral_pose,
+        intrinsics=intrinsics,
+        density_px=density_px,
+    )
     sample_triangle = []
     barycentric = []
     for t, level in enumerate(levels):

@@ -24,7 +24,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
-from encoder.appearance.training import train_on_visemes, train_tracking_ladder
+from encoder.appearance.texture import predicted_texture_samples
+from encoder.appearance.training import known_parameters, train_on_visemes, train_tracking_ladder
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
 from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS
@@ -67,6 +68,10 @@ Progress = Callable[[str, float], None]
 
 class BuildCancelledError(RuntimeError):
     """The build was cancelled between two steps."""
+
+
+class BuildResourceError(RuntimeError):
+    """A build stage is predicted to need more memory than the build's budget (before it starts)."""
 
 
 class BuildQualityError(ValueError):
@@ -233,6 +238,39 @@ def _held_out_rms(corpus: EnrolmentCorpus) -> float:
     return float(np.mean(errors))
 
 
+#: Bytes per texture sample and training image in the texture stage: the warped textures and
+#: visibility (4 float64), times about 3 for the fit's working copies.
+TEXTURE_BYTES_PER_SAMPLE_AND_IMAGE = 4 * 8 * 3
+
+
+def _check_texture_stage(
+    model: SpeakerModel,
+    points: ArrayLike,
+    poses: ArrayLike,
+    labels: Sequence[str],
+    n_images: int,
+    budget_mb: float,
+) -> None:
+    """Refuse the texture stage before it starts when its predicted allocation exceeds the budget."""
+    alpha = known_parameters(model, points)
+    pose_all = np.asarray(poses, dtype=np.float64)
+    n = list(labels).index("neutral") if "neutral" in labels else None
+    neutral_alpha = alpha[n] if n is not None else alpha.mean(axis=0)
+    neutral_pose = pose_all[n] if n is not None else pose_all.mean(axis=0)
+    samples = predicted_texture_samples(
+        neutral_shape=shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=neutral_alpha),
+        triangles=model.triangles,
+        neutral_pose=neutral_pose,
+        intrinsics=model.intrinsics,
+    )
+    needed = samples * n_images * TEXTURE_BYTES_PER_SAMPLE_AND_IMAGE / 2**20
+    if needed > budget_mb:
+        raise BuildResourceError(
+            f"the texture stage would need about {needed:.0f} MB ({samples} texture samples x "
+            f"{n_images} images), more than the {budget_mb:.0f} MB its memory limit leaves"
+        )
+
+
 def build_speaker_model(
     corpus: EnrolmentCorpus,
     images: Sequence[ArrayLike],
@@ -240,6 +278,7 @@ def build_speaker_model(
     progress: Progress | None = None,
     cancelled: Callable[[], bool] | None = None,
     thresholds: Mapping[str, float] = QUALITY_THRESHOLDS,
+    memory_budget_mb: float | None = None,
 ) -> tuple[SpeakerModel, QualityReport]:
     """Build the speaker model of an enrolment.
 
@@ -256,6 +295,10 @@ def build_speaker_model(
         :class:`BuildCancelledError`.
     thresholds
         Quality thresholds (default :data:`QUALITY_THRESHOLDS`).
+    memory_budget_mb
+        Memory a stage may take beyond the images (MB); the texture stage, whose allocations grow
+        with the face's size in the image, is predicted first and refused above it
+        (:class:`BuildResourceError`). ``None``: no check.
 
     Raises
     ------
@@ -318,6 +361,8 @@ def build_speaker_model(
         model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
     )
     step("appearance: texture", 0.7)
+    if memory_budget_mb is not None:
+        _check_texture_stage(model, v.points, v.poses, v.labels, len(images), memory_budget_mb)
     texture = train_on_visemes(
         "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
     )

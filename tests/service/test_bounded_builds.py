@@ -273,3 +273,28 @@ def test_a_build_predicted_beyond_its_memory_limit_is_refused_before_it_starts(
         assert f"would need about {predicted:.0f} MB" in done["error"]
         assert f"memory limit of {limit} MB; nothing was built" in done["error"]
         assert client.get("/v1/speakers/bob/models", headers=tenant).json() == []
+
+
+def test_the_texture_stage_is_predicted_and_refused_before_it_starts(small_product_corpus):
+    from encoder.appearance.texture import predicted_texture_samples, texture_layout
+    from encoder.corpus import load_image
+    from service.modelling.build import build_geometric_model
+    from service.modelling.speaker import BuildResourceError, build_speaker_model
+
+    corpus = small_product_corpus
+    model, _ = build_geometric_model(corpus)
+    v = corpus.visemes
+    neutral = v.labels.index("neutral")
+    shape = np.asarray(model.X0)  # any posture: the prediction and the layout must agree
+    options = {
+        "neutral_shape": shape,
+        "triangles": model.triangles,
+        "neutral_pose": v.poses[neutral],
+        "intrinsics": model.intrinsics,
+    }
+    assert predicted_texture_samples(**options) == texture_layout(**options).n_samples
+    images = [load_image(p) for p in v.image_paths]
+    with pytest.raises(
+        BuildResourceError, match=r"texture stage would need about \d+ MB .* more than the 1 MB"
+    ):
+        build_speaker_model(corpus, images, memory_budget_mb=1.0)
