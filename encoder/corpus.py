@@ -307,6 +307,12 @@ class _Reader:
         kind = np.dtype(dtype).kind
         if kind == "f" and raw.dtype.kind not in "fiu" or kind == "i" and raw.dtype.kind not in "iu":
             raise self.fail(str(relative), f"expected {np.dtype(dtype).name} values, got {raw.dtype}")
+        if kind == "i" and raw.size:
+            # Checked before the conversion: int64 indices beyond int32 would wrap into range.
+            limits = np.iinfo(dtype)
+            if int(raw.min()) < limits.min or int(raw.max()) > limits.max:
+                span = f"[{limits.min}, {limits.max}]"
+                raise self.fail(str(relative), f"values out of the {np.dtype(dtype).name} range {span}")
         try:
             return frozen_array(raw, dtype=dtype, shape=shape, name=str(relative), finite=not allow_nan)
         except ValueError as exc:

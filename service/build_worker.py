@@ -84,7 +84,9 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
         _write_result(out, {"state": "failed", "kind": "memory", "error": f"{exc}; nothing was built"})
         return 0
     except CorpusError as exc:
-        _write_result(out, {"state": "failed", "kind": "corpus", "error": str(exc)})
+        # Name the corpus's files relative to it: the server's paths are nobody's business.
+        message = str(exc).replace(f"{corpus_dir.resolve()}/", "").replace(f"{corpus_dir}/", "")
+        _write_result(out, {"state": "failed", "kind": "corpus", "error": message})
         return 0
     except BuildQualityError as exc:
         _write_result(

@@ -5,6 +5,7 @@ with a message saying which, and nothing kept."""
 
 from __future__ import annotations
 
+import json
 import time
 
 import cv2
@@ -298,3 +299,35 @@ def test_the_texture_stage_is_predicted_and_refused_before_it_starts(small_produ
         BuildResourceError, match=r"texture stage would need about \d+ MB .* more than the 1 MB"
     ):
         build_speaker_model(corpus, images, memory_budget_mb=1.0)
+
+
+def _wrapping_triangles(folder, manifest):
+    path = folder / manifest["mesh"]["triangles"]
+    triangles = np.load(path).astype(np.int64)
+    triangles[0, 0] = (1 << 32) + 1  # as int32 this would wrap to 1, a valid index
+    np.save(path, triangles)
+
+
+def test_triangle_indices_beyond_int32_are_refused_not_wrapped(service, small_product_corpus, tmp_path):
+    upload = mutated_corpus(small_product_corpus.root, tmp_path / "bad", _wrapping_triangles)
+    tenant = service.tenant("acme")
+    service.client.post("/v1/speakers", json={"name": "eve"}, headers=tenant)
+    r = service.client.post("/v1/speakers/eve/enrolments", content=upload, headers={**tenant, **ZIP})
+    assert r.status_code == 422 and "out of the int32 range" in r.json()["detail"], r.text
+    assert_nothing_kept(service, tenant, "eve")
+
+
+def test_a_corpus_error_in_the_build_names_files_relative_to_the_corpus(tmp_path, small_product_corpus):
+    import shutil
+
+    from service.build_worker import run
+
+    corpus = tmp_path / "work" / "job" / "corpus"
+    shutil.copytree(small_product_corpus.root, corpus)
+    first = corpus / json.loads((corpus / "manifest.json").read_text())["visemes"]["images"][0]
+    first.write_bytes(first.read_bytes()[:200])  # its header still says 640x480; it does not decode
+    out = tmp_path / "work" / "job" / "out"
+    assert run(corpus, out, memory_mb=0) == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["state"] == "failed" and result["kind"] == "corpus"
+    assert "does not decode" in result["error"] and str(tmp_path) not in result["error"], result
