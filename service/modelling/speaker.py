@@ -296,8 +296,9 @@ def build_speaker_model(
     thresholds
         Quality thresholds (default :data:`QUALITY_THRESHOLDS`).
     memory_budget_mb
-        Memory a stage may take beyond the images (MB); the texture stage, whose allocations grow
-        with the face's size in the image, is predicted first and refused above it
+        Memory a stage may take beyond the images (MB); the two stages whose allocations grow
+        with the corpus, the tracking ladder (points x images) and the texture (the face's size in
+        the image x images), are predicted before they start and refused above it
         (:class:`BuildResourceError`). ``None``: no check.
 
     Raises
@@ -357,6 +358,14 @@ def build_speaker_model(
     if reasons:
         raise BuildQualityError(reasons, early)
     step("appearance: tracking ladder", 0.25)
+    if memory_budget_mb is not None:
+        # Descriptors of every point in every image, fitted by least squares (about 4 copies).
+        needed = len(images) * model.n_points * 8 * 8 * 4 / 2**20
+        if needed > memory_budget_mb:
+            raise BuildResourceError(
+                f"the tracking-ladder stage would need about {needed:.0f} MB ({model.n_points} points x "
+                f"{len(images)} images), more than the {memory_budget_mb:.0f} MB its memory limit leaves"
+            )
     ladder = train_tracking_ladder(
         model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
     )

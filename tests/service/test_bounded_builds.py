@@ -331,3 +331,42 @@ def test_a_corpus_error_in_the_build_names_files_relative_to_the_corpus(tmp_path
     result = json.loads((out / "result.json").read_text())
     assert result["state"] == "failed" and result["kind"] == "corpus"
     assert "does not decode" in result["error"] and str(tmp_path) not in result["error"], result
+
+
+def test_the_tracking_ladder_stage_is_predicted_too(small_product_corpus):
+    from encoder.corpus import load_image
+    from service.modelling.speaker import BuildResourceError, build_speaker_model
+
+    images = [load_image(p) for p in small_product_corpus.visemes.image_paths]
+    with pytest.raises(BuildResourceError, match=r"tracking-ladder stage would need about \d+ MB"):
+        build_speaker_model(small_product_corpus, images, memory_budget_mb=0.01)
+
+
+def test_a_sequence_of_20000_frames_on_one_image_is_validated_in_bounded_time(tmp_path, small_product_corpus):
+    """The request checks image headers, not decodes: 20,000 frames took 38.6 s before."""
+    import shutil
+
+    from encoder.corpus import read_corpus
+
+    folder = tmp_path / "corpus"
+    shutil.copytree(small_product_corpus.root, folder)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    n_points = len(manifest["points"])
+    frame = manifest["visemes"]["images"][0]
+    np.save(folder / "seq_points.npy", np.zeros((20_000, n_points, 3)))
+    poses = np.tile(np.load(folder / manifest["visemes"]["poses"])[:1], (20_000, 1))
+    np.save(folder / "seq_poses.npy", poses)
+    manifest["sequences"] = [
+        {
+            "name": "long",
+            "fps": 25,
+            "frames": [frame] * 20_000,
+            "points": "seq_points.npy",
+            "poses": "seq_poses.npy",
+        }
+    ]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    started = time.monotonic()
+    corpus = read_corpus(folder)
+    assert corpus.sequence("long").n_frames == 20_000
+    assert time.monotonic() - started < 10
