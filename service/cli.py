@@ -51,6 +51,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--build-time-limit", type=float, default=120.0, help="time limit of each build, s (default 120)"
     )
+    p.add_argument(
+        "--retention-days",
+        type=float,
+        default=7.0,
+        help="failed and cancelled jobs and their corpora are removed after this (default 7)",
+    )
+    p.add_argument(
+        "--tenant-quota-mb",
+        type=int,
+        default=4096,
+        help="storage of each tenant's corpora and models (default 4096)",
+    )
+    p.add_argument(
+        "--min-free-mb",
+        type=int,
+        default=64,
+        help="/healthz answers 503 below this much free space (default 64)",
+    )
     p.add_argument("--max-upload-mb", type=int, default=512, help="corpus upload limit in MiB (default 512)")
     p.add_argument(
         "--zenoh-mode", choices=("peer", "client", "router"), default="peer", help="zenoh session mode"
@@ -133,6 +151,9 @@ def main(argv: list[str] | None = None) -> int:
             workers=args.workers,
             queue_size=args.queue_size,
             metrics_key=_metrics_key(args),
+            retention_days=args.retention_days,
+            tenant_quota_mb=args.tenant_quota_mb,
+            min_free_mb=args.min_free_mb,
             build_memory_mb=args.build_memory_mb,
             build_time_limit_s=args.build_time_limit,
             zenoh=zenoh,
