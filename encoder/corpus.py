@@ -14,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -267,10 +268,20 @@ def image_size(path: Path) -> tuple[int, int]:
 
 
 class _Reader:
-    def __init__(self, root: Path, *, check_images: bool) -> None:
+    def __init__(self, root: Path, *, check_images: bool, time_limit_s: float | None = None) -> None:
         self.root = root
         self.check_images = check_images
         self.manifest_path = root / "manifest.json"
+        self.time_limit_s = time_limit_s
+        self.deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
+
+    def on_time(self) -> None:
+        """Refuse once the validation's time limit has passed (checked per file)."""
+        if self.deadline is not None and time.monotonic() > self.deadline:
+            raise CorpusError(
+                f"validating the corpus took longer than {self.time_limit_s:g} s: it is too large "
+                "to validate in the request (fewer frames or smaller files)"
+            )
 
     def fail(self, where: str, problem: str) -> CorpusError:
         return CorpusError(f"{where}: {problem}")
@@ -297,6 +308,7 @@ class _Reader:
         dtype: Any,
         allow_nan: bool = False,
     ) -> NDArray[Any]:
+        self.on_time()
         path = self.resolve(relative, where)
         if path.stat().st_size > MAX_ARRAY_BYTES:
             raise self.fail(str(relative), f"array file is larger than {MAX_ARRAY_BYTES} bytes")
@@ -319,6 +331,7 @@ class _Reader:
             raise CorpusError(str(exc)) from None
 
     def image(self, relative: Any, where: str, intrinsics: Intrinsics) -> Path:
+        self.on_time()
         path = self.resolve(relative, where)
         if path.suffix.lower() not in IMAGE_SUFFIXES:
             raise self.fail(str(relative), f"image must be one of {', '.join(IMAGE_SUFFIXES)}")
@@ -354,7 +367,9 @@ def _check_keys(mapping: dict[str, Any], allowed: set[str], where: str) -> None:
         raise CorpusError(f"manifest.json: {where} has unknown fields {sorted(unknown)}")
 
 
-def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> EnrolmentCorpus:
+def read_corpus(
+    root: str | os.PathLike[str], *, check_images: bool = True, time_limit_s: float | None = None
+) -> EnrolmentCorpus:
     """Read and validate an enrolment corpus folder.
 
     Parameters
@@ -362,7 +377,9 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
     root
         The corpus folder (holding ``manifest.json``).
     check_images
-        Decode every image to check that it is readable and of the camera's size.
+        Check every image's header: a PNG or JPEG of the camera's size (decoded where used).
+    time_limit_s
+        Refuse when the validation takes longer (checked per file; ``None``: no limit).
 
     Raises
     ------
@@ -371,7 +388,7 @@ def read_corpus(root: str | os.PathLike[str], *, check_images: bool = True) -> E
         wrong shape, NaN values, too few visemes, inconsistent point counts, unknown fields.
     """
     root_path = Path(root)
-    reader = _Reader(root_path, check_images=check_images)
+    reader = _Reader(root_path, check_images=check_images, time_limit_s=time_limit_s)
     if not root_path.is_dir():
         raise CorpusError(f"{root_path}: corpus folder does not exist")
     if not reader.manifest_path.is_file():
@@ -802,6 +819,7 @@ class CorpusWriter:
 MAX_ARCHIVE_MEMBERS = 200_000
 MAX_ARCHIVE_BYTES = 4 << 30
 MAX_COMPRESSION_RATIO = 200
+MAX_VALIDATION_S = 30.0  # the request's own bound on validating an unpacked corpus
 
 
 def unpack_corpus_archive(
@@ -812,6 +830,7 @@ def unpack_corpus_archive(
     max_bytes: int = MAX_ARCHIVE_BYTES,
     max_ratio: int = MAX_COMPRESSION_RATIO,
     label: str | None = None,
+    max_validation_s: float | None = MAX_VALIDATION_S,
 ) -> Path:
     """Safely unpack a zip or tar (optionally gzip/bzip2/xz) corpus archive, then validate it.
 
@@ -912,7 +931,7 @@ def unpack_corpus_archive(
         root = tmp
         if not (tmp / "manifest.json").exists() and len(entries) == 1 and entries[0].is_dir():
             root = entries[0]
-        read_corpus(root)
+        read_corpus(root, time_limit_s=max_validation_s)
         if root != tmp:
             inner = tmp.with_name(tmp.name + ".inner")
             os.replace(root, inner)

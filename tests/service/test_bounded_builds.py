@@ -370,3 +370,15 @@ def test_a_sequence_of_20000_frames_on_one_image_is_validated_in_bounded_time(tm
     corpus = read_corpus(folder)
     assert corpus.sequence("long").n_frames == 20_000
     assert time.monotonic() - started < 10
+
+
+def test_validation_in_the_request_has_a_time_limit(tmp_path, small_product_corpus):
+    import shutil
+
+    from encoder.corpus import CorpusError, read_corpus
+
+    folder = tmp_path / "corpus"
+    shutil.copytree(small_product_corpus.root, folder)
+    with pytest.raises(CorpusError, match="validating the corpus took longer than 0 s"):
+        read_corpus(folder, time_limit_s=0.0)
+    assert read_corpus(folder, time_limit_s=30.0).speaker_id == small_product_corpus.speaker_id
