@@ -295,10 +295,10 @@ def test_the_texture_stage_is_predicted_and_refused_before_it_starts(small_produ
     }
     assert predicted_texture_samples(**options) == texture_layout(**options).n_samples
     images = [load_image(p) for p in v.image_paths]
-    with pytest.raises(
-        BuildResourceError, match=r"texture stage would need about \d+ MB .* more than the 1 MB"
-    ):
-        build_speaker_model(corpus, images, memory_budget_mb=1.0)
+    # A budget the tracking-ladder stage fits in (its own prediction) and the texture stage not.
+    budget = 1.05 * len(images) * model.n_points * 8 * 8 * 4 / 2**20
+    with pytest.raises(BuildResourceError, match=r"texture stage would need about \d+ MB .* more than the"):
+        build_speaker_model(corpus, images, memory_budget_mb=budget)
 
 
 def _wrapping_triangles(folder, manifest):
