@@ -91,10 +91,10 @@ class DelegateRenderer:
         self._map_y = (self._texel_sample // _SAMPLE_ROW).astype(np.float32)
         self._texture_out = np.empty((texture_size, texture_size, 4), dtype=np.uint8)
         self._I0 = np.asarray(slot.arrays["I0"], dtype=np.float64)
-        m_i = np.asarray(slot.arrays["M_I"], dtype=np.float64)
-        self._M_I = (
-            np.ascontiguousarray(m_i.reshape(-1, m_i.shape[-1])) if self.texture_kind == "tex_lin" else None
-        )
+        self._M_I = None
+        if self.texture_kind == "tex_lin":
+            m_i = np.asarray(slot.arrays["M_I"], dtype=np.float64)
+            self._M_I = np.ascontiguousarray(m_i.reshape(-1, m_i.shape[-1]))
         # A texture replaced every frame is sampled without mipmaps; building them here is waste.
         self._renderer.set_texture(self.texture(neutral_posture(model)[0]), mipmaps=self._M_I is None)
 

@@ -273,7 +273,8 @@ class MeshRenderer:
             tex = cv2.cvtColor(tex, cv2.COLOR_RGB2RGBA)
         size = (tex.shape[1], tex.shape[0])
         # Two textures used in turn: a write never waits for the rasteriser to be done with the
-        # texture of the draw before (llvmpipe waits otherwise: 0.35 against 0.02 ms a frame).
+        # texture of the draw before (llvmpipe waited 0.35 ms a frame at 16 speakers; used in
+        # turn, the write left cProfile's top ten).
         self._spare, self._texture = self._texture, self._spare
         if self._texture is None or self._texture.size != size:
             if self._texture is not None:

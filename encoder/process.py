@@ -29,9 +29,8 @@ from encoder.appearance.training import PRODUCT_DESCRIPTOR, TRACKING_LADDER
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
 from encoder.tracking.sequence import (
     PRODUCT_TRACKER_OPTIONS,
-    RECOVERY_LM_OPTIONS,
     SequenceTracker,
-    coarse_to_fine_slots,
+    recovery_stages,
     stream_tracker,
 )
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
@@ -86,8 +85,7 @@ def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTr
     if appearance == "tex_cst" and source == "tex_lin":
         texture = replace(texture, M_I=np.zeros_like(np.asarray(texture.M_I)))
     fine = Tracker(model, texture, solver="lm")
-    recovery_options = {**PRODUCT_TRACKER_OPTIONS, "lm_options": RECOVERY_LM_OPTIONS}
-    coarse = [Tracker(model, ladder[s], solver="lm", **recovery_options) for s in coarse_to_fine_slots()]
+    coarse = recovery_stages(model, ladder, **PRODUCT_TRACKER_OPTIONS)
     return SequenceTracker(fine, neutral=neutral, recovery=CoarseToFineTracker.from_stages([*coarse, fine]))
 
 

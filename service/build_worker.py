@@ -51,7 +51,7 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
         from proto.artifact import artifact_to_bytes
         from service.modelling.speaker import BuildQualityError, BuildResourceError, build_speaker_model
     except MemoryError:
-        _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
+        _write_result(out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)})
         return 0
 
     def progress(stage: str, fraction: float) -> None:
@@ -78,7 +78,7 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
         model, report = build_speaker_model(corpus, images, progress=progress, memory_budget_mb=budget)
         data = artifact_to_bytes(model)
     except MemoryError:
-        _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
+        _write_result(out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)})
         return 0
     except BuildResourceError as exc:
         _write_result(out, {"state": "failed", "kind": "memory", "error": f"{exc}; nothing was built"})
@@ -101,7 +101,9 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
         return 0
     except Exception as exc:  # reported as an internal error; the traceback goes to the log
         if "memory" in str(exc).lower():  # OpenCV's allocation failures are cv2.error
-            _write_result(out, {"state": "failed", "kind": "memory", "error": _memory_message(memory_mb)})
+            _write_result(
+                out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)}
+            )
             return 0
         traceback.print_exc(file=sys.stderr)
         _write_result(
@@ -127,7 +129,8 @@ def predicted_peak_mb(*, n_images: int, width: int, height: int) -> float:
     return BASELINE_MB + IMAGE_COPIES * n_images * width * height * 3 / 2**20
 
 
-def _memory_message(memory_mb: int) -> str:
+def memory_limit_message(memory_mb: int) -> str:
+    """What a build that reached its memory limit says (the runner uses it too)."""
     return (
         f"the build reached its memory limit of {memory_mb} MB "
         "(a corpus this large or this odd cannot be built)"

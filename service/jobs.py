@@ -27,6 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from service.build_worker import memory_limit_message
 from service.store import NotFoundError, Store
 
 __all__ = ["BuildRunner", "QueueFullError"]
@@ -277,10 +278,7 @@ class BuildRunner:
             log.warning("build %s: process ended with code %s without a result: %s", job_id, code, tail)
             if "MemoryError" in tail and self.memory_mb > 0:
                 # So short of memory that even the report of it failed (a few MB of limit).
-                return (
-                    f"the build reached its memory limit of {self.memory_mb} MB "
-                    "(a corpus this large or this odd cannot be built)"
-                )
+                return memory_limit_message(self.memory_mb)
             if code is not None and code < 0:
                 return f"the build process was stopped by signal {-code} (out of memory?)"
             return f"internal error during the build (the build process ended with code {code})"
@@ -291,10 +289,7 @@ class BuildRunner:
         if result.get("kind") == "internal":
             tail = (work / "build.log").read_bytes()[-4000:].decode("utf-8", "replace")
             if "MemoryError" in tail and self.memory_mb > 0:  # e.g. an import that ran out of memory
-                return (
-                    f"the build reached its memory limit of {self.memory_mb} MB "
-                    "(a corpus this large or this odd cannot be built)"
-                )
+                return memory_limit_message(self.memory_mb)
             log.error("build %s crashed in the build process:\n%s", job_id, tail)
         return result
 

@@ -5,9 +5,10 @@ The mathematics is that of :mod:`encoder.tracking.terms.local` (method notes sec
 :func:`encoder.appearance.image_ops.pyramid_descriptors`; tests hold the kernel to both (residuals
 against the numpy reference, the Jacobian against finite differences).
 
-Why numba: the residual and Jacobian code was about 60 % of the tracker's time, spent in numpy's
-per-call overhead on arrays of a few hundred points (einsums, fancy indexing, concatenations;
-``make bench-tracker`` publishes the profile). A compiled loop over the points removes it. Numba
+Why numba: before issue 13 the residual and Jacobian code took about a third of the tracker's
+19.1 ms a frame (cProfile on dev-1001: einsums 2.1 ms, bilinear samples 1.7, the rest of the
+numpy code and MINPACK about 2.5), spent in numpy's per-call overhead on arrays of a few hundred
+points (``make bench-tracker`` publishes today's profile). A compiled loop over the points removes it. Numba
 was chosen over Cython, Rust (PyO3 + maturin) and C++ (pybind11) because it installs as a wheel
 from the package registry with no compiler or build step (the two README commands keep working on
 a fresh machine), the kernel stays readable Python next to the numpy reference it must match, and

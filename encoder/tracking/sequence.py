@@ -41,6 +41,7 @@ __all__ = [
     "StreamTrackResult",
     "SequenceTracker",
     "coarse_to_fine_slots",
+    "recovery_stages",
     "stream_tracker",
 ]
 
@@ -240,6 +241,15 @@ def coarse_to_fine_slots() -> list[str]:
     return sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
 
 
+def recovery_stages(
+    model: SpeakerModel, ladder: Mapping[str, LocalAppearance], *, solver: str = "lm", **options: Any
+) -> list[Tracker]:
+    """The re-initialisation's coarse-to-fine trackers over the ladder (coarsest first), each
+    with :data:`RECOVERY_LM_OPTIONS`; ``options`` are the frame tracker's (weighting, ...)."""
+    options = {**options, "lm_options": RECOVERY_LM_OPTIONS}
+    return [Tracker(model, ladder[s], solver=solver, **options) for s in coarse_to_fine_slots()]
+
+
 def stream_tracker(
     model: SpeakerModel,
     ladder: Mapping[str, LocalAppearance],
@@ -257,17 +267,11 @@ def stream_tracker(
     missing = [slot for slot in TRACKING_LADDER if slot not in ladder]
     if missing:
         raise ValueError(f"tracking ladder lacks the appearance slots {missing}")
-    coarse_to_fine = coarse_to_fine_slots()
     options = {**PRODUCT_TRACKER_OPTIONS, **tracker_options}
     return SequenceTracker(
         Tracker(model, ladder["la_lin"], solver=solver, **options),
         neutral=neutral,
-        recovery=CoarseToFineTracker(
-            model,
-            [ladder[s] for s in coarse_to_fine],
-            solver=solver,
-            **{**options, "lm_options": RECOVERY_LM_OPTIONS},
-        ),
+        recovery=CoarseToFineTracker.from_stages(recovery_stages(model, ladder, solver=solver, **options)),
         min_confidence=min_confidence,
         predict=predict,
     )

@@ -179,7 +179,11 @@ class LevenbergMarquardt:
                 try:
                     step = np.linalg.solve(a + damping * np.diag(diag), -g)
                 except np.linalg.LinAlgError:
+                    step = None
+                if step is None or not np.all(np.isfinite(step)):
                     damping *= 10.0
+                    if damping > 1e9:
+                        break  # the damped system stays singular: stop where we are
                     continue
                 x_new = x + step
                 r_new = problem.residuals(x_new)

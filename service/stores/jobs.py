@@ -69,8 +69,10 @@ class JobsMixin:
                     ),
                     {"c": cutoff},
                 ).all()
-                for job_id, _ in rows:
-                    conn.execute(sa.text("DELETE FROM jobs WHERE id = :i"), {"i": job_id})
+                conn.execute(
+                    sa.text("DELETE FROM jobs WHERE state IN ('failed', 'cancelled') AND updated_at < :c"),
+                    {"c": cutoff},
+                )
             for digest in {r[1] for r in rows}:
                 if not self._referenced(digest):
                     self.blobs.delete(digest)

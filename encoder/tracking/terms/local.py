@@ -77,27 +77,48 @@ class LocalAppearanceTerm:
         if self._pyramid is not None:
             self._warm_up()
 
-    def _warm_up(self) -> None:
-        """Run the kernel once with this term's argument types, so that loading (or, on a new
-        machine, compiling) it happens here and not in the first frame (340 ms measured)."""
-        n_params = self._mx.shape[2]
+    def _kernel(
+        self,
+        plane: NDArray[np.float32],
+        origin: tuple[float, float, float, float],
+        alpha: F64,
+        t: F64,
+        r: F64,
+        residuals: F64,
+        jacobian: F64,
+        with_jacobian: bool,
+    ) -> None:
+        """:func:`local_appearance_residuals` on this term's model arrays; ``origin`` is the
+        smoothed plane's ``(x0, y0, scale, sigma)``."""
         local_appearance_residuals(
-            np.zeros((4, 4, 3), dtype=np.float32),
-            0.0,
-            0.0,
-            1.0,
-            1.0,
+            plane,
+            *origin,
             self._x0,
             self._mx,
             self._d0,
             self._md,
             self._inv_std,
+            np.ascontiguousarray(alpha, dtype=np.float64),
+            np.ascontiguousarray(t, dtype=np.float64),
+            np.ascontiguousarray(r, dtype=np.float64),
+            self._camera,
+            residuals,
+            jacobian,
+            with_jacobian,
+        )
+
+    def _warm_up(self) -> None:
+        """Run the kernel once with this term's argument types, so that loading (or, on a new
+        machine, compiling) it happens here and not in the first frame (340 ms measured)."""
+        n_rows, n_params = 8 * len(self._x0), self._mx.shape[2]
+        self._kernel(
+            np.zeros((4, 4, 3), dtype=np.float32),
+            (0.0, 0.0, 1.0, 1.0),
             np.zeros(n_params),
             np.array([0.0, 0.0, 50.0]),
             np.zeros(3),
-            self._camera,
-            np.empty(8 * len(self._x0)),
-            np.empty((8 * len(self._x0), n_params + 6)),
+            np.empty(n_rows),
+            np.empty((n_rows, n_params + 6)),
             True,
         )
 
@@ -122,54 +143,32 @@ class LocalAppearanceTerm:
     def _pyramid_objective(self, image: NDArray[np.generic], region: Region) -> Objective:
         assert self._pyramid is not None
         smoothed = self._pyramid.smooth(image, region)
-        plane, camera = smoothed.plane, self._camera
-        x0, mx, d0, md, inv_std = self._x0, self._mx, self._d0, self._md, self._inv_std
-        n_rows, n_cols = 8 * len(x0), mx.shape[2] + 6
+        plane = smoothed.plane
+        origin = (smoothed.x0, smoothed.y0, float(smoothed.scale), smoothed.sigma)
+        n_rows, n_cols = 8 * len(self._x0), self._mx.shape[2] + 6
         no_jacobian = np.empty((0, 0))
 
-        def kernel(alpha: F64, t: F64, r: F64, jacobian: F64, with_jacobian: bool) -> F64:
-            residuals = np.empty(n_rows)
-            local_appearance_residuals(
-                plane,
-                smoothed.x0,
-                smoothed.y0,
-                float(smoothed.scale),
-                smoothed.sigma,
-                x0,
-                mx,
-                d0,
-                md,
-                inv_std,
-                np.ascontiguousarray(alpha, dtype=np.float64),
-                np.ascontiguousarray(t, dtype=np.float64),
-                np.ascontiguousarray(r, dtype=np.float64),
-                camera,
-                residuals,
-                jacobian,
-                with_jacobian,
-            )
-            return residuals
-
         def pyramid_residuals(alpha: F64, t: F64, r: F64) -> F64:
-            return kernel(alpha, t, r, no_jacobian, False)
+            residuals = np.empty(n_rows)
+            self._kernel(plane, origin, alpha, t, r, residuals, no_jacobian, False)
+            return residuals
 
         def pyramid_jacobian(alpha: F64, t: F64, r: F64) -> F64:
             jacobian = np.empty((n_rows, n_cols))
-            kernel(alpha, t, r, jacobian, True)
+            self._kernel(plane, origin, alpha, t, r, np.empty(n_rows), jacobian, True)
             return jacobian
 
         return Objective(pyramid_residuals, pyramid_jacobian)
 
     def _gaussian_objective(self, image: NDArray[np.generic], region: Region) -> Objective:
         intrinsics = self.model.intrinsics
-        app = self.appearance
         # The float32 9-channel stack is sampled as is; the 8 descriptor components are
         # selected from the samples (converting the whole region first cost 5 ms a frame).
         stack = self._filter.filter(rgb_to_paper_ycbcr(image), region)
         select = GaussianDerivativeFilter.descriptors
         offset = np.array([region.x0, region.y0], dtype=np.float64)
-        x0, mx, d0, md = self._x0, self._mx, np.asarray(app.d0), np.asarray(app.M_D)
-        inv_std = 1.0 / np.maximum(np.asarray(app.residual_std), 1e-6) if self.weighted else None
+        x0, mx, d0, md = self._x0, self._mx, self._d0, self._md
+        inv_std = self._inv_std if self.weighted else None
 
         def la_residuals(alpha: F64, t: F64, r: F64) -> F64:
             cam = (x0 + mx @ alpha) @ rotation_matrix(r).T + t
