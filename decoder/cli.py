@@ -320,13 +320,14 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
-def _fap_frames_from_stream(args: argparse.Namespace, stop: threading.Event) -> Any:
-    """FAP frames from a speaker's standard FAP stream (``…/<speaker>/fap``) for ``--duration`` s."""
+def _fap_frames_from_stream(args: argparse.Namespace, stop: threading.Event, timing: dict[str, float]) -> Any:
+    """FAP frames from a speaker's standard FAP stream (``…/<speaker>/fap``) for ``--duration`` s;
+    ``timing["fps"]`` is set from the stream's timing comment."""
     import queue
 
     import zenoh
 
-    from proto.fap_file import FapFileError, format_fap_header, parse_fap
+    from proto.fap_file import FapFileError, parse_stream_frame
 
     keys = RoomKeys(args.tenant, args.room)
     inbox: queue.Queue[str] = queue.Queue(maxsize=256)
@@ -347,71 +348,80 @@ def _fap_frames_from_stream(args: argparse.Namespace, stop: threading.Event) -> 
                 except queue.Empty:
                     continue
                 try:
-                    parsed = parse_fap(format_fap_header(name=args.speaker, fps=25, n_frames=1) + text)
+                    received = parse_stream_frame(text, default_fps=timing["fps"])
                 except FapFileError as exc:
                     print(f"facecodec-decoder play-fap: bad FAP frame ({exc})", file=sys.stderr)
                     continue
-                yield from parsed.frames
+                if received.fps is not None:
+                    timing["fps"] = received.fps
+                yield received.frame
         finally:
             sub.undeclare()
 
 
 def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
-    """Render a ``.fap`` file, or a speaker's FAP stream, onto a speaker model's delegate."""
+    """Render a ``.fap`` file, or a speaker's FAP stream, onto a speaker model's delegate; with
+    ``--save-fap``, also write the frames played as a ``.fap`` file (gaps held, docs/fap.md)."""
     from decoder.artifact_files import load_artifact
     from proto.artifact import ArtifactError
-    from proto.fap import ROTATION_FAPS, fap_mapping, parameters_from_faps
-    from proto.fap_file import FapFileError, parse_fap
+    from proto.fap import model_fap_mapping, parameters_from_faps
+    from proto.fap_file import FapFile, FapFileError, format_fap, frames_at_frame_rate, parse_fap
 
-    fps = 25.0
+    timing = {"fps": 25.0}
     try:
         model = load_artifact(args.model_file)
         if args.fap is not None:
             fap = parse_fap(Path(args.fap).read_text(encoding="latin-1"))
             frames: Any = fap.frames
-            fps = fap.fps or 25.0
+            timing["fps"] = fap.fps or 25.0
         else:
             if not (args.tenant and args.room and args.speaker):
                 raise ValueError("give --fap FILE, or --tenant, --room and --speaker for a FAP stream")
             for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
                 check_name(value, what=what)
-            frames = _fap_frames_from_stream(args, stop)
+            frames = _fap_frames_from_stream(args, stop, timing)
+        mapping = model_fap_mapping(model)
     except (ArtifactError, FapFileError, OSError, ValueError) as exc:
         print(f"facecodec-decoder play-fap: {exc}", file=sys.stderr)
         return 2
-    neutral_alpha, pose = neutral_posture(model)
-    mapping = fap_mapping(
-        X0=model.X0,
-        M_X=model.M_X,
-        feature_points=model.feature_points,
-        neutral_alpha=neutral_alpha,
-        given_fapu_cm=model.fapu_cm,
-    )
-    video = VideoFile(args.video, fps=fps) if args.video else None
+    _, pose = neutral_posture(model)
+    video: VideoFile | None = None
     if args.snapshot_dir is not None:
         args.snapshot_dir.mkdir(parents=True, exist_ok=True)
     rendered = 0
+    played = []
     with DelegateRenderer(model) as renderer:
         for frame in frames:
             if stop.is_set():
                 break
-            usable = {
-                n: float(v) for n, v in frame.values.items() if n in mapping.numbers or n in ROTATION_FAPS
-            }
-            try:
-                alpha, rotation = parameters_from_faps(mapping, usable)
-            except ValueError:  # no FAP this model can use: the neutral face
-                alpha, rotation = neutral_alpha, pose[3:]
+            played.append(frame)
+            alpha, rotation = parameters_from_faps(mapping, frame.values)
             image = renderer.render(alpha=alpha, translation=pose[:3], rotation=rotation)
+            if args.video and video is None:
+                video = VideoFile(args.video, fps=timing["fps"])
             if video is not None:
                 video.write(image)
-            if args.snapshot_dir is not None and rendered % max(1, int(fps)) == 0:
+            if args.snapshot_dir is not None and rendered % max(1, int(timing["fps"])) == 0:
                 cv2.imwrite(
                     str(args.snapshot_dir / f"fap-{rendered:05d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
                 )
             rendered += 1
     if video is not None:
         video.close()
+    if args.save_fap is not None:
+        contiguous = frames_at_frame_rate(played)
+        text = format_fap(
+            FapFile(
+                version="2.1",
+                name=args.speaker or model.speaker_id,
+                fps=timing["fps"],
+                n_frames_declared=len(contiguous),
+                frames=contiguous,
+            )
+        )
+        partial = args.save_fap.with_name(args.save_fap.name + ".part")
+        partial.write_text(text, encoding="ascii")
+        partial.replace(args.save_fap)
     print(f"facecodec-decoder play-fap: rendered {rendered} frames", file=sys.stderr)
     return 0
 
@@ -478,6 +488,11 @@ def _parser() -> argparse.ArgumentParser:
     fap.add_argument("--connect", action="append", default=[])
     fap.add_argument("--listen", action="append", default=[])
     fap.add_argument("--duration", type=float, help="stream: stop after this many seconds (default 10)")
+    fap.add_argument(
+        "--save-fap",
+        type=Path,
+        help="also write the frames played as a .fap file (a stream's gaps held: it plays at its speed)",
+    )
     fap.add_argument("--video", type=Path)
     fap.add_argument("--snapshot-dir", type=Path)
     return p

@@ -7,6 +7,11 @@
 ``lip_measures``
     Lip width (outer corners, MPEG-4 points 8.3-8.4) and lip aperture (inner mid points
     2.2-2.3), cm.
+``articulatory_measures``
+    What a face's FAPs move, in cm in MPEG-4 axes (``docs/fap.md``): jaw opening and advance,
+    lip width and aperture, upper and lower lip protrusion, lip-corner height.
+``projected_triangle_areas``
+    Signed image areas of a mesh's triangles: a sign change against a reference face is a fold.
 ``oracle_floor``
     The error of the best parameters the linear model allows: the least-squares ``alpha`` of the
     true 3D points, posed with the true pose. No tracker can beat it.
@@ -20,11 +25,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.geometry import fit_alpha_least_squares, posed_shape
-from proto.camera import camera_from_head
+from proto.camera import Intrinsics, camera_from_head, project_points
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["lip_measures", "oracle_floor", "rms_3d_error", "tracking_error"]
+__all__ = [
+    "ARTICULATORY_MEASURES",
+    "articulatory_measures",
+    "lip_measures",
+    "projected_triangle_areas",
+    "oracle_floor",
+    "rms_3d_error",
+    "tracking_error",
+]
 
 
 def rms_3d_error(estimated: ArrayLike, truth: ArrayLike) -> FloatArray:
@@ -50,6 +63,62 @@ def lip_measures(points: ArrayLike, *, feature_points: Mapping[str, int]) -> tup
     width = float(np.linalg.norm(p[feature_points["8.3"]] - p[feature_points["8.4"]]))
     aperture = float(np.linalg.norm(p[feature_points["2.3"]] - p[feature_points["2.2"]]))
     return width, aperture
+
+
+#: The measures of :func:`articulatory_measures`, in its order.
+ARTICULATORY_MEASURES = (
+    "jaw_opening",
+    "jaw_advance",
+    "lip_width",
+    "lip_aperture",
+    "upper_lip_protrusion",
+    "lower_lip_protrusion",
+    "corner_height",
+)
+
+
+def articulatory_measures(points: ArrayLike, *, feature_points: Mapping[str, int]) -> dict[str, float]:
+    """The measures FAPs move, of one head-frame shape ``(n_points, 3)``, cm.
+
+    In MPEG-4 axes (``x`` to the face's left, ``y`` up, ``z`` forward): ``jaw_opening`` is
+    ``-y(2.1)`` (the chin down), ``jaw_advance`` ``z(2.1)``, ``lip_width`` ``x(8.3) - x(8.4)``,
+    ``lip_aperture`` ``y(2.2) - y(2.3)`` (signed: negative when the lips press past each other),
+    ``upper_lip_protrusion`` ``z(8.1)``, ``lower_lip_protrusion`` ``z(8.2)``, ``corner_height``
+    the mean ``y`` of 8.3 and 8.4. Absolute positions: compare two shapes by difference.
+    """
+    p = np.asarray(points, dtype=np.float64) * np.array([1.0, -1.0, -1.0])
+
+    def at(label: str) -> FloatArray:
+        row: FloatArray = p[feature_points[label]]
+        return row
+
+    return {
+        "jaw_opening": float(-at("2.1")[1]),
+        "jaw_advance": float(at("2.1")[2]),
+        "lip_width": float(at("8.3")[0] - at("8.4")[0]),
+        "lip_aperture": float(at("2.2")[1] - at("2.3")[1]),
+        "upper_lip_protrusion": float(at("8.1")[2]),
+        "lower_lip_protrusion": float(at("8.2")[2]),
+        "corner_height": float((at("8.3")[1] + at("8.4")[1]) / 2),
+    }
+
+
+def projected_triangle_areas(
+    points_head: ArrayLike,
+    *,
+    triangles: ArrayLike,
+    intrinsics: Intrinsics,
+    translation: ArrayLike,
+    rotation: ArrayLike,
+) -> FloatArray:
+    """Signed areas in px^2 ``(n_triangles,)`` of the mesh ``triangles`` ``(n_triangles, 3)`` of
+    the head-frame shape ``(n_points, 3)`` (cm) posed with ``[t, r]`` and projected: triangles
+    whose sign differs between two faces at the same pose are folded over in one of them."""
+    p = project_points(camera_from_head(points_head, translation=translation, rotation=rotation), intrinsics)
+    tri = np.asarray(triangles)
+    a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
+    areas: FloatArray = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    return areas / 2
 
 
 def oracle_floor(

@@ -35,9 +35,10 @@ from encoder.tracking.sequence import (
 )
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 from proto.artifact import SpeakerModel
-from proto.fap import ROTATION_FAPS, TRACKED_FAPS, fap_mapping, faps_from_parameters, quantise_faps
-from proto.fap_file import format_fap_frame
+from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, model_fap_mapping, quantise_faps
+from proto.fap_file import format_stream_frame
 from proto.keys import RoomKeys
+from proto.quantisation import quantisation_steps
 from proto.stream import StreamEncoder
 
 __all__ = ["EncoderOptions", "EncoderStats", "build_tracker", "run_encoder"]
@@ -147,19 +148,9 @@ def run_encoder(
     keys = RoomKeys(options.tenant, options.room)
     speaker = options.speaker
     tracker = build_tracker(model, options.appearance)
-    steps = model.metadata["wire"]["steps"]
+    steps = quantisation_steps(model)
     # FAPUs are needed only for the FAP stream: a model without eye FAPUs still streams parameters.
-    mapping = (
-        fap_mapping(
-            X0=model.X0,
-            M_X=model.M_X,
-            feature_points=model.feature_points,
-            neutral_alpha=tracker.neutral.alpha,
-            given_fapu_cm=model.fapu_cm,
-        )
-        if options.faps
-        else None
-    )
+    mapping = model_fap_mapping(model) if options.faps else None
     fap_numbers = (
         tuple(n for n in TRACKED_FAPS if n in mapping.numbers or n in ROTATION_FAPS)
         if mapping is not None
@@ -218,6 +209,7 @@ def run_encoder(
         gc.freeze()
         started = last_report = time.monotonic()
         last_index: int | None = None
+        first_capture_us: int | None = None
         while not stop.is_set():
             if options.duration_s is not None and time.monotonic() - started >= options.duration_s:
                 break
@@ -253,7 +245,19 @@ def run_encoder(
             )
             params_pub.put(data)
             if fap_pub is not None and faps is not None:
-                fap_pub.put(format_fap_frame(stats.total_frames, quantise_faps(faps)))
+                # Numbered in nominal periods from the first frame: skipped camera frames leave
+                # gaps, so a file written from the stream plays at the captured speed.
+                if first_capture_us is None:
+                    first_capture_us = frame.capture_us
+                number = max(0, round((frame.capture_us - first_capture_us) * options.fps / 1e6))
+                fap_pub.put(
+                    format_stream_frame(
+                        number=number,
+                        timestamp_us=frame.capture_us,
+                        fps=options.fps,
+                        values=quantise_faps(faps),
+                    )
+                )
             elapsed_ms = 1000 * (time.perf_counter() - t0)
             stats.frames += 1
             stats.total_frames += 1

@@ -25,6 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
+from proto.artifact import SpeakerModel
 from proto.camera import rotation_matrix, rotation_vector
 
 F64 = NDArray[np.float64]
@@ -36,7 +37,12 @@ __all__ = [
     "FapMapping",
     "FapSpec",
     "compute_fapu",
+    "FAP_NOISE_FAPU",
+    "FapPrior",
     "fap_mapping",
+    "fap_limits",
+    "fap_prior",
+    "model_fap_mapping",
     "faps_from_parameters",
     "parameters_from_faps",
     "quantise_faps",
@@ -224,6 +230,81 @@ def compute_fapu(
     return fapu
 
 
+#: The noise a FAP value is assumed to carry in the fit, FAP units: more than the rounding of a
+#: file's integers (0.29) and the wire's QP 2 steps (0.58), so that the prior decides only the
+#: directions the FAPs present leave open (``docs/fap.md``).
+FAP_NOISE_FAPU = 2.0
+#: How far past the training range (as a fraction of its span) a fitted parameter may go.
+RANGE_MARGIN = 0.05
+# The prior's variance never falls below this (units of alpha squared): a parameter the training
+# postures never moved is still allowed to move a little.
+_MIN_PRIOR_VARIANCE = 1e-4
+
+
+@dataclass(frozen=True, slots=True)
+class FapPrior:
+    """The training distribution of ``alpha`` the fit of FAPs to parameters leans on.
+
+    Attributes
+    ----------
+    precision
+        ``(n_params, n_params)``: the inverse of the training postures' second moment about the
+        neutral face (units of ``1 / alpha^2``).
+    low, high
+        ``(n_params,)``: the training range widened by :data:`RANGE_MARGIN` of its span on each
+        side; fitted parameters stay inside.
+    fap_low, fap_high
+        ``(n_faps,)``, per row of the mapping: the range of each FAP over the training postures
+        (and the neutral face, at least ``FAP_NOISE_FAPU`` either side), in FAP units. A FAP at
+        or beyond it says only "this far or farther" to the fit (the model shows no more).
+    """
+
+    precision: F64
+    low: F64
+    high: F64
+    fap_low: F64
+    fap_high: F64
+
+    def __post_init__(self) -> None:
+        k = np.asarray(self.low).size
+        n = np.asarray(self.fap_low).size
+        shapes = {"precision": (k, k), "low": (k,), "high": (k,), "fap_low": (n,), "fap_high": (n,)}
+        for name, shape in shapes.items():
+            value = frozen_array(getattr(self, name), dtype=np.float64, shape=shape, name=name)
+            object.__setattr__(self, name, value)
+        if np.any(self.low > self.high) or np.any(self.fap_low > self.fap_high):
+            raise ValueError("prior: low must not exceed high")
+
+
+def _widened(low: F64, high: F64, floor: float) -> tuple[F64, F64]:
+    margin = RANGE_MARGIN * np.maximum(high - low, floor)
+    return low - margin, high + margin
+
+
+def fap_prior(*, alpha_training: ArrayLike, neutral_alpha: ArrayLike, matrix: ArrayLike) -> FapPrior:
+    """The :class:`FapPrior` of a model's training postures ``(n_samples, n_params)``, for the
+    FAP rows ``matrix`` ``(n_faps, n_params)`` of its mapping."""
+    a = np.atleast_2d(np.asarray(alpha_training, dtype=np.float64))
+    a_n = np.asarray(neutral_alpha, dtype=np.float64)
+    if a.shape[1] != a_n.size or a.shape[0] == 0:
+        raise ValueError(f"alpha_training must be (n_samples, {a_n.size}), got {a.shape}")
+    d = a - a_n
+    second_moment = d.T @ d / d.shape[0]
+    values, vectors = np.linalg.eigh(second_moment)
+    values = np.maximum(values, _MIN_PRIOR_VARIANCE)
+    precision = (vectors / values) @ vectors.T
+    low, high = _widened(
+        np.minimum(a.min(axis=0), a_n), np.maximum(a.max(axis=0), a_n), np.sqrt(_MIN_PRIOR_VARIANCE)
+    )
+    faps = d @ np.asarray(matrix, dtype=np.float64).T
+    # Not widened: the parameters' margin leaves the fit room to reach a FAP's training extremes.
+    fap_low = np.minimum(faps.min(axis=0), -FAP_NOISE_FAPU)
+    fap_high = np.maximum(faps.max(axis=0), FAP_NOISE_FAPU)
+    return FapPrior(
+        precision=(precision + precision.T) / 2, low=low, high=high, fap_low=fap_low, fap_high=fap_high
+    )
+
+
 @dataclass(frozen=True, slots=True)
 class FapMapping:
     """The precomputed linear map of one speaker model.
@@ -238,12 +319,16 @@ class FapMapping:
         ``(n_params,)`` the neutral face's parameters (FAPs are 0 there).
     fapu_cm
         The FAPU0 distances used (cm).
+    prior
+        The training distribution the reverse fit leans on; ``None``: an unregularised fit
+        (least squares, no range), for mappings built without training postures.
     """
 
     numbers: tuple[int, ...]
     matrix: F64
     neutral_alpha: F64
     fapu_cm: Mapping[str, float]
+    prior: FapPrior | None = None
 
     def __post_init__(self) -> None:
         k = np.asarray(self.neutral_alpha).size
@@ -257,6 +342,10 @@ class FapMapping:
             "neutral_alpha",
             frozen_array(self.neutral_alpha, dtype=np.float64, shape=(k,), name="neutral_alpha"),
         )
+        if self.prior is not None and (
+            self.prior.low.size != k or self.prior.fap_low.size != len(self.numbers)
+        ):
+            raise ValueError("the prior does not fit the mapping's parameters and FAPs")
 
 
 def fap_mapping(
@@ -267,9 +356,11 @@ def fap_mapping(
     neutral_alpha: ArrayLike,
     given_fapu_cm: Mapping[str, float],
     numbers: Sequence[int] | None = None,
+    alpha_training: ArrayLike | None = None,
 ) -> FapMapping:
     """Build ``M[k, j] = s_k * axisflip * M_X[f_k, a_k, j] * 1024 / U0_k`` (reference 8.4) for the
-    translational FAPs whose feature points the model has."""
+    translational FAPs whose feature points the model has; with ``alpha_training`` (the model's
+    training postures) also the prior of the reverse fit."""
     x0 = np.asarray(X0, dtype=np.float64)
     modes = np.asarray(M_X, dtype=np.float64)
     a_n = np.asarray(neutral_alpha, dtype=np.float64)
@@ -285,7 +376,25 @@ def fap_mapping(
         rows.append(sign * factor * modes[feature_points[fp], index, :] * 1024.0 / fapu[f"{unit}0"])
         used.append(number)
     matrix = np.array(rows) if rows else np.zeros((0, modes.shape[2]))
-    return FapMapping(numbers=tuple(used), matrix=matrix, neutral_alpha=a_n, fapu_cm=fapu)
+    prior = None
+    if alpha_training is not None:
+        prior = fap_prior(alpha_training=alpha_training, neutral_alpha=a_n, matrix=matrix)
+    return FapMapping(numbers=tuple(used), matrix=matrix, neutral_alpha=a_n, fapu_cm=fapu, prior=prior)
+
+
+def model_fap_mapping(model: SpeakerModel) -> FapMapping:
+    """The :class:`FapMapping` of a speaker model, with its training prior: the one every encoder,
+    decoder and player of that model uses."""
+    neutral = model.metadata.get("neutral_alpha")
+    neutral_alpha = np.zeros(model.n_params) if neutral is None else np.asarray(neutral, dtype=np.float64)
+    return fap_mapping(
+        X0=model.X0,
+        M_X=model.M_X,
+        feature_points=model.feature_points,
+        neutral_alpha=neutral_alpha,
+        given_fapu_cm=model.fapu_cm,
+        alpha_training=model.alpha_training,
+    )
 
 
 def _euler_from_rotation(rotation: ArrayLike) -> F64:
@@ -320,35 +429,103 @@ def faps_from_parameters(mapping: FapMapping, *, alpha: ArrayLike, rotation: Arr
     return out
 
 
+def fap_limits(number: int) -> tuple[int, int]:
+    """The range of FAP ``number`` the standard represents, in FAP units: ``[0 or -I max * QP,
+    I max * QP]`` (0 for the unidirectional FAPs 3, 14, 41, 42 and 47)."""
+    spec = FAP_BY_NUMBER[number]
+    limit = spec.i_max * spec.qp
+    return (0 if spec.unidirectional else -limit), limit
+
+
 def quantise_faps(faps: Mapping[int, float]) -> dict[int, int]:
-    """Integer FAP values as files carry them: rounded, unidirectional FAPs clamped at 0, all
-    clamped to ``I max * QP``."""
+    """Integer FAP values as files carry them: rounded and clamped to :func:`fap_limits`."""
     out = {}
     for number, value in faps.items():
-        spec = FAP_BY_NUMBER[number]
-        v = int(round(value))
-        if spec.unidirectional:
-            v = max(v, 0)
-        limit = spec.i_max * spec.qp
-        out[number] = int(np.clip(v, -limit, limit))
+        low, high = fap_limits(number)
+        out[number] = int(np.clip(int(round(value)), low, high))
     return out
 
 
 def parameters_from_faps(mapping: FapMapping, faps: Mapping[int, float]) -> tuple[F64, F64]:
-    """The reverse path: least-squares ``alpha`` from the translational FAPs present, and the
-    rotation vector from FAPs 48-50 (missing angles are 0).
+    """The reverse path: ``alpha`` and the head rotation vector from whichever FAPs are present.
 
-    Raises
-    ------
-    ValueError
-        When no translational FAP of the mapping is present.
+    ``alpha`` is the regularised fit (``docs/fap.md``)
+
+        minimise  sum_k ((M_k (alpha - alpha_n) - FAP_k) / sigma)^2
+                  + (alpha - alpha_n)^T P (alpha - alpha_n)
+        subject to  low <= alpha <= high
+
+    over the translational FAPs present, with ``sigma`` = :data:`FAP_NOISE_FAPU` and the prior
+    ``P``, ``low``, ``high`` of ``mapping.prior``: where the FAPs determine a parameter the data
+    term outweighs the prior by orders of magnitude; where they leave it open the prior holds it
+    at the neutral face, the way the training postures co-vary. A unidirectional FAP (3, 14) at 0
+    means "at or beyond the standard's neutral face" (encoders clamp it there), so it is an
+    inequality ``M_k (alpha - alpha_n) <= 0``, imposed only when the fit would break it; so is a
+    FAP at either end of its range ``I max * QP`` (:func:`fap_limits`). Without a
+    prior the fit is plain least squares (the minimum-norm solution).
+
+    The rotation comes from FAPs 48-50 (a missing angle is 0: the frontal pose); without any
+    jaw or lip FAP ``alpha`` is the neutral face.
+
+    Parameters
+    ----------
+    mapping
+        The model's FAP map (:func:`model_fap_mapping`).
+    faps
+        FAP number -> value in FAP units; numbers the mapping does not know are ignored.
+
+    Returns
+    -------
+    alpha
+        ``(n_params,)``.
+    rotation
+        ``(3,)`` rotation vector, rad.
     """
-    rows = [i for i, n in enumerate(mapping.numbers) if n in faps]
-    if not rows:
-        raise ValueError("no jaw or lip FAP present")
-    a = np.asarray(mapping.matrix)[rows]
-    b = np.array([faps[mapping.numbers[i]] for i in rows], dtype=np.float64)
-    delta, *_ = np.linalg.lstsq(a, b, rcond=None)
-    alpha: F64 = np.asarray(mapping.neutral_alpha) + delta
     angles = [float(faps.get(n, 0.0)) * AU_RAD for n in ROTATION_FAPS]
-    return alpha, _rotation_from_euler(*angles)
+    rotation = _rotation_from_euler(*angles)
+    rows = [i for i, n in enumerate(mapping.numbers) if n in faps]
+    a_n = np.asarray(mapping.neutral_alpha)
+    if not rows:
+        return a_n.copy(), rotation
+    matrix = np.asarray(mapping.matrix)[rows]
+    values = np.array([float(faps[mapping.numbers[i]]) for i in rows])
+    # -1: at or below the lowest value the standard represents, +1: at or above the highest.
+    # A value past a limit is taken at the limit.
+    side = np.zeros(len(rows))
+    for j, i in enumerate(rows):
+        low, high = fap_limits(mapping.numbers[i])
+        if mapping.prior is not None:
+            low, high = max(low, mapping.prior.fap_low[i]), min(high, mapping.prior.fap_high[i])
+        side[j] = -1.0 if values[j] <= low else (1.0 if values[j] >= high else 0.0)
+        values[j] = min(max(values[j], low), high)
+    imposed = side == 0
+    for _ in range(len(rows) + 1):
+        delta = _solve_fit(mapping, matrix[imposed], values[imposed])
+        broken = ~imposed & (side * (matrix @ delta - values) < -0.5)
+        if not broken.any():
+            break
+        imposed |= broken
+    alpha: F64 = a_n + delta
+    return alpha, rotation
+
+
+def _solve_fit(mapping: FapMapping, matrix: F64, values: F64) -> F64:
+    """``alpha - alpha_n`` of the fit in :func:`parameters_from_faps` for the imposed rows."""
+    k = mapping.neutral_alpha.size
+    prior = mapping.prior
+    if prior is None:
+        if not values.size:
+            return np.zeros(k)
+        delta, *_ = np.linalg.lstsq(matrix, values, rcond=None)
+        out: F64 = np.asarray(delta, dtype=np.float64)
+        return out
+    from scipy.optimize import lsq_linear
+
+    root = np.linalg.cholesky(prior.precision).T
+    a = np.vstack([matrix / FAP_NOISE_FAPU, root])
+    b = np.concatenate([values / FAP_NOISE_FAPU, np.zeros(k)])
+    a_n = np.asarray(mapping.neutral_alpha)
+    low, high = prior.low - a_n, prior.high - a_n
+    result = lsq_linear(a, b, bounds=(low, high), method="bvls")
+    fitted: F64 = np.asarray(np.clip(np.asarray(result.x, dtype=np.float64), low, high), dtype=np.float64)
+    return fitted

@@ -13,6 +13,12 @@ The writer emits ``2.1 <name> <fps> <n>``, LF endings, single spaces, 68-token m
 2 unmasked, integer values and frames numbered from 0: what Xface, Greta, VREng and the visage
 tools read.
 
+The FAP stream (one zenoh message per frame, ``docs/fap.md``) is the same grammar without the
+header: a comment ``# facecodec fps=<fps> timestamp_us=<us>`` carries the frame rate and the
+capture time (players skip ``#`` lines), then the mask and value lines, the frame number counting
+nominal periods from the stream's first frame so that skipped camera frames leave gaps.
+:func:`frames_at_frame_rate` turns such numbered frames into the contiguous frames of a file.
+
 Pure text in, text out: the caller reads and writes the files.
 """
 
@@ -29,7 +35,10 @@ __all__ = [
     "format_fap",
     "format_fap_frame",
     "format_fap_header",
+    "format_stream_frame",
+    "frames_at_frame_rate",
     "parse_fap",
+    "parse_stream_frame",
 ]
 
 N_FAPS = 68
@@ -183,3 +192,80 @@ def format_fap(fap: FapFile) -> str:
     """The text of ``fap`` as real players read it (see the module docstring)."""
     header = format_fap_header(name=fap.name, fps=fap.fps, n_frames=len(fap.frames), version=fap.version)
     return header + "".join(format_fap_frame(i, frame.values) for i, frame in enumerate(fap.frames))
+
+
+_STREAM_COMMENT = "# facecodec"
+MAX_STREAM_FRAME_CHARS = 4096
+
+
+def format_stream_frame(*, number: int, timestamp_us: int, fps: float, values: Mapping[int, int]) -> str:
+    """One message of the FAP stream: the timing comment, then :func:`format_fap_frame`."""
+    rate = str(int(fps)) if float(fps).is_integer() else repr(float(fps))
+    return f"{_STREAM_COMMENT} fps={rate} timestamp_us={int(timestamp_us)}\n" + format_fap_frame(
+        number, values
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class StreamFrame:
+    """One received FAP stream message: the frame, the nominal frame rate and the capture time
+    (``None`` when the sender gave none: a plain mask and value line)."""
+
+    frame: FapFrame
+    fps: float | None
+    timestamp_us: int | None
+
+
+def parse_stream_frame(text: str, *, default_fps: float = 25.0) -> StreamFrame:
+    """Parse one FAP stream message (a timing comment is optional, for other senders).
+
+    Raises
+    ------
+    FapFileError
+        A message over 4096 characters, a bad timing comment, or a frame that is not exactly one
+        mask line and one value line.
+    """
+    if len(text) > MAX_STREAM_FRAME_CHARS:
+        raise FapFileError(f"line 1: a FAP stream message is at most {MAX_STREAM_FRAME_CHARS} characters")
+    fps: float | None = None
+    timestamp: int | None = None
+    for i, raw in enumerate(text.splitlines(), start=1):
+        tokens = raw.split()
+        if tokens[:2] != ["#", "facecodec"]:
+            continue
+        for token in tokens[2:]:
+            key, _, value = token.partition("=")
+            try:
+                if key == "fps":
+                    fps = float(value)
+                elif key == "timestamp_us":
+                    timestamp = int(value)
+            except ValueError:
+                raise FapFileError(f"line {i}: {key} {value!r} is not a number") from None
+        if fps is not None and not 0 < fps < 10_000:
+            raise FapFileError(f"line {i}: frame rate must be positive, got {fps}")
+        if timestamp is not None and not 0 <= timestamp < 1 << 56:
+            raise FapFileError(f"line {i}: timestamp_us out of range")
+    parsed = parse_fap(format_fap_header(name="stream", fps=fps or default_fps, n_frames=1) + text)
+    if len(parsed.frames) != 1:
+        raise FapFileError(f"line 2: a FAP stream message holds one frame, got {len(parsed.frames)}")
+    return StreamFrame(frame=parsed.frames[0], fps=fps, timestamp_us=timestamp)
+
+
+def frames_at_frame_rate(frames: Sequence[FapFrame], *, max_gap: int = 250) -> tuple[FapFrame, ...]:
+    """Contiguous frames numbered from 0 for a file played at the stream's frame rate: frames in
+    order of their numbers (a repeated or older number is dropped), the previous frame held over
+    every gap of up to ``max_gap`` frames (a longer gap, e.g. a restarted sender, is closed)."""
+    out: list[FapFrame] = []
+    last: int | None = None
+    for frame in frames:
+        if last is not None and frame.number <= last:
+            continue
+        if last is not None and out:
+            gap = frame.number - last - 1
+            held = out[-1]
+            for _ in range(gap if gap <= max_gap else 0):
+                out.append(FapFrame(number=len(out), values=held.values))
+        out.append(FapFrame(number=len(out), values=frame.values))
+        last = frame.number
+    return tuple(out)

@@ -349,6 +349,8 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
         "3",
         "--video",
         str(tmp_path / "fap-stream.mp4"),
+        "--save-fap",
+        str(tmp_path / "fap-stream.fap"),
     )
     assert player.wait(timeout=60) == 0, procs.log("play-fap")
     rendered = int(procs.log("play-fap").rsplit("rendered ", 1)[1].split()[0])
@@ -359,6 +361,13 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     capture = cv2.VideoCapture(str(tmp_path / "fap-stream.mp4"))
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == rendered
     capture.release()
+    # The stream's frame rate and its numbering in nominal periods make the saved file: every
+    # frame received, gaps held, numbered from 0 at the stream's rate.
+    from proto.fap_file import parse_fap
+
+    saved = parse_fap((tmp_path / "fap-stream.fap").read_text())
+    assert saved.fps == 25.0 and len(saved.frames) >= rendered
+    assert [f.number for f in saved.frames] == list(range(len(saved.frames)))
 
 
 def test_play_a_fap_file_onto_a_delegate(procs, tmp_path, shared_dir, built_model_file):

@@ -121,8 +121,8 @@ def test_reverse_path_recovers_parameters_and_rotation(demo_mapping):
         back_alpha, back_rotation = parameters_from_faps(mapping, faps)
         np.testing.assert_allclose(back_alpha, alpha, atol=1e-8)
         np.testing.assert_allclose(back_rotation, rotation, atol=1e-9)
-    with pytest.raises(ValueError, match="no jaw or lip FAP present"):
-        parameters_from_faps(mapping, {48: 100.0})
+    head_only, _ = parameters_from_faps(mapping, {48: 100.0})
+    np.testing.assert_allclose(head_only, mapping.neutral_alpha)  # no jaw or lip FAP: neutral
 
 
 def test_quantise_faps_clamps_unidirectional_and_range():
