@@ -15,7 +15,9 @@ from proto.fap_file import (
 
 
 def test_a_stream_message_round_trips_and_stays_a_standard_frame():
-    text = format_stream_frame(number=7, timestamp_us=1_765_000_000_280_000, fps=25, values={3: 120, 48: -900})
+    text = format_stream_frame(
+        number=7, timestamp_us=1_765_000_000_280_000, fps=25, values={3: 120, 48: -900}
+    )
     assert text.startswith("# facecodec fps=25 timestamp_us=1765000000280000\n")
     received = parse_stream_frame(text)
     assert received.fps == 25.0 and received.timestamp_us == 1_765_000_000_280_000

@@ -17,6 +17,11 @@ from proto.wire import (
 )
 
 VECTORS = json.loads((Path(__file__).parents[1] / "vectors" / "v1" / "vectors.json").read_text())
+# The second release of v1 vectors (SPEC.md section 5): long codes, the k cap, halving, a run of
+# 70 frames, one broken frame per error text and the order of checks.
+EXTENDED = json.loads((Path(__file__).parents[1] / "vectors" / "v1" / "extended.json").read_text())
+ALL_FRAMES = VECTORS["frames"] + EXTENDED["frames"]
+ALL_ERRORS = VECTORS["errors"] + EXTENDED["errors"]
 SPEC = (Path(__file__).parents[2] / "proto" / "SPEC.md").read_text()
 
 
@@ -35,7 +40,7 @@ def frame_from(d: dict) -> QuantisedFrame:
     )
 
 
-@pytest.mark.parametrize("case", VECTORS["frames"], ids=lambda c: c["name"])
+@pytest.mark.parametrize("case", ALL_FRAMES, ids=lambda c: c["name"])
 def test_released_vectors_decode_and_reencode_exactly(case):
     state_d: DecoderState | None = None
     state_e: DecoderState | None = None
@@ -47,7 +52,7 @@ def test_released_vectors_decode_and_reencode_exactly(case):
         assert state_e == state_d
 
 
-@pytest.mark.parametrize("case", VECTORS["errors"], ids=lambda c: c["name"])
+@pytest.mark.parametrize("case", ALL_ERRORS, ids=lambda c: c["name"])
 def test_released_broken_vectors_give_their_exact_error(case):
     state = None
     with pytest.raises(WireFormatError) as info:
@@ -61,6 +66,35 @@ def spec_hex(section: str) -> str:
     if "```" in block.split("###", 1)[0]:
         return "".join(re.findall(r"[0-9a-f]{2}", block.split("```", 2)[1]))
     return "".join(re.findall(r"`((?:[0-9a-f]{2} ?)+)`\.", block)[0].split())
+
+
+def test_every_error_text_of_the_spec_has_a_released_vector():
+    table = SPEC.split("## 3. Errors", 1)[1].split("## 4.", 1)[0]
+    texts = re.findall(r"^\| `([^`]+)`(?: \(`StreamGapError`\))? \|", table, flags=re.MULTILINE)
+    assert len(texts) >= 15
+    released = [c["error"].split(": ", 1)[1] for c in ALL_ERRORS]
+    for text in texts:
+        pattern = re.escape(text)
+        for placeholder, value in (
+            ("<n>", r"\d+"),
+            ("<a>", r"\d+"),
+            ("<b>", r"\d+"),
+            ("<hh>", "[0-9a-f]{2}"),
+        ):
+            pattern = pattern.replace(re.escape(placeholder), value)
+        assert any(re.fullmatch(pattern, r) for r in released), f"no vector for {text!r}"
+
+
+def test_the_extended_vectors_exercise_what_the_first_ones_did_not():
+    by_name = {c["name"]: c for c in EXTENDED["frames"]}
+    assert len(by_name["run-of-70"]["frames"]) >= 65
+    sequences = [d["sequence"] for d in by_name["run-of-70"]["decoded"]]
+    assert sequences[0] > sequences[-1]  # wrapped at 2^32
+    from proto.bits import RICE_MAX_K, RiceState
+
+    state = RiceState()
+    state.update(16_000_000)
+    assert state.k == RICE_MAX_K and (state.n << RICE_MAX_K) < state.a  # the capped case
 
 
 def test_spec_examples_are_the_released_vectors():
@@ -180,3 +214,16 @@ def test_mutated_frames_raise_only_wire_format_error(data):
 def test_non_bytes_input_is_a_wire_format_error():
     with pytest.raises(WireFormatError, match="frame must be bytes"):
         decode_frame("f1", None)  # type: ignore[arg-type]
+
+
+def test_the_spec_fap_table_is_the_code_table():
+    from proto.fap import FAP_TABLE
+
+    table = SPEC.split("### 2.1 FAP table", 1)[1].split("## 3.", 1)[0]
+    rows = re.findall(
+        r"^\| (\d+) \| (\w+) \| ([\w-]+) \| (yes|no) \| (\d+) \| (\d+) \|$", table, re.MULTILINE
+    )
+    assert [
+        (int(n), name, unit if unit != "-" else None, uni == "yes", int(qp), int(i_max))
+        for n, name, unit, uni, qp, i_max in rows
+    ] == [(s.number, s.name, s.fapu, s.unidirectional, s.qp, s.i_max) for s in FAP_TABLE]
