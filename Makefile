@@ -9,7 +9,7 @@ PURE   := proto decoder/geometry.py encoder/metrics.py encoder/demo/face.py enco
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: mediapipe demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-tracker bench-service bench-meeting bench-speakers clean
+.PHONY: mediapipe demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -70,6 +70,9 @@ bench-meeting: $(VENV)/.runtime
 
 bench-bitrate: $(VENV)/.bench
 	$(ONE_THREAD) $(BIN)/python bench/bitrate.py --data $(DATA) --out results/bitrate.json
+
+bench-fap: $(VENV)/.runtime
+	$(ONE_THREAD) $(BIN)/python bench/fap_playback.py --data $(DATA) --out results/fap.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache
