@@ -6,10 +6,11 @@
   translation, and rotation is compared apart, in rad). Frames where the standard clamped a FAP
   (a unidirectional FAP below the neutral face, or a FAP beyond ``I max * QP``) are reported
   apart as well as in the total, and so are the frames whose parameters lie outside the fit's
-  range (the training range widened by 5 %), which no FAP can reach. Speakers: the bitrate benchmark's ``paper-a`` (tex_lin tracks
-  of ``headmotion`` and ``teleconference``, cached by ``make bench-bitrate``, and their ground
-  truth) and the meeting speakers ``meet-7001..7004`` (ground truth of ``conversation``), none of
-  which the fit's constants were set on (those were set on dev-1001..1004 and the test corpus).
+  range (the training range widened by 5 %), which no FAP can reach. Speakers: the bitrate
+  benchmark's ``paper-a`` (tex_lin tracks of ``headmotion`` and ``teleconference``, cached by
+  ``make bench-bitrate``, and their ground truth) and the meeting speakers ``meet-7001..7004``
+  (ground truth of ``conversation``), none of which the fit's constants were set on (those
+  were set on dev-1001..1004 and the test corpus).
 - ``samples``: every frame of the shared Xface and VREng files on each meeting speaker's model:
   folded triangles (docs/fap.md's criterion) and parameters outside the fit's range.
 - ``fit_ms_p50``: time of one fit of all 26 jaw and lip FAPs and the 3 head FAPs.
