@@ -40,9 +40,9 @@ from encoder.metrics import rms_3d_error
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from proto.bits import RiceState, zigzag
-from proto.fap import TRACKED_FAPS, fap_mapping, faps_from_parameters
-from proto.quantisation import dequantise, quantisation_steps, quantise
-from proto.stream import StreamEncoder
+from proto.fap import TRACKED_FAPS, faps_from_parameters, model_fap_mapping
+from proto.quantisation import fap_predictor, quantisation_steps, quantise
+from proto.stream import StreamDecoder, StreamEncoder
 from service.modelling.build import build_geometric_model
 
 FPS = 25.0
@@ -77,17 +77,49 @@ def tracked_parameters(
     return out
 
 
-def encode_stream(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -> tuple[list[bytes], float]:
-    """Encode per-frame ``[alpha, t, r]`` with the product's stream encoder; also return the RMS
-    3D error that quantisation adds (camera frame, cm)."""
-    steps = quantisation_steps(model)
-    mapping = fap_mapping(
-        X0=model.X0,
-        M_X=model.M_X,
-        feature_points=model.feature_points,
-        neutral_alpha=np.asarray(model.metadata["neutral_alpha"]),
-        given_fapu_cm=model.fapu_cm,
+def product_tracks(corpus: EnrolmentCorpus, data_dir: Path) -> tuple[SpeakerModel, dict[str, np.ndarray]]:
+    """The product tracker's parameters (the enrolment build as the service runs it, with the
+    gate's thresholds relaxed for the beaded paper speaker, and ``encoder.process.build_tracker``):
+    cached under the data folder."""
+    from encoder.process import build_tracker
+    from service.modelling.speaker import build_speaker_model
+
+    thresholds = {
+        "min_variance_explained": 0.0,
+        "max_held_out_rms_cm": 1e9,
+        "max_appearance_fit_rms_cm": 1e9,
+        "max_alignment_offset_px": 1e9,
+        "max_misaligned_images": 1.0,
+        "min_sharpness": 0.0,
+        "max_label_disagreement": 1.0,
+    }
+    model, _ = build_speaker_model(
+        corpus, [load_image(p) for p in corpus.visemes.image_paths], thresholds=thresholds
     )
+    cache = data_dir / corpus.speaker_id / "tracks" / f"product_{model.version_id[:16]}.npz"
+    if cache.exists():
+        with np.load(cache, allow_pickle=False) as z:
+            return model, {k: z[k] for k in z.files}
+    out = {}
+    for seq in corpus.sequences:
+        run = track_sequence(model, build_tracker(model), seq)
+        out[seq.name] = np.asarray(run["params"])
+        out[f"{seq.name}_lost"] = np.asarray(run["lost"])
+        print(f"tracked {seq.name} with the product tracker", flush=True)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(cache, **out)
+    return model, out
+
+
+def encode_stream(
+    model: SpeakerModel, params: np.ndarray, *, with_faps: bool, version: int, step_scale: float = 1.0
+) -> tuple[list[bytes], float]:
+    """Encode per-frame ``[alpha, t, r]`` with the product's stream encoder (wire ``version``,
+    the model's steps times ``step_scale``); also return the RMS 3D error that quantisation adds
+    (encoder input against decoder reconstruction, camera frame, cm)."""
+    steps = tuple(s * step_scale for s in quantisation_steps(model))
+    mapping = model_fap_mapping(model)
+    predictor = fap_predictor(mapping, steps)
     k = model.n_params
     encoder = StreamEncoder(
         model_id=bytes.fromhex(model.version_id[:16]),
@@ -95,20 +127,30 @@ def encode_stream(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -
         fps=FPS,
         key_interval_s=KEY_INTERVAL / FPS,
         fap_numbers=TRACKED_FAPS if with_faps else (),
+        version=version,
+        fap_predictor=predictor,
     )
+    decoder = StreamDecoder(steps=steps, fap_predictor=predictor)
     t0 = 1_765_000_000_000_000
     frames, errors = [], []
     for i, p in enumerate(params):
         alpha, t, r = p[:k], p[k : k + 3], p[k + 3 :]
         faps = faps_from_parameters(mapping, alpha=alpha, rotation=r) if with_faps else None
-        frames.append(
-            encoder.encode(
-                alpha=alpha, translation=t, rotation=r, timestamp_us=t0 + int(i * 1e6 / FPS), faps=faps
-            )
+        data = encoder.encode(
+            alpha=alpha, translation=t, rotation=r, timestamp_us=t0 + int(i * 1e6 / FPS), faps=faps
         )
-        a, tq, rq = dequantise(quantise(alpha=alpha, translation=t, rotation=r, steps=steps), steps)
+        frames.append(data)
+        frame = decoder.decode(data)
+        if frame is None:
+            raise RuntimeError("the stream decoder lost the stream")
         exact = posed_shape(X0=model.X0, M_X=model.M_X, alpha=alpha, translation=t, rotation=r)
-        rebuilt = posed_shape(X0=model.X0, M_X=model.M_X, alpha=a, translation=tq, rotation=rq)
+        rebuilt = posed_shape(
+            X0=model.X0,
+            M_X=model.M_X,
+            alpha=frame.alpha,
+            translation=frame.translation,
+            rotation=frame.rotation,
+        )
         errors.append(float(rms_3d_error(rebuilt, exact)))
     return frames, float(np.sqrt(np.mean(np.square(errors))))
 
@@ -221,7 +263,7 @@ def ue_bits(u: int) -> int:
     return 2 * (u + 1).bit_length() - 1
 
 
-def breakdown(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -> dict[str, Any]:
+def breakdown(model: SpeakerModel, params: np.ndarray) -> dict[str, Any]:
     """Where the bits of the predicted frames go, against the entropy of the first-order residuals
     (the lower bound of any code of them without a better predictor)."""
     steps = quantisation_steps(model)
@@ -249,9 +291,11 @@ def breakdown(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -> di
         prob = counts / counts.sum()
         return float(-(prob * np.log2(prob)).sum())
 
+    second = q[2:] - 2 * q[1:-1] + q[:-2]
+
     names = [*model.parameter_names, "tx", "ty", "tz", "rx", "ry", "rz"]
     return {
-        "predicted_header_bits_per_frame": 8 + 3 + 6 + 1,
+        "predicted_header_bits_per_frame": {"v1": 8 + 3 + 6 + 1, "v2": 2 + 4 + 1 + 1},
         "coded_bits_per_frame": {n: round(float(c / n_p), 2) for n, c in zip(names, coded, strict=True)},
         "entropy_bits_per_frame": {
             n: round(entropy(residuals[predicted, j]), 2) for j, n in enumerate(names)
@@ -260,6 +304,12 @@ def breakdown(model: SpeakerModel, params: np.ndarray, *, with_faps: bool) -> di
         "pose_bits_per_frame": round(float(coded[k:].sum() / n_p), 1),
         "entropy_total_bits_per_frame": round(
             sum(entropy(residuals[predicted, j]) for j in range(len(names))), 1
+        ),
+        "entropy_second_order_total_bits_per_frame": round(
+            sum(entropy(second[:, j]) for j in range(len(names))), 1
+        ),
+        "entropy_best_order_total_bits_per_frame": round(
+            sum(min(entropy(residuals[predicted, j]), entropy(second[:, j])) for j in range(len(names))), 1
         ),
         "residual_std_steps": {
             n: round(float(residuals[predicted, j].std()), 2) for j, n in enumerate(names)
@@ -321,52 +371,125 @@ def h264_kbit_per_s(seq: CorpusSequence, crf: int) -> float:
     return round(8 * total / (seq.n_frames / FPS) / 1000, 1)
 
 
+STEP_SCALES = (0.5, 0.71, 1.0, 1.41, 2.0, 2.83, 4.0)
+
+
+def rate_distortion(model: SpeakerModel, params: np.ndarray) -> dict[str, list[dict[str, float]]]:
+    out: dict[str, list[dict[str, float]]] = {}
+    for version in (1, 2):
+        points = []
+        for scale in STEP_SCALES:
+            frames, quant = encode_stream(model, params, with_faps=False, version=version, step_scale=scale)
+            kbit = 8 * sum(len(f) for f in frames) / (len(frames) / FPS) / 1000
+            points.append(
+                {"step_scale": scale, "kbit_per_s": round(kbit, 4), "quantisation_rms_cm": round(quant, 5)}
+            )
+        out[f"v{version}"] = points
+    return out
+
+
+def plot_rate_distortion(curves: dict[str, dict[str, list[dict[str, float]]]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=100)
+    styles = {"v1": "--", "v2": "-"}
+    for label, by_version in curves.items():
+        for version, points in by_version.items():
+            ax.plot(
+                [p["quantisation_rms_cm"] * 10 for p in points],
+                [p["kbit_per_s"] for p in points],
+                styles[version],
+                marker="o",
+                markersize=3,
+                label=f"{label}, {version}",
+            )
+    ax.axvline(0.05, color="grey", lw=0.8)
+    ax.axhline(1.0, color="grey", lw=0.8)
+    ax.text(0.052, ax.get_ylim()[1] * 0.95, "0.005 cm budget", fontsize=7, va="top")
+    ax.set_xscale("log")
+    ax.set_xlabel("quantisation RMS over all model points (mm)")
+    ax.set_ylabel("payload (kbit/s, 25 fps, key frame every 1 s)")
+    ax.set_title("Parameter stream: rate against quantisation error (step scales 0.5-4)", fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(True, which="both", lw=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/bitrate.json"))
-    parser.add_argument("--speaker", default="paper-a")  # the paper's beaded setting
+    parser.add_argument("--plot", type=Path, default=Path("results/bitrate_rd.png"))
+    parser.add_argument("--speaker", default="paper-a")  # the demo speaker of headmotion and teleconference
     parser.add_argument("--tracker-model", default="tex_lin")
     args = parser.parse_args()
     corpus = ensure_demo_corpus(args.data, args.speaker)
     model, _ = build_geometric_model(corpus)
-    tracks = tracked_parameters(corpus, model, args.data, args.tracker_model)
+    tex_tracks = tracked_parameters(corpus, model, args.data, args.tracker_model)
+    product_model, product = product_tracks(corpus, args.data)
     result: dict[str, Any] = {}
+    curves: dict[str, dict[str, list[dict[str, float]]]] = {}
     for seq in corpus.sequences:
         truth = np.hstack([known_parameters(model, seq.points), seq.poses])
+        # The product model is the same geometry (build_geometric_model inside the enrolment
+        # build), so every stream is coded with one model's steps.
+        assert np.allclose(product_model.M_X, model.M_X)
         entry: dict[str, Any] = {}
-        for label, params in (("tracked", tracks[seq.name]), ("ground_truth", truth)):
-            block = {}
-            for name, with_faps in (("params", False), ("params_faps", True)):
-                frames, quant = encode_stream(model, params, with_faps=with_faps)
-                block[name] = summarise(frames, transport_bytes(frames), quant)
-                block["quantisation_rms_cm"] = block[name]["quantisation_rms_cm"]
-            block["breakdown"] = breakdown(model, params, with_faps=False)
-            if label == "tracked":
-                entry.update(block)
-            else:
-                entry["ground_truth"] = block
+        inputs = {
+            "product_tracker": product[seq.name],
+            "tex_lin": tex_tracks[seq.name],
+            "ground_truth": truth,
+        }
+        for label, params in inputs.items():
+            block: dict[str, Any] = {}
+            for version in (1, 2):
+                for name, with_faps in (("params", False), ("params_faps", True)):
+                    frames, quant = encode_stream(model, params, with_faps=with_faps, version=version)
+                    block[f"v{version}_{name}"] = summarise(frames, transport_bytes(frames), quant)
+            block["breakdown"] = breakdown(model, params)
+            entry[label] = block
+        lost = product[f"{seq.name}_lost"]
+        entry["product_tracker"]["lost_frames"] = int(np.sum(lost))
         entry["keyframe_interval_s"] = KEY_INTERVAL / FPS
-        entry["tracker_model"] = args.tracker_model
         try:
             entry["h264_kbit_per_s"] = {f"crf{c}": h264_kbit_per_s(seq, c) for c in (23, 30, 36)}
         except ImportError:
             entry["h264_kbit_per_s"] = None
         result[seq.name] = entry
+        if seq.name == "headmotion":
+            curves = {
+                "tex_lin": rate_distortion(model, tex_tracks[seq.name]),
+                "truth": rate_distortion(model, truth),
+            }
+    result["rate_distortion_headmotion"] = curves
+    result["targets"] = {
+        "v2_params_kbit_per_s": 1.0,
+        "v2_params_faps_kbit_per_s": 2.0,
+        "quantisation_rms_cm": 0.005,
+    }
     result["mpeg4_fap_reference_kbit_per_s"] = 2.0
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(
-        "bitrate: "
-        + ", ".join(
-            f"{s} params {result[s]['params']['kbit_per_s']:.2f} kbit/s "
-            f"(+zenoh {result[s]['params']['kbit_per_s_with_transport']:.2f}), "
-            f"with FAPs {result[s]['params_faps']['kbit_per_s']:.2f}, "
-            f"quantisation {result[s]['quantisation_rms_cm']:.4f} cm"
-            for s in ("headmotion", "teleconference")
-        )
-        + f" -> {args.out}"
-    )
+    plot_rate_distortion(curves, args.plot)
+    lines = []
+    for s in ("headmotion", "teleconference"):
+        for label in ("product_tracker", "tex_lin", "ground_truth"):
+            b = result[s][label]
+            rate = {
+                k: b[k]["kbit_per_s"] for k in ("v1_params", "v2_params", "v1_params_faps", "v2_params_faps")
+            }
+            lines.append(
+                f"{s}/{label}: v1 {rate['v1_params']:.2f} v2 {rate['v2_params']:.2f} kbit/s "
+                f"(FAPs v1 {rate['v1_params_faps']:.2f} v2 {rate['v2_params_faps']:.2f}), "
+                f"quantisation {b['v2_params']['quantisation_rms_cm']:.4f} cm"
+            )
+    print("bitrate:\n  " + "\n  ".join(lines) + f"\n-> {args.out}, {args.plot}")
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ from typing import Any
 from decoder.models import ModelCache, ModelUnavailableError, fetch_model
 from proto.artifact import SpeakerModel
 from proto.keys import RoomKeys
+from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
 
@@ -161,15 +162,15 @@ class Meeting:
             return
         try:
             model = self._model_for(name)
+            decoder = StreamDecoder(steps=quantisation_steps(model), fap_predictor=model_fap_predictor(model))
         except (ModelUnavailableError, ValueError) as exc:
             log.warning("cannot show %s: %s", name, exc)
             self._failed[name] = time.monotonic()
             return
-        steps = model.metadata["wire"]["steps"]
         spk = RemoteSpeaker(
             name=name,
             model=model,
-            decoder=StreamDecoder(steps=steps),
+            decoder=decoder,
             ring=deque(maxlen=self.ring_size),
             joined_us=received_now_us(),
         )

@@ -58,6 +58,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=25.0)
     p.add_argument("--key-interval", type=float, default=1.0, help="longest time between key frames, s")
     p.add_argument("--faps", action="store_true", help="also carry FAPs and publish the standard FAP stream")
+    p.add_argument(
+        "--wire-version",
+        type=int,
+        choices=(1, 2),
+        default=2,
+        help="parameter frame format (proto/SPEC.md; decoders read both, default 2)",
+    )
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="zenoh mode (default client)")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint (repeatable)")
@@ -146,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
             fps=args.fps,
             key_interval_s=args.key_interval,
             faps=args.faps,
+            wire_version=args.wire_version,
             appearance=args.appearance,
             duration_s=args.duration,
             record=args.record,

@@ -38,7 +38,7 @@ from proto.artifact import SpeakerModel
 from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, model_fap_mapping, quantise_faps
 from proto.fap_file import format_stream_frame
 from proto.keys import RoomKeys
-from proto.quantisation import quantisation_steps
+from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.stream import StreamEncoder
 
 __all__ = ["EncoderOptions", "EncoderStats", "build_tracker", "run_encoder"]
@@ -98,6 +98,7 @@ class EncoderOptions:
     fps: float = 25.0
     key_interval_s: float = 1.0
     faps: bool = False
+    wire_version: int = 2
     appearance: str = "la_lin"
     duration_s: float | None = None
     record: Path | None = None
@@ -162,6 +163,8 @@ def run_encoder(
         fps=options.fps,
         key_interval_s=options.key_interval_s,
         fap_numbers=fap_numbers,
+        version=options.wire_version,
+        fap_predictor=model_fap_predictor(model) if fap_numbers else None,
     )
     key_wanted = threading.Event()
     stats = EncoderStats()
@@ -174,6 +177,7 @@ def run_encoder(
             "fps": options.fps,
             "key_interval_s": options.key_interval_s,
             "faps": list(fap_numbers),
+            "wire_version": options.wire_version,
             "appearance": options.appearance,
         }
     )

@@ -40,7 +40,9 @@ __all__ = [
     "FAP_NOISE_FAPU",
     "FapPrior",
     "fap_mapping",
+    "euler_jacobian_at_zero",
     "fap_limits",
+    "head_angles_au",
     "fap_prior",
     "model_fap_mapping",
     "faps_from_parameters",
@@ -420,12 +422,29 @@ def _rotation_from_euler(pitch: float, yaw: float, roll: float) -> F64:
     return rotation_vector(_FLIP @ (rz @ ry @ rx) @ _FLIP)
 
 
+def euler_jacobian_at_zero() -> F64:
+    """``(3, 3)``: d(pitch, yaw, roll) / d(rotation vector) at the frontal pose (the small-angle
+    map of FAPs 48-50, rad per rad)."""
+    eps = 1e-6
+    columns = [
+        (_euler_from_rotation(eps * e) - _euler_from_rotation(-eps * e)) / (2 * eps) for e in np.eye(3)
+    ]
+    out: F64 = np.round(np.array(columns).T, 6)
+    return out
+
+
+def head_angles_au(rotation: ArrayLike) -> tuple[float, float, float]:
+    """FAPs 48-50 (pitch, yaw, roll, 1e-5 rad) of a head rotation vector."""
+    pitch, yaw, roll = _euler_from_rotation(rotation) / AU_RAD
+    return float(pitch), float(yaw), float(roll)
+
+
 def faps_from_parameters(mapping: FapMapping, *, alpha: ArrayLike, rotation: ArrayLike) -> dict[int, float]:
     """FAP values (FAP units, unclamped floats) for ``alpha`` and the head rotation vector."""
     values = mapping.matrix @ (np.asarray(alpha, dtype=np.float64) - mapping.neutral_alpha)
     out = {n: float(v) for n, v in zip(mapping.numbers, values, strict=True)}
-    for number, angle in zip(ROTATION_FAPS, _euler_from_rotation(rotation), strict=True):
-        out[number] = float(angle / AU_RAD)
+    for number, angle in zip(ROTATION_FAPS, head_angles_au(rotation), strict=True):
+        out[number] = angle
     return out
 
 

@@ -18,15 +18,30 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto.artifact import SpeakerModel
+from proto.fap import AU_RAD, FAP_BY_NUMBER, ROTATION_FAPS, FapMapping, euler_jacobian_at_zero
 
 F64 = NDArray[np.float64]
 
-__all__ = ["ALPHA_BUDGET_CM", "dequantise", "derive_steps", "quantisation_steps", "quantise"]
+__all__ = [
+    "ALPHA_BUDGET_CM",
+    "FAP_PREDICTOR_SHIFT",
+    "FapPredictor",
+    "dequantise",
+    "derive_steps",
+    "fap_predictor",
+    "model_fap_predictor",
+    "quantisation_steps",
+    "quantise",
+]
+
+#: Fixed-point fraction bits of :class:`FapPredictor` weights.
+FAP_PREDICTOR_SHIFT = 16
 
 ALPHA_BUDGET_CM = 0.004
 TRANSLATION_STEP_CM = 0.004
@@ -83,3 +98,119 @@ def dequantise(values: Sequence[int], steps: Sequence[float]) -> tuple[F64, F64,
     v = np.asarray(values, dtype=np.float64) * np.asarray(steps, dtype=np.float64)
     k = len(v) - 6
     return v[:k], v[k : k + 3], v[k + 3 :]
+
+
+@dataclass(frozen=True, slots=True)
+class FapPredictor:
+    """The model's FAPs of a frame's own quantised values, in integers (wire v2, ``SPEC.md``
+    section 6.4), so that every decoder predicts the FAP section bit for bit.
+
+    ``pred_k = clamp((sum_j weights[k][j] * q_j + bias[k] + 2^(shift - 1)) >> shift, low_k,
+    high_k)`` with ``>>`` the floor shift, ``q`` the frame's ``n_alpha + 6`` quantised values,
+    and ``[low_k, high_k] = [0 or -I max, I max]`` of FAP ``numbers[k]`` (quantised units).
+
+    Attributes
+    ----------
+    numbers
+        FAP numbers, ascending.
+    weights
+        ``len(numbers)`` rows of ``n_alpha + 6`` integers.
+    bias
+        ``len(numbers)`` integers.
+    shift
+        Fraction bits.
+    """
+
+    numbers: tuple[int, ...]
+    weights: tuple[tuple[int, ...], ...]
+    bias: tuple[int, ...]
+    shift: int = FAP_PREDICTOR_SHIFT
+
+    def __post_init__(self) -> None:
+        if len(self.weights) != len(self.numbers) or len(self.bias) != len(self.numbers):
+            raise ValueError("FAP predictor: one row of weights and one bias per FAP")
+        if len({len(row) for row in self.weights}) > 1:
+            raise ValueError("FAP predictor: rows of different lengths")
+        if not 0 < self.shift <= 30:
+            raise ValueError("FAP predictor: shift must be 1 to 30")
+
+    def predict(self, values: Sequence[int], numbers: Sequence[int]) -> tuple[int, ...]:
+        """The predicted quantised FAPs ``numbers`` (a subset of :attr:`numbers`) of ``values``.
+
+        Raises
+        ------
+        KeyError
+            A FAP the predictor does not know.
+        """
+        index = {n: i for i, n in enumerate(self.numbers)}
+        half = 1 << (self.shift - 1)
+        out = []
+        for number in numbers:
+            i = index[number]
+            total = sum(w * q for w, q in zip(self.weights[i], values, strict=True)) + self.bias[i]
+            spec = FAP_BY_NUMBER[number]
+            low = 0 if spec.unidirectional else -spec.i_max
+            out.append(min(max((total + half) >> self.shift, low), spec.i_max))
+        return tuple(out)
+
+    def to_json(self) -> dict[str, object]:
+        """The artifact's JSON form (``metadata.wire.fap_predictor``)."""
+        return {
+            "numbers": list(self.numbers),
+            "weights": [list(r) for r in self.weights],
+            "bias": list(self.bias),
+            "shift": self.shift,
+        }
+
+
+def fap_predictor(mapping: FapMapping, steps: Sequence[float]) -> FapPredictor:
+    """The integer :class:`FapPredictor` of a model's FAP map and quantisation steps: translational
+    FAPs ``M (alpha - alpha_n) / QP`` exactly linear; head FAPs 48-50 their small-angle
+    linearisation in the rotation vector (the wire codes the rest as a residual)."""
+    k = mapping.neutral_alpha.size
+    if len(steps) != k + 6:
+        raise ValueError(f"{len(steps)} steps for {k} parameters")
+    scale = float(1 << FAP_PREDICTOR_SHIFT)
+    step = np.asarray(steps, dtype=np.float64)
+    rows: dict[int, tuple[F64, float]] = {}
+    matrix = np.asarray(mapping.matrix)
+    for i, number in enumerate(mapping.numbers):
+        qp = FAP_BY_NUMBER[number].qp
+        row = np.zeros(k + 6)
+        row[:k] = matrix[i] * step[:k] / qp
+        rows[number] = (row, float(-matrix[i] @ mapping.neutral_alpha / qp))
+    jacobian = euler_jacobian_at_zero()
+    for i, number in enumerate(ROTATION_FAPS):
+        row = np.zeros(k + 6)
+        row[k + 3 :] = jacobian[i] * step[k + 3 :] / (AU_RAD * FAP_BY_NUMBER[number].qp)
+        rows[number] = (row, 0.0)
+    numbers = tuple(sorted(rows))
+    return FapPredictor(
+        numbers=numbers,
+        weights=tuple(tuple(int(round(w * scale)) for w in rows[n][0]) for n in numbers),
+        bias=tuple(int(round(rows[n][1] * scale)) for n in numbers),
+    )
+
+
+def model_fap_predictor(model: SpeakerModel) -> FapPredictor | None:
+    """The model's stored FAP predictor (``metadata["wire"]["fap_predictor"]``, what every decoder
+    of a v2 FAP section must use bit for bit), or one derived for a model built before it was
+    stored; ``None`` when the model cannot give FAPs (a FAPU it lacks)."""
+    from proto.fap import model_fap_mapping
+
+    wire = model.metadata.get("wire")
+    stored = wire.get("fap_predictor") if isinstance(wire, dict) else None
+    if isinstance(stored, dict):
+        try:
+            return FapPredictor(
+                numbers=tuple(int(n) for n in stored["numbers"]),
+                weights=tuple(tuple(int(w) for w in row) for row in stored["weights"]),
+                bias=tuple(int(b) for b in stored["bias"]),
+                shift=int(stored["shift"]),
+            )
+        except (KeyError, TypeError, ValueError):
+            return None
+    try:
+        return fap_predictor(model_fap_mapping(model), quantisation_steps(model))
+    except ValueError:
+        return None

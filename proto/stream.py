@@ -17,9 +17,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from proto.fap import FAP_BY_NUMBER
-from proto.quantisation import dequantise, quantise
+from proto.fap import FAP_BY_NUMBER, ROTATION_FAPS, head_angles_au
+from proto.quantisation import FapPredictor, dequantise, quantise
 from proto.wire import (
+    VERSION,
+    VERSION_2,
     DecoderState,
     QuantisedFrame,
     StreamGapError,
@@ -73,6 +75,12 @@ class StreamEncoder:
         Longest time between key frames.
     fap_numbers
         FAPs to carry in every frame (empty: no FAP section).
+    version
+        Wire format version, 1 or 2 (``SPEC.md`` section 6).
+    fap_predictor
+        Version 2 with FAPs: the model's integer FAP predictor. The v2 FAP section then carries
+        the model's FAPs of the frame's own transmitted parameters (so the jaw and lip FAPs cost
+        nothing) and the head FAPs' exact values, as residuals against the predictor.
     """
 
     def __init__(
@@ -84,6 +92,8 @@ class StreamEncoder:
         key_interval_s: float = 1.0,
         fap_numbers: Sequence[int] = (),
         first_sequence: int = 0,
+        version: int = VERSION,
+        fap_predictor: FapPredictor | None = None,
     ) -> None:
         if len(model_id) != 8:
             raise ValueError("model_id must be 8 bytes")
@@ -99,6 +109,19 @@ class StreamEncoder:
         self._sequence = first_sequence % (1 << 32)
         self._since_key = 0
         self._key_requested = True
+        if version not in (VERSION, VERSION_2):
+            raise ValueError(f"wire version must be 1 or 2, got {version}")
+        if version == VERSION_2 and self.fap_numbers and fap_predictor is None:
+            raise ValueError("a version 2 stream with FAPs needs the model's fap_predictor")
+        self.version = version
+        self.fap_predictor = fap_predictor
+        # Version 2: |first-order| and |second-order| residuals per value since the key frame,
+        # from which the next key frame picks each value's predictor.
+        n = len(self.steps)
+        self._cost = [[0, 0] for _ in range(n)]
+        self._second_order: tuple[bool, ...] = (False,) * n
+        self._history: list[tuple[int, ...]] = []
+        self._head_residual: dict[int, int] = {}
 
     def request_key_frame(self) -> None:
         """Make the next frame a key frame (a receiver joined late or lost frames)."""
@@ -132,6 +155,20 @@ class StreamEncoder:
                 q.append(int(np.clip(round(float(faps[n]) / spec.qp), low, spec.i_max)))
             q_faps = tuple(q)
         key = self._key_requested or self._state is None or self._since_key >= self.key_every
+        second_order: tuple[bool, ...] = ()
+        if self.version == VERSION_2:
+            if self.fap_numbers:
+                q_faps = self._v2_faps(values, q_faps)
+            if key:
+                self._second_order = tuple(c[1] * 10 < c[0] * 9 for c in self._cost)
+                self._cost = [[0, 0] for _ in values]
+            self._history = [*self._history[-2:], values]
+            if len(self._history) == 3:
+                a, b, c = self._history
+                for j, cost in enumerate(self._cost):
+                    cost[0] += abs(c[j] - b[j])
+                    cost[1] += abs(c[j] - 2 * b[j] + a[j])
+            second_order = self._second_order
         frame = QuantisedFrame(
             key=key,
             sequence=self._sequence,
@@ -143,18 +180,47 @@ class StreamEncoder:
             n_alpha=self.n_alpha,
             fap_numbers=self.fap_numbers,
             faps=q_faps,
+            version=self.version,
+            second_order=second_order,
         )
-        data, self._state = encode_frame(frame, None if key else self._state)
+        data, self._state = encode_frame(
+            frame, None if key else self._state, fap_predictor=self.fap_predictor
+        )
         self._sequence = (self._sequence + 1) % (1 << 32)
         self._since_key = 1 if key else self._since_key + 1
         self._key_requested = False
         return data
 
+    def _v2_faps(self, values: tuple[int, ...], given: tuple[int, ...]) -> tuple[int, ...]:
+        """Jaw and lip FAPs: the predictor's (the model's FAPs of the transmitted values). Head
+        FAPs: the angles of the transmitted rotation within one QP step (0.1 degree): the
+        previous frame's residual against the predictor is kept while that holds, so that the
+        residual changes only when the angle has moved (rounding alone would flip it with every
+        step of jitter)."""
+        assert self.fap_predictor is not None
+        predicted = self.fap_predictor.predict(values, self.fap_numbers)
+        _, _, rotation = dequantise(values, self.steps)
+        angles = dict(zip(ROTATION_FAPS, head_angles_au(rotation), strict=True))
+        out = []
+        for n, p in zip(self.fap_numbers, predicted, strict=True):
+            if n in ROTATION_FAPS:
+                spec = FAP_BY_NUMBER[n]
+                exact = angles[n] / spec.qp
+                held = p + self._head_residual.get(n, 0)
+                q = held if abs(held - exact) <= 1.0 else round(exact)
+                p = int(np.clip(q, -spec.i_max, spec.i_max))
+                self._head_residual[n] = p - predicted[self.fap_numbers.index(n)]
+            out.append(p)
+        del given
+        return tuple(out)
+
 
 class StreamDecoder:
-    """Decode one speaker's frames; ``steps`` are the model's quantisation steps."""
+    """Decode one speaker's frames (either wire version); ``steps`` are the model's quantisation
+    steps, ``fap_predictor`` its FAP predictor (needed for version 2 FAP sections)."""
 
-    def __init__(self, *, steps: Sequence[float]) -> None:
+    def __init__(self, *, steps: Sequence[float], fap_predictor: FapPredictor | None = None) -> None:
+        self.fap_predictor = fap_predictor
         self.steps = tuple(float(s) for s in steps)
         self._state: DecoderState | None = None
         self.frames_lost = 0
@@ -174,7 +240,7 @@ class StreamDecoder:
             Malformed bytes (the stream state is kept: the next valid frame may still decode).
         """
         try:
-            frame, state = decode_frame(data, self._state)
+            frame, state = decode_frame(data, self._state, fap_predictor=self.fap_predictor)
         except StreamGapError as exc:
             self.frames_lost += exc.frames_lost
             self._state = None

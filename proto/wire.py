@@ -1,9 +1,15 @@
-"""The parameter-frame wire format, version 1 (``proto/SPEC.md`` is the byte-by-byte spec).
+"""The parameter-frame wire format, versions 1 and 2 (``proto/SPEC.md`` is the byte-by-byte spec).
 
 A stream of frames carries, per video frame, the quantised articulatory parameters and head
 pose of one speaker (and optionally MPEG-4 FAPs). Key frames carry absolute values, the
 speaker-model version id and the stream's timing; predicted frames carry only the differences
 from the previous *reconstructed* frame, adaptive-Rice coded, so encoder and decoder never drift.
+
+Version 2 (SPEC section 6) has an 8-bit predicted-frame header (frames whose byte 0 is below
+0x80, so that 0xF2 stays an unknown v1 version, as a released v1 vector says), a per-value
+choice of first- or second-order prediction made at each key frame, and a FAP section predicted
+from the frame's own values through the speaker model's integer :class:`FapPredictor`, of which
+only the (sparse) residual is sent. A decoder tells the versions apart by byte 0.
 
 Everything here is pure: bytes in, typed frames out, and back. Decoding any byte string either
 succeeds or raises :class:`WireFormatError` (with an exact message): never another exception,
@@ -14,9 +20,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from proto.bits import BitReader, BitWriter, RiceState, TruncatedError
 from proto.fap import FAP_BY_NUMBER
+
+if TYPE_CHECKING:
+    from proto.quantisation import FapPredictor
 
 __all__ = [
     "MAGIC_NIBBLE",
@@ -31,6 +41,8 @@ __all__ = [
 
 MAGIC_NIBBLE = 0xF
 VERSION = 1
+VERSION_2 = 2
+SEQ_BITS_P2 = 4
 MAX_ABS_VALUE = (1 << 23) - 1
 MAX_N_ALPHA = 15
 SEQ_BITS_P = 6
@@ -91,8 +103,14 @@ class QuantisedFrame:
     n_alpha: int
     fap_numbers: tuple[int, ...] = ()
     faps: tuple[int, ...] = ()
+    version: int = VERSION
+    second_order: tuple[bool, ...] = ()
 
     def __post_init__(self) -> None:
+        if self.version not in (VERSION, VERSION_2):
+            raise WireFormatError(f"unknown version {self.version}")
+        if self.second_order and (self.version != VERSION_2 or len(self.second_order) != len(self.values)):
+            raise WireFormatError("value out of range: predictor mask")
         if not 0 <= self.sequence < 1 << 32:
             raise WireFormatError("value out of range: sequence")
         if not 0 <= self.timestamp_us <= MAX_TIMESTAMP_US:
@@ -125,6 +143,8 @@ class DecoderState:
     last: QuantisedFrame
     rice: tuple[tuple[int, int], ...]
     fap_rice: tuple[tuple[int, int], ...]
+    #: Version 2: the frame before ``last`` since the key frame (second-order prediction).
+    before: QuantisedFrame | None = None
 
 
 def _states(pairs: Sequence[tuple[int, int]]) -> list[RiceState]:
@@ -144,14 +164,20 @@ def _fresh(n: int) -> list[RiceState]:
     return [RiceState() for _ in range(n)]
 
 
-def encode_frame(frame: QuantisedFrame, state: DecoderState | None) -> tuple[bytes, DecoderState]:
-    """Encode ``frame``; predicted frames are coded against ``state`` (the previous reconstruction).
+def encode_frame(
+    frame: QuantisedFrame, state: DecoderState | None, *, fap_predictor: FapPredictor | None = None
+) -> tuple[bytes, DecoderState]:
+    """Encode ``frame`` in its :attr:`~QuantisedFrame.version`; predicted frames are coded
+    against ``state`` (the previous reconstruction).
 
     Returns the bytes and the state both ends hold after this frame. A predicted frame must
     follow the state's frame directly (``sequence + 1``), use the same model, parameter count
     and FAP set; its timestamp is reconstructed at 1 ms resolution (``state.last`` holds the
-    reconstruction the next frame is predicted from).
+    reconstruction the next frame is predicted from). Version 2 frames with FAPs need the
+    model's ``fap_predictor``.
     """
+    if frame.version == VERSION_2:
+        return _encode_v2(frame, state, fap_predictor)
     w = BitWriter()
     w.u(MAGIC_NIBBLE << 4 | VERSION, 8)
     w.u(int(frame.key), 1)
@@ -209,8 +235,11 @@ def encode_frame(frame: QuantisedFrame, state: DecoderState | None) -> tuple[byt
     return data, DecoderState(last=reconstructed, rice=_freeze(rice), fap_rice=_freeze(fap_rice))
 
 
-def decode_frame(data: bytes, state: DecoderState | None) -> tuple[QuantisedFrame, DecoderState]:
-    """Decode one frame; predicted frames need the ``state`` returned by the previous call.
+def decode_frame(
+    data: bytes, state: DecoderState | None, *, fap_predictor: FapPredictor | None = None
+) -> tuple[QuantisedFrame, DecoderState]:
+    """Decode one frame of either version (byte 0 tells); predicted frames need the ``state``
+    returned by the previous call, version 2 FAP sections the model's ``fap_predictor``.
 
     Raises
     ------
@@ -227,13 +256,19 @@ def decode_frame(data: bytes, state: DecoderState | None) -> tuple[QuantisedFram
         raise WireFormatError("truncated frame")
     if len(data) > MAX_FRAME_BYTES:
         raise WireFormatError(f"length mismatch: {len(data)} bytes exceeds the {MAX_FRAME_BYTES}-byte limit")
-    if data[0] >> 4 != MAGIC_NIBBLE:
-        raise WireFormatError(f"bad magic 0x{data[0]:02x}")
-    if data[0] & 0x0F != VERSION:
-        raise WireFormatError(f"unknown version {data[0] & 0x0F}")
-    r = BitReader(data[1:])
+    version_2 = data[0] >> 7 == 0  # a v2 frame: its first bit is 0, byte 0 is bitstream
+    if not version_2:
+        if data[0] >> 4 != MAGIC_NIBBLE:
+            raise WireFormatError(f"bad magic 0x{data[0]:02x}")
+        if data[0] & 0x0F != VERSION:
+            raise WireFormatError(f"unknown version {data[0] & 0x0F}")
+    r = BitReader(data if version_2 else data[1:])
     try:
-        frame, new_state = _decode_body(r, state)
+        if version_2:
+            r.u(1)
+            frame, new_state = _decode_v2(r, bool(r.u(1)), state, fap_predictor)
+        else:
+            frame, new_state = _decode_body(r, state)
     except TruncatedError:
         raise WireFormatError("truncated frame") from None
     except WireFormatError:
@@ -285,7 +320,7 @@ def _decode_body(r: BitReader, state: DecoderState | None) -> tuple[QuantisedFra
         return frame, DecoderState(
             last=frame, rice=_freeze(_fresh(len(values))), fap_rice=_freeze(_fresh(len(faps)))
         )
-    if state is None:
+    if state is None or state.last.version != VERSION:
         raise StreamGapError("predicted frame without a key frame")
     last = state.last
     if has_faps != bool(last.fap_numbers):
@@ -320,3 +355,221 @@ def _decode_body(r: BitReader, state: DecoderState | None) -> tuple[QuantisedFra
         faps=faps,
     )
     return frame, DecoderState(last=frame, rice=_freeze(rice), fap_rice=_freeze(fap_rice))
+
+
+# ---------------------------------------------------------------------------------------------
+# Version 2 (SPEC.md section 6)
+
+
+def _predictions(state: DecoderState) -> tuple[int, ...]:
+    """What a v2 predicted frame's values are coded against: the last value, or ``2 last -
+    before`` for the key frame's second-order values once two frames follow the key frame."""
+    last, before = state.last, state.before
+    if before is None:
+        return last.values
+    return tuple(
+        2 * a - b if second else a
+        for a, b, second in zip(last.values, before.values, last.second_order, strict=True)
+    )
+
+
+def _fap_prediction(
+    values: tuple[int, ...], numbers: tuple[int, ...], predictor: FapPredictor | None
+) -> tuple[int, ...]:
+    if predictor is None:
+        raise WireFormatError("value out of range: a v2 FAP section needs the speaker model's FAP predictor")
+    unknown = [n for n in numbers if n not in predictor.numbers]
+    if unknown:
+        raise WireFormatError(f"value out of range: FAP {unknown[0]} cannot be predicted")
+    if len(predictor.weights[0]) != len(values):
+        raise WireFormatError("value out of range: the FAP predictor is of another model")
+    return predictor.predict(values, numbers)
+
+
+def _fap_residuals_of(frame: QuantisedFrame, predictor: FapPredictor | None) -> list[int]:
+    """A frame's FAPs minus their prediction from its own values: what a predicted frame's FAP
+    section is coded against (the head FAPs' small-angle error changes slowly)."""
+    predicted = _fap_prediction(frame.values, frame.fap_numbers, predictor)
+    return [q - p for q, p in zip(frame.faps, predicted, strict=True)]
+
+
+def _write_fap_residuals(w: BitWriter, residuals: Sequence[int]) -> None:
+    nonzero = [(i, e) for i, e in enumerate(residuals) if e]
+    w.ue(len(nonzero))
+    previous = -1
+    for i, e in nonzero:
+        w.ue(i - previous - 1)
+        w.se(e)
+        previous = i
+
+
+def _read_fap_residuals(r: BitReader, n: int) -> list[int]:
+    count = r.ue()
+    if count > n:
+        raise WireFormatError("value out of range: FAP residual count")
+    out = [0] * n
+    index = -1
+    for _ in range(count):
+        index += r.ue() + 1
+        if index >= n:
+            raise WireFormatError("value out of range: FAP residual index")
+        out[index] = r.se()
+        if out[index] == 0:
+            raise WireFormatError("value out of range: zero FAP residual")
+    return out
+
+
+def _encode_v2(
+    frame: QuantisedFrame, state: DecoderState | None, predictor: FapPredictor | None
+) -> tuple[bytes, DecoderState]:
+    w = BitWriter()
+    n = len(frame.values)
+    if frame.key:
+        w.u(0b01, 2)
+        w.u(int(bool(frame.fap_numbers)), 1)
+        w.u(frame.sequence, 32)
+        w.u(frame.timestamp_us, 56)
+        w.u(frame.period_100us, 16)
+        w.u(int.from_bytes(frame.model_id, "big"), 64)
+        w.u(frame.n_alpha, 4)
+        w.u(frame.confidence, 8)
+        second = frame.second_order or (False,) * n
+        for flag in second:
+            w.u(int(flag), 1)
+        for v in frame.values:
+            w.se(v)
+        if frame.fap_numbers:
+            present = set(frame.fap_numbers)
+            for number in range(1, 69):
+                w.u(int(number in present), 1)
+            predicted = _fap_prediction(frame.values, frame.fap_numbers, predictor)
+            _write_fap_residuals(w, [q - p for q, p in zip(frame.faps, predicted, strict=True)])
+        reconstructed = replace(frame, second_order=second)
+        return w.to_bytes(), DecoderState(last=reconstructed, rice=_freeze(_fresh(n)), fap_rice=())
+    if state is None or state.last.version != VERSION_2:
+        raise StreamGapError("predicted frame without a key frame")
+    last = state.last
+    if frame.sequence != (last.sequence + 1) % (1 << 32):
+        raise StreamGapError(
+            f"sequence gap: expected {(last.sequence + 1) % (1 << 32)}, got {frame.sequence}"
+        )
+    if (
+        frame.model_id != last.model_id
+        or frame.n_alpha != last.n_alpha
+        or frame.fap_numbers != last.fap_numbers
+    ):
+        raise WireFormatError(
+            "value out of range: a predicted frame cannot change model, parameters or FAP set"
+        )
+    w.u(0b00, 2)
+    w.u(frame.sequence % (1 << SEQ_BITS_P2), SEQ_BITS_P2)
+    expected_us = last.timestamp_us + 100 * last.period_100us
+    deviation_ms = round((frame.timestamp_us - expected_us) / 1000)
+    w.u(int(deviation_ms != 0), 1)
+    if deviation_ms:
+        w.se(deviation_ms)
+    confidence_changed = frame.confidence != last.confidence
+    w.u(int(confidence_changed), 1)
+    if confidence_changed:
+        w.u(frame.confidence, 8)
+    rice = _states(state.rice)
+    for v, p, s in zip(frame.values, _predictions(state), rice, strict=True):
+        w.ar(v - p, s)
+    if frame.fap_numbers:
+        predicted = _fap_prediction(frame.values, frame.fap_numbers, predictor)
+        before = _fap_residuals_of(last, predictor)
+        _write_fap_residuals(w, [q - p - b for q, p, b in zip(frame.faps, predicted, before, strict=True)])
+    timestamp = min(max(expected_us + 1000 * deviation_ms, 0), MAX_TIMESTAMP_US)
+    reconstructed = replace(
+        frame,
+        key=False,
+        timestamp_us=timestamp,
+        period_100us=last.period_100us,
+        second_order=last.second_order,
+    )
+    return w.to_bytes(), DecoderState(last=reconstructed, rice=_freeze(rice), fap_rice=(), before=last)
+
+
+def _decode_v2(
+    r: BitReader, key: bool, state: DecoderState | None, predictor: FapPredictor | None
+) -> tuple[QuantisedFrame, DecoderState]:
+    if key:
+        has_faps = bool(r.u(1))
+        sequence = r.u(32)
+        timestamp = r.u(56)
+        period = r.u(16)
+        model_id = r.u(64).to_bytes(8, "big")
+        n_alpha = r.u(4)
+        if not 1 <= n_alpha <= MAX_N_ALPHA:
+            raise WireFormatError("value out of range: parameter count")
+        if period == 0:
+            raise WireFormatError("value out of range: period")
+        confidence = r.u(8)
+        n = n_alpha + 6
+        second = tuple(bool(r.u(1)) for _ in range(n))
+        values = tuple(r.se() for _ in range(n))
+        fap_numbers: tuple[int, ...] = ()
+        faps: tuple[int, ...] = ()
+        if has_faps:
+            fap_numbers = tuple(number for number in range(1, 69) if r.u(1))
+            if not fap_numbers:
+                raise WireFormatError("value out of range: empty FAP mask")
+            if fap_numbers[0] < 3:
+                raise WireFormatError(f"value out of range: FAP {fap_numbers[0]} cannot be carried")
+            predicted = _fap_prediction(values, fap_numbers, predictor)
+            residuals = _read_fap_residuals(r, len(fap_numbers))
+            faps = tuple(p + e for p, e in zip(predicted, residuals, strict=True))
+        frame = QuantisedFrame(
+            key=True,
+            sequence=sequence,
+            timestamp_us=timestamp,
+            period_100us=period,
+            confidence=confidence,
+            model_id=model_id,
+            values=values,
+            n_alpha=n_alpha,
+            fap_numbers=fap_numbers,
+            faps=faps,
+            version=VERSION_2,
+            second_order=second,
+        )
+        return frame, DecoderState(last=frame, rice=_freeze(_fresh(n)), fap_rice=())
+    if state is None or state.last.version != VERSION_2:
+        raise StreamGapError("predicted frame without a key frame")
+    last = state.last
+    seq_low = r.u(SEQ_BITS_P2)
+    expected = (last.sequence + 1) % (1 << 32)
+    want = expected % (1 << SEQ_BITS_P2)
+    if seq_low != want:
+        step = (seq_low - want) % (1 << SEQ_BITS_P2)
+        raise StreamGapError(
+            f"sequence gap: expected {want} (mod 16), got {seq_low}, {step} frames lost", frames_lost=step
+        )
+    deviation_ms = r.se() if r.u(1) else 0
+    timestamp = last.timestamp_us + 100 * last.period_100us + 1000 * deviation_ms
+    if not 0 <= timestamp <= MAX_TIMESTAMP_US:
+        raise WireFormatError("value out of range: timestamp")
+    confidence = r.u(8) if r.u(1) else last.confidence
+    rice = _states(state.rice)
+    values = tuple(p + r.ar(s) for p, s in zip(_predictions(state), rice, strict=True))
+    faps = ()
+    if last.fap_numbers:
+        predicted = _fap_prediction(values, last.fap_numbers, predictor)
+        before = _fap_residuals_of(last, predictor)
+        changes = _read_fap_residuals(r, len(last.fap_numbers))
+        faps = tuple(p + b + d for p, b, d in zip(predicted, before, changes, strict=True))
+    frame = QuantisedFrame(
+        key=False,
+        sequence=expected,
+        timestamp_us=timestamp,
+        period_100us=last.period_100us,
+        confidence=confidence,
+        model_id=last.model_id,
+        values=values,
+        n_alpha=last.n_alpha,
+        fap_numbers=last.fap_numbers,
+        faps=faps,
+        version=VERSION_2,
+        second_order=last.second_order,
+    )
+    return frame, DecoderState(last=frame, rice=_freeze(rice), fap_rice=(), before=last)

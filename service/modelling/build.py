@@ -4,7 +4,7 @@ the tracking work). Pure computation over an already-read corpus; no file I/O he
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -14,7 +14,7 @@ from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import rms_3d_error
 from proto.artifact import SpeakerModel
-from proto.quantisation import derive_steps
+from proto.quantisation import derive_steps, model_fap_predictor
 from service.modelling.alignment import align_rigidly
 from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 
@@ -146,4 +146,11 @@ def build_geometric_model(
             "wire": {"steps": list(derive_steps(X0=gpca.X0, M_X=gpca.M_X))},
         },
     )
+    # The integer FAP predictor of wire v2 (proto/SPEC.md 6.4), stored so that every decoder
+    # predicts the same integers; absent when the corpus lacks a FAPU.
+    predictor = model_fap_predictor(model)
+    if predictor is not None:
+        metadata = dict(model.metadata)
+        metadata["wire"] = {**metadata["wire"], "fap_predictor": predictor.to_json()}
+        model = replace(model, metadata=metadata)
     return model, report
