@@ -75,6 +75,7 @@ def role_replay(args: argparse.Namespace) -> int:
     from decoder.artifact_files import load_artifact
     from decoder.transport import zenoh_config
     from proto.keys import RoomKeys
+    from proto.quantisation import quantisation_steps
     from proto.stream import StreamEncoder
 
     if len(args.model_file) != len(args.params) or not args.model_file:
@@ -90,7 +91,7 @@ def role_replay(args: argparse.Namespace) -> int:
         for i, name in enumerate(names):
             model, params = sources[i % len(sources)]  # params: (frames, k + 6)
             stream = StreamEncoder(
-                model_id=bytes.fromhex(model.version_id)[:8], steps=model.metadata["wire"]["steps"], fps=25.0
+                model_id=bytes.fromhex(model.version_id)[:8], steps=quantisation_steps(model), fps=25.0
             )
             wanted = threading.Event()
 

@@ -20,11 +20,13 @@ from scipy.spatial import cKDTree
 
 from decoder.geometry import neutral_posture, posed_shape
 from decoder.renderer import Lighting, MeshRenderer
+from decoder.texture import TEXTURE_KINDS, TextureSlot, parse_texture_slot
 from proto.artifact import SpeakerModel
 
 __all__ = ["BACKGROUND", "DelegateRenderer", "TEXTURE_SLOTS"]
 
-TEXTURE_SLOTS = ("tex_lin", "tex_cst")
+#: The texture slots a delegate is painted with, in order of preference.
+TEXTURE_SLOTS = TEXTURE_KINDS
 TEXTURE_SIZE = 256
 _SAMPLE_ROW = 1024
 FLAT_SKIN = (205, 160, 140)
@@ -63,18 +65,17 @@ class DelegateRenderer:
         self._renderer = MeshRenderer(model.intrinsics.downscaled(downscale), background=background)
         self._renderer.set_mesh(triangles=model.triangles, uv=model.uv)
         self.texture_kind = next((k for k in TEXTURE_SLOTS if k in model.appearance), None)
-        self._I0: NDArray[np.float64] | None = None
-        self._M_I: NDArray[np.float64] | None = None
+        self._slot: TextureSlot | None = None
         if self.texture_kind is None:
             self._renderer.set_texture(np.full((4, 4, 3), FLAT_SKIN, dtype=np.uint8))
             self._texel_sample: NDArray[np.intp] | None = None
             return
-        slot = model.appearance[self.texture_kind]
         triangles = np.asarray(model.triangles)
-        sample_triangle = np.asarray(slot.arrays["sample_triangle"], dtype=np.intp)
-        barycentric = np.asarray(slot.arrays["barycentric"], dtype=np.float64)
-        corners = np.asarray(model.uv, dtype=np.float64)[triangles[sample_triangle]]  # (m, 3, 2)
-        sample_uv = np.einsum("sc,scx->sx", barycentric, corners)
+        slot = parse_texture_slot(
+            model.appearance[self.texture_kind], n_triangles=len(triangles), n_params=model.n_params
+        )
+        corners = np.asarray(model.uv, dtype=np.float64)[triangles[slot.sample_triangle]]  # (m, 3, 2)
+        sample_uv = np.einsum("sc,scx->sx", slot.barycentric, corners)
         centres = (np.arange(texture_size) + 0.5) / texture_size
         grid = np.stack(np.meshgrid(centres, centres), axis=-1).reshape(-1, 2)  # (u, v), row = v
         _, nearest = cKDTree(sample_uv).query(grid)
@@ -83,20 +84,21 @@ class DelegateRenderer:
         # gather by cv2.remap into a preallocated texture (0.8 ms a frame with the 3-D product and
         # np.take into a fresh array). The samples are laid out as an image of rows of
         # _SAMPLE_ROW (remap's source sides must stay below 32767).
-        n_samples = int(np.asarray(slot.arrays["I0"]).shape[0])
+        n_samples = slot.I0.shape[0]
         self._sample_rows = -(-n_samples // _SAMPLE_ROW)
         # RGBA: the renderer uploads 4 channels without a conversion (the 4th is opaque).
         self._sample_image = np.full((self._sample_rows * _SAMPLE_ROW, 4), 255, dtype=np.uint8)
         self._map_x = (self._texel_sample % _SAMPLE_ROW).astype(np.float32)
         self._map_y = (self._texel_sample // _SAMPLE_ROW).astype(np.float32)
         self._texture_out = np.empty((texture_size, texture_size, 4), dtype=np.uint8)
-        self._I0 = np.asarray(slot.arrays["I0"], dtype=np.float64)
-        self._M_I = None
-        if self.texture_kind == "tex_lin":
-            m_i = np.asarray(slot.arrays["M_I"], dtype=np.float64)
-            self._M_I = np.ascontiguousarray(m_i.reshape(-1, m_i.shape[-1]))
+        self._slot = slot
         # A texture replaced every frame is sampled without mipmaps; building them here is waste.
-        self._renderer.set_texture(self.texture(neutral_posture(model)[0]), mipmaps=self._M_I is None)
+        self._renderer.set_texture(self.texture(neutral_posture(model)[0]), mipmaps=not self.varies)
+
+    @property
+    def varies(self) -> bool:
+        """Whether the texture follows ``alpha`` (``tex_lin``) rather than being constant."""
+        return self._slot is not None and self._slot.kind == "tex_lin"
 
     def __enter__(self) -> DelegateRenderer:
         return self
@@ -111,20 +113,17 @@ class DelegateRenderer:
 
     def texture(self, alpha: ArrayLike) -> NDArray[np.uint8]:
         """The UV texture image ``(size, size, 3)`` for ``alpha`` (the constant one for tex_cst)."""
-        if self._texel_sample is None or self._I0 is None:
+        if self._texel_sample is None or self._slot is None:
             raise RuntimeError("this model has no texture slot")
         out: NDArray[np.uint8] = np.ascontiguousarray(self._synthesise(alpha)[..., :3])
         return out
 
     def _synthesise(self, alpha: ArrayLike) -> NDArray[np.uint8]:
         """:meth:`texture` as RGBA into the internal buffer (valid until the next call)."""
-        if self._I0 is None:
+        if self._slot is None:
             raise RuntimeError("this model has no texture slot")
-        colours = self._I0.reshape(-1)
-        if self._M_I is not None:
-            colours = colours + self._M_I @ np.asarray(alpha, dtype=np.float64)
-        n = len(colours) // 3
-        self._sample_image[:n, :3] = np.clip(colours, 0, 255).reshape(n, 3)
+        colours = self._slot.synthesize(alpha) if self.varies else self._slot.I0
+        self._sample_image[: len(colours), :3] = np.clip(colours, 0, 255)
         source = self._sample_image.reshape(self._sample_rows, _SAMPLE_ROW, 4)
         cv2.remap(source, self._map_x, self._map_y, cv2.INTER_NEAREST, dst=self._texture_out)
         return self._texture_out
@@ -144,7 +143,7 @@ class DelegateRenderer:
         vertices = posed_shape(
             X0=self.model.X0, M_X=self.model.M_X, alpha=alpha, translation=translation, rotation=rotation
         )
-        texture = None if self._M_I is None else self._synthesise(alpha)
+        texture = self._synthesise(alpha) if self.varies else None
         lighting = (
             Lighting(direction=(0.3, -0.4, -1.0), ambient=0.4, diffuse=0.6)
             if self.texture_kind is None

@@ -16,16 +16,14 @@ FloatArray = NDArray[np.float64]
 __all__ = ["fit_alpha_least_squares", "neutral_posture", "posed_shape", "shape_from_alpha"]
 
 #: The pose assumed for models built before ``neutral_pose`` was stored (the demo camera's rest).
-DEFAULT_NEUTRAL_POSE = (0.0, -2.0, 28.0, 0.0, 0.0, 0.0)
 
 
 def neutral_posture(model: SpeakerModel) -> tuple[FloatArray, FloatArray]:
-    """The model's neutral ``alpha`` ``(n_params,)`` and enrolment pose ``(6,)`` (from the build's
-    metadata; zeros and :data:`DEFAULT_NEUTRAL_POSE` for models that lack them): where tracking
-    starts, where FAPs are zero, and the pose a FAP-driven delegate is shown in."""
-    alpha = np.asarray(model.metadata.get("neutral_alpha", np.zeros(model.n_params)), dtype=np.float64)
-    pose = np.asarray(model.metadata.get("neutral_pose", DEFAULT_NEUTRAL_POSE), dtype=np.float64)
-    return alpha, pose
+    """The model's neutral ``alpha`` ``(n_params,)`` and enrolment pose ``(6,)`` (its
+    :class:`~proto.quantisation.SpeakerContract`): where tracking starts, where FAPs are zero,
+    and the pose a FAP-driven delegate is shown in."""
+    assert model.contract is not None
+    return np.array(model.contract.neutral_alpha), np.array(model.contract.neutral_pose)
 
 
 def shape_from_alpha(*, X0: ArrayLike, M_X: ArrayLike, alpha: ArrayLike) -> FloatArray:

@@ -1,11 +1,14 @@
 """The speaker-model artifact: type, canonical serialisation, content hash and file format.
 
-An artifact is one zip file (format version 1) holding
+An artifact is one zip file (format version 2; version 1 still loads) holding
 
 ``manifest.json``
     Format name and version, the model version id (sha256 of the canonical serialisation), the
     speaker id, units, camera intrinsics, point names, groups and MPEG-4 feature points, the
-    articulatory parameter names, FAPU distances, metadata, and a table of the arrays.
+    articulatory parameter names, FAPU distances, the speaker contract (format 2:
+    :class:`~proto.quantisation.SpeakerContract`, the neutral posture, enrolment pose spread,
+    quantisation steps and FAP predictor that encoder, wire and decoders share; format 1 kept
+    these in ``metadata``), metadata, and a table of the arrays.
 ``arrays/<name>.npy``
     Each array in NumPy's ``.npy`` format, little-endian, read with ``allow_pickle=False``.
 
@@ -14,6 +17,10 @@ the ``model_version`` field) followed, for each array in sorted name order, by i
 shape and raw C-order bytes. The same model therefore always gets the same id, and the file
 bytes are deterministic too (fixed zip timestamps). Loading verifies the id, so a corrupted or
 tampered artifact is refused. Nothing in a file is ever executed: JSON and ``.npy`` only.
+
+A format 1 artifact loads as a model of ``format_version`` 1 whose contract is derived from its
+metadata; it serialises back to the same bytes and keeps its version id. Models built now are
+format 2 and get new ids.
 
 Appearance models (issue: appearance and tracking) live in :attr:`SpeakerModel.appearance` as
 named :class:`AppearanceModel` slots: a kind, JSON parameters and read-only arrays.
@@ -37,6 +44,7 @@ from numpy.typing import NDArray
 from proto._arrays import frozen_array
 from proto.camera import Intrinsics
 from proto.npy import NpyError, parse_npy
+from proto.quantisation import CONTRACT_METADATA_KEYS, SpeakerContract
 
 __all__ = [
     "FORMAT_NAME",
@@ -49,8 +57,8 @@ __all__ = [
 ]
 
 FORMAT_NAME = "facecodec-speaker-model"
-FORMAT_VERSION = 1
-_SUPPORTED_VERSIONS = (1,)
+FORMAT_VERSION = 2
+_SUPPORTED_VERSIONS = (1, 2)
 MAX_ARTIFACT_BYTES = 512 * 1024 * 1024
 _ZIP_DATE = (2020, 1, 1, 0, 0, 0)
 _ALLOWED_DTYPES = ("<f8", "<f4", "<i4", "<i8", "|u1", "|b1")
@@ -152,6 +160,14 @@ class SpeakerModel:
         Named appearance model slots.
     metadata
         JSON-serialisable build information (variance explained, corpus hash, ...).
+    contract
+        The :class:`~proto.quantisation.SpeakerContract`. Given as ``None``, it is derived from
+        the format 1 metadata keys (``neutral_alpha``, ``neutral_pose``, ``pose_std``, ``wire``),
+        which a format 2 model then no longer keeps in its metadata; given with such keys that
+        say otherwise, it is refused (``replace(v1_model, format_version=2)`` converts).
+    format_version
+        The artifact format the model serialises to: 2, or 1 for a model loaded from a format 1
+        artifact (same bytes, same version id).
     """
 
     speaker_id: str
@@ -168,6 +184,8 @@ class SpeakerModel:
     fapu_cm: Mapping[str, float] = field(default_factory=dict)
     appearance: Mapping[str, AppearanceModel] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
+    contract: SpeakerContract | None = None
+    format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
         if not self.speaker_id or len(self.speaker_id) > 128:
@@ -226,6 +244,30 @@ class SpeakerModel:
             metadata = json.loads(_canonical_json(dict(self.metadata)))
         except (TypeError, ValueError) as exc:
             raise ArtifactError(f"metadata is not JSON-serialisable ({exc})") from None
+        if self.format_version not in _SUPPORTED_VERSIONS:
+            raise ArtifactError(f"format_version must be one of {list(_SUPPORTED_VERSIONS)}")
+        legacy = [key for key in CONTRACT_METADATA_KEYS if key in metadata]
+        try:
+            derived = SpeakerContract.from_metadata(metadata, X0=self.X0, M_X=self.M_X)
+        except ValueError as exc:
+            raise ArtifactError(f"metadata: {exc}") from None
+        contract = self.contract
+        if contract is None:
+            contract = derived
+        elif not isinstance(contract, SpeakerContract):
+            raise ArtifactError("contract: expected a SpeakerContract")
+        elif legacy and contract.to_json() != derived.to_json():
+            raise ArtifactError(
+                f"metadata keys {legacy} and a contract: the contract is the model's (format "
+                f"{self.format_version}); give one of them"
+            )
+        if contract.neutral_alpha.size != k:
+            raise ArtifactError(
+                f"contract: neutral_alpha has {contract.neutral_alpha.size} values, expected {k}"
+            )
+        if self.format_version == 2:
+            metadata = {key: value for key, value in metadata.items() if key not in CONTRACT_METADATA_KEYS}
+        object.__setattr__(self, "contract", contract)
         object.__setattr__(self, "metadata", _frozen_mapping(metadata))
 
     @property
@@ -270,7 +312,7 @@ def _canonical_parts(model: SpeakerModel) -> tuple[dict[str, Any], dict[str, NDA
     fp_of = {i: label for label, i in model.feature_points.items()}
     manifest = {
         "format": FORMAT_NAME,
-        "format_version": FORMAT_VERSION,
+        "format_version": model.format_version,
         "speaker_id": model.speaker_id,
         "units": "cm",
         "camera": model.intrinsics.to_dict(),
@@ -286,6 +328,9 @@ def _canonical_parts(model: SpeakerModel) -> tuple[dict[str, Any], dict[str, NDA
             name: {"dtype": _dtype_str(a), "shape": list(a.shape)} for name, a in sorted(arrays.items())
         },
     }
+    if model.format_version >= 2:
+        assert model.contract is not None
+        manifest["contract"] = model.contract.to_json()
     return manifest, arrays
 
 
@@ -382,10 +427,12 @@ def artifact_from_bytes(data: bytes, *, max_bytes: int = MAX_ARTIFACT_BYTES) -> 
                 f"artifact: unsupported format_version {version!r} "
                 f"(this build reads {list(_SUPPORTED_VERSIONS)})"
             )
-        return _parse_v1(archive, manifest, budget)
+        return _parse(archive, manifest, budget, version)
 
 
-def _parse_v1(archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[int]) -> SpeakerModel:
+def _parse(
+    archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[int], version: int
+) -> SpeakerModel:
     try:
         table = manifest["arrays"]
         if not isinstance(table, dict):
@@ -446,6 +493,8 @@ def _parse_v1(archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[i
             fapu_cm=manifest["fapu_cm"],
             appearance=appearance,
             metadata=manifest["metadata"],
+            contract=_parse_contract(manifest) if version >= 2 else None,
+            format_version=version,
         )
     except ArtifactError:
         raise
@@ -453,3 +502,12 @@ def _parse_v1(archive: zipfile.ZipFile, manifest: dict[str, Any], budget: list[i
         raise ArtifactError(f"artifact: missing field or array {exc.args[0]!r}") from None
     except (TypeError, ValueError, AttributeError) as exc:
         raise ArtifactError(f"artifact: malformed manifest ({exc})") from None
+
+
+def _parse_contract(manifest: Mapping[str, Any]) -> SpeakerContract:
+    if "contract" not in manifest:
+        raise ArtifactError("artifact: format 2 needs a 'contract'")
+    try:
+        return SpeakerContract.from_json(manifest["contract"])
+    except ValueError as exc:
+        raise ArtifactError(f"artifact: {exc}") from None

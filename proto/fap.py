@@ -20,13 +20,16 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
-from proto.artifact import SpeakerModel
 from proto.camera import rotation_matrix, rotation_vector
+
+if TYPE_CHECKING:
+    from proto.artifact import SpeakerModel
 
 F64 = NDArray[np.float64]
 
@@ -387,13 +390,12 @@ def fap_mapping(
 def model_fap_mapping(model: SpeakerModel) -> FapMapping:
     """The :class:`FapMapping` of a speaker model, with its training prior: the one every encoder,
     decoder and player of that model uses."""
-    neutral = model.metadata.get("neutral_alpha")
-    neutral_alpha = np.zeros(model.n_params) if neutral is None else np.asarray(neutral, dtype=np.float64)
+    assert model.contract is not None
     return fap_mapping(
         X0=model.X0,
         M_X=model.M_X,
         feature_points=model.feature_points,
-        neutral_alpha=neutral_alpha,
+        neutral_alpha=model.contract.neutral_alpha,
         given_fapu_cm=model.fapu_cm,
         alpha_training=model.alpha_training,
     )
@@ -456,12 +458,18 @@ def fap_limits(number: int) -> tuple[int, int]:
     return (0 if spec.unidirectional else -limit), limit
 
 
-def quantise_faps(faps: Mapping[int, float]) -> dict[int, int]:
-    """Integer FAP values as files carry them: rounded and clamped to :func:`fap_limits`."""
+def quantise_faps(faps: Mapping[int, float], *, in_steps: bool = False) -> dict[int, int]:
+    """The one FAP quantiser: integer FAP values as files and the FAP stream carry them (FAP
+    units, rounded, clamped to :func:`fap_limits`), or with ``in_steps`` as the wire carries
+    them (``round(FAP / QP)`` clamped to ``[0 or -I max, I max]``)."""
     out = {}
     for number, value in faps.items():
         low, high = fap_limits(number)
-        out[number] = int(np.clip(int(round(value)), low, high))
+        if in_steps:
+            qp = FAP_BY_NUMBER[number].qp
+            out[number] = int(np.clip(round(float(value) / qp), low // qp, high // qp))
+        else:
+            out[number] = int(np.clip(round(float(value)), low, high))
     return out
 
 

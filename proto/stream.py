@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from proto.fap import FAP_BY_NUMBER, ROTATION_FAPS, head_angles_au
+from proto.fap import FAP_BY_NUMBER, ROTATION_FAPS, fap_limits, head_angles_au, quantise_faps
 from proto.quantisation import FapPredictor, dequantise, quantise
 from proto.wire import (
     VERSION,
@@ -148,12 +148,8 @@ class StreamEncoder:
         if self.fap_numbers:
             if faps is None:
                 raise ValueError("this stream carries FAPs: pass faps")
-            q = []
-            for n in self.fap_numbers:
-                spec = FAP_BY_NUMBER[n]
-                low = 0 if spec.unidirectional else -spec.i_max
-                q.append(int(np.clip(round(float(faps[n]) / spec.qp), low, spec.i_max)))
-            q_faps = tuple(q)
+            carried = quantise_faps({n: faps[n] for n in self.fap_numbers}, in_steps=True)
+            q_faps = tuple(carried[n] for n in self.fap_numbers)
         key = self._key_requested or self._state is None or self._since_key >= self.key_every
         second_order: tuple[bool, ...] = ()
         if self.version == VERSION_2:
@@ -204,11 +200,12 @@ class StreamEncoder:
         out = []
         for n, p in zip(self.fap_numbers, predicted, strict=True):
             if n in ROTATION_FAPS:
-                spec = FAP_BY_NUMBER[n]
-                exact = angles[n] / spec.qp
+                qp = FAP_BY_NUMBER[n].qp
+                low, high = fap_limits(n)
+                exact = angles[n] / qp
                 held = p + self._head_residual.get(n, 0)
                 q = held if abs(held - exact) <= 1.0 else round(exact)
-                p = int(np.clip(q, -spec.i_max, spec.i_max))
+                p = int(np.clip(q, low // qp, high // qp))
                 self._head_residual[n] = p - predicted[self.fap_numbers.index(n)]
             out.append(p)
         del given

@@ -102,5 +102,5 @@ def delegate_model(corpus):
     texture = train_on_visemes(
         "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
     )
-    metadata = {**model.metadata, "neutral_pose": np.asarray(v.poses).mean(axis=0).tolist()}
-    return replace(model, appearance={"tex_lin": texture.to_slot()}, metadata=metadata)
+    contract = replace(model.contract, neutral_pose=np.asarray(v.poses).mean(axis=0))
+    return replace(model, appearance={"tex_lin": texture.to_slot()}, contract=contract)

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from decoder.texture import parse_texture_slot, synthesize_texture
 from encoder.appearance.image_ops import bilinear_sample
 from proto._arrays import frozen_array
 from proto.artifact import AppearanceModel
@@ -270,9 +271,8 @@ class TextureAppearance:
         object.__setattr__(self, "M_I", frozen_array(self.M_I, dtype=np.float64, shape=(m, 3, k), name="M_I"))
 
     def synthesize(self, alpha: ArrayLike) -> F64:
-        """``I_tex = I0 + M_I alpha``, ``(n_samples, 3)`` RGB."""
-        out: F64 = self.I0 + self.M_I @ np.asarray(alpha, dtype=np.float64)
-        return out
+        """``I_tex = I0 + M_I alpha``, ``(n_samples, 3)`` RGB (:func:`decoder.texture.synthesize_texture`)."""
+        return synthesize_texture(I0=self.I0, M_I=self.M_I, alpha=alpha)
 
     def to_slot(self) -> AppearanceModel:
         """The artifact slot form."""
@@ -296,22 +296,27 @@ class TextureAppearance:
 
     @classmethod
     def from_slot(cls, slot: AppearanceModel, *, triangles: ArrayLike) -> TextureAppearance:
-        """Rebuild from an artifact slot and the model mesh."""
+        """Rebuild from an artifact slot (:func:`decoder.texture.parse_texture_slot`) and the
+        model mesh."""
+        mesh = np.asarray(triangles, dtype=np.int32)
+        parsed = parse_texture_slot(
+            slot, n_triangles=len(mesh), n_params=np.asarray(slot.arrays["M_I"]).shape[-1]
+        )
         layout = TextureLayout(
-            triangles=np.asarray(triangles, dtype=np.int32),
-            sample_triangle=np.asarray(slot.arrays["sample_triangle"], dtype=np.intp),
-            barycentric=np.asarray(slot.arrays["barycentric"]),
-            samples_per_triangle=np.asarray(slot.arrays["samples_per_triangle"]),
-            orientation=float(slot.params["orientation"]),
+            triangles=mesh,
+            sample_triangle=parsed.sample_triangle,
+            barycentric=parsed.barycentric,
+            samples_per_triangle=parsed.samples_per_triangle,
+            orientation=parsed.orientation,
         )
         return cls(
-            kind=slot.kind,
+            kind=parsed.kind,
             layout=layout,
-            density_px=float(slot.params["density_px"]),
-            I0=slot.arrays["I0"],
-            M_I=slot.arrays["M_I"],
-            training_cost=float(slot.params["training_cost"]),
-            explained_variance=float(slot.params["explained_variance"]),
+            density_px=parsed.density_px,
+            I0=parsed.I0,
+            M_I=parsed.M_I,
+            training_cost=parsed.training_cost,
+            explained_variance=parsed.explained_variance,
         )
 
 

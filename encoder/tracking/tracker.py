@@ -154,8 +154,8 @@ class PosePrior:
     unweighted objective (dev speakers 0.172 -> 0.150 cm) but not the product's weighted one
     (test speakers 0.062 against 0.055 cm without it), so the product leaves it off.
 
-    ``mean``: the enrolment mean pose (``metadata["neutral_pose"]``); ``std``: the enrolment
-    poses' spread (``metadata["pose_std"]``), floored at 0.3 cm and 1.5 degrees so that a camera
+    ``mean``: the enrolment mean pose (the contract's ``neutral_pose``); ``std``: the enrolment
+    poses' spread (its ``pose_std``), floored at 0.3 cm and 1.5 degrees so that a camera
     re-mounted slightly differently is still reachable."""
 
     mean: F64
@@ -169,8 +169,10 @@ class PosePrior:
     @classmethod
     def from_model(cls, model: SpeakerModel, *, weight: float) -> PosePrior:
         _, mean = neutral_posture(model)
+        assert model.contract is not None
+        stored = model.contract.pose_std
         spread = np.asarray(
-            model.metadata.get("pose_std", (0.3,) * 3 + (np.radians(1.5),) * 3), dtype=np.float64
+            (0.3,) * 3 + (np.radians(1.5),) * 3 if stored is None else stored, dtype=np.float64
         )
         floor = np.array([0.3] * 3 + [np.radians(1.5)] * 3)
         return cls(mean=mean, std=np.maximum(spread, floor), weight=weight)

@@ -14,7 +14,7 @@ from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import rms_3d_error
 from proto.artifact import SpeakerModel
-from proto.quantisation import derive_steps, model_fap_predictor
+from proto.quantisation import DEFAULT_NEUTRAL_POSE, SpeakerContract, derive_steps, model_fap_predictor
 from service.modelling.alignment import align_rigidly
 from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 
@@ -141,16 +141,19 @@ def build_geometric_model(
             ],
             "aligned": align,
             "viseme_labels": labels,
-            # The rest posture (FAPs are displacements from it) and the wire quantisation steps.
-            "neutral_alpha": [round(float(a), 9) for a in neutral_alpha],
-            "wire": {"steps": list(derive_steps(X0=gpca.X0, M_X=gpca.M_X))},
         },
+        # The rest posture (FAPs are displacements from it) and the wire quantisation steps; the
+        # enrolment build adds the pose (service/modelling/speaker.py).
+        contract=SpeakerContract(
+            neutral_alpha=np.round(neutral_alpha, 9),
+            neutral_pose=np.asarray(DEFAULT_NEUTRAL_POSE),
+            steps=derive_steps(X0=gpca.X0, M_X=gpca.M_X),
+        ),
     )
     # The integer FAP predictor of wire v2 (proto/SPEC.md 6.4), stored so that every decoder
     # predicts the same integers; absent when the corpus lacks a FAPU.
     predictor = model_fap_predictor(model)
     if predictor is not None:
-        metadata = dict(model.metadata)
-        metadata["wire"] = {**metadata["wire"], "fap_predictor": predictor.to_json()}
-        model = replace(model, metadata=metadata)
+        assert model.contract is not None
+        model = replace(model, contract=replace(model.contract, fap_predictor=predictor))
     return model, report

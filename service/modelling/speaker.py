@@ -6,8 +6,8 @@ decoded viseme images into a :class:`~proto.artifact.SpeakerModel` carrying
 - the guided-PCA geometry (paper section 2, :func:`build_geometric_model`);
 - the appearance slots the product uses: the tracking ladder ``la_lin``, ``la_lin_sigma6``,
   ``la_lin_sigma12`` (encoder) and ``tex_lin`` (decoder re-synthesis; its ``I0`` is tex_cst);
-- ``metadata["quality"]``: the :class:`QualityReport`, and ``metadata["neutral_pose"]``, the
-  mean enrolment pose, where tracking starts.
+- ``metadata["quality"]``: the :class:`QualityReport`; the contract's ``neutral_pose`` (the
+  mean enrolment pose, where tracking starts) and ``pose_std``.
 
 A build whose report falls below :data:`QUALITY_THRESHOLDS` raises :class:`BuildQualityError`
 naming every failed figure, rather than producing a model that tracks badly. Pure computation:
@@ -376,7 +376,8 @@ def build_speaker_model(
         "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
     )
     step("appearance fit", 0.8)
-    neutral_alpha = np.asarray(model.metadata["neutral_alpha"], dtype=np.float64)
+    assert model.contract is not None
+    neutral_alpha = np.array(model.contract.neutral_alpha)
     tracker = Tracker(model, ladder["la_lin"], solver="lm", **PRODUCT_TRACKER_OPTIONS)
     fit: list[float] = []
     for i in range(0, len(v.labels), 5):
@@ -407,13 +408,7 @@ def build_speaker_model(
     poses = np.asarray(v.poses)
     slots = {name: app.to_slot() for name, app in ladder.items()}
     slots["tex_lin"] = texture.to_slot()
-    metadata = dict(model.metadata)
-    metadata.update(
-        {
-            "builder": SPEAKER_BUILDER_VERSION,
-            "quality": report.to_dict(),
-            "neutral_pose": [round(float(x), 9) for x in poses.mean(axis=0)],
-            "pose_std": [round(float(x), 9) for x in poses.std(axis=0)],
-        }
-    )
-    return replace(model, appearance=slots, metadata=metadata), report
+    metadata = {**model.metadata, "builder": SPEAKER_BUILDER_VERSION, "quality": report.to_dict()}
+    assert model.contract is not None
+    contract = replace(model.contract, neutral_pose=poses.mean(axis=0), pose_std=poses.std(axis=0))
+    return replace(model, appearance=slots, metadata=metadata, contract=contract), report

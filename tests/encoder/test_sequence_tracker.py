@@ -178,7 +178,7 @@ def test_a_model_enrolled_before_the_bead_free_tracker_still_tracks(product_mode
         n_points=150,
         descriptor="gaussian",
     )
-    metadata = {k: val for k, val in model.metadata.items() if k != "pose_std"}
+    contract = replace(model.contract, pose_std=None)
 
     def as_stored_before(slot):
         params = {k: val for k, val in slot.params.items() if k != "descriptor"}
@@ -187,7 +187,7 @@ def test_a_model_enrolled_before_the_bead_free_tracker_still_tracks(product_mode
     old = replace(
         model,
         appearance={**model.appearance, **{s: as_stored_before(a.to_slot()) for s, a in ladder.items()}},
-        metadata=metadata,
+        contract=contract,
     )
     assert len(LocalAppearance.from_slot(old.appearance["la_lin"]).point_indices) == 150
     assert LocalAppearance.from_slot(old.appearance["la_lin"]).descriptor == "gaussian"

@@ -195,7 +195,9 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
 
     # The decoded parameters are the encoder's within quantisation.
     model = models["demo-a"]
-    steps = np.asarray(model.metadata["wire"]["steps"])
+    from proto.quantisation import quantisation_steps
+
+    steps = np.asarray(quantisation_steps(model))
     k = model.n_params
     sent = _records(tmp_path / "enc-1.jsonl")
     by_sequence = {e["sequence"]: e for e in sent}

@@ -75,7 +75,7 @@ def test_unknown_future_version_is_refused():
         artifact_to_bytes(random_speaker_model()),
         manifest=lambda m: m | {"format_version": FORMAT_VERSION + 1},
     )
-    with pytest.raises(ArtifactError, match=r"unsupported format_version 2 \(this build reads \[1\]\)"):
+    with pytest.raises(ArtifactError, match=r"unsupported format_version 3 \(this build reads \[1, 2\]\)"):
         artifact_from_bytes(data)
 
 
@@ -158,3 +158,61 @@ def test_mutated_artifacts_raise_only_artifact_error(data):
         artifact_from_bytes(bytes(good))
     except ArtifactError:
         pass
+
+
+def test_format_1_artifacts_load_with_their_contract_and_keep_their_id():
+    """A model as builds before the typed contract made it: contract keys in the metadata."""
+    from dataclasses import replace
+
+    base = random_speaker_model()
+    k = base.n_params
+    legacy = {
+        **base.metadata,
+        "neutral_alpha": [0.5] * k,
+        "neutral_pose": [0.1, -2.0, 30.0, 0.0, 0.01, 0.0],
+        "wire": {"steps": [0.01] * (k + 6)},
+    }
+    v1 = replace(base, metadata=legacy, contract=None, format_version=1)
+    data = artifact_to_bytes(v1)
+    manifest = json.loads(zipfile.ZipFile(io.BytesIO(data)).read("manifest.json"))
+    assert manifest["format_version"] == 1 and "contract" not in manifest
+    loaded = artifact_from_bytes(data)
+    assert loaded.format_version == 1 and loaded.version_id == v1.version_id == manifest["model_version"]
+    assert artifact_to_bytes(loaded) == data  # same bytes, same id
+    assert loaded.contract.steps == (0.01,) * (k + 6) and loaded.contract.neutral_pose[2] == 30.0
+    assert loaded.contract.pose_std is None and loaded.contract.fap_predictor is None
+    # Converted to format 2: the contract moves out of the metadata, the id changes.
+    v2 = replace(loaded, format_version=2)
+    assert "wire" not in v2.metadata and v2.version_id != v1.version_id
+    again = artifact_from_bytes(artifact_to_bytes(v2))
+    assert again.format_version == 2 and again.contract.to_json() == v2.contract.to_json()
+    # A stale metadata key next to a contract that says otherwise is refused.
+    with pytest.raises(ArtifactError, match=r"metadata keys \['neutral_pose'\] and a contract"):
+        replace(v2, metadata={**v2.metadata, "neutral_pose": [0.0, 0.0, 20.0, 0.0, 0.0, 0.0]})
+
+
+def rehashed(manifest: dict, data: bytes) -> dict:
+    """``manifest`` with the content hash of its own fields and ``data``'s arrays."""
+    from proto.artifact import _content_hash
+    from proto.npy import parse_npy
+
+    archive = zipfile.ZipFile(io.BytesIO(data))
+    arrays = {name: parse_npy(archive.read(f"arrays/{name}.npy")) for name in manifest["arrays"]}
+    return manifest | {"model_version": _content_hash(manifest, arrays)}
+
+
+def test_format_2_needs_a_well_formed_contract():
+    data = artifact_to_bytes(random_speaker_model())
+    with pytest.raises(ArtifactError, match="format 2 needs a 'contract'"):
+        artifact_from_bytes(
+            rewrite(data, manifest=lambda m: rehashed({k: v for k, v in m.items() if k != "contract"}, data))
+        )
+    with pytest.raises(ArtifactError, match="contract: missing field 'steps'"):
+        artifact_from_bytes(
+            rewrite(
+                data,
+                manifest=lambda m: rehashed(
+                    m | {"contract": {k: v for k, v in m["contract"].items() if k != "steps"}}, data
+                ),
+            )
+        )

@@ -34,7 +34,7 @@ def demo_mapping(small_demo_corpus):
     from service.modelling.build import build_geometric_model
 
     model, _ = build_geometric_model(small_demo_corpus)
-    neutral = np.asarray(model.metadata["neutral_alpha"])
+    neutral = np.asarray(model.contract.neutral_alpha)
     mapping = fap_mapping(
         X0=model.X0,
         M_X=model.M_X,
