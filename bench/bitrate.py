@@ -37,10 +37,11 @@ from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import rms_3d_error
-from encoder.tracking.tracker import FaceParameters, Tracker
+from encoder.tracking.tracker import Tracker
 from proto.artifact import SpeakerModel
 from proto.bits import RiceState, zigzag
 from proto.fap import TRACKED_FAPS, faps_from_parameters, model_fap_mapping
+from proto.parameters import FaceParameters
 from proto.quantisation import fap_predictor, quantisation_steps, quantise
 from proto.stream import StreamDecoder, StreamEncoder
 from service.modelling.build import build_geometric_model
@@ -136,20 +137,15 @@ def encode_stream(
     for i, p in enumerate(params):
         alpha, t, r = p[:k], p[k : k + 3], p[k + 3 :]
         faps = faps_from_parameters(mapping, alpha=alpha, rotation=r) if with_faps else None
-        data = encoder.encode(
-            alpha=alpha, translation=t, rotation=r, timestamp_us=t0 + int(i * 1e6 / FPS), faps=faps
-        )
+        data = encoder.encode(FaceParameters.from_vector(p), timestamp_us=t0 + int(i * 1e6 / FPS), faps=faps)
         frames.append(data)
         frame = decoder.decode(data)
         if frame is None:
             raise RuntimeError("the stream decoder lost the stream")
         exact = posed_shape(X0=model.X0, M_X=model.M_X, alpha=alpha, translation=t, rotation=r)
+        q = frame.parameters
         rebuilt = posed_shape(
-            X0=model.X0,
-            M_X=model.M_X,
-            alpha=frame.alpha,
-            translation=frame.translation,
-            rotation=frame.rotation,
+            X0=model.X0, M_X=model.M_X, alpha=q.alpha, translation=q.translation, rotation=q.rotation
         )
         errors.append(float(rms_3d_error(rebuilt, exact)))
     return frames, float(np.sqrt(np.mean(np.square(errors))))
@@ -268,9 +264,7 @@ def breakdown(model: SpeakerModel, params: np.ndarray) -> dict[str, Any]:
     (the lower bound of any code of them without a better predictor)."""
     steps = quantisation_steps(model)
     k = model.n_params
-    q = np.array(
-        [quantise(alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :], steps=steps) for p in params]
-    )
+    q = np.array([quantise(FaceParameters.from_vector(p), steps=steps) for p in params])
     residuals = np.diff(q, axis=0)
     predicted = np.array([i % KEY_INTERVAL != 0 for i in range(1, len(q))])
     coded = np.zeros(residuals.shape[1])

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from decoder.transport import free_loopback_port
+from proto.parameters import FaceParameters
 from service.processes import ProcessGroup, executable
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,7 +117,7 @@ def role_replay(args: argparse.Namespace) -> int:
                     session.declare_queryable(keys.info(name), on_info),
                     session.liveliness().declare_token(keys.presence(name)),
                 ]
-            speakers.append((stream, wanted, pub, params, model.n_params, (7 * i) % len(params)))
+            speakers.append((stream, wanted, pub, params, (7 * i) % len(params)))
         time.sleep(args.warmup)
         period = 1 / 25.0
         start = time.monotonic()
@@ -127,16 +128,12 @@ def role_replay(args: argparse.Namespace) -> int:
             if delay > 0:
                 stop.wait(delay)
             now_us = time.time_ns() // 1000
-            for stream, wanted, pub, params, k, phase in speakers:
+            for stream, wanted, pub, params, phase in speakers:
                 if wanted.is_set():
                     wanted.clear()
                     stream.request_key_frame()
                 p = params[(phase + frame) % len(params)]
-                pub.put(
-                    stream.encode(
-                        alpha=p[:k], translation=p[k : k + 3], rotation=p[k + 3 :], timestamp_us=now_us
-                    )
-                )
+                pub.put(stream.encode(FaceParameters.from_vector(p), timestamp_us=now_us))
             frame += 1
         for thing in reversed(declared):
             thing.undeclare()
@@ -492,15 +489,14 @@ def render_throughput(model_file: Path, params: Path, *, frames: int = 200) -> d
 
     model = load_artifact(model_file)
     p = np.load(params)
-    k = model.n_params
     with DelegateRenderer(model) as renderer:
         for i in range(10):
-            renderer.render(alpha=p[i, :k], translation=p[i, k : k + 3], rotation=p[i, k + 3 :])
+            renderer.render(FaceParameters.from_vector(p[i]))
         times = []
         for i in range(frames):
             q = p[i % len(p)]
             t = time.perf_counter()
-            renderer.render(alpha=q[:k], translation=q[k : k + 3], rotation=q[k + 3 :])
+            renderer.render(FaceParameters.from_vector(q))
             times.append(time.perf_counter() - t)
     return {
         "delegate_frames_per_s": round(1 / float(np.mean(times)), 1),

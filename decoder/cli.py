@@ -36,6 +36,7 @@ from decoder.meeting import Meeting, RemoteSpeaker, received_now_us
 from decoder.models import ModelCache
 from decoder.transport import zenoh_config
 from proto.keys import RoomKeys, check_name
+from proto.parameters import FaceParameters
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -203,9 +204,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                     batch = [(name, w[round_][0]) for name, w in work.items() if round_ < len(w)]
                     t0 = time.perf_counter()
                     for name, frame in batch:
-                        outputs[name].renderer.draw(
-                            alpha=frame.alpha, translation=frame.translation, rotation=frame.rotation
-                        )
+                        outputs[name].renderer.draw(frame.parameters)
                     for name, frame in batch:
                         out = outputs[name]
                         image = out.renderer.read()
@@ -245,9 +244,9 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                                         "key": f.key,
                                         "confidence": round(f.confidence, 4),
                                         "held": f.confidence == 0.0,
-                                        "alpha": [round(float(x), 6) for x in f.alpha],
-                                        "translation": [round(float(x), 6) for x in f.translation],
-                                        "rotation": [round(float(x), 6) for x in f.rotation],
+                                        "alpha": [round(float(x), 6) for x in f.parameters.alpha],
+                                        "translation": [round(float(x), 6) for x in f.parameters.translation],
+                                        "rotation": [round(float(x), 6) for x in f.parameters.rotation],
                                     }
                                 )
                                 + "\n"
@@ -396,7 +395,7 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
                 break
             played.append(frame)
             alpha, rotation = parameters_from_faps(mapping, frame.values)
-            image = renderer.render(alpha=alpha, translation=pose[:3], rotation=rotation)
+            image = renderer.render(FaceParameters(alpha=alpha, translation=pose[:3], rotation=rotation))
             if args.video and video is None:
                 video = VideoFile(args.video, fps=timing["fps"])
             if video is not None:

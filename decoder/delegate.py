@@ -22,6 +22,7 @@ from decoder.geometry import neutral_posture, posed_shape
 from decoder.renderer import Lighting, MeshRenderer
 from decoder.texture import TEXTURE_KINDS, TextureSlot, parse_texture_slot
 from proto.artifact import SpeakerModel
+from proto.parameters import FaceParameters
 
 __all__ = ["BACKGROUND", "DelegateRenderer", "TEXTURE_SLOTS"]
 
@@ -128,22 +129,24 @@ class DelegateRenderer:
         cv2.remap(source, self._map_x, self._map_y, cv2.INTER_NEAREST, dst=self._texture_out)
         return self._texture_out
 
-    def render(self, *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> NDArray[np.uint8]:
+    def render(self, parameters: FaceParameters) -> NDArray[np.uint8]:
         """The delegate's RGB image ``(height, width, 3)`` for these parameters."""
-        self.draw(alpha=alpha, translation=translation, rotation=rotation)
+        self.draw(parameters)
         return self.read()
 
     def read(self) -> NDArray[np.uint8]:
         """The image of the last :meth:`draw`, ``(height, width, 3)`` uint8 RGB."""
         return self._renderer.read_rgb8()
 
-    def draw(self, *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike) -> None:
+    def draw(self, parameters: FaceParameters) -> None:
         """Queue the delegate's drawing for these parameters (see :meth:`MeshRenderer.draw`);
         :meth:`read` gives the image."""
+        p = parameters
+        model = self.model
         vertices = posed_shape(
-            X0=self.model.X0, M_X=self.model.M_X, alpha=alpha, translation=translation, rotation=rotation
+            X0=model.X0, M_X=model.M_X, alpha=p.alpha, translation=p.translation, rotation=p.rotation
         )
-        texture = self._synthesise(alpha) if self.varies else None
+        texture = self._synthesise(p.alpha) if self.varies else None
         lighting = (
             Lighting(direction=(0.3, -0.4, -1.0), ambient=0.4, diffuse=0.6)
             if self.texture_kind is None

@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from decoder.delegate import BACKGROUND, DelegateRenderer
 from proto.artifact import SpeakerModel
+from proto.parameters import FaceParameters
 
 __all__ = ["DelegateCheck", "check_delegates", "read_records", "recorded_delegate_frames"]
 
@@ -124,7 +125,9 @@ def check_delegates(
             empty[...] = np.asarray(BACKGROUND, dtype=np.uint8)
             for record, image in pairs:
                 fresh = renderer.render(
-                    alpha=record["alpha"], translation=record["translation"], rotation=record["rotation"]
+                    FaceParameters(
+                        alpha=record["alpha"], translation=record["translation"], rotation=record["rotation"]
+                    )
                 )
                 differences.append(_mean_difference(image, fresh))
                 faces.append(float((np.abs(image.astype(np.int16) - empty).max(axis=2) > 20).mean()))

@@ -240,9 +240,7 @@ def run_encoder(
             )
             sequence = stream.next_sequence
             data = stream.encode(
-                alpha=p.alpha,
-                translation=p.translation,
-                rotation=p.rotation,
+                p,
                 timestamp_us=frame.capture_us,
                 confidence=confidence,
                 faps=faps,

@@ -26,6 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
 from proto.fap import AU_RAD, FAP_BY_NUMBER, ROTATION_FAPS, FapMapping, euler_jacobian_at_zero, fap_limits
+from proto.parameters import FaceParameters
 
 if TYPE_CHECKING:
     from proto.artifact import SpeakerModel
@@ -88,21 +89,25 @@ def quantisation_steps(model: SpeakerModel) -> tuple[float, ...]:
     return model.contract.steps
 
 
-def quantise(
-    *, alpha: ArrayLike, translation: ArrayLike, rotation: ArrayLike, steps: Sequence[float]
-) -> tuple[int, ...]:
-    """Integers ``round(value / step)`` for ``[alpha, t, r]``."""
-    values = np.concatenate([np.ravel(alpha), np.ravel(translation), np.ravel(rotation)]).astype(np.float64)
+def quantise(parameters: FaceParameters, *, steps: Sequence[float]) -> tuple[int, ...]:
+    """Integers ``round(value / step)`` of ``[alpha, t, r]`` (what the wire carries).
+
+    Raises
+    ------
+    ValueError
+        A step count other than ``n_alpha + 6``.
+    """
+    values = parameters.vector
     if values.size != len(steps):
         raise ValueError(f"{values.size} values for {len(steps)} steps")
     return tuple(int(v) for v in np.rint(values / np.asarray(steps)))
 
 
-def dequantise(values: Sequence[int], steps: Sequence[float]) -> tuple[F64, F64, F64]:
-    """``(alpha, t, r)`` from quantised integers."""
-    v = np.asarray(values, dtype=np.float64) * np.asarray(steps, dtype=np.float64)
-    k = len(v) - 6
-    return v[:k], v[k : k + 3], v[k + 3 :]
+def dequantise(values: Sequence[int], steps: Sequence[float]) -> FaceParameters:
+    """The :class:`~proto.parameters.FaceParameters` of quantised integers (``value * step``)."""
+    return FaceParameters.from_vector(
+        np.asarray(values, dtype=np.float64) * np.asarray(steps, dtype=np.float64)
+    )
 
 
 @dataclass(frozen=True, slots=True)

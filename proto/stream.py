@@ -15,9 +15,10 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from proto.fap import FAP_BY_NUMBER, ROTATION_FAPS, fap_limits, head_angles_au, quantise_faps
+from proto.parameters import FaceParameters
 from proto.quantisation import FapPredictor, dequantise, quantise
 from proto.wire import (
     VERSION,
@@ -43,8 +44,8 @@ class ParameterFrame:
     ----------
     sequence, timestamp_us, key, confidence, model_id
         As on the wire (confidence scaled to ``[0, 1]``).
-    alpha, translation, rotation
-        Dequantised parameters (``translation`` cm, ``rotation`` rotation vector, rad).
+    parameters
+        The dequantised ``p = [alpha, t, r]``.
     faps
         FAP number -> value in FAP units (FAPU or 1e-5 rad), empty without a FAP section.
     """
@@ -54,9 +55,7 @@ class ParameterFrame:
     key: bool
     confidence: float
     model_id: bytes
-    alpha: F64
-    translation: F64
-    rotation: F64
+    parameters: FaceParameters
     faps: Mapping[int, float] = field(default_factory=dict)
 
 
@@ -134,16 +133,16 @@ class StreamEncoder:
 
     def encode(
         self,
+        parameters: FaceParameters,
         *,
-        alpha: ArrayLike,
-        translation: ArrayLike,
-        rotation: ArrayLike,
         timestamp_us: int,
         confidence: float = 1.0,
         faps: Mapping[int, float] | None = None,
     ) -> bytes:
-        """The next frame's bytes."""
-        values = quantise(alpha=alpha, translation=translation, rotation=rotation, steps=self.steps)
+        """The next frame's bytes for ``parameters`` captured at ``timestamp_us`` (us since the
+        Unix epoch), with the tracking ``confidence`` (0 = held) and, when the stream carries
+        them, the ``faps`` (FAP units)."""
+        values = quantise(parameters, steps=self.steps)
         q_faps: tuple[int, ...] = ()
         if self.fap_numbers:
             if faps is None:
@@ -195,8 +194,9 @@ class StreamEncoder:
         step of jitter)."""
         assert self.fap_predictor is not None
         predicted = self.fap_predictor.predict(values, self.fap_numbers)
-        _, _, rotation = dequantise(values, self.steps)
-        angles = dict(zip(ROTATION_FAPS, head_angles_au(rotation), strict=True))
+        angles = dict(
+            zip(ROTATION_FAPS, head_angles_au(dequantise(values, self.steps).rotation), strict=True)
+        )
         out = []
         for n, p in zip(self.fap_numbers, predicted, strict=True):
             if n in ROTATION_FAPS:
@@ -248,16 +248,13 @@ class StreamDecoder:
                 f"value out of range: {frame.n_alpha} parameters, the model has {len(self.steps) - 6}"
             )
         self._state = state
-        alpha, translation, rotation = dequantise(frame.values, self.steps)
         return ParameterFrame(
             sequence=frame.sequence,
             timestamp_us=frame.timestamp_us,
             key=frame.key,
             confidence=frame.confidence / 255.0,
             model_id=frame.model_id,
-            alpha=alpha,
-            translation=translation,
-            rotation=rotation,
+            parameters=dequantise(frame.values, self.steps),
             faps={
                 n: float(q * FAP_BY_NUMBER[n].qp) for n, q in zip(frame.fap_numbers, frame.faps, strict=True)
             },

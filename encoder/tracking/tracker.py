@@ -36,8 +36,8 @@ from encoder.tracking.solvers import (
     Solver,
 )
 from encoder.tracking.terms import Objective, data_term_for
-from proto._arrays import frozen_array
 from proto.artifact import SpeakerModel
+from proto.parameters import FaceParameters
 
 F64 = NDArray[np.float64]
 Appearance = LocalAppearance | TextureAppearance
@@ -52,40 +52,6 @@ __all__ = [
     "TrackResult",
     "Tracker",
 ]
-
-
-@dataclass(frozen=True, slots=True)
-class FaceParameters:
-    """``p = [alpha, t, r]`` (paper eq. 1): articulatory parameters, translation (cm) and rotation
-    vector (radians), camera from head (see :mod:`proto.camera`)."""
-
-    alpha: F64
-    translation: F64
-    rotation: F64
-
-    def __post_init__(self) -> None:
-        a = np.asarray(self.alpha)
-        object.__setattr__(self, "alpha", frozen_array(a, dtype=np.float64, shape=(a.size,), name="alpha"))
-        object.__setattr__(
-            self,
-            "translation",
-            frozen_array(self.translation, dtype=np.float64, shape=(3,), name="translation"),
-        )
-        object.__setattr__(
-            self,
-            "rotation",
-            frozen_array(self.rotation, dtype=np.float64, shape=(3,), name="rotation"),
-        )
-
-    @property
-    def pose(self) -> F64:
-        """``(6,)`` ``[t, r]``."""
-        return np.concatenate([self.translation, self.rotation])
-
-    @classmethod
-    def from_pose(cls, alpha: ArrayLike, pose: ArrayLike) -> FaceParameters:
-        p = np.asarray(pose, dtype=np.float64)
-        return cls(alpha=np.asarray(alpha, dtype=np.float64), translation=p[:3], rotation=p[3:])
 
 
 @dataclass(frozen=True, slots=True)

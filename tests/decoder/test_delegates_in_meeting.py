@@ -11,6 +11,7 @@ import pytest
 from decoder.delegate import DelegateRenderer
 from decoder.geometry import neutral_posture
 from decoder.layout import VideoFile, VideoWriteError, compose, layout_cells
+from proto.parameters import FaceParameters
 
 # Two renders of one delegate at the same parameters are identical on llvmpipe; a little slack
 # for a driver that is not bit-exact, far below what a torn mesh does (whole triangles off).
@@ -26,7 +27,7 @@ def postures(model, n=2):
     for k in range(n):
         alpha = alpha0 + (k / max(n - 1, 1)) * spread * np.array([1.5, -1.0, 1.0, 0.5, -0.5, 0.5])
         rotation = pose[3:] + np.array([0.02, -0.03, 0.01]) * k
-        out.append({"alpha": alpha, "translation": pose[:3] + [0.2 * k, 0.0, 0.0], "rotation": rotation})
+        out.append(FaceParameters(alpha=alpha, translation=pose[:3] + [0.2 * k, 0.0, 0.0], rotation=rotation))
     return out
 
 
@@ -36,7 +37,7 @@ def alone(three_demo_delegates):
     images = {}
     for name, model in three_demo_delegates.items():
         with DelegateRenderer(model) as delegate:
-            images[name] = [delegate.render(**p) for p in postures(model)]
+            images[name] = [delegate.render(p) for p in postures(model)]
     return images
 
 
@@ -53,7 +54,7 @@ def check_meeting(live, models, alone, step):
         order = sorted(live) if k % 2 == 0 else sorted(live, reverse=True)
         tiles = {}
         for name in order:
-            tiles[name] = live[name].render(**postures(models[name])[k])
+            tiles[name] = live[name].render(postures(models[name])[k])
             assert_same_render(tiles[name], alone[name][k], f"{name}, posture {k}, {step}")
         # The layout places each tile where the speaker's own render goes.
         canvas = compose(tiles, labels=False)
@@ -161,8 +162,8 @@ def test_the_recording_check_passes_right_delegates_and_names_broken_ones(tmp_pa
         video = VideoFile(tmp_path / "good" / f"{name}.mp4", fps=25.0)
         with DelegateRenderer(model) as delegate, open(tmp_path / "good" / f"{name}.jsonl", "w") as log:
             for p in postures(model, 4):
-                video.write(delegate.render(**p))
-                record = {k: np.asarray(v).tolist() for k, v in p.items()}
+                video.write(delegate.render(p))
+                record = {k: getattr(p, k).tolist() for k in ("alpha", "translation", "rotation")}
                 log.write(json.dumps({"rendered": True, **record}) + "\n")
         video.close()
     models = {n: three_demo_delegates[n] for n in names}

@@ -19,6 +19,7 @@ from decoder.models import ModelCache
 from encoder.sources import ImageFolderSource, ResilientSource
 from proto.artifact import artifact_to_bytes
 from proto.keys import RoomKeys, model_key, parse_model_key
+from proto.parameters import FaceParameters
 from tests.factories import random_speaker_model
 
 
@@ -53,7 +54,7 @@ def test_delegate_texture_follows_alpha_and_renders_the_face(small_product_corpu
         a1[0] = 2 * np.asarray(model.alpha_training)[:, 0].std()  # jaw open
         t0, t1 = delegate.texture(a0), delegate.texture(a1)
         assert t0.shape == (256, 256, 3) and np.abs(t0.astype(int) - t1).mean() > 0.5
-        image = delegate.render(alpha=a0, translation=seq.poses[0, :3], rotation=seq.poses[0, 3:])
+        image = delegate.render(FaceParameters.from_pose(a0, seq.poses[0]))
     # The delegate covers the face of the camera image (the hull of the true points' projection)
     # with the speaker's colours.
     uv = project_points(

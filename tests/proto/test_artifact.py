@@ -216,3 +216,20 @@ def test_format_2_needs_a_well_formed_contract():
                 ),
             )
         )
+
+
+def test_a_format_1_model_without_any_contract_key_gets_the_defaults():
+    """The oldest builds stored neither a neutral posture nor steps: decoders derive them (the
+    meeting used to raise KeyError out of its loop for such a model)."""
+    from dataclasses import replace
+
+    from proto.quantisation import DEFAULT_NEUTRAL_POSE, derive_steps, quantisation_steps
+
+    base = random_speaker_model()
+    bare = replace(base, metadata={"builder": "old"}, contract=None, format_version=1)
+    loaded = artifact_from_bytes(artifact_to_bytes(bare))
+    assert quantisation_steps(loaded) == derive_steps(X0=loaded.X0, M_X=loaded.M_X)
+    assert loaded.contract.neutral_alpha.tolist() == [0.0] * loaded.n_params
+    assert tuple(loaded.contract.neutral_pose) == DEFAULT_NEUTRAL_POSE
+    with pytest.raises(ValueError, match="read-only"):
+        loaded.contract.neutral_alpha[0] = 1.0

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from proto.fap_file import format_fap_frame, format_fap_header, parse_fap
+from proto.parameters import FaceParameters
 from proto.stream import StreamDecoder, StreamEncoder
 from proto.wire import WireFormatError
 
@@ -23,9 +24,7 @@ def test_round_trip_with_key_frames_every_second():
     keys = []
     for i in range(60):
         data = enc.encode(
-            alpha=alpha[i],
-            translation=t[i],
-            rotation=r[i],
+            FaceParameters(alpha=alpha[i], translation=t[i], rotation=r[i]),
             timestamp_us=1_000_000 + 40_000 * i,
             confidence=0.8,
             faps={3: 400.0 + i, 48: -1700.0},
@@ -33,8 +32,8 @@ def test_round_trip_with_key_frames_every_second():
         frame = dec.decode(data)
         assert frame is not None
         keys.append(frame.key)
-        assert np.all(np.abs(frame.alpha - alpha[i]) <= np.array(STEPS[:6]) / 2 + 1e-12)
-        np.testing.assert_allclose(frame.translation, t[i], atol=0.002 + 1e-12)
+        assert np.all(np.abs(frame.parameters.alpha - alpha[i]) <= np.array(STEPS[:6]) / 2 + 1e-12)
+        np.testing.assert_allclose(frame.parameters.translation, t[i], atol=0.002 + 1e-12)
         assert frame.timestamp_us == 1_000_000 + 40_000 * i
         assert frame.confidence == pytest.approx(204 / 255)
         assert frame.faps[3] == 4 * round((400 + i) / 4) and frame.faps[48] == -1700
@@ -45,13 +44,15 @@ def test_late_joiner_and_lost_frames_recover_at_the_next_key_frame():
     enc = StreamEncoder(model_id=b"abcdefgh", steps=STEPS, fps=25.0)
     alpha, t, r = make_frames(40, seed=1)
     frames = [
-        enc.encode(alpha=alpha[i], translation=t[i], rotation=r[i], timestamp_us=40_000 * i)
+        enc.encode(FaceParameters(alpha=alpha[i], translation=t[i], rotation=r[i]), timestamp_us=40_000 * i)
         for i in range(30)
     ]
     late = StreamDecoder(steps=STEPS)
     assert late.decode(frames[5]) is None and late.needs_key_frame  # joined mid-stream
     enc.request_key_frame()  # ... and asked for a key frame
-    data = enc.encode(alpha=alpha[30], translation=t[30], rotation=r[30], timestamp_us=40_000 * 30)
+    data = enc.encode(
+        FaceParameters(alpha=alpha[30], translation=t[30], rotation=r[30]), timestamp_us=40_000 * 30
+    )
     frame = late.decode(data)
     assert frame is not None and frame.key and not late.needs_key_frame
     lossy = StreamDecoder(steps=STEPS)
@@ -64,7 +65,9 @@ def test_late_joiner_and_lost_frames_recover_at_the_next_key_frame():
 
 def test_decoder_refuses_a_stream_of_another_parameter_count():
     enc = StreamEncoder(model_id=b"abcdefgh", steps=STEPS[3:], fps=25.0)
-    data = enc.encode(alpha=[0.0, 0.0, 0.0], translation=[0, 0, 28], rotation=[0, 0, 0], timestamp_us=0)
+    data = enc.encode(
+        FaceParameters(alpha=[0.0, 0.0, 0.0], translation=[0, 0, 28], rotation=[0, 0, 0]), timestamp_us=0
+    )
     with pytest.raises(WireFormatError, match="3 parameters, the model has 6"):
         StreamDecoder(steps=STEPS).decode(data)
 

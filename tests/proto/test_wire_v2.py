@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from proto.parameters import FaceParameters
 from proto.quantisation import FapPredictor, dequantise
 from proto.stream import StreamDecoder, StreamEncoder
 from proto.wire import QuantisedFrame, StreamGapError, WireFormatError, decode_frame, encode_frame
@@ -98,9 +99,7 @@ def test_streams_of_either_version_reconstruct_the_quantised_values(seed, n, ver
     for i, p in enumerate(params):
         faps = {3: 100.0, 6: -40.0, 48: 1000.0 * p[9], 49: -500.0} if with_faps else None
         data = encoder.encode(
-            alpha=p[:6],
-            translation=p[6:9],
-            rotation=p[9:],
+            FaceParameters.from_vector(p),
             timestamp_us=10**15 + 40_000 * i + (i % 3) * 900,
             confidence=(i % 5) / 4,
             faps=faps,
@@ -108,8 +107,7 @@ def test_streams_of_either_version_reconstruct_the_quantised_values(seed, n, ver
         frame = decoder.decode(data)
         assert frame is not None
         expected = dequantise(tuple(int(v) for v in np.rint(p / np.asarray(STEPS))), STEPS)
-        np.testing.assert_allclose(frame.alpha, expected[0])
-        np.testing.assert_allclose(frame.rotation, expected[2])
+        np.testing.assert_allclose(frame.parameters.vector, expected.vector)
         assert abs(frame.timestamp_us - (10**15 + 40_000 * i + (i % 3) * 900)) <= 500
         assert sorted(frame.faps) == sorted(numbers)
 
@@ -128,9 +126,7 @@ def test_v2_fap_section_is_the_models_faps_of_the_transmitted_values():
     for i in range(30):
         alpha = np.full(6, 0.01 * i)
         data = encoder.encode(
-            alpha=alpha,
-            translation=[0, 0, 40],
-            rotation=[0.002 * i, -0.001 * i, 0],
+            FaceParameters(alpha=alpha, translation=[0, 0, 40], rotation=[0.002 * i, -0.001 * i, 0]),
             timestamp_us=40_000 * i,
             faps={3: 1.0, 6: 2.0, 48: 200.0 * i, 49: 100.0 * i},
         )
@@ -141,7 +137,7 @@ def test_v2_fap_section_is_the_models_faps_of_the_transmitted_values():
         jaw, stretch, *_ = PREDICTOR.predict(values, PREDICTOR.numbers)
         assert frame.faps[3] == jaw * 4 and frame.faps[6] == stretch * 2  # FAP units: q * QP
         # head FAPs within one QP step (170 AU) of the transmitted rotation's angles
-        assert abs(frame.faps[48] - 1e5 * frame.rotation[0]) <= 170 + 5
+        assert abs(frame.faps[48] - 1e5 * frame.parameters.rotation[0]) <= 170 + 5
         sizes.append(len(data))
     assert np.median(sizes[1:]) <= 8
     with pytest.raises(ValueError, match="needs the model's fap_predictor"):
