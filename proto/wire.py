@@ -147,10 +147,10 @@ class DecoderState:
     before: QuantisedFrame | None = None
 
 
-def _states(pairs: Sequence[tuple[int, int]]) -> list[RiceState]:
+def _states(pairs: Sequence[tuple[int, int]], *, tight: bool = False) -> list[RiceState]:
     out = []
     for a, n in pairs:
-        s = RiceState()
+        s = RiceState(tight=tight)
         s.a, s.n = a, n
         out.append(s)
     return out
@@ -439,9 +439,12 @@ def _encode_v2(
         for v in frame.values:
             w.se(v)
         if frame.fap_numbers:
-            present = set(frame.fap_numbers)
-            for number in range(1, 69):
-                w.u(int(number in present), 1)
+            all_predicted = predictor is not None and frame.fap_numbers == predictor.numbers
+            w.u(int(all_predicted), 1)
+            if not all_predicted:
+                present = set(frame.fap_numbers)
+                for number in range(1, 69):
+                    w.u(int(number in present), 1)
             predicted = _fap_prediction(frame.values, frame.fap_numbers, predictor)
             _write_fap_residuals(w, [q - p for q, p in zip(frame.faps, predicted, strict=True)])
         reconstructed = replace(frame, second_order=second)
@@ -472,7 +475,7 @@ def _encode_v2(
     w.u(int(confidence_changed), 1)
     if confidence_changed:
         w.u(frame.confidence, 8)
-    rice = _states(state.rice)
+    rice = _states(state.rice, tight=True)
     for v, p, s in zip(frame.values, _predictions(state), rice, strict=True):
         w.ar(v - p, s)
     if frame.fap_numbers:
@@ -511,7 +514,14 @@ def _decode_v2(
         fap_numbers: tuple[int, ...] = ()
         faps: tuple[int, ...] = ()
         if has_faps:
-            fap_numbers = tuple(number for number in range(1, 69) if r.u(1))
+            if r.u(1):  # the predictor's whole FAP set
+                if predictor is None:
+                    raise WireFormatError(
+                        "value out of range: a v2 FAP section needs the speaker model's FAP predictor"
+                    )
+                fap_numbers = predictor.numbers
+            else:
+                fap_numbers = tuple(number for number in range(1, 69) if r.u(1))
             if not fap_numbers:
                 raise WireFormatError("value out of range: empty FAP mask")
             if fap_numbers[0] < 3:
@@ -550,7 +560,7 @@ def _decode_v2(
     if not 0 <= timestamp <= MAX_TIMESTAMP_US:
         raise WireFormatError("value out of range: timestamp")
     confidence = r.u(8) if r.u(1) else last.confidence
-    rice = _states(state.rice)
+    rice = _states(state.rice, tight=True)
     values = tuple(p + r.ar(s) for p, s in zip(_predictions(state), rice, strict=True))
     faps = ()
     if last.fap_numbers:

@@ -38,9 +38,13 @@ PREDICTOR = FapPredictor(
 
 
 def key(
-    values: tuple[int, ...], *, second: tuple[bool, ...] = (), faps: tuple[int, ...] = ()
+    values: tuple[int, ...],
+    *,
+    second: tuple[bool, ...] = (),
+    faps: tuple[int, ...] = (),
+    numbers: tuple[int, ...] = (3, 6, 48, 49),
 ) -> QuantisedFrame:
-    numbers = (3, 6, 48, 49) if faps else ()
+    numbers = numbers if faps else ()
     return QuantisedFrame(
         key=True,
         sequence=1000,
@@ -108,7 +112,16 @@ def valid_cases() -> list[dict[str, object]]:
         extra = (0, 0, 1 if i % 4 == 0 else 0, 0)
         faps = tuple(p + e for p, e in zip(from_values, extra, strict=True))
         frames.append(following(prev, values, faps=faps))
-    cases.append(("faps-predicted", "FAP section against the file's predictor", frames))
+    cases.append(("faps-predicted", "FAP section against the file's predictor (P = 1)", frames))
+    subset = key((2, 10, 0, 0, 0, 0, 0, 0, 9000, 50, -40, 0), faps=(5, 20), numbers=(3, 48))
+    frames = [subset]
+    for i in range(1, 6):
+        prev = frames[-1]
+        values = tuple(v + (j == 9) * i for j, v in enumerate(prev.values))
+        predicted = PREDICTOR.predict(values, prev.fap_numbers)
+        faps = tuple(p + (n == 48) for n, p in zip(prev.fap_numbers, predicted, strict=True))
+        frames.append(following(prev, values, faps=faps))
+    cases.append(("faps-subset", "two of the predictor's FAPs: the mask is sent (P = 0)", frames))
     return [
         {"name": name, "note": note, "frames": run(fs), "decoded": decoded(run(fs))}
         for name, note, fs in cases
