@@ -164,6 +164,52 @@ def _fresh(n: int) -> list[RiceState]:
     return [RiceState() for _ in range(n)]
 
 
+def _check_follows(frame: QuantisedFrame, state: DecoderState | None, version: int) -> DecoderState:
+    """The state a predicted ``frame`` of ``version`` is coded against, or the error why it
+    cannot be."""
+    if state is None or state.last.version != version:
+        raise StreamGapError("predicted frame without a key frame")
+    last = state.last
+    if frame.sequence != (last.sequence + 1) % (1 << 32):
+        raise StreamGapError(
+            f"sequence gap: expected {(last.sequence + 1) % (1 << 32)}, got {frame.sequence}"
+        )
+    if (
+        frame.model_id != last.model_id
+        or frame.n_alpha != last.n_alpha
+        or frame.fap_numbers != last.fap_numbers
+    ):
+        raise WireFormatError(
+            "value out of range: a predicted frame cannot change model, parameters or FAP set"
+        )
+    return state
+
+
+def _write_key_fields(w: BitWriter, frame: QuantisedFrame) -> None:
+    """A key frame's fields from ``sequence`` to ``confidence`` (both versions)."""
+    w.u(frame.sequence, 32)
+    w.u(frame.timestamp_us, 56)
+    w.u(frame.period_100us, 16)
+    w.u(int.from_bytes(frame.model_id, "big"), 64)
+    w.u(frame.n_alpha, 4)
+    w.u(frame.confidence, 8)
+
+
+def _read_key_fields(r: BitReader) -> tuple[int, int, int, bytes, int, int]:
+    """``sequence, timestamp, period, model_id, n_alpha, confidence`` of a key frame, the count
+    and the period checked after ``n_alpha`` (SPEC section 3)."""
+    sequence = r.u(32)
+    timestamp = r.u(56)
+    period = r.u(16)
+    model_id = r.u(64).to_bytes(8, "big")
+    n_alpha = r.u(4)
+    if not 1 <= n_alpha <= MAX_N_ALPHA:
+        raise WireFormatError("value out of range: parameter count")
+    if period == 0:
+        raise WireFormatError("value out of range: period")
+    return sequence, timestamp, period, model_id, n_alpha, r.u(8)
+
+
 def encode_frame(
     frame: QuantisedFrame, state: DecoderState | None, *, fap_predictor: FapPredictor | None = None
 ) -> tuple[bytes, DecoderState]:
@@ -184,12 +230,7 @@ def encode_frame(
     w.u(int(bool(frame.fap_numbers)), 1)
     if frame.key:
         w.u(1, 1)
-        w.u(frame.sequence, 32)
-        w.u(frame.timestamp_us, 56)
-        w.u(frame.period_100us, 16)
-        w.u(int.from_bytes(frame.model_id, "big"), 64)
-        w.u(frame.n_alpha, 4)
-        w.u(frame.confidence, 8)
+        _write_key_fields(w, frame)
         for v in frame.values:
             w.se(v)
         if frame.fap_numbers:
@@ -201,21 +242,8 @@ def encode_frame(
         reconstructed = frame
         rice, fap_rice = _fresh(len(frame.values)), _fresh(len(frame.faps))
     else:
-        if state is None:
-            raise StreamGapError("predicted frame without a key frame")
+        state = _check_follows(frame, state, VERSION)
         last = state.last
-        if frame.sequence != (last.sequence + 1) % (1 << 32):
-            raise StreamGapError(
-                f"sequence gap: expected {(last.sequence + 1) % (1 << 32)}, got {frame.sequence}"
-            )
-        if (
-            frame.model_id != last.model_id
-            or frame.n_alpha != last.n_alpha
-            or frame.fap_numbers != last.fap_numbers
-        ):
-            raise WireFormatError(
-                "value out of range: a predicted frame cannot change model, parameters or FAP set"
-            )
         confidence_changed = frame.confidence != last.confidence
         w.u(int(confidence_changed), 1)
         w.u(frame.sequence % (1 << SEQ_BITS_P), SEQ_BITS_P)
@@ -287,16 +315,7 @@ def _decode_body(r: BitReader, state: DecoderState | None) -> tuple[QuantisedFra
     if key:
         if not confidence_flag:
             raise WireFormatError("value out of range: key frames carry the confidence")
-        sequence = r.u(32)
-        timestamp = r.u(56)
-        period = r.u(16)
-        model_id = r.u(64).to_bytes(8, "big")
-        n_alpha = r.u(4)
-        if not 1 <= n_alpha <= MAX_N_ALPHA:
-            raise WireFormatError("value out of range: parameter count")
-        if period == 0:
-            raise WireFormatError("value out of range: period")
-        confidence = r.u(8)
+        sequence, timestamp, period, model_id, n_alpha, confidence = _read_key_fields(r)
         values = tuple(r.se() for _ in range(n_alpha + 6))
         fap_numbers: tuple[int, ...] = ()
         faps: tuple[int, ...] = ()
@@ -427,12 +446,7 @@ def _encode_v2(
     if frame.key:
         w.u(0b01, 2)
         w.u(int(bool(frame.fap_numbers)), 1)
-        w.u(frame.sequence, 32)
-        w.u(frame.timestamp_us, 56)
-        w.u(frame.period_100us, 16)
-        w.u(int.from_bytes(frame.model_id, "big"), 64)
-        w.u(frame.n_alpha, 4)
-        w.u(frame.confidence, 8)
+        _write_key_fields(w, frame)
         second = frame.second_order or (False,) * n
         for flag in second:
             w.u(int(flag), 1)
@@ -449,21 +463,8 @@ def _encode_v2(
             _write_fap_residuals(w, [q - p for q, p in zip(frame.faps, predicted, strict=True)])
         reconstructed = replace(frame, second_order=second)
         return w.to_bytes(), DecoderState(last=reconstructed, rice=_freeze(_fresh(n)), fap_rice=())
-    if state is None or state.last.version != VERSION_2:
-        raise StreamGapError("predicted frame without a key frame")
+    state = _check_follows(frame, state, VERSION_2)
     last = state.last
-    if frame.sequence != (last.sequence + 1) % (1 << 32):
-        raise StreamGapError(
-            f"sequence gap: expected {(last.sequence + 1) % (1 << 32)}, got {frame.sequence}"
-        )
-    if (
-        frame.model_id != last.model_id
-        or frame.n_alpha != last.n_alpha
-        or frame.fap_numbers != last.fap_numbers
-    ):
-        raise WireFormatError(
-            "value out of range: a predicted frame cannot change model, parameters or FAP set"
-        )
     w.u(0b00, 2)
     w.u(frame.sequence % (1 << SEQ_BITS_P2), SEQ_BITS_P2)
     expected_us = last.timestamp_us + 100 * last.period_100us
@@ -498,16 +499,7 @@ def _decode_v2(
 ) -> tuple[QuantisedFrame, DecoderState]:
     if key:
         has_faps = bool(r.u(1))
-        sequence = r.u(32)
-        timestamp = r.u(56)
-        period = r.u(16)
-        model_id = r.u(64).to_bytes(8, "big")
-        n_alpha = r.u(4)
-        if not 1 <= n_alpha <= MAX_N_ALPHA:
-            raise WireFormatError("value out of range: parameter count")
-        if period == 0:
-            raise WireFormatError("value out of range: period")
-        confidence = r.u(8)
+        sequence, timestamp, period, model_id, n_alpha, confidence = _read_key_fields(r)
         n = n_alpha + 6
         second = tuple(bool(r.u(1)) for _ in range(n))
         values = tuple(r.se() for _ in range(n))
