@@ -82,20 +82,13 @@ def product_tracks(corpus: EnrolmentCorpus, data_dir: Path) -> tuple[SpeakerMode
     """The product tracker's parameters (the enrolment build as the service runs it, with the
     gate's thresholds relaxed for the beaded paper speaker, and ``encoder.process.build_tracker``):
     cached under the data folder."""
+    from speakers import PERMISSIVE
+
     from encoder.process import build_tracker
     from service.modelling.speaker import build_speaker_model
 
-    thresholds = {
-        "min_variance_explained": 0.0,
-        "max_held_out_rms_cm": 1e9,
-        "max_appearance_fit_rms_cm": 1e9,
-        "max_alignment_offset_px": 1e9,
-        "max_misaligned_images": 1.0,
-        "min_sharpness": 0.0,
-        "max_label_disagreement": 1.0,
-    }
     model, _ = build_speaker_model(
-        corpus, [load_image(p) for p in corpus.visemes.image_paths], thresholds=thresholds
+        corpus, [load_image(p) for p in corpus.visemes.image_paths], thresholds=PERMISSIVE
     )
     cache = data_dir / corpus.speaker_id / "tracks" / f"product_{model.version_id[:16]}.npz"
     if cache.exists():
