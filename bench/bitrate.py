@@ -377,6 +377,7 @@ def rate_distortion(model: SpeakerModel, params: np.ndarray) -> dict[str, list[d
 
 def plot_rate_distortion(curves: dict[str, dict[str, list[dict[str, float]]]], path: Path) -> None:
     import matplotlib
+    import matplotlib.ticker
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -397,9 +398,12 @@ def plot_rate_distortion(curves: dict[str, dict[str, list[dict[str, float]]]], p
     ax.axhline(1.0, color="grey", lw=0.8)
     ax.text(0.052, ax.get_ylim()[1] * 0.95, "0.005 cm budget", fontsize=7, va="top")
     ax.set_xscale("log")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%.2f"))
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.set_xticks([0.025, 0.05, 0.1, 0.2])
     ax.set_xlabel("quantisation RMS over all model points (mm)")
     ax.set_ylabel("payload (kbit/s, 25 fps, key frame every 1 s)")
-    ax.set_title("Parameter stream: rate against quantisation error (step scales 0.5-4)", fontsize=9)
+    ax.set_title("headmotion: rate against quantisation error (model steps x 0.5 to 4)", fontsize=9)
     ax.legend(fontsize=7)
     ax.grid(True, which="both", lw=0.3)
     fig.tight_layout()
@@ -451,8 +455,8 @@ def main() -> None:
         result[seq.name] = entry
         if seq.name == "headmotion":
             curves = {
-                "tex_lin": rate_distortion(model, tex_tracks[seq.name]),
-                "truth": rate_distortion(model, truth),
+                "product tracker": rate_distortion(model, product[seq.name]),
+                "ground truth": rate_distortion(model, truth),
             }
     result["rate_distortion_headmotion"] = curves
     result["targets"] = {
