@@ -4,15 +4,21 @@
   already there are seen at once). A ``PUT`` adds a speaker, a ``DELETE`` (encoder stopped, killed,
   or silent past the lease) removes its delegate.
 - Models: the speaker's ``info`` queryable names its model version; the model comes from the
-  local cache (by version id) or from the service over zenoh, and is verified.
+  local cache (by version id) or from the service over zenoh, and is verified. Nothing of a
+  join blocks :meth:`Meeting.pump`: the ``info`` query is asynchronous (its replies and its end
+  arrive through a callback that only enqueues, so a slow, silent or flooding queryable holds no
+  thread), and a model the cache lacks is fetched by one of :data:`JOIN_WORKERS` worker threads
+  with bounded retries (at most :data:`MAX_PENDING_FETCHES` waiting). A speaker whose join
+  failed is tried again every 2 s while present.
 - Frames: each speaker's ``params`` subscriber appends into a bounded ring (``deque(maxlen)``):
   a decoder that falls behind drops the oldest frames, never queues without bound. Decoding
   happens on the caller's thread (:meth:`Meeting.pump`); a gap or a late join makes the stream
   decoder wait for a key frame, which is requested from the speaker's ``keyframe`` queryable
   (at most every 0.2 s per speaker).
 
-Zenoh callbacks only append to rings and queues; all model fetching and rendering happen in the
-caller's loop.
+Zenoh callbacks only append to rings and queues; model fetching happens on the join workers,
+decoding and the ``on_join`` callback (which builds a renderer) in the caller's loop. Malformed
+frames are counted per speaker and logged at most every :data:`MALFORMED_LOG_INTERVAL_S`.
 """
 
 from __future__ import annotations
@@ -38,6 +44,12 @@ __all__ = ["Meeting", "RemoteSpeaker", "received_now_us"]
 
 log = logging.getLogger("facecodec.decoder.meeting")
 KEYFRAME_REQUEST_INTERVAL_S = 0.2
+#: Threads that fetch models missing from the cache beside the render loop.
+JOIN_WORKERS = 2
+#: Model fetches waiting for a worker; a join beyond that is retried later.
+MAX_PENDING_FETCHES = 16
+RETRY_AFTER_S = 2.0
+MALFORMED_LOG_INTERVAL_S = 5.0
 
 
 def received_now_us() -> int:
@@ -62,6 +74,8 @@ class RemoteSpeaker:
     malformed: int = 0
     last_keyframe_request: float = 0.0
     received: int = 0
+    malformed_logged_at: float = 0.0
+    malformed_unlogged: int = 0
 
 
 class Meeting:
@@ -104,6 +118,17 @@ class Meeting:
         self._on_join, self._on_leave = on_join, on_leave
         self._watch: Any = None
         self._failed: dict[str, float] = {}
+        self._present: set[str] = set()
+        #: Joins under way: name -> "query" (info asked) or "fetch" (model asked of a worker).
+        self._joining: dict[str, str] = {}
+        self._jobs: queue.Queue[tuple[str, str, str]] = queue.Queue(maxsize=MAX_PENDING_FETCHES)
+        #: What queries and workers report: (event, name, payload) with event "info" (a reply's
+        #: JSON), "ended" (the info query is over), "model" (a SpeakerModel) or "failed" (why).
+        self._done: queue.SimpleQueue[tuple[str, str, Any]] = queue.SimpleQueue()
+        self._closing = threading.Event()
+        self._workers: list[threading.Thread] = []
+        #: Joins that found the queue full (tried again later).
+        self.joins_deferred = 0
 
     def start(self) -> None:
         import zenoh
@@ -116,56 +141,118 @@ class Meeting:
             kind = "join" if sample.kind == zenoh.SampleKind.PUT else "leave"
             self._events.put((kind, name))
 
+        for i in range(JOIN_WORKERS):
+            worker = threading.Thread(target=self._join_worker, name=f"meeting-join-{i}", daemon=True)
+            worker.start()
+            self._workers.append(worker)
         self._watch = self.session.liveliness().declare_subscriber(
             self.keys.all_presence, on_presence, history=True
         )
 
     def close(self) -> None:
+        self._closing.set()
         for name in list(self.speakers):
             self._remove(name)
         if self._watch is not None:
             self._watch.undeclare()
             self._watch = None
+        # A worker inside a query returns by its timeout; it is a daemon either way.
+        for worker in self._workers:
+            worker.join(timeout=0.5)
+        self._workers.clear()
+
+    def _join_worker(self) -> None:
+        """Fetch models the cache lacks, one at a time (bounded by the fetch's timeout and retries)."""
+        while not self._closing.is_set():
+            try:
+                name, tenant, version = self._jobs.get(timeout=0.2)
+            except queue.Empty:
+                continue
+            try:
+                model = fetch_model(
+                    self.session,
+                    tenant=tenant,
+                    speaker=name,
+                    version=version,
+                    timeout_s=self.model_timeout_s,
+                    attempts=3,
+                )
+                self.cache.put(model)
+            except (ModelUnavailableError, ValueError, OSError) as exc:
+                self._done.put(("failed", name, str(exc)))
+            except Exception as exc:  # a worker never dies: the speaker is retried
+                log.exception("model fetch for %s failed", name)
+                self._done.put(("failed", name, f"unexpected error: {exc}"))
+            else:
+                self._done.put(("model", name, model))
 
     # -- presence -----------------------------------------------------------------------------
-    def _model_for(self, name: str) -> SpeakerModel:
-        replies = list(self.session.get(self.keys.info(name), timeout=self.model_timeout_s))
-        info = None
-        for reply in replies:
-            if reply.ok is not None:
-                try:
-                    info = json.loads(reply.ok.payload.to_string())
-                except (ValueError, UnicodeDecodeError):
-                    continue
+    def _schedule(self, name: str) -> None:
+        """Ask for ``name``'s info without waiting: replies come back through ``_done``."""
+        import zenoh
+
+        if name in self.speakers or name in self._joining:
+            return
+        self._joining[name] = "query"
+
+        def on_reply(reply: Any) -> None:
+            if reply.ok is None:
+                return
+            try:
+                self._done.put(("info", name, json.loads(reply.ok.payload.to_string())))
+            except (ValueError, UnicodeDecodeError):
+                return
+
+        self.session.get(
+            self.keys.info(name),
+            # indirect=False: run on zenoh's own thread (the callbacks only enqueue), not on a
+            # Python thread of each query's own, so that a crowd of tokens costs no threads.
+            handler=zenoh.handlers.Callback(
+                on_reply, drop=lambda: self._done.put(("ended", name, None)), indirect=False
+            ),
+            timeout=self.model_timeout_s,
+        )
+
+    def _joined_with(self, name: str, model: SpeakerModel) -> bool:
+        """Add ``name`` with ``model``; ``False`` (the reason logged) when it cannot be shown."""
+        try:
+            decoder = StreamDecoder(steps=quantisation_steps(model), fap_predictor=model_fap_predictor(model))
+        except ValueError as exc:
+            self._fail(name, str(exc))
+            return False
+        del self._joining[name]
+        self._add(name, model, decoder)
+        return True
+
+    def _fail(self, name: str, problem: str) -> None:
+        self._joining.pop(name, None)
+        log.warning("cannot show %s: %s", name, problem)
+        self._failed[name] = time.monotonic()
+
+    def _on_info(self, name: str, info: Any) -> bool:
+        """The first valid info reply of a join: a cached model joins at once (``True``), a
+        missing one goes to a worker."""
         if not isinstance(info, dict) or not isinstance(info.get("model_version"), str):
-            raise ModelUnavailableError(f"speaker {name}: no valid info reply")
+            return False
+        tenant = info.get("tenant", self.keys.tenant)
+        if tenant != self.keys.tenant:
+            self._fail(name, "info names another tenant")
+            return False
         version = info["model_version"]
         cached = self.cache.get(version)
         if cached is not None:
-            return cached
-        tenant = info.get("tenant", self.keys.tenant)
-        if tenant != self.keys.tenant:
-            raise ModelUnavailableError(f"speaker {name}: info names another tenant")
-        model = fetch_model(
-            self.session,
-            tenant=tenant,
-            speaker=name,
-            version=version,
-            timeout_s=self.model_timeout_s,
-            attempts=3,
-        )
-        self.cache.put(model)
-        return model
-
-    def _add(self, name: str) -> None:
-        if name in self.speakers:
-            return
+            return self._joined_with(name, cached)
         try:
-            model = self._model_for(name)
-            decoder = StreamDecoder(steps=quantisation_steps(model), fap_predictor=model_fap_predictor(model))
-        except (ModelUnavailableError, ValueError) as exc:
-            log.warning("cannot show %s: %s", name, exc)
-            self._failed[name] = time.monotonic()
+            self._jobs.put_nowait((name, tenant, version))
+        except queue.Full:
+            self.joins_deferred += 1
+            self._fail(name, "too many models being fetched; trying again")
+            return False
+        self._joining[name] = "fetch"
+        return False
+
+    def _add(self, name: str, model: SpeakerModel, decoder: StreamDecoder) -> None:
+        if name in self.speakers:
             return
         spk = RemoteSpeaker(
             name=name,
@@ -212,26 +299,47 @@ class Meeting:
         Returns, per speaker, the decoded frames with their arrival times (microseconds).
         """
         self.arrived.clear()  # frames arriving from here on wake the next wait
-        # Speakers whose model could not be had are tried again every 2 s while present.
-        now = time.monotonic()
-        for name, failed_at in list(self._failed.items()):
-            if now - failed_at > 2.0:
-                del self._failed[name]
-                self._events.put(("join", name))
-        # At most one join per call: a join fetches a model and builds a renderer (a few hundred
-        # ms), and the other speakers' rings must be drained in between or they overflow.
         while True:
             try:
                 kind, name = self._events.get_nowait()
             except queue.Empty:
                 break
             if kind == "join":
-                self._add(name)
-                if name in self.speakers:
-                    break
+                self._present.add(name)
+                self._schedule(name)
             else:
+                self._present.discard(name)
                 self._failed.pop(name, None)
                 self._remove(name)
+        # Speakers whose model could not be had are tried again every 2 s while present.
+        now = time.monotonic()
+        for name, failed_at in list(self._failed.items()):
+            if now - failed_at > RETRY_AFTER_S:
+                del self._failed[name]
+                if name in self._present:
+                    self._schedule(name)
+        # What the joins under way report; at most one speaker added per call: its on_join builds
+        # a renderer, and the other speakers' rings must be drained in between.
+        added = False
+        while not added:
+            try:
+                event, name, payload = self._done.get_nowait()
+            except queue.Empty:
+                break
+            stage = self._joining.get(name)
+            if stage is None:
+                continue  # left, joined or failed already: a late reply
+            if name not in self._present:
+                self._joining.pop(name, None)
+                continue
+            if event == "info" and stage == "query":
+                added = self._on_info(name, payload)
+            elif event == "ended" and stage == "query":
+                self._fail(name, "no valid info reply")
+            elif event == "model" and stage == "fetch":
+                added = self._joined_with(name, payload)
+            elif event == "failed" and stage == "fetch":
+                self._fail(name, str(payload))
         out: dict[str, list[tuple[ParameterFrame, int]]] = {}
         for spk in list(self.speakers.values()):
             frames: list[tuple[ParameterFrame, int]] = []
@@ -243,7 +351,16 @@ class Meeting:
                     frame = spk.decoder.decode(data)
                 except WireFormatError as exc:
                     spk.malformed += 1
-                    log.warning("%s: malformed frame (%s)", spk.name, exc)
+                    spk.malformed_unlogged += 1
+                    seen = time.monotonic()
+                    if seen - spk.malformed_logged_at >= MALFORMED_LOG_INTERVAL_S:
+                        log.warning(
+                            "%s: %d malformed frame(s) rejected, the last: %s",
+                            spk.name,
+                            spk.malformed_unlogged,
+                            exc,
+                        )
+                        spk.malformed_logged_at, spk.malformed_unlogged = seen, 0
                     continue
                 if frame is None:
                     self.request_key_frame(spk)

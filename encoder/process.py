@@ -41,11 +41,42 @@ from proto.keys import RoomKeys
 from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.stream import StreamEncoder
 
-__all__ = ["EncoderOptions", "EncoderStats", "build_tracker", "run_encoder"]
+__all__ = ["EncoderOptions", "EncoderStats", "KeyFrameRequests", "build_tracker", "run_encoder"]
 
 log = logging.getLogger("facecodec.encoder")
 PARAMS_ENCODING = "application/vnd.facecodec.params"
 FAP_ENCODING = "text/x-mpeg4-fap"
+
+#: Shortest time between two key frames made on request (queries on ``…/keyframe``).
+KEY_FRAME_REQUEST_MIN_S = 0.25
+
+
+class KeyFrameRequests:
+    """Key-frame requests from receivers (late joiners, lost frames), granted at most every
+    ``min_interval_s`` whoever asks and however often: a flood of requests would otherwise make
+    every frame a key frame. A request that must wait is kept, so a late joiner still gets its key
+    frame. :meth:`ask` is called from zenoh's thread, :meth:`grant` from the encoding loop."""
+
+    def __init__(self, *, min_interval_s: float = KEY_FRAME_REQUEST_MIN_S) -> None:
+        self.min_interval_s = min_interval_s
+        self._wanted = threading.Event()
+        self._granted_at = -float("inf")
+        #: Requests received and key frames granted for them.
+        self.asked = 0
+        self.granted = 0
+
+    def ask(self) -> None:
+        self.asked += 1
+        self._wanted.set()
+
+    def grant(self, now: float) -> bool:
+        """Whether the frame encoded at ``now`` (monotonic seconds) is to be a key frame."""
+        if not self._wanted.is_set() or now - self._granted_at < self.min_interval_s:
+            return False
+        self._wanted.clear()
+        self._granted_at = now
+        self.granted += 1
+        return True
 
 
 #: The appearance slots the encoder tracks with (``--appearance``): the ones the service builds,
@@ -166,7 +197,7 @@ def run_encoder(
         version=options.wire_version,
         fap_predictor=model_fap_predictor(model) if fap_numbers else None,
     )
-    key_wanted = threading.Event()
+    key_requests = KeyFrameRequests()
     stats = EncoderStats()
     info = json.dumps(
         {
@@ -184,7 +215,7 @@ def run_encoder(
 
     def on_keyframe(query: Any) -> None:
         with query:
-            key_wanted.set()
+            key_requests.ask()
             query.reply(keys.keyframe(speaker), b"ok")
 
     def on_info(query: Any) -> None:
@@ -229,8 +260,7 @@ def run_encoder(
             # proto/SPEC.md): never as if it were tracked.
             p = result.published
             confidence = 0.0 if result.lost else max(result.confidence, 1.0 / 255.0)
-            if key_wanted.is_set():
-                key_wanted.clear()
+            if key_requests.grant(time.monotonic()):
                 stats.key_frames_requested += 1
                 stream.request_key_frame()
             faps = (

@@ -1,0 +1,148 @@
+"""Joins run beside the decoder's loop (issue 15, item 3): a speaker whose ``info`` queryable
+hangs, or a crowd of presence tokens, never holds up :meth:`Meeting.pump` and the speakers that
+are really there. Two zenoh sessions on loopback, one playing the speakers."""
+
+import json
+import threading
+import time
+
+import pytest
+
+from decoder.meeting import Meeting
+from decoder.models import ModelCache
+from decoder.transport import free_loopback_port, zenoh_config
+from proto.keys import RoomKeys
+from proto.parameters import FaceParameters
+from proto.quantisation import quantisation_steps
+from proto.stream import StreamEncoder
+from tests.factories import random_speaker_model
+
+zenoh = pytest.importorskip("zenoh")
+
+
+@pytest.fixture
+def sessions():
+    port = free_loopback_port()
+    with (
+        zenoh.open(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as decoder_side,
+        zenoh.open(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"])) as speaker_side,
+    ):
+        yield decoder_side, speaker_side
+
+
+def test_a_hanging_info_queryable_and_fake_tokens_do_not_hold_up_a_real_speaker(sessions, tmp_path):
+    decoder_side, speaker_side = sessions
+    keys = RoomKeys("acme", "standup")
+    model = random_speaker_model(5)
+    cache = ModelCache(tmp_path / "cache")
+    cache.put(model)  # no service here: the model is known by its version id
+    release = threading.Event()
+    info = json.dumps({"tenant": "acme", "model_version": model.version_id})
+    declared = []
+
+    def hanging(query):
+        with query:
+            release.wait(20)  # a slow or stuck speaker (or an attacker's token)
+            query.reply(query.key_expr, info)
+
+    def answering(query):
+        with query:
+            query.reply(query.key_expr, info)
+
+    key_frame_wanted = threading.Event()
+
+    def on_keyframe(query):
+        with query:
+            key_frame_wanted.set()
+            query.reply(query.key_expr, b"ok")
+
+    for name in ("slow", "fake-1", "fake-2", "fake-3"):
+        declared.append(speaker_side.declare_queryable(keys.info(name), hanging))
+        declared.append(speaker_side.liveliness().declare_token(keys.presence(name)))
+    declared.append(speaker_side.declare_queryable(keys.info("real"), answering))
+    declared.append(speaker_side.declare_queryable(keys.keyframe("real"), on_keyframe))
+    publisher = speaker_side.declare_publisher(keys.params("real"))
+    declared.append(publisher)
+    declared.append(speaker_side.liveliness().declare_token(keys.presence("real")))
+    stream = StreamEncoder(
+        model_id=bytes.fromhex(model.version_id)[:8], steps=quantisation_steps(model), fps=25
+    )
+    p = FaceParameters(alpha=[0.0] * model.n_params, translation=[0.0, 0.0, 30.0], rotation=[0.0, 0.0, 0.0])
+
+    meeting = Meeting(decoder_side, keys, cache=cache, model_timeout_s=15.0)
+    meeting.start()
+    longest_pump_s, decoded = 0.0, 0
+    try:
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and decoded < 10:
+            if key_frame_wanted.is_set():
+                key_frame_wanted.clear()
+                stream.request_key_frame()
+            publisher.put(stream.encode(p, timestamp_us=time.time_ns() // 1000))
+            t0 = time.monotonic()
+            updates = meeting.pump()
+            longest_pump_s = max(longest_pump_s, time.monotonic() - t0)
+            decoded += len(updates.get("real", []))
+            time.sleep(0.04)
+        assert not release.is_set()  # the four hanging queries are still pending ...
+        assert set(meeting.speakers) == {"real"} and decoded >= 10  # ... and the real speaker plays
+        assert longest_pump_s < 2.0  # the loop was never held (a join used to wait 15 s here)
+        # Once the slow speaker answers, it joins too (the fakes have the same answer).
+        release.set()
+        deadline = time.monotonic() + 15
+        while "slow" not in meeting.speakers and time.monotonic() < deadline:
+            meeting.pump()
+            time.sleep(0.05)
+        assert "slow" in meeting.speakers
+    finally:
+        release.set()
+        meeting.close()
+        for thing in reversed(declared):
+            thing.undeclare()
+
+
+def test_malformed_frames_are_counted_and_logged_at_a_bounded_rate(sessions, tmp_path, caplog):
+    decoder_side, speaker_side = sessions
+    keys = RoomKeys("acme", "standup")
+    model = random_speaker_model(6)
+    cache = ModelCache(tmp_path / "cache")
+    cache.put(model)
+    info = json.dumps({"tenant": "acme", "model_version": model.version_id})
+
+    def answering(query):
+        with query:
+            query.reply(query.key_expr, info)
+
+    declared = [
+        speaker_side.declare_queryable(keys.info("noisy"), answering),
+        speaker_side.liveliness().declare_token(keys.presence("noisy")),
+    ]
+    publisher = speaker_side.declare_publisher(keys.params("noisy"))
+    declared.append(publisher)
+    meeting = Meeting(decoder_side, keys, cache=cache)
+    meeting.start()
+    try:
+        deadline = time.monotonic() + 10
+        while "noisy" not in meeting.speakers and time.monotonic() < deadline:
+            meeting.pump()
+            time.sleep(0.02)
+        assert "noisy" in meeting.speakers
+        with caplog.at_level("WARNING", logger="facecodec.decoder.meeting"):
+            spk = meeting.speakers["noisy"]
+            for i in range(200):
+                publisher.put(b"\xa5garbage")
+                if i % 8 == 7:  # drained often enough for the bounded ring
+                    time.sleep(0.02)
+                    meeting.pump()
+            deadline = time.monotonic() + 10
+            while spk.malformed + spk.frames_dropped_by_ring < 200 and time.monotonic() < deadline:
+                meeting.pump()
+                time.sleep(0.01)
+        assert spk.malformed + spk.frames_dropped_by_ring == 200 and spk.malformed >= 100
+        warnings = [r for r in caplog.records if "malformed" in r.getMessage()]
+        assert 1 <= len(warnings) <= 3, [r.getMessage() for r in warnings]
+        assert "bad magic 0xa5" in warnings[0].getMessage()
+    finally:
+        meeting.close()
+        for thing in reversed(declared):
+            thing.undeclare()
