@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DATA   ?= data
 # Modules that form the pure numeric core: checked with mypy --strict.
-PURE   := proto decoder/geometry.py decoder/texture.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
+PURE   := proto decoder/access.py decoder/geometry.py decoder/texture.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
           encoder/appearance encoder/tracking service/modelling
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1

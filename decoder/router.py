@@ -5,6 +5,11 @@ routes between them and adds timestamps; it loads no plugins. To use the Rust ``
 (``cargo install zenohd --locked``; about 6.5 min to build on 2 cores), run
 ``zenohd --no-multicast-scouting -l tcp/127.0.0.1:7447``: the clients do not change. SIGINT or
 SIGTERM closes it (exit 0).
+
+Secured (issue 15): ``--users FILE`` (``user:password`` lines) makes every client authenticate,
+and ``--tenant T`` (repeatable) loads the access control of :mod:`decoder.access` for those
+tenants (deny by default; the admin space closed). ``deploy/zenoh/router-secure.json5`` is the
+same as a zenoh config file, for ``zenohd -c``.
 """
 
 from __future__ import annotations
@@ -23,14 +28,26 @@ def main(argv: list[str] | None = None) -> int:
         "--listen", action="append", default=[], help="endpoint (repeatable; default tcp/127.0.0.1:7447)"
     )
     p.add_argument("--connect", action="append", default=[], help="other routers to connect to")
+    p.add_argument("--users", help="user:password file: every client must authenticate")
+    p.add_argument("--tenant", action="append", default=[], help="enforce access control for this tenant")
     args = p.parse_args(argv)
+    extra: dict[str, object] = {}
+    if args.users:
+        extra["transport/auth/usrpwd/dictionary_file"] = args.users
+    if args.tenant:
+        from decoder.access import access_control
+
+        try:
+            extra["access_control"] = access_control(args.tenant)
+        except ValueError as exc:
+            p.error(str(exc))
     listen = args.listen or ["tcp/127.0.0.1:7447"]
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     import zenoh
 
-    with zenoh.open(zenoh_config(mode="router", listen=listen, connect=args.connect)):
+    with zenoh.open(zenoh_config(mode="router", listen=listen, connect=args.connect, extra=extra)):
         print(f"facecodec-router: routing on {', '.join(listen)}", file=sys.stderr, flush=True)
         stop.wait()
     print("facecodec-router: stopped", file=sys.stderr, flush=True)

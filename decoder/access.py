@@ -1,0 +1,205 @@
+"""Access control at the zenoh router (issue 15, item 1): who may do what on which keys.
+
+:func:`access_control` builds the ``access_control`` block of a router's config for a list of
+tenants, secure by default (``default_permission: "deny"``). The router enforces it on every
+client link (``../shared/reference/zenoh-notes.md`` section 2; a peer mesh cannot be enforced, so
+encoders, decoders and the service are clients of trusted routers). Roles and what each may do,
+per tenant ``T`` (keys of :mod:`proto.keys`):
+
+=========  ===================================================================================
+encoder    publish ``…/rooms/*/*/params`` and ``fap``, hold the ``presence`` token, answer its
+           ``info`` and ``keyframe`` queries; query ``facecodec/T/models/**`` (its own model)
+decoder    subscribe to and query ``facecodec/T/rooms/**`` (frames, presence, info, key frames),
+           query ``facecodec/T/models/**``; it publishes nothing and answers nothing
+service    answer ``facecodec/*/models/**`` (it serves every tenant), hold its liveliness token
+           under ``facecodec/_service/*``
+=========  ===================================================================================
+
+Nothing else is allowed, so a client of tenant A can neither read, list nor query tenant B, a
+decoder cannot forge frames or answer model queries, and the router's admin space (``@/**``) is
+closed to every client. A client is identified by its user name (``transport/auth/usrpwd``:
+``encoder-T``, ``decoder-T``, ``service``) or by its certificate's common name with mTLS
+(``encoder.T``, ``decoder.T``, ``service``). Per-speaker authenticity (one encoder of T cannot
+pose as another speaker of T) is the end-to-end protection's job, not the router's, so enrolling
+a speaker needs no router change; a new tenant does (zenoh reads its ACL at start:
+``docs/meeting.md``).
+
+Pure: returns JSON-ready dicts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from proto.keys import ROOT, check_name
+
+__all__ = ["ROLES", "access_control", "router_config", "subject_names"]
+
+ROLES = ("encoder", "decoder", "service")
+
+
+def subject_names(role: str, tenant: str | None = None) -> tuple[str, str]:
+    """``(user name, certificate common name)`` of a client of ``role`` (of ``tenant``)."""
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+    if role == "service":
+        return "service", "service"
+    if tenant is None:
+        raise ValueError(f"a {role} belongs to a tenant")
+    check_name(tenant, what="tenant")
+    return f"{role}-{tenant}", f"{role}.{tenant}"
+
+
+def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[str]) -> dict[str, Any]:
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": list(messages),
+        "key_exprs": list(key_exprs),
+    }
+
+
+def _subjects(subject_id: str, role: str, tenant: str | None) -> list[dict[str, Any]]:
+    user, common_name = subject_names(role, tenant)
+    return [
+        {"id": f"{subject_id}-user", "usernames": [user]},
+        {"id": f"{subject_id}-cert", "cert_common_names": [common_name]},
+    ]
+
+
+def access_control(tenants: Sequence[str]) -> dict[str, Any]:
+    """The router's ``access_control`` block for ``tenants`` (module docstring).
+
+    Raises
+    ------
+    ValueError
+        A tenant that is not a valid name, or none at all.
+    """
+    if not tenants:
+        raise ValueError("access control needs at least one tenant")
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    for tenant in sorted(set(tenants)):
+        check_name(tenant, what="tenant")
+        speaker = f"{ROOT}/{tenant}/rooms/*/*"
+        models = f"{ROOT}/{tenant}/models/**"
+        rooms = f"{ROOT}/{tenant}/rooms/**"
+        encoder, decoder = f"encoder-{tenant}", f"decoder-{tenant}"
+        rules += [
+            _rule(
+                f"{encoder}-in",
+                "ingress",
+                ["put", "delete", "liveliness_token", "declare_queryable", "reply"],
+                [
+                    f"{speaker}/params",
+                    f"{speaker}/fap",
+                    f"{speaker}/presence",
+                    f"{speaker}/info",
+                    f"{speaker}/keyframe",
+                ],
+            ),
+            _rule(f"{encoder}-query", "ingress", ["query"], [models]),
+            _rule(
+                f"{encoder}-out",
+                "egress",
+                ["query", "reply"],
+                [f"{speaker}/info", f"{speaker}/keyframe", models],
+            ),
+            _rule(
+                f"{decoder}-in",
+                "ingress",
+                ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query", "query"],
+                [rooms, models],
+            ),
+            _rule(
+                f"{decoder}-out", "egress", ["put", "delete", "liveliness_token", "reply"], [rooms, models]
+            ),
+        ]
+        subjects += _subjects(encoder, "encoder", tenant) + _subjects(decoder, "decoder", tenant)
+        policies += [
+            {
+                "rules": [f"{encoder}-in", f"{encoder}-query", f"{encoder}-out"],
+                "subjects": [f"{encoder}-user", f"{encoder}-cert"],
+            },
+            {
+                "rules": [f"{decoder}-in", f"{decoder}-out"],
+                "subjects": [f"{decoder}-user", f"{decoder}-cert"],
+            },
+        ]
+    rules += [
+        _rule(
+            "service-in",
+            "ingress",
+            ["declare_queryable", "reply", "liveliness_token"],
+            [f"{ROOT}/*/models/**", f"{ROOT}/_service/*"],
+        ),
+        _rule("service-out", "egress", ["query"], [f"{ROOT}/*/models/**"]),
+    ]
+    subjects += _subjects("service", "service", None)
+    policies.append({"rules": ["service-in", "service-out"], "subjects": ["service-user", "service-cert"]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+def router_config(
+    tenants: Sequence[str],
+    *,
+    listen: Sequence[str] = ("tls/0.0.0.0:7447",),
+    certificate: str = "/etc/facecodec/certs/router.pem",
+    private_key: str = "/etc/facecodec/certs/router.pk8.key",
+    ca: str = "/etc/facecodec/certs/ca.pem",
+    users: str = "/etc/facecodec/zenoh-users.txt",
+) -> dict[str, Any]:
+    """A whole router config (zenohd ``-c`` or ``zenoh.Config.from_file``): TLS on ``listen``,
+    every client authenticated by user name and password (and, when it presents one, its
+    certificate is checked against ``ca``), the access control of ``tenants``, no scouting."""
+    return {
+        "mode": "router",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": []},
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
+        "transport": {
+            "link": {
+                "tls": {
+                    "listen_certificate": certificate,
+                    "listen_private_key": private_key,
+                    "root_ca_certificate": ca,
+                }
+            },
+            "auth": {"usrpwd": {"dictionary_file": users}},
+        },
+        "access_control": access_control(tenants),
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m decoder.access --tenant T ...``: print :func:`router_config` as JSON5."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m decoder.access", description=main.__doc__)
+    p.add_argument("--tenant", action="append", required=True, help="a tenant the router serves (repeatable)")
+    args = p.parse_args(argv)
+    try:
+        config = router_config(args.tenant)
+    except ValueError as exc:
+        p.error(str(exc))
+    header = (
+        "// Generated by `python -m decoder.access"
+        + "".join(f" --tenant {t}" for t in args.tenant)
+        + "` (decoder/access.py); a test keeps it equal.\n"
+    )
+    print(header + json.dumps(config, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,181 @@
+"""Access control at a real router on loopback (issue 15, items 1 and 6): authentication by user
+name and password, each tenant confined to its keys, each role to its actions, the admin space
+closed. A Python router process of our own holds the ACL of ``decoder.access``."""
+
+import json
+import time
+from pathlib import Path
+
+import pytest
+
+from decoder.access import access_control, subject_names
+from decoder.transport import free_loopback_port, zenoh_config
+
+zenoh = pytest.importorskip("zenoh")
+
+PASSWORDS = {
+    "encoder-acme": "e-acme",
+    "decoder-acme": "d-acme",
+    "encoder-globex": "e-globex",
+    "decoder-globex": "d-globex",
+    "service": "svc",
+}
+PARAMS = "facecodec/acme/rooms/standup/alice/params"
+INFO = "facecodec/acme/rooms/standup/alice/info"
+PRESENCE = "facecodec/acme/rooms/standup/alice/presence"
+MODEL = "facecodec/acme/models/alice/current"
+
+
+@pytest.fixture
+def router(tmp_path):
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{user}:{password}\n" for user, password in PASSWORDS.items()))
+    port = free_loopback_port()
+    extra = {
+        "transport/auth/usrpwd/dictionary_file": str(users),
+        "access_control": access_control(["acme", "globex"]),
+    }
+    with zenoh.open(zenoh_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"], extra=extra)) as session:
+        yield port, session
+
+
+def client(port, user, password=None):
+    extra = {}
+    if user is not None:
+        extra = {
+            "transport/auth/usrpwd/user": user,
+            "transport/auth/usrpwd/password": password or PASSWORDS[user],
+        }
+    return zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], extra=extra))
+
+
+def received(session, key):
+    got = []
+    subscriber = session.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
+    return got, subscriber
+
+
+def test_subject_names_per_role_and_tenant():
+    assert subject_names("encoder", "acme") == ("encoder-acme", "encoder.acme")
+    assert subject_names("service") == ("service", "service")
+    with pytest.raises(ValueError, match="belongs to a tenant"):
+        subject_names("decoder")
+    with pytest.raises(ValueError, match="tenant 'a/b'"):
+        access_control(["a/b"])
+
+
+def test_unauthenticated_and_wrong_password_clients_are_refused(router):
+    port, _ = router
+    for user, password in ((None, None), ("decoder-acme", "wrong"), ("nobody", "x")):
+        with pytest.raises(zenoh.ZError):
+            client(port, user, password)
+
+
+def test_tenants_and_roles_are_confined(router):
+    port, _ = router
+    with (
+        client(port, "encoder-acme") as encoder,
+        client(port, "decoder-acme") as decoder,
+        client(port, "decoder-globex") as other_tenant,
+        client(port, "decoder-acme") as forger,
+        client(port, "service") as service,
+    ):
+        mine, sub_mine = received(decoder, PARAMS)
+        theirs, sub_theirs = received(other_tenant, PARAMS)
+        token = encoder.liveliness().declare_token(PRESENCE)
+        info = encoder.declare_queryable(
+            INFO, lambda q: (q.reply(q.key_expr, json.dumps({"v": 1})), q.drop())
+        )
+        models = service.declare_queryable(
+            "facecodec/*/models/*/*", lambda q: (q.reply(q.key_expr, b"real model"), q.drop())
+        )
+        # A decoder that answers model queries (a substituted face) and one of another tenant.
+        fake = forger.declare_queryable(MODEL, lambda q: (q.reply(q.key_expr, b"fake model"), q.drop()))
+        time.sleep(0.5)
+        encoder.put(PARAMS, b"real frame")
+        forger.put(PARAMS, b"forged frame")  # a decoder publishing: dropped at the router
+        other_tenant.put(PARAMS, b"cross-tenant frame")
+        deadline = time.monotonic() + 5
+        while not mine and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        assert mine == [b"real frame"]
+        assert theirs == [b"cross-tenant frame"]  # only its own put, delivered inside its session
+
+        def answers(session, key):
+            return [r.ok.payload.to_bytes() for r in session.get(key, timeout=2.0) if r.ok is not None]
+
+        assert answers(decoder, INFO) == [b'{"v": 1}']
+        assert answers(decoder, MODEL) == [b"real model"]  # the decoder's fake reply never arrives
+        assert answers(other_tenant, INFO) == [] and answers(other_tenant, MODEL) == []
+
+        def present(session):
+            key = "facecodec/acme/rooms/standup/*/presence"
+            return [
+                str(r.ok.key_expr) for r in session.liveliness().get(key, timeout=2.0) if r.ok is not None
+            ]
+
+        assert present(decoder) == [PRESENCE]
+        assert present(other_tenant) == []  # tenant B cannot list tenant A's speakers
+        # The router's admin space (sessions, client addresses) is closed: only the client's own
+        # session answers it.
+        own = str(decoder.info.zid())
+        admin = [str(r.ok.key_expr) for r in decoder.get("@/**", timeout=2.0) if r.ok is not None]
+        assert all(key.startswith(f"@/{own}/") for key in admin), admin
+        for thing in (sub_mine, sub_theirs, token, info, models, fake):
+            thing.undeclare()
+
+
+DEPLOY = Path(__file__).parents[2] / "deploy"
+
+
+def test_the_deployed_router_config_is_the_generated_one_and_zenoh_loads_it():
+    import subprocess
+    import sys
+
+    path = DEPLOY / "zenoh" / "router-secure.json5"
+    text = path.read_text()
+    command = text.splitlines()[0].split("`")[1].split()  # python -m decoder.access --tenant ...
+    regenerated = subprocess.run(
+        [sys.executable, *command[1:]], capture_output=True, text=True, check=True, cwd=DEPLOY.parent
+    ).stdout
+    assert regenerated == text, "deploy/zenoh/router-secure.json5 is stale: regenerate it"
+    config = zenoh.Config.from_file(str(path))
+    assert json.loads(config.get_json("access_control/default_permission")) == "deny"
+
+
+def test_tls_with_the_test_ca_script_and_passwords(tmp_path):
+    """deploy/make-test-ca.sh, then a router with router_config(): a client that trusts the CA
+    and knows its password connects; one without the CA, or without a password, is refused."""
+    import shutil
+    import subprocess
+
+    from decoder.access import router_config
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    certs = tmp_path / "certs"
+    subprocess.run(["bash", str(DEPLOY / "make-test-ca.sh"), str(certs)], check=True, capture_output=True)
+    users = tmp_path / "users.txt"
+    users.write_text("decoder-acme:d-acme\n")
+    port = free_loopback_port()
+    config = router_config(
+        ["acme"],
+        listen=[f"tls/127.0.0.1:{port}"],
+        certificate=str(certs / "router.pem"),
+        private_key=str(certs / "router.pk8.key"),
+        ca=str(certs / "ca.pem"),
+        users=str(users),
+    )
+    with zenoh.open(zenoh.Config.from_json5(json.dumps(config))):
+        ca = {"transport/link/tls/root_ca_certificate": str(certs / "ca.pem")}
+        login = {"transport/auth/usrpwd/user": "decoder-acme", "transport/auth/usrpwd/password": "d-acme"}
+
+        def connect(extra):
+            return zenoh.open(zenoh_config(mode="client", connect=[f"tls/localhost:{port}"], extra=extra))
+
+        with connect({**ca, **login}) as session:
+            assert session.info.routers_zid()
+        for extra in (login, ca):  # no CA to check the router, or no password
+            with pytest.raises(zenoh.ZError):
+                connect(extra)
