@@ -1,9 +1,10 @@
 """Model distribution over zenoh: a queryable answering model keys with artifact bytes, and a
 liveliness token while the service is up (key expressions: :mod:`proto.keys`).
 
-The zenoh side trusts its network: anyone who can reach the session may fetch any tenant's
-models. Confining a tenant to ``facecodec/<tenant>/**`` is the router's access control, configured
-in the deployment (see README).
+Confining a tenant to ``facecodec/<tenant>/**`` is the router's access control
+(:mod:`decoder.access`, ``docs/meeting.md``). Whatever is missing (tenant, speaker or version)
+gets the one reply :data:`NO_SUCH_MODEL`, so that error replies do not tell which speaker names
+exist.
 """
 
 from __future__ import annotations
@@ -16,9 +17,11 @@ from service.metrics import Metrics
 from service.settings import ZenohSettings
 from service.store import NotFoundError, Store
 
-__all__ = ["MODEL_ENCODING", "ModelDistributor"]
+__all__ = ["MODEL_ENCODING", "NO_SUCH_MODEL", "ModelDistributor"]
 
 MODEL_ENCODING = "application/vnd.facecodec.model+zip"
+#: The error reply to a model key that names no stored model, whatever part of it is unknown.
+NO_SUCH_MODEL = "no model at this key"
 log = logging.getLogger("facecodec.service.zenoh")
 
 
@@ -78,9 +81,9 @@ class ModelDistributor:
                 return
             try:
                 record, data = self.store.read_model(tenant, speaker, version)
-            except NotFoundError as exc:
+            except NotFoundError:
                 self._count("not_found")
-                query.reply_err(str(exc))
+                query.reply_err(NO_SUCH_MODEL)
                 return
             except Exception:
                 log.exception("zenoh model query %s failed", key)

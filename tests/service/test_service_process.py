@@ -125,9 +125,17 @@ def test_service_process_enrols_distributes_over_zenoh_restarts_and_forgets(tmp_
                 assert [r.ok is not None for r in replies] == [True]
                 assert replies[0].ok.payload.to_bytes() == artifact
                 assert replies[0].ok.attachment.to_bytes().decode() == version
-            missing = list(session.get(model_key("acme", "nobody", "current"), timeout=10.0))
-            assert [r.err is not None for r in missing] == [True]
-            assert "no speaker" in missing[0].err.payload.to_string()
+            # Whatever is unknown, the same reply: no confirmation of which speaker names exist.
+            answers = set()
+            for key in (
+                model_key("acme", "nobody", "current"),
+                model_key("acme", "demo-a", "0" * 64),
+                model_key("globex", "demo-a", "current"),
+            ):
+                missing = list(session.get(key, timeout=10.0))
+                assert [r.err is not None for r in missing] == [True]
+                answers.add(missing[0].err.payload.to_string())
+            assert answers == {"no model at this key"}
         assert service.stop() == 0
 
         # A restart keeps everything.
