@@ -98,6 +98,13 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     import zenoh
 
     keys = RoomKeys(args.tenant, args.room)
+    try:
+        conf = zenoh_config(
+            mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
+        )
+    except ValueError as exc:
+        print(f"facecodec-decoder: {exc}", file=sys.stderr)
+        return 2
     record_dir: Path | None = args.record_dir
     if record_dir is not None:
         record_dir.mkdir(parents=True, exist_ok=True)
@@ -159,7 +166,6 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         say(f"live view on {view.url}")
     if args.snapshot_dir is not None:
         args.snapshot_dir.mkdir(parents=True, exist_ok=True)
-    conf = zenoh_config(mode=args.mode, connect=args.connect, listen=args.listen)
     started = time.monotonic()
     rendered_total = 0
     render_ms: list[float] = []
@@ -338,7 +344,10 @@ def _fap_frames_from_stream(args: argparse.Namespace, stop: threading.Event, tim
             pass  # bounded: a slow renderer drops FAP frames
 
     deadline = time.monotonic() + (args.duration or 10.0)
-    with zenoh.open(zenoh_config(mode=args.mode, connect=args.connect, listen=args.listen)) as session:
+    conf = zenoh_config(
+        mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
+    )
+    with zenoh.open(conf) as session:
         sub = session.declare_subscriber(keys.fap(args.speaker), on_sample)
         try:
             while not stop.is_set() and time.monotonic() < deadline:
@@ -378,6 +387,7 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
                 raise ValueError("give --fap FILE, or --tenant, --room and --speaker for a FAP stream")
             for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
                 check_name(value, what=what)
+            zenoh_config(mode=args.mode, connect=args.connect, config_file=args.zenoh_config)  # checked here
             frames = _fap_frames_from_stream(args, stop, timing)
         mapping = model_fap_mapping(model)
     except (ArtifactError, FapFileError, OSError, ValueError) as exc:
@@ -449,6 +459,11 @@ def _parser() -> argparse.ArgumentParser:
         )
         q.add_argument("--connect", action="append", default=[], help="zenoh endpoint (repeatable)")
         q.add_argument(
+            "--zenoh-config",
+            type=Path,
+            help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
+        )
+        q.add_argument(
             "--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)"
         )
         q.add_argument("--fps", type=float, default=25.0, help="output video frame rate")
@@ -485,6 +500,11 @@ def _parser() -> argparse.ArgumentParser:
     fap.add_argument("--speaker", help="whose FAP stream (…/rooms/<room>/<speaker>/fap) to play")
     fap.add_argument("--mode", choices=("client", "peer"), default="client")
     fap.add_argument("--connect", action="append", default=[])
+    fap.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
+    )
     fap.add_argument("--listen", action="append", default=[])
     fap.add_argument("--duration", type=float, help="stream: stop after this many seconds (default 10)")
     fap.add_argument(

@@ -9,6 +9,7 @@ that processes never hang at exit.
 from __future__ import annotations
 
 import json
+import os
 import socket
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -22,19 +23,38 @@ def zenoh_config(
     listen: Sequence[str] = (),
     connect: Sequence[str] = (),
     extra: Mapping[str, Any] | None = None,
+    config_file: str | os.PathLike[str] | None = None,
 ) -> Any:
-    """A ``zenoh.Config`` for ``mode`` (``peer``, ``client``, ``router``) with only these endpoints."""
+    """A ``zenoh.Config`` for ``mode`` (``peer``, ``client``, ``router``) with only these endpoints.
+
+    ``config_file`` (a zenoh JSON5 config, e.g. a client's credentials and TLS settings:
+    ``transport/auth/usrpwd``, ``transport/link/tls``, ``docs/meeting.md``) is the base; the mode,
+    the scouting settings and the endpoints given here override it (endpoints only when given).
+
+    Raises
+    ------
+    ValueError
+        An unknown mode, or a config file zenoh cannot read (named).
+    """
     import zenoh
 
     if mode not in ("peer", "client", "router"):
         raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
-    conf = zenoh.Config()
+    if config_file is None:
+        conf = zenoh.Config()
+    else:
+        try:
+            conf = zenoh.Config.from_file(str(config_file))
+        except (zenoh.ZError, OSError, ValueError) as exc:
+            raise ValueError(f"zenoh config {config_file}: {exc}") from None
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/gossip/enabled", "false")
     conf.insert_json5("scouting/delay", "0")
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if config_file is None or listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if config_file is None or connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     for key, value in (extra or {}).items():
         conf.insert_json5(key, json.dumps(value))
     return conf

@@ -68,6 +68,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     p.add_argument("--mode", choices=("client", "peer"), default="client", help="zenoh mode (default client)")
     p.add_argument("--connect", action="append", default=[], help="zenoh endpoint (repeatable)")
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
+    )
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)")
     p.add_argument("--stats-json", action="store_true", help="statistics as JSON lines on stdout")
     p.add_argument("--record", type=Path, help="write one JSON line per frame to this file")
@@ -111,7 +116,13 @@ def main(argv: list[str] | None = None) -> int:
 
     import zenoh
 
-    conf = zenoh_config(mode=args.mode, connect=args.connect, listen=args.listen)
+    try:
+        conf = zenoh_config(
+            mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
+        )
+    except ValueError as exc:
+        print(f"facecodec-encoder: {exc}", file=sys.stderr)
+        return 2
     with zenoh.open(conf) as session:
         try:
             if args.model_file is not None:

@@ -79,6 +79,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--zenoh-connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)"
     )
+    p.add_argument(
+        "--zenoh-config",
+        type=Path,
+        help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
+    )
     p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
     p.add_argument(
@@ -138,9 +143,14 @@ def main(argv: list[str] | None = None) -> int:
             check_admin_key(key)
         assert key is not None
         zenoh = None
+        if args.zenoh_config is not None and not args.zenoh_config.is_file():
+            raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
         if not args.no_zenoh:
             zenoh = ZenohSettings(
-                mode=args.zenoh_mode, listen=tuple(args.zenoh_listen), connect=tuple(args.zenoh_connect)
+                mode=args.zenoh_mode,
+                listen=tuple(args.zenoh_listen),
+                connect=tuple(args.zenoh_connect),
+                config_file=args.zenoh_config,
             )
         settings = ServiceSettings(
             data_dir=args.data_dir,

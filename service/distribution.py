@@ -45,7 +45,10 @@ class ModelDistributor:
         from decoder.transport import zenoh_config
 
         conf = zenoh_config(
-            mode=self.settings.mode, listen=self.settings.listen, connect=self.settings.connect
+            mode=self.settings.mode,
+            listen=self.settings.listen,
+            connect=self.settings.connect,
+            config_file=self.settings.config_file,
         )
         self._session = zenoh.open(conf)
         try:

@@ -59,6 +59,8 @@ class ZenohSettings:
     mode: str = "peer"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
+    #: A zenoh JSON5 config as the base (credentials, TLS), or None.
+    config_file: Path | None = None
 
 
 @dataclass(frozen=True, slots=True)

@@ -179,3 +179,27 @@ def test_tls_with_the_test_ca_script_and_passwords(tmp_path):
         for extra in (login, ca):  # no CA to check the router, or no password
             with pytest.raises(zenoh.ZError):
                 connect(extra)
+
+
+def test_clients_take_their_credentials_from_a_zenoh_config_file(router, tmp_path):
+    """``--zenoh-config FILE`` of the encoder and decoder: the file is the base, the command
+    line's mode and endpoints override it."""
+    port, _ = router
+    good = tmp_path / "decoder-acme.json5"
+    good.write_text(
+        '{ transport: { auth: { usrpwd: { user: "decoder-acme", password: "d-acme" } } },\n'
+        '  connect: { endpoints: ["tcp/127.0.0.1:1"] } }  // replaced by the command line\n'
+    )
+    conf = zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], config_file=good)
+    with zenoh.open(conf) as session:
+        assert session.info.routers_zid()
+    wrong = tmp_path / "wrong.json5"
+    wrong.write_text('{ transport: { auth: { usrpwd: { user: "decoder-acme", password: "nope" } } } }')
+    with pytest.raises(zenoh.ZError):
+        zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], config_file=wrong))
+    broken = tmp_path / "broken.json5"
+    broken.write_text("{ transport: ")
+    with pytest.raises(ValueError, match="zenoh config .*broken.json5"):
+        zenoh_config(mode="client", config_file=broken)
+    with pytest.raises(ValueError, match="zenoh config .*absent.json5"):
+        zenoh_config(mode="client", config_file=tmp_path / "absent.json5")
