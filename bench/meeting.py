@@ -540,6 +540,7 @@ def main() -> int:
         tmp = Path(name)
         cache = tmp / "cache"
         sources: Sources = []
+        built = []
         for speaker in MEETING_SPEAKERS:
             corpus = ensure_demo_corpus(args.data, speaker)
             model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
@@ -548,8 +549,13 @@ def main() -> int:
             np.save(
                 tmp / f"{speaker}-params.npy", np.hstack([known_parameters(model, seq.points), seq.poses])
             )
-            ModelCache(cache).put(model)
+            built.append(model)
             sources.append((model_file, tmp / f"{speaker}-params.npy"))
+        # The decoders' caches hold each model for the names it is shown under (models are bound
+        # to their speaker): replayed speaker i has model i, the tracked one is demo-a.
+        for i in range(16):
+            ModelCache(cache).put(built[i % len(built)], tenant=TENANT, speaker=f"spk-{i:03d}")
+        ModelCache(cache).put(built[0], tenant=TENANT, speaker="demo-a")
         result["replayed_models"] = list(MEETING_SPEAKERS)
         result["render"] = render_throughput(*sources[0])
         print(f"render: {result['render']}", flush=True)

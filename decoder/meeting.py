@@ -76,6 +76,13 @@ class RemoteSpeaker:
     received: int = 0
     malformed_logged_at: float = 0.0
     malformed_unlogged: int = 0
+    #: Key frames naming another model than the one this speaker joined with.
+    wrong_model: int = 0
+
+    @property
+    def model_id(self) -> bytes:
+        """The first 8 bytes of the model version id: what its key frames must name."""
+        return bytes.fromhex(self.model.version_id)[:8]
 
 
 class Meeting:
@@ -156,9 +163,10 @@ class Meeting:
         if self._watch is not None:
             self._watch.undeclare()
             self._watch = None
-        # A worker inside a query returns by its timeout; it is a daemon either way.
+        # A worker inside a fetch returns by the query's timeout; wait for it, so that no thread
+        # is inside zenoh when the session closes (a daemon thread killed there at exit aborts).
         for worker in self._workers:
-            worker.join(timeout=0.5)
+            worker.join(timeout=self.model_timeout_s + 1.0)
         self._workers.clear()
 
     def _join_worker(self) -> None:
@@ -175,9 +183,9 @@ class Meeting:
                     speaker=name,
                     version=version,
                     timeout_s=self.model_timeout_s,
-                    attempts=3,
+                    attempts=1,  # no back-off sleeps here: pump() retries every 2 s
                 )
-                self.cache.put(model)
+                self.cache.put(model, tenant=tenant, speaker=name)
             except (ModelUnavailableError, ValueError, OSError) as exc:
                 self._done.put(("failed", name, str(exc)))
             except Exception as exc:  # a worker never dies: the speaker is retried
@@ -239,7 +247,7 @@ class Meeting:
             self._fail(name, "info names another tenant")
             return False
         version = info["model_version"]
-        cached = self.cache.get(version)
+        cached = self.cache.get(version, tenant=tenant, speaker=name)
         if cached is not None:
             return self._joined_with(name, cached)
         try:
@@ -283,6 +291,14 @@ class Meeting:
             spk.subscriber.undeclare()
         if self._on_leave is not None:
             self._on_leave(spk)
+
+    def _rejected(self, spk: RemoteSpeaker, why: str) -> None:
+        """Log rejected frames at most every MALFORMED_LOG_INTERVAL_S per speaker, with the count."""
+        spk.malformed_unlogged += 1
+        seen = time.monotonic()
+        if seen - spk.malformed_logged_at >= MALFORMED_LOG_INTERVAL_S:
+            log.warning("%s: %d frame(s) rejected, the last: %s", spk.name, spk.malformed_unlogged, why)
+            spk.malformed_logged_at, spk.malformed_unlogged = seen, 0
 
     def request_key_frame(self, spk: RemoteSpeaker) -> None:
         now = time.monotonic()
@@ -351,19 +367,17 @@ class Meeting:
                     frame = spk.decoder.decode(data)
                 except WireFormatError as exc:
                     spk.malformed += 1
-                    spk.malformed_unlogged += 1
-                    seen = time.monotonic()
-                    if seen - spk.malformed_logged_at >= MALFORMED_LOG_INTERVAL_S:
-                        log.warning(
-                            "%s: %d malformed frame(s) rejected, the last: %s",
-                            spk.name,
-                            spk.malformed_unlogged,
-                            exc,
-                        )
-                        spk.malformed_logged_at, spk.malformed_unlogged = seen, 0
+                    self._rejected(spk, str(exc))
                     continue
                 if frame is None:
                     self.request_key_frame(spk)
+                    continue
+                if frame.model_id != spk.model_id:
+                    # A key frame naming another model (forged, or a speaker re-enrolled since
+                    # the join): not shown, and nothing predicted from it either.
+                    spk.wrong_model += 1
+                    spk.decoder.reset()
+                    self._rejected(spk, f"key frame names model {frame.model_id.hex()}")
                     continue
                 spk.frames_decoded += 1
                 spk.latest = frame

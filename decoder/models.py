@@ -13,7 +13,7 @@ from typing import Any
 
 from decoder.artifact_files import ARTIFACT_SUFFIX, load_artifact, save_artifact
 from proto.artifact import ArtifactError, SpeakerModel, artifact_from_bytes
-from proto.keys import CURRENT, model_key
+from proto.keys import CURRENT, check_name, model_key
 
 __all__ = ["ModelCache", "ModelUnavailableError", "fetch_model"]
 
@@ -65,20 +65,28 @@ def fetch_model(
 
 
 class ModelCache:
-    """Verified artifacts under ``root``, one file per version id (atomic writes)."""
+    """Verified artifacts under ``root``, one file per tenant, speaker and version id
+    (``<tenant>/<speaker>/<version>.fcmodel``, atomic writes).
+
+    The cache binds a model to the speaker it was fetched for (from the service, which alone may
+    answer model queries: ``decoder/access.py``): a version cached for one speaker is not found
+    for another, so a participant naming someone else's model version is not shown with their
+    face (it would have to be fetched for that name, and the service has no such model)."""
 
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
 
-    def path(self, version: str) -> Path:
+    def path(self, version: str, *, tenant: str, speaker: str) -> Path:
         if len(version) != 64 or any(c not in "0123456789abcdef" for c in version):
             raise ValueError(f"not a model version id: {version!r}")
-        return self.root / f"{version}{ARTIFACT_SUFFIX}"
+        check_name(tenant, what="tenant")
+        check_name(speaker, what="speaker")
+        return self.root / tenant / speaker / f"{version}{ARTIFACT_SUFFIX}"
 
-    def get(self, version: str) -> SpeakerModel | None:
-        """The cached model of this version, or None (a corrupt file is removed)."""
-        path = self.path(version)
+    def get(self, version: str, *, tenant: str, speaker: str) -> SpeakerModel | None:
+        """The model of this version cached for this speaker, or None (a corrupt file is removed)."""
+        path = self.path(version, tenant=tenant, speaker=speaker)
         if not path.exists():
             return None
         try:
@@ -88,5 +96,8 @@ class ModelCache:
             return None
         return model if model.version_id == version else None
 
-    def put(self, model: SpeakerModel) -> Path:
-        return save_artifact(self.path(model.version_id), model)
+    def put(self, model: SpeakerModel, *, tenant: str, speaker: str) -> Path:
+        """Keep ``model`` as the one fetched for ``speaker`` of ``tenant``."""
+        path = self.path(model.version_id, tenant=tenant, speaker=speaker)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return save_artifact(path, model)

@@ -222,6 +222,10 @@ class StreamDecoder:
         self._state: DecoderState | None = None
         self.frames_lost = 0
 
+    def reset(self) -> None:
+        """Forget the stream (the next frame must be a key frame)."""
+        self._state = None
+
     @property
     def needs_key_frame(self) -> bool:
         """True until a key frame has been decoded (and again after a gap)."""

@@ -35,7 +35,9 @@ def test_a_hanging_info_queryable_and_fake_tokens_do_not_hold_up_a_real_speaker(
     keys = RoomKeys("acme", "standup")
     model = random_speaker_model(5)
     cache = ModelCache(tmp_path / "cache")
-    cache.put(model)  # no service here: the model is known by its version id
+    # No service here: the models are in the cache, bound to the names they were fetched for.
+    cache.put(model, tenant="acme", speaker="real")
+    cache.put(model, tenant="acme", speaker="slow")
     release = threading.Event()
     info = json.dumps({"tenant": "acme", "model_version": model.version_id})
     declared = []
@@ -106,7 +108,7 @@ def test_malformed_frames_are_counted_and_logged_at_a_bounded_rate(sessions, tmp
     keys = RoomKeys("acme", "standup")
     model = random_speaker_model(6)
     cache = ModelCache(tmp_path / "cache")
-    cache.put(model)
+    cache.put(model, tenant="acme", speaker="noisy")
     info = json.dumps({"tenant": "acme", "model_version": model.version_id})
 
     def answering(query):
@@ -139,9 +141,56 @@ def test_malformed_frames_are_counted_and_logged_at_a_bounded_rate(sessions, tmp
                 meeting.pump()
                 time.sleep(0.01)
         assert spk.malformed + spk.frames_dropped_by_ring == 200 and spk.malformed >= 100
-        warnings = [r for r in caplog.records if "malformed" in r.getMessage()]
+        warnings = [r for r in caplog.records if "rejected" in r.getMessage()]
         assert 1 <= len(warnings) <= 3, [r.getMessage() for r in warnings]
         assert "bad magic 0xa5" in warnings[0].getMessage()
+    finally:
+        meeting.close()
+        for thing in reversed(declared):
+            thing.undeclare()
+
+
+def test_models_are_bound_to_their_speaker_and_key_frames_to_the_model(sessions, tmp_path):
+    """A clone naming another speaker's cached model version is not shown with that face, and a
+    key frame naming another model is rejected and counted (issue 15, item 2: model binding)."""
+    decoder_side, speaker_side = sessions
+    keys = RoomKeys("acme", "standup")
+    model = random_speaker_model(7)
+    cache = ModelCache(tmp_path / "cache")
+    cache.put(model, tenant="acme", speaker="alice")  # fetched for alice in an earlier meeting
+    info = json.dumps({"tenant": "acme", "model_version": model.version_id})
+
+    def answering(query):
+        with query:
+            query.reply(query.key_expr, info)
+
+    declared = []
+    for name in ("alice", "mallory"):  # mallory claims alice's model version
+        declared.append(speaker_side.declare_queryable(keys.info(name), answering))
+        declared.append(speaker_side.liveliness().declare_token(keys.presence(name)))
+    publisher = speaker_side.declare_publisher(keys.params("alice"))
+    declared.append(publisher)
+    steps = quantisation_steps(model)
+    real = StreamEncoder(model_id=bytes.fromhex(model.version_id)[:8], steps=steps, fps=25)
+    forged = StreamEncoder(model_id=b"\x00" * 8, steps=steps, fps=25)
+    p = FaceParameters(alpha=[0.0] * model.n_params, translation=[0.0, 0.0, 30.0], rotation=[0.0, 0.0, 0.0])
+    meeting = Meeting(decoder_side, keys, cache=cache, model_timeout_s=2.0)
+    meeting.start()
+    try:
+        deadline = time.monotonic() + 10
+        decoded = 0
+        spk = None
+        while time.monotonic() < deadline and (decoded < 5 or spk is None or spk.wrong_model < 5):
+            spk = meeting.speakers.get("alice")
+            forged.request_key_frame()
+            publisher.put(forged.encode(p, timestamp_us=time.time_ns() // 1000))  # forged key frames
+            real.request_key_frame()
+            publisher.put(real.encode(p, timestamp_us=time.time_ns() // 1000))
+            decoded += len(meeting.pump().get("alice", []))
+            time.sleep(0.04)
+        assert decoded >= 5  # the real speaker plays ...
+        assert meeting.speakers["alice"].wrong_model >= 5  # ... its forged key frames do not
+        assert "mallory" not in meeting.speakers  # no model was ever fetched for mallory
     finally:
         meeting.close()
         for thing in reversed(declared):

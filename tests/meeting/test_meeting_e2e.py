@@ -184,7 +184,11 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     from decoder.recording import check_delegates, recorded_delegate_frames
 
     cache = ModelCache(tmp_path / "cache-a")
-    models = {m.speaker_id: m for m in (cache.get(p.stem) for p in (tmp_path / "cache-a").glob("*.fcmodel"))}
+    cached = (tmp_path / "cache-a").rglob("*.fcmodel")
+    models = {
+        m.speaker_id: m
+        for m in (cache.get(p.stem, tenant=p.parent.parent.name, speaker=p.parent.name) for p in cached)
+    }
     assert set(models) == {"demo-a", "demo-b"}
     # Both delegates were drawn right in the one decoder: each recorded frame is a fresh render
     # of its own speaker at its parameters, shows a face and is not the other speaker's.
@@ -245,7 +249,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
 
     model = load_artifact(built_model_file)
     shutil.copyfile(built_model_file, tmp_path / "demo-a.fcmodel")
-    ModelCache(tmp_path / "cache").put(model)
+    ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker="demo-a")
     data = demo_data_dir(tmp_path, small_product_corpus)
     peer = f"tcp/127.0.0.1:{free_port()}"
     view_port = free_port()
