@@ -71,18 +71,24 @@ def test_delegate_texture_follows_alpha_and_renders_the_face(small_product_corpu
     assert np.abs(camera[both].astype(int) - image[both]).mean() < 25
 
 
-def test_model_cache_verifies_and_drops_corrupt_files(tmp_path):
+def test_model_cache_verifies_drops_corrupt_files_and_binds_models_to_speakers(tmp_path):
     model = random_speaker_model()
     cache = ModelCache(tmp_path)
-    assert cache.get(model.version_id) is None
-    path = cache.put(model)
-    assert cache.get(model.version_id).version_id == model.version_id
+    alice = {"tenant": "acme", "speaker": "alice"}
+    assert cache.get(model.version_id, **alice) is None
+    path = cache.put(model, **alice)
+    assert cache.get(model.version_id, **alice).version_id == model.version_id
+    # Bound to the speaker it was fetched for: not another speaker's, not another tenant's.
+    assert cache.get(model.version_id, tenant="acme", speaker="mallory") is None
+    assert cache.get(model.version_id, tenant="globex", speaker="alice") is None
     data = bytearray(artifact_to_bytes(model))
     data[len(data) // 2] ^= 0xFF
     path.write_bytes(bytes(data))
-    assert cache.get(model.version_id) is None and not path.exists()
+    assert cache.get(model.version_id, **alice) is None and not path.exists()
     with pytest.raises(ValueError):
-        cache.path("../../etc/passwd")
+        cache.path("../../etc/passwd", **alice)
+    with pytest.raises(ValueError, match="speaker '../x'"):
+        cache.path(model.version_id, tenant="acme", speaker="../x")
 
 
 def test_live_view_serves_page_speakers_and_an_mjpeg_stream():
