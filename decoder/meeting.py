@@ -78,11 +78,13 @@ class RemoteSpeaker:
     malformed_unlogged: int = 0
     #: Key frames naming another model than the one this speaker joined with.
     wrong_model: int = 0
+    #: The first 8 bytes of the model version id, what its key frames must name (kept: the
+    #: version id is a hash over the whole artifact, milliseconds to compute).
+    model_id: bytes = b""
 
-    @property
-    def model_id(self) -> bytes:
-        """The first 8 bytes of the model version id: what its key frames must name."""
-        return bytes.fromhex(self.model.version_id)[:8]
+    def __post_init__(self) -> None:
+        if not self.model_id:
+            self.model_id = bytes.fromhex(self.model.version_id)[:8]
 
 
 class Meeting:
