@@ -69,8 +69,27 @@ def _subjects(subject_id: str, role: str, tenant: str | None) -> list[dict[str, 
     ]
 
 
-def access_control(tenants: Sequence[str]) -> dict[str, Any]:
-    """The router's ``access_control`` block for ``tenants`` (module docstring).
+#: Every message type the ACL knows: what a router of the mesh may pass on for ``facecodec/**``.
+_ALL_MESSAGES = (
+    "put",
+    "delete",
+    "declare_subscriber",
+    "query",
+    "reply",
+    "declare_queryable",
+    "liveliness_token",
+    "liveliness_query",
+    "declare_liveliness_subscriber",
+)
+
+
+def access_control(
+    tenants: Sequence[str], *, router_common_names: Sequence[str] = ("router.local",)
+) -> dict[str, Any]:
+    """The router's ``access_control`` block for ``tenants`` (module docstring); the other
+    routers of a mesh, identified by their certificates' common names (mTLS: a router connecting
+    out presents its certificate, the one it connects to is identified by its server
+    certificate), may pass on anything under ``facecodec/**``.
 
     Raises
     ------
@@ -140,6 +159,18 @@ def access_control(tenants: Sequence[str]) -> dict[str, Any]:
     ]
     subjects += _subjects("service", "service", None)
     policies.append({"rules": ["service-in", "service-out"], "subjects": ["service-user", "service-cert"]})
+    if router_common_names:
+        rules.append(
+            {
+                "id": "router-mesh",
+                "permission": "allow",
+                "flows": ["ingress", "egress"],
+                "messages": list(_ALL_MESSAGES),
+                "key_exprs": [f"{ROOT}/**"],
+            }
+        )
+        subjects.append({"id": "router-cert", "cert_common_names": list(router_common_names)})
+        policies.append({"rules": ["router-mesh"], "subjects": ["router-cert"]})
     return {
         "enabled": True,
         "default_permission": "deny",
@@ -157,25 +188,32 @@ def router_config(
     private_key: str = "/etc/facecodec/certs/router.pk8.key",
     ca: str = "/etc/facecodec/certs/ca.pem",
     users: str = "/etc/facecodec/zenoh-users.txt",
+    connect: Sequence[str] = (),
+    mtls: bool = False,
 ) -> dict[str, Any]:
     """A whole router config (zenohd ``-c`` or ``zenoh.Config.from_file``): TLS on ``listen``,
-    every client authenticated by user name and password (and, when it presents one, its
-    certificate is checked against ``ca``), the access control of ``tenants``, no scouting."""
+    the access control of ``tenants``, no scouting. Clients authenticate by user name and
+    password (``users``), or with ``mtls`` by their certificates (checked against ``ca``; their
+    common names are the ACL's subjects). ``connect``: the other routers of a mesh (with mTLS this
+    router presents its own certificate to them)."""
+    tls: dict[str, Any] = {
+        "listen_certificate": certificate,
+        "listen_private_key": private_key,
+        "root_ca_certificate": ca,
+    }
+    transport: dict[str, Any] = {"link": {"tls": tls}}
+    if mtls:
+        tls.update(
+            {"enable_mtls": True, "connect_certificate": certificate, "connect_private_key": private_key}
+        )
+    else:
+        transport["auth"] = {"usrpwd": {"dictionary_file": users}}
     return {
         "mode": "router",
         "listen": {"endpoints": list(listen)},
-        "connect": {"endpoints": []},
+        "connect": {"endpoints": list(connect)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {
-            "link": {
-                "tls": {
-                    "listen_certificate": certificate,
-                    "listen_private_key": private_key,
-                    "root_ca_certificate": ca,
-                }
-            },
-            "auth": {"usrpwd": {"dictionary_file": users}},
-        },
+        "transport": transport,
         "access_control": access_control(tenants),
     }
 
@@ -187,14 +225,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     p = argparse.ArgumentParser(prog="python -m decoder.access", description=main.__doc__)
     p.add_argument("--tenant", action="append", required=True, help="a tenant the router serves (repeatable)")
+    p.add_argument("--listen", action="append", default=[], help="endpoint (default tls/0.0.0.0:7447)")
+    p.add_argument("--connect", action="append", default=[], help="another router of the mesh")
+    p.add_argument("--mtls", action="store_true", help="clients and routers authenticate by certificate")
     args = p.parse_args(argv)
     try:
-        config = router_config(args.tenant)
+        config = router_config(
+            args.tenant, listen=args.listen or ("tls/0.0.0.0:7447",), connect=args.connect, mtls=args.mtls
+        )
     except ValueError as exc:
         p.error(str(exc))
+    words = [f"--tenant {t}" for t in args.tenant] + [f"--listen {e}" for e in args.listen]
+    words += [f"--connect {e}" for e in args.connect] + (["--mtls"] if args.mtls else [])
     header = (
-        "// Generated by `python -m decoder.access"
-        + "".join(f" --tenant {t}" for t in args.tenant)
+        "// Generated by `python -m decoder.access "
+        + " ".join(words)
         + "` (decoder/access.py); a test keeps it equal.\n"
     )
     print(header + json.dumps(config, indent=2))

@@ -129,17 +129,18 @@ def test_tenants_and_roles_are_confined(router):
 DEPLOY = Path(__file__).parents[2] / "deploy"
 
 
-def test_the_deployed_router_config_is_the_generated_one_and_zenoh_loads_it():
+@pytest.mark.parametrize("name", ["router-secure.json5", "router-site-a.json5", "router-site-b.json5"])
+def test_the_deployed_router_configs_are_the_generated_ones_and_zenoh_loads_them(name):
     import subprocess
     import sys
 
-    path = DEPLOY / "zenoh" / "router-secure.json5"
+    path = DEPLOY / "zenoh" / name
     text = path.read_text()
     command = text.splitlines()[0].split("`")[1].split()  # python -m decoder.access --tenant ...
     regenerated = subprocess.run(
         [sys.executable, *command[1:]], capture_output=True, text=True, check=True, cwd=DEPLOY.parent
     ).stdout
-    assert regenerated == text, "deploy/zenoh/router-secure.json5 is stale: regenerate it"
+    assert regenerated == text, f"deploy/zenoh/{name} is stale: regenerate it with its first line"
     config = zenoh.Config.from_file(str(path))
     assert json.loads(config.get_json("access_control/default_permission")) == "deny"
 
@@ -203,3 +204,75 @@ def test_clients_take_their_credentials_from_a_zenoh_config_file(router, tmp_pat
         zenoh_config(mode="client", config_file=broken)
     with pytest.raises(ValueError, match="zenoh config .*absent.json5"):
         zenoh_config(mode="client", config_file=tmp_path / "absent.json5")
+
+
+def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_further(tmp_path):
+    """deploy/'s topology on loopback: router B connects to router A, both with mTLS and the same
+    ACL; an encoder on A reaches a decoder of its tenant on B, not one of another tenant."""
+    import shutil
+    import subprocess
+
+    from decoder.access import router_config
+
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    certs = tmp_path / "certs"
+    names = ["encoder.acme", "decoder.acme", "decoder.globex"]
+    subprocess.run(
+        ["bash", str(DEPLOY / "make-test-ca.sh"), str(certs), *names], check=True, capture_output=True
+    )
+    files = {"certificate": str(certs / "router.pem"), "private_key": str(certs / "router.pk8.key")}
+    files["ca"] = str(certs / "ca.pem")
+    port_a, port_b = free_loopback_port(), free_loopback_port()
+    site_a = router_config(["acme", "globex"], listen=[f"tls/127.0.0.1:{port_a}"], mtls=True, **files)
+    site_b = router_config(
+        ["acme", "globex"],
+        listen=[f"tls/127.0.0.1:{port_b}"],
+        connect=[f"tls/localhost:{port_a}"],
+        mtls=True,
+        **files,
+    )
+
+    def client(port, name):
+        tls = "transport/link/tls/"
+        extra = {
+            tls + "root_ca_certificate": str(certs / "ca.pem"),
+            tls + "enable_mtls": True,
+            tls + "connect_certificate": str(certs / f"{name}.pem"),
+            tls + "connect_private_key": str(certs / f"{name}.pk8.key"),
+        }
+        return zenoh.open(zenoh_config(mode="client", connect=[f"tls/localhost:{port}"], extra=extra))
+
+    with (
+        zenoh.open(zenoh.Config.from_json5(json.dumps(site_a))),
+        zenoh.open(zenoh.Config.from_json5(json.dumps(site_b))) as router_b,
+    ):
+        deadline = time.monotonic() + 5
+        while not list(router_b.info.routers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert list(router_b.info.routers_zid())  # the mesh link is up
+        with (
+            client(port_a, "encoder.acme") as encoder,
+            client(port_b, "decoder.acme") as decoder,
+            client(port_b, "decoder.globex") as other_tenant,
+        ):
+            mine, sub_mine = received(decoder, PARAMS)
+            theirs, sub_theirs = received(other_tenant, PARAMS)
+            time.sleep(0.7)
+            deadline = time.monotonic() + 5
+            while not mine and time.monotonic() < deadline:
+                encoder.put(PARAMS, b"from site A")
+                time.sleep(0.1)
+            time.sleep(0.3)
+            assert mine and set(mine) == {b"from site A"}
+            assert theirs == []
+            sub_mine.undeclare()
+            sub_theirs.undeclare()
+        with pytest.raises(zenoh.ZError):  # a client without a certificate is refused
+            zenoh.open(
+                zenoh_config(
+                    mode="client",
+                    connect=[f"tls/localhost:{port_b}"],
+                    extra={"transport/link/tls/root_ca_certificate": str(certs / "ca.pem")},
+                )
+            )
