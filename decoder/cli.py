@@ -325,9 +325,11 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     return 0
 
 
-def _fap_frames_from_stream(args: argparse.Namespace, stop: threading.Event, timing: dict[str, float]) -> Any:
-    """FAP frames from a speaker's standard FAP stream (``…/<speaker>/fap``) for ``--duration`` s;
-    ``timing["fps"]`` is set from the stream's timing comment."""
+def _fap_frames_from_stream(
+    args: argparse.Namespace, stop: threading.Event, timing: dict[str, float], conf: Any
+) -> Any:
+    """FAP frames from a speaker's standard FAP stream (``…/<speaker>/fap``) for ``--duration`` s,
+    over a session of ``conf``; ``timing["fps"]`` is set from the stream's timing comment."""
     import queue
 
     import zenoh
@@ -344,9 +346,6 @@ def _fap_frames_from_stream(args: argparse.Namespace, stop: threading.Event, tim
             pass  # bounded: a slow renderer drops FAP frames
 
     deadline = time.monotonic() + (args.duration or 10.0)
-    conf = zenoh_config(
-        mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
-    )
     with zenoh.open(conf) as session:
         sub = session.declare_subscriber(keys.fap(args.speaker), on_sample)
         try:
@@ -387,8 +386,10 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
                 raise ValueError("give --fap FILE, or --tenant, --room and --speaker for a FAP stream")
             for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
                 check_name(value, what=what)
-            zenoh_config(mode=args.mode, connect=args.connect, config_file=args.zenoh_config)  # checked here
-            frames = _fap_frames_from_stream(args, stop, timing)
+            conf = zenoh_config(
+                mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
+            )
+            frames = _fap_frames_from_stream(args, stop, timing, conf)
         mapping = model_fap_mapping(model)
     except (ArtifactError, FapFileError, OSError, ValueError) as exc:
         print(f"facecodec-decoder play-fap: {exc}", file=sys.stderr)

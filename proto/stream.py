@@ -147,13 +147,14 @@ class StreamEncoder:
         if self.fap_numbers:
             if faps is None:
                 raise ValueError("this stream carries FAPs: pass faps")
-            carried = quantise_faps({n: faps[n] for n in self.fap_numbers}, in_steps=True)
-            q_faps = tuple(carried[n] for n in self.fap_numbers)
+            if self.version == VERSION_2:  # the model's FAPs of the values (_v2_faps)
+                q_faps = self._v2_faps(values)
+            else:
+                carried = quantise_faps({n: faps[n] for n in self.fap_numbers}, in_steps=True)
+                q_faps = tuple(carried[n] for n in self.fap_numbers)
         key = self._key_requested or self._state is None or self._since_key >= self.key_every
         second_order: tuple[bool, ...] = ()
         if self.version == VERSION_2:
-            if self.fap_numbers:
-                q_faps = self._v2_faps(values, q_faps)
             if key:
                 self._second_order = tuple(c[1] * 10 < c[0] * 9 for c in self._cost)
                 self._cost = [[0, 0] for _ in values]
@@ -186,7 +187,7 @@ class StreamEncoder:
         self._key_requested = False
         return data
 
-    def _v2_faps(self, values: tuple[int, ...], given: tuple[int, ...]) -> tuple[int, ...]:
+    def _v2_faps(self, values: tuple[int, ...]) -> tuple[int, ...]:
         """Jaw and lip FAPs: the predictor's (the model's FAPs of the transmitted values). Head
         FAPs: the angles of the transmitted rotation within one QP step (0.1 degree): the
         previous frame's residual against the predictor is kept while that holds, so that the
@@ -205,10 +206,10 @@ class StreamEncoder:
                 exact = angles[n] / qp
                 held = p + self._head_residual.get(n, 0)
                 q = held if abs(held - exact) <= 1.0 else round(exact)
-                p = int(np.clip(q, low // qp, high // qp))
-                self._head_residual[n] = p - predicted[self.fap_numbers.index(n)]
+                carried = int(np.clip(q, low // qp, high // qp))
+                self._head_residual[n] = carried - p
+                p = carried
             out.append(p)
-        del given
         return tuple(out)
 
 

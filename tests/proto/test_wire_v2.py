@@ -67,9 +67,15 @@ def test_byte_0_tells_the_versions_apart():
 
 
 def test_second_order_prediction_makes_a_steady_turn_free():
+    """The 6.5 example encoded afresh (not read from the vectors): with the pose predicted to
+    second order, the third frame of a steady turn is the header and 12 zero residuals."""
     k = VECTORS["frames"][0]["decoded"]
     assert k[0]["second_order"] == [False] * 6 + [True] * 6
-    assert len(bytes.fromhex(VECTORS["frames"][0]["frames"][2])) == 5  # 8 + 12 zero residuals
+    state, sizes = None, []
+    for d in k:
+        data, state = encode_frame(frame_from(d), state if not d["key"] else None)
+        sizes.append(len(data))
+    assert sizes[2] == 5  # 8 + 12 zero residuals
 
 
 def walk(seed: int, n: int) -> np.ndarray:
