@@ -37,6 +37,13 @@ from decoder.models import ModelCache
 from decoder.transport import zenoh_config
 from proto.keys import RoomKeys, check_name
 from proto.parameters import FaceParameters
+from proto.sframe import RoomKeyring
+from transport.room_keys import (
+    RoomKeysUnavailableError,
+    RoomKeyWatcher,
+    add_room_key_arguments,
+    room_key_client,
+)
 
 
 def _percentile(values: list[float], q: float) -> float | None:
@@ -102,9 +109,19 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         conf = zenoh_config(
             mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
         )
+        keys_client = room_key_client(args, tenant=args.tenant, room=args.room, role="dec", speaker=None)
     except ValueError as exc:
         print(f"facecodec-decoder: {exc}", file=sys.stderr)
         return 2
+    keyring: RoomKeyring | None = None
+    if keys_client is not None:
+        try:
+            first_keys = keys_client.join()
+        except RoomKeysUnavailableError as exc:
+            print(f"facecodec-decoder: room keys: {exc}", file=sys.stderr)
+            return 2
+        keyring = RoomKeyring(first_keys)
+    watcher: RoomKeyWatcher | None = None
     record_dir: Path | None = args.record_dir
     if record_dir is not None:
         record_dir.mkdir(parents=True, exist_ok=True)
@@ -129,6 +146,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
             "frames_received": spk.received,
             "frames_decoded": spk.frames_decoded,
             "frames_lost": spk.decoder.frames_lost + spk.frames_dropped_by_ring,
+            "frames_rejected": spk.malformed + spk.unsealed + spk.wrong_model,
             "kbit_per_s": round(8 * spk.bytes_received / seconds / 1000, 3),
             "first_frame_after_join_ms": first,
         }
@@ -171,7 +189,22 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     render_ms: list[float] = []
     latency_ms: list[float] = []  # every rendered frame of every speaker
     with zenoh.open(conf) as session:
-        meeting = Meeting(session, keys, cache=cache, ring_size=args.ring, on_join=on_join, on_leave=on_leave)
+        meeting = Meeting(
+            session,
+            keys,
+            cache=cache,
+            ring_size=args.ring,
+            on_join=on_join,
+            on_leave=on_leave,
+            keyring=keyring,
+        )
+        if keys_client is not None:
+            watcher = RoomKeyWatcher(
+                keys_client, on_bundle=meeting.offer_keys, first=keyring.bundle if keyring else None
+            )
+            meeting.on_newer_epoch = watcher.refresh_now
+            watcher.start()
+            say(f"room keys: epoch {keyring.epoch if keyring else '?'}; only sealed frames are shown")
         meeting.start()
         # Long-lived objects (modules, session) out of the cyclic collector's full passes, which
         # otherwise stall the render loop now and then; delegates made later are few.
@@ -301,6 +334,8 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                 if name in outputs:
                     summary_speakers[name] = speaker_summary(spk, outputs[name])
             meeting.close()
+            if watcher is not None:
+                watcher.close()
             for out in outputs.values():
                 out.close()
             outputs.clear()
@@ -316,6 +351,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         "render_ms_p50": _percentile(render_ms, 50),
         "latency_ms_p50": _percentile(latency_ms, 50),
         "latency_ms_p99": _percentile(latency_ms, 99),
+        "joins_refused": meeting.joins_refused,
         "speakers": {**left, **summary_speakers},
     }
     if args.summary is not None:
@@ -493,6 +529,7 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--http-port", type=int, help="serve the live view on 127.0.0.1:PORT (0: any)")
         q.add_argument("--duration", type=float, help="leave after this many seconds")
         q.add_argument("--summary", type=Path, help="write the totals as JSON here at the end")
+        add_room_key_arguments(q)
     fap = sub.add_parser("play-fap", help="render a .fap file or a speaker's FAP stream onto a delegate")
     fap.add_argument("--model-file", type=Path, required=True, help="the speaker model to animate")
     fap.add_argument("--fap", type=Path, help="a .fap file (else: the FAP stream of --speaker)")

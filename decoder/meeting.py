@@ -30,13 +30,14 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from decoder.models import ModelCache, ModelUnavailableError, fetch_model
 from proto.artifact import SpeakerModel
 from proto.keys import RoomKeys
 from proto.quantisation import model_fap_predictor, quantisation_steps
+from proto.sframe import RoomKeyBundle, RoomKeyring, SFrameError
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
 
@@ -81,6 +82,10 @@ class RemoteSpeaker:
     #: The first 8 bytes of the model version id, what its key frames must name (kept: the
     #: version id is a hash over the whole artifact, milliseconds to compute).
     model_id: bytes = b""
+    #: Frames refused by the room keys (not sealed, forged, replayed, another sender's key).
+    unsealed: int = 0
+    #: Frames sealed under an epoch newer than the keys held, kept until the keys arrive.
+    held: deque[tuple[bytes, int]] = field(default_factory=lambda: deque(maxlen=32))
 
     def __post_init__(self) -> None:
         if not self.model_id:
@@ -102,6 +107,13 @@ class Meeting:
         Frames kept per speaker between two :meth:`pump` calls.
     model_timeout_s
         How long to wait for a speaker's info and model.
+    keyring
+        The room's end-to-end keys (``proto/sframe.py``): with it, only frames sealed with the
+        key of the speaker they claim to be are decoded, and a speaker joins only with the model
+        version the service vouches for; updates arrive through :meth:`offer_keys`.
+    on_newer_epoch
+        Called (on the caller's thread) when a frame sealed under a newer epoch than the keys
+        held arrives: the room rotated, fetch its keys now.
     """
 
     def __init__(
@@ -114,8 +126,15 @@ class Meeting:
         model_timeout_s: float = 5.0,
         on_join: Callable[[RemoteSpeaker], None] | None = None,
         on_leave: Callable[[RemoteSpeaker], None] | None = None,
+        keyring: RoomKeyring | None = None,
+        on_newer_epoch: Callable[[], None] | None = None,
     ) -> None:
         self.session = session
+        self.keyring = keyring
+        self.on_newer_epoch = on_newer_epoch
+        self._offered: queue.SimpleQueue[RoomKeyBundle] = queue.SimpleQueue()
+        #: Joins refused because the service vouches for no such sender, or for another model.
+        self.joins_refused = 0
         self.keys = keys
         self.cache = cache
         self.ring_size = ring_size
@@ -138,6 +157,30 @@ class Meeting:
         self._workers: list[threading.Thread] = []
         #: Joins that found the queue full (tried again later).
         self.joins_deferred = 0
+
+    def offer_keys(self, bundle: RoomKeyBundle) -> None:
+        """A new bundle of room keys (from any thread): taken at the next :meth:`pump`."""
+        self._offered.put(bundle)
+
+    def _take_keys(self) -> None:
+        if self.keyring is None:
+            return
+        changed = False
+        while True:
+            try:
+                bundle = self._offered.get_nowait()
+            except queue.Empty:
+                break
+            changed = self.keyring.update(bundle) or changed
+        if not changed:
+            return
+        # A speaker re-enrolled (or no longer a sender): join again with what is vouched for now.
+        for name, spk in list(self.speakers.items()):
+            if self.keyring.vouched_version(name) != spk.model.version_id:
+                log.info("%s: the service now vouches for another model; joining again", name)
+                self._remove(name)
+                if name in self._present:
+                    self._schedule(name)
 
     def start(self) -> None:
         import zenoh
@@ -249,6 +292,20 @@ class Meeting:
             self._fail(name, "info names another tenant")
             return False
         version = info["model_version"]
+        if self.keyring is not None:
+            # The speaker's face is the one the service vouches for, whatever a presence token
+            # or an info reply claims (a clone token, a rogue queryable).
+            vouched = self.keyring.vouched_version(name)
+            if vouched is None:
+                self.joins_refused += 1
+                self._fail(name, "not a sender of this room (the service hands out no key for it)")
+                return False
+            if vouched != version:
+                self.joins_refused += 1
+                log.warning(
+                    "%s: info names model %s, the service vouches for %s", name, version[:12], vouched[:12]
+                )
+                version = vouched
         cached = self.cache.get(version, tenant=tenant, speaker=name)
         if cached is not None:
             return self._joined_with(name, cached)
@@ -317,6 +374,7 @@ class Meeting:
         Returns, per speaker, the decoded frames with their arrival times (microseconds).
         """
         self.arrived.clear()  # frames arriving from here on wake the next wait
+        self._take_keys()
         while True:
             try:
                 kind, name = self._events.get_nowait()
@@ -361,10 +419,31 @@ class Meeting:
         out: dict[str, list[tuple[ParameterFrame, int]]] = {}
         for spk in list(self.speakers.values()):
             frames: list[tuple[ParameterFrame, int]] = []
-            while spk.ring:
-                data, arrived = spk.ring.popleft()
+            pending: deque[tuple[bytes, int]] = spk.ring
+            if spk.held and self.keyring is not None and not self.keyring.is_newer_kid(spk.held[0][0]):
+                # The keys of the newer epoch are here: the frames kept for them go first.
+                pending = deque(spk.held)
+                pending.extend(spk.ring)
+                spk.held.clear()
+                spk.ring.clear()
+            while pending:
+                data, arrived = pending.popleft()
                 spk.received += 1
                 spk.bytes_received += len(data)
+                if self.keyring is not None:
+                    if self.keyring.is_newer_kid(data):
+                        spk.held.append((data, arrived))
+                        spk.received -= 1
+                        spk.bytes_received -= len(data)
+                        if self.on_newer_epoch is not None:
+                            self.on_newer_epoch()
+                        continue
+                    try:
+                        data = self.keyring.open(data, speaker=spk.name, key_expr=self.keys.params(spk.name))
+                    except SFrameError as exc:
+                        spk.unsealed += 1
+                        self._rejected(spk, str(exc))
+                        continue
                 try:
                     frame = spk.decoder.decode(data)
                 except WireFormatError as exc:

@@ -30,6 +30,12 @@ from encoder.process import APPEARANCE_SLOTS, EncoderOptions, run_encoder
 from encoder.sources import OfflineSource, ResilientSource, open_source
 from proto.artifact import ArtifactError
 from proto.keys import check_name
+from transport.room_keys import (
+    RoomKeysUnavailableError,
+    RoomKeyWatcher,
+    add_room_key_arguments,
+    room_key_client,
+)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -74,6 +80,7 @@ def _parser() -> argparse.ArgumentParser:
         help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
     )
     p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)")
+    add_room_key_arguments(p)
     p.add_argument("--stats-json", action="store_true", help="statistics as JSON lines on stdout")
     p.add_argument("--record", type=Path, help="write one JSON line per frame to this file")
     p.add_argument(
@@ -120,9 +127,21 @@ def main(argv: list[str] | None = None) -> int:
         conf = zenoh_config(
             mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
         )
+        keys_client = room_key_client(
+            args, tenant=args.tenant, room=args.room, role="enc", speaker=args.speaker
+        )
     except ValueError as exc:
         print(f"facecodec-encoder: {exc}", file=sys.stderr)
         return 2
+    watcher: RoomKeyWatcher | None = None
+    if keys_client is not None:
+        try:
+            first = keys_client.join()
+        except RoomKeysUnavailableError as exc:
+            say(f"room keys: {exc}")
+            return 2
+        watcher = RoomKeyWatcher(keys_client, on_bundle=lambda _b: None, first=first).start()
+        say(f"room keys: epoch {first.epoch}, sealing with KID {first.own.kid if first.own else '?'}")
     with zenoh.open(conf) as session:
         try:
             if args.model_file is not None:
@@ -179,12 +198,15 @@ def main(argv: list[str] | None = None) -> int:
                 stop=stop,
                 report=report,
                 ready=lambda: say("publishing"),
+                room_keys=None if watcher is None else (lambda: watcher.latest),
             )
         except ValueError as exc:
             say(str(exc))
             return 2
         finally:
             source.close()
+            if watcher is not None:
+                watcher.close()
     say(f"stopped after {stats.total_frames} frames")
     # Offline, the end of the input is the normal end; live, a source that stops has given up.
     gave_up = not stop.is_set() and args.duration is None and not args.offline

@@ -39,6 +39,7 @@ from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, model_f
 from proto.fap_file import format_stream_frame
 from proto.keys import RoomKeys
 from proto.quantisation import model_fap_predictor, quantisation_steps
+from proto.sframe import FrameSealer, RoomKeyBundle
 from proto.stream import StreamEncoder
 
 __all__ = ["EncoderOptions", "EncoderStats", "KeyFrameRequests", "build_tracker", "run_encoder"]
@@ -171,11 +172,14 @@ def run_encoder(
     stop: threading.Event,
     report: Callable[[dict[str, Any]], None],
     ready: Callable[[], None] | None = None,
+    room_keys: Callable[[], RoomKeyBundle | None] | None = None,
 ) -> EncoderStats:
     """Track and publish until ``stop`` is set, the duration elapses or the source gives up.
 
     ``report`` receives the statistics once a second. Everything declared on ``session`` is
-    undeclared before returning.
+    undeclared before returning. With ``room_keys`` (the latest bundle the service handed out,
+    ``transport/room_keys.py``), every frame is sealed end to end (``proto/sframe.py``) with this
+    speaker's key of the room, following rotations from the next frame on.
     """
     keys = RoomKeys(options.tenant, options.room)
     speaker = options.speaker
@@ -222,6 +226,8 @@ def run_encoder(
         with query:
             query.reply(keys.info(speaker), info, encoding="application/json")
 
+    params_key, fap_key = keys.params(speaker), keys.fap(speaker)
+    sealer: FrameSealer | None = None
     declared: list[Any] = []
     record: TextIO | None = (
         open(options.record, "w", encoding="utf-8", buffering=1) if options.record else None  # noqa: SIM115
@@ -275,6 +281,15 @@ def run_encoder(
                 confidence=confidence,
                 faps=faps,
             )
+            if room_keys is not None:
+                bundle = room_keys()
+                if bundle is None:
+                    raise ValueError("room keys: none handed out by the service")
+                if sealer is None:
+                    sealer = FrameSealer(bundle)
+                elif sealer.use(bundle):
+                    log.info("room keys rotated: sealing with KID %d", sealer.kid)
+                data = sealer.seal(data, key_expr=params_key)
             params_pub.put(data)
             if fap_pub is not None and faps is not None:
                 # Numbered in nominal periods from the first frame: skipped camera frames leave
@@ -282,14 +297,13 @@ def run_encoder(
                 if first_capture_us is None:
                     first_capture_us = frame.capture_us
                 number = max(0, round((frame.capture_us - first_capture_us) * options.fps / 1e6))
-                fap_pub.put(
-                    format_stream_frame(
-                        number=number,
-                        timestamp_us=frame.capture_us,
-                        fps=options.fps,
-                        values=quantise_faps(faps),
-                    )
+                text = format_stream_frame(
+                    number=number,
+                    timestamp_us=frame.capture_us,
+                    fps=options.fps,
+                    values=quantise_faps(faps),
                 )
+                fap_pub.put(text if sealer is None else sealer.seal(text.encode(), key_expr=fap_key))
             elapsed_ms = 1000 * (time.perf_counter() - t0)
             stats.frames += 1
             stats.total_frames += 1

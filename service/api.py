@@ -24,10 +24,12 @@ from fastapi.responses import JSONResponse
 from service.distribution import ModelDistributor
 from service.jobs import BuildRunner
 from service.metrics import Metrics
+from service.rooms import RoomKeyAuthority
 from service.routes import jobs, models, ops, speakers, tenants
+from service.routes import rooms as rooms_routes
 from service.routes.common import Services, log
 from service.settings import ServiceSettings
-from service.store import Store, hash_key
+from service.store import NotFoundError, Store, hash_key
 
 __all__ = ["create_app"]
 
@@ -68,7 +70,15 @@ def create_app(settings: ServiceSettings) -> FastAPI:
                     store, settings.zenoh, instance=settings.instance, metrics=metrics_registry
                 )
                 await run_in_threadpool(distributor.start)
-            app.state.services = Services(store, runner, metrics_registry, distributor)
+
+            def vouched(tenant: str, speaker: str) -> str | None:
+                try:
+                    return store.get_speaker(tenant, speaker).current_version
+                except NotFoundError:
+                    return None
+
+            rooms = RoomKeyAuthority(model_version_of=vouched)
+            app.state.services = Services(store, runner, metrics_registry, distributor, rooms)
 
             def gauges() -> dict[str, float]:
                 values = {f"{k}": float(v) for k, v in store.counts().items()}
@@ -141,6 +151,6 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         detail = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors) or "invalid request"
         return JSONResponse(status_code=422, content={"detail": detail, "errors": errors})
 
-    for module in (tenants, speakers, jobs, models, ops):
+    for module in (tenants, speakers, jobs, models, rooms_routes, ops):
         app.include_router(module.router)
     return app

@@ -106,3 +106,26 @@ class ValidationProblem(Strict):
     errors: list[FieldError] = Field(
         default_factory=list, description="per field, for a request that does not validate"
     )
+
+
+class RoomJoin(Strict):
+    speaker: Name | None = Field(
+        default=None, description="the speaker this participant sends as (an encoder); omit to receive only"
+    )
+
+
+class SenderKeyOut(Strict):
+    speaker: str
+    kid: int = Field(description="SFrame key id: epoch * 256 + slot")
+    key: str = Field(description="SFrame base key, hex")
+    model_version: str | None = Field(description="the model version the service vouches for this speaker")
+
+
+class RoomKeys(Strict):
+    tenant: str
+    room: str
+    epoch: int = Field(description="grows by one whenever a participant leaves (every key is replaced)")
+    suite: int = Field(description="SFrame cipher suite (RFC 9605): 3 = AES_128_CTR_HMAC_SHA256_32")
+    senders: list[SenderKeyOut]
+    own: SenderKeyOut | None = Field(description="the caller's sending key, when it joined as a sender")
+    lease_s: float = Field(description="join again within this many seconds, or be taken as gone")

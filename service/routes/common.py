@@ -15,6 +15,7 @@ from service import schemas
 from service.distribution import ModelDistributor
 from service.jobs import BuildRunner
 from service.metrics import Metrics
+from service.rooms import RoomKeyAuthority
 from service.store import JobRecord, ModelRecord, NotFoundError, Store, hash_key
 
 log = logging.getLogger("facecodec.service")
@@ -57,6 +58,7 @@ class Services:
     runner: BuildRunner
     metrics: Metrics
     distributor: ModelDistributor | None
+    rooms: RoomKeyAuthority
 
 
 def _services(request: Request) -> Services:

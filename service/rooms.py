@@ -1,0 +1,166 @@
+"""Room keys: the service hands out the SFrame keys of each meeting room (``proto/sframe.py``).
+
+A participant joins a room, and renews its lease, by asking for the room's keys
+(``POST /v1/rooms/{room}/participants/{participant}``, the tenant's API key): a sender (an encoder,
+naming its speaker) gets a sending key of its own; everyone gets every sender's current key and
+the model version id the service holds for that speaker (what decoders bind the speaker's face
+to). A participant that leaves (``DELETE``) or whose lease runs out (:data:`LEASE_S` without a
+renewal) makes the room rotate: a new epoch, a new key for every sender, so that what it held
+opens nothing sent from then on. Keys live in this process only: a restarted service starts new
+epochs (participants renew within 2 s and carry on).
+
+KIDs are ``epoch * 256 + slot`` (:func:`proto.sframe.epoch_of`): at most 256 senders a room, and
+a receiver tells from a KID alone that a newer epoch has begun.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from proto.keys import check_name
+from proto.sframe import DEFAULT_SUITE, RoomKeyBundle, SenderKey
+
+__all__ = ["RoomKeyAuthority", "RoomFullError", "SpeakerTakenError", "LEASE_S"]
+
+#: A participant not heard from for this long has left (clients renew every 2 s).
+LEASE_S = 10.0
+MAX_SENDERS = 256
+MAX_PARTICIPANTS = 1024
+MAX_ROOMS_PER_TENANT = 1024
+BASE_KEY_BYTES = 32
+
+
+class RoomFullError(RuntimeError):
+    """The room (or the tenant's rooms) has no place for another participant."""
+
+
+class SpeakerTakenError(RuntimeError):
+    """Another participant of the room already sends as this speaker."""
+
+
+@dataclass(slots=True)
+class _Participant:
+    speaker: str | None
+    seen: float
+
+
+@dataclass(slots=True)
+class _Room:
+    epoch: int = 0
+    participants: dict[str, _Participant] = field(default_factory=dict)
+    #: speaker -> (slot, base key) of the current epoch
+    senders: dict[str, tuple[int, bytes]] = field(default_factory=dict)
+
+
+class RoomKeyAuthority:
+    """The keys of every room of every tenant, in memory, safe to call from several threads.
+
+    Parameters
+    ----------
+    model_version_of
+        ``(tenant, speaker) -> version id or None``: what the service vouches for.
+    clock, random_bytes
+        Seams for tests (monotonic seconds, ``os.urandom``).
+    """
+
+    def __init__(
+        self,
+        *,
+        model_version_of: Callable[[str, str], str | None],
+        lease_s: float = LEASE_S,
+        clock: Callable[[], float] = time.monotonic,
+        random_bytes: Callable[[int], bytes] = os.urandom,
+    ) -> None:
+        self._version_of = model_version_of
+        self.lease_s = lease_s
+        self._clock = clock
+        self._random = random_bytes
+        self._rooms: dict[tuple[str, str], _Room] = {}
+        self._lock = threading.Lock()
+        #: Rotations so far (for metrics and tests).
+        self.rotations = 0
+
+    def join(self, tenant: str, room: str, participant: str, *, speaker: str | None = None) -> RoomKeyBundle:
+        """Join or renew; the room's keys as this participant may have them."""
+        check_name(tenant, what="tenant")
+        check_name(room, what="room")
+        check_name(participant, what="participant")
+        if speaker is not None:
+            check_name(speaker, what="speaker")
+        with self._lock:
+            now = self._clock()
+            state = self._rooms.get((tenant, room))
+            if state is None:
+                if sum(1 for t, _ in self._rooms if t == tenant) >= MAX_ROOMS_PER_TENANT:
+                    raise RoomFullError(f"tenant {tenant} has {MAX_ROOMS_PER_TENANT} rooms open")
+                state = self._rooms[(tenant, room)] = _Room()
+            self._expire(state, now)
+            known = state.participants.get(participant)
+            if known is not None and known.speaker != speaker:
+                # Changing what one sends as is a leave and a new join.
+                self._leave(state, participant)
+                known = None
+            if speaker is not None and known is None:
+                holder = next((p for p, v in state.participants.items() if v.speaker == speaker), None)
+                if holder is not None:
+                    raise SpeakerTakenError(f"speaker {speaker} is already sending in room {room}")
+                if len(state.senders) >= MAX_SENDERS:
+                    raise RoomFullError(f"room {room} has {MAX_SENDERS} senders")
+            if known is None and len(state.participants) >= MAX_PARTICIPANTS:
+                raise RoomFullError(f"room {room} has {MAX_PARTICIPANTS} participants")
+            state.participants[participant] = _Participant(speaker=speaker, seen=now)
+            if speaker is not None and speaker not in state.senders:
+                used = {slot for slot, _ in state.senders.values()}
+                slot = next(i for i in range(MAX_SENDERS) if i not in used)
+                state.senders[speaker] = (slot, self._random(BASE_KEY_BYTES))
+            return self._bundle(tenant, room, state, own=speaker)
+
+    def leave(self, tenant: str, room: str, participant: str) -> bool:
+        """``True`` when ``participant`` was in the room (which then rotates its keys)."""
+        with self._lock:
+            state = self._rooms.get((tenant, room))
+            if state is None or participant not in state.participants:
+                return False
+            self._leave(state, participant)
+            if not state.participants:
+                del self._rooms[(tenant, room)]
+            return True
+
+    def epoch(self, tenant: str, room: str) -> int | None:
+        with self._lock:
+            state = self._rooms.get((tenant, room))
+            return None if state is None else state.epoch
+
+    # -- under the lock ---------------------------------------------------------------------
+    def _expire(self, state: _Room, now: float) -> None:
+        gone = [p for p, v in state.participants.items() if now - v.seen > self.lease_s]
+        for participant in gone:
+            self._leave(state, participant)
+
+    def _leave(self, state: _Room, participant: str) -> None:
+        left = state.participants.pop(participant)
+        if left.speaker is not None:
+            state.senders.pop(left.speaker, None)
+        # Whoever left holds every key of this epoch: all of them are replaced.
+        state.epoch += 1
+        self.rotations += 1
+        state.senders = {s: (slot, self._random(BASE_KEY_BYTES)) for s, (slot, _) in state.senders.items()}
+
+    def _bundle(self, tenant: str, room: str, state: _Room, *, own: str | None) -> RoomKeyBundle:
+        senders = tuple(
+            SenderKey(
+                speaker=speaker,
+                kid=state.epoch * MAX_SENDERS + slot,
+                base_key=key,
+                model_version=self._version_of(tenant, speaker),
+            )
+            for speaker, (slot, key) in sorted(state.senders.items())
+        )
+        mine = next((s for s in senders if s.speaker == own), None) if own is not None else None
+        return RoomKeyBundle(
+            tenant=tenant, room=room, epoch=state.epoch, suite=DEFAULT_SUITE, senders=senders, own=mine
+        )

@@ -1,0 +1,74 @@
+"""Room keys at the service: who gets which key, rotation when anyone leaves, tenants apart."""
+
+from __future__ import annotations
+
+import pytest
+
+from proto.sframe import RoomKeyBundle, epoch_of
+from service.rooms import RoomKeyAuthority, SpeakerTakenError
+
+
+def _join(service, headers, room: str, participant: str, speaker: str | None = None) -> RoomKeyBundle:
+    body = {} if speaker is None else {"speaker": speaker}
+    r = service.client.post(f"/v1/rooms/{room}/participants/{participant}", json=body, headers=headers)
+    assert r.status_code == 200, r.text
+    return RoomKeyBundle.from_json(r.json())
+
+
+def test_senders_get_own_keys_receivers_get_all_and_a_leave_rotates_every_key(service) -> None:
+    acme = service.tenant("acme")
+    a = _join(service, acme, "standup", "enc-a", "demo-a")
+    b = _join(service, acme, "standup", "enc-b", "demo-b")
+    viewer = _join(service, acme, "standup", "dec-1")
+    assert a.own is not None and a.own.speaker == "demo-a" and viewer.own is None
+    assert {s.speaker for s in viewer.senders} == {"demo-a", "demo-b"}
+    assert viewer.sender("demo-a") == a.own and viewer.sender("demo-b") == b.own
+    assert viewer.sender("demo-a").model_version is None  # no model enrolled: nothing vouched
+    assert a.own.base_key != b.own.base_key and a.epoch == viewer.epoch == 0
+    # Renewing changes nothing; the viewer leaving replaces every key (it held them all).
+    assert _join(service, acme, "standup", "dec-1") == viewer
+    r = service.client.delete("/v1/rooms/standup/participants/dec-1", headers=acme)
+    assert r.status_code == 204
+    after = _join(service, acme, "standup", "enc-a", "demo-a")
+    assert after.epoch == 1 and epoch_of(after.own.kid) == 1
+    assert after.own.base_key != a.own.base_key
+    assert after.sender("demo-b").base_key != b.own.base_key
+    assert service.client.delete("/v1/rooms/standup/participants/dec-1", headers=acme).status_code == 404
+
+
+def test_tenants_rooms_are_apart_and_keys_need_a_tenant_key(service) -> None:
+    acme, other = service.tenant("acme"), service.tenant("other")
+    _join(service, acme, "standup", "enc-a", "demo-a")
+    theirs = _join(service, other, "standup", "dec-x")
+    assert theirs.tenant == "other" and theirs.senders == ()
+    r = service.client.post("/v1/rooms/standup/participants/x", json={})
+    assert r.status_code == 401
+    r = service.client.post("/v1/rooms/standup/participants/x", json={}, headers=service.admin)
+    assert r.status_code == 403
+    r = service.client.post("/v1/rooms/standup/participants/enc-2", json={"speaker": "demo-a"}, headers=acme)
+    assert r.status_code == 409 and "already sending" in r.json()["detail"]
+    r = service.client.post("/v1/rooms/Bad*/participants/x", json={}, headers=acme)
+    assert r.status_code == 422
+
+
+def test_a_participant_silent_past_its_lease_is_gone_and_the_room_rotates() -> None:
+    now = [0.0]
+    versions = {("acme", "demo-a"): "cd" * 32}
+    authority = RoomKeyAuthority(
+        model_version_of=lambda t, s: versions.get((t, s)), lease_s=10.0, clock=lambda: now[0]
+    )
+    first = authority.join("acme", "r", "enc-a", speaker="demo-a")
+    authority.join("acme", "r", "dec-1")
+    assert first.sender("demo-a").model_version == "cd" * 32
+    now[0] = 8.0
+    authority.join("acme", "r", "enc-a", speaker="demo-a")  # renewed; dec-1 is not
+    now[0] = 12.0
+    renewed = authority.join("acme", "r", "enc-a", speaker="demo-a")
+    assert renewed.epoch == 1 and authority.rotations == 1
+    assert renewed.own.base_key != first.own.base_key
+    with pytest.raises(SpeakerTakenError):
+        authority.join("acme", "r", "enc-other", speaker="demo-a")
+    # The service now vouches for a re-enrolled model: the next bundle says so.
+    versions[("acme", "demo-a")] = "ef" * 32
+    assert authority.join("acme", "r", "enc-a", speaker="demo-a").own.model_version == "ef" * 32
+    assert authority.leave("acme", "r", "enc-a") and authority.epoch("acme", "r") is None

@@ -1,0 +1,218 @@
+"""A participant's side of room keys: join a room at the service, renew the lease, follow
+rotations (``service/rooms.py`` is the other side; ``docs/deploy.md`` the design).
+
+The keys come over the service's HTTP API with the tenant's API key (HTTPS in a deployment):
+an authenticated channel that does not pass through the zenoh router, which must never see them.
+Every request is bounded by ``timeout_s``; the watcher renews every ``refresh_s`` and at once when
+asked (a frame under a newer epoch arrived), at most every :data:`MIN_REFRESH_GAP_S`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import secrets
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Callable
+from pathlib import Path
+
+from proto.keys import check_name
+from proto.sframe import RoomKeyBundle
+
+__all__ = [
+    "RoomKeyClient",
+    "RoomKeyWatcher",
+    "RoomKeysUnavailableError",
+    "MIN_REFRESH_GAP_S",
+    "add_room_key_arguments",
+    "room_key_client",
+]
+
+log = logging.getLogger("facecodec.transport.room_keys")
+MIN_REFRESH_GAP_S = 0.2
+
+
+class RoomKeysUnavailableError(RuntimeError):
+    """The service did not hand out the room's keys (named why)."""
+
+
+class RoomKeyClient:
+    """One participant of one room at one service.
+
+    Parameters
+    ----------
+    service_url
+        The service's base URL, e.g. ``https://service.example:8000``.
+    api_key
+        The tenant's API key.
+    participant
+        This participant's name in the room (unique in it; :func:`proto.keys.check_name`).
+    speaker
+        The speaker this participant sends as (an encoder), or ``None`` (a decoder).
+    """
+
+    def __init__(
+        self,
+        service_url: str,
+        *,
+        api_key: str,
+        tenant: str,
+        room: str,
+        participant: str,
+        speaker: str | None = None,
+        timeout_s: float = 2.0,
+    ) -> None:
+        if not service_url.startswith(("http://", "https://")):
+            raise ValueError(f"service URL {service_url!r}: expected http:// or https://")
+        self.url = (
+            f"{service_url.rstrip('/')}/v1/rooms/{check_name(room, what='room')}/participants/"
+            + check_name(participant, what="participant")
+        )
+        self.tenant = check_name(tenant, what="tenant")
+        self.speaker = speaker
+        self._api_key = api_key
+        self.timeout_s = timeout_s
+
+    def _request(self, method: str, body: bytes | None) -> bytes:
+        request = urllib.request.Request(
+            self.url,
+            data=body,
+            method=method,
+            headers={"Authorization": f"Bearer {self._api_key}", "Content-Type": "application/json"},
+        )
+        try:
+            with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
+                return bytes(response.read(1 << 20))
+        except urllib.error.HTTPError as exc:
+            detail = exc.read(4096).decode("utf-8", "replace")
+            raise RoomKeysUnavailableError(f"service answered {exc.code}: {detail}") from None
+        except (urllib.error.URLError, OSError, TimeoutError) as exc:
+            raise RoomKeysUnavailableError(f"service at {self.url} unreachable: {exc}") from None
+
+    def join(self) -> RoomKeyBundle:
+        """Join or renew: the room's current keys."""
+        body = json.dumps({"speaker": self.speaker} if self.speaker else {}).encode()
+        data = self._request("POST", body)
+        try:
+            bundle = RoomKeyBundle.from_json(data)
+        except ValueError as exc:
+            raise RoomKeysUnavailableError(f"service's room keys: {exc}") from None
+        if bundle.tenant != self.tenant:
+            raise RoomKeysUnavailableError(
+                f"service handed out keys of tenant {bundle.tenant}, not {self.tenant}"
+            )
+        if self.speaker is not None and (bundle.own is None or bundle.own.speaker != self.speaker):
+            raise RoomKeysUnavailableError("service handed out no sending key for this speaker")
+        return bundle
+
+    def leave(self) -> None:
+        """Leave the room (its keys rotate); quiet when the service is gone."""
+        try:
+            self._request("DELETE", None)
+        except RoomKeysUnavailableError as exc:
+            log.info("leaving the room: %s", exc)
+
+
+class RoomKeyWatcher:
+    """Renews a :class:`RoomKeyClient`'s lease on a thread of its own and hands every new
+    bundle to ``on_bundle`` (from that thread). :meth:`close` leaves the room."""
+
+    def __init__(
+        self,
+        client: RoomKeyClient,
+        *,
+        on_bundle: Callable[[RoomKeyBundle], None],
+        refresh_s: float = 2.0,
+        first: RoomKeyBundle | None = None,
+    ) -> None:
+        self.client = client
+        self.refresh_s = refresh_s
+        self._on_bundle = on_bundle
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self.latest = first
+        self.failures = 0
+        self._thread = threading.Thread(target=self._run, name="room-keys", daemon=True)
+
+    def start(self) -> RoomKeyWatcher:
+        self._thread.start()
+        return self
+
+    def refresh_now(self) -> None:
+        """Renew as soon as possible (a frame under a newer epoch arrived)."""
+        self._wake.set()
+
+    def _run(self) -> None:
+        last = 0.0
+        while not self._stop.is_set():
+            self._wake.wait(timeout=max(0.0, self.refresh_s - (time.monotonic() - last)))
+            if self._stop.is_set():
+                return
+            gap = time.monotonic() - last
+            if gap < MIN_REFRESH_GAP_S:
+                self._stop.wait(MIN_REFRESH_GAP_S - gap)
+            self._wake.clear()
+            last = time.monotonic()
+            try:
+                bundle = self.client.join()
+            except RoomKeysUnavailableError as exc:
+                self.failures += 1
+                log.warning("room keys not renewed: %s", exc)
+                continue
+            if self.latest is None or bundle != self.latest:
+                self.latest = bundle
+                try:
+                    self._on_bundle(bundle)
+                except Exception:  # the watcher never dies
+                    log.exception("room key update failed")
+
+    def close(self, *, leave: bool = True) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=self.client.timeout_s + 1.0)
+        if leave:
+            self.client.leave()
+
+
+def add_room_key_arguments(parser: argparse.ArgumentParser) -> None:
+    """The command-line options of end-to-end room keys (encoder and decoder alike)."""
+    parser.add_argument(
+        "--service-url",
+        help="the enrolment service's URL: join the room there and seal (encoder) or open (decoder) "
+        "every frame with the room's end-to-end keys (docs/deploy.md)",
+    )
+    parser.add_argument(
+        "--api-key-file",
+        type=Path,
+        help="the tenant's API key for --service-url (default: the FACECODEC_API_KEY variable)",
+    )
+
+
+def room_key_client(
+    args: argparse.Namespace, *, tenant: str, room: str, role: str, speaker: str | None
+) -> RoomKeyClient | None:
+    """The client the options ask for (``None`` without ``--service-url``); ``ValueError`` named.
+
+    The participant's name is ``<role>-<speaker or random>-<random>``: unique in the room.
+    """
+    if not getattr(args, "service_url", None):
+        return None
+    if args.api_key_file is not None:
+        try:
+            api_key = args.api_key_file.read_text(encoding="utf-8").strip()
+        except OSError as exc:
+            raise ValueError(f"--api-key-file {args.api_key_file}: {exc.strerror or exc}") from None
+    else:
+        api_key = os.environ.get("FACECODEC_API_KEY", "").strip()
+    if not api_key:
+        raise ValueError("--service-url needs the tenant's API key: --api-key-file or FACECODEC_API_KEY")
+    participant = f"{role}-{(speaker or secrets.token_hex(4))[:40]}-{secrets.token_hex(3)}"
+    return RoomKeyClient(
+        args.service_url, api_key=api_key, tenant=tenant, room=room, participant=participant, speaker=speaker
+    )
