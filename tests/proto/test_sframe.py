@@ -123,7 +123,9 @@ def test_the_opener_refuses_replays_and_unknown_keys_and_tolerates_reordering() 
 
 def _bundle(epoch: int, keys: dict[str, int], *, own: str | None = None) -> RoomKeyBundle:
     senders = tuple(
-        SenderKey(speaker=s, kid=epoch * 256 + slot, base_key=bytes([epoch, slot]) * 16, model_version="ab" * 32)
+        SenderKey(
+            speaker=s, kid=epoch * 256 + slot, base_key=bytes([epoch, slot]) * 16, model_version="ab" * 32
+        )
         for s, slot in keys.items()
     )
     return RoomKeyBundle(
