@@ -43,6 +43,7 @@ from proto.bits import RiceState, zigzag
 from proto.fap import TRACKED_FAPS, faps_from_parameters, model_fap_mapping
 from proto.parameters import FaceParameters
 from proto.quantisation import fap_predictor, quantisation_steps, quantise
+from proto.sframe import Sealer, derive_key
 from proto.stream import StreamDecoder, StreamEncoder
 from service.modelling.build import build_geometric_model
 
@@ -304,6 +305,27 @@ def breakdown(model: SpeakerModel, params: np.ndarray) -> dict[str, Any]:
     }
 
 
+def sframe_overhead(frames: list[bytes]) -> dict[str, Any]:
+    """What sealing end to end (SFrame, suite AES_128_CTR_HMAC_SHA256_32, ``proto/sframe.py``)
+    adds per frame: header (config byte, KID, counter) and the 4-byte tag. Two points of a
+    meeting: its start (epoch 0, slot 1: KID inline; counter from 0) and ten minutes in after
+    three rotations (KID 3 * 256 + 1: 2 bytes; counter from 15,000: 2 bytes)."""
+    key_expr = "facecodec/acme/rooms/standup/demo-a/params"
+    out: dict[str, Any] = {}
+    for label, kid, first in (("meeting_start", 1, 0), ("ten_minutes_three_rotations", 3 * 256 + 1, 15_000)):
+        sealer = Sealer(derive_key(bytes(32), kid=kid), first_counter=first)
+        sealed = [sealer.seal(f, metadata=key_expr.encode()) for f in frames]
+        extra = (sum(map(len, sealed)) - sum(map(len, frames))) / len(frames)
+        out[label] = {
+            "overhead_bytes_per_frame": round(extra, 3),
+            "overhead_bits_per_frame": round(8 * extra, 2),
+            "overhead_kbit_per_s": round(8 * extra * FPS / 1000, 3),
+            "sealed_kbit_per_s": round(8 * sum(map(len, sealed)) / (len(frames) / FPS) / 1000, 4),
+        }
+    out["suite"] = "AES_128_CTR_HMAC_SHA256_32 (RFC 9605, 0x0003)"
+    return out
+
+
 def summarise(frames: list[bytes], transport: dict[str, float], quant_rms: float) -> dict[str, Any]:
     n = len(frames)
     duration = n / FPS
@@ -331,6 +353,7 @@ def summarise(frames: list[bytes], transport: dict[str, float], quant_rms: float
         "reverse_bytes_per_frame": round(transport["reverse_bytes_per_frame"], 2),
         "quantisation_rms_cm": round(quant_rms, 5),
         "frames": n,
+        "sframe": sframe_overhead(frames),
     }
 
 
@@ -478,7 +501,9 @@ def main() -> None:
             lines.append(
                 f"{s}/{label}: v1 {rate['v1_params']:.2f} v2 {rate['v2_params']:.2f} kbit/s "
                 f"(FAPs v1 {rate['v1_params_faps']:.2f} v2 {rate['v2_params_faps']:.2f}), "
-                f"quantisation {b['v2_params']['quantisation_rms_cm']:.4f} cm"
+                f"quantisation {b['v2_params']['quantisation_rms_cm']:.4f} cm; sealed (SFrame) v2 "
+                f"{b['v2_params']['sframe']['meeting_start']['sealed_kbit_per_s']:.2f} kbit/s, +"
+                f"{b['v2_params']['sframe']['meeting_start']['overhead_bits_per_frame']:.0f} bits/frame"
             )
     print("bitrate:\n  " + "\n  ".join(lines) + f"\n-> {args.out}, {args.plot}")
 
