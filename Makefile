@@ -6,10 +6,13 @@ DATA   ?= data
 # Modules that form the pure numeric core: checked with mypy --strict.
 PURE   := proto decoder/access.py decoder/geometry.py decoder/texture.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
           encoder/appearance encoder/tracking service/modelling
+# The Rust router, pinned to the Python package's release (transport/zenohd.py; a test keeps
+# them equal): `make zenohd` builds it into .zenohd/bin/ (about 9 min on 2 cores).
+ZENOHD_VERSION := 1.10.2
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: mediapipe demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers clean
+.PHONY: zenohd bench-faults mediapipe demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -73,6 +76,15 @@ bench-bitrate: $(VENV)/.bench
 
 bench-fap: $(VENV)/.runtime
 	$(ONE_THREAD) $(BIN)/python bench/fap_playback.py --data $(DATA) --out results/fap.json
+
+zenohd: $(VENV)/.runtime
+	@command -v cargo >/dev/null || { echo "make zenohd needs cargo (https://rustup.rs)"; exit 1; }
+	test -x .zenohd/bin/zenohd && $(BIN)/python -m transport.zenohd --check .zenohd/bin/zenohd || \
+	  CARGO_TARGET_DIR=$${CARGO_TARGET_DIR:-.zenohd/target} cargo install zenohd --version $(ZENOHD_VERSION) --locked --root .zenohd
+	$(BIN)/python -m transport.zenohd --check .zenohd/bin/zenohd
+
+bench-faults: $(VENV)/.runtime
+	$(BIN)/python bench/faults.py --out results/faults.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -8,13 +8,15 @@ SIGTERM closes it (exit 0).
 
 Secured (issue 15): ``--users FILE`` (``user:password`` lines) makes every client authenticate,
 and ``--tenant T`` (repeatable) loads the access control of :mod:`decoder.access` for those
-tenants (deny by default; the admin space closed). ``deploy/zenoh/router-secure.json5`` is the
-same as a zenoh config file, for ``zenohd -c``.
+tenants (deny by default; the admin space closed). ``-c FILE`` takes a zenoh JSON5 config, the
+same file ``zenohd -c FILE`` takes (``deploy/zenoh/``); ``--listen``/``--connect`` override its
+endpoints.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -24,8 +26,12 @@ from decoder.transport import zenoh_config
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="facecodec-router", description=__doc__.splitlines()[0])
+    p.add_argument("-c", "--config", help="a zenoh JSON5 config file (as zenohd -c)")
     p.add_argument(
-        "--listen", action="append", default=[], help="endpoint (repeatable; default tcp/127.0.0.1:7447)"
+        "--listen",
+        action="append",
+        default=[],
+        help="endpoint (repeatable; default tcp/127.0.0.1:7447, or the config file's)",
     )
     p.add_argument("--connect", action="append", default=[], help="other routers to connect to")
     p.add_argument("--users", help="user:password file: every client must authenticate")
@@ -41,14 +47,29 @@ def main(argv: list[str] | None = None) -> int:
             extra["access_control"] = access_control(args.tenant)
         except ValueError as exc:
             p.error(str(exc))
-    listen = args.listen or ["tcp/127.0.0.1:7447"]
+    listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     import zenoh
 
-    with zenoh.open(zenoh_config(mode="router", listen=listen, connect=args.connect, extra=extra)):
-        print(f"facecodec-router: routing on {', '.join(listen)}", file=sys.stderr, flush=True)
+    try:
+        conf = zenoh_config(
+            mode="router", listen=listen, connect=args.connect, extra=extra, config_file=args.config
+        )
+    except ValueError as exc:
+        print(f"facecodec-router: {exc}", file=sys.stderr)
+        return 2
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:
+        print(f"facecodec-router: cannot start: {exc}", file=sys.stderr)
+        return 2
+    with session:
+        where = listen or json.loads(conf.get_json("listen/endpoints"))
+        if isinstance(where, dict):  # per mode
+            where = where.get("router", [])
+        print(f"facecodec-router: routing on {', '.join(map(str, where))}", file=sys.stderr, flush=True)
         stop.wait()
     print("facecodec-router: stopped", file=sys.stderr, flush=True)
     return 0

@@ -9,6 +9,7 @@ SIGKILL after a timeout, last started first. Every wait is bounded.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -19,6 +20,7 @@ import urllib.request
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 
 __all__ = ["NGINX_TEMPLATE", "ProcessGroup", "executable", "nginx_config"]
 
@@ -110,6 +112,19 @@ class ProcessGroup:
     ) -> subprocess.Popen[bytes]:
         """``python -m module args`` with this interpreter."""
         return self.start(name, [sys.executable, "-m", module, *args], env=env)
+
+    def start_router(
+        self, name: str, config: Mapping[str, Any], *, port: int, kind: str = "python"
+    ) -> subprocess.Popen[bytes]:
+        """A zenoh router of ``kind`` (``python``: ``facecodec-router``; ``zenohd``) with this
+        config (written to ``<log_dir>/<name>.json5``, read with ``-c``), once ``port`` accepts."""
+        from transport.zenohd import router_command
+
+        path = self.log_dir / f"{name}.json5"
+        path.write_text(json.dumps(config, indent=2) + "\n")
+        proc = self.start(name, router_command(kind, path), env={"RUST_LOG": "warn"})
+        self.wait_port(proc, port)
+        return proc
 
     def log(self, name: str) -> str:
         """What the process ``name`` wrote so far."""

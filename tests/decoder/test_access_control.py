@@ -1,6 +1,7 @@
 """Access control at a real router on loopback (issue 15, items 1 and 6): authentication by user
 name and password, each tenant confined to its keys, each role to its actions, the admin space
-closed. A Python router process of our own holds the ACL of ``decoder.access``."""
+closed. The router is a process holding the ACL of ``decoder.access``, read from a config file
+with ``-c``: ``facecodec-router``, and zenohd too where it is installed (``make zenohd``)."""
 
 import json
 import time
@@ -10,8 +11,20 @@ import pytest
 
 from decoder.access import access_control, subject_names
 from decoder.transport import free_loopback_port, zenoh_config
+from service.processes import ProcessGroup
+from transport.zenohd import find_zenohd
 
 zenoh = pytest.importorskip("zenoh")
+
+#: Every router test runs against both routers; zenohd's runs are skipped, saying why, without it.
+ROUTERS = [
+    "python",
+    pytest.param(
+        "zenohd",
+        marks=pytest.mark.skipif(find_zenohd() is None, reason="zenohd is not installed (make zenohd)"),
+    ),
+]
+NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 PASSWORDS = {
     "encoder-acme": "e-acme",
@@ -26,17 +39,21 @@ PRESENCE = "facecodec/acme/rooms/standup/alice/presence"
 MODEL = "facecodec/acme/models/alice/current"
 
 
-@pytest.fixture
-def router(tmp_path):
+@pytest.fixture(params=ROUTERS)
+def router(request, tmp_path):
     users = tmp_path / "users.txt"
     users.write_text("".join(f"{user}:{password}\n" for user, password in PASSWORDS.items()))
     port = free_loopback_port()
-    extra = {
-        "transport/auth/usrpwd/dictionary_file": str(users),
+    config = {
+        "mode": "router",
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": NO_SCOUTING,
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
         "access_control": access_control(["acme", "globex"]),
     }
-    with zenoh.open(zenoh_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"], extra=extra)) as session:
-        yield port, session
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start_router("router", config, port=port, kind=request.param)
+        yield port, request.param
 
 
 def client(port, user, password=None):
@@ -145,7 +162,8 @@ def test_the_deployed_router_configs_are_the_generated_ones_and_zenoh_loads_them
     assert json.loads(config.get_json("access_control/default_permission")) == "deny"
 
 
-def test_tls_with_the_test_ca_script_and_passwords(tmp_path):
+@pytest.mark.parametrize("kind", ROUTERS)
+def test_tls_with_the_test_ca_script_and_passwords(tmp_path, kind):
     """deploy/make-test-ca.sh, then a router with router_config(): a client that trusts the CA
     and knows its password connects; one without the CA, or without a password, is refused."""
     import shutil
@@ -168,7 +186,8 @@ def test_tls_with_the_test_ca_script_and_passwords(tmp_path):
         ca=str(certs / "ca.pem"),
         users=str(users),
     )
-    with zenoh.open(zenoh.Config.from_json5(json.dumps(config))):
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start_router("router", config, port=port, kind=kind)
         ca = {"transport/link/tls/root_ca_certificate": str(certs / "ca.pem")}
         login = {"transport/auth/usrpwd/user": "decoder-acme", "transport/auth/usrpwd/password": "d-acme"}
 
@@ -206,7 +225,8 @@ def test_clients_take_their_credentials_from_a_zenoh_config_file(router, tmp_pat
         zenoh_config(mode="client", config_file=tmp_path / "absent.json5")
 
 
-def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_further(tmp_path):
+@pytest.mark.parametrize("kind", ROUTERS)
+def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_further(tmp_path, kind):
     """deploy/'s topology on loopback: router B connects to router A, both with mTLS and the same
     ACL; an encoder on A reaches a decoder of its tenant on B, not one of another tenant."""
     import shutil
@@ -243,14 +263,9 @@ def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_furth
         }
         return zenoh.open(zenoh_config(mode="client", connect=[f"tls/localhost:{port}"], extra=extra))
 
-    with (
-        zenoh.open(zenoh.Config.from_json5(json.dumps(site_a))),
-        zenoh.open(zenoh.Config.from_json5(json.dumps(site_b))) as router_b,
-    ):
-        deadline = time.monotonic() + 5
-        while not list(router_b.info.routers_zid()) and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert list(router_b.info.routers_zid())  # the mesh link is up
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start_router("site-a", site_a, port=port_a, kind=kind)
+        group.start_router("site-b", site_b, port=port_b, kind=kind)
         with (
             client(port_a, "encoder.acme") as encoder,
             client(port_b, "decoder.acme") as decoder,
