@@ -274,7 +274,9 @@ class RoomKeyBundle:
     """What the service hands a participant of a room (``docs/deploy.md``).
 
     ``epoch`` grows by one at every rotation; ``senders`` holds every sender's current key (a
-    decoder needs them all); ``own`` is the caller's sending key when it sends.
+    decoder needs them all); ``own`` is the caller's sending key when it sends. ``session`` names
+    the service instance that issued the keys: a restarted service starts its epochs again, under
+    a new session (receivers then start afresh).
     """
 
     tenant: str
@@ -283,6 +285,7 @@ class RoomKeyBundle:
     suite: CipherSuite
     senders: tuple[SenderKey, ...]
     own: SenderKey | None = None
+    session: str = ""
 
     def sender(self, speaker: str) -> SenderKey | None:
         return next((s for s in self.senders if s.speaker == speaker), None)
@@ -303,6 +306,7 @@ class RoomKeyBundle:
             "suite": self.suite.id,
             "senders": [one(s) for s in self.senders],
             "own": None if self.own is None else one(self.own),
+            "session": self.session,
         }
 
     @classmethod
@@ -348,7 +352,11 @@ class RoomKeyBundle:
         if len({s.kid for s in parsed}) != len(parsed) or len({s.speaker for s in parsed}) != len(parsed):
             raise ValueError("room key bundle: two senders share a KID or a speaker")
         own = doc.get("own")
+        session = doc.get("session", "")
+        if not isinstance(session, str) or len(session) > 64:
+            raise ValueError("room key bundle: session must be a string of at most 64 characters")
         return cls(
+            session=session,
             tenant=check_name(doc.get("tenant", ""), what="tenant"),
             room=check_name(doc.get("room", ""), what="room"),
             epoch=epoch,
@@ -373,16 +381,17 @@ class FrameSealer:
     def __init__(self, bundle: RoomKeyBundle) -> None:
         self._sealer: Sealer | None = None
         self.kid: int | None = None
+        self._base_key = b""
         self.use(bundle)
 
     def use(self, bundle: RoomKeyBundle) -> bool:
         """Seal with ``bundle.own`` from now on; ``True`` when that is a new key."""
         if bundle.own is None:
             raise ValueError("room key bundle has no sending key (join the room as a sender)")
-        if bundle.own.kid == self.kid:
+        if (bundle.own.kid, bundle.own.base_key) == (self.kid, self._base_key):
             return False
         self._sealer = Sealer(derive_key(bundle.own.base_key, kid=bundle.own.kid, suite=bundle.suite))
-        self.kid = bundle.own.kid
+        self.kid, self._base_key = bundle.own.kid, bundle.own.base_key
         return True
 
     def seal(self, plaintext: bytes, *, key_expr: str) -> bytes:
@@ -413,6 +422,9 @@ class RoomKeyring:
 
     def update(self, bundle: RoomKeyBundle) -> bool:
         """Take a newer bundle (``False``, ignored, when it is not newer than the one held)."""
+        if self.bundle is not None and bundle.session != self.bundle.session:
+            # Another service instance (a restart): its keys replace everything, windows too.
+            self.bundle, self._previous, self._opener = None, None, Opener()
         if self.bundle is not None:
             if bundle.epoch < self.bundle.epoch:
                 return False

@@ -6,8 +6,8 @@ naming its speaker) gets a sending key of its own; everyone gets every sender's 
 the model version id the service holds for that speaker (what decoders bind the speaker's face
 to). A participant that leaves (``DELETE``) or whose lease runs out (:data:`LEASE_S` without a
 renewal) makes the room rotate: a new epoch, a new key for every sender, so that what it held
-opens nothing sent from then on. Keys live in this process only: a restarted service starts new
-epochs (participants renew within 2 s and carry on).
+opens nothing sent from then on. Keys live in this process only: a restarted service starts its
+epochs again under a new ``session`` name (participants renew within 2 s and carry on).
 
 KIDs are ``epoch * 256 + slot`` (:func:`proto.sframe.epoch_of`): at most 256 senders a room, and
 a receiver tells from a KID alone that a newer epoch has begun.
@@ -83,6 +83,8 @@ class RoomKeyAuthority:
         self._lock = threading.Lock()
         #: Rotations so far (for metrics and tests).
         self.rotations = 0
+        #: This instance's name in every bundle: a restarted service starts epochs again.
+        self.session = self._random(8).hex()
 
     def join(self, tenant: str, room: str, participant: str, *, speaker: str | None = None) -> RoomKeyBundle:
         """Join or renew; the room's keys as this participant may have them."""
@@ -162,5 +164,11 @@ class RoomKeyAuthority:
         )
         mine = next((s for s in senders if s.speaker == own), None) if own is not None else None
         return RoomKeyBundle(
-            tenant=tenant, room=room, epoch=state.epoch, suite=DEFAULT_SUITE, senders=senders, own=mine
+            tenant=tenant,
+            room=room,
+            epoch=state.epoch,
+            suite=DEFAULT_SUITE,
+            senders=senders,
+            own=mine,
+            session=self.session,
         )

@@ -129,3 +129,4 @@ class RoomKeys(Strict):
     senders: list[SenderKeyOut]
     own: SenderKeyOut | None = Field(description="the caller's sending key, when it joined as a sender")
     lease_s: float = Field(description="join again within this many seconds, or be taken as gone")
+    session: str = Field(description="the service instance that issued these keys (a restart changes it)")

@@ -183,3 +183,32 @@ def test_bundles_round_trip_and_bad_ones_are_named() -> None:
             RoomKeyBundle.from_json(doc)
     with pytest.raises(ValueError):
         RoomKeyBundle.from_json(b"[1, 2]")
+
+
+def test_a_restarted_service_s_keys_replace_everything_though_kids_repeat() -> None:
+    key_a = "facecodec/acme/rooms/standup/demo-a/params"
+
+    def issued(session: str, key: bytes) -> RoomKeyBundle:
+        sender = SenderKey(speaker="demo-a", kid=0, base_key=key, model_version=None)
+        return RoomKeyBundle(
+            tenant="acme",
+            room="standup",
+            epoch=0,
+            suite=SUITES[3],
+            senders=(sender,),
+            own=sender,
+            session=session,
+        )
+
+    first = issued("one", b"\x01" * 32)
+    sealer, ring = FrameSealer(first), RoomKeyring(first)
+    for _ in range(5):
+        ring.open(sealer.seal(b"x", key_expr=key_a), speaker="demo-a", key_expr=key_a)
+    # The new instance starts at epoch 0 again: the same KID, another key, counters from 0.
+    restarted = issued("two", b"\x02" * 32)
+    assert sealer.use(restarted) and not sealer.use(restarted)
+    frame = sealer.seal(b"after", key_expr=key_a)
+    with pytest.raises(SFrameError, match="authentication tag"):
+        ring.open(frame, speaker="demo-a", key_expr=key_a)  # before the new keys arrive
+    assert ring.update(restarted)
+    assert ring.open(frame, speaker="demo-a", key_expr=key_a) == b"after"  # no stale replay window
