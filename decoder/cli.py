@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from decoder.delegate import DelegateRenderer
+from decoder.delegate import DelegateBuilder, DelegateRenderer
 from decoder.geometry import neutral_posture
 from decoder.layout import CANVAS, VideoFile, VideoWriteError, compose, render_downscale
 from decoder.meeting import Meeting, RemoteSpeaker, received_now_us
@@ -53,6 +53,8 @@ def _percentile(values: list[float], q: float) -> float | None:
 #: A speaker's batch of frames longer than this means the decoder fell behind: only the newest is
 #: rendered (the others are counted as skipped); shorter batches are rendered frame by frame.
 MAX_BATCH_RENDERED = 2
+#: A loop iteration longer than this is a render stall (recorded in the summary).
+STALL_MS = 50.0
 
 
 class SpeakerOutput:
@@ -63,12 +65,18 @@ class SpeakerOutput:
         spk: RemoteSpeaker,
         record_dir: Path | None,
         fps: float,
-        downscale: int = 1,
         *,
+        builder: DelegateBuilder,
+        downscale: int = 1,
         record_video: bool = True,
     ) -> None:
+        self.name = spk.name
         self.model = spk.model
-        self.renderer = DelegateRenderer(spk.model, downscale=downscale)
+        self._builder = builder
+        #: None until the builder has made it (frames decoded meanwhile are not drawn).
+        self.renderer: DelegateRenderer | None = None
+        self.downscale = downscale
+        builder.request(spk.name, spk.model, downscale=downscale)
         self.latency_ms: list[float] = []
         self.rendered = 0
         self.skipped = 0  # frames superseded in a late batch (the decoder fell behind)
@@ -88,13 +96,22 @@ class SpeakerOutput:
             self.log = open(record_dir / f"{spk.name}.jsonl", "a", encoding="utf-8", buffering=1)  # noqa: SIM115
 
     def rescale(self, downscale: int) -> None:
-        """Render at another downscale from now on (the layout's tiles changed size)."""
-        if downscale != self.renderer.downscale:
+        """Render at another downscale once the builder has made that renderer (the layout's
+        tiles changed size); the current one draws until then."""
+        if downscale != self.downscale:
+            self.downscale = downscale
+            self._builder.request(self.name, self.model, downscale=downscale)
+
+    def take(self, renderer: DelegateRenderer) -> None:
+        """The renderer the builder made for this output."""
+        if self.renderer is not None:
             self.renderer.close()
-            self.renderer = DelegateRenderer(self.model, downscale=downscale)
+        self.renderer = renderer
 
     def close(self) -> None:
-        self.renderer.close()
+        self._builder.cancel(self.name)
+        if self.renderer is not None:
+            self.renderer.close()
         if self.video is not None:
             self.video.close()
         if self.log is not None:
@@ -116,11 +133,12 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     keyring: RoomKeyring | None = None
     if keys_client is not None:
         try:
-            first_keys = keys_client.join()
+            keyring = RoomKeyring(keys_client.join())
         except RoomKeysUnavailableError as exc:
-            print(f"facecodec-decoder: room keys: {exc}", file=sys.stderr)
-            return 2
-        keyring = RoomKeyring(first_keys)
+            # Nothing is shown until the keys come (the watcher asks every 2 s): a decoder started
+            # while the service is away joins when it is back.
+            print(f"facecodec-decoder: room keys: {exc}; trying again every 2 s", file=sys.stderr)
+            keyring = RoomKeyring()
     watcher: RoomKeyWatcher | None = None
     record_dir: Path | None = args.record_dir
     if record_dir is not None:
@@ -162,7 +180,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         say(f"{spk.name} joined (model {spk.model.version_id[:12]})")
         downscale = downscale_for(spk.model, len(outputs) + 1)
         outputs[spk.name] = SpeakerOutput(
-            spk, record_dir, args.fps, downscale, record_video=args.record_video
+            spk, record_dir, args.fps, builder=builder, downscale=downscale, record_video=args.record_video
         )
 
     def on_leave(spk: RemoteSpeaker) -> None:
@@ -175,6 +193,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
             out.close()
 
     cache = ModelCache(args.cache_dir)
+    builder = DelegateBuilder()
     meeting_video = VideoFile(args.video, fps=args.fps) if args.video else None
     view = None
     if args.http_port is not None:
@@ -186,6 +205,9 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         args.snapshot_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     rendered_total = 0
+    loop_ms_max = 0.0
+    #: Loop iterations (the time between two waits for frames) longer than STALL_MS: (end, ms).
+    stalls: list[tuple[int, float]] = []
     render_ms: list[float] = []
     latency_ms: list[float] = []  # every rendered frame of every speaker
     with zenoh.open(conf) as session:
@@ -219,9 +241,14 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         composite = compose({}, canvas=args.video_size)
         try:
             while not stop.is_set():
-                now = time.monotonic()
+                now = iteration_started = time.monotonic()
                 if args.duration is not None and now - started >= args.duration:
                     break
+                for name, renderer in builder.ready():
+                    if name in outputs:
+                        outputs[name].take(renderer)
+                    else:
+                        renderer.close()  # left meanwhile
                 before = set(meeting.speakers)
                 updates = meeting.pump()
                 if set(meeting.speakers) != before:
@@ -232,7 +259,9 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                 # behind, and only the newest is (the others are superseded).
                 work: dict[str, list[tuple[Any, int]]] = {}
                 for name, frames in updates.items():
-                    if frames and name in outputs:
+                    if frames and name in outputs and outputs[name].renderer is None:
+                        outputs[name].skipped += len(frames)  # its delegate is still being built
+                    elif frames and name in outputs:
                         work[name] = frames if len(frames) <= MAX_BATCH_RENDERED else frames[-1:]
                         outputs[name].skipped += len(frames) - len(work[name])
                 rendered_us: dict[int, tuple[int, float]] = {}
@@ -243,9 +272,12 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                     batch = [(name, w[round_][0]) for name, w in work.items() if round_ < len(w)]
                     t0 = time.perf_counter()
                     for name, frame in batch:
-                        outputs[name].renderer.draw(frame.parameters)
+                        drawing = outputs[name].renderer
+                        assert drawing is not None  # work holds only speakers with a renderer
+                        drawing.draw(frame.parameters)
                     for name, frame in batch:
                         out = outputs[name]
+                        assert out.renderer is not None
                         image = out.renderer.read()
                         done = received_now_us()
                         latency = (done - frame.timestamp_us) / 1000
@@ -327,6 +359,10 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                     ]
                     say(f"{len(outputs)} speakers; " + ("; ".join(parts) or "none"))
                     last_stats = now
+                busy_ms = 1000 * (time.monotonic() - iteration_started)
+                loop_ms_max = max(loop_ms_max, busy_ms)
+                if busy_ms > STALL_MS and len(stalls) < 1000:
+                    stalls.append((received_now_us(), round(busy_ms, 1)))
                 if not any(updates.values()):
                     meeting.arrived.wait(0.02)  # woken by the next frame (a timer added up to 2 ms)
         finally:
@@ -339,6 +375,7 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
             for out in outputs.values():
                 out.close()
             outputs.clear()
+            builder.close()
             if meeting_video is not None:
                 meeting_video.close()
             if view is not None:
@@ -352,6 +389,8 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
         "latency_ms_p50": _percentile(latency_ms, 50),
         "latency_ms_p99": _percentile(latency_ms, 99),
         "joins_refused": meeting.joins_refused,
+        "loop_ms_max": round(loop_ms_max, 1),
+        "stalls": stalls,
         "speakers": {**left, **summary_speakers},
     }
     if args.summary is not None:

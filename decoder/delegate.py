@@ -12,6 +12,7 @@ renderer, :class:`decoder.renderer.MeshRenderer`.
 from __future__ import annotations
 
 from types import TracebackType
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,7 +25,7 @@ from decoder.texture import TEXTURE_KINDS, TextureSlot, parse_texture_slot
 from proto.artifact import SpeakerModel
 from proto.parameters import FaceParameters
 
-__all__ = ["BACKGROUND", "DelegateRenderer", "TEXTURE_SLOTS"]
+__all__ = ["BACKGROUND", "DelegateBuilder", "DelegateRenderer", "TEXTURE_SLOTS"]
 
 #: The texture slots a delegate is painted with, in order of preference.
 TEXTURE_SLOTS = TEXTURE_KINDS
@@ -153,3 +154,66 @@ class DelegateRenderer:
             else None
         )
         self._renderer.draw(vertices=vertices, lighting=lighting, texture=texture)
+
+
+class DelegateBuilder:
+    """Builds :class:`DelegateRenderer` objects on a thread of its own, so that a join or a new
+    layout never stalls the render loop (a renderer takes 20-100 ms to build: its OpenGL context,
+    the texel map, the first texture). A renderer built here is used on the caller's thread:
+    each renderer's context is made current only inside its own calls (:class:`MeshRenderer`).
+
+    :meth:`request` asks for a renderer under a name; :meth:`ready` hands over those built since
+    the last call. A newer request for a name supersedes an older one (the older renderer is
+    closed when it is done).
+    """
+
+    def __init__(self) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="delegate-builder")
+        self._pending: dict[str, tuple[Any, int]] = {}
+        self._superseded: list[Any] = []
+
+    def request(self, name: str, model: SpeakerModel, *, downscale: int) -> None:
+        pending = self._pending.get(name)
+        if pending is not None:
+            if pending[1] == downscale:
+                return
+            self._superseded.append(pending[0])
+        self._pending[name] = (self._pool.submit(DelegateRenderer, model, downscale=downscale), downscale)
+
+    def pending(self, name: str) -> bool:
+        return name in self._pending
+
+    def cancel(self, name: str) -> None:
+        pending = self._pending.pop(name, None)
+        if pending is not None:
+            self._superseded.append(pending[0])
+
+    def ready(self) -> list[tuple[str, DelegateRenderer]]:
+        """The renderers built since the last call, by name (failures are logged and dropped)."""
+        import logging
+
+        out = []
+        for name, (future, _) in list(self._pending.items()):
+            if not future.done():
+                continue
+            del self._pending[name]
+            try:
+                out.append((name, future.result()))
+            except Exception:
+                logging.getLogger("facecodec.decoder").exception("cannot build the delegate of %s", name)
+        for future in list(self._superseded):
+            if future.done():
+                self._superseded.remove(future)
+                if future.exception() is None:
+                    future.result().close()
+        return out
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        for future in [f for f, _ in self._pending.values()] + self._superseded:
+            if not future.cancelled() and future.exception() is None:
+                future.result().close()
+        self._pending.clear()
+        self._superseded.clear()

@@ -192,3 +192,33 @@ def test_the_recording_check_passes_right_delegates_and_names_broken_ones(tmp_pa
     }
     checks = check_delegates(models, swapped)
     assert any("the same as another speaker's" in p for p in checks["demo-b"].problems), checks["demo-b"]
+
+
+def test_delegates_built_on_the_builder_thread_render_as_ones_built_here(three_demo_delegates, alone):
+    """Joins build renderers off the render loop (issue 15, item 3): a renderer built on the
+    builder's thread draws on this one exactly as one built here, while others draw meanwhile."""
+    import time
+
+    from decoder.delegate import DelegateBuilder
+
+    builder = DelegateBuilder()
+    live: dict[str, DelegateRenderer] = {}
+    try:
+        for name, model in three_demo_delegates.items():
+            builder.request(name, model, downscale=1)
+        builder.request("superseded", next(iter(three_demo_delegates.values())), downscale=2)
+        builder.cancel("superseded")
+        deadline = time.monotonic() + 60
+        while len(live) < len(three_demo_delegates) and time.monotonic() < deadline:
+            for name, renderer in builder.ready():
+                live[name] = renderer
+            for name, renderer in live.items():  # drawing goes on while the others are built
+                renderer.render(postures(three_demo_delegates[name])[0])
+            time.sleep(0.005)
+        assert set(live) == set(three_demo_delegates)
+        check_meeting(live, three_demo_delegates, alone, "built on the builder thread")
+        assert builder.ready() == []
+    finally:
+        builder.close()
+        for renderer in live.values():
+            renderer.close()
