@@ -352,6 +352,27 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
                         cv2.cvtColor(composite, cv2.COLOR_RGB2BGR),
                     )
                     next_snapshot = now + args.snapshot_every
+                if now - last_stats >= 1.0 and args.stats_json:
+                    print(
+                        json.dumps(
+                            {
+                                "t_us": received_now_us(),
+                                "joins_refused": meeting.joins_refused,
+                                "loop_ms_max": round(loop_ms_max, 1),
+                                "speakers": {
+                                    n: {
+                                        "received": spk.received,
+                                        "decoded": spk.frames_decoded,
+                                        "rejected": spk.malformed + spk.unsealed + spk.wrong_model,
+                                        "model_version": spk.model.version_id,
+                                        "rendered": outputs[n].rendered if n in outputs else 0,
+                                    }
+                                    for n, spk in sorted(meeting.speakers.items())
+                                },
+                            }
+                        ),
+                        flush=True,
+                    )
                 if now - last_stats >= 1.0:
                     parts = [
                         f"{n}: {o.rendered} frames, latency p50 {_percentile(o.latency_ms[-50:], 50)} ms"
@@ -568,6 +589,7 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--http-port", type=int, help="serve the live view on 127.0.0.1:PORT (0: any)")
         q.add_argument("--duration", type=float, help="leave after this many seconds")
         q.add_argument("--summary", type=Path, help="write the totals as JSON here at the end")
+        q.add_argument("--stats-json", action="store_true", help="once a second, the counters as a JSON line")
         add_room_key_arguments(q)
     fap = sub.add_parser("play-fap", help="render a .fap file or a speaker's FAP stream onto a delegate")
     fap.add_argument("--model-file", type=Path, required=True, help="the speaker model to animate")

@@ -51,6 +51,8 @@ JOIN_WORKERS = 2
 MAX_PENDING_FETCHES = 16
 RETRY_AFTER_S = 2.0
 MALFORMED_LOG_INTERVAL_S = 5.0
+#: Frames the room keys do not open make the meeting ask for the keys again, at most this often.
+KEY_REFRESH_ON_REJECT_S = 1.0
 
 
 def received_now_us() -> int:
@@ -135,6 +137,7 @@ class Meeting:
         self._offered: queue.SimpleQueue[RoomKeyBundle] = queue.SimpleQueue()
         #: Joins refused because the service vouches for no such sender, or for another model.
         self.joins_refused = 0
+        self._asked_keys_at = 0.0
         self.keys = keys
         self.cache = cache
         self.ring_size = ring_size
@@ -351,6 +354,14 @@ class Meeting:
         if self._on_leave is not None:
             self._on_leave(spk)
 
+    def _keys_may_be_stale(self) -> None:
+        """A frame the keys held do not open: forged, or sealed with keys a restarted service
+        issued since. Ask for the keys again, at most every KEY_REFRESH_ON_REJECT_S."""
+        now = time.monotonic()
+        if self.on_newer_epoch is not None and now - self._asked_keys_at >= KEY_REFRESH_ON_REJECT_S:
+            self._asked_keys_at = now
+            self.on_newer_epoch()
+
     def _rejected(self, spk: RemoteSpeaker, why: str) -> None:
         """Log rejected frames at most every MALFORMED_LOG_INTERVAL_S per speaker, with the count."""
         spk.malformed_unlogged += 1
@@ -443,6 +454,7 @@ class Meeting:
                     except SFrameError as exc:
                         spk.unsealed += 1
                         self._rejected(spk, str(exc))
+                        self._keys_may_be_stale()
                         continue
                 try:
                     frame = spk.decoder.decode(data)
