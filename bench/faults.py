@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import json
 import random
+import secrets
 import signal
 import subprocess
 import sys
@@ -42,7 +43,7 @@ from service.processes import ProcessGroup
 ROOT = Path(__file__).resolve().parents[1]
 TENANT, ROOM, SPEAKER = "acme", "standup", "demo-a"
 PASSWORDS = {"encoder-acme": "enc-pw", "decoder-acme": "dec-pw", "service": "svc-pw"}
-ADMIN_KEY = "bench-faults-admin-Jq8vR2mXw7LpZ4sKd9TbN6y"
+ADMIN_KEY = secrets.token_urlsafe(32)  # a strong one: the service refuses weak keys
 PREFIX = f"facecodec/{TENANT}/rooms/{ROOM}"
 
 
