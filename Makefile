@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 DATA   ?= data
 # Modules that form the pure numeric core: checked with mypy --strict.
-PURE   := proto decoder/access.py decoder/geometry.py decoder/texture.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
+PURE   := proto transport/access.py decoder/geometry.py decoder/texture.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
           encoder/appearance encoder/tracking service/modelling
 # The Rust router, pinned to the Python package's release (transport/zenohd.py; a test keeps
 # them equal): `make zenohd` builds it into .zenohd/bin/ (about 9 min on 2 cores).

@@ -32,7 +32,6 @@ import numpy as np
 from _common import track_sequence
 
 from decoder.geometry import posed_shape
-from decoder.transport import free_loopback_port, zenoh_config
 from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
@@ -46,6 +45,7 @@ from proto.quantisation import fap_predictor, quantisation_steps, quantise
 from proto.sframe import Sealer, derive_key
 from proto.stream import StreamDecoder, StreamEncoder
 from service.modelling.build import build_geometric_model
+from transport.config import free_loopback_port, zenoh_config
 
 FPS = 25.0
 KEY_INTERVAL = 25

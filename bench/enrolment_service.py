@@ -37,11 +37,11 @@ from typing import Any
 
 import numpy as np
 
-from decoder.transport import free_loopback_port, zenoh_config
 from encoder.corpus import pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from proto.keys import model_key
 from service.processes import ProcessGroup, nginx_config
+from transport.config import free_loopback_port, zenoh_config
 
 
 class Client:

@@ -7,7 +7,7 @@ Every process is the real one, on loopback (issue 15's "Done when"):
     attackers (tenant credentials) -/      (drops params at a set rate)    \\-- newcomer decoders
 
 Both routers authenticate every client (user name and password) and hold the ACL of
-``decoder.access``; every frame is sealed end to end with the room keys of the service. The
+``transport.access``; every frame is sealed end to end with the room keys of the service. The
 relay (the ``relay`` role of this script) carries the room and the model queries from the hub to
 the edge, as a link between two sites would, and drops parameter frames at the rate it is told:
 the 10 % and 30 % loss cases.
@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from decoder.access import access_control
-from decoder.transport import free_loopback_port, zenoh_config
 from service.processes import ProcessGroup
+from transport.access import access_control
+from transport.config import free_loopback_port, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 TENANT, ROOM, SPEAKER = "acme", "standup", "demo-a"
@@ -107,7 +107,9 @@ def role_relay(args: argparse.Namespace) -> int:
             )
 
         declared = [
-            hub.declare_subscriber(f"{PREFIX}/**", on_put),
+            # Exact kinds of keys: the ACL lets subscriptions reach the encoders only on them.
+            hub.declare_subscriber(f"{PREFIX}/*/params", on_put),
+            hub.declare_subscriber(f"{PREFIX}/*/fap", on_put),
             hub.liveliness().declare_subscriber(f"{PREFIX}/*/presence", on_presence, history=True),
             edge.declare_queryable(f"{PREFIX}/*/info", forward),
             edge.declare_queryable(f"{PREFIX}/*/keyframe", forward),

@@ -33,9 +33,9 @@ from typing import Any
 
 import numpy as np
 
-from decoder.transport import free_loopback_port
 from proto.parameters import FaceParameters
 from service.processes import ProcessGroup, executable
+from transport.config import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
 TENANT = "bench"
@@ -73,11 +73,11 @@ def cpu_seconds(pid: int) -> float:
 def role_replay(args: argparse.Namespace) -> int:
     import zenoh
 
-    from decoder.artifact_files import load_artifact
-    from decoder.transport import zenoh_config
     from proto.keys import RoomKeys
     from proto.quantisation import quantisation_steps
     from proto.stream import StreamEncoder
+    from transport.artifact_files import load_artifact
+    from transport.config import zenoh_config
 
     if len(args.model_file) != len(args.params) or not args.model_file:
         raise SystemExit("replay: give --model-file and --params in pairs")
@@ -155,7 +155,7 @@ def role_replay(args: argparse.Namespace) -> int:
 def role_count(args: argparse.Namespace) -> int:
     import zenoh
 
-    from decoder.transport import zenoh_config
+    from transport.config import zenoh_config
 
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -304,8 +304,8 @@ def decoder_run(
     per_speaker_fps = [s.get("frames_rendered", 0) / replayed["seconds"] for s in spk.values()]
     checked: dict[str, Any] = {}
     if check_delegates_of_n == n:
-        from decoder.artifact_files import load_artifact
         from decoder.recording import check_delegates, recorded_delegate_frames
+        from transport.artifact_files import load_artifact
 
         models = {f"spk-{i:03d}": load_artifact(sources[i % len(sources)][0]) for i in range(n)}
         frames = {name: list(recorded_delegate_frames(rec, name)) for name in models}
@@ -484,8 +484,8 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
 
 
 def render_throughput(model_file: Path, params: Path, *, frames: int = 200) -> dict[str, Any]:
-    from decoder.artifact_files import load_artifact
     from decoder.delegate import DelegateRenderer
+    from transport.artifact_files import load_artifact
 
     model = load_artifact(model_file)
     p = np.load(params)
@@ -528,12 +528,12 @@ def main() -> int:
 
     import tempfile
 
-    from decoder.artifact_files import save_artifact
-    from decoder.models import ModelCache
     from encoder.appearance.training import known_parameters
     from encoder.corpus import load_image
     from encoder.demo.generate import ensure_demo_corpus
     from service.modelling.speaker import build_speaker_model
+    from transport.artifact_files import save_artifact
+    from transport.models import ModelCache
 
     result: dict[str, Any] = {}
     with tempfile.TemporaryDirectory(prefix="bench-meeting-") as name:

@@ -33,13 +33,14 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from decoder.models import ModelCache, ModelUnavailableError, fetch_model
 from proto.artifact import SpeakerModel
 from proto.keys import RoomKeys
 from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.sframe import RoomKeyBundle, RoomKeyring, SFrameError
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
+from transport.models import ModelCache, ModelUnavailableError, fetch_model
+from transport.session import Reply, Sample, Session
 
 __all__ = ["Meeting", "RemoteSpeaker", "received_now_us"]
 
@@ -100,7 +101,7 @@ class Meeting:
     Parameters
     ----------
     session
-        An open zenoh session.
+        An open session (:class:`transport.session.ZenohSession`, or a memory one in tests).
     keys
         The room.
     cache
@@ -120,7 +121,7 @@ class Meeting:
 
     def __init__(
         self,
-        session: Any,
+        session: Session,
         keys: RoomKeys,
         *,
         cache: ModelCache,
@@ -186,23 +187,18 @@ class Meeting:
                     self._schedule(name)
 
     def start(self) -> None:
-        import zenoh
-
-        def on_presence(sample: Any) -> None:
+        def on_presence(sample: Sample) -> None:
             try:
-                name = self.keys.speaker_of(str(sample.key_expr))
+                name = self.keys.speaker_of(sample.key)
             except ValueError:
                 return
-            kind = "join" if sample.kind == zenoh.SampleKind.PUT else "leave"
-            self._events.put((kind, name))
+            self._events.put(("join" if sample.kind == "put" else "leave", name))
 
         for i in range(JOIN_WORKERS):
             worker = threading.Thread(target=self._join_worker, name=f"meeting-join-{i}", daemon=True)
             worker.start()
             self._workers.append(worker)
-        self._watch = self.session.liveliness().declare_subscriber(
-            self.keys.all_presence, on_presence, history=True
-        )
+        self._watch = self.session.watch(self.keys.all_presence, on_presence, history=True)
 
     def close(self) -> None:
         self._closing.set()
@@ -245,28 +241,24 @@ class Meeting:
     # -- presence -----------------------------------------------------------------------------
     def _schedule(self, name: str) -> None:
         """Ask for ``name``'s info without waiting: replies come back through ``_done``."""
-        import zenoh
-
         if name in self.speakers or name in self._joining:
             return
         self._joining[name] = "query"
 
-        def on_reply(reply: Any) -> None:
-            if reply.ok is None:
+        def on_reply(reply: Reply) -> None:
+            if not reply.ok:
                 return
             try:
-                self._done.put(("info", name, json.loads(reply.ok.payload.to_string())))
-            except (ValueError, UnicodeDecodeError):
+                self._done.put(("info", name, json.loads(reply.text())))
+            except ValueError:
                 return
 
-        self.session.get(
+        # The callbacks only enqueue: a slow, silent or flooding queryable holds no thread.
+        self.session.query(
             self.keys.info(name),
-            # indirect=False: run on zenoh's own thread (the callbacks only enqueue), not on a
-            # Python thread of each query's own, so that a crowd of tokens costs no threads.
-            handler=zenoh.handlers.Callback(
-                on_reply, drop=lambda: self._done.put(("ended", name, None)), indirect=False
-            ),
-            timeout=self.model_timeout_s,
+            on_reply=on_reply,
+            on_done=lambda: self._done.put(("ended", name, None)),
+            timeout_s=self.model_timeout_s,
         )
 
     def _joined_with(self, name: str, model: SpeakerModel) -> bool:
@@ -332,13 +324,15 @@ class Meeting:
             joined_us=received_now_us(),
         )
 
-        def on_frame(sample: Any, ring: deque[tuple[bytes, int]] = spk.ring, s: RemoteSpeaker = spk) -> None:
+        def on_frame(
+            sample: Sample, ring: deque[tuple[bytes, int]] = spk.ring, s: RemoteSpeaker = spk
+        ) -> None:
             if len(ring) == ring.maxlen:
                 s.frames_dropped_by_ring += 1
-            ring.append((sample.payload.to_bytes(), received_now_us()))
+            ring.append((sample.payload, received_now_us()))
             self.arrived.set()
 
-        spk.subscriber = self.session.declare_subscriber(self.keys.params(name), on_frame)
+        spk.subscriber = self.session.subscribe(self.keys.params(name), on_frame)
         self.speakers[name] = spk
         self._failed.pop(name, None)
         self.request_key_frame(spk)
@@ -376,7 +370,7 @@ class Meeting:
             return
         spk.last_keyframe_request = now
         # Fire and forget: replies (an "ok") are not needed; the key frame arrives on params.
-        self.session.get(self.keys.keyframe(spk.name), handler=lambda _reply: None, timeout=1.0)
+        self.session.query(self.keys.keyframe(spk.name), on_reply=lambda _reply: None, timeout_s=1.0)
 
     # -- the caller's loop --------------------------------------------------------------------
     def pump(self) -> dict[str, list[tuple[ParameterFrame, int]]]:

@@ -3,7 +3,7 @@
 # For tests and trials only: two-day validity, unencrypted keys. A deployment uses its own PKI.
 #   deploy/make-test-ca.sh DIR [CLIENT_CN ...]     e.g. deploy/make-test-ca.sh certs encoder.acme decoder.acme service
 # Writes ca.pem, router.pem + router.pk8.key (CN router.local, SAN localhost and 127.0.0.1), and
-# per client <CN>.pem + <CN>.pk8.key (the common name is the ACL subject, decoder/access.py).
+# per client <CN>.pem + <CN>.pk8.key (the common name is the ACL subject, transport/access.py).
 set -euo pipefail
 dir=${1:?usage: make-test-ca.sh DIR [CLIENT_CN ...]}
 shift

@@ -23,19 +23,20 @@ from typing import Any
 
 import cv2
 
-from decoder.artifact_files import load_artifact
-from decoder.models import ModelUnavailableError, fetch_model
-from decoder.transport import zenoh_config
 from encoder.process import APPEARANCE_SLOTS, EncoderOptions, run_encoder
 from encoder.sources import OfflineSource, ResilientSource, open_source
 from proto.artifact import ArtifactError
 from proto.keys import check_name
+from transport.artifact_files import load_artifact
+from transport.config import zenoh_config
+from transport.models import ModelUnavailableError, fetch_model
 from transport.room_keys import (
     RoomKeysUnavailableError,
     RoomKeyWatcher,
     add_room_key_arguments,
     room_key_client,
 )
+from transport.session import open_zenoh
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -121,8 +122,6 @@ def main(argv: list[str] | None = None) -> int:
                 f"{stats['frames_skipped']} skipped"
             )
 
-    import zenoh
-
     try:
         conf = zenoh_config(
             mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
@@ -142,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         watcher = RoomKeyWatcher(keys_client, on_bundle=lambda _b: None, first=first).start()
         say(f"room keys: epoch {first.epoch}, sealing with KID {first.own.kid if first.own else '?'}")
-    with zenoh.open(conf) as session:
+    with open_zenoh(conf) as session:
         try:
             if args.model_file is not None:
                 model = load_artifact(args.model_file)

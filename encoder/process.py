@@ -41,6 +41,7 @@ from proto.keys import RoomKeys
 from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.sframe import FrameSealer, RoomKeyBundle
 from proto.stream import StreamEncoder
+from transport.session import Query, Session
 
 __all__ = ["EncoderOptions", "EncoderStats", "KeyFrameRequests", "build_tracker", "run_encoder"]
 
@@ -164,7 +165,7 @@ class EncoderStats:
 
 
 def run_encoder(
-    session: Any,
+    session: Session,
     *,
     model: SpeakerModel,
     source: ResilientSource | OfflineSource,
@@ -217,14 +218,12 @@ def run_encoder(
         }
     )
 
-    def on_keyframe(query: Any) -> None:
-        with query:
-            key_requests.ask()
-            query.reply(keys.keyframe(speaker), b"ok")
+    def on_keyframe(query: Query) -> None:
+        key_requests.ask()
+        query.reply(keys.keyframe(speaker), b"ok")
 
-    def on_info(query: Any) -> None:
-        with query:
-            query.reply(keys.info(speaker), info, encoding="application/json")
+    def on_info(query: Query) -> None:
+        query.reply(keys.info(speaker), info, encoding="application/json")
 
     params_key, fap_key = keys.params(speaker), keys.fap(speaker)
     sealer: FrameSealer | None = None
@@ -233,16 +232,14 @@ def run_encoder(
         open(options.record, "w", encoding="utf-8", buffering=1) if options.record else None  # noqa: SIM115
     )
     try:
-        params_pub = session.declare_publisher(keys.params(speaker), encoding=PARAMS_ENCODING)
+        params_pub = session.publisher(keys.params(speaker), encoding=PARAMS_ENCODING)
         declared.append(params_pub)
-        fap_pub = (
-            session.declare_publisher(keys.fap(speaker), encoding=FAP_ENCODING) if options.faps else None
-        )
+        fap_pub = session.publisher(keys.fap(speaker), encoding=FAP_ENCODING) if options.faps else None
         if fap_pub is not None:
             declared.append(fap_pub)
-        declared.append(session.declare_queryable(keys.keyframe(speaker), on_keyframe))
-        declared.append(session.declare_queryable(keys.info(speaker), on_info))
-        declared.append(session.liveliness().declare_token(keys.presence(speaker)))
+        declared.append(session.queryable(keys.keyframe(speaker), on_keyframe))
+        declared.append(session.queryable(keys.info(speaker), on_info))
+        declared.append(session.token(keys.presence(speaker)))
         if ready is not None:
             ready()
         # What exists now (modules, model, tracker) lives as long as the process: keep it out of

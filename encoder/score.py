@@ -29,12 +29,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from decoder.artifact_files import load_artifact
 from decoder.geometry import neutral_posture, shape_from_alpha
 from encoder.corpus import CorpusError, read_corpus
 from encoder.metrics import lip_measures, oracle_floor
 from proto.artifact import ArtifactError, SpeakerModel
 from proto.camera import camera_from_head
+from transport.artifact_files import load_artifact
 
 F64 = NDArray[np.float64]
 LOST_CM = 0.3

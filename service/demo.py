@@ -1,11 +1,14 @@
 """`make demo`: the product end to end on one machine, in about a minute.
 
 1. Generates (or reuses) the two demo speakers' corpora under ``data/``.
-2. Starts a zenoh router (``facecodec-router``) and the enrolment service (``facecodec-service``,
-   SQLite in ``data/demo-service``, a generated admin key, loopback ports).
+2. Makes this run's credentials (a password per role in ``results/demo/zenoh-users.txt`` and
+   ``zenoh-<role>.json5``, readable by the owner only), starts a zenoh router (``facecodec-router``)
+   that authenticates every client and holds the tenant's ACL, and the enrolment service
+   (``facecodec-service``, SQLite in ``data/demo-service``, a generated admin key, loopback ports).
 3. Enrols ``demo-a`` and ``demo-b`` over REST, with a progress bar.
 4. Starts a decoder and two encoders (each on the demo camera playing its speaker's bead-free
-   ``conversation`` sequence) in one room, for about 10 s.
+   ``conversation`` sequence) in one room, for about 10 s; they take the room's end-to-end keys
+   from the service (``--service-url``, the tenant key in ``results/demo/api.key``).
 5. Leaves in ``results/demo/``: ``side_by_side.mp4`` (camera input | re-synthesised delegate, one
    row per speaker), ``lips.png`` (lip aperture and width of the delegate against ground truth),
    ``summary.json`` (``frames``, ``rms_cm`` beside the oracle floor, ``latency_ms_p50``/``p99``,
@@ -30,11 +33,11 @@ from typing import Any
 import numpy as np
 
 from decoder.geometry import shape_from_alpha
-from decoder.transport import free_loopback_port
 from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
 from service.processes import ProcessGroup
+from transport.config import free_loopback_port
 
 SPEAKERS = ("demo-a", "demo-b")
 TENANT, ROOM = "demo", "demo-room"
@@ -102,9 +105,9 @@ def enrol(http: Http, corpora: dict[str, EnrolmentCorpus]) -> None:
 
 def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float) -> dict[str, Any]:
     """Side-by-side video, lip plot and summary from the encoders' and the decoder's records."""
-    from decoder.artifact_files import load_artifact
     from decoder.layout import VideoFile
     from decoder.recording import check_delegates, read_records, recorded_delegate_frames
+    from transport.artifact_files import load_artifact
 
     rec = out_dir / "rec"
     decoder_summary = json.loads((out_dir / "decoder-summary.json").read_text())
@@ -243,6 +246,28 @@ def _plot_lips(path: Path, lips: dict[str, dict[str, list[float]]]) -> None:
     plt.close(fig)
 
 
+def private_file(path: Path, text: str) -> Path:
+    """``text`` in a file only its owner can read."""
+    path.unlink(missing_ok=True)
+    path.touch(mode=0o600)
+    path.write_text(text)
+    return path
+
+
+def credentials(out: Path) -> dict[str, Path]:
+    """Fresh passwords for this run: the router's ``user:password`` file and one zenoh client
+    config per role (``encoder-demo``, ``decoder-demo``, ``service``: the ACL's subjects)."""
+    users = {"encoder": f"encoder-{TENANT}", "decoder": f"decoder-{TENANT}", "service": "service"}
+    passwords = {role: secrets.token_urlsafe(18) for role in users}
+    files = {
+        "users": private_file(out / "zenoh-users.txt", "".join(f"{users[r]}:{passwords[r]}\n" for r in users))
+    }
+    for role, user in users.items():
+        config = {"transport": {"auth": {"usrpwd": {"user": user, "password": passwords[role]}}}}
+        files[role] = private_file(out / f"zenoh-{role}.json5", json.dumps(config))
+    return files
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m service.demo", description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("data"))
@@ -260,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     router_port, http_port = free_loopback_port(), free_loopback_port()
     router = f"tcp/127.0.0.1:{router_port}"
     admin_key = secrets.token_urlsafe(32)
+    zenoh_files = credentials(out)
     procs = ProcessGroup(out, drop_env_prefix="FACECODEC_")
     interrupted = False
 
@@ -269,7 +295,20 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)  # also when started with SIGINT ignored (a background job)
     try:
-        procs.start("router", [str(bin_dir / "facecodec-router"), "--listen", router])
+        # Secured as deployed (docs/deploy.md): every client authenticates, the ACL confines
+        # each role of the tenant; the frames are sealed with the room keys of the service.
+        procs.start(
+            "router",
+            [
+                str(bin_dir / "facecodec-router"),
+                "--listen",
+                router,
+                "--users",
+                str(zenoh_files["users"]),
+                "--tenant",
+                TENANT,
+            ],
+        )
         service = procs.start(
             "service",
             [
@@ -282,6 +321,8 @@ def main(argv: list[str] | None = None) -> int:
                 "client",
                 "--zenoh-connect",
                 router,
+                "--zenoh-config",
+                str(zenoh_files["service"]),
                 "--log-level",
                 "warning",
             ],
@@ -293,7 +334,10 @@ def main(argv: list[str] | None = None) -> int:
         tenants = {t["name"] for t in admin.json("GET", "/v1/tenants")}
         if TENANT not in tenants:
             admin.json("POST", "/v1/tenants", {"name": TENANT})
-        tenant = Http(http_port, admin.json("POST", f"/v1/tenants/{TENANT}/keys")["key"])
+        tenant_key = admin.json("POST", f"/v1/tenants/{TENANT}/keys")["key"]
+        tenant = Http(http_port, tenant_key)
+        api_key_file = private_file(out / "api.key", tenant_key)
+        room_keys = ["--service-url", f"http://127.0.0.1:{http_port}", "--api-key-file", str(api_key_file)]
         for s in tenant.json("GET", "/v1/speakers"):
             tenant.call("DELETE", f"/v1/speakers/{s['name']}")
         print("enrolling demo-a and demo-b over REST:")
@@ -308,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
                 ROOM,
                 "--connect",
                 router,
+                "--zenoh-config",
+                str(zenoh_files["decoder"]),
+                *room_keys,
                 "--record-dir",
                 str(out / "rec"),
                 "--cache-dir",
@@ -336,6 +383,9 @@ def main(argv: list[str] | None = None) -> int:
                     str(args.data),
                     "--connect",
                     router,
+                    "--zenoh-config",
+                    str(zenoh_files["encoder"]),
+                    *room_keys,
                     "--duration",
                     str(args.seconds),
                     "--record",

@@ -2,7 +2,7 @@
 liveliness token while the service is up (key expressions: :mod:`proto.keys`).
 
 Confining a tenant to ``facecodec/<tenant>/**`` is the router's access control
-(:mod:`decoder.access`, ``docs/meeting.md``). Whatever is missing (tenant, speaker or version)
+(:mod:`transport.access`, ``docs/meeting.md``). Whatever is missing (tenant, speaker or version)
 gets the one reply :data:`NO_SUCH_MODEL`, so that error replies do not tell which speaker names
 exist.
 """
@@ -42,7 +42,7 @@ class ModelDistributor:
     def start(self) -> None:
         import zenoh
 
-        from decoder.transport import zenoh_config
+        from transport.config import zenoh_config
 
         conf = zenoh_config(
             mode=self.settings.mode,

@@ -1,6 +1,6 @@
 """The Rust zenoh router, ``zenohd``, pinned to the version of the Python package.
 
-facecodec's routers are either ``facecodec-router`` (a Python process, ``decoder/router.py``) or
+facecodec's routers are either ``facecodec-router`` (a Python process, ``transport/router.py``) or
 ``zenohd``; both take the same JSON5 config file with ``-c`` (``deploy/zenoh/``). ``make zenohd``
 builds :data:`ZENOHD_VERSION` with cargo into ``.zenohd/bin/``; ``python -m transport.zenohd
 --check [PATH]`` says whether a zenohd matches the installed ``eclipse-zenoh`` (same major and
@@ -62,7 +62,7 @@ def version_problem(zenohd: str, python_package: str) -> str | None:
 def router_command(kind: str, config_file: str | os.PathLike[str]) -> list[str]:
     """The command line of a router of ``kind`` (``python`` or ``zenohd``) with this config."""
     if kind == "python":
-        return [sys.executable, "-m", "decoder.router", "-c", str(config_file)]
+        return [sys.executable, "-m", "transport.router", "-c", str(config_file)]
     if kind == "zenohd":
         path = find_zenohd()
         if path is None:

@@ -1,6 +1,6 @@
 """Access control at a real router on loopback (issue 15, items 1 and 6): authentication by user
 name and password, each tenant confined to its keys, each role to its actions, the admin space
-closed. The router is a process holding the ACL of ``decoder.access``, read from a config file
+closed. The router is a process holding the ACL of ``transport.access``, read from a config file
 with ``-c``: ``facecodec-router``, and zenohd too where it is installed (``make zenohd``)."""
 
 import json
@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 
-from decoder.access import access_control, subject_names
-from decoder.transport import free_loopback_port, zenoh_config
 from service.processes import ProcessGroup
+from transport.access import access_control, subject_names
+from transport.config import free_loopback_port, zenoh_config
 from transport.zenohd import find_zenohd
 
 zenoh = pytest.importorskip("zenoh")
@@ -109,7 +109,11 @@ def test_tenants_and_roles_are_confined(router):
         # A decoder that answers model queries (a substituted face) and one of another tenant.
         fake = forger.declare_queryable(MODEL, lambda q: (q.reply(q.key_expr, b"fake model"), q.drop()))
         time.sleep(0.5)
-        encoder.put(PARAMS, b"real frame")
+        # A declared publisher, as the encoder has: its puts go out only when the router lets
+        # the decoders' subscriptions reach it (write-side filtering).
+        publisher = encoder.declare_publisher(PARAMS)
+        time.sleep(0.3)
+        publisher.put(b"real frame")
         forger.put(PARAMS, b"forged frame")  # a decoder publishing: dropped at the router
         other_tenant.put(PARAMS, b"cross-tenant frame")
         deadline = time.monotonic() + 5
@@ -139,7 +143,7 @@ def test_tenants_and_roles_are_confined(router):
         own = str(decoder.info.zid())
         admin = [str(r.ok.key_expr) for r in decoder.get("@/**", timeout=2.0) if r.ok is not None]
         assert all(key.startswith(f"@/{own}/") for key in admin), admin
-        for thing in (sub_mine, sub_theirs, token, info, models, fake):
+        for thing in (sub_mine, sub_theirs, token, info, models, fake, publisher):
             thing.undeclare()
 
 
@@ -153,7 +157,7 @@ def test_the_deployed_router_configs_are_the_generated_ones_and_zenoh_loads_them
 
     path = DEPLOY / "zenoh" / name
     text = path.read_text()
-    command = text.splitlines()[0].split("`")[1].split()  # python -m decoder.access --tenant ...
+    command = text.splitlines()[0].split("`")[1].split()  # python -m transport.access --tenant ...
     regenerated = subprocess.run(
         [sys.executable, *command[1:]], capture_output=True, text=True, check=True, cwd=DEPLOY.parent
     ).stdout
@@ -169,7 +173,7 @@ def test_tls_with_the_test_ca_script_and_passwords(tmp_path, kind):
     import shutil
     import subprocess
 
-    from decoder.access import router_config
+    from transport.access import router_config
 
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed")
@@ -232,7 +236,7 @@ def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_furth
     import shutil
     import subprocess
 
-    from decoder.access import router_config
+    from transport.access import router_config
 
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed")
@@ -275,8 +279,9 @@ def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_furth
             theirs, sub_theirs = received(other_tenant, PARAMS)
             time.sleep(0.7)
             deadline = time.monotonic() + 5
+            publisher = encoder.declare_publisher(PARAMS)
             while not mine and time.monotonic() < deadline:
-                encoder.put(PARAMS, b"from site A")
+                publisher.put(b"from site A")
                 time.sleep(0.1)
             time.sleep(0.3)
             assert mine and set(mine) == {b"from site A"}

@@ -9,13 +9,14 @@ import time
 import pytest
 
 from decoder.meeting import Meeting
-from decoder.models import ModelCache
-from decoder.transport import free_loopback_port, zenoh_config
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
 from proto.quantisation import quantisation_steps
 from proto.stream import StreamEncoder
 from tests.factories import random_speaker_model
+from transport.config import free_loopback_port, zenoh_config
+from transport.models import ModelCache
+from transport.session import ZenohSession
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -27,7 +28,7 @@ def sessions():
         zenoh.open(zenoh_config(listen=[f"tcp/127.0.0.1:{port}"])) as decoder_side,
         zenoh.open(zenoh_config(connect=[f"tcp/127.0.0.1:{port}"])) as speaker_side,
     ):
-        yield decoder_side, speaker_side
+        yield ZenohSession(decoder_side), speaker_side
 
 
 def test_a_hanging_info_queryable_and_fake_tokens_do_not_hold_up_a_real_speaker(sessions, tmp_path):

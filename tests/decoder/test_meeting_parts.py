@@ -15,12 +15,12 @@ import pytest
 
 from decoder.delegate import DelegateRenderer
 from decoder.liveview import LiveView
-from decoder.models import ModelCache
 from encoder.sources import ImageFolderSource, ResilientSource
 from proto.artifact import artifact_to_bytes
 from proto.keys import RoomKeys, model_key, parse_model_key
 from proto.parameters import FaceParameters
 from tests.factories import random_speaker_model
+from transport.models import ModelCache
 
 
 def test_room_keys_are_scoped_by_tenant_and_room_and_refuse_wildcards():

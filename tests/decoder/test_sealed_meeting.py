@@ -10,8 +10,6 @@ import time
 import pytest
 
 from decoder.meeting import Meeting
-from decoder.models import ModelCache
-from decoder.transport import free_loopback_port, zenoh_config
 from proto.artifact import artifact_to_bytes
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
@@ -22,7 +20,10 @@ from service.processes import ProcessGroup
 from service.store import Store
 from tests.factories import random_speaker_model
 from tests.service.helpers import ADMIN_KEY, free_port
+from transport.config import free_loopback_port, zenoh_config
+from transport.models import ModelCache
 from transport.room_keys import RoomKeyClient, RoomKeysUnavailableError, RoomKeyWatcher
+from transport.session import ZenohSession
 
 zenoh = pytest.importorskip("zenoh")
 
@@ -121,7 +122,7 @@ def test_only_sealed_frames_of_the_vouched_speaker_play_through_attacks_and_a_ro
         p = FaceParameters(
             alpha=[0.0] * model.n_params, translation=[0.0, 0.0, 30.0], rotation=[0.0, 0.0, 0.0]
         )
-        meeting = Meeting(decoder_side, keys, cache=cache, model_timeout_s=2.0, keyring=keyring)
+        meeting = Meeting(ZenohSession(decoder_side), keys, cache=cache, model_timeout_s=2.0, keyring=keyring)
         watcher = RoomKeyWatcher(decoder_keys, on_bundle=meeting.offer_keys, first=keyring.bundle)
         meeting.on_newer_epoch = watcher.refresh_now
         watcher.start()

@@ -44,7 +44,7 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     router = f"tcp/127.0.0.1:{free_port()}"
     http_port = free_port()
     base = f"http://127.0.0.1:{http_port}"
-    r = procs.start_module("router", "decoder.router", "--listen", router)
+    r = procs.start_module("router", "transport.router", "--listen", router)
     service = procs.start_module(
         "service",
         "service",
@@ -180,8 +180,8 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     for name in ("decoder-a", "decoder-b", "encoder-1", "encoder-b", "service", "router"):
         assert "Traceback" not in procs.log(name), procs.log(name)
 
-    from decoder.models import ModelCache
     from decoder.recording import check_delegates, recorded_delegate_frames
+    from transport.models import ModelCache
 
     cache = ModelCache(tmp_path / "cache-a")
     cached = (tmp_path / "cache-a").rglob("*.fcmodel")
@@ -244,8 +244,8 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     browser = _chromium()
     if browser is None:
         pytest.skip("Chromium is not installed (.ci/run installs Debian's chromium)")
-    from decoder.artifact_files import load_artifact
-    from decoder.models import ModelCache
+    from transport.artifact_files import load_artifact
+    from transport.models import ModelCache
 
     model = load_artifact(built_model_file)
     shutil.copyfile(built_model_file, tmp_path / "demo-a.fcmodel")
@@ -472,7 +472,7 @@ def test_the_encoder_starts_without_eye_fapus_unless_faps_are_asked_for(
     every missing FAPU and how to provide it."""
     from dataclasses import replace
 
-    from decoder.artifact_files import load_artifact, save_artifact
+    from transport.artifact_files import load_artifact, save_artifact
 
     model = load_artifact(built_model_file)
     bare = save_artifact(tmp_path / "no-fapu.fcmodel", replace(model, fapu_cm={}))

@@ -11,8 +11,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from decoder.transport import free_loopback_port
 from encoder.corpus import pack_corpus_archive
+from transport.config import free_loopback_port
 
 ADMIN_KEY = "tk-Jq8vR2mXw7LpZ4sKd9TbN6yHc3FgA5eU"
 

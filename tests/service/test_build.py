@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from decoder.artifact_files import load_artifact, save_artifact
 from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.metrics import oracle_floor, rms_3d_error
 from proto.artifact import ArtifactError
 from service.modelling.build import build_geometric_model
+from transport.artifact_files import load_artifact, save_artifact
 
 
 def test_demo_model_build(small_demo_corpus, tmp_path):

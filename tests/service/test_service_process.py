@@ -63,7 +63,7 @@ class Process:
 def test_service_process_enrols_distributes_over_zenoh_restarts_and_forgets(tmp_path, enrolment_zip):
     import zenoh
 
-    from decoder.transport import zenoh_config
+    from transport.config import zenoh_config
 
     data_dir = tmp_path / "data"
     key_file = tmp_path / "admin.key"

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
 
-from decoder.artifact_files import ARTIFACT_SUFFIX, load_artifact, save_artifact
 from proto.artifact import ArtifactError, SpeakerModel, artifact_from_bytes
 from proto.keys import CURRENT, check_name, model_key
+from transport.artifact_files import ARTIFACT_SUFFIX, load_artifact, save_artifact
+from transport.session import Session
 
 __all__ = ["ModelCache", "ModelUnavailableError", "fetch_model"]
 
@@ -23,7 +23,7 @@ class ModelUnavailableError(RuntimeError):
 
 
 def fetch_model(
-    session: Any,
+    session: Session,
     *,
     tenant: str,
     speaker: str,
@@ -48,12 +48,12 @@ def fetch_model(
         if attempt:
             time.sleep(wait)
             wait = min(2 * wait, 5.0)
-        for reply in session.get(key, timeout=timeout_s):
-            if reply.ok is None:
-                reason = reply.err.payload.to_string()
+        for reply in session.query_all(key, timeout_s=timeout_s):
+            if not reply.ok:
+                reason = reply.text()
                 continue
             try:
-                model = artifact_from_bytes(reply.ok.payload.to_bytes())
+                model = artifact_from_bytes(reply.payload)
             except ArtifactError as exc:
                 reason = f"the reply is not a valid artifact: {exc}"
                 continue
@@ -69,7 +69,7 @@ class ModelCache:
     (``<tenant>/<speaker>/<version>.fcmodel``, atomic writes).
 
     The cache binds a model to the speaker it was fetched for (from the service, which alone may
-    answer model queries: ``decoder/access.py``): a version cached for one speaker is not found
+    answer model queries: ``transport/access.py``): a version cached for one speaker is not found
     for another, so a participant naming someone else's model version is not shown with their
     face (it would have to be fetched for that name, and the service has no such model)."""
 

@@ -7,7 +7,7 @@ routes between them and adds timestamps; it loads no plugins. To use the Rust ``
 SIGTERM closes it (exit 0).
 
 Secured (issue 15): ``--users FILE`` (``user:password`` lines) makes every client authenticate,
-and ``--tenant T`` (repeatable) loads the access control of :mod:`decoder.access` for those
+and ``--tenant T`` (repeatable) loads the access control of :mod:`transport.access` for those
 tenants (deny by default; the admin space closed). ``-c FILE`` takes a zenoh JSON5 config, the
 same file ``zenohd -c FILE`` takes (``deploy/zenoh/``); ``--listen``/``--connect`` override its
 endpoints.
@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 
-from decoder.transport import zenoh_config
+from transport.config import zenoh_config
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.users:
         extra["transport/auth/usrpwd/dictionary_file"] = args.users
     if args.tenant:
-        from decoder.access import access_control
+        from transport.access import access_control
 
         try:
             extra["access_control"] = access_control(args.tenant)
