@@ -1,0 +1,90 @@
+"""The decoder's room loop on the in-memory bus (issue 15, item 5): no network, no subprocess.
+A speaker played by the test joins, streams, is forged against, and leaves."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+
+from decoder.room import RoomOptions, run_room
+from proto.keys import RoomKeys
+from proto.parameters import FaceParameters
+from proto.quantisation import quantisation_steps
+from proto.stream import StreamEncoder
+from tests.factories import random_speaker_model
+from transport.models import ModelCache
+from transport.session import MemoryBus
+
+
+def test_the_room_loop_joins_renders_records_and_refuses_garbage(tmp_path) -> None:
+    bus = MemoryBus()
+    keys = RoomKeys("acme", "standup")
+    model = random_speaker_model(21)
+    ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker="alice")
+    speaker = bus.session()
+    key_frame = threading.Event()
+    speaker.queryable(
+        keys.keyframe("alice"), lambda q: (key_frame.set(), q.reply(keys.keyframe("alice"), "ok"))
+    )
+    speaker.queryable(
+        keys.info("alice"),
+        lambda q: q.reply(
+            keys.info("alice"), json.dumps({"tenant": "acme", "model_version": model.version_id})
+        ),
+    )
+    options = RoomOptions(
+        tenant="acme",
+        room="standup",
+        cache_dir=tmp_path / "cache",
+        record_dir=tmp_path / "rec",
+        record_video=False,
+        summary=tmp_path / "summary.json",
+        duration=6.0,
+    )
+    stop = threading.Event()
+    result: dict = {}
+    loop = threading.Thread(target=lambda: result.update(run_room(bus.session(), options, stop=stop)))
+    loop.start()
+    stream = StreamEncoder(
+        model_id=bytes.fromhex(model.version_id)[:8], steps=quantisation_steps(model), fps=25
+    )
+    spread = np.asarray(model.alpha_training).std(axis=0)
+    sent = {}
+    try:
+        token = speaker.token(keys.presence("alice"))
+        publisher = speaker.publisher(keys.params("alice"))
+        deadline = time.monotonic() + 5
+        while not key_frame.is_set() and time.monotonic() < deadline:  # asked at the join
+            time.sleep(0.01)
+        for i in range(50):
+            if key_frame.is_set():
+                key_frame.clear()
+                stream.request_key_frame()
+            p = FaceParameters(
+                alpha=spread * np.sin(0.2 * i), translation=[0.0, 0.0, 30.0], rotation=[0.0, 0.01 * i, 0.0]
+            )
+            sent[stream.next_sequence] = p
+            publisher.put(stream.encode(p, timestamp_us=time.time_ns() // 1000))
+            if i == 25:
+                publisher.put(b"\xa5 not a frame")
+            time.sleep(0.04)
+        time.sleep(0.3)
+        token.undeclare()  # alice leaves
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        loop.join(timeout=30)
+    assert not loop.is_alive()
+    alice = result["speakers"]["alice"]
+    assert alice["frames_rejected"] == 1  # the garbage, counted
+    assert alice["frames_decoded"] >= 45 and alice["frames_rendered"] >= 40  # the delegate is built off-loop
+    assert json.loads((tmp_path / "summary.json").read_text())["speakers"]["alice"] == alice
+    steps = np.asarray(quantisation_steps(model))
+    records = [json.loads(line) for line in (tmp_path / "rec" / "alice.jsonl").read_text().splitlines()]
+    assert alice["frames_rendered"] <= len(records) <= alice["frames_decoded"]  # logged once drawn
+    for r in records:  # every decoded frame is what was sent, to half a step
+        got = np.array(r["alpha"] + r["translation"] + r["rotation"])
+        assert np.all(np.abs(got - sent[r["sequence"]].vector) <= steps / 2 + 1e-6)

@@ -1,0 +1,72 @@
+"""The encoder's loop on the in-memory bus (issue 15, item 5): a capture folder tracked frame by
+frame, published sealed with the room's key; its info and key-frame queryables answered."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+from pathlib import Path
+
+from encoder.process import EncoderOptions, run_encoder
+from encoder.sources import OfflineSource
+from proto.keys import RoomKeys
+from proto.quantisation import model_fap_predictor, quantisation_steps
+from proto.sframe import SUITES, RoomKeyBundle, RoomKeyring, SenderKey
+from proto.stream import StreamDecoder
+from transport.artifact_files import load_artifact
+from transport.session import MemoryBus
+
+
+def test_the_encoder_loop_publishes_sealed_frames_and_answers_its_queries(
+    tmp_path, small_product_corpus, built_model_file
+) -> None:
+    model = load_artifact(built_model_file)
+    seq = small_product_corpus.sequence("conversation")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for path in seq.frame_paths:
+        shutil.copyfile(path, frames / Path(path).name)
+    n = len(seq.frame_paths)
+    keys = RoomKeys("acme", "standup")
+    alice = SenderKey(speaker="demo-a", kid=1, base_key=b"\x11" * 32, model_version=model.version_id)
+    bundle = RoomKeyBundle(
+        tenant="acme", room="standup", epoch=0, suite=SUITES[3], senders=(alice,), own=alice
+    )
+    bus = MemoryBus()
+    viewer = bus.session()
+    published: list[bytes] = []
+    viewer.subscribe(keys.params("demo-a"), lambda s: published.append(s.payload))
+    answers: dict[str, list] = {"info": []}
+    ready = threading.Event()
+
+    def on_ready() -> None:  # before the first frame: ask what a decoder asks at a join
+        answers["info"] = viewer.query_all(keys.info("demo-a"), timeout_s=1.0)
+        ready.set()
+
+    source = OfflineSource(str(frames), fps=25.0)
+    source.open()
+    reports: list[dict] = []
+    stats = run_encoder(
+        bus.session(),
+        model=model,
+        source=source,
+        options=EncoderOptions(tenant="acme", room="standup", speaker="demo-a"),
+        stop=threading.Event(),
+        report=reports.append,
+        ready=on_ready,
+        room_keys=lambda: bundle,
+    )
+    assert ready.is_set() and stats.total_frames == n and len(published) == n
+    (info,) = answers["info"]
+    assert json.loads(info.text())["model_version"] == model.version_id
+    # Only the room's key opens the frames; opened, they decode into a stream from a key frame.
+    ring = RoomKeyring(bundle)
+    decoder = StreamDecoder(steps=quantisation_steps(model), fap_predictor=model_fap_predictor(model))
+    decoded = [
+        decoder.decode(ring.open(data, speaker="demo-a", key_expr=keys.params("demo-a")))
+        for data in published
+    ]
+    assert all(f is not None for f in decoded) and decoded[0].key
+    assert [f.sequence for f in decoded] == list(range(decoded[0].sequence, decoded[0].sequence + n))
+    assert all(f.model_id == bytes.fromhex(model.version_id)[:8] for f in decoded)
