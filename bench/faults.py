@@ -435,6 +435,14 @@ def main() -> int:
                 def rejected(stats: dict[str, Any]) -> int:
                     return int(stats.get("speakers", {}).get(SPEAKER, {}).get("rejected", 0))
 
+                lines = [
+                    d for d in meeting.lines(decoder) if started <= d.get("t_us", 0) <= ended + 4_000_000
+                ]
+                # A speaker who left and came back (a router restart) starts its counters again.
+                rejected_in_case = rejected(after) - rejected(before)
+                if rejected_in_case < 0:
+                    rejected_in_case = rejected(after)
+
                 cases[name] = {
                     "seconds": round((ended - started) / 1e6, 2),
                     "survived": all(meeting.alive().values()) and bool(good_after),
@@ -445,7 +453,9 @@ def main() -> int:
                     "frames_rendered": len(window),
                     "frames_correct": sum(correct(f, published, steps) for f in window),
                     "frames_expected": len(expected),
-                    "frames_rejected": rejected(after) - rejected(before),
+                    "frames_rejected": rejected_in_case,
+                    # The decoder loop's longest iteration (once a second, over the case and after).
+                    "longest_stall_ms": max((d.get("loop_ms_max_last_s", 0.0) for d in lines), default=None),
                     # A rendered frame that is not what the encoder published: a forgery shown.
                     "frames_wrong": len(window) - sum(correct(f, published, steps) for f in window),
                     "joins_refused": int(after.get("joins_refused", 0)) - int(before.get("joins_refused", 0)),
@@ -526,7 +536,13 @@ def main() -> int:
                     what="rendering demo-a",
                     timeout=60,
                 )
-                shown = stats_at("newcomer").get("speakers", {}).get(SPEAKER, {}).get("model_version")
+                meeting.group.wait_until(
+                    meeting.procs["newcomer"],
+                    lambda: SPEAKER in stats_at("newcomer").get("speakers", {}),
+                    what="reporting demo-a",
+                    timeout=30,
+                )
+                shown = stats_at("newcomer")["speakers"][SPEAKER]["model_version"]
                 meeting.stop("newcomer")
                 attacker.close()
                 return {
@@ -657,15 +673,9 @@ def main() -> int:
             cases["service_outage_during_join"]["survived"] &= bool(joined)
             meeting.stop("joiner")
             meeting.stop("decoder")
-            stalls = {}
-            for decoder in ("decoder", "newcomer", "joiner"):
-                path = tmp / f"summary-{decoder}.json"
-                stalls[decoder] = json.loads(path.read_text())["stalls"] if path.exists() else []
             for c in cases.values():
-                lo, hi = c.pop("_window_us")
-                decoder = c.pop("_decoder")
-                inside = [ms for t, ms in stalls[decoder] if lo <= t <= hi + 4_000_000]
-                c["longest_stall_ms"] = max(inside, default=0.0)
+                c.pop("_window_us")
+                c.pop("_decoder")
             meeting.stop("relay")
         finally:
             meeting.group.stop_all(timeout=10)

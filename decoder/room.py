@@ -212,7 +212,7 @@ def run_room(
         args.snapshot_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     rendered_total = 0
-    loop_ms_max = 0.0
+    loop_ms_max = loop_ms_last_s = 0.0
     #: Loop iterations (the time between two waits for frames) longer than STALL_MS: (end, ms).
     stalls: list[tuple[int, float]] = []
     render_ms: list[float] = []
@@ -365,6 +365,7 @@ def run_room(
                             "t_us": received_now_us(),
                             "joins_refused": meeting.joins_refused,
                             "loop_ms_max": round(loop_ms_max, 1),
+                            "loop_ms_max_last_s": round(loop_ms_last_s, 1),
                             "speakers": {
                                 n: {
                                     "received": spk.received,
@@ -385,9 +386,10 @@ def run_room(
                     for n, o in sorted(outputs.items())
                 ]
                 say(f"{len(outputs)} speakers; " + ("; ".join(parts) or "none"))
-                last_stats = now
+                last_stats, loop_ms_last_s = now, 0.0
             busy_ms = 1000 * (time.monotonic() - iteration_started)
             loop_ms_max = max(loop_ms_max, busy_ms)
+            loop_ms_last_s = max(loop_ms_last_s, busy_ms)
             if busy_ms > STALL_MS and len(stalls) < 1000:
                 stalls.append((received_now_us(), round(busy_ms, 1)))
             if not any(updates.values()):
