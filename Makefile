@@ -84,7 +84,7 @@ zenohd: $(VENV)/.runtime
 	$(BIN)/python -m transport.zenohd --check .zenohd/bin/zenohd
 
 bench-faults: $(VENV)/.runtime
-	$(BIN)/python bench/faults.py --out results/faults.json
+	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -32,9 +32,10 @@ from decoder.layout import CANVAS, VideoFile, VideoWriteError
 from decoder.room import RoomOptions
 from proto.keys import RoomKeys, check_name
 from proto.parameters import FaceParameters
+from proto.sframe import RoomKeyring
 from transport.config import zenoh_config
-from transport.room_keys import add_room_key_arguments, room_key_client
-from transport.session import open_zenoh
+from transport.room_keys import RoomKeysUnavailableError, add_room_key_arguments, room_key_client
+from transport.session import Sample, open_zenoh
 
 
 def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -54,33 +55,45 @@ def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
 
 
 def _fap_frames_from_stream(
-    args: argparse.Namespace, stop: threading.Event, timing: dict[str, float], conf: Any
+    args: argparse.Namespace,
+    stop: threading.Event,
+    timing: dict[str, float],
+    conf: Any,
+    keyring: RoomKeyring | None = None,
 ) -> Any:
     """FAP frames from a speaker's standard FAP stream (``…/<speaker>/fap``) for ``--duration`` s,
-    over a session of ``conf``; ``timing["fps"]`` is set from the stream's timing comment."""
+    over a session of ``conf``; ``timing["fps"]`` is set from the stream's timing comment. With
+    ``keyring`` (``--service-url``), the frames are opened with the speaker's room key first."""
     import queue
 
-    import zenoh
-
     from proto.fap_file import FapFileError, parse_stream_frame
+    from proto.sframe import SFrameError
 
     keys = RoomKeys(args.tenant, args.room)
-    inbox: queue.Queue[str] = queue.Queue(maxsize=256)
+    key_expr = keys.fap(args.speaker)
+    inbox: queue.Queue[bytes] = queue.Queue(maxsize=256)
 
-    def on_sample(sample: Any) -> None:
+    def on_sample(sample: Sample) -> None:
         try:
-            inbox.put_nowait(sample.payload.to_string())
+            inbox.put_nowait(sample.payload)
         except queue.Full:
             pass  # bounded: a slow renderer drops FAP frames
 
     deadline = time.monotonic() + (args.duration or 10.0)
-    with zenoh.open(conf) as session:
-        sub = session.declare_subscriber(keys.fap(args.speaker), on_sample)
+    with open_zenoh(conf) as session:
+        sub = session.subscribe(key_expr, on_sample)
         try:
             while not stop.is_set() and time.monotonic() < deadline:
                 try:
-                    text = inbox.get(timeout=0.1)
+                    data = inbox.get(timeout=0.1)
                 except queue.Empty:
+                    continue
+                try:
+                    if keyring is not None:
+                        data = keyring.open(data, speaker=args.speaker, key_expr=key_expr)
+                    text = data.decode("utf-8")
+                except (SFrameError, UnicodeDecodeError) as exc:
+                    print(f"facecodec-decoder play-fap: frame refused ({exc})", file=sys.stderr)
                     continue
                 try:
                     received = parse_stream_frame(text, default_fps=timing["fps"])
@@ -117,9 +130,11 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
             conf = zenoh_config(
                 mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
             )
-            frames = _fap_frames_from_stream(args, stop, timing, conf)
+            keys_client = room_key_client(args, tenant=args.tenant, room=args.room, role="fap", speaker=None)
+            keyring = None if keys_client is None else RoomKeyring(keys_client.join())
+            frames = _fap_frames_from_stream(args, stop, timing, conf, keyring)
         mapping = model_fap_mapping(model)
-    except (ArtifactError, FapFileError, OSError, ValueError) as exc:
+    except (ArtifactError, FapFileError, OSError, ValueError, RoomKeysUnavailableError) as exc:
         print(f"facecodec-decoder play-fap: {exc}", file=sys.stderr)
         return 2
     _, pose = neutral_posture(model)
@@ -244,6 +259,7 @@ def _parser() -> argparse.ArgumentParser:
         help="also write the frames played as a .fap file (a stream's gaps held: it plays at its speed)",
     )
     fap.add_argument("--video", type=Path)
+    add_room_key_arguments(fap)
     fap.add_argument("--snapshot-dir", type=Path)
     return p
 
