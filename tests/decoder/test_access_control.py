@@ -166,6 +166,37 @@ def test_the_deployed_router_configs_are_the_generated_ones_and_zenoh_loads_them
     assert json.loads(config.get_json("access_control/default_permission")) == "deny"
 
 
+@pytest.mark.parametrize("role", ["encoder", "decoder", "service"])
+def test_the_deployed_client_configs_load_and_connect_with_their_role(role, tmp_path):
+    """deploy/zenoh/client-<role>.json5 as a client's base config: zenoh loads it, it names the
+    role's subject, and with the test router's endpoint and password it gets in."""
+    path = DEPLOY / "zenoh" / f"client-{role}.json5"
+    config = zenoh.Config.from_file(str(path))
+    user = json.loads(config.get_json("transport/auth/usrpwd/user"))
+    assert user == ("service" if role == "service" else f"{role}-acme")
+    assert json.loads(config.get_json("mode")) == "client"
+    users = tmp_path / "users.txt"
+    users.write_text(f"{user}:pw\n")
+    port = free_loopback_port()
+    router = {
+        "mode": "router",
+        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
+        "scouting": NO_SCOUTING,
+        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
+        "access_control": access_control(["acme"]),
+    }
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start_router("router", router, port=port)
+        conf = zenoh_config(
+            mode="client",
+            connect=[f"tcp/127.0.0.1:{port}"],
+            config_file=path,
+            extra={"transport/auth/usrpwd/password": "pw"},
+        )
+        with zenoh.open(conf) as session:
+            assert session.info.routers_zid()
+
+
 @pytest.mark.parametrize("kind", ROUTERS)
 def test_tls_with_the_test_ca_script_and_passwords(tmp_path, kind):
     """deploy/make-test-ca.sh, then a router with router_config(): a client that trusts the CA

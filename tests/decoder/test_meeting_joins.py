@@ -196,3 +196,56 @@ def test_models_are_bound_to_their_speaker_and_key_frames_to_the_model(sessions,
         meeting.close()
         for thing in reversed(declared):
             thing.undeclare()
+
+
+def test_a_substituted_model_is_refused_and_the_vouched_one_taken(sessions, tmp_path):
+    """Face substitution (issue 15): a rogue queryable answers alice's model query with another
+    speaker's valid artifact. The decoder asks for the version the service vouches for and checks
+    the artifact's hash: the substitute is refused, alice joins only with her own model."""
+    from proto.artifact import artifact_to_bytes
+    from proto.keys import model_key
+    from proto.sframe import SUITES, RoomKeyBundle, RoomKeyring, SenderKey
+
+    decoder_side, speaker_side = sessions
+    keys = RoomKeys("acme", "standup")
+    alice, bob = random_speaker_model(31), random_speaker_model(32)
+    sender = SenderKey(speaker="alice", kid=0, base_key=b"\x01" * 32, model_version=alice.version_id)
+    keyring = RoomKeyring(
+        RoomKeyBundle(tenant="acme", room="standup", epoch=0, suite=SUITES[3], senders=(sender,))
+    )
+    # The info reply is honest; only the model's source is not.
+    info = json.dumps({"tenant": "acme", "model_version": alice.version_id})
+    rogue_bytes, real_bytes = artifact_to_bytes(bob), artifact_to_bytes(alice)
+    declared = [
+        speaker_side.declare_queryable(keys.info("alice"), lambda q: (q.reply(q.key_expr, info), q.drop())),
+        speaker_side.liveliness().declare_token(keys.presence("alice")),
+        speaker_side.declare_queryable(
+            "facecodec/acme/models/alice/*", lambda q: (q.reply(q.key_expr, rogue_bytes), q.drop())
+        ),
+    ]
+    meeting = Meeting(
+        decoder_side, keys, cache=ModelCache(tmp_path / "cache"), model_timeout_s=1.0, keyring=keyring
+    )
+    meeting.start()
+    try:
+        deadline = time.monotonic() + 3
+        while time.monotonic() < deadline:
+            meeting.pump()
+            time.sleep(0.05)
+        assert "alice" not in meeting.speakers  # bob's face was offered, and refused
+        # The service's answer arrives too: alice joins with her own model.
+        declared.append(
+            speaker_side.declare_queryable(
+                model_key("acme", "alice", alice.version_id),
+                lambda q: (q.reply(q.key_expr, real_bytes), q.drop()),
+            )
+        )
+        deadline = time.monotonic() + 10
+        while "alice" not in meeting.speakers and time.monotonic() < deadline:
+            meeting.pump()
+            time.sleep(0.05)
+        assert meeting.speakers["alice"].model.version_id == alice.version_id
+    finally:
+        meeting.close()
+        for thing in reversed(declared):
+            thing.undeclare()
