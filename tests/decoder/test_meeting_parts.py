@@ -92,6 +92,7 @@ def test_model_cache_verifies_drops_corrupt_files_and_binds_models_to_speakers(t
 
 
 def test_live_view_serves_page_speakers_and_an_mjpeg_stream():
+    threads_before = threading.active_count()
     view = LiveView(port=0, room="r1")
     try:
         page = urllib.request.urlopen(view.url, timeout=5).read().decode()
@@ -108,7 +109,8 @@ def test_live_view_serves_page_speakers_and_an_mjpeg_stream():
                 time.sleep(0.05)
                 view.update(image, [])
 
-        threading.Thread(target=feed, daemon=True).start()
+        feeder = threading.Thread(target=feed, daemon=True)
+        feeder.start()
         with urllib.request.urlopen(view.url + "stream.mjpg", timeout=5) as stream:
             assert stream.headers["Content-Type"].startswith("multipart/x-mixed-replace")
             frames = 0
@@ -122,6 +124,19 @@ def test_live_view_serves_page_speakers_and_an_mjpeg_stream():
             urllib.request.urlopen(view.url + "nothing", timeout=5)
         assert missing.value.code == 404
         missing.value.close()
+        # Viewers are bounded, without a thread each: the ninth stream is refused.
+        deadline = time.monotonic() + 5
+        while view.streams and time.monotonic() < deadline:  # the first viewer has gone
+            time.sleep(0.01)
+        streams = [urllib.request.urlopen(view.url + "stream.mjpg", timeout=5) for _ in range(8)]
+        with pytest.raises(urllib.error.HTTPError) as busy:
+            urllib.request.urlopen(view.url + "stream.mjpg", timeout=5)
+        assert busy.value.code == 503
+        busy.value.close()
+        assert view.streams == 8 and threading.active_count() < threads_before + 4
+        for stream in streams:
+            stream.close()
+        feeder.join()
     finally:
         view.close()
 
