@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import secrets
+import shutil
 import signal
 import sys
 import time
@@ -116,7 +117,6 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
     lips: dict[str, dict[str, list[float]]] = {}
     all_latency: list[float] = []
     all_rms: list[float] = []
-    cache = {p.stem: p for p in (out_dir / "cache").glob("*.fcmodel")}
     models: dict[str, Any] = {}
     recorded: dict[str, list[tuple[dict[str, Any], np.ndarray]]] = {}
     for name, corpus in corpora.items():
@@ -124,7 +124,8 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
         encoded = {e["sequence"]: e for e in read_records(out_dir / f"encoder-{name}.jsonl")}
         frames = list(recorded_delegate_frames(rec, name))
         model = None
-        for path in cache.values():
+        # The decoder's cache keeps each model under the speaker it was fetched for.
+        for path in sorted((out_dir / "cache" / TENANT / name).glob("*.fcmodel")):
             candidate = load_artifact(path)
             if candidate.speaker_id == corpus.speaker_id:
                 model = candidate
@@ -277,8 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("rec", "cache"):
-        for p in (out / stale).glob("*"):
-            p.unlink()
+        shutil.rmtree(out / stale, ignore_errors=True)
     bin_dir = Path(sys.executable).parent
     print("facecodec demo: preparing the demo speakers' corpora (generated once) ...", flush=True)
     corpora = {name: ensure_demo_corpus(args.data, name) for name in SPEAKERS}
