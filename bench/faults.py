@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from service.processes import ProcessGroup
-from transport.access import access_control
+from transport.access import router_config
 from transport.config import free_loopback_port, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -152,13 +152,7 @@ class Meeting:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def router_config(self, port: int) -> dict[str, Any]:
-        return {
-            "mode": "router",
-            "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-            "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "transport": {"auth": {"usrpwd": {"dictionary_file": str(self.users)}}},
-            "access_control": access_control([TENANT]),
-        }
+        return router_config([TENANT], listen=[f"tcp/127.0.0.1:{port}"], users=str(self.users), tls=False)
 
     def start_router(self, name: str) -> None:
         port = self.hub_port if name == "hub" else self.edge_port

@@ -198,23 +198,29 @@ def router_config(
     users: str = "/etc/facecodec/zenoh-users.txt",
     connect: Sequence[str] = (),
     mtls: bool = False,
+    tls: bool = True,
 ) -> dict[str, Any]:
     """A whole router config (zenohd ``-c`` or ``zenoh.Config.from_file``): TLS on ``listen``,
     the access control of ``tenants``, no scouting. Clients authenticate by user name and
     password (``users``), or with ``mtls`` by their certificates (checked against ``ca``; their
     common names are the ACL's subjects). ``connect``: the other routers of a mesh (with mTLS this
-    router presents its own certificate to them)."""
-    tls: dict[str, Any] = {
-        "listen_certificate": certificate,
-        "listen_private_key": private_key,
-        "root_ca_certificate": ca,
-    }
-    transport: dict[str, Any] = {"link": {"tls": tls}}
-    if mtls:
-        tls.update(
-            {"enable_mtls": True, "connect_certificate": certificate, "connect_private_key": private_key}
-        )
-    else:
+    router presents its own certificate to them). ``tls=False``: plain TCP endpoints with user
+    names and passwords, for loopback (tests, benchmarks, ``make demo``)."""
+    if mtls and not tls:
+        raise ValueError("mTLS needs TLS")
+    transport: dict[str, Any] = {}
+    if tls:
+        link: dict[str, Any] = {
+            "listen_certificate": certificate,
+            "listen_private_key": private_key,
+            "root_ca_certificate": ca,
+        }
+        transport["link"] = {"tls": link}
+        if mtls:
+            link.update(
+                {"enable_mtls": True, "connect_certificate": certificate, "connect_private_key": private_key}
+            )
+    if not mtls:
         transport["auth"] = {"usrpwd": {"dictionary_file": users}}
     return {
         "mode": "router",

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from service.processes import ProcessGroup
-from transport.access import access_control, subject_names
+from transport.access import access_control, router_config, subject_names
 from transport.config import free_loopback_port, zenoh_config
 from transport.zenohd import find_zenohd
 
@@ -24,7 +24,6 @@ ROUTERS = [
         marks=pytest.mark.skipif(find_zenohd() is None, reason="zenohd is not installed (make zenohd)"),
     ),
 ]
-NO_SCOUTING = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
 
 PASSWORDS = {
     "encoder-acme": "e-acme",
@@ -44,13 +43,7 @@ def router(request, tmp_path):
     users = tmp_path / "users.txt"
     users.write_text("".join(f"{user}:{password}\n" for user, password in PASSWORDS.items()))
     port = free_loopback_port()
-    config = {
-        "mode": "router",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": NO_SCOUTING,
-        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
-        "access_control": access_control(["acme", "globex"]),
-    }
+    config = router_config(["acme", "globex"], listen=[f"tcp/127.0.0.1:{port}"], users=str(users), tls=False)
     with ProcessGroup(tmp_path / "logs") as group:
         group.start_router("router", config, port=port, kind=request.param)
         yield port, request.param
@@ -178,13 +171,7 @@ def test_the_deployed_client_configs_load_and_connect_with_their_role(role, tmp_
     users = tmp_path / "users.txt"
     users.write_text(f"{user}:pw\n")
     port = free_loopback_port()
-    router = {
-        "mode": "router",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": NO_SCOUTING,
-        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
-        "access_control": access_control(["acme"]),
-    }
+    router = router_config(["acme"], listen=[f"tcp/127.0.0.1:{port}"], users=str(users), tls=False)
     with ProcessGroup(tmp_path / "logs") as group:
         group.start_router("router", router, port=port)
         conf = zenoh_config(
@@ -203,8 +190,6 @@ def test_tls_with_the_test_ca_script_and_passwords(tmp_path, kind):
     and knows its password connects; one without the CA, or without a password, is refused."""
     import shutil
     import subprocess
-
-    from transport.access import router_config
 
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed")
@@ -266,8 +251,6 @@ def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_furth
     ACL; an encoder on A reaches a decoder of its tenant on B, not one of another tenant."""
     import shutil
     import subprocess
-
-    from transport.access import router_config
 
     if shutil.which("openssl") is None:
         pytest.skip("openssl is not installed")

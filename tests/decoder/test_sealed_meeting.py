@@ -23,7 +23,7 @@ from service.processes import ProcessGroup
 from service.store import Store
 from tests.factories import random_speaker_model
 from tests.service.helpers import ADMIN_KEY, free_port
-from transport.access import access_control
+from transport.access import router_config
 from transport.config import free_loopback_port, zenoh_config
 from transport.models import ModelCache
 from transport.room_keys import RoomKeyClient, RoomKeysUnavailableError, RoomKeyWatcher
@@ -98,13 +98,7 @@ def test_only_sealed_frames_of_the_vouched_speaker_play_through_attacks_and_a_ro
 
     users = tmp_path / "users.txt"
     users.write_text("encoder-acme:e-pw\ndecoder-acme:d-pw\n")
-    router = {
-        "mode": "router",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"dictionary_file": str(users)}}},
-        "access_control": access_control(["acme"]),
-    }
+    router = router_config(["acme"], listen=[f"tcp/127.0.0.1:{port}"], users=str(users), tls=False)
 
     def login(user: str, password: str) -> object:
         extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": password}
