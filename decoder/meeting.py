@@ -178,9 +178,11 @@ class Meeting:
             changed = self.keyring.update(bundle) or changed
         if not changed:
             return
-        # A speaker re-enrolled (or no longer a sender): join again with what is vouched for now.
+        # A speaker re-enrolled: join again with what is vouched for now. (One missing from the
+        # bundle is kept: a restarted service lists senders as they renew, within seconds.)
         for name, spk in list(self.speakers.items()):
-            if self.keyring.vouched_version(name) != spk.model.version_id:
+            vouched = self.keyring.vouched_version(name)
+            if vouched is not None and vouched != spk.model.version_id:
                 log.info("%s: the service now vouches for another model; joining again", name)
                 self._remove(name)
                 if name in self._present:

@@ -231,6 +231,10 @@ class Opener:
         self.keys: dict[int, SFrameKey] = dict(keys or {})
         self._windows: dict[int, _Window] = {}
 
+    def forget(self, kid: int) -> None:
+        """Start ``kid``'s replay window afresh (its key was issued again)."""
+        self._windows.pop(kid, None)
+
     def set_keys(self, keys: dict[int, SFrameKey]) -> None:
         """Replace the accepted keys (windows of KIDs kept are kept)."""
         self.keys = dict(keys)
@@ -412,6 +416,7 @@ class RoomKeyring:
         self.bundle: RoomKeyBundle | None = None
         self._opener = Opener()
         self._speaker_of: dict[int, str] = {}
+        self._base_keys: dict[int, bytes] = {}
         self._previous: RoomKeyBundle | None = None
         if bundle is not None:
             self.update(bundle)
@@ -423,8 +428,15 @@ class RoomKeyring:
     def update(self, bundle: RoomKeyBundle) -> bool:
         """Take a newer bundle (``False``, ignored, when it is not newer than the one held)."""
         if self.bundle is not None and bundle.session != self.bundle.session:
-            # Another service instance (a restart): its keys replace everything, windows too.
-            self.bundle, self._previous, self._opener = None, None, Opener()
+            # Another service instance (a restart): its keys come first, the old instance's stay
+            # as the previous epoch (senders renew within seconds); a KID the new instance issues
+            # again starts a new replay window under its new key.
+            self._previous = self.bundle
+            for sender in bundle.senders:
+                self._opener.forget(sender.kid)
+            self.bundle = bundle
+            self._install()
+            return True
         if self.bundle is not None:
             if bundle.epoch < self.bundle.epoch:
                 return False
@@ -432,17 +444,28 @@ class RoomKeyring:
                 return False
             if bundle.epoch > self.bundle.epoch:
                 self._previous = self.bundle
-        keep = [b for b in (self._previous, bundle) if b is not None]
+        self.bundle = bundle
+        self._install()
+        return True
+
+    def _install(self) -> None:
+        """The opener's keys: the previous bundle's, then the current one's over them."""
+        keep = [b for b in (self._previous, self.bundle) if b is not None]
         keys: dict[int, SFrameKey] = {}
+        base_keys: dict[int, bytes] = {}
         speaker_of: dict[int, str] = {}
         for b in keep:
             for s in b.senders:
-                keys[s.kid] = self._opener.keys.get(s.kid) or derive_key(s.base_key, kid=s.kid, suite=b.suite)
+                known = self._opener.keys.get(s.kid)
+                reuse = known is not None and self._base_keys.get(s.kid) == s.base_key
+                keys[s.kid] = (
+                    known if reuse and known is not None else derive_key(s.base_key, kid=s.kid, suite=b.suite)
+                )
+                base_keys[s.kid] = s.base_key
                 speaker_of[s.kid] = s.speaker
         self._opener.set_keys(keys)
+        self._base_keys = base_keys
         self._speaker_of = speaker_of
-        self.bundle = bundle
-        return True
 
     def vouched_version(self, speaker: str) -> str | None:
         """The model version id the service vouches for ``speaker`` (``None``: not a sender here)."""
@@ -455,6 +478,8 @@ class RoomKeyring:
         try:
             kid, _, _ = parse_header(data)
         except SFrameError:
+            return False
+        if kid in self._speaker_of:  # a key held (a restarted service's previous epochs too)
             return False
         return self.epoch < epoch_of(kid) <= self.epoch + 16
 

@@ -212,3 +212,25 @@ def test_a_restarted_service_s_keys_replace_everything_though_kids_repeat() -> N
         ring.open(frame, speaker="demo-a", key_expr=key_a)  # before the new keys arrive
     assert ring.update(restarted)
     assert ring.open(frame, speaker="demo-a", key_expr=key_a) == b"after"  # no stale replay window
+
+
+def test_after_a_service_restart_senders_not_yet_renewed_still_play() -> None:
+    """The restarted service lists demo-b before demo-a renews: demo-a's frames under the old
+    instance's key (epoch 3) still open, and are not taken for a newer epoch's."""
+    key_a = "facecodec/acme/rooms/standup/demo-a/params"
+    old = RoomKeyBundle(**{**_fields(_bundle(3, {"demo-a": 0, "demo-b": 1})), "session": "one"})
+    ring = RoomKeyring(old)
+    sealer = FrameSealer(
+        RoomKeyBundle(**{**_fields(_bundle(3, {"demo-a": 0}, own="demo-a")), "session": "one"})
+    )
+    assert ring.open(sealer.seal(b"before", key_expr=key_a), speaker="demo-a", key_expr=key_a) == b"before"
+    restarted = RoomKeyBundle(**{**_fields(_bundle(0, {"demo-b": 0})), "session": "two"})
+    assert ring.update(restarted) and ring.epoch == 0
+    frame = sealer.seal(b"still", key_expr=key_a)
+    assert not ring.is_newer_kid(frame)
+    assert ring.open(frame, speaker="demo-a", key_expr=key_a) == b"still"
+    assert ring.vouched_version("demo-a") is None  # not listed yet: no new joins under that name
+
+
+def _fields(bundle: RoomKeyBundle) -> dict[str, object]:
+    return {f: getattr(bundle, f) for f in bundle.__dataclass_fields__}
