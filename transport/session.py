@@ -166,11 +166,12 @@ class ZenohSession:
             selector,
             handler=zenoh.handlers.Callback(handle, drop=on_done or (lambda: None), indirect=False),
             timeout=timeout_s,
+            **_every_reply(),
         )
 
     def query_all(self, selector: str, *, timeout_s: float) -> list[Reply]:
         out = []
-        for reply in self.zenoh.get(selector, timeout=timeout_s):
+        for reply in self.zenoh.get(selector, timeout=timeout_s, **_every_reply()):
             if reply.ok is not None:
                 out.append(Reply(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
             else:
@@ -184,6 +185,15 @@ class ZenohSession:
         return self.zenoh.liveliness().declare_subscriber(  # type: ignore[no-any-return]
             key_expr, lambda s: on_sample(Sample(str(s.key_expr), b"", _kind(s))), history=history
         )
+
+
+def _every_reply() -> dict[str, Any]:
+    import zenoh
+
+    # Every queryable is asked and every reply handed over, for the caller to judge: with zenoh's
+    # defaults (the best-matching queryable, replies for one key consolidated) a rogue queryable
+    # could answer in the genuine one's place and suppress it.
+    return {"target": zenoh.QueryTarget.ALL, "consolidation": zenoh.ConsolidationMode.NONE}
 
 
 def _kind(sample: Any) -> str:
