@@ -361,7 +361,7 @@ def main() -> int:
     from proto.artifact import artifact_to_bytes
     from proto.keys import RoomKeys
     from proto.quantisation import quantisation_steps
-    from proto.sframe import FrameSealer, RoomKeyBundle, SenderKey
+    from proto.sframe import DEFAULT_SUITE, FrameSealer, RoomKeyBundle, SenderKey
     from service.modelling.speaker import build_speaker_model
     from service.store import Store
 
@@ -482,26 +482,22 @@ def main() -> int:
             def forged(user: str) -> Any:
                 def run() -> dict[str, Any]:
                     attacker = Attacker(meeting, user)
-                    bundle = RoomKeyBundle.from_json(
-                        {"tenant": TENANT, "room": ROOM, "epoch": 0, "suite": 3, "senders": []}
-                    )
                     guessed = FrameSealer(
                         RoomKeyBundle(
                             tenant=TENANT,
                             room=ROOM,
                             epoch=0,
-                            suite=bundle.suite,
+                            suite=DEFAULT_SUITE,
                             senders=(),
                             own=SenderKey(speaker=SPEAKER, kid=0, base_key=b"\x55" * 32, model_version=None),
                         )
                     )
-                    frames = forged_key_frames(model, 1)
+                    target = keys.params(SPEAKER)
 
                     def put() -> None:
-                        attacker.session.put(keys.params(SPEAKER), forged_key_frames(model, 1)[0])
-                        attacker.session.put(
-                            keys.params(SPEAKER), guessed.seal(frames[0], key_expr=keys.params(SPEAKER))
-                        )
+                        (frame,) = forged_key_frames(model, 1)
+                        attacker.session.put(target, frame)  # unsealed
+                        attacker.session.put(target, guessed.seal(frame, key_expr=target))  # a guessed key
 
                     n = run_for(case_s, 0.04, put)
                     attacker.close()

@@ -182,9 +182,6 @@ class DelegateBuilder:
             self._superseded.append(pending[0])
         self._pending[name] = (self._pool.submit(DelegateRenderer, model, downscale=downscale), downscale)
 
-    def pending(self, name: str) -> bool:
-        return name in self._pending
-
     def cancel(self, name: str) -> None:
         pending = self._pending.pop(name, None)
         if pending is not None:

@@ -89,6 +89,8 @@ class RemoteSpeaker:
     unsealed: int = 0
     #: Frames sealed under an epoch newer than the keys held, kept until the keys arrive.
     held: deque[tuple[bytes, int]] = field(default_factory=lambda: deque(maxlen=32))
+    #: The key expression its frames arrive on (what their SFrame envelope authenticates).
+    params_key: str = ""
 
     def __post_init__(self) -> None:
         if not self.model_id:
@@ -115,8 +117,10 @@ class Meeting:
         key of the speaker they claim to be are decoded, and a speaker joins only with the model
         version the service vouches for; updates arrive through :meth:`offer_keys`.
     on_newer_epoch
-        Called (on the caller's thread) when a frame sealed under a newer epoch than the keys
-        held arrives: the room rotated, fetch its keys now.
+        Called (on the caller's thread) when the keys held look out of date: a frame sealed
+        under a newer epoch arrived (the room rotated), or one they do not open (at most every
+        :data:`KEY_REFRESH_ON_REJECT_S`: a restarted service's keys, or a forgery). Fetch the
+        keys now.
     """
 
     def __init__(
@@ -324,6 +328,7 @@ class Meeting:
             decoder=decoder,
             ring=deque(maxlen=self.ring_size),
             joined_us=received_now_us(),
+            params_key=self.keys.params(name),
         )
 
         def on_frame(
@@ -334,7 +339,7 @@ class Meeting:
             ring.append((sample.payload, received_now_us()))
             self.arrived.set()
 
-        spk.subscriber = self.session.subscribe(self.keys.params(name), on_frame)
+        spk.subscriber = self.session.subscribe(spk.params_key, on_frame)
         self.speakers[name] = spk
         self._failed.pop(name, None)
         self.request_key_frame(spk)
@@ -426,54 +431,58 @@ class Meeting:
         out: dict[str, list[tuple[ParameterFrame, int]]] = {}
         for spk in list(self.speakers.values()):
             frames: list[tuple[ParameterFrame, int]] = []
-            pending: deque[tuple[bytes, int]] = spk.ring
+            # Frames kept for a newer epoch's keys go first once those keys are here (a snapshot:
+            # one still ahead goes back to ``held``); then the ring, which the subscriber fills.
+            kept: deque[tuple[bytes, int]] = deque()
             if spk.held and self.keyring is not None and not self.keyring.is_newer_kid(spk.held[0][0]):
-                # The keys of the newer epoch are here: the frames kept for them go first.
-                pending = deque(spk.held)
-                pending.extend(spk.ring)
-                spk.held.clear()
-                spk.ring.clear()
-            while pending:
-                data, arrived = pending.popleft()
-                spk.received += 1
-                spk.bytes_received += len(data)
-                if self.keyring is not None:
-                    if self.keyring.is_newer_kid(data):
-                        spk.held.append((data, arrived))
-                        spk.received -= 1
-                        spk.bytes_received -= len(data)
-                        if self.on_newer_epoch is not None:
-                            self.on_newer_epoch()
-                        continue
-                    try:
-                        data = self.keyring.open(data, speaker=spk.name, key_expr=self.keys.params(spk.name))
-                    except SFrameError as exc:
-                        spk.unsealed += 1
-                        self._rejected(spk, str(exc))
-                        self._keys_may_be_stale()
-                        continue
-                try:
-                    frame = spk.decoder.decode(data)
-                except WireFormatError as exc:
-                    spk.malformed += 1
-                    self._rejected(spk, str(exc))
-                    continue
-                if frame is None:
-                    self.request_key_frame(spk)
-                    continue
-                if frame.model_id != spk.model_id:
-                    # A key frame naming another model (forged, or a speaker re-enrolled since
-                    # the join): not shown, and nothing predicted from it either.
-                    spk.wrong_model += 1
-                    spk.decoder.reset()
-                    self._rejected(spk, f"key frame names model {frame.model_id.hex()}")
-                    continue
-                spk.frames_decoded += 1
-                spk.latest = frame
-                if spk.first_frame_us is None:
-                    spk.first_frame_us = arrived
-                frames.append((frame, arrived))
+                kept, spk.held = spk.held, deque(maxlen=spk.held.maxlen)
+            for pending in (kept, spk.ring):
+                while pending:
+                    data, arrived = pending.popleft()
+                    frame = self._open_and_decode(spk, data, arrived)
+                    if frame is not None:
+                        frames.append((frame, arrived))
             if spk.decoder.needs_key_frame:
                 self.request_key_frame(spk)
             out[spk.name] = frames
         return out
+
+    def _open_and_decode(self, spk: RemoteSpeaker, data: bytes, arrived: int) -> ParameterFrame | None:
+        """One received frame: opened with the room keys, decoded, checked; ``None`` when it is
+        held for keys still to come, refused (counted, logged at a bounded rate) or not shown."""
+        if self.keyring is not None and self.keyring.is_newer_kid(data):
+            spk.held.append((data, arrived))
+            if self.on_newer_epoch is not None:
+                self.on_newer_epoch()
+            return None
+        spk.received += 1
+        spk.bytes_received += len(data)
+        if self.keyring is not None:
+            try:
+                data = self.keyring.open(data, speaker=spk.name, key_expr=spk.params_key)
+            except SFrameError as exc:
+                spk.unsealed += 1
+                self._rejected(spk, str(exc))
+                self._keys_may_be_stale()
+                return None
+        try:
+            frame = spk.decoder.decode(data)
+        except WireFormatError as exc:
+            spk.malformed += 1
+            self._rejected(spk, str(exc))
+            return None
+        if frame is None:
+            self.request_key_frame(spk)
+            return None
+        if frame.model_id != spk.model_id:
+            # A key frame naming another model (forged, or a speaker re-enrolled since the
+            # join): not shown, and nothing predicted from it either.
+            spk.wrong_model += 1
+            spk.decoder.reset()
+            self._rejected(spk, f"key frame names model {frame.model_id.hex()}")
+            return None
+        spk.frames_decoded += 1
+        spk.latest = frame
+        if spk.first_frame_us is None:
+            spk.first_frame_us = arrived
+        return frame

@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         except RoomKeysUnavailableError as exc:
             say(f"room keys: {exc}")
             return 2
-        watcher = RoomKeyWatcher(keys_client, on_bundle=lambda _b: None, first=first).start()
+        watcher = RoomKeyWatcher(keys_client, first=first).start()
         say(f"room keys: epoch {first.epoch}, sealing with KID {first.own.kid if first.own else '?'}")
     with open_zenoh(conf) as session:
         try:

@@ -232,9 +232,9 @@ def run_encoder(
         open(options.record, "w", encoding="utf-8", buffering=1) if options.record else None  # noqa: SIM115
     )
     try:
-        params_pub = session.publisher(keys.params(speaker), encoding=PARAMS_ENCODING)
+        params_pub = session.publisher(params_key, encoding=PARAMS_ENCODING)
         declared.append(params_pub)
-        fap_pub = session.publisher(keys.fap(speaker), encoding=FAP_ENCODING) if options.faps else None
+        fap_pub = session.publisher(fap_key, encoding=FAP_ENCODING) if options.faps else None
         if fap_pub is not None:
             declared.append(fap_pub)
         declared.append(session.queryable(keys.keyframe(speaker), on_keyframe))

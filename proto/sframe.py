@@ -46,6 +46,8 @@ __all__ = [
     "FrameSealer",
     "RoomKeyring",
     "epoch_of",
+    "kid_of",
+    "SENDERS_PER_EPOCH",
 ]
 
 
@@ -370,9 +372,20 @@ class RoomKeyBundle:
         )
 
 
+#: Senders a room's epoch has KIDs for: the service issues ``kid = epoch * SENDERS_PER_EPOCH + slot``.
+SENDERS_PER_EPOCH = 256
+
+
+def kid_of(epoch: int, slot: int) -> int:
+    """The KID of sender ``slot`` (``0 <= slot < SENDERS_PER_EPOCH``) in ``epoch``."""
+    if not 0 <= slot < SENDERS_PER_EPOCH:
+        raise ValueError(f"sender slot must be in [0, {SENDERS_PER_EPOCH}), got {slot}")
+    return epoch * SENDERS_PER_EPOCH + slot
+
+
 def epoch_of(kid: int) -> int:
-    """The key epoch a KID was issued in (the service issues ``kid = epoch * 256 + slot``)."""
-    return kid >> 8
+    """The key epoch a KID was issued in (:func:`kid_of`)."""
+    return kid // SENDERS_PER_EPOCH
 
 
 class FrameSealer:
@@ -416,7 +429,6 @@ class RoomKeyring:
         self.bundle: RoomKeyBundle | None = None
         self._opener = Opener()
         self._speaker_of: dict[int, str] = {}
-        self._base_keys: dict[int, bytes] = {}
         self._previous: RoomKeyBundle | None = None
         if bundle is not None:
             self.update(bundle)
@@ -452,19 +464,12 @@ class RoomKeyring:
         """The opener's keys: the previous bundle's, then the current one's over them."""
         keep = [b for b in (self._previous, self.bundle) if b is not None]
         keys: dict[int, SFrameKey] = {}
-        base_keys: dict[int, bytes] = {}
         speaker_of: dict[int, str] = {}
-        for b in keep:
+        for b in keep:  # the current bundle last: a KID issued again takes its new key
             for s in b.senders:
-                known = self._opener.keys.get(s.kid)
-                reuse = known is not None and self._base_keys.get(s.kid) == s.base_key
-                keys[s.kid] = (
-                    known if reuse and known is not None else derive_key(s.base_key, kid=s.kid, suite=b.suite)
-                )
-                base_keys[s.kid] = s.base_key
+                keys[s.kid] = derive_key(s.base_key, kid=s.kid, suite=b.suite)
                 speaker_of[s.kid] = s.speaker
         self._opener.set_keys(keys)
-        self._base_keys = base_keys
         self._speaker_of = speaker_of
 
     def vouched_version(self, speaker: str) -> str | None:

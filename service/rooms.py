@@ -9,7 +9,7 @@ renewal) makes the room rotate: a new epoch, a new key for every sender, so that
 opens nothing sent from then on. Keys live in this process only: a restarted service starts its
 epochs again under a new ``session`` name (participants renew within 2 s and carry on).
 
-KIDs are ``epoch * 256 + slot`` (:func:`proto.sframe.epoch_of`): at most 256 senders a room, and
+KIDs are ``epoch * 256 + slot`` (:func:`proto.sframe.kid_of`): at most 256 senders a room, and
 a receiver tells from a KID alone that a newer epoch has begun.
 """
 
@@ -22,13 +22,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from proto.keys import check_name
-from proto.sframe import DEFAULT_SUITE, RoomKeyBundle, SenderKey
+from proto.sframe import DEFAULT_SUITE, SENDERS_PER_EPOCH, RoomKeyBundle, SenderKey, kid_of
 
 __all__ = ["RoomKeyAuthority", "RoomFullError", "SpeakerTakenError", "LEASE_S"]
 
 #: A participant not heard from for this long has left (clients renew every 2 s).
 LEASE_S = 10.0
-MAX_SENDERS = 256
+MAX_SENDERS = SENDERS_PER_EPOCH
 MAX_PARTICIPANTS = 1024
 MAX_ROOMS_PER_TENANT = 1024
 BASE_KEY_BYTES = 32
@@ -156,7 +156,7 @@ class RoomKeyAuthority:
         senders = tuple(
             SenderKey(
                 speaker=speaker,
-                kid=state.epoch * MAX_SENDERS + slot,
+                kid=kid_of(state.epoch, slot),
                 base_key=key,
                 model_version=self._version_of(tenant, speaker),
             )

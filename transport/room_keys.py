@@ -119,14 +119,15 @@ class RoomKeyClient:
 
 
 class RoomKeyWatcher:
-    """Renews a :class:`RoomKeyClient`'s lease on a thread of its own and hands every new
-    bundle to ``on_bundle`` (from that thread). :meth:`close` leaves the room."""
+    """Renews a :class:`RoomKeyClient`'s lease on a thread of its own; every new bundle becomes
+    :attr:`latest` and goes to ``on_bundle`` (from that thread). ``first``: the bundle the caller
+    joined with (the first renewal then comes ``refresh_s`` later). :meth:`close` leaves the room."""
 
     def __init__(
         self,
         client: RoomKeyClient,
         *,
-        on_bundle: Callable[[RoomKeyBundle], None],
+        on_bundle: Callable[[RoomKeyBundle], None] | None = None,
         refresh_s: float = 2.0,
         first: RoomKeyBundle | None = None,
     ) -> None:
@@ -136,7 +137,6 @@ class RoomKeyWatcher:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.latest = first
-        self.failures = 0
         self._thread = threading.Thread(target=self._run, name="room-keys", daemon=True)
 
     def start(self) -> RoomKeyWatcher:
@@ -148,7 +148,7 @@ class RoomKeyWatcher:
         self._wake.set()
 
     def _run(self) -> None:
-        last = 0.0
+        last = 0.0 if self.latest is None else time.monotonic()
         while not self._stop.is_set():
             self._wake.wait(timeout=max(0.0, self.refresh_s - (time.monotonic() - last)))
             if self._stop.is_set():
@@ -161,11 +161,12 @@ class RoomKeyWatcher:
             try:
                 bundle = self.client.join()
             except RoomKeysUnavailableError as exc:
-                self.failures += 1
                 log.warning("room keys not renewed: %s", exc)
                 continue
             if self.latest is None or bundle != self.latest:
                 self.latest = bundle
+                if self._on_bundle is None:
+                    continue
                 try:
                     self._on_bundle(bundle)
                 except Exception:  # the watcher never dies

@@ -295,11 +295,9 @@ class MemorySession:
 
     def __init__(self, bus: MemoryBus) -> None:
         self.bus = bus
-        self.puts = 0
 
     def put(self, key: str, payload: bytes | str) -> None:
         data = payload.encode() if isinstance(payload, str) else bytes(payload)
-        self.puts += 1
         for entry in self.bus._matching("subscriber", key):
             entry.callback(Sample(key, data, "put"))
 
