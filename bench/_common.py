@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from decoder.geometry import shape_from_alpha
-from encoder.corpus import CorpusSequence, load_image
+from encoder.corpus import CorpusError, CorpusSequence, EnrolmentCorpus, load_image, read_corpus
+from encoder.importers.holdout import import_holdout_speaker
 from encoder.metrics import lip_measures, tracking_error
 from encoder.tracking.sequence import SequenceTracker
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker, predict_start
@@ -104,3 +109,51 @@ def track_sequence(
         out["lip_width"].append(width)
         out["lip_aperture"].append(aperture)
     return {k: np.array(v) if k in ("rms", "params") else v for k, v in out.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Speakers of the independent hold-out generator (``../shared/outside/``: called, never copied)
+
+#: Seeds anything may be tuned on, and seeds that are only measured (its README's split).
+OUTSIDE_DEV_SEEDS: tuple[int, ...] = tuple(range(106, 120))
+OUTSIDE_TEST_SEEDS: tuple[int, ...] = tuple(range(100, 106))
+OUTSIDE_DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "outside"
+
+
+def outside_generator(folder: Path | None = None) -> Path:
+    """The hold-out generator's folder (``--outside``, else ``../shared/outside``); raises
+    ``FileNotFoundError`` naming what is missing."""
+    where = folder or OUTSIDE_DEFAULT
+    if not (where / "holdout.py").is_file():
+        raise FileNotFoundError(
+            f"{where}/holdout.py not found: the outside speakers need the hold-out generator "
+            "(pass --outside DIR)"
+        )
+    return where
+
+
+def ensure_outside_corpus(
+    data_dir: Path, seed: int, *, drop_rows: bool = False, generator: Path | None = None
+) -> EnrolmentCorpus:
+    """The imported corpus of outside speaker ``seed`` (``outside-<seed>``, or
+    ``outside-<seed>-coarse`` with every second grid row dropped) under ``data_dir``: the
+    generator's folder is made once (``data_dir/outside/seed-<seed>``, about 30 s), then imported
+    with :func:`encoder.importers.holdout.import_holdout_speaker`."""
+    name = f"outside-{seed}" + ("-coarse" if drop_rows else "")
+    root = data_dir / name / "corpus"
+    if root.exists():
+        try:
+            return read_corpus(root, check_images=False)
+        except CorpusError:
+            shutil.rmtree(root)
+    raw = data_dir / "outside" / f"seed-{seed}"
+    if not (raw / "sequence" / "truth.npz").is_file():
+        script = outside_generator(generator) / "holdout.py"
+        shutil.rmtree(raw, ignore_errors=True)
+        raw.parent.mkdir(parents=True, exist_ok=True)
+        subprocess.run(
+            [sys.executable, str(script), "generate", "--out", str(raw), "--seed", str(seed)],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+    return import_holdout_speaker(raw, root, speaker_id=name, drop_rows=drop_rows)

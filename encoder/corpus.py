@@ -708,11 +708,29 @@ class CorpusWriter:
         path.write_bytes(encoded.tobytes())
         return relative + suffix
 
-    def add_viseme(self, *, label: str, points: ArrayLike, pose: ArrayLike, image: NDArray[np.uint8]) -> None:
-        """Add one viseme: ``(n_points, 3)`` head-frame points, ``(6,)`` pose, its image."""
+    def _copy_image(self, relative: str, source: Path) -> str:
+        """Copy an encoded PNG or JPEG file as it is (no second compression); the reader checks it."""
+        suffix = source.suffix.lower()
+        if suffix not in IMAGE_SUFFIXES:
+            raise ValueError(f"{source}: expected a PNG or JPEG file, not {suffix or 'no suffix'}")
+        path = self._tmp / (relative + suffix)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(source, path)
+        return relative + suffix
+
+    def _image(self, relative: str, image: NDArray[np.uint8] | Path) -> str:
+        if isinstance(image, Path):
+            return self._copy_image(relative, image)
+        return self._write_image(relative, image)
+
+    def add_viseme(
+        self, *, label: str, points: ArrayLike, pose: ArrayLike, image: NDArray[np.uint8] | Path
+    ) -> None:
+        """Add one viseme: ``(n_points, 3)`` head-frame points, ``(6,)`` pose, its image (decoded
+        RGB, or the path of a PNG or JPEG file to copy byte for byte)."""
         index = len(self._viseme_labels)
         safe = "".join(c if c.isalnum() else "_" for c in label)
-        self._viseme_images.append(self._write_image(f"visemes/images/{index:03d}_{safe}", image))
+        self._viseme_images.append(self._image(f"visemes/images/{index:03d}_{safe}", image))
         self._viseme_labels.append(label)
         self._viseme_points.append(np.asarray(points, dtype=np.float64))
         self._viseme_poses.append(np.asarray(pose, dtype=np.float64))
@@ -724,11 +742,12 @@ class CorpusWriter:
         fps: float,
         points: ArrayLike,
         pose: ArrayLike,
-        image: NDArray[np.uint8],
+        image: NDArray[np.uint8] | Path,
         marked_points: Sequence[int] | None = None,
         extras: Mapping[str, ArrayLike] | None = None,
     ) -> None:
-        """Append one frame to ``sequence`` (created on its first frame)."""
+        """Append one frame to ``sequence`` (created on its first frame); ``image`` as in
+        :meth:`add_viseme`."""
         buffer = self._sequences.get(sequence)
         if buffer is None:
             buffer = _SequenceBuffer(
@@ -736,7 +755,7 @@ class CorpusWriter:
             )
             self._sequences[sequence] = buffer
         index = len(buffer.frames)
-        buffer.frames.append(self._write_image(f"sequences/{sequence}/frames/{index:05d}", image))
+        buffer.frames.append(self._image(f"sequences/{sequence}/frames/{index:05d}", image))
         buffer.points.append(np.asarray(points, dtype=np.float64))
         buffer.poses.append(np.asarray(pose, dtype=np.float64))
         for key, value in (extras or {}).items():

@@ -5,8 +5,8 @@
     true positions, in cm, in the camera frame (so pose errors count). The mouth interior is not
     a model point.
 ``lip_measures``
-    Lip width (outer corners, MPEG-4 points 8.3-8.4) and lip aperture (inner mid points
-    2.2-2.3), cm.
+    Lip width (outer corners, MPEG-4 points 8.3-8.4) and lip aperture (the signed head-frame
+    vertical gap between the inner mid points 2.2-2.3), cm.
 ``articulatory_measures``
     What a face's FAPs move, in cm in MPEG-4 axes (``docs/fap.md``): jaw opening and advance,
     lip width and aperture, upper and lower lip protrusion, lip-corner height.
@@ -58,10 +58,17 @@ def rms_3d_error(estimated: ArrayLike, truth: ArrayLike) -> FloatArray:
 
 
 def lip_measures(points: ArrayLike, *, feature_points: Mapping[str, int]) -> tuple[float, float]:
-    """Lip width (8.3-8.4) and lip aperture (2.2-2.3) of one shape ``(n_points, 3)``, cm."""
+    """Lip width and lip aperture of one head-frame shape ``(n_points, 3)``, cm.
+
+    Width is the 3D distance between the outer corners 8.3 and 8.4. Aperture is the signed
+    vertical gap in the head frame from the inner upper-lip middle 2.2 down to the inner
+    lower-lip middle 2.3 (``y`` points down): 0 while the lips touch, negative where a shape puts
+    the lower lip above the upper one (a linear model can). This is the hold-out generator's
+    definition (``lip_aperture`` of its ``metrics.py``), so both sources are scored alike.
+    """
     p = np.asarray(points, dtype=np.float64)
     width = float(np.linalg.norm(p[feature_points["8.3"]] - p[feature_points["8.4"]]))
-    aperture = float(np.linalg.norm(p[feature_points["2.3"]] - p[feature_points["2.2"]]))
+    aperture = float(p[feature_points["2.3"], 1] - p[feature_points["2.2"], 1])
     return width, aperture
 
 

@@ -435,7 +435,10 @@ def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None
                     image = speaker.render(
                         controls, poses[i], time_s=i / cfg.fps, rng=rng, beads=beads, deformation=deformation
                     )
-                    width, aperture = lip_measures(points, feature_points=indices)
+                    width, _ = lip_measures(points, feature_points=indices)
+                    # GENERATOR_VERSION 3's extra, kept so that its corpora stay as they are: the
+                    # 3D distance 2.2-2.3 (the scored aperture is the signed vertical gap).
+                    aperture = float(np.linalg.norm(points[indices["2.3"]] - points[indices["2.2"]]))
                     writer.add_frame(
                         name,
                         fps=cfg.fps,

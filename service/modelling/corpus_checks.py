@@ -3,27 +3,36 @@ is built from it (the enrolment quality gate, :mod:`service.modelling.speaker`).
 
 A corpus can be self-consistent and still wrong: la_lin trained on images that are all shifted
 from their points, on another speaker's images, or on blurred images tracks its own enrolment
-images well and real frames badly. These checks look at what the images and points must share:
+images well and real frames badly. These checks look at what the images and points must share
+whatever the face looks like (skin, lip colour, lighting):
 
 ``alignment``
-    The outer lip contour (group ``lip_outer``, else the MPEG-4 feature points ``8.*``) projected
-    with each viseme's points and pose must lie on the vermilion border: the red-green chroma
-    ``Cr`` falls from the lips outwards. That fall (the chroma derivative along the direction
-    from the contour's centre) is averaged over the contour points and the images for image
-    shifts of up to :data:`SEARCH_PX` pixels;
-    the best shift is the offset between images and points (about 0 for a right corpus) and
-    ``alignment_contrast`` says how much stronger the edge is at the given positions than at a
-    typical shift (low when the images show another face).
+    The mouth opening. In every viseme whose lips are apart, the inner lip contour (group
+    ``lip_inner``, else the MPEG-4 feature points ``2.*``) projected with the viseme's points and
+    pose bounds the mouth cavity, which is darker or brighter than the lips in any face (shadow,
+    teeth): the luminance changes across it. The change across the contour (the luminance
+    derivative along the contour's normal, its magnitude) is averaged along the contour for image
+    shifts of up to :data:`SEARCH_PX` pixels; the best shift is the offset between images and
+    points (about 0 for a right corpus), ``misaligned_images`` the fraction of open visemes whose
+    own best shift is more than 6 px (images of another speaker or paired with other points: each
+    viseme then fits elsewhere; a focal length 10 % off moves the projected mouth corners by
+    about 7 px, which does the same). The lips meet at the corners, and the opening may taper to
+    nothing before them: the contour is tried with its corners and cut across them (the chord
+    between each corner's neighbours); a right corpus fits both at its points, and the worse
+    figures of the two are reported.
 ``sharpness``
-    Luminance detail finer than 1 px over detail between 1 and 4 px around the mouth (skin grain,
-    pores, sensor noise): blur removes the first long before the second. On a blurred corpus
-    la_lin learns descriptors that sharp camera frames never show.
+    Luminance detail between 1 and 2 px over detail between 2 and 4 px around the mouth: blur
+    removes the first before the second. On a blurred corpus la_lin learns descriptors that
+    sharp camera frames never show.
 ``labels``
-    Where the labels follow the corpus documentation's naming (``neutral``, vowels, VCV items such
-    as ``apa``), the lip aperture of the points must agree: ``neutral`` and the bilabial items
-    (``apa``, ``ama``, ``aba``) among the most closed visemes, the open vowel ``a`` among the most
-    open. A corpus whose labels were shuffled against their points fails most of these.
+    Where the labels follow a known naming (``neutral``; bilabials ``apa``, ``ama``, ``aba`` or a
+    class made of bilabial letters such as ``pbm``; the open vowel ``a``; spread ``i`` and
+    rounded ``u``, ``o``, ``y``), the lips of the points must agree: ``neutral`` and the bilabials
+    among the most closed visemes, ``a`` among the most open, ``i`` among the widest, the rounded
+    vowels among the narrowest. A corpus whose labels were shuffled against their points fails
+    most of these.
 
+Lip aperture here is the signed head-frame gap (:func:`encoder.metrics.lip_measures`).
 Pure computation over decoded images and the corpus's arrays.
 """
 
@@ -36,16 +45,27 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from encoder.metrics import lip_measures
 from proto.camera import Intrinsics, camera_from_head, project_points
 
-__all__ = ["CorpusChecks", "check_corpus", "lip_contour_indices"]
+__all__ = ["CorpusChecks", "check_corpus", "mouth_slit_indices"]
 
 F64 = NDArray[np.float64]
 
 #: Largest image-to-points offset searched, px, and the search step.
 SEARCH_PX = 28
-SEARCH_STEP_PX = 4
+SEARCH_STEP_PX = 2
+#: An image whose own best offset is farther than this from 0 counts as misaligned, px.
+MISALIGNED_PX = 6.0
+#: ... when the best fit within MISALIGNED_PX is below this fraction of its best fit anywhere.
+MISALIGNED_RATIO = 0.95
+#: Visemes whose lip aperture (cm) is at least this show the mouth cavity and are checked.
+MOUTH_OPEN_CM = 0.25
+#: The luminance derivative is taken at this scale, px.
+EDGE_SIGMA_PX = 1.0
 BILABIALS = frozenset("pbm")
+ROUNDED_VOWELS = frozenset({"u", "o", "y"})
+SPREAD_VOWELS = frozenset({"i"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,18 +75,21 @@ class CorpusChecks:
     Attributes
     ----------
     alignment_offset_px
-        ``(dx, dy)``: the image shift that puts the lip contour on the strongest edge.
+        ``(dx, dy)``: the image shift that puts the projected mouth opening on the strongest
+        luminance change, over the open visemes.
     alignment_contrast
         Edge strength at the given positions in standard deviations above the median over shifts.
     sharpness
-        Edge strength at 1 px over that at 3 px (scale-normalised), median over the images.
+        Detail between 1 and 2 px over detail between 2 and 4 px, median over the images.
     label_violations, labels_checked
-        How many of the checkable labels disagree with their points' lip aperture.
+        How many of the checkable labels disagree with their points' lips.
     label_examples
-        A few of the disagreeing labels with their aperture (cm), for the message.
+        A few of the disagreeing labels with their lips (cm), for the message.
     misaligned_images
-        Fraction of the checked images whose own best shift is more than 6 px: about 0 for a
-        right corpus, large when the images show another face (each viseme then fits elsewhere).
+        Fraction of the open visemes whose own best shift is more than :data:`MISALIGNED_PX`:
+        about 0 for a right corpus, large when the images show another face or other postures.
+    open_visemes
+        How many visemes showed an open mouth and were used for the alignment figures.
     """
 
     alignment_offset_px: tuple[float, float] | None
@@ -76,48 +99,73 @@ class CorpusChecks:
     labels_checked: int
     label_examples: tuple[str, ...]
     misaligned_images: float | None = None
+    open_visemes: int = 0
 
 
-def lip_contour_indices(
+def mouth_slit_indices(
     point_groups: Mapping[str, Sequence[int]], feature_points: Mapping[str, int]
 ) -> list[int]:
-    """The outer lip contour's point indices: the ``lip_outer`` group, else feature points 8.*."""
-    if point_groups.get("lip_outer"):
-        return sorted(int(i) for i in point_groups["lip_outer"])
-    return sorted(int(i) for label, i in feature_points.items() if label.startswith("8."))
+    """The inner lip contour's point indices: the ``lip_inner`` group, else feature points 2.2-2.9."""
+    if point_groups.get("lip_inner"):
+        return sorted(int(i) for i in point_groups["lip_inner"])
+    inner = {f"2.{k}" for k in range(2, 10)}
+    return sorted(int(i) for label, i in feature_points.items() if label in inner)
 
 
-def _chroma_gradient(image: NDArray[np.uint8], sigma: float) -> tuple[F64, F64]:
-    """Gradient ``(gx, gy)`` of ``Cr`` (red-green chroma: lips are redder than skin) at ``sigma``."""
-    rgb = np.asarray(image, dtype=np.float32)
-    cr = 0.5 * rgb[..., 0] - 0.4187 * rgb[..., 1] - 0.0813 * rgb[..., 2]
-    smooth = cv2.GaussianBlur(cr, (0, 0), sigma)
+def _closed_polygon(uv: F64, *, cut_corners: bool) -> F64:
+    """The contour's points in order around their centre (an open mouth is star-shaped about it),
+    with ``cut_corners`` without the two corners (the leftmost and rightmost points): where the
+    opening tapers to nothing before them, the image shows its edge along the chord between each
+    corner's neighbours."""
+    centre = uv.mean(axis=0)
+    keep = np.arange(len(uv))
+    if cut_corners:
+        keep = np.setdiff1d(keep, [int(np.argmin(uv[:, 0])), int(np.argmax(uv[:, 0]))])
+    inner = uv[keep]
+    order = np.argsort(np.arctan2(inner[:, 1] - centre[1], inner[:, 0] - centre[0]))
+    ordered: F64 = inner[order]
+    return ordered
+
+
+def _contour_samples(polygon: F64, step_px: float = 1.0) -> tuple[F64, F64]:
+    """Points every ``step_px`` along the closed ``polygon`` and the unit normal of their side."""
+    points, normals = [], []
+    for a, b in zip(polygon, np.roll(polygon, -1, axis=0), strict=True):
+        d = b - a
+        length = float(np.hypot(d[0], d[1]))
+        if length < 1e-6:
+            continue
+        n = max(int(length / step_px), 1)
+        t = (np.arange(n) + 0.5) / n
+        points.append(a + t[:, None] * d)
+        normals.append(np.repeat([[-d[1] / length, d[0] / length]], n, axis=0))
+    return np.concatenate(points), np.concatenate(normals)
+
+
+def _luminance_gradient(image: NDArray[np.uint8]) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    y = cv2.cvtColor(np.asarray(image, dtype=np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    smooth = cv2.GaussianBlur(y, (0, 0), EDGE_SIGMA_PX)
     gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3) / 8.0
     gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    return gx.astype(np.float64), gy.astype(np.float64)
+    return gx, gy
 
 
-def _sample(image: F64, uv: F64) -> F64:
-    h, w = image.shape
-    u = np.clip(np.rint(uv[:, 0]).astype(np.intp), 0, w - 1)
-    v = np.clip(np.rint(uv[:, 1]).astype(np.intp), 0, h - 1)
-    out: F64 = image[v, u]
+def _edge_strength(
+    gradient: tuple[NDArray[np.float32], NDArray[np.float32]], points: F64, normals: F64, offsets: F64
+) -> F64:
+    """Mean magnitude of the luminance derivative across the contour, for each of the
+    ``offsets`` ``(S, n_samples, 2)`` added to the sample ``points`` ``(n_samples, 2)``."""
+    at = (points[None] + offsets).astype(np.float32)
+    gx = cv2.remap(gradient[0], at[..., 0], at[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    gy = cv2.remap(gradient[1], at[..., 0], at[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    across = np.abs(gx * normals[None, :, 0] + gy * normals[None, :, 1])
+    out: F64 = across.mean(axis=1).astype(np.float64)
     return out
 
 
-def _lip_border_strength(gradient: tuple[F64, F64], uv: F64, shift: F64) -> float:
-    """How much redder inside than outside the contour ``uv`` (moved by ``shift``) is: minus the
-    chroma derivative along the outward direction from the contour's centre, averaged."""
-    at = uv + shift
-    outward = uv - uv.mean(axis=0)
-    outward /= np.maximum(np.linalg.norm(outward, axis=1, keepdims=True), 1e-9)
-    gx, gy = _sample(gradient[0], at), _sample(gradient[1], at)
-    return float(-(gx * outward[:, 0] + gy * outward[:, 1]).mean())
-
-
-def _fine_detail(image: NDArray[np.uint8], uv: F64) -> float:
-    """Luminance detail finer than 1 px over detail between 1 and 4 px, in the box around the
-    contour (blur removes the first long before the second)."""
+def _band_ratio(image: NDArray[np.uint8], uv: F64) -> float:
+    """Luminance detail between 1 and 2 px over detail between 2 and 4 px, in the box around the
+    mouth (blur removes the first before the second)."""
     y = cv2.cvtColor(np.asarray(image, dtype=np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float32)
     h, w = y.shape
     x0, y0 = np.clip(uv.min(axis=0) - 30, 0, [w - 1, h - 1]).astype(int)
@@ -125,39 +173,58 @@ def _fine_detail(image: NDArray[np.uint8], uv: F64) -> float:
     box = y[y0 : y1 + 1, x0 : x1 + 1]
     if box.shape[0] < 16 or box.shape[1] < 16:
         return float("nan")
-    b1, b4 = cv2.GaussianBlur(box, (0, 0), 1.0), cv2.GaussianBlur(box, (0, 0), 4.0)
-    return float(np.std(box - b1) / max(float(np.std(b1 - b4)), 1e-9))
+    b1, b2, b4 = (cv2.GaussianBlur(box, (0, 0), s) for s in (1.0, 2.0, 4.0))
+    return float(np.std(b1 - b2) / max(float(np.std(b2 - b4)), 1e-9))
 
 
-def _aperture(points: F64, feature_points: Mapping[str, int]) -> float | None:
-    if "2.2" not in feature_points or "2.3" not in feature_points:
-        return None
-    return float(np.linalg.norm(points[feature_points["2.2"]] - points[feature_points["2.3"]]))
+def _label_kind(label: str) -> str | None:
+    """``closed``, ``open``, ``spread``, ``rounded`` or ``None`` (not checkable)."""
+    if label == "neutral":
+        return "closed"
+    if len(label) == 3 and label[0] == label[2] and label[1] in BILABIALS and label[0] not in BILABIALS:
+        return "closed"  # VCV items: apa, ama, ...
+    if label and set(label) <= BILABIALS:
+        return "closed"  # a bilabial class: pbm, p, m
+    if label == "a":
+        return "open"
+    if label in SPREAD_VOWELS:
+        return "spread"
+    if label in ROUNDED_VOWELS:
+        return "rounded"
+    return None
 
 
 def _label_checks(
     labels: Sequence[str], points: F64, feature_points: Mapping[str, int]
 ) -> tuple[int, int, tuple[str, ...]]:
-    apertures = [_aperture(p, feature_points) for p in points]
-    if any(a is None for a in apertures) or len(labels) < 12:
+    if len(labels) < 12 or not {"2.2", "2.3", "8.3", "8.4"} <= set(feature_points):
         return 0, 0, ()
-    a = np.array(apertures, dtype=np.float64)
-    rank = np.argsort(np.argsort(a)) / max(len(a) - 1, 1)  # 0 = most closed, 1 = most open
+    lips = np.array([lip_measures(p, feature_points=feature_points) for p in points], dtype=np.float64)
+
+    def rank(values: F64) -> F64:
+        ranked: F64 = np.argsort(np.argsort(values)) / max(len(values) - 1, 1)
+        return ranked
+
+    width_rank, aperture_rank = rank(lips[:, 0]), rank(lips[:, 1])  # 0 = narrowest / most closed
     violations, checked = 0, 0
     examples: list[str] = []
     for i, label in enumerate(labels):
-        closed = label == "neutral" or (
-            len(label) == 3 and label[0] == label[2] and label[1] in BILABIALS and label[0] not in BILABIALS
-        )
-        open_vowel = label == "a"
-        if not (closed or open_vowel):
+        kind = _label_kind(label)
+        if kind is None:
             continue
         checked += 1
-        wrong = rank[i] > 0.4 if closed else rank[i] < 0.6
+        wrong = {
+            "closed": aperture_rank[i] > 0.4,
+            "open": aperture_rank[i] < 0.6,
+            "spread": width_rank[i] < 0.6,
+            "rounded": width_rank[i] > 0.4,
+        }[kind]
         if wrong:
             violations += 1
             if len(examples) < 3:
-                examples.append(f"'{label}' (lip aperture {a[i]:.2f} cm)")
+                measure = "lip width" if kind in ("spread", "rounded") else "lip aperture"
+                value = lips[i, 0] if kind in ("spread", "rounded") else lips[i, 1]
+                examples.append(f"'{label}' ({measure} {value:.2f} cm)")
     return violations, checked, tuple(examples)
 
 
@@ -170,42 +237,79 @@ def check_corpus(
     intrinsics: Intrinsics,
     point_groups: Mapping[str, Sequence[int]],
     feature_points: Mapping[str, int],
-    max_images: int = 12,
+    max_images: int = 16,
 ) -> CorpusChecks:
     """Run the checks of the module docstring on the visemes (``images`` decoded RGB uint8,
-    ``points`` ``(V, P, 3)`` head frame cm, ``poses`` ``(V, 6)``), on at most ``max_images``
-    evenly spread images."""
+    ``points`` ``(V, P, 3)`` head frame cm, ``poses`` ``(V, 6)``): the alignment on at most
+    ``max_images`` open visemes, evenly spread, the sharpness on as many of all visemes."""
     pts = np.asarray(points, dtype=np.float64)
     pose = np.asarray(poses, dtype=np.float64)
-    contour = lip_contour_indices(point_groups, feature_points)
+    slit = mouth_slit_indices(point_groups, feature_points)
     violations, checked, examples = _label_checks(labels, pts, feature_points)
-    if len(contour) < 4:
-        return CorpusChecks(None, None, None, violations, checked, examples)
-    chosen = np.unique(np.linspace(0, len(images) - 1, min(max_images, len(images))).round().astype(int))
+    lips = sorted(set(point_groups.get("lips", ())) | set(slit))
+
+    def projected(i: int, indices: Sequence[int]) -> F64:
+        cam = camera_from_head(pts[i, list(indices)], translation=pose[i, :3], rotation=pose[i, 3:])
+        return project_points(cam, intrinsics)
+
+    spread = np.unique(np.linspace(0, len(images) - 1, min(max_images, len(images))).round().astype(int))
+    detail = (
+        [_band_ratio(np.asarray(images[i], dtype=np.uint8), projected(i, lips)) for i in spread]
+        if lips
+        else []
+    )
+    sharpness = float(np.nanmedian(detail)) if detail and np.isfinite(detail).any() else None
+    if len(slit) < 4 or not {"2.2", "2.3"} <= set(feature_points):
+        return CorpusChecks(None, None, sharpness, violations, checked, examples)
+    # The signed head-frame gap of encoder.metrics.lip_measures (y down), for every viseme.
+    apertures = pts[:, feature_points["2.3"], 1] - pts[:, feature_points["2.2"], 1]
+    open_visemes = np.flatnonzero(apertures >= MOUTH_OPEN_CM)
+    if len(open_visemes) < 3:
+        return CorpusChecks(
+            None, None, sharpness, violations, checked, examples, open_visemes=len(open_visemes)
+        )
+    chosen = open_visemes[
+        np.unique(
+            np.linspace(0, len(open_visemes) - 1, min(max_images, len(open_visemes))).round().astype(int)
+        )
+    ]
     shifts = np.arange(-SEARCH_PX, SEARCH_PX + 1, SEARCH_STEP_PX, dtype=np.float64)
     grid = np.stack(np.meshgrid(shifts, shifts), axis=-1).reshape(-1, 2)  # (S, 2) as (dx, dy)
-    per_image = np.zeros((len(chosen), len(grid)))
-    detail = []
+    # Raw edge strength per image and shift, for the contour with its corners and without.
+    raw = np.zeros((2, len(chosen), len(grid)))
     for n, i in enumerate(chosen):
-        image = np.asarray(images[i], dtype=np.uint8)
-        cam = camera_from_head(pts[i, contour], translation=pose[i, :3], rotation=pose[i, 3:])
-        uv = project_points(cam, intrinsics)
-        gradient = _chroma_gradient(image, 2.0)
-        for s, shift in enumerate(grid):
-            per_image[n, s] = _lip_border_strength(gradient, uv, shift)
-        detail.append(_fine_detail(image, uv))
-    energy = per_image.mean(axis=0)
-    best = int(np.argmax(energy))
-    own = grid[np.argmax(per_image, axis=1)]  # each image's own best shift
-    misaligned = float(np.mean(np.hypot(own[:, 0], own[:, 1]) > 1.5 * SEARCH_STEP_PX))
-    at_zero = energy[int(np.flatnonzero((grid == 0).all(axis=1))[0])]
-    spread = float(np.std(energy)) or 1e-9
+        uv = projected(int(i), slit)
+        gradient = _luminance_gradient(np.asarray(images[i], dtype=np.uint8))
+        for variant, cut in enumerate((False, True)):
+            samples, normals = _contour_samples(_closed_polygon(uv, cut_corners=cut))
+            offsets = np.broadcast_to(grid[:, None, :], (len(grid), len(samples), 2))
+            raw[variant, n] = _edge_strength(gradient, samples, normals, offsets)
+    zero = int(np.flatnonzero((grid == 0).all(axis=1))[0])
+    near = np.hypot(grid[:, 0], grid[:, 1]) <= MISALIGNED_PX
+    figures = []
+    for variant in range(2):
+        per_image = raw[variant] / np.maximum(raw[variant].max(axis=1, keepdims=True), 1e-9)
+        mean = per_image.mean(axis=0)
+        best = int(np.argmax(mean))
+        # An image is misaligned when its contour fits clearly better (per_image is 1 at its
+        # best) farther than MISALIGNED_PX than anywhere within it: a flat optimum (the mouth's
+        # width is seen only at its corners) does not count.
+        misaligned = float(np.mean(per_image[:, near].max(axis=1) < MISALIGNED_RATIO))
+        contrast = float((mean[zero] - np.median(mean)) / (float(np.std(mean)) or 1e-9))
+        figures.append(
+            (float(np.hypot(*grid[best])), misaligned, (float(grid[best, 0]), float(grid[best, 1])), contrast)
+        )
+    # Whether the opening reaches the corners is not known: a right corpus fits both contours
+    # at its points, so the worse of the two is reported.
+    offset = max(figures, key=lambda f: f[0])
+    worst = max(figures, key=lambda f: f[1])
     return CorpusChecks(
-        alignment_offset_px=(float(grid[best, 0]), float(grid[best, 1])),
-        alignment_contrast=float((at_zero - np.median(energy)) / spread),
-        sharpness=float(np.nanmedian(detail)),
+        alignment_offset_px=offset[2],
+        alignment_contrast=min(f[3] for f in figures),
+        sharpness=sharpness,
         label_violations=violations,
         labels_checked=checked,
         label_examples=examples,
-        misaligned_images=misaligned,
+        misaligned_images=worst[1],
+        open_visemes=len(open_visemes),
     )

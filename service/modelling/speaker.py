@@ -39,26 +39,22 @@ __all__ = [
     "BuildQualityError",
     "QUALITY_THRESHOLDS",
     "QualityReport",
+    "corpus_check_failures",
     "build_speaker_model",
 ]
 
 SPEAKER_BUILDER_VERSION = "speaker-1"
 
-#: Documented in docs/service.md. Set on the family's development speakers (bead-free,
-#: ``make bench-speakers --speakers dev``), good corpora against corrupted ones: variance
-#: 0.971-0.974, held-out 0.036-0.040 cm, self-fit 0.046-0.084 cm; image-to-points offset 0 px
-#: for every good corpus, 8-28 px for images shifted 20 px or of another speaker; images whose
-#: own best offset is more than 6 px: 0-0.42 of the images of a good corpus (0.42 for dev-1002,
-#: a far camera), 0.58-1.0 with another speaker's images (the margin is thin); fine detail
-#: 0.54-0.57 against 0.13-0.17 for images blurred by 3 px; label disagreements 0 of 10 against
-#: 7-8 of 10 with shuffled labels.
+#: Documented in docs/service.md. Set on the development speakers of both sources (the family's
+#: ``dev-*`` and the hold-out generator's seeds 106-119; ``make bench-gate`` measures every
+#: genuine and corrupted corpus of both): see the figures there.
 QUALITY_THRESHOLDS: dict[str, float] = {
     "min_variance_explained": 0.90,
     "max_held_out_rms_cm": 0.10,
     "max_appearance_fit_rms_cm": 0.25,
     "max_alignment_offset_px": 6.0,
     "max_misaligned_images": 0.5,
-    "min_sharpness": 0.30,
+    "min_sharpness": 0.47,
     "max_label_disagreement": 0.30,
 }
 HELD_OUT_FOLDS = 5
@@ -81,6 +77,55 @@ class BuildQualityError(ValueError):
         super().__init__("; ".join(reasons))
         self.reasons = tuple(reasons)
         self.report = report
+
+
+def corpus_check_failures(checks: CorpusChecks | None, thresholds: Mapping[str, float]) -> list[str]:
+    """The reasons the corpus checks (:mod:`service.modelling.corpus_checks`) fail
+    ``thresholds`` (merged over :data:`QUALITY_THRESHOLDS`), each naming the likely cause and the
+    remedy; empty when they pass or did not apply."""
+    thresholds = {**QUALITY_THRESHOLDS, **thresholds}
+    out: list[str] = []
+    c = checks
+    if c is not None and c.alignment_offset_px is not None:
+        dx, dy = c.alignment_offset_px
+        if np.hypot(dx, dy) > thresholds["max_alignment_offset_px"]:
+            out.append(
+                f"the images do not line up with their points: the mouth opening fits the images best "
+                f"{dx:+.0f} px, {dy:+.0f} px away (at most {thresholds['max_alignment_offset_px']:g} px "
+                "expected); the images may be shifted or cropped, the camera intrinsics or the poses "
+                "wrong, or the images of another speaker: check that each image was taken with its "
+                "points and pose by the calibrated camera"
+            )
+    if (
+        c is not None
+        and c.misaligned_images is not None
+        and (c.misaligned_images > thresholds["max_misaligned_images"])
+    ):
+        out.append(
+            f"the images do not match their points one by one: in {c.misaligned_images:.0%} of the "
+            "open-mouth visemes the mouth opening fits best somewhere else (at most "
+            f"{thresholds['max_misaligned_images']:.0%} expected); the images may be of another speaker, "
+            "paired with the wrong visemes, or taken with other intrinsics (a wrong focal length moves "
+            "the mouth corners): check that each image shows this speaker in the posture of its own points"
+        )
+    if c is not None and c.sharpness is not None and not c.sharpness >= thresholds["min_sharpness"]:
+        out.append(
+            f"the images are blurred: detail between 1 and 2 px around the mouth is {c.sharpness:.2f} "
+            f"of the detail between 2 and 4 px (at least {thresholds['min_sharpness']:g} expected); focus "
+            "the camera, shorten the exposure, or export the images without smoothing or resizing"
+        )
+    if (
+        c is not None
+        and c.labels_checked
+        and (c.label_violations / c.labels_checked > thresholds["max_label_disagreement"])
+    ):
+        out.append(
+            f"the viseme labels disagree with their points: {c.label_violations} of {c.labels_checked} "
+            f"checkable labels (neutral, bilabials, 'a', 'i', rounded vowels) have the wrong lips, e.g. "
+            f"{', '.join(c.label_examples)}; the labels may be shuffled against the points: check "
+            "that each label is paired with its own points and image"
+        )
+    return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,60 +175,27 @@ class QualityReport:
         passes), each naming the likely cause and the remedy; the geometry and corpus checks only
         without ``appearance``."""
         thresholds = {**QUALITY_THRESHOLDS, **(self.thresholds if thresholds is None else thresholds)}
-        out = []
-        c = self.checks
-        if c is not None and c.alignment_offset_px is not None:
-            dx, dy = c.alignment_offset_px
-            if np.hypot(dx, dy) > thresholds["max_alignment_offset_px"]:
-                out.append(
-                    f"the images do not line up with their points: the lip contour fits the images best "
-                    f"{dx:+.0f} px, {dy:+.0f} px away (at most {thresholds['max_alignment_offset_px']:g} px "
-                    "expected); the images may be shifted or cropped, the camera intrinsics or the poses "
-                    "wrong, or the images of another speaker: check that each image was taken with its "
-                    "points and pose by the calibrated camera"
-                )
-        if (
-            c is not None
-            and c.misaligned_images is not None
-            and (c.misaligned_images > thresholds["max_misaligned_images"])
-        ):
-            out.append(
-                f"the images do not match their points one by one: in {c.misaligned_images:.0%} of them the "
-                f"lip contour fits best somewhere else (at most {thresholds['max_misaligned_images']:.0%} "
-                "expected); the images may be of another speaker or paired with the wrong visemes: check "
-                "that each image shows this speaker in the posture of its own points"
-            )
-        if c is not None and c.sharpness is not None and not c.sharpness >= thresholds["min_sharpness"]:
-            out.append(
-                f"the images are blurred: fine detail around the mouth is {c.sharpness:.2f} of the "
-                f"coarse detail (at least {thresholds['min_sharpness']:g} expected); focus the camera, "
-                "shorten the exposure, or export the images without smoothing or resizing"
-            )
-        if (
-            c is not None
-            and c.labels_checked
-            and (c.label_violations / c.labels_checked > thresholds["max_label_disagreement"])
-        ):
-            out.append(
-                f"the viseme labels disagree with their points: {c.label_violations} of {c.labels_checked} "
-                f"checkable labels (neutral, bilabials, 'a') have the wrong lip aperture, e.g. "
-                f"{', '.join(c.label_examples)}; the labels may be shuffled against the points: check "
-                "that each label is paired with its own points and image"
-            )
+        out = corpus_check_failures(self.checks, thresholds)
         if self.variance_explained < thresholds["min_variance_explained"]:
             out.append(
                 f"the geometric model explains {self.variance_explained:.1%} of the viseme variance, "
-                f"below {thresholds['min_variance_explained']:.0%}"
+                f"below {thresholds['min_variance_explained']:.0%}; the points may be noisy or not "
+                "rigidly registered to the skull: check the capture's 3D reconstruction, or enrol "
+                "with align=True"
             )
         if not self.held_out_rms_cm <= thresholds["max_held_out_rms_cm"]:
             out.append(
                 f"held-out viseme reconstruction error {self.held_out_rms_cm:.3f} cm exceeds "
-                f"{thresholds['max_held_out_rms_cm']} cm"
+                f"{thresholds['max_held_out_rms_cm']} cm; the visemes do not cover the speaker's "
+                "articulation well: capture more of them (55 as in the paper) spread over the postures"
             )
         if appearance and not self.appearance_fit_rms_cm <= thresholds["max_appearance_fit_rms_cm"]:
             out.append(
-                f"la_lin tracks its own enrolment images at {self.appearance_fit_rms_cm:.3f} cm, "
-                f"above {thresholds['max_appearance_fit_rms_cm']} cm"
+                f"the tracker does not find the face in its own enrolment images: it tracks them at "
+                f"{self.appearance_fit_rms_cm:.3f} cm from their points, above "
+                f"{thresholds['max_appearance_fit_rms_cm']} cm; the images may not show the points "
+                "(another speaker, other postures, a wrong camera), or be too dark, overexposed or "
+                "occluded: check the images against their points, or capture the visemes again"
             )
         return out
 
@@ -218,6 +230,7 @@ class QualityReport:
                 "misaligned_images": None
                 if self.checks.misaligned_images is None
                 else r(self.checks.misaligned_images),
+                "open_visemes": self.checks.open_visemes,
             },
             "thresholds": {**QUALITY_THRESHOLDS, **self.thresholds},
         }

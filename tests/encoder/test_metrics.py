@@ -22,7 +22,10 @@ def test_lip_measures():
     pts[3] = [0, 0.8, 0.1]
     width, aperture = lip_measures(pts, feature_points={"8.3": 0, "8.4": 1, "2.2": 2, "2.3": 3})
     assert width == pytest.approx(5.0)
-    assert aperture == pytest.approx(np.hypot(0.8, 0.1))
+    assert aperture == pytest.approx(0.8)  # the signed vertical gap (y down), not the 3D distance
+    pts[3] = [0, -0.2, 0.1]  # the lower lip above the upper one
+    _, crossed = lip_measures(pts, feature_points={"8.3": 0, "8.4": 1, "2.2": 2, "2.3": 3})
+    assert crossed == pytest.approx(-0.2)
 
 
 def test_oracle_floor_is_zero_inside_the_model_and_positive_outside():

@@ -1,0 +1,1 @@
+"""Importers of other capture formats into the enrolment corpus format (``docs/enrolment-corpus.md``)."""
