@@ -21,6 +21,25 @@ def shared_dir() -> Path:
 
 
 @pytest.fixture(scope="session")
+def outside_speaker(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A speaker folder of the independent hold-out generator (``../shared/outside``, seed 106,
+    a development seed; about 30 s), or skip when the generator is absent."""
+    import subprocess
+    import sys
+
+    script = shared_dir / "outside" / "holdout.py"
+    if not script.is_file():
+        pytest.skip(f"the hold-out generator {script} is absent; tests of outside speakers are skipped")
+    out = tmp_path_factory.mktemp("outside") / "seed-106"
+    subprocess.run(
+        [sys.executable, str(script), "generate", "--out", str(out), "--seed", "106"],
+        check=True,
+        stdout=subprocess.DEVNULL,
+    )
+    return out
+
+
+@pytest.fixture(scope="session")
 def small_demo_corpus(tmp_path_factory: pytest.TempPathFactory) -> EnrolmentCorpus:
     """A real demo corpus with all 55 visemes and short sequences (rendered once per session)."""
     root = tmp_path_factory.mktemp("demo") / "corpus"

@@ -21,8 +21,9 @@ points, with a rotation near zero instead of near pi.
 What the importer adds from the mesh alone:
 
 - the group names of the corpus format (``lips``, ``lip_upper``, ``lip_lower``, ``jaw``,
-  ``throat``, ``rigid``, ``cheeks``; the corners in both lips), ``lip_outer`` (lip vertices with
-  a neighbour off the lips) and ``lip_inner`` (the two edges of the mouth slit);
+  ``throat``, ``rigid``, ``cheeks``; the corners in both lips) and ``lip_inner`` (the two edges
+  of the mouth slit). No ``lip_outer``: the generator's lip regions are wider than the
+  vermilion its photo shows, so their border is not the outer lip contour;
 - the lower-lip edge of the slit, which the generator labels ``nose_midface``: the vertices
   that coincide at rest with an upper-lip vertex and share no edge with it;
 - the MPEG-4 feature points of the landmarks (``8.3`` is the corner at +x, the speaker's left);
@@ -202,13 +203,6 @@ def read_holdout_mesh(folder: str | Path, *, drop_rows: bool = False) -> Holdout
         upper_edge.add(int(upper[int(np.argmin(distance))]))
     corners = (lip[0], lip[1])
 
-    is_lip = np.array([g in ("upper_lip", "lower_lip") for g in group])
-    neighbours: list[set[int]] = [set() for _ in range(n)]
-    for a, b in edges:
-        neighbours[a].add(b)
-        neighbours[b].add(a)
-    outer = {i for i in range(n) if is_lip[i] and any(not is_lip[j] for j in neighbours[i])}
-
     feature_of: dict[int, str] = {}
     # 8.3 is the speaker's left: +x in both frames.
     left, right = sorted(corners, key=lambda i: -neutral[i, 0])
@@ -241,8 +235,6 @@ def read_holdout_mesh(folder: str | Path, *, drop_rows: bool = False) -> Holdout
         groups = set(GROUPS_OF[group[v]])
         if v in corners:
             groups |= {"lips", "lip_upper", "lip_lower"}
-        if v in outer:
-            groups.add("lip_outer")
         if v in lower_edge or v in upper_edge or v in corners:
             groups.add("lip_inner")
         points.append(

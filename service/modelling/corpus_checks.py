@@ -296,11 +296,10 @@ def check_corpus(
         # width is seen only at its corners) does not count.
         misaligned = float(np.mean(per_image[:, near].max(axis=1) < MISALIGNED_RATIO))
         contrast = float((mean[zero] - np.median(mean)) / (float(np.std(mean)) or 1e-9))
-        figures.append(
-            (float(np.hypot(*grid[best])), misaligned, (float(grid[best, 0]), float(grid[best, 1])), contrast)
-        )
-    # Whether the opening reaches the corners is not known: a right corpus fits both contours
-    # at its points, so the worse of the two is reported.
+        distance = float(np.hypot(grid[best, 0], grid[best, 1]))
+        figures.append((distance, misaligned, (float(grid[best, 0]), float(grid[best, 1])), contrast))
+    # Whether the opening reaches the corners is not known, and a right corpus fits both
+    # contours at its points: the worse figures of the two are reported.
     offset = max(figures, key=lambda f: f[0])
     worst = max(figures, key=lambda f: f[1])
     return CorpusChecks(

@@ -33,25 +33,29 @@ def test_a_right_bead_free_corpus_is_accepted_and_its_report_shows_the_threshold
     assert report.failures() == []
     shown = report.to_dict()
     assert shown["thresholds"] == QUALITY_THRESHOLDS
-    assert shown["corpus_checks"]["alignment_offset_px"] == [0.0, 0.0]
+    dx, dy = shown["corpus_checks"]["alignment_offset_px"]
+    assert np.hypot(dx, dy) <= QUALITY_THRESHOLDS["max_alignment_offset_px"] and dy == 0.0
     assert shown["corpus_checks"]["label_disagreements"] == 0
     assert model.metadata["quality"]["thresholds"] == QUALITY_THRESHOLDS
     # Other thresholds are the ones reported.
     strict = {**QUALITY_THRESHOLDS, "max_appearance_fit_rms_cm": 0.001}
-    with pytest.raises(BuildQualityError, match="la_lin tracks its own enrolment images") as error:
+    with pytest.raises(
+        BuildQualityError, match="does not find the face in its own enrolment images"
+    ) as error:
         build_speaker_model(small_product_corpus, images, thresholds=strict)
     assert error.value.report.to_dict()["thresholds"]["max_appearance_fit_rms_cm"] == 0.001
 
 
 def test_images_shifted_from_their_points_are_refused(small_product_corpus, images):
-    shift = np.float32([[1, 0, 20], [0, 1, 0]])
+    shift = np.float32([[1, 0, 0], [0, 1, 20]])
     shifted = [
         cv2.warpAffine(i, shift, (i.shape[1], i.shape[0]), borderMode=cv2.BORDER_REPLICATE) for i in images
     ]
     message, report = refusal(small_product_corpus, shifted)
-    assert "the images do not line up with their points" in message and "+20 px" in message
+    assert "the images do not line up with their points" in message and "+20 px away" in message
     assert "check that each image was taken with its points and pose" in message
-    assert report.checks.alignment_offset_px == (20.0, 0.0)
+    dx, dy = report.checks.alignment_offset_px
+    assert dy == 20.0 and abs(dx) <= QUALITY_THRESHOLDS["max_alignment_offset_px"]
 
 
 def test_images_of_another_speaker_are_refused(small_product_corpus, small_product_corpus_b, images):
@@ -72,3 +76,47 @@ def test_blurred_images_are_refused(small_product_corpus, images):
     message, report = refusal(small_product_corpus, blurred)
     assert "the images are blurred" in message and "focus the camera" in message
     assert report.checks.sharpness < QUALITY_THRESHOLDS["min_sharpness"]
+
+
+def test_a_wrong_focal_length_is_refused(small_product_corpus, images):
+    from dataclasses import replace
+
+    k = small_product_corpus.intrinsics
+    wrong = replace(small_product_corpus, intrinsics=replace(k, fx=k.fx * 1.1, fy=k.fy * 1.1))
+    message, _ = refusal(wrong, images)
+    assert "the images do not match their points one by one" in message and "focal length" in message
+
+
+def test_the_checks_judge_an_outside_speakers_mouth_not_its_look(outside_speaker, tmp_path):
+    """A speaker of the independent generator (another mesh, a photographic skin whose lips are
+    barely redder than the skin) passes the corpus checks; its images shifted by 8 px do not."""
+    from encoder.importers.holdout import import_holdout_speaker
+    from service.modelling.corpus_checks import check_corpus
+    from service.modelling.speaker import corpus_check_failures
+
+    corpus = import_holdout_speaker(outside_speaker, tmp_path / "corpus")
+    v = corpus.visemes
+    outside_images = [load_image(p) for p in v.image_paths]
+
+    def failures(imgs):
+        checks = check_corpus(
+            images=imgs,
+            points=v.points,
+            poses=v.poses,
+            labels=v.labels,
+            intrinsics=corpus.intrinsics,
+            point_groups=corpus.point_groups,
+            feature_points=corpus.feature_points,
+        )
+        return checks, corpus_check_failures(checks, QUALITY_THRESHOLDS)
+
+    checks, reasons = failures(outside_images)
+    assert reasons == [] and checks.alignment_offset_px == (0.0, 0.0) and checks.labels_checked >= 12
+    shift = np.float32([[1, 0, 0], [0, 1, 8]])
+    shifted = [
+        cv2.warpAffine(i, shift, (i.shape[1], i.shape[0]), borderMode=cv2.BORDER_REPLICATE)
+        for i in outside_images
+    ]
+    checks, reasons = failures(shifted)
+    assert checks.alignment_offset_px == (0.0, 8.0)
+    assert any("do not line up with their points" in r for r in reasons)
