@@ -250,6 +250,7 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
         poses=v.poses,
         labels=v.labels,
         n_points=150,
+        selection="signal",
     )
     product = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
     neutral = FaceParameters.from_pose(*neutral_posture(model))

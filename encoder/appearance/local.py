@@ -44,6 +44,7 @@ from proto.camera import Intrinsics, camera_from_head, project_points
 F64 = NDArray[np.float64]
 
 __all__ = [
+    "spread_points",
     "LocalAppearance",
     "sample_descriptors",
     "select_points",
@@ -239,6 +240,33 @@ def select_points(
             chosen.append(int(allowed[pick]))
             if len(chosen) == n_points:
                 break
+    return np.sort(np.array(chosen, dtype=np.intp))
+
+
+def spread_points(neutral_shape: ArrayLike, *, n_points: int) -> NDArray[np.intp]:
+    """``n_points`` model points spread evenly over the face: farthest-point sampling of the
+    ``(n_all, 3)`` neutral shape (head frame, cm) from the point nearest the mouth centre.
+
+    Coverage, not appearance change: the selection of :func:`select_points` (the paper's) takes
+    the points whose descriptors move most with the parameters, which on a mesh dense at the lips
+    are nearly all lip points (153 of 250 on an 844-vertex outside mesh), whose linear appearance
+    fits badly and which say little about the head pose. Spread points fit both meshes of the
+    benchmarks alike (``make bench-speakers``).
+
+    Returns
+    -------
+    ``(min(n_points, n_all),)`` sorted indices.
+    """
+    x = np.asarray(neutral_shape, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"neutral shape must be (n_points, 3), got {x.shape}")
+    n = min(int(n_points), len(x))
+    chosen = [int(np.argmin(np.linalg.norm(x, axis=1)))]
+    distance = np.linalg.norm(x - x[chosen[0]], axis=1)
+    while len(chosen) < n:
+        nxt = int(np.argmax(distance))
+        chosen.append(nxt)
+        distance = np.minimum(distance, np.linalg.norm(x - x[nxt], axis=1))
     return np.sort(np.array(chosen, dtype=np.intp))
 
 

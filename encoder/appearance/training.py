@@ -18,6 +18,7 @@ from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.appearance.local import (
     LocalAppearance,
     descriptors_of_training_images,
+    spread_points,
     train_local_appearance,
 )
 from encoder.appearance.texture import TextureAppearance, texture_layout, train_texture_appearance
@@ -35,6 +36,7 @@ __all__ = [
     "TRACKING_LADDER",
     "PRODUCT_DESCRIPTOR",
     "PRODUCT_LA_POINTS",
+    "PRODUCT_SELECTION",
 ]
 
 APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
@@ -45,7 +47,15 @@ DEFAULT_TEXTURE_DENSITY_PX = 4.0
 # bead-free development speakers of the family (4 speakers, 120 frames, weighted residuals):
 # 150 points 0.068 cm mean, 250 points 0.059, all 314 0.058 for +15 % time; the filtering of the
 # face region dominates the time either way.
-PRODUCT_LA_POINTS = 250
+PRODUCT_LA_POINTS = 320
+# How the product's la_lin points are chosen: "spread" (farthest-point sampling over the face,
+# encoder.appearance.local.spread_points) since the outside speakers; "signal" is the paper's
+# selection by descriptor change. Measured on development speakers, mean RMS / oracle floor
+# (250-frame sequence): outside-106 2.58 (signal, 250) -> 1.23 (spread, 300), outside-107 3.20
+# -> 1.37, outside-108 1.27, outside-109 1.75, outside-110 1.48 (spread, 320; all 844 points
+# 1.30, 1.74, 1.58 at twice the time per frame); family dev-1001 1.71 -> 1.68 (all 321 points),
+# dev-1002 1.80 both; time per frame as before (2.5-2.8 ms).
+PRODUCT_SELECTION = "spread"
 # Slot name -> filter scale (px) of the la_lin models the stream tracker uses, fine first; the
 # coarser ones serve coarse-to-fine re-initialisation (method notes 4).
 TRACKING_LADDER = {"la_lin": 3.0, "la_lin_sigma6": 6.0, "la_lin_sigma12": 12.0}
@@ -212,9 +222,17 @@ def train_tracking_ladder(
     labels: Sequence[str],
     n_points: int = PRODUCT_LA_POINTS,
     descriptor: str = PRODUCT_DESCRIPTOR,
+    selection: str = PRODUCT_SELECTION,
 ) -> dict[str, LocalAppearance]:
     """The la_lin models of :data:`TRACKING_LADDER` trained on the enrolment visemes with the
-    ``descriptor`` filter, one point selection (the fine model's) shared by all scales."""
+    ``descriptor`` filter, one point selection (the fine model's) shared by all scales:
+    ``selection`` ``"spread"`` (:func:`~encoder.appearance.local.spread_points` over the model's
+    neutral shape) or ``"signal"`` (the paper's, by descriptor change)."""
+    if selection not in ("spread", "signal"):
+        raise ValueError(f"selection: 'spread' or 'signal', not {selection!r}")
+    chosen = None
+    if selection == "spread":
+        chosen = list(spread_points(np.asarray(model.X0), n_points=n_points))
     fine = train_on_visemes(
         "la_lin",
         model=model,
@@ -223,6 +241,7 @@ def train_tracking_ladder(
         poses=poses,
         labels=labels,
         n_points=n_points,
+        point_indices=chosen,
         sigma0=TRACKING_LADDER["la_lin"],
         descriptor=descriptor,
     )
