@@ -37,12 +37,11 @@ from encoder.demo.generate import (
     FAMILY_TEST_SEEDS,
     ensure_demo_corpus,
 )
-from service.modelling.corpus_checks import check_corpus
 from service.modelling.speaker import (
     QUALITY_THRESHOLDS,
     BuildQualityError,
-    QualityReport,
     build_speaker_model,
+    check_enrolment_corpus,
     corpus_check_failures,
 )
 
@@ -71,34 +70,18 @@ def chroma_halved(images: Images) -> Images:
     return out
 
 
-def checks_to_dict(checks: Any) -> dict[str, Any]:
-    report = QualityReport((), (), 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, {}, 0, checks=checks)
-    out: dict[str, Any] = report.to_dict()["corpus_checks"]
-    return out
-
-
 def judge(corpus: EnrolmentCorpus, images: Images, *, checks_only: bool) -> dict[str, Any]:
     """The gate's verdict and its figures."""
     t0 = time.perf_counter()
     thresholds = dict(QUALITY_THRESHOLDS)
-    if checks_only:
-        thresholds["max_appearance_fit_rms_cm"] = 1e9
     try:
         if checks_only:
-            checks = check_corpus(
-                images=images,
-                points=corpus.visemes.points,
-                poses=corpus.visemes.poses,
-                labels=corpus.visemes.labels,
-                intrinsics=corpus.intrinsics,
-                point_groups=corpus.point_groups,
-                feature_points=corpus.feature_points,
-            )
+            checks = check_enrolment_corpus(corpus, images)
             reasons = corpus_check_failures(checks, thresholds)
             return {
                 "accepted": not reasons,
                 "reasons": reasons,
-                "checks": checks_to_dict(checks),
+                "checks": checks.to_dict(),
                 "seconds": round(time.perf_counter() - t0, 1),
             }
         _, report = build_speaker_model(corpus, images, thresholds=thresholds)

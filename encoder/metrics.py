@@ -32,6 +32,7 @@ FloatArray = NDArray[np.float64]
 __all__ = [
     "ARTICULATORY_MEASURES",
     "articulatory_measures",
+    "lip_aperture",
     "lip_measures",
     "projected_triangle_areas",
     "oracle_floor",
@@ -68,8 +69,15 @@ def lip_measures(points: ArrayLike, *, feature_points: Mapping[str, int]) -> tup
     """
     p = np.asarray(points, dtype=np.float64)
     width = float(np.linalg.norm(p[feature_points["8.3"]] - p[feature_points["8.4"]]))
-    aperture = float(p[feature_points["2.3"], 1] - p[feature_points["2.2"], 1])
-    return width, aperture
+    return width, float(lip_aperture(p, feature_points=feature_points))
+
+
+def lip_aperture(points: ArrayLike, *, feature_points: Mapping[str, int]) -> FloatArray:
+    """The signed lip aperture of :func:`lip_measures` (``y`` of 2.3 minus ``y`` of 2.2, head
+    frame, cm) of head-frame shapes ``(..., n_points, 3)``; ``(...)`` array."""
+    p = np.asarray(points, dtype=np.float64)
+    gap: FloatArray = p[..., feature_points["2.3"], 1] - p[..., feature_points["2.2"], 1]
+    return gap
 
 
 #: The measures of :func:`articulatory_measures`, in its order.

@@ -73,6 +73,12 @@ FEATURE_POINT_OF: Mapping[str, str] = {
     "chin": "2.10",
     "menton": "2.1",
 }
+#: Their per-frame truth arrays kept as sequence extras, under the corpus format's names.
+EXTRAS_OF: Mapping[str, str] = {
+    "controls": "controls",
+    "lip_width": "lip_width_cm",
+    "lip_aperture": "lip_aperture_cm",
+}
 #: FAPU distances the points cannot give (the mesh has no eyes): adult averages, cm.
 DEFAULT_FAPU_CM: Mapping[str, float] = {"ES0": 6.4, "ENS0": 3.1, "IRISD0": 1.15}
 #: Neutral positions closer than this are the same place (the two edges of the closed slit).
@@ -96,8 +102,6 @@ class HoldoutMesh:
         The corpus points (name, groups, feature point) in the order of ``vertices``.
     intrinsics
         The camera.
-    lip_index
-        ``[corner at +x, corner at -x, upper-lip mid edge, lower-lip mid edge]`` into ``vertices``.
     moved_to_lower_lip
         Folder indices of the slit's lower edge that the generator labelled otherwise.
     """
@@ -107,7 +111,6 @@ class HoldoutMesh:
     uv: F64
     points: tuple[CorpusPoint, ...]
     intrinsics: Intrinsics
-    lip_index: tuple[int, int, int, int]
     moved_to_lower_lip: tuple[int, ...]
 
 
@@ -186,21 +189,18 @@ def read_holdout_mesh(folder: str | Path, *, drop_rows: bool = False) -> Holdout
     # The slit's lower edge: vertices coinciding at rest with an upper-lip vertex, no edge between.
     edges = _edges(triangles)
     upper = np.flatnonzero(np.array(group) == "upper_lip")
-    moved: list[int] = []
+    slit_pairs: dict[int, int] = {}  # lower-edge vertex -> the upper-lip vertex it rests on
     for i in range(n):
         if group[i] == "upper_lip":
             continue
         distance = np.linalg.norm(neutral[upper] - neutral[i], axis=1)
         j = int(upper[int(np.argmin(distance))])
         if distance.min() < COINCIDENT_CM and (min(i, j), max(i, j)) not in edges:
-            moved.append(i)
+            slit_pairs[i] = j
+    moved = sorted(slit_pairs)
     for i in moved:
         group[i] = "lower_lip"
-    lower_edge = set(moved)
-    upper_edge = set()
-    for i in moved:
-        distance = np.linalg.norm(neutral[upper] - neutral[i], axis=1)
-        upper_edge.add(int(upper[int(np.argmin(distance))]))
+    lower_edge, upper_edge = set(slit_pairs), set(slit_pairs.values())
     corners = (lip[0], lip[1])
 
     feature_of: dict[int, str] = {}
@@ -253,8 +253,7 @@ def read_holdout_mesh(folder: str | Path, *, drop_rows: bool = False) -> Holdout
         uv=np.clip(uv, 0.0, 1.0),
         points=tuple(points),
         intrinsics=intrinsics,
-        lip_index=(position[left], position[right], position[lip[2]], position[lip[3]]),
-        moved_to_lower_lip=tuple(sorted(moved)),
+        moved_to_lower_lip=tuple(moved),
     )
 
 
@@ -350,8 +349,8 @@ def import_holdout_speaker(
             seq_poses = to_our_pose(truth["rvec"], truth["tvec"])
             frames = _frames(src / "sequence", "frame_*.jpg", len(seq_points))
             extras = {
-                key: np.asarray(truth[key], dtype=np.float64).reshape(len(seq_points), -1)
-                for key in ("controls", "lip_width", "lip_aperture")
+                ours_key: np.asarray(truth[key], dtype=np.float64).reshape(len(seq_points), -1)
+                for key, ours_key in EXTRAS_OF.items()
                 if key in truth
             }
             fps = float(np.asarray(truth["fps"]).reshape(-1)[0])
@@ -362,16 +361,7 @@ def import_holdout_speaker(
                     points=seq_points[f],
                     pose=seq_poses[f],
                     image=frame,
-                    extras={
-                        (
-                            "lip_width_cm"
-                            if k == "lip_width"
-                            else "lip_aperture_cm"
-                            if k == "lip_aperture"
-                            else k
-                        ): v[f]
-                        for k, v in extras.items()
-                    },
+                    extras={k: v[f] for k, v in extras.items()},
                 )
         return writer.finish()
     except BaseException:

@@ -40,12 +40,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from encoder.metrics import lip_measures
+from encoder.metrics import lip_aperture, lip_measures
 from proto.camera import Intrinsics, camera_from_head, project_points
 
 __all__ = ["CorpusChecks", "check_corpus", "mouth_slit_indices"]
@@ -100,6 +101,24 @@ class CorpusChecks:
     label_examples: tuple[str, ...]
     misaligned_images: float | None = None
     open_visemes: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        """The figures as JSON values (as the quality report shows them)."""
+
+        def r(x: float | None) -> float | None:
+            return None if x is None else round(float(x), 6)
+
+        return {
+            "alignment_offset_px": None
+            if self.alignment_offset_px is None
+            else list(self.alignment_offset_px),
+            "alignment_contrast": r(self.alignment_contrast),
+            "sharpness": r(self.sharpness),
+            "label_disagreements": self.label_violations,
+            "labels_checked": self.labels_checked,
+            "misaligned_images": r(self.misaligned_images),
+            "open_visemes": self.open_visemes,
+        }
 
 
 def mouth_slit_indices(
@@ -261,9 +280,7 @@ def check_corpus(
     sharpness = float(np.nanmedian(detail)) if detail and np.isfinite(detail).any() else None
     if len(slit) < 4 or not {"2.2", "2.3"} <= set(feature_points):
         return CorpusChecks(None, None, sharpness, violations, checked, examples)
-    # The signed head-frame gap of encoder.metrics.lip_measures (y down), for every viseme.
-    apertures = pts[:, feature_points["2.3"], 1] - pts[:, feature_points["2.2"], 1]
-    open_visemes = np.flatnonzero(apertures >= MOUTH_OPEN_CM)
+    open_visemes = np.flatnonzero(lip_aperture(pts, feature_points=feature_points) >= MOUTH_OPEN_CM)
     if len(open_visemes) < 3:
         return CorpusChecks(
             None, None, sharpness, violations, checked, examples, open_visemes=len(open_visemes)
@@ -286,29 +303,25 @@ def check_corpus(
             raw[variant, n] = _edge_strength(gradient, samples, normals, offsets)
     zero = int(np.flatnonzero((grid == 0).all(axis=1))[0])
     near = np.hypot(grid[:, 0], grid[:, 1]) <= MISALIGNED_PX
-    figures = []
-    for variant in range(2):
-        per_image = raw[variant] / np.maximum(raw[variant].max(axis=1, keepdims=True), 1e-9)
-        mean = per_image.mean(axis=0)
-        best = int(np.argmax(mean))
-        # An image is misaligned when its contour fits clearly better (per_image is 1 at its
-        # best) farther than MISALIGNED_PX than anywhere within it: a flat optimum (the mouth's
-        # width is seen only at its corners) does not count.
-        misaligned = float(np.mean(per_image[:, near].max(axis=1) < MISALIGNED_RATIO))
-        contrast = float((mean[zero] - np.median(mean)) / (float(np.std(mean)) or 1e-9))
-        distance = float(np.hypot(grid[best, 0], grid[best, 1]))
-        figures.append((distance, misaligned, (float(grid[best, 0]), float(grid[best, 1])), contrast))
+    # Per contour (with corners, without): per image normalised to 1 at its own best shift.
+    per_image = raw / np.maximum(raw.max(axis=2, keepdims=True), 1e-9)
+    mean = per_image.mean(axis=1)  # (2, S)
+    offsets = grid[np.argmax(mean, axis=1)]  # (2, 2)
+    # An image is misaligned when its contour fits clearly better (per_image is 1 at its best)
+    # farther than MISALIGNED_PX than anywhere within it: a flat optimum (the mouth's width is
+    # seen only at its corners) does not count.
+    misaligned = np.mean(per_image[:, :, near].max(axis=2) < MISALIGNED_RATIO, axis=1)  # (2,)
+    contrast = (mean[:, zero] - np.median(mean, axis=1)) / np.maximum(np.std(mean, axis=1), 1e-9)
     # Whether the opening reaches the corners is not known, and a right corpus fits both
     # contours at its points: the worse figures of the two are reported.
-    offset = max(figures, key=lambda f: f[0])
-    worst = max(figures, key=lambda f: f[1])
+    farther = int(np.argmax(np.hypot(offsets[:, 0], offsets[:, 1])))
     return CorpusChecks(
-        alignment_offset_px=offset[2],
-        alignment_contrast=min(f[3] for f in figures),
+        alignment_offset_px=(float(offsets[farther, 0]), float(offsets[farther, 1])),
+        alignment_contrast=float(contrast.min()),
         sharpness=sharpness,
         label_violations=violations,
         labels_checked=checked,
         label_examples=examples,
-        misaligned_images=worst[1],
+        misaligned_images=float(misaligned.max()),
         open_visemes=len(open_visemes),
     )

@@ -39,6 +39,7 @@ __all__ = [
     "BuildQualityError",
     "QUALITY_THRESHOLDS",
     "QualityReport",
+    "check_enrolment_corpus",
     "corpus_check_failures",
     "build_speaker_model",
 ]
@@ -85,8 +86,10 @@ def corpus_check_failures(checks: CorpusChecks | None, thresholds: Mapping[str, 
     remedy; empty when they pass or did not apply."""
     thresholds = {**QUALITY_THRESHOLDS, **thresholds}
     out: list[str] = []
+    if checks is None:
+        return out
     c = checks
-    if c is not None and c.alignment_offset_px is not None:
+    if c.alignment_offset_px is not None:
         dx, dy = c.alignment_offset_px
         if np.hypot(dx, dy) > thresholds["max_alignment_offset_px"]:
             out.append(
@@ -96,11 +99,7 @@ def corpus_check_failures(checks: CorpusChecks | None, thresholds: Mapping[str, 
                 "wrong, or the images of another speaker: check that each image was taken with its "
                 "points and pose by the calibrated camera"
             )
-    if (
-        c is not None
-        and c.misaligned_images is not None
-        and (c.misaligned_images > thresholds["max_misaligned_images"])
-    ):
+    if c.misaligned_images is not None and c.misaligned_images > thresholds["max_misaligned_images"]:
         out.append(
             f"the images do not match their points one by one: in {c.misaligned_images:.0%} of the "
             "open-mouth visemes the mouth opening fits best somewhere else (at most "
@@ -108,17 +107,13 @@ def corpus_check_failures(checks: CorpusChecks | None, thresholds: Mapping[str, 
             "paired with the wrong visemes, or taken with other intrinsics (a wrong focal length moves "
             "the mouth corners): check that each image shows this speaker in the posture of its own points"
         )
-    if c is not None and c.sharpness is not None and not c.sharpness >= thresholds["min_sharpness"]:
+    if c.sharpness is not None and not c.sharpness >= thresholds["min_sharpness"]:
         out.append(
             f"the images are blurred: detail between 1 and 2 px around the mouth is {c.sharpness:.2f} "
             f"of the detail between 2 and 4 px (at least {thresholds['min_sharpness']:g} expected); focus "
             "the camera, shorten the exposure, or export the images without smoothing or resizing"
         )
-    if (
-        c is not None
-        and c.labels_checked
-        and (c.label_violations / c.labels_checked > thresholds["max_label_disagreement"])
-    ):
+    if c.labels_checked and c.label_violations / c.labels_checked > thresholds["max_label_disagreement"]:
         out.append(
             f"the viseme labels disagree with their points: {c.label_violations} of {c.labels_checked} "
             f"checkable labels (neutral, bilabials, 'a', 'i', rounded vowels) have the wrong lips, e.g. "
@@ -126,6 +121,21 @@ def corpus_check_failures(checks: CorpusChecks | None, thresholds: Mapping[str, 
             "that each label is paired with its own points and image"
         )
     return out
+
+
+def check_enrolment_corpus(corpus: EnrolmentCorpus, images: Sequence[ArrayLike]) -> CorpusChecks:
+    """:func:`~service.modelling.corpus_checks.check_corpus` on a corpus's visemes and their
+    decoded ``images`` (viseme order)."""
+    v = corpus.visemes
+    return check_corpus(
+        images=images,
+        points=v.points,
+        poses=v.poses,
+        labels=v.labels,
+        intrinsics=corpus.intrinsics,
+        point_groups=corpus.point_groups,
+        feature_points=corpus.feature_points,
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,23 +225,7 @@ class QualityReport:
             "appearance_training_cost": r(self.appearance_training_cost),
             "sequence_oracle_floor_cm": {k: r(v) for k, v in self.sequence_oracle_floor_cm.items()},
             "n_visemes": self.n_visemes,
-            "corpus_checks": None
-            if self.checks is None
-            else {
-                "alignment_offset_px": None
-                if self.checks.alignment_offset_px is None
-                else list(self.checks.alignment_offset_px),
-                "alignment_contrast": None
-                if self.checks.alignment_contrast is None
-                else r(self.checks.alignment_contrast),
-                "sharpness": None if self.checks.sharpness is None else r(self.checks.sharpness),
-                "label_disagreements": self.checks.label_violations,
-                "labels_checked": self.checks.labels_checked,
-                "misaligned_images": None
-                if self.checks.misaligned_images is None
-                else r(self.checks.misaligned_images),
-                "open_visemes": self.checks.open_visemes,
-            },
+            "corpus_checks": None if self.checks is None else self.checks.to_dict(),
             "thresholds": {**QUALITY_THRESHOLDS, **self.thresholds},
         }
 
@@ -332,15 +326,7 @@ def build_speaker_model(
             progress(stage, fraction)
 
     step("corpus checks", 0.02)
-    checks = check_corpus(
-        images=images,
-        points=v.points,
-        poses=v.poses,
-        labels=v.labels,
-        intrinsics=corpus.intrinsics,
-        point_groups=corpus.point_groups,
-        feature_points=corpus.feature_points,
-    )
+    checks = check_enrolment_corpus(corpus, images)
     step("geometry", 0.05)
     model, geometry = build_geometric_model(corpus)
     step("held-out reconstruction", 0.15)

@@ -91,23 +91,13 @@ def test_the_checks_judge_an_outside_speakers_mouth_not_its_look(outside_speaker
     """A speaker of the independent generator (another mesh, a photographic skin whose lips are
     barely redder than the skin) passes the corpus checks; its images shifted by 8 px do not."""
     from encoder.importers.holdout import import_holdout_speaker
-    from service.modelling.corpus_checks import check_corpus
-    from service.modelling.speaker import corpus_check_failures
+    from service.modelling.speaker import check_enrolment_corpus, corpus_check_failures
 
     corpus = import_holdout_speaker(outside_speaker, tmp_path / "corpus")
-    v = corpus.visemes
-    outside_images = [load_image(p) for p in v.image_paths]
+    outside_images = [load_image(p) for p in corpus.visemes.image_paths]
 
     def failures(imgs):
-        checks = check_corpus(
-            images=imgs,
-            points=v.points,
-            poses=v.poses,
-            labels=v.labels,
-            intrinsics=corpus.intrinsics,
-            point_groups=corpus.point_groups,
-            feature_points=corpus.feature_points,
-        )
+        checks = check_enrolment_corpus(corpus, imgs)
         return checks, corpus_check_failures(checks, QUALITY_THRESHOLDS)
 
     checks, reasons = failures(outside_images)
