@@ -31,11 +31,17 @@ def outside_speaker(shared_dir: Path, tmp_path_factory: pytest.TempPathFactory) 
     if not script.is_file():
         pytest.skip(f"the hold-out generator {script} is absent; tests of outside speakers are skipped")
     out = tmp_path_factory.mktemp("outside") / "seed-106"
-    subprocess.run(
+    run = subprocess.run(
         [sys.executable, str(script), "generate", "--out", str(out), "--seed", "106"],
-        check=True,
         stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        timeout=600,
+        check=False,
     )
+    if run.returncode != 0:
+        # A failing generator is a failure of the test environment, said with its own words.
+        pytest.fail(f"the hold-out generator {script} failed (exit {run.returncode}):\n{run.stderr[-2000:]}")
     return out
 
 
