@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from decoder.geometry import shape_from_alpha
+from decoder.geometry import delegate_shape
 from encoder.corpus import CorpusError, CorpusSequence, EnrolmentCorpus, load_image, read_corpus
 from encoder.importers.holdout import import_holdout_speaker
 from encoder.metrics import lip_measures, tracking_error
@@ -103,9 +103,8 @@ def track_sequence(
         for key, flag in zip(("reinitialised", "recovered", "lost"), flags, strict=True):
             out[key].append(flag)
         out["params"].append(np.concatenate([p.alpha, p.translation, p.rotation]))
-        width, aperture = lip_measures(
-            shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=p.alpha), feature_points=model.feature_points
-        )
+        # The lips as the delegate shows them (the lip-contact rule, proto/SPEC.md 2.2).
+        width, aperture = lip_measures(delegate_shape(model, p.alpha), feature_points=model.feature_points)
         out["lip_width"].append(width)
         out["lip_aperture"].append(aperture)
     return {k: np.array(v) if k in ("rms", "params") else v for k, v in out.items()}

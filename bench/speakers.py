@@ -45,7 +45,7 @@ import cv2
 import numpy as np
 from _common import first_frames, track_sequence
 
-from decoder.geometry import neutral_posture, shape_from_alpha
+from decoder.geometry import delegate_shape, neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
 from encoder.corpus import CorpusSequence, load_image
@@ -163,16 +163,11 @@ def truth(model: Any, seq: CorpusSequence) -> dict[str, np.ndarray]:
         ]
     )
     lips = np.array([lip_measures(p, feature_points=model.feature_points) for p in seq.points])
-    # The lips of the oracle's parameters (least squares over all points): what the linear model
-    # allows, so the floor of the lip figures too.
+    # The lips of the oracle's parameters (least squares over all points) as the delegate shows
+    # them (lip contact): what the shipped model allows, so the floor of the lip figures too.
     oracle_alpha = known_parameters(model, seq.points)
     oracle_lips = np.array(
-        [
-            lip_measures(
-                shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=a), feature_points=model.feature_points
-            )
-            for a in oracle_alpha
-        ]
+        [lip_measures(delegate_shape(model, a), feature_points=model.feature_points) for a in oracle_alpha]
     )
     return {
         "floor": floor,

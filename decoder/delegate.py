@@ -19,10 +19,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from decoder.geometry import neutral_posture, posed_shape
+from decoder.geometry import delegate_shape, neutral_posture
 from decoder.renderer import Lighting, MeshRenderer
 from decoder.texture import TEXTURE_KINDS, TextureSlot, parse_texture_slot
 from proto.artifact import SpeakerModel
+from proto.camera import camera_from_head
+from proto.contact import lip_contact_pairs
 from proto.parameters import FaceParameters
 
 __all__ = ["BACKGROUND", "DelegateBuilder", "DelegateRenderer", "TEXTURE_SLOTS"]
@@ -61,6 +63,7 @@ class DelegateRenderer:
         downscale: int = 1,
     ) -> None:
         self.model = model
+        self._contact = lip_contact_pairs(X0=model.X0, point_groups=model.point_groups)
         self.downscale = downscale
         # A coarser delegate needs no finer texture than its pixels (256 texels at full size).
         texture_size = max(texture_size // downscale, 64)
@@ -144,8 +147,10 @@ class DelegateRenderer:
         :meth:`read` gives the image."""
         p = parameters
         model = self.model
-        vertices = posed_shape(
-            X0=model.X0, M_X=model.M_X, alpha=p.alpha, translation=p.translation, rotation=p.rotation
+        vertices = camera_from_head(
+            delegate_shape(model, p.alpha, contact=self._contact),
+            translation=p.translation,
+            rotation=p.rotation,
         )
         texture = self._synthesise(p.alpha) if self.varies else None
         lighting = (

@@ -10,10 +10,17 @@ from numpy.typing import ArrayLike, NDArray
 
 from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head
+from proto.contact import LipContact, lip_contact, lip_contact_pairs
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["fit_alpha_least_squares", "neutral_posture", "posed_shape", "shape_from_alpha"]
+__all__ = [
+    "delegate_shape",
+    "fit_alpha_least_squares",
+    "neutral_posture",
+    "posed_shape",
+    "shape_from_alpha",
+]
 
 #: The pose assumed for models built before ``neutral_pose`` was stored (the demo camera's rest).
 
@@ -47,6 +54,31 @@ def shape_from_alpha(*, X0: ArrayLike, M_X: ArrayLike, alpha: ArrayLike) -> Floa
     a = np.asarray(alpha, dtype=np.float64)
     shape: FloatArray = x0 + modes @ a if a.ndim == 1 else x0[None] + np.einsum("pck,fk->fpc", modes, a)
     return shape
+
+
+def delegate_shape(model: SpeakerModel, alpha: ArrayLike, *, contact: LipContact | None = None) -> FloatArray:
+    """The head-frame shape a delegate shows for ``alpha``: the linear shape (paper eq. 2) with
+    the lip-contact rule of :mod:`proto.contact` (``proto/SPEC.md`` 2.2) applied. Renderers, the
+    FAP encoder and the lip figures use it; the tracker's objective and the 3D error use the
+    linear shape.
+
+    Parameters
+    ----------
+    model
+        The speaker model.
+    alpha
+        ``(n_params,)`` or ``(n_frames, n_params)`` parameters.
+    contact
+        The model's pairs when the caller keeps them (:func:`~proto.contact.lip_contact_pairs`);
+        found from the model otherwise.
+
+    Returns
+    -------
+    ``(n_points, 3)`` or ``(n_frames, n_points, 3)`` points, cm.
+    """
+    if contact is None:
+        contact = lip_contact_pairs(X0=model.X0, point_groups=model.point_groups)
+    return lip_contact(shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha), contact)
 
 
 def posed_shape(

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from decoder.geometry import neutral_posture, shape_from_alpha
+from decoder.geometry import delegate_shape, neutral_posture, shape_from_alpha
 from encoder.corpus import CorpusError, read_corpus
 from encoder.metrics import lip_measures, oracle_floor
 from proto.artifact import ArtifactError, SpeakerModel
@@ -89,7 +89,8 @@ def score(model: SpeakerModel, record: list[dict[str, Any]], points: F64, poses:
         shape = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha)
         predicted = camera_from_head(shape, translation=pose[:3], rotation=pose[3:])
         truth = camera_from_head(points[f], translation=poses[f, :3], rotation=poses[f, 3:])
-        width, aperture = _lips(shape, model)
+        # The lips as a decoder shows them (the contact rule); the 3D error of the linear shape.
+        width, aperture = _lips(delegate_shape(model, alpha), model)
         true_width, true_aperture = _lips(points[f], model)
         rows.append(
             {

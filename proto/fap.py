@@ -19,7 +19,7 @@ Pure: numpy and the standard library.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
 from proto.camera import rotation_matrix, rotation_vector
+from proto.contact import LIP_CONTACT_GAP_CM, LipContact, contact_gap, lip_contact_pairs
 
 if TYPE_CHECKING:
     from proto.artifact import SpeakerModel
@@ -311,6 +312,46 @@ def fap_prior(*, alpha_training: ArrayLike, neutral_alpha: ArrayLike, matrix: Ar
 
 
 @dataclass(frozen=True, slots=True)
+class FapContact:
+    """The lip-contact rule (:mod:`proto.contact`) as the FAP encoder applies it.
+
+    Attributes
+    ----------
+    gap0
+        ``(n_pairs,)`` the pairs' gaps of ``X0`` (cm).
+    gap_modes
+        ``(n_pairs, n_params)`` cm per unit parameter: ``g(alpha) = gap0 + gap_modes @ alpha``.
+    gain
+        ``(n_faps, n_pairs)`` FAP units per cm that a pair's points move towards each other (the
+        FAPs of a feature point that is one of the pair's points, along ``y``; 0 elsewhere).
+    neutral_shift
+        ``(n_pairs,)`` that movement at the neutral face, where FAPs are 0.
+    """
+
+    gap0: F64
+    gap_modes: F64
+    gain: F64
+    neutral_shift: F64
+
+    def __post_init__(self) -> None:
+        n = np.asarray(self.gap0).size
+        for name, shape in (
+            ("gap0", (n,)),
+            ("gap_modes", (n, None)),
+            ("gain", (None, n)),
+            ("neutral_shift", (n,)),
+        ):
+            value = frozen_array(getattr(self, name), dtype=np.float64, shape=shape, name=name)
+            object.__setattr__(self, name, value)
+
+    def shift(self, alpha: ArrayLike) -> F64:
+        """``(n_pairs,)`` how far (cm) each pair's points move towards each other at ``alpha``."""
+        g = self.gap0 + self.gap_modes @ np.asarray(alpha, dtype=np.float64)
+        out: F64 = (g - contact_gap(g)) / 2.0
+        return out
+
+
+@dataclass(frozen=True, slots=True)
 class FapMapping:
     """The precomputed linear map of one speaker model.
 
@@ -327,6 +368,9 @@ class FapMapping:
     prior
         The training distribution the reverse fit leans on; ``None``: an unregularised fit
         (least squares, no range), for mappings built without training postures.
+    contact
+        The lip-contact rule's part of the FAPs (``proto/SPEC.md`` 2.2); ``None``: none (a
+        model without contact pairs, or a mapping built without them).
     """
 
     numbers: tuple[int, ...]
@@ -334,6 +378,7 @@ class FapMapping:
     neutral_alpha: F64
     fapu_cm: Mapping[str, float]
     prior: FapPrior | None = None
+    contact: FapContact | None = None
 
     def __post_init__(self) -> None:
         k = np.asarray(self.neutral_alpha).size
@@ -362,29 +407,52 @@ def fap_mapping(
     given_fapu_cm: Mapping[str, float],
     numbers: Sequence[int] | None = None,
     alpha_training: ArrayLike | None = None,
+    contact: LipContact | None = None,
 ) -> FapMapping:
     """Build ``M[k, j] = s_k * axisflip * M_X[f_k, a_k, j] * 1024 / U0_k`` (reference 8.4) for the
     translational FAPs whose feature points the model has; with ``alpha_training`` (the model's
-    training postures) also the prior of the reverse fit."""
+    training postures) also the prior of the reverse fit; with ``contact`` (the model's
+    :func:`~proto.contact.lip_contact_pairs`) the FAPs follow the lip-contact rule: a FAP of a
+    paired feature point adds that point's contact movement (``proto/SPEC.md`` 2.2)."""
     x0 = np.asarray(X0, dtype=np.float64)
     modes = np.asarray(M_X, dtype=np.float64)
     a_n = np.asarray(neutral_alpha, dtype=np.float64)
     neutral = x0 + modes @ a_n
     fapu = compute_fapu(neutral, feature_points=feature_points, given_cm=given_fapu_cm)
     wanted = sorted(_DISPLACEMENT) if numbers is None else sorted(n for n in numbers if n in _DISPLACEMENT)
-    rows, used = [], []
+    rows, used, gains = [], [], []
+    n_pairs = 0 if contact is None else contact.n_pairs
     for number in wanted:
         fp, axis, sign, unit = _DISPLACEMENT[number]
         if fp not in feature_points:
             continue
         index, factor = _AXIS[axis]
-        rows.append(sign * factor * modes[feature_points[fp], index, :] * 1024.0 / fapu[f"{unit}0"])
+        scale = sign * factor * 1024.0 / fapu[f"{unit}0"]
+        rows.append(scale * modes[feature_points[fp], index, :])
         used.append(number)
+        gain = np.zeros(n_pairs)
+        if contact is not None and axis == "y":
+            # An upper point moves down (+y) by the shift, a lower point up by it.
+            gain[np.asarray(contact.upper) == feature_points[fp]] += scale
+            gain[np.asarray(contact.lower) == feature_points[fp]] -= scale
+        gains.append(gain)
     matrix = np.array(rows) if rows else np.zeros((0, modes.shape[2]))
     prior = None
     if alpha_training is not None:
         prior = fap_prior(alpha_training=alpha_training, neutral_alpha=a_n, matrix=matrix)
-    return FapMapping(numbers=tuple(used), matrix=matrix, neutral_alpha=a_n, fapu_cm=fapu, prior=prior)
+    fap_contact = None
+    if contact is not None and n_pairs and np.any(gains):
+        upper, lower = np.asarray(contact.upper), np.asarray(contact.lower)
+        fap_contact = FapContact(
+            gap0=x0[lower, 1] - x0[upper, 1],
+            gap_modes=modes[lower, 1, :] - modes[upper, 1, :],
+            gain=np.array(gains),
+            neutral_shift=np.zeros(n_pairs),
+        )
+        fap_contact = replace(fap_contact, neutral_shift=fap_contact.shift(a_n))
+    return FapMapping(
+        numbers=tuple(used), matrix=matrix, neutral_alpha=a_n, fapu_cm=fapu, prior=prior, contact=fap_contact
+    )
 
 
 def model_fap_mapping(model: SpeakerModel) -> FapMapping:
@@ -398,6 +466,7 @@ def model_fap_mapping(model: SpeakerModel) -> FapMapping:
         neutral_alpha=model.contract.neutral_alpha,
         given_fapu_cm=model.fapu_cm,
         alpha_training=model.alpha_training,
+        contact=lip_contact_pairs(X0=model.X0, point_groups=model.point_groups),
     )
 
 
@@ -442,8 +511,13 @@ def head_angles_au(rotation: ArrayLike) -> tuple[float, float, float]:
 
 
 def faps_from_parameters(mapping: FapMapping, *, alpha: ArrayLike, rotation: ArrayLike) -> dict[int, float]:
-    """FAP values (FAP units, unclamped floats) for ``alpha`` and the head rotation vector."""
+    """FAP values (FAP units, unclamped floats) for ``alpha`` and the head rotation vector; with
+    the lip-contact rule when the mapping carries it (``proto/SPEC.md`` 2.2)."""
     values = mapping.matrix @ (np.asarray(alpha, dtype=np.float64) - mapping.neutral_alpha)
+    if mapping.contact is not None:
+        values = values + mapping.contact.gain @ (
+            mapping.contact.shift(alpha) - mapping.contact.neutral_shift
+        )
     out = {n: float(v) for n, v in zip(mapping.numbers, values, strict=True)}
     for number, angle in zip(ROTATION_FAPS, head_angles_au(rotation), strict=True):
         out[number] = angle
@@ -525,13 +599,38 @@ def parameters_from_faps(mapping: FapMapping, faps: Mapping[int, float]) -> tupl
             low, high = max(low, mapping.prior.fap_low[i]), min(high, mapping.prior.fap_high[i])
         side[j] = -1.0 if values[j] <= low else (1.0 if values[j] >= high else 0.0)
         values[j] = min(max(values[j], low), high)
-    imposed = side == 0
-    for _ in range(len(rows) + 1):
-        delta = _solve_fit(mapping, matrix[imposed], values[imposed])
-        broken = ~imposed & (side * (matrix @ delta - values) < -0.5)
-        if not broken.any():
+
+    def solve(fit_matrix: F64, fit_values: F64) -> F64:
+        imposed = side == 0
+        for _ in range(len(rows) + 1):
+            delta = _solve_fit(mapping, fit_matrix[imposed], fit_values[imposed])
+            broken = ~imposed & (side * (fit_matrix @ delta - fit_values) < -0.5)
+            if not broken.any():
+                break
+            imposed |= broken
+        return delta
+
+    contact = mapping.contact
+    if contact is None:
+        return a_n + solve(matrix, values), rotation
+    # The lip-contact rule is affine in alpha within each pair's regime (closed, opening, open):
+    # fit within the regimes of the last solution until they no longer change (a few rounds).
+    gain = np.asarray(contact.gain)[rows]
+    gap_n = contact.gap0 + contact.gap_modes @ a_n
+    delta = solve(matrix, values)
+    regime: F64 | None = None
+    for _ in range(6):
+        g = gap_n + contact.gap_modes @ delta
+        now = np.where(g <= LIP_CONTACT_GAP_CM, 0.0, np.where(g < 2 * LIP_CONTACT_GAP_CM, 1.0, 2.0))
+        if regime is not None and np.array_equal(now, regime):
             break
-        imposed |= broken
+        regime = now
+        # shift = c + s * g in the regime (proto.contact: (g - g') / 2).
+        c = np.where(regime == 1.0, LIP_CONTACT_GAP_CM, 0.0)
+        slope = np.where(regime == 0.0, 0.5, np.where(regime == 1.0, -0.5, 0.0))
+        fit_matrix = matrix + gain @ (slope[:, None] * contact.gap_modes)
+        offset = gain @ (c + slope * gap_n - contact.neutral_shift)
+        delta = solve(fit_matrix, values - offset)
     alpha: F64 = a_n + delta
     return alpha, rotation
 

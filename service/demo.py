@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from decoder.geometry import shape_from_alpha
+from decoder.geometry import delegate_shape
 from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
@@ -159,9 +159,7 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
             )
             floors.append(float(floor[0]))
             latency.append(d["latency_ms"])
-            w, a = lip_measures(
-                shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha), feature_points=model.feature_points
-            )
+            w, a = lip_measures(delegate_shape(model, alpha), feature_points=model.feature_points)
             wt, at = lip_measures(seq.points[f], feature_points=model.feature_points)
             # Time on the capture clock, not in the sequence: the demo camera loops its sequence,
             # and plotting by sequence time drew lines back to its start at every loop.

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from decoder.geometry import neutral_posture, shape_from_alpha
+from decoder.geometry import delegate_shape, neutral_posture
 from encoder.metrics import articulatory_measures, projected_triangle_areas, rms_3d_error
 from proto.fap import (
     FAP_BY_NUMBER,
@@ -37,7 +37,8 @@ def speaker(small_demo_corpus):
 
 
 def shape(model, alpha):
-    return shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha)
+    """The shape a FAP player shows: the linear shape with the lip-contact rule (SPEC 2.2)."""
+    return delegate_shape(model, alpha)
 
 
 def measures(model, alpha):
