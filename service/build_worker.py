@@ -38,7 +38,9 @@ def _write_result(out: Path, result: dict[str, Any]) -> None:
     tmp.replace(out / "result.json")
 
 
-def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
+def run(
+    corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0, override_reason: str | None = None
+) -> int:
     if memory_mb > 0:
         limit = memory_mb << 20
         resource.setrlimit(resource.RLIMIT_DATA, (limit, limit))
@@ -75,7 +77,9 @@ def run(corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0) -> int:
         progress("decoding images", 0.01)
         images = [load_image(path) for path in corpus.visemes.image_paths]
         budget = None if memory_mb <= 0 else memory_mb - predicted
-        model, report = build_speaker_model(corpus, images, progress=progress, memory_budget_mb=budget)
+        model, report = build_speaker_model(
+            corpus, images, progress=progress, memory_budget_mb=budget, override_reason=override_reason
+        )
         data = artifact_to_bytes(model)
     except MemoryError:
         _write_result(out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)})
@@ -143,8 +147,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="where model.fcmodel and result.json go")
     parser.add_argument("--memory-mb", type=int, default=2048, help="memory limit (0: none)")
     parser.add_argument("--cpu-s", type=int, default=0, help="CPU-time limit, seconds (0: none)")
+    parser.add_argument(
+        "--override-reason", help="an administrator's reason to build despite the quality gate"
+    )
     args = parser.parse_args(argv)
-    return run(args.corpus, args.out, memory_mb=args.memory_mb, cpu_s=args.cpu_s)
+    return run(
+        args.corpus,
+        args.out,
+        memory_mb=args.memory_mb,
+        cpu_s=args.cpu_s,
+        override_reason=args.override_reason,
+    )
 
 
 if __name__ == "__main__":

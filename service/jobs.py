@@ -173,7 +173,11 @@ class BuildRunner:
             return "cancelled"
         store.update_job(job_id, log_line="build started")
         work = store.work_dir / job_id
-        outcome = self._build_process(job_id, work, event)
+        if job.override_reason is not None:
+            store.update_job(
+                job_id, log_line="the quality gate is overridden: its refusals are reported, not enforced"
+            )
+        outcome = self._build_process(job_id, work, event, override_reason=job.override_reason)
         if outcome == "cancelled":
             store.update_job(job_id, log_line="build process stopped (cancelled)")
             return "cancelled"
@@ -221,7 +225,9 @@ class BuildRunner:
             return "cancelled"
         return "succeeded"
 
-    def _build_process(self, job_id: str, work: Path, event: threading.Event) -> dict[str, Any] | str:
+    def _build_process(
+        self, job_id: str, work: Path, event: threading.Event, *, override_reason: str | None = None
+    ) -> dict[str, Any] | str:
         """Run the build process: its ``result.json``, ``"cancelled"``, or a message saying
         which limit stopped it or how it died."""
         out = work / "out"
@@ -239,6 +245,8 @@ class BuildRunner:
             "--cpu-s",
             str(max(1, int(2 * self.time_limit_s))),
         ]
+        if override_reason is not None:
+            command += ["--override-reason", override_reason]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         with open(work / "build.log", "wb") as log_file:
             proc = subprocess.Popen(

@@ -76,6 +76,10 @@ class JobRecord:
     version_id: str | None
     created_at: float
     updated_at: float
+    #: An administrator's reason to build despite the quality gate (``None``: the gate holds).
+    override_reason: str | None = None
+    #: The refused job this one overrides.
+    overrides_job: str | None = None
 
     @property
     def finished(self) -> bool:
@@ -110,6 +114,8 @@ def _job(row: Any) -> JobRecord:
         version_id=m["version_id"],
         created_at=float(m["created_at"]),
         updated_at=float(m["updated_at"]),
+        override_reason=m["override_reason"],
+        overrides_job=m["overrides_job"],
     )
 
 

@@ -50,6 +50,19 @@ class Speaker(Strict):
     current_version: str | None
 
 
+class QualityOverride(Strict):
+    """An administrator's override of a quality-gate refusal."""
+
+    reason: str
+    overrides_job: str | None
+
+
+class OverrideCreate(Strict):
+    """Why the refused corpus should be built anyway (kept with the job and the model)."""
+
+    reason: Annotated[str, Field(min_length=10, max_length=500)]
+
+
 class Job(Strict):
     id: str
     speaker: str
@@ -62,6 +75,9 @@ class Job(Strict):
     log: str
     created_at: float
     updated_at: float
+    quality_override: QualityOverride | None = Field(
+        default=None, description="set when an administrator built this job despite the quality gate"
+    )
 
 
 class Model(Strict):

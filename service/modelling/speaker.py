@@ -286,6 +286,7 @@ def build_speaker_model(
     cancelled: Callable[[], bool] | None = None,
     thresholds: Mapping[str, float] = QUALITY_THRESHOLDS,
     memory_budget_mb: float | None = None,
+    override_reason: str | None = None,
 ) -> tuple[SpeakerModel, QualityReport]:
     """Build the speaker model of an enrolment.
 
@@ -307,6 +308,10 @@ def build_speaker_model(
         with the corpus, the tracking ladder (points x images) and the texture (the face's size in
         the image x images), are predicted before they start and refused above it
         (:class:`BuildResourceError`). ``None``: no check.
+    override_reason
+        An administrator's reason to build despite the quality gate: the checks still run and
+        are reported, but a refusal does not stop the build; the model's metadata keeps
+        ``quality_override`` (the reason and the refusals it overrode).
 
     Raises
     ------
@@ -354,7 +359,7 @@ def build_speaker_model(
     # appearance.
     early = report_with([], float("nan"), {})
     reasons = early.failures(appearance=False)
-    if reasons:
+    if reasons and override_reason is None:
         raise BuildQualityError(reasons, early)
     step("appearance: tracking ladder", 0.25)
     if memory_budget_mb is not None:
@@ -401,13 +406,15 @@ def build_speaker_model(
             floors[seq.name] = float(np.mean(rms))
     report = report_with(fit, float(ladder["la_lin"].training_cost), floors)
     reasons = report.failures()
-    if reasons:
+    if reasons and override_reason is None:
         raise BuildQualityError(reasons, report)
     step("packaging", 0.95)
     poses = np.asarray(v.poses)
     slots = {name: app.to_slot() for name, app in ladder.items()}
     slots["tex_lin"] = texture.to_slot()
     metadata = {**model.metadata, "builder": SPEAKER_BUILDER_VERSION, "quality": report.to_dict()}
+    if override_reason is not None:
+        metadata["quality_override"] = {"reason": override_reason, "refusals": reasons}
     assert model.contract is not None
     contract = replace(model.contract, neutral_pose=poses.mean(axis=0), pose_std=poses.std(axis=0))
     return replace(model, appearance=slots, metadata=metadata, contract=contract), report

@@ -123,6 +123,9 @@ def _job_out(job: JobRecord) -> schemas.Job:
         log=job.log,
         created_at=job.created_at,
         updated_at=job.updated_at,
+        quality_override=None
+        if job.override_reason is None
+        else schemas.QualityOverride(reason=job.override_reason, overrides_job=job.overrides_job),
     )
 
 

@@ -23,10 +23,18 @@ class JobsMixin:
     """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
 
     def create_job(
-        self, tenant: str, speaker: str, corpus_sha256: str, *, log_line: str | None = None
+        self,
+        tenant: str,
+        speaker: str,
+        corpus_sha256: str,
+        *,
+        log_line: str | None = None,
+        override_reason: str | None = None,
+        overrides_job: str | None = None,
     ) -> JobRecord:
         """A ``queued`` job; ``log_line`` is its first log line (written before anyone can
-        start the job, so that it is always first)."""
+        start the job, so that it is always first). ``override_reason`` (with the refused
+        ``overrides_job``): an administrator's override of the quality gate, kept with the job."""
         now = time.time()
         job_id = uuid.uuid4().hex
         log = "" if log_line is None else f"{time.strftime('%H:%M:%S')} {log_line}\n"
@@ -35,9 +43,19 @@ class JobsMixin:
             conn.execute(
                 sa.text(
                     "INSERT INTO jobs (id, tenant, speaker, state, stage, percent, log, corpus_sha256, "
-                    "created_at, updated_at) VALUES (:i, :t, :s, 'queued', 'queued', 0, :log, :c, :now, :now)"
+                    "created_at, updated_at, override_reason, overrides_job) VALUES "
+                    "(:i, :t, :s, 'queued', 'queued', 0, :log, :c, :now, :now, :why, :over)"
                 ),
-                {"i": job_id, "t": tenant, "s": speaker, "c": corpus_sha256, "now": now, "log": log},
+                {
+                    "i": job_id,
+                    "t": tenant,
+                    "s": speaker,
+                    "c": corpus_sha256,
+                    "now": now,
+                    "log": log,
+                    "why": override_reason,
+                    "over": overrides_job,
+                },
             )
         return self.get_job(tenant, job_id)
 

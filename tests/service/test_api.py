@@ -210,6 +210,30 @@ def test_a_build_below_the_quality_thresholds_fails_with_the_reason(service, sma
     assert done["report"]["variance_explained"] < 0.9
     assert c.get("/v1/speakers/noisy/models", headers=tenant).json() == []
 
+    # Only the administrator may override the refusal, with a reason, and only a refusal.
+    url = f"/v1/tenants/acme/jobs/{job['id']}/override"
+    reason = {"reason": "noisy motion capture accepted for a demo; re-enrol in January"}
+    assert c.post(url, json=reason, headers=tenant).status_code == 403
+    assert c.post(url, json={"reason": "ok"}, headers=service.admin).status_code == 422  # too short
+    assert (
+        c.post(f"/v1/tenants/other/jobs/{job['id']}/override", json=reason, headers=service.admin).status_code
+        == 404
+    )
+    override = c.post(url, json=reason, headers=service.admin)
+    assert override.status_code == 202, override.text
+    built = finished_job(c, tenant, override.json()["id"])
+    assert built["state"] == "succeeded", built
+    assert built["quality_override"] == {"reason": reason["reason"], "overrides_job": job["id"]}
+    assert "quality gate overridden by the administrator" in built["log"]
+    # The model says so too, with the refusals it overrode.
+    artifact = c.get(f"/v1/speakers/noisy/models/{built['version_id']}", headers=tenant)
+    recorded = artifact_from_bytes(artifact.content).metadata["quality_override"]
+    assert recorded["reason"] == reason["reason"]
+    assert any("variance" in refusal for refusal in recorded["refusals"])
+    # A job that succeeded is no refusal to override.
+    again = c.post(f"/v1/tenants/acme/jobs/{built['id']}/override", json=reason, headers=service.admin)
+    assert again.status_code == 409 and "only a quality-gate refusal" in again.json()["detail"]
+
 
 def test_a_tar_gz_upload_is_accepted(service, small_product_corpus):
     c = service.client

@@ -145,7 +145,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
 
     empty = Store(tmp_path / "a", database_url=_fresh_database(postgres_url, "migrate_empty"))
     try:
-        assert empty.schema_version == "0002"
+        assert empty.schema_version == "0003"
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.engine).get_indexes("jobs")}
     finally:
         empty.close()
@@ -158,7 +158,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
     engine.dispose()
     old = Store(tmp_path / "b", database_url=url)
     try:
-        assert old.schema_version == "0002"
+        assert old.schema_version == "0003"
         assert [t.name for t in old.list_tenants()] == ["acme"]
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.engine).get_indexes("jobs")}
     finally:
