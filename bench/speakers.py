@@ -43,7 +43,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from _common import first_frames, track_sequence
+from _common import OUTSIDE_DEV_SEEDS, OUTSIDE_TEST_SEEDS, ensure_outside_corpus, first_frames, track_sequence
 
 from decoder.geometry import delegate_shape, neutral_posture
 from encoder.appearance.local import LocalAppearance
@@ -52,12 +52,14 @@ from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
 from encoder.process import build_tracker
-from encoder.tracking.sequence import stream_tracker
+from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
 from service.modelling.speaker import QUALITY_THRESHOLDS, build_speaker_model
 
 LOST_CM = 0.3
 CLOSED_CM = 0.1
+#: A true aperture this wide (cm) must not be shown closed (under CLOSED_CM).
+OPEN_CM = 0.2
 PERMISSIVE = {
     "min_variance_explained": 0.0,
     "max_held_out_rms_cm": 1e9,
@@ -186,6 +188,9 @@ def score(run: dict[str, Any], gt: dict[str, np.ndarray], *, flagged_by: str) ->
     lost_truth = np.asarray(run["rms_fit"]) > LOST_CM  # the fit's error, whatever was published
     flagged = np.asarray(run["lost"], dtype=bool) if flagged_by == "lost" else np.zeros(n, dtype=bool)
     closed = gt["aperture"][:n] < CLOSED_CM
+    wide = gt["aperture"][:n] >= OPEN_CM
+    # Clean-sequence loss: an error above twice the frame's oracle floor.
+    above_2x = np.asarray(run["rms_fit"]) > 2 * gt["floor"][:n]
     ms = np.asarray(run["ms"])
 
     def r(x: float | None, d: int = 4) -> float | None:
@@ -205,6 +210,11 @@ def score(run: dict[str, Any], gt: dict[str, np.ndarray], *, flagged_by: str) ->
         ),
         "aperture_at_true_closures_cm": r(aperture[closed].mean()) if closed.any() else None,
         "true_closure_frames": int(closed.sum()),
+        "closures_shown_closed": r(np.mean(aperture[closed] < CLOSED_CM)) if closed.any() else None,
+        "wide_shown_closed": r(np.mean(aperture[wide] < CLOSED_CM)) if wide.any() else None,
+        "mean_over_floor": r(rms.mean() / gt["floor"][:n].mean(), 3),
+        "frames_above_2x_floor": int(above_2x.sum()),
+        "confidence_roc_auc_2x_floor": r(roc_auc(-confidence, above_2x)),
         "lost_frames": int(lost_truth.sum()),
         "flagged_frames": int(flagged.sum()),
         "unflagged_lost_frames": int((lost_truth & ~flagged).sum()),
@@ -231,6 +241,48 @@ def enrol(corpus: Any) -> tuple[Any, dict[str, Any]]:
         "appearance_fit_rms_cm": round(report.appearance_fit_rms_cm, 4),
         "build_s": round(build_s, 1),
     }
+
+
+def objective_bias(model: Any, corpus: Any, seq: CorpusSequence, *, n: int = 25) -> dict[str, Any]:
+    """LM of the product's la_lin objective started at the true parameters (the oracle's alpha
+    and the true pose), on ``n`` enrolment images and ``n`` sequence frames: where it ends, as
+    RMS from the truth and as a ratio to the oracle floor of the same frames. An unbiased
+    objective stays near the floor; a biased one drifts away from it."""
+    fine = LocalAppearance.from_slot(model.appearance["la_lin"])
+    tracker = Tracker(model, fine, solver="lm", **PRODUCT_TRACKER_OPTIONS)
+    out: dict[str, Any] = {}
+    v = corpus.visemes
+    sets = {
+        "enrolment": (list(v.image_paths), np.asarray(v.points), np.asarray(v.poses)),
+        "sequence": (list(seq.frame_paths), np.asarray(seq.points), np.asarray(seq.poses)),
+    }
+    for label, (paths, points, poses) in sets.items():
+        pick = np.linspace(0, len(paths) - 1, n).round().astype(int)
+        floor, alpha = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=points[pick], poses=poses[pick])
+        ended = []
+        for k, f in enumerate(pick):
+            start = FaceParameters(alpha=alpha[k], translation=poses[f, :3], rotation=poses[f, 3:])
+            p = tracker.track(load_image(paths[f]), start=start).parameters
+            ended.append(
+                tracking_error(
+                    X0=model.X0,
+                    M_X=model.M_X,
+                    alpha=p.alpha,
+                    translation=p.translation,
+                    rotation=p.rotation,
+                    points_head=points[f],
+                    pose=poses[f],
+                )
+            )
+        out[label] = {
+            "frames": int(n),
+            "ended_rms_cm": round(float(np.mean(ended)), 4),
+            "oracle_floor_cm": round(float(np.mean(floor)), 4),
+            "ratio": round(float(np.mean(ended) / np.mean(floor)), 3),
+        }
+    both = [out[k]["ended_rms_cm"] / out[k]["oracle_floor_cm"] for k in sets]
+    out["ratio"] = round(float(np.mean(both)), 3)
+    return out
 
 
 def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
@@ -290,32 +342,50 @@ def main() -> int:
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/speakers.json"))
     parser.add_argument("--speakers", choices=("test", "dev"), default="test")
+    parser.add_argument(
+        "--source",
+        choices=("both", "family", "outside"),
+        default="both",
+        help="the family's speakers, the outside generator's (../shared/outside), or both",
+    )
     parser.add_argument("--paper-frames", type=int, default=40)
     parser.add_argument("--tex-frames", type=int, default=15)
     parser.add_argument("--limit", type=int, help="only the first N speakers (a quick look)")
     args = parser.parse_args()
     cv2.setNumThreads(1)
-    seeds = FAMILY_TEST_SEEDS if args.speakers == "test" else FAMILY_DEV_SEEDS
-    seeds = seeds[: args.limit] if args.limit else seeds
+    family_seeds = FAMILY_TEST_SEEDS if args.speakers == "test" else FAMILY_DEV_SEEDS
+    outside_seeds = OUTSIDE_TEST_SEEDS if args.speakers == "test" else OUTSIDE_DEV_SEEDS
+    family_seeds = family_seeds[: args.limit] if args.limit else family_seeds
+    outside_seeds = outside_seeds[: args.limit] if args.limit else outside_seeds
     started = time.monotonic()
     speakers: dict[str, Any] = {}
     ablation: dict[str, list[dict[str, Any]]] = {}
-    corpora = {seed: ensure_demo_corpus(args.data, f"{args.speakers}-{seed}") for seed in seeds}
-    for i, seed in enumerate(seeds):
-        name = f"{args.speakers}-{seed}"
-        corpus = corpora[seed]
+    # (source, name) -> corpus; injected "other speaker" frames come from the same source.
+    corpora: dict[tuple[str, str], Any] = {}
+    if args.source in ("both", "family"):
+        for seed in family_seeds:
+            corpora["family", f"{args.speakers}-{seed}"] = ensure_demo_corpus(
+                args.data, f"{args.speakers}-{seed}"
+            )
+    if args.source in ("both", "outside"):
+        for seed in outside_seeds:
+            corpora["outside", f"outside-{seed}"] = ensure_outside_corpus(args.data, seed)
+    order = list(corpora)
+    for source, name in order:
+        corpus = corpora[source, name]
         model, enrolment = enrol(corpus)
         seq = corpus.sequence("conversation")
         gt = truth(model, seq)
-        entry: dict[str, Any] = {"enrolment": enrolment, "sequence_frames": len(seq.poses)}
+        entry: dict[str, Any] = {"source": source, "enrolment": enrolment, "sequence_frames": len(seq.poses)}
         for label, tracker in ablation_trackers(model, corpus).items():
             run = track_sequence(model, tracker, seq)
             scored = score(run, gt, flagged_by="lost")
-            ablation.setdefault(label, []).append(scored)
+            ablation.setdefault(label, []).append(scored | {"source": source})
             if label == "product":
                 entry["product"], clean = scored, run
         # Injected loss; frames of another speaker come from the next speaker's conversation.
-        other_seq = corpora[seeds[(i + 1) % len(seeds)]].sequence("conversation")
+        same = [key for key in order if key[0] == source]
+        other_seq = corpora[same[(same.index((source, name)) + 1) % len(same)]].sequence("conversation")
         other = [
             load_image(p) for p in other_seq.frame_paths[INJECTED["other"].start : INJECTED["other"].stop]
         ]
@@ -323,6 +393,7 @@ def main() -> int:
             model, build_tracker(model, "la_lin"), seq, corrupt=partial(inject_loss, other=other)
         )
         entry["injected_loss"] = loss_figures(injected, clean)
+        entry["objective_bias"] = objective_bias(model, corpus, seq)
         neutral = FaceParameters.from_pose(*neutral_posture(model))
         fine = LocalAppearance.from_slot(model.appearance["la_lin"])
         entry["la_lin_paper"] = score(
@@ -349,7 +420,9 @@ def main() -> int:
             f"{p['ms_per_frame_p50']} ms; "
             f"injected loss: recall {loss['flag_recall']}, AUC {loss['confidence_roc_auc']}, "
             f"recover {loss['frames_to_recover']}; la_lin paper {entry['la_lin_paper']['rms_mean_cm']}, "
-            f"tex_lin {entry['tex_lin']['rms_mean_cm']}",
+            f"tex_lin {entry['tex_lin']['rms_mean_cm']}; "
+            f"from truth {entry['objective_bias']['ratio']}x floor; "
+            f"closures shown closed {p['closures_shown_closed']}, wide shown closed {p['wide_shown_closed']}",
             flush=True,
         )
 
@@ -370,9 +443,12 @@ def main() -> int:
         values = [r[key] for r in rows if r[key] is not None]
         return round(float(np.mean(values)), 4) if values else None
 
+    sources = sorted({s for s, _ in order})
     table = [
-        {"tracker": label, "frames": "all 250"} | {k: mean_over(rows, k) for k in keys}
+        {"tracker": label, "source": src, "frames": "all 250"}
+        | {k: mean_over([r for r in rows if r["source"] == src], k) for k in keys}
         for label, rows in ablation.items()
+        for src in sources
     ]
     table.append(
         {
@@ -386,6 +462,18 @@ def main() -> int:
         | {k: mean_over([s["tex_lin"] for s in speakers.values()], k) for k in keys}
     )
     products = [s["product"] for s in speakers.values()]
+    by_source = {
+        src: {
+            "speakers": [n for n, s in speakers.items() if s["source"] == src],
+            "mean_over_floor": mean_over(
+                [s["product"] for s in speakers.values() if s["source"] == src], "mean_over_floor"
+            ),
+            "rms_mean_cm": mean_over(
+                [s["product"] for s in speakers.values() if s["source"] == src], "rms_mean_cm"
+            ),
+        }
+        for src in sources
+    }
     losses = [s["injected_loss"] for s in speakers.values()]
     before_ms = mean_over(ablation["before: 150 points, unweighted"], "ms_per_frame_p50")
     targets = {
@@ -405,11 +493,30 @@ def main() -> int:
         ),
         "speed_not_below_before": (mean_over(products, "ms_per_frame_p50") or 0) <= (before_ms or 0),
         "gate_accepts_every_speaker": all(s["enrolment"]["gate_accepts"] for s in speakers.values()),
+        # Issue 22's targets.
+        "issue22_mean_at_most_1.5x_floor_and_0.09_cm": all(
+            p["rms_mean_cm"] <= min(1.5 * p["oracle_floor_cm"], 0.09) for p in products
+        ),
+        "issue22_p95_at_most_0.15_cm": all(p["rms_p95_cm"] <= 0.15 for p in products),
+        "issue22_aperture_rmse_at_most_0.06_cm": all(p["lip_aperture_rmse_cm"] <= 0.06 for p in products),
+        "issue22_90pc_closures_shown_closed": all((p["closures_shown_closed"] or 0) >= 0.9 for p in products),
+        "issue22_at_most_2pc_wide_shown_closed": all((p["wide_shown_closed"] or 0) <= 0.02 for p in products),
+        "issue22_objective_from_truth_at_most_1.3x_floor": all(
+            s["objective_bias"]["ratio"] <= 1.3 for s in speakers.values()
+        ),
+        "issue22_clean_auc_2x_floor_at_least_0.95": all(
+            (p["confidence_roc_auc_2x_floor"] or 0) >= 0.95 for p in products
+        ),
     }
+    if "outside" in by_source and "family" in by_source:
+        targets["issue22_outside_mean_over_floor_at_most_1.2x_family"] = (
+            by_source["outside"]["mean_over_floor"] or 0
+        ) <= 1.2 * (by_source["family"]["mean_over_floor"] or 0)
     result = {
         "generator_version": GENERATOR_VERSION,
         "split": args.speakers,
-        "seeds": list(seeds),
+        "seeds": {"family": list(family_seeds), "outside": list(outside_seeds)},
+        "by_source": by_source,
         "lost_definition_cm": LOST_CM,
         "injected": {k: [r.start, r.stop - 1] for k, r in INJECTED.items()},
         "speakers": speakers,
