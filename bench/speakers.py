@@ -47,7 +47,12 @@ from _common import OUTSIDE_DEV_SEEDS, OUTSIDE_TEST_SEEDS, ensure_outside_corpus
 
 from decoder.geometry import delegate_shape, neutral_posture
 from encoder.appearance.local import LocalAppearance
-from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
+from encoder.appearance.training import (
+    PRODUCT_LA_POINTS,
+    TRACKING_LADDER,
+    known_parameters,
+    train_tracking_ladder,
+)
 from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
@@ -304,7 +309,7 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
     return {
         "before: 150 points, unweighted": stream_tracker(model, ladder_150, neutral=neutral, weighted=False),
         "+ weighted residuals (150 points)": stream_tracker(model, ladder_150, neutral=neutral),
-        f"+ {len(product['la_lin'].point_indices)} points, unweighted": stream_tracker(
+        f"+ spread points (up to {PRODUCT_LA_POINTS}), unweighted": stream_tracker(
             model, product, neutral=neutral, weighted=False
         ),
         "+ head-pose prior 0.05 (product + prior)": stream_tracker(
