@@ -55,7 +55,7 @@ PRODUCT_LA_POINTS = 320
 # -> 1.37, outside-108 1.27, outside-109 1.75, outside-110 1.48 (spread, 320; all 844 points
 # 1.30, 1.74, 1.58 at twice the time per frame); family dev-1001 1.71 -> 1.68 (all 321 points),
 # dev-1002 1.80 both; time per frame as before (2.5-2.8 ms).
-PRODUCT_SELECTION = "spread"
+PRODUCT_SELECTION = "spread+lips"
 # Slot name -> filter scale (px) of the la_lin models the stream tracker uses, fine first; the
 # coarser ones serve coarse-to-fine re-initialisation (method notes 4).
 TRACKING_LADDER = {"la_lin": 3.0, "la_lin_sigma6": 6.0, "la_lin_sigma12": 12.0}
@@ -213,6 +213,24 @@ def train_on_visemes(
     )
 
 
+def tracking_points(
+    model: SpeakerModel, *, n_spread: int, selection: str = PRODUCT_SELECTION
+) -> NDArray[np.intp]:
+    """The la_lin points of a selection: ``"spread"``, ``n_spread`` points spread over the face
+    (:func:`~encoder.appearance.local.spread_points`); ``"spread+lips"``, those and every point of
+    the model's ``lips`` group (the lips' points carry the aperture: on the outside development
+    speakers 240 spread points plus the lips took the aperture RMSE from 0.08-0.15 to 0.05-0.09 cm
+    for 0-5 % more 3D error, ``make bench-speakers``). Sorted indices."""
+    spread = spread_points(np.asarray(model.X0), n_points=n_spread)
+    if selection == "spread":
+        return spread
+    if selection != "spread+lips":
+        raise ValueError(f"selection: 'spread' or 'spread+lips', not {selection!r}")
+    lips = np.asarray(model.point_groups.get("lips", ()), dtype=np.intp)
+    out: NDArray[np.intp] = np.union1d(spread, lips).astype(np.intp)
+    return out
+
+
 def train_tracking_ladder(
     *,
     model: SpeakerModel,
@@ -223,16 +241,17 @@ def train_tracking_ladder(
     n_points: int = PRODUCT_LA_POINTS,
     descriptor: str = PRODUCT_DESCRIPTOR,
     selection: str = PRODUCT_SELECTION,
+    point_indices: Sequence[int] | None = None,
 ) -> dict[str, LocalAppearance]:
     """The la_lin models of :data:`TRACKING_LADDER` trained on the enrolment visemes with the
     ``descriptor`` filter, one point selection (the fine model's) shared by all scales:
-    ``selection`` ``"spread"`` (:func:`~encoder.appearance.local.spread_points` over the model's
-    neutral shape) or ``"signal"`` (the paper's, by descriptor change)."""
-    if selection not in ("spread", "signal"):
-        raise ValueError(f"selection: 'spread' or 'signal', not {selection!r}")
-    chosen = None
-    if selection == "spread":
-        chosen = list(spread_points(np.asarray(model.X0), n_points=n_points))
+    ``point_indices`` when given, else by ``selection`` (:func:`tracking_points`) or ``"signal"``
+    (the paper's, by descriptor change)."""
+    if selection not in ("spread", "spread+lips", "signal"):
+        raise ValueError(f"selection: 'spread', 'spread+lips' or 'signal', not {selection!r}")
+    chosen = None if point_indices is None else [int(i) for i in point_indices]
+    if chosen is None and selection != "signal":
+        chosen = list(tracking_points(model, n_spread=n_points, selection=selection))
     fine = train_on_visemes(
         "la_lin",
         model=model,

@@ -24,8 +24,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
+from encoder.appearance.local import descriptors_of_training_images, train_local_appearance
 from encoder.appearance.texture import predicted_texture_samples
-from encoder.appearance.training import known_parameters, train_on_visemes, train_tracking_ladder
+from encoder.appearance.training import (
+    PRODUCT_DESCRIPTOR,
+    TRACKING_LADDER,
+    known_parameters,
+    tracking_points,
+    train_on_visemes,
+    train_tracking_ladder,
+)
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
 from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS
@@ -278,6 +286,96 @@ def _check_texture_stage(
         )
 
 
+#: The spread-point counts the build chooses among (each with the lips' points; the choice:
+#: :func:`choose_tracking_points`). Measured on the development speakers: the criterion falls a
+#: little further at 320 on the outside meshes (outside-106: 0.1061 / 0.1030 / 0.1016 cm for 160
+#: / 240 / 320), but 320 with the outside mesh's 172 lip points costs 1.27x the time per frame of
+#: the 320 spread points before (3.54 against 2.78 ms), beyond the 1.2x the tracker may cost.
+SPREAD_CANDIDATES = (160, 240)
+SELECTION_FOLDS = 5
+
+
+def choose_tracking_points(
+    model: SpeakerModel,
+    images: Sequence[ArrayLike],
+    points: ArrayLike,
+    poses: ArrayLike,
+    *,
+    candidates: Sequence[int] = SPREAD_CANDIDATES,
+    folds: int = SELECTION_FOLDS,
+) -> tuple[NDArray[np.intp], dict[str, Any]]:
+    """The la_lin points of this speaker, chosen on its own visemes by a measured criterion.
+
+    For each candidate count of spread points (with the lips' points,
+    :func:`~encoder.appearance.training.tracking_points`), ``folds``-fold over the visemes: la_lin
+    is trained on the other folds, and the product's LM (weighted, pose free) is started at each
+    held-out viseme's truth (its least-squares parameters and pose). The criterion is the mean RMS
+    3D error where LM ends: the objective's bias on images it was not trained on, which grows both
+    with too few points (less data) and with points whose linear appearance is poor. The count
+    with the smallest criterion wins (the smaller count within 1 %).
+
+    Returns
+    -------
+    indices
+        The chosen points, sorted.
+    figures
+        ``{"criterion_cm": {count: cm}, "spread_points": count, "points": n}`` for the metadata.
+    """
+    all_points = np.asarray(points, dtype=np.float64)
+    all_poses = np.asarray(poses, dtype=np.float64)
+    alpha = known_parameters(model, all_points)
+    shapes = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha)
+    sigma = TRACKING_LADDER["la_lin"]
+    descriptors = descriptors_of_training_images(
+        images,
+        shapes_head=shapes,
+        poses=all_poses,
+        intrinsics=model.intrinsics,
+        sigma0=sigma,
+        descriptor=PRODUCT_DESCRIPTOR,
+    )
+    fold_of = np.arange(len(alpha)) % folds
+    criterion: dict[int, float] = {}
+    for count in candidates:
+        chosen = tracking_points(model, n_spread=count)
+        errors = []
+        for fold in range(folds):
+            train = fold_of != fold
+            appearance = train_local_appearance(
+                descriptors[train][:, chosen],
+                alpha[train],
+                sigma0=sigma,
+                point_indices=list(range(len(chosen))),
+                descriptor=PRODUCT_DESCRIPTOR,
+            )
+            appearance = replace(appearance, point_indices=chosen)
+            tracker = Tracker(model, appearance, solver="lm", **PRODUCT_TRACKER_OPTIONS)
+            for i in np.flatnonzero(~train):
+                start = FaceParameters.from_pose(alpha[i], all_poses[i])
+                p = tracker.track(images[int(i)], start=start).parameters
+                errors.append(
+                    tracking_error(
+                        X0=model.X0,
+                        M_X=model.M_X,
+                        alpha=p.alpha,
+                        translation=p.translation,
+                        rotation=p.rotation,
+                        points_head=all_points[i],
+                        pose=all_poses[i],
+                    )
+                )
+        criterion[int(count)] = float(np.mean(errors))
+    best = min(criterion.values())
+    count = min(c for c, e in criterion.items() if e <= 1.01 * best)
+    chosen = tracking_points(model, n_spread=count)
+    figures = {
+        "criterion_cm": {str(c): round(e, 5) for c, e in criterion.items()},
+        "spread_points": count,
+        "points": int(len(chosen)),
+    }
+    return chosen, figures
+
+
 def build_speaker_model(
     corpus: EnrolmentCorpus,
     images: Sequence[ArrayLike],
@@ -370,8 +468,15 @@ def build_speaker_model(
                 f"the tracking-ladder stage would need about {needed:.0f} MB ({model.n_points} points x "
                 f"{len(images)} images), more than the {memory_budget_mb:.0f} MB its memory limit leaves"
             )
+    step("appearance: point selection", 0.2)
+    chosen, selection = choose_tracking_points(model, images, v.points, v.poses)
     ladder = train_tracking_ladder(
-        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
+        model=model,
+        images=images,
+        points=v.points,
+        poses=v.poses,
+        labels=v.labels,
+        point_indices=chosen.tolist(),
     )
     step("appearance: texture", 0.7)
     if memory_budget_mb is not None:
@@ -412,7 +517,12 @@ def build_speaker_model(
     poses = np.asarray(v.poses)
     slots = {name: app.to_slot() for name, app in ladder.items()}
     slots["tex_lin"] = texture.to_slot()
-    metadata = {**model.metadata, "builder": SPEAKER_BUILDER_VERSION, "quality": report.to_dict()}
+    metadata = {
+        **model.metadata,
+        "builder": SPEAKER_BUILDER_VERSION,
+        "quality": report.to_dict(),
+        "tracking_points": selection,
+    }
     if override_reason is not None:
         metadata["quality_override"] = {"reason": override_reason, "refusals": reasons}
     assert model.contract is not None
