@@ -12,7 +12,7 @@ ZENOHD_VERSION := 1.10.2
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: zenohd bench-faults mediapipe demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-gate clean
+.PHONY: zenohd bench-faults mediapipe demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -64,6 +64,10 @@ bench-tracker: $(VENV)/.runtime
 
 bench-speakers: $(VENV)/.runtime
 	$(ONE_THREAD) $(BIN)/python bench/speakers.py --data $(DATA) --out results/speakers.json
+
+# The third topology of issue 22: the outside development speakers with every second grid row dropped.
+bench-speakers-coarse: $(VENV)/.runtime
+	$(ONE_THREAD) $(BIN)/python bench/speakers.py --data $(DATA) --speakers dev --source outside --topology coarse --out results/speakers_coarse.json
 
 # The enrolment gate on genuine and corrupted corpora of the family and of the outside
 # generator (../shared/outside); --checks-only for the corpus checks alone (about 3 min).

@@ -48,7 +48,6 @@ from _common import OUTSIDE_DEV_SEEDS, OUTSIDE_TEST_SEEDS, ensure_outside_corpus
 from decoder.geometry import delegate_shape, neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import (
-    PRODUCT_LA_POINTS,
     TRACKING_LADDER,
     known_parameters,
     train_tracking_ladder,
@@ -309,7 +308,7 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
     return {
         "before: 150 points, unweighted": stream_tracker(model, ladder_150, neutral=neutral, weighted=False),
         "+ weighted residuals (150 points)": stream_tracker(model, ladder_150, neutral=neutral),
-        f"+ spread points (up to {PRODUCT_LA_POINTS}), unweighted": stream_tracker(
+        "+ the product's points (spread + lips, chosen per speaker), unweighted": stream_tracker(
             model, product, neutral=neutral, weighted=False
         ),
         "+ head-pose prior 0.05 (product + prior)": stream_tracker(
@@ -353,6 +352,12 @@ def main() -> int:
         default="both",
         help="the family's speakers, the outside generator's (../shared/outside), or both",
     )
+    parser.add_argument(
+        "--topology",
+        choices=("as-generated", "coarse"),
+        default="as-generated",
+        help="the outside speakers' mesh as generated, or with every second grid row dropped",
+    )
     parser.add_argument("--paper-frames", type=int, default=40)
     parser.add_argument("--tex-frames", type=int, default=15)
     parser.add_argument("--limit", type=int, help="only the first N speakers (a quick look)")
@@ -374,7 +379,9 @@ def main() -> int:
             )
     if args.source in ("both", "outside"):
         for seed in outside_seeds:
-            corpora["outside", f"outside-{seed}"] = ensure_outside_corpus(args.data, seed)
+            coarse = args.topology == "coarse"
+            name = f"outside-{seed}" + ("-coarse" if coarse else "")
+            corpora["outside", name] = ensure_outside_corpus(args.data, seed, drop_rows=coarse)
     order = list(corpora)
     for source, name in order:
         corpus = corpora[source, name]
@@ -520,6 +527,7 @@ def main() -> int:
     result = {
         "generator_version": GENERATOR_VERSION,
         "split": args.speakers,
+        "topology": args.topology,
         "seeds": {"family": list(family_seeds), "outside": list(outside_seeds)},
         "by_source": by_source,
         "lost_definition_cm": LOST_CM,
