@@ -32,16 +32,18 @@ from typing import Any
 
 import cv2
 import numpy as np
-from _common import track_sequence
+from _common import OUTSIDE_DEV_SEEDS, OUTSIDE_TEST_SEEDS, ensure_outside_corpus, track_sequence
 from numpy.typing import NDArray
 from speakers import INJECTED, enrol, frames_to_recover, inject_loss, score, truth
 
+from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
-from encoder.appearance.training import known_parameters
+from encoder.appearance.training import known_parameters, train_tracking_ladder
 from encoder.corpus import load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, ensure_demo_corpus
 from encoder.metrics import tracking_error
 from encoder.process import build_tracker
+from encoder.tracking.sequence import stream_tracker
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 
 BOUND_CM = 0.3
@@ -151,24 +153,36 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/tracker.json"))
     parser.add_argument("--speakers", choices=("test", "dev"), default="test")
+    parser.add_argument("--source", choices=("both", "family", "outside"), default="both")
     args = parser.parse_args()
     cv2.setNumThreads(1)
-    seeds = FAMILY_TEST_SEEDS if args.speakers == "test" else FAMILY_DEV_SEEDS
-    corpora = {seed: ensure_demo_corpus(args.data, f"{args.speakers}-{seed}") for seed in seeds}
+    family = FAMILY_TEST_SEEDS if args.speakers == "test" else FAMILY_DEV_SEEDS
+    outside = OUTSIDE_TEST_SEEDS if args.speakers == "test" else OUTSIDE_DEV_SEEDS
+    corpora: dict[str, Any] = {}
+    if args.source in ("both", "family"):
+        corpora |= {
+            f"{args.speakers}-{s}": ensure_demo_corpus(args.data, f"{args.speakers}-{s}") for s in family
+        }
+    if args.source in ("both", "outside"):
+        corpora |= {f"outside-{s}": ensure_outside_corpus(args.data, s) for s in outside}
+    seeds = list(corpora)
     injected = set().union(*INJECTED.values())
     result: dict[str, Any] = {
         "split": args.speakers,
-        "seeds": list(seeds),
+        "speaker_names": seeds,
         "targets": TARGETS,
         "speakers": {},
     }
     pooled_ms: list[float] = []
     pooled_mp: list[float] = []
+    pooled_before: list[float] = []
     profiled: tuple[Any, list[NDArray[np.uint8]]] | None = None
-    for i, (seed, corpus) in enumerate(corpora.items()):
+    for name, corpus in corpora.items():
+        seed = int(name.split("-")[1])
         model, enrolment = enrol(corpus)
         seq = corpus.sequence("conversation")
-        other_seq = corpora[seeds[(i + 1) % len(seeds)]].sequence("conversation")
+        same = [n for n in seeds if n.startswith("outside") == name.startswith("outside")]
+        other_seq = corpora[same[(same.index(name) + 1) % len(same)]].sequence("conversation")
         other = [
             load_image(p) for p in other_seq.frame_paths[INJECTED["other"].start : INJECTED["other"].stop]
         ]
@@ -187,6 +201,29 @@ def main() -> None:
         whole = score(run, gt, flagged_by="lost")
         ms = np.asarray(run["ms"])
         pooled_ms += list(ms)
+        # Side by side, same frames, same run: the tracker before issue 22's point choice (320
+        # points spread over the face, no lips added).
+        v = corpus.visemes
+        before_ladder = train_tracking_ladder(
+            model=model,
+            images=[load_image(p) for p in v.image_paths],
+            points=v.points,
+            poses=v.poses,
+            labels=v.labels,
+            n_points=320,
+            selection="spread",
+        )
+        before = stream_tracker(
+            model, before_ladder, neutral=FaceParameters.from_pose(*neutral_posture(model))
+        )
+        before_run = track_sequence(model, before, seq, corrupt=partial(inject_loss, other=other))
+        before_ms = np.asarray(before_run["ms"])
+        pooled_before += list(before_ms)
+        before_clean = score(
+            {k: np.asarray(v)[keep] for k, v in before_run.items()},
+            {k: v[keep] for k, v in gt.items()},
+            flagged_by="lost",
+        )
         entry: dict[str, Any] = {
             "enrolment": enrolment,
             "ms_per_frame_p50": round(float(np.percentile(ms, 50)), 3),
@@ -198,6 +235,21 @@ def main() -> None:
             "rms_p95_cm": s["rms_p95_cm"],
             "oracle_floor_cm": s["oracle_floor_cm"],
             "rms_mean_before_cm": BEFORE_RMS_CM.get(seed),
+            "points": len(LocalAppearance.from_slot(model.appearance["la_lin"]).point_indices),
+            "before_issue22": {
+                "points": len(before_ladder["la_lin"].point_indices),
+                "ms_per_frame_p50": round(float(np.percentile(before_ms, 50)), 3),
+                "ms_per_frame_p99": round(float(np.percentile(before_ms, 99)), 3),
+                "rms_mean_cm": before_clean["rms_mean_cm"],
+                "lip_aperture_rmse_cm": before_clean["lip_aperture_rmse_cm"],
+            },
+            "ratio_p50_to_before_issue22": round(
+                float(np.percentile(ms, 50) / np.percentile(before_ms, 50)), 3
+            ),
+            "ratio_p99_to_before_issue22": round(
+                float(np.percentile(ms, 99) / np.percentile(before_ms, 99)), 3
+            ),
+            "lip_aperture_rmse_cm": s["lip_aperture_rmse_cm"],
             "unflagged_lost_frames": whole["unflagged_lost_frames"],
             "flag_recall": whole["flag_recall"],
             "reinitialised_frames": whole["reinitialised_frames"],
@@ -215,8 +267,8 @@ def main() -> None:
             entry["ratio_p50_ours_to_mediapipe"] = round(
                 entry["ms_per_frame_p50"] / entry["mediapipe_ms_p50"], 3
             )
-        result["speakers"][f"{args.speakers}-{seed}"] = entry
-        print(f"{args.speakers}-{seed}: {entry}", flush=True)
+        result["speakers"][name] = entry
+        print(f"{name}: {entry}", flush=True)
         if profiled is None:
             ladder = [
                 LocalAppearance.from_slot(model.appearance[s]) for s in ("la_lin_sigma12", "la_lin_sigma6")
@@ -237,6 +289,8 @@ def main() -> None:
         "ms_per_frame_p99": round(float(np.percentile(ms, 99)), 3),
         "ms_per_frame_max": round(float(ms.max()), 2),
         "fps_mean": round(1000.0 / float(ms.mean()), 1),
+        "before_issue22_ms_per_frame_p50": round(float(np.percentile(pooled_before, 50)), 3),
+        "before_issue22_ms_per_frame_p99": round(float(np.percentile(pooled_before, 99)), 3),
         "rms_mean_cm": round(float(np.mean([e["rms_mean_cm"] for e in entries])), 4),
         "oracle_floor_cm": round(float(np.mean([e["oracle_floor_cm"] for e in entries])), 4),
         "max_rms_increase_over_before_cm": round(max(rms_increase), 4) if rms_increase else None,
@@ -263,6 +317,10 @@ def main() -> None:
         "recovery_within_3_frames": pooled["max_frames_to_recover"] is not None
         and pooled["max_frames_to_recover"] <= TARGETS["recovery_frames"],
         "no_unflagged_lost_frame": pooled["unflagged_lost_frames"] == 0,
+        "issue22_p50_p99_within_1.2x_of_before": all(
+            e["ratio_p50_to_before_issue22"] <= 1.2 and e["ratio_p99_to_before_issue22"] <= 1.2
+            for e in entries
+        ),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
