@@ -36,8 +36,8 @@ from encoder.appearance.training import (
 )
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
-from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS
-from encoder.tracking.tracker import FaceParameters, Tracker
+from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, coarse_to_fine_slots
+from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from service.modelling.build import build_geometric_model
 from service.modelling.corpus_checks import CorpusChecks, check_corpus
@@ -487,7 +487,10 @@ def build_speaker_model(
     step("appearance fit", 0.8)
     assert model.contract is not None
     neutral_alpha = np.array(model.contract.neutral_alpha)
-    tracker = Tracker(model, ladder["la_lin"], solver="lm", **PRODUCT_TRACKER_OPTIONS)
+    # From the neutral posture, as the product starts a stream or re-initialises: coarse to fine.
+    tracker = CoarseToFineTracker(
+        model, [ladder[slot] for slot in coarse_to_fine_slots()], solver="lm", **PRODUCT_TRACKER_OPTIONS
+    )
     fit: list[float] = []
     for i in range(0, len(v.labels), 5):
         start = FaceParameters.from_pose(neutral_alpha, v.poses[i])
