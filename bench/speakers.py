@@ -54,7 +54,7 @@ from encoder.appearance.training import (
 )
 from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
-from encoder.metrics import lip_measures, oracle_floor, tracking_error
+from encoder.metrics import lip_measures, oracle_floor, parameters_error, tracking_error
 from encoder.process import build_tracker
 from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
@@ -267,17 +267,7 @@ def objective_bias(model: Any, corpus: Any, seq: CorpusSequence, *, n: int = 25)
         for k, f in enumerate(pick):
             start = FaceParameters(alpha=alpha[k], translation=poses[f, :3], rotation=poses[f, 3:])
             p = tracker.track(load_image(paths[f]), start=start).parameters
-            ended.append(
-                tracking_error(
-                    X0=model.X0,
-                    M_X=model.M_X,
-                    alpha=p.alpha,
-                    translation=p.translation,
-                    rotation=p.rotation,
-                    points_head=points[f],
-                    pose=poses[f],
-                )
-            )
+            ended.append(parameters_error(model, p, points_head=points[f], pose=poses[f]))
         out[label] = {
             "frames": int(n),
             "ended_rms_cm": round(float(np.mean(ended)), 4),

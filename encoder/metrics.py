@@ -25,7 +25,9 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.geometry import fit_alpha_least_squares, posed_shape
+from proto.artifact import SpeakerModel
 from proto.camera import Intrinsics, camera_from_head, project_points
+from proto.parameters import FaceParameters
 
 FloatArray = NDArray[np.float64]
 
@@ -37,6 +39,7 @@ __all__ = [
     "projected_triangle_areas",
     "oracle_floor",
     "rms_3d_error",
+    "parameters_error",
     "tracking_error",
 ]
 
@@ -184,3 +187,19 @@ def tracking_error(
     estimate = posed_shape(X0=X0, M_X=M_X, alpha=alpha, translation=translation, rotation=rotation)
     truth = camera_from_head(points_head, translation=true_pose[:3], rotation=true_pose[3:])
     return float(rms_3d_error(estimate, truth))
+
+
+def parameters_error(
+    model: SpeakerModel, parameters: FaceParameters, *, points_head: ArrayLike, pose: ArrayLike
+) -> float:
+    """:func:`tracking_error` of a model's ``parameters`` against the true head-frame points
+    ``(n_points, 3)`` seen with the true ``pose`` ``(6,)`` (cm, camera frame)."""
+    return tracking_error(
+        X0=model.X0,
+        M_X=model.M_X,
+        alpha=parameters.alpha,
+        translation=parameters.translation,
+        rotation=parameters.rotation,
+        points_head=points_head,
+        pose=pose,
+    )

@@ -35,7 +35,7 @@ from encoder.appearance.training import (
     train_tracking_ladder,
 )
 from encoder.corpus import EnrolmentCorpus
-from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
+from encoder.metrics import oracle_floor, parameters_error, rms_3d_error
 from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, coarse_to_fine_slots
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 from proto.artifact import SpeakerModel
@@ -353,17 +353,7 @@ def choose_tracking_points(
             for i in np.flatnonzero(~train):
                 start = FaceParameters.from_pose(alpha[i], all_poses[i])
                 p = tracker.track(images[int(i)], start=start).parameters
-                errors.append(
-                    tracking_error(
-                        X0=model.X0,
-                        M_X=model.M_X,
-                        alpha=p.alpha,
-                        translation=p.translation,
-                        rotation=p.rotation,
-                        points_head=all_points[i],
-                        pose=all_poses[i],
-                    )
-                )
+                errors.append(parameters_error(model, p, points_head=all_points[i], pose=all_poses[i]))
         criterion[int(count)] = float(np.mean(errors))
     best = min(criterion.values())
     count = min(c for c, e in criterion.items() if e <= 1.01 * best)
@@ -495,17 +485,7 @@ def build_speaker_model(
     for i in range(0, len(v.labels), 5):
         start = FaceParameters.from_pose(neutral_alpha, v.poses[i])
         p = tracker.track(images[i], start=start).parameters
-        fit.append(
-            tracking_error(
-                X0=model.X0,
-                M_X=model.M_X,
-                alpha=p.alpha,
-                translation=p.translation,
-                rotation=p.rotation,
-                points_head=v.points[i],
-                pose=v.poses[i],
-            )
-        )
+        fit.append(parameters_error(model, p, points_head=v.points[i], pose=v.poses[i]))
     step("oracle floor", 0.9)
     floors: dict[str, float] = {}
     for seq in corpus.sequences:
