@@ -213,20 +213,33 @@ def train_on_visemes(
     )
 
 
+#: At most this many points of the ``lips`` group join the spread points (spread over the lips
+#: themselves). Measured on outside development speakers (240 spread points; mean RMS / floor,
+#: aperture RMSE, ms per frame): all their ~180 lip points 1.30 / 0.094 cm / 3.10 ms (outside-106),
+#: 1.69 / 0.057 / 3.04 (109), 1.39 / 0.080 / 3.09 (107); 100 of them 1.25 / 0.110 / 2.88, 1.68 /
+#: 0.061 / 2.70, 1.35 / 0.094 / 2.45; 60: 1.24 / 0.125, 1.69 / 0.068, 1.33 / 0.109; no lip points
+#: added (320 spread) 1.23 / 0.150 / 2.78, 1.71 / 0.096, 1.36 / 0.142 / 2.50. All of them cost
+#: 1.16-1.33x the time per frame of the 320 spread points (bench-tracker), beyond the 1.2x allowed;
+#: 100 keep it at 0.9-1.0x. The family's meshes have fewer lip points than that.
+LIP_POINTS = 100
+
+
 def tracking_points(
     model: SpeakerModel, *, n_spread: int, selection: str = PRODUCT_SELECTION
 ) -> NDArray[np.intp]:
     """The la_lin points of a selection: ``"spread"``, ``n_spread`` points spread over the face
-    (:func:`~encoder.appearance.local.spread_points`); ``"spread+lips"``, those and every point of
-    the model's ``lips`` group (the lips' points carry the aperture: on the outside development
-    speakers 240 spread points plus the lips took the aperture RMSE from 0.08-0.15 to 0.05-0.09 cm
-    for 0-5 % more 3D error, ``make bench-speakers``). Sorted indices."""
-    spread = spread_points(np.asarray(model.X0), n_points=n_spread)
+    (:func:`~encoder.appearance.local.spread_points`); ``"spread+lips"``, those and up to
+    :data:`LIP_POINTS` points of the model's ``lips`` group spread over the lips (the lips' points
+    carry the aperture, which the face-wide spread undersamples). Sorted indices."""
+    x0 = np.asarray(model.X0)
+    spread = spread_points(x0, n_points=n_spread)
     if selection == "spread":
         return spread
     if selection != "spread+lips":
         raise ValueError(f"selection: 'spread' or 'spread+lips', not {selection!r}")
-    lips = np.asarray(model.point_groups.get("lips", ()), dtype=np.intp)
+    lips = np.asarray(sorted(model.point_groups.get("lips", ())), dtype=np.intp)
+    if len(lips) > LIP_POINTS:
+        lips = lips[spread_points(x0[lips], n_points=LIP_POINTS)]
     out: NDArray[np.intp] = np.union1d(spread, lips).astype(np.intp)
     return out
 
