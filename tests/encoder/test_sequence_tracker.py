@@ -177,6 +177,7 @@ def test_a_model_enrolled_before_the_bead_free_tracker_still_tracks(product_mode
         labels=v.labels,
         n_points=150,
         descriptor="gaussian",
+        selection="spread",
     )
     contract = replace(model.contract, pose_std=None)
 
