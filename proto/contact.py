@@ -42,7 +42,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
 
-__all__ = ["LIP_CONTACT_GAP_CM", "LipContact", "contact_gap", "lip_contact", "lip_contact_pairs"]
+__all__ = [
+    "LIP_CONTACT_GAP_CM",
+    "LipContact",
+    "contact_gap",
+    "contact_shift",
+    "lip_contact",
+    "lip_contact_pairs",
+]
 
 #: The rule's ``tau`` (cm): lips the linear model leaves closer than this touch.
 LIP_CONTACT_GAP_CM = 0.10
@@ -104,6 +111,13 @@ def contact_gap(gap: ArrayLike, *, tau: float = LIP_CONTACT_GAP_CM) -> F64:
     return out
 
 
+def contact_shift(gap: ArrayLike, *, tau: float = LIP_CONTACT_GAP_CM) -> F64:
+    """How far (cm) each point of a pair with gap ``g`` moves towards the other: ``(g - g') / 2``."""
+    g = np.asarray(gap, dtype=np.float64)
+    out: F64 = (g - contact_gap(g, tau=tau)) / 2.0
+    return out
+
+
 def lip_contact(shape: ArrayLike, contact: LipContact, *, tau: float = LIP_CONTACT_GAP_CM) -> F64:
     """The shape with the lips of ``contact`` touching where the rule says so.
 
@@ -121,8 +135,7 @@ def lip_contact(shape: ArrayLike, contact: LipContact, *, tau: float = LIP_CONTA
     out: F64 = np.array(shape, dtype=np.float64, copy=True)
     if contact.n_pairs == 0:
         return out
-    g = out[..., contact.lower, 1] - out[..., contact.upper, 1]
-    half = (g - contact_gap(g, tau=tau)) / 2.0
+    half = contact_shift(out[..., contact.lower, 1] - out[..., contact.upper, 1], tau=tau)
     out[..., contact.upper, 1] += half
     out[..., contact.lower, 1] -= half
     return out

@@ -19,7 +19,7 @@ Pure: numpy and the standard library.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -27,7 +27,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
 from proto.camera import rotation_matrix, rotation_vector
-from proto.contact import LIP_CONTACT_GAP_CM, LipContact, contact_gap, lip_contact_pairs
+from proto.contact import LIP_CONTACT_GAP_CM, LipContact, contact_shift, lip_contact_pairs
 
 if TYPE_CHECKING:
     from proto.artifact import SpeakerModel
@@ -346,9 +346,7 @@ class FapContact:
 
     def shift(self, alpha: ArrayLike) -> F64:
         """``(n_pairs,)`` how far (cm) each pair's points move towards each other at ``alpha``."""
-        g = self.gap0 + self.gap_modes @ np.asarray(alpha, dtype=np.float64)
-        out: F64 = (g - contact_gap(g)) / 2.0
-        return out
+        return contact_shift(self.gap0 + self.gap_modes @ np.asarray(alpha, dtype=np.float64))
 
 
 @dataclass(frozen=True, slots=True)
@@ -443,13 +441,13 @@ def fap_mapping(
     fap_contact = None
     if contact is not None and n_pairs and np.any(gains):
         upper, lower = np.asarray(contact.upper), np.asarray(contact.lower)
+        gap0, gap_modes = x0[lower, 1] - x0[upper, 1], modes[lower, 1, :] - modes[upper, 1, :]
         fap_contact = FapContact(
-            gap0=x0[lower, 1] - x0[upper, 1],
-            gap_modes=modes[lower, 1, :] - modes[upper, 1, :],
+            gap0=gap0,
+            gap_modes=gap_modes,
             gain=np.array(gains),
-            neutral_shift=np.zeros(n_pairs),
+            neutral_shift=contact_shift(gap0 + gap_modes @ a_n),
         )
-        fap_contact = replace(fap_contact, neutral_shift=fap_contact.shift(a_n))
     return FapMapping(
         numbers=tuple(used), matrix=matrix, neutral_alpha=a_n, fapu_cm=fapu, prior=prior, contact=fap_contact
     )

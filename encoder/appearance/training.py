@@ -42,14 +42,17 @@ __all__ = [
 APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
 DEFAULT_SIGMA0_PX = 3.0
 DEFAULT_TEXTURE_DENSITY_PX = 4.0
-# The product's la_lin: more points than the paper's N = 63. On the beaded demo speaker
-# (bench-tracker, headmotion): 63 points 0.15 cm with recovery, 150 points 0.065 cm. On the
-# bead-free development speakers of the family (4 speakers, 120 frames, weighted residuals):
+# The default la_lin point count of train_tracking_ladder (the enrolment build chooses its own,
+# service.modelling.speaker.choose_tracking_points). More points than the paper's N = 63.
+# On the beaded demo speaker (bench-tracker, headmotion): 63 points 0.15 cm with recovery, 150
+# points 0.065 cm. On the bead-free development speakers of the family (4 speakers, 120 frames,
+# weighted residuals):
 # 150 points 0.068 cm mean, 250 points 0.059, all 314 0.058 for +15 % time; the filtering of the
 # face region dominates the time either way.
 PRODUCT_LA_POINTS = 320
-# How the product's la_lin points are chosen: "spread" (farthest-point sampling over the face,
-# encoder.appearance.local.spread_points) since the outside speakers; "signal" is the paper's
+# How the product's la_lin points are chosen: "spread+lips" (issue 22: up to LIP_POINTS points of
+# the lips added to the spread ones, see tracking_points), before it "spread" (farthest-point
+# sampling over the face, encoder.appearance.local.spread_points); "signal" is the paper's
 # selection by descriptor change. Measured on development speakers, mean RMS / oracle floor
 # (250-frame sequence): outside-106 2.58 (signal, 250) -> 1.23 (spread, 300), outside-107 3.20
 # -> 1.37, outside-108 1.27, outside-109 1.75, outside-110 1.48 (spread, 320; all 844 points
@@ -254,30 +257,33 @@ def train_tracking_ladder(
     n_points: int = PRODUCT_LA_POINTS,
     descriptor: str = PRODUCT_DESCRIPTOR,
     selection: str = PRODUCT_SELECTION,
-    point_indices: Sequence[int] | None = None,
+    fine: LocalAppearance | None = None,
 ) -> dict[str, LocalAppearance]:
     """The la_lin models of :data:`TRACKING_LADDER` trained on the enrolment visemes with the
-    ``descriptor`` filter, one point selection (the fine model's) shared by all scales:
-    ``point_indices`` when given, else by ``selection`` (:func:`tracking_points`) or ``"signal"``
-    (the paper's, by descriptor change)."""
+    ``descriptor`` filter, one point selection (the fine model's) shared by all scales. ``fine``:
+    the fine model when the caller has trained it already (the enrolment build's
+    ``choose_tracking_points``), else trained here on ``n_points`` chosen by ``selection``
+    (:func:`tracking_points`, or ``"signal"``: the paper's, by descriptor change)."""
     if selection not in ("spread", "spread+lips", "signal"):
         raise ValueError(f"selection: 'spread', 'spread+lips' or 'signal', not {selection!r}")
-    chosen = None if point_indices is None else [int(i) for i in point_indices]
-    if chosen is None and selection != "signal":
-        chosen = list(tracking_points(model, n_spread=n_points, selection=selection))
-    fine = train_on_visemes(
-        "la_lin",
-        model=model,
-        images=images,
-        points=points,
-        poses=poses,
-        labels=labels,
-        n_points=n_points,
-        point_indices=chosen,
-        sigma0=TRACKING_LADDER["la_lin"],
-        descriptor=descriptor,
-    )
-    assert isinstance(fine, LocalAppearance)
+    if fine is None:
+        chosen = None
+        if selection != "signal":
+            chosen = list(tracking_points(model, n_spread=n_points, selection=selection))
+        trained = train_on_visemes(
+            "la_lin",
+            model=model,
+            images=images,
+            points=points,
+            poses=poses,
+            labels=labels,
+            n_points=n_points,
+            point_indices=chosen,
+            sigma0=TRACKING_LADDER["la_lin"],
+            descriptor=descriptor,
+        )
+        assert isinstance(trained, LocalAppearance)
+        fine = trained
     ladder = {"la_lin": fine}
     for slot, sigma in TRACKING_LADDER.items():
         if slot == "la_lin":

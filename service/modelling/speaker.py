@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
-from encoder.appearance.local import descriptors_of_training_images, train_local_appearance
+from encoder.appearance.local import LocalAppearance, descriptors_of_training_images, train_local_appearance
 from encoder.appearance.texture import predicted_texture_samples
 from encoder.appearance.training import (
     PRODUCT_DESCRIPTOR,
@@ -303,7 +303,7 @@ def choose_tracking_points(
     *,
     candidates: Sequence[int] = SPREAD_CANDIDATES,
     folds: int = SELECTION_FOLDS,
-) -> tuple[NDArray[np.intp], dict[str, Any]]:
+) -> tuple[LocalAppearance, dict[str, Any]]:
     """The la_lin points of this speaker, chosen on its own visemes by a measured criterion.
 
     For each candidate count of spread points (with the lips' points,
@@ -316,8 +316,9 @@ def choose_tracking_points(
 
     Returns
     -------
-    indices
-        The chosen points, sorted.
+    fine
+        The fine la_lin of the tracking ladder on the chosen points, trained on every viseme
+        (from the descriptors the criterion computed; the ladder's coarser scales share its points).
     figures
         ``{"criterion_cm": {count: cm}, "spread_points": count, "points": n}`` for the metadata.
     """
@@ -334,6 +335,17 @@ def choose_tracking_points(
         sigma0=sigma,
         descriptor=PRODUCT_DESCRIPTOR,
     )
+
+    def trained(chosen: NDArray[np.intp], samples: NDArray[np.bool_]) -> LocalAppearance:
+        appearance = train_local_appearance(
+            descriptors[samples][:, chosen],
+            alpha[samples],
+            sigma0=sigma,
+            point_indices=list(range(len(chosen))),
+            descriptor=PRODUCT_DESCRIPTOR,
+        )
+        return replace(appearance, point_indices=chosen)
+
     fold_of = np.arange(len(alpha)) % folds
     criterion: dict[int, float] = {}
     for count in candidates:
@@ -341,14 +353,7 @@ def choose_tracking_points(
         errors = []
         for fold in range(folds):
             train = fold_of != fold
-            appearance = train_local_appearance(
-                descriptors[train][:, chosen],
-                alpha[train],
-                sigma0=sigma,
-                point_indices=list(range(len(chosen))),
-                descriptor=PRODUCT_DESCRIPTOR,
-            )
-            appearance = replace(appearance, point_indices=chosen)
+            appearance = trained(chosen, train)
             tracker = Tracker(model, appearance, solver="lm", **PRODUCT_TRACKER_OPTIONS)
             for i in np.flatnonzero(~train):
                 start = FaceParameters.from_pose(alpha[i], all_poses[i])
@@ -363,7 +368,7 @@ def choose_tracking_points(
         "spread_points": count,
         "points": int(len(chosen)),
     }
-    return chosen, figures
+    return trained(chosen, np.ones(len(alpha), dtype=bool)), figures
 
 
 def build_speaker_model(
@@ -449,7 +454,7 @@ def build_speaker_model(
     reasons = early.failures(appearance=False)
     if reasons and override_reason is None:
         raise BuildQualityError(reasons, early)
-    step("appearance: tracking ladder", 0.25)
+    step("appearance: point selection", 0.25)
     if memory_budget_mb is not None:
         # Descriptors of every point in every image, fitted by least squares (about 4 copies).
         needed = len(images) * model.n_points * 8 * 8 * 4 / 2**20
@@ -458,15 +463,10 @@ def build_speaker_model(
                 f"the tracking-ladder stage would need about {needed:.0f} MB ({model.n_points} points x "
                 f"{len(images)} images), more than the {memory_budget_mb:.0f} MB its memory limit leaves"
             )
-    step("appearance: point selection", 0.2)
-    chosen, selection = choose_tracking_points(model, images, v.points, v.poses)
+    fine, selection = choose_tracking_points(model, images, v.points, v.poses)
+    step("appearance: tracking ladder", 0.4)
     ladder = train_tracking_ladder(
-        model=model,
-        images=images,
-        points=v.points,
-        poses=v.poses,
-        labels=v.labels,
-        point_indices=chosen.tolist(),
+        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels, fine=fine
     )
     step("appearance: texture", 0.7)
     if memory_budget_mb is not None:
