@@ -464,18 +464,14 @@ def main() -> int:
         | {k: mean_over([s["tex_lin"] for s in speakers.values()], k) for k in keys}
     )
     products = [s["product"] for s in speakers.values()]
-    by_source = {
-        src: {
-            "speakers": [n for n, s in speakers.items() if s["source"] == src],
-            "mean_over_floor": mean_over(
-                [s["product"] for s in speakers.values() if s["source"] == src], "mean_over_floor"
-            ),
-            "rms_mean_cm": mean_over(
-                [s["product"] for s in speakers.values() if s["source"] == src], "rms_mean_cm"
-            ),
+    by_source = {}
+    for src in sources:
+        of_source = {n: s["product"] for n, s in speakers.items() if s["source"] == src}
+        by_source[src] = {
+            "speakers": list(of_source),
+            "mean_over_floor": mean_over(list(of_source.values()), "mean_over_floor"),
+            "rms_mean_cm": mean_over(list(of_source.values()), "rms_mean_cm"),
         }
-        for src in sources
-    }
     losses = [s["injected_loss"] for s in speakers.values()]
     before_ms = mean_over(ablation["before: 150 points, unweighted"], "ms_per_frame_p50")
     targets = {
