@@ -56,7 +56,7 @@ from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, parameters_error, tracking_error
 from encoder.process import build_tracker
-from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, stream_tracker
+from encoder.tracking.sequence import product_tracker_options, stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
 from service.modelling.speaker import QUALITY_THRESHOLDS, build_speaker_model
 
@@ -253,7 +253,7 @@ def objective_bias(model: Any, corpus: Any, seq: CorpusSequence, *, n: int = 25)
     RMS from the truth and as a ratio to the oracle floor of the same frames. An unbiased
     objective stays near the floor; a biased one drifts away from it."""
     fine = LocalAppearance.from_slot(model.appearance["la_lin"])
-    tracker = Tracker(model, fine, solver="lm", **PRODUCT_TRACKER_OPTIONS)
+    tracker = Tracker(model, fine, solver="lm", **product_tracker_options(fine))
     out: dict[str, Any] = {}
     v = corpus.visemes
     sets = {

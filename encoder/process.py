@@ -28,8 +28,8 @@ from encoder.appearance.texture import TextureAppearance
 from encoder.appearance.training import PRODUCT_DESCRIPTOR, TRACKING_LADDER
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
 from encoder.tracking.sequence import (
-    PRODUCT_TRACKER_OPTIONS,
     SequenceTracker,
+    product_tracker_options,
     recovery_stages,
     stream_tracker,
 )
@@ -119,7 +119,7 @@ def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTr
     if appearance == "tex_cst" and source == "tex_lin":
         texture = replace(texture, M_I=np.zeros_like(np.asarray(texture.M_I)))
     fine = Tracker(model, texture, solver="lm")
-    coarse = recovery_stages(model, ladder, **PRODUCT_TRACKER_OPTIONS)
+    coarse = recovery_stages(model, ladder, **product_tracker_options(ladder["la_lin"]))
     return SequenceTracker(fine, neutral=neutral, recovery=CoarseToFineTracker.from_stages([*coarse, fine]))
 
 

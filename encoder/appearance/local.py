@@ -44,6 +44,7 @@ from proto.camera import Intrinsics, camera_from_head, project_points
 F64 = NDArray[np.float64]
 
 __all__ = [
+    "DEFAULT_PRIOR_FACTOR",
     "spread_points",
     "LocalAppearance",
     "sample_descriptors",
@@ -52,6 +53,10 @@ __all__ = [
 ]
 
 N_DESCRIPTOR = 8
+#: The articulatory prior's weight relative to the data term's typical cost when the enrolment
+#: recorded none (the paper leaves it open; method notes). The enrolment chooses it per speaker
+#: (service.modelling.speaker.choose_tracking_settings).
+DEFAULT_PRIOR_FACTOR = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,6 +83,14 @@ class LocalAppearance:
         The descriptor filter the model was trained with, one of
         :data:`~encoder.appearance.image_ops.DESCRIPTOR_FILTERS` (``"gaussian"``, the paper's,
         for models stored before the filter was recorded).
+    prior_factor
+        The weight of the articulatory prior ``A(alpha)`` to track with, relative to the data
+        term's typical cost (the paper leaves it open; 0.1, :data:`DEFAULT_PRIOR_FACTOR`, unless
+        the enrolment chose another for this speaker).
+    weighted
+        Whether to track with residuals divided by ``residual_std`` (the enrolment's choice for
+        this speaker); ``None`` when not recorded (models before issue 22, the paper's models):
+        the caller decides.
     """
 
     kind: str
@@ -88,8 +101,14 @@ class LocalAppearance:
     residual_std: F64
     training_cost: float
     descriptor: str = "gaussian"
+    prior_factor: float = DEFAULT_PRIOR_FACTOR
+    weighted: bool | None = None
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.prior_factor) and self.prior_factor >= 0):
+            raise ValueError(
+                f"local appearance prior_factor must be finite and >= 0, got {self.prior_factor}"
+            )
         if self.kind not in ("la_lin", "la_cst"):
             raise ValueError(f"local appearance kind must be la_lin or la_cst, got {self.kind!r}")
         if self.descriptor not in DESCRIPTOR_FILTERS:
@@ -128,6 +147,8 @@ class LocalAppearance:
                 "sigma0": self.sigma0,
                 "training_cost": self.training_cost,
                 "descriptor": self.descriptor,
+                "prior_factor": self.prior_factor,
+                **({} if self.weighted is None else {"weighted": self.weighted}),
             },
             arrays={
                 "point_indices": np.asarray(self.point_indices, dtype=np.int64),
@@ -149,6 +170,8 @@ class LocalAppearance:
             residual_std=slot.arrays["residual_std"],
             training_cost=float(slot.params["training_cost"]),
             descriptor=str(slot.params.get("descriptor", "gaussian")),
+            prior_factor=float(slot.params.get("prior_factor", DEFAULT_PRIOR_FACTOR)),
+            weighted=None if "weighted" not in slot.params else bool(slot.params["weighted"]),
         )
 
 

@@ -9,6 +9,7 @@ generator's latent controls; descriptors and textures are sampled at the *model*
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -43,7 +44,7 @@ APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
 DEFAULT_SIGMA0_PX = 3.0
 DEFAULT_TEXTURE_DENSITY_PX = 4.0
 # The default la_lin point count of train_tracking_ladder (the enrolment build chooses its own,
-# service.modelling.speaker.choose_tracking_points). More points than the paper's N = 63.
+# service.modelling.speaker.choose_tracking_settings). More points than the paper's N = 63.
 # On the beaded demo speaker (bench-tracker, headmotion): 63 points 0.15 cm with recovery, 150
 # points 0.065 cm. On the bead-free development speakers of the family (4 speakers, 120 frames,
 # weighted residuals):
@@ -260,10 +261,11 @@ def train_tracking_ladder(
     fine: LocalAppearance | None = None,
 ) -> dict[str, LocalAppearance]:
     """The la_lin models of :data:`TRACKING_LADDER` trained on the enrolment visemes with the
-    ``descriptor`` filter, one point selection (the fine model's) shared by all scales. ``fine``:
-    the fine model when the caller has trained it already (the enrolment build's
-    ``choose_tracking_points``), else trained here on ``n_points`` chosen by ``selection``
-    (:func:`tracking_points`, or ``"signal"``: the paper's, by descriptor change)."""
+    ``descriptor`` filter, the fine model's point selection, prior factor and weighting shared by
+    all scales. ``fine``: the fine model when the caller has trained it already (the enrolment
+    build's ``choose_tracking_settings``, which also chooses its scale), else trained here on
+    ``n_points`` chosen by ``selection`` (:func:`tracking_points`, or ``"signal"``: the paper's,
+    by descriptor change)."""
     if selection not in ("spread", "spread+lips", "signal"):
         raise ValueError(f"selection: 'spread', 'spread+lips' or 'signal', not {selection!r}")
     if fine is None:
@@ -300,5 +302,5 @@ def train_tracking_ladder(
             descriptor=descriptor,
         )
         assert isinstance(coarse, LocalAppearance)
-        ladder[slot] = coarse
+        ladder[slot] = replace(coarse, prior_factor=fine.prior_factor, weighted=fine.weighted)
     return ladder

@@ -39,6 +39,7 @@ from proto.artifact import SpeakerModel
 __all__ = [
     "PRODUCT_TRACKER_OPTIONS",
     "StreamTrackResult",
+    "product_tracker_options",
     "SequenceTracker",
     "coarse_to_fine_slots",
     "recovery_stages",
@@ -59,6 +60,17 @@ PRODUCT_TRACKER_OPTIONS: dict[str, Any] = {
     "weighted": True,
     "lm_options": LevenbergMarquardtOptions(xtol=1e-4, ftol=1e-4),
 }
+
+
+def product_tracker_options(appearance: LocalAppearance) -> dict[str, Any]:
+    """The product's tracker options for one speaker's la_lin: :data:`PRODUCT_TRACKER_OPTIONS`
+    with the weighting the enrolment chose for this speaker when it recorded one
+    (``appearance.weighted``; the articulatory prior's weight comes from
+    ``appearance.prior_factor`` in :class:`~encoder.tracking.tracker.Tracker`)."""
+    if appearance.weighted is None:
+        return dict(PRODUCT_TRACKER_OPTIONS)
+    return {**PRODUCT_TRACKER_OPTIONS, "weighted": appearance.weighted}
+
 
 #: The LM settings of each coarse-to-fine re-initialisation stage: a bounded budget of 15
 #: evaluations, so that a recovery start costs at most 3 x 15 (issue 13: the frame's p99 within
@@ -262,12 +274,12 @@ def stream_tracker(
 ) -> SequenceTracker:
     """The product's stream tracker from the slots of :data:`TRACKING_LADDER`: la_lin at the
     finest scale frame to frame, coarse-to-fine over all scales to re-initialise, with
-    :data:`PRODUCT_TRACKER_OPTIONS` (``tracker_options`` override them: ``weighted=False`` is the
-    paper's objective)."""
+    :func:`product_tracker_options` (``tracker_options`` override them: ``weighted=False`` is
+    the paper's objective)."""
     missing = [slot for slot in TRACKING_LADDER if slot not in ladder]
     if missing:
         raise ValueError(f"tracking ladder lacks the appearance slots {missing}")
-    options = {**PRODUCT_TRACKER_OPTIONS, **tracker_options}
+    options = {**product_tracker_options(ladder["la_lin"]), **tracker_options}
     return SequenceTracker(
         Tracker(model, ladder["la_lin"], solver=solver, **options),
         neutral=neutral,

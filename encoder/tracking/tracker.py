@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.geometry import neutral_posture
-from encoder.appearance.local import LocalAppearance
+from encoder.appearance.local import DEFAULT_PRIOR_FACTOR, LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.tracking.solvers import (
     SOLVERS,
@@ -157,7 +157,8 @@ class Tracker:
     fix_pose
         Hold the pose at the start's (the paper's viseme experiment); only ``alpha`` is fitted.
     prior_weight
-        Weight of ``A(alpha)``; default ``0.1 * appearance.training_cost``.
+        Weight of ``A(alpha)``; default the local appearance's ``prior_factor`` (0.1 for a
+        texture) times the data term's typical cost (the training cost; 1 when weighted).
     options
         Nelder-Mead settings.
     region_margin_px
@@ -205,7 +206,8 @@ class Tracker:
         # The data term: one module per kind of appearance model (encoder/tracking/terms/).
         self.term = data_term_for(model, appearance, weighted=weighted, region_margin_px=region_margin_px)
         self._typical_cost = self.term.typical_cost
-        weight = 0.1 * self._typical_cost if prior_weight is None else prior_weight
+        factor = appearance.prior_factor if isinstance(appearance, LocalAppearance) else DEFAULT_PRIOR_FACTOR
+        weight = factor * self._typical_cost if prior_weight is None else prior_weight
         self.prior = ArticulatoryPrior.from_model(model, weight=weight)
         self.pose_prior = (
             PosePrior.from_model(model, weight=pose_prior_weight * self._typical_cost)

@@ -24,7 +24,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
-from encoder.appearance.local import LocalAppearance, descriptors_of_training_images, train_local_appearance
+from encoder.appearance.local import (
+    DEFAULT_PRIOR_FACTOR,
+    LocalAppearance,
+    descriptors_of_training_images,
+    train_local_appearance,
+)
 from encoder.appearance.texture import predicted_texture_samples
 from encoder.appearance.training import (
     PRODUCT_DESCRIPTOR,
@@ -36,7 +41,7 @@ from encoder.appearance.training import (
 )
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import oracle_floor, parameters_error, rms_3d_error
-from encoder.tracking.sequence import PRODUCT_TRACKER_OPTIONS, coarse_to_fine_slots
+from encoder.tracking.sequence import coarse_to_fine_slots, product_tracker_options
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from service.modelling.build import build_geometric_model
@@ -286,89 +291,132 @@ def _check_texture_stage(
         )
 
 
-#: The spread-point counts the build chooses among (each with the lips' points; the choice:
-#: :func:`choose_tracking_points`). Measured on the development speakers: the criterion falls a
-#: little further at 320 on the outside meshes (outside-106: 0.1061 / 0.1030 / 0.1016 cm for 160
-#: / 240 / 320), but 320 with the outside mesh's 172 lip points costs 1.27x the time per frame of
-#: the 320 spread points before (3.54 against 2.78 ms), beyond the 1.2x the tracker may cost.
-SPREAD_CANDIDATES = (160, 240)
+#: What the build chooses for each speaker's la_lin (:func:`choose_tracking_settings`), each
+#: setting's candidates with the product's default first: the count of spread points (with the
+#: lips' points, :func:`~encoder.appearance.training.tracking_points`), the descriptor scale
+#: (pixels), the articulatory prior's weight relative to the data term (``prior_factor``) and the
+#: residual weighting (per point and component by the training spread, or none: the paper's).
+#: The counts stop at 240: 320 with the outside mesh's 172 lip points costs 1.27x the time per
+#: frame of the 320 spread points before (3.54 against 2.78 ms), beyond the 1.2x the tracker may
+#: cost. How well the criterion ranks the candidates for the sequence, on the development
+#: speakers: see docs/service.md ("Choosing the tracking settings").
+SETTING_CANDIDATES: dict[str, tuple[Any, ...]] = {
+    "spread_points": (160, 240),
+    "sigma_px": (TRACKING_LADDER["la_lin"], 2.0, 4.5),
+    "prior_factor": (DEFAULT_PRIOR_FACTOR, 0.03, 0.3),
+    "weighted": (True, False),
+}
+SPREAD_CANDIDATES = SETTING_CANDIDATES["spread_points"]
 SELECTION_FOLDS = 5
+#: A candidate replaces the one before it only when its criterion is more than this much lower
+#: (relative): the criterion's fold-to-fold noise on the development speakers is a few percent.
+SELECTION_MARGIN = 0.01
 
 
-def choose_tracking_points(
+def choose_tracking_settings(
     model: SpeakerModel,
     images: Sequence[ArrayLike],
     points: ArrayLike,
     poses: ArrayLike,
     *,
-    candidates: Sequence[int] = SPREAD_CANDIDATES,
+    candidates: Mapping[str, Sequence[Any]] = SETTING_CANDIDATES,
     folds: int = SELECTION_FOLDS,
 ) -> tuple[LocalAppearance, dict[str, Any]]:
-    """The la_lin points of this speaker, chosen on its own visemes by a measured criterion.
+    """The la_lin of this speaker: points, descriptor scale, prior weight and weighting, chosen
+    on its own visemes by a measured criterion.
 
-    For each candidate count of spread points (with the lips' points,
-    :func:`~encoder.appearance.training.tracking_points`), ``folds``-fold over the visemes: la_lin
-    is trained on the other folds, and the product's LM (weighted, pose free) is started at each
-    held-out viseme's truth (its least-squares parameters and pose). The criterion is the mean RMS
-    3D error where LM ends: the objective's bias on images it was not trained on, which grows both
-    with too few points (less data) and with points whose linear appearance is poor. The count
-    with the smallest criterion wins (the smaller count within 1 %).
+    The criterion of a setting, ``folds``-fold over the visemes: la_lin is trained on the other
+    folds, and the product's LM (pose free) is started at each held-out viseme's truth (its
+    least-squares parameters and pose); the criterion is the mean RMS 3D error where LM ends, the
+    objective's bias on images it was not trained on (it grows with too few points, with points
+    whose linear appearance is poor, with a scale that blurs or aliases the texture, with a prior
+    that pulls too hard or not enough). The settings are chosen one at a time in the order of
+    ``candidates``, each with the ones before it fixed at their choice and the ones after at
+    their first (default) candidate; a candidate wins only more than :data:`SELECTION_MARGIN`
+    below the best before it (the earlier-listed on a tie).
 
     Returns
     -------
     fine
-        The fine la_lin of the tracking ladder on the chosen points, trained on every viseme
-        (from the descriptors the criterion computed; the ladder's coarser scales share its points).
+        The fine la_lin of the tracking ladder with the chosen settings, trained on every viseme
+        (from the descriptors the criterion computed; the ladder's coarser scales share its
+        points, prior and weighting).
     figures
-        ``{"criterion_cm": {count: cm}, "spread_points": count, "points": n}`` for the metadata.
+        The chosen settings, ``"points"`` (how many) and ``"evaluated"`` (every setting tried,
+        with its ``criterion_cm``), for the metadata.
     """
     all_points = np.asarray(points, dtype=np.float64)
     all_poses = np.asarray(poses, dtype=np.float64)
     alpha = known_parameters(model, all_points)
     shapes = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha)
-    sigma = TRACKING_LADDER["la_lin"]
-    descriptors = descriptors_of_training_images(
-        images,
-        shapes_head=shapes,
-        poses=all_poses,
-        intrinsics=model.intrinsics,
-        sigma0=sigma,
-        descriptor=PRODUCT_DESCRIPTOR,
-    )
+    descriptors: dict[float, NDArray[np.float64]] = {}
 
-    def trained(chosen: NDArray[np.intp], samples: NDArray[np.bool_]) -> LocalAppearance:
+    def descriptors_at(sigma: float) -> NDArray[np.float64]:
+        if sigma not in descriptors:
+            descriptors[sigma] = descriptors_of_training_images(
+                images,
+                shapes_head=shapes,
+                poses=all_poses,
+                intrinsics=model.intrinsics,
+                sigma0=sigma,
+                descriptor=PRODUCT_DESCRIPTOR,
+            )
+        return descriptors[sigma]
+
+    def trained(settings: Mapping[str, Any], samples: NDArray[np.bool_]) -> LocalAppearance:
+        chosen = tracking_points(model, n_spread=int(settings["spread_points"]))
+        sigma = float(settings["sigma_px"])
         appearance = train_local_appearance(
-            descriptors[samples][:, chosen],
+            descriptors_at(sigma)[samples][:, chosen],
             alpha[samples],
             sigma0=sigma,
             point_indices=list(range(len(chosen))),
             descriptor=PRODUCT_DESCRIPTOR,
         )
-        return replace(appearance, point_indices=chosen)
+        return replace(
+            appearance,
+            point_indices=chosen,
+            prior_factor=float(settings["prior_factor"]),
+            weighted=bool(settings["weighted"]),
+        )
 
     fold_of = np.arange(len(alpha)) % folds
-    criterion: dict[int, float] = {}
-    for count in candidates:
-        chosen = tracking_points(model, n_spread=count)
-        errors = []
-        for fold in range(folds):
-            train = fold_of != fold
-            appearance = trained(chosen, train)
-            tracker = Tracker(model, appearance, solver="lm", **PRODUCT_TRACKER_OPTIONS)
-            for i in np.flatnonzero(~train):
-                start = FaceParameters.from_pose(alpha[i], all_poses[i])
-                p = tracker.track(images[int(i)], start=start).parameters
-                errors.append(parameters_error(model, p, points_head=all_points[i], pose=all_poses[i]))
-        criterion[int(count)] = float(np.mean(errors))
-    best = min(criterion.values())
-    count = min(c for c, e in criterion.items() if e <= 1.01 * best)
-    chosen = tracking_points(model, n_spread=count)
+    evaluated: dict[tuple[Any, ...], float] = {}
+
+    def criterion(settings: Mapping[str, Any]) -> float:
+        key = tuple(settings[name] for name in candidates)
+        if key not in evaluated:
+            errors = []
+            for fold in range(folds):
+                train = fold_of != fold
+                appearance = trained(settings, train)
+                tracker = Tracker(model, appearance, solver="lm", **product_tracker_options(appearance))
+                for i in np.flatnonzero(~train):
+                    start = FaceParameters.from_pose(alpha[i], all_poses[i])
+                    p = tracker.track(images[int(i)], start=start).parameters
+                    errors.append(parameters_error(model, p, points_head=all_points[i], pose=all_poses[i]))
+            evaluated[key] = float(np.mean(errors))
+        return evaluated[key]
+
+    settings = {name: values[0] for name, values in candidates.items()}
+    for name, values in candidates.items():
+        best_value, best = values[0], criterion(settings)
+        for value in values[1:]:
+            error = criterion({**settings, name: value})
+            if error < (1.0 - SELECTION_MARGIN) * best:
+                best_value, best = value, error
+        settings[name] = best_value
+    fine = trained(settings, np.ones(len(alpha), dtype=bool))
     figures = {
-        "criterion_cm": {str(c): round(e, 5) for c, e in criterion.items()},
-        "spread_points": count,
-        "points": int(len(chosen)),
+        **settings,
+        "points": int(fine.n_points),
+        "criterion_cm": round(criterion(settings), 5),
+        "evaluated": [
+            {**dict(zip(candidates, key, strict=True)), "criterion_cm": round(e, 5)}
+            for key, e in evaluated.items()
+        ],
     }
-    return trained(chosen, np.ones(len(alpha), dtype=bool)), figures
+    return fine, figures
 
 
 def build_speaker_model(
@@ -454,7 +502,7 @@ def build_speaker_model(
     reasons = early.failures(appearance=False)
     if reasons and override_reason is None:
         raise BuildQualityError(reasons, early)
-    step("appearance: point selection", 0.25)
+    step("appearance: tracking settings", 0.25)
     if memory_budget_mb is not None:
         # Descriptors of every point in every image, fitted by least squares (about 4 copies).
         needed = len(images) * model.n_points * 8 * 8 * 4 / 2**20
@@ -463,7 +511,7 @@ def build_speaker_model(
                 f"the tracking-ladder stage would need about {needed:.0f} MB ({model.n_points} points x "
                 f"{len(images)} images), more than the {memory_budget_mb:.0f} MB its memory limit leaves"
             )
-    fine, selection = choose_tracking_points(model, images, v.points, v.poses)
+    fine, selection = choose_tracking_settings(model, images, v.points, v.poses)
     step("appearance: tracking ladder", 0.4)
     ladder = train_tracking_ladder(
         model=model, images=images, points=v.points, poses=v.poses, labels=v.labels, fine=fine
@@ -479,7 +527,10 @@ def build_speaker_model(
     neutral_alpha = np.array(model.contract.neutral_alpha)
     # From the neutral posture, as the product starts a stream or re-initialises: coarse to fine.
     tracker = CoarseToFineTracker(
-        model, [ladder[slot] for slot in coarse_to_fine_slots()], solver="lm", **PRODUCT_TRACKER_OPTIONS
+        model,
+        [ladder[slot] for slot in coarse_to_fine_slots()],
+        solver="lm",
+        **product_tracker_options(ladder["la_lin"]),
     )
     fit: list[float] = []
     for i in range(0, len(v.labels), 5):
@@ -504,7 +555,7 @@ def build_speaker_model(
         **model.metadata,
         "builder": SPEAKER_BUILDER_VERSION,
         "quality": report.to_dict(),
-        "tracking_points": selection,
+        "tracking_settings": selection,
     }
     if override_reason is not None:
         metadata["quality_override"] = {"reason": override_reason, "refusals": reasons}

@@ -11,7 +11,8 @@ from encoder.appearance.local import LocalAppearance
 from encoder.corpus import load_image
 from service.modelling.speaker import (
     QUALITY_THRESHOLDS,
-    SPREAD_CANDIDATES,
+    SELECTION_MARGIN,
+    SETTING_CANDIDATES,
     BuildQualityError,
     build_speaker_model,
 )
@@ -43,17 +44,23 @@ def test_a_right_bead_free_corpus_is_accepted_and_its_report_shows_the_threshold
     assert np.hypot(dx, dy) <= QUALITY_THRESHOLDS["max_alignment_offset_px"] and dy == 0.0
     assert shown["corpus_checks"]["label_disagreements"] == 0
     assert model.metadata["quality"]["thresholds"] == QUALITY_THRESHOLDS
-    # The la_lin points were chosen by the held-out criterion: the lips' points and the count of
-    # spread points whose criterion is within 1 % of the best, the smaller one on a tie.
-    chosen = model.metadata["tracking_points"]
-    criterion = {int(c): e for c, e in chosen["criterion_cm"].items()}
-    assert set(criterion) == set(SPREAD_CANDIDATES) and all(0 < e < 0.5 for e in criterion.values())
-    assert criterion[chosen["spread_points"]] <= 1.01 * min(criterion.values())
-    assert all(
-        criterion[c] > 1.01 * min(criterion.values()) for c in criterion if c < chosen["spread_points"]
-    )
+    # The la_lin settings were chosen by the held-out criterion, one setting at a time: each
+    # chosen value is its setting's best tried (within the margin, the earlier candidate on a tie).
+    chosen = model.metadata["tracking_settings"]
+    tried = chosen["evaluated"]
+    assert all(0 < t["criterion_cm"] < 0.5 for t in tried)
+    names = list(SETTING_CANDIDATES)
+    for name in names:
+        assert chosen[name] in SETTING_CANDIDATES[name]
+        values = {t[name] for t in tried}
+        assert set(SETTING_CANDIDATES[name]) <= values
+    defaults = next(t for t in tried if all(t[n] == SETTING_CANDIDATES[n][0] for n in names))
+    assert chosen["criterion_cm"] <= defaults["criterion_cm"]
+    assert chosen["criterion_cm"] <= min(t["criterion_cm"] for t in tried) / (1 - SELECTION_MARGIN)
     fine = LocalAppearance.from_slot(model.appearance["la_lin"])
     indices = set(np.asarray(fine.point_indices).tolist())
+    assert fine.sigma0 == chosen["sigma_px"] and fine.prior_factor == chosen["prior_factor"]
+    assert fine.weighted is chosen["weighted"]
     assert set(model.point_groups["lips"]) <= indices and len(indices) == chosen["points"]
     # Other thresholds are the ones reported.
     strict = {**QUALITY_THRESHOLDS, "max_appearance_fit_rms_cm": 0.001}
