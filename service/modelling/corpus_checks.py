@@ -12,8 +12,10 @@ whatever the face looks like (skin, lip colour, lighting):
     pose bounds the mouth cavity, which is darker or brighter than the lips in any face (shadow,
     teeth): the luminance changes across it. The change across the contour (the luminance
     derivative along the contour's normal, its magnitude) is averaged along the contour for image
-    shifts of up to :data:`SEARCH_PX` pixels; the best shift is the offset between images and
-    points (about 0 for a right corpus), ``misaligned_images`` the fraction of open visemes whose
+    shifts of up to :data:`SEARCH_PX` pixels; the best shift, and the centre of the best shifts
+    (along each axis, the band within :data:`ALIGNMENT_BAND` of the best), estimate the offset
+    between images and points (about 0 for a right corpus; the farther is reported),
+    ``misaligned_images`` the fraction of open visemes whose
     own best shift is more than 6 px (images of another speaker or paired with other points: each
     viseme then fits elsewhere; a focal length 10 % off moves the projected mouth corners by
     about 7 px, which does the same). The lips meet at the corners, and the opening may taper to
@@ -62,6 +64,14 @@ MISALIGNED_PX = 6.0
 MISALIGNED_RATIO = 0.95
 #: Visemes whose lip aperture (cm) is at least this show the mouth cavity and are checked.
 MOUTH_OPEN_CM = 0.25
+#: A second estimate of the offset, along each axis the centre of the band of shifts whose mean
+#: fit is within this of the best (per-image fits are normalised to 1 at their best): an open
+#: mouth's fit is flat or two-peaked along x (its width is seen only at the corners, and a cavity
+#: drawn a few pixels past the inner contour's corners fits at both), where the best shift alone
+#: can sit at either peak. Set on the development speakers (bench-gate's cases): with 0.02 a right
+#: corpus's band centre is at most 4.7 px from 0, one shifted 8 px in x at least 6.7 px (the best
+#: shift alone: 6.0 and 6.0).
+ALIGNMENT_BAND = 0.02
 #: The luminance derivative is taken at this scale, px.
 EDGE_SIGMA_PX = 1.0
 BILABIALS = frozenset("pbm")
@@ -77,7 +87,8 @@ class CorpusChecks:
     ----------
     alignment_offset_px
         ``(dx, dy)``: the image shift that puts the projected mouth opening on the strongest
-        luminance change, over the open visemes.
+        luminance change, over the open visemes (the farther of the best shift and the centre of
+        the best shifts, px).
     alignment_contrast
         Edge strength at the given positions in standard deviations above the median over shifts.
     sharpness
@@ -180,6 +191,26 @@ def _edge_strength(
     across = np.abs(gx * normals[None, :, 0] + gy * normals[None, :, 1])
     out: F64 = across.mean(axis=1).astype(np.float64)
     return out
+
+
+def _band_centre(profile: F64, shifts: F64) -> float:
+    """The centre of the run of ``shifts`` around the best one where ``profile`` is within
+    :data:`ALIGNMENT_BAND` of its best, its ends interpolated between grid steps."""
+    best = int(np.argmax(profile))
+    level = float(profile[best]) - ALIGNMENT_BAND
+
+    def end(direction: int) -> float:
+        i = best
+        while 0 <= i + direction < len(profile) and profile[i + direction] >= level:
+            i += direction
+        j = i + direction
+        if not 0 <= j < len(profile):
+            return float(shifts[i])
+        # Where the profile crosses the level between shifts[i] (above) and shifts[j] (below).
+        t = (float(profile[i]) - level) / max(float(profile[i] - profile[j]), 1e-12)
+        return float(shifts[i] + t * (shifts[j] - shifts[i]))
+
+    return 0.5 * (end(-1) + end(1))
 
 
 def _band_ratio(image: NDArray[np.uint8], uv: F64) -> float:
@@ -306,17 +337,24 @@ def check_corpus(
     # Per contour (with corners, without): per image normalised to 1 at its own best shift.
     per_image = raw / np.maximum(raw.max(axis=2, keepdims=True), 1e-9)
     mean = per_image.mean(axis=1)  # (2, S)
-    offsets = grid[np.argmax(mean, axis=1)]  # (2, 2)
+    # Per contour two estimates: the best shift, and the centre of the best shifts (along x the
+    # best fit over y for each x shift, along y likewise).
+    surface = mean.reshape(2, len(shifts), len(shifts))  # (contour, dy, dx)
+    centres = [
+        [_band_centre(surface[c].max(axis=0), shifts), _band_centre(surface[c].max(axis=1), shifts)]
+        for c in range(2)
+    ]
+    offsets = np.concatenate([grid[np.argmax(mean, axis=1)], np.array(centres)])  # (4, 2) as (dx, dy)
     # An image is misaligned when its contour fits clearly better (per_image is 1 at its best)
     # farther than MISALIGNED_PX than anywhere within it: a flat optimum (the mouth's width is
     # seen only at its corners) does not count.
     misaligned = np.mean(per_image[:, :, near].max(axis=2) < MISALIGNED_RATIO, axis=1)  # (2,)
     contrast = (mean[:, zero] - np.median(mean, axis=1)) / np.maximum(np.std(mean, axis=1), 1e-9)
     # Whether the opening reaches the corners is not known, and a right corpus fits both
-    # contours at its points: the worse figures of the two are reported.
+    # contours at its points by both estimates: the worse figures are reported.
     farther = int(np.argmax(np.hypot(offsets[:, 0], offsets[:, 1])))
     return CorpusChecks(
-        alignment_offset_px=(float(offsets[farther, 0]), float(offsets[farther, 1])),
+        alignment_offset_px=(round(float(offsets[farther, 0]), 1), round(float(offsets[farther, 1]), 1)),
         alignment_contrast=float(contrast.min()),
         sharpness=sharpness,
         label_violations=violations,

@@ -69,7 +69,9 @@ QUALITY_THRESHOLDS: dict[str, float] = {
     "max_alignment_offset_px": 6.0,
     "max_misaligned_images": 0.5,
     "min_sharpness": 0.47,
-    "max_label_disagreement": 0.30,
+    # Right corpora of the development speakers: no checkable label disagrees; shuffled labels:
+    # at least 5 of 14 (family) and 9 of 14 (outside). 0.15 lets two of 14 disagree.
+    "max_label_disagreement": 0.15,
 }
 HELD_OUT_FOLDS = 5
 
@@ -298,11 +300,13 @@ def _check_texture_stage(
 #: residual weighting (per point and component by the training spread, or none: the paper's).
 #: The counts stop at 240: 320 with the outside mesh's 172 lip points costs 1.27x the time per
 #: frame of the 320 spread points before (3.54 against 2.78 ms), beyond the 1.2x the tracker may
-#: cost. How well the criterion ranks the candidates for the sequence, on the development
+#: cost; the scales stop at 3 px for the same reason (the pyramid filter works on a finer plane
+#: below it: outside-104, 150 frames, p50 4.86 / 2.92 / 2.77 ms at 2 / 3 / 4.5 px, where the
+#: criterion preferred 2 px by 1.4 %). How well the criterion ranks the candidates for the sequence, on the development
 #: speakers: see docs/service.md ("Choosing the tracking settings").
 SETTING_CANDIDATES: dict[str, tuple[Any, ...]] = {
     "spread_points": (160, 240),
-    "sigma_px": (TRACKING_LADDER["la_lin"], 2.0, 4.5),
+    "sigma_px": (TRACKING_LADDER["la_lin"], 4.5),
     "prior_factor": (DEFAULT_PRIOR_FACTOR, 0.03, 0.3),
     "weighted": (True, False),
 }
