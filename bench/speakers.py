@@ -58,7 +58,12 @@ from encoder.metrics import lip_measures, oracle_floor, parameters_error, tracki
 from encoder.process import build_tracker
 from encoder.tracking.sequence import product_tracker_options, stream_tracker
 from encoder.tracking.tracker import FaceParameters, Tracker
-from service.modelling.speaker import QUALITY_THRESHOLDS, build_speaker_model
+from service.modelling.speaker import (
+    QUALITY_THRESHOLDS,
+    SETTING_CANDIDATES,
+    build_speaker_model,
+    choose_tracking_settings,
+)
 
 LOST_CM = 0.3
 CLOSED_CM = 0.1
@@ -284,9 +289,10 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
     product was before issue 12 (150 points, the paper's unweighted objective), each addition
     alone, and the product (``encoder.process.build_tracker``)."""
     v = corpus.visemes
+    images = [load_image(p) for p in v.image_paths]
     ladder_150 = train_tracking_ladder(
         model=model,
-        images=[load_image(p) for p in v.image_paths],
+        images=images,
         points=v.points,
         poses=v.poses,
         labels=v.labels,
@@ -295,11 +301,20 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
     )
     product = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
     neutral = FaceParameters.from_pose(*neutral_posture(model))
+    # The enrolment's settings at their defaults instead of chosen per speaker.
+    defaults = {name: values[:1] for name, values in SETTING_CANDIDATES.items()}
+    fine, _ = choose_tracking_settings(model, images, v.points, v.poses, candidates=defaults, folds=2)
+    ladder_defaults = train_tracking_ladder(
+        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels, fine=fine
+    )
     return {
         "before: 150 points, unweighted": stream_tracker(model, ladder_150, neutral=neutral, weighted=False),
         "+ weighted residuals (150 points)": stream_tracker(model, ladder_150, neutral=neutral),
         "+ the product's points (spread + lips, chosen per speaker), unweighted": stream_tracker(
             model, product, neutral=neutral, weighted=False
+        ),
+        "product with the default settings (not chosen per speaker)": stream_tracker(
+            model, ladder_defaults, neutral=neutral
         ),
         "+ head-pose prior 0.05 (product + prior)": stream_tracker(
             model, product, neutral=neutral, pose_prior_weight=0.05
