@@ -302,8 +302,8 @@ def _check_texture_stage(
 #: frame of the 320 spread points before (3.54 against 2.78 ms), beyond the 1.2x the tracker may
 #: cost; the scales stop at 3 px for the same reason (the pyramid filter works on a finer plane
 #: below it: outside-104, 150 frames, p50 4.86 / 2.92 / 2.77 ms at 2 / 3 / 4.5 px, where the
-#: criterion preferred 2 px by 1.4 %). How well the criterion ranks the candidates for the sequence, on the development
-#: speakers: see docs/service.md ("Choosing the tracking settings").
+#: criterion preferred 2 px by 1.4 %). How well the criterion ranks the candidates for the
+#: sequence, on the development speakers: see docs/service.md ("Choosing the tracking settings").
 SETTING_CANDIDATES: dict[str, tuple[Any, ...]] = {
     "spread_points": (160, 240),
     "sigma_px": (TRACKING_LADDER["la_lin"], 4.5),
