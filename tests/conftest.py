@@ -12,6 +12,14 @@ from encoder.demo.generate import DemoConfig, generate_demo_corpus
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
+def pytest_addoption(parser: pytest.Parser) -> None:
+    parser.addoption(
+        "--write-golden",
+        action="store_true",
+        help="write tests/vectors/golden/ anew from this tree's output (then commit them, saying why)",
+    )
+
+
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
     """``../shared`` beside the checkout (reference material and fixtures), or skip."""
