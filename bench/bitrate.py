@@ -81,11 +81,11 @@ def tracked_parameters(
 
 def product_tracks(corpus: EnrolmentCorpus, data_dir: Path) -> tuple[SpeakerModel, dict[str, np.ndarray]]:
     """The product tracker's parameters (the enrolment build as the service runs it, with the
-    gate's thresholds relaxed for the beaded paper speaker, and ``encoder.process.build_tracker``):
+    gate's thresholds relaxed for the beaded paper speaker, and ``encoder.tracking.product.product_tracker``):
     cached under the data folder."""
     from speakers import PERMISSIVE
 
-    from encoder.process import build_tracker
+    from encoder.tracking.product import product_tracker
     from service.modelling.speaker import build_speaker_model
 
     model, _ = build_speaker_model(
@@ -97,7 +97,7 @@ def product_tracks(corpus: EnrolmentCorpus, data_dir: Path) -> tuple[SpeakerMode
             return model, {k: z[k] for k in z.files}
     out = {}
     for seq in corpus.sequences:
-        run = track_sequence(model, build_tracker(model), seq)
+        run = track_sequence(model, product_tracker(model), seq)
         out[seq.name] = np.asarray(run["params"])
         out[f"{seq.name}_lost"] = np.asarray(run["lost"])
         print(f"tracked {seq.name} with the product tracker", flush=True)

@@ -16,11 +16,11 @@ Per test speaker: the enrolment (``build_speaker_model`` over the corpus, as the
 the quality gate's verdict with the default thresholds is reported, and the model is measured
 even when the gate refuses it), then the 250-frame ``conversation`` tracked by
 
-- ``product``: the encoder's stream tracker (``encoder.process.build_tracker(model, "la_lin")``:
+- ``product``: the encoder's stream tracker (``encoder.process.product_tracker(model)``:
   la_lin, LM, coarse-to-fine re-initialisation), every frame, flagged frames included as published;
 - ``la_lin_paper``: the paper's la_lin with Nelder-Mead, warm-started frame to frame, on the first
   ``--paper-frames`` frames (about 0.4 s a frame);
-- ``tex_lin``: ``build_tracker(model, "tex_lin")`` (LM), on the first ``--tex-frames`` frames
+- ``tex_lin``: ``product_tracker(model, appearance="tex_lin")`` (LM), on the first ``--tex-frames`` frames
   (about 1 s a frame).
 
 Figures (RMS 3D error over all model points, camera frame, cm): mean / p95 / max, the oracle floor
@@ -37,6 +37,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -48,15 +49,14 @@ from _common import OUTSIDE_DEV_SEEDS, OUTSIDE_TEST_SEEDS, ensure_outside_corpus
 from decoder.geometry import delegate_shape, neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import (
-    TRACKING_LADDER,
     known_parameters,
     train_tracking_ladder,
 )
 from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, parameters_error, tracking_error
-from encoder.process import build_tracker
-from encoder.tracking.sequence import product_tracker_options, stream_tracker
+from encoder.tracking.product import TrackerSettings, frame_tracker, product_tracker, tracking_ladder
+from encoder.tracking.solvers import NelderMead
 from encoder.tracking.tracker import FaceParameters, Tracker
 from service.modelling.speaker import (
     QUALITY_THRESHOLDS,
@@ -258,7 +258,7 @@ def objective_bias(model: Any, corpus: Any, seq: CorpusSequence, *, n: int = 25)
     RMS from the truth and as a ratio to the oracle floor of the same frames. An unbiased
     objective stays near the floor; a biased one drifts away from it."""
     fine = LocalAppearance.from_slot(model.appearance["la_lin"])
-    tracker = Tracker(model, fine, solver="lm", **product_tracker_options(fine))
+    tracker = frame_tracker(model, fine, TrackerSettings.for_appearance(fine))
     out: dict[str, Any] = {}
     v = corpus.visemes
     sets = {
@@ -287,7 +287,7 @@ def objective_bias(model: Any, corpus: Any, seq: CorpusSequence, *, n: int = 25)
 def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
     """The tracker variants of the ablation, each a stream tracker on the same frames: what the
     product was before issue 12 (150 points, the paper's unweighted objective), each addition
-    alone, and the product (``encoder.process.build_tracker``)."""
+    alone, and the product (``encoder.tracking.product.product_tracker``)."""
     v = corpus.visemes
     images = [load_image(p) for p in v.image_paths]
     ladder_150 = train_tracking_ladder(
@@ -299,8 +299,8 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
         n_points=150,
         selection="signal",
     )
-    product = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
-    neutral = FaceParameters.from_pose(*neutral_posture(model))
+    product = tracking_ladder(model)
+    settings = TrackerSettings.for_appearance(product["la_lin"])
     # The enrolment's settings at their defaults instead of chosen per speaker.
     defaults = {name: values[:1] for name, values in SETTING_CANDIDATES.items()}
     fine, _ = choose_tracking_settings(model, images, v.points, v.poses, candidates=defaults, folds=2)
@@ -308,18 +308,20 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
         model=model, images=images, points=v.points, poses=v.poses, labels=v.labels, fine=fine
     )
     return {
-        "before: 150 points, unweighted": stream_tracker(model, ladder_150, neutral=neutral, weighted=False),
-        "+ weighted residuals (150 points)": stream_tracker(model, ladder_150, neutral=neutral),
-        "+ the product's points (spread + lips, chosen per speaker), unweighted": stream_tracker(
-            model, product, neutral=neutral, weighted=False
+        "before: 150 points, unweighted": product_tracker(
+            model, ladder=ladder_150, settings=TrackerSettings(weighted=False)
         ),
-        "product with the default settings (not chosen per speaker)": stream_tracker(
-            model, ladder_defaults, neutral=neutral
+        "+ weighted residuals (150 points)": product_tracker(model, ladder=ladder_150),
+        "+ the product's points (spread + lips, chosen per speaker), unweighted": product_tracker(
+            model, ladder=product, settings=replace(settings, weighted=False)
         ),
-        "+ head-pose prior 0.05 (product + prior)": stream_tracker(
-            model, product, neutral=neutral, pose_prior_weight=0.05
+        "product with the default settings (not chosen per speaker)": product_tracker(
+            model, ladder=ladder_defaults
         ),
-        "product": build_tracker(model, "la_lin"),
+        "+ head-pose prior 0.05 (product + prior)": product_tracker(
+            model, ladder=product, settings=replace(settings, pose_prior_weight=0.05)
+        ),
+        "product": product_tracker(model),
     }
 
 
@@ -407,7 +409,7 @@ def main() -> int:
             load_image(p) for p in other_seq.frame_paths[INJECTED["other"].start : INJECTED["other"].stop]
         ]
         injected = track_sequence(
-            model, build_tracker(model, "la_lin"), seq, corrupt=partial(inject_loss, other=other)
+            model, product_tracker(model), seq, corrupt=partial(inject_loss, other=other)
         )
         entry["injected_loss"] = loss_figures(injected, clean)
         entry["objective_bias"] = objective_bias(model, corpus, seq)
@@ -416,7 +418,7 @@ def main() -> int:
         entry["la_lin_paper"] = score(
             track_sequence(
                 model,
-                Tracker(model, fine, solver="nelder_mead"),
+                Tracker(model, fine, solver=NelderMead()),
                 first_frames(seq, args.paper_frames),
                 neutral,
             ),
@@ -424,7 +426,9 @@ def main() -> int:
             flagged_by="none",
         )
         entry["tex_lin"] = score(
-            track_sequence(model, build_tracker(model, "tex_lin"), first_frames(seq, args.tex_frames)),
+            track_sequence(
+                model, product_tracker(model, appearance="tex_lin"), first_frames(seq, args.tex_frames)
+            ),
             gt,
             flagged_by="lost",
         )

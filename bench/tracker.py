@@ -4,7 +4,7 @@ results/tracker.json (issue 13).
 The speakers are the family's bead-free test speakers (``FAMILY_TEST_SEEDS``; ``--speakers dev``
 for the development ones), each enrolled as the service does (``build_speaker_model``), then the
 250-frame ``conversation`` tracked by the encoder's stream tracker
-(``encoder.process.build_tracker(model, "la_lin")``) on one thread, every frame, with the injected
+(``encoder.process.product_tracker(model)``) on one thread, every frame, with the injected
 loss of ``bench/speakers.py`` (black frames, a hand over the mouth, the head leaving the frame,
 frames of another speaker): re-initialisations are in the figures.
 
@@ -36,15 +36,14 @@ from _common import OUTSIDE_DEV_SEEDS, OUTSIDE_TEST_SEEDS, ensure_outside_corpus
 from numpy.typing import NDArray
 from speakers import INJECTED, enrol, frames_to_recover, inject_loss, score, truth
 
-from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import known_parameters, train_tracking_ladder
 from encoder.corpus import load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, ensure_demo_corpus
 from encoder.metrics import tracking_error
-from encoder.process import build_tracker
-from encoder.tracking.sequence import stream_tracker
-from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
+from encoder.tracking.product import TrackerSettings, frame_tracker, product_tracker
+from encoder.tracking.solvers import LevenbergMarquardt
+from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters
 
 BOUND_CM = 0.3
 #: The product's mean RMS (cm) on each test speaker's conversation before issue 13
@@ -117,8 +116,11 @@ def perturbed_starts(model: Any, seq: Any, ladder: list[LocalAppearance]) -> dic
     """Convergence below 0.3 cm from starts 1.5 std, 8 mm and 5 degrees off the truth."""
     truth_alpha = known_parameters(model, seq.points)
     std = np.asarray(model.alpha_training).std(axis=0)
-    single = Tracker(model, ladder[-1], solver="lm", weighted=True)
-    c2f = CoarseToFineTracker(model, ladder, solver="lm", weighted=True)
+    # Levenberg-Marquardt at its default tolerances, weighted.
+    single = frame_tracker(model, ladder[-1], TrackerSettings(), solver=LevenbergMarquardt())
+    c2f = CoarseToFineTracker(
+        [frame_tracker(model, app, TrackerSettings(), solver=LevenbergMarquardt()) for app in ladder]
+    )
     converged = {"single_scale": 0, "coarse_to_fine": 0}
     trials = list(range(0, seq.n_frames, 10))
     for f in trials:
@@ -192,7 +194,7 @@ def main() -> None:
             image = load_image(path)
             decode_ms.append(1000 * (time.perf_counter() - t0))
             frames.append(inject_loss(f, image, other=other))
-        tracker = build_tracker(model, "la_lin")
+        tracker = product_tracker(model)
         run = track_sequence(model, tracker, seq, corrupt=partial(inject_loss, other=other))
         gt = truth(model, seq)
         keep = np.array([f not in injected for f in range(seq.n_frames)])
@@ -213,9 +215,7 @@ def main() -> None:
             n_points=320,
             selection="spread",
         )
-        before = stream_tracker(
-            model, before_ladder, neutral=FaceParameters.from_pose(*neutral_posture(model))
-        )
+        before = product_tracker(model, ladder=before_ladder)
         before_run = track_sequence(model, before, seq, corrupt=partial(inject_loss, other=other))
         before_ms = np.asarray(before_run["ms"])
         pooled_before += list(before_ms)
@@ -275,7 +275,7 @@ def main() -> None:
             ]
             ladder.append(LocalAppearance.from_slot(model.appearance["la_lin"]))
             result["perturbed_starts"] = perturbed_starts(model, seq, ladder)
-            profiled = (build_tracker(model, "la_lin"), frames)
+            profiled = (product_tracker(model), frames)
     assert profiled is not None
     result["profile"] = stage_profile(*profiled)
     ms = np.asarray(pooled_ms)

@@ -16,24 +16,17 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
-from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
-from encoder.appearance.texture import TextureAppearance
-from encoder.appearance.training import PRODUCT_DESCRIPTOR, TRACKING_LADDER
+from encoder.appearance.training import PRODUCT_DESCRIPTOR
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
-from encoder.tracking.sequence import (
-    SequenceTracker,
-    product_tracker_options,
-    recovery_stages,
-    stream_tracker,
-)
-from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
+from encoder.tracking.product import product_tracker
+from encoder.tracking.sequence import SequenceTracker
 from proto.artifact import SpeakerModel
 from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, model_fap_mapping, quantise_faps
 from proto.fap_file import format_stream_frame
@@ -83,44 +76,20 @@ class KeyFrameRequests:
 
 #: The appearance slots the encoder tracks with (``--appearance``): the ones the service builds,
 #: and ``tex_cst``, which is ``tex_lin``'s constant part.
-APPEARANCE_SLOTS = ("la_lin", "tex_lin", "tex_cst")
-
-
 def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTracker:
-    """The stream tracker for ``appearance`` (one of :data:`APPEARANCE_SLOTS`), every slot with the
-    same recovery: when a frame's confidence drops, re-initialise coarse to fine over the la_lin
-    ladder (sigma 12, 6, 3 px), then, for a texture slot, refine with the texture model from
-    there. ``tex_cst`` comes from the model's ``tex_lin`` slot (its ``I0``, ``M_I = 0``) when the
-    model has no slot of its own."""
-    if appearance not in APPEARANCE_SLOTS:
-        raise ValueError(f"--appearance: one of {', '.join(APPEARANCE_SLOTS)}, not {appearance!r}")
-    neutral = FaceParameters.from_pose(*neutral_posture(model))
-    missing = [slot for slot in TRACKING_LADDER if slot not in model.appearance]
-    if missing:
-        raise ValueError(
-            f"the model lacks the tracking slots {missing} (it has {sorted(model.appearance) or 'none'}): "
-            "it was not built by the enrolment service; enrol the speaker again to rebuild it"
-        )
-    ladder = {slot: LocalAppearance.from_slot(model.appearance[slot]) for slot in TRACKING_LADDER}
-    if ladder["la_lin"].descriptor != PRODUCT_DESCRIPTOR:
+    """The product's stream tracker (:func:`encoder.tracking.product.product_tracker`), with a
+    warning for a model enrolled before the fast descriptor filter."""
+    fine = model.appearance.get("la_lin")
+    descriptor = LocalAppearance.from_slot(fine).descriptor if fine is not None else PRODUCT_DESCRIPTOR
+    if descriptor != PRODUCT_DESCRIPTOR:
         log.warning(
             "speaker model %s was enrolled before the fast descriptor filter (%r, not %r): it tracks, "
             "at several times the cost per frame; enrol the speaker again to rebuild it",
             model.version_id,
-            ladder["la_lin"].descriptor,
+            descriptor,
             PRODUCT_DESCRIPTOR,
         )
-    if appearance == "la_lin":
-        return stream_tracker(model, ladder, neutral=neutral)
-    source = appearance if appearance in model.appearance else "tex_lin"
-    if source not in model.appearance:
-        raise ValueError(f"the model has no {appearance!r} or tex_lin appearance; enrol the speaker again")
-    texture = TextureAppearance.from_slot(model.appearance[source], triangles=model.triangles)
-    if appearance == "tex_cst" and source == "tex_lin":
-        texture = replace(texture, M_I=np.zeros_like(np.asarray(texture.M_I)))
-    fine = Tracker(model, texture, solver="lm")
-    coarse = recovery_stages(model, ladder, **product_tracker_options(ladder["la_lin"]))
-    return SequenceTracker(fine, neutral=neutral, recovery=CoarseToFineTracker.from_stages([*coarse, fine]))
+    return product_tracker(model, appearance=appearance)
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,16 +17,11 @@ it is lost the next frame starts again from the last good answer, never from the
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from encoder.appearance.local import LocalAppearance
-from encoder.appearance.training import TRACKING_LADDER
-from encoder.tracking.solvers import LevenbergMarquardtOptions
 from encoder.tracking.tracker import (
     CoarseToFineTracker,
     FaceParameters,
@@ -34,51 +29,8 @@ from encoder.tracking.tracker import (
     TrackResult,
     predict_start,
 )
-from proto.artifact import SpeakerModel
 
-__all__ = [
-    "PRODUCT_TRACKER_OPTIONS",
-    "StreamTrackResult",
-    "product_tracker_options",
-    "SequenceTracker",
-    "coarse_to_fine_slots",
-    "recovery_stages",
-    "stream_tracker",
-]
-
-#: How the product's trackers differ from the paper's (each measured on the development speakers
-#: of the family, ``make bench-speakers`` reports the ablation on the test speakers):
-#: ``weighted``: residuals divided by their training standard deviation per point and component
-#: (Gaussian maximum likelihood). Unweighted, the high-variance lip descriptors dominate and LM
-#: started at the truth slides to a pose 0.6 degrees and 1 mm off where the unweighted cost is
-#: half that at the truth (dev-1002: 0.038 -> 0.133 cm; weighted 0.078); over 120 frames of the 4
-#: development speakers 0.172 -> 0.068 cm mean, p95 0.39 -> 0.12 cm (150 points).
-#: ``lm_options``: LM stops at relative changes of 1e-4 instead of 1e-6: the same accuracy to
-#: 0.0001 cm on the development speakers (150 frames each: 0.0579 cm both) in about two thirds
-#: of the time (17.7 against 27.3 ms per frame, median over the speakers, one run).
-PRODUCT_TRACKER_OPTIONS: dict[str, Any] = {
-    "weighted": True,
-    "lm_options": LevenbergMarquardtOptions(xtol=1e-4, ftol=1e-4),
-}
-
-
-def product_tracker_options(appearance: LocalAppearance) -> dict[str, Any]:
-    """The product's tracker options for one speaker's la_lin: :data:`PRODUCT_TRACKER_OPTIONS`
-    with the weighting the enrolment chose for this speaker when it recorded one
-    (``appearance.weighted``; the articulatory prior's weight comes from
-    ``appearance.prior_factor`` in :class:`~encoder.tracking.tracker.Tracker`)."""
-    if appearance.weighted is None:
-        return dict(PRODUCT_TRACKER_OPTIONS)
-    return {**PRODUCT_TRACKER_OPTIONS, "weighted": appearance.weighted}
-
-
-#: The LM settings of each coarse-to-fine re-initialisation stage: a bounded budget of 15
-#: evaluations, so that a recovery start costs at most 3 x 15 (issue 13: the frame's p99 within
-#: 10 ms); the next frame's ordinary fit refines what a recovered frame's last stage left.
-#: Measured on the 4 development speakers with injected loss: 20 evaluations at tolerance 1e-3
-#: p99 9.0-13.7 ms, 15 at 1e-4 7.0-8.0 ms, recovery 0 frames and the same RMS (to 0.0001 cm)
-#: both ways, against 60 unbounded evaluations: p99 14-20 ms.
-RECOVERY_LM_OPTIONS = LevenbergMarquardtOptions(xtol=1e-4, ftol=1e-4, max_evaluations=15)
+__all__ = ["SequenceTracker", "StreamTrackResult"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,7 +82,7 @@ class SequenceTracker:
     Parameters
     ----------
     tracker
-        The per-frame tracker (typically la_lin with ``solver="lm"``).
+        The per-frame tracker (typically la_lin with Levenberg-Marquardt).
     neutral
         The neutral posture at the enrolment's mean pose: the first frame's start and one of the
         re-initialisation starts.
@@ -246,44 +198,3 @@ class SequenceTracker:
             n_evaluations=evaluations,
             held=(self._last_good or self.neutral) if lost else None,
         )
-
-
-def coarse_to_fine_slots() -> list[str]:
-    """The slots of :data:`TRACKING_LADDER`, coarsest first (the re-initialisation order)."""
-    return sorted(TRACKING_LADDER, key=lambda slot: -TRACKING_LADDER[slot])
-
-
-def recovery_stages(
-    model: SpeakerModel, ladder: Mapping[str, LocalAppearance], *, solver: str = "lm", **options: Any
-) -> list[Tracker]:
-    """The re-initialisation's coarse-to-fine trackers over the ladder (coarsest first), each
-    with :data:`RECOVERY_LM_OPTIONS`; ``options`` are the frame tracker's (weighting, ...)."""
-    options = {**options, "lm_options": RECOVERY_LM_OPTIONS}
-    return [Tracker(model, ladder[s], solver=solver, **options) for s in coarse_to_fine_slots()]
-
-
-def stream_tracker(
-    model: SpeakerModel,
-    ladder: Mapping[str, LocalAppearance],
-    *,
-    neutral: FaceParameters,
-    solver: str = "lm",
-    min_confidence: float = 0.3,
-    predict: bool = True,
-    **tracker_options: Any,
-) -> SequenceTracker:
-    """The product's stream tracker from the slots of :data:`TRACKING_LADDER`: la_lin at the
-    finest scale frame to frame, coarse-to-fine over all scales to re-initialise, with
-    :func:`product_tracker_options` (``tracker_options`` override them: ``weighted=False`` is
-    the paper's objective)."""
-    missing = [slot for slot in TRACKING_LADDER if slot not in ladder]
-    if missing:
-        raise ValueError(f"tracking ladder lacks the appearance slots {missing}")
-    options = {**product_tracker_options(ladder["la_lin"]), **tracker_options}
-    return SequenceTracker(
-        Tracker(model, ladder["la_lin"], solver=solver, **options),
-        neutral=neutral,
-        recovery=CoarseToFineTracker.from_stages(recovery_stages(model, ladder, solver=solver, **options)),
-        min_confidence=min_confidence,
-        predict=predict,
-    )

@@ -2,8 +2,8 @@
 
 A solver minimises one frame's :class:`Problem` (built by
 :class:`encoder.tracking.tracker.Tracker` from a data term and the priors) and returns the
-answer with its evaluation count. A new solver is one new class here registered in
-:data:`SOLVERS`; the tracker selects it by name.
+answer with its evaluation count. A new solver is one new class here; the tracker is given a
+solver object (:data:`SOLVERS` names them for command lines).
 
 - ``nelder_mead``: the paper's downhill simplex (``scipy.optimize.minimize``) on ``eps`` in
   scaled coordinates, its initial simplex centred on the start.
@@ -39,15 +39,13 @@ __all__ = [
 
 @dataclass(frozen=True, slots=True)
 class NelderMeadOptions:
-    """Downhill-simplex settings. Steps (method notes section 6) define the initial simplex and
-    the scaled coordinates in which ``xatol`` applies; ``fatol`` is relative to the appearance
-    model's training cost. The tolerances are 10x looser than the method notes' defaults: on the
-    demo ``headmotion`` sequence (30 frames, tex_lin and la_lin) that cut evaluations by 30 %
-    for the same RMS 3D error (0.058 vs 0.058 cm, 0.194 vs 0.192 cm)."""
+    """Downhill-simplex settings. ``xatol`` applies in the problem's scaled coordinates (the
+    tracker's :class:`~encoder.tracking.tracker.ParameterSteps`, which also size the initial
+    simplex); ``fatol`` is relative to the appearance model's training cost. The tolerances are
+    10x looser than the method notes' defaults: on the demo ``headmotion`` sequence (30 frames,
+    tex_lin and la_lin) that cut evaluations by 30 % for the same RMS 3D error (0.058 vs 0.058 cm,
+    0.194 vs 0.192 cm)."""
 
-    step_alpha_std: float = 0.5
-    step_rotation_rad: float = float(np.radians(2.0))
-    step_translation_cm: float = 0.3
     xatol: float = 1e-2
     fatol_relative: float = 1e-3
     max_evaluations_per_parameter: int = 200
@@ -104,8 +102,10 @@ class Solver(Protocol):
 
 
 class NelderMead:
-    def __init__(self, *, nelder_mead: NelderMeadOptions | None = None, **_other: object) -> None:
-        self.options = nelder_mead or NelderMeadOptions()
+    """The paper's downhill simplex."""
+
+    def __init__(self, options: NelderMeadOptions | None = None) -> None:
+        self.options = options or NelderMeadOptions()
 
     def solve(self, problem: Problem) -> Solution:
         from scipy.optimize import minimize
@@ -135,10 +135,10 @@ class NelderMead:
 
 
 class LevenbergMarquardt:
-    def __init__(
-        self, *, levenberg_marquardt: LevenbergMarquardtOptions | None = None, **_other: object
-    ) -> None:
-        self.options = levenberg_marquardt or LevenbergMarquardtOptions()
+    """Levenberg-Marquardt (the module docstring says how)."""
+
+    def __init__(self, options: LevenbergMarquardtOptions | None = None) -> None:
+        self.options = options or LevenbergMarquardtOptions()
 
     def solve(self, problem: Problem) -> Solution:
         if problem.jacobian is not None:
@@ -209,9 +209,8 @@ class LevenbergMarquardt:
         return Solution(x=x, n_evaluations=evaluations, converged=converged)
 
 
-#: Solver name (``Tracker(solver=...)``) -> class; each takes the options of every solver by
-#: keyword (``nelder_mead=``, ``levenberg_marquardt=``) and keeps its own.
-SOLVERS: dict[str, type[NelderMead] | type[LevenbergMarquardt]] = {
+#: Solver name (command lines, benchmark tables) -> the solver with its default options.
+SOLVERS: dict[str, Callable[[], Solver]] = {
     "nelder_mead": NelderMead,
     "lm": LevenbergMarquardt,
 }

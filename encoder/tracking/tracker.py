@@ -19,7 +19,7 @@ in, an immutable :class:`TrackResult` out; the tracker keeps no per-frame state.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -28,13 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from decoder.geometry import neutral_posture
 from encoder.appearance.local import DEFAULT_PRIOR_FACTOR, LocalAppearance
 from encoder.appearance.texture import TextureAppearance
-from encoder.tracking.solvers import (
-    SOLVERS,
-    LevenbergMarquardtOptions,
-    NelderMeadOptions,
-    Problem,
-    Solver,
-)
+from encoder.tracking.solvers import NelderMead, Problem, Solver
 from encoder.tracking.terms import Objective, data_term_for
 from proto.artifact import SpeakerModel
 from proto.parameters import FaceParameters
@@ -47,8 +41,7 @@ __all__ = [
     "predict_start",
     "ArticulatoryPrior",
     "FaceParameters",
-    "LevenbergMarquardtOptions",
-    "NelderMeadOptions",
+    "ParameterSteps",
     "TrackResult",
     "Tracker",
 ]
@@ -144,6 +137,17 @@ class PosePrior:
         return cls(mean=mean, std=np.maximum(spread, floor), weight=weight)
 
 
+@dataclass(frozen=True, slots=True)
+class ParameterSteps:
+    """The typical step of each fitted parameter (method notes section 6): the scaled coordinates
+    a solver works in (Nelder-Mead's initial simplex and ``xatol``, Levenberg-Marquardt's
+    ``x_scale``). ``alpha`` in standard deviations of its training distribution."""
+
+    alpha_std: float = 0.5
+    rotation_rad: float = float(np.radians(2.0))
+    translation_cm: float = 0.3
+
+
 class Tracker:
     """Analysis-by-synthesis tracker for one speaker model and one appearance model.
 
@@ -159,16 +163,15 @@ class Tracker:
     prior_weight
         Weight of ``A(alpha)``; default the local appearance's ``prior_factor`` (0.1 for a
         texture) times the data term's typical cost (the training cost; 1 when weighted).
-    options
-        Nelder-Mead settings.
+    solver
+        The minimisation (:mod:`encoder.tracking.solvers`): the paper's downhill simplex
+        (:class:`~encoder.tracking.solvers.NelderMead`, the default) or Levenberg-Marquardt on the
+        residuals (:class:`~encoder.tracking.solvers.LevenbergMarquardt`, with the analytic
+        Jacobian for local appearance and finite differences for texture), with its options.
+    steps
+        The parameters' typical steps (the solver's scaled coordinates).
     region_margin_px
         Extra pixels around the start's projection filtered for local appearance.
-    solver
-        ``"nelder_mead"`` (the paper's downhill simplex) or ``"lm"`` (Levenberg-Marquardt on the
-        residuals, with the analytic Jacobian for local appearance and finite differences for
-        texture).
-    lm_options
-        Levenberg-Marquardt settings.
     weighted
         Divide local-appearance residuals by their training standard deviation per point and
         component (Gaussian maximum likelihood; method notes section 3). Not in the paper: a
@@ -186,23 +189,20 @@ class Tracker:
         *,
         fix_pose: bool = False,
         prior_weight: float | None = None,
-        options: NelderMeadOptions | None = None,
+        solver: Solver | None = None,
+        steps: ParameterSteps | None = None,
         region_margin_px: float = 40.0,
         weighted: bool = False,
-        solver: str = "nelder_mead",
-        lm_options: LevenbergMarquardtOptions | None = None,
         pose_prior_weight: float = 0.0,
     ) -> None:
         self.model = model
         self.appearance = appearance
         self.fix_pose = fix_pose
-        self.options = options or NelderMeadOptions()
+        self.steps = steps or ParameterSteps()
         self.region_margin_px = region_margin_px
-        if solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {sorted(SOLVERS)}, got {solver!r}")
-        self.solver = solver
-        self.lm_options = lm_options or LevenbergMarquardtOptions()
-        self._solver: Solver = SOLVERS[solver](nelder_mead=self.options, levenberg_marquardt=self.lm_options)
+        if solver is not None and not callable(getattr(solver, "solve", None)):
+            raise TypeError(f"solver must be a solver object (encoder.tracking.solvers), got {solver!r}")
+        self.solver: Solver = solver or NelderMead()
         # The data term: one module per kind of appearance model (encoder/tracking/terms/).
         self.term = data_term_for(model, appearance, weighted=weighted, region_margin_px=region_margin_px)
         self._typical_cost = self.term.typical_cost
@@ -244,7 +244,7 @@ class Tracker:
             raise ValueError(f"image: expected shape {expected}, got {frame.shape}")
         objective = self._objective(frame, start)
         problem, unpack = self._problem(objective, start)
-        solution = self._solver.solve(problem)
+        solution = self.solver.solve(problem)
         alpha, t, r = unpack(solution.x)
         res = objective.residuals(alpha, t, r)
         data_cost = float(np.mean(res * res))
@@ -265,14 +265,14 @@ class Tracker:
         """The frame's :class:`Problem` over ``alpha`` (``fix_pose``) or ``[alpha, t, r]``, and
         the function splitting its ``x`` into ``(alpha, t, r)``."""
         k = self._k
-        opts = self.options
-        alpha_scale = np.asarray(self.prior.std) * opts.step_alpha_std
+        steps = self.steps
+        alpha_scale = np.asarray(self.prior.std) * steps.alpha_std
         t_fixed, r_fixed = np.asarray(start.translation), np.asarray(start.rotation)
         if self.fix_pose:
             x_start, scale = np.asarray(start.alpha, dtype=np.float64), alpha_scale
         else:
             x_start = np.concatenate([start.alpha, start.translation, start.rotation])
-            pose_steps = [np.full(3, opts.step_translation_cm), np.full(3, opts.step_rotation_rad)]
+            pose_steps = [np.full(3, steps.translation_cm), np.full(3, steps.rotation_rad)]
             scale = np.concatenate([alpha_scale, *pose_steps])
 
         def unpack(x: F64) -> tuple[F64, F64, F64]:
@@ -366,27 +366,15 @@ class CoarseToFineTracker:
 
     Parameters
     ----------
-    model
-        The speaker model.
-    appearances
-        Appearance models ordered coarse to fine (typically la_lin at decreasing ``sigma0``).
-    **options
-        Passed to every stage's :class:`Tracker` (``solver``, ``fix_pose``, ...).
+    stages
+        One :class:`Tracker` per scale, ordered coarse to fine (typically la_lin at decreasing
+        ``sigma0``, possibly ending with a texture model's).
     """
 
-    def __init__(self, model: SpeakerModel, appearances: list[Appearance], **options: object) -> None:
-        if not appearances:
-            raise ValueError("coarse-to-fine needs at least one appearance model")
-        self.stages = [Tracker(model, app, **options) for app in appearances]  # type: ignore[arg-type]
-
-    @classmethod
-    def from_stages(cls, stages: list[Tracker]) -> CoarseToFineTracker:
-        """Chain ready-made trackers (e.g. la_lin coarse to fine, then a texture model's)."""
+    def __init__(self, stages: Sequence[Tracker]) -> None:
         if not stages:
             raise ValueError("coarse-to-fine needs at least one stage")
-        chained = cls.__new__(cls)
-        chained.stages = list(stages)
-        return chained
+        self.stages = list(stages)
 
     def track(self, image: ArrayLike, *, start: FaceParameters) -> TrackResult:
         """One frame, coarse to fine; see :meth:`Tracker.track`."""

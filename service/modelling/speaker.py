@@ -41,8 +41,8 @@ from encoder.appearance.training import (
 )
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import oracle_floor, parameters_error, rms_3d_error
-from encoder.tracking.sequence import coarse_to_fine_slots, product_tracker_options
-from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
+from encoder.tracking.product import TrackerSettings, coarse_to_fine_tracker, frame_tracker
+from encoder.tracking.tracker import FaceParameters
 from proto.artifact import SpeakerModel
 from service.modelling.build import build_geometric_model
 from service.modelling.corpus_checks import CorpusChecks, check_corpus
@@ -394,7 +394,7 @@ def choose_tracking_settings(
             for fold in range(folds):
                 train = fold_of != fold
                 appearance = trained(settings, train)
-                tracker = Tracker(model, appearance, solver="lm", **product_tracker_options(appearance))
+                tracker = frame_tracker(model, appearance, TrackerSettings.for_appearance(appearance))
                 for i in np.flatnonzero(~train):
                     start = FaceParameters.from_pose(alpha[i], all_poses[i])
                     p = tracker.track(images[int(i)], start=start).parameters
@@ -530,12 +530,7 @@ def build_speaker_model(
     assert model.contract is not None
     neutral_alpha = np.array(model.contract.neutral_alpha)
     # From the neutral posture, as the product starts a stream or re-initialises: coarse to fine.
-    tracker = CoarseToFineTracker(
-        model,
-        [ladder[slot] for slot in coarse_to_fine_slots()],
-        solver="lm",
-        **product_tracker_options(ladder["la_lin"]),
-    )
+    tracker = coarse_to_fine_tracker(model, ladder, TrackerSettings.for_appearance(ladder["la_lin"]))
     fit: list[float] = []
     for i in range(0, len(v.labels), 5):
         start = FaceParameters.from_pose(neutral_alpha, v.poses[i])

@@ -166,12 +166,8 @@ def test_lm_on_the_normal_equations_finds_the_rosenbrock_minimum_within_its_budg
         return np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0]])
 
     problem = Problem(np.array([-1.2, 1.0]), np.ones(2), lambda x: 0.0, residuals, jacobian, 1.0)
-    solution = LevenbergMarquardt(levenberg_marquardt=LevenbergMarquardtOptions(max_evaluations=200)).solve(
-        problem
-    )
+    solution = LevenbergMarquardt(LevenbergMarquardtOptions(max_evaluations=200)).solve(problem)
     np.testing.assert_allclose(solution.x, [1.0, 1.0], atol=1e-4)
     assert solution.converged and solution.n_evaluations <= 200
-    tight = LevenbergMarquardt(levenberg_marquardt=LevenbergMarquardtOptions(max_evaluations=5)).solve(
-        problem
-    )
+    tight = LevenbergMarquardt(LevenbergMarquardtOptions(max_evaluations=5)).solve(problem)
     assert tight.n_evaluations <= 5 and not tight.converged

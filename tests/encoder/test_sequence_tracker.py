@@ -5,7 +5,9 @@ from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
 from encoder.corpus import load_image
 from encoder.metrics import tracking_error
-from encoder.tracking.sequence import RECOVERY_LM_OPTIONS, SequenceTracker, stream_tracker
+from encoder.tracking.product import RECOVERY_LM_OPTIONS, product_tracker
+from encoder.tracking.sequence import SequenceTracker
+from encoder.tracking.solvers import LevenbergMarquardt
 from encoder.tracking.tracker import FaceParameters, Tracker
 from service.modelling.build import build_geometric_model
 
@@ -47,7 +49,7 @@ def test_ladder_shares_one_point_selection_across_scales(product):
 def test_stream_flags_black_frames_lost_and_recovers_within_three_frames(product):
     corpus, model, ladder, neutral = product
     seq = corpus.sequence("headmotion")
-    tracker = stream_tracker(model, ladder, neutral=neutral)
+    tracker = product_tracker(model, ladder=ladder, neutral=neutral)
     black = {4, 5}
     frames = []
     for f, path in enumerate(seq.frame_paths):
@@ -77,7 +79,7 @@ def test_stream_flags_black_frames_lost_and_recovers_within_three_frames(product
 def test_unspread_recovery_tries_every_start_in_the_failing_frame(product):
     corpus, model, ladder, neutral = product
     seq = corpus.sequence("headmotion")
-    spread = stream_tracker(model, ladder, neutral=neutral)
+    spread = product_tracker(model, ladder=ladder, neutral=neutral)
     tracker = SequenceTracker(
         spread.tracker, neutral=neutral, recovery=spread.recovery, recovery_starts_per_frame=None
     )
@@ -99,9 +101,9 @@ def test_reinitialisation_recovers_a_frame_that_starts_far_away(product):
         rotation=np.asarray(neutral.rotation) + np.radians([4.0, -3.0, 0.0]),
     )
     image = load_image(seq.frame_paths[3])
-    plain = Tracker(model, ladder["la_lin"], solver="lm").track(image, start=far)
+    plain = Tracker(model, ladder["la_lin"], solver=LevenbergMarquardt()).track(image, start=far)
     assert plain.confidence < 0.3  # the fine scale alone does not get there from this start
-    tracker = stream_tracker(model, ladder, neutral=far)
+    tracker = product_tracker(model, ladder=ladder, neutral=far)
     first = tracker.track(image)
     assert first.lost and not first.reinitialised  # held; the search starts with the next frame
     result = tracker.track(image)
@@ -109,12 +111,16 @@ def test_reinitialisation_recovers_a_frame_that_starts_far_away(product):
     assert error_of(model, seq, 3, result.parameters) < 0.3
 
 
-def test_stream_tracker_needs_every_ladder_slot_and_a_sane_threshold(product):
+def test_the_product_tracker_needs_every_ladder_slot_and_a_sane_threshold(product):
     _, model, ladder, neutral = product
     with pytest.raises(ValueError, match="la_lin_sigma12"):
-        stream_tracker(model, {k: v for k, v in ladder.items() if k != "la_lin_sigma12"}, neutral=neutral)
+        product_tracker(
+            model, ladder={k: v for k, v in ladder.items() if k != "la_lin_sigma12"}, neutral=neutral
+        )
     with pytest.raises(ValueError, match="min_confidence"):
-        SequenceTracker(Tracker(model, ladder["la_lin"], solver="lm"), neutral=neutral, min_confidence=0.0)
+        SequenceTracker(
+            Tracker(model, ladder["la_lin"], solver=LevenbergMarquardt()), neutral=neutral, min_confidence=0.0
+        )
 
 
 @pytest.fixture(scope="module")

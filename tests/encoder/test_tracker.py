@@ -6,6 +6,7 @@ from encoder.appearance.local import sample_descriptors
 from encoder.appearance.training import APPEARANCE_KINDS, known_parameters, train_appearance, train_on_visemes
 from encoder.corpus import load_image
 from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
+from encoder.tracking.solvers import SOLVERS, LevenbergMarquardt
 from encoder.tracking.tracker import ArticulatoryPrior, FaceParameters, Tracker
 from service.modelling.build import build_geometric_model
 
@@ -186,7 +187,7 @@ def test_local_appearance_jacobian_matches_finite_differences(setting, trained):
     corpus, model, images, alpha, _ = setting
     seq = corpus.sequence("headmotion")
     truth_alpha = known_parameters(model, seq.points)
-    tracker = Tracker(model, trained["la_lin"], solver="lm")
+    tracker = Tracker(model, trained["la_lin"], solver=LevenbergMarquardt())
     image = load_image(seq.frame_paths[6])
     objective = tracker._objective(image, FaceParameters.from_pose(truth_alpha[6], seq.poses[6]))
     x = np.concatenate([truth_alpha[6] + 0.05, seq.poses[6] + [0.02, -0.02, 0.03, 0.004, -0.003, 0.002]])
@@ -208,7 +209,7 @@ def test_local_appearance_jacobian_matches_finite_differences(setting, trained):
 
 def test_prior_residuals_and_their_jacobian(setting, trained):
     _, model, _, alpha, _ = setting
-    tracker = Tracker(model, trained["la_lin"], solver="lm")
+    tracker = Tracker(model, trained["la_lin"], solver=LevenbergMarquardt())
     a = alpha[3] * 2.5
     rho, d_rho = tracker.prior_residuals(a, n_data=504)
     assert (rho**2).sum() == pytest.approx(504 * tracker.prior.cost(a))
@@ -227,7 +228,7 @@ def test_levenberg_marquardt_matches_nelder_mead_with_far_fewer_evaluations(sett
     chosen = np.random.default_rng(1).choice(len(v.labels), 4, replace=False)
     results = {}
     for solver in ("nelder_mead", "lm"):
-        tracker = Tracker(model, trained["la_lin"], fix_pose=True, solver=solver)
+        tracker = Tracker(model, trained["la_lin"], fix_pose=True, solver=SOLVERS[solver]())
         rng = np.random.default_rng(2)
         errors, evals = [], []
         for i in chosen:
@@ -247,7 +248,7 @@ def test_levenberg_marquardt_matches_nelder_mead_with_far_fewer_evaluations(sett
 def test_confidence_is_high_on_a_tracked_frame_and_low_on_a_black_one(setting, trained):
     corpus, model, images, alpha, _ = setting
     v = corpus.visemes
-    tracker = Tracker(model, trained["la_lin"], solver="lm")
+    tracker = Tracker(model, trained["la_lin"], solver=LevenbergMarquardt())
     good = tracker.track(images[7], start=FaceParameters.from_pose(alpha[7], v.poses[7]))
     lost = tracker.track(np.zeros_like(images[7]), start=FaceParameters.from_pose(alpha[7], v.poses[7]))
     assert good.confidence == pytest.approx(1.0)
@@ -286,8 +287,10 @@ def test_coarse_to_fine_converges_from_far_starts_where_one_scale_does_not(setti
         )
         for s in (12.0, 6.0, 3.0)
     }
-    single = Tracker(model, apps[3.0], solver="lm")
-    c2f = CoarseToFineTracker(model, [apps[12.0], apps[6.0], apps[3.0]], solver="lm")
+    single = Tracker(model, apps[3.0], solver=LevenbergMarquardt())
+    c2f = CoarseToFineTracker(
+        [Tracker(model, apps[s], solver=LevenbergMarquardt()) for s in (12.0, 6.0, 3.0)]
+    )
     seq = corpus.sequence("headmotion")
     truth_alpha = known_parameters(model, seq.points)
     std = np.asarray(model.alpha_training).std(axis=0)
@@ -345,7 +348,9 @@ def test_a_new_appearance_model_is_one_registered_data_term():
     image = np.zeros((model.intrinsics.height, model.intrinsics.width, 3), np.uint8)
     start = FaceParameters(alpha=np.zeros(6), translation=np.array([0.5, 0.0, 29.0]), rotation=np.zeros(3))
     for solver in ("lm", "nelder_mead"):
-        result = Tracker(model, ToyAppearance(), solver=solver, prior_weight=0.0).track(image, start=start)
+        result = Tracker(model, ToyAppearance(), solver=SOLVERS[solver](), prior_weight=0.0).track(
+            image, start=start
+        )
         np.testing.assert_allclose(result.parameters.alpha, target, atol=2e-3)
         np.testing.assert_allclose(result.parameters.translation, [0.0, 0.0, 30.0], atol=2e-3)
 

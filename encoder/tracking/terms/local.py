@@ -4,7 +4,7 @@ appearance model's ``d0 + M_D alpha``, with the analytic Jacobian (method notes 
 
 With ``weighted`` the residuals are divided by their training standard deviation per point and
 component (Gaussian maximum likelihood; method notes section 3); the product's trackers use it
-(:data:`encoder.tracking.sequence.PRODUCT_TRACKER_OPTIONS`).
+(:class:`encoder.tracking.product.TrackerSettings`).
 
 The frame is filtered with the descriptor filter the model was trained with
 (``appearance.descriptor``): the paper's ``"gaussian"`` stack, sampled with numpy below, or the
