@@ -105,8 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     # One OpenCV thread: the tracker filters a small face region, where OpenCV's thread pool
-    # costs more than it gives and competes with the other processes (issue 13, glass to glass
-    # with the decoder on the same 2 cores: tracking p99 9.2 -> 7.2 ms, total p99 18.2 -> 15.9).
+    # costs more than it gives and competes with the other processes (measured glass to glass
+    # with the decoder on the same 2 cores: docs/meeting.md).
     cv2.setNumThreads(1)
 
     def say(message: str) -> None:

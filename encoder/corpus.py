@@ -51,7 +51,7 @@ MIN_VISEMES = 12
 MAX_POINTS = 10_000
 MAX_FRAMES = 100_000
 MAX_ARRAY_BYTES = 1 << 30
-# Ranges of the corpus values that size a build's allocations (issue 16): checked when the corpus
+# Ranges of the corpus values that size a build's allocations: checked when the corpus
 # is read, every refusal names the field and the accepted range. Outside them a build tried to
 # allocate 12.9 GB (fx = 12000) or 96 GiB (a pose with tz = 0).
 MIN_POINTS = 4

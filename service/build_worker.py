@@ -1,7 +1,7 @@
 """One model build in a process of its own: ``python -m service.build_worker``.
 
-:class:`service.jobs.BuildRunner` starts one per job (issue 16: a build of a hostile corpus must
-not take the service's memory, and cancelling must stop it at once). The worker limits its own
+:class:`service.jobs.BuildRunner` starts one per job (a build of a hostile corpus must not
+take the service's memory, and cancelling must stop it at once). The worker limits its own
 memory (``RLIMIT_DATA``, the heap and anonymous mappings) before it reads anything, reads the
 corpus the request validated, decodes its images, builds the model and writes into ``--out``:
 
@@ -129,7 +129,7 @@ IMAGE_COPIES = 1.2
 
 def predicted_peak_mb(*, n_images: int, width: int, height: int) -> float:
     """The build's peak memory predicted before it starts (MB): the baseline plus the viseme
-    images decoded (issue 16: a build whose prediction exceeds its limit is refused at once)."""
+    images decoded (a build whose prediction exceeds its limit is refused at once)."""
     return BASELINE_MB + IMAGE_COPIES * n_images * width * height * 3 / 2**20
 
 

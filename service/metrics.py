@@ -1,4 +1,4 @@
-"""The service's metrics, through the Prometheus client library (issue 16, item 5).
+"""The service's metrics, through the Prometheus client library.
 
 One :class:`prometheus_client.CollectorRegistry` per app (no process-global state, so tests and
 several apps in one process do not share counters). Every label value is from a bounded set: the

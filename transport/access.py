@@ -1,4 +1,4 @@
-"""Access control at the zenoh router (issue 15, item 1): who may do what on which keys.
+"""Access control at the zenoh router: who may do what on which keys.
 
 :func:`access_control` builds the ``access_control`` block of a router's config for a list of
 tenants, secure by default (``default_permission: "deny"``). The router enforces it on every

@@ -6,7 +6,7 @@ routes between them and adds timestamps; it loads no plugins. To use the Rust ``
 ``zenohd --no-multicast-scouting -l tcp/127.0.0.1:7447``: the clients do not change. SIGINT or
 SIGTERM closes it (exit 0).
 
-Secured (issue 15): ``--users FILE`` (``user:password`` lines) makes every client authenticate,
+Secured: ``--users FILE`` (``user:password`` lines) makes every client authenticate,
 and ``--tenant T`` (repeatable) loads the access control of :mod:`transport.access` for those
 tenants (deny by default; the admin space closed). ``-c FILE`` takes a zenoh JSON5 config, the
 same file ``zenohd -c FILE`` takes (``deploy/zenoh/``); ``--listen``/``--connect`` override its

@@ -8,7 +8,7 @@ trained with, and the tracker samples with the same one):
     The paper's: exact Gaussian derivatives G0, G1x, G1y of Y, Cb, Cr at scale ``sigma`` on the
     full-resolution image (nine separable filters, :class:`GaussianDerivativeFilter`).
 ``"pyramid"``
-    The product's (issue 13): the region is halved ``L`` times by 2x2 averaging (until the scale
+    The product's: the region is halved ``L`` times by 2x2 averaging (until the scale
     left is about 1.5 px of the reduced image), converted to Y Cb Cr and smoothed once with the
     Gaussian that brings the total blur to ``sigma`` full-resolution pixels; first derivatives
     are central differences of the smoothed planes one reduced pixel apart

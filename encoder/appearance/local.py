@@ -89,7 +89,7 @@ class LocalAppearance:
         the enrolment chose another for this speaker).
     weighted
         Whether to track with residuals divided by ``residual_std`` (the enrolment's choice for
-        this speaker); ``None`` when not recorded (models before issue 22, the paper's models):
+        this speaker); ``None`` when not recorded (older models, the paper's models):
         the caller decides.
     """
 

@@ -148,7 +148,7 @@ def predicted_texture_samples(
     density_px: float = 4.0,
 ) -> int:
     """How many samples :func:`texture_layout` would make, without making them (the texture
-    stage's allocations scale with it; issue 16: bounded before the stage starts)."""
+    stage's allocations scale with it, so a build bounds them before the stage starts)."""
     levels, _ = _subdivision_levels(
         neutral_shape=neutral_shape,
         triangles=np.asarray(triangles, dtype=np.int32),

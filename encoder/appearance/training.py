@@ -44,26 +44,19 @@ APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
 DEFAULT_SIGMA0_PX = 3.0
 DEFAULT_TEXTURE_DENSITY_PX = 4.0
 # The default la_lin point count of train_tracking_ladder (the enrolment build chooses its own,
-# service.modelling.speaker.choose_tracking_settings). More points than the paper's N = 63.
-# On the beaded demo speaker (bench-tracker, headmotion): 63 points 0.15 cm with recovery, 150
-# points 0.065 cm. On the bead-free development speakers of the family (4 speakers, 120 frames,
-# weighted residuals):
-# 150 points 0.068 cm mean, 250 points 0.059, all 314 0.058 for +15 % time; the filtering of the
-# face region dominates the time either way.
+# service.modelling.speaker.choose_tracking_settings): more points than the paper's N = 63,
+# which leave a bead-free face too little data (docs/evaluation.md).
 PRODUCT_LA_POINTS = 320
-# How the product's la_lin points are chosen: "spread+lips" (issue 22: up to LIP_POINTS points of
-# the lips added to the spread ones, see tracking_points), before it "spread" (farthest-point
+# How the product's la_lin points are chosen: "spread+lips" (up to LIP_POINTS points of the lips
+# added to points spread over the face, see tracking_points); "spread" alone (farthest-point
 # sampling over the face, encoder.appearance.local.spread_points); "signal" is the paper's
-# selection by descriptor change. Measured on development speakers, mean RMS / oracle floor
-# (250-frame sequence): outside-106 2.58 (signal, 250) -> 1.23 (spread, 300), outside-107 3.20
-# -> 1.37, outside-108 1.27, outside-109 1.75, outside-110 1.48 (spread, 320; all 844 points
-# 1.30, 1.74, 1.58 at twice the time per frame); family dev-1001 1.71 -> 1.68 (all 321 points),
-# dev-1002 1.80 both; time per frame as before (2.5-2.8 ms).
+# selection by descriptor change, which on another mesh picks mostly lip points that the linear
+# model fits badly (docs/evaluation.md).
 PRODUCT_SELECTION = "spread+lips"
 # Slot name -> filter scale (px) of the la_lin models the stream tracker uses, fine first; the
 # coarser ones serve coarse-to-fine re-initialisation (method notes 4).
 TRACKING_LADDER = {"la_lin": 3.0, "la_lin_sigma6": 6.0, "la_lin_sigma12": 12.0}
-# The descriptor filter of the tracking ladder (issue 13): the "pyramid" filter
+# The descriptor filter of the tracking ladder: the "pyramid" filter
 # (encoder/appearance/image_ops.py), one filter on a 4x-64x smaller plane instead of nine on the
 # full-resolution region. Models enrolled before it carry "gaussian" and still track (slower).
 PRODUCT_DESCRIPTOR = "pyramid"

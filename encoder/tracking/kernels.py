@@ -1,11 +1,11 @@
-"""Compiled kernels of the tracker's inner loop (issue 13): the local-appearance residuals and
+"""Compiled kernels of the tracker's inner loop: the local-appearance residuals and
 their analytic Jacobian for the ``"pyramid"`` descriptor filter, in one pass over the points.
 
 The mathematics is that of :mod:`encoder.tracking.terms.local` (method notes section 4) and of
 :func:`encoder.appearance.image_ops.pyramid_descriptors`; tests hold the kernel to both (residuals
 against the numpy reference, the Jacobian against finite differences).
 
-Why numba: before issue 13 the residual and Jacobian code took about a third of the tracker's
+Why numba: in numpy the residual and Jacobian code took about a third of the tracker's
 19.1 ms a frame (cProfile on dev-1001: einsums 2.1 ms, bilinear samples 1.7, the rest of the
 numpy code and MINPACK about 2.5), spent in numpy's per-call overhead on arrays of a few hundred
 points (``make bench-tracker`` publishes today's profile). A compiled loop over the points removes it. Numba

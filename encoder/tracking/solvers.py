@@ -10,7 +10,7 @@ solver object (:data:`SOLVERS` names them for command lines).
 - ``lm``: Levenberg-Marquardt on the stacked residuals. With the data term's analytic Jacobian
   it solves the damped normal equations ``(J^T J + lambda diag(J^T J)) dx = -J^T r`` itself (12
   unknowns: a 12x12 system per step, where MINPACK's QR of the full Jacobian and its copies cost
-  about 1 ms a frame, a quarter of the product tracker's time, issue 13); without one (texture)
+  about 1 ms a frame, a quarter of the product tracker's time); without one (texture)
   it is MINPACK's ``lmdif`` with finite differences (``scipy.optimize.least_squares``).
 """
 

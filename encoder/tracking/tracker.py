@@ -109,7 +109,7 @@ class PosePrior:
     Gaussian prior on the head pose relative to the camera. Not in the paper. Why: a head-mounted
     camera moves with the head, so the pose stays near the enrolment poses (the family's within
     4 degrees and 0.5 cm); with the paper's unweighted objective LM on a bead-free face slides in
-    depth (``t_z`` 1-8 cm towards the camera on enrolment images, issue 12). Measured: it helps the
+    depth (``t_z`` 1-8 cm towards the camera on enrolment images). Measured: it helps the
     unweighted objective (dev speakers 0.172 -> 0.150 cm) but not the product's weighted one
     (test speakers 0.062 against 0.055 cm without it), so the product leaves it off.
 
