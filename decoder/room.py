@@ -11,9 +11,10 @@ import json
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any, Protocol, TextIO
 
 import cv2
 import numpy as np
@@ -28,7 +29,7 @@ from transport.models import ModelCache
 from transport.room_keys import RoomKeyClient, RoomKeysUnavailableError, RoomKeyWatcher
 from transport.session import Session
 
-__all__ = ["RoomOptions", "SpeakerOutput", "run_room"]
+__all__ = ["LayoutOutput", "RoomLoop", "RoomOptions", "SpeakerOutput", "run_room"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -124,6 +125,477 @@ class SpeakerOutput:
             self.log.close()
 
 
+class LayoutOutput(Protocol):
+    """Where the composed meeting layout goes (a video, snapshots, the live view)."""
+
+    def offer(
+        self,
+        composite: NDArray[np.uint8],
+        *,
+        now: float,
+        fresh: bool,
+        speakers: Callable[[], list[dict[str, Any]]],
+    ) -> None:
+        """The layout at monotonic time ``now`` (``fresh``: composed anew since the last offer;
+        ``speakers``: the speaker list the live view shows)."""
+        ...
+
+    def close(self) -> None: ...
+
+
+class MeetingVideo:
+    """The layout as a video at ``fps`` (the last composed layout at every period)."""
+
+    def __init__(self, path: Path, *, fps: float) -> None:
+        self._video = VideoFile(path, fps=fps)
+        self._period = 1.0 / fps
+        self._next = time.monotonic()
+
+    def offer(
+        self,
+        composite: NDArray[np.uint8],
+        *,
+        now: float,
+        fresh: bool,
+        speakers: Callable[[], list[dict[str, Any]]],
+    ) -> None:
+        if now >= self._next:
+            self._video.write(composite)
+            self._next = max(self._next + self._period, now - self._period)
+
+    def close(self) -> None:
+        self._video.close()
+
+
+class Snapshots:
+    """A PNG of the layout every ``every`` seconds, named by the seconds since ``started``."""
+
+    def __init__(self, folder: Path, *, every: float, started: float) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        self._folder, self._every, self._started = folder, every, started
+        self._next = time.monotonic()
+
+    def offer(
+        self,
+        composite: NDArray[np.uint8],
+        *,
+        now: float,
+        fresh: bool,
+        speakers: Callable[[], list[dict[str, Any]]],
+    ) -> None:
+        if now >= self._next:
+            cv2.imwrite(
+                str(self._folder / f"meeting-{int(now - self._started):05d}.png"),
+                cv2.cvtColor(composite, cv2.COLOR_RGB2BGR),
+            )
+            self._next = now + self._every
+
+    def close(self) -> None:
+        pass
+
+
+class LiveViewOutput:
+    """The live view (``decoder.liveview``): every freshly composed layout and the speakers."""
+
+    def __init__(self, *, port: int, room: str) -> None:
+        from decoder.liveview import LiveView
+
+        self.view = LiveView(port=port, room=room)
+
+    def offer(
+        self,
+        composite: NDArray[np.uint8],
+        *,
+        now: float,
+        fresh: bool,
+        speakers: Callable[[], list[dict[str, Any]]],
+    ) -> None:
+        if fresh:
+            self.view.update(composite, speakers())
+
+    def close(self) -> None:
+        self.view.close()
+
+
+@dataclass(slots=True)
+class LoopTimes:
+    """The room loop's timing figures (monotonic seconds and milliseconds)."""
+
+    started: float
+    rendered_total: int = 0
+    loop_ms_max: float = 0.0
+    loop_ms_last_s: float = 0.0
+    #: Loop iterations (the time between two waits for frames) longer than STALL_MS: (end, ms).
+    stalls: list[tuple[int, float]] = field(default_factory=list)
+    render_ms: list[float] = field(default_factory=list)
+    latency_ms: list[float] = field(default_factory=list)  # every rendered frame of every speaker
+
+
+class RoomLoop:
+    """The decoder in a room, one iteration at a time.
+
+    Joins speakers (:class:`decoder.meeting.Meeting`), decodes and renders their delegates,
+    composes the layout and hands it to the outputs ``args`` asks for, records per speaker.
+    :meth:`step` runs one iteration (a test steps it frame by frame); :func:`run_room` steps it
+    until stopped. A context manager: leaving it closes everything and writes the summary.
+
+    Parameters
+    ----------
+    session
+        The transport (zenoh, or the in-memory bus in tests).
+    args
+        What to do besides rendering.
+    keys_client
+        With it, only frames sealed with the room's keys are shown.
+    """
+
+    def __init__(
+        self, session: Session, args: RoomOptions, *, keys_client: RoomKeyClient | None = None
+    ) -> None:
+        self.args = args
+        self.keys = RoomKeys(args.tenant, args.room)
+        keyring = self._first_keyring(keys_client)
+        self.record_dir: Path | None = args.record_dir
+        if self.record_dir is not None:
+            self.record_dir.mkdir(parents=True, exist_ok=True)
+        self.outputs: dict[str, SpeakerOutput] = {}
+        self.tiles: dict[str, NDArray[np.uint8]] = {}
+        self.held: set[str] = set()  # speakers whose newest frame is held (shown marked)
+        self.left: dict[str, dict[str, Any]] = {}
+        self.summary: dict[str, Any] | None = None
+        self._summary_speakers: dict[str, dict[str, Any]] = {}
+        self.builder = DelegateBuilder()
+        self.layout_outputs: list[LayoutOutput] = []
+        self.view: LiveViewOutput | None = None
+        if args.video:
+            self.layout_outputs.append(MeetingVideo(args.video, fps=args.fps))
+        if args.http_port is not None:
+            self.view = LiveViewOutput(port=args.http_port, room=args.room)
+            self.layout_outputs.insert(0, self.view)
+            self.say(f"live view on {self.view.view.url}")
+        self.times = LoopTimes(started=time.monotonic())
+        if args.snapshot_dir is not None:
+            self.layout_outputs.append(
+                Snapshots(args.snapshot_dir, every=args.snapshot_every, started=self.times.started)
+            )
+        self.meeting = Meeting(
+            session,
+            self.keys,
+            cache=ModelCache(args.cache_dir),
+            ring_size=args.ring,
+            on_join=self._on_join,
+            on_leave=self._on_leave,
+            keyring=keyring,
+        )
+        self.watcher: RoomKeyWatcher | None = None
+        if keys_client is not None:
+            self.watcher = RoomKeyWatcher(
+                keys_client, on_bundle=self.meeting.offer_keys, first=keyring.bundle if keyring else None
+            )
+            self.meeting.on_newer_epoch = self.watcher.refresh_now
+            self.watcher.start()
+            self.say(f"room keys: epoch {keyring.epoch if keyring else '?'}; only sealed frames are shown")
+        self.meeting.start()
+        # Long-lived objects (modules, session) out of the cyclic collector's full passes, which
+        # otherwise stall the render loop now and then; delegates made later are few.
+        gc.freeze()
+        self.say("joined; waiting for speakers")
+        self._period = 1.0 / args.fps
+        self._last_stats = time.monotonic()
+        self._layout_dirty = True
+        self._last_compose = 0.0
+        self.composite = compose({}, canvas=args.video_size)
+
+    # -- set-up and speakers --------------------------------------------------------------------
+    def say(self, message: str) -> None:
+        print(f"facecodec-decoder [{self.args.room}]: {message}", file=sys.stderr, flush=True)
+
+    def _first_keyring(self, keys_client: RoomKeyClient | None) -> RoomKeyring | None:
+        if keys_client is None:
+            return None
+        try:
+            return RoomKeyring(keys_client.join())
+        except RoomKeysUnavailableError as exc:
+            # Nothing is shown until the keys come (the watcher asks every 2 s): a decoder started
+            # while the service is away joins when it is back.
+            self.say(f"room keys: {exc}; trying again every 2 s")
+            return RoomKeyring()
+
+    def _downscale_for(self, model: Any, n: int) -> int:
+        # Per-speaker videos are checked against renders at the model's resolution.
+        if self.record_dir is not None and self.args.record_video:
+            return 1
+        size = (model.intrinsics.width, model.intrinsics.height)
+        return render_downscale(n, source=size, canvas=self.args.video_size)
+
+    def _on_join(self, spk: RemoteSpeaker) -> None:
+        self.say(f"{spk.name} joined (model {spk.model.version_id[:12]})")
+        downscale = self._downscale_for(spk.model, len(self.outputs) + 1)
+        self.outputs[spk.name] = SpeakerOutput(
+            spk,
+            self.record_dir,
+            self.args.fps,
+            builder=self.builder,
+            downscale=downscale,
+            record_video=self.args.record_video,
+        )
+
+    def _on_leave(self, spk: RemoteSpeaker) -> None:
+        self.say(f"{spk.name} left")
+        out = self.outputs.pop(spk.name, None)
+        self.tiles.pop(spk.name, None)
+        self.held.discard(spk.name)
+        if out is not None:
+            self.left[spk.name] = _speaker_summary(spk, out)
+            out.close()
+
+    # -- one iteration --------------------------------------------------------------------------
+    def expired(self, now: float | None = None) -> bool:
+        """``args.duration`` has passed."""
+        now = time.monotonic() if now is None else now
+        return self.args.duration is not None and now - self.times.started >= self.args.duration
+
+    def step(self, now: float | None = None) -> bool:
+        """One iteration at monotonic time ``now``: take the delegates built meanwhile, decode
+        what arrived, render, log, compose and hand the layout out, report once a second.
+        Returns whether any frame arrived (the caller waits for the next one otherwise)."""
+        iteration_started = time.monotonic() if now is None else now
+        for name, renderer in self.builder.ready():
+            if name in self.outputs:
+                self.outputs[name].take(renderer)
+            else:
+                renderer.close()  # left meanwhile
+        before = set(self.meeting.speakers)
+        updates = self.meeting.pump()
+        if set(self.meeting.speakers) != before:
+            self._layout_dirty = True
+            for out in self.outputs.values():  # tiles changed size: render at theirs
+                out.rescale(self._downscale_for(out.model, len(self.outputs)))
+        work = self._work(updates)
+        rendered_us = self._render(work)
+        self._mark_and_log(work, updates, rendered_us)
+        self._compose_and_offer()
+        now = time.monotonic()
+        if now - self._last_stats >= 1.0:
+            self._report()
+            self._last_stats, self.times.loop_ms_last_s = now, 0.0
+        busy_ms = 1000 * (time.monotonic() - iteration_started)
+        t = self.times
+        t.loop_ms_max = max(t.loop_ms_max, busy_ms)
+        t.loop_ms_last_s = max(t.loop_ms_last_s, busy_ms)
+        if busy_ms > STALL_MS and len(t.stalls) < 1000:
+            t.stalls.append((received_now_us(), round(busy_ms, 1)))
+        return any(updates.values())
+
+    def wait(self, timeout_s: float = 0.02) -> None:
+        """Until the next frame arrives (a timer added up to 2 ms) or ``timeout_s``."""
+        self.meeting.arrived.wait(timeout_s)
+
+    def _work(self, updates: dict[str, list[tuple[Any, int]]]) -> dict[str, list[tuple[Any, int]]]:
+        """Every frame is rendered while the decoder keeps up; a longer batch means it fell
+        behind, and only the newest is (the others are superseded)."""
+        work: dict[str, list[tuple[Any, int]]] = {}
+        for name, frames in updates.items():
+            if frames and name in self.outputs and self.outputs[name].renderer is None:
+                self.outputs[name].skipped += len(frames)  # its delegate is still being built
+            elif frames and name in self.outputs:
+                work[name] = frames if len(frames) <= MAX_BATCH_RENDERED else frames[-1:]
+                self.outputs[name].skipped += len(frames) - len(work[name])
+        return work
+
+    def _render(self, work: dict[str, list[tuple[Any, int]]]) -> dict[int, tuple[int, float]]:
+        """Render the frames of ``work``; when each was drawn and its latency, by frame id."""
+        rendered_us: dict[int, tuple[int, float]] = {}
+        for round_ in range(max((len(w) for w in work.values()), default=0)):
+            # Draw every speaker's frame of this round, then read them back: each renderer's
+            # commands are flushed when its context is left, so the rasteriser draws one
+            # delegate while the next is prepared.
+            batch = [(name, w[round_][0]) for name, w in work.items() if round_ < len(w)]
+            t0 = time.perf_counter()
+            for name, frame in batch:
+                drawing = self.outputs[name].renderer
+                assert drawing is not None  # work holds only speakers with a renderer
+                drawing.draw(frame.parameters)
+            for name, frame in batch:
+                out = self.outputs[name]
+                assert out.renderer is not None
+                image = out.renderer.read()
+                done = received_now_us()
+                latency = (done - frame.timestamp_us) / 1000
+                rendered_us[id(frame)] = (done, latency)
+                out.latency_ms.append(latency)
+                self.times.latency_ms.append(latency)
+                out.rendered += 1
+                out.first_us = out.first_us or done
+                self.times.rendered_total += 1
+                self.tiles[name] = image
+                if out.video is not None:
+                    out.video.write(image)
+            self.times.render_ms.append(1000 * (time.perf_counter() - t0) / len(batch))
+        return rendered_us
+
+    def _mark_and_log(
+        self,
+        work: dict[str, list[tuple[Any, int]]],
+        updates: dict[str, list[tuple[Any, int]]],
+        rendered_us: dict[int, tuple[int, float]],
+    ) -> None:
+        """Mark speakers whose newest frame is held; one JSON line per decoded frame."""
+        for name, drawn in work.items():
+            out = self.outputs[name]
+            frame = drawn[-1][0]
+            if frame.confidence == 0.0:  # held: the encoder lost the face
+                out.held += 1
+                self.held.add(name)
+            else:
+                self.held.discard(name)
+            self._layout_dirty = True
+            if out.log is not None:
+                for f, arrived in updates[name]:
+                    out.log.write(json.dumps(_frame_line(f, arrived, rendered_us.get(id(f)))) + "\n")
+
+    def _compose_and_offer(self) -> None:
+        """The layout is composed only for an output that shows it, at most at ``args.fps``."""
+        fresh = False
+        if (
+            self._layout_dirty
+            and self.layout_outputs
+            and time.monotonic() - self._last_compose >= self._period
+        ):
+            self.composite = compose(self.tiles, canvas=self.args.video_size, held=self.held)
+            self._layout_dirty = False
+            self._last_compose = time.monotonic()
+            fresh = True
+        now = time.monotonic()
+        for output in self.layout_outputs:
+            output.offer(self.composite, now=now, fresh=fresh, speakers=self._speaker_list)
+
+    def _speaker_list(self) -> list[dict[str, Any]]:
+        return [
+            {
+                "name": n,
+                "frames": self.outputs[n].rendered if n in self.outputs else 0,
+                "latency_ms": _percentile(self.outputs[n].latency_ms[-50:], 50)
+                if n in self.outputs
+                else None,
+            }
+            for n in sorted(self.meeting.speakers)
+        ]
+
+    def _report(self) -> None:
+        """Once a second: the statistics line (``args.stats_json``) and the log line."""
+        if self.args.stats_json:
+            print(json.dumps(self._stats_line()), flush=True)
+        parts = [
+            f"{n}: {o.rendered} frames, latency p50 {_percentile(o.latency_ms[-50:], 50)} ms"
+            for n, o in sorted(self.outputs.items())
+        ]
+        self.say(f"{len(self.outputs)} speakers; " + ("; ".join(parts) or "none"))
+
+    def _stats_line(self) -> dict[str, Any]:
+        return {
+            "t_us": received_now_us(),
+            "joins_refused": self.meeting.joins_refused,
+            "loop_ms_max": round(self.times.loop_ms_max, 1),
+            "loop_ms_max_last_s": round(self.times.loop_ms_last_s, 1),
+            "speakers": {
+                n: {
+                    "received": spk.received,
+                    "decoded": spk.frames_decoded,
+                    "rejected": spk.malformed + spk.unsealed + spk.wrong_model,
+                    "model_version": spk.model.version_id,
+                    "rendered": self.outputs[n].rendered if n in self.outputs else 0,
+                }
+                for n, spk in sorted(self.meeting.speakers.items())
+            },
+        }
+
+    # -- leaving --------------------------------------------------------------------------------
+    def close(self) -> dict[str, Any]:
+        """Leave the room: close everything, write the summary (``args.summary``), return it."""
+        if self.summary is not None:
+            return self.summary
+        try:
+            for name, spk in list(self.meeting.speakers.items()):
+                if name in self.outputs:
+                    self._summary_speakers[name] = _speaker_summary(spk, self.outputs[name])
+            self.meeting.close()
+            if self.watcher is not None:
+                self.watcher.close()
+            for out in self.outputs.values():
+                out.close()
+            self.outputs.clear()
+            self.builder.close()
+        finally:
+            for output in self.layout_outputs:
+                output.close()
+        self.summary = self._summary()
+        if self.args.summary is not None:
+            self.args.summary.parent.mkdir(parents=True, exist_ok=True)
+            self.args.summary.write_text(json.dumps(self.summary, indent=2) + "\n")
+        seconds, frames = self.summary["seconds"], self.times.rendered_total
+        self.say(f"left the room after {seconds:.1f} s, {frames} delegate frames")
+        return self.summary
+
+    def _summary(self) -> dict[str, Any]:
+        t = self.times
+        elapsed = time.monotonic() - t.started
+        return {
+            "room": self.args.room,
+            "seconds": round(elapsed, 2),
+            "decoder_fps": round(t.rendered_total / elapsed, 2) if elapsed > 0 else None,
+            "render_ms_p50": _percentile(t.render_ms, 50),
+            "latency_ms_p50": _percentile(t.latency_ms, 50),
+            "latency_ms_p99": _percentile(t.latency_ms, 99),
+            "joins_refused": self.meeting.joins_refused,
+            "loop_ms_max": round(t.loop_ms_max, 1),
+            "stalls": t.stalls,
+            "speakers": {**self.left, **self._summary_speakers},
+        }
+
+    def __enter__(self) -> RoomLoop:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _speaker_summary(spk: RemoteSpeaker, out: SpeakerOutput) -> dict[str, Any]:
+    seconds = max((received_now_us() - (out.first_us or received_now_us())) / 1e6, 1e-9)
+    first = None if spk.first_frame_us is None else round((spk.first_frame_us - spk.joined_us) / 1000, 1)
+    return {
+        "frames_rendered": out.rendered,
+        "frames_skipped": out.skipped,
+        "frames_held": out.held,
+        "latency_ms_p50": _percentile(out.latency_ms, 50),
+        "latency_ms_p99": _percentile(out.latency_ms, 99),
+        "frames_received": spk.received,
+        "frames_decoded": spk.frames_decoded,
+        "frames_lost": spk.decoder.frames_lost + spk.frames_dropped_by_ring,
+        "frames_rejected": spk.malformed + spk.unsealed + spk.wrong_model,
+        "kbit_per_s": round(8 * spk.bytes_received / seconds / 1000, 3),
+        "first_frame_after_join_ms": first,
+    }
+
+
+def _frame_line(frame: Any, arrived_us: int, drawn: tuple[int, float] | None) -> dict[str, Any]:
+    """The per-speaker record's line of one decoded frame."""
+    return {
+        "sequence": frame.sequence,
+        "timestamp_us": frame.timestamp_us,
+        "arrived_us": arrived_us,
+        "rendered": drawn is not None,
+        "rendered_us": None if drawn is None else drawn[0],
+        "latency_ms": None if drawn is None else round(drawn[1], 3),
+        "key": frame.key,
+        "confidence": round(frame.confidence, 4),
+        "held": frame.confidence == 0.0,
+        "alpha": [round(float(x), 6) for x in frame.parameters.alpha],
+        "translation": [round(float(x), 6) for x in frame.parameters.translation],
+        "rotation": [round(float(x), 6) for x in frame.parameters.rotation],
+    }
+
+
 def run_room(
     session: Session,
     args: RoomOptions,
@@ -131,299 +603,11 @@ def run_room(
     stop: threading.Event,
     keys_client: RoomKeyClient | None = None,
 ) -> dict[str, Any]:
-    """Be in the room until ``stop`` is set or ``args.duration`` has passed: join speakers,
-    decode and render their frames, write what ``args`` asks for; the summary (also written to
-    ``args.summary``). With ``keys_client``, only frames sealed with the room's keys are shown."""
-    keys = RoomKeys(args.tenant, args.room)
-    keyring: RoomKeyring | None = None
-    if keys_client is not None:
-        try:
-            keyring = RoomKeyring(keys_client.join())
-        except RoomKeysUnavailableError as exc:
-            # Nothing is shown until the keys come (the watcher asks every 2 s): a decoder started
-            # while the service is away joins when it is back.
-            print(
-                f"facecodec-decoder [{args.room}]: room keys: {exc}; trying again every 2 s", file=sys.stderr
-            )
-            keyring = RoomKeyring()
-    watcher: RoomKeyWatcher | None = None
-    record_dir: Path | None = args.record_dir
-    if record_dir is not None:
-        record_dir.mkdir(parents=True, exist_ok=True)
-    outputs: dict[str, SpeakerOutput] = {}
-    tiles: dict[str, NDArray[np.uint8]] = {}
-    held: set[str] = set()  # speakers whose newest frame is held (shown marked)
-    left: dict[str, dict[str, Any]] = {}
-    summary_speakers: dict[str, dict[str, Any]] = {}
-
-    def say(message: str) -> None:
-        print(f"facecodec-decoder [{args.room}]: {message}", file=sys.stderr, flush=True)
-
-    def speaker_summary(spk: RemoteSpeaker, out: SpeakerOutput) -> dict[str, Any]:
-        seconds = max((received_now_us() - (out.first_us or received_now_us())) / 1e6, 1e-9)
-        first = None if spk.first_frame_us is None else round((spk.first_frame_us - spk.joined_us) / 1000, 1)
-        return {
-            "frames_rendered": out.rendered,
-            "frames_skipped": out.skipped,
-            "frames_held": out.held,
-            "latency_ms_p50": _percentile(out.latency_ms, 50),
-            "latency_ms_p99": _percentile(out.latency_ms, 99),
-            "frames_received": spk.received,
-            "frames_decoded": spk.frames_decoded,
-            "frames_lost": spk.decoder.frames_lost + spk.frames_dropped_by_ring,
-            "frames_rejected": spk.malformed + spk.unsealed + spk.wrong_model,
-            "kbit_per_s": round(8 * spk.bytes_received / seconds / 1000, 3),
-            "first_frame_after_join_ms": first,
-        }
-
-    def downscale_for(model: Any, n: int) -> int:
-        # Per-speaker videos are checked against renders at the model's resolution.
-        if record_dir is not None and args.record_video:
-            return 1
-        size = (model.intrinsics.width, model.intrinsics.height)
-        return render_downscale(n, source=size, canvas=args.video_size)
-
-    def on_join(spk: RemoteSpeaker) -> None:
-        say(f"{spk.name} joined (model {spk.model.version_id[:12]})")
-        downscale = downscale_for(spk.model, len(outputs) + 1)
-        outputs[spk.name] = SpeakerOutput(
-            spk, record_dir, args.fps, builder=builder, downscale=downscale, record_video=args.record_video
-        )
-
-    def on_leave(spk: RemoteSpeaker) -> None:
-        say(f"{spk.name} left")
-        out = outputs.pop(spk.name, None)
-        tiles.pop(spk.name, None)
-        held.discard(spk.name)
-        if out is not None:
-            left[spk.name] = speaker_summary(spk, out)
-            out.close()
-
-    cache = ModelCache(args.cache_dir)
-    builder = DelegateBuilder()
-    meeting_video = VideoFile(args.video, fps=args.fps) if args.video else None
-    view = None
-    if args.http_port is not None:
-        from decoder.liveview import LiveView
-
-        view = LiveView(port=args.http_port, room=args.room)
-        say(f"live view on {view.url}")
-    if args.snapshot_dir is not None:
-        args.snapshot_dir.mkdir(parents=True, exist_ok=True)
-    started = time.monotonic()
-    rendered_total = 0
-    loop_ms_max = loop_ms_last_s = 0.0
-    #: Loop iterations (the time between two waits for frames) longer than STALL_MS: (end, ms).
-    stalls: list[tuple[int, float]] = []
-    render_ms: list[float] = []
-    latency_ms: list[float] = []  # every rendered frame of every speaker
-    meeting = Meeting(
-        session,
-        keys,
-        cache=cache,
-        ring_size=args.ring,
-        on_join=on_join,
-        on_leave=on_leave,
-        keyring=keyring,
-    )
-    if keys_client is not None:
-        watcher = RoomKeyWatcher(
-            keys_client, on_bundle=meeting.offer_keys, first=keyring.bundle if keyring else None
-        )
-        meeting.on_newer_epoch = watcher.refresh_now
-        watcher.start()
-        say(f"room keys: epoch {keyring.epoch if keyring else '?'}; only sealed frames are shown")
-    meeting.start()
-    # Long-lived objects (modules, session) out of the cyclic collector's full passes, which
-    # otherwise stall the render loop now and then; delegates made later are few.
-    gc.freeze()
-    say("joined; waiting for speakers")
-    period = 1.0 / args.fps
-    next_video = time.monotonic()
-    next_snapshot = time.monotonic()
-    last_stats = time.monotonic()
-    layout_dirty = True
-    last_compose = 0.0
-    composite = compose({}, canvas=args.video_size)
-    try:
-        while not stop.is_set():
-            now = iteration_started = time.monotonic()
-            if args.duration is not None and now - started >= args.duration:
-                break
-            for name, renderer in builder.ready():
-                if name in outputs:
-                    outputs[name].take(renderer)
-                else:
-                    renderer.close()  # left meanwhile
-            before = set(meeting.speakers)
-            updates = meeting.pump()
-            if set(meeting.speakers) != before:
-                layout_dirty = True
-                for out in outputs.values():  # tiles changed size: render at theirs
-                    out.rescale(downscale_for(out.model, len(outputs)))
-            # Every frame is rendered while the decoder keeps up; a longer batch means it fell
-            # behind, and only the newest is (the others are superseded).
-            work: dict[str, list[tuple[Any, int]]] = {}
-            for name, frames in updates.items():
-                if frames and name in outputs and outputs[name].renderer is None:
-                    outputs[name].skipped += len(frames)  # its delegate is still being built
-                elif frames and name in outputs:
-                    work[name] = frames if len(frames) <= MAX_BATCH_RENDERED else frames[-1:]
-                    outputs[name].skipped += len(frames) - len(work[name])
-            rendered_us: dict[int, tuple[int, float]] = {}
-            for round_ in range(max((len(w) for w in work.values()), default=0)):
-                # Draw every speaker's frame of this round, then read them back: each
-                # renderer's commands are flushed when its context is left, so the
-                # rasteriser draws one delegate while the next is prepared.
-                batch = [(name, w[round_][0]) for name, w in work.items() if round_ < len(w)]
-                t0 = time.perf_counter()
-                for name, frame in batch:
-                    drawing = outputs[name].renderer
-                    assert drawing is not None  # work holds only speakers with a renderer
-                    drawing.draw(frame.parameters)
-                for name, frame in batch:
-                    out = outputs[name]
-                    assert out.renderer is not None
-                    image = out.renderer.read()
-                    done = received_now_us()
-                    latency = (done - frame.timestamp_us) / 1000
-                    rendered_us[id(frame)] = (done, latency)
-                    out.latency_ms.append(latency)
-                    latency_ms.append(latency)
-                    out.rendered += 1
-                    out.first_us = out.first_us or done
-                    rendered_total += 1
-                    tiles[name] = image
-                    if out.video is not None:
-                        out.video.write(image)
-                render_ms.append(1000 * (time.perf_counter() - t0) / len(batch))
-            for name, drawn in work.items():
-                out = outputs[name]
-                frame = drawn[-1][0]
-                if frame.confidence == 0.0:  # held: the encoder lost the face
-                    out.held += 1
-                    held.add(name)
-                else:
-                    held.discard(name)
-                layout_dirty = True
-                if out.log is not None:
-                    for f, arrived in updates[name]:
-                        drawn_at = rendered_us.get(id(f))
-                        out.log.write(
-                            json.dumps(
-                                {
-                                    "sequence": f.sequence,
-                                    "timestamp_us": f.timestamp_us,
-                                    "arrived_us": arrived,
-                                    "rendered": drawn_at is not None,
-                                    "rendered_us": None if drawn_at is None else drawn_at[0],
-                                    "latency_ms": None if drawn_at is None else round(drawn_at[1], 3),
-                                    "key": f.key,
-                                    "confidence": round(f.confidence, 4),
-                                    "held": f.confidence == 0.0,
-                                    "alpha": [round(float(x), 6) for x in f.parameters.alpha],
-                                    "translation": [round(float(x), 6) for x in f.parameters.translation],
-                                    "rotation": [round(float(x), 6) for x in f.parameters.rotation],
-                                }
-                            )
-                            + "\n"
-                        )
-            # The layout is composed only for an output that shows it, at most at --fps.
-            wants_layout = view is not None or meeting_video is not None or args.snapshot_dir is not None
-            if layout_dirty and wants_layout and time.monotonic() - last_compose >= period:
-                composite = compose(tiles, canvas=args.video_size, held=held)
-                layout_dirty = False
-                last_compose = time.monotonic()
-                if view is not None:
-                    view.update(
-                        composite,
-                        [
-                            {
-                                "name": n,
-                                "frames": outputs[n].rendered if n in outputs else 0,
-                                "latency_ms": _percentile(outputs[n].latency_ms[-50:], 50)
-                                if n in outputs
-                                else None,
-                            }
-                            for n in sorted(meeting.speakers)
-                        ],
-                    )
-            now = time.monotonic()
-            if meeting_video is not None and now >= next_video:
-                meeting_video.write(composite)
-                next_video = max(next_video + period, now - period)
-            if args.snapshot_dir is not None and now >= next_snapshot:
-                cv2.imwrite(
-                    str(args.snapshot_dir / f"meeting-{int(now - started):05d}.png"),
-                    cv2.cvtColor(composite, cv2.COLOR_RGB2BGR),
-                )
-                next_snapshot = now + args.snapshot_every
-            if now - last_stats >= 1.0 and args.stats_json:
-                print(
-                    json.dumps(
-                        {
-                            "t_us": received_now_us(),
-                            "joins_refused": meeting.joins_refused,
-                            "loop_ms_max": round(loop_ms_max, 1),
-                            "loop_ms_max_last_s": round(loop_ms_last_s, 1),
-                            "speakers": {
-                                n: {
-                                    "received": spk.received,
-                                    "decoded": spk.frames_decoded,
-                                    "rejected": spk.malformed + spk.unsealed + spk.wrong_model,
-                                    "model_version": spk.model.version_id,
-                                    "rendered": outputs[n].rendered if n in outputs else 0,
-                                }
-                                for n, spk in sorted(meeting.speakers.items())
-                            },
-                        }
-                    ),
-                    flush=True,
-                )
-            if now - last_stats >= 1.0:
-                parts = [
-                    f"{n}: {o.rendered} frames, latency p50 {_percentile(o.latency_ms[-50:], 50)} ms"
-                    for n, o in sorted(outputs.items())
-                ]
-                say(f"{len(outputs)} speakers; " + ("; ".join(parts) or "none"))
-                last_stats, loop_ms_last_s = now, 0.0
-            busy_ms = 1000 * (time.monotonic() - iteration_started)
-            loop_ms_max = max(loop_ms_max, busy_ms)
-            loop_ms_last_s = max(loop_ms_last_s, busy_ms)
-            if busy_ms > STALL_MS and len(stalls) < 1000:
-                stalls.append((received_now_us(), round(busy_ms, 1)))
-            if not any(updates.values()):
-                meeting.arrived.wait(0.02)  # woken by the next frame (a timer added up to 2 ms)
-    finally:
-        for name, spk in list(meeting.speakers.items()):
-            if name in outputs:
-                summary_speakers[name] = speaker_summary(spk, outputs[name])
-        meeting.close()
-        if watcher is not None:
-            watcher.close()
-        for out in outputs.values():
-            out.close()
-        outputs.clear()
-        builder.close()
-        if meeting_video is not None:
-            meeting_video.close()
-        if view is not None:
-            view.close()
-    elapsed = time.monotonic() - started
-    summary = {
-        "room": args.room,
-        "seconds": round(elapsed, 2),
-        "decoder_fps": round(rendered_total / elapsed, 2) if elapsed > 0 else None,
-        "render_ms_p50": _percentile(render_ms, 50),
-        "latency_ms_p50": _percentile(latency_ms, 50),
-        "latency_ms_p99": _percentile(latency_ms, 99),
-        "joins_refused": meeting.joins_refused,
-        "loop_ms_max": round(loop_ms_max, 1),
-        "stalls": stalls,
-        "speakers": {**left, **summary_speakers},
-    }
-    if args.summary is not None:
-        args.summary.parent.mkdir(parents=True, exist_ok=True)
-        args.summary.write_text(json.dumps(summary, indent=2) + "\n")
-    say(f"left the room after {elapsed:.1f} s, {rendered_total} delegate frames")
-    return summary
+    """Be in the room until ``stop`` is set or ``args.duration`` has passed (:class:`RoomLoop`
+    stepped); the summary (also written to ``args.summary``)."""
+    with RoomLoop(session, args, keys_client=keys_client) as loop:
+        while not stop.is_set() and not loop.expired():
+            if not loop.step():
+                loop.wait()
+    assert loop.summary is not None
+    return loop.summary

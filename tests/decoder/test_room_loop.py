@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-from decoder.room import RoomOptions, run_room
+from decoder.room import RoomLoop, RoomOptions, run_room
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
 from proto.quantisation import quantisation_steps
@@ -88,3 +88,51 @@ def test_the_room_loop_joins_renders_records_and_refuses_garbage(tmp_path) -> No
     for r in records:  # every decoded frame is what was sent, to half a step
         got = np.array(r["alpha"] + r["translation"] + r["rotation"])
         assert np.all(np.abs(got - sent[r["sequence"]].vector) <= steps / 2 + 1e-6)
+
+
+def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
+    """:class:`RoomLoop` runs one iteration per :meth:`~RoomLoop.step`: a frame published before a
+    step is decoded by it, and drawn once the speaker's delegate is built; leaving the loop writes
+    the summary."""
+    bus = MemoryBus()
+    keys = RoomKeys("acme", "standup")
+    model = random_speaker_model(22)
+    ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker="bob")
+    speaker = bus.session()
+    speaker.queryable(keys.keyframe("bob"), lambda q: q.reply(keys.keyframe("bob"), "ok"))
+    speaker.queryable(
+        keys.info("bob"),
+        lambda q: q.reply(
+            keys.info("bob"), json.dumps({"tenant": "acme", "model_version": model.version_id})
+        ),
+    )
+    options = RoomOptions(
+        tenant="acme", room="standup", cache_dir=tmp_path / "cache", summary=tmp_path / "summary.json"
+    )
+    stream = StreamEncoder(
+        model_id=bytes.fromhex(model.version_id)[:8], steps=quantisation_steps(model), fps=25
+    )
+    with RoomLoop(bus.session(), options) as loop:
+        assert not loop.step()  # nobody there: nothing arrived
+        token = speaker.token(keys.presence("bob"))
+        publisher = speaker.publisher(keys.params("bob"))
+        deadline = time.monotonic() + 10
+        while "bob" not in loop.outputs and time.monotonic() < deadline:
+            loop.step()
+            time.sleep(0.01)
+        assert "bob" in loop.outputs
+        while loop.outputs["bob"].renderer is None and time.monotonic() < deadline:
+            loop.step()  # the delegate is built off the loop
+            time.sleep(0.01)
+        assert loop.outputs["bob"].renderer is not None
+        rendered = loop.outputs["bob"].rendered
+        for i in range(3):
+            p = FaceParameters(
+                alpha=np.zeros(model.n_params), translation=[0.0, 0.0, 30.0], rotation=[0, 0.01 * i, 0]
+            )
+            publisher.put(stream.encode(p, timestamp_us=time.time_ns() // 1000))
+            assert loop.step()  # this step decoded and drew it
+            assert loop.outputs["bob"].rendered == rendered + i + 1
+        token.undeclare()
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary == loop.summary and summary["speakers"]["bob"]["frames_rendered"] == rendered + 3
