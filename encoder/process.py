@@ -36,7 +36,14 @@ from proto.sframe import FrameSealer, RoomKeyBundle
 from proto.stream import StreamEncoder
 from transport.session import Query, Session
 
-__all__ = ["EncoderOptions", "EncoderStats", "KeyFrameRequests", "build_tracker", "run_encoder"]
+__all__ = [
+    "EncoderLoop",
+    "EncoderOptions",
+    "EncoderStats",
+    "KeyFrameRequests",
+    "build_tracker",
+    "run_encoder",
+]
 
 log = logging.getLogger("facecodec.encoder")
 PARAMS_ENCODING = "application/vnd.facecodec.params"
@@ -133,6 +140,192 @@ class EncoderStats:
         return out
 
 
+class EncoderLoop:
+    """The encoder's publisher, one frame at a time: track it, encode it, seal it, publish it.
+
+    Declares on ``session`` the speaker's parameter (and FAP) publishers, its key-frame and info
+    queryables and its presence token; :meth:`step` handles one captured frame (a test feeds
+    frames one by one); :func:`run_encoder` steps it over a source. A context manager: leaving
+    it undeclares everything and closes the record.
+
+    Parameters
+    ----------
+    session
+        The transport (zenoh, or the in-memory bus in tests).
+    model
+        The speaker's model.
+    options
+        What to publish and how.
+    room_keys
+        The latest bundle the service handed out (``transport/room_keys.py``): every frame is
+        then sealed end to end (``proto/sframe.py``) with this speaker's key of the room,
+        following rotations from the next frame on.
+    """
+
+    def __init__(
+        self,
+        session: Session,
+        *,
+        model: SpeakerModel,
+        options: EncoderOptions,
+        room_keys: Callable[[], RoomKeyBundle | None] | None = None,
+    ) -> None:
+        self.options = options
+        self.keys = RoomKeys(options.tenant, options.room)
+        self.tracker = build_tracker(model, options.appearance)
+        # FAPUs are needed only for the FAP stream: a model without eye FAPUs still streams parameters.
+        self.mapping = model_fap_mapping(model) if options.faps else None
+        self.fap_numbers = (
+            tuple(n for n in TRACKED_FAPS if n in self.mapping.numbers or n in ROTATION_FAPS)
+            if self.mapping is not None
+            else ()
+        )
+        self.stream = StreamEncoder(
+            model_id=bytes.fromhex(model.version_id)[:8],
+            steps=quantisation_steps(model),
+            fps=options.fps,
+            key_interval_s=options.key_interval_s,
+            fap_numbers=self.fap_numbers,
+            version=options.wire_version,
+            fap_predictor=model_fap_predictor(model) if self.fap_numbers else None,
+        )
+        self.key_requests = KeyFrameRequests()
+        self.stats = EncoderStats()
+        self._room_keys = room_keys
+        self._sealer: FrameSealer | None = None
+        self._first_capture_us: int | None = None
+        self._last_index: int | None = None
+        self._info = json.dumps(
+            {
+                "tenant": options.tenant,
+                "room": options.room,
+                "speaker": options.speaker,
+                "model_version": model.version_id,
+                "fps": options.fps,
+                "key_interval_s": options.key_interval_s,
+                "faps": list(self.fap_numbers),
+                "wire_version": options.wire_version,
+                "appearance": options.appearance,
+            }
+        )
+        speaker = options.speaker
+        self.params_key, self.fap_key = self.keys.params(speaker), self.keys.fap(speaker)
+        self._declared: list[Any] = []
+        self._record: TextIO | None = None
+        try:
+            self._params_pub = session.publisher(self.params_key, encoding=PARAMS_ENCODING)
+            self._declared.append(self._params_pub)
+            self._fap_pub = session.publisher(self.fap_key, encoding=FAP_ENCODING) if options.faps else None
+            if self._fap_pub is not None:
+                self._declared.append(self._fap_pub)
+            self._declared.append(session.queryable(self.keys.keyframe(speaker), self._on_keyframe))
+            self._declared.append(session.queryable(self.keys.info(speaker), self._on_info))
+            self._declared.append(session.token(self.keys.presence(speaker)))
+            if options.record:
+                self._record = open(options.record, "w", encoding="utf-8", buffering=1)  # noqa: SIM115
+        except BaseException:
+            self.close()
+            raise
+
+    def _on_keyframe(self, query: Query) -> None:
+        self.key_requests.ask()
+        query.reply(self.keys.keyframe(self.options.speaker), b"ok")
+
+    def _on_info(self, query: Query) -> None:
+        query.reply(self.keys.info(self.options.speaker), self._info, encoding="application/json")
+
+    def step(self, frame: CapturedFrame) -> bytes:
+        """Track, encode and publish one captured frame; the parameter message as published."""
+        stats = self.stats
+        if self._last_index is not None and frame.index > self._last_index + 1:
+            stats.skipped += frame.index - self._last_index - 1
+        self._last_index = frame.index
+        t0 = time.perf_counter()
+        result = self.tracker.track(frame.image)
+        # A lost frame goes out as the held last good posture with confidence 0 ("held",
+        # proto/SPEC.md): never as if it were tracked.
+        p = result.published
+        confidence = 0.0 if result.lost else max(result.confidence, 1.0 / 255.0)
+        if self.key_requests.grant(time.monotonic()):
+            stats.key_frames_requested += 1
+            self.stream.request_key_frame()
+        faps = (
+            faps_from_parameters(self.mapping, alpha=p.alpha, rotation=p.rotation)
+            if self.mapping is not None and self.fap_numbers
+            else None
+        )
+        sequence = self.stream.next_sequence
+        data = self._sealed(
+            self.stream.encode(p, timestamp_us=frame.capture_us, confidence=confidence, faps=faps),
+            key_expr=self.params_key,
+        )
+        self._params_pub.put(data)
+        if self._fap_pub is not None and faps is not None:
+            self._fap_pub.put(self._fap_message(frame, faps))
+        elapsed_ms = 1000 * (time.perf_counter() - t0)
+        stats.frames += 1
+        stats.total_frames += 1
+        stats.bytes += len(data)
+        stats.ms.append(elapsed_ms)
+        stats.confidence.append(result.confidence)
+        if self._record is not None:
+            line = {
+                "sequence": sequence,
+                "capture_us": frame.capture_us,
+                "published_us": now_us(),
+                "source_index": frame.index,
+                "ms": round(elapsed_ms, 3),
+                "bytes": len(data),
+                "confidence": round(result.confidence, 4),
+                "lost": result.lost,
+                "reinitialised": result.reinitialised,
+                "alpha": [round(float(x), 6) for x in p.alpha],
+                "pose": [round(float(x), 6) for x in p.pose],
+            }
+            self._record.write(json.dumps(line) + "\n")
+        return data
+
+    def _sealed(self, data: bytes, *, key_expr: str) -> bytes:
+        """``data`` sealed with the room's current key of this speaker (as it is without keys)."""
+        if self._room_keys is None:
+            return data
+        bundle = self._room_keys()
+        if bundle is None:
+            raise ValueError("room keys: none handed out by the service")
+        if self._sealer is None:
+            self._sealer = FrameSealer(bundle)
+        elif self._sealer.use(bundle):
+            log.info("room keys rotated: sealing with KID %d", self._sealer.kid)
+        return self._sealer.seal(data, key_expr=key_expr)
+
+    def _fap_message(self, frame: CapturedFrame, faps: Any) -> str | bytes:
+        # Numbered in nominal periods from the first frame: skipped camera frames leave gaps, so
+        # a file written from the stream plays at the captured speed.
+        if self._first_capture_us is None:
+            self._first_capture_us = frame.capture_us
+        fps = self.options.fps
+        number = max(0, round((frame.capture_us - self._first_capture_us) * fps / 1e6))
+        text = format_stream_frame(
+            number=number, timestamp_us=frame.capture_us, fps=fps, values=quantise_faps(faps)
+        )
+        return text if self._sealer is None else self._sealer.seal(text.encode(), key_expr=self.fap_key)
+
+    def close(self) -> None:
+        """Undeclare everything declared, close the record."""
+        for thing in reversed(self._declared):
+            thing.undeclare()
+        self._declared.clear()
+        if self._record is not None:
+            self._record.close()
+            self._record = None
+
+    def __enter__(self) -> EncoderLoop:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def run_encoder(
     session: Session,
     *,
@@ -144,164 +337,29 @@ def run_encoder(
     ready: Callable[[], None] | None = None,
     room_keys: Callable[[], RoomKeyBundle | None] | None = None,
 ) -> EncoderStats:
-    """Track and publish until ``stop`` is set, the duration elapses or the source gives up.
+    """Track and publish until ``stop`` is set, the duration elapses or the source gives up
+    (:class:`EncoderLoop` stepped over ``source``).
 
-    ``report`` receives the statistics once a second. Everything declared on ``session`` is
-    undeclared before returning. With ``room_keys`` (the latest bundle the service handed out,
-    ``transport/room_keys.py``), every frame is sealed end to end (``proto/sframe.py``) with this
-    speaker's key of the room, following rotations from the next frame on.
+    ``report`` receives the statistics once a second; ``ready`` is called once everything is
+    declared, before the first frame. Everything declared on ``session`` is undeclared before
+    returning.
     """
-    keys = RoomKeys(options.tenant, options.room)
-    speaker = options.speaker
-    tracker = build_tracker(model, options.appearance)
-    steps = quantisation_steps(model)
-    # FAPUs are needed only for the FAP stream: a model without eye FAPUs still streams parameters.
-    mapping = model_fap_mapping(model) if options.faps else None
-    fap_numbers = (
-        tuple(n for n in TRACKED_FAPS if n in mapping.numbers or n in ROTATION_FAPS)
-        if mapping is not None
-        else ()
-    )
-    stream = StreamEncoder(
-        model_id=bytes.fromhex(model.version_id)[:8],
-        steps=steps,
-        fps=options.fps,
-        key_interval_s=options.key_interval_s,
-        fap_numbers=fap_numbers,
-        version=options.wire_version,
-        fap_predictor=model_fap_predictor(model) if fap_numbers else None,
-    )
-    key_requests = KeyFrameRequests()
-    stats = EncoderStats()
-    info = json.dumps(
-        {
-            "tenant": options.tenant,
-            "room": options.room,
-            "speaker": speaker,
-            "model_version": model.version_id,
-            "fps": options.fps,
-            "key_interval_s": options.key_interval_s,
-            "faps": list(fap_numbers),
-            "wire_version": options.wire_version,
-            "appearance": options.appearance,
-        }
-    )
-
-    def on_keyframe(query: Query) -> None:
-        key_requests.ask()
-        query.reply(keys.keyframe(speaker), b"ok")
-
-    def on_info(query: Query) -> None:
-        query.reply(keys.info(speaker), info, encoding="application/json")
-
-    params_key, fap_key = keys.params(speaker), keys.fap(speaker)
-    sealer: FrameSealer | None = None
-    declared: list[Any] = []
-    record: TextIO | None = (
-        open(options.record, "w", encoding="utf-8", buffering=1) if options.record else None  # noqa: SIM115
-    )
-    try:
-        params_pub = session.publisher(params_key, encoding=PARAMS_ENCODING)
-        declared.append(params_pub)
-        fap_pub = session.publisher(fap_key, encoding=FAP_ENCODING) if options.faps else None
-        if fap_pub is not None:
-            declared.append(fap_pub)
-        declared.append(session.queryable(keys.keyframe(speaker), on_keyframe))
-        declared.append(session.queryable(keys.info(speaker), on_info))
-        declared.append(session.token(keys.presence(speaker)))
+    with EncoderLoop(session, model=model, options=options, room_keys=room_keys) as loop:
         if ready is not None:
             ready()
         # What exists now (modules, model, tracker) lives as long as the process: keep it out of
         # the cyclic collector's full passes, which otherwise stall a frame now and then.
         gc.freeze()
         started = last_report = time.monotonic()
-        last_index: int | None = None
-        first_capture_us: int | None = None
         while not stop.is_set():
             if options.duration_s is not None and time.monotonic() - started >= options.duration_s:
                 break
             frame: CapturedFrame | None = source.read()
             if frame is None:
                 break
-            if last_index is not None and frame.index > last_index + 1:
-                stats.skipped += frame.index - last_index - 1
-            last_index = frame.index
-            t0 = time.perf_counter()
-            result = tracker.track(frame.image)
-            # A lost frame goes out as the held last good posture with confidence 0 ("held",
-            # proto/SPEC.md): never as if it were tracked.
-            p = result.published
-            confidence = 0.0 if result.lost else max(result.confidence, 1.0 / 255.0)
-            if key_requests.grant(time.monotonic()):
-                stats.key_frames_requested += 1
-                stream.request_key_frame()
-            faps = (
-                faps_from_parameters(mapping, alpha=p.alpha, rotation=p.rotation)
-                if mapping is not None and fap_numbers
-                else None
-            )
-            sequence = stream.next_sequence
-            data = stream.encode(
-                p,
-                timestamp_us=frame.capture_us,
-                confidence=confidence,
-                faps=faps,
-            )
-            if room_keys is not None:
-                bundle = room_keys()
-                if bundle is None:
-                    raise ValueError("room keys: none handed out by the service")
-                if sealer is None:
-                    sealer = FrameSealer(bundle)
-                elif sealer.use(bundle):
-                    log.info("room keys rotated: sealing with KID %d", sealer.kid)
-                data = sealer.seal(data, key_expr=params_key)
-            params_pub.put(data)
-            if fap_pub is not None and faps is not None:
-                # Numbered in nominal periods from the first frame: skipped camera frames leave
-                # gaps, so a file written from the stream plays at the captured speed.
-                if first_capture_us is None:
-                    first_capture_us = frame.capture_us
-                number = max(0, round((frame.capture_us - first_capture_us) * options.fps / 1e6))
-                text = format_stream_frame(
-                    number=number,
-                    timestamp_us=frame.capture_us,
-                    fps=options.fps,
-                    values=quantise_faps(faps),
-                )
-                fap_pub.put(text if sealer is None else sealer.seal(text.encode(), key_expr=fap_key))
-            elapsed_ms = 1000 * (time.perf_counter() - t0)
-            stats.frames += 1
-            stats.total_frames += 1
-            stats.bytes += len(data)
-            stats.ms.append(elapsed_ms)
-            stats.confidence.append(result.confidence)
-            if record is not None:
-                record.write(
-                    json.dumps(
-                        {
-                            "sequence": sequence,
-                            "capture_us": frame.capture_us,
-                            "published_us": now_us(),
-                            "source_index": frame.index,
-                            "ms": round(elapsed_ms, 3),
-                            "bytes": len(data),
-                            "confidence": round(result.confidence, 4),
-                            "lost": result.lost,
-                            "reinitialised": result.reinitialised,
-                            "alpha": [round(float(x), 6) for x in p.alpha],
-                            "pose": [round(float(x), 6) for x in p.pose],
-                        }
-                    )
-                    + "\n"
-                )
+            loop.step(frame)
             now = time.monotonic()
             if now - last_report >= 1.0:
-                report(stats.line(now - last_report))
+                report(loop.stats.line(now - last_report))
                 last_report = now
-        return stats
-    finally:
-        for thing in reversed(declared):
-            thing.undeclare()
-        if record is not None:
-            record.close()
+        return loop.stats

@@ -70,3 +70,35 @@ def test_the_encoder_loop_publishes_sealed_frames_and_answers_its_queries(
     assert all(f is not None for f in decoded) and decoded[0].key
     assert [f.sequence for f in decoded] == list(range(decoded[0].sequence, decoded[0].sequence + n))
     assert all(f.model_id == bytes.fromhex(model.version_id)[:8] for f in decoded)
+
+
+def test_a_test_steps_the_encoder_frame_by_frame(tmp_path, small_product_corpus, built_model_file) -> None:
+    """:class:`EncoderLoop` publishes exactly one message per :meth:`~EncoderLoop.step`, records
+    it, counts a gap in the capture indices as skipped, and undeclares everything when left."""
+    from encoder.corpus import load_image
+    from encoder.process import EncoderLoop
+    from encoder.sources import CapturedFrame
+
+    model = load_artifact(built_model_file)
+    seq = small_product_corpus.sequence("conversation")
+    keys = RoomKeys("acme", "standup")
+    bus = MemoryBus()
+    viewer = bus.session()
+    published: list[bytes] = []
+    viewer.subscribe(keys.params("demo-a"), lambda s: published.append(s.payload))
+    options = EncoderOptions(tenant="acme", room="standup", speaker="demo-a", record=tmp_path / "rec.jsonl")
+    decoder = StreamDecoder(steps=quantisation_steps(model), fap_predictor=model_fap_predictor(model))
+    with EncoderLoop(bus.session(), model=model, options=options) as loop:
+        assert len(viewer.query_all(keys.info("demo-a"), timeout_s=1.0)) == 1
+        for n, index in enumerate((0, 1, 3)):  # frame 2 was never captured
+            frame = CapturedFrame(
+                image=load_image(seq.frame_paths[index]), capture_us=40_000 * index, index=index
+            )
+            data = loop.step(frame)
+            assert published[-1] == data and len(published) == n + 1
+            decoded = decoder.decode(data)
+            assert decoded is not None and decoded.timestamp_us == 40_000 * index
+        assert loop.stats.total_frames == 3 and loop.stats.skipped == 1
+    lines = [json.loads(line) for line in (tmp_path / "rec.jsonl").read_text().splitlines()]
+    assert [line["source_index"] for line in lines] == [0, 1, 3]
+    assert viewer.query_all(keys.info("demo-a"), timeout_s=0.2) == []  # undeclared when left
