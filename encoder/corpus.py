@@ -882,82 +882,22 @@ def unpack_corpus_archive(
     tmp = target.with_name(target.name + ".partial")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
-    compressed = source.stat().st_size
-    budget = [max_bytes, max_members]
-    name_of_source = label or source.name
-
-    def place(name: str) -> Path | None:
-        parts = [p for p in name.replace("\\", "/").split("/") if p not in ("", ".")]
-        if not parts:
-            return None
-        if name.startswith(("/", "\\")) or ".." in parts or ":" in parts[0]:
-            raise CorpusError(f"{name_of_source}: member {name!r} leaves the corpus folder")
-        budget[1] -= 1
-        if budget[1] < 0:
-            raise CorpusError(f"{name_of_source}: more than {max_members} members")
-        return tmp.joinpath(*parts)
-
-    def copy(stream: Any, path: Path, name: str) -> None:
-        # A member named like a file before it ("a", then "a/b", or the reverse) is refused.
-        clash = path.is_dir() or any(
-            parent.exists() and not parent.is_dir() for parent in path.parents if tmp in parent.parents
-        )
-        if clash:
-            raise CorpusError(f"{name_of_source}: member {name!r} clashes with another member's name")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb") as out:
-            while chunk := stream.read(1 << 20):
-                budget[0] -= len(chunk)
-                if budget[0] < 0:
-                    raise CorpusError(f"{name_of_source}: unpacks to more than {max_bytes} bytes")
-                if max_bytes - budget[0] > max_ratio * max(compressed, 1 << 20):
-                    raise CorpusError(f"{name_of_source}: compression ratio above {max_ratio} (archive bomb)")
-                out.write(chunk)
-
+    unpacker = _Unpacker(
+        tmp,
+        label=label or source.name,
+        compressed=source.stat().st_size,
+        max_members=max_members,
+        max_bytes=max_bytes,
+        max_ratio=max_ratio,
+    )
     try:
         if zipfile.is_zipfile(source):
-            # The entry count from the end record, before zipfile reads every entry into memory
-            # (600,000 directory entries took 308 MB that way).
-            declared = _zip_entry_count(source)
-            if declared is not None and declared > max_members:
-                raise CorpusError(f"{name_of_source}: more than {max_members} members ({declared})")
-            with zipfile.ZipFile(source) as zf:
-                for info in zf.infolist():
-                    path = place(info.filename)
-                    mode = info.external_attr >> 16
-                    if path is None or info.is_dir():
-                        continue
-                    if mode and (mode & 0o170000) not in (0, 0o100000):
-                        raise CorpusError(f"{name_of_source}: member {info.filename!r} is not a regular file")
-                    with zf.open(info) as stream:
-                        copy(stream, path, info.filename)
+            unpacker.unpack_zip(source)
         elif tarfile.is_tarfile(source):
-            with tarfile.open(source) as tf:
-                for member in tf:
-                    path = place(member.name)
-                    if path is None or member.isdir():
-                        continue
-                    if not member.isfile():
-                        raise CorpusError(f"{name_of_source}: member {member.name!r} is not a regular file")
-                    extracted = tf.extractfile(member)
-                    if extracted is None:
-                        raise CorpusError(f"{name_of_source}: member {member.name!r} cannot be read")
-                    with extracted:
-                        copy(extracted, path, member.name)
+            unpacker.unpack_tar(source)
         else:
-            raise CorpusError(f"{name_of_source}: not a zip or tar archive")
-        entries = list(tmp.iterdir())
-        root = tmp
-        if not (tmp / "manifest.json").exists() and len(entries) == 1 and entries[0].is_dir():
-            root = entries[0]
-        read_corpus(root, time_limit_s=max_validation_s)
-        if root != tmp:
-            inner = tmp.with_name(tmp.name + ".inner")
-            os.replace(root, inner)
-            shutil.rmtree(tmp)
-            os.replace(inner, target)
-        else:
-            os.replace(tmp, target)
+            raise CorpusError(f"{unpacker.label}: not a zip or tar archive")
+        _validate_and_place(tmp, target, max_validation_s=max_validation_s)
         return target
     except CorpusError:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -979,9 +919,105 @@ def unpack_corpus_archive(
         if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
             # Not the archive's fault: the caller's disk is full (the service answers 507).
             raise OSError(
-                exc.errno, f"no space left on the device while unpacking {name_of_source}"
+                exc.errno, f"no space left on the device while unpacking {unpacker.label}"
             ) from None
-        raise CorpusError(f"{name_of_source}: corrupt archive ({exc})") from None
+        raise CorpusError(f"{unpacker.label}: corrupt archive ({exc})") from None
+
+
+def _validate_and_place(tmp: Path, target: Path, *, max_validation_s: float | None) -> None:
+    """Validate the corpus unpacked into ``tmp`` (at its top, or inside its one top folder) and
+    rename it to ``target``."""
+    entries = list(tmp.iterdir())
+    root = tmp
+    if not (tmp / "manifest.json").exists() and len(entries) == 1 and entries[0].is_dir():
+        root = entries[0]
+    read_corpus(root, time_limit_s=max_validation_s)
+    if root != tmp:
+        inner = tmp.with_name(tmp.name + ".inner")
+        os.replace(root, inner)
+        shutil.rmtree(tmp)
+        os.replace(inner, target)
+    else:
+        os.replace(tmp, target)
+
+
+class _Unpacker:
+    """Members of one archive into ``tmp``, never trusted (see :func:`unpack_corpus_archive`):
+    the member and byte budgets are counted while reading, not taken from the headers."""
+
+    def __init__(
+        self, tmp: Path, *, label: str, compressed: int, max_members: int, max_bytes: int, max_ratio: int
+    ) -> None:
+        self.tmp, self.label, self.compressed = tmp, label, compressed
+        self.max_members, self.max_bytes, self.max_ratio = max_members, max_bytes, max_ratio
+        self.members_left, self.bytes_left = max_members, max_bytes
+
+    def unpack_zip(self, source: Path) -> None:
+        import zipfile
+
+        # The entry count from the end record, before zipfile reads every entry into memory
+        # (600,000 directory entries took 308 MB that way).
+        declared = _zip_entry_count(source)
+        if declared is not None and declared > self.max_members:
+            raise CorpusError(f"{self.label}: more than {self.max_members} members ({declared})")
+        with zipfile.ZipFile(source) as zf:
+            for info in zf.infolist():
+                path = self.place(info.filename)
+                mode = info.external_attr >> 16
+                if path is None or info.is_dir():
+                    continue
+                if mode and (mode & 0o170000) not in (0, 0o100000):
+                    raise CorpusError(f"{self.label}: member {info.filename!r} is not a regular file")
+                with zf.open(info) as stream:
+                    self.copy(stream, path, info.filename)
+
+    def unpack_tar(self, source: Path) -> None:
+        import tarfile
+
+        with tarfile.open(source) as tf:
+            for member in tf:
+                path = self.place(member.name)
+                if path is None or member.isdir():
+                    continue
+                if not member.isfile():
+                    raise CorpusError(f"{self.label}: member {member.name!r} is not a regular file")
+                extracted = tf.extractfile(member)
+                if extracted is None:
+                    raise CorpusError(f"{self.label}: member {member.name!r} cannot be read")
+                with extracted:
+                    self.copy(extracted, path, member.name)
+
+    def place(self, name: str) -> Path | None:
+        """Where member ``name`` goes (``None``: the archive's top itself)."""
+        parts = [p for p in name.replace("\\", "/").split("/") if p not in ("", ".")]
+        if not parts:
+            return None
+        if name.startswith(("/", "\\")) or ".." in parts or ":" in parts[0]:
+            raise CorpusError(f"{self.label}: member {name!r} leaves the corpus folder")
+        self.members_left -= 1
+        if self.members_left < 0:
+            raise CorpusError(f"{self.label}: more than {self.max_members} members")
+        return self.tmp.joinpath(*parts)
+
+    def copy(self, stream: Any, path: Path, name: str) -> None:
+        """A member's bytes to ``path``, counted against the budgets as they are read."""
+        # A member named like a file before it ("a", then "a/b", or the reverse) is refused.
+        clash = path.is_dir() or any(
+            parent.exists() and not parent.is_dir() for parent in path.parents if self.tmp in parent.parents
+        )
+        if clash:
+            raise CorpusError(f"{self.label}: member {name!r} clashes with another member's name")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as out:
+            while chunk := stream.read(1 << 20):
+                self.bytes_left -= len(chunk)
+                if self.bytes_left < 0:
+                    raise CorpusError(f"{self.label}: unpacks to more than {self.max_bytes} bytes")
+                if self.max_bytes - self.bytes_left > self.max_ratio * max(self.compressed, 1 << 20):
+                    raise CorpusError(
+                        f"{self.label}: compression ratio above {self.max_ratio} (archive bomb)"
+                    )
+                out.write(chunk)
 
 
 def _zip_entry_count(path: Path) -> int | None:
