@@ -3,6 +3,8 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 DATA   ?= data
+# The product's packages: no function above cyclomatic complexity 25 (ruff's C901, below).
+PRODUCT := proto transport decoder encoder service
 # Modules that form the pure numeric core: checked with mypy --strict.
 PURE   := proto transport/access.py decoder/geometry.py decoder/texture.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
           encoder/appearance encoder/tracking service/modelling
@@ -34,6 +36,7 @@ demo: $(VENV)/.bench
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check .
+	$(BIN)/ruff check --select C901 $(PRODUCT)
 	$(BIN)/ruff format --check .
 
 typecheck: $(VENV)/.dev
