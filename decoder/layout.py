@@ -96,7 +96,9 @@ def compose(
     for name, cell in zip(names, cells, strict=True):
         tile = tiles[name]
         if tile.shape[:2] != (cell.height, cell.width):
-            tile = cv2.resize(tile, (cell.width, cell.height), interpolation=cv2.INTER_AREA)
+            tile = np.asarray(
+                cv2.resize(tile, (cell.width, cell.height), interpolation=cv2.INTER_AREA), np.uint8
+            )
         out[cell.y : cell.y + cell.height, cell.x : cell.x + cell.width] = tile
         if name in held:
             # Inset by half the line width: the frame stays inside the tile.
@@ -142,14 +144,15 @@ class VideoFile:
         h, w = image_rgb.shape[:2]
         if self._writer is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*"mp4v"), self.fps, (w, h))
             if not self._writer.isOpened():
                 raise VideoWriteError(f"{self.path}: OpenCV cannot open an mp4v video of {w}x{h} here")
             self._size = (w, h)
         if (w, h) != self._size:
+            opened = self._size or (0, 0)
             raise VideoWriteError(
                 f"{self.path}: frame {self.frames} is {w}x{h} but the video was opened at "
-                f"{self._size[0]}x{self._size[1]}; every frame of a video must have one size"
+                f"{opened[0]}x{opened[1]}; every frame of a video must have one size"
             )
         self._writer.write(cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR))
         self.frames += 1

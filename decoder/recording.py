@@ -56,7 +56,7 @@ def recorded_delegate_frames(
             ok, bgr = capture.read()
             if not ok:
                 return
-            yield record, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            yield record, np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
     finally:
         capture.release()
 

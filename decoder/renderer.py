@@ -104,7 +104,8 @@ def vertex_normals(vertices: ArrayLike, triangles: ArrayLike) -> NDArray[np.floa
     for axis in range(3):
         normals[:, axis] = np.bincount(flat, weights=np.repeat(face[:, axis], 3), minlength=len(v))
     length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return (normals / np.maximum(length, 1e-12)).astype(np.float32)
+    out: NDArray[np.float32] = (normals / np.maximum(length, 1e-12)).astype(np.float32)
+    return out
 
 
 def projection_matrix(intrinsics: Intrinsics, *, near: float, far: float) -> NDArray[np.float64]:
@@ -128,9 +129,13 @@ def _create_context() -> Any:
     import moderngl
 
     errors = []
-    for kwargs in ({}, {"libgl": "libGL.so.1", "libegl": "libEGL.so.1"}):
+    tries: list[dict[str, Any]] = [
+        {"backend": "egl"},
+        {"backend": "egl", "libgl": "libGL.so.1", "libegl": "libEGL.so.1"},
+    ]
+    for settings in tries:
         try:
-            return moderngl.create_standalone_context(backend="egl", **kwargs)
+            return moderngl.create_standalone_context(**settings)
         except Exception as exc:  # moderngl raises bare Exception for a missing library
             errors.append(str(exc))
     raise RendererUnavailableError(
@@ -240,7 +245,9 @@ class MeshRenderer:
             self._triangles = tri
             self._buffers = {
                 "position": ctx.buffer(reserve=self._n_vertices * 12),
-                "normal": ctx.buffer(np.tile(np.float32([0, 0, -1]), (self._n_vertices, 1)).tobytes()),
+                "normal": ctx.buffer(
+                    np.tile(np.array([0, 0, -1], dtype=np.float32), (self._n_vertices, 1)).tobytes()
+                ),
                 "uv": ctx.buffer(uv_f.tobytes()),
                 "index": ctx.buffer(tri.tobytes()),
             }
@@ -270,7 +277,7 @@ class MeshRenderer:
             raise ValueError(f"texture: expected shape (rows, cols, 3) or (rows, cols, 4), got {tex.shape}")
         if tex.shape[2] == 3:
             # Stored as RGBA: llvmpipe uploads RGBA 10x faster than RGB (2 against 20 us, 128^2).
-            tex = cv2.cvtColor(tex, cv2.COLOR_RGB2RGBA)
+            tex = np.asarray(cv2.cvtColor(tex, cv2.COLOR_RGB2RGBA), dtype=np.uint8)
         size = (tex.shape[1], tex.shape[0])
         # Two textures used in turn: a write never waits for the rasteriser to be done with the
         # texture of the draw before (llvmpipe waited 0.35 ms a frame at 16 speakers; used in
@@ -286,7 +293,7 @@ class MeshRenderer:
             moderngl.LINEAR_MIPMAP_LINEAR if mipmaps else moderngl.LINEAR,
             moderngl.LINEAR,
         )
-        self._texture.write(memoryview(tex))
+        self._texture.write(np.ascontiguousarray(tex).data)
         if mipmaps:
             self._texture.build_mipmaps()
 
@@ -313,7 +320,7 @@ class MeshRenderer:
         with self._current() as ctx:
             if texture is not None:
                 self._upload_texture(ctx, texture, mipmaps=False)
-            self._buffers["position"].write(memoryview(pos))
+            self._buffers["position"].write(np.ascontiguousarray(pos).data)
             self._program["lit"].value = 0 if lighting is None else 1
             if lighting is not None:
                 self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
@@ -337,9 +344,8 @@ class MeshRenderer:
         """The last :meth:`draw` as ``(height, width, 3)`` uint8 RGB."""
         rgb = self._read(components=3)
         if self.supersample > 1:
-            rgb = cv2.resize(
-                rgb, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
-            )
+            size = (self.intrinsics.width, self.intrinsics.height)
+            rgb = np.asarray(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
         return np.ascontiguousarray(rgb)
 
     def render(
@@ -357,9 +363,8 @@ class MeshRenderer:
         self.draw(vertices=vertices, normals=normals, lighting=lighting)
         rgba = self._read(components=4).astype(np.float32)
         if self.supersample > 1:
-            rgba = cv2.resize(
-                rgba, (self.intrinsics.width, self.intrinsics.height), interpolation=cv2.INTER_AREA
-            )
+            size = (self.intrinsics.width, self.intrinsics.height)
+            rgba = np.asarray(cv2.resize(rgba, size, interpolation=cv2.INTER_AREA), dtype=np.float32)
         return Rendering(image=np.ascontiguousarray(rgba[..., :3]), coverage=rgba[..., 3] / 255.0)
 
     def render_rgb8(

@@ -23,8 +23,9 @@ from typing import Any
 
 import cv2
 
-from encoder.process import APPEARANCE_SLOTS, EncoderOptions, run_encoder
+from encoder.process import EncoderOptions, run_encoder
 from encoder.sources import OfflineSource, ResilientSource, open_source
+from encoder.tracking.product import APPEARANCE_SLOTS
 from proto.artifact import ArtifactError
 from proto.keys import check_name
 from transport.artifact_files import load_artifact

@@ -277,7 +277,8 @@ class VideoCaptureSource:
         if not ok or bgr is None:
             return None
         self._index += 1
-        return CapturedFrame(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), captured, self._index - 1)
+        rgb = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+        return CapturedFrame(rgb, captured, self._index - 1)
 
     def close(self) -> None:
         if self._capture is not None:
@@ -331,7 +332,7 @@ class OfflineSource:
             ok, bgr = self._capture.read()
             if not ok or bgr is None:
                 return None
-            image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            image = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
         else:
             raise RuntimeError("open() the source first")
         self._index += 1

@@ -133,8 +133,14 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
             per_speaker[name] = {"frames": 0}
             continue
         models[name], recorded[name] = model, frames
-        rms, floors, latency = [], [], []
-        width_track, aperture_track, width_true, aperture_true, times = [], [], [], [], []
+        rms: list[float] = []
+        floors: list[float] = []
+        latency: list[float] = []
+        width_track: list[float] = []
+        aperture_track: list[float] = []
+        width_true: list[float] = []
+        aperture_true: list[float] = []
+        times: list[float] = []
         first_us = 0
         pairs = []
         for d, delegate in frames:

@@ -183,7 +183,7 @@ def cluttered_background(rng: np.random.Generator, width: int, height: int) -> N
         else:
             x1, y1 = int(rng.integers(0, width)), int(rng.integers(0, height))
             cv2.line(image, (x0, y0), (x1, y1), colour, int(rng.integers(1, 6)))
-    image = cv2.GaussianBlur(image, (0, 0), float(rng.uniform(1.0, 2.5)))
+    image = np.asarray(cv2.GaussianBlur(image, (0, 0), float(rng.uniform(1.0, 2.5))), dtype=np.float32)
     image += rng.normal(0.0, 3.0, image.shape).astype(np.float32)
     return np.clip(image, 0, 255).astype(np.float32)
 
@@ -327,7 +327,8 @@ class DemoSpeaker:
             image = image + (1.0 - rendering.coverage)[..., None] * scene.background
         sigma = np.sqrt(scene.noise_b + scene.noise_a * np.clip(image, 0, 255))
         image = image + sigma.astype(np.float32) * rng.standard_normal(image.shape, dtype=np.float32)
-        return np.clip(np.rint(image), 0, 255).astype(np.uint8)
+        out: NDArray[np.uint8] = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+        return out
 
 
 def _sequence_plan(cfg: DemoConfig) -> list[tuple[str, int, float, float]]:

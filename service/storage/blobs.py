@@ -142,10 +142,10 @@ class BlobStore:
 def _chunks(source: Iterable[bytes] | BinaryIO) -> Iterator[bytes]:
     if hasattr(source, "read"):
         reader = source
-        while chunk := reader.read(CHUNK):  # type: ignore[union-attr]
+        while chunk := reader.read(CHUNK):
             yield chunk
     else:
-        for chunk in source:  # type: ignore[union-attr]
+        for chunk in source:
             if chunk:
                 yield bytes(chunk)
 
