@@ -14,7 +14,7 @@ ZENOHD_VERSION := 1.10.2
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: zenohd bench-faults mediapipe demo test lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: zenohd bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -45,6 +45,11 @@ typecheck: $(VENV)/.dev
 pytest: $(VENV)/.dev
 	-@deploy/install-test-deps.sh
 	$(BIN)/python -m pytest -q
+
+# Every test not marked slow (those that render a corpus, generate a speaker, start a meeting or
+# time a network behaviour: tests/conftest.py marks them); about 30 s, two thirds of the suite.
+test-fast: $(VENV)/.dev
+	$(BIN)/python -m pytest -q -m "not slow"
 
 test: lint typecheck pytest
 

@@ -12,6 +12,26 @@ from encoder.demo.generate import DemoConfig, generate_demo_corpus
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
+#: Session fixtures that render a corpus or generate a speaker (seconds each): every test that
+#: uses one, directly or through another fixture, is ``slow`` (``make test-fast`` leaves it out).
+SLOW_FIXTURES = frozenset(
+    {
+        "small_demo_corpus",
+        "small_demo_corpus_b",
+        "small_product_corpus",
+        "small_product_corpus_b",
+        "outside_speaker",
+        "three_demo_delegates",
+    }
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
         "--write-golden",

@@ -245,6 +245,7 @@ def test_clients_take_their_credentials_from_a_zenoh_config_file(router, tmp_pat
         zenoh_config(mode="client", config_file=tmp_path / "absent.json5")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ROUTERS)
 def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_further(tmp_path, kind):
     """deploy/'s topology on loopback: router B connects to router A, both with mTLS and the same

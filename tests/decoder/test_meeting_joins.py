@@ -198,6 +198,7 @@ def test_models_are_bound_to_their_speaker_and_key_frames_to_the_model(sessions,
             thing.undeclare()
 
 
+@pytest.mark.slow
 def test_a_substituted_model_is_refused_and_the_vouched_one_taken(sessions, tmp_path):
     """Face substitution (issue 15): a rogue queryable answers alice's model query with another
     speaker's valid artifact. The decoder asks for the version the service vouches for and checks

@@ -141,6 +141,7 @@ def test_live_view_serves_page_speakers_and_an_mjpeg_stream():
         view.close()
 
 
+@pytest.mark.slow
 def test_a_failing_source_is_reported_and_retried_until_it_delivers(tmp_path):
     folder = tmp_path / "frames"
     folder.mkdir()

@@ -8,6 +8,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from decoder.room import RoomLoop, RoomOptions, run_room
 from proto.keys import RoomKeys
@@ -19,6 +20,7 @@ from transport.models import ModelCache
 from transport.session import MemoryBus
 
 
+@pytest.mark.slow
 def test_the_room_loop_joins_renders_records_and_refuses_garbage(tmp_path) -> None:
     bus = MemoryBus()
     keys = RoomKeys("acme", "standup")

@@ -69,6 +69,7 @@ def service(tmp_path):
         yield f"http://127.0.0.1:{port}", api_key, model
 
 
+@pytest.mark.slow
 def test_only_sealed_frames_of_the_vouched_speaker_play_through_attacks_and_a_rotation(service, tmp_path):
     url, api_key, model = service
     keys = RoomKeys("acme", "standup")

@@ -107,6 +107,7 @@ def test_generated_corpus_is_valid_and_deterministic(small_demo_corpus, tmp_path
         )
 
 
+@pytest.mark.slow
 def test_the_family_is_split_bead_free_and_varied(tmp_path):
     from encoder.demo import face, speech
     from encoder.demo.generate import (

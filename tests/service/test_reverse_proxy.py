@@ -101,6 +101,7 @@ def test_an_enrolment_upload_goes_through_the_proxy(proxied, enrolment_zip):
     call("POST", f"/v1/jobs/{job['id']}/cancel", None, tenant)
 
 
+@pytest.mark.slow
 def test_the_proxy_drops_a_client_that_does_not_finish_its_headers(proxied):
     """nginx's client_header_timeout (10 s in deploy/nginx/): the connection is closed; uvicorn
     alone has no such timeout and keeps it open."""
