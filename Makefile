@@ -3,11 +3,9 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 DATA   ?= data
-# The product's packages: no function above cyclomatic complexity 25 (ruff's C901, below).
+# The product's packages: mypy --strict over all of them, and no function above cyclomatic
+# complexity 25 (ruff's C901, below).
 PRODUCT := proto transport decoder encoder service
-# Modules that form the pure numeric core: checked with mypy --strict.
-PURE   := proto transport/access.py decoder/geometry.py decoder/texture.py encoder/metrics.py encoder/demo/face.py encoder/demo/speech.py \
-          encoder/appearance encoder/tracking service/modelling
 # The Rust router, pinned to the Python package's release (transport/zenohd.py; a test keeps
 # them equal): `make zenohd` builds it into .zenohd/bin/ (about 9 min on 2 cores).
 ZENOHD_VERSION := 1.10.2
@@ -40,7 +38,7 @@ lint: $(VENV)/.dev
 	$(BIN)/ruff format --check .
 
 typecheck: $(VENV)/.dev
-	$(BIN)/mypy $(PURE)
+	$(BIN)/mypy $(PRODUCT)
 
 pytest: $(VENV)/.dev
 	-@deploy/install-test-deps.sh

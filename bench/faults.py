@@ -376,11 +376,11 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="bench-faults-") as name:
         tmp = Path(name)
         store = Store(tmp / "service")
-        store.create_tenant(TENANT)
-        _, api_key = store.issue_key(TENANT)
+        store.tenants.create(TENANT)
+        _, api_key = store.tenants.issue_key(TENANT)
         for speaker, m in models.items():
-            store.create_speaker(TENANT, speaker)
-            store.add_model(
+            store.speakers.create(TENANT, speaker)
+            store.models.add(
                 TENANT,
                 speaker,
                 artifact=artifact_to_bytes(m),

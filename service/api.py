@@ -41,17 +41,17 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         store = Store(settings.data_dir, database_url=settings.database_url)
-        interrupted = store.fail_interrupted_jobs()
+        interrupted = store.jobs.fail_interrupted()
         if interrupted:
             log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
         cleaned = store.collect_garbage()
-        cleaned["expired_jobs"] = store.expire_finished_jobs(settings.retention_days * 86400.0)
+        cleaned["expired_jobs"] = store.jobs.expire_finished(settings.retention_days * 86400.0)
         if any(cleaned.values()):
             log.info("start-up clean-up: %s", cleaned)
 
         def finished(job_id: str, state: str, seconds: float) -> None:
             metrics_registry.build(state, seconds)
-            expired = store.expire_finished_jobs(settings.retention_days * 86400.0)
+            expired = store.jobs.expire_finished(settings.retention_days * 86400.0)
             if expired:
                 log.info("retention: removed %d failed or cancelled job(s) and their corpora", expired)
 
@@ -73,7 +73,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
 
             def vouched(tenant: str, speaker: str) -> str | None:
                 try:
-                    return store.get_speaker(tenant, speaker).current_version
+                    return store.speakers.get(tenant, speaker).current_version
                 except NotFoundError:
                     return None
 

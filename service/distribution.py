@@ -83,7 +83,7 @@ class ModelDistributor:
                 )
                 return
             try:
-                record, data = self.store.read_model(tenant, speaker, version)
+                record, data = self.store.models.read(tenant, speaker, version)
             except NotFoundError:
                 self._count("not_found")
                 query.reply_err(NO_SUCH_MODEL)

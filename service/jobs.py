@@ -110,7 +110,7 @@ class BuildRunner:
             event = self._cancel.get(job_id)
         if event is not None:
             event.set()
-        changed = self.store.update_job(
+        changed = self.store.jobs.update(
             job_id, state="cancelled", stage="cancelled", log_line="cancelled by request"
         )
         return changed or event is not None
@@ -146,7 +146,7 @@ class BuildRunner:
                 state = self._run(job_id)
             except Exception:  # a worker must survive any build; the job records why it failed
                 log.exception("build %s crashed", job_id)
-                self.store.update_job(
+                self.store.jobs.update(
                     job_id,
                     state="failed",
                     stage="failed",
@@ -164,31 +164,31 @@ class BuildRunner:
         with self._lock:
             event = self._cancel.get(job_id) or threading.Event()
         store = self.store
-        if event.is_set() or not store.update_job(
+        if event.is_set() or not store.jobs.update(
             job_id, state="running", stage="reading corpus", percent=1.0
         ):
             return "cancelled"
-        job = store.job_by_id(job_id)
+        job = store.jobs.by_id(job_id)
         if job is None:
             return "cancelled"
-        store.update_job(job_id, log_line="build started")
+        store.jobs.update(job_id, log_line="build started")
         work = store.work_dir / job_id
         if job.override_reason is not None:
-            store.update_job(
+            store.jobs.update(
                 job_id, log_line="the quality gate is overridden: its refusals are reported, not enforced"
             )
         outcome = self._build_process(job_id, work, event, override_reason=job.override_reason)
         if outcome == "cancelled":
-            store.update_job(job_id, log_line="build process stopped (cancelled)")
+            store.jobs.update(job_id, log_line="build process stopped (cancelled)")
             return "cancelled"
         if isinstance(outcome, str):  # a limit, or the process died: the message says which
-            store.update_job(job_id, state="failed", stage="failed", error=outcome, log_line=outcome)
+            store.jobs.update(job_id, state="failed", stage="failed", error=outcome, log_line=outcome)
             return "failed"
         result = outcome
         peak = result.get("peak_rss_mb")
         if result.get("state") != "succeeded":
             error = str(result.get("error") or "the build failed")
-            store.update_job(
+            store.jobs.update(
                 job_id,
                 state="failed",
                 stage="quality check" if result.get("kind") == "quality" else "failed",
@@ -199,11 +199,11 @@ class BuildRunner:
             return "failed"
         if event.is_set():
             return "cancelled"
-        store.update_job(
+        store.jobs.update(
             job_id, stage="storing", percent=97.0, log_line=f"storing the artifact (peak memory {peak} MB)"
         )
         try:
-            record = store.add_model(
+            record = store.models.add(
                 job.tenant,
                 job.speaker,
                 artifact=(work / "out" / "model.fcmodel").read_bytes(),
@@ -213,7 +213,7 @@ class BuildRunner:
             )
         except NotFoundError:
             return "cancelled"  # the speaker was deleted while it built
-        if not store.update_job(
+        if not store.jobs.update(
             job_id,
             state="succeeded",
             stage="done",
@@ -313,7 +313,7 @@ class BuildRunner:
                 stage, fraction = str(step["stage"]), float(step["fraction"])
             except (ValueError, KeyError, TypeError):
                 continue
-            if not self.store.update_job(
+            if not self.store.jobs.update(
                 job_id, stage=stage, percent=round(100 * fraction, 1), log_line=stage
             ):
                 event.set()  # cancelled or deleted meanwhile

@@ -80,7 +80,7 @@ def _principal(request: Request) -> Principal:
     token = token.strip()
     if hmac.compare_digest(hash_key(token), request.app.state.admin_key_hash):
         return Principal(tenant=None)
-    tenant = _services(request).store.tenant_for_key(token)
+    tenant = _services(request).store.tenants.for_key(token)
     if tenant is None:
         raise _unauthorized("unknown or revoked API key")
     return Principal(tenant=tenant)

@@ -34,7 +34,7 @@ router = APIRouter(prefix="/v1", tags=["jobs"], responses=COMMON_RESPONSES)
 @router.get("/speakers/{speaker}/jobs", response_model=list[schemas.Job])
 def list_jobs(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> list[schemas.Job]:
     try:
-        return [_job_out(j) for j in services.store.list_jobs(tenant, speaker)]
+        return [_job_out(j) for j in services.store.jobs.all(tenant, speaker)]
     except NotFoundError as exc:
         raise _not_found(exc) from None
 
@@ -42,7 +42,7 @@ def list_jobs(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> li
 @router.get("/jobs/{job_id}", response_model=schemas.Job)
 def get_job(job_id: JobId, tenant: Tenant, services: ServicesDep) -> schemas.Job:
     try:
-        return _job_out(services.store.get_job(tenant, job_id))
+        return _job_out(services.store.jobs.get(tenant, job_id))
     except NotFoundError as exc:
         raise _not_found(exc) from None
 
@@ -51,13 +51,13 @@ def get_job(job_id: JobId, tenant: Tenant, services: ServicesDep) -> schemas.Job
 def cancel_job(job_id: JobId, tenant: Tenant, services: ServicesDep) -> schemas.Job:
     store = services.store
     try:
-        job = store.get_job(tenant, job_id)
+        job = store.jobs.get(tenant, job_id)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     if job.finished:
         raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} has already {job.state}")
     services.runner.cancel(job_id)
-    return _job_out(store.get_job(tenant, job_id))
+    return _job_out(store.jobs.get(tenant, job_id))
 
 
 @router.get(
@@ -70,7 +70,7 @@ async def job_events(job_id: JobId, request: Request, tenant: Tenant) -> Streami
     (or ``gone`` if it is deleted). Bounded: the stream closes after an hour in any case."""
     store = _services(request).store
     try:
-        first = await run_in_threadpool(store.get_job, tenant, job_id)
+        first = await run_in_threadpool(store.jobs.get, tenant, job_id)
     except NotFoundError as exc:
         raise _not_found(exc) from None
 
@@ -101,6 +101,6 @@ async def job_events(job_id: JobId, request: Request, tenant: Tenant) -> Streami
             if await request.is_disconnected():
                 return
             await asyncio.sleep(SSE_POLL_S)
-            job = await run_in_threadpool(store.job_by_id, job_id)
+            job = await run_in_threadpool(store.jobs.by_id, job_id)
 
     return StreamingResponse(events(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})

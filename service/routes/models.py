@@ -27,8 +27,8 @@ router = APIRouter(prefix="/v1", tags=["models"], responses=COMMON_RESPONSES)
 def list_models(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> list[schemas.Model]:
     store = services.store
     try:
-        current = store.get_speaker(tenant, speaker).current_version
-        return [_model_out(m, current) for m in store.list_models(tenant, speaker)]
+        current = store.speakers.get(tenant, speaker).current_version
+        return [_model_out(m, current) for m in store.models.all(tenant, speaker)]
     except NotFoundError as exc:
         raise _not_found(exc) from None
 
@@ -47,7 +47,7 @@ def download_model(speaker: SpeakerName, version: Version, request: Request, ten
     ``If-None-Match`` with the current ETag answers 304."""
     store = _services(request).store
     try:
-        record = store.get_model(tenant, speaker, version)
+        record = store.models.get(tenant, speaker, version)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     etag = f'"{record.version_id}"'
@@ -87,7 +87,7 @@ def set_current_model(
     speaker: SpeakerName, body: schemas.CurrentVersion, tenant: Tenant, services: ServicesDep
 ) -> schemas.Speaker:
     try:
-        s = services.store.set_current(tenant, speaker, body.version_id)
+        s = services.store.models.set_current(tenant, speaker, body.version_id)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)

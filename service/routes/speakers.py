@@ -37,7 +37,7 @@ router = APIRouter(prefix="/v1", tags=["speakers"], responses=COMMON_RESPONSES)
 @router.post("/speakers", status_code=201, response_model=schemas.Speaker)
 def create_speaker(body: schemas.SpeakerCreate, tenant: Tenant, services: ServicesDep) -> schemas.Speaker:
     try:
-        s = services.store.create_speaker(tenant, body.name)
+        s = services.store.speakers.create(tenant, body.name)
     except ConflictError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
@@ -47,14 +47,14 @@ def create_speaker(body: schemas.SpeakerCreate, tenant: Tenant, services: Servic
 def list_speakers(tenant: Tenant, services: ServicesDep) -> list[schemas.Speaker]:
     return [
         schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
-        for s in services.store.list_speakers(tenant)
+        for s in services.store.speakers.all(tenant)
     ]
 
 
 @router.get("/speakers/{speaker}", response_model=schemas.Speaker)
 def get_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> schemas.Speaker:
     try:
-        s = services.store.get_speaker(tenant, speaker)
+        s = services.store.speakers.get(tenant, speaker)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
@@ -65,10 +65,10 @@ def delete_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) 
     """Erase the speaker, its corpora, models and jobs; nothing of it remains on disk."""
     store = services.store
     try:
-        for job in store.list_jobs(tenant, speaker):
+        for job in store.jobs.all(tenant, speaker):
             if not job.finished:
                 services.runner.cancel(job.id)
-        store.delete_speaker(tenant, speaker)
+        store.speakers.delete(tenant, speaker)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     return Response(status_code=204)
@@ -118,7 +118,7 @@ async def enrol(speaker: SpeakerName, request: Request, tenant: Tenant) -> schem
         )
     _content_length(request, settings.max_upload_bytes)
     try:
-        await run_in_threadpool(store.get_speaker, tenant, speaker)
+        await run_in_threadpool(store.speakers.get, tenant, speaker)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     upload_dir = store.work_dir / f"upload-{uuid.uuid4().hex}"
@@ -182,15 +182,15 @@ def _accept_upload(
     job: JobRecord | None = None
     try:
         accepted = f"corpus {corpus_sha} accepted ({archive.stat().st_size} bytes); queued"
-        job = store.create_job(tenant, speaker, corpus_sha, log_line=accepted)
+        job = store.jobs.create(tenant, speaker, corpus_sha, log_line=accepted)
         job_dir = store.work_dir / job.id
         job_dir.mkdir()
         os.replace(upload_dir / "corpus", job_dir / "corpus")
         services.runner.submit(job.id)  # the job's first log line is written already
-        return store.get_job(tenant, job.id)
+        return store.jobs.get(tenant, job.id)
     except BaseException as exc:
         if job is not None:
-            store.delete_job(job.id)
+            store.jobs.delete(job.id)
             shutil.rmtree(store.work_dir / job.id, ignore_errors=True)
         store.discard_blob(corpus_sha)
         if isinstance(exc, NotFoundError):

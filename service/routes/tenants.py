@@ -33,7 +33,7 @@ router = APIRouter(prefix="/v1/tenants", tags=["tenants (admin)"], responses=COM
 @router.post("", status_code=201, response_model=schemas.Tenant)
 def create_tenant(body: schemas.TenantCreate, _: Admin, services: ServicesDep) -> schemas.Tenant:
     try:
-        record = services.store.create_tenant(body.name)
+        record = services.store.tenants.create(body.name)
     except ConflictError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
     except ValueError as exc:
@@ -43,13 +43,13 @@ def create_tenant(body: schemas.TenantCreate, _: Admin, services: ServicesDep) -
 
 @router.get("", response_model=list[schemas.Tenant])
 def list_tenants(_: Admin, services: ServicesDep) -> list[schemas.Tenant]:
-    return [schemas.Tenant(name=t.name, created_at=t.created_at) for t in services.store.list_tenants()]
+    return [schemas.Tenant(name=t.name, created_at=t.created_at) for t in services.store.tenants.all()]
 
 
 @router.post("/{tenant}/keys", status_code=201, response_model=schemas.KeyIssued)
 def issue_key(tenant: TenantName, _: Admin, services: ServicesDep) -> schemas.KeyIssued:
     try:
-        record, secret = services.store.issue_key(tenant)
+        record, secret = services.store.tenants.issue_key(tenant)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     return schemas.KeyIssued(id=record.id, tenant=record.tenant, key=secret, created_at=record.created_at)
@@ -58,7 +58,7 @@ def issue_key(tenant: TenantName, _: Admin, services: ServicesDep) -> schemas.Ke
 @router.get("/{tenant}/keys", response_model=list[schemas.Key])
 def list_keys(tenant: TenantName, _: Admin, services: ServicesDep) -> list[schemas.Key]:
     try:
-        keys = services.store.list_keys(tenant)
+        keys = services.store.tenants.keys(tenant)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     return [
@@ -69,7 +69,7 @@ def list_keys(tenant: TenantName, _: Admin, services: ServicesDep) -> list[schem
 @router.delete("/{tenant}/keys/{key_id}", response_model=schemas.Key)
 def revoke_key(tenant: TenantName, key_id: KeyId, _: Admin, services: ServicesDep) -> schemas.Key:
     try:
-        k = services.store.revoke_key(tenant, key_id)
+        k = services.store.tenants.revoke_key(tenant, key_id)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     return schemas.Key(id=k.id, tenant=k.tenant, created_at=k.created_at, revoked_at=k.revoked_at)
@@ -103,7 +103,7 @@ def override_quality_refusal(
     store = services.store
     settings: ServiceSettings = request.app.state.settings
     try:
-        refused = store.get_job(tenant, job_id)
+        refused = store.jobs.get(tenant, job_id)
     except NotFoundError as exc:
         raise _not_found(exc) from None
     if refused.state != "failed" or refused.stage != "quality check":
@@ -118,7 +118,7 @@ def override_quality_refusal(
             status.HTTP_410_GONE, f"the corpus of job {job_id} is no longer stored: upload it again"
         )
     reason = " ".join(body.reason.split())
-    job = store.create_job(
+    job = store.jobs.create(
         tenant,
         refused.speaker,
         refused.corpus_sha256,
@@ -138,7 +138,7 @@ def override_quality_refusal(
         )
         services.runner.submit(job.id)
     except BaseException as exc:
-        store.delete_job(job.id)
+        store.jobs.delete(job.id)
         shutil.rmtree(job_dir, ignore_errors=True)
         if isinstance(exc, QueueFullError):
             raise HTTPException(
@@ -148,4 +148,4 @@ def override_quality_refusal(
     log.warning(
         "tenant %s: job %s overrides the quality refusal of job %s: %s", tenant, job.id, job_id, reason
     )
-    return _job_out(store.get_job(tenant, job.id))
+    return _job_out(store.jobs.get(tenant, job.id))

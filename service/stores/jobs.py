@@ -17,12 +17,17 @@ from service.records import (
     NotFoundError,
     _job,
 )
+from service.stores.database import Database
+from service.stores.speakers import SpeakerStore
 
 
-class JobsMixin:
-    """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
+class JobStore:
+    """Build jobs: their rows, log, states, retention."""
 
-    def create_job(
+    def __init__(self, db: Database, speakers: SpeakerStore) -> None:
+        self.db, self.speakers = db, speakers
+
+    def create(
         self,
         tenant: str,
         speaker: str,
@@ -38,8 +43,8 @@ class JobsMixin:
         now = time.time()
         job_id = uuid.uuid4().hex
         log = "" if log_line is None else f"{time.strftime('%H:%M:%S')} {log_line}\n"
-        with self._tx() as conn:
-            self._speaker(conn, tenant, speaker)
+        with self.db.tx() as conn:
+            self.speakers.row(conn, tenant, speaker)
             conn.execute(
                 sa.text(
                     "INSERT INTO jobs (id, tenant, speaker, state, stage, percent, log, corpus_sha256, "
@@ -57,10 +62,10 @@ class JobsMixin:
                     "over": overrides_job,
                 },
             )
-        return self.get_job(tenant, job_id)
+        return self.get(tenant, job_id)
 
-    def get_job(self, tenant: str, job_id: str) -> JobRecord:
-        with self._tx() as conn:
+    def get(self, tenant: str, job_id: str) -> JobRecord:
+        with self.db.tx() as conn:
             row = conn.execute(
                 sa.text("SELECT * FROM jobs WHERE id = :i AND tenant = :t"), {"i": job_id, "t": tenant}
             ).first()
@@ -68,18 +73,18 @@ class JobsMixin:
             raise NotFoundError(f"no job {job_id!r}")
         return _job(row)
 
-    def delete_job(self, job_id: str) -> None:
+    def delete(self, job_id: str) -> None:
         """Remove a job row (an upload that could not be queued)."""
-        with self._tx() as conn:
+        with self.db.tx() as conn:
             conn.execute(sa.text("DELETE FROM jobs WHERE id = :i"), {"i": job_id})
 
-    def expire_finished_jobs(self, max_age_s: float) -> int:
+    def expire_finished(self, max_age_s: float) -> int:
         """Retention: remove failed and cancelled jobs last updated more than ``max_age_s`` ago,
         with their corpora when nothing else references them (a corpus that built a model stays
         while the model's job does); returns how many jobs went."""
         cutoff = time.time() - max_age_s
-        with self._blob_lock:
-            with self._tx() as conn:
+        with self.db.blob_lock:
+            with self.db.tx() as conn:
                 rows = conn.execute(
                     sa.text(
                         "SELECT id, corpus_sha256 FROM jobs WHERE state IN ('failed', 'cancelled') "
@@ -92,25 +97,25 @@ class JobsMixin:
                     {"c": cutoff},
                 )
             for digest in {r[1] for r in rows}:
-                if not self._referenced(digest):
-                    self.blobs.delete(digest)
+                if not self.db.referenced(digest):
+                    self.db.blobs.delete(digest)
         return len(rows)
 
-    def job_by_id(self, job_id: str) -> JobRecord | None:
-        with self._tx() as conn:
+    def by_id(self, job_id: str) -> JobRecord | None:
+        with self.db.tx() as conn:
             row = conn.execute(sa.text("SELECT * FROM jobs WHERE id = :i"), {"i": job_id}).first()
         return None if row is None else _job(row)
 
-    def list_jobs(self, tenant: str, speaker: str) -> list[JobRecord]:
-        with self._tx() as conn:
-            self._speaker(conn, tenant, speaker)
+    def all(self, tenant: str, speaker: str) -> list[JobRecord]:
+        with self.db.tx() as conn:
+            self.speakers.row(conn, tenant, speaker)
             rows = conn.execute(
                 sa.text("SELECT * FROM jobs WHERE tenant = :t AND speaker = :s ORDER BY created_at"),
                 {"t": tenant, "s": speaker},
             ).all()
         return [_job(r) for r in rows]
 
-    def update_job(
+    def update(
         self,
         job_id: str,
         *,
@@ -127,8 +132,8 @@ class JobsMixin:
         ``only_if_active``, has already finished (e.g. cancelled meanwhile)."""
         if state is not None and state not in JOB_STATES:
             raise ValueError(f"unknown job state {state!r}")
-        lock_row = "" if self.is_sqlite else " FOR UPDATE"
-        with self._job_lock, self._tx() as conn:
+        lock_row = "" if self.db.is_sqlite else " FOR UPDATE"
+        with self.db.job_lock, self.db.tx() as conn:
             row = conn.execute(
                 sa.text(f"SELECT state, log FROM jobs WHERE id = :i{lock_row}"), {"i": job_id}
             ).first()
@@ -158,14 +163,14 @@ class JobsMixin:
             )
         return True
 
-    def fail_interrupted_jobs(self) -> list[str]:
+    def fail_interrupted(self) -> list[str]:
         """At start-up: jobs left queued or running by a crash are marked failed (never left
         running for ever); returns their ids."""
-        with self._tx() as conn:
+        with self.db.tx() as conn:
             rows = conn.execute(sa.text("SELECT id FROM jobs WHERE state IN ('queued', 'running')")).all()
         ids = [r[0] for r in rows]
         for job_id in ids:
-            self.update_job(
+            self.update(
                 job_id,
                 state="failed",
                 error="interrupted by a service restart; upload the corpus again",

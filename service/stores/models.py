@@ -14,12 +14,17 @@ from service.records import (
     SpeakerRecord,
     _model,
 )
+from service.stores.database import Database
+from service.stores.speakers import SpeakerStore
 
 
-class ModelsMixin:
-    """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
+class ModelStore:
+    """Model versions: their rows and artifact blobs, the current version."""
 
-    def add_model(
+    def __init__(self, db: Database, speakers: SpeakerStore) -> None:
+        self.db, self.speakers = db, speakers
+
+    def add(
         self,
         tenant: str,
         speaker: str,
@@ -31,12 +36,12 @@ class ModelsMixin:
     ) -> ModelRecord:
         """Store an artifact (blob first, durably) and its row; the speaker's first model becomes
         current. ``NotFoundError`` (and nothing left behind) if the speaker is gone meanwhile."""
-        with self._blob_lock:
-            digest = self.blobs.put_bytes(artifact)
+        with self.db.blob_lock:
+            digest = self.db.blobs.put_bytes(artifact)
             now = time.time()
             try:
-                with self._tx() as conn:
-                    speaker_row = self._speaker(conn, tenant, speaker)
+                with self.db.tx() as conn:
+                    speaker_row = self.speakers.row(conn, tenant, speaker)
                     exists = conn.execute(
                         sa.text(
                             "SELECT 1 FROM models WHERE tenant = :t AND speaker = :s AND version_id = :v"
@@ -68,24 +73,24 @@ class ModelsMixin:
                             {"v": version_id, "t": tenant, "s": speaker},
                         )
             except BaseException:
-                if not self._referenced(digest):
-                    self.blobs.delete(digest)
+                if not self.db.referenced(digest):
+                    self.db.blobs.delete(digest)
                 raise
-        return self.get_model(tenant, speaker, version_id)
+        return self.get(tenant, speaker, version_id)
 
-    def list_models(self, tenant: str, speaker: str) -> list[ModelRecord]:
-        with self._tx() as conn:
-            self._speaker(conn, tenant, speaker)
+    def all(self, tenant: str, speaker: str) -> list[ModelRecord]:
+        with self.db.tx() as conn:
+            self.speakers.row(conn, tenant, speaker)
             rows = conn.execute(
                 sa.text("SELECT * FROM models WHERE tenant = :t AND speaker = :s ORDER BY created_at"),
                 {"t": tenant, "s": speaker},
             ).all()
         return [_model(r) for r in rows]
 
-    def get_model(self, tenant: str, speaker: str, version: str) -> ModelRecord:
+    def get(self, tenant: str, speaker: str, version: str) -> ModelRecord:
         """A version, or the current one with ``version="current"``."""
-        with self._tx() as conn:
-            record = self._speaker(conn, tenant, speaker)
+        with self.db.tx() as conn:
+            record = self.speakers.row(conn, tenant, speaker)
             if version == "current":
                 if record.current_version is None:
                     raise NotFoundError(f"speaker {speaker!r} has no model yet")
@@ -98,15 +103,15 @@ class ModelsMixin:
             raise NotFoundError(f"speaker {speaker!r} has no model version {version!r}")
         return _model(row)
 
-    def read_model(self, tenant: str, speaker: str, version: str) -> tuple[ModelRecord, bytes]:
-        record = self.get_model(tenant, speaker, version)
-        return record, self.blobs.read(record.blob_sha256)
+    def read(self, tenant: str, speaker: str, version: str) -> tuple[ModelRecord, bytes]:
+        record = self.get(tenant, speaker, version)
+        return record, self.db.blobs.read(record.blob_sha256)
 
     def set_current(self, tenant: str, speaker: str, version: str) -> SpeakerRecord:
-        record = self.get_model(tenant, speaker, version)
-        with self._tx() as conn:
+        record = self.get(tenant, speaker, version)
+        with self.db.tx() as conn:
             conn.execute(
                 sa.text("UPDATE speakers SET current_version = :v WHERE tenant = :t AND name = :s"),
                 {"v": record.version_id, "t": tenant, "s": speaker},
             )
-        return self.get_speaker(tenant, speaker)
+        return self.speakers.get(tenant, speaker)

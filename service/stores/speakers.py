@@ -15,18 +15,23 @@ from service.records import (
     NotFoundError,
     SpeakerRecord,
 )
+from service.stores.database import Database
+from service.stores.tenants import TenantStore
 
 log = logging.getLogger("facecodec.service.store")
 
 
-class SpeakersMixin:
-    """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
+class SpeakerStore:
+    """Speakers, and their erasure (rows, corpora, artifacts)."""
 
-    def create_speaker(self, tenant: str, name: str) -> SpeakerRecord:
+    def __init__(self, db: Database, tenants: TenantStore) -> None:
+        self.db, self.tenants = db, tenants
+
+    def create(self, tenant: str, name: str) -> SpeakerRecord:
         check_name(name, what="speaker")
         now = time.time()
-        with self._tx() as conn:
-            self._require_tenant(conn, tenant)
+        with self.db.tx() as conn:
+            self.tenants.require(conn, tenant)
             exists = conn.execute(
                 sa.text("SELECT 1 FROM speakers WHERE tenant = :t AND name = :n"), {"t": tenant, "n": name}
             ).first()
@@ -38,8 +43,8 @@ class SpeakersMixin:
             )
         return SpeakerRecord(tenant, name, now, None)
 
-    def list_speakers(self, tenant: str) -> list[SpeakerRecord]:
-        with self._tx() as conn:
+    def all(self, tenant: str) -> list[SpeakerRecord]:
+        with self.db.tx() as conn:
             rows = conn.execute(
                 sa.text(
                     "SELECT tenant, name, created_at, current_version FROM speakers "
@@ -49,11 +54,11 @@ class SpeakersMixin:
             ).all()
         return [SpeakerRecord(r[0], r[1], float(r[2]), r[3]) for r in rows]
 
-    def get_speaker(self, tenant: str, name: str) -> SpeakerRecord:
-        with self._tx() as conn:
-            return self._speaker(conn, tenant, name)
+    def get(self, tenant: str, name: str) -> SpeakerRecord:
+        with self.db.tx() as conn:
+            return self.row(conn, tenant, name)
 
-    def _speaker(self, conn: Connection, tenant: str, name: str) -> SpeakerRecord:
+    def row(self, conn: Connection, tenant: str, name: str) -> SpeakerRecord:
         row = conn.execute(
             sa.text(
                 "SELECT tenant, name, created_at, current_version FROM speakers "
@@ -65,25 +70,25 @@ class SpeakersMixin:
             raise NotFoundError(f"no speaker {name!r}")
         return SpeakerRecord(row[0], row[1], float(row[2]), row[3])
 
-    def delete_speaker(self, tenant: str, name: str) -> None:
+    def delete(self, tenant: str, name: str) -> None:
         """Erase a speaker: rows (overwritten on disk by ``secure_delete``), corpora and artifacts
         no other speaker references, and any job working directory. Active jobs must have been
         cancelled first (the caller's job runner does that). Works on a full disk (the space
         reserve is released for it and made again when there is room)."""
-        self._with_space(lambda: self._delete_speaker(tenant, name))
-        if self.is_sqlite:
+        self.db.with_space(lambda: self._delete(tenant, name))
+        if self.db.is_sqlite:
             try:
-                with self.engine.connect() as conn:
+                with self.db.engine.connect() as conn:
                     # Give freed pages back to the file system (secure_delete zeroed them already).
                     conn.execute(sa.text("VACUUM"))
             except sa.exc.OperationalError as exc:  # VACUUM needs room for a copy: later, then
                 log.warning("VACUUM after deleting %s/%s: %s", tenant, name, exc)
-        self.make_space_reserve()
+        self.db.make_space_reserve()
 
-    def _delete_speaker(self, tenant: str, name: str) -> None:
-        with self._blob_lock:
-            with self._tx() as conn:
-                self._speaker(conn, tenant, name)
+    def _delete(self, tenant: str, name: str) -> None:
+        with self.db.blob_lock:
+            with self.db.tx() as conn:
+                self.row(conn, tenant, name)
                 params = {"t": tenant, "n": name}
                 jobs = conn.execute(
                     sa.text("SELECT id, corpus_sha256 FROM jobs WHERE tenant = :t AND speaker = :n"), params
@@ -95,7 +100,7 @@ class SpeakersMixin:
                 conn.execute(sa.text("DELETE FROM jobs WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM speakers WHERE tenant = :t AND name = :n"), params)
             for job_id, _ in jobs:
-                shutil.rmtree(self.work_dir / job_id, ignore_errors=True)
+                shutil.rmtree(self.db.work_dir / job_id, ignore_errors=True)
             for digest in {j[1] for j in jobs} | {m[0] for m in models}:
-                if not self._referenced(digest):
-                    self.blobs.delete(digest)
+                if not self.db.referenced(digest):
+                    self.db.blobs.delete(digest)

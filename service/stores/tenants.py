@@ -17,17 +17,21 @@ from service.records import (
     TenantRecord,
     hash_key,
 )
+from service.stores.database import Database
 
 
-class TenantsMixin:
-    """Part of :class:`service.store.Store` (its engine, ``_tx`` and blob store)."""
+class TenantStore:
+    """Tenants and their API keys (hashes only)."""
 
-    def create_tenant(self, name: str) -> TenantRecord:
+    def __init__(self, db: Database) -> None:
+        self.db = db
+
+    def create(self, name: str) -> TenantRecord:
         check_name(name, what="tenant")
         if name.startswith("_"):
             raise ValueError(f"tenant {name!r}: names starting with '_' are reserved")
         now = time.time()
-        with self._tx() as conn:
+        with self.db.tx() as conn:
             if conn.execute(sa.text("SELECT 1 FROM tenants WHERE name = :n"), {"n": name}).first():
                 raise ConflictError(f"tenant {name!r} already exists")
             conn.execute(
@@ -35,12 +39,12 @@ class TenantsMixin:
             )
         return TenantRecord(name, now)
 
-    def list_tenants(self) -> list[TenantRecord]:
-        with self._tx() as conn:
+    def all(self) -> list[TenantRecord]:
+        with self.db.tx() as conn:
             rows = conn.execute(sa.text("SELECT name, created_at FROM tenants ORDER BY name")).all()
         return [TenantRecord(r[0], float(r[1])) for r in rows]
 
-    def _require_tenant(self, conn: Connection, tenant: str) -> None:
+    def require(self, conn: Connection, tenant: str) -> None:
         if not conn.execute(sa.text("SELECT 1 FROM tenants WHERE name = :n"), {"n": tenant}).first():
             raise NotFoundError(f"no tenant {tenant!r}")
 
@@ -48,17 +52,17 @@ class TenantsMixin:
         """A new API key for ``tenant``: its record and the secret (shown once, never stored)."""
         secret = "fck_" + secrets.token_urlsafe(32)
         record = KeyRecord(id=uuid.uuid4().hex[:16], tenant=tenant, created_at=time.time(), revoked_at=None)
-        with self._tx() as conn:
-            self._require_tenant(conn, tenant)
+        with self.db.tx() as conn:
+            self.require(conn, tenant)
             conn.execute(
                 sa.text("INSERT INTO api_keys (id, tenant, key_hash, created_at) VALUES (:i, :t, :h, :c)"),
                 {"i": record.id, "t": tenant, "h": hash_key(secret), "c": record.created_at},
             )
         return record, secret
 
-    def list_keys(self, tenant: str) -> list[KeyRecord]:
-        with self._tx() as conn:
-            self._require_tenant(conn, tenant)
+    def keys(self, tenant: str) -> list[KeyRecord]:
+        with self.db.tx() as conn:
+            self.require(conn, tenant)
             rows = conn.execute(
                 sa.text(
                     "SELECT id, tenant, created_at, revoked_at FROM api_keys "
@@ -69,7 +73,7 @@ class TenantsMixin:
         return [KeyRecord(r[0], r[1], float(r[2]), None if r[3] is None else float(r[3])) for r in rows]
 
     def revoke_key(self, tenant: str, key_id: str) -> KeyRecord:
-        with self._tx() as conn:
+        with self.db.tx() as conn:
             row = conn.execute(
                 sa.text(
                     "SELECT id, tenant, created_at, revoked_at FROM api_keys WHERE id = :i AND tenant = :t"
@@ -84,10 +88,10 @@ class TenantsMixin:
             )
         return KeyRecord(row[0], row[1], float(row[2]), revoked)
 
-    def tenant_for_key(self, secret: str) -> str | None:
+    def for_key(self, secret: str) -> str | None:
         """The tenant of a valid, unrevoked key; ``None`` otherwise."""
         digest = hash_key(secret)
-        with self._tx() as conn:
+        with self.db.tx() as conn:
             row = conn.execute(
                 sa.text("SELECT tenant, key_hash FROM api_keys WHERE key_hash = :h AND revoked_at IS NULL"),
                 {"h": digest},

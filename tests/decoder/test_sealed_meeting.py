@@ -37,10 +37,10 @@ def service(tmp_path):
     """The service (no zenoh) with tenant acme, speaker alice and alice's model enrolled."""
     model = random_speaker_model(11)
     store = Store(tmp_path / "service")
-    store.create_tenant("acme")
-    _, api_key = store.issue_key("acme")
-    store.create_speaker("acme", "alice")
-    store.add_model(
+    store.tenants.create("acme")
+    _, api_key = store.tenants.issue_key("acme")
+    store.speakers.create("acme", "alice")
+    store.models.add(
         "acme",
         "alice",
         artifact=artifact_to_bytes(model),

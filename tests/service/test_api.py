@@ -164,16 +164,16 @@ def test_enrol_download_restart_and_delete(tmp_path, enrolment_zip):
 def test_builds_interrupted_by_a_crash_are_marked_failed_at_start(tmp_path):
     data_dir = tmp_path / "service"
     store = Store(data_dir)
-    store.create_tenant("acme")
-    store.create_speaker("acme", "bob")
-    job = store.create_job("acme", "bob", "ab" * 32)
-    store.update_job(job.id, state="running", stage="appearance")
+    store.tenants.create("acme")
+    store.speakers.create("acme", "bob")
+    job = store.jobs.create("acme", "bob", "ab" * 32)
+    store.jobs.update(job.id, state="running", stage="appearance")
     (data_dir / "work" / job.id).mkdir()
     store.close()
     with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True):
         pass
     store = Store(data_dir)
-    after = store.get_job("acme", job.id)
+    after = store.jobs.get("acme", job.id)
     assert after.state == "failed" and "restart" in (after.error or "")
     assert not (data_dir / "work" / job.id).exists()
     store.close()

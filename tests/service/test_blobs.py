@@ -50,6 +50,6 @@ def test_the_database_and_the_blobs_are_owner_only(tmp_path):
 
     store = Store(tmp_path / "data")
     digest = store.blobs.put_bytes(b"x" * 100)
-    assert stat.S_IMODE(store.database_path.stat().st_mode) == 0o600
+    assert stat.S_IMODE(store.db.database_path.stat().st_mode) == 0o600
     blob = next(p for p in (tmp_path / "data" / "blobs").rglob("*") if p.is_file() and digest in p.name)
     assert stat.S_IMODE(blob.stat().st_mode) == 0o600

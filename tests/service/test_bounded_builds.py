@@ -201,21 +201,21 @@ def test_the_accepted_line_comes_first_and_concurrent_log_lines_are_all_kept(ser
     from service.store import Store
 
     store = Store(service.data_dir / "race")
-    made = store.create_tenant("t")
+    made = store.tenants.create("t")
     assert made.name == "t"
-    store.create_speaker("t", "s")
-    record = store.create_job("t", "s", "0" * 64, log_line="first")
+    store.speakers.create("t", "s")
+    record = store.jobs.create("t", "s", "0" * 64, log_line="first")
 
     def append(k: int) -> None:
         for i in range(25):
-            store.update_job(record.id, log_line=f"line {k}-{i}")
+            store.jobs.update(record.id, log_line=f"line {k}-{i}")
 
     threads = [threading.Thread(target=append, args=(k,)) for k in range(8)]
     for t in threads:
         t.start()
     for t in threads:
         t.join()
-    log = store.get_job("t", record.id).log
+    log = store.jobs.get("t", record.id).log
     assert log.splitlines()[0].endswith("first")
     assert all(f"line {k}-{i}" in log for k in range(8) for i in range(25))
     store.close()

@@ -16,7 +16,7 @@ BEFORE_MIGRATIONS = importlib.import_module("service.migrations.versions.0001_ba
 def test_an_empty_database_is_migrated_to_the_newest_revision(tmp_path):
     store = Store(tmp_path)
     assert store.schema_version == "0003"
-    indexes = {i["name"] for i in sa.inspect(store.engine).get_indexes("jobs")}
+    indexes = {i["name"] for i in sa.inspect(store.db.engine).get_indexes("jobs")}
     assert {"jobs_by_speaker", "jobs_by_state"} <= indexes
     store.close()
     assert Store(tmp_path).schema_version == "0003"  # a second start changes nothing
@@ -33,7 +33,7 @@ def test_a_database_from_before_migrations_is_stamped_and_upgraded_keeping_its_r
     engine.dispose()
     store = Store(tmp_path)
     assert store.schema_version == "0003"
-    assert [t.name for t in store.list_tenants()] == ["acme"]
-    assert store.get_speaker("acme", "bob").name == "bob"
-    assert "jobs_by_state" in {i["name"] for i in sa.inspect(store.engine).get_indexes("jobs")}
+    assert [t.name for t in store.tenants.all()] == ["acme"]
+    assert store.speakers.get("acme", "bob").name == "bob"
+    assert "jobs_by_state" in {i["name"] for i in sa.inspect(store.db.engine).get_indexes("jobs")}
     store.close()

@@ -77,29 +77,29 @@ def postgres_url() -> Iterator[str]:
 def test_store_on_postgres(postgres_url, tmp_path):
     store = Store(tmp_path / "data", database_url=postgres_url)
     try:
-        assert not store.is_sqlite
-        store.create_tenant("acme")
+        assert not store.db.is_sqlite
+        store.tenants.create("acme")
         with pytest.raises(ConflictError):
-            store.create_tenant("acme")
-        key, secret = store.issue_key("acme")
-        assert store.tenant_for_key(secret) == "acme"
-        store.revoke_key("acme", key.id)
-        assert store.tenant_for_key(secret) is None
-        store.create_speaker("acme", "bob")
-        job = store.create_job("acme", "bob", "ab" * 32)
-        assert store.update_job(job.id, state="running", stage="geometry", percent=5.0, log_line="started")
-        assert store.fail_interrupted_jobs() == [job.id]
-        failed = store.get_job("acme", job.id)
+            store.tenants.create("acme")
+        key, secret = store.tenants.issue_key("acme")
+        assert store.tenants.for_key(secret) == "acme"
+        store.tenants.revoke_key("acme", key.id)
+        assert store.tenants.for_key(secret) is None
+        store.speakers.create("acme", "bob")
+        job = store.jobs.create("acme", "bob", "ab" * 32)
+        assert store.jobs.update(job.id, state="running", stage="geometry", percent=5.0, log_line="started")
+        assert store.jobs.fail_interrupted() == [job.id]
+        failed = store.jobs.get("acme", job.id)
         assert failed.state == "failed" and "restart" in failed.error and "started" in failed.log
-        record = store.add_model(
+        record = store.models.add(
             "acme", "bob", artifact=b"model bytes", version_id="cd" * 32, report={"x": 1}, job_id=job.id
         )
-        assert store.get_speaker("acme", "bob").current_version == record.version_id
-        assert store.read_model("acme", "bob", "current")[1] == b"model bytes"
+        assert store.speakers.get("acme", "bob").current_version == record.version_id
+        assert store.models.read("acme", "bob", "current")[1] == b"model bytes"
         assert store.counts()["models"] == 1
-        store.delete_speaker("acme", "bob")
+        store.speakers.delete("acme", "bob")
         with pytest.raises(NotFoundError):
-            store.get_speaker("acme", "bob")
+            store.speakers.get("acme", "bob")
         assert files_under(tmp_path / "data" / "blobs") == []
     finally:
         store.close()
@@ -146,7 +146,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
     empty = Store(tmp_path / "a", database_url=_fresh_database(postgres_url, "migrate_empty"))
     try:
         assert empty.schema_version == "0003"
-        assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.engine).get_indexes("jobs")}
+        assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.db.engine).get_indexes("jobs")}
     finally:
         empty.close()
     url = _fresh_database(postgres_url, "migrate_old")
@@ -159,7 +159,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
     old = Store(tmp_path / "b", database_url=url)
     try:
         assert old.schema_version == "0003"
-        assert [t.name for t in old.list_tenants()] == ["acme"]
-        assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.engine).get_indexes("jobs")}
+        assert [t.name for t in old.tenants.all()] == ["acme"]
+        assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.db.engine).get_indexes("jobs")}
     finally:
         old.close()

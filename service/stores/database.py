@@ -1,0 +1,112 @@
+"""What every part of the store shares: the SQL engine and its transactions, the blob store, the
+job working directories, the locks, and the disk-space reserve."""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection, Engine
+
+from service.records import RESERVE_BYTES, RESERVE_NAME, T, _disk_full
+from service.storage.blobs import BlobStore
+
+__all__ = ["Database"]
+
+log = logging.getLogger("facecodec.service.store")
+
+
+class Database:
+    """The engine (SQLite at ``<data_dir>/facecodec.sqlite3`` unless ``database_url`` is given),
+    the blob store under ``<data_dir>/blobs`` and the working directories under
+    ``<data_dir>/work``. The schema is the migrations' (:class:`service.store.Store` applies them).
+    """
+
+    def __init__(self, data_dir: str | Path, *, database_url: str | None = None) -> None:
+        self.data_dir = Path(data_dir)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.database_path = self.data_dir / "facecodec.sqlite3"
+        url = database_url or f"sqlite:///{self.database_path}"
+        self.is_sqlite = url.startswith("sqlite")
+        if database_url is None:
+            # Owner-only from the start (SQLite gives its journal the database file's mode).
+            os.close(os.open(self.database_path, os.O_CREAT | os.O_RDWR, 0o600))
+            os.chmod(self.database_path, 0o600)
+        self.engine: Engine = sa.create_engine(
+            url,
+            connect_args={"check_same_thread": False, "timeout": 30} if self.is_sqlite else {},
+        )
+        if self.is_sqlite:
+
+            @sa.event.listens_for(self.engine, "connect")
+            def _pragmas(dbapi_connection: Any, _record: Any) -> None:
+                cursor = dbapi_connection.cursor()
+                cursor.execute("PRAGMA secure_delete=ON")
+                cursor.execute("PRAGMA foreign_keys=ON")
+                cursor.execute("PRAGMA synchronous=FULL")
+                cursor.execute("PRAGMA journal_mode=DELETE")
+                cursor.close()
+
+        self.blobs = BlobStore(self.data_dir / "blobs")
+        self.work_dir = self.data_dir / "work"
+        self.work_dir.mkdir(exist_ok=True)
+        #: Serialises the reference-counting of blobs (add/delete) within this process.
+        self.blob_lock = threading.Lock()
+        #: Serialises a job's read-modify-write of its log within this process (two threads
+        #: appending at once lost a line); across processes PostgreSQL locks the row.
+        self.job_lock = threading.Lock()
+
+    @contextmanager
+    def tx(self) -> Iterator[Connection]:
+        """One transaction (committed when the block ends, rolled back on an exception)."""
+        with self.engine.begin() as conn:
+            yield conn
+
+    def referenced(self, digest: str) -> bool:
+        """Whether a job or a model row references the blob ``digest``."""
+        with self.tx() as conn:
+            return bool(
+                conn.execute(
+                    sa.text("SELECT 1 FROM jobs WHERE corpus_sha256 = :d LIMIT 1"), {"d": digest}
+                ).first()
+                or conn.execute(
+                    sa.text("SELECT 1 FROM models WHERE blob_sha256 = :d LIMIT 1"), {"d": digest}
+                ).first()
+            )
+
+    def make_space_reserve(self) -> bool:
+        """Keep :data:`RESERVE_BYTES` of the disk in a file (best effort): on a full disk,
+        deleting still needs a little room (SQLite's journal), which releasing it gives."""
+        path = self.data_dir / RESERVE_NAME
+        if path.exists():
+            return True
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_WRONLY | os.O_EXCL, 0o600)
+            with os.fdopen(fd, "wb") as handle:
+                handle.write(b"\0" * RESERVE_BYTES)
+                handle.flush()
+                os.fsync(handle.fileno())
+            return True
+        except OSError:
+            path.unlink(missing_ok=True)
+            return False
+
+    def with_space(self, operation: Callable[[], T]) -> T:
+        """Run ``operation``; if the disk is full, release the space reserve and run it again."""
+        try:
+            return operation()
+        except (sa.exc.OperationalError, OSError) as exc:
+            if not _disk_full(exc):
+                raise
+            reserve = self.data_dir / RESERVE_NAME
+            if not reserve.exists():
+                raise
+            reserve.unlink()
+            log.warning("disk full: released the %d-byte space reserve to go on", RESERVE_BYTES)
+            return operation()
