@@ -914,14 +914,17 @@ def unpack_corpus_archive(
         lzma.LZMAError,
     ) as exc:
         shutil.rmtree(tmp, ignore_errors=True)
-        if isinstance(exc, FileExistsError):
-            raise
-        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            # Not the archive's fault: the caller's disk is full (the service answers 507).
-            raise OSError(
-                exc.errno, f"no space left on the device while unpacking {unpacker.label}"
-            ) from None
-        raise CorpusError(f"{unpacker.label}: corrupt archive ({exc})") from None
+        raise _unpacking_error(exc, unpacker.label) from None
+
+
+def _unpacking_error(exc: BaseException, label: str) -> BaseException:
+    """What an archive's failure while unpacking is raised as: a full disk as itself (not the
+    archive's fault: the service answers 507), anything else as a corrupt archive."""
+    if isinstance(exc, FileExistsError):
+        return exc
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return OSError(exc.errno, f"no space left on the device while unpacking {label}")
+    return CorpusError(f"{label}: corrupt archive ({exc})")
 
 
 def _validate_and_place(tmp: Path, target: Path, *, max_validation_s: float | None) -> None:

@@ -40,7 +40,7 @@ Pure computation over decoded images and the corpus's arrays.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -321,12 +321,31 @@ def check_corpus(
             np.linspace(0, len(open_visemes) - 1, min(max_images, len(open_visemes))).round().astype(int)
         )
     ]
+    offset, contrast, misaligned = _alignment(images, chosen, lambda i: projected(i, slit))
+    return CorpusChecks(
+        alignment_offset_px=(round(float(offset[0]), 1), round(float(offset[1]), 1)),
+        alignment_contrast=contrast,
+        sharpness=sharpness,
+        label_violations=violations,
+        labels_checked=checked,
+        label_examples=examples,
+        misaligned_images=misaligned,
+        open_visemes=len(open_visemes),
+    )
+
+
+def _alignment(
+    images: Sequence[ArrayLike], chosen: NDArray[np.intp], contour: Callable[[int], F64]
+) -> tuple[F64, float, float]:
+    """The alignment figures over the ``chosen`` open visemes (``contour(i)``: viseme ``i``'s
+    projected inner lip contour): the reported offset ``(dx, dy)``, the contrast at no shift and
+    the misaligned fraction (module docstring)."""
     shifts = np.arange(-SEARCH_PX, SEARCH_PX + 1, SEARCH_STEP_PX, dtype=np.float64)
     grid = np.stack(np.meshgrid(shifts, shifts), axis=-1).reshape(-1, 2)  # (S, 2) as (dx, dy)
     # Raw edge strength per image and shift, for the contour with its corners and without.
     raw = np.zeros((2, len(chosen), len(grid)))
     for n, i in enumerate(chosen):
-        uv = projected(int(i), slit)
+        uv = contour(int(i))
         gradient = _luminance_gradient(np.asarray(images[i], dtype=np.uint8))
         for variant, cut in enumerate((False, True)):
             samples, normals = _contour_samples(_closed_polygon(uv, cut_corners=cut))
@@ -353,13 +372,4 @@ def check_corpus(
     # Whether the opening reaches the corners is not known, and a right corpus fits both
     # contours at its points by both estimates: the worse figures are reported.
     farther = int(np.argmax(np.hypot(offsets[:, 0], offsets[:, 1])))
-    return CorpusChecks(
-        alignment_offset_px=(round(float(offsets[farther, 0]), 1), round(float(offsets[farther, 1]), 1)),
-        alignment_contrast=float(contrast.min()),
-        sharpness=sharpness,
-        label_violations=violations,
-        labels_checked=checked,
-        label_examples=examples,
-        misaligned_images=float(misaligned.max()),
-        open_visemes=len(open_visemes),
-    )
+    return offsets[farther], float(contrast.min()), float(misaligned.max())
