@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -44,7 +45,7 @@ from encoder.metrics import oracle_floor, parameters_error, rms_3d_error
 from encoder.tracking.product import TrackerSettings, coarse_to_fine_tracker, frame_tracker
 from encoder.tracking.tracker import FaceParameters
 from proto.artifact import SpeakerModel
-from service.modelling.build import build_geometric_model
+from service.modelling.build import GeometryReport, build_geometric_model
 from service.modelling.corpus_checks import CorpusChecks, check_corpus
 
 __all__ = [
@@ -349,30 +350,71 @@ def choose_tracking_settings(
         The chosen settings, ``"points"`` (how many) and ``"evaluated"`` (every setting tried,
         with its ``criterion_cm``), for the metadata.
     """
-    all_points = np.asarray(points, dtype=np.float64)
-    all_poses = np.asarray(poses, dtype=np.float64)
-    alpha = known_parameters(model, all_points)
-    shapes = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha)
-    descriptors: dict[float, NDArray[np.float64]] = {}
+    held_out = _HeldOutCriterion(model, images, points, poses, names=list(candidates), folds=folds)
+    settings = {name: values[0] for name, values in candidates.items()}
+    for name, values in candidates.items():
+        best_value, best = values[0], held_out(settings)
+        for value in values[1:]:
+            error = held_out({**settings, name: value})
+            if error < (1.0 - SELECTION_MARGIN) * best:
+                best_value, best = value, error
+        settings[name] = best_value
+    fine = held_out.trained(settings, np.ones(len(held_out.alpha), dtype=bool))
+    figures = {
+        **settings,
+        "points": int(fine.n_points),
+        "criterion_cm": round(held_out(settings), 5),
+        "evaluated": [
+            {**dict(zip(candidates, key, strict=True)), "criterion_cm": round(e, 5)}
+            for key, e in held_out.evaluated.items()
+        ],
+    }
+    return fine, figures
 
-    def descriptors_at(sigma: float) -> NDArray[np.float64]:
-        if sigma not in descriptors:
-            descriptors[sigma] = descriptors_of_training_images(
-                images,
-                shapes_head=shapes,
-                poses=all_poses,
-                intrinsics=model.intrinsics,
+
+class _HeldOutCriterion:
+    """The criterion of :func:`choose_tracking_settings` for one speaker's visemes, each setting
+    evaluated once (``evaluated``: by the settings' values in ``names`` order)."""
+
+    def __init__(
+        self,
+        model: SpeakerModel,
+        images: Sequence[ArrayLike],
+        points: ArrayLike,
+        poses: ArrayLike,
+        *,
+        names: Sequence[str],
+        folds: int,
+    ) -> None:
+        self.model, self.images, self.names = model, images, list(names)
+        self.points = np.asarray(points, dtype=np.float64)
+        self.poses = np.asarray(poses, dtype=np.float64)
+        self.alpha = known_parameters(model, self.points)
+        self.shapes = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=self.alpha)
+        self.fold_of = np.arange(len(self.alpha)) % folds
+        self.folds = folds
+        self.descriptors: dict[float, NDArray[np.float64]] = {}
+        self.evaluated: dict[tuple[Any, ...], float] = {}
+
+    def descriptors_at(self, sigma: float) -> NDArray[np.float64]:
+        if sigma not in self.descriptors:
+            self.descriptors[sigma] = descriptors_of_training_images(
+                self.images,
+                shapes_head=self.shapes,
+                poses=self.poses,
+                intrinsics=self.model.intrinsics,
                 sigma0=sigma,
                 descriptor=PRODUCT_DESCRIPTOR,
             )
-        return descriptors[sigma]
+        return self.descriptors[sigma]
 
-    def trained(settings: Mapping[str, Any], samples: NDArray[np.bool_]) -> LocalAppearance:
-        chosen = tracking_points(model, n_spread=int(settings["spread_points"]))
+    def trained(self, settings: Mapping[str, Any], samples: NDArray[np.bool_]) -> LocalAppearance:
+        """la_lin with ``settings`` trained on the visemes ``samples``."""
+        chosen = tracking_points(self.model, n_spread=int(settings["spread_points"]))
         sigma = float(settings["sigma_px"])
         appearance = train_local_appearance(
-            descriptors_at(sigma)[samples][:, chosen],
-            alpha[samples],
+            self.descriptors_at(sigma)[samples][:, chosen],
+            self.alpha[samples],
             sigma0=sigma,
             point_indices=list(range(len(chosen))),
             descriptor=PRODUCT_DESCRIPTOR,
@@ -384,43 +426,160 @@ def choose_tracking_settings(
             weighted=bool(settings["weighted"]),
         )
 
-    fold_of = np.arange(len(alpha)) % folds
-    evaluated: dict[tuple[Any, ...], float] = {}
-
-    def criterion(settings: Mapping[str, Any]) -> float:
-        key = tuple(settings[name] for name in candidates)
-        if key not in evaluated:
+    def __call__(self, settings: Mapping[str, Any]) -> float:
+        """Mean RMS (cm) where LM started at each held-out viseme's truth ends."""
+        key = tuple(settings[name] for name in self.names)
+        if key not in self.evaluated:
             errors = []
-            for fold in range(folds):
-                train = fold_of != fold
-                appearance = trained(settings, train)
-                tracker = frame_tracker(model, appearance, TrackerSettings.for_appearance(appearance))
+            for fold in range(self.folds):
+                train = self.fold_of != fold
+                appearance = self.trained(settings, train)
+                tracker = frame_tracker(self.model, appearance, TrackerSettings.for_appearance(appearance))
                 for i in np.flatnonzero(~train):
-                    start = FaceParameters.from_pose(alpha[i], all_poses[i])
-                    p = tracker.track(images[int(i)], start=start).parameters
-                    errors.append(parameters_error(model, p, points_head=all_points[i], pose=all_poses[i]))
-            evaluated[key] = float(np.mean(errors))
-        return evaluated[key]
+                    start = FaceParameters.from_pose(self.alpha[i], self.poses[i])
+                    p = tracker.track(self.images[int(i)], start=start).parameters
+                    errors.append(
+                        parameters_error(self.model, p, points_head=self.points[i], pose=self.poses[i])
+                    )
+            self.evaluated[key] = float(np.mean(errors))
+        return self.evaluated[key]
 
-    settings = {name: values[0] for name, values in candidates.items()}
-    for name, values in candidates.items():
-        best_value, best = values[0], criterion(settings)
-        for value in values[1:]:
-            error = criterion({**settings, name: value})
-            if error < (1.0 - SELECTION_MARGIN) * best:
-                best_value, best = value, error
-        settings[name] = best_value
-    fine = trained(settings, np.ones(len(alpha), dtype=bool))
-    figures = {
-        **settings,
-        "points": int(fine.n_points),
-        "criterion_cm": round(criterion(settings), 5),
-        "evaluated": [
-            {**dict(zip(candidates, key, strict=True)), "criterion_cm": round(e, 5)}
-            for key, e in evaluated.items()
-        ],
+
+def _appearance(
+    model: SpeakerModel,
+    corpus: EnrolmentCorpus,
+    images: Sequence[ArrayLike],
+    *,
+    step: Progress,
+    memory_budget_mb: float | None,
+) -> tuple[dict[str, LocalAppearance], Any, dict[str, Any]]:
+    """The build's appearance stages: the tracking settings, the tracking ladder, ``tex_lin``;
+    each stage whose allocations grow with the corpus is refused before it starts when it would
+    exceed ``memory_budget_mb``. Returns the ladder, the texture and the settings' figures."""
+    v = corpus.visemes
+    step("appearance: tracking settings", 0.25)
+    if memory_budget_mb is not None:
+        _check_ladder_stage(model, len(images), memory_budget_mb)
+    fine, selection = choose_tracking_settings(model, images, v.points, v.poses)
+    step("appearance: tracking ladder", 0.4)
+    ladder = train_tracking_ladder(
+        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels, fine=fine
+    )
+    step("appearance: texture", 0.7)
+    if memory_budget_mb is not None:
+        _check_texture_stage(model, v.points, v.poses, v.labels, len(images), memory_budget_mb)
+    texture = train_on_visemes(
+        "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
+    )
+    return ladder, texture, selection
+
+
+def _stepper(progress: Progress | None, cancelled: Callable[[], bool] | None) -> Progress:
+    """The build's ``step(stage, fraction)``: stops a cancelled build, then reports progress."""
+
+    def step(stage: str, fraction: float) -> None:
+        if cancelled is not None and cancelled():
+            raise BuildCancelledError(f"cancelled before {stage}")
+        if progress is not None:
+            progress(stage, fraction)
+
+    return step
+
+
+def _gate(report: QualityReport, *, appearance: bool, override_reason: str | None) -> list[str]:
+    """The report's refusals (``appearance``: the appearance figures too), raised as
+    :class:`BuildQualityError` unless an administrator overrides them."""
+    reasons = report.failures(appearance=appearance)
+    if reasons and override_reason is None:
+        raise BuildQualityError(reasons, report)
+    return reasons
+
+
+def _sequence_floors(model: SpeakerModel, corpus: EnrolmentCorpus) -> dict[str, float]:
+    """The oracle floor (mean RMS, cm) of every corpus sequence with complete ground truth."""
+    return {
+        seq.name: float(
+            np.mean(oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)[0])
+        )
+        for seq in corpus.sequences
+        if np.all(np.isfinite(seq.points))
     }
-    return fine, figures
+
+
+def _packaged(
+    model: SpeakerModel, slots: dict[str, Any], metadata: dict[str, Any], poses: NDArray[np.float64]
+) -> SpeakerModel:
+    """The built model: its appearance ``slots``, the builder's ``metadata`` added to the
+    geometry's, the contract's neutral pose and pose spread from the enrolment ``poses``."""
+    assert model.contract is not None
+    contract = replace(model.contract, neutral_pose=poses.mean(axis=0), pose_std=poses.std(axis=0))
+    metadata = {**model.metadata, "builder": SPEAKER_BUILDER_VERSION, **metadata}
+    return replace(model, appearance=slots, metadata=metadata, contract=contract)
+
+
+def _quality_report(
+    geometry: GeometryReport,
+    fit: Sequence[float],
+    training_cost: float,
+    floors: dict[str, float],
+    *,
+    held_out_rms_cm: float,
+    n_visemes: int,
+    checks: CorpusChecks | None,
+    thresholds: Mapping[str, float],
+) -> QualityReport:
+    """The build's :class:`QualityReport` from the geometry's figures, the self-fit ``fit``
+    (empty before the appearance stages), la_lin's training cost and the sequences' floors."""
+    cumulative = np.asarray(geometry.variance_explained, dtype=np.float64)
+    per_parameter = np.diff(np.concatenate([[0.0], cumulative]))
+    return QualityReport(
+        parameter_names=geometry.parameter_names,
+        variance_explained_per_parameter=tuple(float(x) for x in per_parameter),
+        variance_explained=float(cumulative[-1]),
+        training_rms_cm=geometry.training_rms_cm,
+        held_out_rms_cm=held_out_rms_cm,
+        appearance_fit_rms_cm=float(np.mean(fit)) if len(fit) else float("nan"),
+        appearance_fit_max_cm=float(np.max(fit)) if len(fit) else float("nan"),
+        appearance_training_cost=training_cost,
+        sequence_oracle_floor_cm=floors,
+        n_visemes=n_visemes,
+        checks=checks,
+        thresholds=dict(thresholds),
+    )
+
+
+def _check_ladder_stage(model: SpeakerModel, n_images: int, budget_mb: float) -> None:
+    """Refuse the tracking-ladder stage before it starts when it would need more than
+    ``budget_mb``: descriptors of every point in every image, fitted by least squares (about 4
+    copies)."""
+    needed = n_images * model.n_points * 8 * 8 * 4 / 2**20
+    if needed > budget_mb:
+        raise BuildResourceError(
+            f"the tracking-ladder stage would need about {needed:.0f} MB ({model.n_points} points x "
+            f"{n_images} images), more than the {budget_mb:.0f} MB its memory limit leaves"
+        )
+
+
+def _self_fit(
+    model: SpeakerModel,
+    ladder: Mapping[str, LocalAppearance],
+    images: Sequence[ArrayLike],
+    points: ArrayLike,
+    poses: ArrayLike,
+) -> list[float]:
+    """The product tracker's fit of every fifth enrolment image (RMS 3D error, cm) from the
+    neutral posture at the image's pose, coarse to fine, as the product starts a stream or
+    re-initialises."""
+    all_points, all_poses = np.asarray(points), np.asarray(poses)
+    assert model.contract is not None
+    neutral_alpha = np.array(model.contract.neutral_alpha)
+    tracker = coarse_to_fine_tracker(model, ladder, TrackerSettings.for_appearance(ladder["la_lin"]))
+    fit: list[float] = []
+    for i in range(0, len(images), 5):
+        start = FaceParameters.from_pose(neutral_alpha, all_poses[i])
+        p = tracker.track(images[i], start=start).parameters
+        fit.append(parameters_error(model, p, points_head=all_points[i], pose=all_poses[i]))
+    return fit
 
 
 def build_speaker_model(
@@ -469,95 +628,36 @@ def build_speaker_model(
     if len(images) != len(v.labels):
         raise ValueError(f"images: expected {len(v.labels)} viseme images, got {len(images)}")
 
-    def step(stage: str, fraction: float) -> None:
-        if cancelled is not None and cancelled():
-            raise BuildCancelledError(f"cancelled before {stage}")
-        if progress is not None:
-            progress(stage, fraction)
-
+    step = _stepper(progress, cancelled)
     step("corpus checks", 0.02)
     checks = check_enrolment_corpus(corpus, images)
     step("geometry", 0.05)
     model, geometry = build_geometric_model(corpus)
     step("held-out reconstruction", 0.15)
     held_out = _held_out_rms(corpus)
-    cumulative = np.asarray(geometry.variance_explained, dtype=np.float64)
-    per_parameter: NDArray[np.float64] = np.diff(np.concatenate([[0.0], cumulative]))
-
-    def report_with(fit: Sequence[float], training_cost: float, floors: dict[str, float]) -> QualityReport:
-        return QualityReport(
-            parameter_names=geometry.parameter_names,
-            variance_explained_per_parameter=tuple(float(x) for x in per_parameter),
-            variance_explained=float(cumulative[-1]),
-            training_rms_cm=geometry.training_rms_cm,
-            held_out_rms_cm=held_out,
-            appearance_fit_rms_cm=float(np.mean(fit)) if len(fit) else float("nan"),
-            appearance_fit_max_cm=float(np.max(fit)) if len(fit) else float("nan"),
-            appearance_training_cost=training_cost,
-            sequence_oracle_floor_cm=floors,
-            n_visemes=len(v.labels),
-            checks=checks,
-            thresholds=dict(thresholds),
-        )
+    report_with = partial(
+        _quality_report,
+        geometry,
+        held_out_rms_cm=held_out,
+        n_visemes=len(v.labels),
+        checks=checks,
+        thresholds=thresholds,
+    )
 
     # Fail a bad geometry or a corpus whose parts do not belong together before spending time on
     # appearance.
-    early = report_with([], float("nan"), {})
-    reasons = early.failures(appearance=False)
-    if reasons and override_reason is None:
-        raise BuildQualityError(reasons, early)
-    step("appearance: tracking settings", 0.25)
-    if memory_budget_mb is not None:
-        # Descriptors of every point in every image, fitted by least squares (about 4 copies).
-        needed = len(images) * model.n_points * 8 * 8 * 4 / 2**20
-        if needed > memory_budget_mb:
-            raise BuildResourceError(
-                f"the tracking-ladder stage would need about {needed:.0f} MB ({model.n_points} points x "
-                f"{len(images)} images), more than the {memory_budget_mb:.0f} MB its memory limit leaves"
-            )
-    fine, selection = choose_tracking_settings(model, images, v.points, v.poses)
-    step("appearance: tracking ladder", 0.4)
-    ladder = train_tracking_ladder(
-        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels, fine=fine
-    )
-    step("appearance: texture", 0.7)
-    if memory_budget_mb is not None:
-        _check_texture_stage(model, v.points, v.poses, v.labels, len(images), memory_budget_mb)
-    texture = train_on_visemes(
-        "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
+    _gate(report_with([], float("nan"), {}), appearance=False, override_reason=override_reason)
+    ladder, texture, selection = _appearance(
+        model, corpus, images, step=step, memory_budget_mb=memory_budget_mb
     )
     step("appearance fit", 0.8)
-    assert model.contract is not None
-    neutral_alpha = np.array(model.contract.neutral_alpha)
-    # From the neutral posture, as the product starts a stream or re-initialises: coarse to fine.
-    tracker = coarse_to_fine_tracker(model, ladder, TrackerSettings.for_appearance(ladder["la_lin"]))
-    fit: list[float] = []
-    for i in range(0, len(v.labels), 5):
-        start = FaceParameters.from_pose(neutral_alpha, v.poses[i])
-        p = tracker.track(images[i], start=start).parameters
-        fit.append(parameters_error(model, p, points_head=v.points[i], pose=v.poses[i]))
+    fit = _self_fit(model, ladder, images, v.points, v.poses)
     step("oracle floor", 0.9)
-    floors: dict[str, float] = {}
-    for seq in corpus.sequences:
-        if np.all(np.isfinite(seq.points)):
-            rms, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points, poses=seq.poses)
-            floors[seq.name] = float(np.mean(rms))
-    report = report_with(fit, float(ladder["la_lin"].training_cost), floors)
-    reasons = report.failures()
-    if reasons and override_reason is None:
-        raise BuildQualityError(reasons, report)
+    report = report_with(fit, float(ladder["la_lin"].training_cost), _sequence_floors(model, corpus))
+    reasons = _gate(report, appearance=True, override_reason=override_reason)
     step("packaging", 0.95)
-    poses = np.asarray(v.poses)
-    slots = {name: app.to_slot() for name, app in ladder.items()}
-    slots["tex_lin"] = texture.to_slot()
-    metadata = {
-        **model.metadata,
-        "builder": SPEAKER_BUILDER_VERSION,
-        "quality": report.to_dict(),
-        "tracking_settings": selection,
-    }
+    metadata: dict[str, Any] = {"quality": report.to_dict(), "tracking_settings": selection}
     if override_reason is not None:
         metadata["quality_override"] = {"reason": override_reason, "refusals": reasons}
-    assert model.contract is not None
-    contract = replace(model.contract, neutral_pose=poses.mean(axis=0), pose_std=poses.std(axis=0))
-    return replace(model, appearance=slots, metadata=metadata, contract=contract), report
+    slots = {name: app.to_slot() for name, app in ladder.items()} | {"tex_lin": texture.to_slot()}
+    return _packaged(model, slots, metadata, np.asarray(v.poses)), report
