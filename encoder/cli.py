@@ -18,6 +18,7 @@ import json
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,7 @@ import cv2
 from encoder.process import EncoderOptions, run_encoder
 from encoder.sources import OfflineSource, ResilientSource, open_source
 from encoder.tracking.product import APPEARANCE_SLOTS
-from proto.artifact import ArtifactError
+from proto.artifact import ArtifactError, SpeakerModel
 from proto.keys import check_name
 from transport.artifact_files import load_artifact
 from transport.config import zenoh_config
@@ -94,11 +95,91 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+class _Refused(Exception):
+    """A start-up problem said in one line (exit code 2)."""
+
+
+def _load_model(args: argparse.Namespace, session: Any) -> SpeakerModel:
+    """The speaker's model: ``--model-file``, else fetched over zenoh from the service."""
+    try:
+        if args.model_file is not None:
+            return load_artifact(args.model_file)
+        return fetch_model(session, tenant=args.tenant, speaker=args.speaker, attempts=10)
+    except (ArtifactError, ModelUnavailableError) as exc:
+        raise _Refused(f"no model: {exc}") from None
+
+
+def _open_source(
+    args: argparse.Namespace, stop: threading.Event, say: Callable[[str], None]
+) -> ResilientSource | OfflineSource:
+    """The frames to track: ``--offline`` every frame of a folder or file once, else a live
+    source (a camera, a stream, a video or the demo camera) that retries when it fails."""
+    demo_sequence, generator = None, None
+    if args.source in ("demo", "demo-live"):
+        from encoder.demo.generate import demo_config, ensure_demo_corpus
+
+        demo = args.demo_speaker or args.speaker
+        try:
+            generator = demo_config(demo)
+            demo_corpus = ensure_demo_corpus(args.data, demo)
+            demo_sequence = demo_corpus.sequence(args.demo_sequence or demo_corpus.sequences[0].name)
+        except (ValueError, KeyError) as exc:
+            raise _Refused(f"demo camera: {exc}") from None
+    try:
+        if args.offline:
+            source = OfflineSource(args.source, fps=args.fps)
+            source.open()
+            return source
+        raw_source = open_source(
+            args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_config=generator
+        )
+        return ResilientSource(raw_source, stop=stop, report=say)
+    except (ValueError, OSError) as exc:
+        raise _Refused(f"source: {exc}") from None
+
+
+def _options(args: argparse.Namespace) -> EncoderOptions:
+    return EncoderOptions(
+        tenant=args.tenant,
+        room=args.room,
+        speaker=args.speaker,
+        fps=args.fps,
+        key_interval_s=args.key_interval,
+        faps=args.faps,
+        wire_version=args.wire_version,
+        appearance=args.appearance,
+        duration_s=args.duration,
+        record=args.record,
+    )
+
+
+def _reporter(args: argparse.Namespace, say: Callable[[str], None]) -> Callable[[dict[str, Any]], None]:
+    """Once a second: the statistics as a JSON line (``--stats-json``) or a log line."""
+
+    def report(stats: dict[str, Any]) -> None:
+        if args.stats_json:
+            print(json.dumps({"speaker": args.speaker, **stats}), flush=True)
+        else:
+            say(
+                f"{stats['fps']:.1f} fps, {stats['ms_per_frame_p50'] or 0:.1f} ms/frame, confidence "
+                f"{stats['confidence'] or 0:.2f}, {stats['kbit_per_s']:.2f} kbit/s, "
+                f"{stats['frames_skipped']} skipped"
+            )
+
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
             check_name(value, what=what)
+        conf = zenoh_config(
+            mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
+        )
+        keys_client = room_key_client(
+            args, tenant=args.tenant, room=args.room, role="enc", speaker=args.speaker
+        )
     except ValueError as exc:
         print(f"facecodec-encoder: {exc}", file=sys.stderr)
         return 2
@@ -113,26 +194,6 @@ def main(argv: list[str] | None = None) -> int:
     def say(message: str) -> None:
         print(f"facecodec-encoder [{args.speaker}]: {message}", file=sys.stderr, flush=True)
 
-    def report(stats: dict[str, Any]) -> None:
-        if args.stats_json:
-            print(json.dumps({"speaker": args.speaker, **stats}), flush=True)
-        else:
-            say(
-                f"{stats['fps']:.1f} fps, {stats['ms_per_frame_p50'] or 0:.1f} ms/frame, confidence "
-                f"{stats['confidence'] or 0:.2f}, {stats['kbit_per_s']:.2f} kbit/s, "
-                f"{stats['frames_skipped']} skipped"
-            )
-
-    try:
-        conf = zenoh_config(
-            mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
-        )
-        keys_client = room_key_client(
-            args, tenant=args.tenant, room=args.room, role="enc", speaker=args.speaker
-        )
-    except ValueError as exc:
-        print(f"facecodec-encoder: {exc}", file=sys.stderr)
-        return 2
     watcher: RoomKeyWatcher | None = None
     if keys_client is not None:
         try:
@@ -144,59 +205,20 @@ def main(argv: list[str] | None = None) -> int:
         say(f"room keys: epoch {first.epoch}, sealing with KID {first.own.kid if first.own else '?'}")
     with open_zenoh(conf) as session:
         try:
-            if args.model_file is not None:
-                model = load_artifact(args.model_file)
-            else:
-                model = fetch_model(session, tenant=args.tenant, speaker=args.speaker, attempts=10)
-        except (ArtifactError, ModelUnavailableError) as exc:
-            say(f"no model: {exc}")
+            model = _load_model(args, session)
+            source = _open_source(args, stop, say)
+        except _Refused as exc:
+            say(str(exc))
             return 2
-        demo_sequence, generator = None, None
-        if args.source in ("demo", "demo-live"):
-            from encoder.demo.generate import demo_config, ensure_demo_corpus
-
-            demo = args.demo_speaker or args.speaker
-            try:
-                generator = demo_config(demo)
-                demo_corpus = ensure_demo_corpus(args.data, demo)
-                demo_sequence = demo_corpus.sequence(args.demo_sequence or demo_corpus.sequences[0].name)
-            except (ValueError, KeyError) as exc:
-                say(f"demo camera: {exc}")
-                return 2
-        source: ResilientSource | OfflineSource
-        try:
-            if args.offline:
-                source = OfflineSource(args.source, fps=args.fps)
-                source.open()
-            else:
-                raw_source = open_source(
-                    args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_config=generator
-                )
-                source = ResilientSource(raw_source, stop=stop, report=say)
-        except (ValueError, OSError) as exc:
-            say(f"source: {exc}")
-            return 2
-        options = EncoderOptions(
-            tenant=args.tenant,
-            room=args.room,
-            speaker=args.speaker,
-            fps=args.fps,
-            key_interval_s=args.key_interval,
-            faps=args.faps,
-            wire_version=args.wire_version,
-            appearance=args.appearance,
-            duration_s=args.duration,
-            record=args.record,
-        )
         say(f"model {model.version_id[:12]}, source {source.description}, room {args.room}")
         try:
             stats = run_encoder(
                 session,
                 model=model,
                 source=source,
-                options=options,
+                options=_options(args),
                 stop=stop,
-                report=report,
+                report=_reporter(args, say),
                 ready=lambda: say("publishing"),
                 room_keys=None if watcher is None else (lambda: watcher.latest),
             )

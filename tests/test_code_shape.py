@@ -18,7 +18,6 @@ STILL_LONG = {
     ("service/demo.py", "analyse"): 123,
     ("encoder/corpus.py", "read_corpus"): 122,
     ("service/api.py", "create_app"): 120,
-    ("encoder/cli.py", "main"): 117,
     ("encoder/demo/generate.py", "generate_demo_corpus"): 101,
     ("encoder/importers/holdout.py", "read_holdout_mesh"): 92,
     ("service/modelling/build.py", "build_geometric_model"): 89,
