@@ -15,6 +15,7 @@ import errno
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
+from functools import partial
 
 from fastapi import FastAPI, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -37,71 +38,84 @@ __all__ = ["create_app"]
 def create_app(settings: ServiceSettings) -> FastAPI:
     """The service as an ASGI app (run it with uvicorn, or ``facecodec-service``)."""
     metrics_registry = Metrics()
-
-    @asynccontextmanager
-    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        store = Store(settings.data_dir, database_url=settings.database_url)
-        interrupted = store.jobs.fail_interrupted()
-        if interrupted:
-            log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
-        cleaned = store.collect_garbage()
-        cleaned["expired_jobs"] = store.jobs.expire_finished(settings.retention_days * 86400.0)
-        if any(cleaned.values()):
-            log.info("start-up clean-up: %s", cleaned)
-
-        def finished(job_id: str, state: str, seconds: float) -> None:
-            metrics_registry.build(state, seconds)
-            expired = store.jobs.expire_finished(settings.retention_days * 86400.0)
-            if expired:
-                log.info("retention: removed %d failed or cancelled job(s) and their corpora", expired)
-
-        runner = BuildRunner(
-            store,
-            workers=settings.workers,
-            queue_size=settings.queue_size,
-            on_finished=finished,
-            memory_mb=settings.build_memory_mb,
-            time_limit_s=settings.build_time_limit_s,
-        )
-        distributor = None
-        try:
-            if settings.zenoh is not None:
-                distributor = ModelDistributor(
-                    store, settings.zenoh, instance=settings.instance, metrics=metrics_registry
-                )
-                await run_in_threadpool(distributor.start)
-
-            def vouched(tenant: str, speaker: str) -> str | None:
-                try:
-                    return store.speakers.get(tenant, speaker).current_version
-                except NotFoundError:
-                    return None
-
-            rooms = RoomKeyAuthority(model_version_of=vouched)
-            app.state.services = Services(store, runner, metrics_registry, distributor, rooms)
-
-            def gauges() -> dict[str, float]:
-                values = {f"{k}": float(v) for k, v in store.counts().items()}
-                values["build_queue_length"] = float(runner.queued)
-                return values
-
-            metrics_registry.set_gauges(gauges)
-            yield
-        finally:
-            if distributor is not None:
-                await run_in_threadpool(distributor.close)
-            await run_in_threadpool(runner.close)
-            store.close()
-
     app = FastAPI(
         title="facecodec enrolment service",
         version="1",
         summary="Enrol speakers: upload a capture corpus, build the speaker model, distribute it.",
-        lifespan=lifespan,
+        lifespan=partial(_lifespan, settings=settings, metrics_registry=metrics_registry),
     )
     app.state.settings = settings
     app.state.admin_key_hash = hash_key(settings.admin_key)
     app.state.metrics_key_hash = hash_key(settings.metrics_key or settings.admin_key)
+    _add_handlers(app, metrics_registry)
+    for module in (tenants, speakers, jobs, models, rooms_routes, ops):
+        app.include_router(module.router)
+    return app
+
+
+@asynccontextmanager
+async def _lifespan(
+    app: FastAPI, *, settings: ServiceSettings, metrics_registry: Metrics
+) -> AsyncIterator[None]:
+    """The service's life: the store opened and cleaned after a crash, the build runner, the
+    model distributor over zenoh, the room-key authority; all closed at the end."""
+    store = Store(settings.data_dir, database_url=settings.database_url)
+    interrupted = store.jobs.fail_interrupted()
+    if interrupted:
+        log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
+    cleaned = store.collect_garbage()
+    cleaned["expired_jobs"] = store.jobs.expire_finished(settings.retention_days * 86400.0)
+    if any(cleaned.values()):
+        log.info("start-up clean-up: %s", cleaned)
+
+    def finished(job_id: str, state: str, seconds: float) -> None:
+        metrics_registry.build(state, seconds)
+        expired = store.jobs.expire_finished(settings.retention_days * 86400.0)
+        if expired:
+            log.info("retention: removed %d failed or cancelled job(s) and their corpora", expired)
+
+    runner = BuildRunner(
+        store,
+        workers=settings.workers,
+        queue_size=settings.queue_size,
+        on_finished=finished,
+        memory_mb=settings.build_memory_mb,
+        time_limit_s=settings.build_time_limit_s,
+    )
+    distributor = None
+    try:
+        if settings.zenoh is not None:
+            distributor = ModelDistributor(
+                store, settings.zenoh, instance=settings.instance, metrics=metrics_registry
+            )
+            await run_in_threadpool(distributor.start)
+
+        def vouched(tenant: str, speaker: str) -> str | None:
+            try:
+                return store.speakers.get(tenant, speaker).current_version
+            except NotFoundError:
+                return None
+
+        rooms = RoomKeyAuthority(model_version_of=vouched)
+        app.state.services = Services(store, runner, metrics_registry, distributor, rooms)
+
+        def gauges() -> dict[str, float]:
+            values = {f"{k}": float(v) for k, v in store.counts().items()}
+            values["build_queue_length"] = float(runner.queued)
+            return values
+
+        metrics_registry.set_gauges(gauges)
+        yield
+    finally:
+        if distributor is not None:
+            await run_in_threadpool(distributor.close)
+        await run_in_threadpool(runner.close)
+        store.close()
+
+
+def _add_handlers(app: FastAPI, metrics_registry: Metrics) -> None:
+    """The request-counting middleware and the error handlers (storage full: 507; invalid
+    requests: 422 without echoing the input)."""
 
     @app.middleware("http")
     async def count_requests(
@@ -150,7 +164,3 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         ]
         detail = "; ".join(f"{'.'.join(e['loc'])}: {e['msg']}" for e in errors) or "invalid request"
         return JSONResponse(status_code=422, content={"detail": detail, "errors": errors})
-
-    for module in (tenants, speakers, jobs, models, rooms_routes, ops):
-        app.include_router(module.router)
-    return app
