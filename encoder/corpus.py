@@ -389,6 +389,49 @@ def read_corpus(
     """
     root_path = Path(root)
     reader = _Reader(root_path, check_images=check_images, time_limit_s=time_limit_s)
+    manifest = _read_manifest(root_path, reader)
+    speaker_id = _require(manifest, "speaker_id", "the top level", str)
+    if not speaker_id or len(speaker_id) > 128 or not set(speaker_id) <= _NAME_CHARS:
+        raise CorpusError("manifest.json: speaker_id must be 1-128 letters, digits, '_', '-' or '.'")
+    try:
+        intrinsics = Intrinsics.from_dict(_require(manifest, "camera", "the top level", dict))
+    except ValueError as exc:
+        raise CorpusError(f"manifest.json: {exc}") from None
+    _check_camera(intrinsics)
+    points = _read_points(_require(manifest, "points", "the top level", list))
+    n_points = len(points)
+    triangles, uv = _read_mesh(reader, manifest.get("mesh"), n_points)
+    fapu = _read_fapu(manifest.get("fapu_cm", {}))
+    visemes = _read_visemes(
+        reader, _require(manifest, "visemes", "the top level", dict), n_points, intrinsics
+    )
+    sequences = []
+    names = set()
+    for k, spec in enumerate(manifest.get("sequences", [])):
+        seq = _read_sequence(reader, spec, k, n_points, intrinsics)
+        if seq.name in names:
+            raise CorpusError(f"manifest.json: sequence name {seq.name!r} appears twice")
+        names.add(seq.name)
+        sequences.append(seq)
+    generator = manifest.get("generator", {})
+    if not isinstance(generator, dict):
+        raise CorpusError("manifest.json: generator must be an object")
+    return EnrolmentCorpus(
+        root=root_path,
+        speaker_id=speaker_id,
+        intrinsics=intrinsics,
+        points=points,
+        visemes=visemes,
+        sequences=tuple(sequences),
+        triangles=triangles,
+        uv=uv,
+        fapu_cm=MappingProxyType(fapu),
+        generator=MappingProxyType(generator),
+    )
+
+
+def _read_manifest(root_path: Path, reader: _Reader) -> dict[str, Any]:
+    """The manifest as a JSON object of this format and version, with known top-level keys."""
     if not root_path.is_dir():
         raise CorpusError(f"{root_path}: corpus folder does not exist")
     if not reader.manifest_path.is_file():
@@ -425,30 +468,27 @@ def read_corpus(
     )
     if manifest.get("units") != "cm":
         raise CorpusError(f"manifest.json: units must be 'cm', got {manifest.get('units')!r}")
-    speaker_id = _require(manifest, "speaker_id", "the top level", str)
-    if not speaker_id or len(speaker_id) > 128 or not set(speaker_id) <= _NAME_CHARS:
-        raise CorpusError("manifest.json: speaker_id must be 1-128 letters, digits, '_', '-' or '.'")
-    try:
-        intrinsics = Intrinsics.from_dict(_require(manifest, "camera", "the top level", dict))
-    except ValueError as exc:
-        raise CorpusError(f"manifest.json: {exc}") from None
-    _check_camera(intrinsics)
+    return manifest
 
-    points = _read_points(_require(manifest, "points", "the top level", list))
-    n_points = len(points)
 
-    triangles = uv = None
-    mesh = manifest.get("mesh")
-    if mesh is not None:
-        if not isinstance(mesh, dict):
-            raise CorpusError("manifest.json: mesh must be an object or null")
-        _check_keys(mesh, {"triangles", "uv"}, "mesh")
-        triangles = reader.array(mesh.get("triangles"), "mesh.triangles", shape=(None, 3), dtype=np.int32)
-        if triangles.size and (triangles.min() < 0 or triangles.max() >= n_points):
-            raise CorpusError(f"{mesh['triangles']}: triangle indices must be in [0, {n_points})")
-        uv = reader.array(mesh.get("uv"), "mesh.uv", shape=(n_points, 2), dtype=np.float64)
+def _read_mesh(
+    reader: _Reader, mesh: Any, n_points: int
+) -> tuple[NDArray[np.int32] | None, NDArray[np.float64] | None]:
+    """The optional mesh: triangles ``(T, 3)`` over the points and their UVs ``(P, 2)``."""
+    if mesh is None:
+        return None, None
+    if not isinstance(mesh, dict):
+        raise CorpusError("manifest.json: mesh must be an object or null")
+    _check_keys(mesh, {"triangles", "uv"}, "mesh")
+    triangles = reader.array(mesh.get("triangles"), "mesh.triangles", shape=(None, 3), dtype=np.int32)
+    if triangles.size and (triangles.min() < 0 or triangles.max() >= n_points):
+        raise CorpusError(f"{mesh['triangles']}: triangle indices must be in [0, {n_points})")
+    uv = reader.array(mesh.get("uv"), "mesh.uv", shape=(n_points, 2), dtype=np.float64)
+    return triangles, uv
 
-    fapu = manifest.get("fapu_cm", {})
+
+def _read_fapu(fapu: Any) -> dict[str, float]:
+    """The optional FAPUs (cm), each a known FAPU and a positive number."""
     if not isinstance(fapu, dict):
         raise CorpusError("manifest.json: fapu_cm must be an object")
     for key, value in fapu.items():
@@ -460,35 +500,7 @@ def read_corpus(
             or not (math.isfinite(value) and value > 0)
         ):
             raise CorpusError(f"manifest.json: fapu_cm.{key} must be a positive number of cm")
-
-    visemes = _read_visemes(
-        reader, _require(manifest, "visemes", "the top level", dict), n_points, intrinsics
-    )
-
-    sequences = []
-    names = set()
-    for k, spec in enumerate(manifest.get("sequences", [])):
-        seq = _read_sequence(reader, spec, k, n_points, intrinsics)
-        if seq.name in names:
-            raise CorpusError(f"manifest.json: sequence name {seq.name!r} appears twice")
-        names.add(seq.name)
-        sequences.append(seq)
-
-    generator = manifest.get("generator", {})
-    if not isinstance(generator, dict):
-        raise CorpusError("manifest.json: generator must be an object")
-    return EnrolmentCorpus(
-        root=root_path,
-        speaker_id=speaker_id,
-        intrinsics=intrinsics,
-        points=points,
-        visemes=visemes,
-        sequences=tuple(sequences),
-        triangles=triangles,
-        uv=uv,
-        fapu_cm=MappingProxyType({k: float(v) for k, v in fapu.items()}),
-        generator=MappingProxyType(generator),
-    )
+    return {k: float(v) for k, v in fapu.items()}
 
 
 def _read_points(specs: list[Any]) -> tuple[CorpusPoint, ...]:

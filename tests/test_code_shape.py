@@ -16,7 +16,6 @@ STILL_LONG = {
     ("service/demo.py", "main"): 173,
     ("encoder/demo/face.py", "model_points"): 127,
     ("service/demo.py", "analyse"): 123,
-    ("encoder/corpus.py", "read_corpus"): 122,
     ("encoder/demo/generate.py", "generate_demo_corpus"): 101,
     ("encoder/importers/holdout.py", "read_holdout_mesh"): 92,
     ("service/modelling/build.py", "build_geometric_model"): 89,
