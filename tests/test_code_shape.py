@@ -20,7 +20,6 @@ STILL_LONG = {
     ("encoder/importers/holdout.py", "read_holdout_mesh"): 92,
     ("service/modelling/build.py", "build_geometric_model"): 89,
     ("encoder/importers/holdout.py", "import_holdout_speaker"): 89,
-    ("encoder/appearance/training.py", "train_appearance"): 88,
 }
 
 

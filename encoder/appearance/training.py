@@ -138,26 +138,18 @@ def train_appearance(
             sigma0=sigma0,
             descriptor=descriptor,
         )
-        chosen = point_indices
-        if chosen is None and kind == "la_cst":
-            chosen = list(
-                train_local_appearance(
-                    descriptors, a, sigma0=sigma0, n_points=n_points, candidates=candidates
-                ).point_indices
-            )
-        return train_local_appearance(
+        return _train_local(
+            kind,
             descriptors,
             a,
             sigma0=sigma0,
             n_points=n_points,
-            linear=kind == "la_lin",
             candidates=candidates,
-            point_indices=chosen,
+            point_indices=point_indices,
             descriptor=descriptor,
         )
-    neutral_shape = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=neutral_alpha)
     layout = texture_layout(
-        neutral_shape=neutral_shape,
+        neutral_shape=shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=neutral_alpha),
         triangles=model.triangles,
         neutral_pose=neutral_pose,
         intrinsics=model.intrinsics,
@@ -172,6 +164,37 @@ def train_appearance(
         intrinsics=model.intrinsics,
         linear=kind == "tex_lin",
         density_px=density_px,
+    )
+
+
+def _train_local(
+    kind: str,
+    descriptors: F64,
+    alpha: F64,
+    *,
+    sigma0: float,
+    n_points: int,
+    candidates: Sequence[int] | None,
+    point_indices: Sequence[int] | None,
+    descriptor: str,
+) -> LocalAppearance:
+    """``la_lin`` or ``la_cst`` from the training images' descriptors; ``la_cst`` on the points
+    ``la_lin`` would select when ``point_indices`` is not given."""
+    chosen = point_indices
+    if chosen is None and kind == "la_cst":
+        selection = train_local_appearance(
+            descriptors, alpha, sigma0=sigma0, n_points=n_points, candidates=candidates
+        )
+        chosen = list(selection.point_indices)
+    return train_local_appearance(
+        descriptors,
+        alpha,
+        sigma0=sigma0,
+        n_points=n_points,
+        linear=kind == "la_lin",
+        candidates=candidates,
+        point_indices=chosen,
+        descriptor=descriptor,
     )
 
 
