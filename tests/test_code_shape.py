@@ -18,7 +18,6 @@ STILL_LONG = {
     ("service/demo.py", "analyse"): 123,
     ("encoder/demo/generate.py", "generate_demo_corpus"): 101,
     ("encoder/importers/holdout.py", "read_holdout_mesh"): 92,
-    ("service/modelling/build.py", "build_geometric_model"): 89,
     ("encoder/importers/holdout.py", "import_holdout_speaker"): 89,
 }
 

@@ -68,6 +68,28 @@ def model_mesh(
     return triangles, uv
 
 
+def _step_metadata(step: GuidedStep) -> dict[str, Any]:
+    return {
+        "name": step.name,
+        "groups": list(step.groups),
+        "axes": step.axes,
+        "sign_axis": step.sign_axis,
+        "sign": step.sign,
+    }
+
+
+def _training_shapes(corpus: EnrolmentCorpus, index: NDArray[np.intp], *, align: bool) -> NDArray[np.float64]:
+    """The visemes' points ``(n, P, 3)`` the model is trained on, rigidly aligned on the
+    ``rigid`` group with ``align``."""
+    shapes = corpus.visemes.points[index]
+    if align:
+        groups = corpus.point_groups
+        if len(groups.get("rigid", ())) < 3:
+            raise ValueError("align=True needs a point group 'rigid' with at least 3 points")
+        shapes, _, _ = align_rigidly(shapes, rigid_points=groups["rigid"])
+    return np.asarray(shapes, dtype=np.float64)
+
+
 def build_geometric_model(
     corpus: EnrolmentCorpus,
     *,
@@ -94,12 +116,8 @@ def build_geometric_model(
     model, report
     """
     index = np.arange(len(corpus.visemes.labels)) if viseme_indices is None else np.asarray(viseme_indices)
-    shapes = corpus.visemes.points[index]
     groups = corpus.point_groups
-    if align:
-        if len(groups.get("rigid", ())) < 3:
-            raise ValueError("align=True needs a point group 'rigid' with at least 3 points")
-        shapes, _, _ = align_rigidly(shapes, rigid_points=groups["rigid"])
+    shapes = _training_shapes(corpus, index, align=align)
     gpca = fit_guided_pca(shapes, point_groups=groups, steps=steps)
     alpha = fit_alpha_least_squares(X0=gpca.X0, M_X=gpca.M_X, shape=shapes)
     rebuilt = shape_from_alpha(X0=gpca.X0, M_X=gpca.M_X, alpha=alpha)
@@ -129,16 +147,7 @@ def build_geometric_model(
         metadata={
             "builder": BUILDER_VERSION,
             "geometry": report.to_dict(),
-            "steps": [
-                {
-                    "name": s.name,
-                    "groups": list(s.groups),
-                    "axes": s.axes,
-                    "sign_axis": s.sign_axis,
-                    "sign": s.sign,
-                }
-                for s in steps
-            ],
+            "steps": [_step_metadata(s) for s in steps],
             "aligned": align,
             "viseme_labels": labels,
         },
