@@ -17,8 +17,6 @@ STILL_LONG = {
     ("encoder/demo/face.py", "model_points"): 127,
     ("service/demo.py", "analyse"): 123,
     ("encoder/demo/generate.py", "generate_demo_corpus"): 101,
-    ("encoder/importers/holdout.py", "read_holdout_mesh"): 92,
-    ("encoder/importers/holdout.py", "import_holdout_speaker"): 89,
 }
 
 

@@ -163,6 +163,40 @@ def _drop_every_second_row(
     return np.array(sorted(kept_vertices), dtype=np.intp), np.asarray(out, dtype=np.int32)
 
 
+def _slit_pairs(neutral: F64, triangles: NDArray[np.int32], group: list[str]) -> dict[int, int]:
+    """The mouth slit's lower edge: each vertex (not of the upper lip) that coincides at rest
+    with an upper-lip vertex, with no edge between them, mapped to that upper-lip vertex."""
+    edges = _edges(triangles)
+    upper = np.flatnonzero(np.array(group) == "upper_lip")
+    pairs: dict[int, int] = {}
+    for i in range(len(neutral)):
+        if group[i] == "upper_lip":
+            continue
+        distance = np.linalg.norm(neutral[upper] - neutral[i], axis=1)
+        j = int(upper[int(np.argmin(distance))])
+        if distance.min() < COINCIDENT_CM and (min(i, j), max(i, j)) not in edges:
+            pairs[i] = j
+    return pairs
+
+
+def _feature_points(mesh: dict[str, Any], neutral: F64, lip: list[int]) -> dict[int, str]:
+    """MPEG-4 feature point labels by vertex: the mouth corners (8.3 is the speaker's left, +x
+    in both frames), the generator's named landmarks, the lip midpoints 2.2 and 2.3."""
+    n = len(neutral)
+    feature_of: dict[int, str] = {}
+    left, right = sorted((lip[0], lip[1]), key=lambda i: -neutral[i, 0])
+    feature_of[left], feature_of[right] = "8.3", "8.4"
+    landmark_names = [str(x) for x in mesh.get("landmark_names", [])]
+    landmark_index = [int(i) for i in np.asarray(mesh.get("landmark_index", [])).reshape(-1)]
+    for name, index in zip(landmark_names, landmark_index, strict=False):
+        label = FEATURE_POINT_OF.get(name)
+        if label is not None and 0 <= index < n and index not in feature_of:
+            feature_of[index] = label
+    feature_of.setdefault(lip[2], "2.2")
+    feature_of.setdefault(lip[3], "2.3")
+    return feature_of
+
+
 def read_holdout_mesh(folder: str | Path, *, drop_rows: bool = False) -> HoldoutMesh:
     """Read ``folder/mesh.npz`` and derive the corpus points (see the module docstring)."""
     path = Path(folder) / "mesh.npz"
@@ -186,35 +220,14 @@ def read_holdout_mesh(folder: str | Path, *, drop_rows: bool = False) -> Holdout
     if len(lip) != 4 or not all(0 <= i < n for i in lip):
         raise CorpusError(f"{path}: lip_index must hold 4 vertex indices")
 
-    # The slit's lower edge: vertices coinciding at rest with an upper-lip vertex, no edge between.
-    edges = _edges(triangles)
-    upper = np.flatnonzero(np.array(group) == "upper_lip")
-    slit_pairs: dict[int, int] = {}  # lower-edge vertex -> the upper-lip vertex it rests on
-    for i in range(n):
-        if group[i] == "upper_lip":
-            continue
-        distance = np.linalg.norm(neutral[upper] - neutral[i], axis=1)
-        j = int(upper[int(np.argmin(distance))])
-        if distance.min() < COINCIDENT_CM and (min(i, j), max(i, j)) not in edges:
-            slit_pairs[i] = j
+    slit_pairs = _slit_pairs(neutral, triangles, group)
     moved = sorted(slit_pairs)
     for i in moved:
         group[i] = "lower_lip"
     lower_edge, upper_edge = set(slit_pairs), set(slit_pairs.values())
     corners = (lip[0], lip[1])
 
-    feature_of: dict[int, str] = {}
-    # 8.3 is the speaker's left: +x in both frames.
-    left, right = sorted(corners, key=lambda i: -neutral[i, 0])
-    feature_of[left], feature_of[right] = "8.3", "8.4"
-    landmark_names = [str(x) for x in mesh.get("landmark_names", [])]
-    landmark_index = [int(i) for i in np.asarray(mesh.get("landmark_index", [])).reshape(-1)]
-    for name, index in zip(landmark_names, landmark_index, strict=False):
-        label = FEATURE_POINT_OF.get(name)
-        if label is not None and 0 <= index < n and index not in feature_of:
-            feature_of[index] = label
-    feature_of.setdefault(lip[2], "2.2")
-    feature_of.setdefault(lip[3], "2.3")
+    feature_of = _feature_points(mesh, neutral, lip)
 
     if drop_rows:
         rows = _grid_rows(neutral)
@@ -243,16 +256,19 @@ def read_holdout_mesh(folder: str | Path, *, drop_rows: bool = False) -> Holdout
 
     k = np.asarray(mesh["K"], dtype=np.float64)
     width, height = (int(x) for x in np.asarray(mesh["image_size"]).reshape(-1)[:2])
-    intrinsics = Intrinsics(
-        width=width, height=height, fx=float(k[0, 0]), fy=float(k[1, 1]), cx=float(k[0, 2]), cy=float(k[1, 2])
-    )
-    uv = np.asarray(mesh["uv"], dtype=np.float64)[vertices]
     return HoldoutMesh(
         vertices=vertices,
         triangles=kept_triangles,
-        uv=np.clip(uv, 0.0, 1.0),
+        uv=np.clip(np.asarray(mesh["uv"], dtype=np.float64)[vertices], 0.0, 1.0),
         points=tuple(points),
-        intrinsics=intrinsics,
+        intrinsics=Intrinsics(
+            width=width,
+            height=height,
+            fx=float(k[0, 0]),
+            fy=float(k[1, 1]),
+            cx=float(k[0, 2]),
+            cy=float(k[1, 2]),
+        ),
         moved_to_lower_lip=tuple(moved),
     )
 
@@ -342,28 +358,35 @@ def import_holdout_speaker(
         ours = to_our_points(points[:, keep])
         for i, label in enumerate(labels):
             writer.add_viseme(label=label, points=ours[i], pose=viseme_poses[i], image=images[i])
-        truth_path = src / "sequence" / "truth.npz"
-        if truth_path.exists():
-            truth = _load(truth_path, ("points", "rvec", "tvec", "fps"))
-            seq_points = to_our_points(np.asarray(truth["points"], dtype=np.float64)[:, keep])
-            seq_poses = to_our_pose(truth["rvec"], truth["tvec"])
-            frames = _frames(src / "sequence", "frame_*.jpg", len(seq_points))
-            extras = {
-                ours_key: np.asarray(truth[key], dtype=np.float64).reshape(len(seq_points), -1)
-                for key, ours_key in EXTRAS_OF.items()
-                if key in truth
-            }
-            fps = float(np.asarray(truth["fps"]).reshape(-1)[0])
-            for f, frame in enumerate(frames):
-                writer.add_frame(
-                    sequence_name,
-                    fps=fps,
-                    points=seq_points[f],
-                    pose=seq_poses[f],
-                    image=frame,
-                    extras={k: v[f] for k, v in extras.items()},
-                )
+        _add_sequence(writer, src, sequence_name, keep)
         return writer.finish()
     except BaseException:
         writer.abort()
         raise
+
+
+def _add_sequence(writer: CorpusWriter, src: Path, name: str, keep: NDArray[np.intp]) -> None:
+    """The speaker folder's sequence (``sequence/truth.npz`` and its frames), when it has one,
+    as the corpus sequence ``name`` on the kept vertices ``keep``."""
+    truth_path = src / "sequence" / "truth.npz"
+    if not truth_path.exists():
+        return
+    truth = _load(truth_path, ("points", "rvec", "tvec", "fps"))
+    seq_points = to_our_points(np.asarray(truth["points"], dtype=np.float64)[:, keep])
+    seq_poses = to_our_pose(truth["rvec"], truth["tvec"])
+    frames = _frames(src / "sequence", "frame_*.jpg", len(seq_points))
+    extras = {
+        ours_key: np.asarray(truth[key], dtype=np.float64).reshape(len(seq_points), -1)
+        for key, ours_key in EXTRAS_OF.items()
+        if key in truth
+    }
+    fps = float(np.asarray(truth["fps"]).reshape(-1)[0])
+    for f, frame in enumerate(frames):
+        writer.add_frame(
+            name,
+            fps=fps,
+            points=seq_points[f],
+            pose=seq_poses[f],
+            image=frame,
+            extras={k: v[f] for k, v in extras.items()},
+        )
