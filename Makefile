@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 DATA   ?= data
 # The product's packages: mypy --strict over all of them, and no function above cyclomatic
 # complexity 25 (ruff's C901, below).
-PRODUCT := proto transport decoder encoder service
+PRODUCT := proto transport decoder encoder service launch
 # The Rust router, pinned to the Python package's release (transport/zenohd.py; a test keeps
 # them equal): `make zenohd` builds it into .zenohd/bin/ (about 9 min on 2 cores).
 ZENOHD_VERSION := 1.10.2
@@ -30,7 +30,7 @@ $(VENV)/.bench: $(VENV)/.runtime
 	@touch $@
 
 demo: $(VENV)/.bench
-	$(BIN)/python -m service.demo --data $(DATA) --out results/demo
+	$(BIN)/python -m launch.demo --data $(DATA) --out results/demo
 
 lint: $(VENV)/.dev
 	$(BIN)/ruff check .

@@ -39,8 +39,8 @@ import numpy as np
 
 from encoder.corpus import pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
+from launch.processes import ProcessGroup, nginx_config
 from proto.keys import model_key
-from service.processes import ProcessGroup, nginx_config
 from transport.config import free_loopback_port, zenoh_config
 
 

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from service.processes import ProcessGroup
+from launch.processes import ProcessGroup
 from transport.access import router_config
 from transport.config import free_loopback_port, zenoh_config
 

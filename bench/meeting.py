@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
+from launch.processes import ProcessGroup, executable
 from proto.parameters import FaceParameters
-from service.processes import ProcessGroup, executable
 from transport.config import free_loopback_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -179,7 +179,7 @@ def role_count(args: argparse.Namespace) -> int:
 
 # -- the benchmark ----------------------------------------------------------------------------------
 class Run(ProcessGroup):
-    """This benchmark's processes (:class:`service.processes.ProcessGroup`): one thread of
+    """This benchmark's processes (:class:`launch.processes.ProcessGroup`): one thread of
     OpenMP/BLAS each, logs in ``tmp``."""
 
     def __init__(self, tmp: Path) -> None:

@@ -1,4 +1,4 @@
-"""The shape the code keeps: no function of ``decoder/``, ``encoder/`` or ``service/`` over 80
+"""The shape the code keeps: no function of ``decoder/``, ``encoder/``, ``service/`` or ``launch/`` over 80
 lines (the compiled kernel excepted), and the ones still over it only ever shrinking."""
 
 from __future__ import annotations
@@ -13,16 +13,16 @@ EXCEPTED = {("encoder/tracking/kernels.py", "local_appearance_residuals")}
 #: Functions still longer than MAX_LINES, at most as long as this, being split: lower a figure
 #: when its function shrinks, remove it when the function is under the limit.
 STILL_LONG = {
-    ("service/demo.py", "main"): 173,
+    ("launch/demo.py", "main"): 173,
     ("encoder/demo/face.py", "model_points"): 127,
-    ("service/demo.py", "analyse"): 123,
+    ("launch/demo.py", "analyse"): 123,
     ("encoder/demo/generate.py", "generate_demo_corpus"): 101,
 }
 
 
 def function_lengths() -> dict[tuple[str, str], int]:
     out: dict[tuple[str, str], int] = {}
-    for package in ("decoder", "encoder", "service"):
+    for package in ("decoder", "encoder", "service", "launch"):
         for path in sorted((ROOT / package).rglob("*.py")):
             tree = ast.parse(path.read_text(encoding="utf-8"))
             for node in ast.walk(tree):

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from service.processes import ProcessGroup
+from launch.processes import ProcessGroup
 from transport.access import access_control, router_config, subject_names
 from transport.config import free_loopback_port, zenoh_config
 from transport.zenohd import find_zenohd

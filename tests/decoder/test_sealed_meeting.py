@@ -13,13 +13,13 @@ import time
 import pytest
 
 from decoder.meeting import Meeting
+from launch.processes import ProcessGroup
 from proto.artifact import artifact_to_bytes
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
 from proto.quantisation import quantisation_steps
 from proto.sframe import FrameSealer, RoomKeyBundle, RoomKeyring, SenderKey
 from proto.stream import StreamEncoder
-from service.processes import ProcessGroup
 from service.store import Store
 from tests.factories import random_speaker_model
 from tests.service.helpers import ADMIN_KEY, free_port

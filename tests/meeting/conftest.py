@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from service.processes import ProcessGroup
+from launch.processes import ProcessGroup
 from tests.service.helpers import free_port, wait_for
 
 __all__ = ["Procs", "free_port", "wait_for"]
 
 
 class Procs(ProcessGroup):
-    """The tests' processes: :class:`service.processes.ProcessGroup` without ``FACECODEC_*``."""
+    """The tests' processes: :class:`launch.processes.ProcessGroup` without ``FACECODEC_*``."""
 
     def __init__(self, log_dir: Path) -> None:
         super().__init__(log_dir, drop_env_prefix="FACECODEC_")

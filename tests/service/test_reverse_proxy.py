@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from service.processes import ProcessGroup, nginx_config
+from launch.processes import ProcessGroup, nginx_config
 
 from .helpers import ADMIN_KEY, free_port
 

@@ -14,9 +14,9 @@ from pathlib import Path
 
 import pytest
 
+from launch.processes import ProcessGroup
 from proto.artifact import artifact_from_bytes
 from proto.keys import SERVICE_LIVELINESS, model_key
-from service.processes import ProcessGroup
 
 from .helpers import ADMIN_KEY, files_under, free_port, wait_for
 

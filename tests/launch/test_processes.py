@@ -1,4 +1,4 @@
-"""The one process harness (service.processes): start, wait, stop, logs."""
+"""The one process harness (launch.processes): start, wait, stop, logs."""
 
 from __future__ import annotations
 
@@ -6,9 +6,8 @@ import sys
 
 import pytest
 
-from service.processes import ProcessGroup
-
-from .helpers import free_port
+from launch.processes import ProcessGroup
+from tests.service.helpers import free_port
 
 
 def test_a_process_is_waited_for_its_port_and_stopped_with_sigterm(tmp_path):

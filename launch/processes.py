@@ -1,5 +1,5 @@
 """One process harness for everything that starts facecodec processes together: ``make demo``
-(:mod:`service.demo`), the benchmarks and the tests.
+(:mod:`launch.demo`), the benchmarks and the tests.
 
 A :class:`ProcessGroup` starts processes with a log file each (stdout and stderr), waits until one
 is ready (a port that accepts connections, an HTTP URL that answers 200, or any predicate), failing

@@ -37,7 +37,7 @@ from decoder.geometry import delegate_shape
 from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
-from service.processes import ProcessGroup
+from launch.processes import ProcessGroup
 from transport.config import free_loopback_port
 
 SPEAKERS = ("demo-a", "demo-b")
@@ -274,7 +274,7 @@ def credentials(out: Path) -> dict[str, Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m service.demo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m launch.demo", description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--seconds", type=float, default=10.0, help="how long the encoders run")
