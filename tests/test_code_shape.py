@@ -14,7 +14,6 @@ EXCEPTED = {("encoder/tracking/kernels.py", "local_appearance_residuals")}
 #: when its function shrinks, remove it when the function is under the limit.
 STILL_LONG = {
     ("launch/demo.py", "main"): 173,
-    ("encoder/demo/face.py", "model_points"): 127,
     ("launch/demo.py", "analyse"): 123,
     ("encoder/demo/generate.py", "generate_demo_corpus"): 101,
 }

@@ -36,6 +36,7 @@ surface four times denser than the model (no inverse crime).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -523,32 +524,37 @@ def rest_uv(x: FloatArray, y: FloatArray) -> FloatArray:
     return np.stack([u, v], axis=1)
 
 
-def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSet:
-    """Fleshpoints on a jittered grid (lips excluded) plus 28 lip-contour points."""
-    a, a_in = anatomy.mouth_half_width, anatomy.inner_half_width
-    names: list[str] = []
-    xs: list[float] = []
-    ys: list[float] = []
-    sides: list[int] = []
-    fps: dict[str, int] = {}
+class _PointList:
+    """The model points as they are named: name, rest position, slit side, feature point."""
 
-    def add(name: str, x: float, y: float, side: int = 0, fp: str | None = None) -> None:
+    def __init__(self) -> None:
+        self.names: list[str] = []
+        self.xs: list[float] = []
+        self.ys: list[float] = []
+        self.sides: list[int] = []
+        self.fps: dict[str, int] = {}
+
+    def add(self, name: str, x: float, y: float, side: int = 0, fp: str | None = None) -> None:
         if fp is not None:
-            fps[fp] = len(names)
-        names.append(name)
-        xs.append(float(x))
-        ys.append(float(y))
-        sides.append(side)
+            self.fps[fp] = len(self.names)
+        self.names.append(name)
+        self.xs.append(float(x))
+        self.ys.append(float(y))
+        self.sides.append(side)
 
-    # Lip points (upper and lower outer contour, inner contour on both sides of the slit).
+
+def _add_lip_points(anatomy: FaceAnatomy, pl: _PointList) -> None:
+    """The 28 lip points: upper and lower outer contour, inner contour on both sides of the slit."""
+    a, a_in = anatomy.mouth_half_width, anatomy.inner_half_width
+
     def up_h(v: float) -> float:
         return float(lip_outer_heights(anatomy, np.array([v]))[0][0])
 
     def lo_h(v: float) -> float:
         return float(lip_outer_heights(anatomy, np.array([v]))[1][0])
 
-    add("lip_corner_left", a, 0.0, 0, "8.3")
-    add("lip_corner_right", -a, 0.0, 0, "8.4")
+    pl.add("lip_corner_left", a, 0.0, 0, "8.3")
+    pl.add("lip_corner_right", -a, 0.0, 0, "8.4")
     for label, x, fp in [
         ("upper_outer_mid", 0.0, "8.1"),
         ("upper_outer_bow_left", 0.45, "8.10"),
@@ -558,7 +564,7 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         ("upper_outer_far_left", 0.8 * a, None),
         ("upper_outer_far_right", -0.8 * a, None),
     ]:
-        add(label, x, -up_h(x), 0, fp)
+        pl.add(label, x, -up_h(x), 0, fp)
     for label, x, fp in [
         ("lower_outer_mid", 0.0, "8.2"),
         ("lower_outer_near_left", 0.25 * a, None),
@@ -568,9 +574,9 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         ("lower_outer_far_left", 0.8 * a, None),
         ("lower_outer_far_right", -0.8 * a, None),
     ]:
-        add(label, x, lo_h(x), 0, fp)
-    add("inner_corner_left", a_in, 0.0, 0, "2.4")
-    add("inner_corner_right", -a_in, 0.0, 0, "2.5")
+        pl.add(label, x, lo_h(x), 0, fp)
+    pl.add("inner_corner_left", a_in, 0.0, 0, "2.4")
+    pl.add("inner_corner_right", -a_in, 0.0, 0, "2.5")
     for side_sign, prefix, fps_side in [
         (-1, "upper_inner", ("2.2", "2.6", "2.7")),
         (1, "lower_inner", ("2.3", "2.8", "2.9")),
@@ -582,10 +588,12 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
             ("far_left", 0.8 * a_in, None),
             ("far_right", -0.8 * a_in, None),
         ]:
-            add(f"{prefix}_{label}", x, 0.0, side_sign, fp)
-    n_lip = len(names)
+            pl.add(f"{prefix}_{label}", x, 0.0, side_sign, fp)
 
-    # Named fleshpoints that are MPEG-4 feature points.
+
+def _add_flesh_points(anatomy: FaceAnatomy, pl: _PointList, *, n_lip: int, spacing: float) -> None:
+    """The named fleshpoints that are MPEG-4 feature points, then a jittered grid of fleshpoints
+    away from the lips and the named points."""
     chin_bottom = anatomy.chin_y
     special = [
         ("chin_bottom", 0.0, chin_bottom, "2.1"),
@@ -596,27 +604,33 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         ("nostril_right", -1.15, anatomy.nose_tip_y + 0.6, "9.2"),
     ]
     for label, x, y, fp in special:
-        add(label, x, y, 0, fp)
-
-    # Jittered grid of fleshpoints, away from the lips and the named points.
+        pl.add(label, x, y, 0, fp)
     rng = np.random.default_rng(1234)
     gx = np.arange(X_RANGE[0] + 0.5, X_RANGE[1] - 0.49, spacing)
     gy = np.arange(Y_RANGE[0] + 0.5, Y_RANGE[1] - 0.49, spacing)
     grid_x, grid_y = (g.ravel() for g in np.meshgrid(gx, gy))
     grid_x = grid_x + rng.uniform(-0.12, 0.12, grid_x.shape)
     grid_y = grid_y + rng.uniform(-0.12, 0.12, grid_y.shape)
+    a = anatomy.mouth_half_width
     up, lo = lip_outer_heights(anatomy, grid_x)
     on_lips = (np.abs(grid_x) < a + 0.3) & (grid_y > -up - 0.3) & (grid_y < lo + 0.3)
     keep = inside_outline(anatomy, grid_x, grid_y) & ~on_lips
-    taken = np.array([[xs[i], ys[i]] for i in range(n_lip, len(names))])
+    taken = np.array([[pl.xs[i], pl.ys[i]] for i in range(n_lip, len(pl.names))])
     for gxi, gyi in zip(grid_x[keep], grid_y[keep], strict=True):
         if np.min(np.hypot(taken[:, 0] - gxi, taken[:, 1] - gyi)) < 0.45:
             continue
-        add(f"flesh_{len(names) - n_lip:03d}", gxi, gyi)
+        pl.add(f"flesh_{len(pl.names) - n_lip:03d}", gxi, gyi)
 
-    x_arr, y_arr = np.array(xs), np.array(ys)
-    side = np.array(sides, dtype=np.int8)
-    pts = SurfacePoints(x_arr, y_arr, side, np.zeros(len(xs), np.int8))
+
+def _point_groups(
+    anatomy: FaceAnatomy,
+    names: Sequence[str],
+    x_arr: FloatArray,
+    y_arr: FloatArray,
+    side: NDArray[np.int8],
+    n_lip: int,
+) -> dict[str, tuple[int, ...]]:
+    """The point groups of the model points (the lips are the first ``n_lip``)."""
     idx = np.arange(len(names))
     lips = idx < n_lip
     lower = lips & ((side > 0) | (y_arr > 0.01))
@@ -640,14 +654,23 @@ def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSe
         "cheeks": tuple(idx[cheeks]),
         "flesh": tuple(idx[~lips]),
     }
-    groups = {k: tuple(int(i) for i in v) for k, v in groups.items()}
-    triangles = _triangulate_model(anatomy, x_arr, y_arr, side, spacing)
+    return {k: tuple(int(i) for i in v) for k, v in groups.items()}
+
+
+def model_points(anatomy: FaceAnatomy, *, spacing: float = 0.75) -> ModelPointSet:
+    """Fleshpoints on a jittered grid (lips excluded) plus 28 lip-contour points."""
+    pl = _PointList()
+    _add_lip_points(anatomy, pl)
+    n_lip = len(pl.names)
+    _add_flesh_points(anatomy, pl, n_lip=n_lip, spacing=spacing)
+    x_arr, y_arr = np.array(pl.xs), np.array(pl.ys)
+    side = np.array(pl.sides, dtype=np.int8)
     return ModelPointSet(
-        points=pts,
-        names=tuple(names),
-        groups=groups,
-        feature_points=fps,
-        triangles=triangles,
+        points=SurfacePoints(x_arr, y_arr, side, np.zeros(len(pl.xs), np.int8)),
+        names=tuple(pl.names),
+        groups=_point_groups(anatomy, pl.names, x_arr, y_arr, side, n_lip),
+        feature_points=pl.fps,
+        triangles=_triangulate_model(anatomy, x_arr, y_arr, side, spacing),
         uv=rest_uv(x_arr, y_arr),
     )
 
