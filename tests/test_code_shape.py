@@ -15,7 +15,6 @@ EXCEPTED = {("encoder/tracking/kernels.py", "local_appearance_residuals")}
 STILL_LONG = {
     ("launch/demo.py", "main"): 173,
     ("launch/demo.py", "analyse"): 123,
-    ("encoder/demo/generate.py", "generate_demo_corpus"): 101,
 }
 
 

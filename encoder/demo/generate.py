@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -398,65 +399,95 @@ def generate_demo_corpus(root: str | os.PathLike[str], config: DemoConfig | None
             jpeg_quality=jpeg_quality,
         )
         try:
-            indices = speaker.model.feature_points
-            for k, (label, controls) in enumerate(zip(labels, viseme_controls, strict=True)):
-                deformation = face.random_deformation(rng, amplitude_cm=cfg.deformation_cm)
-                if photographic:  # enrolment poses perturbed within 4 degrees and 0.5 cm
-                    pose = np.concatenate(
-                        [
-                            rest + rng.uniform(-0.5, 0.5, 3) / np.sqrt(3),
-                            rng.uniform(-1.0, 1.0, 3) * np.radians(4.0) / np.sqrt(3),
-                        ]
-                    )
-                else:
-                    pose = np.concatenate([rest + rng.normal(0.0, 0.25, 3), rng.normal(0.0, 0.025, 3)])
-                points = speaker.model_shape(controls, deformation=deformation)
-                image = speaker.render(
-                    controls, pose, time_s=3.0 * k, rng=rng, beads=cfg.viseme_beads, deformation=deformation
-                )
-                writer.add_viseme(label=label, points=points, pose=pose, image=image)
-            for name, n_frames, rot_amp, trans_amp in _sequence_plan(cfg):
-                if n_frames <= 0:
-                    continue
-                beads = cfg.sequence_beads(name)
-                marked = few_beads if beads == "few" else None
-                trajectory = _trajectory(cfg, rng, n_frames)
-                poses = speech.head_motion(
-                    rng,
-                    n_frames=n_frames,
-                    fps=cfg.fps,
-                    rest_translation=tuple(rest),
-                    rotation_amplitude_rad=rot_amp,
-                    translation_amplitude_cm=trans_amp,
-                )
-                for i in range(n_frames):
-                    deformation = face.random_deformation(rng, amplitude_cm=cfg.deformation_cm)
-                    controls = trajectory.controls[i]
-                    points = speaker.model_shape(controls, deformation=deformation)
-                    image = speaker.render(
-                        controls, poses[i], time_s=i / cfg.fps, rng=rng, beads=beads, deformation=deformation
-                    )
-                    width, _ = lip_measures(points, feature_points=indices)
-                    # GENERATOR_VERSION 3's extra, kept so that its corpora stay as they are: the
-                    # 3D distance 2.2-2.3 (the scored aperture is the signed vertical gap).
-                    aperture = float(np.linalg.norm(points[indices["2.3"]] - points[indices["2.2"]]))
-                    writer.add_frame(
-                        name,
-                        fps=cfg.fps,
-                        points=points,
-                        pose=poses[i],
-                        image=image,
-                        marked_points=None if marked is None else [int(j) for j in marked],
-                        extras={
-                            "controls": controls,
-                            "lip_width_cm": [width],
-                            "lip_aperture_cm": [aperture],
-                        },
-                    )
+            _write_visemes(writer, speaker, cfg, rng, labels, viseme_controls, rest=rest)
+            _write_sequences(writer, speaker, cfg, rng, few_beads, rest=rest)
             return writer.finish()
         except BaseException:
             writer.abort()
             raise
+
+
+def _write_visemes(
+    writer: CorpusWriter,
+    speaker: DemoSpeaker,
+    cfg: DemoConfig,
+    rng: np.random.Generator,
+    labels: Sequence[str],
+    viseme_controls: NDArray[np.float64],
+    *,
+    rest: NDArray[np.float64],
+) -> None:
+    """The enrolment visemes, each at a pose near the rest pose (photographic: within 4 degrees
+    and 0.5 cm), rendered and written in order (``rng`` drawn in a fixed order: the corpus is
+    the seed's)."""
+    photographic = cfg.look == "photographic"
+    for k, (label, controls) in enumerate(zip(labels, viseme_controls, strict=True)):
+        deformation = face.random_deformation(rng, amplitude_cm=cfg.deformation_cm)
+        if photographic:  # enrolment poses perturbed within 4 degrees and 0.5 cm
+            pose = np.concatenate(
+                [
+                    rest + rng.uniform(-0.5, 0.5, 3) / np.sqrt(3),
+                    rng.uniform(-1.0, 1.0, 3) * np.radians(4.0) / np.sqrt(3),
+                ]
+            )
+        else:
+            pose = np.concatenate([rest + rng.normal(0.0, 0.25, 3), rng.normal(0.0, 0.025, 3)])
+        points = speaker.model_shape(controls, deformation=deformation)
+        image = speaker.render(
+            controls, pose, time_s=3.0 * k, rng=rng, beads=cfg.viseme_beads, deformation=deformation
+        )
+        writer.add_viseme(label=label, points=points, pose=pose, image=image)
+
+
+def _write_sequences(
+    writer: CorpusWriter,
+    speaker: DemoSpeaker,
+    cfg: DemoConfig,
+    rng: np.random.Generator,
+    few_beads: NDArray[np.intp],
+    *,
+    rest: NDArray[np.float64],
+) -> None:
+    """The corpus sequences of ``cfg`` (``_sequence_plan``), frame by frame with their truth."""
+    indices = speaker.model.feature_points
+    for name, n_frames, rot_amp, trans_amp in _sequence_plan(cfg):
+        if n_frames <= 0:
+            continue
+        beads = cfg.sequence_beads(name)
+        marked = few_beads if beads == "few" else None
+        trajectory = _trajectory(cfg, rng, n_frames)
+        poses = speech.head_motion(
+            rng,
+            n_frames=n_frames,
+            fps=cfg.fps,
+            rest_translation=tuple(rest),
+            rotation_amplitude_rad=rot_amp,
+            translation_amplitude_cm=trans_amp,
+        )
+        for i in range(n_frames):
+            deformation = face.random_deformation(rng, amplitude_cm=cfg.deformation_cm)
+            controls = trajectory.controls[i]
+            points = speaker.model_shape(controls, deformation=deformation)
+            image = speaker.render(
+                controls, poses[i], time_s=i / cfg.fps, rng=rng, beads=beads, deformation=deformation
+            )
+            width, _ = lip_measures(points, feature_points=indices)
+            # GENERATOR_VERSION 3's extra, kept so that its corpora stay as they are: the
+            # 3D distance 2.2-2.3 (the scored aperture is the signed vertical gap).
+            aperture = float(np.linalg.norm(points[indices["2.3"]] - points[indices["2.2"]]))
+            writer.add_frame(
+                name,
+                fps=cfg.fps,
+                points=points,
+                pose=poses[i],
+                image=image,
+                marked_points=None if marked is None else [int(j) for j in marked],
+                extras={
+                    "controls": controls,
+                    "lip_width_cm": [width],
+                    "lip_aperture_cm": [aperture],
+                },
+            )
 
 
 #: The named demo speakers. ``demo-a`` and ``demo-b`` (``make demo``, the meeting benchmarks)
