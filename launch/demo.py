@@ -28,6 +28,7 @@ import sys
 import time
 import urllib.error
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,7 +47,7 @@ TENANT, ROOM = "demo", "demo-room"
 
 class Http:
     def __init__(self, port: int, token: str) -> None:
-        self.base, self.token = f"http://127.0.0.1:{port}", token
+        self.port, self.base, self.token = port, f"http://127.0.0.1:{port}", token
 
     def call(self, method: str, path: str, *, body: bytes | None = None, ctype: str | None = None) -> Any:
         headers = {"Authorization": f"Bearer {self.token}"}
@@ -123,67 +124,14 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
         seq = corpus.sequences[0]  # what the demo camera plays
         encoded = {e["sequence"]: e for e in read_records(out_dir / f"encoder-{name}.jsonl")}
         frames = list(recorded_delegate_frames(rec, name))
-        model = None
-        # The decoder's cache keeps each model under the speaker it was fetched for.
-        for path in sorted((out_dir / "cache" / TENANT / name).glob("*.fcmodel")):
-            candidate = load_artifact(path)
-            if candidate.speaker_id == corpus.speaker_id:
-                model = candidate
+        model = _cached_model(out_dir, name, corpus, load_artifact)
         if model is None or not frames:
             per_speaker[name] = {"frames": 0}
             continue
         models[name], recorded[name] = model, frames
-        rms: list[float] = []
-        floors: list[float] = []
-        latency: list[float] = []
-        width_track: list[float] = []
-        aperture_track: list[float] = []
-        width_true: list[float] = []
-        aperture_true: list[float] = []
-        times: list[float] = []
-        first_us = 0
-        pairs = []
-        for d, delegate in frames:
-            e = encoded.get(d["sequence"])
-            if e is None:
-                continue
-            f = e["source_index"]
-            alpha = np.asarray(d["alpha"])
-            rms.append(
-                tracking_error(
-                    X0=model.X0,
-                    M_X=model.M_X,
-                    alpha=alpha,
-                    translation=d["translation"],
-                    rotation=d["rotation"],
-                    points_head=seq.points[f],
-                    pose=seq.poses[f],
-                )
-            )
-            floor, _ = oracle_floor(
-                X0=model.X0, M_X=model.M_X, points_head=seq.points[f : f + 1], poses=seq.poses[f : f + 1]
-            )
-            floors.append(float(floor[0]))
-            latency.append(d["latency_ms"])
-            w, a = lip_measures(delegate_shape(model, alpha), feature_points=model.feature_points)
-            wt, at = lip_measures(seq.points[f], feature_points=model.feature_points)
-            # Time on the capture clock, not in the sequence: the demo camera loops its sequence,
-            # and plotting by sequence time drew lines back to its start at every loop.
-            first_us = first_us if times else d["timestamp_us"]
-            times.append((d["timestamp_us"] - first_us) / 1e6)
-            width_track.append(w)
-            aperture_track.append(a)
-            width_true.append(wt)
-            aperture_true.append(at)
-            pairs.append((load_image(seq.frame_paths[f]), delegate))
-        rows[name] = pairs
-        lips[name] = {
-            "time_s": times,
-            "width": width_track,
-            "aperture": aperture_track,
-            "width_true": width_true,
-            "aperture_true": aperture_true,
-        }
+        scored, rows[name] = _scored_frames(model, seq, encoded, frames)
+        rms, floors, latency = scored.pop("rms"), scored.pop("floor"), scored.pop("latency")
+        lips[name] = scored
         encoder_frames = len(encoded)
         dec = decoder_summary["speakers"].get(name, {})
         per_speaker[name] = {
@@ -227,6 +175,64 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
         "decoder_fps": decoder_summary.get("decoder_fps"),
         "speakers": per_speaker,
     }
+
+
+def _cached_model(out_dir: Path, name: str, corpus: EnrolmentCorpus, load: Callable[[Path], Any]) -> Any:
+    """The model the decoder fetched for ``name`` (its cache keeps each model under the speaker
+    it was fetched for), the corpus speaker's; ``None`` if it fetched none."""
+    model = None
+    for path in sorted((out_dir / "cache" / TENANT / name).glob("*.fcmodel")):
+        candidate = load(path)
+        if candidate.speaker_id == corpus.speaker_id:
+            model = candidate
+    return model
+
+
+def _scored_frames(
+    model: Any, seq: Any, encoded: dict[int, dict[str, Any]], frames: list[tuple[dict[str, Any], np.ndarray]]
+) -> tuple[dict[str, list[float]], list[tuple[np.ndarray, np.ndarray]]]:
+    """Per recorded delegate frame that the encoder sent: RMS, oracle floor, latency, the lips
+    shown and true against the capture clock; and the (camera, delegate) image pairs."""
+    out: dict[str, list[float]] = {
+        k: []
+        for k in ("rms", "floor", "latency", "time_s", "width", "aperture", "width_true", "aperture_true")
+    }
+    pairs = []
+    first_us = 0
+    for d, delegate in frames:
+        e = encoded.get(d["sequence"])
+        if e is None:
+            continue
+        f = e["source_index"]
+        alpha = np.asarray(d["alpha"])
+        out["rms"].append(
+            tracking_error(
+                X0=model.X0,
+                M_X=model.M_X,
+                alpha=alpha,
+                translation=d["translation"],
+                rotation=d["rotation"],
+                points_head=seq.points[f],
+                pose=seq.poses[f],
+            )
+        )
+        floor, _ = oracle_floor(
+            X0=model.X0, M_X=model.M_X, points_head=seq.points[f : f + 1], poses=seq.poses[f : f + 1]
+        )
+        out["floor"].append(float(floor[0]))
+        out["latency"].append(d["latency_ms"])
+        w, a = lip_measures(delegate_shape(model, alpha), feature_points=model.feature_points)
+        wt, at = lip_measures(seq.points[f], feature_points=model.feature_points)
+        # Time on the capture clock, not in the sequence: the demo camera loops its sequence,
+        # and plotting by sequence time drew lines back to its start at every loop.
+        first_us = first_us if out["time_s"] else d["timestamp_us"]
+        out["time_s"].append((d["timestamp_us"] - first_us) / 1e6)
+        out["width"].append(w)
+        out["aperture"].append(a)
+        out["width_true"].append(wt)
+        out["aperture_true"].append(at)
+        pairs.append((load_image(seq.frame_paths[f]), delegate))
+    return out, pairs
 
 
 def _plot_lips(path: Path, lips: dict[str, dict[str, list[float]]]) -> None:
@@ -303,98 +309,30 @@ def main(argv: list[str] | None = None) -> int:
         # each role of the tenant; the frames are sealed with the room keys of the service.
         procs.start(
             "router",
-            [
-                str(bin_dir / "facecodec-router"),
-                "--listen",
-                router,
-                "--users",
-                str(zenoh_files["users"]),
-                "--tenant",
-                TENANT,
-            ],
+            [str(bin_dir / "facecodec-router"), "--listen", router, "--users", str(zenoh_files["users"])]
+            + ["--tenant", TENANT],
         )
         service = procs.start(
             "service",
-            [
-                str(bin_dir / "facecodec-service"),
-                "--data-dir",
-                str(args.data / "demo-service"),
-                "--port",
-                str(http_port),
-                "--zenoh-mode",
-                "client",
-                "--zenoh-connect",
-                router,
-                "--zenoh-config",
-                str(zenoh_files["service"]),
-                "--log-level",
-                "warning",
-            ],
+            _service_command(bin_dir, args.data, http_port, router, zenoh_files["service"]),
             env={"FACECODEC_ADMIN_KEY": admin_key},
         )
         procs.wait_http(service, f"http://127.0.0.1:{http_port}/healthz")
         print(f"router {router}, service http://127.0.0.1:{http_port} (data {args.data / 'demo-service'})")
-        admin = Http(http_port, admin_key)
-        tenants = {t["name"] for t in admin.json("GET", "/v1/tenants")}
-        if TENANT not in tenants:
-            admin.json("POST", "/v1/tenants", {"name": TENANT})
-        tenant_key = admin.json("POST", f"/v1/tenants/{TENANT}/keys")["key"]
+        tenant_key = _fresh_tenant(Http(http_port, admin_key))
         tenant = Http(http_port, tenant_key)
         api_key_file = private_file(out / "api.key", tenant_key)
         room_keys = ["--service-url", f"http://127.0.0.1:{http_port}", "--api-key-file", str(api_key_file)]
-        for s in tenant.json("GET", "/v1/speakers"):
-            tenant.call("DELETE", f"/v1/speakers/{s['name']}")
         print("enrolling demo-a and demo-b over REST:")
         enrol(tenant, corpora)
         decoder = procs.start(
-            "decoder",
-            [
-                str(bin_dir / "facecodec-decoder"),
-                "--tenant",
-                TENANT,
-                "--room",
-                ROOM,
-                "--connect",
-                router,
-                "--zenoh-config",
-                str(zenoh_files["decoder"]),
-                *room_keys,
-                "--record-dir",
-                str(out / "rec"),
-                "--cache-dir",
-                str(out / "cache"),
-                "--video",
-                str(out / "meeting.mp4"),
-                "--summary",
-                str(out / "decoder-summary.json"),
-            ],
+            "decoder", _decoder_command(bin_dir, out, router, zenoh_files["decoder"], room_keys)
         )
         time.sleep(1.0)
         encoders = [
             procs.start(
                 f"encoder-{name}",
-                [
-                    str(bin_dir / "facecodec-encoder"),
-                    "--tenant",
-                    TENANT,
-                    "--room",
-                    ROOM,
-                    "--speaker",
-                    name,
-                    "--source",
-                    "demo",
-                    "--data",
-                    str(args.data),
-                    "--connect",
-                    router,
-                    "--zenoh-config",
-                    str(zenoh_files["encoder"]),
-                    *room_keys,
-                    "--duration",
-                    str(args.seconds),
-                    "--record",
-                    str(out / f"encoder-{name}.jsonl"),
-                ],
+                _encoder_command(bin_dir, name, args, router, zenoh_files["encoder"], room_keys),
             )
             for name in SPEAKERS
         ]
@@ -419,6 +357,93 @@ def main(argv: list[str] | None = None) -> int:
     summary = analyse(out, corpora, args.seconds)
     summary["exit_codes"] = codes
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    problems = _print_summary(summary, out, codes)
+    return 0 if all(c == 0 for c in codes.values()) and not problems else 1
+
+
+def _fresh_tenant(admin: Http) -> str:
+    """A new key of the demo's tenant (made if missing), its speakers of a previous run erased."""
+    if TENANT not in {t["name"] for t in admin.json("GET", "/v1/tenants")}:
+        admin.json("POST", "/v1/tenants", {"name": TENANT})
+    key: str = admin.json("POST", f"/v1/tenants/{TENANT}/keys")["key"]
+    tenant = Http(admin.port, key)
+    for s in tenant.json("GET", "/v1/speakers"):
+        tenant.call("DELETE", f"/v1/speakers/{s['name']}")
+    return key
+
+
+def _service_command(bin_dir: Path, data: Path, http_port: int, router: str, zenoh_file: Path) -> list[str]:
+    return [
+        str(bin_dir / "facecodec-service"),
+        "--data-dir",
+        str(data / "demo-service"),
+        "--port",
+        str(http_port),
+        "--zenoh-mode",
+        "client",
+        "--zenoh-connect",
+        router,
+        "--zenoh-config",
+        str(zenoh_file),
+        "--log-level",
+        "warning",
+    ]
+
+
+def _decoder_command(
+    bin_dir: Path, out: Path, router: str, zenoh_file: Path, room_keys: list[str]
+) -> list[str]:
+    return [
+        str(bin_dir / "facecodec-decoder"),
+        "--tenant",
+        TENANT,
+        "--room",
+        ROOM,
+        "--connect",
+        router,
+        "--zenoh-config",
+        str(zenoh_file),
+        *room_keys,
+        "--record-dir",
+        str(out / "rec"),
+        "--cache-dir",
+        str(out / "cache"),
+        "--video",
+        str(out / "meeting.mp4"),
+        "--summary",
+        str(out / "decoder-summary.json"),
+    ]
+
+
+def _encoder_command(
+    bin_dir: Path, name: str, args: argparse.Namespace, router: str, zenoh_file: Path, room_keys: list[str]
+) -> list[str]:
+    return [
+        str(bin_dir / "facecodec-encoder"),
+        "--tenant",
+        TENANT,
+        "--room",
+        ROOM,
+        "--speaker",
+        name,
+        "--source",
+        "demo",
+        "--data",
+        str(args.data),
+        "--connect",
+        router,
+        "--zenoh-config",
+        str(zenoh_file),
+        *room_keys,
+        "--duration",
+        str(args.seconds),
+        "--record",
+        str(args.out / f"encoder-{name}.jsonl"),
+    ]
+
+
+def _print_summary(summary: dict[str, Any], out: Path, codes: dict[str, int]) -> dict[str, Any]:
+    """Say what the demo measured and where to look; the delegate problems found."""
     print(
         f"\nsummary ({out / 'summary.json'}): {summary['frames']} frames, "
         f"RMS 3D error {summary['rms_cm']} cm (oracle floor {summary['oracle_floor_cm']} cm), "
@@ -431,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{out / 'lips.png'} (lips against ground truth), {out / 'meeting.mp4'} (the decoder's layout)"
     )
     print(f"exit codes {codes}")
-    problems = summary["delegate_problems"]
+    problems: dict[str, Any] = summary["delegate_problems"]
     for name, reasons in sorted(problems.items()):
         for reason in reasons:
             print(f"DEMO FAILED: {name}'s delegate: {reason}", file=sys.stderr)
@@ -445,7 +470,7 @@ def main(argv: list[str] | None = None) -> int:
                 if "delegate_check" in s
             )
         )
-    return 0 if all(c == 0 for c in codes.values()) and not problems else 1
+    return problems
 
 
 if __name__ == "__main__":

@@ -12,10 +12,7 @@ MAX_LINES = 80
 EXCEPTED = {("encoder/tracking/kernels.py", "local_appearance_residuals")}
 #: Functions still longer than MAX_LINES, at most as long as this, being split: lower a figure
 #: when its function shrinks, remove it when the function is under the limit.
-STILL_LONG = {
-    ("launch/demo.py", "main"): 173,
-    ("launch/demo.py", "analyse"): 123,
-}
+STILL_LONG: dict[tuple[str, str], int] = {}
 
 
 def function_lengths() -> dict[tuple[str, str], int]:
