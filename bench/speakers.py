@@ -62,7 +62,6 @@ from service.modelling.speaker import (
     QUALITY_THRESHOLDS,
     SETTING_CANDIDATES,
     build_speaker_model,
-    choose_tracking_settings,
 )
 
 LOST_CM = 0.3
@@ -301,11 +300,15 @@ def ablation_trackers(model: Any, corpus: Any) -> dict[str, Any]:
     )
     product = tracking_ladder(model)
     settings = TrackerSettings.for_appearance(product["la_lin"])
-    # The enrolment's settings at their defaults instead of chosen per speaker.
-    defaults = {name: values[:1] for name, values in SETTING_CANDIDATES.items()}
-    fine, _ = choose_tracking_settings(model, images, v.points, v.poses, candidates=defaults, folds=2)
+    # The enrolment's settings at their defaults (each candidate list's first) instead of chosen
+    # per speaker: train_tracking_ladder's own training is exactly that (3 px, prior 0.1, weighted).
     ladder_defaults = train_tracking_ladder(
-        model=model, images=images, points=v.points, poses=v.poses, labels=v.labels, fine=fine
+        model=model,
+        images=images,
+        points=v.points,
+        poses=v.poses,
+        labels=v.labels,
+        n_points=SETTING_CANDIDATES["spread_points"][0],
     )
     return {
         "before: 150 points, unweighted": product_tracker(

@@ -266,13 +266,12 @@ class RoomLoop:
         self._summary_speakers: dict[str, dict[str, Any]] = {}
         self.builder = DelegateBuilder()
         self.layout_outputs: list[LayoutOutput] = []
-        self.view: LiveViewOutput | None = None
         if args.video:
             self.layout_outputs.append(MeetingVideo(args.video, fps=args.fps))
         if args.http_port is not None:
-            self.view = LiveViewOutput(port=args.http_port, room=args.room)
-            self.layout_outputs.insert(0, self.view)
-            self.say(f"live view on {self.view.view.url}")
+            view = LiveViewOutput(port=args.http_port, room=args.room)
+            self.layout_outputs.insert(0, view)
+            self.say(f"live view on {view.view.url}")
         self.times = LoopTimes(started=time.monotonic())
         if args.snapshot_dir is not None:
             self.layout_outputs.append(

@@ -22,10 +22,9 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import PRODUCT_DESCRIPTOR
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
-from encoder.tracking.product import product_tracker
+from encoder.tracking.product import product_tracker, tracking_ladder
 from encoder.tracking.sequence import SequenceTracker
 from proto.artifact import SpeakerModel
 from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, model_fap_mapping, quantise_faps
@@ -86,8 +85,8 @@ class KeyFrameRequests:
 def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTracker:
     """The product's stream tracker (:func:`encoder.tracking.product.product_tracker`), with a
     warning for a model enrolled before the fast descriptor filter."""
-    fine = model.appearance.get("la_lin")
-    descriptor = LocalAppearance.from_slot(fine).descriptor if fine is not None else PRODUCT_DESCRIPTOR
+    ladder = tracking_ladder(model)
+    descriptor = ladder["la_lin"].descriptor
     if descriptor != PRODUCT_DESCRIPTOR:
         log.warning(
             "speaker model %s was enrolled before the fast descriptor filter (%r, not %r): it tracks, "
@@ -96,7 +95,7 @@ def build_tracker(model: SpeakerModel, appearance: str = "la_lin") -> SequenceTr
             descriptor,
             PRODUCT_DESCRIPTOR,
         )
-    return product_tracker(model, appearance=appearance)
+    return product_tracker(model, appearance=appearance, ladder=ladder)
 
 
 @dataclass(frozen=True, slots=True)

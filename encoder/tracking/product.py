@@ -181,8 +181,7 @@ def product_tracker(
         raise ValueError(f"--appearance: one of {', '.join(APPEARANCE_SLOTS)}, not {appearance!r}")
     if ladder is None:
         ladder = tracking_ladder(model)
-    missing = [slot for slot in TRACKING_LADDER if slot not in ladder]
-    if missing:
+    elif missing := [slot for slot in TRACKING_LADDER if slot not in ladder]:
         raise ValueError(f"tracking ladder lacks the appearance slots {missing}")
     if settings is None:
         settings = TrackerSettings.for_appearance(ladder["la_lin"])

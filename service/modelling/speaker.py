@@ -311,7 +311,6 @@ SETTING_CANDIDATES: dict[str, tuple[Any, ...]] = {
     "prior_factor": (DEFAULT_PRIOR_FACTOR, 0.03, 0.3),
     "weighted": (True, False),
 }
-SPREAD_CANDIDATES = SETTING_CANDIDATES["spread_points"]
 SELECTION_FOLDS = 5
 #: A candidate replaces the one before it only when its criterion is more than this much lower
 #: (relative): the criterion's fold-to-fold noise on the development speakers is a few percent.
