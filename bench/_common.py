@@ -14,13 +14,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from decoder.geometry import delegate_shape
 from encoder.corpus import CorpusError, CorpusSequence, EnrolmentCorpus, load_image, read_corpus
 from encoder.importers.holdout import import_holdout_speaker
 from encoder.metrics import lip_measures, tracking_error
 from encoder.tracking.sequence import SequenceTracker
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker, predict_start
 from proto.artifact import SpeakerModel
+from proto.geometry import delegate_shape
 
 Corrupt = Callable[[int, NDArray[np.uint8]], NDArray[np.uint8]]
 

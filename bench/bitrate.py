@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 from _common import track_sequence
 
-from decoder.geometry import posed_shape
 from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
@@ -39,10 +38,12 @@ from encoder.metrics import rms_3d_error
 from encoder.tracking.tracker import Tracker
 from proto.artifact import SpeakerModel
 from proto.bits import RiceState, zigzag
-from proto.fap import TRACKED_FAPS, faps_from_parameters, model_fap_mapping
+from proto.fap import TRACKED_FAPS, faps_from_parameters
+from proto.geometry import posed_shape
 from proto.parameters import FaceParameters
-from proto.quantisation import fap_predictor, quantisation_steps, quantise
+from proto.quantisation import fap_predictor, quantise
 from proto.sframe import Sealer, derive_key
+from proto.speaker import model_fap_mapping, quantisation_steps
 from proto.stream import StreamDecoder, StreamEncoder
 from service.modelling.build import build_geometric_model
 from transport.config import free_loopback_port, zenoh_config

@@ -313,7 +313,7 @@ class Attacker:
 def forged_key_frames(model: Any, n: int) -> list[bytes]:
     """``n`` valid, unsealed key frames of demo-a's model (what a forger can make)."""
     from proto.parameters import FaceParameters
-    from proto.quantisation import quantisation_steps
+    from proto.speaker import quantisation_steps
     from proto.stream import StreamEncoder
 
     stream = StreamEncoder(
@@ -360,8 +360,8 @@ def main() -> int:
     from encoder.demo.generate import ensure_demo_corpus
     from proto.artifact import artifact_to_bytes
     from proto.keys import RoomKeys
-    from proto.quantisation import quantisation_steps
     from proto.sframe import DEFAULT_SUITE, FrameSealer, RoomKeyBundle, SenderKey
+    from proto.speaker import quantisation_steps
     from service.modelling.speaker import build_speaker_model
     from service.store import Store
 

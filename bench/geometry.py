@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.demo import face, speech
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import oracle_floor, rms_3d_error
+from proto.geometry import fit_alpha_least_squares, shape_from_alpha
 from service.modelling.build import build_geometric_model
 from service.modelling.guided_pca import fit_guided_pca
 

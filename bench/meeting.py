@@ -74,7 +74,7 @@ def role_replay(args: argparse.Namespace) -> int:
     import zenoh
 
     from proto.keys import RoomKeys
-    from proto.quantisation import quantisation_steps
+    from proto.speaker import quantisation_steps
     from proto.stream import StreamEncoder
     from transport.artifact_files import load_artifact
     from transport.config import zenoh_config

@@ -36,7 +36,6 @@ import cv2
 import numpy as np
 from _common import first_frames, track_sequence
 
-from decoder.geometry import shape_from_alpha
 from encoder.appearance.training import (
     APPEARANCE_KINDS,
     bead_exclusion_candidates,
@@ -49,6 +48,7 @@ from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, rms_3d_error
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
+from proto.geometry import shape_from_alpha
 from service.modelling.build import build_geometric_model
 
 SPLIT_SEED = 0

@@ -46,7 +46,6 @@ import cv2
 import numpy as np
 from _common import OUTSIDE_DEV_SEEDS, OUTSIDE_TEST_SEEDS, ensure_outside_corpus, first_frames, track_sequence
 
-from decoder.geometry import delegate_shape, neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import (
     known_parameters,
@@ -58,6 +57,8 @@ from encoder.metrics import lip_measures, oracle_floor, parameters_error, tracki
 from encoder.tracking.product import TrackerSettings, frame_tracker, product_tracker, tracking_ladder
 from encoder.tracking.solvers import NelderMead
 from encoder.tracking.tracker import FaceParameters, Tracker
+from proto.geometry import delegate_shape
+from proto.speaker import neutral_posture
 from service.modelling.speaker import (
     QUALITY_THRESHOLDS,
     SETTING_CANDIDATES,

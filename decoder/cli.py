@@ -27,12 +27,12 @@ import cv2
 
 from decoder import room
 from decoder.delegate import DelegateRenderer
-from decoder.geometry import neutral_posture
 from decoder.layout import CANVAS, VideoFile, VideoWriteError
 from decoder.room import RoomOptions
 from proto.keys import RoomKeys, check_name
 from proto.parameters import FaceParameters
 from proto.sframe import RoomKeyring
+from proto.speaker import neutral_posture
 from transport.config import zenoh_config
 from transport.room_keys import RoomKeysUnavailableError, add_room_key_arguments, room_key_client
 from transport.session import Sample, open_zenoh
@@ -111,8 +111,9 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
     """Render a ``.fap`` file, or a speaker's FAP stream, onto a speaker model's delegate; with
     ``--save-fap``, also write the frames played as a ``.fap`` file (gaps held, docs/fap.md)."""
     from proto.artifact import ArtifactError
-    from proto.fap import model_fap_mapping, parameters_from_faps
+    from proto.fap import parameters_from_faps
     from proto.fap_file import FapFile, FapFileError, format_fap, frames_at_frame_rate, parse_fap
+    from proto.speaker import model_fap_mapping
     from transport.artifact_files import load_artifact
 
     timing = {"fps": 25.0}

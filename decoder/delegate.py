@@ -1,6 +1,6 @@
 """Re-synthesis of a speaker's textured 3D delegate from ``alpha`` and the pose.
 
-Geometry: ``X = X0 + M_X alpha`` posed into the camera frame (:mod:`decoder.geometry`).
+Geometry: ``X = X0 + M_X alpha`` posed into the camera frame (:mod:`proto.geometry`).
 Texture: the model's ``tex_lin`` slot (``I0 + M_I alpha`` over its surface samples), ``tex_cst``
 when that is all the model has (``I0`` alone), splatted into a UV texture image through a
 texel -> nearest-sample map computed once per model from the samples' UV coordinates (the
@@ -19,13 +19,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from decoder.geometry import delegate_shape, neutral_posture
 from decoder.renderer import Lighting, MeshRenderer
-from decoder.texture import TEXTURE_KINDS, TextureSlot, parse_texture_slot
 from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head
 from proto.contact import lip_contact_pairs
+from proto.geometry import delegate_shape
 from proto.parameters import FaceParameters
+from proto.speaker import neutral_posture
+from proto.texture_slot import TEXTURE_KINDS, TextureSlot, parse_texture_slot
 
 __all__ = ["BACKGROUND", "DelegateBuilder", "DelegateRenderer", "TEXTURE_SLOTS"]
 

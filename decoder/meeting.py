@@ -35,8 +35,8 @@ from typing import Any
 
 from proto.artifact import SpeakerModel
 from proto.keys import RoomKeys
-from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.sframe import RoomKeyBundle, RoomKeyring, SFrameError
+from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
 from transport.models import ModelCache, ModelUnavailableError, fetch_model

@@ -24,9 +24,9 @@ from collections.abc import Mapping
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from decoder.geometry import fit_alpha_least_squares, posed_shape
 from proto.artifact import SpeakerModel
 from proto.camera import Intrinsics, camera_from_head, project_points
+from proto.geometry import fit_alpha_least_squares, posed_shape
 from proto.parameters import FaceParameters
 
 FloatArray = NDArray[np.float64]

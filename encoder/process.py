@@ -27,11 +27,11 @@ from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_u
 from encoder.tracking.product import product_tracker, tracking_ladder
 from encoder.tracking.sequence import SequenceTracker
 from proto.artifact import SpeakerModel
-from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, model_fap_mapping, quantise_faps
+from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, quantise_faps
 from proto.fap_file import format_stream_frame
 from proto.keys import RoomKeys
-from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.sframe import FrameSealer, RoomKeyBundle
+from proto.speaker import model_fap_mapping, model_fap_predictor, quantisation_steps
 from proto.stream import StreamEncoder
 from transport.session import Query, Session
 

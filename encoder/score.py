@@ -29,11 +29,12 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
-from decoder.geometry import delegate_shape, neutral_posture, shape_from_alpha
 from encoder.corpus import CorpusError, read_corpus
 from encoder.metrics import lip_measures, oracle_floor
 from proto.artifact import ArtifactError, SpeakerModel
 from proto.camera import camera_from_head
+from proto.geometry import delegate_shape, shape_from_alpha
+from proto.speaker import neutral_posture
 from transport.artifact_files import load_artifact
 
 F64 = NDArray[np.float64]

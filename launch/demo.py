@@ -34,11 +34,11 @@ from typing import Any
 
 import numpy as np
 
-from decoder.geometry import delegate_shape
 from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
 from launch.processes import ProcessGroup
+from proto.geometry import delegate_shape
 from transport.config import free_loopback_port
 
 SPEAKERS = ("demo-a", "demo-b")

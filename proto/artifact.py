@@ -6,7 +6,7 @@ An artifact is one zip file (format version 2; version 1 still loads) holding
     Format name and version, the model version id (sha256 of the canonical serialisation), the
     speaker id, units, camera intrinsics, point names, groups and MPEG-4 feature points, the
     articulatory parameter names, FAPU distances, the speaker contract (format 2:
-    :class:`~proto.quantisation.SpeakerContract`, the neutral posture, enrolment pose spread,
+    :class:`~proto.contract.SpeakerContract`, the neutral posture, enrolment pose spread,
     quantisation steps and FAP predictor that encoder, wire and decoders share; format 1 kept
     these in ``metadata``), metadata, and a table of the arrays.
 ``arrays/<name>.npy``
@@ -43,8 +43,8 @@ from numpy.typing import NDArray
 
 from proto._arrays import frozen_array
 from proto.camera import Intrinsics
+from proto.contract import CONTRACT_METADATA_KEYS, SpeakerContract
 from proto.npy import NpyError, parse_npy
-from proto.quantisation import CONTRACT_METADATA_KEYS, SpeakerContract
 
 __all__ = [
     "FORMAT_NAME",
@@ -161,10 +161,11 @@ class SpeakerModel:
     metadata
         JSON-serialisable build information (variance explained, corpus hash, ...).
     contract
-        The :class:`~proto.quantisation.SpeakerContract`. Given as ``None``, it is derived from
-        the format 1 metadata keys (``neutral_alpha``, ``neutral_pose``, ``pose_std``, ``wire``),
-        which a format 2 model then no longer keeps in its metadata; given with such keys that
-        say otherwise, it is refused (``replace(v1_model, format_version=2)`` converts).
+        The :class:`~proto.contract.SpeakerContract` (required). A format 1 model keeps it in
+        its metadata keys (``neutral_alpha``, ``neutral_pose``, ``pose_std``, ``wire``), so its
+        contract must be the one those keys give (:meth:`SpeakerContract.from_metadata`); a
+        format 2 model keeps it here only, and such metadata keys that say otherwise are refused
+        (``replace(v1_model, format_version=2)`` converts).
     format_version
         The artifact format the model serialises to: 2, or 1 for a model loaded from a format 1
         artifact (same bytes, same version id).
@@ -181,10 +182,10 @@ class SpeakerModel:
     M_X: NDArray[np.float64]
     parameter_names: tuple[str, ...]
     alpha_training: NDArray[np.float64]
+    contract: SpeakerContract
     fapu_cm: Mapping[str, float] = field(default_factory=dict)
     appearance: Mapping[str, AppearanceModel] = field(default_factory=dict)
     metadata: Mapping[str, Any] = field(default_factory=dict)
-    contract: SpeakerContract | None = None
     format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
@@ -246,29 +247,37 @@ class SpeakerModel:
             raise ArtifactError(f"metadata is not JSON-serialisable ({exc})") from None
         if self.format_version not in _SUPPORTED_VERSIONS:
             raise ArtifactError(f"format_version must be one of {list(_SUPPORTED_VERSIONS)}")
+        self._check_contract(metadata)
+        if self.format_version == 2:
+            metadata = {key: value for key, value in metadata.items() if key not in CONTRACT_METADATA_KEYS}
+        object.__setattr__(self, "metadata", _frozen_mapping(metadata))
+
+    def _check_contract(self, metadata: Mapping[str, Any]) -> None:
+        contract = self.contract
+        if not isinstance(contract, SpeakerContract):
+            raise ArtifactError("contract: expected a SpeakerContract")
+        if contract.neutral_alpha.size != self.n_params:
+            raise ArtifactError(
+                f"contract: neutral_alpha has {contract.neutral_alpha.size} values, expected {self.n_params}"
+            )
         legacy = [key for key in CONTRACT_METADATA_KEYS if key in metadata]
+        if not legacy and self.format_version != 1:
+            return
         try:
             derived = SpeakerContract.from_metadata(metadata, X0=self.X0, M_X=self.M_X)
         except ValueError as exc:
             raise ArtifactError(f"metadata: {exc}") from None
-        contract = self.contract
-        if contract is None:
-            contract = derived
-        elif not isinstance(contract, SpeakerContract):
-            raise ArtifactError("contract: expected a SpeakerContract")
-        elif legacy and contract.to_json() != derived.to_json():
+        if contract.to_json() == derived.to_json():
+            return
+        if self.format_version == 1:
             raise ArtifactError(
-                f"metadata keys {legacy} and a contract: the contract is the model's (format "
-                f"{self.format_version}); give one of them"
+                "contract: a format 1 model keeps its contract in its metadata, and the metadata "
+                f"(keys {legacy}) gives another one"
             )
-        if contract.neutral_alpha.size != k:
-            raise ArtifactError(
-                f"contract: neutral_alpha has {contract.neutral_alpha.size} values, expected {k}"
-            )
-        if self.format_version == 2:
-            metadata = {key: value for key, value in metadata.items() if key not in CONTRACT_METADATA_KEYS}
-        object.__setattr__(self, "contract", contract)
-        object.__setattr__(self, "metadata", _frozen_mapping(metadata))
+        raise ArtifactError(
+            f"metadata keys {legacy} say otherwise than the contract: a format 2 model keeps its "
+            "contract in 'contract' only"
+        )
 
     @property
     def n_points(self) -> int:
@@ -329,7 +338,6 @@ def _canonical_parts(model: SpeakerModel) -> tuple[dict[str, Any], dict[str, NDA
         },
     }
     if model.format_version >= 2:
-        assert model.contract is not None
         manifest["contract"] = model.contract.to_json()
     return manifest, arrays
 
@@ -493,7 +501,7 @@ def _parse(
             fapu_cm=manifest["fapu_cm"],
             appearance=appearance,
             metadata=manifest["metadata"],
-            contract=_parse_contract(manifest) if version >= 2 else None,
+            contract=_parse_contract(manifest) if version >= 2 else _metadata_contract(manifest, arrays),
             format_version=version,
         )
     except ArtifactError:
@@ -502,6 +510,17 @@ def _parse(
         raise ArtifactError(f"artifact: missing field or array {exc.args[0]!r}") from None
     except (TypeError, ValueError, AttributeError) as exc:
         raise ArtifactError(f"artifact: malformed manifest ({exc})") from None
+
+
+def _metadata_contract(manifest: Mapping[str, Any], arrays: Mapping[str, NDArray[Any]]) -> SpeakerContract:
+    """A format 1 artifact's contract, from its metadata (defaults for what early builds lacked)."""
+    metadata = manifest["metadata"]
+    if not isinstance(metadata, Mapping):
+        raise ArtifactError("artifact: manifest 'metadata' must be an object")
+    try:
+        return SpeakerContract.from_metadata(metadata, X0=arrays["X0"], M_X=arrays["M_X"])
+    except ValueError as exc:
+        raise ArtifactError(f"metadata: {exc}") from None
 
 
 def _parse_contract(manifest: Mapping[str, Any]) -> SpeakerContract:

@@ -20,17 +20,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto._arrays import frozen_array
 from proto.camera import rotation_matrix, rotation_vector
-from proto.contact import LIP_CONTACT_GAP_CM, LipContact, contact_shift, lip_contact_pairs
-
-if TYPE_CHECKING:
-    from proto.artifact import SpeakerModel
+from proto.contact import LIP_CONTACT_GAP_CM, LipContact, contact_shift
 
 F64 = NDArray[np.float64]
 
@@ -48,7 +44,6 @@ __all__ = [
     "fap_limits",
     "head_angles_au",
     "fap_prior",
-    "model_fap_mapping",
     "faps_from_parameters",
     "parameters_from_faps",
     "quantise_faps",
@@ -450,21 +445,6 @@ def fap_mapping(
         )
     return FapMapping(
         numbers=tuple(used), matrix=matrix, neutral_alpha=a_n, fapu_cm=fapu, prior=prior, contact=fap_contact
-    )
-
-
-def model_fap_mapping(model: SpeakerModel) -> FapMapping:
-    """The :class:`FapMapping` of a speaker model, with its training prior: the one every encoder,
-    decoder and player of that model uses."""
-    assert model.contract is not None
-    return fap_mapping(
-        X0=model.X0,
-        M_X=model.M_X,
-        feature_points=model.feature_points,
-        neutral_alpha=model.contract.neutral_alpha,
-        given_fapu_cm=model.fapu_cm,
-        alpha_training=model.alpha_training,
-        contact=lip_contact_pairs(X0=model.X0, point_groups=model.point_groups),
     )
 
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from proto.artifact import AppearanceModel, SpeakerModel
 from proto.camera import Intrinsics
+from proto.contract import SpeakerContract
 
 CAMERA = Intrinsics(640, 480, 800.0, 800.0, 319.5, 239.5)
 
@@ -22,6 +23,8 @@ def random_speaker_model(
             params={"sigma0": 2.5, "points": [1, 2, 3]},
             arrays={"d0": rng.normal(size=(3, 8)), "M_D": rng.normal(size=(3, 8, n_params))},
         )
+    X0 = rng.normal(size=(n_points, 3))
+    M_X = rng.normal(size=(n_points, 3, n_params))
     return SpeakerModel(
         speaker_id=f"speaker-{seed}",
         intrinsics=CAMERA,
@@ -30,10 +33,11 @@ def random_speaker_model(
         feature_points={"8.3": 0, "8.4": 1},
         triangles=np.array([[0, 1, 2], [3, 4, 5]]),
         uv=rng.uniform(0, 1, (n_points, 2)),
-        X0=rng.normal(size=(n_points, 3)),
-        M_X=rng.normal(size=(n_points, 3, n_params)),
+        X0=X0,
+        M_X=M_X,
         parameter_names=tuple(f"a{k}" for k in range(n_params)),
         alpha_training=rng.normal(size=(10, n_params)),
+        contract=SpeakerContract.from_metadata({}, X0=X0, M_X=M_X),
         fapu_cm={"ES0": 6.4},
         appearance=slots,
         metadata={"note": "test", "variance": [0.5, 0.9]},

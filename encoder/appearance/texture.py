@@ -33,11 +33,11 @@ import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from decoder.texture import parse_texture_slot, synthesize_texture
 from encoder.appearance.image_ops import bilinear_sample
 from proto._arrays import frozen_array
 from proto.artifact import AppearanceModel
 from proto.camera import Intrinsics, camera_from_head, project_points
+from proto.texture_slot import parse_texture_slot, synthesize_texture
 
 F64 = NDArray[np.float64]
 
@@ -271,7 +271,8 @@ class TextureAppearance:
         object.__setattr__(self, "M_I", frozen_array(self.M_I, dtype=np.float64, shape=(m, 3, k), name="M_I"))
 
     def synthesize(self, alpha: ArrayLike) -> F64:
-        """``I_tex = I0 + M_I alpha``, ``(n_samples, 3)`` RGB (:func:`decoder.texture.synthesize_texture`)."""
+        """``I_tex = I0 + M_I alpha``, ``(n_samples, 3)`` RGB
+        (:func:`proto.texture_slot.synthesize_texture`)."""
         return synthesize_texture(I0=self.I0, M_I=self.M_I, alpha=alpha)
 
     def to_slot(self) -> AppearanceModel:
@@ -296,7 +297,7 @@ class TextureAppearance:
 
     @classmethod
     def from_slot(cls, slot: AppearanceModel, *, triangles: ArrayLike) -> TextureAppearance:
-        """Rebuild from an artifact slot (:func:`decoder.texture.parse_texture_slot`) and the
+        """Rebuild from an artifact slot (:func:`proto.texture_slot.parse_texture_slot`) and the
         model mesh."""
         mesh = np.asarray(triangles, dtype=np.int32)
         parsed = parse_texture_slot(

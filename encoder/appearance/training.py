@@ -15,7 +15,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.appearance.local import (
     LocalAppearance,
     descriptors_of_training_images,
@@ -24,6 +23,7 @@ from encoder.appearance.local import (
 )
 from encoder.appearance.texture import TextureAppearance, texture_layout, train_texture_appearance
 from proto.artifact import SpeakerModel
+from proto.geometry import fit_alpha_least_squares, shape_from_alpha
 
 F64 = NDArray[np.float64]
 

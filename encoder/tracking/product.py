@@ -18,7 +18,6 @@ from typing import Any
 
 import numpy as np
 
-from decoder.geometry import neutral_posture
 from encoder.appearance.local import LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.appearance.training import TRACKING_LADDER
@@ -26,6 +25,7 @@ from encoder.tracking.sequence import SequenceTracker
 from encoder.tracking.solvers import LevenbergMarquardt, LevenbergMarquardtOptions, Solver
 from encoder.tracking.tracker import CoarseToFineTracker, FaceParameters, Tracker
 from proto.artifact import SpeakerModel
+from proto.speaker import neutral_posture
 
 __all__ = [
     "APPEARANCE_SLOTS",

@@ -25,13 +25,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from decoder.geometry import neutral_posture
 from encoder.appearance.local import DEFAULT_PRIOR_FACTOR, LocalAppearance
 from encoder.appearance.texture import TextureAppearance
 from encoder.tracking.solvers import NelderMead, Problem, Solver
 from encoder.tracking.terms import Objective, data_term_for
 from proto.artifact import SpeakerModel
 from proto.parameters import FaceParameters
+from proto.speaker import neutral_posture
 
 F64 = NDArray[np.float64]
 Appearance = LocalAppearance | TextureAppearance
@@ -128,7 +128,6 @@ class PosePrior:
     @classmethod
     def from_model(cls, model: SpeakerModel, *, weight: float) -> PosePrior:
         _, mean = neutral_posture(model)
-        assert model.contract is not None
         stored = model.contract.pose_std
         spread = np.asarray(
             (0.3,) * 3 + (np.radians(1.5),) * 3 if stored is None else stored, dtype=np.float64

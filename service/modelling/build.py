@@ -10,11 +10,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import rms_3d_error
 from proto.artifact import SpeakerModel
-from proto.quantisation import DEFAULT_NEUTRAL_POSE, SpeakerContract, derive_steps, model_fap_predictor
+from proto.contract import DEFAULT_NEUTRAL_POSE, SpeakerContract
+from proto.geometry import fit_alpha_least_squares, shape_from_alpha
+from proto.quantisation import derive_steps
+from proto.speaker import model_fap_predictor
 from service.modelling.alignment import align_rigidly
 from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 
@@ -163,6 +165,5 @@ def build_geometric_model(
     # predicts the same integers; absent when the corpus lacks a FAPU.
     predictor = model_fap_predictor(model)
     if predictor is not None:
-        assert model.contract is not None
         model = replace(model, contract=replace(model.contract, fap_predictor=predictor))
     return model, report

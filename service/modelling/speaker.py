@@ -24,7 +24,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.appearance.local import (
     DEFAULT_PRIOR_FACTOR,
     LocalAppearance,
@@ -45,6 +44,7 @@ from encoder.metrics import oracle_floor, parameters_error, rms_3d_error
 from encoder.tracking.product import TrackerSettings, coarse_to_fine_tracker, frame_tracker
 from encoder.tracking.tracker import FaceParameters
 from proto.artifact import SpeakerModel
+from proto.geometry import fit_alpha_least_squares, shape_from_alpha
 from service.modelling.build import GeometryReport, build_geometric_model
 from service.modelling.corpus_checks import CorpusChecks, check_corpus
 
@@ -510,7 +510,6 @@ def _packaged(
 ) -> SpeakerModel:
     """The built model: its appearance ``slots``, the builder's ``metadata`` added to the
     geometry's, the contract's neutral pose and pose spread from the enrolment ``poses``."""
-    assert model.contract is not None
     contract = replace(model.contract, neutral_pose=poses.mean(axis=0), pose_std=poses.std(axis=0))
     metadata = {**model.metadata, "builder": SPEAKER_BUILDER_VERSION, **metadata}
     return replace(model, appearance=slots, metadata=metadata, contract=contract)
@@ -570,7 +569,6 @@ def _self_fit(
     neutral posture at the image's pose, coarse to fine, as the product starts a stream or
     re-initialises."""
     all_points, all_poses = np.asarray(points), np.asarray(poses)
-    assert model.contract is not None
     neutral_alpha = np.array(model.contract.neutral_alpha)
     tracker = coarse_to_fine_tracker(model, ladder, TrackerSettings.for_appearance(ladder["la_lin"]))
     fit: list[float] = []

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from decoder.delegate import DelegateRenderer
-from decoder.geometry import neutral_posture
 from decoder.layout import VideoFile, VideoWriteError, compose, layout_cells
 from proto.parameters import FaceParameters
+from proto.speaker import neutral_posture
 
 # Two renders of one delegate at the same parameters are identical on llvmpipe; a little slack
 # for a driver that is not bit-exact, far below what a torn mesh does (whole triangles off).

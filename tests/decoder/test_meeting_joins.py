@@ -11,7 +11,7 @@ import pytest
 from decoder.meeting import Meeting
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
-from proto.quantisation import quantisation_steps
+from proto.speaker import quantisation_steps
 from proto.stream import StreamEncoder
 from tests.factories import random_speaker_model
 from transport.config import free_loopback_port, zenoh_config

@@ -13,7 +13,7 @@ import pytest
 from decoder.room import RoomLoop, RoomOptions, run_room
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
-from proto.quantisation import quantisation_steps
+from proto.speaker import quantisation_steps
 from proto.stream import StreamEncoder
 from tests.factories import random_speaker_model
 from transport.models import ModelCache

@@ -17,8 +17,8 @@ from launch.processes import ProcessGroup
 from proto.artifact import artifact_to_bytes
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
-from proto.quantisation import quantisation_steps
 from proto.sframe import FrameSealer, RoomKeyBundle, RoomKeyring, SenderKey
+from proto.speaker import quantisation_steps
 from proto.stream import StreamEncoder
 from service.store import Store
 from tests.factories import random_speaker_model

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from decoder.geometry import shape_from_alpha
 from encoder.metrics import lip_measures, oracle_floor, rms_3d_error
+from proto.geometry import shape_from_alpha
 from tests.factories import random_speaker_model
 
 

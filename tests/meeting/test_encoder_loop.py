@@ -11,8 +11,8 @@ from pathlib import Path
 from encoder.process import EncoderOptions, run_encoder
 from encoder.sources import OfflineSource
 from proto.keys import RoomKeys
-from proto.quantisation import model_fap_predictor, quantisation_steps
 from proto.sframe import SUITES, RoomKeyBundle, RoomKeyring, SenderKey
+from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import StreamDecoder
 from transport.artifact_files import load_artifact
 from transport.session import MemoryBus

@@ -199,7 +199,7 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
 
     # The decoded parameters are the encoder's within quantisation.
     model = models["demo-a"]
-    from proto.quantisation import quantisation_steps
+    from proto.speaker import quantisation_steps
 
     steps = np.asarray(quantisation_steps(model))
     k = model.n_params

@@ -13,6 +13,7 @@ from proto.artifact import (
     artifact_from_bytes,
     artifact_to_bytes,
 )
+from proto.contract import SpeakerContract
 from tests.factories import random_speaker_model
 
 
@@ -172,7 +173,12 @@ def test_format_1_artifacts_load_with_their_contract_and_keep_their_id():
         "neutral_pose": [0.1, -2.0, 30.0, 0.0, 0.01, 0.0],
         "wire": {"steps": [0.01] * (k + 6)},
     }
-    v1 = replace(base, metadata=legacy, contract=None, format_version=1)
+    v1 = replace(
+        base,
+        metadata=legacy,
+        contract=SpeakerContract.from_metadata(legacy, X0=base.X0, M_X=base.M_X),
+        format_version=1,
+    )
     data = artifact_to_bytes(v1)
     manifest = json.loads(zipfile.ZipFile(io.BytesIO(data)).read("manifest.json"))
     assert manifest["format_version"] == 1 and "contract" not in manifest
@@ -187,7 +193,9 @@ def test_format_1_artifacts_load_with_their_contract_and_keep_their_id():
     again = artifact_from_bytes(artifact_to_bytes(v2))
     assert again.format_version == 2 and again.contract.to_json() == v2.contract.to_json()
     # A stale metadata key next to a contract that says otherwise is refused.
-    with pytest.raises(ArtifactError, match=r"metadata keys \['neutral_pose'\] and a contract"):
+    with pytest.raises(
+        ArtifactError, match=r"metadata keys \['neutral_pose'\] say otherwise than the contract"
+    ):
         replace(v2, metadata={**v2.metadata, "neutral_pose": [0.0, 0.0, 20.0, 0.0, 0.0, 0.0]})
 
 
@@ -223,10 +231,18 @@ def test_a_format_1_model_without_any_contract_key_gets_the_defaults():
     meeting used to raise KeyError out of its loop for such a model)."""
     from dataclasses import replace
 
-    from proto.quantisation import DEFAULT_NEUTRAL_POSE, derive_steps, quantisation_steps
+    from proto.contract import DEFAULT_NEUTRAL_POSE
+    from proto.quantisation import derive_steps
+    from proto.speaker import quantisation_steps
 
     base = random_speaker_model()
-    bare = replace(base, metadata={"builder": "old"}, contract=None, format_version=1)
+    old = {"builder": "old"}
+    bare = replace(
+        base,
+        metadata=old,
+        contract=SpeakerContract.from_metadata(old, X0=base.X0, M_X=base.M_X),
+        format_version=1,
+    )
     loaded = artifact_from_bytes(artifact_to_bytes(bare))
     assert quantisation_steps(loaded) == derive_steps(X0=loaded.X0, M_X=loaded.M_X)
     assert loaded.contract.neutral_alpha.tolist() == [0.0] * loaded.n_params

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from decoder.geometry import delegate_shape, shape_from_alpha
 from encoder.metrics import lip_measures
 from proto.contact import LIP_CONTACT_GAP_CM, LipContact, contact_gap, lip_contact, lip_contact_pairs
 from proto.fap import fap_mapping, faps_from_parameters
+from proto.geometry import delegate_shape, shape_from_alpha
 
 TAU = LIP_CONTACT_GAP_CM
 

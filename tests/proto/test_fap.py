@@ -3,7 +3,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from decoder.geometry import shape_from_alpha
 from proto.camera import rotation_matrix
 from proto.fap import (
     FAP_BY_NUMBER,
@@ -16,6 +15,7 @@ from proto.fap import (
     quantise_faps,
 )
 from proto.fap_file import FapFile, FapFileError, FapFrame, format_fap, parse_fap
+from proto.geometry import shape_from_alpha
 
 FIXTURES = Path(__file__).parents[1] / "fixtures" / "fap"
 

@@ -7,17 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from decoder.geometry import delegate_shape, neutral_posture
 from encoder.metrics import articulatory_measures, projected_triangle_areas, rms_3d_error
-from proto.fap import (
-    FAP_BY_NUMBER,
-    ROTATION_FAPS,
-    faps_from_parameters,
-    model_fap_mapping,
-    parameters_from_faps,
-    quantise_faps,
-)
+from proto.fap import FAP_BY_NUMBER, ROTATION_FAPS, faps_from_parameters, parameters_from_faps, quantise_faps
 from proto.fap_file import parse_fap
+from proto.geometry import delegate_shape
+from proto.speaker import model_fap_mapping, neutral_posture
 
 DOC = Path(__file__).parents[2] / "docs" / "fap.md"
 HEAD_MEASURES = {"head_pitch": 0, "head_yaw": 1, "head_roll": 2}

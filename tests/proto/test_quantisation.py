@@ -1,10 +1,11 @@
 import numpy as np
 import pytest
 
-from decoder.geometry import posed_shape
 from encoder.metrics import rms_3d_error
+from proto.geometry import posed_shape
 from proto.parameters import FaceParameters
-from proto.quantisation import dequantise, derive_steps, quantisation_steps, quantise
+from proto.quantisation import dequantise, derive_steps, quantise
+from proto.speaker import quantisation_steps
 from service.modelling.build import build_geometric_model
 
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from decoder.geometry import fit_alpha_least_squares, shape_from_alpha
 from encoder.demo import face, speech
+from proto.geometry import fit_alpha_least_squares, shape_from_alpha
 from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 
 

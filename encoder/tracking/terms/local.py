@@ -28,7 +28,7 @@ from encoder.appearance.image_ops import (
 )
 from encoder.appearance.local import LocalAppearance
 from encoder.tracking.kernels import local_appearance_residuals
-from encoder.tracking.terms import Objective, frozen, register
+from encoder.tracking.terms.base import Objective, frozen, register
 from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head, left_jacobian, project_points, rotation_matrix, skew_rows
 

@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 
 from encoder.appearance.image_ops import bilinear_sample
 from encoder.appearance.texture import TextureAppearance, luminance_normalised, smooth_for_texture
-from encoder.tracking.terms import Objective, frozen, register
+from encoder.tracking.terms.base import Objective, frozen, register
 from proto.artifact import SpeakerModel
 from proto.camera import project_points, rotation_matrix
 

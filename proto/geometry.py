@@ -1,6 +1,7 @@
-"""Face geometry from articulatory parameters and pose (paper eq. 1-2), and its inverse.
+"""The speaker model's geometry: face shape from articulatory parameters and pose (paper eq.
+1-2), the delegate's shape (with lip contact), and the least-squares inverse.
 
-Conventions (frames, units, rotation vector) are those of :mod:`proto.camera`.
+Conventions (frames, units, rotation vector) are those of :mod:`proto.camera`. Pure: numpy.
 """
 
 from __future__ import annotations
@@ -17,20 +18,9 @@ FloatArray = NDArray[np.float64]
 __all__ = [
     "delegate_shape",
     "fit_alpha_least_squares",
-    "neutral_posture",
     "posed_shape",
     "shape_from_alpha",
 ]
-
-#: The pose assumed for models built before ``neutral_pose`` was stored (the demo camera's rest).
-
-
-def neutral_posture(model: SpeakerModel) -> tuple[FloatArray, FloatArray]:
-    """The model's neutral ``alpha`` ``(n_params,)`` and enrolment pose ``(6,)`` (its
-    :class:`~proto.quantisation.SpeakerContract`): where tracking starts, where FAPs are zero,
-    and the pose a FAP-driven delegate is shown in."""
-    assert model.contract is not None
-    return np.array(model.contract.neutral_alpha), np.array(model.contract.neutral_pose)
 
 
 def shape_from_alpha(*, X0: ArrayLike, M_X: ArrayLike, alpha: ArrayLike) -> FloatArray:
