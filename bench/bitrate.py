@@ -35,6 +35,7 @@ from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import rms_3d_error
+from encoder.modelling.build import build_geometric_model
 from encoder.tracking.tracker import Tracker
 from proto.artifact import SpeakerModel
 from proto.bits import RiceState, zigzag
@@ -45,7 +46,6 @@ from proto.quantisation import fap_predictor, quantise
 from proto.sframe import Sealer, derive_key
 from proto.speaker import model_fap_mapping, quantisation_steps
 from proto.stream import StreamDecoder, StreamEncoder
-from service.modelling.build import build_geometric_model
 from transport.config import free_loopback_port, zenoh_config
 
 FPS = 25.0
@@ -86,8 +86,8 @@ def product_tracks(corpus: EnrolmentCorpus, data_dir: Path) -> tuple[SpeakerMode
     cached under the data folder."""
     from speakers import PERMISSIVE
 
+    from encoder.modelling.speaker import build_speaker_model
     from encoder.tracking.product import product_tracker
-    from service.modelling.speaker import build_speaker_model
 
     model, _ = build_speaker_model(
         corpus, [load_image(p) for p in corpus.visemes.image_paths], thresholds=PERMISSIVE

@@ -29,12 +29,12 @@ import numpy as np
 from encoder.appearance.training import known_parameters
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import projected_triangle_areas, rms_3d_error
+from encoder.modelling.build import build_geometric_model
 from proto.artifact import SpeakerModel
 from proto.fap import fap_limits, faps_from_parameters, parameters_from_faps, quantise_faps
 from proto.fap_file import parse_fap
 from proto.geometry import shape_from_alpha
 from proto.speaker import model_fap_mapping, neutral_posture
-from service.modelling.build import build_geometric_model
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "fap-samples"
 

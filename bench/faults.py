@@ -358,11 +358,11 @@ def main() -> int:
 
     from encoder.corpus import load_image
     from encoder.demo.generate import ensure_demo_corpus
+    from encoder.modelling.speaker import build_speaker_model
     from proto.artifact import artifact_to_bytes
     from proto.keys import RoomKeys
     from proto.sframe import DEFAULT_SUITE, FrameSealer, RoomKeyBundle, SenderKey
     from proto.speaker import quantisation_steps
-    from service.modelling.speaker import build_speaker_model
     from service.store import Store
 
     models = {}

@@ -37,7 +37,7 @@ from encoder.demo.generate import (
     FAMILY_TEST_SEEDS,
     ensure_demo_corpus,
 )
-from service.modelling.speaker import (
+from encoder.modelling.speaker import (
     QUALITY_THRESHOLDS,
     BuildQualityError,
     build_speaker_model,

@@ -21,9 +21,9 @@ import numpy as np
 from encoder.demo import face, speech
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import oracle_floor, rms_3d_error
+from encoder.modelling.build import build_geometric_model
+from encoder.modelling.guided_pca import fit_guided_pca
 from proto.geometry import fit_alpha_least_squares, shape_from_alpha
-from service.modelling.build import build_geometric_model
-from service.modelling.guided_pca import fit_guided_pca
 
 SPLIT_SEED = 0
 N_TEST = 11

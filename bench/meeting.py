@@ -531,7 +531,7 @@ def main() -> int:
     from encoder.appearance.training import known_parameters
     from encoder.corpus import load_image
     from encoder.demo.generate import ensure_demo_corpus
-    from service.modelling.speaker import build_speaker_model
+    from encoder.modelling.speaker import build_speaker_model
     from transport.artifact_files import save_artifact
     from transport.models import ModelCache
 

@@ -46,10 +46,10 @@ from encoder.appearance.training import (
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, rms_3d_error
+from encoder.modelling.build import build_geometric_model
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.artifact import SpeakerModel
 from proto.geometry import shape_from_alpha
-from service.modelling.build import build_geometric_model
 
 SPLIT_SEED = 0
 N_TEST = 11

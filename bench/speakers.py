@@ -54,16 +54,16 @@ from encoder.appearance.training import (
 from encoder.corpus import CorpusSequence, load_image
 from encoder.demo.generate import FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, GENERATOR_VERSION, ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, parameters_error, tracking_error
+from encoder.modelling.speaker import (
+    QUALITY_THRESHOLDS,
+    SETTING_CANDIDATES,
+    build_speaker_model,
+)
 from encoder.tracking.product import TrackerSettings, frame_tracker, product_tracker, tracking_ladder
 from encoder.tracking.solvers import NelderMead
 from encoder.tracking.tracker import FaceParameters, Tracker
 from proto.geometry import delegate_shape
 from proto.speaker import neutral_posture
-from service.modelling.speaker import (
-    QUALITY_THRESHOLDS,
-    SETTING_CANDIDATES,
-    build_speaker_model,
-)
 
 LOST_CM = 0.3
 CLOSED_CM = 0.1

@@ -50,8 +50,8 @@ def run(
     out.mkdir(parents=True, exist_ok=True)
     try:
         from encoder.corpus import CorpusError, load_image, read_corpus
+        from encoder.modelling.speaker import BuildQualityError, BuildResourceError, build_speaker_model
         from proto.artifact import artifact_to_bytes
-        from service.modelling.speaker import BuildQualityError, BuildResourceError, build_speaker_model
     except MemoryError:
         _write_result(out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)})
         return 0

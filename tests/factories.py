@@ -98,7 +98,7 @@ def delegate_model(corpus):
 
     from encoder.appearance.training import train_on_visemes
     from encoder.corpus import load_image
-    from service.modelling.build import build_geometric_model
+    from encoder.modelling.build import build_geometric_model
 
     model, _ = build_geometric_model(corpus)
     v = corpus.visemes

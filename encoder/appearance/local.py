@@ -55,7 +55,7 @@ __all__ = [
 N_DESCRIPTOR = 8
 #: The articulatory prior's weight relative to the data term's typical cost when the enrolment
 #: recorded none (the paper leaves it open; method notes). The enrolment chooses it per speaker
-#: (service.modelling.speaker.choose_tracking_settings).
+#: (encoder.modelling.speaker.choose_tracking_settings).
 DEFAULT_PRIOR_FACTOR = 0.1
 
 

@@ -44,7 +44,7 @@ APPEARANCE_KINDS = ("la_lin", "la_cst", "tex_lin", "tex_cst")
 DEFAULT_SIGMA0_PX = 3.0
 DEFAULT_TEXTURE_DENSITY_PX = 4.0
 # The default la_lin point count of train_tracking_ladder (the enrolment build chooses its own,
-# service.modelling.speaker.choose_tracking_settings): more points than the paper's N = 63,
+# encoder.modelling.speaker.choose_tracking_settings): more points than the paper's N = 63,
 # which leave a bead-free face too little data (docs/evaluation.md).
 PRODUCT_LA_POINTS = 320
 # How the product's la_lin points are chosen: "spread+lips" (up to LIP_POINTS points of the lips

@@ -7,7 +7,7 @@ from a given start (the enrolment's held-out criterion, the objective-bias figur
 :func:`coarse_to_fine_tracker` for one frame from far (the gate's self-fit). What differs from
 the paper's tracker is a field of :class:`TrackerSettings`, with the reason beside it; the
 speaker-specific part (the la_lin's points, scale, prior weight and weighting) comes from the
-model, chosen at enrolment (:func:`service.modelling.speaker.choose_tracking_settings`).
+model, chosen at enrolment (:func:`encoder.modelling.speaker.choose_tracking_settings`).
 """
 
 from __future__ import annotations

@@ -41,8 +41,8 @@ def test_room_keys_are_scoped_by_tenant_and_room_and_refuse_wildcards():
 def test_delegate_texture_follows_alpha_and_renders_the_face(small_product_corpus):
     from decoder.delegate import BACKGROUND
     from encoder.corpus import load_image
+    from encoder.modelling.speaker import build_speaker_model
     from proto.camera import camera_from_head, project_points
-    from service.modelling.speaker import build_speaker_model
 
     corpus = small_product_corpus
     model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])

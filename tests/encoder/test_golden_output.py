@@ -27,13 +27,13 @@ from encoder.corpus import EnrolmentCorpus, load_image, read_corpus
 from encoder.demo.generate import DEMO_SPEAKERS, generate_demo_corpus
 from encoder.importers.holdout import import_holdout_speaker
 from encoder.metrics import lip_measures, tracking_error
+from encoder.modelling.speaker import build_speaker_model
 from encoder.process import EncoderOptions, run_encoder
 from encoder.sources import OfflineSource
 from proto.geometry import delegate_shape
 from proto.keys import RoomKeys
 from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import StreamDecoder
-from service.modelling.speaker import build_speaker_model
 from transport.session import MemoryBus
 
 GOLDEN = Path(__file__).resolve().parents[1] / "vectors" / "golden"

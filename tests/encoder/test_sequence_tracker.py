@@ -5,11 +5,11 @@ from encoder.appearance.local import LocalAppearance
 from encoder.appearance.training import TRACKING_LADDER, known_parameters, train_tracking_ladder
 from encoder.corpus import load_image
 from encoder.metrics import tracking_error
+from encoder.modelling.build import build_geometric_model
 from encoder.tracking.product import RECOVERY_LM_OPTIONS, product_tracker
 from encoder.tracking.sequence import SequenceTracker
 from encoder.tracking.solvers import LevenbergMarquardt
 from encoder.tracking.tracker import FaceParameters, Tracker
-from service.modelling.build import build_geometric_model
 
 
 @pytest.fixture(scope="module")
@@ -125,7 +125,7 @@ def test_the_product_tracker_needs_every_ladder_slot_and_a_sane_threshold(produc
 
 @pytest.fixture(scope="module")
 def product_model(small_product_corpus):
-    from service.modelling.speaker import build_speaker_model
+    from encoder.modelling.speaker import build_speaker_model
 
     corpus = small_product_corpus
     model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])

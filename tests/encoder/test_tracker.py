@@ -5,10 +5,10 @@ from encoder.appearance.local import sample_descriptors
 from encoder.appearance.training import APPEARANCE_KINDS, known_parameters, train_appearance, train_on_visemes
 from encoder.corpus import load_image
 from encoder.metrics import oracle_floor, rms_3d_error, tracking_error
+from encoder.modelling.build import build_geometric_model
 from encoder.tracking.solvers import SOLVERS, LevenbergMarquardt
 from encoder.tracking.tracker import ArticulatoryPrior, FaceParameters, Tracker
 from proto.geometry import posed_shape, shape_from_alpha
-from service.modelling.build import build_geometric_model
 
 
 @pytest.fixture(scope="module")

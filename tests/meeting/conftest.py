@@ -62,7 +62,7 @@ def wait_speakers(url: str, predicate, *, timeout: float) -> dict:
 def built_model_file(small_product_corpus, tmp_path_factory) -> Path:
     """The small bead-free demo-a's full model (geometry, tracking ladder, tex_lin) as a file."""
     from encoder.corpus import load_image
-    from service.modelling.speaker import build_speaker_model
+    from encoder.modelling.speaker import build_speaker_model
     from transport.artifact_files import save_artifact
 
     corpus = small_product_corpus

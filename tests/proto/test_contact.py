@@ -74,7 +74,7 @@ def test_lips_within_tau_touch_crossed_lips_meet_at_their_midline_and_nothing_el
 
 @pytest.fixture(scope="module")
 def demo_model(small_demo_corpus):
-    from service.modelling.build import build_geometric_model
+    from encoder.modelling.build import build_geometric_model
 
     model, _ = build_geometric_model(small_demo_corpus)
     return model

@@ -31,7 +31,7 @@ def test_table_has_the_68_faps_with_their_units():
 
 @pytest.fixture(scope="module")
 def demo_mapping(small_demo_corpus):
-    from service.modelling.build import build_geometric_model
+    from encoder.modelling.build import build_geometric_model
 
     model, _ = build_geometric_model(small_demo_corpus)
     neutral = np.asarray(model.contract.neutral_alpha)

@@ -24,7 +24,7 @@ def doc_table() -> list[tuple[int, str, int]]:
 
 @pytest.fixture(scope="module")
 def speaker(small_demo_corpus):
-    from service.modelling.build import build_geometric_model
+    from encoder.modelling.build import build_geometric_model
 
     model, _ = build_geometric_model(small_demo_corpus)
     return model, model_fap_mapping(model)

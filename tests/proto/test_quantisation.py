@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 from encoder.metrics import rms_3d_error
+from encoder.modelling.build import build_geometric_model
 from proto.geometry import posed_shape
 from proto.parameters import FaceParameters
 from proto.quantisation import dequantise, derive_steps, quantise
 from proto.speaker import quantisation_steps
-from service.modelling.build import build_geometric_model
 
 
 def test_quantisation_error_on_the_3d_points_is_at_most_0_005_cm(small_demo_corpus):

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
+from encoder.modelling.alignment import align_rigidly, fit_rigid_transform
 from proto.camera import rotation_matrix
-from service.modelling.alignment import align_rigidly, fit_rigid_transform
 
 
 def test_kabsch_recovers_a_rigid_transform():

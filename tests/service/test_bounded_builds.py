@@ -279,8 +279,8 @@ def test_a_build_predicted_beyond_its_memory_limit_is_refused_before_it_starts(
 def test_the_texture_stage_is_predicted_and_refused_before_it_starts(small_product_corpus):
     from encoder.appearance.texture import predicted_texture_samples, texture_layout
     from encoder.corpus import load_image
-    from service.modelling.build import build_geometric_model
-    from service.modelling.speaker import BuildResourceError, build_speaker_model
+    from encoder.modelling.build import build_geometric_model
+    from encoder.modelling.speaker import BuildResourceError, build_speaker_model
 
     corpus = small_product_corpus
     model, _ = build_geometric_model(corpus)
@@ -335,7 +335,7 @@ def test_a_corpus_error_in_the_build_names_files_relative_to_the_corpus(tmp_path
 
 def test_the_tracking_ladder_stage_is_predicted_too(small_product_corpus):
     from encoder.corpus import load_image
-    from service.modelling.speaker import BuildResourceError, build_speaker_model
+    from encoder.modelling.speaker import BuildResourceError, build_speaker_model
 
     images = [load_image(p) for p in small_product_corpus.visemes.image_paths]
     with pytest.raises(BuildResourceError, match=r"tracking-ladder stage would need about \d+ MB"):

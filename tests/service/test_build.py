@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 
 from encoder.metrics import oracle_floor, rms_3d_error
+from encoder.modelling.build import build_geometric_model
 from proto.artifact import ArtifactError
 from proto.geometry import fit_alpha_least_squares, shape_from_alpha
-from service.modelling.build import build_geometric_model
 from transport.artifact_files import load_artifact, save_artifact
 
 

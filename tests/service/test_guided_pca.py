@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from encoder.demo import face, speech
+from encoder.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 from proto.geometry import fit_alpha_least_squares, shape_from_alpha
-from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 
 
 def planted_model(seed=0, n_samples=40, per_group=5):

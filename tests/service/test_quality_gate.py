@@ -9,7 +9,7 @@ import pytest
 
 from encoder.appearance.local import LocalAppearance
 from encoder.corpus import load_image
-from service.modelling.speaker import (
+from encoder.modelling.speaker import (
     QUALITY_THRESHOLDS,
     SELECTION_MARGIN,
     SETTING_CANDIDATES,
@@ -116,7 +116,7 @@ def test_the_checks_judge_an_outside_speakers_mouth_not_its_look(outside_speaker
     """A speaker of the independent generator (another mesh, a photographic skin whose lips are
     barely redder than the skin) passes the corpus checks; its images shifted by 8 px do not."""
     from encoder.importers.holdout import import_holdout_speaker
-    from service.modelling.speaker import check_enrolment_corpus, corpus_check_failures
+    from encoder.modelling.speaker import check_enrolment_corpus, corpus_check_failures
 
     corpus = import_holdout_speaker(outside_speaker, tmp_path / "corpus")
     outside_images = [load_image(p) for p in corpus.visemes.image_paths]

@@ -12,13 +12,13 @@ from numpy.typing import NDArray
 
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import rms_3d_error
+from encoder.modelling.alignment import align_rigidly
+from encoder.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 from proto.artifact import SpeakerModel
 from proto.contract import DEFAULT_NEUTRAL_POSE, SpeakerContract
 from proto.geometry import fit_alpha_least_squares, shape_from_alpha
 from proto.quantisation import derive_steps
 from proto.speaker import model_fap_predictor
-from service.modelling.alignment import align_rigidly
-from service.modelling.guided_pca import DEFAULT_STEPS, GuidedStep, fit_guided_pca
 
 __all__ = ["GeometryReport", "build_geometric_model", "model_mesh"]
 
@@ -154,7 +154,7 @@ def build_geometric_model(
             "viseme_labels": labels,
         },
         # The rest posture (FAPs are displacements from it) and the wire quantisation steps; the
-        # enrolment build adds the pose (service/modelling/speaker.py).
+        # enrolment build adds the pose (encoder/modelling/speaker.py).
         contract=SpeakerContract(
             neutral_alpha=np.round(neutral_alpha, 9),
             neutral_pose=np.asarray(DEFAULT_NEUTRAL_POSE),

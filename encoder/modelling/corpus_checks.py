@@ -1,5 +1,5 @@
 """Checks that an enrolment corpus's images, points and labels belong together, before a model
-is built from it (the enrolment quality gate, :mod:`service.modelling.speaker`).
+is built from it (the enrolment quality gate, :mod:`encoder.modelling.speaker`).
 
 A corpus can be self-consistent and still wrong: la_lin trained on images that are all shifted
 from their points, on another speaker's images, or on blurred images tracks its own enrolment

@@ -41,12 +41,12 @@ from encoder.appearance.training import (
 )
 from encoder.corpus import EnrolmentCorpus
 from encoder.metrics import oracle_floor, parameters_error, rms_3d_error
+from encoder.modelling.build import GeometryReport, build_geometric_model
+from encoder.modelling.corpus_checks import CorpusChecks, check_corpus
 from encoder.tracking.product import TrackerSettings, coarse_to_fine_tracker, frame_tracker
 from encoder.tracking.tracker import FaceParameters
 from proto.artifact import SpeakerModel
 from proto.geometry import fit_alpha_least_squares, shape_from_alpha
-from service.modelling.build import GeometryReport, build_geometric_model
-from service.modelling.corpus_checks import CorpusChecks, check_corpus
 
 __all__ = [
     "BuildCancelledError",
@@ -97,7 +97,7 @@ class BuildQualityError(ValueError):
 
 
 def corpus_check_failures(checks: CorpusChecks | None, thresholds: Mapping[str, float]) -> list[str]:
-    """The reasons the corpus checks (:mod:`service.modelling.corpus_checks`) fail
+    """The reasons the corpus checks (:mod:`encoder.modelling.corpus_checks`) fail
     ``thresholds`` (merged over :data:`QUALITY_THRESHOLDS`), each naming the likely cause and the
     remedy; empty when they pass or did not apply."""
     thresholds = {**QUALITY_THRESHOLDS, **thresholds}
@@ -140,7 +140,7 @@ def corpus_check_failures(checks: CorpusChecks | None, thresholds: Mapping[str, 
 
 
 def check_enrolment_corpus(corpus: EnrolmentCorpus, images: Sequence[ArrayLike]) -> CorpusChecks:
-    """:func:`~service.modelling.corpus_checks.check_corpus` on a corpus's visemes and their
+    """:func:`~encoder.modelling.corpus_checks.check_corpus` on a corpus's visemes and their
     decoded ``images`` (viseme order)."""
     v = corpus.visemes
     return check_corpus(
@@ -176,7 +176,7 @@ class QualityReport:
     sequence_oracle_floor_cm
         Oracle floor on each corpus sequence with complete ground truth.
     checks
-        Whether images, points and labels belong together (:mod:`service.modelling.corpus_checks`).
+        Whether images, points and labels belong together (:mod:`encoder.modelling.corpus_checks`).
     thresholds
         The thresholds this report was judged against.
     """
