@@ -36,7 +36,9 @@ from typing import Any
 
 import numpy as np
 
+from decoder.recording import read_records
 from launch.processes import ProcessGroup
+from proto.frame_record import FrameRecord
 from transport.access import router_config
 from transport.config import free_loopback_port, zenoh_config
 
@@ -276,24 +278,18 @@ class Meeting:
                     continue
         return out
 
-    def published(self) -> dict[int, dict[str, Any]]:
-        path = self.tmp / "encoder.jsonl"
-        return {d["sequence"]: d for d in map(json.loads, path.read_text().splitlines())}
+    def published(self) -> dict[int, FrameRecord]:
+        return {d.sequence: d for d in read_records(self.tmp / "encoder.jsonl")}
 
-    def rendered(self, decoder: str) -> list[dict[str, Any]]:
-        path = self.tmp / f"rec-{decoder}" / f"{SPEAKER}.jsonl"
-        if not path.exists():
-            return []
-        return [d for d in map(json.loads, path.read_text().splitlines()) if d["rendered"]]
+    def rendered(self, decoder: str) -> list[FrameRecord]:
+        return [d for d in read_records(self.tmp / f"rec-{decoder}" / f"{SPEAKER}.jsonl") if d.rendered]
 
 
-def correct(frame: dict[str, Any], published: dict[int, dict[str, Any]], steps: np.ndarray) -> bool:
-    sent = published.get(frame["sequence"])
+def correct(frame: FrameRecord, published: dict[int, FrameRecord], steps: np.ndarray) -> bool:
+    sent = published.get(frame.sequence)
     if sent is None:
         return False
-    got = np.array(frame["alpha"] + frame["translation"] + frame["rotation"])
-    want = np.array(sent["alpha"] + sent["pose"])
-    return bool(np.all(np.abs(got - want) <= steps / 2 + 2e-6))
+    return bool(np.all(np.abs(frame.parameters.vector - sent.parameters.vector) <= steps / 2 + 2e-6))
 
 
 # -- attacks (run in this process, with tenant credentials) ------------------------------------------
@@ -422,9 +418,11 @@ def main() -> int:
                 after = stats_at(decoder)
                 published = meeting.published()
                 frames = meeting.rendered(decoder)
-                window = [f for f in frames if started <= f["timestamp_us"] < ended]
-                expected = [d for d in published.values() if started <= d["capture_us"] < ended]
-                good_after = [f for f in frames if f["rendered_us"] >= ended and correct(f, published, steps)]
+                window = [f for f in frames if started <= (f.timestamp_us or 0) < ended]
+                expected = [d for d in published.values() if started <= (d.capture_us or 0) < ended]
+                good_after = [
+                    f for f in frames if (f.rendered_us or 0) >= ended and correct(f, published, steps)
+                ]
 
                 def rejected(stats: dict[str, Any]) -> int:
                     return int(stats.get("speakers", {}).get(SPEAKER, {}).get("rejected", 0))

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from decoder.recording import read_records
 from launch.processes import ProcessGroup, executable
 from proto.parameters import FaceParameters
 from transport.config import free_loopback_port
@@ -291,12 +292,12 @@ def decoder_run(
     latency: list[float] = []
     gaps = steady_frames = steady_skipped = 0
     for path in rec.glob("*.jsonl"):
-        records = list(map(json.loads, path.read_text().splitlines()))
-        steady = [d for d in records if d["timestamp_us"] >= measured_from_us]
-        latency += [d["latency_ms"] for d in steady if d["rendered"]]
+        records = read_records(path)
+        steady = [d for d in records if (d.timestamp_us or 0) >= measured_from_us]
+        latency += [d.latency_ms for d in steady if d.rendered and d.latency_ms is not None]
         steady_frames += len(steady)
-        steady_skipped += sum(not d["rendered"] for d in steady)
-        sequences = [d["sequence"] for d in records]  # 32-bit sequence numbers (proto/SPEC.md)
+        steady_skipped += sum(not d.rendered for d in steady)
+        sequences = [d.sequence for d in records]  # 32-bit sequence numbers (proto/SPEC.md)
         gaps += sum((b - a) % (1 << 32) != 1 for a, b in zip(sequences, sequences[1:], strict=False))
     spk = summary["speakers"]
     p50 = round(float(np.percentile(latency, 50)), 2) if latency else None
@@ -443,19 +444,17 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
         run.stop(router_proc)
     finally:
         run.close()
-    sent = {
-        e["sequence"]: e for e in map(json.loads, (tmp / "encoder-tracked.jsonl").read_text().splitlines())
-    }
-    rows = [d for d in map(json.loads, (rec / "demo-a.jsonl").read_text().splitlines()) if d["rendered"]]
+    sent = {e.sequence: e for e in read_records(tmp / "encoder-tracked.jsonl")}
+    rows = [d for d in read_records(rec / "demo-a.jsonl") if d.rendered]
     total, tracking, transport, decoding = [], [], [], []
     for d in rows:
-        e = sent.get(d["sequence"])
-        if e is None or abs(e["capture_us"] - d["timestamp_us"]) > 1000:
+        e = sent.get(d.sequence)
+        if e is None or abs((e.capture_us or 0) - (d.timestamp_us or 0)) > 1000:
             continue
-        total.append(d["latency_ms"])
-        tracking.append((e["published_us"] - e["capture_us"]) / 1000)
-        transport.append((d["arrived_us"] - e["published_us"]) / 1000)
-        decoding.append((d["rendered_us"] - d["arrived_us"]) / 1000)
+        total.append(d.latency_ms or 0.0)
+        tracking.append(((e.published_us or 0) - (e.capture_us or 0)) / 1000)
+        transport.append(((d.arrived_us or 0) - (e.published_us or 0)) / 1000)
+        decoding.append(((d.rendered_us or 0) - (d.arrived_us or 0)) / 1000)
 
     def p(values: list[float], q: float) -> float | None:
         return round(float(np.percentile(values, q)), 2) if values else None

@@ -11,7 +11,6 @@ just a missing file. ``make demo`` and the end-to-end tests use it.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +22,7 @@ from numpy.typing import NDArray
 
 from decoder.delegate import BACKGROUND, DelegateRenderer
 from proto.artifact import SpeakerModel
-from proto.parameters import FaceParameters
+from proto.frame_record import FrameRecord, parse_frame_records
 
 __all__ = ["DelegateCheck", "check_delegates", "read_records", "recorded_delegate_frames"]
 
@@ -37,19 +36,20 @@ MIN_FACE_FRACTION = 0.05
 MIN_SPEAKER_DIFFERENCE = 3.0
 
 
-def read_records(path: Path) -> list[dict[str, Any]]:
-    """The JSON lines of a decoder record (or an encoder record); empty when the file is absent."""
+def read_records(path: Path) -> list[FrameRecord]:
+    """The frame records of a decoder's (or an encoder's) record file
+    (:func:`proto.frame_record.parse_frame_records`); empty when the file is absent."""
     if not path.exists():
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return parse_frame_records(path.read_text(encoding="utf-8").splitlines(), source=str(path))
 
 
 def recorded_delegate_frames(
     record_dir: Path, speaker: str
-) -> Iterator[tuple[dict[str, Any], NDArray[np.uint8]]]:
+) -> Iterator[tuple[FrameRecord, NDArray[np.uint8]]]:
     """``(record, image)`` for every rendered frame of ``speaker`` in ``record_dir``, in order;
     ``image`` is ``(height, width, 3)`` uint8 RGB as decoded from the video."""
-    rendered = [r for r in read_records(record_dir / f"{speaker}.jsonl") if r["rendered"]]
+    rendered = [r for r in read_records(record_dir / f"{speaker}.jsonl") if r.rendered]
     capture = cv2.VideoCapture(str(record_dir / f"{speaker}.mp4"))
     try:
         for record in rendered:
@@ -104,7 +104,7 @@ def _mean_difference(a: NDArray[np.uint8], b: NDArray[np.uint8]) -> float:
 
 def check_delegates(
     models: Mapping[str, SpeakerModel],
-    frames: Mapping[str, Sequence[tuple[dict[str, Any], NDArray[np.uint8]]]],
+    frames: Mapping[str, Sequence[tuple[FrameRecord, NDArray[np.uint8]]]],
 ) -> dict[str, DelegateCheck]:
     """Check each speaker's recorded delegate frames (``frames[name]``, as from
     :func:`recorded_delegate_frames`) against its model ``models[name]``: each must match a
@@ -124,11 +124,7 @@ def check_delegates(
             empty = np.empty_like(pairs[0][1])
             empty[...] = np.asarray(BACKGROUND, dtype=np.uint8)
             for record, image in pairs:
-                fresh = renderer.render(
-                    FaceParameters(
-                        alpha=record["alpha"], translation=record["translation"], rotation=record["rotation"]
-                    )
-                )
+                fresh = renderer.render(record.parameters)
                 differences.append(_mean_difference(image, fresh))
                 faces.append(float((np.abs(image.astype(np.int16) - empty).max(axis=2) > 20).mean()))
         others = [

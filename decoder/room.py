@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from decoder.delegate import DelegateBuilder, DelegateRenderer
 from decoder.layout import CANVAS, VideoFile, compose, render_downscale
 from decoder.meeting import Meeting, RemoteSpeaker, received_now_us
+from proto.frame_record import FrameRecord
 from proto.keys import RoomKeys
 from proto.sframe import RoomKeyring
 from transport.models import ModelCache
@@ -451,7 +452,7 @@ class RoomLoop:
             self._layout_dirty = True
             if out.log is not None:
                 for f, arrived in updates[name]:
-                    out.log.write(json.dumps(_frame_line(f, arrived, rendered_us.get(id(f)))) + "\n")
+                    out.log.write(_frame_record(f, arrived, rendered_us.get(id(f))).to_line() + "\n")
 
     def _compose_and_offer(self) -> None:
         """The layout is composed only for an output that shows it, at most at ``args.fps``."""
@@ -577,22 +578,21 @@ def _speaker_summary(spk: RemoteSpeaker, out: SpeakerOutput) -> dict[str, Any]:
     }
 
 
-def _frame_line(frame: Any, arrived_us: int, drawn: tuple[int, float] | None) -> dict[str, Any]:
-    """The per-speaker record's line of one decoded frame."""
-    return {
-        "sequence": frame.sequence,
-        "timestamp_us": frame.timestamp_us,
-        "arrived_us": arrived_us,
-        "rendered": drawn is not None,
-        "rendered_us": None if drawn is None else drawn[0],
-        "latency_ms": None if drawn is None else round(drawn[1], 3),
-        "key": frame.key,
-        "confidence": round(frame.confidence, 4),
-        "held": frame.confidence == 0.0,
-        "alpha": [round(float(x), 6) for x in frame.parameters.alpha],
-        "translation": [round(float(x), 6) for x in frame.parameters.translation],
-        "rotation": [round(float(x), 6) for x in frame.parameters.rotation],
-    }
+def _frame_record(frame: Any, arrived_us: int, drawn: tuple[int, float] | None) -> FrameRecord:
+    """The per-speaker record of one decoded frame."""
+    return FrameRecord(
+        end="decoder",
+        sequence=frame.sequence,
+        parameters=frame.parameters,
+        confidence=frame.confidence,
+        timestamp_us=frame.timestamp_us,
+        arrived_us=arrived_us,
+        rendered=drawn is not None,
+        rendered_us=None if drawn is None else drawn[0],
+        latency_ms=None if drawn is None else drawn[1],
+        key=frame.key,
+        held=frame.confidence == 0.0,
+    )
 
 
 def run_room(

@@ -29,6 +29,7 @@ from encoder.tracking.sequence import SequenceTracker
 from proto.artifact import SpeakerModel
 from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, quantise_faps
 from proto.fap_file import format_stream_frame
+from proto.frame_record import FrameRecord
 from proto.keys import RoomKeys
 from proto.sframe import FrameSealer, RoomKeyBundle
 from proto.speaker import model_fap_mapping, model_fap_predictor, quantisation_steps
@@ -268,20 +269,20 @@ class EncoderLoop:
         stats.ms.append(elapsed_ms)
         stats.confidence.append(result.confidence)
         if self._record is not None:
-            line = {
-                "sequence": sequence,
-                "capture_us": frame.capture_us,
-                "published_us": now_us(),
-                "source_index": frame.index,
-                "ms": round(elapsed_ms, 3),
-                "bytes": len(data),
-                "confidence": round(result.confidence, 4),
-                "lost": result.lost,
-                "reinitialised": result.reinitialised,
-                "alpha": [round(float(x), 6) for x in p.alpha],
-                "pose": [round(float(x), 6) for x in p.pose],
-            }
-            self._record.write(json.dumps(line) + "\n")
+            line = FrameRecord(
+                end="encoder",
+                sequence=sequence,
+                parameters=p,
+                confidence=result.confidence,
+                source_index=frame.index,
+                capture_us=frame.capture_us,
+                published_us=now_us(),
+                ms=elapsed_ms,
+                bytes=len(data),
+                lost=result.lost,
+                reinitialised=result.reinitialised,
+            )
+            self._record.write(line.to_line() + "\n")
         return data
 
     def _sealed(self, data: bytes, *, key_expr: str) -> bytes:

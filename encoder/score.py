@@ -33,6 +33,7 @@ from encoder.corpus import CorpusError, read_corpus
 from encoder.metrics import lip_measures, oracle_floor
 from proto.artifact import ArtifactError, SpeakerModel
 from proto.camera import camera_from_head
+from proto.frame_record import FrameRecord, parse_frame_records
 from proto.geometry import delegate_shape, shape_from_alpha
 from proto.speaker import neutral_posture
 from transport.artifact_files import load_artifact
@@ -41,26 +42,15 @@ F64 = NDArray[np.float64]
 LOST_CM = 0.3
 
 
-def read_record(path: Path) -> list[dict[str, Any]]:
-    """The encoder record's frames (one JSON object per line; see ``docs/evaluation.md``)."""
-    frames = []
-    for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), start=1):
-        if not line.strip():
-            continue
-        try:
-            entry = json.loads(line)
-            frames.append(
-                {
-                    "source_index": int(entry["source_index"]),
-                    "alpha": np.asarray(entry["alpha"], dtype=np.float64),
-                    "pose": np.asarray(entry["pose"], dtype=np.float64),
-                    "lost": bool(entry.get("lost", False)),
-                    "confidence": float(entry.get("confidence", 1.0)),
-                }
-            )
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(f"{path}:{number}: not an encoder record line ({exc})") from None
-    return frames
+def read_record(path: Path) -> list[FrameRecord]:
+    """The encoder record's frames (:mod:`proto.frame_record`; lines with or without ``format``).
+
+    Raises
+    ------
+    ValueError
+        ``"<path>:<line>: not a frame record (...)"``, or a decoder's record.
+    """
+    return parse_frame_records(path.read_text(encoding="utf-8").splitlines(), source=str(path), end="encoder")
 
 
 def _rms(predicted: F64, truth: F64) -> float:
@@ -76,17 +66,19 @@ def _lips(points: F64, model: SpeakerModel) -> tuple[float, float]:
     return width, aperture
 
 
-def score(model: SpeakerModel, record: list[dict[str, Any]], points: F64, poses: F64) -> dict[str, Any]:
+def score(model: SpeakerModel, record: list[FrameRecord], points: F64, poses: F64) -> dict[str, Any]:
     """Per-frame rows and the summary of a record against ``points`` ``(n_frames, n_points, 3)``
     (head frame, NaN where not measured) and ``poses`` ``(n_frames, 6)``."""
-    if record and model.n_params != len(record[0]["alpha"]):
+    if record and model.n_params != record[0].parameters.n_alpha:
         raise ValueError("the record's alpha does not have the model's parameter count")
     rows = []
     for entry in record:
-        f = entry["source_index"]
+        f = entry.source_index
+        if f is None:
+            raise ValueError(f"record frame {entry.sequence}: no source_index (a decoder's record?)")
         if not 0 <= f < len(poses):
             raise ValueError(f"record frame {f} is outside the sequence's {len(poses)} frames")
-        alpha, pose = entry["alpha"], entry["pose"]
+        alpha, pose = entry.parameters.alpha, entry.parameters.pose
         shape = shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=alpha)
         predicted = camera_from_head(shape, translation=pose[:3], rotation=pose[3:])
         truth = camera_from_head(points[f], translation=poses[f, :3], rotation=poses[f, 3:])
@@ -101,8 +93,8 @@ def score(model: SpeakerModel, record: list[dict[str, Any]], points: F64, poses:
                 "lip_width_true_cm": true_width,
                 "lip_aperture_cm": aperture,
                 "lip_aperture_true_cm": true_aperture,
-                "confidence": entry["confidence"],
-                "lost": entry["lost"],
+                "confidence": entry.confidence,
+                "lost": bool(entry.lost),
             }
         )
     frames = np.array([r["frame"] for r in rows], dtype=np.intp)

@@ -38,6 +38,7 @@ from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
 from launch.processes import ProcessGroup
+from proto.frame_record import FrameRecord
 from proto.geometry import delegate_shape
 from transport.config import free_loopback_port
 
@@ -119,10 +120,10 @@ def analyse(out_dir: Path, corpora: dict[str, EnrolmentCorpus], duration: float)
     all_latency: list[float] = []
     all_rms: list[float] = []
     models: dict[str, Any] = {}
-    recorded: dict[str, list[tuple[dict[str, Any], np.ndarray]]] = {}
+    recorded: dict[str, list[tuple[FrameRecord, np.ndarray]]] = {}
     for name, corpus in corpora.items():
         seq = corpus.sequences[0]  # what the demo camera plays
-        encoded = {e["sequence"]: e for e in read_records(out_dir / f"encoder-{name}.jsonl")}
+        encoded = {e.sequence: e for e in read_records(out_dir / f"encoder-{name}.jsonl")}
         frames = list(recorded_delegate_frames(rec, name))
         model = _cached_model(out_dir, name, corpus, load_artifact)
         if model is None or not frames:
@@ -189,7 +190,7 @@ def _cached_model(out_dir: Path, name: str, corpus: EnrolmentCorpus, load: Calla
 
 
 def _scored_frames(
-    model: Any, seq: Any, encoded: dict[int, dict[str, Any]], frames: list[tuple[dict[str, Any], np.ndarray]]
+    model: Any, seq: Any, encoded: dict[int, FrameRecord], frames: list[tuple[FrameRecord, np.ndarray]]
 ) -> tuple[dict[str, list[float]], list[tuple[np.ndarray, np.ndarray]]]:
     """Per recorded delegate frame that the encoder sent: RMS, oracle floor, latency, the lips
     shown and true against the capture clock; and the (camera, delegate) image pairs."""
@@ -200,18 +201,18 @@ def _scored_frames(
     pairs = []
     first_us = 0
     for d, delegate in frames:
-        e = encoded.get(d["sequence"])
-        if e is None:
+        e = encoded.get(d.sequence)
+        if e is None or e.source_index is None:
             continue
-        f = e["source_index"]
-        alpha = np.asarray(d["alpha"])
+        f = e.source_index
+        alpha = np.asarray(d.parameters.alpha)
         out["rms"].append(
             tracking_error(
                 X0=model.X0,
                 M_X=model.M_X,
                 alpha=alpha,
-                translation=d["translation"],
-                rotation=d["rotation"],
+                translation=d.parameters.translation,
+                rotation=d.parameters.rotation,
                 points_head=seq.points[f],
                 pose=seq.poses[f],
             )
@@ -220,13 +221,14 @@ def _scored_frames(
             X0=model.X0, M_X=model.M_X, points_head=seq.points[f : f + 1], poses=seq.poses[f : f + 1]
         )
         out["floor"].append(float(floor[0]))
-        out["latency"].append(d["latency_ms"])
+        out["latency"].append(float("nan") if d.latency_ms is None else d.latency_ms)
         w, a = lip_measures(delegate_shape(model, alpha), feature_points=model.feature_points)
         wt, at = lip_measures(seq.points[f], feature_points=model.feature_points)
         # Time on the capture clock, not in the sequence: the demo camera loops its sequence,
         # and plotting by sequence time drew lines back to its start at every loop.
-        first_us = first_us if out["time_s"] else d["timestamp_us"]
-        out["time_s"].append((d["timestamp_us"] - first_us) / 1e6)
+        timestamp_us = d.timestamp_us or 0
+        first_us = first_us if out["time_s"] else timestamp_us
+        out["time_s"].append((timestamp_us - first_us) / 1e6)
         out["width"].append(w)
         out["aperture"].append(a)
         out["width_true"].append(wt)

@@ -10,6 +10,7 @@ import pytest
 
 from decoder.delegate import DelegateRenderer
 from decoder.layout import VideoFile, VideoWriteError, compose, layout_cells
+from proto.frame_record import FrameRecord
 from proto.parameters import FaceParameters
 from proto.speaker import neutral_posture
 
@@ -150,7 +151,6 @@ def test_a_video_refuses_a_frame_of_another_size(tmp_path):
 def test_the_recording_check_passes_right_delegates_and_names_broken_ones(tmp_path, three_demo_delegates):
     """What ``make demo`` checks: a decoder-style record (mp4 + JSON lines) read back and compared
     with fresh renders; a torn, empty or swapped delegate frame is named."""
-    import json
 
     from decoder.delegate import BACKGROUND
     from decoder.recording import check_delegates, recorded_delegate_frames
@@ -161,10 +161,17 @@ def test_the_recording_check_passes_right_delegates_and_names_broken_ones(tmp_pa
         model = three_demo_delegates[name]
         video = VideoFile(tmp_path / "good" / f"{name}.mp4", fps=25.0)
         with DelegateRenderer(model) as delegate, open(tmp_path / "good" / f"{name}.jsonl", "w") as log:
-            for p in postures(model, 4):
+            for sequence, p in enumerate(postures(model, 4)):
                 video.write(delegate.render(p))
-                record = {k: getattr(p, k).tolist() for k in ("alpha", "translation", "rotation")}
-                log.write(json.dumps({"rendered": True, **record}) + "\n")
+                record = FrameRecord(
+                    end="decoder",
+                    sequence=sequence,
+                    parameters=p,
+                    confidence=1.0,
+                    timestamp_us=0,
+                    rendered=True,
+                )
+                log.write(record.to_line() + "\n")
         video.close()
     models = {n: three_demo_delegates[n] for n in names}
     frames = {n: list(recorded_delegate_frames(tmp_path / "good", n)) for n in names}

@@ -10,6 +10,7 @@ import time
 import numpy as np
 import pytest
 
+from decoder.recording import read_records
 from decoder.room import RoomLoop, RoomOptions, run_room
 from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
@@ -85,11 +86,11 @@ def test_the_room_loop_joins_renders_records_and_refuses_garbage(tmp_path) -> No
     assert alice["frames_decoded"] >= 45 and alice["frames_rendered"] >= 40  # the delegate is built off-loop
     assert json.loads((tmp_path / "summary.json").read_text())["speakers"]["alice"] == alice
     steps = np.asarray(quantisation_steps(model))
-    records = [json.loads(line) for line in (tmp_path / "rec" / "alice.jsonl").read_text().splitlines()]
+    records = read_records(tmp_path / "rec" / "alice.jsonl")
     assert alice["frames_rendered"] <= len(records) <= alice["frames_decoded"]  # logged once drawn
     for r in records:  # every decoded frame is what was sent, to half a step
-        got = np.array(r["alpha"] + r["translation"] + r["rotation"])
-        assert np.all(np.abs(got - sent[r["sequence"]].vector) <= steps / 2 + 1e-6)
+        assert r.end == "decoder"
+        assert np.all(np.abs(r.parameters.vector - sent[r.sequence].vector) <= steps / 2 + 1e-6)
 
 
 def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:

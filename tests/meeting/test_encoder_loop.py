@@ -9,6 +9,7 @@ import threading
 from pathlib import Path
 
 from encoder.process import EncoderOptions, run_encoder
+from encoder.score import read_record
 from encoder.sources import OfflineSource
 from proto.keys import RoomKeys
 from proto.sframe import SUITES, RoomKeyBundle, RoomKeyring, SenderKey
@@ -101,4 +102,11 @@ def test_a_test_steps_the_encoder_frame_by_frame(tmp_path, small_product_corpus,
         assert loop.stats.total_frames == 3 and loop.stats.skipped == 1
     lines = [json.loads(line) for line in (tmp_path / "rec.jsonl").read_text().splitlines()]
     assert [line["source_index"] for line in lines] == [0, 1, 3]
+    # Today's fields, plus the format; read back through the one reader.
+    assert set(lines[0]) == {
+        "format", "sequence", "capture_us", "published_us", "source_index", "ms", "bytes",
+        "confidence", "lost", "reinitialised", "alpha", "pose",
+    }  # fmt: skip
+    records = read_record(tmp_path / "rec.jsonl")
+    assert [r.capture_us for r in records] == [0, 40_000, 120_000] and records[0].end == "encoder"
     assert viewer.query_all(keys.info("demo-a"), timeout_s=0.2) == []  # undeclared when left

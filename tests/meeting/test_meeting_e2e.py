@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from proto.frame_record import FrameRecord, parse_frame_records
 from tests.service.helpers import ADMIN_KEY, zip_folder
 
 from .conftest import demo_data_dir, free_port, get_json, wait_for, wait_speakers
@@ -33,8 +34,9 @@ def _rest(base, method, path, *, token, body=None, ctype=None):
     return json.loads(data) if data else None
 
 
-def _records(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+def _records(path: Path) -> list[FrameRecord]:
+    """Either end's record file, through the one reader."""
+    return parse_frame_records(path.read_text().splitlines(), source=str(path))
 
 
 def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product_corpus_b):
@@ -204,18 +206,20 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     steps = np.asarray(quantisation_steps(model))
     k = model.n_params
     sent = _records(tmp_path / "enc-1.jsonl")
-    by_sequence = {e["sequence"]: e for e in sent}
+    assert {e.end for e in sent} == {"encoder"} and "pose" in json.loads(
+        (tmp_path / "enc-1.jsonl").read_text().splitlines()[0]
+    )  # today's fields kept
+    by_sequence = {e.sequence: e for e in sent}
     decoded = _records(tmp_path / "rec-a" / "demo-a.jsonl")
     matched = 0
     for d in decoded:
-        e = by_sequence.get(d["sequence"])
+        e = by_sequence.get(d.sequence)
         # Predicted frames carry their timestamp to the millisecond (proto/SPEC.md).
-        if e is None or abs(d["timestamp_us"] - e["capture_us"]) > 1000:
+        if e is None or abs((d.timestamp_us or 0) - (e.capture_us or 0)) > 1000:
             continue  # a frame of the second encoder run
         matched += 1
-        np.testing.assert_array_less(np.abs(np.asarray(d["alpha"]) - e["alpha"]), steps[:k] / 2 + 1e-6)
-        pose = np.concatenate([d["translation"], d["rotation"]])
-        np.testing.assert_array_less(np.abs(pose - np.asarray(e["pose"])), steps[k:] / 2 + 1e-6)
+        np.testing.assert_array_less(np.abs(d.parameters.alpha - e.parameters.alpha), steps[:k] / 2 + 1e-6)
+        np.testing.assert_array_less(np.abs(d.parameters.pose - e.parameters.pose), steps[k:] / 2 + 1e-6)
     assert matched >= 0.8 * len(sent) > 20, (matched, len(sent))
 
 
@@ -445,7 +449,7 @@ def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
     )
     assert encoder.wait(timeout=120) == 0, procs.log("encoder")
     lines = _records(record)
-    assert [e["source_index"] for e in lines] == list(range(len(seq.frame_paths)))  # each frame once
+    assert [e.source_index for e in lines] == list(range(len(seq.frame_paths)))  # each frame once
     out = tmp_path / "score"
     command = [sys.executable, "-m", "encoder.score", "--record", str(record), "--corpus"]
     command += [str(small_product_corpus.root), "--sequence", "conversation"]
@@ -462,7 +466,7 @@ def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
     # A bad record is refused with the line that is wrong.
     record.write_text('{"source_index": 0}\n')
     bad = subprocess.run(command, capture_output=True, text=True, timeout=60)
-    assert bad.returncode == 2 and "enc.jsonl:1: not an encoder record line" in bad.stderr
+    assert bad.returncode == 2 and "enc.jsonl:1: not a frame record (missing field 'sequence')" in bad.stderr
 
 
 def test_the_encoder_starts_without_eye_fapus_unless_faps_are_asked_for(
