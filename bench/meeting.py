@@ -190,7 +190,7 @@ class Run(ProcessGroup):
         """Start a ``facecodec-router`` on a loopback port of its own: the process and its endpoint."""
         port = free_loopback_port()
         endpoint = f"tcp/127.0.0.1:{port}"
-        proc = self.start(name, [_bin("facecodec-router"), "--listen", endpoint])
+        proc = self.start(name, [_bin("facecodec-router"), "--zenoh-listen", endpoint])
         self.wait_port(proc, port, timeout=30)
         return proc, endpoint
 
@@ -249,7 +249,7 @@ def decoder_run(
                 TENANT,
                 "--room",
                 room,
-                "--connect",
+                "--zenoh-connect",
                 router,
                 "--cache-dir",
                 str(cache),
@@ -352,7 +352,7 @@ def router_load(tmp: Path, *, sources: Sources, n: int, seconds: float) -> dict[
                 "count",
                 "--room",
                 "big",
-                "--connect",
+                "--zenoh-connect",
                 router,
                 "--duration",
                 str(seconds + 6),
@@ -398,7 +398,7 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
     rec = tmp / "rec-tracked"
     try:
         router_proc, router = run.router("router-tracked")
-        common = ["--tenant", TENANT, "--room", "tracked", "--connect", router]
+        common = ["--tenant", TENANT, "--room", "tracked", "--zenoh-connect", router]
         decoder = run.start(
             "decoder-tracked",
             [

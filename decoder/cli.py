@@ -2,8 +2,8 @@
 
 Examples::
 
-    facecodec-decoder --tenant acme --room standup --connect tcp/127.0.0.1:7447 --http-port 8760
-    facecodec-decoder --tenant acme --room standup --connect tcp/127.0.0.1:7447 --video m.mp4 --duration 10
+    facecodec-decoder --tenant acme --room standup --zenoh-connect tcp/127.0.0.1:7447 --http-port 8760
+    facecodec-decoder --tenant acme --room standup --zenoh-connect tcp/HOST:7447 --video m.mp4 --duration 10
     facecodec-decoder play-fap --model-file alice.fcmodel --fap talk.fap --video talk.mp4
 
 Outputs (any combination): ``--video`` the meeting layout (one tile per speaker), ``--record-dir``
@@ -33,7 +33,7 @@ from proto.keys import RoomKeys, check_name
 from proto.parameters import FaceParameters
 from proto.sframe import RoomKeyring
 from proto.speaker import neutral_posture
-from transport.config import zenoh_config
+from transport.options import add_zenoh_arguments, zenoh_options
 from transport.room_keys import RoomKeysUnavailableError, add_room_key_arguments, room_key_client
 from transport.session import Sample, open_zenoh
 
@@ -41,9 +41,7 @@ from transport.session import Sample, open_zenoh
 def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
     """``facecodec-decoder room``: the options, the zenoh session, then :func:`decoder.room.run_room`."""
     try:
-        conf = zenoh_config(
-            mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
-        )
+        conf = zenoh_options(args).config()
         keys_client = room_key_client(args, tenant=args.tenant, room=args.room, role="dec", speaker=None)
     except ValueError as exc:
         print(f"facecodec-decoder: {exc}", file=sys.stderr)
@@ -128,9 +126,7 @@ def play_fap(args: argparse.Namespace, stop: threading.Event) -> int:
                 raise ValueError("give --fap FILE, or --tenant, --room and --speaker for a FAP stream")
             for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
                 check_name(value, what=what)
-            conf = zenoh_config(
-                mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
-            )
+            conf = zenoh_options(args).config()
             keys_client = room_key_client(args, tenant=args.tenant, room=args.room, role="fap", speaker=None)
             keyring = None if keys_client is None else RoomKeyring(keys_client.join())
             frames = _fap_frames_from_stream(args, stop, timing, conf, keyring)
@@ -199,18 +195,7 @@ def _parser() -> argparse.ArgumentParser:
     for q in (p, room):
         q.add_argument("--tenant")
         q.add_argument("--room")
-        q.add_argument(
-            "--mode", choices=("client", "peer"), default="client", help="zenoh mode (default client)"
-        )
-        q.add_argument("--connect", action="append", default=[], help="zenoh endpoint (repeatable)")
-        q.add_argument(
-            "--zenoh-config",
-            type=Path,
-            help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
-        )
-        q.add_argument(
-            "--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)"
-        )
+        add_zenoh_arguments(q)
         q.add_argument("--fps", type=float, default=25.0, help="output video frame rate")
         q.add_argument("--ring", type=int, default=16, help="frames buffered per speaker")
         q.add_argument(
@@ -245,14 +230,7 @@ def _parser() -> argparse.ArgumentParser:
     fap.add_argument("--tenant")
     fap.add_argument("--room")
     fap.add_argument("--speaker", help="whose FAP stream (…/rooms/<room>/<speaker>/fap) to play")
-    fap.add_argument("--mode", choices=("client", "peer"), default="client")
-    fap.add_argument("--connect", action="append", default=[])
-    fap.add_argument(
-        "--zenoh-config",
-        type=Path,
-        help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
-    )
-    fap.add_argument("--listen", action="append", default=[])
+    add_zenoh_arguments(fap)
     fap.add_argument("--duration", type=float, help="stream: stop after this many seconds (default 10)")
     fap.add_argument(
         "--save-fap",

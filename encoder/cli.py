@@ -3,7 +3,7 @@
 Examples::
 
     facecodec-encoder --tenant acme --room standup --speaker demo-a --source demo \\
-        --connect tcp/127.0.0.1:7447            # model from the service over zenoh
+        --zenoh-connect tcp/127.0.0.1:7447            # model from the service over zenoh
     facecodec-encoder --tenant acme --room standup --speaker alice --source 0 --model-file alice.fcmodel
 
 Statistics once a second on stderr (``--stats-json``: the same as JSON lines on stdout). SIGINT or
@@ -30,8 +30,8 @@ from encoder.tracking.product import APPEARANCE_SLOTS
 from proto.artifact import ArtifactError, SpeakerModel
 from proto.keys import check_name
 from transport.artifact_files import load_artifact
-from transport.config import zenoh_config
 from transport.models import ModelUnavailableError, fetch_model
+from transport.options import add_zenoh_arguments, zenoh_options
 from transport.room_keys import (
     RoomKeysUnavailableError,
     RoomKeyWatcher,
@@ -75,14 +75,7 @@ def _parser() -> argparse.ArgumentParser:
         help="parameter frame format (proto/SPEC.md; decoders read both, default 2)",
     )
     p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--mode", choices=("client", "peer"), default="client", help="zenoh mode (default client)")
-    p.add_argument("--connect", action="append", default=[], help="zenoh endpoint (repeatable)")
-    p.add_argument(
-        "--zenoh-config",
-        type=Path,
-        help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
-    )
-    p.add_argument("--listen", action="append", default=[], help="zenoh endpoint to listen on (peer mode)")
+    add_zenoh_arguments(p)
     add_room_key_arguments(p)
     p.add_argument("--stats-json", action="store_true", help="statistics as JSON lines on stdout")
     p.add_argument("--record", type=Path, help="write one JSON line per frame to this file")
@@ -174,9 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
             check_name(value, what=what)
-        conf = zenoh_config(
-            mode=args.mode, connect=args.connect, listen=args.listen, config_file=args.zenoh_config
-        )
+        conf = zenoh_options(args).config()
         keys_client = room_key_client(
             args, tenant=args.tenant, room=args.room, role="enc", speaker=args.speaker
         )

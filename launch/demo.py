@@ -311,8 +311,8 @@ def main(argv: list[str] | None = None) -> int:
         # each role of the tenant; the frames are sealed with the room keys of the service.
         procs.start(
             "router",
-            [str(bin_dir / "facecodec-router"), "--listen", router, "--users", str(zenoh_files["users"])]
-            + ["--tenant", TENANT],
+            [str(bin_dir / "facecodec-router"), "--zenoh-listen", router]
+            + ["--users", str(zenoh_files["users"]), "--tenant", TENANT],
         )
         service = procs.start(
             "service",
@@ -401,7 +401,7 @@ def _decoder_command(
         TENANT,
         "--room",
         ROOM,
-        "--connect",
+        "--zenoh-connect",
         router,
         "--zenoh-config",
         str(zenoh_file),
@@ -432,7 +432,7 @@ def _encoder_command(
         "demo",
         "--data",
         str(args.data),
-        "--connect",
+        "--zenoh-connect",
         router,
         "--zenoh-config",
         str(zenoh_file),

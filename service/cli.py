@@ -18,10 +18,10 @@ from pathlib import Path
 from service.settings import (
     ServiceSettings,
     WeakAdminKeyError,
-    ZenohSettings,
     check_admin_key,
     development_admin_key,
 )
+from transport.options import ZenohOptions, add_zenoh_arguments, zenoh_options
 
 log = logging.getLogger("facecodec.service")
 
@@ -70,20 +70,7 @@ def _parser() -> argparse.ArgumentParser:
         help="/healthz answers 503 below this much free space (default 64)",
     )
     p.add_argument("--max-upload-mb", type=int, default=512, help="corpus upload limit in MiB (default 512)")
-    p.add_argument(
-        "--zenoh-mode", choices=("peer", "client", "router"), default="peer", help="zenoh session mode"
-    )
-    p.add_argument(
-        "--zenoh-listen", action="append", default=[], help="zenoh endpoint to listen on (repeatable)"
-    )
-    p.add_argument(
-        "--zenoh-connect", action="append", default=[], help="zenoh endpoint to connect to (repeatable)"
-    )
-    p.add_argument(
-        "--zenoh-config",
-        type=Path,
-        help="a zenoh JSON5 config as the base (credentials, TLS: docs/meeting.md)",
-    )
+    add_zenoh_arguments(p, modes=("peer", "client", "router"), default_mode="peer", old_names=False)
     p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
     p.add_argument(
@@ -142,16 +129,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             check_admin_key(key)
         assert key is not None
-        zenoh = None
-        if args.zenoh_config is not None and not args.zenoh_config.is_file():
-            raise ValueError(f"--zenoh-config {args.zenoh_config}: no such file")
-        if not args.no_zenoh:
-            zenoh = ZenohSettings(
-                mode=args.zenoh_mode,
-                listen=tuple(args.zenoh_listen),
-                connect=tuple(args.zenoh_connect),
-                config_file=args.zenoh_config,
-            )
+        zenoh: ZenohOptions | None = zenoh_options(args)  # the file checked even with --no-zenoh
+        if args.no_zenoh:
+            zenoh = None
         settings = ServiceSettings(
             data_dir=args.data_dir,
             admin_key=key,

@@ -14,8 +14,8 @@ from typing import Any
 
 from proto.keys import MODELS_QUERYABLE, model_key, parse_model_key, service_liveliness_key
 from service.metrics import Metrics
-from service.settings import ZenohSettings
 from service.store import NotFoundError, Store
+from transport.options import ZenohOptions
 
 __all__ = ["MODEL_ENCODING", "NO_SUCH_MODEL", "ModelDistributor"]
 
@@ -29,7 +29,7 @@ class ModelDistributor:
     """Serves ``facecodec/<tenant>/models/<speaker>/<version|current>`` from ``store``."""
 
     def __init__(
-        self, store: Store, settings: ZenohSettings, *, instance: str, metrics: Metrics | None = None
+        self, store: Store, settings: ZenohOptions, *, instance: str, metrics: Metrics | None = None
     ) -> None:
         self.store = store
         self.settings = settings
@@ -42,15 +42,7 @@ class ModelDistributor:
     def start(self) -> None:
         import zenoh
 
-        from transport.config import zenoh_config
-
-        conf = zenoh_config(
-            mode=self.settings.mode,
-            listen=self.settings.listen,
-            connect=self.settings.connect,
-            config_file=self.settings.config_file,
-        )
-        self._session = zenoh.open(conf)
+        self._session = zenoh.open(self.settings.config())
         try:
             self._queryable = self._session.declare_queryable(MODELS_QUERYABLE, self._on_query)
             self._token = self._session.liveliness().declare_token(service_liveliness_key(self.instance))

@@ -7,10 +7,11 @@ import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from transport.options import ZenohOptions
+
 __all__ = [
     "ServiceSettings",
     "WeakAdminKeyError",
-    "ZenohSettings",
     "check_admin_key",
     "development_admin_key",
 ]
@@ -50,17 +51,6 @@ def check_admin_key(key: str | None) -> str:
 def development_admin_key() -> str:
     """A random admin key for ``--dev`` runs without one."""
     return secrets.token_urlsafe(32)
-
-
-@dataclass(frozen=True, slots=True)
-class ZenohSettings:
-    """Where the service's zenoh session connects or listens (explicit endpoints only)."""
-
-    mode: str = "peer"
-    listen: tuple[str, ...] = ()
-    connect: tuple[str, ...] = ()
-    #: A zenoh JSON5 config as the base (credentials, TLS), or None.
-    config_file: Path | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -114,7 +104,7 @@ class ServiceSettings:
     min_free_mb: int = 64
     retention_days: float = 7.0
     tenant_quota_mb: int = 4096
-    zenoh: ZenohSettings | None = None
+    zenoh: ZenohOptions | None = None
     instance: str = "main"
 
     def __post_init__(self) -> None:

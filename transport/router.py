@@ -1,6 +1,6 @@
 """``facecodec-router``: a zenoh router in a Python process (the meeting's hub).
 
-Encoders, decoders and the service connect to it as clients (``--connect tcp/HOST:PORT``). It
+Encoders, decoders and the service connect to it as clients (``--zenoh-connect tcp/HOST:PORT``). It
 routes between them and adds timestamps; it loads no plugins. To use the Rust ``zenohd`` instead
 (``cargo install zenohd --locked``; about 6.5 min to build on 2 cores), run
 ``zenohd --no-multicast-scouting -l tcp/127.0.0.1:7447``: the clients do not change. SIGINT or
@@ -8,9 +8,10 @@ SIGTERM closes it (exit 0).
 
 Secured: ``--users FILE`` (``user:password`` lines) makes every client authenticate,
 and ``--tenant T`` (repeatable) loads the access control of :mod:`transport.access` for those
-tenants (deny by default; the admin space closed). ``-c FILE`` takes a zenoh JSON5 config, the
-same file ``zenohd -c FILE`` takes (``deploy/zenoh/``); ``--listen``/``--connect`` override its
-endpoints.
+tenants (deny by default; the admin space closed). ``--zenoh-config FILE`` takes a zenoh JSON5
+config, the same file ``zenohd -c FILE`` takes (``deploy/zenoh/``); ``--zenoh-listen`` and
+``--zenoh-connect`` override its endpoints. The flags are every process's
+(:mod:`transport.options`); the old ``-c``, ``--listen`` and ``--connect`` still work and warn.
 """
 
 from __future__ import annotations
@@ -21,19 +22,18 @@ import signal
 import sys
 import threading
 
-from transport.config import zenoh_config
+from transport.options import add_zenoh_arguments, zenoh_options
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="facecodec-router", description=__doc__.splitlines()[0])
-    p.add_argument("-c", "--config", help="a zenoh JSON5 config file (as zenohd -c)")
-    p.add_argument(
-        "--listen",
-        action="append",
-        default=[],
-        help="endpoint (repeatable; default tcp/127.0.0.1:7447, or the config file's)",
+    add_zenoh_arguments(
+        p,
+        modes=None,
+        default_mode="router",
+        listen_help="endpoint (repeatable; default tcp/127.0.0.1:7447, or the config file's)",
+        connect_help="other routers to connect to (repeatable)",
     )
-    p.add_argument("--connect", action="append", default=[], help="other routers to connect to")
     p.add_argument("--users", help="user:password file: every client must authenticate")
     p.add_argument("--tenant", action="append", default=[], help="enforce access control for this tenant")
     args = p.parse_args(argv)
@@ -47,16 +47,14 @@ def main(argv: list[str] | None = None) -> int:
             extra["access_control"] = access_control(args.tenant)
         except ValueError as exc:
             p.error(str(exc))
-    listen = args.listen or ([] if args.config else ["tcp/127.0.0.1:7447"])
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     import zenoh
 
     try:
-        conf = zenoh_config(
-            mode="router", listen=listen, connect=args.connect, extra=extra, config_file=args.config
-        )
+        options = zenoh_options(args, default_listen=["tcp/127.0.0.1:7447"])
+        conf = options.config(extra=extra)
     except ValueError as exc:
         print(f"facecodec-router: {exc}", file=sys.stderr)
         return 2
@@ -66,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"facecodec-router: cannot start: {exc}", file=sys.stderr)
         return 2
     with session:
-        where = listen or json.loads(conf.get_json("listen/endpoints"))
+        where = list(options.listen) or json.loads(conf.get_json("listen/endpoints"))
         if isinstance(where, dict):  # per mode
             where = where.get("router", [])
         print(f"facecodec-router: routing on {', '.join(map(str, where))}", file=sys.stderr, flush=True)

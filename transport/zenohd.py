@@ -62,7 +62,7 @@ def version_problem(zenohd: str, python_package: str) -> str | None:
 def router_command(kind: str, config_file: str | os.PathLike[str]) -> list[str]:
     """The command line of a router of ``kind`` (``python`` or ``zenohd``) with this config."""
     if kind == "python":
-        return [sys.executable, "-m", "transport.router", "-c", str(config_file)]
+        return [sys.executable, "-m", "transport.router", "--zenoh-config", str(config_file)]
     if kind == "zenohd":
         path = find_zenohd()
         if path is None:

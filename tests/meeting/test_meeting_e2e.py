@@ -46,7 +46,7 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     router = f"tcp/127.0.0.1:{free_port()}"
     http_port = free_port()
     base = f"http://127.0.0.1:{http_port}"
-    r = procs.start_module("router", "transport.router", "--listen", router)
+    r = procs.start_module("router", "transport.router", "--zenoh-listen", router)
     service = procs.start_module(
         "service",
         "service",
@@ -104,7 +104,7 @@ def test_meeting_end_to_end(procs, tmp_path, small_product_corpus, small_product
     # Decoder A: joins first, live view, records every decoded frame.
     view_port = free_port()
     view = f"http://127.0.0.1:{view_port}/"
-    common = ["--tenant", "acme", "--room", "r1", "--connect", router]
+    common = ["--tenant", "acme", "--room", "r1", "--zenoh-connect", router]
     decoder_a = procs.start_module(
         "decoder-a",
         "decoder.cli",
@@ -258,12 +258,12 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     peer = f"tcp/127.0.0.1:{free_port()}"
     view_port = free_port()
     view = f"http://127.0.0.1:{view_port}/"
-    room = ["--tenant", "acme", "--room", "r2", "--mode", "peer"]
+    room = ["--tenant", "acme", "--room", "r2", "--zenoh-mode", "peer"]
     procs.start_module(
         "encoder",
         "encoder.cli",
         *room,
-        "--listen",
+        "--zenoh-listen",
         peer,
         "--speaker",
         "demo-a",
@@ -280,7 +280,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
         "decoder",
         "decoder.cli",
         *room,
-        "--connect",
+        "--zenoh-connect",
         peer,
         "--http-port",
         str(view_port),
@@ -353,7 +353,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
         *room,
         "--speaker",
         "demo-a",
-        "--connect",
+        "--zenoh-connect",
         peer,
         "--duration",
         "3",
@@ -435,9 +435,9 @@ def test_offline_encoding_of_an_image_folder_scored_against_its_ground_truth(
         "offline",
         "--speaker",
         "demo-a",
-        "--mode",
+        "--zenoh-mode",
         "peer",
-        "--listen",
+        "--zenoh-listen",
         f"tcp/127.0.0.1:{free_port()}",
         "--model-file",
         str(built_model_file),
@@ -485,12 +485,13 @@ def test_the_encoder_starts_without_eye_fapus_unless_faps_are_asked_for(
     frames.mkdir()
     for path in seq.frame_paths[:3]:
         shutil.copyfile(path, frames / Path(path).name)
-    common = ["--tenant", "acme", "--room", "fapu", "--speaker", "demo-a", "--mode", "peer"]
+    common = ["--tenant", "acme", "--room", "fapu", "--speaker", "demo-a", "--zenoh-mode", "peer"]
     common += ["--model-file", str(bare), "--source", str(frames), "--offline"]
-    plain = procs.start_module("plain", "encoder.cli", *common, "--listen", f"tcp/127.0.0.1:{free_port()}")
+    listen = ["--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"]
+    plain = procs.start_module("plain", "encoder.cli", *common, *listen)
     assert plain.wait(timeout=120) == 0, procs.log("plain")
     faps = procs.start_module(
-        "faps", "encoder.cli", *common, "--faps", "--listen", f"tcp/127.0.0.1:{free_port()}"
+        "faps", "encoder.cli", *common, "--faps", "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}"
     )
     assert faps.wait(timeout=120) == 2, procs.log("faps")
     log = procs.log("faps")
