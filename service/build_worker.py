@@ -24,17 +24,19 @@ import json
 import resource
 import sys
 import traceback
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+
+from service.build_result import BuildResult
 
 
 def _peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 
 
-def _write_result(out: Path, result: dict[str, Any]) -> None:
+def _write_result(out: Path, result: BuildResult) -> None:
     tmp = out / "result.json.tmp"
-    tmp.write_text(json.dumps({**result, "peak_rss_mb": _peak_rss_mb()}))
+    tmp.write_text(json.dumps(replace(result, peak_rss_mb=_peak_rss_mb()).to_json()))
     tmp.replace(out / "result.json")
 
 
@@ -53,7 +55,7 @@ def run(
         from encoder.modelling.speaker import BuildQualityError, BuildResourceError, build_speaker_model
         from proto.artifact import artifact_to_bytes
     except MemoryError:
-        _write_result(out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)})
+        _write_result(out, BuildResult.failure("memory", memory_limit_message(memory_mb)))
         return 0
 
     def progress(stage: str, fraction: float) -> None:
@@ -72,7 +74,7 @@ def run(
                 f"{corpus.intrinsics.width}x{corpus.intrinsics.height} decoded, plus the build's own "
                 f"{BASELINE_MB} MB), more than its memory limit of {memory_mb} MB; nothing was built"
             )
-            _write_result(out, {"state": "failed", "kind": "memory", "error": message})
+            _write_result(out, BuildResult.failure("memory", message))
             return 0
         progress("decoding images", 0.01)
         images = [load_image(path) for path in corpus.visemes.image_paths]
@@ -82,41 +84,31 @@ def run(
         )
         data = artifact_to_bytes(model)
     except MemoryError:
-        _write_result(out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)})
+        _write_result(out, BuildResult.failure("memory", memory_limit_message(memory_mb)))
         return 0
     except BuildResourceError as exc:
-        _write_result(out, {"state": "failed", "kind": "memory", "error": f"{exc}; nothing was built"})
+        _write_result(out, BuildResult.failure("memory", f"{exc}; nothing was built"))
         return 0
     except CorpusError as exc:
         # Name the corpus's files relative to it: the server's paths are nobody's business.
         message = str(exc).replace(f"{corpus_dir.resolve()}/", "").replace(f"{corpus_dir}/", "")
-        _write_result(out, {"state": "failed", "kind": "corpus", "error": message})
+        _write_result(out, BuildResult.failure("corpus", message))
         return 0
     except BuildQualityError as exc:
         _write_result(
-            out,
-            {
-                "state": "failed",
-                "kind": "quality",
-                "error": f"quality check failed: {exc}",
-                "report": exc.report.to_dict(),
-            },
+            out, BuildResult.failure("quality", f"quality check failed: {exc}", report=exc.report.to_dict())
         )
         return 0
     except Exception as exc:  # reported as an internal error; the traceback goes to the log
         if "memory" in str(exc).lower():  # OpenCV's allocation failures are cv2.error
-            _write_result(
-                out, {"state": "failed", "kind": "memory", "error": memory_limit_message(memory_mb)}
-            )
+            _write_result(out, BuildResult.failure("memory", memory_limit_message(memory_mb)))
             return 0
         traceback.print_exc(file=sys.stderr)
-        _write_result(
-            out, {"state": "failed", "kind": "internal", "error": "internal error during the build"}
-        )
+        _write_result(out, BuildResult.failure("internal", "internal error during the build"))
         return 0
     (out / "model.fcmodel.tmp").write_bytes(data)
     (out / "model.fcmodel.tmp").replace(out / "model.fcmodel")
-    _write_result(out, {"state": "succeeded", "report": report.to_dict(), "version_id": model.version_id})
+    _write_result(out, BuildResult(succeeded=True, report=report.to_dict(), version_id=model.version_id))
     return 0
 
 

@@ -25,8 +25,8 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
+from service.build_result import BuildResult
 from service.build_worker import memory_limit_message
 from service.store import NotFoundError, Store
 
@@ -177,38 +177,33 @@ class BuildRunner:
             store.jobs.update(
                 job_id, log_line="the quality gate is overridden: its refusals are reported, not enforced"
             )
-        outcome = self._build_process(job_id, work, event, override_reason=job.override_reason)
-        if outcome == "cancelled":
+        result = self._build_process(job_id, work, event, override_reason=job.override_reason)
+        if result is None:
             store.jobs.update(job_id, log_line="build process stopped (cancelled)")
             return "cancelled"
-        if isinstance(outcome, str):  # a limit, or the process died: the message says which
-            store.jobs.update(job_id, state="failed", stage="failed", error=outcome, log_line=outcome)
-            return "failed"
-        result = outcome
-        peak = result.get("peak_rss_mb")
-        if result.get("state") != "succeeded":
-            error = str(result.get("error") or "the build failed")
+        peak = "" if result.peak_rss_mb is None else f" (peak memory {result.peak_rss_mb} MB)"
+        if not result.succeeded:
+            error = result.error or "the build failed"
             store.jobs.update(
                 job_id,
                 state="failed",
-                stage="quality check" if result.get("kind") == "quality" else "failed",
+                stage="quality check" if result.refused_by_the_gate else "failed",
                 error=error,
-                report=result.get("report"),
-                log_line=f"{error} (peak memory {peak} MB)",
+                report=None if result.report is None else dict(result.report),
+                log_line=f"{error}{peak}",
             )
             return "failed"
+        assert result.version_id is not None and result.report is not None  # BuildResult checks
         if event.is_set():
             return "cancelled"
-        store.jobs.update(
-            job_id, stage="storing", percent=97.0, log_line=f"storing the artifact (peak memory {peak} MB)"
-        )
+        store.jobs.update(job_id, stage="storing", percent=97.0, log_line=f"storing the artifact{peak}")
         try:
             record = store.models.add(
                 job.tenant,
                 job.speaker,
                 artifact=(work / "out" / "model.fcmodel").read_bytes(),
-                version_id=str(result["version_id"]),
-                report=result["report"],
+                version_id=result.version_id,
+                report=dict(result.report),
                 job_id=job_id,
             )
         except NotFoundError:
@@ -218,7 +213,7 @@ class BuildRunner:
             state="succeeded",
             stage="done",
             percent=100.0,
-            report=result["report"],
+            report=dict(result.report),
             version_id=record.version_id,
             log_line=f"model {record.version_id} stored ({record.size_bytes} bytes)",
         ):
@@ -227,9 +222,9 @@ class BuildRunner:
 
     def _build_process(
         self, job_id: str, work: Path, event: threading.Event, *, override_reason: str | None = None
-    ) -> dict[str, Any] | str:
-        """Run the build process: its ``result.json``, ``"cancelled"``, or a message saying
-        which limit stopped it or how it died."""
+    ) -> BuildResult | None:
+        """Run the build process: its ``result.json``, ``None`` when cancelled, or a failure
+        saying which limit stopped it or how it died."""
         out = work / "out"
         command = [
             sys.executable,
@@ -269,7 +264,7 @@ class BuildRunner:
                 if stopped is not None:
                     proc.kill()
                     proc.wait()
-                    return stopped
+                    return None if stopped == "cancelled" else BuildResult.failure("limit", stopped)
                 self._relay(job_id, lines, event)
         finally:
             if proc.poll() is None:
@@ -286,18 +281,22 @@ class BuildRunner:
             log.warning("build %s: process ended with code %s without a result: %s", job_id, code, tail)
             if "MemoryError" in tail and self.memory_mb > 0:
                 # So short of memory that even the report of it failed (a few MB of limit).
-                return memory_limit_message(self.memory_mb)
+                return BuildResult.failure("memory", memory_limit_message(self.memory_mb))
             if code is not None and code < 0:
-                return f"the build process was stopped by signal {-code} (out of memory?)"
-            return f"internal error during the build (the build process ended with code {code})"
+                return BuildResult.failure(
+                    "limit", f"the build process was stopped by signal {-code} (out of memory?)"
+                )
+            return BuildResult.failure(
+                "internal", f"internal error during the build (the build process ended with code {code})"
+            )
         try:
-            result: dict[str, Any] = json.loads(result_path.read_text())
+            result = BuildResult.from_json(json.loads(result_path.read_text()))
         except ValueError:
-            return "internal error during the build (unreadable result)"
-        if result.get("kind") == "internal":
+            return BuildResult.failure("internal", "internal error during the build (unreadable result)")
+        if result.kind == "internal":
             tail = (work / "build.log").read_bytes()[-4000:].decode("utf-8", "replace")
             if "MemoryError" in tail and self.memory_mb > 0:  # e.g. an import that ran out of memory
-                return memory_limit_message(self.memory_mb)
+                return BuildResult.failure("memory", memory_limit_message(self.memory_mb))
             log.error("build %s crashed in the build process:\n%s", job_id, tail)
         return result
 

@@ -13,10 +13,21 @@ from fastapi import Path as PathParam
 
 from service import schemas
 from service.distribution import ModelDistributor
-from service.jobs import BuildRunner
+from service.enrolment import (
+    CorpusGoneError,
+    CorpusRejectedError,
+    EnrolmentError,
+    MalformedLengthError,
+    QuotaExceededError,
+    UploadEmptyError,
+    UploadLimits,
+    UploadTooLargeError,
+)
+from service.jobs import BuildRunner, QueueFullError
 from service.metrics import Metrics
 from service.rooms import RoomKeyAuthority
-from service.store import JobRecord, ModelRecord, NotFoundError, Store, hash_key
+from service.settings import ServiceSettings
+from service.store import ConflictError, JobRecord, ModelRecord, NotFoundError, Store, hash_key
 
 log = logging.getLogger("facecodec.service")
 
@@ -61,38 +72,38 @@ class Services:
     rooms: RoomKeyAuthority
 
 
-def _services(request: Request) -> Services:
+def services_of(request: Request) -> Services:
     services: Services = request.app.state.services
     return services
 
 
-def _unauthorized(detail: str) -> HTTPException:
+def unauthorized(detail: str) -> HTTPException:
     return HTTPException(status.HTTP_401_UNAUTHORIZED, detail, headers={"WWW-Authenticate": "Bearer"})
 
 
-def _principal(request: Request) -> Principal:
+def principal_of(request: Request) -> Principal:
     header = request.headers.get("authorization")
     if not header:
-        raise _unauthorized("missing Authorization: Bearer <API key>")
+        raise unauthorized("missing Authorization: Bearer <API key>")
     scheme, _, token = header.partition(" ")
     if scheme.lower() != "bearer" or not token.strip():
-        raise _unauthorized("the Authorization header must be 'Bearer <API key>'")
+        raise unauthorized("the Authorization header must be 'Bearer <API key>'")
     token = token.strip()
     if hmac.compare_digest(hash_key(token), request.app.state.admin_key_hash):
         return Principal(tenant=None)
-    tenant = _services(request).store.tenants.for_key(token)
+    tenant = services_of(request).store.tenants.for_key(token)
     if tenant is None:
-        raise _unauthorized("unknown or revoked API key")
+        raise unauthorized("unknown or revoked API key")
     return Principal(tenant=tenant)
 
 
-def _admin(principal: Annotated[Principal, Depends(_principal)]) -> Principal:
+def require_admin(principal: Annotated[Principal, Depends(principal_of)]) -> Principal:
     if not principal.is_admin:
         raise HTTPException(status.HTTP_403_FORBIDDEN, "this endpoint needs the admin key")
     return principal
 
 
-def _tenant(principal: Annotated[Principal, Depends(_principal)]) -> str:
+def require_tenant(principal: Annotated[Principal, Depends(principal_of)]) -> str:
     if principal.tenant is None:
         raise HTTPException(
             status.HTTP_403_FORBIDDEN,
@@ -101,16 +112,53 @@ def _tenant(principal: Annotated[Principal, Depends(_principal)]) -> str:
     return principal.tenant
 
 
-Tenant = Annotated[str, Depends(_tenant)]
-Admin = Annotated[Principal, Depends(_admin)]
-ServicesDep = Annotated[Services, Depends(_services)]
+Tenant = Annotated[str, Depends(require_tenant)]
+Admin = Annotated[Principal, Depends(require_admin)]
+ServicesDep = Annotated[Services, Depends(services_of)]
 
 
-def _not_found(exc: NotFoundError) -> HTTPException:
+def not_found(exc: NotFoundError) -> HTTPException:
     return HTTPException(status.HTTP_404_NOT_FOUND, str(exc.args[0]) if exc.args else "not found")
 
 
-def _job_out(job: JobRecord) -> schemas.Job:
+def http_error(exc: Exception) -> HTTPException:
+    """The HTTP answer to a domain error of the service (:mod:`service.enrolment`, the store,
+    the build runner); any other exception is not an answer and is re-raised by the caller."""
+    headers = None
+    if isinstance(exc, NotFoundError):
+        return not_found(exc)
+    if isinstance(exc, ConflictError):
+        code = status.HTTP_409_CONFLICT
+    elif isinstance(exc, UploadTooLargeError | QuotaExceededError):
+        code = status.HTTP_413_CONTENT_TOO_LARGE
+    elif isinstance(exc, MalformedLengthError):
+        code = status.HTTP_400_BAD_REQUEST
+    elif isinstance(exc, UploadEmptyError | CorpusRejectedError):
+        code = status.HTTP_422_UNPROCESSABLE_CONTENT
+    elif isinstance(exc, CorpusGoneError):
+        code = status.HTTP_410_GONE
+    elif isinstance(exc, QueueFullError):
+        code, headers = status.HTTP_503_SERVICE_UNAVAILABLE, {"Retry-After": "30"}
+    else:
+        raise TypeError(f"not a domain error: {type(exc).__name__}")
+    return HTTPException(code, str(exc), headers=headers)
+
+
+#: The domain errors :func:`http_error` answers.
+DOMAIN_ERRORS = (NotFoundError, ConflictError, EnrolmentError, QueueFullError)
+
+
+def upload_limits(settings: ServiceSettings) -> UploadLimits:
+    """The service's bounds of one enrolment upload."""
+    return UploadLimits(
+        max_upload_bytes=settings.max_upload_bytes,
+        max_archive_members=settings.max_archive_members,
+        max_unpacked_bytes=settings.max_unpacked_bytes,
+        tenant_quota_bytes=settings.tenant_quota_mb << 20,
+    )
+
+
+def job_out(job: JobRecord) -> schemas.Job:
     return schemas.Job(
         id=job.id,
         speaker=job.speaker,
@@ -129,7 +177,7 @@ def _job_out(job: JobRecord) -> schemas.Job:
     )
 
 
-def _model_out(record: ModelRecord, current: str | None) -> schemas.Model:
+def model_out(record: ModelRecord, current: str | None) -> schemas.Model:
     return schemas.Model(
         version_id=record.version_id,
         sha256=record.blob_sha256,

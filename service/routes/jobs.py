@@ -22,9 +22,9 @@ from service.routes.common import (
     ServicesDep,
     SpeakerName,
     Tenant,
-    _job_out,
-    _not_found,
-    _services,
+    job_out,
+    not_found,
+    services_of,
 )
 from service.store import JobRecord, NotFoundError
 
@@ -34,17 +34,17 @@ router = APIRouter(prefix="/v1", tags=["jobs"], responses=COMMON_RESPONSES)
 @router.get("/speakers/{speaker}/jobs", response_model=list[schemas.Job])
 def list_jobs(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> list[schemas.Job]:
     try:
-        return [_job_out(j) for j in services.store.jobs.all(tenant, speaker)]
+        return [job_out(j) for j in services.store.jobs.all(tenant, speaker)]
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
 
 
 @router.get("/jobs/{job_id}", response_model=schemas.Job)
 def get_job(job_id: JobId, tenant: Tenant, services: ServicesDep) -> schemas.Job:
     try:
-        return _job_out(services.store.jobs.get(tenant, job_id))
+        return job_out(services.store.jobs.get(tenant, job_id))
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=schemas.Job)
@@ -53,11 +53,11 @@ def cancel_job(job_id: JobId, tenant: Tenant, services: ServicesDep) -> schemas.
     try:
         job = store.jobs.get(tenant, job_id)
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
     if job.finished:
         raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} has already {job.state}")
     services.runner.cancel(job_id)
-    return _job_out(store.jobs.get(tenant, job_id))
+    return job_out(store.jobs.get(tenant, job_id))
 
 
 @router.get(
@@ -68,11 +68,11 @@ def cancel_job(job_id: JobId, tenant: Tenant, services: ServicesDep) -> schemas.
 async def job_events(job_id: JobId, request: Request, tenant: Tenant) -> StreamingResponse:
     """Server-sent events: ``progress`` whenever the job changes, then ``end`` when it finishes
     (or ``gone`` if it is deleted). Bounded: the stream closes after an hour in any case."""
-    store = _services(request).store
+    store = services_of(request).store
     try:
         first = await run_in_threadpool(store.jobs.get, tenant, job_id)
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
 
     async def events() -> AsyncIterator[str]:
         last: dict[str, Any] | None = None

@@ -12,10 +12,10 @@ from service.routes.common import (
     SpeakerName,
     Tenant,
     Version,
-    _model_out,
-    _not_found,
-    _services,
     log,
+    model_out,
+    not_found,
+    services_of,
 )
 from service.storage.blobs import CorruptBlobError
 from service.store import NotFoundError
@@ -28,9 +28,9 @@ def list_models(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> 
     store = services.store
     try:
         current = store.speakers.get(tenant, speaker).current_version
-        return [_model_out(m, current) for m in store.models.all(tenant, speaker)]
+        return [model_out(m, current) for m in store.models.all(tenant, speaker)]
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
 
 
 @router.get(
@@ -45,11 +45,11 @@ def list_models(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> 
 def download_model(speaker: SpeakerName, version: Version, request: Request, tenant: Tenant) -> Response:
     """The artifact bytes; ``ETag`` is the version id, ``X-Content-SHA256`` the bytes' hash.
     ``If-None-Match`` with the current ETag answers 304."""
-    store = _services(request).store
+    store = services_of(request).store
     try:
         record = store.models.get(tenant, speaker, version)
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
     etag = f'"{record.version_id}"'
     headers = {
         "ETag": etag,
@@ -89,7 +89,7 @@ def set_current_model(
     try:
         s = services.store.models.set_current(tenant, speaker, body.version_id)
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
 
 

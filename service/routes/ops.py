@@ -12,8 +12,8 @@ from service import schemas
 from service.metrics import CONTENT_TYPE
 from service.routes.common import (
     ServicesDep,
-    _unauthorized,
     log,
+    unauthorized,
 )
 from service.settings import ServiceSettings
 from service.store import hash_key
@@ -76,5 +76,5 @@ def metrics(request: Request, services: ServicesDep) -> Response:
     scheme, _, token = header.partition(" ")
     expected = request.app.state.metrics_key_hash
     if scheme.lower() != "bearer" or not hmac.compare_digest(hash_key(token.strip()), expected):
-        raise _unauthorized("GET /metrics needs 'Authorization: Bearer <metrics key>'")
+        raise unauthorized("GET /metrics needs 'Authorization: Bearer <metrics key>'")
     return Response(services.metrics.render(), media_type=CONTENT_TYPE)

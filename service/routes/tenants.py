@@ -3,24 +3,24 @@
 from __future__ import annotations
 
 import logging
-import shutil
 
 from fastapi import APIRouter, HTTPException, Request, status
 
-from encoder.corpus import unpack_corpus_archive
 from service import schemas
-from service.jobs import QueueFullError
+from service.enrolment import override_refusal
 from service.routes.common import (
     COMMON_RESPONSES,
+    DOMAIN_ERRORS,
     Admin,
     JobId,
     KeyId,
     ServicesDep,
     TenantName,
-    _job_out,
-    _not_found,
+    http_error,
+    job_out,
+    not_found,
+    upload_limits,
 )
-from service.settings import ServiceSettings
 from service.store import ConflictError, NotFoundError
 
 log = logging.getLogger("facecodec.service.tenants")
@@ -51,7 +51,7 @@ def issue_key(tenant: TenantName, _: Admin, services: ServicesDep) -> schemas.Ke
     try:
         record, secret = services.store.tenants.issue_key(tenant)
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
     return schemas.KeyIssued(id=record.id, tenant=record.tenant, key=secret, created_at=record.created_at)
 
 
@@ -60,7 +60,7 @@ def list_keys(tenant: TenantName, _: Admin, services: ServicesDep) -> list[schem
     try:
         keys = services.store.tenants.keys(tenant)
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
     return [
         schemas.Key(id=k.id, tenant=k.tenant, created_at=k.created_at, revoked_at=k.revoked_at) for k in keys
     ]
@@ -71,7 +71,7 @@ def revoke_key(tenant: TenantName, key_id: KeyId, _: Admin, services: ServicesDe
     try:
         k = services.store.tenants.revoke_key(tenant, key_id)
     except NotFoundError as exc:
-        raise _not_found(exc) from None
+        raise not_found(exc) from None
     return schemas.Key(id=k.id, tenant=k.tenant, created_at=k.created_at, revoked_at=k.revoked_at)
 
 
@@ -100,52 +100,19 @@ def override_quality_refusal(
     build reports the gate's checks without enforcing them. The reason is kept with the job
     (``quality_override``) and in the model's metadata (``quality_override``: the reason and the
     refusals it overrode)."""
-    store = services.store
-    settings: ServiceSettings = request.app.state.settings
     try:
-        refused = store.jobs.get(tenant, job_id)
-    except NotFoundError as exc:
-        raise _not_found(exc) from None
-    if refused.state != "failed" or refused.stage != "quality check":
-        raise HTTPException(
-            status.HTTP_409_CONFLICT,
-            f"job {job_id} was not refused by the quality gate (it is {refused.state} at {refused.stage!r}); "
-            "only a quality-gate refusal can be overridden",
+        job = override_refusal(
+            services.store,
+            services.runner,
+            tenant=tenant,
+            job_id=job_id,
+            reason=body.reason,
+            limits=upload_limits(request.app.state.settings),
         )
-    archive = store.blobs.path(refused.corpus_sha256)
-    if not archive.is_file():
-        raise HTTPException(
-            status.HTTP_410_GONE, f"the corpus of job {job_id} is no longer stored: upload it again"
-        )
-    reason = " ".join(body.reason.split())
-    job = store.jobs.create(
-        tenant,
-        refused.speaker,
-        refused.corpus_sha256,
-        log_line=f"quality gate overridden by the administrator (job {job_id} was refused): {reason}",
-        override_reason=reason,
-        overrides_job=job_id,
-    )
-    job_dir = store.work_dir / job.id
-    try:
-        job_dir.mkdir()
-        unpack_corpus_archive(
-            archive,
-            job_dir / "corpus",
-            max_members=settings.max_archive_members,
-            max_bytes=settings.max_unpacked_bytes,
-            label="stored corpus",
-        )
-        services.runner.submit(job.id)
-    except BaseException as exc:
-        store.jobs.delete(job.id)
-        shutil.rmtree(job_dir, ignore_errors=True)
-        if isinstance(exc, QueueFullError):
-            raise HTTPException(
-                status.HTTP_503_SERVICE_UNAVAILABLE, str(exc), headers={"Retry-After": "30"}
-            ) from None
-        raise
+    except DOMAIN_ERRORS as exc:
+        raise http_error(exc) from None
     log.warning(
-        "tenant %s: job %s overrides the quality refusal of job %s: %s", tenant, job.id, job_id, reason
+        "tenant %s: job %s overrides the quality refusal of job %s: %s",
+        *(tenant, job.id, job_id, job.override_reason),
     )
-    return _job_out(store.jobs.get(tenant, job.id))
+    return job_out(job)
