@@ -139,6 +139,7 @@ class FrameRecord:
             raise ValueError("a frame record must be a JSON object")
         end = _end_of(data)
         try:
+            sequence, confidence = int(data["sequence"]), float(data.get("confidence", 1.0))
             if end == "encoder":
                 parameters = FaceParameters.from_pose(data["alpha"], data["pose"])
             else:
@@ -147,7 +148,6 @@ class FrameRecord:
                     translation=np.asarray(data["translation"], dtype=np.float64),
                     rotation=np.asarray(data["rotation"], dtype=np.float64),
                 )
-            sequence, confidence = int(data["sequence"]), float(data.get("confidence", 1.0))
             if end == "encoder":
                 return cls(
                     end=end,
@@ -187,7 +187,7 @@ def _end_of(data: Mapping[str, Any]) -> End:
         if end is None:
             raise ValueError(f"unknown format {data['format']!r} (known: {sorted(_END_OF_FORMAT)})")
         return end
-    return "encoder" if "pose" in data else "decoder"
+    return "encoder" if "pose" in data or "source_index" in data else "decoder"
 
 
 def _optional(kind: type[int] | type[float], value: Any) -> Any:

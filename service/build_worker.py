@@ -40,6 +40,11 @@ def _write_result(out: Path, result: BuildResult) -> None:
     tmp.replace(out / "result.json")
 
 
+def _out_of_address_space(exc: ImportError) -> bool:
+    message = str(exc).lower()
+    return "failed to map segment" in message or "cannot allocate memory" in message
+
+
 def run(
     corpus_dir: Path, out: Path, *, memory_mb: int, cpu_s: int = 0, override_reason: str | None = None
 ) -> int:
@@ -54,7 +59,11 @@ def run(
         from encoder.corpus import CorpusError, load_image, read_corpus
         from encoder.modelling.speaker import BuildQualityError, BuildResourceError, build_speaker_model
         from proto.artifact import artifact_to_bytes
-    except MemoryError:
+    except (MemoryError, ImportError) as exc:
+        # Under its memory limit a library's shared object can fail to load ("failed to map
+        # segment"): that is the limit too. Any other import error is a broken install.
+        if isinstance(exc, ImportError) and not (memory_mb > 0 and _out_of_address_space(exc)):
+            raise
         _write_result(out, BuildResult.failure("memory", memory_limit_message(memory_mb)))
         return 0
 

@@ -118,7 +118,7 @@ def small_product_corpus_b(tmp_path_factory: pytest.TempPathFactory) -> Enrolmen
 def three_demo_delegates(tmp_path_factory: pytest.TempPathFactory):
     """Delegate models (geometry and tex_lin) of three different demo speakers (seeds 0, 1, 2:
     different anatomies, so different meshes and textures), keyed by speaker id."""
-    from tests.factories import delegate_model
+    from tests.helpers.factories import delegate_model
 
     models = {}
     for seed, name in enumerate(("demo-a", "demo-b", "demo-c")):
@@ -131,3 +131,15 @@ def three_demo_delegates(tmp_path_factory: pytest.TempPathFactory):
         )
         models[name] = delegate_model(corpus)
     return models
+
+
+@pytest.fixture(scope="module")
+def built_model_file(small_product_corpus, tmp_path_factory) -> Path:
+    """The small bead-free demo-a's full model (geometry, tracking ladder, tex_lin) as a file."""
+    from encoder.corpus import load_image
+    from encoder.modelling.speaker import build_speaker_model
+    from transport.artifact_files import save_artifact
+
+    corpus = small_product_corpus
+    model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
+    return save_artifact(tmp_path_factory.mktemp("model") / "demo-a.fcmodel", model)

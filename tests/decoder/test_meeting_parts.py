@@ -19,7 +19,7 @@ from encoder.sources import ImageFolderSource, ResilientSource
 from proto.artifact import artifact_to_bytes
 from proto.keys import RoomKeys, model_key, parse_model_key
 from proto.parameters import FaceParameters
-from tests.factories import random_speaker_model
+from tests.helpers.factories import random_speaker_model
 from transport.models import ModelCache
 
 

@@ -16,7 +16,7 @@ from proto.keys import RoomKeys
 from proto.parameters import FaceParameters
 from proto.speaker import quantisation_steps
 from proto.stream import StreamEncoder
-from tests.factories import random_speaker_model
+from tests.helpers.factories import random_speaker_model
 from transport.models import ModelCache
 from transport.session import MemoryBus
 

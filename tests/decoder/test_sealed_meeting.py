@@ -21,8 +21,9 @@ from proto.sframe import FrameSealer, RoomKeyBundle, RoomKeyring, SenderKey
 from proto.speaker import quantisation_steps
 from proto.stream import StreamEncoder
 from service.store import Store
-from tests.factories import random_speaker_model
-from tests.service.helpers import ADMIN_KEY, free_port
+from tests.helpers.factories import random_speaker_model
+from tests.helpers.service import ADMIN_KEY
+from tests.helpers.waiting import free_port
 from transport.access import router_config
 from transport.config import free_loopback_port, zenoh_config
 from transport.models import ModelCache

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from encoder.corpus import CorpusError, CorpusWriter, load_image, read_corpus
-from tests.factories import TINY_CAMERA, write_tiny_corpus
+from tests.helpers.factories import TINY_CAMERA, write_tiny_corpus
 
 
 @pytest.fixture()

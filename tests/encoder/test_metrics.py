@@ -3,7 +3,7 @@ import pytest
 
 from encoder.metrics import lip_measures, oracle_floor, rms_3d_error
 from proto.geometry import shape_from_alpha
-from tests.factories import random_speaker_model
+from tests.helpers.factories import random_speaker_model
 
 
 def test_rms_3d_error_is_the_rms_of_point_distances():

@@ -323,7 +323,7 @@ def test_a_new_appearance_model_is_one_registered_data_term():
     """The seam: a data term registered for a new appearance type is tracked by the same tracker
     and solvers, with no change to them; an unregistered type is refused by name."""
     from encoder.tracking.terms import Objective, register
-    from tests.factories import random_speaker_model
+    from tests.helpers.factories import random_speaker_model
 
     class ToyAppearance:  # a stand-in appearance model: it "sees" a known alpha in every image
         training_cost = 1.0

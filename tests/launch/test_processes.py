@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from launch.processes import ProcessGroup
-from tests.service.helpers import free_port
+from tests.helpers.waiting import free_port
 
 
 def test_a_process_is_waited_for_its_port_and_stopped_with_sigterm(tmp_path):

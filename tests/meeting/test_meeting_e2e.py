@@ -17,9 +17,10 @@ import numpy as np
 import pytest
 
 from proto.frame_record import FrameRecord, parse_frame_records
-from tests.service.helpers import ADMIN_KEY, zip_folder
-
-from .conftest import demo_data_dir, free_port, get_json, wait_for, wait_speakers
+from tests.helpers.files import zip_folder
+from tests.helpers.processes import demo_data_dir, get_json, wait_speakers
+from tests.helpers.service import ADMIN_KEY
+from tests.helpers.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.slow
 

@@ -14,7 +14,7 @@ from proto.artifact import (
     artifact_to_bytes,
 )
 from proto.contract import SpeakerContract
-from tests.factories import random_speaker_model
+from tests.helpers.factories import random_speaker_model
 
 
 def rewrite(data: bytes, *, manifest=None, replace: dict[str, bytes] | None = None, drop=()) -> bytes:

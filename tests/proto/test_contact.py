@@ -7,6 +7,7 @@ from encoder.metrics import lip_measures
 from proto.contact import LIP_CONTACT_GAP_CM, LipContact, contact_gap, lip_contact, lip_contact_pairs
 from proto.fap import fap_mapping, faps_from_parameters
 from proto.geometry import delegate_shape, shape_from_alpha
+from tests.helpers.face_model import synthetic_face_model
 
 TAU = LIP_CONTACT_GAP_CM
 
@@ -73,10 +74,8 @@ def test_lips_within_tau_touch_crossed_lips_meet_at_their_midline_and_nothing_el
 
 
 @pytest.fixture(scope="module")
-def demo_model(small_demo_corpus):
-    from encoder.modelling.build import build_geometric_model
-
-    model, _ = build_geometric_model(small_demo_corpus)
+def demo_model():
+    model = synthetic_face_model()
     return model
 
 

@@ -16,6 +16,7 @@ from proto.fap import (
 )
 from proto.fap_file import FapFile, FapFileError, FapFrame, format_fap, parse_fap
 from proto.geometry import shape_from_alpha
+from tests.helpers.face_model import synthetic_face_model
 
 FIXTURES = Path(__file__).parents[1] / "fixtures" / "fap"
 
@@ -30,10 +31,8 @@ def test_table_has_the_68_faps_with_their_units():
 
 
 @pytest.fixture(scope="module")
-def demo_mapping(small_demo_corpus):
-    from encoder.modelling.build import build_geometric_model
-
-    model, _ = build_geometric_model(small_demo_corpus)
+def demo_mapping():
+    model = synthetic_face_model()
     neutral = np.asarray(model.contract.neutral_alpha)
     mapping = fap_mapping(
         X0=model.X0,

@@ -12,6 +12,7 @@ from proto.fap import FAP_BY_NUMBER, ROTATION_FAPS, faps_from_parameters, parame
 from proto.fap_file import parse_fap
 from proto.geometry import delegate_shape
 from proto.speaker import model_fap_mapping, neutral_posture
+from tests.helpers.face_model import synthetic_face_model
 
 DOC = Path(__file__).parents[2] / "docs" / "fap.md"
 HEAD_MEASURES = {"head_pitch": 0, "head_yaw": 1, "head_roll": 2}
@@ -23,10 +24,8 @@ def doc_table() -> list[tuple[int, str, int]]:
 
 
 @pytest.fixture(scope="module")
-def speaker(small_demo_corpus):
-    from encoder.modelling.build import build_geometric_model
-
-    model, _ = build_geometric_model(small_demo_corpus)
+def speaker():
+    model = synthetic_face_model()
     return model, model_fap_mapping(model)
 
 

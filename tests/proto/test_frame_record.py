@@ -53,7 +53,8 @@ def test_a_new_encoder_line_round_trips() -> None:
     [
         ("[]", "must be a JSON object"),
         ('{"format": "other/1"}', "unknown format 'other/1'"),
-        ('{"source_index": 0, "pose": [0, 0, 0, 0, 0, 0]}', "missing field 'alpha'"),
+        ('{"sequence": 1, "source_index": 0, "pose": [0, 0, 0, 0, 0, 0]}', "missing field 'alpha'"),
+        ('{"source_index": 0}', "missing field 'sequence'"),
         (OLD_ENCODER.replace('"source_index": 3', '"source_index": "x"'), "malformed field"),
         ("{not json", "not a frame record"),
     ],

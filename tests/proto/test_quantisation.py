@@ -2,15 +2,15 @@ import numpy as np
 import pytest
 
 from encoder.metrics import rms_3d_error
-from encoder.modelling.build import build_geometric_model
 from proto.geometry import posed_shape
 from proto.parameters import FaceParameters
 from proto.quantisation import dequantise, derive_steps, quantise
 from proto.speaker import quantisation_steps
+from tests.helpers.face_model import synthetic_face_model
 
 
-def test_quantisation_error_on_the_3d_points_is_at_most_0_005_cm(small_demo_corpus):
-    model, _ = build_geometric_model(small_demo_corpus)
+def test_quantisation_error_on_the_3d_points_is_at_most_0_005_cm():
+    model = synthetic_face_model()
     steps = quantisation_steps(model)
     assert steps == derive_steps(X0=model.X0, M_X=model.M_X)  # stored in the artifact at build time
     assert len(steps) == model.n_params + 6

@@ -15,9 +15,9 @@ from proto.artifact import artifact_from_bytes
 from service.api import create_app
 from service.settings import ServiceSettings, WeakAdminKeyError, check_admin_key
 from service.store import Store
-
-from .conftest import CheckedClient, settings_for
-from .helpers import ADMIN_KEY, files_under, mutated_corpus, tar_folder, wait_for
+from tests.helpers.files import files_under, mutated_corpus, tar_folder
+from tests.helpers.service import ADMIN_KEY, CheckedClient, settings_for
+from tests.helpers.waiting import wait_for
 
 ZIP = {"Content-Type": "application/zip"}
 

@@ -14,9 +14,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api import create_app
+from tests.helpers.files import files_under, mutated_corpus
+from tests.helpers.service import ADMIN_KEY, CheckedClient, Service, settings_for
+from tests.helpers.waiting import wait_for
 
-from .conftest import CheckedClient, Service, settings_for
-from .helpers import ADMIN_KEY, files_under, mutated_corpus, wait_for
 from .test_api import ZIP, assert_nothing_kept, finished_job
 
 

@@ -62,9 +62,7 @@ def _value_for(spec, schema):
 def fuzz_target(tmp_path_factory):
 
     from service.api import create_app
-
-    from .conftest import CheckedClient, settings_for
-    from .helpers import ADMIN_KEY
+    from tests.helpers.service import ADMIN_KEY, CheckedClient, settings_for
 
     data_dir = tmp_path_factory.mktemp("fuzz") / "service"
     with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=True) as client:

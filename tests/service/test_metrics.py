@@ -5,9 +5,7 @@ from __future__ import annotations
 from fastapi.testclient import TestClient
 
 from service.api import create_app
-
-from .conftest import settings_for
-from .helpers import ADMIN_KEY
+from tests.helpers.service import ADMIN_KEY, settings_for
 
 METRICS_KEY = "mk-V7pQ2rLx9TzW4nHs8KcB3yFj6DgA5mEu"
 

@@ -18,9 +18,9 @@ import sqlalchemy as sa
 from proto.artifact import artifact_from_bytes
 from service.api import create_app
 from service.store import ConflictError, NotFoundError, Store
-
-from .conftest import CheckedClient, settings_for
-from .helpers import ADMIN_KEY, files_under, free_port, wait_for
+from tests.helpers.files import files_under
+from tests.helpers.service import ADMIN_KEY, CheckedClient, settings_for
+from tests.helpers.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.slow
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from launch.processes import ProcessGroup, nginx_config
-
-from .helpers import ADMIN_KEY, free_port
+from tests.helpers.service import ADMIN_KEY
+from tests.helpers.waiting import free_port
 
 
 @pytest.fixture

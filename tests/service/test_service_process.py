@@ -17,8 +17,9 @@ import pytest
 from launch.processes import ProcessGroup
 from proto.artifact import artifact_from_bytes
 from proto.keys import SERVICE_LIVELINESS, model_key
-
-from .helpers import ADMIN_KEY, files_under, free_port, wait_for
+from tests.helpers.files import files_under
+from tests.helpers.service import ADMIN_KEY
+from tests.helpers.waiting import free_port, wait_for
 
 pytestmark = pytest.mark.slow
 

@@ -11,9 +11,9 @@ from pathlib import Path
 import pytest
 
 from service.api import create_app
+from tests.helpers.files import files_under
+from tests.helpers.service import ADMIN_KEY, CheckedClient, Service, settings_for
 
-from .conftest import CheckedClient, Service, settings_for
-from .helpers import ADMIN_KEY, files_under
 from .test_api import ZIP, finished_job
 
 

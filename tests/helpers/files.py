@@ -1,4 +1,4 @@
-"""Helpers for the service tests: corpus archives (good and bad), free ports, polling."""
+"""Corpus archives (good and bad) and file listings for the tests."""
 
 from __future__ import annotations
 
@@ -7,17 +7,10 @@ import json
 import os
 import shutil
 import tarfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 from encoder.corpus import pack_corpus_archive
-from transport.config import free_loopback_port
-
-ADMIN_KEY = "tk-Jq8vR2mXw7LpZ4sKd9TbN6yHc3FgA5eU"
-
-
-free_port = free_loopback_port
 
 
 def zip_folder(folder: Path, *, visemes_only: bool = True) -> bytes:
@@ -42,17 +35,6 @@ def mutated_corpus(source: Path, target: Path, mutate: Callable[[Path, dict], No
     mutate(target, manifest)
     (target / "manifest.json").write_text(json.dumps(manifest))
     return zip_folder(target, visemes_only=False)
-
-
-def wait_for(predicate: Callable[[], object], *, timeout: float, interval: float = 0.2) -> object:
-    """Poll ``predicate`` until it returns something truthy (bounded by ``timeout``)."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval)
-    raise TimeoutError(f"condition not met within {timeout} s")
 
 
 def files_under(root: Path) -> list[Path]:

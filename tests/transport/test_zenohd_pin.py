@@ -12,7 +12,7 @@ import pytest
 
 from transport.zenohd import ZENOHD_VERSION, find_zenohd, router_command, version_problem
 
-ROOT = Path(__file__).parents[1]
+ROOT = Path(__file__).parents[2]
 
 
 def test_the_makefile_builds_the_pinned_zenohd_of_the_installed_package() -> None:

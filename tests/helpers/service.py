@@ -1,0 +1,88 @@
+"""The service under test: its settings, an OpenAPI-checked client, the admin key."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import jsonschema
+from fastapi.testclient import TestClient
+
+from service.settings import ServiceSettings
+
+ADMIN_KEY = "tk-Jq8vR2mXw7LpZ4sKd9TbN6yHc3FgA5eU"
+
+
+class CheckedClient(TestClient):
+    """A TestClient that checks every response against the app's OpenAPI document: its status
+    is declared for the route and method, and a JSON body validates against the declared schema
+    (issue 16: the document declares every response the service can give)."""
+
+    def __init__(self, app, **kwargs) -> None:
+        super().__init__(app, **kwargs)
+        self._spec = app.openapi()
+        self._routes = [
+            (re.compile("^" + re.sub(r"\{[^/]+\}", "[^/]+", path) + "$"), path)
+            for path in self._spec["paths"]
+        ]
+        self.event_hooks["response"].append(self._check)
+        self.checked = 0
+        self.problems: list[str] = []  # what did not match (kept apart for the fuzz tests)
+        self.strict = True  # raise at once (tests) or only record (fuzzing, see test_fuzz.py)
+
+    def _check(self, response) -> None:
+        request = response.request
+        path = request.url.path
+        template = next((t for pattern, t in self._routes if pattern.match(path)), None)
+        operation = None if template is None else self._spec["paths"][template].get(request.method.lower())
+        if operation is None:
+            return  # no such route or method: FastAPI's own 404/405, not an operation of ours
+        status = str(response.status_code)
+        declared = operation["responses"]
+        problem = None
+        if status not in declared:
+            problem = f"{request.method} {template} answered {status}, not declared: {sorted(declared)}"
+        else:
+            content = declared[status].get("content", {})
+            is_json = response.headers.get("content-type", "").startswith("application/json")
+            if "application/json" in content and is_json:
+                response.read()
+                schema = dict(content["application/json"]["schema"])
+                schema["components"] = self._spec.get("components", {})
+                try:
+                    jsonschema.Draft202012Validator(schema).validate(response.json())
+                except jsonschema.ValidationError as exc:
+                    problem = f"{request.method} {template} {status}: body does not match: {exc.message}"
+        if problem is not None:
+            self.problems.append(problem)
+            if self.strict:
+                raise AssertionError(problem)
+        self.checked += 1
+
+
+@dataclass
+class Service:
+    client: TestClient
+    data_dir: Path
+    admin: dict[str, str]
+
+    def tenant(self, name: str) -> dict[str, str]:
+        """Create a tenant and return the headers of a fresh key for it."""
+        r = self.client.post("/v1/tenants", json={"name": name}, headers=self.admin)
+        assert r.status_code in (201, 409), r.text
+        key = self.client.post(f"/v1/tenants/{name}/keys", headers=self.admin)
+        assert key.status_code == 201, key.text
+        return {"Authorization": f"Bearer {key.json()['key']}"}
+
+
+def settings_for(data_dir: Path, **overrides) -> ServiceSettings:
+    options = {
+        "data_dir": data_dir,
+        "admin_key": ADMIN_KEY,
+        "max_upload_bytes": 32 << 20,
+        "max_unpacked_bytes": 64 << 20,
+        "max_archive_members": 2000,
+    }
+    options.update(overrides)
+    return ServiceSettings(**options)
