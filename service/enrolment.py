@@ -117,6 +117,16 @@ async def receive_upload(chunks: AsyncIterator[bytes], path: Path, *, max_bytes:
     return size
 
 
+def _unpack(archive: Path, target: Path, limits: UploadLimits, *, label: str) -> None:
+    unpack_corpus_archive(
+        archive,
+        target,
+        max_members=limits.max_archive_members,
+        max_bytes=limits.max_unpacked_bytes,
+        label=label,
+    )
+
+
 def accept_upload(
     store: Store,
     runner: BuildRunner,
@@ -142,13 +152,7 @@ def accept_upload(
         The build queue is full.
     """
     try:
-        unpack_corpus_archive(
-            archive,
-            upload_dir / "corpus",
-            max_members=limits.max_archive_members,
-            max_bytes=limits.max_unpacked_bytes,
-            label="corpus upload",
-        )
+        _unpack(archive, upload_dir / "corpus", limits, label="corpus upload")
     except CorpusError as exc:
         raise CorpusRejectedError(str(exc)) from None
     size = archive.stat().st_size
@@ -216,13 +220,7 @@ def override_refusal(
     job_dir = store.work_dir / job.id
     try:
         job_dir.mkdir()
-        unpack_corpus_archive(
-            archive,
-            job_dir / "corpus",
-            max_members=limits.max_archive_members,
-            max_bytes=limits.max_unpacked_bytes,
-            label="stored corpus",
-        )
+        _unpack(archive, job_dir / "corpus", limits, label="stored corpus")
         runner.submit(job.id)
     except BaseException:
         store.jobs.delete(job.id)
