@@ -141,7 +141,18 @@ def http_error(exc: Exception) -> HTTPException:
         code, headers = status.HTTP_503_SERVICE_UNAVAILABLE, {"Retry-After": "30"}
     else:
         raise TypeError(f"not a domain error: {type(exc).__name__}")
-    return HTTPException(code, str(exc), headers=headers)
+    return HTTPException(code, bounded_detail(str(exc)), headers=headers)
+
+
+#: The longest ``detail`` an error answer carries (a name echoed from a hostile upload included).
+MAX_DETAIL_CHARS = 2000
+
+
+def bounded_detail(text: str) -> str:
+    """``text`` cut to :data:`MAX_DETAIL_CHARS`, saying how much was left out."""
+    if len(text) <= MAX_DETAIL_CHARS:
+        return text
+    return text[:MAX_DETAIL_CHARS] + f"... ({len(text) - MAX_DETAIL_CHARS} more characters)"
 
 
 #: The domain errors :func:`http_error` answers.

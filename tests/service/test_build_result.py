@@ -64,3 +64,8 @@ def test_every_domain_error_has_its_answer(error: Exception, code: int) -> None:
 def test_an_unknown_error_is_not_an_answer() -> None:
     with pytest.raises(TypeError, match="not a domain error: KeyError"):
         http_error(KeyError("x"))
+
+
+def test_an_answer_s_detail_is_bounded() -> None:
+    answer = http_error(enrolment.CorpusRejectedError("corpus upload: " + "x" * 100_000))
+    assert len(answer.detail) < 2100 and answer.detail.endswith("(98015 more characters)")
