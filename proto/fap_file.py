@@ -24,6 +24,7 @@ Pure text in, text out: the caller reads and writes the files.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -73,18 +74,26 @@ class FapFile:
     frames: tuple[FapFrame, ...] = field(default_factory=tuple)
 
 
+#: A number as ``.fap`` writers write it: ASCII digits only (Python's ``float`` and ``int`` would
+#: also take ``'٣.٣'``, ``'1_000'`` or ``'infinity'``).
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+
+
+def _float(token: str) -> float:
+    """``token`` as a number, or ``ValueError``."""
+    if not _NUMBER.fullmatch(token):
+        raise ValueError(token)
+    return float(token)
+
+
 def _int(token: str, line: int, what: str) -> int:
     try:
-        return int(token)
-    except ValueError:
-        pass
-    try:
-        value = float(token)
+        value = _float(token)
     except ValueError:
         raise FapFileError(f"line {line}: {what} {token!r} is not a number") from None
     if value != value or value in (float("inf"), float("-inf")):
         raise FapFileError(f"line {line}: {what} {token!r} is not a finite number")
-    return int(round(value))
+    return int(token) if token.lstrip("+-").isdigit() else int(round(value))
 
 
 def parse_fap(text: str) -> FapFile:
@@ -113,7 +122,7 @@ def parse_fap(text: str) -> FapFile:
     if version not in VERSIONS:
         raise FapFileError(f"line {header_line}: unsupported version {version} (expected 2.0, 2.1 or 2.2)")
     try:
-        fps = float(header[-2])
+        fps = _float(header[-2])
     except ValueError:
         raise FapFileError(f"line {header_line}: frame rate {header[-2]!r} is not a number") from None
     if not (fps > 0 and fps < 10_000):
@@ -237,8 +246,10 @@ def parse_stream_frame(text: str, *, default_fps: float = 25.0) -> StreamFrame:
             key, _, value = token.partition("=")
             try:
                 if key == "fps":
-                    fps = float(value)
+                    fps = _float(value)
                 elif key == "timestamp_us":
+                    if not value.lstrip("-").isascii() or not value.lstrip("-").isdigit():
+                        raise ValueError(value)
                     timestamp = int(value)
             except ValueError:
                 raise FapFileError(f"line {i}: {key} {value!r} is not a number") from None

@@ -204,6 +204,14 @@ def test_real_sample_round_trips_through_the_writer(shared_dir):
         ),
         ("2.1 x 25 1\n" + " ".join(["1"] + ["0"] * 67) + "\n0 1 2\n", r"line 3: expected 4 \(or 1\) values"),
         ("2.1 x 25 1\n" + " ".join(["2"] * 68) + "\n0\n", "line 2: mask needs"),
+        # Numbers are ASCII digits, as every writer writes them (Python's float takes these).
+        ("2.1 x \u0663.\u0663 1\n", "line 1: frame rate '\u0663.\u0663' is not a number"),
+        ("2.1 x infinity 1\n", "line 1: frame rate 'infinity' is not a number"),
+        ("2.1 x 25 1_0\n", "line 1: frame count '1_0' is not a number"),
+        (
+            "2.1 x 25 1\n" + " ".join(["0", "0", "1"] + ["0"] * 65) + "\n0 \u0663\n",
+            "line 3: FAP 3 value '\u0663' is not a number",
+        ),
     ],
 )
 def test_malformed_files_name_the_line_and_reason(text, message):
