@@ -344,6 +344,8 @@ def _read_mesh(
     if triangles.size and (triangles.min() < 0 or triangles.max() >= n_points):
         raise CorpusError(f"{mesh['triangles']}: triangle indices must be in [0, {n_points})")
     uv = reader.array(mesh.get("uv"), "mesh.uv", shape=(n_points, 2), dtype=np.float64)
+    if not (np.all(np.isfinite(uv)) and uv.min() >= 0.0 and uv.max() <= 1.0):
+        raise CorpusError(f"{mesh['uv']}: texture coordinates must be in [0, 1]")
     return triangles, uv
 
 

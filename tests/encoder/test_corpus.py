@@ -252,3 +252,16 @@ def test_packed_corpus_archives_unpack_to_the_same_corpus(small_demo_corpus, tmp
         assert [s.name for s in unpacked.sequences] == (
             [s.name for s in small_demo_corpus.sequences] if sequences else []
         )
+
+
+def test_texture_coordinates_outside_the_unit_square_are_refused(corpus_dir):
+    (corpus_dir / "mesh").mkdir(exist_ok=True)
+    np.save(corpus_dir / "mesh/t.npy", np.array([[0, 1, 2]], dtype=np.int32))
+    uv = np.full((5, 2), 0.5)
+    np.save(corpus_dir / "mesh/uv.npy", uv)
+    edit_manifest(corpus_dir, lambda m: m.update(mesh={"triangles": "mesh/t.npy", "uv": "mesh/uv.npy"}))
+    assert read_corpus(corpus_dir).uv.shape == (5, 2)
+    uv[2, 1] = 1.5
+    np.save(corpus_dir / "mesh/uv.npy", uv)
+    with pytest.raises(CorpusError, match=r"mesh/uv.npy: texture coordinates must be in \[0, 1\]"):
+        read_corpus(corpus_dir)
