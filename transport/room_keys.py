@@ -10,6 +10,7 @@ asked (a frame under a newer epoch arrived), at most every :data:`MIN_REFRESH_GA
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import json
 import logging
 import os
@@ -17,6 +18,7 @@ import secrets
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from collections.abc import Callable
 from pathlib import Path
@@ -39,6 +41,38 @@ MIN_REFRESH_GAP_S = 0.2
 
 class RoomKeysUnavailableError(RuntimeError):
     """The service did not hand out the room's keys (named why)."""
+
+
+def check_plain_http(url: str, *, network: str | None = None) -> None:
+    """Refuse an ``http://`` service URL (the API key and the room keys would cross the network
+    unencrypted) unless its host is the loopback, or an IP address inside ``network`` (a CIDR the
+    operator names as trusted: ``--insecure-http-network``).
+
+    Raises
+    ------
+    ValueError
+        What to use instead.
+    """
+    host = urllib.parse.urlsplit(url).hostname or ""
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        address = None
+    if host == "localhost" or (address is not None and address.is_loopback):
+        return
+    if network is not None:
+        try:
+            trusted = ipaddress.ip_network(network, strict=False)
+        except ValueError:
+            raise ValueError(
+                f"--insecure-http-network {network!r}: not a network (e.g. 10.0.0.0/8)"
+            ) from None
+        if address is not None and address in trusted:
+            return
+    raise ValueError(
+        f"service URL {url!r}: plain http:// would send the API key and the room keys unencrypted; "
+        "use https://, or name the trusted network with --insecure-http-network CIDR (an IP address in it)"
+    )
 
 
 class RoomKeyClient:
@@ -66,9 +100,12 @@ class RoomKeyClient:
         participant: str,
         speaker: str | None = None,
         timeout_s: float = 2.0,
+        plain_http_network: str | None = None,
     ) -> None:
         if not service_url.startswith(("http://", "https://")):
             raise ValueError(f"service URL {service_url!r}: expected http:// or https://")
+        if service_url.startswith("http://"):
+            check_plain_http(service_url, network=plain_http_network)
         self.url = (
             f"{service_url.rstrip('/')}/v1/rooms/{check_name(room, what='room')}/participants/"
             + check_name(participant, what="participant")
@@ -189,6 +226,12 @@ def add_room_key_arguments(parser: argparse.ArgumentParser) -> None:
         "every frame with the room's end-to-end keys (docs/deploy.md)",
     )
     parser.add_argument(
+        "--insecure-http-network",
+        metavar="CIDR",
+        help="allow an http:// --service-url whose host is an IP address in this network (off by "
+        "default: only https://, or http:// to the loopback)",
+    )
+    parser.add_argument(
         "--api-key-file",
         type=Path,
         help="the tenant's API key for --service-url (default: the FACECODEC_API_KEY variable)",
@@ -215,5 +258,11 @@ def room_key_client(
         raise ValueError("--service-url needs the tenant's API key: --api-key-file or FACECODEC_API_KEY")
     participant = f"{role}-{(speaker or secrets.token_hex(4))[:40]}-{secrets.token_hex(3)}"
     return RoomKeyClient(
-        args.service_url, api_key=api_key, tenant=tenant, room=room, participant=participant, speaker=speaker
+        args.service_url,
+        api_key=api_key,
+        tenant=tenant,
+        room=room,
+        participant=participant,
+        speaker=speaker,
+        plain_http_network=getattr(args, "insecure_http_network", None),
     )
