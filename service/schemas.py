@@ -95,14 +95,16 @@ class CurrentVersion(Strict):
 
 
 class Health(Strict):
-    status: str = Field(description="ok, or degraded (then the answer is 503 and problems says why)")
-    database: bool
-    zenoh: bool
-    queued_builds: int
-    free_mb: float = Field(description="free space where the data directory lives, MB")
-    blob_store: bool = Field(description="the blob store is there and writable")
-    build_workers: int = Field(description="build worker threads alive")
-    problems: list[str]
+    """The service's health: ``status`` for anyone; the details only with the admin key."""
+
+    status: str = Field(description="ok, or degraded (then the answer is 503)")
+    database: bool | None = None
+    zenoh: bool | None = None
+    queued_builds: int | None = None
+    free_mb: float | None = Field(default=None, description="free space where the data directory lives, MB")
+    blob_store: bool | None = Field(default=None, description="the blob store is there and writable")
+    build_workers: int | None = Field(default=None, description="build worker threads alive")
+    problems: list[str] | None = Field(default=None, description="what is degraded (with the admin key)")
 
 
 class Problem(Strict):

@@ -24,11 +24,13 @@ router = APIRouter(tags=["operations"])
 @router.get(
     "/healthz",
     response_model=schemas.Health,
+    response_model_exclude_none=True,
     responses={503: {"model": schemas.Health, "description": "degraded: problems says what"}},
 )
 def healthz(request: Request, response: Response, services: ServicesDep) -> schemas.Health:
     """Health: the database answers, the blob store is writable, there is free space (at least
-    ``min_free_mb``), the build workers are alive. 503 when any is not, with ``problems``."""
+    ``min_free_mb``), the build workers are alive; 503 when any is not. Anyone gets the status;
+    the details (free space, queue, workers, ``problems``) only with the admin key."""
     settings: ServiceSettings = request.app.state.settings
     store = services.store
     problems = []
@@ -50,6 +52,9 @@ def healthz(request: Request, response: Response, services: ServicesDep) -> sche
         problems.append(f"{settings.workers - workers} of {settings.workers} build workers are dead")
     if problems:
         response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
+        log.warning("health: %s", "; ".join(problems))
+    if not _is_admin(request):
+        return schemas.Health(status="degraded" if problems else "ok")
     return schemas.Health(
         status="degraded" if problems else "ok",
         database=database,
@@ -59,6 +64,13 @@ def healthz(request: Request, response: Response, services: ServicesDep) -> sche
         blob_store=blob_store,
         build_workers=workers,
         problems=problems,
+    )
+
+
+def _is_admin(request: Request) -> bool:
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    return scheme.lower() == "bearer" and hmac.compare_digest(
+        hash_key(token.strip()), request.app.state.admin_key_hash
     )
 
 

@@ -64,7 +64,8 @@ def test_a_full_disk_answers_507_deletion_still_works_and_health_says_why(small_
         assert r.status_code == 507, r.text
         assert "insufficient storage" in r.json()["detail"] and "disk is full" in r.json()["detail"]
         assert files_under(data_dir / "work") == [] and files_under(data_dir / "blobs") == []
-        health = c.get("/healthz")
+        assert c.get("/healthz").json() == {"status": "degraded"}  # anyone: the status only
+        health = c.get("/healthz", headers=s.admin)
         assert health.status_code == 503 and health.json()["status"] == "degraded"
         assert any("free space" in p for p in health.json()["problems"]), health.json()
         # Deleting a speaker still works on the full disk.
