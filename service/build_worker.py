@@ -21,8 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import sys
+import threading
 import traceback
 from dataclasses import replace
 from pathlib import Path
@@ -38,6 +40,19 @@ def _write_result(out: Path, result: BuildResult) -> None:
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(replace(result, peak_rss_mb=_peak_rss_mb()).to_json()))
     tmp.replace(out / "result.json")
+
+
+#: The exit code of a build whose service went away (nobody reads it; it is for the log).
+PARENT_GONE_EXIT = 3
+
+
+def _end_with_parent() -> None:
+    """Block on standard input; at its end (the service closed it or died) end the process."""
+    try:
+        while sys.stdin.buffer.read(4096):
+            pass  # the service never writes; anything read is ignored
+    finally:
+        os._exit(PARENT_GONE_EXIT)
 
 
 def _out_of_address_space(exc: ImportError) -> bool:
@@ -151,7 +166,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--override-reason", help="an administrator's reason to build despite the quality gate"
     )
+    parser.add_argument(
+        "--parent-pipe",
+        action="store_true",
+        help="end at once when standard input closes: the service that started the build holds "
+        "its other end, so the build ends when the service dies, even by kill -9",
+    )
     args = parser.parse_args(argv)
+    if args.parent_pipe:
+        threading.stack_size(1 << 18)  # a small stack: it counts against the build's memory limit
+        threading.Thread(target=_end_with_parent, name="parent-pipe", daemon=True).start()
     return run(
         args.corpus,
         args.out,

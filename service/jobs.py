@@ -242,10 +242,17 @@ class BuildRunner:
         ]
         if override_reason is not None:
             command += ["--override-reason", override_reason]
+        # The build ends when this process does, even by kill -9: it holds the pipe's other end.
+        command.append("--parent-pipe")
         env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         with open(work / "build.log", "wb") as log_file:
             proc = subprocess.Popen(
-                command, stdout=subprocess.PIPE, stderr=log_file, env=env, start_new_session=True
+                command,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=log_file,
+                env=env,
+                start_new_session=True,
             )
         lines: queue.Queue[bytes] = queue.Queue()
         reader = threading.Thread(target=_read_lines, args=(proc, lines), daemon=True)
@@ -271,8 +278,9 @@ class BuildRunner:
                 proc.kill()
                 proc.wait()
             reader.join(timeout=1.0)
-            if proc.stdout is not None:
-                proc.stdout.close()
+            for pipe in (proc.stdin, proc.stdout):
+                if pipe is not None:
+                    pipe.close()
         self._relay(job_id, lines, event)
         result_path = out / "result.json"
         if not result_path.is_file():

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -383,3 +384,53 @@ def test_validation_in_the_request_has_a_time_limit(tmp_path, small_product_corp
     with pytest.raises(CorpusError, match="validating the corpus took longer than 0 s"):
         read_corpus(folder, time_limit_s=0.0)
     assert read_corpus(folder, time_limit_s=30.0).speaker_id == small_product_corpus.speaker_id
+
+
+def test_a_build_process_ends_when_its_service_is_killed(tmp_path, small_product_corpus):
+    """The build worker holds a pipe from the process that started it (``--parent-pipe``): a kill
+    -9 of that process ends the build at once, before it writes anything."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "out"
+    parent = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import subprocess, sys, time\n"
+            "p = subprocess.Popen([sys.executable, '-m', 'service.build_worker', '--corpus', sys.argv[1],"
+            " '--out', sys.argv[2], '--memory-mb', '0', '--parent-pipe'], stdin=subprocess.PIPE)\n"
+            "print(p.pid, flush=True)\n"
+            "time.sleep(120)\n",
+            str(small_product_corpus.root),
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        worker = int(parent.stdout.readline())
+
+        def ended() -> bool:
+            try:
+                state = Path(f"/proc/{worker}/stat").read_text().split(")")[-1].split()[0]
+            except FileNotFoundError:
+                return True
+            return state in ("Z", "X")
+
+        time.sleep(1.0)  # importing and reading the corpus: the build takes seconds more
+        assert not ended()  # building
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(timeout=10)
+        wait_for(ended, timeout=5, interval=0.05)
+        assert not (out / "result.json").exists() and not (out / "model.fcmodel").exists()
+    finally:
+        parent.kill()
+        parent.wait(timeout=10)
+        parent.stdout.close()
+        try:
+            os.kill(worker, signal.SIGKILL)
+        except (ProcessLookupError, UnboundLocalError):
+            pass
