@@ -287,7 +287,15 @@ def _scan_tar(source: Path, unpacker: _Unpacker) -> None:
         while True:
             header = stream.read(_BLOCK)
             if len(header) < _BLOCK or header == b"\0" * _BLOCK:
-                return  # the end (two zero blocks, or a truncated archive tarfile will refuse)
+                # The end: read the rest (padding), so that a compressed stream checks its trailer
+                # (a truncated .tar.gz raises here), within the byte budget.
+                while chunk := stream.read(1 << 20):
+                    expanded += len(chunk)
+                    if expanded > unpacker.max_bytes:
+                        raise CorpusError(
+                            f"{unpacker.label}: unpacks to more than {unpacker.max_bytes} bytes"
+                        )
+                return
             try:
                 size = _tar_size(header)
             except ValueError:

@@ -111,3 +111,18 @@ def test_a_corpus_refusal_names_files_inside_the_corpus_only(tmp_path: Path) -> 
     with pytest.raises(CorpusError) as info:
         unpack_corpus_archive(path, tmp_path / "deep" / "out")
     assert "manifest.json" in str(info.value) and str(tmp_path) not in str(info.value)
+
+
+def test_a_tar_gz_cut_short_of_its_trailer_is_refused(tmp_path: Path) -> None:
+    from tests.helpers.factories import write_tiny_corpus
+
+    write_tiny_corpus(tmp_path / "c")
+    buffer = io.BytesIO()
+    with tarfile.open(fileobj=buffer, mode="w:gz") as tf:
+        tf.add(tmp_path / "c", arcname="corpus")
+    data = buffer.getvalue()
+    (tmp_path / "whole.tar.gz").write_bytes(data)
+    assert unpack_corpus_archive(tmp_path / "whole.tar.gz", tmp_path / "o1").is_dir()
+    (tmp_path / "cut.tar.gz").write_bytes(data[:-6])  # the members whole, the CRC and size gone
+    with pytest.raises(CorpusError, match="cut.tar.gz: corrupt archive"):
+        unpack_corpus_archive(tmp_path / "cut.tar.gz", tmp_path / "o2")
