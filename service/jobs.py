@@ -220,12 +220,8 @@ class BuildRunner:
             return "cancelled"
         return "succeeded"
 
-    def _build_process(
-        self, job_id: str, work: Path, event: threading.Event, *, override_reason: str | None = None
-    ) -> BuildResult | None:
-        """Run the build process: its ``result.json``, ``None`` when cancelled, or a failure
-        saying which limit stopped it or how it died."""
-        out = work / "out"
+    def _build_command(self, work: Path, *, override_reason: str | None) -> list[str]:
+        """The build process's command line for the job in ``work``."""
         command = [
             sys.executable,
             "-m",
@@ -233,17 +229,26 @@ class BuildRunner:
             "--corpus",
             str(work / "corpus"),
             "--out",
-            str(out),
+            str(work / "out"),
             "--memory-mb",
             str(self.memory_mb),
             # The kernel's backstop should the service die: twice the wall-clock limit of CPU.
             "--cpu-s",
             str(max(1, int(2 * self.time_limit_s))),
+            # The build ends when this process does, even by kill -9: it holds the pipe's other end.
+            "--parent-pipe",
         ]
         if override_reason is not None:
             command += ["--override-reason", override_reason]
-        # The build ends when this process does, even by kill -9: it holds the pipe's other end.
-        command.append("--parent-pipe")
+        return command
+
+    def _build_process(
+        self, job_id: str, work: Path, event: threading.Event, *, override_reason: str | None = None
+    ) -> BuildResult | None:
+        """Run the build process: its ``result.json``, ``None`` when cancelled, or a failure
+        saying which limit stopped it or how it died."""
+        out = work / "out"
+        command = self._build_command(work, override_reason=override_reason)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         with open(work / "build.log", "wb") as log_file:
             proc = subprocess.Popen(
