@@ -24,7 +24,6 @@ import json
 import os
 import resource
 import sys
-import threading
 import traceback
 from dataclasses import replace
 from pathlib import Path
@@ -46,12 +45,18 @@ def _write_result(out: Path, result: BuildResult) -> None:
 PARENT_GONE_EXIT = 3
 
 
-def _end_with_parent() -> None:
-    """Block on standard input; at its end (the service closed it or died) end the process."""
-    try:
-        while sys.stdin.buffer.read(4096):
-            pass  # the service never writes; anything read is ignored
-    finally:
+def _end_with_parent(parent_pid: int) -> None:
+    """Have the kernel kill this process when its parent dies (Linux's ``PR_SET_PDEATHSIG``;
+    no thread, so nothing of it counts against the build's memory limit), and end at once if
+    the parent is already gone."""
+    import ctypes
+    import signal
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    pr_set_pdeathsig = 1
+    if libc.prctl(pr_set_pdeathsig, signal.SIGKILL, 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    if os.getppid() != parent_pid:  # it died before the request took effect
         os._exit(PARENT_GONE_EXIT)
 
 
@@ -167,15 +172,13 @@ def main(argv: list[str] | None = None) -> int:
         "--override-reason", help="an administrator's reason to build despite the quality gate"
     )
     parser.add_argument(
-        "--parent-pipe",
-        action="store_true",
-        help="end at once when standard input closes: the service that started the build holds "
-        "its other end, so the build ends when the service dies, even by kill -9",
+        "--parent-pid",
+        type=int,
+        help="the service that started the build: the build ends when it dies, even by kill -9",
     )
     args = parser.parse_args(argv)
-    if args.parent_pipe:
-        threading.stack_size(1 << 18)  # a small stack: it counts against the build's memory limit
-        threading.Thread(target=_end_with_parent, name="parent-pipe", daemon=True).start()
+    if args.parent_pid is not None:
+        _end_with_parent(args.parent_pid)
     return run(
         args.corpus,
         args.out,

@@ -235,8 +235,9 @@ class BuildRunner:
             # The kernel's backstop should the service die: twice the wall-clock limit of CPU.
             "--cpu-s",
             str(max(1, int(2 * self.time_limit_s))),
-            # The build ends when this process does, even by kill -9: it holds the pipe's other end.
-            "--parent-pipe",
+            # The build ends when this process does, even by kill -9.
+            "--parent-pid",
+            str(os.getpid()),
         ]
         if override_reason is not None:
             command += ["--override-reason", override_reason]
@@ -253,7 +254,7 @@ class BuildRunner:
         with open(work / "build.log", "wb") as log_file:
             proc = subprocess.Popen(
                 command,
-                stdin=subprocess.PIPE,
+                stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE,
                 stderr=log_file,
                 env=env,
@@ -283,9 +284,8 @@ class BuildRunner:
                 proc.kill()
                 proc.wait()
             reader.join(timeout=1.0)
-            for pipe in (proc.stdin, proc.stdout):
-                if pipe is not None:
-                    pipe.close()
+            if proc.stdout is not None:
+                proc.stdout.close()
         self._relay(job_id, lines, event)
         result_path = out / "result.json"
         if not result_path.is_file():

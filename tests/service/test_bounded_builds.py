@@ -387,8 +387,8 @@ def test_validation_in_the_request_has_a_time_limit(tmp_path, small_product_corp
 
 
 def test_a_build_process_ends_when_its_service_is_killed(tmp_path, small_product_corpus):
-    """The build worker holds a pipe from the process that started it (``--parent-pipe``): a kill
-    -9 of that process ends the build at once, before it writes anything."""
+    """The build worker asks the kernel to end it with the process that started it
+    (``--parent-pid``): a kill -9 of that process ends the build at once, before it writes."""
     import os
     import signal
     import subprocess
@@ -399,9 +399,9 @@ def test_a_build_process_ends_when_its_service_is_killed(tmp_path, small_product
         [
             sys.executable,
             "-c",
-            "import subprocess, sys, time\n"
+            "import os, subprocess, sys, time\n"
             "p = subprocess.Popen([sys.executable, '-m', 'service.build_worker', '--corpus', sys.argv[1],"
-            " '--out', sys.argv[2], '--memory-mb', '0', '--parent-pipe'], stdin=subprocess.PIPE)\n"
+            " '--out', sys.argv[2], '--memory-mb', '0', '--parent-pid', str(os.getpid())])\n"
             "print(p.pid, flush=True)\n"
             "time.sleep(120)\n",
             str(small_product_corpus.root),
