@@ -235,7 +235,8 @@ class BuildRunner:
             # The kernel's backstop should the service die: twice the wall-clock limit of CPU.
             "--cpu-s",
             str(max(1, int(2 * self.time_limit_s))),
-            # The build ends when this process does, even by kill -9.
+            # The build ends when this process does, even by kill -9 (the kernel's parent-death
+            # signal fires when the forking thread ends: this worker thread waits for the build).
             "--parent-pid",
             str(os.getpid()),
         ]

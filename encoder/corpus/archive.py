@@ -308,7 +308,7 @@ def _scan_tar(source: Path, unpacker: _Unpacker) -> None:
                     )
                 data = stream.read(size)
                 stream.read(-size % _BLOCK)
-                if kind in (b"L", b"K") and len(data.rstrip(b"\0")) > MAX_NAME_BYTES:
+                if kind in (b"L", b"K"):
                     unpacker.check_name(data.rstrip(b"\0").decode("utf-8", "replace"))
                 if kind == b"x":
                     try:
@@ -354,10 +354,7 @@ def _scan_zip(source: Path, unpacker: _Unpacker) -> None:
             if len(fixed) < 46 or fixed[:4] != b"PK\x01\x02":
                 break
             n, m, k = (int.from_bytes(fixed[i : i + 2], "little") for i in (28, 30, 32))
-            if n > MAX_NAME_BYTES:
-                raise CorpusError(f"{unpacker.label}: a member name of {n} bytes (at most {MAX_NAME_BYTES})")
-            name = f.read(n).decode("utf-8", "replace")
-            unpacker.check_name(name)
+            unpacker.check_name(f.read(n).decode("utf-8", "replace"))  # n < 64 KiB: bounded
             f.seek(m + k, os.SEEK_CUR)
             read += 46 + n + m + k
             entries += 1

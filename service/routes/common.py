@@ -81,15 +81,26 @@ def unauthorized(detail: str) -> HTTPException:
     return HTTPException(status.HTTP_401_UNAUTHORIZED, detail, headers={"WWW-Authenticate": "Bearer"})
 
 
-def principal_of(request: Request) -> Principal:
-    header = request.headers.get("authorization")
-    if not header:
-        raise unauthorized("missing Authorization: Bearer <API key>")
-    scheme, _, token = header.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
-        raise unauthorized("the Authorization header must be 'Bearer <API key>'")
+def bearer_token(request: Request) -> str | None:
+    """The token of an ``Authorization: Bearer <token>`` header; ``None`` when the header is
+    absent, of another scheme or empty."""
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
     token = token.strip()
-    if hmac.compare_digest(hash_key(token), request.app.state.admin_key_hash):
+    return token if scheme.lower() == "bearer" and token else None
+
+
+def key_matches(token: str | None, expected_hash: str) -> bool:
+    """``token`` is the key whose hash is ``expected_hash`` (compared in constant time)."""
+    return token is not None and hmac.compare_digest(hash_key(token), expected_hash)
+
+
+def principal_of(request: Request) -> Principal:
+    if not request.headers.get("authorization"):
+        raise unauthorized("missing Authorization: Bearer <API key>")
+    token = bearer_token(request)
+    if token is None:
+        raise unauthorized("the Authorization header must be 'Bearer <API key>'")
+    if key_matches(token, request.app.state.admin_key_hash):
         return Principal(tenant=None)
     tenant = services_of(request).store.tenants.for_key(token)
     if tenant is None:

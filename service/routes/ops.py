@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hmac
 import os
 import shutil
 
@@ -12,11 +11,12 @@ from service import schemas
 from service.metrics import CONTENT_TYPE
 from service.routes.common import (
     ServicesDep,
+    bearer_token,
+    key_matches,
     log,
     unauthorized,
 )
 from service.settings import ServiceSettings
-from service.store import hash_key
 
 router = APIRouter(tags=["operations"])
 
@@ -53,7 +53,7 @@ def healthz(request: Request, response: Response, services: ServicesDep) -> sche
     if problems:
         response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
         log.warning("health: %s", "; ".join(problems))
-    if not _is_admin(request):
+    if not key_matches(bearer_token(request), request.app.state.admin_key_hash):
         return schemas.Health(status="degraded" if problems else "ok")
     return schemas.Health(
         status="degraded" if problems else "ok",
@@ -67,13 +67,6 @@ def healthz(request: Request, response: Response, services: ServicesDep) -> sche
     )
 
 
-def _is_admin(request: Request) -> bool:
-    scheme, _, token = request.headers.get("authorization", "").partition(" ")
-    return scheme.lower() == "bearer" and hmac.compare_digest(
-        hash_key(token.strip()), request.app.state.admin_key_hash
-    )
-
-
 @router.get(
     "/metrics",
     response_class=Response,
@@ -84,9 +77,6 @@ def _is_admin(request: Request) -> bool:
 )
 def metrics(request: Request, services: ServicesDep) -> Response:
     """The Prometheus metrics; needs the metrics key (``--metrics-key-file``), else the admin key."""
-    header = request.headers.get("authorization", "")
-    scheme, _, token = header.partition(" ")
-    expected = request.app.state.metrics_key_hash
-    if scheme.lower() != "bearer" or not hmac.compare_digest(hash_key(token.strip()), expected):
+    if not key_matches(bearer_token(request), request.app.state.metrics_key_hash):
         raise unauthorized("GET /metrics needs 'Authorization: Bearer <metrics key>'")
     return Response(services.metrics.render(), media_type=CONTENT_TYPE)
