@@ -12,19 +12,24 @@ key: 401; the wrong kind of key for an endpoint: 403.
 from __future__ import annotations
 
 import errno
+import re
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from functools import partial
 
+import sqlalchemy as sa
 from fastapi import FastAPI, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.distribution import ModelDistributor
 from service.jobs import BuildRunner
 from service.metrics import Metrics
+from service.records import _disk_full
 from service.rooms import RoomKeyAuthority
 from service.routes import jobs, models, ops, speakers, tenants
 from service.routes import rooms as rooms_routes
@@ -113,6 +118,83 @@ async def _lifespan(
         store.close()
 
 
+def _insufficient_storage(request: Request, exc: BaseException, reason: str) -> JSONResponse:
+    # A full disk is the operator's problem, not the client's: 507, saying so; the request's own
+    # files are removed by its handler (nothing half-written is kept).
+    log.error("storage full: %s %s: %s", request.method, request.url.path, exc)
+    return JSONResponse(
+        status_code=507,
+        content={
+            "detail": f"insufficient storage ({reason}): the service's disk is full, so nothing new "
+            "can be stored (deleting speakers still works); retry once space is freed"
+        },
+    )
+
+
+async def storage_fault(request: Request, exc: OSError) -> JSONResponse:
+    """``OSError`` out of a route: 507 for a full disk (or quota), else re-raised (a 500)."""
+    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return _insufficient_storage(request, exc, exc.strerror or str(exc))
+    raise exc
+
+
+async def database_fault(request: Request, exc: sa.exc.OperationalError) -> JSONResponse:
+    """The database out of a route: 507 when its disk is full; 503 with ``Retry-After`` when it
+    is locked (another process holds it longer than a request waits) or unreachable."""
+    if _disk_full(exc):
+        return _insufficient_storage(request, exc, "the database's disk is full")
+    locked = "locked" in str(exc.orig)
+    log.error(
+        "database %s: %s %s: %s",
+        "locked" if locked else "unavailable",
+        request.method,
+        request.url.path,
+        exc.orig,
+    )
+    return JSONResponse(
+        status_code=503,
+        headers={"Retry-After": "1" if locked else "5"},
+        content={
+            "detail": "the database is busy (locked by another process): retry in a moment"
+            if locked
+            else "the database is unavailable: retry in a moment"
+        },
+    )
+
+
+_HTTP_METHODS = {"get", "put", "post", "delete", "options", "head", "patch", "trace"}
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods of every route whose path matches ``request``'s (Starlette's own 405 names
+    only the first such route's), from the app's OpenAPI document (built once)."""
+    table = getattr(request.app.state, "path_methods", None)
+    if table is None:
+        table = [
+            (
+                re.compile("^" + re.sub(r"\{[^/]+\}", "[^/]+", path) + "$"),
+                {method.upper() for method in operations if method in _HTTP_METHODS},
+            )
+            for path, operations in request.app.openapi()["paths"].items()
+        ]
+        request.app.state.path_methods = table
+    methods: set[str] = set()
+    for pattern, allowed in table:
+        if pattern.match(request.url.path):
+            methods |= allowed
+    if "GET" in methods:
+        methods.add("HEAD")  # Starlette answers HEAD wherever it answers GET
+    return sorted(methods)
+
+
+async def http_answer(request: Request, exc: StarletteHTTPException) -> Response:
+    """FastAPI's answer to an ``HTTPException``, a 405's ``Allow`` naming every method of the path."""
+    if exc.status_code == 405:
+        headers = {**(exc.headers or {}), "Allow": ", ".join(allowed_methods(request))}
+        exc = StarletteHTTPException(405, exc.detail, headers=headers)
+    return await http_exception_handler(request, exc)
+
+
 def _add_handlers(app: FastAPI, metrics_registry: Metrics) -> None:
     """The request-counting middleware and the error handlers (storage full: 507; invalid
     requests: 422 without echoing the input)."""
@@ -134,20 +216,9 @@ def _add_handlers(app: FastAPI, metrics_registry: Metrics) -> None:
         )
         return response
 
-    @app.exception_handler(OSError)
-    async def storage_fault(request: Request, exc: OSError) -> JSONResponse:
-        # A full disk is the operator's problem, not the client's: 507, saying so; the request's
-        # own files are removed by its handler (nothing half-written is kept).
-        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-            log.error("storage full: %s %s: %s", request.method, request.url.path, exc)
-            return JSONResponse(
-                status_code=507,
-                content={
-                    "detail": f"insufficient storage ({exc.strerror or exc}): the service's disk is full, "
-                    "so nothing new can be stored (deleting speakers still works); retry once space is freed"
-                },
-            )
-        raise exc
+    app.add_exception_handler(OSError, storage_fault)  # type: ignore[arg-type]
+    app.add_exception_handler(sa.exc.OperationalError, database_fault)  # type: ignore[arg-type]
+    app.add_exception_handler(StarletteHTTPException, http_answer)  # type: ignore[arg-type]
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -64,6 +64,24 @@ def _parser() -> argparse.ArgumentParser:
         help="storage of each tenant's corpora and models (default 4096)",
     )
     p.add_argument(
+        "--max-uploads-per-tenant",
+        type=int,
+        default=2,
+        help="uploads of one tenant in progress at once (beyond: 429; default 2)",
+    )
+    p.add_argument(
+        "--upload-idle-timeout",
+        type=float,
+        default=30.0,
+        help="the longest pause in an upload's body, s (beyond: 408; default 30)",
+    )
+    p.add_argument(
+        "--upload-time-limit",
+        type=float,
+        default=900.0,
+        help="the longest an upload may take, s (beyond: 408; default 900)",
+    )
+    p.add_argument(
         "--min-free-mb",
         type=int,
         default=64,
@@ -143,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
             metrics_key=_metrics_key(args),
             retention_days=args.retention_days,
             tenant_quota_mb=args.tenant_quota_mb,
+            max_uploads_per_tenant=args.max_uploads_per_tenant,
+            upload_idle_timeout_s=args.upload_idle_timeout,
+            upload_time_limit_s=args.upload_time_limit,
             min_free_mb=args.min_free_mb,
             build_memory_mb=args.build_memory_mb,
             build_time_limit_s=args.build_time_limit,

@@ -1,8 +1,11 @@
 """Accepting an enrolment: the upload, its checks and its build job, without HTTP.
 
-:func:`receive_upload` streams a corpus archive to disk within its size limit;
-:func:`accept_upload` unpacks and validates it, checks the tenant's quota, keeps the archive as a
-blob and queues its build, all or nothing; :func:`override_refusal` queues a new build of a
+:func:`reserve_upload` reserves the upload's share of the tenant's quota in the database
+(:mod:`service.stores.uploads`: counted while the upload is in progress, across service
+instances); :func:`receive_upload` streams the archive to disk within its size and time limits,
+growing that reservation as bytes arrive; :func:`accept_upload` unpacks and validates it, keeps
+the archive as a blob and queues its build (the job's row replaces the reservation), all or
+nothing; :func:`override_refusal` queues a new build of a
 corpus the quality gate refused. They raise the domain errors below (and the store's
 :class:`~service.records.NotFoundError`, the runner's :class:`~service.jobs.QueueFullError`);
 the routes map them to HTTP answers (:func:`service.routes.common.http_error`).
@@ -10,15 +13,16 @@ the routes map them to HTTP answers (:func:`service.routes.common.http_error`).
 
 from __future__ import annotations
 
+import asyncio
 import os
 import shutil
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from encoder.corpus import CorpusError, unpack_corpus_archive
 from service.jobs import BuildRunner
-from service.records import ConflictError, JobRecord
+from service.records import ConflictError, JobRecord, QuotaExceededError, TooManyUploadsError
 from service.store import Store
 
 __all__ = [
@@ -26,15 +30,25 @@ __all__ = [
     "CorpusRejectedError",
     "EnrolmentError",
     "MalformedLengthError",
+    "Reservation",
     "QuotaExceededError",
     "UploadEmptyError",
     "UploadLimits",
+    "TooManyUploadsError",
+    "UploadTimeoutError",
     "UploadTooLargeError",
     "accept_upload",
     "check_declared_length",
     "override_refusal",
     "receive_upload",
+    "reserve_upload",
 ]
+
+#: How much more of the quota an upload of undeclared length reserves each time it outgrows its
+#: reservation (one database transaction per step).
+RESERVATION_STEP_BYTES = 4 << 20
+#: A reservation outlives the upload's time limit by this much (then it counts for nothing).
+RESERVATION_SLACK_S = 60.0
 
 
 class EnrolmentError(Exception):
@@ -57,8 +71,8 @@ class CorpusRejectedError(EnrolmentError):
     """The archive does not unpack to a valid corpus (the reader's message)."""
 
 
-class QuotaExceededError(EnrolmentError):
-    """Keeping the corpus would exceed the tenant's storage quota."""
+class UploadTimeoutError(EnrolmentError):
+    """The body stalled, or took longer than the upload's time limit."""
 
 
 class CorpusGoneError(EnrolmentError):
@@ -76,13 +90,20 @@ class UploadLimits:
     max_archive_members, max_unpacked_bytes
         The archive unpacked (:func:`encoder.corpus.unpack_corpus_archive`).
     tenant_quota_bytes
-        Everything the tenant keeps, this corpus included.
+        Everything the tenant keeps, this corpus and its uploads in progress included.
+    max_uploads_in_progress
+        Uploads of one tenant at once (across service instances on one database).
+    idle_timeout_s, time_limit_s
+        The longest pause in the body, and the longest an upload may take, in seconds.
     """
 
     max_upload_bytes: int
     max_archive_members: int
     max_unpacked_bytes: int
     tenant_quota_bytes: int
+    max_uploads_in_progress: int = 2
+    idle_timeout_s: float = 30.0
+    time_limit_s: float = 900.0
 
 
 def check_declared_length(value: str | None, *, limit: int) -> None:
@@ -95,22 +116,90 @@ def check_declared_length(value: str | None, *, limit: int) -> None:
         raise UploadTooLargeError(f"the upload is {int(value)} bytes; the limit is {limit} bytes")
 
 
-async def receive_upload(chunks: AsyncIterator[bytes], path: Path, *, max_bytes: int) -> int:
+@dataclass(frozen=True, slots=True)
+class Reservation:
+    """An upload's hold on its tenant's quota: the row ``id`` of ``uploads``, ``nbytes`` held."""
+
+    id: str
+    nbytes: int
+
+
+def reserve_upload(
+    store: Store, *, tenant: str, speaker: str, declared_bytes: int | None, limits: UploadLimits
+) -> Reservation:
+    """Reserve the quota of a new upload (``declared_bytes``, or one step when the length is not
+    declared), for :func:`receive_upload` and :func:`accept_upload`.
+
+    Raises
+    ------
+    QuotaExceededError
+        The tenant's stored bytes and uploads in progress leave no room for it.
+    TooManyUploadsError
+        The tenant has ``limits.max_uploads_in_progress`` uploads in progress.
+    """
+    nbytes = min(
+        RESERVATION_STEP_BYTES if declared_bytes is None else declared_bytes, limits.max_upload_bytes
+    )
+    upload_id = store.uploads.reserve(
+        tenant,
+        speaker,
+        nbytes,
+        quota_bytes=limits.tenant_quota_bytes,
+        max_in_progress=limits.max_uploads_in_progress,
+        lifetime_s=limits.time_limit_s + RESERVATION_SLACK_S,
+    )
+    return Reservation(upload_id, nbytes)
+
+
+async def receive_upload(
+    chunks: AsyncIterator[bytes],
+    path: Path,
+    *,
+    limits: UploadLimits,
+    reserved_bytes: int | None = None,
+    grow: Callable[[int], Awaitable[None]] | None = None,
+) -> int:
     """Write ``chunks`` to ``path``; its size in bytes.
+
+    ``reserved_bytes`` of the quota are held for it; past them ``grow(n)`` is awaited to hold
+    ``n`` in all (it raises :class:`QuotaExceededError` when the quota has no room), one
+    :data:`RESERVATION_STEP_BYTES` at a time.
 
     Raises
     ------
     UploadTooLargeError
-        Beyond ``max_bytes`` (the caller removes the partial file).
+        Beyond ``limits.max_upload_bytes`` (the caller removes the partial file).
+    UploadTimeoutError
+        No bytes for ``limits.idle_timeout_s``, or the whole upload longer than ``limits.time_limit_s``.
     UploadEmptyError
         Nothing was sent.
     """
+    max_bytes = limits.max_upload_bytes
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + limits.time_limit_s
+    reserved = max_bytes if reserved_bytes is None or grow is None else reserved_bytes
+    stream = aiter(chunks)
     size = 0
     with open(path, "wb") as out:
-        async for chunk in chunks:
+        while True:
+            remaining = deadline - loop.time()
+            try:
+                if remaining <= 0:
+                    raise TimeoutError
+                chunk = await asyncio.wait_for(anext(stream), timeout=min(limits.idle_timeout_s, remaining))
+            except StopAsyncIteration:
+                break
+            except TimeoutError:
+                raise UploadTimeoutError(
+                    f"the upload stalled or took too long ({size} bytes received; the body may pause "
+                    f"at most {limits.idle_timeout_s:g} s and take at most {limits.time_limit_s:g} s)"
+                ) from None
             size += len(chunk)
             if size > max_bytes:
                 raise UploadTooLargeError(f"the upload exceeds the limit of {max_bytes} bytes")
+            if size > reserved and grow is not None:
+                reserved = min(max(size, reserved + RESERVATION_STEP_BYTES), max_bytes)
+                await grow(reserved)
             out.write(chunk)
     if size == 0:
         raise UploadEmptyError("the upload is empty: send the corpus archive")
@@ -136,16 +225,17 @@ def accept_upload(
     archive: Path,
     upload_dir: Path,
     limits: UploadLimits,
+    upload_id: str,
 ) -> JobRecord:
-    """Unpack and validate ``archive`` (into ``upload_dir/corpus``), then keep it: blob, job row,
-    working directory, queue. On any failure nothing is kept.
+    """Unpack and validate ``archive`` (into ``upload_dir/corpus``), then keep it: blob, job row
+    (which replaces the quota reservation ``upload_id``: the bytes were counted against the quota
+    while they arrived), working directory, queue. On any failure nothing is kept (the caller
+    releases the reservation).
 
     Raises
     ------
     CorpusRejectedError
         The archive is not a valid corpus.
-    QuotaExceededError
-        The tenant's quota would be exceeded.
     NotFoundError
         The speaker was deleted meanwhile.
     QueueFullError
@@ -156,19 +246,14 @@ def accept_upload(
     except CorpusError as exc:
         raise CorpusRejectedError(str(exc)) from None
     size = archive.stat().st_size
-    stored = store.tenant_bytes(tenant)
-    quota = limits.tenant_quota_bytes
-    if stored + size > quota:
-        raise QuotaExceededError(
-            f"the tenant's storage quota of {quota >> 20} MB would be exceeded ({stored / 2**20:.1f} MB "
-            f"stored, this corpus {size / 2**20:.1f} MB): delete speakers or models first"
-        )
     with open(archive, "rb") as handle:
         corpus_sha = store.blobs.put_stream(handle, max_bytes=size)
     job: JobRecord | None = None
     try:
         accepted = f"corpus {corpus_sha} accepted ({size} bytes); queued"
-        job = store.jobs.create(tenant, speaker, corpus_sha, log_line=accepted)
+        job = store.jobs.create(
+            tenant, speaker, corpus_sha, corpus_bytes=size, log_line=accepted, upload_id=upload_id
+        )
         job_dir = store.work_dir / job.id
         job_dir.mkdir()
         os.replace(upload_dir / "corpus", job_dir / "corpus")
@@ -213,6 +298,7 @@ def override_refusal(
         tenant,
         refused.speaker,
         refused.corpus_sha256,
+        corpus_bytes=refused.corpus_bytes,
         log_line=f"quality gate overridden by the administrator (job {job_id} was refused): {reason}",
         override_reason=reason,
         overrides_job=job_id,

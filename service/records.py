@@ -21,6 +21,14 @@ class ConflictError(ValueError):
     """The thing already exists, or the request conflicts with its state."""
 
 
+class QuotaExceededError(Exception):
+    """Keeping an upload would take its tenant past its storage quota (the message says by how much)."""
+
+
+class TooManyUploadsError(Exception):
+    """The tenant already has as many uploads in progress as it may."""
+
+
 def hash_key(secret: str) -> str:
     """How API keys are stored: sha256 hex of the secret (keys are 256-bit random, so a plain
     hash is enough; the secret itself is never stored)."""
@@ -80,6 +88,8 @@ class JobRecord:
     override_reason: str | None = None
     #: The refused job this one overrides.
     overrides_job: str | None = None
+    #: The size of its corpus archive (``None`` for jobs made before sizes were recorded).
+    corpus_bytes: int | None = None
 
     @property
     def finished(self) -> bool:
@@ -116,6 +126,7 @@ def _job(row: Any) -> JobRecord:
         updated_at=float(m["updated_at"]),
         override_reason=m["override_reason"],
         overrides_job=m["overrides_job"],
+        corpus_bytes=None if m["corpus_bytes"] is None else int(m["corpus_bytes"]),
     )
 
 

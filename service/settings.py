@@ -74,7 +74,12 @@ class ServiceSettings:
     retention_days
         Failed and cancelled jobs, with their corpora, are removed this long after they ended.
     tenant_quota_mb
-        Storage a tenant's corpora and models may take; an upload beyond it is refused (413).
+        Storage a tenant's corpora and models may take, its uploads in progress counted; an
+        upload beyond it is refused (413).
+    max_uploads_per_tenant
+        Uploads of one tenant in progress at once; one more is refused (429).
+    upload_idle_timeout_s, upload_time_limit_s
+        The longest pause in an upload's body and the longest an upload may take (beyond: 408).
     min_free_mb
         Below this much free space in the data directory ``/healthz`` answers 503 (degraded).
     metrics_key
@@ -104,6 +109,9 @@ class ServiceSettings:
     min_free_mb: int = 64
     retention_days: float = 7.0
     tenant_quota_mb: int = 4096
+    max_uploads_per_tenant: int = 2
+    upload_idle_timeout_s: float = 30.0
+    upload_time_limit_s: float = 900.0
     zenoh: ZenohOptions | None = None
     instance: str = "main"
 
@@ -118,5 +126,13 @@ class ServiceSettings:
             check_admin_key(self.metrics_key)
         if self.retention_days < 0 or self.tenant_quota_mb < 1:
             raise ValueError("retention_days must be >= 0 and tenant_quota_mb positive")
+        if (
+            self.max_uploads_per_tenant < 1
+            or not self.upload_idle_timeout_s > 0
+            or not self.upload_time_limit_s > 0
+        ):
+            raise ValueError(
+                "max_uploads_per_tenant, upload_idle_timeout_s and upload_time_limit_s must be positive"
+            )
         if self.build_memory_mb < 0 or not self.build_time_limit_s > 0:
             raise ValueError("build_memory_mb must be >= 0 and build_time_limit_s positive")

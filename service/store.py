@@ -41,6 +41,7 @@ from service.stores.jobs import JobStore
 from service.stores.models import ModelStore
 from service.stores.speakers import SpeakerStore
 from service.stores.tenants import TenantStore
+from service.stores.uploads import UploadStore
 
 __all__ = [
     "ConflictError",
@@ -61,7 +62,7 @@ class Store:
 
     Attributes
     ----------
-    tenants, speakers, jobs, models
+    tenants, speakers, jobs, models, uploads
         The parts (:mod:`service.stores`): ``store.speakers.create(tenant, name)``, ...
     db
         What they share: the engine, the blob store, the working directories, the locks.
@@ -80,6 +81,7 @@ class Store:
         self.speakers = SpeakerStore(self.db, self.tenants)
         self.jobs = JobStore(self.db, self.speakers)
         self.models = ModelStore(self.db, self.speakers)
+        self.uploads = UploadStore(self.db)
         # The schema: Alembic migrations applied at start (service/migrations/).
         self.schema_version = migrate_to_head(self.db.engine)
         self.db.make_space_reserve()
@@ -109,24 +111,14 @@ class Store:
     def tenant_bytes(self, tenant: str) -> int:
         """Bytes a tenant's corpora and models take in the blob store (each blob once)."""
         with self.db.tx() as conn:
-            corpora = conn.execute(
-                sa.text("SELECT DISTINCT corpus_sha256 FROM jobs WHERE tenant = :t"), {"t": tenant}
-            ).all()
-            models = conn.execute(
-                sa.text("SELECT DISTINCT blob_sha256, size_bytes FROM models WHERE tenant = :t"),
-                {"t": tenant},
-            ).all()
-        sizes = {digest: int(size) for digest, size in models}
-        for (digest,) in corpora:
-            if digest not in sizes:
-                path = self.db.blobs.path(digest)
-                sizes[digest] = path.stat().st_size if path.is_file() else 0
-        return sum(sizes.values())
+            return self.uploads.stored_bytes(conn, tenant)
 
     def collect_garbage(self) -> dict[str, int]:
         """Remove what a crash can leave: temporary blob files, unreferenced blobs, job working
-        directories of jobs that are not active. Run at start-up, before any job starts."""
+        directories of jobs that are not active, upload reservations past their time limit. Run at
+        start-up, before any job starts."""
         blobs = self.db.blobs
+        expired = self.uploads.expire()
         with self.db.blob_lock:
             incomplete = blobs.remove_incomplete()
             orphans = 0
@@ -140,7 +132,12 @@ class Store:
                 if job is None or job.finished:
                     shutil.rmtree(path, ignore_errors=True) if path.is_dir() else path.unlink(missing_ok=True)
                     work += 1
-        return {"incomplete_blobs": incomplete, "orphan_blobs": orphans, "work_dirs": work}
+        return {
+            "incomplete_blobs": incomplete,
+            "orphan_blobs": orphans,
+            "work_dirs": work,
+            "expired_uploads": expired,
+        }
 
     def counts(self) -> dict[str, int]:
         """Rows per table and jobs per state (for /metrics)."""

@@ -124,7 +124,7 @@ class GaussianDerivativeFilter:
         self.sigma = float(sigma)
         self._g, self._dg = gaussian_kernels(self.sigma)
         self._stack = np.empty((0, 0, 9), dtype=np.float32)
-        self._planes = [np.empty((0, 0, 3), dtype=np.float32) for _ in range(3)]
+        self._planes: list[F32] = [np.empty((0, 0, 3), dtype=np.float32) for _ in range(3)]
 
     @property
     def radius(self) -> int:
@@ -242,7 +242,7 @@ class PyramidFilter:
         done = (4**self.level - 1) / 12.0
         self.residual_sigma = float(np.sqrt(max(self.sigma**2 - done, 0.25)) / self.scale)
         self._g, _ = gaussian_kernels(self.residual_sigma)
-        self._out = np.empty((0, 0, 3), dtype=np.float32)
+        self._out: F32 = np.empty((0, 0, 3), dtype=np.float32)
 
     @property
     def padding(self) -> int:

@@ -19,8 +19,10 @@ from service.enrolment import (
     EnrolmentError,
     MalformedLengthError,
     QuotaExceededError,
+    TooManyUploadsError,
     UploadEmptyError,
     UploadLimits,
+    UploadTimeoutError,
     UploadTooLargeError,
 )
 from service.jobs import BuildRunner, QueueFullError
@@ -142,6 +144,10 @@ def http_error(exc: Exception) -> HTTPException:
         code = status.HTTP_409_CONFLICT
     elif isinstance(exc, UploadTooLargeError | QuotaExceededError):
         code = status.HTTP_413_CONTENT_TOO_LARGE
+    elif isinstance(exc, TooManyUploadsError):
+        code, headers = status.HTTP_429_TOO_MANY_REQUESTS, {"Retry-After": "10"}
+    elif isinstance(exc, UploadTimeoutError):
+        code = status.HTTP_408_REQUEST_TIMEOUT
     elif isinstance(exc, MalformedLengthError):
         code = status.HTTP_400_BAD_REQUEST
     elif isinstance(exc, UploadEmptyError | CorpusRejectedError):
@@ -167,7 +173,14 @@ def bounded_detail(text: str) -> str:
 
 
 #: The domain errors :func:`http_error` answers.
-DOMAIN_ERRORS = (NotFoundError, ConflictError, EnrolmentError, QueueFullError)
+DOMAIN_ERRORS = (
+    NotFoundError,
+    ConflictError,
+    EnrolmentError,
+    QueueFullError,
+    QuotaExceededError,
+    TooManyUploadsError,
+)
 
 
 def upload_limits(settings: ServiceSettings) -> UploadLimits:
@@ -177,6 +190,9 @@ def upload_limits(settings: ServiceSettings) -> UploadLimits:
         max_archive_members=settings.max_archive_members,
         max_unpacked_bytes=settings.max_unpacked_bytes,
         tenant_quota_bytes=settings.tenant_quota_mb << 20,
+        max_uploads_in_progress=settings.max_uploads_per_tenant,
+        idle_timeout_s=settings.upload_idle_timeout_s,
+        time_limit_s=settings.upload_time_limit_s,
     )
 
 
@@ -220,4 +236,10 @@ COMMON_RESPONSES: dict[int | str, dict[str, Any]] = {
     404: {"model": schemas.Problem, "description": "no such tenant, speaker, job or model"},
     409: {"model": schemas.Problem, "description": "conflicts with the current state"},
     422: {"model": schemas.ValidationProblem, "description": "invalid request or corpus"},
+    503: {
+        "model": schemas.Problem,
+        "description": "the database is busy (locked longer than a request waits) or unavailable "
+        "(Retry-After)",
+    },
+    507: {"model": schemas.Problem, "description": "the service's disk is full"},
 }

@@ -8,9 +8,16 @@ from functools import partial
 
 from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
 
 from service import schemas
-from service.enrolment import accept_upload, check_declared_length, receive_upload
+from service.enrolment import (
+    Reservation,
+    accept_upload,
+    check_declared_length,
+    receive_upload,
+    reserve_upload,
+)
 from service.routes.common import (
     ARCHIVE_TYPES,
     COMMON_RESPONSES,
@@ -20,6 +27,7 @@ from service.routes.common import (
     Tenant,
     http_error,
     job_out,
+    log,
     not_found,
     upload_limits,
 )
@@ -75,9 +83,17 @@ def delete_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) 
     status_code=202,
     response_model=schemas.Job,
     responses={
+        408: {"model": schemas.Problem, "description": "the body stalled or took too long"},
         413: {"model": schemas.Problem, "description": "too large, or beyond the tenant's quota"},
+        429: {
+            "model": schemas.Problem,
+            "description": "the tenant has as many uploads in progress as it may (Retry-After)",
+        },
         415: {"model": schemas.Problem, "description": "not a zip or tar content type"},
-        503: {"model": schemas.Problem, "description": "the build queue is full (Retry-After)"},
+        503: {
+            "model": schemas.Problem,
+            "description": "the build queue is full, or the database is busy (Retry-After)",
+        },
         507: {"model": schemas.Problem, "description": "the service's disk is full"},
     },
     openapi_extra={
@@ -100,12 +116,37 @@ async def enrol(speaker: SpeakerName, request: Request, tenant: Tenant, services
             f"Content-Type {media_type or 'missing'}: upload the corpus as one of {sorted(ARCHIVE_TYPES)}",
         )
     upload_dir = store.work_dir / f"upload-{uuid.uuid4().hex}"
+    reservation: Reservation | None = None
     try:
-        check_declared_length(request.headers.get("content-length"), limit=limits.max_upload_bytes)
+        declared = request.headers.get("content-length")
+        check_declared_length(declared, limit=limits.max_upload_bytes)
         await run_in_threadpool(store.speakers.get, tenant, speaker)
+        reservation = await run_in_threadpool(
+            partial(
+                reserve_upload,
+                store,
+                tenant=tenant,
+                speaker=speaker,
+                declared_bytes=None if declared is None else int(declared),
+                limits=limits,
+            )
+        )
+        upload_id = reservation.id
+
+        async def grow(nbytes: int) -> None:
+            await run_in_threadpool(
+                partial(store.uploads.grow, tenant, upload_id, nbytes, quota_bytes=limits.tenant_quota_bytes)
+            )
+
         upload_dir.mkdir()
         archive = upload_dir / "corpus.archive"
-        await receive_upload(request.stream(), archive, max_bytes=limits.max_upload_bytes)
+        await receive_upload(
+            request.stream(),
+            archive,
+            limits=limits,
+            reserved_bytes=reservation.nbytes,
+            grow=grow,
+        )
         job = await run_in_threadpool(
             partial(
                 accept_upload,
@@ -116,10 +157,19 @@ async def enrol(speaker: SpeakerName, request: Request, tenant: Tenant, services
                 archive=archive,
                 upload_dir=upload_dir,
                 limits=limits,
+                upload_id=upload_id,
             )
         )
     except DOMAIN_ERRORS as exc:
         raise http_error(exc) from None
+    except ClientDisconnect:
+        # The client went away mid-upload: nothing to answer, nothing kept, one line in the log.
+        log.info("upload for %s/%s: the client disconnected before the body ended", tenant, speaker)
+        raise HTTPException(
+            status.HTTP_400_BAD_REQUEST, "the client disconnected during the upload"
+        ) from None
     finally:
         shutil.rmtree(upload_dir, ignore_errors=True)
+        if reservation is not None:
+            await run_in_threadpool(store.uploads.release, reservation.id)
     return job_out(job)

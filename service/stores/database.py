@@ -17,7 +17,14 @@ from sqlalchemy.engine import Connection, Engine
 from service.records import RESERVE_BYTES, RESERVE_NAME, T, _disk_full
 from service.storage.blobs import BlobStore
 
-__all__ = ["Database"]
+__all__ = ["BACKGROUND_LOCK_WAIT_S", "REQUEST_LOCK_WAIT_S", "Database"]
+
+#: How long a transaction waits for SQLite's lock by default (a request's): a database locked by
+#: another process or a long transaction answers 503 within a second instead of hanging
+#: (:func:`service.api` maps the error).
+REQUEST_LOCK_WAIT_S = 0.75
+#: How long the build runner's writes wait: a build's progress is not dropped for a busy moment.
+BACKGROUND_LOCK_WAIT_S = 30.0
 
 log = logging.getLogger("facecodec.service.store")
 
@@ -40,7 +47,9 @@ class Database:
             os.chmod(self.database_path, 0o600)
         self.engine: Engine = sa.create_engine(
             url,
-            connect_args={"check_same_thread": False, "timeout": 30} if self.is_sqlite else {},
+            connect_args={"check_same_thread": False, "timeout": REQUEST_LOCK_WAIT_S}
+            if self.is_sqlite
+            else {},
         )
         if self.is_sqlite:
 
@@ -63,9 +72,13 @@ class Database:
         self.job_lock = threading.Lock()
 
     @contextmanager
-    def tx(self) -> Iterator[Connection]:
-        """One transaction (committed when the block ends, rolled back on an exception)."""
+    def tx(self, *, wait_s: float = REQUEST_LOCK_WAIT_S) -> Iterator[Connection]:
+        """One transaction (committed when the block ends, rolled back on an exception); on
+        SQLite it waits at most ``wait_s`` seconds for a lock another connection holds, then
+        raises ``OperationalError`` ("database is locked")."""
         with self.engine.begin() as conn:
+            if self.is_sqlite:
+                conn.exec_driver_sql(f"PRAGMA busy_timeout = {int(wait_s * 1000)}")
             yield conn
 
     def referenced(self, digest: str) -> bool:

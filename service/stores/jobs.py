@@ -17,7 +17,7 @@ from service.records import (
     NotFoundError,
     _job,
 )
-from service.stores.database import Database
+from service.stores.database import BACKGROUND_LOCK_WAIT_S, Database
 from service.stores.speakers import SpeakerStore
 
 
@@ -33,13 +33,17 @@ class JobStore:
         speaker: str,
         corpus_sha256: str,
         *,
+        corpus_bytes: int | None = None,
         log_line: str | None = None,
         override_reason: str | None = None,
         overrides_job: str | None = None,
+        upload_id: str | None = None,
     ) -> JobRecord:
         """A ``queued`` job; ``log_line`` is its first log line (written before anyone can
         start the job, so that it is always first). ``override_reason`` (with the refused
-        ``overrides_job``): an administrator's override of the quality gate, kept with the job."""
+        ``overrides_job``): an administrator's override of the quality gate, kept with the job.
+        ``upload_id``: the upload's quota reservation (:mod:`service.stores.uploads`), which
+        the job's row replaces in the same transaction."""
         now = time.time()
         job_id = uuid.uuid4().hex
         log = "" if log_line is None else f"{time.strftime('%H:%M:%S')} {log_line}\n"
@@ -48,20 +52,23 @@ class JobStore:
             conn.execute(
                 sa.text(
                     "INSERT INTO jobs (id, tenant, speaker, state, stage, percent, log, corpus_sha256, "
-                    "created_at, updated_at, override_reason, overrides_job) VALUES "
-                    "(:i, :t, :s, 'queued', 'queued', 0, :log, :c, :now, :now, :why, :over)"
+                    "corpus_bytes, created_at, updated_at, override_reason, overrides_job) VALUES "
+                    "(:i, :t, :s, 'queued', 'queued', 0, :log, :c, :size, :now, :now, :why, :over)"
                 ),
                 {
                     "i": job_id,
                     "t": tenant,
                     "s": speaker,
                     "c": corpus_sha256,
+                    "size": corpus_bytes,
                     "now": now,
                     "log": log,
                     "why": override_reason,
                     "over": overrides_job,
                 },
             )
+            if upload_id is not None:
+                conn.execute(sa.text("DELETE FROM uploads WHERE id = :u"), {"u": upload_id})
         return self.get(tenant, job_id)
 
     def get(self, tenant: str, job_id: str) -> JobRecord:
@@ -133,7 +140,7 @@ class JobStore:
         if state is not None and state not in JOB_STATES:
             raise ValueError(f"unknown job state {state!r}")
         lock_row = "" if self.db.is_sqlite else " FOR UPDATE"
-        with self.db.job_lock, self.db.tx() as conn:
+        with self.db.job_lock, self.db.tx(wait_s=BACKGROUND_LOCK_WAIT_S) as conn:
             row = conn.execute(
                 sa.text(f"SELECT state, log FROM jobs WHERE id = :i{lock_row}"), {"i": job_id}
             ).first()

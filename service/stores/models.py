@@ -14,7 +14,7 @@ from service.records import (
     SpeakerRecord,
     _model,
 )
-from service.stores.database import Database
+from service.stores.database import BACKGROUND_LOCK_WAIT_S, Database
 from service.stores.speakers import SpeakerStore
 
 
@@ -40,7 +40,7 @@ class ModelStore:
             digest = self.db.blobs.put_bytes(artifact)
             now = time.time()
             try:
-                with self.db.tx() as conn:
+                with self.db.tx(wait_s=BACKGROUND_LOCK_WAIT_S) as conn:
                     speaker_row = self.speakers.row(conn, tenant, speaker)
                     exists = conn.execute(
                         sa.text(

@@ -21,6 +21,7 @@ from service.store import ConflictError, NotFoundError, Store
 from tests.helpers.files import files_under
 from tests.helpers.service import ADMIN_KEY, CheckedClient, settings_for
 from tests.helpers.waiting import free_port, wait_for
+from tests.service.test_upload_quota import MB, reserve_from_threads
 
 pytestmark = pytest.mark.slow
 
@@ -105,6 +106,23 @@ def test_store_on_postgres(postgres_url, tmp_path):
         store.close()
 
 
+def test_two_instances_on_postgres_never_reserve_past_the_quota(postgres_url, tmp_path):
+    # Two service instances (two Stores, two engines) on one PostgreSQL database: the tenant's
+    # row lock makes their concurrent reservations take turns.
+    first = Store(tmp_path / "a", database_url=postgres_url)
+    second = Store(tmp_path / "b", database_url=postgres_url)
+    try:
+        first.tenants.create("quota")
+        outcome = reserve_from_threads([first, second], 10, int(1.7 * MB), quota=5 * MB, tenant="quota")
+        assert outcome.count("reserved") == 2 and outcome.count("quota") == 8, outcome
+        assert second.uploads.in_progress("quota") == (2, 2 * int(1.7 * MB))
+    finally:
+        with first.db.tx() as conn:
+            conn.execute(sa.text("DELETE FROM tenants WHERE name = 'quota'"))
+        first.close()
+        second.close()
+
+
 def test_enrolment_through_the_api_on_postgres(postgres_url, tmp_path, enrolment_zip):
     admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
     settings = settings_for(tmp_path / "data", database_url=postgres_url)
@@ -145,7 +163,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
 
     empty = Store(tmp_path / "a", database_url=_fresh_database(postgres_url, "migrate_empty"))
     try:
-        assert empty.schema_version == "0003"
+        assert empty.schema_version == "0004"
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.db.engine).get_indexes("jobs")}
     finally:
         empty.close()
@@ -158,7 +176,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
     engine.dispose()
     old = Store(tmp_path / "b", database_url=url)
     try:
-        assert old.schema_version == "0003"
+        assert old.schema_version == "0004"
         assert [t.name for t in old.tenants.all()] == ["acme"]
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.db.engine).get_indexes("jobs")}
     finally:

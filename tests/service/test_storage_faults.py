@@ -5,6 +5,8 @@ from __future__ import annotations
 import errno
 import shutil
 import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -109,3 +111,63 @@ def test_a_corrupt_blob_is_quarantined_and_never_served(service, enrolment_zip):
     quarantined = files_under(service.data_dir / "quarantine")
     assert len(quarantined) == 1 and quarantined[0].name.startswith(model["sha256"])
     assert c.get("/v1/speakers/bob/models/current", headers=tenant).status_code == 503  # still not served
+
+
+def test_creating_a_speaker_or_a_key_on_a_full_disk_answers_507_not_500(small_disk):
+    # The outside test's case: both gave 500 with a traceback (SQLite's "database or disk is
+    # full" is not an OSError).
+    data_dir = small_disk / "service"
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=False) as c:
+        s = Service(c, data_dir, {"Authorization": f"Bearer {ADMIN_KEY}"})
+        tenant = s.tenant("acme")
+        (data_dir / ".space-reserve").unlink()  # no reserve left to release
+        filler = fill(small_disk)
+        for answer in (
+            c.post("/v1/speakers", json={"name": "x" * 60}, headers=tenant),
+            c.post("/v1/tenants/acme/keys", headers=s.admin),
+        ):
+            assert answer.status_code == 507, answer.text
+            assert "disk is full" in answer.json()["detail"]
+        filler.unlink()
+        assert c.post("/v1/speakers", json={"name": "bob"}, headers=tenant).status_code == 201
+
+
+def test_a_database_locked_by_another_process_answers_503_within_a_second(tmp_path):
+    # The outside test's case: requests hung 30 s, then 500.
+    data_dir = tmp_path / "service"
+    with CheckedClient(create_app(settings_for(data_dir)), raise_server_exceptions=False) as c:
+        s = Service(c, data_dir, {"Authorization": f"Bearer {ADMIN_KEY}"})
+        tenant = s.tenant("acme")
+        holder = subprocess.Popen(
+            [
+                sys.executable,
+                "-c",
+                "import sqlite3, sys, time; db = sqlite3.connect(sys.argv[1], isolation_level=None); "
+                "db.execute('BEGIN EXCLUSIVE'); print('locked', flush=True); time.sleep(60)",
+                str(data_dir / "facecodec.sqlite3"),
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        try:
+            assert holder.stdout.readline().strip() == "locked"
+            for method, path, body in (
+                ("GET", "/v1/speakers", None),
+                ("POST", "/v1/speakers", {"name": "bob"}),
+            ):
+                t = time.perf_counter()
+                answer = c.request(method, path, json=body, headers=tenant)
+                assert time.perf_counter() - t < 1.0
+                assert answer.status_code == 503 and answer.headers["retry-after"] == "1", answer.text
+                assert "database is busy" in answer.json()["detail"]
+        finally:
+            holder.kill()
+            holder.wait()
+            holder.stdout.close()
+        assert c.post("/v1/speakers", json={"name": "bob"}, headers=tenant).status_code == 201
+
+
+def test_a_405_names_every_method_of_the_path(service):
+    answer = service.client.request("PATCH", "/v1/speakers", headers=service.tenant("acme"))
+    assert answer.status_code == 405
+    assert answer.headers["allow"] == "GET, HEAD, POST", answer.headers
