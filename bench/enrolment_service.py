@@ -29,6 +29,8 @@ import http.client
 import json
 import secrets
 import socket
+import ssl
+import subprocess
 import tempfile
 import threading
 import time
@@ -188,16 +190,21 @@ def slow_connections(procs: ProcessGroup, http_port: int, tmp: Path, n: int = 30
     import shutil
     import urllib.request
 
-    def probe(port: int) -> dict[str, Any]:
+    def probe(port: int, tls: ssl.SSLContext | None = None) -> dict[str, Any]:
         stalled = []
         try:
             for _ in range(n):
                 s = socket.create_connection(("127.0.0.1", port), timeout=5)
+                if tls is not None:
+                    s = tls.wrap_socket(s, server_hostname="localhost")
                 s.sendall(b"GET /healthz HTTP/1.1\r\nHost: slow\r\nX-Slow: ")
                 stalled.append(s)
             t = time.perf_counter()
+            scheme = "https" if tls else "http"
             try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=10) as r:
+                with urllib.request.urlopen(
+                    f"{scheme}://127.0.0.1:{port}/healthz", timeout=10, context=tls
+                ) as r:
                     status: int | str = r.status
             except OSError as exc:
                 status = f"failed: {exc}"
@@ -213,13 +220,20 @@ def slow_connections(procs: ProcessGroup, http_port: int, tmp: Path, n: int = 30
         return out
     run_dir = tmp / "nginx"
     run_dir.mkdir()
+    certs = tmp / "certs"
+    make_ca = Path(__file__).resolve().parents[1] / "deploy" / "make-test-ca.sh"
+    subprocess.run(["bash", str(make_ca), str(certs)], check=True, capture_output=True)
     port = free_loopback_port()
-    proxy = procs.start(
-        "nginx",
-        [nginx, "-c", str(nginx_config(run_dir, listen=port, service=http_port)), "-g", "daemon off;"],
+    conf = nginx_config(
+        run_dir,
+        listen=port,
+        service=http_port,
+        certificate=certs / "router.pem",
+        private_key=certs / "router.pk8.key",
     )
-    procs.wait_http(proxy, f"http://127.0.0.1:{port}/healthz", timeout=30)
-    out["through_nginx"] = probe(port)
+    proxy = procs.start("nginx", [nginx, "-c", str(conf), "-g", "daemon off;"])
+    procs.wait_port(proxy, port, timeout=30)
+    out["through_nginx"] = probe(port, ssl.create_default_context(cafile=str(certs / "ca.pem")))
     procs.stop(proxy)
     return out
 

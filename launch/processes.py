@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -21,6 +22,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Any
+
+from transport.process_limits import raise_open_files_limit
 
 __all__ = ["NGINX_TEMPLATE", "ProcessGroup", "executable", "nginx_config"]
 
@@ -33,17 +36,33 @@ def executable(name: str) -> str:
     return str(Path(sys.executable).parent / name)
 
 
-def nginx_config(run_dir: Path, *, listen: int, service: int, template: Path = NGINX_TEMPLATE) -> Path:
-    """``deploy/nginx/facecodec-service.conf`` as a complete nginx.conf in ``run_dir`` (its
-    ``@RUN_DIR@``, ``@LISTEN_PORT@`` and ``@SERVICE_PORT@`` filled in; as root, workers run as
-    root so that they can use a private temporary folder), for tests and benchmarks."""
+def nginx_config(
+    run_dir: Path,
+    *,
+    listen: int,
+    service: int,
+    certificate: Path,
+    private_key: Path,
+    address: str = "127.0.0.1",
+    template: Path = NGINX_TEMPLATE,
+) -> Path:
+    """``deploy/nginx/facecodec-service.conf`` as a complete nginx.conf in ``run_dir``: its
+    ``@...@`` placeholders filled in (TLS on ``address:listen`` with ``certificate`` and
+    ``private_key``, the service on 127.0.0.1:``service``; as root, workers run as root so that
+    they can use a private temporary folder), for tests and benchmarks."""
     text = template.read_text()
     for key, value in (
         ("@RUN_DIR@", str(run_dir)),
+        ("@LISTEN_ADDRESS@", address),
         ("@LISTEN_PORT@", str(listen)),
         ("@SERVICE_PORT@", str(service)),
+        ("@TLS_CERTIFICATE@", str(certificate)),
+        ("@TLS_PRIVATE_KEY@", str(private_key)),
     ):
         text = text.replace(key, value)
+    left = sorted(set(re.findall(r"@[A-Z_]+@", text)))
+    if left:
+        raise ValueError(f"{template}: placeholders left unfilled: {', '.join(left)}")
     if os.geteuid() == 0:
         text = "user root root;\n" + text
     path = Path(run_dir) / "nginx.conf"
@@ -76,6 +95,8 @@ class ProcessGroup:
     ) -> None:
         self.log_dir = Path(log_dir)
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        # Routers and the service hold many connections; the children inherit this limit.
+        raise_open_files_limit()
         base = {
             k: v for k, v in os.environ.items() if not (drop_env_prefix and k.startswith(drop_env_prefix))
         }

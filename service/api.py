@@ -27,6 +27,8 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.distribution import ModelDistributor
+from service.event_streams import EventStreamLimiter
+from service.http_protocol import HeaderLimits
 from service.jobs import BuildRunner
 from service.metrics import Metrics
 from service.records import _disk_full
@@ -53,6 +55,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     app.state.admin_key_hash = hash_key(settings.admin_key)
     app.state.metrics_key_hash = hash_key(settings.metrics_key or settings.admin_key)
     _add_handlers(app, metrics_registry)
+    app.add_middleware(HeaderLimits)
     for module in (tenants, speakers, jobs, models, rooms_routes, ops):
         app.include_router(module.router)
     return app
@@ -102,7 +105,10 @@ async def _lifespan(
                 return None
 
         rooms = RoomKeyAuthority(model_version_of=vouched)
-        app.state.services = Services(store, runner, metrics_registry, distributor, rooms)
+        streams = EventStreamLimiter(
+            per_tenant=settings.max_event_streams_per_tenant, total=settings.max_event_streams
+        )
+        app.state.services = Services(store, runner, metrics_registry, distributor, rooms, streams)
 
         def gauges() -> dict[str, float]:
             values = {f"{k}": float(v) for k, v in store.counts().items()}

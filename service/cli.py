@@ -94,8 +94,33 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-connections",
         type=int,
-        default=1000,
-        help="concurrent connections uvicorn serves (beyond: 503; default 1000)",
+        default=4096,
+        help="concurrent connections uvicorn serves (beyond: 503; default 4096)",
+    )
+    p.add_argument(
+        "--max-connections-per-address",
+        type=int,
+        default=64,
+        help="connections one client address may hold (more are closed; default 64)",
+    )
+    p.add_argument(
+        "--trusted-proxy",
+        action="append",
+        default=[],
+        metavar="ADDRESS",
+        help="the reverse proxy's address, exempt from the per-address limit (repeatable)",
+    )
+    p.add_argument(
+        "--header-timeout",
+        type=float,
+        default=10.0,
+        help="a request's headers must arrive within this many s (else closed; default 10)",
+    )
+    p.add_argument(
+        "--max-event-streams",
+        type=int,
+        default=8,
+        help="progress-event streams one tenant may hold open (beyond: 429; default 8)",
     )
     p.add_argument(
         "--metrics-key-file",
@@ -164,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
             max_uploads_per_tenant=args.max_uploads_per_tenant,
             upload_idle_timeout_s=args.upload_idle_timeout,
             upload_time_limit_s=args.upload_time_limit,
+            max_event_streams_per_tenant=args.max_event_streams,
+            max_event_streams=max(64, args.max_event_streams),
             min_free_mb=args.min_free_mb,
             build_memory_mb=args.build_memory_mb,
             build_time_limit_s=args.build_time_limit,
@@ -177,23 +204,40 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from service.api import create_app
+    from service.http_protocol import bounded_protocol
+    from transport.process_limits import raise_open_files_limit
 
+    raise_open_files_limit()  # each connection, idle ones included, holds a file descriptor
     # uvicorn shuts down gracefully on SIGINT/SIGTERM, then re-raises the signal to the handler
     # that was installed before it; this one lets main() return, so a requested stop exits 0.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: None)
-    # uvicorn's own bounds (it has no header or body timeout: deploy/nginx/ in front gives those):
-    # idle keep-alive connections closed after 5 s, at most 16 KB of incomplete headers, at most
-    # --max-connections at once (beyond, 503), and in-flight requests finished within 30 s of a stop.
+    # uvicorn's bounds: h11 (whatever else is installed) with at most 16 KB of request line and
+    # headers, which bounds their count too; the headers within --header-timeout and at most
+    # --max-connections-per-address per client address (service/http_protocol.py); idle
+    # keep-alive connections closed after 5 s; at most --max-connections at once (beyond,
+    # 503); in-flight requests finished within 30 s of a stop. deploy/nginx/ in front adds TLS
+    # and per-address and per-key request rates.
+    try:
+        protocol = bounded_protocol(
+            header_timeout_s=args.header_timeout,
+            per_address=args.max_connections_per_address,
+            trusted=frozenset(args.trusted_proxy),
+        )
+    except ValueError as exc:
+        print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)
+        return 2
     config = uvicorn.Config(
         create_app(settings),
         host=args.host,
         port=args.port,
         log_level=args.log_level,
         access_log=False,
+        http=protocol,
         timeout_keep_alive=5,
         h11_max_incomplete_event_size=16 * 1024,
         limit_concurrency=args.max_connections,
+        backlog=4096,
         timeout_graceful_shutdown=30,
     )
     server = uvicorn.Server(config)

@@ -80,6 +80,8 @@ class ServiceSettings:
         Uploads of one tenant in progress at once; one more is refused (429).
     upload_idle_timeout_s, upload_time_limit_s
         The longest pause in an upload's body and the longest an upload may take (beyond: 408).
+    max_event_streams_per_tenant, max_event_streams
+        Progress-event streams open at once, of one tenant and in all (beyond: 429).
     min_free_mb
         Below this much free space in the data directory ``/healthz`` answers 503 (degraded).
     metrics_key
@@ -112,6 +114,8 @@ class ServiceSettings:
     max_uploads_per_tenant: int = 2
     upload_idle_timeout_s: float = 30.0
     upload_time_limit_s: float = 900.0
+    max_event_streams_per_tenant: int = 8
+    max_event_streams: int = 64
     zenoh: ZenohOptions | None = None
     instance: str = "main"
 

@@ -27,3 +27,12 @@ def test_unit_passes_systemd_analyze_verify(unit, tmp_path):
     checked.write_text(re.sub(r"^ExecStart=/\S+", "ExecStart=/bin/true", text, flags=re.MULTILINE))
     result = subprocess.run(["systemd-analyze", "verify", str(checked)], capture_output=True, text=True)
     assert result.returncode == 0 and not result.stderr.strip(), result.stderr
+
+
+@pytest.mark.parametrize("unit", UNITS, ids=lambda u: u.name)
+def test_unit_bounds_open_files_and_memory(unit):
+    # Issue 25: neither unit had LimitNOFILE or a memory limit.
+    text = unit.read_text()
+    files = re.search(r"^LimitNOFILE=(\d+)$", text, flags=re.MULTILINE)
+    assert files and int(files.group(1)) >= 4096, "LimitNOFILE must cover the connections it holds"
+    assert re.search(r"^MemoryMax=\d+[KMG]$", text, flags=re.MULTILINE), "no MemoryMax"

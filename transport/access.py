@@ -188,6 +188,22 @@ def access_control(
     }
 
 
+#: Admission limits of every router (zenoh's ``transport/unicast``), in :func:`router_config`
+#: and ``facecodec-router``. zenoh's default of 100 handshakes in progress let an outsider's 100
+#: half-open TCP connections (no bytes sent) stop every login, since the router closes any
+#: connection beyond them at once: 2048 hold 1,000 such connections with room for logins
+#: (``tests/transport/test_router_admission.py``). A handshake that has not finished within
+#: 5 s is dropped; at most 1,000 sessions, one link each. Each pending connection costs the
+#: router a file descriptor: its ``LimitNOFILE`` (``deploy/systemd/``) is above 3,048. A limit of
+#: connections per address belongs to the host's firewall (``deploy/nftables/``).
+ROUTER_ADMISSION: dict[str, int] = {
+    "accept_pending": 2048,
+    "accept_timeout": 5000,
+    "max_sessions": 1000,
+    "max_links": 1,
+}
+
+
 def router_config(
     tenants: Sequence[str],
     *,
@@ -201,14 +217,15 @@ def router_config(
     tls: bool = True,
 ) -> dict[str, Any]:
     """A whole router config (zenohd ``-c`` or ``zenoh.Config.from_file``): TLS on ``listen``,
-    the access control of ``tenants``, no scouting. Clients authenticate by user name and
+    the access control of ``tenants``, the admission limits of :data:`ROUTER_ADMISSION`, no
+    scouting. Clients authenticate by user name and
     password (``users``), or with ``mtls`` by their certificates (checked against ``ca``; their
     common names are the ACL's subjects). ``connect``: the other routers of a mesh (with mTLS this
     router presents its own certificate to them). ``tls=False``: plain TCP endpoints with user
     names and passwords, for loopback (tests, benchmarks, ``make demo``)."""
     if mtls and not tls:
         raise ValueError("mTLS needs TLS")
-    transport: dict[str, Any] = {}
+    transport: dict[str, Any] = {"unicast": dict(ROUTER_ADMISSION)}
     if tls:
         link: dict[str, Any] = {
             "listen_certificate": certificate,

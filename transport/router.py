@@ -8,7 +8,10 @@ SIGTERM closes it (exit 0).
 
 Secured: ``--users FILE`` (``user:password`` lines) makes every client authenticate,
 and ``--tenant T`` (repeatable) loads the access control of :mod:`transport.access` for those
-tenants (deny by default; the admin space closed). ``--zenoh-config FILE`` takes a zenoh JSON5
+tenants (deny by default; the admin space closed). Its admission limits (handshakes in progress,
+their time limit, sessions, links) are :data:`transport.access.ROUTER_ADMISSION` whatever the
+config file says, and it raises its own limit of open files to the hard limit (each connection
+in a handshake holds one). ``--zenoh-config FILE`` takes a zenoh JSON5
 config, the same file ``zenohd -c FILE`` takes (``deploy/zenoh/``); ``--zenoh-listen`` and
 ``--zenoh-connect`` override its endpoints. The flags are every process's
 (:mod:`transport.options`); the old ``-c``, ``--listen`` and ``--connect`` still work and warn.
@@ -37,7 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--users", help="user:password file: every client must authenticate")
     p.add_argument("--tenant", action="append", default=[], help="enforce access control for this tenant")
     args = p.parse_args(argv)
-    extra: dict[str, object] = {}
+    from transport.access import ROUTER_ADMISSION
+    from transport.process_limits import raise_open_files_limit
+
+    raise_open_files_limit()
+    extra: dict[str, object] = {f"transport/unicast/{key}": value for key, value in ROUTER_ADMISSION.items()}
     if args.users:
         extra["transport/auth/usrpwd/dictionary_file"] = args.users
     if args.tenant:

@@ -25,6 +25,7 @@ from service.enrolment import (
     UploadTimeoutError,
     UploadTooLargeError,
 )
+from service.event_streams import EventStreamLimiter
 from service.jobs import BuildRunner, QueueFullError
 from service.metrics import Metrics
 from service.rooms import RoomKeyAuthority
@@ -72,6 +73,7 @@ class Services:
     metrics: Metrics
     distributor: ModelDistributor | None
     rooms: RoomKeyAuthority
+    event_streams: EventStreamLimiter
 
 
 def services_of(request: Request) -> Services:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+import weakref
 from collections.abc import AsyncIterator
 from typing import Any
 
@@ -13,6 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
 from service import schemas
+from service.event_streams import TooManyStreamsError
 from service.routes.common import (
     COMMON_RESPONSES,
     SSE_HEARTBEAT_S,
@@ -63,18 +65,36 @@ def cancel_job(job_id: JobId, tenant: Tenant, services: ServicesDep) -> schemas.
 @router.get(
     "/jobs/{job_id}/events",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}, "description": "progress events"}},
+    responses={
+        200: {"content": {"text/event-stream": {}}, "description": "progress events"},
+        429: {"model": schemas.Problem, "description": "the tenant has as many streams open as it may"},
+    },
 )
 async def job_events(job_id: JobId, request: Request, tenant: Tenant) -> StreamingResponse:
     """Server-sent events: ``progress`` whenever the job changes, then ``end`` when it finishes
-    (or ``gone`` if it is deleted). Bounded: the stream closes after an hour in any case."""
-    store = services_of(request).store
+    (or ``gone`` if it is deleted). Bounded: the stream closes after an hour in any case, and a
+    tenant has at most ``--max-event-streams`` open at once (beyond: 429)."""
+    services = services_of(request)
+    store = services.store
     try:
         first = await run_in_threadpool(store.jobs.get, tenant, job_id)
     except NotFoundError as exc:
         raise not_found(exc) from None
+    try:
+        slot = services.event_streams.acquire(tenant)
+    except TooManyStreamsError as exc:
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS, str(exc), headers={"Retry-After": "30"}
+        ) from None
 
     async def events() -> AsyncIterator[str]:
+        try:
+            async for event in job_progress():
+                yield event
+        finally:
+            slot.release()
+
+    async def job_progress() -> AsyncIterator[str]:
         last: dict[str, Any] | None = None
         job: JobRecord | None = first
         started = beat = time.monotonic()
@@ -103,4 +123,6 @@ async def job_events(job_id: JobId, request: Request, tenant: Tenant) -> Streami
             await asyncio.sleep(SSE_POLL_S)
             job = await run_in_threadpool(store.jobs.by_id, job_id)
 
-    return StreamingResponse(events(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
+    stream = events()
+    weakref.finalize(stream, slot.release)  # a stream never iterated (the client left first)
+    return StreamingResponse(stream, media_type="text/event-stream", headers={"Cache-Control": "no-cache"})

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import re
+import urllib.error
+import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,3 +89,36 @@ def settings_for(data_dir: Path, **overrides) -> ServiceSettings:
     }
     options.update(overrides)
     return ServiceSettings(**options)
+
+
+class Api:
+    """A real service's HTTP API over urllib (the service started by the ``start_service``
+    fixture): each call gives the status and the JSON body, errors included."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
+
+    def call(self, method: str, path: str, body: bytes | None = None, headers=None) -> tuple[int, dict]:
+        request = urllib.request.Request(self.url + path, data=body, method=method, headers=headers or {})
+        try:
+            with urllib.request.urlopen(request, timeout=60) as r:
+                return r.status, json.loads(r.read() or b"null")
+        except urllib.error.HTTPError as exc:
+            return exc.code, json.loads(exc.read() or b"null")
+
+    def tenant(self, name: str) -> dict[str, str]:
+        json_headers = {**self.admin, "Content-Type": "application/json"}
+        self.call("POST", "/v1/tenants", json.dumps({"name": name}).encode(), json_headers)
+        _, key = self.call("POST", f"/v1/tenants/{name}/keys", None, self.admin)
+        return {"Authorization": f"Bearer {key['key']}"}
+
+    def speaker(self, tenant: dict[str, str], name: str) -> None:
+        body = json.dumps({"name": name}).encode()
+        assert (
+            self.call("POST", "/v1/speakers", body, {**tenant, "Content-Type": "application/json"})[0] == 201
+        )
+
+    def enrol(self, tenant: dict[str, str], speaker: str, archive: bytes) -> tuple[int, dict]:
+        headers = {**tenant, "Content-Type": "application/zip"}
+        return self.call("POST", f"/v1/speakers/{speaker}/enrolments", archive, headers)

@@ -7,24 +7,18 @@ and no traceback."""
 from __future__ import annotations
 
 import io
-import json
 import socket
 import threading
 import time
-import urllib.error
-import urllib.request
 import zipfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from launch.processes import ProcessGroup
 from service.records import QuotaExceededError, TooManyUploadsError
 from service.store import Store
 from tests.helpers.files import files_under
-from tests.helpers.service import ADMIN_KEY
-from tests.helpers.waiting import free_port, wait_for
+from tests.helpers.waiting import wait_for
 
 MB = 1 << 20
 
@@ -96,58 +90,6 @@ def test_a_reservation_grows_within_the_quota_and_expired_ones_count_for_nothing
 
 
 # -- through the HTTP API of a real service (uvicorn) ----------------------------------------
-
-
-class Api:
-    def __init__(self, url: str) -> None:
-        self.url = url
-        self.admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
-
-    def call(self, method: str, path: str, body: bytes | None = None, headers=None) -> tuple[int, dict]:
-        request = urllib.request.Request(self.url + path, data=body, method=method, headers=headers or {})
-        try:
-            with urllib.request.urlopen(request, timeout=60) as r:
-                return r.status, json.loads(r.read() or b"null")
-        except urllib.error.HTTPError as exc:
-            return exc.code, json.loads(exc.read() or b"null")
-
-    def tenant(self, name: str) -> dict[str, str]:
-        json_headers = {**self.admin, "Content-Type": "application/json"}
-        self.call("POST", "/v1/tenants", json.dumps({"name": name}).encode(), json_headers)
-        _, key = self.call("POST", f"/v1/tenants/{name}/keys", None, self.admin)
-        return {"Authorization": f"Bearer {key['key']}"}
-
-    def speaker(self, tenant: dict[str, str], name: str) -> None:
-        body = json.dumps({"name": name}).encode()
-        assert (
-            self.call("POST", "/v1/speakers", body, {**tenant, "Content-Type": "application/json"})[0] == 201
-        )
-
-    def enrol(self, tenant: dict[str, str], speaker: str, archive: bytes) -> tuple[int, dict]:
-        headers = {**tenant, "Content-Type": "application/zip"}
-        return self.call("POST", f"/v1/speakers/{speaker}/enrolments", archive, headers)
-
-
-@pytest.fixture
-def start_service(tmp_path) -> Iterator:
-    """``start_service(*options)``: a real facecodec-service (uvicorn) with those options; the
-    API, its data directory and its log."""
-    with ProcessGroup(tmp_path / "logs", drop_env_prefix="FACECODEC_") as group:
-
-        def start(*options: str) -> tuple[Api, Path, Path]:
-            port = free_port()
-            data = tmp_path / "data"
-            proc = group.start_module(
-                "service",
-                "service",
-                *("--data-dir", str(data), "--port", str(port), "--no-zenoh", "--workers", "1"),
-                *options,
-                env={"FACECODEC_ADMIN_KEY": ADMIN_KEY},
-            )
-            group.wait_http(proc, f"http://127.0.0.1:{port}/healthz")
-            return Api(f"http://127.0.0.1:{port}"), data, tmp_path / "logs" / "service.log"
-
-        yield start
 
 
 def stored_corpora(data: Path) -> int:

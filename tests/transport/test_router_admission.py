@@ -1,0 +1,199 @@
+"""Issue 25, a router that keeps admitting: an outsider holding 1,000 half-open TCP connections
+(no bytes sent, re-opened as soon as the router drops one) from 127.0.0.2-9 no longer stops the
+logins of a legitimate client on 127.0.0.1 (zenoh's default 100 handshakes in progress did: 0 of
+20 logins); and the host firewall's per-address rule (``deploy/nftables/``) on loopback where
+this user may load it."""
+
+from __future__ import annotations
+
+import os
+import selectors
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from launch.processes import ProcessGroup
+from transport.access import ROUTER_ADMISSION, router_config
+from transport.config import free_loopback_port, zenoh_config
+from transport.zenohd import find_zenohd
+
+zenoh = pytest.importorskip("zenoh")
+pytestmark = pytest.mark.slow
+
+DEPLOY = Path(__file__).parents[2] / "deploy"
+USER, PASSWORD = "decoder-acme", "d-acme"
+HOLDERS = 1000
+LOGINS = 20
+
+
+class HalfOpen:
+    """``n`` TCP connections to ``port`` from 127.0.0.2-9 that send nothing; a thread opens a new
+    one whenever the router closes one (an attacker that keeps its connections)."""
+
+    def __init__(self, port: int, n: int) -> None:
+        self.port, self.reopened = port, 0
+        self.selector = selectors.DefaultSelector()
+        for k in range(n):
+            self._open(k)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._keep, daemon=True)
+        self.thread.start()
+
+    def _open(self, k: int) -> None:
+        conn = socket.socket()
+        conn.bind((f"127.0.0.{2 + k % 8}", 0))
+        conn.setblocking(False)
+        try:
+            conn.connect(("127.0.0.1", self.port))
+        except BlockingIOError:
+            pass
+        self.selector.register(conn, selectors.EVENT_READ, k)
+
+    def _keep(self) -> None:
+        while not self.stop.is_set():
+            for key, _ in self.selector.select(timeout=0.2):
+                conn = key.fileobj
+                try:
+                    closed = conn.recv(1) == b""
+                except BlockingIOError:
+                    closed = False
+                except OSError:
+                    closed = True
+                if closed:
+                    self.selector.unregister(conn)
+                    conn.close()
+                    self._open(key.data)
+                    self.reopened += 1
+
+    @property
+    def held(self) -> int:
+        return len(self.selector.get_map())
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join()
+        for key in list(self.selector.get_map().values()):
+            key.fileobj.close()
+        self.selector.close()
+
+
+def logins(port: int, *, tls_ca: Path | None, n: int = LOGINS, spacing_s: float = 0.3) -> list[float]:
+    """Seconds each of ``n`` logins took (``inf`` when refused), one every ``spacing_s``."""
+    scheme = "tls" if tls_ca else "tcp"
+    extra = {
+        "transport/auth/usrpwd/user": USER,
+        "transport/auth/usrpwd/password": PASSWORD,
+        "connect/timeout_ms": 2000,
+    }
+    if tls_ca is not None:
+        extra["transport/link/tls/root_ca_certificate"] = str(tls_ca)
+    seconds = []
+    for _ in range(n):
+        t = time.perf_counter()
+        try:
+            session = zenoh.open(
+                zenoh_config(mode="client", connect=[f"{scheme}/127.0.0.1:{port}"], extra=extra)
+            )
+            seconds.append(time.perf_counter() - t)
+            session.close()
+        except zenoh.ZError:
+            seconds.append(float("inf"))
+        time.sleep(spacing_s)
+    return seconds
+
+
+ROUTERS = [
+    "python",
+    "python-flags",
+    pytest.param(
+        "zenohd",
+        marks=pytest.mark.skipif(find_zenohd() is None, reason="zenohd is not installed (make zenohd)"),
+    ),
+]
+
+
+@pytest.mark.parametrize("link", ["tcp", "tls"])
+@pytest.mark.parametrize("kind", ROUTERS)
+def test_logins_succeed_while_1000_half_open_connections_are_held(tmp_path, kind, link):
+    if kind == "python-flags" and link == "tls":
+        pytest.skip("facecodec-router's flags alone give a plain TCP router")
+    users = tmp_path / "users.txt"
+    users.write_text(f"{USER}:{PASSWORD}\n")
+    port = free_loopback_port()
+    ca = None
+    files = {}
+    if link == "tls":
+        certs = tmp_path / "certs"
+        subprocess.run(["bash", str(DEPLOY / "make-test-ca.sh"), str(certs)], check=True, capture_output=True)
+        ca = certs / "ca.pem"
+        files = {"certificate": str(certs / "router.pem"), "private_key": str(certs / "router.pk8.key")}
+        files["ca"] = str(ca)
+    with ProcessGroup(tmp_path / "logs") as group:
+        if kind == "python-flags":
+            # No config file: facecodec-router's own admission limits.
+            command = [sys.executable, "-m", "transport.router", "--zenoh-listen", f"tcp/127.0.0.1:{port}"]
+            proc = group.start("router", [*command, "--users", str(users), "--tenant", "acme"])
+            group.wait_port(proc, port)
+        else:
+            config = router_config(
+                ["acme"], listen=[f"{link}/127.0.0.1:{port}"], users=str(users), tls=link == "tls", **files
+            )
+            group.start_router("router", config, port=port, kind=kind)
+        attacker = HalfOpen(port, HOLDERS)
+        try:
+            time.sleep(0.5)
+            assert attacker.held == HOLDERS
+            seconds = logins(port, tls_ca=ca)
+        finally:
+            attacker.close()
+    succeeded = sum(s < 2.0 for s in seconds)
+    assert succeeded >= 19, f"{succeeded} of {LOGINS} logins within 2 s: {[round(s, 2) for s in seconds]}"
+    assert ROUTER_ADMISSION["accept_pending"] > HOLDERS
+
+
+def test_the_per_address_rule_caps_one_address_and_spares_the_others(tmp_path):
+    """deploy/nftables/facecodec-router.nft loaded for a test table and port: one address gets
+    at most its limit of connections, another is not affected."""
+    nft = shutil.which("nft")
+    if nft is None or os.geteuid() != 0:
+        pytest.skip("nft (Debian's nftables) and root are needed to load the per-address rule")
+    port, limit = free_loopback_port(), 32
+    table = f"facecodec_test_{os.getpid()}"
+    rules = (DEPLOY / "nftables" / "facecodec-router.nft").read_text()
+    rules = rules.replace("table inet facecodec", f"table inet {table}")
+    rules = rules.replace("define ROUTER_PORT = 7447", f"define ROUTER_PORT = {port}")
+    rules = rules.replace("ct count over 256", f"ct count over {limit}")
+    path = tmp_path / "rules.nft"
+    path.write_text(rules)
+    loaded = subprocess.run([nft, "-f", str(path)], capture_output=True, text=True)
+    assert "syntax error" not in loaded.stderr, loaded.stderr
+    if loaded.returncode != 0:
+        pytest.skip(f"this machine's kernel does not take the rule: {loaded.stderr.strip()}")
+    server = socket.create_server(("127.0.0.1", port), backlog=512)
+    held: list[socket.socket] = []
+    try:
+        refused = 0
+        for _ in range(limit + 20):
+            conn = socket.socket()
+            conn.bind(("127.0.0.2", 0))
+            conn.settimeout(2)
+            try:
+                conn.connect(("127.0.0.1", port))
+                held.append(conn)
+            except OSError:
+                refused += 1
+                conn.close()
+        assert (len(held), refused) == (limit, 20)
+        with socket.create_connection(("127.0.0.1", port), timeout=2):
+            pass  # another address still connects
+    finally:
+        subprocess.run([nft, "delete", "table", "inet", table], check=False)
+        for conn in held:
+            conn.close()
+        server.close()
