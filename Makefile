@@ -12,7 +12,7 @@ ZENOHD_VERSION := 1.10.2
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: zenohd bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: zenohd bench-hostile bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -97,6 +97,11 @@ zenohd: $(VENV)/.runtime
 	test -x .zenohd/bin/zenohd && $(BIN)/python -m transport.zenohd --check .zenohd/bin/zenohd || \
 	  CARGO_TARGET_DIR=$${CARGO_TARGET_DIR:-.zenohd/target} cargo install zenohd --version $(ZENOHD_VERSION) --locked --root .zenohd
 	$(BIN)/python -m transport.zenohd --check .zenohd/bin/zenohd
+
+# Every attack of issue 25 at the documented deployment (nginx + TLS in front, the router's
+# admission limits): about 5 min; as root the service's data sits on a 1 GiB tmpfs (full disk).
+bench-hostile: $(VENV)/.runtime
+	$(BIN)/python bench/hostile.py --data $(DATA) --out results/hostile.json
 
 bench-faults: $(VENV)/.runtime
 	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json

@@ -14,6 +14,7 @@ import os
 import signal
 import sys
 from pathlib import Path
+from typing import Any
 
 from service.settings import (
     ServiceSettings,
@@ -91,6 +92,13 @@ def _parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(p, modes=("peer", "client", "router"), default_mode="peer", old_names=False)
     p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
+    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    _add_connection_arguments(p)
+    return p
+
+
+def _add_connection_arguments(p: argparse.ArgumentParser) -> None:
+    """The bounds of the HTTP edge (service/http_protocol.py, docs/service.md)."""
     p.add_argument(
         "--max-connections",
         type=int,
@@ -127,8 +135,6 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         help="the bearer token of GET /metrics (else FACECODEC_METRICS_KEY; else the admin key reads them)",
     )
-    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
-    return p
 
 
 def _admin_key(args: argparse.Namespace) -> str | None:
@@ -204,7 +210,6 @@ def main(argv: list[str] | None = None) -> int:
     import uvicorn
 
     from service.api import create_app
-    from service.http_protocol import bounded_protocol
     from transport.process_limits import raise_open_files_limit
 
     raise_open_files_limit()  # each connection, idle ones included, holds a file descriptor
@@ -212,23 +217,35 @@ def main(argv: list[str] | None = None) -> int:
     # that was installed before it; this one lets main() return, so a requested stop exits 0.
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: None)
+    try:
+        config = _uvicorn_config(args, create_app(settings))
+    except ValueError as exc:
+        print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)
+        return 2
+    server = uvicorn.Server(config)
+    server.run()
+    return 0 if server.started else 1
+
+
+def _uvicorn_config(args: argparse.Namespace, app: Any) -> Any:
+    """uvicorn's configuration of the service (``ValueError`` for bounds out of range)."""
+    import uvicorn
+
+    from service.http_protocol import bounded_protocol
+
     # uvicorn's bounds: h11 (whatever else is installed) with at most 16 KB of request line and
     # headers, which bounds their count too; the headers within --header-timeout and at most
     # --max-connections-per-address per client address (service/http_protocol.py); idle
     # keep-alive connections closed after 5 s; at most --max-connections at once (beyond,
     # 503); in-flight requests finished within 30 s of a stop. deploy/nginx/ in front adds TLS
     # and per-address and per-key request rates.
-    try:
-        protocol = bounded_protocol(
-            header_timeout_s=args.header_timeout,
-            per_address=args.max_connections_per_address,
-            trusted=frozenset(args.trusted_proxy),
-        )
-    except ValueError as exc:
-        print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)
-        return 2
+    protocol = bounded_protocol(
+        header_timeout_s=args.header_timeout,
+        per_address=args.max_connections_per_address,
+        trusted=frozenset(args.trusted_proxy),
+    )
     config = uvicorn.Config(
-        create_app(settings),
+        app,
         host=args.host,
         port=args.port,
         log_level=args.log_level,
@@ -240,9 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         backlog=4096,
         timeout_graceful_shutdown=30,
     )
-    server = uvicorn.Server(config)
-    server.run()
-    return 0 if server.started else 1
+    return config
 
 
 if __name__ == "__main__":

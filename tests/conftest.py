@@ -32,6 +32,14 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
             item.add_marker(pytest.mark.slow)
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    # Tests hold many connections at once (1,000 half-open or idle ones in the issue-25 tests);
+    # the processes they start inherit the limit.
+    from transport.process_limits import raise_open_files_limit
+
+    raise_open_files_limit()
+
+
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption(
         "--write-golden",

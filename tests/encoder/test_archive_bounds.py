@@ -5,7 +5,6 @@ Refusals are short and name no server folder."""
 
 from __future__ import annotations
 
-import gzip
 import io
 import tarfile
 import tracemalloc
@@ -15,31 +14,14 @@ from pathlib import Path
 import pytest
 
 from encoder.corpus import CorpusError, unpack_corpus_archive
+from tests.helpers import hostile
 
 DECLARED = 64 << 20
 
 
-def _tar_header(name: bytes, size: int, kind: bytes) -> bytes:
-    info = tarfile.TarInfo("x")
-    info.size = 0
-    block = bytearray(info.tobuf(format=tarfile.USTAR_FORMAT))
-    block[0:100] = name[:100].ljust(100, b"\0")
-    block[124:136] = f"{size:011o}\0".encode()
-    block[156:157] = kind
-    block[148:156] = b" " * 8
-    block[148:156] = f"{sum(block) & 0o777777:06o}\0 ".encode()
-    return bytes(block)
-
-
 def header_bomb(path: Path, kind: bytes) -> Path:
     """A tar.gz whose first header (GNU long name ``L`` or pax ``x``) declares 64 MB of data."""
-    with gzip.open(path, "wb", compresslevel=1) as out:
-        out.write(_tar_header(b"././@LongLink", DECLARED, kind))
-        chunk = b"a" * (1 << 20)
-        for _ in range(DECLARED >> 20):
-            out.write(chunk)
-        out.write(b"\0" * 1024)
-    return path
+    return hostile.header_bomb(path, kind, declared=DECLARED)
 
 
 @pytest.mark.parametrize(("kind", "what"), [(b"L", "GNU long name"), (b"x", "pax header")])
@@ -79,6 +61,20 @@ def test_a_zip_end_record_that_lies_about_its_directory_is_refused(tmp_path: Pat
         unpack_corpus_archive(lying, tmp_path / "o1", max_members=50)  # counted, not declared
     with pytest.raises(CorpusError, match="end record declares 1 entries, the directory holds 300"):
         unpack_corpus_archive(lying, tmp_path / "o2", max_members=1000)
+
+
+def test_a_lying_end_record_over_a_large_directory_is_refused_within_bounds(tmp_path: Path) -> None:
+    # The outside test's zip: an end record of 1 entry over a directory of millions (here
+    # 600,000 entries, 32 MB); refused having counted past the member limit, not having read it.
+    lying = hostile.lying_zip(tmp_path / "lying.zip", entries=600_000)
+    tracemalloc.start()
+    try:
+        with pytest.raises(CorpusError, match="more than 20000 members"):
+            unpack_corpus_archive(lying, tmp_path / "out", max_members=20_000)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 << 20, f"{peak} bytes allocated for a {lying.stat().st_size}-byte directory"
 
 
 @pytest.mark.parametrize(

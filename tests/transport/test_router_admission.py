@@ -7,18 +7,17 @@ this user may load it."""
 from __future__ import annotations
 
 import os
-import selectors
 import shutil
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
 from launch.processes import ProcessGroup
+from tests.helpers.hostile import HalfOpen
 from transport.access import ROUTER_ADMISSION, router_config
 from transport.config import free_loopback_port, zenoh_config
 from transport.zenohd import find_zenohd
@@ -30,57 +29,6 @@ DEPLOY = Path(__file__).parents[2] / "deploy"
 USER, PASSWORD = "decoder-acme", "d-acme"
 HOLDERS = 1000
 LOGINS = 20
-
-
-class HalfOpen:
-    """``n`` TCP connections to ``port`` from 127.0.0.2-9 that send nothing; a thread opens a new
-    one whenever the router closes one (an attacker that keeps its connections)."""
-
-    def __init__(self, port: int, n: int) -> None:
-        self.port, self.reopened = port, 0
-        self.selector = selectors.DefaultSelector()
-        for k in range(n):
-            self._open(k)
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._keep, daemon=True)
-        self.thread.start()
-
-    def _open(self, k: int) -> None:
-        conn = socket.socket()
-        conn.bind((f"127.0.0.{2 + k % 8}", 0))
-        conn.setblocking(False)
-        try:
-            conn.connect(("127.0.0.1", self.port))
-        except BlockingIOError:
-            pass
-        self.selector.register(conn, selectors.EVENT_READ, k)
-
-    def _keep(self) -> None:
-        while not self.stop.is_set():
-            for key, _ in self.selector.select(timeout=0.2):
-                conn = key.fileobj
-                try:
-                    closed = conn.recv(1) == b""
-                except BlockingIOError:
-                    closed = False
-                except OSError:
-                    closed = True
-                if closed:
-                    self.selector.unregister(conn)
-                    conn.close()
-                    self._open(key.data)
-                    self.reopened += 1
-
-    @property
-    def held(self) -> int:
-        return len(self.selector.get_map())
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join()
-        for key in list(self.selector.get_map().values()):
-            key.fileobj.close()
-        self.selector.close()
 
 
 def logins(port: int, *, tls_ca: Path | None, n: int = LOGINS, spacing_s: float = 0.3) -> list[float]:
