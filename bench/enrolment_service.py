@@ -41,7 +41,7 @@ import numpy as np
 
 from encoder.corpus import pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
-from launch.processes import ProcessGroup, nginx_config
+from launch.processes import ProcessGroup, find_nginx
 from proto.keys import model_key
 from transport.config import free_loopback_port, zenoh_config
 
@@ -187,7 +187,6 @@ def hostile(
 
 def slow_connections(procs: ProcessGroup, http_port: int, tmp: Path, n: int = 300) -> dict[str, Any]:
     """``/healthz`` with ``n`` stalled clients, direct and through nginx (see the docstring)."""
-    import shutil
     import urllib.request
 
     def probe(port: int, tls: ssl.SSLContext | None = None) -> dict[str, Any]:
@@ -214,25 +213,20 @@ def slow_connections(procs: ProcessGroup, http_port: int, tmp: Path, n: int = 30
                 s.close()
 
     out: dict[str, Any] = {"stalled_clients": n, "direct": probe(http_port)}
-    nginx = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
-    if nginx is None:
+    if find_nginx() is None:
         out["nginx"] = "not installed"
         return out
-    run_dir = tmp / "nginx"
-    run_dir.mkdir()
     certs = tmp / "certs"
     make_ca = Path(__file__).resolve().parents[1] / "deploy" / "make-test-ca.sh"
     subprocess.run(["bash", str(make_ca), str(certs)], check=True, capture_output=True)
     port = free_loopback_port()
-    conf = nginx_config(
-        run_dir,
+    proxy = procs.start_nginx(
+        "nginx",
         listen=port,
         service=http_port,
         certificate=certs / "router.pem",
         private_key=certs / "router.pk8.key",
     )
-    proxy = procs.start("nginx", [nginx, "-c", str(conf), "-g", "daemon off;"])
-    procs.wait_port(proxy, port, timeout=30)
     out["through_nginx"] = probe(port, ssl.create_default_context(cafile=str(certs / "ca.pem")))
     procs.stop(proxy)
     return out

@@ -44,10 +44,16 @@ sys.path.insert(0, str(ROOT))  # tests.helpers.hostile: the attacks' archives, s
 
 from encoder.corpus import pack_corpus_archive  # noqa: E402
 from encoder.demo.generate import ensure_demo_corpus  # noqa: E402
-from launch.processes import ProcessGroup, nginx_config  # noqa: E402
-from tests.helpers.hostile import HalfOpen, deep_names_zip, header_bomb, lying_zip  # noqa: E402
+from launch.processes import ProcessGroup, find_nginx  # noqa: E402
+from tests.helpers.hostile import (  # noqa: E402
+    HalfOpen,
+    deep_names_zip,
+    header_bomb,
+    lying_zip,
+    timed_logins,
+)
 from transport.access import router_config  # noqa: E402
-from transport.config import free_loopback_port, zenoh_config  # noqa: E402
+from transport.config import free_loopback_port  # noqa: E402
 from transport.zenohd import find_zenohd  # noqa: E402
 
 MB = 1 << 20
@@ -470,28 +476,10 @@ def locked_database(target: Target, key: str, database: Path, hold_s: float = 5.
 
 
 def router_logins(port: int, n: int = 20) -> dict[str, Any]:
-    import zenoh
-
     attacker = HalfOpen(port, 1000)
-    seconds = []
     try:
         time.sleep(0.5)
-        for _ in range(n):
-            extra = {
-                "transport/auth/usrpwd/user": "decoder-acme",
-                "transport/auth/usrpwd/password": "d-acme",
-                "connect/timeout_ms": 2000,
-            }
-            t = time.perf_counter()
-            try:
-                session = zenoh.open(
-                    zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], extra=extra)
-                )
-                seconds.append(time.perf_counter() - t)
-                session.close()
-            except zenoh.ZError:
-                seconds.append(float("inf"))
-            time.sleep(0.3)
+        seconds = timed_logins(port, user="decoder-acme", password="d-acme", n=n)
     finally:
         attacker.close()
     ok = [s for s in seconds if s < 2.0]
@@ -596,7 +584,7 @@ class Deployment:
 
 
 def deploy(
-    group: ProcessGroup, name: str, tmp: Path, certs: Path, nginx: str | None, options: list[str]
+    group: ProcessGroup, name: str, tmp: Path, certs: Path, nginx: bool, options: list[str]
 ) -> Deployment:
     data = tmp / name
     http_port = free_loopback_port()
@@ -611,18 +599,15 @@ def deploy(
     )
     group.wait_http(service, f"http://127.0.0.1:{http_port}/healthz")
     targets = [Target("direct", http_port, None)]
-    if nginx is not None:
-        run_dir, proxy_port = tmp / f"nginx-{name}", free_loopback_port()
-        run_dir.mkdir()
-        conf = nginx_config(
-            run_dir,
+    if nginx:
+        proxy_port = free_loopback_port()
+        group.start_nginx(
+            f"nginx-{name}",
             listen=proxy_port,
             service=http_port,
             certificate=certs / "router.pem",
             private_key=certs / "router.pk8.key",
         )
-        proxy = group.start(f"nginx-{name}", [nginx, "-c", str(conf), "-g", "daemon off;"])
-        group.wait_port(proxy, proxy_port, timeout=30)
         targets.append(Target("nginx", proxy_port, ssl.create_default_context(cafile=str(certs / "ca.pem"))))
     direct = targets[0]
     keys = {}
@@ -653,7 +638,7 @@ def main() -> int:
     p.add_argument("--data", type=Path, default=Path("data"), help="where the demo corpus is kept")
     p.add_argument("--out", type=Path, default=Path("results/hostile.json"))
     args = p.parse_args()
-    nginx = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+    nginx = find_nginx() is not None
     tmp = Path(tempfile.mkdtemp(prefix="facecodec-hostile-"))
     on_tmpfs = mount_tmpfs(tmp / "main", 1024)
     archive = pack_corpus_archive(ensure_demo_corpus(args.data, "demo-a").root, sequences=False)

@@ -25,7 +25,7 @@ from typing import Any
 
 from transport.process_limits import raise_open_files_limit
 
-__all__ = ["NGINX_TEMPLATE", "ProcessGroup", "executable", "nginx_config"]
+__all__ = ["NGINX_TEMPLATE", "ProcessGroup", "executable", "find_nginx", "nginx_config"]
 
 #: The reverse-proxy configuration of ``deploy/nginx/`` (in a source checkout).
 NGINX_TEMPLATE = Path(__file__).resolve().parents[1] / "deploy" / "nginx" / "facecodec-service.conf"
@@ -34,6 +34,13 @@ NGINX_TEMPLATE = Path(__file__).resolve().parents[1] / "deploy" / "nginx" / "fac
 def executable(name: str) -> str:
     """A console script of this installation (``facecodec-router``, ...), beside the interpreter."""
     return str(Path(sys.executable).parent / name)
+
+
+def find_nginx() -> str | None:
+    """Debian's nginx (``deploy/install-test-deps.sh`` installs it), or ``None``."""
+    import shutil
+
+    return shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
 
 
 def nginx_config(
@@ -133,6 +140,24 @@ class ProcessGroup:
     ) -> subprocess.Popen[bytes]:
         """``python -m module args`` with this interpreter."""
         return self.start(name, [sys.executable, "-m", module, *args], env=env)
+
+    def start_nginx(
+        self, name: str, *, listen: int, service: int, certificate: Path, private_key: Path
+    ) -> subprocess.Popen[bytes]:
+        """``deploy/nginx/`` in front of the service on 127.0.0.1:``service``, TLS on
+        127.0.0.1:``listen`` (:func:`nginx_config`, its files in ``<log_dir>/<name>/``), once the
+        port accepts. ``FileNotFoundError`` when nginx is not installed."""
+        nginx = find_nginx()
+        if nginx is None:
+            raise FileNotFoundError("nginx is not installed (deploy/install-test-deps.sh installs it)")
+        run_dir = self.log_dir / name
+        run_dir.mkdir(exist_ok=True)
+        conf = nginx_config(
+            run_dir, listen=listen, service=service, certificate=certificate, private_key=private_key
+        )
+        proc = self.start(name, [nginx, "-c", str(conf), "-g", "daemon off;"])
+        self.wait_port(proc, listen, timeout=30)
+        return proc
 
     def start_router(
         self, name: str, config: Mapping[str, Any], *, port: int, kind: str = "python"

@@ -10,10 +10,13 @@ import socket
 import struct
 import tarfile
 import threading
+import time
 import zipfile
 from pathlib import Path
 
-__all__ = ["HalfOpen", "deep_names_zip", "header_bomb", "lying_zip"]
+from transport.config import zenoh_config
+
+__all__ = ["HalfOpen", "deep_names_zip", "header_bomb", "lying_zip", "timed_logins"]
 
 
 def _tar_header(name: bytes, size: int, kind: bytes) -> bytes:
@@ -120,3 +123,31 @@ class HalfOpen:
         for key in list(self.selector.get_map().values()):
             key.fileobj.close()
         self.selector.close()
+
+
+def timed_logins(
+    port: int, *, user: str, password: str, tls_ca: Path | None = None, n: int = 20, spacing_s: float = 0.3
+) -> list[float]:
+    """Seconds each of ``n`` zenoh client logins at ``127.0.0.1:port`` took (``inf`` when
+    refused or not done within 2 s), one every ``spacing_s``."""
+    import zenoh
+
+    extra: dict[str, object] = {
+        "transport/auth/usrpwd/user": user,
+        "transport/auth/usrpwd/password": password,
+        "connect/timeout_ms": 2000,
+    }
+    if tls_ca is not None:
+        extra["transport/link/tls/root_ca_certificate"] = str(tls_ca)
+    endpoint = f"{'tls' if tls_ca else 'tcp'}/127.0.0.1:{port}"
+    seconds = []
+    for _ in range(n):
+        t = time.perf_counter()
+        try:
+            session = zenoh.open(zenoh_config(mode="client", connect=[endpoint], extra=extra))
+            seconds.append(time.perf_counter() - t)
+            session.close()
+        except zenoh.ZError:
+            seconds.append(float("inf"))
+        time.sleep(spacing_s)
+    return seconds

@@ -6,7 +6,6 @@ HTTP refused on the TLS port; the per-address connection limit (issue 25)."""
 from __future__ import annotations
 
 import json
-import shutil
 import socket
 import ssl
 import subprocess
@@ -19,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from launch.processes import ProcessGroup, nginx_config
+from launch.processes import ProcessGroup, find_nginx
 from tests.helpers.service import ADMIN_KEY
 from tests.helpers.waiting import free_port
 
@@ -41,8 +40,7 @@ class Proxied:
 def proxied(tmp_path) -> Iterator[Proxied]:
     """The service under uvicorn (behind its proxy: ``--trusted-proxy 127.0.0.1``) and nginx
     in front of it, TLS with a certificate of a CA made for the test."""
-    nginx = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
-    if nginx is None:
+    if find_nginx() is None:
         pytest.skip("Debian's nginx is not installed (deploy/install-test-deps.sh installs it)")
     certs = tmp_path / "certs"
     subprocess.run(["bash", str(DEPLOY / "make-test-ca.sh"), str(certs)], check=True, capture_output=True)
@@ -56,17 +54,13 @@ def proxied(tmp_path) -> Iterator[Proxied]:
             env={"FACECODEC_ADMIN_KEY": ADMIN_KEY},
         )
         group.wait_http(service, f"http://127.0.0.1:{service_port}/healthz")
-        run_dir = tmp_path / "nginx"
-        run_dir.mkdir()
-        conf = nginx_config(
-            run_dir,
+        group.start_nginx(
+            "nginx",
             listen=proxy_port,
             service=service_port,
             certificate=certs / "router.pem",
             private_key=certs / "router.pk8.key",
         )
-        proxy = group.start("nginx", [nginx, "-c", str(conf), "-g", "daemon off;"])
-        group.wait_port(proxy, proxy_port, timeout=30)
         tls = ssl.create_default_context(cafile=str(certs / "ca.pem"))
         yield Proxied(f"https://127.0.0.1:{proxy_port}", f"http://127.0.0.1:{service_port}", tls)
 

@@ -17,9 +17,9 @@ from pathlib import Path
 import pytest
 
 from launch.processes import ProcessGroup
-from tests.helpers.hostile import HalfOpen
+from tests.helpers.hostile import HalfOpen, timed_logins
 from transport.access import ROUTER_ADMISSION, router_config
-from transport.config import free_loopback_port, zenoh_config
+from transport.config import free_loopback_port
 from transport.zenohd import find_zenohd
 
 zenoh = pytest.importorskip("zenoh")
@@ -29,31 +29,6 @@ DEPLOY = Path(__file__).parents[2] / "deploy"
 USER, PASSWORD = "decoder-acme", "d-acme"
 HOLDERS = 1000
 LOGINS = 20
-
-
-def logins(port: int, *, tls_ca: Path | None, n: int = LOGINS, spacing_s: float = 0.3) -> list[float]:
-    """Seconds each of ``n`` logins took (``inf`` when refused), one every ``spacing_s``."""
-    scheme = "tls" if tls_ca else "tcp"
-    extra = {
-        "transport/auth/usrpwd/user": USER,
-        "transport/auth/usrpwd/password": PASSWORD,
-        "connect/timeout_ms": 2000,
-    }
-    if tls_ca is not None:
-        extra["transport/link/tls/root_ca_certificate"] = str(tls_ca)
-    seconds = []
-    for _ in range(n):
-        t = time.perf_counter()
-        try:
-            session = zenoh.open(
-                zenoh_config(mode="client", connect=[f"{scheme}/127.0.0.1:{port}"], extra=extra)
-            )
-            seconds.append(time.perf_counter() - t)
-            session.close()
-        except zenoh.ZError:
-            seconds.append(float("inf"))
-        time.sleep(spacing_s)
-    return seconds
 
 
 ROUTERS = [
@@ -97,7 +72,7 @@ def test_logins_succeed_while_1000_half_open_connections_are_held(tmp_path, kind
         try:
             time.sleep(0.5)
             assert attacker.held == HOLDERS
-            seconds = logins(port, tls_ca=ca)
+            seconds = timed_logins(port, user=USER, password=PASSWORD, tls_ca=ca, n=LOGINS)
         finally:
             attacker.close()
     succeeded = sum(s < 2.0 for s in seconds)
