@@ -124,3 +124,26 @@ def test_event_streams_are_bounded_per_tenant(start_service, enrolment_zip):
     with urllib.request.urlopen(urllib.request.Request(url, headers=tenant), timeout=10) as again:
         assert again.status == 200
     api.call("POST", f"/v1/jobs/{job['id']}/cancel", None, tenant)
+
+
+def _other_addresses() -> list[str]:
+    """This machine's IPv4 addresses other than the loopback's (from ``ip -4 -o addr``)."""
+    import subprocess
+
+    done = subprocess.run(["ip", "-4", "-o", "addr", "show"], capture_output=True, text=True)
+    found = [line.split()[3].split("/")[0] for line in done.stdout.splitlines() if len(line.split()) > 3]
+    return [a for a in found if not a.startswith("127.")]
+
+
+def test_the_service_as_documented_is_not_reachable_from_other_addresses(start_service):
+    # docs/service.md and the systemd unit bind it to 127.0.0.1 (the default --host): only
+    # nginx on the same host reaches it.
+    others = _other_addresses()
+    if not others:
+        pytest.skip("this machine has no address besides the loopback's")
+    api, _, _ = start_service()
+    port = port_of(api.url)
+    for address in others:
+        with pytest.raises(ConnectionRefusedError):
+            socket.create_connection((address, port), timeout=2).close()
+    assert timed_get(api.url + "/healthz")[0] == 200
