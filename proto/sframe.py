@@ -8,6 +8,12 @@ suites ``AES_128_CTR_HMAC_SHA256_{80,64,32}`` (0x0001-0x0003) and a receiver's r
 distribution is not here: the service hands out a :class:`RoomKeyBundle` per room
 (``service/rooms.py``).
 
+The primitives (AES-CTR, HMAC-SHA256, HKDF) are pyca/cryptography's (OpenSSL underneath,
+constant-time AES where the CPU has AES-NI): the one dependency of the pure core that is not
+numeric, because cryptography comes only from a well-kept library. This module composes them as
+the RFC says and nothing more; only the tag comparison (``hmac.compare_digest``) is the standard
+library's.
+
 Frame layout: ``header (1-17 bytes) || ciphertext (len(plaintext)) || tag (Nt bytes)``. The
 default suite is 0x0003 (32-bit tag): a forger succeeds with probability 2^-32 per attempt, and
 the router ACL bounds the attempts. The overhead is ``1 + len(KID) + len(CTR) + 4`` bytes a frame
@@ -19,13 +25,15 @@ so that a sealed frame cannot be replayed on another speaker's key or on the oth
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from proto.aes import AES128, aes_ctr
+from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives import hmac as crypto_hmac
+from cryptography.hazmat.primitives.ciphers import Cipher, algorithms, modes
+from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 __all__ = [
     "CipherSuite",
@@ -126,17 +134,21 @@ def parse_header(data: bytes) -> tuple[int, int, int]:
     return kid, ctr, pos
 
 
-def _hkdf_extract(salt: bytes, ikm: bytes) -> bytes:
-    return hmac.new(salt or bytes(32), ikm, hashlib.sha256).digest()
+def _hkdf(base_key: bytes, info: bytes, length: int) -> bytes:
+    # HKDF-SHA256 with no salt (RFC 9605, 4.4.2: Extract with an empty salt, then Expand).
+    return HKDF(algorithm=hashes.SHA256(), length=length, salt=None, info=info).derive(base_key)
 
 
-def _hkdf_expand(prk: bytes, info: bytes, length: int) -> bytes:
-    out, block, i = b"", b"", 1
-    while len(out) < length:
-        block = hmac.new(prk, block + info + bytes([i]), hashlib.sha256).digest()
-        out += block
-        i += 1
-    return out[:length]
+def _hmac_sha256(key: bytes, data: bytes) -> bytes:
+    mac = crypto_hmac.HMAC(key, hashes.SHA256())
+    mac.update(data)
+    return mac.finalize()
+
+
+def _aes_ctr(key: bytes, initial_block: bytes, data: bytes) -> bytes:
+    # Counter mode: encryption and decryption are the same operation.
+    encryptor = Cipher(algorithms.AES(key), modes.CTR(initial_block)).encryptor()
+    return encryptor.update(data) + encryptor.finalize()
 
 
 @dataclass(frozen=True, slots=True)
@@ -148,20 +160,16 @@ class SFrameKey:
     enc_key: bytes = field(repr=False)
     auth_key: bytes = field(repr=False)
     salt: bytes = field(repr=False)
-    cipher: AES128 = field(repr=False, compare=False)
 
 
 def derive_key(base_key: bytes, *, kid: int, suite: CipherSuite = DEFAULT_SUITE) -> SFrameKey:
     """The SFrame key schedule (RFC 9605, 4.4.2) for ``base_key`` under ``kid``."""
     if len(base_key) < 16:
         raise ValueError(f"SFrame base key: at least 16 bytes, got {len(base_key)}")
-    secret = _hkdf_extract(b"", base_key)
     suffix = kid.to_bytes(8, "big") + suite.id.to_bytes(2, "big")
-    key = _hkdf_expand(secret, b"SFrame 1.0 Secret key " + suffix, suite.key_bytes)
-    salt = _hkdf_expand(secret, b"SFrame 1.0 Secret salt " + suffix, suite.nonce_bytes)
-    return SFrameKey(
-        kid=kid, suite=suite, enc_key=key[:16], auth_key=key[16:], salt=salt, cipher=AES128(key[:16])
-    )
+    key = _hkdf(base_key, b"SFrame 1.0 Secret key " + suffix, suite.key_bytes)
+    salt = _hkdf(base_key, b"SFrame 1.0 Secret salt " + suffix, suite.nonce_bytes)
+    return SFrameKey(kid=kid, suite=suite, enc_key=key[:16], auth_key=key[16:], salt=salt)
 
 
 def _tag(key: SFrameKey, nonce: bytes, aad: bytes, ct: bytes) -> bytes:
@@ -171,7 +179,7 @@ def _tag(key: SFrameKey, nonce: bytes, aad: bytes, ct: bytes) -> bytes:
         + aad
         + ct
     )
-    return hmac.new(key.auth_key, auth_data, hashlib.sha256).digest()[: key.suite.tag_bytes]
+    return _hmac_sha256(key.auth_key, auth_data)[: key.suite.tag_bytes]
 
 
 def _nonce(key: SFrameKey, ctr: int) -> bytes:
@@ -182,7 +190,7 @@ def seal(key: SFrameKey, ctr: int, plaintext: bytes, *, metadata: bytes = b"") -
     """``header || ciphertext || tag`` of one frame (RFC 9605, 4.4.3 and 4.5.1)."""
     header = encode_header(key.kid, ctr)
     nonce = _nonce(key, ctr)
-    ct = aes_ctr(key.cipher, nonce + bytes(4), plaintext)
+    ct = _aes_ctr(key.enc_key, nonce + bytes(4), plaintext)
     return header + ct + _tag(key, nonce, header + metadata, ct)
 
 
@@ -198,7 +206,7 @@ def open_frame(key: SFrameKey, data: bytes, *, metadata: bytes = b"") -> tuple[i
     nonce = _nonce(key, ctr)
     if not hmac.compare_digest(tag, _tag(key, nonce, header + metadata, ct)):
         raise SFrameError("sealed frame: authentication tag does not match (forged, altered or another key)")
-    return ctr, aes_ctr(key.cipher, nonce + bytes(4), ct)
+    return ctr, _aes_ctr(key.enc_key, nonce + bytes(4), ct)
 
 
 class Sealer:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
-from proto.aes import AES128, aes_ctr
 from proto.sframe import (
     SUITES,
     FrameSealer,
@@ -57,17 +58,17 @@ SFRAME = {
 }
 
 
-def test_aes_128_matches_fips_197_and_sp_800_38a() -> None:
-    cipher = AES128(bytes.fromhex("000102030405060708090a0b0c0d0e0f"))
-    assert cipher.encrypt_block(bytes.fromhex("00112233445566778899aabbccddeeff")).hex() == (
-        "69c4e0d86a7b0430d8cdb78070b4c55a"
-    )
-    # SP 800-38A F.5.1, CTR-AES128.Encrypt, the first two blocks.
-    ctr = AES128(bytes.fromhex("2b7e151628aed2a6abf7158809cf4f3c"))
+def test_the_primitives_are_the_libraries_and_aes_ctr_matches_sp_800_38a() -> None:
+    # Issue 26: no hand-written cipher; the counter mode as the module uses it, against
+    # SP 800-38A F.5.1 (CTR-AES128.Encrypt, the first two blocks).
+    import proto.sframe as sframe
+
+    assert not (Path(sframe.__file__).parent / "aes.py").exists()
+    key = bytes.fromhex("2b7e151628aed2a6abf7158809cf4f3c")
     pt = bytes.fromhex("6bc1bee22e409f96e93d7e117393172aae2d8a571e03ac9c9eb76fac45af8e51")
-    ct = aes_ctr(ctr, bytes.fromhex("f0f1f2f3f4f5f6f7f8f9fafbfcfdfeff"), pt)
+    ct = sframe._aes_ctr(key, bytes.fromhex("f0f1f2f3f4f5f6f7f8f9fafbfcfdfeff"), pt)
     assert ct.hex() == "874d6191b620e3261bef6864990db6ce9806f66b7970fdff8617187bb9fffdff"
-    assert aes_ctr(ctr, bytes.fromhex("f0f1f2f3f4f5f6f7f8f9fafbfcfdfeff"), ct) == pt
+    assert sframe._aes_ctr(key, bytes.fromhex("f0f1f2f3f4f5f6f7f8f9fafbfcfdfeff"), ct) == pt
 
 
 @pytest.mark.parametrize(("kid", "ctr", "encoded"), HEADERS)
