@@ -35,7 +35,7 @@ from typing import Any
 
 from proto.artifact import SpeakerModel
 from proto.keys import RoomKeys
-from proto.sframe import RoomKeyBundle, RoomKeyring, SFrameError
+from proto.sframe import RoomKeyBundle, RoomKeyring, SFrameError, epoch_of, parse_header
 from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
@@ -117,10 +117,11 @@ class Meeting:
         key of the speaker they claim to be are decoded, and a speaker joins only with the model
         version the service vouches for; updates arrive through :meth:`offer_keys`.
     on_newer_epoch
-        Called (on the caller's thread) when the keys held look out of date: a frame sealed
-        under a newer epoch arrived (the room rotated), or one they do not open (at most every
-        :data:`KEY_REFRESH_ON_REJECT_S`: a restarted service's keys, or a forgery). Fetch the
-        keys now.
+        Called (on the caller's thread) when the keys held look out of date: with the epoch of
+        a frame sealed under a newer epoch (the room rotated, or a forged KID), or with ``None``
+        for one they do not open (at most every :data:`KEY_REFRESH_ON_REJECT_S`: a restarted
+        service's keys, or a forgery). Fetch the keys now
+        (:meth:`transport.room_keys.RoomKeyWatcher.refresh_now`).
     """
 
     def __init__(
@@ -134,7 +135,7 @@ class Meeting:
         on_join: Callable[[RemoteSpeaker], None] | None = None,
         on_leave: Callable[[RemoteSpeaker], None] | None = None,
         keyring: RoomKeyring | None = None,
-        on_newer_epoch: Callable[[], None] | None = None,
+        on_newer_epoch: Callable[[int | None], None] | None = None,
     ) -> None:
         self.session = session
         self.keyring = keyring
@@ -361,7 +362,7 @@ class Meeting:
         now = time.monotonic()
         if self.on_newer_epoch is not None and now - self._asked_keys_at >= KEY_REFRESH_ON_REJECT_S:
             self._asked_keys_at = now
-            self.on_newer_epoch()
+            self.on_newer_epoch(None)
 
     def _rejected(self, spk: RemoteSpeaker, why: str) -> None:
         """Log rejected frames at most every MALFORMED_LOG_INTERVAL_S per speaker, with the count."""
@@ -453,7 +454,7 @@ class Meeting:
         if self.keyring is not None and self.keyring.is_newer_kid(data):
             spk.held.append((data, arrived))
             if self.on_newer_epoch is not None:
-                self.on_newer_epoch()
+                self.on_newer_epoch(epoch_of(parse_header(data)[0]))
             return None
         spk.received += 1
         spk.bytes_received += len(data)

@@ -6,8 +6,14 @@ naming its speaker) gets a sending key of its own; everyone gets every sender's 
 the model version id the service holds for that speaker (what decoders bind the speaker's face
 to). A participant that leaves (``DELETE``) or whose lease runs out (:data:`LEASE_S` without a
 renewal) makes the room rotate: a new epoch, a new key for every sender, so that what it held
-opens nothing sent from then on. Keys live in this process only: a restarted service starts its
-epochs again under a new ``session`` name (participants renew within 2 s and carry on).
+opens nothing sent from then on. A room rotates at most once every
+:data:`MIN_ROTATION_INTERVAL_S`: leaves within that time are settled by one rotation at its end
+(a join and leave flood of 39 a second collapsed a meeting), so a leaver's keys open what is
+sent at most that long after it left. Lapsed participants are swept from every room, and rooms
+left empty deleted, at most once a second and whenever a tenant is at its room limit (rooms
+whose clients crashed no longer count against it). Keys live in this process only: a restarted
+service starts its epochs again under a new ``session`` name (participants renew within 2 s and
+carry on).
 
 KIDs are ``epoch * 256 + slot`` (:func:`proto.sframe.kid_of`): at most 256 senders a room, and
 a receiver tells from a KID alone that a newer epoch has begun.
@@ -24,7 +30,7 @@ from dataclasses import dataclass, field
 from proto.keys import check_name
 from proto.sframe import DEFAULT_SUITE, SENDERS_PER_EPOCH, RoomKeyBundle, SenderKey, kid_of
 
-__all__ = ["RoomKeyAuthority", "RoomFullError", "SpeakerTakenError", "LEASE_S"]
+__all__ = ["LEASE_S", "MIN_ROTATION_INTERVAL_S", "RoomFullError", "RoomKeyAuthority", "SpeakerTakenError"]
 
 #: A participant not heard from for this long has left (clients renew every 2 s).
 LEASE_S = 10.0
@@ -32,6 +38,11 @@ MAX_SENDERS = SENDERS_PER_EPOCH
 MAX_PARTICIPANTS = 1024
 MAX_ROOMS_PER_TENANT = 1024
 BASE_KEY_BYTES = 32
+#: The shortest time between two rotations of one room (receivers keep frames of a new epoch
+#: until its keys arrive, so rotations lose nothing; a flood of them stalled every speaker).
+MIN_ROTATION_INTERVAL_S = 2.0
+#: How often a join sweeps lapsed participants and empty rooms (seconds).
+SWEEP_EVERY_S = 1.0
 
 
 class RoomFullError(RuntimeError):
@@ -54,6 +65,9 @@ class _Room:
     participants: dict[str, _Participant] = field(default_factory=dict)
     #: speaker -> (slot, base key) of the current epoch
     senders: dict[str, tuple[int, bytes]] = field(default_factory=dict)
+    #: When the room last rotated, and whether a leave still waits for its rotation.
+    rotated_at: float = float("-inf")
+    rotation_due: bool = False
 
 
 class RoomKeyAuthority:
@@ -83,6 +97,7 @@ class RoomKeyAuthority:
         self._lock = threading.Lock()
         #: Rotations so far (for metrics and tests).
         self.rotations = 0
+        self._swept_at = float("-inf")
         #: This instance's name in every bundle: a restarted service starts epochs again.
         self.session = self._random(8).hex()
 
@@ -95,16 +110,21 @@ class RoomKeyAuthority:
             check_name(speaker, what="speaker")
         with self._lock:
             now = self._clock()
+            if now - self._swept_at >= SWEEP_EVERY_S:
+                self._sweep(now)
             state = self._rooms.get((tenant, room))
             if state is None:
-                if sum(1 for t, _ in self._rooms if t == tenant) >= MAX_ROOMS_PER_TENANT:
-                    raise RoomFullError(f"tenant {tenant} has {MAX_ROOMS_PER_TENANT} rooms open")
+                if self._rooms_of(tenant) >= MAX_ROOMS_PER_TENANT:
+                    self._sweep(now)
+                    if self._rooms_of(tenant) >= MAX_ROOMS_PER_TENANT:
+                        raise RoomFullError(f"tenant {tenant} has {MAX_ROOMS_PER_TENANT} rooms open")
                 state = self._rooms[(tenant, room)] = _Room()
             self._expire(state, now)
+            self._settle(state, now)
             known = state.participants.get(participant)
             if known is not None and known.speaker != speaker:
                 # Changing what one sends as is a leave and a new join.
-                self._leave(state, participant)
+                self._leave(state, participant, now)
                 known = None
             if speaker is not None and known is None:
                 holder = next((p for p, v in state.participants.items() if v.speaker == speaker), None)
@@ -127,10 +147,21 @@ class RoomKeyAuthority:
             state = self._rooms.get((tenant, room))
             if state is None or participant not in state.participants:
                 return False
-            self._leave(state, participant)
+            self._leave(state, participant, self._clock())
             if not state.participants:
                 del self._rooms[(tenant, room)]
             return True
+
+    def sweep(self) -> int:
+        """Remove lapsed participants from every room and the rooms left empty; how many rooms
+        were removed."""
+        with self._lock:
+            return self._sweep(self._clock())
+
+    def rooms(self, tenant: str) -> int:
+        """Rooms of ``tenant`` open now."""
+        with self._lock:
+            return self._rooms_of(tenant)
 
     def epoch(self, tenant: str, room: str) -> int | None:
         with self._lock:
@@ -138,18 +169,41 @@ class RoomKeyAuthority:
             return None if state is None else state.epoch
 
     # -- under the lock ---------------------------------------------------------------------
+    def _rooms_of(self, tenant: str) -> int:
+        return sum(1 for t, _ in self._rooms if t == tenant)
+
+    def _sweep(self, now: float) -> int:
+        self._swept_at = now
+        empty = []
+        for key, state in self._rooms.items():
+            self._expire(state, now)
+            self._settle(state, now)
+            if not state.participants:
+                empty.append(key)
+        for key in empty:
+            del self._rooms[key]
+        return len(empty)
+
     def _expire(self, state: _Room, now: float) -> None:
         gone = [p for p, v in state.participants.items() if now - v.seen > self.lease_s]
         for participant in gone:
-            self._leave(state, participant)
+            self._leave(state, participant, now)
 
-    def _leave(self, state: _Room, participant: str) -> None:
+    def _leave(self, state: _Room, participant: str, now: float) -> None:
         left = state.participants.pop(participant)
         if left.speaker is not None:
             state.senders.pop(left.speaker, None)
-        # Whoever left holds every key of this epoch: all of them are replaced.
+        # Whoever left holds every key of this epoch: all of them are replaced, now or, within
+        # MIN_ROTATION_INTERVAL_S of the last rotation, at the end of that interval.
+        state.rotation_due = True
+        self._settle(state, now)
+
+    def _settle(self, state: _Room, now: float) -> None:
+        if not state.rotation_due or now - state.rotated_at < MIN_ROTATION_INTERVAL_S:
+            return
         state.epoch += 1
         self.rotations += 1
+        state.rotated_at, state.rotation_due = now, False
         state.senders = {s: (slot, self._random(BASE_KEY_BYTES)) for s, (slot, _) in state.senders.items()}
 
     def _bundle(self, tenant: str, room: str, state: _Room, *, own: str | None) -> RoomKeyBundle:

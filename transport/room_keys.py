@@ -4,7 +4,13 @@ rotations (``service/rooms.py`` is the other side; ``docs/deploy.md`` the design
 The keys come over the service's HTTP API with the tenant's API key (HTTPS in a deployment):
 an authenticated channel that does not pass through the zenoh router, which must never see them.
 Every request is bounded by ``timeout_s``; the watcher renews every ``refresh_s`` and at once when
-asked (a frame under a newer epoch arrived), at most every :data:`MIN_REFRESH_GAP_S`.
+asked, at most every :data:`MIN_REFRESH_GAP_S`. An ask for a newer epoch (a frame sealed under
+one arrived) that brought no keys of that epoch (the frame's KID was forged) silences further
+asks for newer epochs for :data:`FRUITLESS_ASK_BACKOFF_S`: frames under future KIDs made every
+decoder ask the service 5 times a second. Asks for keys that do not open a frame (a restarted
+service's) are bounded by the decoder (``decoder/meeting.py``) and not silenced; the lease
+renewals go on meanwhile, so a genuine rotation under such an attack arrives within one
+renewal.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ __all__ = [
     "RoomKeyClient",
     "RoomKeyWatcher",
     "RoomKeysUnavailableError",
+    "FRUITLESS_ASK_BACKOFF_S",
     "MIN_REFRESH_GAP_S",
     "add_room_key_arguments",
     "room_key_client",
@@ -37,6 +44,7 @@ __all__ = [
 
 log = logging.getLogger("facecodec.transport.room_keys")
 MIN_REFRESH_GAP_S = 0.2
+FRUITLESS_ASK_BACKOFF_S = 2.0
 
 
 class RoomKeysUnavailableError(RuntimeError):
@@ -174,14 +182,26 @@ class RoomKeyWatcher:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.latest = first
+        self._asked = False
+        self._asked_epoch: int | None = None
+        self._quiet_until = 0.0
+        #: Renewals made so far (lease renewals and asks), for tests and metrics.
+        self.requests = 0
         self._thread = threading.Thread(target=self._run, name="room-keys", daemon=True)
 
     def start(self) -> RoomKeyWatcher:
         self._thread.start()
         return self
 
-    def refresh_now(self) -> None:
-        """Renew as soon as possible (a frame under a newer epoch arrived)."""
+    def refresh_now(self, epoch: int | None = None) -> None:
+        """Renew as soon as possible: a frame sealed under ``epoch``, newer than the keys held,
+        arrived (ignored for :data:`FRUITLESS_ASK_BACKOFF_S` after such an ask brought no keys
+        of its epoch), or (``None``) a frame the keys held do not open."""
+        if epoch is not None:
+            if time.monotonic() < self._quiet_until:
+                return
+            self._asked_epoch = max(epoch, self._asked_epoch or 0)
+        self._asked = True
         self._wake.set()
 
     def _run(self) -> None:
@@ -194,12 +214,20 @@ class RoomKeyWatcher:
             if gap < MIN_REFRESH_GAP_S:
                 self._stop.wait(MIN_REFRESH_GAP_S - gap)
             self._wake.clear()
+            asked_epoch, self._asked_epoch, self._asked = self._asked_epoch, None, False
             last = time.monotonic()
             try:
+                self.requests += 1
                 bundle = self.client.join()
             except RoomKeysUnavailableError as exc:
                 log.warning("room keys not renewed: %s", exc)
                 continue
+            if asked_epoch is not None and bundle.epoch < asked_epoch:
+                # No keys of the epoch a frame claimed: its KID was forged (the asks that came
+                # meanwhile are more of them).
+                self._quiet_until = time.monotonic() + FRUITLESS_ASK_BACKOFF_S
+                self._asked_epoch, self._asked = None, False
+                self._wake.clear()
             if self.latest is None or bundle != self.latest:
                 self.latest = bundle
                 if self._on_bundle is None:

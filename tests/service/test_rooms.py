@@ -5,7 +5,13 @@ from __future__ import annotations
 import pytest
 
 from proto.sframe import RoomKeyBundle, epoch_of
-from service.rooms import RoomKeyAuthority, SpeakerTakenError
+from service.rooms import (
+    MAX_ROOMS_PER_TENANT,
+    MIN_ROTATION_INTERVAL_S,
+    RoomFullError,
+    RoomKeyAuthority,
+    SpeakerTakenError,
+)
 
 
 def _join(service, headers, room: str, participant: str, speaker: str | None = None) -> RoomKeyBundle:
@@ -72,3 +78,36 @@ def test_a_participant_silent_past_its_lease_is_gone_and_the_room_rotates() -> N
     versions[("acme", "demo-a")] = "ef" * 32
     assert authority.join("acme", "r", "enc-a", speaker="demo-a").own.model_version == "ef" * 32
     assert authority.leave("acme", "r", "enc-a") and authority.epoch("acme", "r") is None
+
+
+def test_a_join_and_leave_flood_rotates_a_room_at_most_once_per_interval() -> None:
+    # The outside test's flood: 39 join + leave a second from one client collapsed a meeting.
+    now = [0.0]
+    authority = RoomKeyAuthority(model_version_of=lambda t, s: None, clock=lambda: now[0])
+    authority.join("acme", "r", "enc-a", speaker="demo-a")
+    for i in range(390):  # 10 s of the flood
+        now[0] = i / 39
+        if i % 78 == 0:
+            authority.join("acme", "r", "enc-a", speaker="demo-a")  # the genuine encoder renews
+        authority.join("acme", "r", f"flood-{i}")
+        assert authority.leave("acme", "r", f"flood-{i}")
+    assert authority.rotations <= 10 / MIN_ROTATION_INTERVAL_S + 1, authority.rotations
+    # The last leave is settled by the next renewal after the interval: nothing is left unrotated.
+    epoch = authority.epoch("acme", "r")
+    now[0] += MIN_ROTATION_INTERVAL_S
+    assert authority.join("acme", "r", "enc-a", speaker="demo-a").epoch == epoch + 1
+
+
+def test_rooms_whose_participants_lapsed_are_swept_and_free_the_tenants_limit() -> None:
+    # The outside test's case: after 1,024 rooms of crashed clients the tenant could not open a
+    # room until the service restarted.
+    now = [0.0]
+    authority = RoomKeyAuthority(model_version_of=lambda t, s: None, lease_s=10.0, clock=lambda: now[0])
+    for k in range(MAX_ROOMS_PER_TENANT):
+        authority.join("acme", f"room-{k}", "dec-1")
+    with pytest.raises(RoomFullError):
+        authority.join("acme", "one-more", "dec-1")
+    assert authority.join("globex", "theirs", "dec-1").epoch == 0  # other tenants are not held up
+    now[0] = 11.0  # every acme participant has lapsed (their clients crashed)
+    assert authority.join("acme", "one-more", "dec-1").epoch == 0
+    assert authority.rooms("acme") == 1 and authority.rooms("globex") == 0
