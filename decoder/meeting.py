@@ -54,6 +54,11 @@ RETRY_AFTER_S = 2.0
 MALFORMED_LOG_INTERVAL_S = 5.0
 #: Frames the room keys do not open make the meeting ask for the keys again, at most this often.
 KEY_REFRESH_ON_REJECT_S = 1.0
+#: Presence changes handled per :meth:`Meeting.pump`, and info queries under way at once: a
+#: flood of presence tokens (3,000 made one render-loop iteration take 13 s) waits its turn
+#: instead of filling an iteration.
+MAX_PRESENCE_EVENTS_PER_PUMP = 64
+MAX_JOINS_IN_FLIGHT = 8
 
 
 def received_now_us() -> int:
@@ -156,6 +161,8 @@ class Meeting:
         self._watch: Any = None
         self._failed: dict[str, float] = {}
         self._present: set[str] = set()
+        #: Present speakers whose join waits for a place among MAX_JOINS_IN_FLIGHT (in order).
+        self._waiting: dict[str, None] = {}
         #: Joins under way: name -> "query" (info asked) or "fetch" (model asked of a worker).
         self._joining: dict[str, str] = {}
         self._jobs: queue.Queue[tuple[str, str, str]] = queue.Queue(maxsize=MAX_PENDING_FETCHES)
@@ -247,9 +254,14 @@ class Meeting:
 
     # -- presence -----------------------------------------------------------------------------
     def _schedule(self, name: str) -> None:
-        """Ask for ``name``'s info without waiting: replies come back through ``_done``."""
+        """Ask for ``name``'s info without waiting: replies come back through ``_done``; with
+        :data:`MAX_JOINS_IN_FLIGHT` under way, ``name`` waits its turn."""
         if name in self.speakers or name in self._joining:
             return
+        if len(self._joining) >= MAX_JOINS_IN_FLIGHT:
+            self._waiting[name] = None
+            return
+        self._waiting.pop(name, None)
         self._joining[name] = "query"
 
         def on_reply(reply: Reply) -> None:
@@ -388,7 +400,7 @@ class Meeting:
         """
         self.arrived.clear()  # frames arriving from here on wake the next wait
         self._take_keys()
-        while True:
+        for _ in range(MAX_PRESENCE_EVENTS_PER_PUMP):
             try:
                 kind, name = self._events.get_nowait()
             except queue.Empty:
@@ -399,7 +411,13 @@ class Meeting:
             else:
                 self._present.discard(name)
                 self._failed.pop(name, None)
+                self._waiting.pop(name, None)
                 self._remove(name)
+        while self._waiting and len(self._joining) < MAX_JOINS_IN_FLIGHT:
+            name = next(iter(self._waiting))
+            del self._waiting[name]
+            if name in self._present:
+                self._schedule(name)
         # Speakers whose model could not be had are tried again every 2 s while present.
         now = time.monotonic()
         for name, failed_at in list(self._failed.items()):

@@ -139,3 +139,41 @@ def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
         token.undeclare()
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert summary == loop.summary and summary["speakers"]["bob"]["frames_rendered"] == rendered + 3
+
+
+@pytest.mark.slow
+def test_3000_presence_tokens_neither_stall_the_loop_nor_keep_a_speaker_out(tmp_path) -> None:
+    # The outside test's flood: with a tenant's encoder credentials, 3,000 presence tokens made
+    # one render-loop iteration take 13.0 s (21 s without a frame).
+    bus = MemoryBus()
+    keys = RoomKeys("acme", "standup")
+    model = random_speaker_model(23)
+    ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker="bob")
+    speaker, attacker = bus.session(), bus.session()
+    speaker.queryable(keys.keyframe("bob"), lambda q: q.reply(keys.keyframe("bob"), "ok"))
+    speaker.queryable(
+        keys.info("bob"),
+        lambda q: q.reply(
+            keys.info("bob"), json.dumps({"tenant": "acme", "model_version": model.version_id})
+        ),
+    )
+    options = RoomOptions(
+        tenant="acme", room="standup", cache_dir=tmp_path / "cache", summary=tmp_path / "summary.json"
+    )
+    with RoomLoop(bus.session(), options) as loop:
+        loop.step()
+        flood = [attacker.token(keys.presence(f"ghost-{k}")) for k in range(3000)]
+        token = speaker.token(keys.presence("bob"))
+        slowest, deadline = 0.0, time.monotonic() + 20
+        while (
+            "bob" not in loop.outputs or loop.outputs["bob"].renderer is None
+        ) and time.monotonic() < deadline:
+            t = time.perf_counter()
+            loop.step()
+            slowest = max(slowest, time.perf_counter() - t)
+            time.sleep(0.005)
+        assert "bob" in loop.outputs and loop.outputs["bob"].renderer is not None
+        assert slowest < 0.05, f"slowest loop iteration {slowest * 1000:.1f} ms"
+        for t in flood:
+            t.undeclare()
+        token.undeclare()
