@@ -324,9 +324,16 @@ def main(argv: list[str] | None = None) -> int:
         tenant_key = _fresh_tenant(Http(http_port, admin_key))
         tenant = Http(http_port, tenant_key)
         api_key_file = private_file(out / "api.key", tenant_key)
-        room_keys = ["--service-url", f"http://127.0.0.1:{http_port}", "--api-key-file", str(api_key_file)]
+        service_url = ["--service-url", f"http://127.0.0.1:{http_port}"]
+        room_keys = [*service_url, "--api-key-file", str(api_key_file)]
         print("enrolling demo-a and demo-b over REST:")
         enrol(tenant, corpora)
+        # Each encoder sends with its speaker's own key (the service admits no other sender).
+        speaker_keys = {
+            name: [*service_url, "--api-key-file", str(private_file(out / f"{name}.key", key))]
+            for name in SPEAKERS
+            for key in [tenant.json("POST", f"/v1/speakers/{name}/keys")["key"]]
+        }
         decoder = procs.start(
             "decoder", _decoder_command(bin_dir, out, router, zenoh_files["decoder"], room_keys)
         )
@@ -334,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         encoders = [
             procs.start(
                 f"encoder-{name}",
-                _encoder_command(bin_dir, name, args, router, zenoh_files["encoder"], room_keys),
+                _encoder_command(bin_dir, name, args, router, zenoh_files["encoder"], speaker_keys[name]),
             )
             for name in SPEAKERS
         ]
@@ -389,6 +396,7 @@ def _service_command(bin_dir: Path, data: Path, http_port: int, router: str, zen
         str(zenoh_file),
         "--log-level",
         "warning",
+        "--senders-need-speaker-keys",
     ]
 
 

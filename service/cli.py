@@ -91,6 +91,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-upload-mb", type=int, default=512, help="corpus upload limit in MiB (default 512)")
     add_zenoh_arguments(p, modes=("peer", "client", "router"), default_mode="peer", old_names=False)
     p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
+    p.add_argument(
+        "--senders-need-speaker-keys",
+        action="store_true",
+        help="rooms admit a sender only with its speaker's own key; tenant keys only receive",
+    )
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     _add_connection_arguments(p)
@@ -197,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
             upload_time_limit_s=args.upload_time_limit,
             max_event_streams_per_tenant=args.max_event_streams,
             max_event_streams=max(64, args.max_event_streams),
+            senders_need_speaker_keys=args.senders_need_speaker_keys,
             min_free_mb=args.min_free_mb,
             build_memory_mb=args.build_memory_mb,
             build_time_limit_s=args.build_time_limit,

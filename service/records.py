@@ -59,6 +59,17 @@ class KeyRecord:
     tenant: str
     created_at: float
     revoked_at: float | None
+    #: A speaker key's speaker (it may only send as that speaker); ``None`` for a tenant key.
+    speaker: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class KeyOwner:
+    """Whose a valid API key is: the tenant, the key's id and, for a speaker key, its speaker."""
+
+    tenant: str
+    key_id: str
+    speaker: str | None
 
 
 @dataclass(frozen=True, slots=True)

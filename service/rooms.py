@@ -57,6 +57,8 @@ class SpeakerTakenError(RuntimeError):
 class _Participant:
     speaker: str | None
     seen: float
+    #: The API key it joined with (its id), or ``None``.
+    caller: str | None = None
 
 
 @dataclass(slots=True)
@@ -101,8 +103,21 @@ class RoomKeyAuthority:
         #: This instance's name in every bundle: a restarted service starts epochs again.
         self.session = self._random(8).hex()
 
-    def join(self, tenant: str, room: str, participant: str, *, speaker: str | None = None) -> RoomKeyBundle:
-        """Join or renew; the room's keys as this participant may have them."""
+    def join(
+        self,
+        tenant: str,
+        room: str,
+        participant: str,
+        *,
+        speaker: str | None = None,
+        caller: str | None = None,
+        takeover: bool = False,
+    ) -> RoomKeyBundle:
+        """Join or renew; the room's keys as this participant may have them. ``caller``: the id
+        of the API key it calls with. ``takeover``: ``caller`` is the speaker's own key, so
+        another participant that joined with that same key to send as ``speaker`` is this
+        one's previous run (an encoder that crashed and restarted): it is replaced at once
+        instead of refused until its lease runs out."""
         check_name(tenant, what="tenant")
         check_name(room, what="room")
         check_name(participant, what="participant")
@@ -128,13 +143,16 @@ class RoomKeyAuthority:
                 known = None
             if speaker is not None and known is None:
                 holder = next((p for p, v in state.participants.items() if v.speaker == speaker), None)
+                if holder is not None and takeover and state.participants[holder].caller == caller:
+                    self._leave(state, holder, now)  # its previous run: replaced, its keys rotated
+                    holder = None
                 if holder is not None:
                     raise SpeakerTakenError(f"speaker {speaker} is already sending in room {room}")
                 if len(state.senders) >= MAX_SENDERS:
                     raise RoomFullError(f"room {room} has {MAX_SENDERS} senders")
             if known is None and len(state.participants) >= MAX_PARTICIPANTS:
                 raise RoomFullError(f"room {room} has {MAX_PARTICIPANTS} participants")
-            state.participants[participant] = _Participant(speaker=speaker, seen=now)
+            state.participants[participant] = _Participant(speaker=speaker, seen=now, caller=caller)
             if speaker is not None and speaker not in state.senders:
                 used = {slot for slot, _ in state.senders.values()}
                 slot = next(i for i in range(MAX_SENDERS) if i not in used)
@@ -151,6 +169,28 @@ class RoomKeyAuthority:
             if not state.participants:
                 del self._rooms[(tenant, room)]
             return True
+
+    def participant_caller(self, tenant: str, room: str, participant: str) -> str | None:
+        """The key id ``participant`` joined with (``None``: unknown, or not in the room)."""
+        with self._lock:
+            state = self._rooms.get((tenant, room))
+            known = None if state is None else state.participants.get(participant)
+            return None if known is None else known.caller
+
+    def expel(self, tenant: str, caller: str) -> int:
+        """Remove every participant of ``tenant``'s rooms that joined with the key ``caller``
+        (it was revoked); their rooms rotate. How many were removed."""
+        with self._lock:
+            now, removed = self._clock(), 0
+            for (owner, room), state in list(self._rooms.items()):
+                if owner != tenant:
+                    continue
+                for participant in [p for p, v in state.participants.items() if v.caller == caller]:
+                    self._leave(state, participant, now)
+                    removed += 1
+                if not state.participants:
+                    del self._rooms[(owner, room)]
+            return removed
 
     def sweep(self) -> int:
         """Remove lapsed participants from every room and the rooms left empty; how many rooms

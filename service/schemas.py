@@ -31,6 +31,7 @@ class KeyIssued(Strict):
     tenant: str
     key: str = Field(description="The bearer token; shown once, stored only as a hash")
     created_at: float
+    speaker: str | None = Field(default=None, description="A speaker key's speaker (it only sends as it)")
 
 
 class Key(Strict):
@@ -38,6 +39,7 @@ class Key(Strict):
     tenant: str
     created_at: float
     revoked_at: float | None
+    speaker: str | None = None
 
 
 class SpeakerCreate(Strict):

@@ -57,9 +57,13 @@ Version = Annotated[str, PathParam(pattern=schemas.VERSION_PATTERN, description=
 
 @dataclass(frozen=True, slots=True)
 class Principal:
-    """Who is calling: the admin (``tenant is None``) or a tenant."""
+    """Who is calling: the admin (``tenant is None``), a tenant's key, or a speaker's key
+    (``speaker`` set: it may only join rooms as that speaker). ``key_id``: the key's id (``None``
+    for the admin)."""
 
     tenant: str | None
+    key_id: str | None = None
+    speaker: str | None = None
 
     @property
     def is_admin(self) -> bool:
@@ -106,10 +110,10 @@ def principal_of(request: Request) -> Principal:
         raise unauthorized("the Authorization header must be 'Bearer <API key>'")
     if key_matches(token, request.app.state.admin_key_hash):
         return Principal(tenant=None)
-    tenant = services_of(request).store.tenants.for_key(token)
-    if tenant is None:
+    owner = services_of(request).store.tenants.owner_of(token)
+    if owner is None:
         raise unauthorized("unknown or revoked API key")
-    return Principal(tenant=tenant)
+    return Principal(tenant=owner.tenant, key_id=owner.key_id, speaker=owner.speaker)
 
 
 def require_admin(principal: Annotated[Principal, Depends(principal_of)]) -> Principal:
@@ -118,16 +122,28 @@ def require_admin(principal: Annotated[Principal, Depends(principal_of)]) -> Pri
     return principal
 
 
-def require_tenant(principal: Annotated[Principal, Depends(principal_of)]) -> str:
+def require_member(principal: Annotated[Principal, Depends(principal_of)]) -> Principal:
+    """A tenant's key or a speaker's key (what joins rooms)."""
     if principal.tenant is None:
         raise HTTPException(
             status.HTTP_403_FORBIDDEN,
             "the admin key manages tenants; use a tenant's key for speakers and models",
         )
+    return principal
+
+
+def require_tenant(principal: Annotated[Principal, Depends(require_member)]) -> str:
+    if principal.speaker is not None:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            f"a speaker key only joins rooms as its speaker ({principal.speaker}); use a tenant's key",
+        )
+    assert principal.tenant is not None
     return principal.tenant
 
 
 Tenant = Annotated[str, Depends(require_tenant)]
+Member = Annotated[Principal, Depends(require_member)]
 Admin = Annotated[Principal, Depends(require_admin)]
 ServicesDep = Annotated[Services, Depends(services_of)]
 

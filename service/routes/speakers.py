@@ -22,6 +22,7 @@ from service.routes.common import (
     ARCHIVE_TYPES,
     COMMON_RESPONSES,
     DOMAIN_ERRORS,
+    KeyId,
     ServicesDep,
     SpeakerName,
     Tenant,
@@ -31,7 +32,7 @@ from service.routes.common import (
     not_found,
     upload_limits,
 )
-from service.store import ConflictError, NotFoundError
+from service.store import ConflictError, KeyRecord, NotFoundError
 
 router = APIRouter(prefix="/v1", tags=["speakers"], responses=COMMON_RESPONSES)
 
@@ -76,6 +77,60 @@ def delete_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) 
     except NotFoundError as exc:
         raise not_found(exc) from None
     return Response(status_code=204)
+
+
+# -- a speaker's own keys: the credentials of its encoder devices --------------------------------
+
+
+def key_out(record: KeyRecord) -> schemas.Key:
+    return schemas.Key(
+        id=record.id,
+        tenant=record.tenant,
+        created_at=record.created_at,
+        revoked_at=record.revoked_at,
+        speaker=record.speaker,
+    )
+
+
+@router.post("/speakers/{speaker}/keys", status_code=201, response_model=schemas.KeyIssued)
+def issue_speaker_key(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> schemas.KeyIssued:
+    """A key of this speaker's own, for its encoder devices: it joins rooms only to send as
+    this speaker (and replaces at once its own previous run there), and does nothing else.
+    Shown once."""
+    try:
+        record, secret = services.store.tenants.issue_key(tenant, speaker=speaker)
+    except NotFoundError as exc:
+        raise not_found(exc) from None
+    log.info("tenant %s: speaker key %s issued for %s", tenant, record.id, speaker)
+    return schemas.KeyIssued(
+        id=record.id, tenant=record.tenant, key=secret, created_at=record.created_at, speaker=speaker
+    )
+
+
+@router.get("/speakers/{speaker}/keys", response_model=list[schemas.Key])
+def list_speaker_keys(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> list[schemas.Key]:
+    try:
+        services.store.speakers.get(tenant, speaker)
+        return [key_out(k) for k in services.store.tenants.keys(tenant, speaker=speaker)]
+    except NotFoundError as exc:
+        raise not_found(exc) from None
+
+
+@router.delete("/speakers/{speaker}/keys/{key_id}", response_model=schemas.Key)
+def revoke_speaker_key(
+    speaker: SpeakerName, key_id: KeyId, tenant: Tenant, services: ServicesDep
+) -> schemas.Key:
+    """Revoke the key: refused from its next request on, and every room participant that
+    joined with it is removed now (those rooms rotate)."""
+    try:
+        record = services.store.tenants.revoke_key(tenant, key_id, speaker=speaker)
+    except NotFoundError as exc:
+        raise not_found(exc) from None
+    expelled = services.rooms.expel(tenant, key_id)
+    log.info(
+        "tenant %s: speaker key %s of %s revoked (%d participants removed)", tenant, key_id, speaker, expelled
+    )
+    return key_out(record)
 
 
 @router.post(

@@ -72,6 +72,7 @@ def revoke_key(tenant: TenantName, key_id: KeyId, _: Admin, services: ServicesDe
         k = services.store.tenants.revoke_key(tenant, key_id)
     except NotFoundError as exc:
         raise not_found(exc) from None
+    services.rooms.expel(tenant, key_id)  # its room participants go now, not at their lease's end
     return schemas.Key(id=k.id, tenant=k.tenant, created_at=k.created_at, revoked_at=k.revoked_at)
 
 

@@ -96,6 +96,7 @@ class SpeakerStore:
                 models = conn.execute(
                     sa.text("SELECT blob_sha256 FROM models WHERE tenant = :t AND speaker = :n"), params
                 ).all()
+                conn.execute(sa.text("DELETE FROM api_keys WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM models WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM jobs WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM speakers WHERE tenant = :t AND name = :n"), params)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import secrets
 import time
 import uuid
+from typing import Any
 
 import sqlalchemy as sa
 from sqlalchemy.engine import Connection
@@ -12,6 +13,7 @@ from sqlalchemy.engine import Connection
 from proto.keys import check_name
 from service.records import (
     ConflictError,
+    KeyOwner,
     KeyRecord,
     NotFoundError,
     TenantRecord,
@@ -48,54 +50,82 @@ class TenantStore:
         if not conn.execute(sa.text("SELECT 1 FROM tenants WHERE name = :n"), {"n": tenant}).first():
             raise NotFoundError(f"no tenant {tenant!r}")
 
-    def issue_key(self, tenant: str) -> tuple[KeyRecord, str]:
-        """A new API key for ``tenant``: its record and the secret (shown once, never stored)."""
+    def issue_key(self, tenant: str, *, speaker: str | None = None) -> tuple[KeyRecord, str]:
+        """A new API key for ``tenant`` (with ``speaker``: that speaker's own key, which may only
+        send as it): its record and the secret (shown once, never stored)."""
         secret = "fck_" + secrets.token_urlsafe(32)
-        record = KeyRecord(id=uuid.uuid4().hex[:16], tenant=tenant, created_at=time.time(), revoked_at=None)
+        record = KeyRecord(
+            id=uuid.uuid4().hex[:16], tenant=tenant, created_at=time.time(), revoked_at=None, speaker=speaker
+        )
         with self.db.tx() as conn:
             self.require(conn, tenant)
+            if (
+                speaker is not None
+                and not conn.execute(
+                    sa.text("SELECT 1 FROM speakers WHERE tenant = :t AND name = :s"),
+                    {"t": tenant, "s": speaker},
+                ).first()
+            ):
+                raise NotFoundError(f"no speaker {speaker!r}")
             conn.execute(
-                sa.text("INSERT INTO api_keys (id, tenant, key_hash, created_at) VALUES (:i, :t, :h, :c)"),
-                {"i": record.id, "t": tenant, "h": hash_key(secret), "c": record.created_at},
+                sa.text(
+                    "INSERT INTO api_keys (id, tenant, key_hash, created_at, speaker) "
+                    "VALUES (:i, :t, :h, :c, :s)"
+                ),
+                {"i": record.id, "t": tenant, "h": hash_key(secret), "c": record.created_at, "s": speaker},
             )
         return record, secret
 
-    def keys(self, tenant: str) -> list[KeyRecord]:
+    def keys(self, tenant: str, *, speaker: str | None = None) -> list[KeyRecord]:
+        """The tenant's keys: its tenant keys, or with ``speaker`` that speaker's keys."""
         with self.db.tx() as conn:
             self.require(conn, tenant)
+            which = "speaker IS NULL" if speaker is None else "speaker = :s"
             rows = conn.execute(
                 sa.text(
-                    "SELECT id, tenant, created_at, revoked_at FROM api_keys "
-                    "WHERE tenant = :t ORDER BY created_at"
+                    "SELECT id, tenant, created_at, revoked_at, speaker FROM api_keys "
+                    f"WHERE tenant = :t AND {which} ORDER BY created_at"
                 ),
-                {"t": tenant},
+                {"t": tenant, "s": speaker},
             ).all()
-        return [KeyRecord(r[0], r[1], float(r[2]), None if r[3] is None else float(r[3])) for r in rows]
+        return [_key(r) for r in rows]
 
-    def revoke_key(self, tenant: str, key_id: str) -> KeyRecord:
+    def revoke_key(self, tenant: str, key_id: str, *, speaker: str | None = None) -> KeyRecord:
+        """Revoke a tenant key (or, with ``speaker``, one of that speaker's keys)."""
+        which = "speaker IS NULL" if speaker is None else "speaker = :s"
         with self.db.tx() as conn:
             row = conn.execute(
                 sa.text(
-                    "SELECT id, tenant, created_at, revoked_at FROM api_keys WHERE id = :i AND tenant = :t"
+                    "SELECT id, tenant, created_at, revoked_at, speaker FROM api_keys "
+                    f"WHERE id = :i AND tenant = :t AND {which}"
                 ),
-                {"i": key_id, "t": tenant},
+                {"i": key_id, "t": tenant, "s": speaker},
             ).first()
             if row is None:
-                raise NotFoundError(f"tenant {tenant!r} has no key {key_id!r}")
+                owner = f"speaker {speaker!r}" if speaker is not None else f"tenant {tenant!r}"
+                raise NotFoundError(f"{owner} has no key {key_id!r}")
             revoked = float(row[3]) if row[3] is not None else time.time()
             conn.execute(
                 sa.text("UPDATE api_keys SET revoked_at = :r WHERE id = :i"), {"r": revoked, "i": key_id}
             )
-        return KeyRecord(row[0], row[1], float(row[2]), revoked)
+        return KeyRecord(row[0], row[1], float(row[2]), revoked, row[4])
+
+    def owner_of(self, secret: str) -> KeyOwner | None:
+        """Whose a valid, unrevoked key is; ``None`` otherwise."""
+        with self.db.tx() as conn:
+            row = conn.execute(
+                sa.text(
+                    "SELECT tenant, id, speaker FROM api_keys WHERE key_hash = :h AND revoked_at IS NULL"
+                ),
+                {"h": hash_key(secret)},
+            ).first()
+        return None if row is None else KeyOwner(str(row[0]), str(row[1]), row[2])
 
     def for_key(self, secret: str) -> str | None:
         """The tenant of a valid, unrevoked key; ``None`` otherwise."""
-        digest = hash_key(secret)
-        with self.db.tx() as conn:
-            row = conn.execute(
-                sa.text("SELECT tenant, key_hash FROM api_keys WHERE key_hash = :h AND revoked_at IS NULL"),
-                {"h": digest},
-            ).first()
-        if row is None:
-            return None
-        return str(row[0])
+        owner = self.owner_of(secret)
+        return None if owner is None else owner.tenant
+
+
+def _key(row: Any) -> KeyRecord:
+    return KeyRecord(row[0], row[1], float(row[2]), None if row[3] is None else float(row[3]), row[4])
