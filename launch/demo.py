@@ -281,12 +281,16 @@ def credentials(out: Path) -> dict[str, Path]:
     return files
 
 
-def main(argv: list[str] | None = None) -> int:
+def _arguments(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m launch.demo", description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("data"))
     parser.add_argument("--out", type=Path, default=Path("results/demo"))
     parser.add_argument("--seconds", type=float, default=10.0, help="how long the encoders run")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _arguments(argv)
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
     for stale in ("rec", "cache"):
@@ -323,17 +327,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"router {router}, service http://127.0.0.1:{http_port} (data {args.data / 'demo-service'})")
         tenant_key = _fresh_tenant(Http(http_port, admin_key))
         tenant = Http(http_port, tenant_key)
-        api_key_file = private_file(out / "api.key", tenant_key)
         service_url = ["--service-url", f"http://127.0.0.1:{http_port}"]
-        room_keys = [*service_url, "--api-key-file", str(api_key_file)]
+        room_keys = [*service_url, "--api-key-file", str(private_file(out / "api.key", tenant_key))]
         print("enrolling demo-a and demo-b over REST:")
         enrol(tenant, corpora)
-        # Each encoder sends with its speaker's own key (the service admits no other sender).
-        speaker_keys = {
-            name: [*service_url, "--api-key-file", str(private_file(out / f"{name}.key", key))]
-            for name in SPEAKERS
-            for key in [tenant.json("POST", f"/v1/speakers/{name}/keys")["key"]]
-        }
+        speaker_keys = _speaker_keys(tenant, out, service_url)
         decoder = procs.start(
             "decoder", _decoder_command(bin_dir, out, router, zenoh_files["decoder"], room_keys)
         )
@@ -368,6 +366,16 @@ def main(argv: list[str] | None = None) -> int:
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     problems = _print_summary(summary, out, codes)
     return 0 if all(c == 0 for c in codes.values()) and not problems else 1
+
+
+def _speaker_keys(tenant: Http, out: Path, service_url: list[str]) -> dict[str, list[str]]:
+    """Each encoder's room-key options: it sends with its speaker's own key (the demo's service
+    admits no other sender, ``--senders-need-speaker-keys``)."""
+    options = {}
+    for name in SPEAKERS:
+        key = tenant.json("POST", f"/v1/speakers/{name}/keys")["key"]
+        options[name] = [*service_url, "--api-key-file", str(private_file(out / f"{name}.key", key))]
+    return options
 
 
 def _fresh_tenant(admin: Http) -> str:
