@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -151,3 +152,29 @@ def built_model_file(small_product_corpus, tmp_path_factory) -> Path:
     corpus = small_product_corpus
     model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
     return save_artifact(tmp_path_factory.mktemp("model") / "demo-a.fcmodel", model)
+
+
+@pytest.fixture
+def start_service(tmp_path) -> Iterator:
+    """``start_service(*options)``: a real facecodec-service (uvicorn) with those options; the
+    API, its data directory and its log."""
+    from launch.processes import ProcessGroup
+    from tests.helpers.service import ADMIN_KEY, Api
+    from tests.helpers.waiting import free_port
+
+    with ProcessGroup(tmp_path / "logs", drop_env_prefix="FACECODEC_") as group:
+
+        def start(*options: str) -> tuple[Api, Path, Path]:
+            port = free_port()
+            data = tmp_path / "data"
+            proc = group.start_module(
+                "service",
+                "service",
+                *("--data-dir", str(data), "--port", str(port), "--no-zenoh", "--workers", "1"),
+                *options,
+                env={"FACECODEC_ADMIN_KEY": ADMIN_KEY},
+            )
+            group.wait_http(proc, f"http://127.0.0.1:{port}/healthz")
+            return Api(f"http://127.0.0.1:{port}"), data, tmp_path / "logs" / "service.log"
+
+        yield start

@@ -30,7 +30,15 @@ from service.jobs import BuildRunner, QueueFullError
 from service.metrics import Metrics
 from service.rooms import RoomKeyAuthority
 from service.settings import ServiceSettings
-from service.store import ConflictError, JobRecord, ModelRecord, NotFoundError, Store, hash_key
+from service.store import (
+    ConflictError,
+    JobRecord,
+    KeyRecord,
+    ModelRecord,
+    NotFoundError,
+    Store,
+    hash_key,
+)
 
 log = logging.getLogger("facecodec.service")
 
@@ -211,6 +219,16 @@ def upload_limits(settings: ServiceSettings) -> UploadLimits:
         max_uploads_in_progress=settings.max_uploads_per_tenant,
         idle_timeout_s=settings.upload_idle_timeout_s,
         time_limit_s=settings.upload_time_limit_s,
+    )
+
+
+def key_out(record: KeyRecord) -> schemas.Key:
+    return schemas.Key(
+        id=record.id,
+        tenant=record.tenant,
+        created_at=record.created_at,
+        revoked_at=record.revoked_at,
+        speaker=record.speaker,
     )
 
 

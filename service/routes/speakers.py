@@ -28,11 +28,12 @@ from service.routes.common import (
     Tenant,
     http_error,
     job_out,
+    key_out,
     log,
     not_found,
     upload_limits,
 )
-from service.store import ConflictError, KeyRecord, NotFoundError
+from service.store import ConflictError, NotFoundError
 
 router = APIRouter(prefix="/v1", tags=["speakers"], responses=COMMON_RESPONSES)
 
@@ -80,16 +81,6 @@ def delete_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) 
 
 
 # -- a speaker's own keys: the credentials of its encoder devices --------------------------------
-
-
-def key_out(record: KeyRecord) -> schemas.Key:
-    return schemas.Key(
-        id=record.id,
-        tenant=record.tenant,
-        created_at=record.created_at,
-        revoked_at=record.revoked_at,
-        speaker=record.speaker,
-    )
 
 
 @router.post("/speakers/{speaker}/keys", status_code=201, response_model=schemas.KeyIssued)

@@ -18,6 +18,7 @@ from service.routes.common import (
     TenantName,
     http_error,
     job_out,
+    key_out,
     not_found,
     upload_limits,
 )
@@ -61,9 +62,7 @@ def list_keys(tenant: TenantName, _: Admin, services: ServicesDep) -> list[schem
         keys = services.store.tenants.keys(tenant)
     except NotFoundError as exc:
         raise not_found(exc) from None
-    return [
-        schemas.Key(id=k.id, tenant=k.tenant, created_at=k.created_at, revoked_at=k.revoked_at) for k in keys
-    ]
+    return [key_out(k) for k in keys]
 
 
 @router.delete("/{tenant}/keys/{key_id}", response_model=schemas.Key)
@@ -73,7 +72,7 @@ def revoke_key(tenant: TenantName, key_id: KeyId, _: Admin, services: ServicesDe
     except NotFoundError as exc:
         raise not_found(exc) from None
     services.rooms.expel(tenant, key_id)  # its room participants go now, not at their lease's end
-    return schemas.Key(id=k.id, tenant=k.tenant, created_at=k.created_at, revoked_at=k.revoked_at)
+    return key_out(k)
 
 
 # -- admin: overriding the quality gate ----------------------------------------------------------

@@ -93,13 +93,12 @@ def test_the_room_loop_joins_renders_records_and_refuses_garbage(tmp_path) -> No
         assert np.all(np.abs(r.parameters.vector - sent[r.sequence].vector) <= steps / 2 + 1e-6)
 
 
-def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
-    """:class:`RoomLoop` runs one iteration per :meth:`~RoomLoop.step`: a frame published before a
-    step is decoded by it, and drawn once the speaker's delegate is built; leaving the loop writes
-    the summary."""
+def bob_in_a_room(tmp_path, *, seed: int):
+    """An in-memory bus with speaker bob's session answering his info and key-frame queries,
+    bob's model in the cache, and the room loop's options: (bus, keys, model, bob, options)."""
     bus = MemoryBus()
     keys = RoomKeys("acme", "standup")
-    model = random_speaker_model(22)
+    model = random_speaker_model(seed)
     ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker="bob")
     speaker = bus.session()
     speaker.queryable(keys.keyframe("bob"), lambda q: q.reply(keys.keyframe("bob"), "ok"))
@@ -112,6 +111,14 @@ def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
     options = RoomOptions(
         tenant="acme", room="standup", cache_dir=tmp_path / "cache", summary=tmp_path / "summary.json"
     )
+    return bus, keys, model, speaker, options
+
+
+def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
+    """:class:`RoomLoop` runs one iteration per :meth:`~RoomLoop.step`: a frame published before a
+    step is decoded by it, and drawn once the speaker's delegate is built; leaving the loop writes
+    the summary."""
+    bus, keys, model, speaker, options = bob_in_a_room(tmp_path, seed=22)
     stream = StreamEncoder(
         model_id=bytes.fromhex(model.version_id)[:8], steps=quantisation_steps(model), fps=25
     )
@@ -145,21 +152,8 @@ def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
 def test_3000_presence_tokens_neither_stall_the_loop_nor_keep_a_speaker_out(tmp_path) -> None:
     # The outside test's flood: with a tenant's encoder credentials, 3,000 presence tokens made
     # one render-loop iteration take 13.0 s (21 s without a frame).
-    bus = MemoryBus()
-    keys = RoomKeys("acme", "standup")
-    model = random_speaker_model(23)
-    ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker="bob")
-    speaker, attacker = bus.session(), bus.session()
-    speaker.queryable(keys.keyframe("bob"), lambda q: q.reply(keys.keyframe("bob"), "ok"))
-    speaker.queryable(
-        keys.info("bob"),
-        lambda q: q.reply(
-            keys.info("bob"), json.dumps({"tenant": "acme", "model_version": model.version_id})
-        ),
-    )
-    options = RoomOptions(
-        tenant="acme", room="standup", cache_dir=tmp_path / "cache", summary=tmp_path / "summary.json"
-    )
+    bus, keys, model, speaker, options = bob_in_a_room(tmp_path, seed=23)
+    attacker = bus.session()
     with RoomLoop(bus.session(), options) as loop:
         loop.step()
         flood = [attacker.token(keys.presence(f"ghost-{k}")) for k in range(3000)]

@@ -39,54 +39,33 @@ def test_a_named_network_allows_plain_http_to_its_addresses_only() -> None:
 
 
 @pytest.mark.slow
-def test_asks_under_forged_future_kids_are_bounded_and_a_real_rotation_still_arrives(tmp_path) -> None:
+def test_asks_under_forged_future_kids_are_bounded_and_a_real_rotation_still_arrives(start_service) -> None:
     # The outside test's case: frames under the KIDs of future epochs made every decoder ask the
     # service for keys up to 5 times a second. Here 150 asks in 3 s bring nothing new.
-    import json
     import time
-    import urllib.request
 
-    from launch.processes import ProcessGroup
-    from tests.helpers.service import ADMIN_KEY
-    from tests.helpers.waiting import free_port, wait_for
+    from tests.helpers.waiting import wait_for
     from transport.room_keys import FRUITLESS_ASK_BACKOFF_S, RoomKeyWatcher
 
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    with ProcessGroup(tmp_path / "logs", drop_env_prefix="FACECODEC_") as group:
-        proc = group.start_module(
-            "service",
-            "service",
-            *("--data-dir", str(tmp_path / "data"), "--port", str(port), "--no-zenoh"),
-            env={"FACECODEC_ADMIN_KEY": ADMIN_KEY},
-        )
-        group.wait_http(proc, f"{url}/healthz")
+    api, _, _ = start_service()
+    url = api.url
+    key = api.tenant("acme")["Authorization"].removeprefix("Bearer ")
 
-        def post(path: str, body: dict | None = None) -> dict:
-            data = None if body is None else json.dumps(body).encode()
-            headers = {"Authorization": f"Bearer {ADMIN_KEY}", "Content-Type": "application/json"}
-            request = urllib.request.Request(url + path, data=data, method="POST", headers=headers)
-            with urllib.request.urlopen(request, timeout=10) as r:
-                return json.loads(r.read())
+    def member(name: str) -> RoomKeyClient:
+        return RoomKeyClient(url, api_key=key, tenant="acme", room="standup", participant=name)
 
-        post("/v1/tenants", {"name": "acme"})
-        key = post("/v1/tenants/acme/keys")["key"]
-
-        def member(name: str) -> RoomKeyClient:
-            return RoomKeyClient(url, api_key=key, tenant="acme", room="standup", participant=name)
-
-        decoder = member("dec-1")
-        watcher = RoomKeyWatcher(decoder, refresh_s=30.0, first=decoder.join()).start()
-        try:
-            t = time.monotonic()
-            while time.monotonic() - t < 3.0:
-                watcher.refresh_now(5)  # a frame under a forged KID of epoch 5, 50 a second
-                time.sleep(0.02)
-            assert 1 <= watcher.requests <= 3.0 / FRUITLESS_ASK_BACKOFF_S + 1, watcher.requests
-            # A genuine rotation (another member leaves) still reaches the decoder.
-            other = member("dec-2")
-            other.join()
-            other.leave()
-            wait_for(lambda: (watcher.refresh_now(1), watcher.latest.epoch)[1] == 1, timeout=5, interval=0.05)
-        finally:
-            watcher.close()
+    decoder = member("dec-1")
+    watcher = RoomKeyWatcher(decoder, refresh_s=30.0, first=decoder.join()).start()
+    try:
+        t = time.monotonic()
+        while time.monotonic() - t < 3.0:
+            watcher.refresh_now(5)  # a frame under a forged KID of epoch 5, 50 a second
+            time.sleep(0.02)
+        assert 1 <= watcher.requests <= 3.0 / FRUITLESS_ASK_BACKOFF_S + 1, watcher.requests
+        # A genuine rotation (another member leaves) still reaches the decoder.
+        other = member("dec-2")
+        other.join()
+        other.leave()
+        wait_for(lambda: (watcher.refresh_now(1), watcher.latest.epoch)[1] == 1, timeout=5, interval=0.05)
+    finally:
+        watcher.close()
