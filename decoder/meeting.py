@@ -10,7 +10,9 @@
   thread), and a model the cache lacks is fetched by one of :data:`JOIN_WORKERS` worker threads
   with bounded retries (at most :data:`MAX_PENDING_FETCHES` waiting). A speaker whose join
   failed is tried again every 2 s while present.
-- Frames: each speaker's ``params`` subscriber appends into a bounded ring (``deque(maxlen)``):
+- Frames: each speaker's ``params`` subscriber appends into a bounded ring (``deque(maxlen)``),
+  with room keys only frames whose SFrame tag verifies (the rest go to a bounded ``suspect``
+  queue judged after them, so a flood of forgeries cannot evict real frames):
   a decoder that falls behind drops the oldest frames, never queues without bound. Decoding
   happens on the caller's thread (:meth:`Meeting.pump`); a gap or a late join makes the stream
   decoder wait for a key frame, which is requested from the speaker's ``keyframe`` queryable
@@ -94,6 +96,11 @@ class RemoteSpeaker:
     unsealed: int = 0
     #: Frames sealed under an epoch newer than the keys held, kept until the keys arrive.
     held: deque[tuple[bytes, int]] = field(default_factory=lambda: deque(maxlen=32))
+    #: Frames whose tag did not verify when they arrived (garbage, forgeries, or sealed with keys
+    #: not held yet): kept apart from ``ring``, which they can no longer evict, and judged at
+    #: the next pump like any frame; a flood of them only overflows this queue.
+    suspect: deque[tuple[bytes, int]] = field(default_factory=lambda: deque(maxlen=16))
+    frames_dropped_as_suspect: int = 0
     #: The key expression its frames arrive on (what their SFrame envelope authenticates).
     params_key: str = ""
 
@@ -347,9 +354,20 @@ class Meeting:
         def on_frame(
             sample: Sample, ring: deque[tuple[bytes, int]] = spk.ring, s: RemoteSpeaker = spk
         ) -> None:
+            payload = sample.payload
+            # Only a frame whose tag verifies (or one of a newer epoch) enters the ring: a
+            # garbage flood on the speaker's key evicted its real frames (20 -> 2.3-4.1 fps).
+            keyring = self.keyring
+            if keyring is not None and not keyring.authenticates(
+                payload, speaker=s.name, key_expr=s.params_key
+            ):
+                if len(s.suspect) == s.suspect.maxlen:
+                    s.frames_dropped_as_suspect += 1
+                s.suspect.append((payload, received_now_us()))
+                return
             if len(ring) == ring.maxlen:
                 s.frames_dropped_by_ring += 1
-            ring.append((sample.payload, received_now_us()))
+            ring.append((payload, received_now_us()))
             self.arrived.set()
 
         spk.subscriber = self.session.subscribe(spk.params_key, on_frame)
@@ -455,7 +473,7 @@ class Meeting:
             kept: deque[tuple[bytes, int]] = deque()
             if spk.held and self.keyring is not None and not self.keyring.is_newer_kid(spk.held[0][0]):
                 kept, spk.held = spk.held, deque(maxlen=spk.held.maxlen)
-            for pending in (kept, spk.ring):
+            for pending in (kept, spk.ring, spk.suspect):
                 while pending:
                     data, arrived = pending.popleft()
                     frame = self._open_and_decode(spk, data, arrived)

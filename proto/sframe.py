@@ -46,6 +46,7 @@ __all__ = [
     "derive_key",
     "seal",
     "open_frame",
+    "tag_matches",
     "Sealer",
     "Opener",
     "RoomKeyBundle",
@@ -207,6 +208,20 @@ def open_frame(key: SFrameKey, data: bytes, *, metadata: bytes = b"") -> tuple[i
     if not hmac.compare_digest(tag, _tag(key, nonce, header + metadata, ct)):
         raise SFrameError("sealed frame: authentication tag does not match (forged, altered or another key)")
     return ctr, _aes_ctr(key.enc_key, nonce + bytes(4), ct)
+
+
+def tag_matches(key: SFrameKey, data: bytes, *, metadata: bytes = b"") -> bool:
+    """Whether ``data`` carries a valid tag under ``key`` (its KID and length checked): the
+    authentication of :func:`open_frame` without the decryption or any replay state."""
+    try:
+        kid, ctr, n = parse_header(data)
+    except SFrameError:
+        return False
+    t = key.suite.tag_bytes
+    if kid != key.kid or len(data) < n + t:
+        return False
+    header, ct, tag = data[:n], data[n : len(data) - t], data[len(data) - t :]
+    return hmac.compare_digest(tag, _tag(key, _nonce(key, ctr), header + metadata, ct))
 
 
 class Sealer:
@@ -495,6 +510,25 @@ class RoomKeyring:
         if kid in self._speaker_of:  # a key held (a restarted service's previous epochs too)
             return False
         return self.epoch < epoch_of(kid) <= self.epoch + 16
+
+    def authenticates(self, data: bytes, *, speaker: str, key_expr: str) -> bool:
+        """Whether ``data`` may be ``speaker``'s frame on ``key_expr``: its tag verifies under
+        ``speaker``'s key held (replay not judged here), or it is sealed under a newer epoch
+        (kept until those keys arrive). Safe to call from another thread than :meth:`update`'s
+        (it reads the keys only)."""
+        try:
+            kid, _, _ = parse_header(data)
+        except SFrameError:
+            return False
+        speaker_of = self._speaker_of
+        if kid not in speaker_of:
+            return self.is_newer_kid(data)
+        key = self._opener.keys.get(kid)
+        return (
+            speaker_of[kid] == speaker
+            and key is not None
+            and tag_matches(key, data, metadata=key_expr.encode())
+        )
 
     def open(self, data: bytes, *, speaker: str, key_expr: str) -> bytes:
         """The plaintext of a frame ``speaker`` published on ``key_expr``; :class:`SFrameError`."""

@@ -3,6 +3,7 @@ A speaker played by the test joins, streams, is forged against, and leaves."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import threading
 import time
@@ -170,4 +171,64 @@ def test_3000_presence_tokens_neither_stall_the_loop_nor_keep_a_speaker_out(tmp_
         assert slowest < 0.05, f"slowest loop iteration {slowest * 1000:.1f} ms"
         for t in flood:
             t.undeclare()
+        token.undeclare()
+
+
+def test_a_flood_of_forged_frames_cannot_evict_a_speakers_real_frames(tmp_path) -> None:
+    # The outside test's garbage flood on a speaker's key (a tenant's encoder credentials let
+    # anyone publish there) evicted its real frames from the ring: 20 -> 2.3-4.1 fps. Here 500
+    # frames under alice's KID with a wrong tag follow every real frame before the loop drains.
+    from decoder.meeting import Meeting
+    from proto.sframe import SUITES, FrameSealer, RoomKeyBundle, RoomKeyring, SenderKey
+
+    bus = MemoryBus()
+    keys = RoomKeys("acme", "standup")
+    model = random_speaker_model(24)
+    cache = ModelCache(tmp_path / "cache")
+    cache.put(model, tenant="acme", speaker="alice")
+    alice_key = SenderKey(speaker="alice", kid=0, base_key=b"\x21" * 32, model_version=model.version_id)
+    bundle = RoomKeyBundle(
+        tenant="acme", room="standup", epoch=0, suite=SUITES[3], senders=(alice_key,), own=alice_key
+    )
+    forger_key = SenderKey(speaker="alice", kid=0, base_key=b"\x66" * 32, model_version=None)
+    forger = FrameSealer(dataclasses.replace(bundle, senders=(), own=forger_key))
+    speaker = bus.session()
+    speaker.queryable(keys.keyframe("alice"), lambda q: q.reply(keys.keyframe("alice"), "ok"))
+    speaker.queryable(
+        keys.info("alice"),
+        lambda q: q.reply(
+            keys.info("alice"), json.dumps({"tenant": "acme", "model_version": model.version_id})
+        ),
+    )
+    token = speaker.token(keys.presence("alice"))
+    publisher = speaker.publisher(keys.params("alice"))
+    sealer = FrameSealer(bundle)
+    stream = StreamEncoder(
+        model_id=bytes.fromhex(model.version_id)[:8], steps=quantisation_steps(model), fps=25
+    )
+    meeting = Meeting(bus.session(), keys, cache=cache, keyring=RoomKeyring(bundle))
+    meeting.start()
+    try:
+        deadline = time.monotonic() + 10
+        while "alice" not in meeting.speakers and time.monotonic() < deadline:
+            meeting.pump()
+            time.sleep(0.01)
+        p = FaceParameters(alpha=np.zeros(model.n_params), translation=[0.0, 0.0, 30.0], rotation=[0, 0, 0])
+        key_expr = keys.params("alice")
+        decoded = 0
+        for i in range(20):
+            if i == 0:
+                stream.request_key_frame()
+            publisher.put(
+                sealer.seal(stream.encode(p, timestamp_us=time.time_ns() // 1000), key_expr=key_expr)
+            )
+            forged = forger.seal(b"\x00" * 24, key_expr=key_expr)
+            for _ in range(500):
+                publisher.put(forged)
+            decoded += len(meeting.pump().get("alice", []))
+        alice = meeting.speakers["alice"]
+        assert decoded == 20, f"{decoded} of 20 real frames decoded"
+        assert alice.frames_dropped_by_ring == 0 and alice.frames_dropped_as_suspect > 9000
+    finally:
+        meeting.close()
         token.undeclare()

@@ -235,3 +235,23 @@ def test_after_a_service_restart_senders_not_yet_renewed_still_play() -> None:
 
 def _fields(bundle: RoomKeyBundle) -> dict[str, object]:
     return {f: getattr(bundle, f) for f in bundle.__dataclass_fields__}
+
+
+def test_the_keyring_authenticates_without_opening_or_moving_a_window() -> None:
+    # What the decoder's subscriber asks before a frame may enter a speaker's ring (issue 26).
+    ring = RoomKeyring(_bundle(1, {"demo-a": 0, "demo-b": 1}))
+    key_a = "facecodec/acme/rooms/standup/demo-a/params"
+    sealer = FrameSealer(_bundle(1, {"demo-a": 0}, own="demo-a"))
+    frame = sealer.seal(b"frame", key_expr=key_a)
+    assert ring.authenticates(frame, speaker="demo-a", key_expr=key_a)
+    assert not ring.authenticates(frame, speaker="demo-b", key_expr=key_a)  # another's key
+    assert not ring.authenticates(frame, speaker="demo-a", key_expr=key_a + "x")  # another key expr
+    assert not ring.authenticates(frame[:-1] + bytes([frame[-1] ^ 1]), speaker="demo-a", key_expr=key_a)
+    assert not ring.authenticates(b"\xa5 not a frame", speaker="demo-a", key_expr=key_a)
+    newer = FrameSealer(_bundle(2, {"demo-a": 0}, own="demo-a")).seal(b"later", key_expr=key_a)
+    assert ring.authenticates(newer, speaker="demo-a", key_expr=key_a)  # kept for its keys
+    # Authenticating twice moves nothing: the frame still opens once, then is a replay.
+    assert ring.authenticates(frame, speaker="demo-a", key_expr=key_a)
+    assert ring.open(frame, speaker="demo-a", key_expr=key_a) == b"frame"
+    with pytest.raises(SFrameError, match="replay"):
+        ring.open(frame, speaker="demo-a", key_expr=key_a)
