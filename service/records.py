@@ -61,6 +61,8 @@ class KeyRecord:
     revoked_at: float | None
     #: A speaker key's speaker (it may only send as that speaker); ``None`` for a tenant key.
     speaker: str | None = None
+    #: A tenant key's role: ``"member"``, or ``None`` for a manager.
+    role: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +72,23 @@ class KeyOwner:
     tenant: str
     key_id: str
     speaker: str | None
+    #: ``"member"`` (changes only the speakers it created) or ``None`` (a manager of the tenant).
+    role: str | None = None
+
+
+#: The roles of a tenant key: a manager changes any speaker of the tenant, a member only its own.
+KEY_ROLES = ("manager", "member")
+
+
+@dataclass(frozen=True, slots=True)
+class AuditEntry:
+    """One change to a tenant's speakers: when, by which key (its id, or ``admin``), what."""
+
+    at: float
+    actor: str
+    action: str
+    speaker: str | None
+    detail: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,6 +97,8 @@ class SpeakerRecord:
     name: str
     created_at: float
     current_version: str | None
+    #: The id of the tenant key that created it (``None``: created before owners were kept).
+    owner_key: str | None = None
 
 
 @dataclass(frozen=True, slots=True)

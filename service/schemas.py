@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -32,6 +32,7 @@ class KeyIssued(Strict):
     key: str = Field(description="The bearer token; shown once, stored only as a hash")
     created_at: float
     speaker: str | None = Field(default=None, description="A speaker key's speaker (it only sends as it)")
+    role: str | None = Field(default=None, description="'member' (changes only its own speakers) or none")
 
 
 class Key(Strict):
@@ -40,6 +41,22 @@ class Key(Strict):
     created_at: float
     revoked_at: float | None
     speaker: str | None = None
+    role: str | None = None
+
+
+class KeyCreate(Strict):
+    role: Literal["manager", "member"] = Field(
+        default="manager",
+        description="a manager changes any speaker of the tenant; a member only the speakers it creates",
+    )
+
+
+class AuditEntry(Strict):
+    at: float
+    actor: str = Field(description="the id of the key that made the change, or 'admin'")
+    action: str
+    speaker: str | None
+    detail: str
 
 
 class SpeakerCreate(Strict):

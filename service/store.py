@@ -36,6 +36,7 @@ from service.records import (
     hash_key,
 )
 from service.storage.blobs import BlobStore
+from service.stores.audit import AuditStore
 from service.stores.database import Database
 from service.stores.jobs import JobStore
 from service.stores.models import ModelStore
@@ -62,7 +63,7 @@ class Store:
 
     Attributes
     ----------
-    tenants, speakers, jobs, models, uploads
+    tenants, speakers, jobs, models, uploads, audit
         The parts (:mod:`service.stores`): ``store.speakers.create(tenant, name)``, ...
     db
         What they share: the engine, the blob store, the working directories, the locks.
@@ -82,6 +83,7 @@ class Store:
         self.jobs = JobStore(self.db, self.speakers)
         self.models = ModelStore(self.db, self.speakers)
         self.uploads = UploadStore(self.db)
+        self.audit = AuditStore(self.db)
         # The schema: Alembic migrations applied at start (service/migrations/).
         self.schema_version = migrate_to_head(self.db.engine)
         self.db.make_space_reserve()

@@ -36,6 +36,7 @@ from service.store import (
     KeyRecord,
     ModelRecord,
     NotFoundError,
+    SpeakerRecord,
     Store,
     hash_key,
 )
@@ -72,10 +73,26 @@ class Principal:
     tenant: str | None
     key_id: str | None = None
     speaker: str | None = None
+    #: A tenant key's role: ``"member"`` (changes only the speakers it created) or ``None``.
+    role: str | None = None
 
     @property
     def is_admin(self) -> bool:
         return self.tenant is None
+
+    @property
+    def actor(self) -> str:
+        """Who this is in the audit log: the key's id, or ``admin``."""
+        return self.key_id or "admin"
+
+    def may_change(self, speaker: SpeakerRecord) -> None:
+        """Refuse (403) a member's change to a speaker another key created."""
+        if self.role == "member" and speaker.owner_key != self.key_id:
+            raise HTTPException(
+                status.HTTP_403_FORBIDDEN,
+                f"speaker {speaker.name} was created by another key of the tenant: only it or a "
+                "manager's key may change it",
+            )
 
 
 @dataclass(slots=True)
@@ -121,7 +138,7 @@ def principal_of(request: Request) -> Principal:
     owner = services_of(request).store.tenants.owner_of(token)
     if owner is None:
         raise unauthorized("unknown or revoked API key")
-    return Principal(tenant=owner.tenant, key_id=owner.key_id, speaker=owner.speaker)
+    return Principal(tenant=owner.tenant, key_id=owner.key_id, speaker=owner.speaker, role=owner.role)
 
 
 def require_admin(principal: Annotated[Principal, Depends(principal_of)]) -> Principal:
@@ -140,18 +157,23 @@ def require_member(principal: Annotated[Principal, Depends(principal_of)]) -> Pr
     return principal
 
 
-def require_tenant(principal: Annotated[Principal, Depends(require_member)]) -> str:
+def require_tenant_key(principal: Annotated[Principal, Depends(require_member)]) -> Principal:
     if principal.speaker is not None:
         raise HTTPException(
             status.HTTP_403_FORBIDDEN,
             f"a speaker key only joins rooms as its speaker ({principal.speaker}); use a tenant's key",
         )
+    return principal
+
+
+def require_tenant(principal: Annotated[Principal, Depends(require_tenant_key)]) -> str:
     assert principal.tenant is not None
     return principal.tenant
 
 
 Tenant = Annotated[str, Depends(require_tenant)]
 Member = Annotated[Principal, Depends(require_member)]
+TenantKey = Annotated[Principal, Depends(require_tenant_key)]
 Admin = Annotated[Principal, Depends(require_admin)]
 ServicesDep = Annotated[Services, Depends(services_of)]
 
@@ -229,6 +251,7 @@ def key_out(record: KeyRecord) -> schemas.Key:
         created_at=record.created_at,
         revoked_at=record.revoked_at,
         speaker=record.speaker,
+        role=record.role,
     )
 
 

@@ -11,12 +11,14 @@ from service.routes.common import (
     ServicesDep,
     SpeakerName,
     Tenant,
+    TenantKey,
     Version,
     log,
     model_out,
     not_found,
     services_of,
 )
+from service.routes.speakers import audit, changeable
 from service.storage.blobs import CorruptBlobError
 from service.store import NotFoundError
 
@@ -84,12 +86,16 @@ def download_model(speaker: SpeakerName, version: Version, request: Request, ten
 
 @router.put("/speakers/{speaker}/models/current", response_model=schemas.Speaker)
 def set_current_model(
-    speaker: SpeakerName, body: schemas.CurrentVersion, tenant: Tenant, services: ServicesDep
+    speaker: SpeakerName, body: schemas.CurrentVersion, caller: TenantKey, services: ServicesDep
 ) -> schemas.Speaker:
+    """Make a version current (a member's key: only for the speakers it created)."""
+    changeable(services, caller, speaker)
+    assert caller.tenant is not None
     try:
-        s = services.store.models.set_current(tenant, speaker, body.version_id)
+        s = services.store.models.set_current(caller.tenant, speaker, body.version_id)
     except NotFoundError as exc:
         raise not_found(exc) from None
+    audit(services, caller, "current version set", speaker, body.version_id)
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
 
 

@@ -26,6 +26,7 @@ from service.routes.common import (
     ServicesDep,
     SpeakerName,
     Tenant,
+    TenantKey,
     http_error,
     job_out,
     key_out,
@@ -40,12 +41,33 @@ router = APIRouter(prefix="/v1", tags=["speakers"], responses=COMMON_RESPONSES)
 # -- tenants: speakers, enrolments, jobs, models ------------------------------------------------
 
 
-@router.post("/speakers", status_code=201, response_model=schemas.Speaker)
-def create_speaker(body: schemas.SpeakerCreate, tenant: Tenant, services: ServicesDep) -> schemas.Speaker:
+def changeable(services: ServicesDep, caller: TenantKey, speaker: str) -> None:
+    """Refuse a change to ``speaker`` that ``caller`` may not make (404 when absent, 403 for a
+    member's key that did not create it)."""
+    assert caller.tenant is not None
     try:
-        s = services.store.speakers.create(tenant, body.name)
+        caller.may_change(services.store.speakers.get(caller.tenant, speaker))
+    except NotFoundError as exc:
+        raise not_found(exc) from None
+
+
+def audit(
+    services: ServicesDep, caller: TenantKey, action: str, speaker: str | None, detail: str = ""
+) -> None:
+    assert caller.tenant is not None
+    services.store.audit.record(
+        caller.tenant, actor=caller.actor, action=action, speaker=speaker, detail=detail
+    )
+
+
+@router.post("/speakers", status_code=201, response_model=schemas.Speaker)
+def create_speaker(body: schemas.SpeakerCreate, caller: TenantKey, services: ServicesDep) -> schemas.Speaker:
+    assert caller.tenant is not None
+    try:
+        s = services.store.speakers.create(caller.tenant, body.name, owner_key=caller.key_id)
     except ConflictError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
+    audit(services, caller, "speaker created", body.name)
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
 
 
@@ -67,9 +89,12 @@ def get_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> 
 
 
 @router.delete("/speakers/{speaker}", status_code=204)
-def delete_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> Response:
+def delete_speaker(speaker: SpeakerName, caller: TenantKey, services: ServicesDep) -> Response:
     """Erase the speaker, its corpora, models and jobs; nothing of it remains on disk."""
     store = services.store
+    changeable(services, caller, speaker)
+    tenant = caller.tenant
+    assert tenant is not None
     try:
         for job in store.jobs.all(tenant, speaker):
             if not job.finished:
@@ -77,6 +102,7 @@ def delete_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) 
         store.speakers.delete(tenant, speaker)
     except NotFoundError as exc:
         raise not_found(exc) from None
+    audit(services, caller, "speaker erased", speaker)
     return Response(status_code=204)
 
 
@@ -84,15 +110,19 @@ def delete_speaker(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) 
 
 
 @router.post("/speakers/{speaker}/keys", status_code=201, response_model=schemas.KeyIssued)
-def issue_speaker_key(speaker: SpeakerName, tenant: Tenant, services: ServicesDep) -> schemas.KeyIssued:
+def issue_speaker_key(speaker: SpeakerName, caller: TenantKey, services: ServicesDep) -> schemas.KeyIssued:
     """A key of this speaker's own, for its encoder devices: it joins rooms only to send as
     this speaker (and replaces at once its own previous run there), and does nothing else.
     Shown once."""
+    changeable(services, caller, speaker)
+    tenant = caller.tenant
+    assert tenant is not None
     try:
         record, secret = services.store.tenants.issue_key(tenant, speaker=speaker)
     except NotFoundError as exc:
         raise not_found(exc) from None
     log.info("tenant %s: speaker key %s issued for %s", tenant, record.id, speaker)
+    audit(services, caller, "speaker key issued", speaker, record.id)
     return schemas.KeyIssued(
         id=record.id, tenant=record.tenant, key=secret, created_at=record.created_at, speaker=speaker
     )
@@ -109,10 +139,13 @@ def list_speaker_keys(speaker: SpeakerName, tenant: Tenant, services: ServicesDe
 
 @router.delete("/speakers/{speaker}/keys/{key_id}", response_model=schemas.Key)
 def revoke_speaker_key(
-    speaker: SpeakerName, key_id: KeyId, tenant: Tenant, services: ServicesDep
+    speaker: SpeakerName, key_id: KeyId, caller: TenantKey, services: ServicesDep
 ) -> schemas.Key:
     """Revoke the key: refused from its next request on, and every room participant that
     joined with it is removed now (those rooms rotate)."""
+    changeable(services, caller, speaker)
+    tenant = caller.tenant
+    assert tenant is not None
     try:
         record = services.store.tenants.revoke_key(tenant, key_id, speaker=speaker)
     except NotFoundError as exc:
@@ -150,9 +183,15 @@ def revoke_speaker_key(
         }
     },
 )
-async def enrol(speaker: SpeakerName, request: Request, tenant: Tenant, services: ServicesDep) -> schemas.Job:
+async def enrol(
+    speaker: SpeakerName, request: Request, caller: TenantKey, services: ServicesDep
+) -> schemas.Job:
     """Upload a corpus (streamed to disk, size-limited, validated before anything is kept) and
-    start its model build; poll ``/v1/jobs/{id}`` or stream ``/v1/jobs/{id}/events``."""
+    start its model build; poll ``/v1/jobs/{id}`` or stream ``/v1/jobs/{id}/events``. A
+    member's key enrols only the speakers it created."""
+    await run_in_threadpool(changeable, services, caller, speaker)
+    tenant = caller.tenant
+    assert tenant is not None
     limits = upload_limits(request.app.state.settings)
     store = services.store
     media_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
@@ -218,4 +257,16 @@ async def enrol(speaker: SpeakerName, request: Request, tenant: Tenant, services
         shutil.rmtree(upload_dir, ignore_errors=True)
         if reservation is not None:
             await run_in_threadpool(store.uploads.release, reservation.id)
+    await run_in_threadpool(audit, services, caller, "enrolment accepted", speaker, f"job {job.id}")
     return job_out(job)
+
+
+@router.get("/audit", response_model=list[schemas.AuditEntry])
+def audit_log(tenant: Tenant, services: ServicesDep, limit: int = 100) -> list[schemas.AuditEntry]:
+    """The tenant's latest changes to its speakers, newest first: who (the key's id, or
+    ``admin``) created, enrolled, made current or erased a speaker, issued or revoked its keys."""
+    entries = services.store.audit.entries(tenant, limit=max(1, min(limit, 1000)))
+    return [
+        schemas.AuditEntry(at=e.at, actor=e.actor, action=e.action, speaker=e.speaker, detail=e.detail)
+        for e in entries
+    ]

@@ -48,12 +48,19 @@ def list_tenants(_: Admin, services: ServicesDep) -> list[schemas.Tenant]:
 
 
 @router.post("/{tenant}/keys", status_code=201, response_model=schemas.KeyIssued)
-def issue_key(tenant: TenantName, _: Admin, services: ServicesDep) -> schemas.KeyIssued:
+def issue_key(
+    tenant: TenantName, _: Admin, services: ServicesDep, body: schemas.KeyCreate | None = None
+) -> schemas.KeyIssued:
+    """A tenant key: a manager's (the default: it changes any speaker of the tenant) or, with
+    ``{"role": "member"}``, a member's (it changes only the speakers it creates)."""
+    role = None if body is None or body.role == "manager" else body.role
     try:
-        record, secret = services.store.tenants.issue_key(tenant)
+        record, secret = services.store.tenants.issue_key(tenant, role=role)
     except NotFoundError as exc:
         raise not_found(exc) from None
-    return schemas.KeyIssued(id=record.id, tenant=record.tenant, key=secret, created_at=record.created_at)
+    return schemas.KeyIssued(
+        id=record.id, tenant=record.tenant, key=secret, created_at=record.created_at, role=role
+    )
 
 
 @router.get("/{tenant}/keys", response_model=list[schemas.Key])
@@ -114,5 +121,12 @@ def override_quality_refusal(
     log.warning(
         "tenant %s: job %s overrides the quality refusal of job %s: %s",
         *(tenant, job.id, job_id, job.override_reason),
+    )
+    services.store.audit.record(
+        tenant,
+        actor="admin",
+        action="quality gate overridden",
+        speaker=job.speaker,
+        detail=f"job {job.id} over job {job_id}: {job.override_reason}",
     )
     return job_out(job)

@@ -27,7 +27,7 @@ class SpeakerStore:
     def __init__(self, db: Database, tenants: TenantStore) -> None:
         self.db, self.tenants = db, tenants
 
-    def create(self, tenant: str, name: str) -> SpeakerRecord:
+    def create(self, tenant: str, name: str, *, owner_key: str | None = None) -> SpeakerRecord:
         check_name(name, what="speaker")
         now = time.time()
         with self.db.tx() as conn:
@@ -38,21 +38,21 @@ class SpeakerStore:
             if exists:
                 raise ConflictError(f"speaker {name!r} already exists")
             conn.execute(
-                sa.text("INSERT INTO speakers (tenant, name, created_at) VALUES (:t, :n, :c)"),
-                {"t": tenant, "n": name, "c": now},
+                sa.text("INSERT INTO speakers (tenant, name, created_at, owner_key) VALUES (:t, :n, :c, :o)"),
+                {"t": tenant, "n": name, "c": now, "o": owner_key},
             )
-        return SpeakerRecord(tenant, name, now, None)
+        return SpeakerRecord(tenant, name, now, None, owner_key)
 
     def all(self, tenant: str) -> list[SpeakerRecord]:
         with self.db.tx() as conn:
             rows = conn.execute(
                 sa.text(
-                    "SELECT tenant, name, created_at, current_version FROM speakers "
+                    "SELECT tenant, name, created_at, current_version, owner_key FROM speakers "
                     "WHERE tenant = :t ORDER BY name"
                 ),
                 {"t": tenant},
             ).all()
-        return [SpeakerRecord(r[0], r[1], float(r[2]), r[3]) for r in rows]
+        return [SpeakerRecord(r[0], r[1], float(r[2]), r[3], r[4]) for r in rows]
 
     def get(self, tenant: str, name: str) -> SpeakerRecord:
         with self.db.tx() as conn:
@@ -61,14 +61,14 @@ class SpeakerStore:
     def row(self, conn: Connection, tenant: str, name: str) -> SpeakerRecord:
         row = conn.execute(
             sa.text(
-                "SELECT tenant, name, created_at, current_version FROM speakers "
+                "SELECT tenant, name, created_at, current_version, owner_key FROM speakers "
                 "WHERE tenant = :t AND name = :n"
             ),
             {"t": tenant, "n": name},
         ).first()
         if row is None:
             raise NotFoundError(f"no speaker {name!r}")
-        return SpeakerRecord(row[0], row[1], float(row[2]), row[3])
+        return SpeakerRecord(row[0], row[1], float(row[2]), row[3], row[4])
 
     def delete(self, tenant: str, name: str) -> None:
         """Erase a speaker: rows (overwritten on disk by ``secure_delete``), corpora and artifacts

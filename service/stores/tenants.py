@@ -50,12 +50,22 @@ class TenantStore:
         if not conn.execute(sa.text("SELECT 1 FROM tenants WHERE name = :n"), {"n": tenant}).first():
             raise NotFoundError(f"no tenant {tenant!r}")
 
-    def issue_key(self, tenant: str, *, speaker: str | None = None) -> tuple[KeyRecord, str]:
+    def issue_key(
+        self, tenant: str, *, speaker: str | None = None, role: str | None = None
+    ) -> tuple[KeyRecord, str]:
         """A new API key for ``tenant`` (with ``speaker``: that speaker's own key, which may only
-        send as it): its record and the secret (shown once, never stored)."""
+        send as it; with ``role="member"``: a tenant key that changes only the speakers it
+        creates): its record and the secret (shown once, never stored)."""
+        if role not in (None, "member"):
+            raise ValueError(f"key role {role!r}: a tenant key is a manager's (no role) or 'member'")
         secret = "fck_" + secrets.token_urlsafe(32)
         record = KeyRecord(
-            id=uuid.uuid4().hex[:16], tenant=tenant, created_at=time.time(), revoked_at=None, speaker=speaker
+            id=uuid.uuid4().hex[:16],
+            tenant=tenant,
+            created_at=time.time(),
+            revoked_at=None,
+            speaker=speaker,
+            role=role,
         )
         with self.db.tx() as conn:
             self.require(conn, tenant)
@@ -69,10 +79,17 @@ class TenantStore:
                 raise NotFoundError(f"no speaker {speaker!r}")
             conn.execute(
                 sa.text(
-                    "INSERT INTO api_keys (id, tenant, key_hash, created_at, speaker) "
-                    "VALUES (:i, :t, :h, :c, :s)"
+                    "INSERT INTO api_keys (id, tenant, key_hash, created_at, speaker, role) "
+                    "VALUES (:i, :t, :h, :c, :s, :r)"
                 ),
-                {"i": record.id, "t": tenant, "h": hash_key(secret), "c": record.created_at, "s": speaker},
+                {
+                    "i": record.id,
+                    "t": tenant,
+                    "h": hash_key(secret),
+                    "c": record.created_at,
+                    "s": speaker,
+                    "r": role,
+                },
             )
         return record, secret
 
@@ -83,7 +100,7 @@ class TenantStore:
             which = "speaker IS NULL" if speaker is None else "speaker = :s"
             rows = conn.execute(
                 sa.text(
-                    "SELECT id, tenant, created_at, revoked_at, speaker FROM api_keys "
+                    "SELECT id, tenant, created_at, revoked_at, speaker, role FROM api_keys "
                     f"WHERE tenant = :t AND {which} ORDER BY created_at"
                 ),
                 {"t": tenant, "s": speaker},
@@ -96,7 +113,7 @@ class TenantStore:
         with self.db.tx() as conn:
             row = conn.execute(
                 sa.text(
-                    "SELECT id, tenant, created_at, revoked_at, speaker FROM api_keys "
+                    "SELECT id, tenant, created_at, revoked_at, speaker, role FROM api_keys "
                     f"WHERE id = :i AND tenant = :t AND {which}"
                 ),
                 {"i": key_id, "t": tenant, "s": speaker},
@@ -108,18 +125,19 @@ class TenantStore:
             conn.execute(
                 sa.text("UPDATE api_keys SET revoked_at = :r WHERE id = :i"), {"r": revoked, "i": key_id}
             )
-        return KeyRecord(row[0], row[1], float(row[2]), revoked, row[4])
+        return KeyRecord(row[0], row[1], float(row[2]), revoked, row[4], row[5])
 
     def owner_of(self, secret: str) -> KeyOwner | None:
         """Whose a valid, unrevoked key is; ``None`` otherwise."""
         with self.db.tx() as conn:
             row = conn.execute(
                 sa.text(
-                    "SELECT tenant, id, speaker FROM api_keys WHERE key_hash = :h AND revoked_at IS NULL"
+                    "SELECT tenant, id, speaker, role FROM api_keys "
+                    "WHERE key_hash = :h AND revoked_at IS NULL"
                 ),
                 {"h": hash_key(secret)},
             ).first()
-        return None if row is None else KeyOwner(str(row[0]), str(row[1]), row[2])
+        return None if row is None else KeyOwner(str(row[0]), str(row[1]), row[2], row[3])
 
     def for_key(self, secret: str) -> str | None:
         """The tenant of a valid, unrevoked key; ``None`` otherwise."""
@@ -128,4 +146,4 @@ class TenantStore:
 
 
 def _key(row: Any) -> KeyRecord:
-    return KeyRecord(row[0], row[1], float(row[2]), None if row[3] is None else float(row[3]), row[4])
+    return KeyRecord(row[0], row[1], float(row[2]), None if row[3] is None else float(row[3]), row[4], row[5])

@@ -1,0 +1,55 @@
+"""The audit log: who changed a tenant's speakers (enrolled one, made a version current, erased
+one, issued or revoked its keys). Kept with the tenant (deleted with it), never with a
+speaker, so that an erased speaker's history stays."""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import sqlalchemy as sa
+
+from service.records import AuditEntry
+from service.stores.database import Database
+
+__all__ = ["AuditStore"]
+
+#: The longest ``detail`` kept (a reason given for an override included).
+MAX_DETAIL_CHARS = 500
+
+
+class AuditStore:
+    """The audit log of every tenant (table ``audit_log``)."""
+
+    def __init__(self, db: Database) -> None:
+        self.db = db
+
+    def record(self, tenant: str, *, actor: str, action: str, speaker: str | None, detail: str = "") -> None:
+        with self.db.tx() as conn:
+            conn.execute(
+                sa.text(
+                    "INSERT INTO audit_log (id, tenant, at, actor, action, speaker, detail) "
+                    "VALUES (:i, :t, :at, :a, :x, :s, :d)"
+                ),
+                {
+                    "i": uuid.uuid4().hex,
+                    "t": tenant,
+                    "at": time.time(),
+                    "a": actor,
+                    "x": action,
+                    "s": speaker,
+                    "d": detail[:MAX_DETAIL_CHARS],
+                },
+            )
+
+    def entries(self, tenant: str, *, limit: int = 100) -> list[AuditEntry]:
+        """The tenant's latest ``limit`` entries, newest first."""
+        with self.db.tx() as conn:
+            rows = conn.execute(
+                sa.text(
+                    "SELECT at, actor, action, speaker, detail FROM audit_log WHERE tenant = :t "
+                    "ORDER BY at DESC, id LIMIT :n"
+                ),
+                {"t": tenant, "n": limit},
+            ).all()
+        return [AuditEntry(float(r[0]), r[1], r[2], r[3], r[4]) for r in rows]
