@@ -76,6 +76,12 @@ class KeyOwner:
     role: str | None = None
 
 
+def erased_tag(tenant: str, speaker: str) -> str:
+    """What the audit log calls a speaker once it is erased: an opaque tag, not its name (an
+    erased speaker leaves no name on disk)."""
+    return "erased-" + hashlib.sha256(f"{tenant}/{speaker}".encode()).hexdigest()[:12]
+
+
 #: The roles of a tenant key: a manager changes any speaker of the tenant, a member only its own.
 KEY_ROLES = ("manager", "member")
 

@@ -18,6 +18,7 @@ from service.enrolment import (
     receive_upload,
     reserve_upload,
 )
+from service.records import erased_tag
 from service.routes.common import (
     ARCHIVE_TYPES,
     COMMON_RESPONSES,
@@ -102,7 +103,7 @@ def delete_speaker(speaker: SpeakerName, caller: TenantKey, services: ServicesDe
         store.speakers.delete(tenant, speaker)
     except NotFoundError as exc:
         raise not_found(exc) from None
-    audit(services, caller, "speaker erased", speaker)
+    audit(services, caller, "speaker erased", erased_tag(tenant, speaker))
     return Response(status_code=204)
 
 

@@ -1,6 +1,8 @@
 """The audit log: who changed a tenant's speakers (enrolled one, made a version current, erased
-one, issued or revoked its keys). Kept with the tenant (deleted with it), never with a
-speaker, so that an erased speaker's history stays."""
+one, issued or revoked its keys). Kept with the tenant (deleted with it). When a speaker is
+erased its entries stay, under an opaque tag instead of its name and without their details (job
+and version ids), so that nothing of the speaker remains on disk
+(:func:`service.records.erased_tag`)."""
 
 from __future__ import annotations
 

@@ -14,6 +14,7 @@ from service.records import (
     ConflictError,
     NotFoundError,
     SpeakerRecord,
+    erased_tag,
 )
 from service.stores.database import Database
 from service.stores.tenants import TenantStore
@@ -97,6 +98,13 @@ class SpeakerStore:
                     sa.text("SELECT blob_sha256 FROM models WHERE tenant = :t AND speaker = :n"), params
                 ).all()
                 conn.execute(sa.text("DELETE FROM api_keys WHERE tenant = :t AND speaker = :n"), params)
+                conn.execute(
+                    # What was done stays, not whose it was: no name, job or version of it.
+                    sa.text(
+                        "UPDATE audit_log SET speaker = :tag, detail = '' WHERE tenant = :t AND speaker = :n"
+                    ),
+                    {**params, "tag": erased_tag(tenant, name)},
+                )
                 conn.execute(sa.text("DELETE FROM models WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM jobs WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM speakers WHERE tenant = :t AND name = :n"), params)

@@ -5,6 +5,8 @@ key that made it."""
 
 from __future__ import annotations
 
+from service.records import erased_tag
+
 
 def key(service, role: str | None = None) -> tuple[dict[str, str], str]:
     body = None if role is None else {"role": role}
@@ -33,15 +35,21 @@ def test_a_members_key_changes_only_its_own_speakers_and_a_manager_any(service, 
     c.post(f"/v1/jobs/{job.json()['id']}/cancel", headers=carol)
     issued = c.post("/v1/speakers/carol/keys", headers=manager)  # a manager may
     assert issued.status_code == 201
+    newest = c.get("/v1/audit", headers=dave).json()[:2]
+    assert [(e["action"], e["speaker"], e["detail"]) for e in newest] == [
+        ("speaker key issued", "carol", issued.json()["id"]),
+        ("enrolment accepted", "carol", f"job {job.json()['id']}"),
+    ]
     assert c.delete("/v1/speakers/carol", headers=manager).status_code == 204
     log = c.get("/v1/audit", headers=dave).json()
+    erased = erased_tag("acme", "carol")  # an erased speaker's name is not kept, even here
     assert [(e["action"], e["speaker"], e["actor"]) for e in reversed(log)] == [
-        ("speaker created", "carol", carol_id),
-        ("enrolment accepted", "carol", carol_id),
-        ("speaker key issued", "carol", manager_id),
-        ("speaker erased", "carol", manager_id),
+        ("speaker created", erased, carol_id),
+        ("enrolment accepted", erased, carol_id),
+        ("speaker key issued", erased, manager_id),
+        ("speaker erased", erased, manager_id),
     ]
-    assert log[-2]["detail"] == f"job {job.json()['id']}"
+    assert all(e["detail"] == "" for e in log)  # nor its jobs' or keys' ids
 
 
 def test_a_key_role_must_be_manager_or_member(service) -> None:
