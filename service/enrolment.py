@@ -22,7 +22,7 @@ from pathlib import Path
 
 from encoder.corpus import CorpusError, unpack_corpus_archive
 from service.jobs import BuildRunner
-from service.records import ConflictError, JobRecord, QuotaExceededError, TooManyUploadsError
+from service.records import AuditNote, ConflictError, JobRecord, QuotaExceededError, TooManyUploadsError
 from service.store import Store
 
 __all__ = [
@@ -226,6 +226,7 @@ def accept_upload(
     upload_dir: Path,
     limits: UploadLimits,
     upload_id: str,
+    note: AuditNote | None = None,
 ) -> JobRecord:
     """Unpack and validate ``archive`` (into ``upload_dir/corpus``), then keep it: blob, job row
     (which replaces the quota reservation ``upload_id``: the bytes were counted against the quota
@@ -252,7 +253,7 @@ def accept_upload(
     try:
         accepted = f"corpus {corpus_sha} accepted ({size} bytes); queued"
         job = store.jobs.create(
-            tenant, speaker, corpus_sha, corpus_bytes=size, log_line=accepted, upload_id=upload_id
+            tenant, speaker, corpus_sha, corpus_bytes=size, log_line=accepted, upload_id=upload_id, note=note
         )
         job_dir = store.work_dir / job.id
         job_dir.mkdir()
@@ -302,6 +303,7 @@ def override_refusal(
         log_line=f"quality gate overridden by the administrator (job {job_id} was refused): {reason}",
         override_reason=reason,
         overrides_job=job_id,
+        note=AuditNote("admin", "quality gate overridden", f"over job {job_id}: {reason}"),
     )
     job_dir = store.work_dir / job.id
     try:

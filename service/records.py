@@ -87,6 +87,16 @@ KEY_ROLES = ("manager", "member")
 
 
 @dataclass(frozen=True, slots=True)
+class AuditNote:
+    """An audit entry to write in the transaction of the change it records: who (a key's id, or
+    ``admin``) and what; the speaker and details are the change's."""
+
+    actor: str
+    action: str
+    detail: str = ""
+
+
+@dataclass(frozen=True, slots=True)
 class AuditEntry:
     """One change to a tenant's speakers: when, by which key (its id, or ``admin``), what."""
 

@@ -6,6 +6,7 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 
 from service import schemas
 from service.distribution import MODEL_ENCODING
+from service.records import AuditNote
 from service.routes.common import (
     COMMON_RESPONSES,
     ServicesDep,
@@ -18,7 +19,7 @@ from service.routes.common import (
     not_found,
     services_of,
 )
-from service.routes.speakers import audit, changeable
+from service.routes.speakers import changeable
 from service.storage.blobs import CorruptBlobError
 from service.store import NotFoundError
 
@@ -92,10 +93,11 @@ def set_current_model(
     changeable(services, caller, speaker)
     assert caller.tenant is not None
     try:
-        s = services.store.models.set_current(caller.tenant, speaker, body.version_id)
+        s = services.store.models.set_current(
+            caller.tenant, speaker, body.version_id, note=AuditNote(caller.actor, "current version set")
+        )
     except NotFoundError as exc:
         raise not_found(exc) from None
-    audit(services, caller, "current version set", speaker, body.version_id)
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
 
 

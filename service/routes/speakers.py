@@ -18,7 +18,7 @@ from service.enrolment import (
     receive_upload,
     reserve_upload,
 )
-from service.records import erased_tag
+from service.records import AuditNote
 from service.routes.common import (
     ARCHIVE_TYPES,
     COMMON_RESPONSES,
@@ -52,23 +52,15 @@ def changeable(services: ServicesDep, caller: TenantKey, speaker: str) -> None:
         raise not_found(exc) from None
 
 
-def audit(
-    services: ServicesDep, caller: TenantKey, action: str, speaker: str | None, detail: str = ""
-) -> None:
-    assert caller.tenant is not None
-    services.store.audit.record(
-        caller.tenant, actor=caller.actor, action=action, speaker=speaker, detail=detail
-    )
-
-
 @router.post("/speakers", status_code=201, response_model=schemas.Speaker)
 def create_speaker(body: schemas.SpeakerCreate, caller: TenantKey, services: ServicesDep) -> schemas.Speaker:
     assert caller.tenant is not None
     try:
-        s = services.store.speakers.create(caller.tenant, body.name, owner_key=caller.key_id)
+        s = services.store.speakers.create(
+            caller.tenant, body.name, owner_key=caller.key_id, note=AuditNote(caller.actor, "speaker created")
+        )
     except ConflictError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
-    audit(services, caller, "speaker created", body.name)
     return schemas.Speaker(name=s.name, created_at=s.created_at, current_version=s.current_version)
 
 
@@ -100,10 +92,9 @@ def delete_speaker(speaker: SpeakerName, caller: TenantKey, services: ServicesDe
         for job in store.jobs.all(tenant, speaker):
             if not job.finished:
                 services.runner.cancel(job.id)
-        store.speakers.delete(tenant, speaker)
+        store.speakers.delete(tenant, speaker, actor=caller.actor)  # with its audit entry
     except NotFoundError as exc:
         raise not_found(exc) from None
-    audit(services, caller, "speaker erased", erased_tag(tenant, speaker))
     return Response(status_code=204)
 
 
@@ -119,11 +110,12 @@ def issue_speaker_key(speaker: SpeakerName, caller: TenantKey, services: Service
     tenant = caller.tenant
     assert tenant is not None
     try:
-        record, secret = services.store.tenants.issue_key(tenant, speaker=speaker)
+        record, secret = services.store.tenants.issue_key(
+            tenant, speaker=speaker, note=AuditNote(caller.actor, "speaker key issued")
+        )
     except NotFoundError as exc:
         raise not_found(exc) from None
     log.info("tenant %s: speaker key %s issued for %s", tenant, record.id, speaker)
-    audit(services, caller, "speaker key issued", speaker, record.id)
     return schemas.KeyIssued(
         id=record.id, tenant=record.tenant, key=secret, created_at=record.created_at, speaker=speaker
     )
@@ -148,7 +140,9 @@ def revoke_speaker_key(
     tenant = caller.tenant
     assert tenant is not None
     try:
-        record = services.store.tenants.revoke_key(tenant, key_id, speaker=speaker)
+        record = services.store.tenants.revoke_key(
+            tenant, key_id, speaker=speaker, note=AuditNote(caller.actor, "speaker key revoked")
+        )
     except NotFoundError as exc:
         raise not_found(exc) from None
     expelled = services.rooms.expel(tenant, key_id)
@@ -244,6 +238,7 @@ async def enrol(
                 upload_dir=upload_dir,
                 limits=limits,
                 upload_id=upload_id,
+                note=AuditNote(caller.actor, "enrolment accepted"),
             )
         )
     except DOMAIN_ERRORS as exc:
@@ -258,7 +253,6 @@ async def enrol(
         shutil.rmtree(upload_dir, ignore_errors=True)
         if reservation is not None:
             await run_in_threadpool(store.uploads.release, reservation.id)
-    await run_in_threadpool(audit, services, caller, "enrolment accepted", speaker, f"job {job.id}")
     return job_out(job)
 
 

@@ -122,11 +122,5 @@ def override_quality_refusal(
         "tenant %s: job %s overrides the quality refusal of job %s: %s",
         *(tenant, job.id, job_id, job.override_reason),
     )
-    services.store.audit.record(
-        tenant,
-        actor="admin",
-        action="quality gate overridden",
-        speaker=job.speaker,
-        detail=f"job {job.id} over job {job_id}: {job.override_reason}",
-    )
+
     return job_out(job)

@@ -10,14 +10,43 @@ import time
 import uuid
 
 import sqlalchemy as sa
+from sqlalchemy.engine import Connection
 
-from service.records import AuditEntry
+from service.records import AuditEntry, AuditNote
 from service.stores.database import Database
 
-__all__ = ["AuditStore"]
+__all__ = ["AuditStore", "insert_entry", "insert_note"]
 
 #: The longest ``detail`` kept (a reason given for an override included).
 MAX_DETAIL_CHARS = 500
+
+
+def insert_entry(
+    conn: Connection, tenant: str, *, actor: str, action: str, speaker: str | None, detail: str = ""
+) -> None:
+    """Add an entry within the caller's transaction (so that a change and its entry are kept, or
+    lost, together)."""
+    conn.execute(
+        sa.text(
+            "INSERT INTO audit_log (id, tenant, at, actor, action, speaker, detail) "
+            "VALUES (:i, :t, :at, :a, :x, :s, :d)"
+        ),
+        {
+            "i": uuid.uuid4().hex,
+            "t": tenant,
+            "at": time.time(),
+            "a": actor,
+            "x": action,
+            "s": speaker,
+            "d": detail[:MAX_DETAIL_CHARS],
+        },
+    )
+
+
+def insert_note(conn: Connection, tenant: str, note: AuditNote | None, *, speaker: str | None) -> None:
+    """:func:`insert_entry` of ``note`` (nothing for ``None``)."""
+    if note is not None:
+        insert_entry(conn, tenant, actor=note.actor, action=note.action, speaker=speaker, detail=note.detail)
 
 
 class AuditStore:
@@ -28,21 +57,7 @@ class AuditStore:
 
     def record(self, tenant: str, *, actor: str, action: str, speaker: str | None, detail: str = "") -> None:
         with self.db.tx() as conn:
-            conn.execute(
-                sa.text(
-                    "INSERT INTO audit_log (id, tenant, at, actor, action, speaker, detail) "
-                    "VALUES (:i, :t, :at, :a, :x, :s, :d)"
-                ),
-                {
-                    "i": uuid.uuid4().hex,
-                    "t": tenant,
-                    "at": time.time(),
-                    "a": actor,
-                    "x": action,
-                    "s": speaker,
-                    "d": detail[:MAX_DETAIL_CHARS],
-                },
-            )
+            insert_entry(conn, tenant, actor=actor, action=action, speaker=speaker, detail=detail)
 
     def entries(self, tenant: str, *, limit: int = 100) -> list[AuditEntry]:
         """The tenant's latest ``limit`` entries, newest first."""

@@ -13,10 +13,12 @@ from service.records import (
     ACTIVE_STATES,
     JOB_STATES,
     MAX_LOG_CHARS,
+    AuditNote,
     JobRecord,
     NotFoundError,
     _job,
 )
+from service.stores.audit import insert_note
 from service.stores.database import BACKGROUND_LOCK_WAIT_S, Database
 from service.stores.speakers import SpeakerStore
 
@@ -38,6 +40,7 @@ class JobStore:
         override_reason: str | None = None,
         overrides_job: str | None = None,
         upload_id: str | None = None,
+        note: AuditNote | None = None,
     ) -> JobRecord:
         """A ``queued`` job; ``log_line`` is its first log line (written before anyone can
         start the job, so that it is always first). ``override_reason`` (with the refused
@@ -69,6 +72,9 @@ class JobStore:
             )
             if upload_id is not None:
                 conn.execute(sa.text("DELETE FROM uploads WHERE id = :u"), {"u": upload_id})
+            if note is not None:  # its audit entry, with the job
+                detail = f"job {job_id}" + (f": {note.detail}" if note.detail else "")
+                insert_note(conn, tenant, AuditNote(note.actor, note.action, detail), speaker=speaker)
         return self.get(tenant, job_id)
 
     def get(self, tenant: str, job_id: str) -> JobRecord:

@@ -9,11 +9,13 @@ from typing import Any
 import sqlalchemy as sa
 
 from service.records import (
+    AuditNote,
     ModelRecord,
     NotFoundError,
     SpeakerRecord,
     _model,
 )
+from service.stores.audit import insert_note
 from service.stores.database import BACKGROUND_LOCK_WAIT_S, Database
 from service.stores.speakers import SpeakerStore
 
@@ -107,11 +109,18 @@ class ModelStore:
         record = self.get(tenant, speaker, version)
         return record, self.db.blobs.read(record.blob_sha256)
 
-    def set_current(self, tenant: str, speaker: str, version: str) -> SpeakerRecord:
+    def set_current(
+        self, tenant: str, speaker: str, version: str, *, note: AuditNote | None = None
+    ) -> SpeakerRecord:
+        """Make ``version`` current; ``note``'s audit entry (detail: the version id) with it."""
         record = self.get(tenant, speaker, version)
         with self.db.tx() as conn:
             conn.execute(
                 sa.text("UPDATE speakers SET current_version = :v WHERE tenant = :t AND name = :s"),
                 {"v": record.version_id, "t": tenant, "s": speaker},
             )
+            if note is not None:
+                insert_note(
+                    conn, tenant, AuditNote(note.actor, note.action, record.version_id), speaker=speaker
+                )
         return self.speakers.get(tenant, speaker)

@@ -11,11 +11,13 @@ from sqlalchemy.engine import Connection
 
 from proto.keys import check_name
 from service.records import (
+    AuditNote,
     ConflictError,
     NotFoundError,
     SpeakerRecord,
     erased_tag,
 )
+from service.stores.audit import insert_entry, insert_note
 from service.stores.database import Database
 from service.stores.tenants import TenantStore
 
@@ -28,7 +30,9 @@ class SpeakerStore:
     def __init__(self, db: Database, tenants: TenantStore) -> None:
         self.db, self.tenants = db, tenants
 
-    def create(self, tenant: str, name: str, *, owner_key: str | None = None) -> SpeakerRecord:
+    def create(
+        self, tenant: str, name: str, *, owner_key: str | None = None, note: AuditNote | None = None
+    ) -> SpeakerRecord:
         check_name(name, what="speaker")
         now = time.time()
         with self.db.tx() as conn:
@@ -42,6 +46,7 @@ class SpeakerStore:
                 sa.text("INSERT INTO speakers (tenant, name, created_at, owner_key) VALUES (:t, :n, :c, :o)"),
                 {"t": tenant, "n": name, "c": now, "o": owner_key},
             )
+            insert_note(conn, tenant, note, speaker=name)
         return SpeakerRecord(tenant, name, now, None, owner_key)
 
     def all(self, tenant: str) -> list[SpeakerRecord]:
@@ -71,12 +76,13 @@ class SpeakerStore:
             raise NotFoundError(f"no speaker {name!r}")
         return SpeakerRecord(row[0], row[1], float(row[2]), row[3], row[4])
 
-    def delete(self, tenant: str, name: str) -> None:
+    def delete(self, tenant: str, name: str, *, actor: str | None = None) -> None:
         """Erase a speaker: rows (overwritten on disk by ``secure_delete``), corpora and artifacts
-        no other speaker references, and any job working directory. Active jobs must have been
+        no other speaker references, and any job working directory; with ``actor`` (a key id),
+        the erasure's audit entry in the same transaction. Active jobs must have been
         cancelled first (the caller's job runner does that). Works on a full disk (the space
         reserve is released for it and made again when there is room)."""
-        self.db.with_space(lambda: self._delete(tenant, name))
+        self.db.with_space(lambda: self._delete(tenant, name, actor))
         if self.db.is_sqlite:
             try:
                 with self.db.engine.connect() as conn:
@@ -86,7 +92,7 @@ class SpeakerStore:
                 log.warning("VACUUM after deleting %s/%s: %s", tenant, name, exc)
         self.db.make_space_reserve()
 
-    def _delete(self, tenant: str, name: str) -> None:
+    def _delete(self, tenant: str, name: str, actor: str | None) -> None:
         with self.db.blob_lock:
             with self.db.tx() as conn:
                 self.row(conn, tenant, name)
@@ -105,6 +111,10 @@ class SpeakerStore:
                     ),
                     {**params, "tag": erased_tag(tenant, name)},
                 )
+                if actor is not None:
+                    insert_entry(
+                        conn, tenant, actor=actor, action="speaker erased", speaker=erased_tag(tenant, name)
+                    )
                 conn.execute(sa.text("DELETE FROM models WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM jobs WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(sa.text("DELETE FROM speakers WHERE tenant = :t AND name = :n"), params)

@@ -12,6 +12,7 @@ from sqlalchemy.engine import Connection
 
 from proto.keys import check_name
 from service.records import (
+    AuditNote,
     ConflictError,
     KeyOwner,
     KeyRecord,
@@ -19,6 +20,7 @@ from service.records import (
     TenantRecord,
     hash_key,
 )
+from service.stores.audit import insert_note
 from service.stores.database import Database
 
 
@@ -51,7 +53,12 @@ class TenantStore:
             raise NotFoundError(f"no tenant {tenant!r}")
 
     def issue_key(
-        self, tenant: str, *, speaker: str | None = None, role: str | None = None
+        self,
+        tenant: str,
+        *,
+        speaker: str | None = None,
+        role: str | None = None,
+        note: AuditNote | None = None,
     ) -> tuple[KeyRecord, str]:
         """A new API key for ``tenant`` (with ``speaker``: that speaker's own key, which may only
         send as it; with ``role="member"``: a tenant key that changes only the speakers it
@@ -91,6 +98,8 @@ class TenantStore:
                     "r": role,
                 },
             )
+            if note is not None:
+                insert_note(conn, tenant, AuditNote(note.actor, note.action, record.id), speaker=speaker)
         return record, secret
 
     def keys(self, tenant: str, *, speaker: str | None = None) -> list[KeyRecord]:
@@ -107,7 +116,9 @@ class TenantStore:
             ).all()
         return [_key(r) for r in rows]
 
-    def revoke_key(self, tenant: str, key_id: str, *, speaker: str | None = None) -> KeyRecord:
+    def revoke_key(
+        self, tenant: str, key_id: str, *, speaker: str | None = None, note: AuditNote | None = None
+    ) -> KeyRecord:
         """Revoke a tenant key (or, with ``speaker``, one of that speaker's keys)."""
         which = "speaker IS NULL" if speaker is None else "speaker = :s"
         with self.db.tx() as conn:
@@ -125,6 +136,8 @@ class TenantStore:
             conn.execute(
                 sa.text("UPDATE api_keys SET revoked_at = :r WHERE id = :i"), {"r": revoked, "i": key_id}
             )
+            if note is not None:
+                insert_note(conn, tenant, AuditNote(note.actor, note.action, key_id), speaker=speaker)
         return KeyRecord(row[0], row[1], float(row[2]), revoked, row[4], row[5])
 
     def owner_of(self, secret: str) -> KeyOwner | None:
