@@ -23,7 +23,6 @@ import http.client
 import json
 import shutil
 import socket
-import sqlite3
 import ssl
 import statistics
 import subprocess
@@ -31,7 +30,6 @@ import sys
 import tempfile
 import threading
 import time
-import zipfile
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -45,12 +43,14 @@ sys.path.insert(0, str(ROOT))  # tests.helpers.hostile: the attacks' archives, s
 from encoder.corpus import pack_corpus_archive  # noqa: E402
 from encoder.demo.generate import ensure_demo_corpus  # noqa: E402
 from launch.processes import ProcessGroup, find_nginx  # noqa: E402
+from service.store import Store  # noqa: E402
 from tests.helpers.hostile import (  # noqa: E402
     HalfOpen,
     deep_names_zip,
     header_bomb,
     lying_zip,
     timed_logins,
+    variant,
 )
 from transport.access import router_config  # noqa: E402
 from transport.config import free_loopback_port  # noqa: E402
@@ -61,20 +61,8 @@ ADMIN_KEY = "bench-Jq8vR2mXw7LpZ4sKd9TbN6yHc3FgA5eU"
 QUOTA_MB = 5
 MIN_WINDOW_S = 3.0
 ATTACKERS = [f"127.0.0.{k}" for k in range(2, 10)]
-#: The HTTP attacks by name (the first five are the archives of ``write_bombs``).
-HTTP_ATTACKS = {
-    "tar_long_name_1GiB",
-    "tar_pax_header_1GiB",
-    "zip_lying_end_record_100MB",
-    "zip_lying_end_record_400MB",
-    "zip_1990_nested_folders",
-    "idle_http_connections_1000",
-    "concurrent_uploads",
-    "held_uploads",
-    "full_disk",
-    "locked_database",
-    "event_streams_1000",
-}
+#: The attacks that need the tight quota (the "quota" deployment runs these, "main" the rest).
+QUOTA_ATTACKS = frozenset({"concurrent_uploads", "held_uploads"})
 
 
 # -- measuring -------------------------------------------------------------------------------------
@@ -317,28 +305,8 @@ def event_streams(
     return {"streams_opened": n, "status_codes": dict(codes), "largest_first_read_bytes": largest}
 
 
-def variant(archive: bytes, n: int) -> bytes:
-    import io
-
-    buffer = io.BytesIO(archive)
-    with zipfile.ZipFile(buffer, "a") as z:
-        z.comment = f"variant {n}".encode()
-    return buffer.getvalue()
-
-
-def tenant_stored_bytes(database: Path, tenant: str) -> int:
-    with sqlite3.connect(f"file:{database}?mode=ro", uri=True, timeout=5) as db:
-        corpora = dict(
-            db.execute("SELECT DISTINCT corpus_sha256, corpus_bytes FROM jobs WHERE tenant = ?", (tenant,))
-        )
-        models = dict(
-            db.execute("SELECT DISTINCT blob_sha256, size_bytes FROM models WHERE tenant = ?", (tenant,))
-        )
-    return sum(int(v or 0) for v in corpora.values()) + sum(int(v) for v in models.values())
-
-
 def concurrent_uploads(
-    target: Target, direct: Target, key: str, archive: bytes, database: Path, tenant: str
+    target: Target, direct: Target, key: str, archive: bytes, data: Path, tenant: str
 ) -> dict[str, Any]:
     variants = [variant(archive, k) for k in range(10)]
     barrier, results = threading.Barrier(10), [(0, b"")] * 10
@@ -363,7 +331,11 @@ def concurrent_uploads(
     for code, body in results:  # cancel what was accepted (the stored bytes stay counted)
         if code == 202:
             target.call("POST", f"/v1/jobs/{json.loads(body)['id']}/cancel", key=key)
-    stored = tenant_stored_bytes(database, tenant)
+    store = Store(data)  # the service's own count of what the tenant stores
+    try:
+        stored = store.tenant_bytes(tenant)
+    finally:
+        store.close()
     recreate_speaker(direct, key)  # the next attacks start from an empty quota
     return {
         "uploads": 10,
@@ -501,10 +473,11 @@ def http_attacks(
     archive: bytes,
     on_tmpfs: bool,
     sampler_of: Callable[[], Sampler],
-    only: set[str] | None,
+    quota_attacks: bool,
 ) -> dict[str, Any]:
-    """The HTTP attacks (those named in ``only``, or all) through ``target``, each in a window of
-    its own with the legitimate client on ``target``."""
+    """The HTTP attacks through ``target`` (those of :data:`QUOTA_ATTACKS`, or with
+    ``quota_attacks=False`` the others), each in a window of its own with the legitimate client
+    on ``target``."""
     direct, data = deployment.direct, deployment.data
     database = data / "facecodec.sqlite3"
     mallory, alice = deployment.keys["mallory"], deployment.keys["alice"]
@@ -513,9 +486,7 @@ def http_attacks(
         for name, (path, kind) in bombs.items()
     }
     runs["idle_http_connections_1000"] = lambda: idle_connections(target)
-    runs["concurrent_uploads"] = lambda: concurrent_uploads(
-        target, direct, mallory, archive, database, "mallory"
-    )
+    runs["concurrent_uploads"] = lambda: concurrent_uploads(target, direct, mallory, archive, data, "mallory")
     runs["held_uploads"] = lambda: held_uploads(target, mallory)
     if on_tmpfs:
         runs["full_disk"] = lambda: full_disk(target, mallory, data)
@@ -523,7 +494,7 @@ def http_attacks(
     runs["event_streams_1000"] = lambda: streams_on_a_job(target, direct, mallory, archive)
     out: dict[str, Any] = {}
     for name, run in runs.items():
-        if only is None or name in only:
+        if (name in QUOTA_ATTACKS) == quota_attacks:
             label = f"{name}@{target.name}" + ("" if deployment.name == "main" else f" ({deployment.name})")
             out[label] = window(label, sampler_of, Legitimate(target, alice), run)
     return out
@@ -687,8 +658,7 @@ def main() -> int:
                 routers[kind] = group.start_router(f"router-{kind}", config, port=port, kind=kind).pid
                 router_ports[kind] = port
             attacks = out["attacks"]
-            quota_attacks = {"concurrent_uploads", "held_uploads"}
-            for deployment, only in ((main_, HTTP_ATTACKS - quota_attacks), (quota, quota_attacks)):
+            for deployment in (main_, quota):
                 sampler_of = partial(Sampler, deployment.service.pid, routers)
                 for target in deployment.targets:
                     attacks.update(
@@ -699,7 +669,7 @@ def main() -> int:
                             archive=archive,
                             on_tmpfs=on_tmpfs and deployment is main_,
                             sampler_of=sampler_of,
-                            only=only,
+                            quota_attacks=deployment is quota,
                         )
                     )
             sampler_of = partial(Sampler, main_.service.pid, routers)

@@ -182,7 +182,6 @@ class RoomKeyWatcher:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self.latest = first
-        self._asked = False
         self._asked_epoch: int | None = None
         self._quiet_until = 0.0
         #: Renewals made so far (lease renewals and asks), for tests and metrics.
@@ -201,7 +200,6 @@ class RoomKeyWatcher:
             if time.monotonic() < self._quiet_until:
                 return
             self._asked_epoch = max(epoch, self._asked_epoch or 0)
-        self._asked = True
         self._wake.set()
 
     def _run(self) -> None:
@@ -214,7 +212,7 @@ class RoomKeyWatcher:
             if gap < MIN_REFRESH_GAP_S:
                 self._stop.wait(MIN_REFRESH_GAP_S - gap)
             self._wake.clear()
-            asked_epoch, self._asked_epoch, self._asked = self._asked_epoch, None, False
+            asked_epoch, self._asked_epoch = self._asked_epoch, None
             last = time.monotonic()
             try:
                 self.requests += 1
@@ -226,7 +224,7 @@ class RoomKeyWatcher:
                 # No keys of the epoch a frame claimed: its KID was forged (the asks that came
                 # meanwhile are more of them).
                 self._quiet_until = time.monotonic() + FRUITLESS_ASK_BACKOFF_S
-                self._asked_epoch, self._asked = None, False
+                self._asked_epoch = None
                 self._wake.clear()
             if self.latest is None or bundle != self.latest:
                 self.latest = bundle

@@ -200,7 +200,6 @@ async def enrol(
     try:
         declared = request.headers.get("content-length")
         check_declared_length(declared, limit=limits.max_upload_bytes)
-        await run_in_threadpool(store.speakers.get, tenant, speaker)
         reservation = await run_in_threadpool(
             partial(
                 reserve_upload,

@@ -43,10 +43,14 @@ def insert_entry(
     )
 
 
-def insert_note(conn: Connection, tenant: str, note: AuditNote | None, *, speaker: str | None) -> None:
-    """:func:`insert_entry` of ``note`` (nothing for ``None``)."""
+def insert_note(
+    conn: Connection, tenant: str, note: AuditNote | None, *, speaker: str | None, detail: str | None = None
+) -> None:
+    """:func:`insert_entry` of ``note`` (nothing for ``None``); ``detail``, the change's own
+    (a job, version or key id), in place of the note's."""
     if note is not None:
-        insert_entry(conn, tenant, actor=note.actor, action=note.action, speaker=speaker, detail=note.detail)
+        text = note.detail if detail is None else detail
+        insert_entry(conn, tenant, actor=note.actor, action=note.action, speaker=speaker, detail=text)
 
 
 class AuditStore:
@@ -54,10 +58,6 @@ class AuditStore:
 
     def __init__(self, db: Database) -> None:
         self.db = db
-
-    def record(self, tenant: str, *, actor: str, action: str, speaker: str | None, detail: str = "") -> None:
-        with self.db.tx() as conn:
-            insert_entry(conn, tenant, actor=actor, action=action, speaker=speaker, detail=detail)
 
     def entries(self, tenant: str, *, limit: int = 100) -> list[AuditEntry]:
         """The tenant's latest ``limit`` entries, newest first."""

@@ -74,7 +74,7 @@ class JobStore:
                 conn.execute(sa.text("DELETE FROM uploads WHERE id = :u"), {"u": upload_id})
             if note is not None:  # its audit entry, with the job
                 detail = f"job {job_id}" + (f": {note.detail}" if note.detail else "")
-                insert_note(conn, tenant, AuditNote(note.actor, note.action, detail), speaker=speaker)
+                insert_note(conn, tenant, note, speaker=speaker, detail=detail)
         return self.get(tenant, job_id)
 
     def get(self, tenant: str, job_id: str) -> JobRecord:

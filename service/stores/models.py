@@ -119,8 +119,5 @@ class ModelStore:
                 sa.text("UPDATE speakers SET current_version = :v WHERE tenant = :t AND name = :s"),
                 {"v": record.version_id, "t": tenant, "s": speaker},
             )
-            if note is not None:
-                insert_note(
-                    conn, tenant, AuditNote(note.actor, note.action, record.version_id), speaker=speaker
-                )
+            insert_note(conn, tenant, note, speaker=speaker, detail=record.version_id)
         return self.speakers.get(tenant, speaker)

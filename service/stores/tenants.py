@@ -98,8 +98,7 @@ class TenantStore:
                     "r": role,
                 },
             )
-            if note is not None:
-                insert_note(conn, tenant, AuditNote(note.actor, note.action, record.id), speaker=speaker)
+            insert_note(conn, tenant, note, speaker=speaker, detail=record.id)
         return record, secret
 
     def keys(self, tenant: str, *, speaker: str | None = None) -> list[KeyRecord]:
@@ -136,8 +135,7 @@ class TenantStore:
             conn.execute(
                 sa.text("UPDATE api_keys SET revoked_at = :r WHERE id = :i"), {"r": revoked, "i": key_id}
             )
-            if note is not None:
-                insert_note(conn, tenant, AuditNote(note.actor, note.action, key_id), speaker=speaker)
+            insert_note(conn, tenant, note, speaker=speaker, detail=key_id)
         return KeyRecord(row[0], row[1], float(row[2]), revoked, row[4], row[5])
 
     def owner_of(self, secret: str) -> KeyOwner | None:
@@ -151,11 +149,6 @@ class TenantStore:
                 {"h": hash_key(secret)},
             ).first()
         return None if row is None else KeyOwner(str(row[0]), str(row[1]), row[2], row[3])
-
-    def for_key(self, secret: str) -> str | None:
-        """The tenant of a valid, unrevoked key; ``None`` otherwise."""
-        owner = self.owner_of(secret)
-        return None if owner is None else owner.tenant
 
 
 def _key(row: Any) -> KeyRecord:

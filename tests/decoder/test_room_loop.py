@@ -94,20 +94,19 @@ def test_the_room_loop_joins_renders_records_and_refuses_garbage(tmp_path) -> No
         assert np.all(np.abs(r.parameters.vector - sent[r.sequence].vector) <= steps / 2 + 1e-6)
 
 
-def bob_in_a_room(tmp_path, *, seed: int):
-    """An in-memory bus with speaker bob's session answering his info and key-frame queries,
-    bob's model in the cache, and the room loop's options: (bus, keys, model, bob, options)."""
+def speaker_in_a_room(tmp_path, *, seed: int, name: str = "bob"):
+    """An in-memory bus with speaker ``name``'s session answering its info and key-frame
+    queries, its model in the cache, and the room loop's options: (bus, keys, model, session,
+    options)."""
     bus = MemoryBus()
     keys = RoomKeys("acme", "standup")
     model = random_speaker_model(seed)
-    ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker="bob")
+    ModelCache(tmp_path / "cache").put(model, tenant="acme", speaker=name)
     speaker = bus.session()
-    speaker.queryable(keys.keyframe("bob"), lambda q: q.reply(keys.keyframe("bob"), "ok"))
+    speaker.queryable(keys.keyframe(name), lambda q: q.reply(keys.keyframe(name), "ok"))
     speaker.queryable(
-        keys.info("bob"),
-        lambda q: q.reply(
-            keys.info("bob"), json.dumps({"tenant": "acme", "model_version": model.version_id})
-        ),
+        keys.info(name),
+        lambda q: q.reply(keys.info(name), json.dumps({"tenant": "acme", "model_version": model.version_id})),
     )
     options = RoomOptions(
         tenant="acme", room="standup", cache_dir=tmp_path / "cache", summary=tmp_path / "summary.json"
@@ -119,7 +118,7 @@ def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
     """:class:`RoomLoop` runs one iteration per :meth:`~RoomLoop.step`: a frame published before a
     step is decoded by it, and drawn once the speaker's delegate is built; leaving the loop writes
     the summary."""
-    bus, keys, model, speaker, options = bob_in_a_room(tmp_path, seed=22)
+    bus, keys, model, speaker, options = speaker_in_a_room(tmp_path, seed=22)
     stream = StreamEncoder(
         model_id=bytes.fromhex(model.version_id)[:8], steps=quantisation_steps(model), fps=25
     )
@@ -153,7 +152,7 @@ def test_a_test_steps_the_room_loop_frame_by_frame(tmp_path) -> None:
 def test_3000_presence_tokens_neither_stall_the_loop_nor_keep_a_speaker_out(tmp_path) -> None:
     # The outside test's flood: with a tenant's encoder credentials, 3,000 presence tokens made
     # one render-loop iteration take 13.0 s (21 s without a frame).
-    bus, keys, model, speaker, options = bob_in_a_room(tmp_path, seed=23)
+    bus, keys, model, speaker, options = speaker_in_a_room(tmp_path, seed=23)
     attacker = bus.session()
     with RoomLoop(bus.session(), options) as loop:
         loop.step()
@@ -181,25 +180,14 @@ def test_a_flood_of_forged_frames_cannot_evict_a_speakers_real_frames(tmp_path) 
     from decoder.meeting import Meeting
     from proto.sframe import SUITES, FrameSealer, RoomKeyBundle, RoomKeyring, SenderKey
 
-    bus = MemoryBus()
-    keys = RoomKeys("acme", "standup")
-    model = random_speaker_model(24)
+    bus, keys, model, speaker, _ = speaker_in_a_room(tmp_path, seed=24, name="alice")
     cache = ModelCache(tmp_path / "cache")
-    cache.put(model, tenant="acme", speaker="alice")
     alice_key = SenderKey(speaker="alice", kid=0, base_key=b"\x21" * 32, model_version=model.version_id)
     bundle = RoomKeyBundle(
         tenant="acme", room="standup", epoch=0, suite=SUITES[3], senders=(alice_key,), own=alice_key
     )
     forger_key = SenderKey(speaker="alice", kid=0, base_key=b"\x66" * 32, model_version=None)
     forger = FrameSealer(dataclasses.replace(bundle, senders=(), own=forger_key))
-    speaker = bus.session()
-    speaker.queryable(keys.keyframe("alice"), lambda q: q.reply(keys.keyframe("alice"), "ok"))
-    speaker.queryable(
-        keys.info("alice"),
-        lambda q: q.reply(
-            keys.info("alice"), json.dumps({"tenant": "acme", "model_version": model.version_id})
-        ),
-    )
     token = speaker.token(keys.presence("alice"))
     publisher = speaker.publisher(keys.params("alice"))
     sealer = FrameSealer(bundle)

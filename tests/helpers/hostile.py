@@ -5,6 +5,7 @@ never held whole in memory."""
 from __future__ import annotations
 
 import gzip
+import io
 import selectors
 import socket
 import struct
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from transport.config import zenoh_config
 
-__all__ = ["HalfOpen", "deep_names_zip", "header_bomb", "lying_zip", "timed_logins"]
+__all__ = ["HalfOpen", "deep_names_zip", "header_bomb", "lying_zip", "timed_logins", "variant"]
 
 
 def _tar_header(name: bytes, size: int, kind: bytes) -> bytes:
@@ -151,3 +152,11 @@ def timed_logins(
             seconds.append(float("inf"))
         time.sleep(spacing_s)
     return seconds
+
+
+def variant(archive: bytes, n: int) -> bytes:
+    """The same corpus as other bytes (a zip comment), so that each upload is a blob of its own."""
+    buffer = io.BytesIO(archive)
+    with zipfile.ZipFile(buffer, "a") as z:
+        z.comment = f"variant {n}".encode()
+    return buffer.getvalue()

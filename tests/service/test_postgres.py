@@ -83,9 +83,9 @@ def test_store_on_postgres(postgres_url, tmp_path):
         with pytest.raises(ConflictError):
             store.tenants.create("acme")
         key, secret = store.tenants.issue_key("acme")
-        assert store.tenants.for_key(secret) == "acme"
+        assert store.tenants.owner_of(secret).tenant == "acme"
         store.tenants.revoke_key("acme", key.id)
-        assert store.tenants.for_key(secret) is None
+        assert store.tenants.owner_of(secret) is None
         store.speakers.create("acme", "bob")
         job = store.jobs.create("acme", "bob", "ab" * 32)
         assert store.jobs.update(job.id, state="running", stage="geometry", percent=5.0, log_line="started")

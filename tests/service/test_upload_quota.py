@@ -6,11 +6,9 @@ and no traceback."""
 
 from __future__ import annotations
 
-import io
 import socket
 import threading
 import time
-import zipfile
 from pathlib import Path
 
 import pytest
@@ -18,17 +16,10 @@ import pytest
 from service.records import QuotaExceededError, TooManyUploadsError
 from service.store import Store
 from tests.helpers.files import files_under
+from tests.helpers.hostile import variant
 from tests.helpers.waiting import wait_for
 
 MB = 1 << 20
-
-
-def variant(archive: bytes, n: int) -> bytes:
-    """The same corpus as other bytes (a zip comment), so that each upload is a blob of its own."""
-    buffer = io.BytesIO(archive)
-    with zipfile.ZipFile(buffer, "a") as z:
-        z.comment = f"variant {n}".encode()
-    return buffer.getvalue()
 
 
 def reserve_from_threads(
