@@ -38,6 +38,7 @@ from typing import Any
 from proto.artifact import SpeakerModel
 from proto.keys import RoomKeys
 from proto.sframe import RoomKeyBundle, RoomKeyring, SFrameError, epoch_of, parse_header
+from proto.signing import PLAYOUT_DELAY_S, SenderVerifier, Verdict
 from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
@@ -61,6 +62,12 @@ KEY_REFRESH_ON_REJECT_S = 1.0
 #: instead of filling an iteration.
 MAX_PRESENCE_EVENTS_PER_PUMP = 64
 MAX_JOINS_IN_FLIGHT = 8
+#: Signature messages judged per speaker and :meth:`Meeting.pump` (each an Ed25519 check of
+#: about 0.1 ms), and the shortest time between two asks for a period's frame hashes.
+SIGNATURES_PER_PUMP = 4
+HASH_ASK_INTERVAL_S = 0.1
+#: A shown frame not verified this long after it arrived is withdrawn (``proto/signing.py``).
+SHOW_UNVERIFIED_S = 1.0
 
 
 def received_now_us() -> int:
@@ -103,6 +110,21 @@ class RemoteSpeaker:
     frames_dropped_as_suspect: int = 0
     #: The key expression its frames arrive on (what their SFrame envelope authenticates).
     params_key: str = ""
+    #: Its sender signatures (``proto/signing.py``), when the service bound a signing key to it:
+    #: the judge, the signature messages and hash lists received, the last verified frame, the
+    #: judged entry of the frame shown last, and (shown only once verified) the playout queue.
+    verifier: SenderVerifier | None = None
+    signatures: deque[bytes] = field(default_factory=lambda: deque(maxlen=32))
+    hash_lists: deque[bytes] = field(default_factory=lambda: deque(maxlen=8))
+    signature_subscriber: Any = None
+    last_verified: ParameterFrame | None = None
+    shown: Any = None
+    strict: bool = False
+    playout: deque[tuple[float, bytes, int]] = field(default_factory=deque)
+    last_hash_ask: float = 0.0
+    #: Frames shown and then withdrawn: proved forged by a signature, or never signed in time.
+    withdrawn_forged: int = 0
+    withdrawn_unsigned: int = 0
 
     def __post_init__(self) -> None:
         if not self.model_id:
@@ -197,6 +219,8 @@ class Meeting:
             changed = self.keyring.update(bundle) or changed
         if not changed:
             return
+        for spk in self.speakers.values():
+            self._update_verifier(spk)
         # A speaker re-enrolled: join again with what is vouched for now. (One missing from the
         # bundle is kept: a restarted service lists senders as they renew, within seconds.)
         for name, spk in list(self.speakers.items()):
@@ -371,6 +395,13 @@ class Meeting:
             self.arrived.set()
 
         spk.subscriber = self.session.subscribe(spk.params_key, on_frame)
+        if self.keyring is not None:
+
+            def on_signature(sample: Sample, s: RemoteSpeaker = spk) -> None:
+                s.signatures.append(sample.payload)
+
+            spk.signature_subscriber = self.session.subscribe(self.keys.signature(name), on_signature)
+            self._update_verifier(spk)
         self.speakers[name] = spk
         self._failed.pop(name, None)
         self.request_key_frame(spk)
@@ -383,6 +414,8 @@ class Meeting:
             return
         if spk.subscriber is not None:
             spk.subscriber.undeclare()
+        if spk.signature_subscriber is not None:
+            spk.signature_subscriber.undeclare()
         if self._on_leave is not None:
             self._on_leave(spk)
 
@@ -479,6 +512,8 @@ class Meeting:
                     frame = self._open_and_decode(spk, data, arrived)
                     if frame is not None:
                         frames.append((frame, arrived))
+            if spk.verifier is not None:
+                self._judge(spk, frames)
             if spk.decoder.needs_key_frame:
                 self.request_key_frame(spk)
             out[spk.name] = frames
@@ -494,14 +529,29 @@ class Meeting:
             return None
         spk.received += 1
         spk.bytes_received += len(data)
+        judged = None
         if self.keyring is not None:
+            sealed = data
             try:
                 data = self.keyring.open(data, speaker=spk.name, key_expr=spk.params_key)
+                if spk.verifier is not None and spk.verifier.holds(parse_header(sealed)[0]):
+                    judged = spk.verifier.admit(sealed, now=time.monotonic(), wall=time.time())
             except SFrameError as exc:
                 spk.unsealed += 1
                 self._rejected(spk, str(exc))
                 self._keys_may_be_stale()
                 return None
+            if judged is not None and spk.strict:
+                judged.item = (data, arrived)  # shown once its signature verifies
+                return None
+        frame = self._decode(spk, data, arrived)
+        if judged is not None and frame is not None:
+            judged.item = frame
+            spk.shown = judged
+        return frame
+
+    def _decode(self, spk: RemoteSpeaker, data: bytes, arrived: int) -> ParameterFrame | None:
+        """Decode an opened frame, checked against the speaker's model; ``None`` when not shown."""
         try:
             frame = spk.decoder.decode(data)
         except WireFormatError as exc:
@@ -523,3 +573,101 @@ class Meeting:
         if spk.first_frame_us is None:
             spk.first_frame_us = arrived
         return frame
+
+    # -- sender signatures (proto/signing.py) -------------------------------------------------
+    def _update_verifier(self, spk: RemoteSpeaker) -> None:
+        """Follow the speaker's KIDs whose sender signs (a verifier from the first of them)."""
+        assert self.keyring is not None
+        kids = {
+            kid: (s.signing_key, s.issued_at)
+            for kid, s in self.keyring.signed_kids(spk.name).items()
+            if s.signing_key is not None
+        }
+        if kids and spk.verifier is None:
+            spk.verifier = SenderVerifier(key_expr=spk.params_key)
+        if spk.verifier is not None:
+            spk.verifier.set_kids(kids)
+
+    def _judge(self, spk: RemoteSpeaker, frames: list[tuple[ParameterFrame, int]]) -> None:
+        """Judge the speaker's frames by the signatures and hash lists that came (at most
+        SIGNATURES_PER_PUMP signatures a call), withdraw what failed, release verified frames
+        of a speaker shown only once verified."""
+        verifier = spk.verifier
+        assert verifier is not None
+        now, wall = time.monotonic(), time.time()
+        verdicts = [
+            verifier.take_hashes(spk.hash_lists.popleft(), now=now) for _ in range(len(spk.hash_lists))
+        ]
+        for _ in range(min(SIGNATURES_PER_PUMP, len(spk.signatures))):
+            verdicts.append(verifier.take_signature(spk.signatures.popleft(), now=now, wall=wall))
+        verdicts.append(verifier.expire(now))
+        for verdict in verdicts:
+            if verdict:
+                self._apply(spk, verdict, frames, now)
+        shown = spk.shown
+        if shown is not None and shown.state == "pending" and now - shown.arrived > SHOW_UNVERIFIED_S:
+            spk.shown = None  # not verified in time: what was verified last is shown instead
+            if spk.last_verified is not None:
+                frames.append((spk.last_verified, received_now_us()))
+        strict = verifier.strict(now)
+        if strict != spk.strict:
+            # Into strict showing, or out of it: the stream decoder starts again from a key
+            # frame (of verified frames only, or of the live stream).
+            spk.strict = strict
+            spk.playout.clear()
+            spk.decoder.reset()
+            spk.last_keyframe_request = 0.0
+            self.request_key_frame(spk)
+            log.warning("%s: %s", spk.name, "shown only once verified" if strict else "shown live again")
+        while spk.playout and spk.playout[0][0] <= now:
+            _, data, arrived = spk.playout.popleft()
+            frame = self._decode(spk, data, arrived)
+            if frame is not None:
+                spk.last_verified = frame
+                frames.append((frame, arrived))
+
+    def _apply(
+        self, spk: RemoteSpeaker, verdict: Verdict, frames: list[tuple[ParameterFrame, int]], now: float
+    ) -> None:
+        for judged in verdict.verified:
+            if isinstance(judged.item, ParameterFrame):
+                spk.last_verified = judged.item
+            elif isinstance(judged.item, tuple) and spk.strict:
+                data, arrived = judged.item
+                spk.playout.append((judged.arrived + PLAYOUT_DELAY_S, data, arrived))
+        failed = verdict.forged + verdict.unsigned
+        withdrawn = [j for j in failed if isinstance(j.item, ParameterFrame)]
+        if withdrawn:
+            spk.withdrawn_forged += sum(1 for j in withdrawn if j.state == "forged")
+            spk.withdrawn_unsigned += sum(1 for j in withdrawn if j.state == "unsigned")
+            # What the stream decoder took from them is gone too: start again from a key frame.
+            spk.decoder.reset()
+            spk.last_keyframe_request = 0.0
+            self.request_key_frame(spk)
+            if spk.shown in withdrawn:
+                spk.shown = None
+                if spk.last_verified is not None:
+                    frames.append((spk.last_verified, received_now_us()))
+        if verdict.forged:
+            log.warning(
+                "%s: %d frame(s) on %s not signed by %s's sender (KID %d, counters %d-%d): withdrawn; "
+                "sealed with the room key, published with a credential allowed on that key expression",
+                spk.name,
+                len(verdict.forged),
+                spk.params_key,
+                spk.name,
+                verdict.forged[0].kid,
+                min(j.ctr for j in verdict.forged),
+                max(j.ctr for j in verdict.forged),
+            )
+        if verdict.ask_hashes is not None and now - spk.last_hash_ask >= HASH_ASK_INTERVAL_S:
+            spk.last_hash_ask = now
+            kid, last = verdict.ask_hashes
+
+            def on_reply(reply: Reply, s: RemoteSpeaker = spk) -> None:
+                if reply.ok:
+                    s.hash_lists.append(reply.payload)
+
+            self.session.query(
+                self.keys.hashes(spk.name, kid, last), on_reply=on_reply, timeout_s=self.model_timeout_s
+            )

@@ -23,12 +23,14 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from encoder.process import EncoderOptions, run_encoder
 from encoder.sources import OfflineSource, ResilientSource, open_source
 from encoder.tracking.product import APPEARANCE_SLOTS
 from proto.artifact import ArtifactError, SpeakerModel
 from proto.keys import check_name
+from proto.signing import public_key_bytes
 from transport.artifact_files import load_artifact
 from transport.models import ModelUnavailableError, fetch_model
 from transport.options import add_zenoh_arguments, zenoh_options
@@ -168,8 +170,16 @@ def main(argv: list[str] | None = None) -> int:
         for value, what in ((args.tenant, "tenant"), (args.room, "room"), (args.speaker, "speaker")):
             check_name(value, what=what)
         conf = zenoh_options(args).config()
+        # A signing key of this run's own, never written anywhere: the service binds its public
+        # half to this sender, and receivers accept only the frames it signs (proto/signing.py).
+        signing_key = Ed25519PrivateKey.generate()
         keys_client = room_key_client(
-            args, tenant=args.tenant, room=args.room, role="enc", speaker=args.speaker
+            args,
+            tenant=args.tenant,
+            room=args.room,
+            role="enc",
+            speaker=args.speaker,
+            signing_key=public_key_bytes(signing_key),
         )
     except ValueError as exc:
         print(f"facecodec-encoder: {exc}", file=sys.stderr)
@@ -212,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
                 report=_reporter(args, say),
                 ready=lambda: say("publishing"),
                 room_keys=None if watcher is None else (lambda: watcher.latest),
+                signing_key=None if watcher is None else signing_key,
             )
         except ValueError as exc:
             say(str(exc))

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from encoder.appearance.training import PRODUCT_DESCRIPTOR
 from encoder.sources import CapturedFrame, OfflineSource, ResilientSource, now_us
@@ -32,6 +33,7 @@ from proto.fap_file import format_stream_frame
 from proto.frame_record import FrameRecord
 from proto.keys import RoomKeys
 from proto.sframe import FrameSealer, RoomKeyBundle
+from proto.signing import FrameSigner
 from proto.speaker import model_fap_mapping, model_fap_predictor, quantisation_steps
 from proto.stream import StreamEncoder
 from transport.session import Query, Session
@@ -160,6 +162,10 @@ class EncoderLoop:
         The latest bundle the service handed out (``transport/room_keys.py``): every frame is
         then sealed end to end (``proto/sframe.py``) with this speaker's key of the room,
         following rotations from the next frame on.
+    signing_key
+        The sender's Ed25519 key whose public half the service bound to it (with ``room_keys``):
+        its parameter frames are then signed every :data:`proto.signing.SIGN_PERIOD_S` on
+        ``…/signature``, and their hashes served on ``…/hashes/**`` (``proto/signing.py``).
     """
 
     def __init__(
@@ -169,6 +175,7 @@ class EncoderLoop:
         model: SpeakerModel,
         options: EncoderOptions,
         room_keys: Callable[[], RoomKeyBundle | None] | None = None,
+        signing_key: Ed25519PrivateKey | None = None,
     ) -> None:
         self.options = options
         self.keys = RoomKeys(options.tenant, options.room)
@@ -212,6 +219,7 @@ class EncoderLoop:
         self.params_key, self.fap_key = self.keys.params(speaker), self.keys.fap(speaker)
         self._declared: list[Any] = []
         self._record: TextIO | None = None
+        self._signer: FrameSigner | None = None
         try:
             self._params_pub = session.publisher(self.params_key, encoding=PARAMS_ENCODING)
             self._declared.append(self._params_pub)
@@ -221,6 +229,11 @@ class EncoderLoop:
             self._declared.append(session.queryable(self.keys.keyframe(speaker), self._on_keyframe))
             self._declared.append(session.queryable(self.keys.info(speaker), self._on_info))
             self._declared.append(session.token(self.keys.presence(speaker)))
+            if signing_key is not None and room_keys is not None:
+                self._signer = FrameSigner(signing_key, key_expr=self.params_key)
+                self._signature_pub = session.publisher(self.keys.signature(speaker))
+                self._declared.append(self._signature_pub)
+                self._declared.append(session.queryable(self.keys.hashes(speaker), self._on_hashes))
             if options.record:
                 self._record = open(options.record, "w", encoding="utf-8", buffering=1)  # noqa: SIM115
         except BaseException:
@@ -230,6 +243,28 @@ class EncoderLoop:
     def _on_keyframe(self, query: Query) -> None:
         self.key_requests.ask()
         query.reply(self.keys.keyframe(self.options.speaker), b"ok")
+
+    def _on_hashes(self, query: Query) -> None:
+        try:
+            kid, last = RoomKeys.parse_hashes(query.key)
+        except ValueError:
+            return
+        listed = None if self._signer is None else self._signer.hash_list(kid, last)
+        if listed is not None:
+            query.reply(self.keys.hashes(self.options.speaker, kid, last), listed)
+
+    def _publish_signed(self, data: bytes) -> None:
+        """Publish a sealed parameter frame, with the signatures due before and after it."""
+        signer = self._signer
+        if signer is None:
+            self._params_pub.put(data)
+            return
+        now = time.monotonic()
+        for message in signer.add(data, now=now):  # the previous KID's last frames (a rotation)
+            self._signature_pub.put(message)
+        self._params_pub.put(data)
+        if signer.due(now):
+            self._signature_pub.put(signer.sign())
 
     def _on_info(self, query: Query) -> None:
         query.reply(self.keys.info(self.options.speaker), self._info, encoding="application/json")
@@ -259,7 +294,7 @@ class EncoderLoop:
             self.stream.encode(p, timestamp_us=frame.capture_us, confidence=confidence, faps=faps),
             key_expr=self.params_key,
         )
-        self._params_pub.put(data)
+        self._publish_signed(data)
         if self._fap_pub is not None and faps is not None:
             self._fap_pub.put(self._fap_message(frame, faps))
         elapsed_ms = 1000 * (time.perf_counter() - t0)
@@ -311,7 +346,12 @@ class EncoderLoop:
         return text if self._sealer is None else self._sealer.seal(text.encode(), key_expr=self.fap_key)
 
     def close(self) -> None:
-        """Undeclare everything declared, close the record."""
+        """Sign what is unsigned, undeclare everything declared, close the record."""
+        signer = self._signer
+        if signer is not None and self._declared:
+            last = signer.sign()
+            if last:
+                self._signature_pub.put(last)
         for thing in reversed(self._declared):
             thing.undeclare()
         self._declared.clear()
@@ -336,6 +376,7 @@ def run_encoder(
     report: Callable[[dict[str, Any]], None],
     ready: Callable[[], None] | None = None,
     room_keys: Callable[[], RoomKeyBundle | None] | None = None,
+    signing_key: Ed25519PrivateKey | None = None,
 ) -> EncoderStats:
     """Track and publish until ``stop`` is set, the duration elapses or the source gives up
     (:class:`EncoderLoop` stepped over ``source``).
@@ -344,7 +385,9 @@ def run_encoder(
     declared, before the first frame. Everything declared on ``session`` is undeclared before
     returning.
     """
-    with EncoderLoop(session, model=model, options=options, room_keys=room_keys) as loop:
+    with EncoderLoop(
+        session, model=model, options=options, room_keys=room_keys, signing_key=signing_key
+    ) as loop:
         if ready is not None:
             ready()
         # What exists now (modules, model, tracker) lives as long as the process: keep it out of

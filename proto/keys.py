@@ -12,6 +12,8 @@ confine a tenant's sessions to ``facecodec/<tenant>/**``.
 ``…/rooms/<room>/<speaker>/presence``         liveliness token while the speaker's encoder runs
 ``…/rooms/<room>/<speaker>/info``             queryable (encoder): JSON, the model version and stream
 ``…/rooms/<room>/<speaker>/keyframe``         queryable (encoder): a query makes the next frame a key frame
+``…/rooms/<room>/<speaker>/signature``        publication: the sender's signatures of its params frames
+``…/rooms/<room>/<speaker>/hashes/<kid>/<n>`` queryable (encoder): the frame hashes a signature covers
 ============================================  ===============================================
 
 (``…`` is ``facecodec/<tenant>``.)
@@ -117,6 +119,26 @@ class RoomKeys:
 
     def keyframe(self, speaker: str) -> str:
         return self._speaker(speaker, "keyframe")
+
+    def signature(self, speaker: str) -> str:
+        return self._speaker(speaker, "signature")
+
+    def hashes(self, speaker: str, kid: int | None = None, last: int | None = None) -> str:
+        """The hash lists of ``speaker``'s signed periods (``proto/signing.py``): one period's
+        key, or (no ``kid``) the queryable's ``…/hashes/**``."""
+        if kid is None or last is None:
+            return self._speaker(speaker, "hashes/**")
+        return self._speaker(speaker, f"hashes/{int(kid)}/{int(last)}")
+
+    @staticmethod
+    def parse_hashes(key: str) -> tuple[int, int]:
+        """``(kid, last)`` of a concrete ``hashes`` key; ``ValueError`` otherwise."""
+        parts = key.rsplit("/", 3)
+        if len(parts) != 4 or parts[1] != "hashes" or not parts[2].isdigit() or not parts[3].isdigit():
+            raise ValueError(f"not a hashes key: {key!r}")
+        if len(parts[2]) > 20 or len(parts[3]) > 20:
+            raise ValueError(f"hashes key {key!r}: numbers too long")
+        return int(parts[2]), int(parts[3])
 
     @property
     def all_presence(self) -> str:

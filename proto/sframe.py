@@ -296,6 +296,11 @@ class SenderKey:
     kid: int
     base_key: bytes = field(repr=False)
     model_version: str | None
+    #: The sender's Ed25519 public key the service bound to it (``proto/signing.py``): its
+    #: frames are then judged by their signatures; ``None`` for a sender that signs nothing.
+    signing_key: bytes | None = None
+    #: When the service issued this key (its unix seconds): bounds the counters it can have used.
+    issued_at: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -326,6 +331,8 @@ class RoomKeyBundle:
                 "kid": s.kid,
                 "key": s.base_key.hex(),
                 "model_version": s.model_version,
+                "signing_key": None if s.signing_key is None else s.signing_key.hex(),
+                "issued_at": s.issued_at,
             }
 
         return {
@@ -361,11 +368,22 @@ class RoomKeyBundle:
                 raise ValueError(f"room key bundle: {where}.key is not hex") from None
             if version is not None and (not isinstance(version, str) or len(version) != 64):
                 raise ValueError(f"room key bundle: {where}.model_version must be a 64-hex-digit version id")
+            signing, issued = item.get("signing_key"), item.get("issued_at", 0.0)
+            if signing is not None and (not isinstance(signing, str) or len(signing) != 64):
+                raise ValueError(f"room key bundle: {where}.signing_key must be 64 hex digits")
+            try:
+                signing_key = None if signing is None else bytes.fromhex(signing)
+            except ValueError:
+                raise ValueError(f"room key bundle: {where}.signing_key is not hex") from None
+            if not isinstance(issued, (int, float)) or isinstance(issued, bool) or not 0 <= issued < 1e11:
+                raise ValueError(f"room key bundle: {where}.issued_at must be unix seconds")
             return SenderKey(
                 speaker=check_name(item.get("speaker", ""), what=f"{where}.speaker"),
                 kid=kid,
                 base_key=base,
                 model_version=version,
+                signing_key=signing_key,
+                issued_at=float(issued),
             )
 
         suite = SUITES.get(doc.get("suite", -1))
@@ -453,6 +471,7 @@ class RoomKeyring:
         self._opener = Opener()
         self._speaker_of: dict[int, str] = {}
         self._previous: RoomKeyBundle | None = None
+        self._signers: dict[int, SenderKey] = {}
         if bundle is not None:
             self.update(bundle)
 
@@ -488,12 +507,23 @@ class RoomKeyring:
         keep = [b for b in (self._previous, self.bundle) if b is not None]
         keys: dict[int, SFrameKey] = {}
         speaker_of: dict[int, str] = {}
+        signers: dict[int, SenderKey] = {}
         for b in keep:  # the current bundle last: a KID issued again takes its new key
             for s in b.senders:
                 keys[s.kid] = derive_key(s.base_key, kid=s.kid, suite=b.suite)
                 speaker_of[s.kid] = s.speaker
+                if s.signing_key is not None:
+                    signers[s.kid] = s
+                else:
+                    signers.pop(s.kid, None)
         self._opener.set_keys(keys)
         self._speaker_of = speaker_of
+        self._signers = signers
+
+    def signed_kids(self, speaker: str) -> dict[int, SenderKey]:
+        """``speaker``'s KIDs held whose sender signs its frames (``proto/signing.py``): their
+        replay window is the signatures' to move, not the tags'."""
+        return {kid: s for kid, s in self._signers.items() if s.speaker == speaker}
 
     def vouched_version(self, speaker: str) -> str | None:
         """The model version id the service vouches for ``speaker`` (``None``: not a sender here)."""
@@ -538,5 +568,9 @@ class RoomKeyring:
             raise SFrameError(f"sealed frame: KID {kid} is not a key of this room (epoch {self.epoch})")
         if owner != speaker:
             raise SFrameError(f"sealed frame: KID {kid} is {owner}'s key, not {speaker}'s")
+        if kid in self._signers:
+            # A signing sender's replay window moves with its signatures (proto/signing.py):
+            # a member holding the room key could push a tag-moved window past every real frame.
+            return open_frame(self._opener.keys[kid], data, metadata=key_expr.encode())[1]
         _, plaintext = self._opener.open(data, metadata=key_expr.encode())
         return plaintext

@@ -59,14 +59,25 @@ class _Participant:
     seen: float
     #: The API key it joined with (its id), or ``None``.
     caller: str | None = None
+    #: Its Ed25519 public key when it sends and signs (``proto/signing.py``).
+    signing_key: bytes | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class _SenderSlot:
+    slot: int
+    key: bytes
+    #: When this key was issued (the wall clock's unix seconds): receivers bound counters by it.
+    issued_at: float
+    signing_key: bytes | None
 
 
 @dataclass(slots=True)
 class _Room:
     epoch: int = 0
     participants: dict[str, _Participant] = field(default_factory=dict)
-    #: speaker -> (slot, base key) of the current epoch
-    senders: dict[str, tuple[int, bytes]] = field(default_factory=dict)
+    #: speaker -> its slot, key and signing key in the current epoch
+    senders: dict[str, _SenderSlot] = field(default_factory=dict)
     #: When the room last rotated, and whether a leave still waits for its rotation.
     rotated_at: float = float("-inf")
     rotation_due: bool = False
@@ -79,8 +90,8 @@ class RoomKeyAuthority:
     ----------
     model_version_of
         ``(tenant, speaker) -> version id or None``: what the service vouches for.
-    clock, random_bytes
-        Seams for tests (monotonic seconds, ``os.urandom``).
+    clock, random_bytes, wall_clock
+        Seams for tests (monotonic seconds, ``os.urandom``, unix seconds).
     """
 
     def __init__(
@@ -90,8 +101,10 @@ class RoomKeyAuthority:
         lease_s: float = LEASE_S,
         clock: Callable[[], float] = time.monotonic,
         random_bytes: Callable[[int], bytes] = os.urandom,
+        wall_clock: Callable[[], float] = time.time,
     ) -> None:
         self._version_of = model_version_of
+        self._wall = wall_clock
         self.lease_s = lease_s
         self._clock = clock
         self._random = random_bytes
@@ -112,17 +125,22 @@ class RoomKeyAuthority:
         speaker: str | None = None,
         caller: str | None = None,
         takeover: bool = False,
+        signing_key: bytes | None = None,
     ) -> RoomKeyBundle:
         """Join or renew; the room's keys as this participant may have them. ``caller``: the id
         of the API key it calls with. ``takeover``: ``caller`` is the speaker's own key, so
         another participant that joined with that same key to send as ``speaker`` is this
         one's previous run (an encoder that crashed and restarted): it is replaced at once
-        instead of refused until its lease runs out."""
+        instead of refused until its lease runs out. ``signing_key``: a sender's Ed25519 public
+        key (32 bytes), bound to its speaker in every bundle; renewing with another one is a
+        leave and a new join."""
         check_name(tenant, what="tenant")
         check_name(room, what="room")
         check_name(participant, what="participant")
         if speaker is not None:
             check_name(speaker, what="speaker")
+        if signing_key is not None and (speaker is None or len(signing_key) != 32):
+            raise ValueError("a signing key is a sender's, 32 bytes (Ed25519)")
         with self._lock:
             now = self._clock()
             if now - self._swept_at >= SWEEP_EVERY_S:
@@ -137,8 +155,8 @@ class RoomKeyAuthority:
             self._expire(state, now)
             self._settle(state, now)
             known = state.participants.get(participant)
-            if known is not None and known.speaker != speaker:
-                # Changing what one sends as is a leave and a new join.
+            if known is not None and (known.speaker, known.signing_key) != (speaker, signing_key):
+                # Changing what one sends as, or its signing key, is a leave and a new join.
                 self._leave(state, participant, now)
                 known = None
             if speaker is not None and known is None:
@@ -152,11 +170,18 @@ class RoomKeyAuthority:
                     raise RoomFullError(f"room {room} has {MAX_SENDERS} senders")
             if known is None and len(state.participants) >= MAX_PARTICIPANTS:
                 raise RoomFullError(f"room {room} has {MAX_PARTICIPANTS} participants")
-            state.participants[participant] = _Participant(speaker=speaker, seen=now, caller=caller)
+            state.participants[participant] = _Participant(
+                speaker=speaker, seen=now, caller=caller, signing_key=signing_key
+            )
             if speaker is not None and speaker not in state.senders:
-                used = {slot for slot, _ in state.senders.values()}
+                used = {s.slot for s in state.senders.values()}
                 slot = next(i for i in range(MAX_SENDERS) if i not in used)
-                state.senders[speaker] = (slot, self._random(BASE_KEY_BYTES))
+                state.senders[speaker] = _SenderSlot(
+                    slot=slot,
+                    key=self._random(BASE_KEY_BYTES),
+                    issued_at=self._wall(),
+                    signing_key=signing_key,
+                )
             return self._bundle(tenant, room, state, own=speaker)
 
     def leave(self, tenant: str, room: str, participant: str) -> bool:
@@ -244,17 +269,25 @@ class RoomKeyAuthority:
         state.epoch += 1
         self.rotations += 1
         state.rotated_at, state.rotation_due = now, False
-        state.senders = {s: (slot, self._random(BASE_KEY_BYTES)) for s, (slot, _) in state.senders.items()}
+        issued = self._wall()
+        state.senders = {
+            speaker: _SenderSlot(
+                slot=s.slot, key=self._random(BASE_KEY_BYTES), issued_at=issued, signing_key=s.signing_key
+            )
+            for speaker, s in state.senders.items()
+        }
 
     def _bundle(self, tenant: str, room: str, state: _Room, *, own: str | None) -> RoomKeyBundle:
         senders = tuple(
             SenderKey(
                 speaker=speaker,
-                kid=kid_of(state.epoch, slot),
-                base_key=key,
+                kid=kid_of(state.epoch, s.slot),
+                base_key=s.key,
                 model_version=self._version_of(tenant, speaker),
+                signing_key=s.signing_key,
+                issued_at=s.issued_at,
             )
-            for speaker, (slot, key) in sorted(state.senders.items())
+            for speaker, s in sorted(state.senders.items())
         )
         mine = next((s for s in senders if s.speaker == own), None) if own is not None else None
         return RoomKeyBundle(

@@ -149,6 +149,12 @@ class RoomJoin(Strict):
     speaker: Name | None = Field(
         default=None, description="the speaker this participant sends as (an encoder); omit to receive only"
     )
+    signing_key: str | None = Field(
+        default=None,
+        pattern="^[0-9a-f]{64}$",
+        description="a sender's Ed25519 public key (64 hex digits): receivers then accept only the frames "
+        "it signs (proto/SPEC.md, sender signatures); renewing with another key is a leave and a new join",
+    )
 
 
 class SenderKeyOut(Strict):
@@ -156,6 +162,10 @@ class SenderKeyOut(Strict):
     kid: int = Field(description="SFrame key id: epoch * 256 + slot")
     key: str = Field(description="SFrame base key, hex")
     model_version: str | None = Field(description="the model version the service vouches for this speaker")
+    signing_key: str | None = Field(
+        description="the sender's Ed25519 public key, hex, when it signs its frames"
+    )
+    issued_at: float = Field(description="when this key was issued (unix seconds): bounds its counters")
 
 
 class RoomKeys(Strict):

@@ -7,8 +7,9 @@ encoders, decoders and the service are clients of trusted routers). Roles and wh
 per tenant ``T`` (keys of :mod:`proto.keys`):
 
 =========  ===================================================================================
-encoder    publish ``…/rooms/*/*/params`` and ``fap``, hold the ``presence`` token, answer its
-           ``info`` and ``keyframe`` queries; query ``facecodec/T/models/**`` (its own model)
+encoder    publish ``…/rooms/*/*/params``, ``fap`` and ``signature``, hold the ``presence``
+           token, answer its ``info``, ``keyframe`` and ``hashes/**`` queries; query
+           ``facecodec/T/models/**`` (its own model)
 decoder    subscribe to and query ``facecodec/T/rooms/**`` (frames, presence, info, key frames),
            query ``facecodec/T/models/**``; it publishes nothing and answers nothing
 service    answer ``facecodec/*/models/**`` (it serves every tenant), hold its liveliness token
@@ -118,6 +119,8 @@ def access_control(
                     f"{speaker}/presence",
                     f"{speaker}/info",
                     f"{speaker}/keyframe",
+                    f"{speaker}/signature",
+                    f"{speaker}/hashes/**",
                 ],
             ),
             _rule(f"{encoder}-query", "ingress", ["query"], [models]),
@@ -125,7 +128,7 @@ def access_control(
                 f"{encoder}-out",
                 "egress",
                 ["query", "reply"],
-                [f"{speaker}/info", f"{speaker}/keyframe", models],
+                [f"{speaker}/info", f"{speaker}/keyframe", f"{speaker}/hashes/**", models],
             ),
             # The decoders' subscriptions reach the encoders: a zenoh client drops the puts of a
             # declared publisher that it believes nobody subscribes to (write-side filtering).
@@ -133,7 +136,7 @@ def access_control(
                 f"{encoder}-interest",
                 "egress",
                 ["declare_subscriber"],
-                [f"{speaker}/params", f"{speaker}/fap"],
+                [f"{speaker}/params", f"{speaker}/fap", f"{speaker}/signature"],
             ),
             _rule(
                 f"{decoder}-in",

@@ -109,6 +109,7 @@ class RoomKeyClient:
         speaker: str | None = None,
         timeout_s: float = 2.0,
         plain_http_network: str | None = None,
+        signing_key: bytes | None = None,
     ) -> None:
         if not service_url.startswith(("http://", "https://")):
             raise ValueError(f"service URL {service_url!r}: expected http:// or https://")
@@ -120,6 +121,8 @@ class RoomKeyClient:
         )
         self.tenant = check_name(tenant, what="tenant")
         self.speaker = speaker
+        #: A sender's Ed25519 public key, sent at every join (``proto/signing.py``).
+        self.signing_key = signing_key
         self._api_key = api_key
         self.timeout_s = timeout_s
 
@@ -141,7 +144,12 @@ class RoomKeyClient:
 
     def join(self) -> RoomKeyBundle:
         """Join or renew: the room's current keys."""
-        body = json.dumps({"speaker": self.speaker} if self.speaker else {}).encode()
+        doc: dict[str, str] = {}
+        if self.speaker:
+            doc["speaker"] = self.speaker
+            if self.signing_key is not None:
+                doc["signing_key"] = self.signing_key.hex()
+        body = json.dumps(doc).encode()
         data = self._request("POST", body)
         try:
             bundle = RoomKeyBundle.from_json(data)
@@ -153,6 +161,14 @@ class RoomKeyClient:
             )
         if self.speaker is not None and (bundle.own is None or bundle.own.speaker != self.speaker):
             raise RoomKeysUnavailableError("service handed out no sending key for this speaker")
+        if (
+            self.signing_key is not None
+            and bundle.own is not None
+            and bundle.own.signing_key != self.signing_key
+        ):
+            raise RoomKeysUnavailableError(
+                "service did not bind this sender's signing key (an older service?)"
+            )
         return bundle
 
     def leave(self) -> None:
@@ -265,7 +281,13 @@ def add_room_key_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def room_key_client(
-    args: argparse.Namespace, *, tenant: str, room: str, role: str, speaker: str | None
+    args: argparse.Namespace,
+    *,
+    tenant: str,
+    room: str,
+    role: str,
+    speaker: str | None,
+    signing_key: bytes | None = None,
 ) -> RoomKeyClient | None:
     """The client the options ask for (``None`` without ``--service-url``); ``ValueError`` named.
 
@@ -291,4 +313,5 @@ def room_key_client(
         participant=participant,
         speaker=speaker,
         plain_http_network=getattr(args, "insecure_http_network", None),
+        signing_key=signing_key,
     )

@@ -50,6 +50,10 @@ def join_room(
             f"this service admits a sender only with its speaker's own key: send as {body.speaker} with a "
             f"key from POST /v1/speakers/{body.speaker}/keys",
         )
+    if body.signing_key is not None and body.speaker is None:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, "signing_key: only a sender (speaker) signs"
+        )
     try:
         bundle = services.rooms.join(
             member.tenant,
@@ -58,6 +62,7 @@ def join_room(
             speaker=body.speaker,
             caller=member.key_id,
             takeover=member.speaker is not None,
+            signing_key=None if body.signing_key is None else bytes.fromhex(body.signing_key),
         )
     except SpeakerTakenError as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from None
