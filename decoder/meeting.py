@@ -38,7 +38,7 @@ from typing import Any
 from proto.artifact import SpeakerModel
 from proto.keys import RoomKeys
 from proto.sframe import RoomKeyBundle, RoomKeyring, SFrameError, epoch_of, parse_header
-from proto.signing import PLAYOUT_DELAY_S, SenderVerifier, Verdict
+from proto.signing import PLAYOUT_DELAY_S, SIGN_ON_REQUEST_S, SenderVerifier, Verdict
 from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
@@ -122,6 +122,7 @@ class RemoteSpeaker:
     strict: bool = False
     playout: deque[tuple[float, bytes, int]] = field(default_factory=deque)
     last_hash_ask: float = 0.0
+    last_sign_ask: float = 0.0
     #: Frames shown and then withdrawn: proved forged by a signature, or never signed in time.
     withdrawn_forged: int = 0
     withdrawn_unsigned: int = 0
@@ -619,6 +620,10 @@ class Meeting:
             spk.last_keyframe_request = 0.0
             self.request_key_frame(spk)
             log.warning("%s: %s", spk.name, "shown only once verified" if strict else "shown live again")
+        if strict and now - spk.last_sign_ask >= SIGN_ON_REQUEST_S:
+            # Shown only once verified: ask the sender to sign what it sent at once.
+            spk.last_sign_ask = now
+            self.session.query(self.keys.sign(spk.name), on_reply=lambda _reply: None, timeout_s=1.0)
         while spk.playout and spk.playout[0][0] <= now:
             _, data, arrived = spk.playout.popleft()
             frame = self._decode(spk, data, arrived)

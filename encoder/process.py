@@ -234,6 +234,7 @@ class EncoderLoop:
                 self._signature_pub = session.publisher(self.keys.signature(speaker))
                 self._declared.append(self._signature_pub)
                 self._declared.append(session.queryable(self.keys.hashes(speaker), self._on_hashes))
+                self._declared.append(session.queryable(self.keys.sign(speaker), self._on_sign))
             if options.record:
                 self._record = open(options.record, "w", encoding="utf-8", buffering=1)  # noqa: SIM115
         except BaseException:
@@ -253,6 +254,13 @@ class EncoderLoop:
         if listed is not None:
             query.reply(self.keys.hashes(self.options.speaker, kid, last), listed)
 
+    def _on_sign(self, query: Query) -> None:
+        # A receiver showing this speaker only from verified frames: sign at the next frame
+        # (at most every SIGN_ON_REQUEST_S, however many ask).
+        if self._signer is not None:
+            self._signer.ask()
+        query.reply(self.keys.sign(self.options.speaker), b"ok")
+
     def _publish_signed(self, data: bytes) -> None:
         """Publish a sealed parameter frame, with the signatures due before and after it."""
         signer = self._signer
@@ -264,7 +272,7 @@ class EncoderLoop:
             self._signature_pub.put(message)
         self._params_pub.put(data)
         if signer.due(now):
-            self._signature_pub.put(signer.sign())
+            self._signature_pub.put(signer.sign(now))
 
     def _on_info(self, query: Query) -> None:
         query.reply(self.keys.info(self.options.speaker), self._info, encoding="application/json")

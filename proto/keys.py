@@ -14,6 +14,7 @@ confine a tenant's sessions to ``facecodec/<tenant>/**``.
 ``…/rooms/<room>/<speaker>/keyframe``         queryable (encoder): a query makes the next frame a key frame
 ``…/rooms/<room>/<speaker>/signature``        publication: the sender's signatures of its params frames
 ``…/rooms/<room>/<speaker>/hashes/<kid>/<n>`` queryable (encoder): the frame hashes a signature covers
+``…/rooms/<room>/<speaker>/sign``             queryable (encoder): a query makes it sign what it sent at once
 ============================================  ===============================================
 
 (``…`` is ``facecodec/<tenant>``.)
@@ -122,6 +123,9 @@ class RoomKeys:
 
     def signature(self, speaker: str) -> str:
         return self._speaker(speaker, "signature")
+
+    def sign(self, speaker: str) -> str:
+        return self._speaker(speaker, "sign")
 
     def hashes(self, speaker: str, kid: int | None = None, last: int | None = None) -> str:
         """The hash lists of ``speaker``'s signed periods (``proto/signing.py``): one period's

@@ -22,9 +22,11 @@ A receiver shows a frame before its signature arrives (the signature comes withi
 second; waiting for it would add that much latency); :class:`SenderVerifier` keeps what was
 shown and judges it when the signature comes: a frame that is not signed within
 :data:`SIGNATURE_DEADLINE_S`, or that the signature proves forged, is withdrawn, and from then
-on, for :data:`STRICT_FOR_S`, that speaker's frames are shown only once verified (a playout
-delay of :data:`PLAYOUT_DELAY_S`). The replay floor moves only with a valid signature (a forged
-counter can never push it), and a counter is refused beyond what the sender can have sent since
+on, for :data:`STRICT_FOR_S`, that speaker's frames are shown only once verified: the receiver
+then asks the sender to sign at once (``…/<speaker>/sign``, which the sender grants at most
+every :data:`SIGN_ON_REQUEST_S`), and plays the verified frames :data:`PLAYOUT_DELAY_S` late.
+The replay floor moves only with a valid signature (a forged counter can never push it), and a
+counter is refused beyond what the sender can have sent since
 its key was issued (:data:`MAX_COUNTERS_PER_S`).
 
 Pure: the primitives are pyca/cryptography's (Ed25519, SHA-256).
@@ -44,6 +46,7 @@ from proto.sframe import SFrameError, parse_header
 
 __all__ = [
     "SIGN_PERIOD_S",
+    "SIGN_ON_REQUEST_S",
     "SIGNATURE_DEADLINE_S",
     "STRICT_FOR_S",
     "PLAYOUT_DELAY_S",
@@ -69,9 +72,12 @@ SIGN_PERIOD_S = 0.96
 SIGNATURE_DEADLINE_S = 1.5
 #: How long a speaker whose frames were forged is shown only from verified frames (seconds).
 STRICT_FOR_S = 10.0
-#: The delay of a speaker shown only from verified frames (seconds): a signature period and
-#: its transit.
-PLAYOUT_DELAY_S = 1.2
+#: The shortest time between two signatures a sender makes on request (seconds): what receivers
+#: showing it only from verified frames wait at most, besides transit.
+SIGN_ON_REQUEST_S = 0.2
+#: The delay of a speaker shown only from verified frames (seconds): a signature on request, the
+#: next frame (it is signed when one is sent) and transit.
+PLAYOUT_DELAY_S = 0.35
 #: The most SFrame counters a sender can use a second (two streams at up to 128 fps): a frame
 #: with a counter beyond ``rate * (time since the key was issued + CLOCK_SLACK_S)`` is refused.
 MAX_COUNTERS_PER_S = 256
@@ -222,6 +228,8 @@ class FrameSigner:
         self._last = 0
         self._hashes: list[bytes] = []
         self._started = 0.0
+        self._asked = False
+        self._signed_at = float("-inf")
         #: (kid, last) -> hashes of the periods signed lately, for ``hashes`` queries.
         self._kept: deque[tuple[int, int, list[bytes]]] = deque(maxlen=KEPT_PERIODS)
 
@@ -235,7 +243,7 @@ class FrameSigner:
         kid, ctr, _ = parse_header(sealed)
         out = []
         if self._hashes and kid != self._kid:
-            out.append(self.sign())
+            out.append(self.sign(now))
         if not self._hashes:
             self._kid, self._first, self._started = kid, ctr, now
         self._hashes.append(frame_hash(sealed))
@@ -243,13 +251,24 @@ class FrameSigner:
         return out
 
     def due(self, now: float) -> bool:
-        return bool(self._hashes) and now - self._started >= self.period_s
+        """Whether a signature is due: a period since the first unsigned frame, or a receiver
+        asked (:meth:`ask`) at least :data:`SIGN_ON_REQUEST_S` after the last signature."""
+        if not self._hashes:
+            return False
+        if self._asked and now - self._signed_at >= SIGN_ON_REQUEST_S:
+            return True
+        return now - self._started >= self.period_s
 
-    def sign(self) -> bytes:
+    def ask(self) -> None:
+        """A receiver asks for a signature now (from any thread)."""
+        self._asked = True
+
+    def sign(self, now: float = float("-inf")) -> bytes:
         """The signature message of the frames noted since the last one (``b""`` if none)."""
         if not self._hashes or self._kid is None:
             return b""
         hashes, self._hashes = self._hashes, []
+        self._asked, self._signed_at = False, now
         message = signed_message(
             key_expr=self.key_expr,
             kid=self._kid,

@@ -8,7 +8,7 @@ per tenant ``T`` (keys of :mod:`proto.keys`):
 
 =========  ===================================================================================
 encoder    publish ``…/rooms/*/*/params``, ``fap`` and ``signature``, hold the ``presence``
-           token, answer its ``info``, ``keyframe`` and ``hashes/**`` queries; query
+           token, answer its ``info``, ``keyframe``, ``sign`` and ``hashes/**`` queries; query
            ``facecodec/T/models/**`` (its own model)
 decoder    subscribe to and query ``facecodec/T/rooms/**`` (frames, presence, info, key frames),
            query ``facecodec/T/models/**``; it publishes nothing and answers nothing
@@ -120,6 +120,7 @@ def access_control(
                     f"{speaker}/info",
                     f"{speaker}/keyframe",
                     f"{speaker}/signature",
+                    f"{speaker}/sign",
                     f"{speaker}/hashes/**",
                 ],
             ),
@@ -128,7 +129,7 @@ def access_control(
                 f"{encoder}-out",
                 "egress",
                 ["query", "reply"],
-                [f"{speaker}/info", f"{speaker}/keyframe", f"{speaker}/hashes/**", models],
+                [f"{speaker}/info", f"{speaker}/keyframe", f"{speaker}/sign", f"{speaker}/hashes/**", models],
             ),
             # The decoders' subscriptions reach the encoders: a zenoh client drops the puts of a
             # declared publisher that it believes nobody subscribes to (write-side filtering).

@@ -6,13 +6,17 @@ from __future__ import annotations
 import json
 import shutil
 import threading
+import time
 from pathlib import Path
+
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from encoder.process import EncoderOptions, run_encoder
 from encoder.score import read_record
 from encoder.sources import OfflineSource
 from proto.keys import RoomKeys
 from proto.sframe import SUITES, RoomKeyBundle, RoomKeyring, SenderKey
+from proto.signing import SenderVerifier, public_key_bytes
 from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import StreamDecoder
 from transport.artifact_files import load_artifact
@@ -30,7 +34,15 @@ def test_the_encoder_loop_publishes_sealed_frames_and_answers_its_queries(
         shutil.copyfile(path, frames / Path(path).name)
     n = len(seq.frame_paths)
     keys = RoomKeys("acme", "standup")
-    alice = SenderKey(speaker="demo-a", kid=1, base_key=b"\x11" * 32, model_version=model.version_id)
+    signing = Ed25519PrivateKey.generate()
+    alice = SenderKey(
+        speaker="demo-a",
+        kid=1,
+        base_key=b"\x11" * 32,
+        model_version=model.version_id,
+        signing_key=public_key_bytes(signing),
+        issued_at=time.time(),
+    )
     bundle = RoomKeyBundle(
         tenant="acme", room="standup", epoch=0, suite=SUITES[3], senders=(alice,), own=alice
     )
@@ -38,6 +50,8 @@ def test_the_encoder_loop_publishes_sealed_frames_and_answers_its_queries(
     viewer = bus.session()
     published: list[bytes] = []
     viewer.subscribe(keys.params("demo-a"), lambda s: published.append(s.payload))
+    signatures: list[bytes] = []
+    viewer.subscribe(keys.signature("demo-a"), lambda s: signatures.append(s.payload))
     answers: dict[str, list] = {"info": []}
     ready = threading.Event()
 
@@ -57,6 +71,7 @@ def test_the_encoder_loop_publishes_sealed_frames_and_answers_its_queries(
         report=reports.append,
         ready=on_ready,
         room_keys=lambda: bundle,
+        signing_key=signing,
     )
     assert ready.is_set() and stats.total_frames == n and len(published) == n
     (info,) = answers["info"]
@@ -71,6 +86,13 @@ def test_the_encoder_loop_publishes_sealed_frames_and_answers_its_queries(
     assert all(f is not None for f in decoded) and decoded[0].key
     assert [f.sequence for f in decoded] == list(range(decoded[0].sequence, decoded[0].sequence + n))
     assert all(f.model_id == bytes.fromhex(model.version_id)[:8] for f in decoded)
+    # Every frame is signed by the key bound to demo-a (the last ones when the loop ends).
+    verifier = SenderVerifier(key_expr=keys.params("demo-a"))
+    verifier.set_kids({1: (public_key_bytes(signing), alice.issued_at)})
+    now = time.monotonic()
+    judged = [verifier.admit(data, now=now, wall=time.time()) for data in published]
+    verified = [j for m in signatures for j in verifier.take_signature(m, now=now, wall=time.time()).verified]
+    assert verified == judged and signatures
 
 
 def test_a_test_steps_the_encoder_frame_by_frame(tmp_path, small_product_corpus, built_model_file) -> None:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from proto.sframe import SFrameError, Sealer, derive_key
+from proto.sframe import Sealer, SFrameError, derive_key
 from proto.signing import (
     MAX_COUNTERS_PER_S,
     SIGNATURE_DEADLINE_S,

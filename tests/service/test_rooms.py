@@ -111,3 +111,26 @@ def test_rooms_whose_participants_lapsed_are_swept_and_free_the_tenants_limit() 
     now[0] = 11.0  # every acme participant has lapsed (their clients crashed)
     assert authority.join("acme", "one-more", "dec-1").epoch == 0
     assert authority.rooms("acme") == 1 and authority.rooms("globex") == 0
+
+
+def test_a_senders_signing_key_is_bound_to_its_speaker_with_its_keys_issue_time(service) -> None:
+    acme = service.tenant("acme")
+    public = "ab" * 32
+    body = {"speaker": "demo-a", "signing_key": public}
+    r = service.client.post("/v1/rooms/standup/participants/enc-a", json=body, headers=acme)
+    assert r.status_code == 200, r.text
+    sender = RoomKeyBundle.from_json(r.json()).own
+    assert sender is not None and sender.signing_key == bytes.fromhex(public) and sender.issued_at > 1.7e9
+    viewer = _join(service, acme, "standup", "dec-1")
+    assert viewer.sender("demo-a") == sender  # every receiver learns whose signatures to accept
+    # Another signing key under the same participant is a leave and a new join: the keys rotate.
+    other = {"speaker": "demo-a", "signing_key": "cd" * 32}
+    r = service.client.post("/v1/rooms/standup/participants/enc-a", json=other, headers=acme)
+    assert r.status_code == 200
+    assert RoomKeyBundle.from_json(r.json()).own.signing_key == bytes.fromhex("cd" * 32)
+    # Only a sender signs, and a signing key is 64 hex digits.
+    r = service.client.post("/v1/rooms/standup/participants/dec-2", json={"signing_key": public}, headers=acme)
+    assert r.status_code == 422 and "only a sender" in r.text
+    bad = {"speaker": "demo-b", "signing_key": "zz" * 32}
+    r = service.client.post("/v1/rooms/standup/participants/enc-b", json=bad, headers=acme)
+    assert r.status_code == 422
