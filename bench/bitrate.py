@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 from _common import track_sequence
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
@@ -44,6 +45,7 @@ from proto.geometry import posed_shape
 from proto.parameters import FaceParameters
 from proto.quantisation import fap_predictor, quantise
 from proto.sframe import Sealer, derive_key
+from proto.signing import SIGN_PERIOD_S, FrameSigner
 from proto.speaker import model_fap_mapping, quantisation_steps
 from proto.stream import StreamDecoder, StreamEncoder
 from transport.config import free_loopback_port, zenoh_config
@@ -324,7 +326,36 @@ def sframe_overhead(frames: list[bytes]) -> dict[str, Any]:
             "sealed_kbit_per_s": round(8 * sum(map(len, sealed)) / (len(frames) / FPS) / 1000, 4),
         }
     out["suite"] = "AES_128_CTR_HMAC_SHA256_32 (RFC 9605, 0x0003)"
+    out["signatures"] = signature_overhead(frames, key_expr=key_expr)
     return out
+
+
+def signature_overhead(frames: list[bytes], *, key_expr: str) -> dict[str, Any]:
+    """What sender signatures add (``proto/signing.py``): one Ed25519 signature message every
+    SIGN_PERIOD_S over the sealed frames, at 25 fps with the FAP stream taking every other
+    counter (as the encoder seals them), ten minutes in after three rotations (2-byte KID and
+    counter). Payload, and zenoh's bytes for those messages through the counting relay."""
+    signer = FrameSigner(Ed25519PrivateKey.generate(), key_expr=key_expr)
+    sealer = Sealer(derive_key(bytes(32), kid=3 * 256 + 1), first_counter=15_000)
+    messages: list[bytes] = []
+    for i, frame in enumerate(frames):
+        now = i / FPS
+        sealed = sealer.seal(frame, metadata=key_expr.encode())
+        sealer.counter += 1  # the FAP frame's counter
+        messages += signer.add(sealed, now=now)
+        if signer.due(now):
+            messages.append(signer.sign(now))
+    duration = len(frames) / FPS
+    payload = sum(map(len, messages))
+    zenoh = transport_bytes(messages)["zenoh_bytes_per_frame"] * len(messages)
+    return {
+        "period_s": SIGN_PERIOD_S,
+        "messages_per_s": round(len(messages) / duration, 3),
+        "bytes_per_message_mean": round(payload / len(messages), 2),
+        "kbit_per_s": round(8 * payload / duration / 1000, 4),
+        "kbit_per_s_with_transport": round(8 * zenoh / duration / 1000, 4),
+        "target_kbit_per_s": 0.6,
+    }
 
 
 def summarise(frames: list[bytes], transport: dict[str, float], quant_rms: float) -> dict[str, Any]:
@@ -504,7 +535,8 @@ def main() -> None:
                 f"(FAPs v1 {rate['v1_params_faps']:.2f} v2 {rate['v2_params_faps']:.2f}), "
                 f"quantisation {b['v2_params']['quantisation_rms_cm']:.4f} cm; sealed (SFrame) v2 "
                 f"{b['v2_params']['sframe']['meeting_start']['sealed_kbit_per_s']:.2f} kbit/s, +"
-                f"{b['v2_params']['sframe']['meeting_start']['overhead_bits_per_frame']:.0f} bits/frame"
+                f"{b['v2_params']['sframe']['meeting_start']['overhead_bits_per_frame']:.0f} bits/frame; "
+                f"signatures +{b['v2_params']['sframe']['signatures']['kbit_per_s']:.3f} kbit/s"
             )
     print("bitrate:\n  " + "\n  ".join(lines) + f"\n-> {args.out}, {args.plot}")
 

@@ -573,6 +573,10 @@ def _speaker_summary(spk: RemoteSpeaker, out: SpeakerOutput) -> dict[str, Any]:
         "frames_decoded": spk.frames_decoded,
         "frames_lost": spk.decoder.frames_lost + spk.frames_dropped_by_ring,
         "frames_rejected": spk.malformed + spk.unsealed + spk.wrong_model,
+        # Sender signatures (proto/signing.py): whether its frames were judged by them, and the
+        # frames shown then withdrawn (proved forged, or not signed in time).
+        "signed": spk.verifier is not None,
+        "frames_withdrawn": spk.withdrawn_forged + spk.withdrawn_unsigned,
         "kbit_per_s": round(8 * spk.bytes_received / seconds / 1000, 3),
         "first_frame_after_join_ms": first,
     }
