@@ -62,6 +62,9 @@ KEY_REFRESH_ON_REJECT_S = 1.0
 #: instead of filling an iteration.
 MAX_PRESENCE_EVENTS_PER_PUMP = 64
 MAX_JOINS_IN_FLIGHT = 8
+#: Info replies and fetch results handled per :meth:`Meeting.pump`: a queryable answering with
+#: a flood of replies waits its turn too.
+MAX_JOIN_EVENTS_PER_PUMP = 256
 #: Signature messages judged per speaker and :meth:`Meeting.pump` (each an Ed25519 check of
 #: about 0.1 ms), and the shortest time between two asks for a period's frame hashes.
 SIGNATURES_PER_PUMP = 4
@@ -480,7 +483,9 @@ class Meeting:
         # What the joins under way report; at most one speaker added per call: its on_join builds
         # a renderer, and the other speakers' rings must be drained in between.
         added = False
-        while not added:
+        for _ in range(MAX_JOIN_EVENTS_PER_PUMP):
+            if added:
+                break
             try:
                 event, name, payload = self._done.get_nowait()
             except queue.Empty:
