@@ -30,7 +30,16 @@ from dataclasses import dataclass, field
 from proto.keys import check_name
 from proto.sframe import DEFAULT_SUITE, SENDERS_PER_EPOCH, RoomKeyBundle, SenderKey, kid_of
 
-__all__ = ["LEASE_S", "MIN_ROTATION_INTERVAL_S", "RoomFullError", "RoomKeyAuthority", "SpeakerTakenError"]
+__all__ = [
+    "LEASE_S",
+    "MIN_ROTATION_INTERVAL_S",
+    "LEAVES_PER_S",
+    "LEAVE_BURST",
+    "RoomFullError",
+    "RoomKeyAuthority",
+    "RotationsLimitedError",
+    "SpeakerTakenError",
+]
 
 #: A participant not heard from for this long has left (clients renew every 2 s).
 LEASE_S = 10.0
@@ -47,6 +56,17 @@ SWEEP_EVERY_S = 1.0
 
 class RoomFullError(RuntimeError):
     """The room (or the tenant's rooms) has no place for another participant."""
+
+
+#: Leaves (each one a rotation of its room) one caller may make: a token bucket of LEAVE_BURST
+#: refilled at LEAVES_PER_S, per API key, across every room of its tenant.
+LEAVES_PER_S = 1.0
+LEAVE_BURST = 10
+
+
+class RotationsLimitedError(RuntimeError):
+    """The caller left rooms faster than :data:`LEAVES_PER_S` (its participants stay until
+    their lease ends)."""
 
 
 class SpeakerTakenError(RuntimeError):
@@ -113,6 +133,8 @@ class RoomKeyAuthority:
         #: Rotations so far (for metrics and tests).
         self.rotations = 0
         self._swept_at = float("-inf")
+        #: caller -> (leave tokens left, when counted)
+        self._leave_tokens: dict[str, tuple[float, float]] = {}
         #: This instance's name in every bundle: a restarted service starts epochs again.
         self.session = self._random(8).hex()
 
@@ -184,13 +206,22 @@ class RoomKeyAuthority:
                 )
             return self._bundle(tenant, room, state, own=speaker)
 
-    def leave(self, tenant: str, room: str, participant: str) -> bool:
-        """``True`` when ``participant`` was in the room (which then rotates its keys)."""
+    def leave(self, tenant: str, room: str, participant: str, *, caller: str | None = None) -> bool:
+        """``True`` when ``participant`` was in the room (which then rotates its keys).
+
+        Raises
+        ------
+        RotationsLimitedError
+            ``caller`` left rooms faster than :data:`LEAVES_PER_S` (burst :data:`LEAVE_BURST`).
+        """
         with self._lock:
             state = self._rooms.get((tenant, room))
             if state is None or participant not in state.participants:
                 return False
-            self._leave(state, participant, self._clock())
+            now = self._clock()
+            if caller is not None:
+                self._spend_leave(caller, now)
+            self._leave(state, participant, now)
             if not state.participants:
                 del self._rooms[(tenant, room)]
             return True
@@ -234,6 +265,22 @@ class RoomKeyAuthority:
             return None if state is None else state.epoch
 
     # -- under the lock ---------------------------------------------------------------------
+    def _spend_leave(self, caller: str, now: float) -> None:
+        tokens, at = self._leave_tokens.get(caller, (float(LEAVE_BURST), now))
+        tokens = min(float(LEAVE_BURST), tokens + (now - at) * LEAVES_PER_S)
+        if tokens < 1.0:
+            raise RotationsLimitedError(
+                f"this key left rooms more than {LEAVES_PER_S:g} times a second: each leave rotates a room's "
+                "keys; its participants stay until their lease ends"
+            )
+        self._leave_tokens[caller] = (tokens - 1.0, now)
+        if len(self._leave_tokens) > 4 * MAX_PARTICIPANTS:  # forget full buckets
+            self._leave_tokens = {
+                c: (t, a)
+                for c, (t, a) in self._leave_tokens.items()
+                if t + (now - a) * LEAVES_PER_S < LEAVE_BURST
+            }
+
     def _rooms_of(self, tenant: str) -> int:
         return sum(1 for t, _ in self._rooms if t == tenant)
 

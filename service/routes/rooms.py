@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Request, Response, status
 from fastapi import Path as PathParam
 
 from service import schemas
-from service.rooms import RoomFullError, SpeakerTakenError
+from service.rooms import RoomFullError, RotationsLimitedError, SpeakerTakenError
 from service.routes.common import COMMON_RESPONSES, Member, ServicesDep
 
 router = APIRouter(prefix="/v1/rooms", tags=["rooms"], responses=COMMON_RESPONSES)
@@ -72,16 +72,28 @@ def join_room(
     return schemas.RoomKeys(**doc, lease_s=services.rooms.lease_s)
 
 
-@router.delete("/{room}/participants/{participant}", status_code=204, response_class=Response)
+@router.delete(
+    "/{room}/participants/{participant}",
+    status_code=204,
+    response_class=Response,
+    responses={429: {"model": schemas.Problem, "description": "this key leaves rooms too often"}},
+)
 def leave_room(
     room: RoomName, participant: ParticipantName, member: Member, services: ServicesDep
 ) -> Response:
     """Leave the room: its keys rotate. 404 when the participant is not in it (or, for a
-    speaker's key, was not joined with that key)."""
+    speaker's key, was not joined with that key); 429 when this key leaves rooms more than once
+    a second (bursts of 10): every leave rotates a room."""
     assert member.tenant is not None
     joined_with = services.rooms.participant_caller(member.tenant, room, participant)
     if member.speaker is not None and joined_with != member.key_id:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"participant {participant} is not in room {room}")
-    if not services.rooms.leave(member.tenant, room, participant):
+    try:
+        left = services.rooms.leave(member.tenant, room, participant, caller=member.key_id)
+    except RotationsLimitedError as exc:
+        raise HTTPException(
+            status.HTTP_429_TOO_MANY_REQUESTS, str(exc), headers={"Retry-After": "1"}
+        ) from None
+    if not left:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"participant {participant} is not in room {room}")
     return Response(status_code=204)

@@ -134,3 +134,31 @@ def test_a_senders_signing_key_is_bound_to_its_speaker_with_its_keys_issue_time(
     bad = {"speaker": "demo-b", "signing_key": "zz" * 32}
     r = service.client.post("/v1/rooms/standup/participants/enc-b", json=bad, headers=acme)
     assert r.status_code == 422
+
+
+def test_one_callers_leaves_are_rate_limited_across_rooms() -> None:
+    # Rotations per caller: a key leaving one room after another (each leave rotates that room)
+    # is held to LEAVES_PER_S after a burst of LEAVE_BURST; other keys are not.
+    from service.rooms import LEAVE_BURST, LEAVES_PER_S, RotationsLimitedError
+
+    now = [0.0]
+    authority = RoomKeyAuthority(model_version_of=lambda t, s: None, clock=lambda: now[0])
+    for i in range(LEAVE_BURST + 1):
+        authority.join("acme", f"room-{i}", "p", caller="flooder")
+    for i in range(LEAVE_BURST):
+        assert authority.leave("acme", f"room-{i}", "p", caller="flooder")
+    with pytest.raises(RotationsLimitedError, match="more than 1 times a second"):
+        authority.leave("acme", f"room-{LEAVE_BURST}", "p", caller="flooder")
+    authority.join("acme", "room-x", "q", caller="colleague")
+    assert authority.leave("acme", "room-x", "q", caller="colleague")
+    now[0] += 1.0 / LEAVES_PER_S
+    assert authority.leave("acme", f"room-{LEAVE_BURST}", "p", caller="flooder")
+
+
+def test_the_leave_route_answers_429_to_a_leave_flood(service) -> None:
+    acme = service.tenant("acme")
+    statuses = []
+    for i in range(14):
+        _join(service, acme, f"r{i}", "p")
+        statuses.append(service.client.delete(f"/v1/rooms/r{i}/participants/p", headers=acme).status_code)
+    assert statuses.count(204) >= 10 and statuses[-1] == 429
