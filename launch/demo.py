@@ -40,6 +40,7 @@ from encoder.metrics import lip_measures, oracle_floor, tracking_error
 from launch.processes import ProcessGroup
 from proto.frame_record import FrameRecord
 from proto.geometry import delegate_shape
+from transport.access import subject_names
 from transport.config import free_loopback_port
 
 SPEAKERS = ("demo-a", "demo-b")
@@ -269,8 +270,11 @@ def private_file(path: Path, text: str) -> Path:
 
 def credentials(out: Path) -> dict[str, Path]:
     """Fresh passwords for this run: the router's ``user:password`` file and one zenoh client
-    config per role (``encoder-demo``, ``decoder-demo``, ``service``: the ACL's subjects)."""
-    users = {"encoder": f"encoder-{TENANT}", "decoder": f"decoder-{TENANT}", "service": "service"}
+    config per role and speaker (``encoder-demo.demo-a``, ``encoder-demo.demo-b``: each allowed
+    only under its speaker's keys, no shared encoder credential; ``decoder-demo``, ``service``:
+    the ACL's subjects)."""
+    users = {f"encoder-{name}": subject_names("encoder", TENANT, name)[0] for name in SPEAKERS}
+    users |= {"decoder": f"decoder-{TENANT}", "service": "service"}
     passwords = {role: secrets.token_urlsafe(18) for role in users}
     files = {
         "users": private_file(out / "zenoh-users.txt", "".join(f"{users[r]}:{passwords[r]}\n" for r in users))
@@ -316,7 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         procs.start(
             "router",
             [str(bin_dir / "facecodec-router"), "--zenoh-listen", router]
-            + ["--users", str(zenoh_files["users"]), "--tenant", TENANT],
+            + ["--users", str(zenoh_files["users"]), "--tenant", TENANT, "--no-tenant-encoders"]
+            + [f"--speaker={TENANT}/{name}" for name in SPEAKERS],
         )
         service = procs.start(
             "service",
@@ -339,7 +344,9 @@ def main(argv: list[str] | None = None) -> int:
         encoders = [
             procs.start(
                 f"encoder-{name}",
-                _encoder_command(bin_dir, name, args, router, zenoh_files["encoder"], speaker_keys[name]),
+                _encoder_command(
+                    bin_dir, name, args, router, zenoh_files[f"encoder-{name}"], speaker_keys[name]
+                ),
             )
             for name in SPEAKERS
         ]

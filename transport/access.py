@@ -40,8 +40,9 @@ __all__ = ["ROLES", "access_control", "router_config", "subject_names"]
 ROLES = ("encoder", "decoder", "service")
 
 
-def subject_names(role: str, tenant: str | None = None) -> tuple[str, str]:
-    """``(user name, certificate common name)`` of a client of ``role`` (of ``tenant``)."""
+def subject_names(role: str, tenant: str | None = None, speaker: str | None = None) -> tuple[str, str]:
+    """``(user name, certificate common name)`` of a client of ``role`` (of ``tenant``; an
+    encoder with ``speaker``: that speaker's own credential)."""
     if role not in ROLES:
         raise ValueError(f"role must be one of {ROLES}, got {role!r}")
     if role == "service":
@@ -49,6 +50,12 @@ def subject_names(role: str, tenant: str | None = None) -> tuple[str, str]:
     if tenant is None:
         raise ValueError(f"a {role} belongs to a tenant")
     check_name(tenant, what="tenant")
+    if speaker is not None:
+        if role != "encoder":
+            raise ValueError("only an encoder has a speaker's own credential")
+        check_name(speaker, what="speaker")
+        # A dot never appears in a name: tenant "acme-x" cannot collide with speaker x of acme.
+        return f"{role}-{tenant}.{speaker}", f"{role}.{tenant}.{speaker}"
     return f"{role}-{tenant}", f"{role}.{tenant}"
 
 
@@ -62,8 +69,10 @@ def _rule(rule_id: str, flow: str, messages: Sequence[str], key_exprs: Sequence[
     }
 
 
-def _subjects(subject_id: str, role: str, tenant: str | None) -> list[dict[str, Any]]:
-    user, common_name = subject_names(role, tenant)
+def _subjects(
+    subject_id: str, role: str, tenant: str | None, speaker: str | None = None
+) -> list[dict[str, Any]]:
+    user, common_name = subject_names(role, tenant, speaker)
     return [
         {"id": f"{subject_id}-user", "usernames": [user]},
         {"id": f"{subject_id}-cert", "cert_common_names": [common_name]},
@@ -84,61 +93,92 @@ _ALL_MESSAGES = (
 )
 
 
+def _encoder_rules(encoder: str, tenant: str, speaker: str) -> list[dict[str, Any]]:
+    """What an encoder may do: under every speaker's keys (``speaker`` ``*``, the tenant's shared
+    encoder credential) or under one speaker's only (a speaker's own credential)."""
+    keys = f"{ROOT}/{tenant}/rooms/*/{speaker}"
+    models = f"{ROOT}/{tenant}/models/**" if speaker == "*" else f"{ROOT}/{tenant}/models/{speaker}/**"
+    leaves = ("params", "fap", "presence", "info", "keyframe", "signature", "sign", "hashes/**")
+    return [
+        _rule(
+            f"{encoder}-in",
+            "ingress",
+            ["put", "delete", "liveliness_token", "declare_queryable", "reply"],
+            [f"{keys}/{leaf}" for leaf in leaves],
+        ),
+        _rule(f"{encoder}-query", "ingress", ["query"], [models]),
+        _rule(
+            f"{encoder}-out",
+            "egress",
+            ["query", "reply"],
+            [f"{keys}/info", f"{keys}/keyframe", f"{keys}/sign", f"{keys}/hashes/**", models],
+        ),
+        # The decoders' subscriptions reach the encoders: a zenoh client drops the puts of a
+        # declared publisher that it believes nobody subscribes to (write-side filtering).
+        _rule(
+            f"{encoder}-interest",
+            "egress",
+            ["declare_subscriber"],
+            [f"{keys}/params", f"{keys}/fap", f"{keys}/signature"],
+        ),
+    ]
+
+
 def access_control(
-    tenants: Sequence[str], *, router_common_names: Sequence[str] = ("router.local",)
+    tenants: Sequence[str],
+    *,
+    router_common_names: Sequence[str] = ("router.local",),
+    speakers: Sequence[str] = (),
+    tenant_encoders: bool = True,
 ) -> dict[str, Any]:
     """The router's ``access_control`` block for ``tenants`` (module docstring); the other
     routers of a mesh, identified by their certificates' common names (mTLS: a router connecting
     out presents its certificate, the one it connects to is identified by its server
     certificate), may pass on anything under ``facecodec/**``.
 
+    ``speakers`` (``"tenant/speaker"``): speakers with a credential of their own, ``encoder-T.S``
+    (certificate ``encoder.T.S``), that may publish, hold tokens and answer queries only under
+    that speaker's keys, and fetch only its models. ``tenant_encoders=False`` drops the tenant's
+    shared ``encoder-T`` credential (the end of the migration to per-speaker credentials,
+    ``docs/deploy.md``): then no encoder can publish as another speaker.
+
     Raises
     ------
     ValueError
-        A tenant that is not a valid name, or none at all.
+        A tenant or speaker that is not a valid name, a speaker of another tenant, or no tenant.
     """
     if not tenants:
         raise ValueError("access control needs at least one tenant")
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
+    by_tenant: dict[str, list[str]] = {}
+    for item in speakers:
+        tenant, _, speaker = item.partition("/")
+        check_name(tenant, what="tenant")
+        check_name(speaker, what="speaker")
+        if tenant not in tenants:
+            raise ValueError(f"speaker {item}: tenant {tenant} is not one of the router's")
+        by_tenant.setdefault(tenant, []).append(speaker)
     for tenant in sorted(set(tenants)):
         check_name(tenant, what="tenant")
-        speaker = f"{ROOT}/{tenant}/rooms/*/*"
         models = f"{ROOT}/{tenant}/models/**"
         rooms = f"{ROOT}/{tenant}/rooms/**"
-        encoder, decoder = f"encoder-{tenant}", f"decoder-{tenant}"
+        decoder = f"decoder-{tenant}"
+        senders: list[tuple[str, str, str | None]] = (
+            [(f"encoder-{tenant}", "*", None)] if tenant_encoders else []
+        )
+        senders += [(f"encoder-{tenant}.{s}", s, s) for s in sorted(set(by_tenant.get(tenant, ())))]
+        for encoder, pattern, speaker in senders:
+            rules += _encoder_rules(encoder, tenant, pattern)
+            subjects += _subjects(encoder, "encoder", tenant, speaker)
+            policies.append(
+                {
+                    "rules": [f"{encoder}-in", f"{encoder}-query", f"{encoder}-out", f"{encoder}-interest"],
+                    "subjects": [f"{encoder}-user", f"{encoder}-cert"],
+                }
+            )
         rules += [
-            _rule(
-                f"{encoder}-in",
-                "ingress",
-                ["put", "delete", "liveliness_token", "declare_queryable", "reply"],
-                [
-                    f"{speaker}/params",
-                    f"{speaker}/fap",
-                    f"{speaker}/presence",
-                    f"{speaker}/info",
-                    f"{speaker}/keyframe",
-                    f"{speaker}/signature",
-                    f"{speaker}/sign",
-                    f"{speaker}/hashes/**",
-                ],
-            ),
-            _rule(f"{encoder}-query", "ingress", ["query"], [models]),
-            _rule(
-                f"{encoder}-out",
-                "egress",
-                ["query", "reply"],
-                [f"{speaker}/info", f"{speaker}/keyframe", f"{speaker}/sign", f"{speaker}/hashes/**", models],
-            ),
-            # The decoders' subscriptions reach the encoders: a zenoh client drops the puts of a
-            # declared publisher that it believes nobody subscribes to (write-side filtering).
-            _rule(
-                f"{encoder}-interest",
-                "egress",
-                ["declare_subscriber"],
-                [f"{speaker}/params", f"{speaker}/fap", f"{speaker}/signature"],
-            ),
             _rule(
                 f"{decoder}-in",
                 "ingress",
@@ -149,17 +189,10 @@ def access_control(
                 f"{decoder}-out", "egress", ["put", "delete", "liveliness_token", "reply"], [rooms, models]
             ),
         ]
-        subjects += _subjects(encoder, "encoder", tenant) + _subjects(decoder, "decoder", tenant)
-        policies += [
-            {
-                "rules": [f"{encoder}-in", f"{encoder}-query", f"{encoder}-out", f"{encoder}-interest"],
-                "subjects": [f"{encoder}-user", f"{encoder}-cert"],
-            },
-            {
-                "rules": [f"{decoder}-in", f"{decoder}-out"],
-                "subjects": [f"{decoder}-user", f"{decoder}-cert"],
-            },
-        ]
+        subjects += _subjects(decoder, "decoder", tenant)
+        policies.append(
+            {"rules": [f"{decoder}-in", f"{decoder}-out"], "subjects": [f"{decoder}-user", f"{decoder}-cert"]}
+        )
     rules += [
         _rule(
             "service-in",
@@ -219,6 +252,8 @@ def router_config(
     connect: Sequence[str] = (),
     mtls: bool = False,
     tls: bool = True,
+    speakers: Sequence[str] = (),
+    tenant_encoders: bool = True,
 ) -> dict[str, Any]:
     """A whole router config (zenohd ``-c`` or ``zenoh.Config.from_file``): TLS on ``listen``,
     the access control of ``tenants``, the admission limits of :data:`ROUTER_ADMISSION`, no
@@ -226,7 +261,8 @@ def router_config(
     password (``users``), or with ``mtls`` by their certificates (checked against ``ca``; their
     common names are the ACL's subjects). ``connect``: the other routers of a mesh (with mTLS this
     router presents its own certificate to them). ``tls=False``: plain TCP endpoints with user
-    names and passwords, for loopback (tests, benchmarks, ``make demo``)."""
+    names and passwords, for loopback (tests, benchmarks, ``make demo``). ``speakers``,
+    ``tenant_encoders``: per-speaker encoder credentials (:func:`access_control`)."""
     if mtls and not tls:
         raise ValueError("mTLS needs TLS")
     transport: dict[str, Any] = {"unicast": dict(ROUTER_ADMISSION)}
@@ -249,7 +285,7 @@ def router_config(
         "connect": {"endpoints": list(connect)},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": transport,
-        "access_control": access_control(tenants),
+        "access_control": access_control(tenants, speakers=speakers, tenant_encoders=tenant_encoders),
     }
 
 
@@ -263,15 +299,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--listen", action="append", default=[], help="endpoint (default tls/0.0.0.0:7447)")
     p.add_argument("--connect", action="append", default=[], help="another router of the mesh")
     p.add_argument("--mtls", action="store_true", help="clients and routers authenticate by certificate")
+    p.add_argument(
+        "--speaker",
+        action="append",
+        default=[],
+        metavar="TENANT/SPEAKER",
+        help="a speaker with an encoder credential of its own, encoder-TENANT.SPEAKER, allowed only under "
+        "that speaker's keys (repeatable)",
+    )
+    p.add_argument(
+        "--no-tenant-encoders",
+        action="store_true",
+        help="no shared encoder-TENANT credential: every encoder signs in as its speaker (docs/deploy.md)",
+    )
     args = p.parse_args(argv)
     try:
         config = router_config(
-            args.tenant, listen=args.listen or ("tls/0.0.0.0:7447",), connect=args.connect, mtls=args.mtls
+            args.tenant,
+            listen=args.listen or ("tls/0.0.0.0:7447",),
+            connect=args.connect,
+            mtls=args.mtls,
+            speakers=args.speaker,
+            tenant_encoders=not args.no_tenant_encoders,
         )
     except ValueError as exc:
         p.error(str(exc))
     words = [f"--tenant {t}" for t in args.tenant] + [f"--listen {e}" for e in args.listen]
     words += [f"--connect {e}" for e in args.connect] + (["--mtls"] if args.mtls else [])
+    words += [f"--speaker {s}" for s in args.speaker] + (
+        ["--no-tenant-encoders"] if args.no_tenant_encoders else []
+    )
     header = (
         "// Generated by `python -m transport.access "
         + " ".join(words)

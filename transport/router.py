@@ -39,6 +39,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--users", help="user:password file: every client must authenticate")
     p.add_argument("--tenant", action="append", default=[], help="enforce access control for this tenant")
+    p.add_argument(
+        "--speaker",
+        action="append",
+        default=[],
+        metavar="TENANT/SPEAKER",
+        help="a speaker with an encoder credential of its own, encoder-TENANT.SPEAKER, allowed only under "
+        "that speaker's keys (repeatable; transport/access.py)",
+    )
+    p.add_argument(
+        "--no-tenant-encoders",
+        action="store_true",
+        help="no shared encoder-TENANT credential: every encoder signs in as its speaker",
+    )
     args = p.parse_args(argv)
     from transport.access import ROUTER_ADMISSION
     from transport.process_limits import raise_open_files_limit
@@ -51,7 +64,9 @@ def main(argv: list[str] | None = None) -> int:
         from transport.access import access_control
 
         try:
-            extra["access_control"] = access_control(args.tenant)
+            extra["access_control"] = access_control(
+                args.tenant, speakers=args.speaker, tenant_encoders=not args.no_tenant_encoders
+            )
         except ValueError as exc:
             p.error(str(exc))
     stop = threading.Event()

@@ -129,7 +129,9 @@ def test_a_senders_signing_key_is_bound_to_its_speaker_with_its_keys_issue_time(
     assert r.status_code == 200
     assert RoomKeyBundle.from_json(r.json()).own.signing_key == bytes.fromhex("cd" * 32)
     # Only a sender signs, and a signing key is 64 hex digits.
-    r = service.client.post("/v1/rooms/standup/participants/dec-2", json={"signing_key": public}, headers=acme)
+    r = service.client.post(
+        "/v1/rooms/standup/participants/dec-2", json={"signing_key": public}, headers=acme
+    )
     assert r.status_code == 422 and "only a sender" in r.text
     bad = {"speaker": "demo-b", "signing_key": "zz" * 32}
     r = service.client.post("/v1/rooms/standup/participants/enc-b", json=bad, headers=acme)

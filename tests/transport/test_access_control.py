@@ -311,3 +311,56 @@ def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_furth
                     extra={"transport/link/tls/root_ca_certificate": str(certs / "ca.pem")},
                 )
             )
+
+
+@pytest.mark.parametrize("kind", ROUTERS)
+def test_a_speakers_own_credential_publishes_only_as_that_speaker(tmp_path, kind):
+    # Issue 26: with per-speaker encoder credentials and no shared one, a member's encoder
+    # cannot publish frames, signatures, tokens or queryables under another speaker's keys.
+    passwords = {"encoder-acme.alice": "a-pw", "encoder-acme.mallory": "m-pw", "decoder-acme": "d-pw"}
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    port = free_loopback_port()
+    config = router_config(
+        ["acme"],
+        listen=[f"tcp/127.0.0.1:{port}"],
+        users=str(users),
+        tls=False,
+        speakers=["acme/alice", "acme/mallory"],
+        tenant_encoders=False,
+    )
+    assert subject_names("encoder", "acme", "alice") == ("encoder-acme.alice", "encoder.acme.alice")
+
+    def login(user):
+        extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": passwords[user]}
+        return zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], extra=extra))
+
+    signature = "facecodec/acme/rooms/standup/alice/signature"
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start_router("router", config, port=port, kind=kind)
+        with login("encoder-acme.alice") as alice, login("encoder-acme.mallory") as mallory:
+            with login("decoder-acme") as decoder:
+                frames, sub_frames = received(decoder, PARAMS)
+                sigs, sub_sigs = received(decoder, signature)
+                fake_token = mallory.liveliness().declare_token(PRESENCE)
+                time.sleep(0.5)
+                real = alice.declare_publisher(PARAMS)
+                real_sig = alice.declare_publisher(signature)
+                time.sleep(0.3)
+                real.put(b"alice's frame")
+                real_sig.put(b"alice's signature")
+                mallory.put(PARAMS, b"mallory as alice")
+                mallory.put(signature, b"mallory's signature as alice")
+                mallory.put("facecodec/acme/rooms/standup/mallory/params", b"mallory as herself")
+                deadline = time.monotonic() + 5
+                while (not frames or not sigs) and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                time.sleep(0.3)
+                assert frames == [b"alice's frame"] and sigs == [b"alice's signature"]
+                key = "facecodec/acme/rooms/standup/*/presence"
+                present = [str(r.ok.key_expr) for r in decoder.liveliness().get(key, timeout=2.0) if r.ok]
+                assert present == []  # mallory's token as alice never reached the decoder
+                for thing in (sub_frames, sub_sigs, fake_token, real, real_sig):
+                    thing.undeclare()
+    with pytest.raises(ValueError, match="not one of the router's"):
+        access_control(["acme"], speakers=["globex/bob"])
