@@ -169,9 +169,9 @@ def access_control(
             [(f"encoder-{tenant}", "*", None)] if tenant_encoders else []
         )
         senders += [(f"encoder-{tenant}.{s}", s, s) for s in sorted(set(by_tenant.get(tenant, ())))]
-        for encoder, pattern, speaker in senders:
+        for encoder, pattern, own in senders:
             rules += _encoder_rules(encoder, tenant, pattern)
-            subjects += _subjects(encoder, "encoder", tenant, speaker)
+            subjects += _subjects(encoder, "encoder", tenant, own)
             policies.append(
                 {
                     "rules": [f"{encoder}-in", f"{encoder}-query", f"{encoder}-out", f"{encoder}-interest"],
