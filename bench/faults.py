@@ -44,7 +44,16 @@ from transport.config import free_loopback_port, zenoh_config
 
 ROOT = Path(__file__).resolve().parents[1]
 TENANT, ROOM, SPEAKER = "acme", "standup", "demo-a"
-PASSWORDS = {"encoder-acme": "enc-pw", "decoder-acme": "dec-pw", "service": "svc-pw"}
+#: ``encoder-acme``: the tenant's shared encoder credential (the insiders' attacks use it: a
+#: deployment before its migration to per-speaker credentials); ``encoder-acme.demo-a``: the
+#: genuine encoder's own; ``encoder-acme.mallory``: a member's encoder, allowed only as mallory.
+PASSWORDS = {
+    "encoder-acme": "enc-pw",
+    "encoder-acme.demo-a": "enc-a-pw",
+    "encoder-acme.mallory": "mallory-pw",
+    "decoder-acme": "dec-pw",
+    "service": "svc-pw",
+}
 ADMIN_KEY = secrets.token_urlsafe(32)  # a strong one: the service refuses weak keys
 PREFIX = f"facecodec/{TENANT}/rooms/{ROOM}"
 
@@ -154,7 +163,13 @@ class Meeting:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def router_config(self, port: int) -> dict[str, Any]:
-        return router_config([TENANT], listen=[f"tcp/127.0.0.1:{port}"], users=str(self.users), tls=False)
+        return router_config(
+            [TENANT],
+            listen=[f"tcp/127.0.0.1:{port}"],
+            users=str(self.users),
+            tls=False,
+            speakers=[f"{TENANT}/{SPEAKER}", f"{TENANT}/mallory"],
+        )
 
     def start_router(self, name: str) -> None:
         port = self.hub_port if name == "hub" else self.edge_port
@@ -180,6 +195,7 @@ class Meeting:
             str(self.tmp / "service.json5"),
             "--log-level",
             "warning",
+            "--senders-need-speaker-keys",
         )
         self.group.wait_http(self.procs[name], self.service_url + "/healthz", timeout=120)
 
@@ -203,6 +219,7 @@ class Meeting:
         )
 
     def start_encoder(self) -> None:
+        runs = self.group.log("encoder").count("publishing")  # the log is appended to
         self.procs["encoder"] = self.group.start_module(
             "encoder",
             "encoder.cli",
@@ -219,18 +236,18 @@ class Meeting:
             "--zenoh-connect",
             self.hub,
             "--zenoh-config",
-            str(self.tmp / "encoder-acme.json5"),
+            str(self.tmp / f"encoder-acme.{SPEAKER}.json5"),
             "--service-url",
             self.service_url,
             "--api-key-file",
-            str(self.tmp / "api.key"),
+            str(self.tmp / "speaker.key"),  # demo-a's own key: the service admits no other sender
             "--record",
             str(self.tmp / "encoder.jsonl"),
             "--stats-json",
         )
         self.group.wait_until(
             self.procs["encoder"],
-            lambda: "publishing" in self.group.log("encoder"),
+            lambda: self.group.log("encoder").count("publishing") > runs,
             what="publishing",
             timeout=180,
         )
@@ -306,6 +323,80 @@ class Attacker:
         self.session.close()
 
 
+# -- insiders (issue 26): a member of the tenant, with its REST key and encoder credentials ----------
+def rest(url: str, method: str, path: str, key: str, body: Any = None) -> tuple[int, Any]:
+    """``(status, JSON or text)`` of one request to the service."""
+    import urllib.error
+    import urllib.request
+
+    data = None if body is None else json.dumps(body).encode()
+    request = urllib.request.Request(
+        url + path,
+        data=data,
+        method=method,
+        headers={"Authorization": f"Bearer {key}", "Content-Type": "application/json"},
+    )
+    try:
+        with urllib.request.urlopen(request, timeout=5) as response:
+            text = response.read().decode()
+            return response.status, json.loads(text) if text else None
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read().decode("utf-8", "replace")
+
+
+class Insider:
+    """A member: the room's keys (it joins to receive, as any participant may), a session that
+    publishes with ``user``'s credentials, and one that watches demo-a's counter (a decoder's)."""
+
+    def __init__(self, meeting: Meeting, user: str, member_key: str, participant: str) -> None:
+        from proto.sframe import RoomKeyBundle, parse_header
+
+        self.meeting, self.member_key, self.participant = meeting, member_key, participant
+        status, doc = rest(
+            meeting.service_url, "POST", f"/v1/rooms/{ROOM}/participants/{participant}", member_key, {}
+        )
+        if status != 200:
+            raise RuntimeError(f"the insider could not join: {status} {doc}")
+        self.bundle = RoomKeyBundle.from_json(doc)
+        self.attacker = Attacker(meeting, user)
+        self.watcher = Attacker(meeting, "decoder-acme")
+        self.latest = (0, 0)
+
+        def on_frame(sample: Any) -> None:
+            try:
+                kid, ctr, _ = parse_header(sample.payload.to_bytes())
+            except ValueError:
+                return
+            self.latest = max(self.latest, (kid, ctr))
+
+        self.watcher.declared.append(
+            self.watcher.session.declare_subscriber(f"{PREFIX}/{SPEAKER}/params", on_frame)
+        )
+
+    def refresh(self) -> None:
+        from proto.sframe import RoomKeyBundle
+
+        status, doc = rest(
+            self.meeting.service_url,
+            "POST",
+            f"/v1/rooms/{ROOM}/participants/{self.participant}",
+            self.member_key,
+            {},
+        )
+        if status == 200:
+            self.bundle = RoomKeyBundle.from_json(doc)
+
+    def close(self) -> None:
+        rest(
+            self.meeting.service_url,
+            "DELETE",
+            f"/v1/rooms/{ROOM}/participants/{self.participant}",
+            self.member_key,
+        )
+        self.attacker.close()
+        self.watcher.close()
+
+
 def forged_key_frames(model: Any, n: int) -> list[bytes]:
     """``n`` valid, unsealed key frames of demo-a's model (what a forger can make)."""
     from proto.parameters import FaceParameters
@@ -374,6 +465,8 @@ def main() -> int:
         store = Store(tmp / "service")
         store.tenants.create(TENANT)
         _, api_key = store.tenants.issue_key(TENANT)
+        _, speaker_key = store.tenants.issue_key(TENANT, speaker=SPEAKER)  # the genuine encoder's
+        _, member_key = store.tenants.issue_key(TENANT, role="member")  # the insider's
         for speaker, m in models.items():
             store.speakers.create(TENANT, speaker)
             store.models.add(
@@ -386,6 +479,7 @@ def main() -> int:
             )
         store.close()
         (tmp / "api.key").write_text(api_key)
+        (tmp / "speaker.key").write_text(speaker_key)
         (tmp / "admin.key").write_text(ADMIN_KEY)
         meeting = Meeting(tmp, data=args.data, router_kind=args.router)
         try:
@@ -419,6 +513,18 @@ def main() -> int:
                 published = meeting.published()
                 frames = meeting.rendered(decoder)
                 window = [f for f in frames if started <= (f.timestamp_us or 0) < ended]
+                shown = sorted(
+                    (f for f in frames if started <= (f.rendered_us or 0) < ended),
+                    key=lambda f: f.rendered_us,
+                )
+                genuine = sorted({f.rendered_us for f in shown if correct(f, published, steps)})
+                edges = [started, *genuine, ended]
+                # How long a forged frame stayed on screen: until the next frame drawn.
+                forged_on_screen = [
+                    (b.rendered_us - a.rendered_us) / 1e6
+                    for a, b in zip(shown, shown[1:], strict=False)
+                    if not correct(a, published, steps)
+                ]
                 expected = [d for d in published.values() if started <= (d.capture_us or 0) < ended]
                 good_after = [
                     f for f in frames if (f.rendered_us or 0) >= ended and correct(f, published, steps)
@@ -444,6 +550,15 @@ def main() -> int:
                     else None,
                     "frames_rendered": len(window),
                     "frames_correct": sum(correct(f, published, steps) for f in window),
+                    # The genuine speaker during the case: frames drawn a second, longest time
+                    # without a genuine frame on screen.
+                    "genuine_fps": round(
+                        len({f.sequence for f in shown if correct(f, published, steps)})
+                        / max((ended - started) / 1e6, 1e-6),
+                        1,
+                    ),
+                    "longest_genuine_gap_s": round(max(np.diff(edges)) / 1e6, 3),
+                    "forged_on_screen_max_s": round(max(forged_on_screen), 3) if forged_on_screen else 0.0,
                     "frames_expected": len(expected),
                     "frames_rejected": rejected_in_case,
                     # The decoder loop's longest iteration (once a second, over the case and after).
@@ -613,6 +728,202 @@ def main() -> int:
 
             case("key_frame_request_flood", key_frame_flood, attack=True)
 
+            # -- insiders (issue 26): a member holding every room key and encoder credentials ---
+            def member_forgery(user: str) -> Any:
+                def run() -> dict[str, Any]:
+                    from proto.sframe import Sealer, derive_key
+
+                    insider = Insider(meeting, user, member_key, "insider-forger")
+                    target, sent = keys.params(SPEAKER), 0
+                    end = time.monotonic() + case_s
+                    while time.monotonic() < end:
+                        sender = insider.bundle.sender(SPEAKER)
+                        kid, ctr = insider.latest
+                        if sender is not None and sender.kid == kid:
+                            sealer = Sealer(derive_key(sender.base_key, kid=kid, suite=insider.bundle.suite))
+                            for ahead in (1, 2):  # the next counters demo-a will use: contested
+                                sealer.counter = ctr + ahead
+                                (frame,) = forged_key_frames(model, 1)
+                                insider.attacker.session.put(
+                                    target, sealer.seal(frame, metadata=target.encode())
+                                )
+                                sent += 1
+                        else:
+                            insider.refresh()
+                        time.sleep(0.04)
+                    insider.close()
+                    return {"forged_frames_sent": sent, "_withdrawn_ok": True}
+
+                return run
+
+            case("member_forgery_shared_credential", member_forgery("encoder-acme"), attack=True)
+            case("member_forgery_speaker_credential", member_forgery("encoder-acme.mallory"), attack=True)
+
+            def counter_jump() -> dict[str, Any]:
+                from proto.sframe import Sealer, derive_key
+
+                insider = Insider(meeting, "encoder-acme", member_key, "insider-jump")
+                target, sent = keys.params(SPEAKER), 0
+                end = time.monotonic() + case_s
+                while time.monotonic() < end:
+                    sender = insider.bundle.sender(SPEAKER)
+                    if sender is not None:
+                        sealer = Sealer(
+                            derive_key(sender.base_key, kid=sender.kid, suite=insider.bundle.suite),
+                            first_counter=1 << 40,
+                        )
+                        (frame,) = forged_key_frames(model, 1)
+                        insider.attacker.session.put(target, sealer.seal(frame, metadata=target.encode()))
+                        sent += 1
+                    time.sleep(0.5)
+                    insider.refresh()
+                insider.close()
+                return {"jumped_frames_sent": sent}
+
+            case("counter_jump", counter_jump, attack=True)
+
+            def impersonation() -> dict[str, Any]:
+                # A sending key for a colleague not in the meeting (demo-b), and for demo-a (name
+                # squatting), with the member's key and with the manager's tenant key.
+                url = meeting.service_url
+                statuses = {
+                    f"{who}_as_{speaker}": rest(
+                        url,
+                        "POST",
+                        f"/v1/rooms/{ROOM}/participants/imp-{who}-{speaker}",
+                        key,
+                        {"speaker": speaker},
+                    )[0]
+                    for who, key in (("member", member_key), ("manager", api_key))
+                    for speaker in ("demo-b", SPEAKER)
+                }
+                time.sleep(case_s)
+                return {"join_statuses": statuses, "attack_rejected": set(statuses.values()) == {403}}
+
+            case("impersonation_and_name_squatting", impersonation, attack=True)
+
+            def rotation_flood() -> dict[str, Any]:
+                url, answered = meeting.service_url, {}
+                end, i = time.monotonic() + case_s, 0
+                while time.monotonic() < end:
+                    rest(url, "POST", f"/v1/rooms/{ROOM}/participants/flood-{i}", member_key, {})
+                    status, _ = rest(url, "DELETE", f"/v1/rooms/{ROOM}/participants/flood-{i}", member_key)
+                    answered[status] = answered.get(status, 0) + 1
+                    i += 1
+                    time.sleep(1 / 39)
+                return {"leaves_sent": i, "leave_statuses": answered}
+
+            case("rotation_flood_39_per_s", rotation_flood, attack=True)
+
+            def room_exhaustion() -> dict[str, Any]:
+                url, opened = meeting.service_url, {}
+                for i in range(1100):  # participants that never leave (crashed clients do this)
+                    status, _ = rest(url, "POST", f"/v1/rooms/ex-{i}/participants/p", member_key, {})
+                    opened[status] = opened.get(status, 0) + 1
+                stopped, fresh = time.monotonic(), None
+                while time.monotonic() - stopped < 20:
+                    if rest(url, "POST", "/v1/rooms/fresh/participants/p", api_key, {})[0] == 200:
+                        fresh = round(time.monotonic() - stopped, 2)
+                        break
+                    time.sleep(0.5)
+                rest(url, "DELETE", "/v1/rooms/fresh/participants/p", api_key)
+                return {
+                    "joins": opened,
+                    "new_room_opens_after_s": fresh,
+                    "attack_rejected": fresh is not None,
+                }
+
+            case("room_exhaustion_1100_rooms", room_exhaustion, attack=True)
+
+            def token_flood() -> dict[str, Any]:
+                attacker = Attacker(meeting, "encoder-acme")
+                for k in range(3000):
+                    attacker.declared.append(
+                        attacker.session.liveliness().declare_token(keys.presence(f"ghost-{k}"))
+                    )
+                time.sleep(case_s)
+                shown = set(stats_at("decoder").get("speakers", {}))
+                attacker.close()
+                return {
+                    "tokens": 3000,
+                    "speakers_shown": sorted(shown),
+                    "attack_rejected": shown == {SPEAKER},
+                }
+
+            case("presence_token_flood_3000", token_flood, attack=True)
+
+            def garbage_max(size: int) -> Any:
+                def run() -> dict[str, Any]:
+                    attacker = Attacker(meeting, "encoder-acme")
+                    publisher = attacker.session.declare_publisher(keys.params(SPEAKER))
+                    payload, sent = secrets.token_bytes(size), 0
+                    end = time.monotonic() + case_s
+                    while time.monotonic() < end:
+                        for _ in range(100):
+                            publisher.put(payload)
+                        sent += 100
+                    publisher.undeclare()
+                    attacker.close()
+                    return {"garbage_frames_sent": sent, "bytes_each": size}
+
+                return run
+
+            case("garbage_flood_64_B_max_rate", garbage_max(64), attack=True)
+            case("garbage_flood_4_kB_max_rate", garbage_max(4096), attack=True)
+
+            def future_kids() -> dict[str, Any]:
+                from proto.sframe import encode_header, kid_of
+
+                insider = Insider(meeting, "encoder-acme", member_key, "insider-kids")
+                attacker = insider.attacker
+                before = stats_at("decoder").get("key_requests") or 0
+                sent, start = 0, time.monotonic()
+                end = start + case_s
+                while time.monotonic() < end:
+                    for ahead in range(1, 17):  # the next 16 epochs: what a decoder asks keys for
+                        header = encode_header(kid_of(insider.bundle.epoch + ahead, 0), sent)
+                        attacker.session.put(keys.params(SPEAKER), header + secrets.token_bytes(20))
+                        sent += 1
+                    time.sleep(0.08)  # 200 frames a second
+                after = stats_at("decoder").get("key_requests") or 0
+                insider.close()
+                rate = (after - before) / (time.monotonic() - start)
+                return {
+                    "frames_sent": sent,
+                    "key_requests_per_s": round(rate, 2),
+                    "renewals_per_s": 0.5,
+                    "attack_rejected": rate <= 1.5,
+                }
+
+            case("future_kid_frames", future_kids, attack=True)
+
+            def encoder_crash_restart() -> dict[str, Any]:
+                meeting.procs["encoder"].kill()  # kill -9: it never leaves the room
+                meeting.procs["encoder"].wait()
+                started = now_us()
+                meeting.start_encoder()  # returns once it publishes
+                publishing = now_us()
+                deadline = time.monotonic() + 15
+                first = None
+                while first is None and time.monotonic() < deadline:
+                    published = meeting.published()
+                    good = [
+                        f
+                        for f in meeting.rendered("decoder")
+                        if (f.rendered_us or 0) >= publishing and correct(f, published, steps)
+                    ]
+                    first = good[0]["rendered_us"] if good else None
+                    time.sleep(0.1)
+                return {
+                    "shown_after_start_s": None if first is None else round((first - started) / 1e6, 3),
+                    "shown_after_publishing_s": None
+                    if first is None
+                    else round((first - publishing) / 1e6, 3),
+                    "attack_rejected": first is not None and first - publishing <= 3_000_000,
+                }
+
+            case("encoder_crash_restart", encoder_crash_restart, attack=True)
+
             # Faults.
             def router_restart() -> dict[str, Any]:
                 meeting.stop("edge")
@@ -672,7 +983,11 @@ def main() -> int:
             (args.out.parent / "faults-logs.json").write_text(json.dumps(logs, indent=1))
     for c in cases.values():
         if c.pop("_attack", False):
-            c["attack_rejected"] = bool(c.get("attack_rejected", True)) and c["frames_wrong"] == 0
+            # Refused, or (sender signatures: shown before verified) on screen at most 1 s each.
+            shown_ok = c["frames_wrong"] == 0 or (
+                c.pop("_withdrawn_ok", False) and c["forged_on_screen_max_s"] <= 1.0
+            )
+            c["attack_rejected"] = bool(c.get("attack_rejected", True)) and shown_ok
     result = {
         "router": args.router,
         "cases": cases,

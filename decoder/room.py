@@ -498,6 +498,9 @@ class RoomLoop:
             "joins_refused": self.meeting.joins_refused,
             "loop_ms_max": round(self.times.loop_ms_max, 1),
             "loop_ms_max_last_s": round(self.times.loop_ms_last_s, 1),
+            # Requests for room keys so far (lease renewals and asks): frames under forged KIDs
+            # must not make it grow faster than the renewals.
+            "key_requests": None if self.watcher is None else self.watcher.requests,
             "speakers": {
                 n: {
                     "received": spk.received,
@@ -505,6 +508,8 @@ class RoomLoop:
                     "rejected": spk.malformed + spk.unsealed + spk.wrong_model,
                     "model_version": spk.model.version_id,
                     "rendered": self.outputs[n].rendered if n in self.outputs else 0,
+                    "withdrawn": spk.withdrawn_forged + spk.withdrawn_unsigned,
+                    "strict": spk.strict,
                 }
                 for n, spk in sorted(self.meeting.speakers.items())
             },
