@@ -12,7 +12,7 @@ ZENOHD_VERSION := 1.10.2
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: zenohd bench-hostile bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: zenohd bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -102,6 +102,9 @@ zenohd: $(VENV)/.runtime
 # admission limits): about 5 min; as root the service's data sits on a 1 GiB tmpfs (full disk).
 bench-hostile: $(VENV)/.runtime
 	$(BIN)/python bench/hostile.py --data $(DATA) --out results/hostile.json
+
+bench-signatures: $(VENV)/.bench
+	$(ONE_THREAD) $(BIN)/python bench/signatures.py --data $(DATA) --out results/signatures.json
 
 bench-faults: $(VENV)/.runtime
 	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json

@@ -96,6 +96,10 @@ def role_relay(args: argparse.Namespace) -> int:
             counts["carried"] += 1
             edge.put(key, sample.payload.to_bytes())
 
+        def on_other_put(sample: Any) -> None:
+            if f"/{SPEAKER}/" not in str(sample.key_expr):  # demo-a's come by its own subscription
+                on_put(sample)
+
         def on_presence(sample: Any) -> None:
             key = str(sample.key_expr)
             if sample.kind == zenoh.SampleKind.PUT and key not in tokens:
@@ -118,12 +122,20 @@ def role_relay(args: argparse.Namespace) -> int:
             )
 
         declared = [
-            # Exact kinds of keys: the ACL lets subscriptions reach the encoders only on them.
-            hub.declare_subscriber(f"{PREFIX}/*/params", on_put),
-            hub.declare_subscriber(f"{PREFIX}/*/fap", on_put),
+            # Exact kinds of keys: the ACL lets subscriptions reach the encoders only on them; a
+            # speaker's own credential only on its speaker's keys (a subscription naming every
+            # speaker with * never reaches it, so its puts would be dropped at the source).
+            *(
+                hub.declare_subscriber(f"{PREFIX}/{SPEAKER}/{leaf}", on_put)
+                for leaf in ("params", "fap", "signature")
+            ),
+            hub.declare_subscriber(f"{PREFIX}/*/params", on_other_put),
+            hub.declare_subscriber(f"{PREFIX}/*/fap", on_other_put),
             hub.liveliness().declare_subscriber(f"{PREFIX}/*/presence", on_presence, history=True),
             edge.declare_queryable(f"{PREFIX}/*/info", forward),
             edge.declare_queryable(f"{PREFIX}/*/keyframe", forward),
+            edge.declare_queryable(f"{PREFIX}/*/sign", forward),
+            edge.declare_queryable(f"{PREFIX}/*/hashes/**", forward),
             edge_service.declare_queryable(f"facecodec/{TENANT}/models/*/*", forward),
         ]
         print("relay: carrying", flush=True)
@@ -163,12 +175,15 @@ class Meeting:
         self.procs: dict[str, subprocess.Popen[bytes]] = {}
 
     def router_config(self, port: int) -> dict[str, Any]:
+        # Rate limits at the hub, where the clients are; the edge only relays (the relay's one
+        # session carries every sender's frames, which a per-session limit would cut).
         return router_config(
             [TENANT],
             listen=[f"tcp/127.0.0.1:{port}"],
             users=str(self.users),
             tls=False,
             speakers=[f"{TENANT}/{SPEAKER}", f"{TENANT}/mallory"],
+            rate_limits=port == self.hub_port,
         )
 
     def start_router(self, name: str) -> None:
@@ -195,7 +210,6 @@ class Meeting:
             str(self.tmp / "service.json5"),
             "--log-level",
             "warning",
-            "--senders-need-speaker-keys",
         )
         self.group.wait_http(self.procs[name], self.service_url + "/healthz", timeout=120)
 
@@ -465,8 +479,6 @@ def main() -> int:
         store = Store(tmp / "service")
         store.tenants.create(TENANT)
         _, api_key = store.tenants.issue_key(TENANT)
-        _, speaker_key = store.tenants.issue_key(TENANT, speaker=SPEAKER)  # the genuine encoder's
-        _, member_key = store.tenants.issue_key(TENANT, role="member")  # the insider's
         for speaker, m in models.items():
             store.speakers.create(TENANT, speaker)
             store.models.add(
@@ -477,6 +489,8 @@ def main() -> int:
                 report={},
                 job_id=None,
             )
+        _, speaker_key = store.tenants.issue_key(TENANT, speaker=SPEAKER)  # the genuine encoder's
+        _, member_key = store.tenants.issue_key(TENANT, role="member")  # the insider's
         store.close()
         (tmp / "api.key").write_text(api_key)
         (tmp / "speaker.key").write_text(speaker_key)
@@ -545,9 +559,7 @@ def main() -> int:
                     "seconds": round((ended - started) / 1e6, 2),
                     "survived": all(meeting.alive().values()) and bool(good_after),
                     "processes_up": meeting.alive(),
-                    "recovery_s": round((good_after[0]["rendered_us"] - ended) / 1e6, 3)
-                    if good_after
-                    else None,
+                    "recovery_s": round((good_after[0].rendered_us - ended) / 1e6, 3) if good_after else None,
                     "frames_rendered": len(window),
                     "frames_correct": sum(correct(f, published, steps) for f in window),
                     # The genuine speaker during the case: frames drawn a second, longest time
@@ -912,7 +924,7 @@ def main() -> int:
                         for f in meeting.rendered("decoder")
                         if (f.rendered_us or 0) >= publishing and correct(f, published, steps)
                     ]
-                    first = good[0]["rendered_us"] if good else None
+                    first = good[0].rendered_us if good else None
                     time.sleep(0.1)
                 return {
                     "shown_after_start_s": None if first is None else round((first - started) / 1e6, 3),
@@ -967,7 +979,7 @@ def main() -> int:
             published = meeting.published()
             joined = [f for f in meeting.rendered("joiner") if correct(f, published, steps)]
             cases["service_outage_during_join"]["joiner_recovery_s"] = (
-                round((joined[0]["rendered_us"] - ended) / 1e6, 3) if joined else None
+                round((joined[0].rendered_us - ended) / 1e6, 3) if joined else None
             )
             cases["service_outage_during_join"]["survived"] &= bool(joined)
             meeting.stop("joiner")

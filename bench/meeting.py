@@ -23,11 +23,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -392,10 +394,22 @@ def router_load(tmp: Path, *, sources: Sources, n: int, seconds: float) -> dict[
     }
 
 
-def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds: float) -> dict[str, Any]:
-    """One real encoder (demo camera, tracking) and one decoder through a router."""
+def tracked_run(
+    tmp: Path,
+    *,
+    data: Path,
+    model_file: Path,
+    cache: Path,
+    seconds: float,
+    decoder_keys: Sequence[str] = (),
+    encoder_keys: Sequence[str] = (),
+) -> dict[str, Any]:
+    """One real encoder (demo camera, tracking) and one decoder through a router; with
+    ``decoder_keys`` and ``encoder_keys`` (room-key options: ``--service-url`` ...) sealed end
+    to end (``bench/signatures.py``)."""
     run = Run(tmp)
     rec = tmp / "rec-tracked"
+    shutil.rmtree(rec, ignore_errors=True)
     try:
         router_proc, router = run.router("router-tracked")
         common = ["--tenant", TENANT, "--room", "tracked", "--zenoh-connect", router]
@@ -411,6 +425,7 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
                 "--no-record-video",  # the per-frame lines give the breakdown; no video to encode
                 "--summary",
                 str(tmp / "summary-tracked.json"),
+                *decoder_keys,
             ],
         )
         time.sleep(1.0)
@@ -431,6 +446,7 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
                 str(seconds),
                 "--record",
                 str(tmp / "encoder-tracked.jsonl"),
+                *encoder_keys,
             ],
         )
         # The encoder's CPU at 25 fps, over the run after its start-up (enrolment loading, warm-up).
@@ -460,8 +476,8 @@ def tracked_run(tmp: Path, *, data: Path, model_file: Path, cache: Path, seconds
         return round(float(np.percentile(values, q)), 2) if values else None
 
     records = list(sent.values())
-    reinit = [e["ms"] for e in records if e.get("reinitialised")]
-    normal = [e["ms"] for e in records if not e.get("reinitialised")]
+    reinit = [e.ms or 0.0 for e in records if e.reinitialised]
+    normal = [e.ms or 0.0 for e in records if not e.reinitialised]
     return {
         "encoder_ms_p50": p(normal, 50),
         "encoder_ms_p99": p(normal, 99),

@@ -547,7 +547,7 @@ class Meeting:
                 self._rejected(spk, str(exc))
                 self._keys_may_be_stale()
                 return None
-            if judged is not None and spk.strict:
+            if judged is not None and (spk.strict or self._strict_now(spk)):
                 judged.item = (data, arrived)  # shown once its signature verifies
                 return None
         frame = self._decode(spk, data, arrived)
@@ -594,6 +594,10 @@ class Meeting:
         if spk.verifier is not None:
             spk.verifier.set_kids(kids)
 
+    @staticmethod
+    def _strict_now(spk: RemoteSpeaker) -> bool:
+        return spk.verifier is not None and spk.verifier.strict(time.monotonic())
+
     def _judge(self, spk: RemoteSpeaker, frames: list[tuple[ParameterFrame, int]]) -> None:
         """Judge the speaker's frames by the signatures and hash lists that came (at most
         SIGNATURES_PER_PUMP signatures a call), withdraw what failed, release verified frames
@@ -620,7 +624,8 @@ class Meeting:
             # Into strict showing, or out of it: the stream decoder starts again from a key
             # frame (of verified frames only, or of the live stream).
             spk.strict = strict
-            spk.playout.clear()
+            if not strict:
+                spk.playout.clear()  # live again: what waits to be played is behind the stream
             spk.decoder.reset()
             spk.last_keyframe_request = 0.0
             self.request_key_frame(spk)
@@ -642,7 +647,7 @@ class Meeting:
         for judged in verdict.verified:
             if isinstance(judged.item, ParameterFrame):
                 spk.last_verified = judged.item
-            elif isinstance(judged.item, tuple) and spk.strict:
+            elif isinstance(judged.item, tuple):  # held while shown only once verified
                 data, arrived = judged.item
                 spk.playout.append((judged.arrived + PLAYOUT_DELAY_S, data, arrived))
         failed = verdict.forged + verdict.unsigned

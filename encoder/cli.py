@@ -79,6 +79,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="stop after this many seconds")
     add_zenoh_arguments(p)
     add_room_key_arguments(p)
+    p.add_argument(
+        "--no-sign",
+        action="store_true",
+        help="with --service-url, send no sender signatures (receivers then judge this speaker's frames by "
+        "their SFrame tags alone, which any room member can forge: for measuring what signatures cost)",
+    )
     p.add_argument("--stats-json", action="store_true", help="statistics as JSON lines on stdout")
     p.add_argument("--record", type=Path, help="write one JSON line per frame to this file")
     p.add_argument(
@@ -179,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
             room=args.room,
             role="enc",
             speaker=args.speaker,
-            signing_key=public_key_bytes(signing_key),
+            signing_key=None if args.no_sign else public_key_bytes(signing_key),
         )
     except ValueError as exc:
         print(f"facecodec-encoder: {exc}", file=sys.stderr)
@@ -222,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                 report=_reporter(args, say),
                 ready=lambda: say("publishing"),
                 room_keys=None if watcher is None else (lambda: watcher.latest),
-                signing_key=None if watcher is None else signing_key,
+                signing_key=None if watcher is None or args.no_sign else signing_key,
             )
         except ValueError as exc:
             say(str(exc))

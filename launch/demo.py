@@ -411,7 +411,6 @@ def _service_command(bin_dir: Path, data: Path, http_port: int, router: str, zen
         str(zenoh_file),
         "--log-level",
         "warning",
-        "--senders-need-speaker-keys",
     ]
 
 

@@ -74,10 +74,10 @@ SIGNATURE_DEADLINE_S = 1.5
 STRICT_FOR_S = 10.0
 #: The shortest time between two signatures a sender makes on request (seconds): what receivers
 #: showing it only from verified frames wait at most, besides transit.
-SIGN_ON_REQUEST_S = 0.2
+SIGN_ON_REQUEST_S = 0.1
 #: The delay of a speaker shown only from verified frames (seconds): a signature on request, the
 #: next frame (it is signed when one is sent) and transit.
-PLAYOUT_DELAY_S = 0.35
+PLAYOUT_DELAY_S = 0.25
 #: The most SFrame counters a sender can use a second (two streams at up to 128 fps): a frame
 #: with a counter beyond ``rate * (time since the key was issued + CLOCK_SLACK_S)`` is refused.
 MAX_COUNTERS_PER_S = 256
@@ -405,6 +405,10 @@ class SenderVerifier:
         if len(same) >= MAX_CANDIDATES or state.size >= MAX_PENDING:
             self.refused += 1
             raise SFrameError(f"sealed frame: too many frames of KID {kid} await their signature")
+        if same:
+            # Two frames under one counter of one key: a sender never does that, so one of them
+            # is forged. Shown only once verified from now on, without waiting for the signature.
+            self._strict_until = now + STRICT_FOR_S
         judged = Judged(kid=kid, ctr=ctr, digest=digest, arrived=now)
         same.append(judged)
         state.size += 1

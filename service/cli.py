@@ -93,8 +93,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-zenoh", action="store_true", help="do not distribute models over zenoh")
     p.add_argument(
         "--senders-need-speaker-keys",
-        action="store_true",
-        help="rooms admit a sender only with its speaker's own key; tenant keys only receive",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="rooms admit a sender only with its speaker's own key, tenant keys only receive (the "
+        "default); --no-senders-need-speaker-keys lets tenant keys send too, while a deployment moves "
+        "to a key per speaker (docs/deploy.md)",
     )
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
     p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))

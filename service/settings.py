@@ -84,8 +84,9 @@ class ServiceSettings:
         Progress-event streams open at once, of one tenant and in all (beyond: 429).
     senders_need_speaker_keys
         A room admits a sender only with its speaker's own key (``POST /v1/speakers/{s}/keys``);
-        tenant keys then join only to receive. Off by default while deployments move from one
-        tenant key on every encoder to a key per speaker (docs/deploy.md).
+        tenant keys then join only to receive (the default: a tenant-key holder could otherwise
+        get a sending key for any speaker). Off only while a deployment moves from one tenant
+        key on every encoder to a key per speaker (docs/deploy.md).
     min_free_mb
         Below this much free space in the data directory ``/healthz`` answers 503 (degraded).
     metrics_key
@@ -120,7 +121,7 @@ class ServiceSettings:
     upload_time_limit_s: float = 900.0
     max_event_streams_per_tenant: int = 8
     max_event_streams: int = 64
-    senders_need_speaker_keys: bool = False
+    senders_need_speaker_keys: bool = True
     zenoh: ZenohOptions | None = None
     instance: str = "main"
 

@@ -35,7 +35,14 @@ from typing import Any
 
 from proto.keys import ROOT, check_name
 
-__all__ = ["ROLES", "access_control", "router_config", "subject_names"]
+__all__ = [
+    "ROLES",
+    "SPEAKER_RATES_HZ",
+    "access_control",
+    "router_config",
+    "router_downsampling",
+    "subject_names",
+]
 
 ROLES = ("encoder", "decoder", "service")
 
@@ -241,6 +248,33 @@ ROUTER_ADMISSION: dict[str, int] = {
 }
 
 
+#: The most messages a second one session may put on one speaker's keys (zenoh's downsampling at
+#: the router's ingress, one rule per speaker): far above a sender's 25 fps and one signature a
+#: second (ten on request), far below a flood. One tenant-credential holder's full-rate garbage
+#: on demo-a's key (4.3 million 64-byte messages in 6 s) stalled demo-a for everyone; the rule
+#: drops it at the router, per session, so the genuine sender's own session is untouched. A
+#: rule covers every room of its speaker (zenoh keeps one rate per rule and session, not per key).
+SPEAKER_RATES_HZ = {"params": 60.0, "fap": 60.0, "signature": 20.0}
+
+
+def router_downsampling(speakers: Sequence[str]) -> list[dict[str, Any]]:
+    """The router's ``downsampling`` block for ``speakers`` (``"tenant/speaker"``): at most
+    :data:`SPEAKER_RATES_HZ` puts a second per session on each speaker's keys (empty without
+    speakers)."""
+    rules = []
+    for item in sorted(set(speakers)):
+        tenant, _, speaker = item.partition("/")
+        check_name(tenant, what="tenant")
+        check_name(speaker, what="speaker")
+        rules += [
+            {"key_expr": f"{ROOT}/{tenant}/rooms/*/{speaker}/{leaf}", "freq": freq}
+            for leaf, freq in SPEAKER_RATES_HZ.items()
+        ]
+    if not rules:
+        return []
+    return [{"id": "speaker-rates", "flows": ["ingress"], "messages": ["put"], "rules": rules}]
+
+
 def router_config(
     tenants: Sequence[str],
     *,
@@ -254,6 +288,7 @@ def router_config(
     tls: bool = True,
     speakers: Sequence[str] = (),
     tenant_encoders: bool = True,
+    rate_limits: bool = True,
 ) -> dict[str, Any]:
     """A whole router config (zenohd ``-c`` or ``zenoh.Config.from_file``): TLS on ``listen``,
     the access control of ``tenants``, the admission limits of :data:`ROUTER_ADMISSION`, no
@@ -262,7 +297,10 @@ def router_config(
     common names are the ACL's subjects). ``connect``: the other routers of a mesh (with mTLS this
     router presents its own certificate to them). ``tls=False``: plain TCP endpoints with user
     names and passwords, for loopback (tests, benchmarks, ``make demo``). ``speakers``,
-    ``tenant_encoders``: per-speaker encoder credentials (:func:`access_control`)."""
+    ``tenant_encoders``: per-speaker encoder credentials (:func:`access_control`), and, with
+    ``rate_limits``, those speakers' rate limits (:func:`router_downsampling`). zenoh applies
+    them to every session of the router, links to other routers included, which carry several
+    senders' frames: set ``rate_limits=False`` on a router that only relays."""
     if mtls and not tls:
         raise ValueError("mTLS needs TLS")
     transport: dict[str, Any] = {"unicast": dict(ROUTER_ADMISSION)}
@@ -286,6 +324,7 @@ def router_config(
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": transport,
         "access_control": access_control(tenants, speakers=speakers, tenant_encoders=tenant_encoders),
+        **({"downsampling": router_downsampling(speakers)} if speakers and rate_limits else {}),
     }
 
 
@@ -312,6 +351,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="no shared encoder-TENANT credential: every encoder signs in as its speaker (docs/deploy.md)",
     )
+    p.add_argument(
+        "--no-rate-limits",
+        action="store_true",
+        help="no per-speaker rate limits (for a router that only relays other routers' traffic)",
+    )
     args = p.parse_args(argv)
     try:
         config = router_config(
@@ -321,6 +365,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             mtls=args.mtls,
             speakers=args.speaker,
             tenant_encoders=not args.no_tenant_encoders,
+            rate_limits=not args.no_rate_limits,
         )
     except ValueError as exc:
         p.error(str(exc))

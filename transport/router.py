@@ -61,12 +61,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.users:
         extra["transport/auth/usrpwd/dictionary_file"] = args.users
     if args.tenant:
-        from transport.access import access_control
+        from transport.access import access_control, router_downsampling
 
         try:
             extra["access_control"] = access_control(
                 args.tenant, speakers=args.speaker, tenant_encoders=not args.no_tenant_encoders
             )
+            if args.speaker:
+                extra["downsampling"] = router_downsampling(args.speaker)
         except ValueError as exc:
             p.error(str(exc))
     stop = threading.Event()

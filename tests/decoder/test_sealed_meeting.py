@@ -41,6 +41,7 @@ def service(tmp_path):
     store.tenants.create("acme")
     _, api_key = store.tenants.issue_key("acme")
     store.speakers.create("acme", "alice")
+    _, alice_key = store.tenants.issue_key("acme", speaker="alice")  # alice's encoder sends with it
     store.models.add(
         "acme",
         "alice",
@@ -67,17 +68,18 @@ def service(tmp_path):
             "warning",
         )
         group.wait_http(proc, f"http://127.0.0.1:{port}/healthz")
-        yield f"http://127.0.0.1:{port}", api_key, model
+        yield f"http://127.0.0.1:{port}", (api_key, alice_key), model
 
 
 @pytest.mark.slow
 def test_only_sealed_frames_of_the_vouched_speaker_play_through_attacks_and_a_rotation(service, tmp_path):
-    url, api_key, model = service
+    url, (api_key, alice_key), model = service
     keys = RoomKeys("acme", "standup")
 
     def client(participant: str, speaker: str | None = None) -> RoomKeyClient:
+        key = api_key if speaker is None else alice_key  # only a speaker's own key sends as it
         return RoomKeyClient(
-            url, api_key=api_key, tenant="acme", room="standup", participant=participant, speaker=speaker
+            url, api_key=key, tenant="acme", room="standup", participant=participant, speaker=speaker
         )
 
     with pytest.raises(RoomKeysUnavailableError, match="401"):

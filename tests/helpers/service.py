@@ -6,7 +6,7 @@ import json
 import re
 import urllib.error
 import urllib.request
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import jsonschema
@@ -69,6 +69,19 @@ class Service:
     client: TestClient
     data_dir: Path
     admin: dict[str, str]
+    _senders: dict[tuple[str, str], dict[str, str]] = field(default_factory=dict)
+
+    def sender(self, tenant: dict[str, str], speaker: str) -> dict[str, str]:
+        """The headers of ``speaker``'s own key (the speaker and the key made at the first call,
+        with ``tenant``'s key): what its encoder joins rooms with."""
+        cached = (tenant["Authorization"], speaker)
+        if cached not in self._senders:
+            r = self.client.post("/v1/speakers", json={"name": speaker}, headers=tenant)
+            assert r.status_code in (201, 409), r.text
+            key = self.client.post(f"/v1/speakers/{speaker}/keys", headers=tenant)
+            assert key.status_code == 201, key.text
+            self._senders[cached] = {"Authorization": f"Bearer {key.json()['key']}"}
+        return self._senders[cached]
 
     def tenant(self, name: str) -> dict[str, str]:
         """Create a tenant and return the headers of a fresh key for it."""

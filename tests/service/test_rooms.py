@@ -15,7 +15,11 @@ from service.rooms import (
 
 
 def _join(service, headers, room: str, participant: str, speaker: str | None = None) -> RoomKeyBundle:
+    """Join ``room``: to receive with ``headers`` (a tenant key), or to send as ``speaker`` with
+    that speaker's own key (the service admits no other sender)."""
     body = {} if speaker is None else {"speaker": speaker}
+    if speaker is not None:
+        headers = service.sender(headers, speaker)
     r = service.client.post(f"/v1/rooms/{room}/participants/{participant}", json=body, headers=headers)
     assert r.status_code == 200, r.text
     return RoomKeyBundle.from_json(r.json())
@@ -51,7 +55,12 @@ def test_tenants_rooms_are_apart_and_keys_need_a_tenant_key(service) -> None:
     assert r.status_code == 401
     r = service.client.post("/v1/rooms/standup/participants/x", json={}, headers=service.admin)
     assert r.status_code == 403
-    r = service.client.post("/v1/rooms/standup/participants/enc-2", json={"speaker": "demo-a"}, headers=acme)
+    another = service.client.post("/v1/speakers/demo-a/keys", headers=acme).json()["key"]
+    r = service.client.post(
+        "/v1/rooms/standup/participants/enc-2",
+        json={"speaker": "demo-a"},
+        headers={"Authorization": f"Bearer {another}"},
+    )
     assert r.status_code == 409 and "already sending" in r.json()["detail"]
     r = service.client.post("/v1/rooms/Bad*/participants/x", json={}, headers=acme)
     assert r.status_code == 422
@@ -117,7 +126,8 @@ def test_a_senders_signing_key_is_bound_to_its_speaker_with_its_keys_issue_time(
     acme = service.tenant("acme")
     public = "ab" * 32
     body = {"speaker": "demo-a", "signing_key": public}
-    r = service.client.post("/v1/rooms/standup/participants/enc-a", json=body, headers=acme)
+    demo_a = service.sender(acme, "demo-a")
+    r = service.client.post("/v1/rooms/standup/participants/enc-a", json=body, headers=demo_a)
     assert r.status_code == 200, r.text
     sender = RoomKeyBundle.from_json(r.json()).own
     assert sender is not None and sender.signing_key == bytes.fromhex(public) and sender.issued_at > 1.7e9
@@ -125,7 +135,7 @@ def test_a_senders_signing_key_is_bound_to_its_speaker_with_its_keys_issue_time(
     assert viewer.sender("demo-a") == sender  # every receiver learns whose signatures to accept
     # Another signing key under the same participant is a leave and a new join: the keys rotate.
     other = {"speaker": "demo-a", "signing_key": "cd" * 32}
-    r = service.client.post("/v1/rooms/standup/participants/enc-a", json=other, headers=acme)
+    r = service.client.post("/v1/rooms/standup/participants/enc-a", json=other, headers=demo_a)
     assert r.status_code == 200
     assert RoomKeyBundle.from_json(r.json()).own.signing_key == bytes.fromhex("cd" * 32)
     # Only a sender signs, and a signing key is 64 hex digits.
@@ -134,7 +144,9 @@ def test_a_senders_signing_key_is_bound_to_its_speaker_with_its_keys_issue_time(
     )
     assert r.status_code == 422 and "only a sender" in r.text
     bad = {"speaker": "demo-b", "signing_key": "zz" * 32}
-    r = service.client.post("/v1/rooms/standup/participants/enc-b", json=bad, headers=acme)
+    r = service.client.post(
+        "/v1/rooms/standup/participants/enc-b", json=bad, headers=service.sender(acme, "demo-b")
+    )
     assert r.status_code == 422
 
 

@@ -1,7 +1,7 @@
 """Issue 26, Required 4 in part: a speaker's own keys (the credentials of its encoder devices)
 send only as that speaker and do nothing else; a restarted encoder with its key is admitted at
-once; with ``senders_need_speaker_keys`` a tenant key only receives (no impersonation, no
-squatting); revoking a key removes its participants at once; deleting the speaker deletes its
+once; by default (``senders_need_speaker_keys``) a tenant key only receives (no impersonation,
+no squatting); revoking a key removes its participants at once; deleting the speaker deletes its
 keys."""
 
 from __future__ import annotations
@@ -58,27 +58,34 @@ def test_a_restarted_encoder_is_admitted_at_once_under_its_own_key(acme) -> None
     again = RoomKeyBundle.from_json(restarted.content)
     assert again.epoch == first.epoch + 1 and again.own.base_key != first.own.base_key
     # Someone else (a tenant key) still cannot take alice's place.
-    assert join(client, tenant, "enc-squat", "alice").status_code == 409
+    assert join(client, tenant, "enc-squat", "alice").status_code == 403
     # Nor can another of alice's keys (another device) while the first sends: two senders of one
     # speaker would share its key and counters.
     other = client.post("/v1/speakers/alice/keys", headers=tenant).json()["key"]
     assert join(client, bearer(other), "enc-alice-3", "alice").status_code == 409
 
 
-def test_with_speaker_keys_required_a_tenant_key_only_receives(tmp_path) -> None:
+def test_by_default_a_tenant_key_only_receives(service) -> None:
     # The outside test's impersonation: any tenant-key holder got a sending key for any speaker.
+    client = service.client
+    tenant = service.tenant("acme")
+    client.post("/v1/speakers", json={"name": "alice"}, headers=tenant)
+    alice_key = bearer(client.post("/v1/speakers/alice/keys", headers=tenant).json()["key"])
+    squat = join(client, tenant, "enc-squat", "alice")
+    assert squat.status_code == 403 and "speaker's own key" in squat.json()["detail"]
+    assert join(client, alice_key, "enc-alice-1", "alice").status_code == 200
+    receiver = RoomKeyBundle.from_json(join(client, tenant, "dec-1").content)
+    assert receiver.own is None and [s.speaker for s in receiver.senders] == ["alice"]
+
+
+def test_while_moving_to_speaker_keys_a_service_may_let_tenant_keys_send(tmp_path) -> None:
+    # --no-senders-need-speaker-keys: the migration's first step (docs/deploy.md).
     data_dir = tmp_path / "service"
-    settings = settings_for(data_dir, senders_need_speaker_keys=True)
+    settings = settings_for(data_dir, senders_need_speaker_keys=False)
     with CheckedClient(create_app(settings), raise_server_exceptions=True) as client:
-        service = Service(client, data_dir, bearer(ADMIN_KEY))
-        tenant = service.tenant("acme")
-        client.post("/v1/speakers", json={"name": "alice"}, headers=tenant)
-        alice_key = bearer(client.post("/v1/speakers/alice/keys", headers=tenant).json()["key"])
-        squat = join(client, tenant, "enc-squat", "alice")
-        assert squat.status_code == 403 and "speaker's own key" in squat.json()["detail"]
-        assert join(client, alice_key, "enc-alice-1", "alice").status_code == 200
-        receiver = RoomKeyBundle.from_json(join(client, tenant, "dec-1").content)
-        assert receiver.own is None and [s.speaker for s in receiver.senders] == ["alice"]
+        tenant = Service(client, data_dir, bearer(ADMIN_KEY)).tenant("acme")
+        joined = join(client, tenant, "enc-legacy", "alice")
+        assert joined.status_code == 200 and RoomKeyBundle.from_json(joined.content).own.speaker == "alice"
 
 
 def test_revoking_a_speaker_key_removes_its_participants_at_once(acme) -> None:

@@ -4,6 +4,7 @@ closed. The router is a process holding the ACL of ``transport.access``, read fr
 with ``-c``: ``facecodec-router``, and zenohd too where it is installed (``make zenohd``)."""
 
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -364,3 +365,57 @@ def test_a_speakers_own_credential_publishes_only_as_that_speaker(tmp_path, kind
                     thing.undeclare()
     with pytest.raises(ValueError, match="not one of the router's"):
         access_control(["acme"], speakers=["globex/bob"])
+
+
+@pytest.mark.parametrize("kind", ROUTERS)
+def test_a_flood_on_a_speakers_key_is_cut_at_the_router_and_its_sender_is_untouched(tmp_path, kind):
+    # Issue 26: a holder of the tenant's shared encoder credential flooding demo-a's key at full
+    # rate stalled demo-a for everyone; the per-speaker rate limit drops the flood per session.
+    from transport.access import SPEAKER_RATES_HZ
+
+    passwords = {"encoder-acme": "e-pw", "encoder-acme.alice": "a-pw", "decoder-acme": "d-pw"}
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    port = free_loopback_port()
+    config = router_config(
+        ["acme"], listen=[f"tcp/127.0.0.1:{port}"], users=str(users), tls=False, speakers=["acme/alice"]
+    )
+
+    def login(user):
+        extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": passwords[user]}
+        return zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], extra=extra))
+
+    with ProcessGroup(tmp_path / "logs") as group:
+        group.start_router("router", config, port=port, kind=kind)
+        with login("decoder-acme") as decoder, login("encoder-acme.alice") as alice:
+            with login("encoder-acme") as flooder:
+                got = {b"a": 0, b"f": 0}
+                sub = decoder.declare_subscriber(
+                    PARAMS,
+                    lambda s: got.__setitem__(s.payload.to_bytes()[:1], got[s.payload.to_bytes()[:1]] + 1),
+                )
+                time.sleep(0.5)
+                real, flood = alice.declare_publisher(PARAMS), flooder.declare_publisher(PARAMS)
+                time.sleep(0.3)
+                stop, sent = threading.Event(), [0]
+
+                def run() -> None:
+                    while not stop.is_set():
+                        for _ in range(50):
+                            flood.put(b"f" * 64)
+                        sent[0] += 50
+
+                thread = threading.Thread(target=run)
+                thread.start()
+                started = time.monotonic()
+                for _ in range(50):  # 2 s at 25 fps
+                    real.put(b"a" * 20)
+                    time.sleep(0.04)
+                stop.set()
+                thread.join()
+                elapsed = time.monotonic() - started
+                time.sleep(0.5)
+                assert got[b"a"] == 50  # every genuine frame
+                assert sent[0] > 20 * got[b"f"] and got[b"f"] <= SPEAKER_RATES_HZ["params"] * (elapsed + 0.5)
+                for thing in (sub, real, flood):
+                    thing.undeclare()
