@@ -450,6 +450,12 @@ def main() -> int:
     parser.add_argument("--edge")
     parser.add_argument("--drop-file")
     parser.add_argument("--case-s", type=float, default=6.0, help="how long each case lasts")
+    parser.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        help="run only this case (repeatable; written to --out all the same)",
+    )
     args = parser.parse_args()
     if args.role == "relay":
         return role_relay(args)
@@ -517,6 +523,8 @@ def main() -> int:
 
             def case(name: str, run: Any, *, decoder: str = "decoder", attack: bool = False) -> None:
                 """Run one case: ``run()`` returns when the fault ends (with its own findings)."""
+                if args.only and name not in args.only:
+                    return
                 time.sleep(2.0)  # steady state before
                 before = stats_at(decoder)
                 started = now_us()
@@ -569,7 +577,7 @@ def main() -> int:
                         / max((ended - started) / 1e6, 1e-6),
                         1,
                     ),
-                    "longest_genuine_gap_s": round(max(np.diff(edges)) / 1e6, 3),
+                    "longest_genuine_gap_s": round(float(max(np.diff(edges))) / 1e6, 3),
                     "forged_on_screen_max_s": round(max(forged_on_screen), 3) if forged_on_screen else 0.0,
                     "frames_expected": len(expected),
                     "frames_rejected": rejected_in_case,
@@ -973,16 +981,17 @@ def main() -> int:
                 return {"outage_s": 4.0}
 
             case("service_outage_during_join", service_outage)
-            # The joiner's own recovery: from the service's return to its first correct frame.
-            time.sleep(6.0)
-            started, ended = cases["service_outage_during_join"]["_window_us"]
-            published = meeting.published()
-            joined = [f for f in meeting.rendered("joiner") if correct(f, published, steps)]
-            cases["service_outage_during_join"]["joiner_recovery_s"] = (
-                round((joined[0].rendered_us - ended) / 1e6, 3) if joined else None
-            )
-            cases["service_outage_during_join"]["survived"] &= bool(joined)
-            meeting.stop("joiner")
+            if "service_outage_during_join" in cases:
+                # The joiner's own recovery: from the service's return to its first correct frame.
+                time.sleep(6.0)
+                started, ended = cases["service_outage_during_join"]["_window_us"]
+                published = meeting.published()
+                joined = [f for f in meeting.rendered("joiner") if correct(f, published, steps)]
+                cases["service_outage_during_join"]["joiner_recovery_s"] = (
+                    round((joined[0].rendered_us - ended) / 1e6, 3) if joined else None
+                )
+                cases["service_outage_during_join"]["survived"] &= bool(joined)
+                meeting.stop("joiner")
             meeting.stop("decoder")
             for c in cases.values():
                 c.pop("_window_us")
@@ -1000,6 +1009,11 @@ def main() -> int:
                 c.pop("_withdrawn_ok", False) and c["forged_on_screen_max_s"] <= 1.0
             )
             c["attack_rejected"] = bool(c.get("attack_rejected", True)) and shown_ok
+    steady = [
+        c
+        for name, c in cases.items()
+        if "attack_rejected" in c and name not in ("unauthenticated_client", "encoder_crash_restart")
+    ]
     result = {
         "router": args.router,
         "cases": cases,
@@ -1009,7 +1023,19 @@ def main() -> int:
             ),
             "all_survived": all(c["survived"] for c in cases.values()),
             "no_render_stall_over_100_ms": max(c["longest_stall_ms"] for c in cases.values()) <= 100,
-            "router_restart_recovery_within_3_s": (cases["router_restart"]["recovery_s"] or 99) <= 3,
+            "router_restart_recovery_within_3_s": (cases.get("router_restart", {}).get("recovery_s") or 99)
+            <= 3,
+            # Issue 26's Done when, over every attack during which the genuine speaker sends (not
+            # the encoder's own crash, nor the instant unauthenticated logins).
+            "genuine_speaker_at_24_fps_during_attacks": all(c["genuine_fps"] >= 24 for c in steady),
+            "never_0_5_s_without_a_genuine_frame": all(c["longest_genuine_gap_s"] <= 0.5 for c in steady),
+            "forged_frames_on_screen_at_most_1_s": all(
+                c["forged_on_screen_max_s"] <= 1.0 for c in cases.values()
+            ),
+            "restarted_encoder_shown_within_3_s": (
+                cases.get("encoder_crash_restart", {}).get("shown_after_start_s") or 99
+            )
+            <= 3,
         },
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -25,6 +25,7 @@ frames are counted per speaker and logged at most every :data:`MALFORMED_LOG_INT
 
 from __future__ import annotations
 
+import bisect
 import json
 import logging
 import queue
@@ -68,9 +69,12 @@ MAX_JOIN_EVENTS_PER_PUMP = 256
 #: Signature messages judged per speaker and :meth:`Meeting.pump` (each an Ed25519 check of
 #: about 0.1 ms), and the shortest time between two asks for a period's frame hashes.
 SIGNATURES_PER_PUMP = 4
-HASH_ASK_INTERVAL_S = 0.1
+HASH_ASK_INTERVAL_S = 0.05
 #: A shown frame not verified this long after it arrived is withdrawn (``proto/signing.py``).
 SHOW_UNVERIFIED_S = 1.0
+#: Verified frames waiting for their time per speaker shown only once verified (a second's worth
+#: at 128 fps; more are dropped).
+MAX_PLAYOUT = 128
 
 
 def received_now_us() -> int:
@@ -123,7 +127,9 @@ class RemoteSpeaker:
     last_verified: ParameterFrame | None = None
     shown: Any = None
     strict: bool = False
-    playout: deque[tuple[float, bytes, int]] = field(default_factory=deque)
+    #: (counter, release time, plaintext, arrival) in counter order; the last counter played.
+    playout: list[tuple[int, float, bytes, int]] = field(default_factory=list)
+    played_ctr: int = -1
     last_hash_ask: float = 0.0
     last_sign_ask: float = 0.0
     #: Frames shown and then withdrawn: proved forged by a signature, or never signed in time.
@@ -626,6 +632,7 @@ class Meeting:
             spk.strict = strict
             if not strict:
                 spk.playout.clear()  # live again: what waits to be played is behind the stream
+                spk.played_ctr = -1
             spk.decoder.reset()
             spk.last_keyframe_request = 0.0
             self.request_key_frame(spk)
@@ -634,8 +641,8 @@ class Meeting:
             # Shown only once verified: ask the sender to sign what it sent at once.
             spk.last_sign_ask = now
             self.session.query(self.keys.sign(spk.name), on_reply=lambda _reply: None, timeout_s=1.0)
-        while spk.playout and spk.playout[0][0] <= now:
-            _, data, arrived = spk.playout.popleft()
+        while spk.playout and spk.playout[0][1] <= now:
+            spk.played_ctr, _, data, arrived = spk.playout.pop(0)
             frame = self._decode(spk, data, arrived)
             if frame is not None:
                 spk.last_verified = frame
@@ -649,7 +656,10 @@ class Meeting:
                 spk.last_verified = judged.item
             elif isinstance(judged.item, tuple):  # held while shown only once verified
                 data, arrived = judged.item
-                spk.playout.append((judged.arrived + PLAYOUT_DELAY_S, data, arrived))
+                # In counter order (periods may be verified out of order); one older than what
+                # was played already comes too late for the stream decoder.
+                if judged.ctr > spk.played_ctr and len(spk.playout) < MAX_PLAYOUT:
+                    bisect.insort(spk.playout, (judged.ctr, judged.arrived + PLAYOUT_DELAY_S, data, arrived))
         failed = verdict.forged + verdict.unsigned
         withdrawn = [j for j in failed if isinstance(j.item, ParameterFrame)]
         if withdrawn:

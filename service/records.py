@@ -190,3 +190,17 @@ def _model(row: Any) -> ModelRecord:
         job_id=m["job_id"],
         created_at=float(m["created_at"]),
     )
+
+
+@dataclass(frozen=True, slots=True)
+class InvitationRecord:
+    """One invitation to a room: a speaker (its own keys may join to send) or a tenant key (by
+    its id: it may join to receive), made by ``created_by`` (a key's id)."""
+
+    id: str
+    tenant: str
+    room: str
+    speaker: str | None
+    key_id: str | None
+    created_by: str
+    created_at: float

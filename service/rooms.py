@@ -81,6 +81,8 @@ class _Participant:
     caller: str | None = None
     #: Its Ed25519 public key when it sends and signs (``proto/signing.py``).
     signing_key: bytes | None = None
+    #: Whether ``caller`` is a speaker's own key (else a tenant key).
+    speaker_key: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,7 +195,7 @@ class RoomKeyAuthority:
             if known is None and len(state.participants) >= MAX_PARTICIPANTS:
                 raise RoomFullError(f"room {room} has {MAX_PARTICIPANTS} participants")
             state.participants[participant] = _Participant(
-                speaker=speaker, seen=now, caller=caller, signing_key=signing_key
+                speaker=speaker, seen=now, caller=caller, signing_key=signing_key, speaker_key=takeover
             )
             if speaker is not None and speaker not in state.senders:
                 used = {s.slot for s in state.senders.values()}
@@ -247,6 +249,25 @@ class RoomKeyAuthority:
                 if not state.participants:
                     del self._rooms[(owner, room)]
             return removed
+
+    def expel_unless(
+        self, tenant: str, room: str, admitted: Callable[[str | None, str | None, bool], bool]
+    ) -> int:
+        """Remove the participants of ``room`` that ``admitted(speaker, caller, speaker_key)``
+        refuses now (its invitations changed); the room rotates. How many were removed."""
+        with self._lock:
+            state = self._rooms.get((tenant, room))
+            if state is None:
+                return 0
+            now = self._clock()
+            gone = [
+                p for p, v in state.participants.items() if not admitted(v.speaker, v.caller, v.speaker_key)
+            ]
+            for participant in gone:
+                self._leave(state, participant, now)
+            if not state.participants:
+                del self._rooms[(tenant, room)]
+            return len(gone)
 
     def sweep(self) -> int:
         """Remove lapsed participants from every room and the rooms left empty; how many rooms

@@ -177,3 +177,23 @@ class RoomKeys(Strict):
     own: SenderKeyOut | None = Field(description="the caller's sending key, when it joined as a sender")
     lease_s: float = Field(description="join again within this many seconds, or be taken as gone")
     session: str = Field(description="the service instance that issued these keys (a restart changes it)")
+
+
+class InvitationIn(Strict):
+    speaker: Name | None = Field(
+        default=None, description="invite this speaker: its own keys may join to send"
+    )
+    key_id: str | None = Field(
+        default=None,
+        pattern=r"^[0-9a-f]{16}$",
+        description="invite this tenant key (its id): it may join to receive",
+    )
+
+
+class Invitation(Strict):
+    id: str
+    room: str
+    speaker: str | None
+    key_id: str | None
+    created_by: str = Field(description="the id of the key that invited")
+    created_at: float

@@ -38,6 +38,7 @@ from service.records import (
 from service.storage.blobs import BlobStore
 from service.stores.audit import AuditStore
 from service.stores.database import Database
+from service.stores.invitations import InvitationStore
 from service.stores.jobs import JobStore
 from service.stores.models import ModelStore
 from service.stores.speakers import SpeakerStore
@@ -63,7 +64,7 @@ class Store:
 
     Attributes
     ----------
-    tenants, speakers, jobs, models, uploads, audit
+    tenants, speakers, jobs, models, uploads, audit, invitations
         The parts (:mod:`service.stores`): ``store.speakers.create(tenant, name)``, ...
     db
         What they share: the engine, the blob store, the working directories, the locks.
@@ -84,6 +85,7 @@ class Store:
         self.models = ModelStore(self.db, self.speakers)
         self.uploads = UploadStore(self.db)
         self.audit = AuditStore(self.db)
+        self.invitations = InvitationStore(self.db, self.tenants)
         # The schema: Alembic migrations applied at start (service/migrations/).
         self.schema_version = migrate_to_head(self.db.engine)
         self.db.make_space_reserve()

@@ -40,6 +40,8 @@ __all__ = [
     "MIN_REFRESH_GAP_S",
     "add_room_key_arguments",
     "room_key_client",
+    "read_api_key",
+    "service_request",
 ]
 
 log = logging.getLogger("facecodec.transport.room_keys")
@@ -81,6 +83,31 @@ def check_plain_http(url: str, *, network: str | None = None) -> None:
         f"service URL {url!r}: plain http:// would send the API key and the room keys unencrypted; "
         "use https://, or name the trusted network with --insecure-http-network CIDR (an IP address in it)"
     )
+
+
+def service_request(url: str, method: str, body: bytes | None, *, api_key: str, timeout_s: float) -> bytes:
+    """One request to the service's REST API with ``api_key`` (JSON ``body``), bounded by
+    ``timeout_s``: the response's body (at most 1 MiB).
+
+    Raises
+    ------
+    RoomKeysUnavailableError
+        The service answered an error (its status and detail), or could not be reached.
+    """
+    request = urllib.request.Request(
+        url,
+        data=body,
+        method=method,
+        headers={"Authorization": f"Bearer {api_key}", "Content-Type": "application/json"},
+    )
+    try:
+        with urllib.request.urlopen(request, timeout=timeout_s) as response:
+            return bytes(response.read(1 << 20))
+    except urllib.error.HTTPError as exc:
+        detail = exc.read(4096).decode("utf-8", "replace")
+        raise RoomKeysUnavailableError(f"service answered {exc.code}: {detail}") from None
+    except (urllib.error.URLError, OSError, TimeoutError) as exc:
+        raise RoomKeysUnavailableError(f"service at {url} unreachable: {exc}") from None
 
 
 class RoomKeyClient:
@@ -127,20 +154,7 @@ class RoomKeyClient:
         self.timeout_s = timeout_s
 
     def _request(self, method: str, body: bytes | None) -> bytes:
-        request = urllib.request.Request(
-            self.url,
-            data=body,
-            method=method,
-            headers={"Authorization": f"Bearer {self._api_key}", "Content-Type": "application/json"},
-        )
-        try:
-            with urllib.request.urlopen(request, timeout=self.timeout_s) as response:
-                return bytes(response.read(1 << 20))
-        except urllib.error.HTTPError as exc:
-            detail = exc.read(4096).decode("utf-8", "replace")
-            raise RoomKeysUnavailableError(f"service answered {exc.code}: {detail}") from None
-        except (urllib.error.URLError, OSError, TimeoutError) as exc:
-            raise RoomKeysUnavailableError(f"service at {self.url} unreachable: {exc}") from None
+        return service_request(self.url, method, body, api_key=self._api_key, timeout_s=self.timeout_s)
 
     def join(self) -> RoomKeyBundle:
         """Join or renew: the room's current keys."""
@@ -280,6 +294,21 @@ def add_room_key_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def read_api_key(args: argparse.Namespace) -> str:
+    """The API key the options name (``--api-key-file``, else ``FACECODEC_API_KEY``);
+    ``ValueError`` when there is none."""
+    if args.api_key_file is not None:
+        try:
+            api_key = str(args.api_key_file.read_text(encoding="utf-8")).strip()
+        except OSError as exc:
+            raise ValueError(f"--api-key-file {args.api_key_file}: {exc.strerror or exc}") from None
+    else:
+        api_key = os.environ.get("FACECODEC_API_KEY", "").strip()
+    if not api_key:
+        raise ValueError("--service-url needs the tenant's API key: --api-key-file or FACECODEC_API_KEY")
+    return api_key
+
+
 def room_key_client(
     args: argparse.Namespace,
     *,
@@ -295,15 +324,7 @@ def room_key_client(
     """
     if not getattr(args, "service_url", None):
         return None
-    if args.api_key_file is not None:
-        try:
-            api_key = args.api_key_file.read_text(encoding="utf-8").strip()
-        except OSError as exc:
-            raise ValueError(f"--api-key-file {args.api_key_file}: {exc.strerror or exc}") from None
-    else:
-        api_key = os.environ.get("FACECODEC_API_KEY", "").strip()
-    if not api_key:
-        raise ValueError("--service-url needs the tenant's API key: --api-key-file or FACECODEC_API_KEY")
+    api_key = read_api_key(args)
     participant = f"{role}-{(speaker or secrets.token_hex(4))[:40]}-{secrets.token_hex(3)}"
     return RoomKeyClient(
         args.service_url,

@@ -105,6 +105,9 @@ class SpeakerStore:
                 ).all()
                 conn.execute(sa.text("DELETE FROM api_keys WHERE tenant = :t AND speaker = :n"), params)
                 conn.execute(
+                    sa.text("DELETE FROM room_invitations WHERE tenant = :t AND speaker = :n"), params
+                )
+                conn.execute(
                     # What was done stays, not whose it was: no name, job or version of it.
                     sa.text(
                         "UPDATE audit_log SET speaker = :tag, detail = '' WHERE tenant = :t AND speaker = :n"
