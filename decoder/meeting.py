@@ -127,9 +127,10 @@ class RemoteSpeaker:
     last_verified: ParameterFrame | None = None
     shown: Any = None
     strict: bool = False
-    #: (counter, release time, plaintext, arrival) in counter order; the last counter played.
-    playout: list[tuple[int, float, bytes, int]] = field(default_factory=list)
-    played_ctr: int = -1
+    #: (KID, counter, release time, plaintext, arrival) in that order (KIDs grow with the epoch);
+    #: the KID and counter played last.
+    playout: list[tuple[int, int, float, bytes, int]] = field(default_factory=list)
+    played: tuple[int, int] = (-1, -1)
     last_hash_ask: float = 0.0
     last_sign_ask: float = 0.0
     #: Frames shown and then withdrawn: proved forged by a signature, or never signed in time.
@@ -632,7 +633,7 @@ class Meeting:
             spk.strict = strict
             if not strict:
                 spk.playout.clear()  # live again: what waits to be played is behind the stream
-                spk.played_ctr = -1
+                spk.played = (-1, -1)
             spk.decoder.reset()
             spk.last_keyframe_request = 0.0
             self.request_key_frame(spk)
@@ -641,8 +642,9 @@ class Meeting:
             # Shown only once verified: ask the sender to sign what it sent at once.
             spk.last_sign_ask = now
             self.session.query(self.keys.sign(spk.name), on_reply=lambda _reply: None, timeout_s=1.0)
-        while spk.playout and spk.playout[0][1] <= now:
-            spk.played_ctr, _, data, arrived = spk.playout.pop(0)
+        while spk.playout and spk.playout[0][2] <= now:
+            kid, ctr, _, data, arrived = spk.playout.pop(0)
+            spk.played = (kid, ctr)
             frame = self._decode(spk, data, arrived)
             if frame is not None:
                 spk.last_verified = frame
@@ -657,9 +659,12 @@ class Meeting:
             elif isinstance(judged.item, tuple):  # held while shown only once verified
                 data, arrived = judged.item
                 # In counter order (periods may be verified out of order); one older than what
-                # was played already comes too late for the stream decoder.
-                if judged.ctr > spk.played_ctr and len(spk.playout) < MAX_PLAYOUT:
-                    bisect.insort(spk.playout, (judged.ctr, judged.arrived + PLAYOUT_DELAY_S, data, arrived))
+                # was played already under its KID comes too late for the stream decoder. A new
+                # KID (a rotation) starts its counters again.
+                late = judged.kid == spk.played[0] and judged.ctr <= spk.played[1]
+                if not late and len(spk.playout) < MAX_PLAYOUT:
+                    entry = (judged.kid, judged.ctr, judged.arrived + PLAYOUT_DELAY_S, data, arrived)
+                    bisect.insort(spk.playout, entry)
         failed = verdict.forged + verdict.unsigned
         withdrawn = [j for j in failed if isinstance(j.item, ParameterFrame)]
         if withdrawn:

@@ -77,7 +77,7 @@ STRICT_FOR_S = 10.0
 SIGN_ON_REQUEST_S = 0.1
 #: The delay of a speaker shown only from verified frames (seconds): a signature on request, the
 #: next frame (it is signed when one is sent) and transit.
-PLAYOUT_DELAY_S = 0.25
+PLAYOUT_DELAY_S = 0.2
 #: The most SFrame counters a sender can use a second (two streams at up to 128 fps): a frame
 #: with a counter beyond ``rate * (time since the key was issued + CLOCK_SLACK_S)`` is refused.
 MAX_COUNTERS_PER_S = 256

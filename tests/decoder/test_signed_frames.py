@@ -4,6 +4,7 @@ bus, a genuine sender that signs (``proto/signing.py``) and a forger sealing wit
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
@@ -97,6 +98,15 @@ def test_forged_frames_are_withdrawn_within_a_second_and_the_genuine_speaker_pla
             publisher.put(frame)
             if signer.due(time.monotonic()):
                 signatures.put(signer.sign(time.monotonic()))
+            if i == 110:
+                # A rotation while alice is shown only from verified frames: her counters start
+                # again under a new KID, and she plays on.
+                rotated = dataclasses.replace(
+                    alice_key, kid=256, base_key=b"\x22" * 32, issued_at=time.time()
+                )
+                bundle = dataclasses.replace(bundle, epoch=1, senders=(rotated,), own=rotated)
+                meeting.offer_keys(bundle)
+                sealer.use(bundle)
             if i in (20, 60, 100):
                 publisher.put(jump.seal(b"\x00" * 16, metadata=params.encode()))  # counter 2^40
             if 30 <= i < 40 or 80 <= i < 90:
@@ -128,7 +138,7 @@ def test_forged_frames_are_withdrawn_within_a_second_and_the_genuine_speaker_pla
     assert spk.withdrawn_forged >= 1
     assert any("not signed by alice's sender" in r.getMessage() for r in caplog.records)
     # The genuine speaker plays on: about 25 fps over the run (live, then from verified frames
-    # 0.35 s late), never 0.5 s without a frame.
+    # 0.2 s late), never 0.5 s without a frame.
     genuine_shown = [when for when, z in shown if abs(z - GENUINE_Z) < 1]
     assert len(genuine_shown) >= 24 * 5.0, f"{len(genuine_shown)} genuine frames shown"
     gaps = np.diff(genuine_shown)
