@@ -628,21 +628,27 @@ class Meeting:
                 frames.append((spk.last_verified, received_now_us()))
         strict = verifier.strict(now)
         if strict != spk.strict:
-            # Into strict showing, or out of it: the stream decoder starts again from a key
-            # frame (of verified frames only, or of the live stream).
+            # Into strict showing: the stream decoder starts again from a key frame of verified
+            # frames (what it decoded live may include the forgery). Out of it: what waits to be
+            # played is played now, in order, and the live stream follows it without a gap.
             spk.strict = strict
-            if not strict:
-                spk.playout.clear()  # live again: what waits to be played is behind the stream
+            if strict:
+                spk.decoder.reset()
+                spk.last_keyframe_request = 0.0
+                self.request_key_frame(spk)
+            else:
+                self._play(spk, frames, until=float("inf"))
                 spk.played = (-1, -1)
-            spk.decoder.reset()
-            spk.last_keyframe_request = 0.0
-            self.request_key_frame(spk)
             log.warning("%s: %s", spk.name, "shown only once verified" if strict else "shown live again")
         if strict and now - spk.last_sign_ask >= SIGN_ON_REQUEST_S:
             # Shown only once verified: ask the sender to sign what it sent at once.
             spk.last_sign_ask = now
             self.session.query(self.keys.sign(spk.name), on_reply=lambda _reply: None, timeout_s=1.0)
-        while spk.playout and spk.playout[0][2] <= now:
+        self._play(spk, frames, until=now)
+
+    def _play(self, spk: RemoteSpeaker, frames: list[tuple[ParameterFrame, int]], *, until: float) -> None:
+        """Decode the verified frames due by ``until`` (monotonic seconds), in order."""
+        while spk.playout and spk.playout[0][2] <= until:
             kid, ctr, _, data, arrived = spk.playout.pop(0)
             spk.played = (kid, ctr)
             frame = self._decode(spk, data, arrived)
@@ -656,7 +662,9 @@ class Meeting:
         for judged in verdict.verified:
             if isinstance(judged.item, ParameterFrame):
                 spk.last_verified = judged.item
-            elif isinstance(judged.item, tuple):  # held while shown only once verified
+            elif isinstance(judged.item, tuple) and (spk.strict or self._strict_now(spk)):
+                # Held while shown only once verified (one verified after that ended is behind
+                # the live stream: dropped).
                 data, arrived = judged.item
                 # In counter order (periods may be verified out of order); one older than what
                 # was played already under its KID comes too late for the stream decoder. A new

@@ -27,8 +27,11 @@ GENUINE_Z, FORGED_Z = 30.0, 45.0
 
 
 def test_forged_frames_are_withdrawn_within_a_second_and_the_genuine_speaker_plays_on(
-    tmp_path, caplog
+    tmp_path, caplog, monkeypatch
 ) -> None:
+    # Shown only from verified frames for 1 s after each forgery (10 s in the product), so that
+    # the run goes into that twice and out of it twice, once across a rotation.
+    monkeypatch.setattr("proto.signing.STRICT_FOR_S", 1.0)
     bus, keys = MemoryBus(), RoomKeys("acme", "standup")
     model = random_speaker_model(31)
     cache = ModelCache(tmp_path / "cache")
@@ -122,6 +125,7 @@ def test_forged_frames_are_withdrawn_within_a_second_and_the_genuine_speaker_pla
             for f, _ in meeting.pump().get("alice", []):
                 shown.append((time.monotonic(), float(f.parameters.translation[2])))
             time.sleep(max(0.0, started + (i + 1) * 0.04 - time.monotonic()))
+        signatures.put(signer.sign(time.monotonic()))  # as the encoder does when it stops
         for _ in range(100):  # the last period's signature and the playout's tail
             for f, _ in meeting.pump().get("alice", []):
                 shown.append((time.monotonic(), float(f.parameters.translation[2])))
@@ -134,13 +138,15 @@ def test_forged_frames_are_withdrawn_within_a_second_and_the_genuine_speaker_pla
         if abs(z - FORGED_Z) < 1:
             assert after - when <= SHOW_UNVERIFIED_S, f"a forged frame shown for {after - when:.2f} s"
     forged_shown = [when for when, z in shown if abs(z - FORGED_Z) < 1]
-    assert forged_shown and forged_shown[-1] - started < 2.5  # the second burst never reaches the screen
+    # At most the first forged frame of each burst (before the second frame under its counter
+    # shows the forgery): then the speaker is shown only from verified frames.
+    assert 1 <= len(forged_shown) <= 2, [round(w - started, 2) for w in forged_shown]
     assert spk.withdrawn_forged >= 1
     assert any("not signed by alice's sender" in r.getMessage() for r in caplog.records)
-    # The genuine speaker plays on: about 25 fps over the run (live, then from verified frames
-    # 0.2 s late), never 0.5 s without a frame.
+    # The genuine speaker plays on: 24 fps or more over the run (live, then from verified
+    # frames 0.2 s late, then live again without losing any), never 0.5 s without a frame.
     genuine_shown = [when for when, z in shown if abs(z - GENUINE_Z) < 1]
-    assert len(genuine_shown) >= 24 * 5.0, f"{len(genuine_shown)} genuine frames shown"
+    assert len(genuine_shown) >= 24 * 6.0, f"{len(genuine_shown)} of 150 genuine frames shown in 6 s"
     gaps = np.diff(genuine_shown)
     assert gaps.max() <= 0.5, f"longest stall {gaps.max():.2f} s"
     assert spk.verifier is not None and spk.verifier.refused >= 3  # the three counter jumps

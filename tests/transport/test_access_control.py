@@ -314,27 +314,30 @@ def test_a_two_router_mesh_with_mtls_carries_a_tenant_between_sites_and_no_furth
             )
 
 
+def speakers_router(tmp_path, passwords: dict[str, str], **options):
+    """A router config of tenant acme with per-speaker options (``speakers=...``) and these
+    users: ``(port, config, login)``, ``login(user)`` opening a client session as that user."""
+    users = tmp_path / "users.txt"
+    users.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
+    port = free_loopback_port()
+    config = router_config(["acme"], listen=[f"tcp/127.0.0.1:{port}"], users=str(users), tls=False, **options)
+
+    def login(user):
+        extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": passwords[user]}
+        return zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], extra=extra))
+
+    return port, config, login
+
+
 @pytest.mark.parametrize("kind", ROUTERS)
 def test_a_speakers_own_credential_publishes_only_as_that_speaker(tmp_path, kind):
     # Issue 26: with per-speaker encoder credentials and no shared one, a member's encoder
     # cannot publish frames, signatures, tokens or queryables under another speaker's keys.
     passwords = {"encoder-acme.alice": "a-pw", "encoder-acme.mallory": "m-pw", "decoder-acme": "d-pw"}
-    users = tmp_path / "users.txt"
-    users.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
-    port = free_loopback_port()
-    config = router_config(
-        ["acme"],
-        listen=[f"tcp/127.0.0.1:{port}"],
-        users=str(users),
-        tls=False,
-        speakers=["acme/alice", "acme/mallory"],
-        tenant_encoders=False,
+    port, config, login = speakers_router(
+        tmp_path, passwords, speakers=["acme/alice", "acme/mallory"], tenant_encoders=False
     )
     assert subject_names("encoder", "acme", "alice") == ("encoder-acme.alice", "encoder.acme.alice")
-
-    def login(user):
-        extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": passwords[user]}
-        return zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], extra=extra))
 
     signature = "facecodec/acme/rooms/standup/alice/signature"
     with ProcessGroup(tmp_path / "logs") as group:
@@ -374,17 +377,7 @@ def test_a_flood_on_a_speakers_key_is_cut_at_the_router_and_its_sender_is_untouc
     from transport.access import SPEAKER_RATES_HZ
 
     passwords = {"encoder-acme": "e-pw", "encoder-acme.alice": "a-pw", "decoder-acme": "d-pw"}
-    users = tmp_path / "users.txt"
-    users.write_text("".join(f"{u}:{p}\n" for u, p in passwords.items()))
-    port = free_loopback_port()
-    config = router_config(
-        ["acme"], listen=[f"tcp/127.0.0.1:{port}"], users=str(users), tls=False, speakers=["acme/alice"]
-    )
-
-    def login(user):
-        extra = {"transport/auth/usrpwd/user": user, "transport/auth/usrpwd/password": passwords[user]}
-        return zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"], extra=extra))
-
+    port, config, login = speakers_router(tmp_path, passwords, speakers=["acme/alice"])
     with ProcessGroup(tmp_path / "logs") as group:
         group.start_router("router", config, port=port, kind=kind)
         with login("decoder-acme") as decoder, login("encoder-acme.alice") as alice:
