@@ -43,6 +43,7 @@ from proto.signing import PLAYOUT_DELAY_S, SIGN_ON_REQUEST_S, SenderVerifier, Ve
 from proto.speaker import model_fap_predictor, quantisation_steps
 from proto.stream import ParameterFrame, StreamDecoder
 from proto.wire import WireFormatError
+from transport.access import subject_names
 from transport.models import ModelCache, ModelUnavailableError, fetch_model
 from transport.session import Reply, Sample, Session
 
@@ -687,9 +688,14 @@ class Meeting:
                 if spk.last_verified is not None:
                     frames.append((spk.last_verified, received_now_us()))
         if verdict.forged:
+            # The credentials the router's ACL lets publish on the speaker's keys
+            # (transport/access.py): the speaker's own, or the tenant's shared encoder one.
+            own, _ = subject_names("encoder", self.keys.tenant, spk.name)
+            shared, _ = subject_names("encoder", self.keys.tenant)
             log.warning(
                 "%s: %d frame(s) on %s not signed by %s's sender (KID %d, counters %d-%d): withdrawn; "
-                "sealed with the room key, published with a credential allowed on that key expression",
+                "sealed with a room member's key and published by a session signed in as %s or %s "
+                "(the credentials the router lets publish there)",
                 spk.name,
                 len(verdict.forged),
                 spk.params_key,
@@ -697,6 +703,8 @@ class Meeting:
                 verdict.forged[0].kid,
                 min(j.ctr for j in verdict.forged),
                 max(j.ctr for j in verdict.forged),
+                own,
+                shared,
             )
         if verdict.ask_hashes is not None and now - spk.last_hash_ask >= HASH_ASK_INTERVAL_S:
             spk.last_hash_ask = now

@@ -142,7 +142,8 @@ def test_forged_frames_are_withdrawn_within_a_second_and_the_genuine_speaker_pla
     # shows the forgery): then the speaker is shown only from verified frames.
     assert 1 <= len(forged_shown) <= 2, [round(w - started, 2) for w in forged_shown]
     assert spk.withdrawn_forged >= 1
-    assert any("not signed by alice's sender" in r.getMessage() for r in caplog.records)
+    named = [r.getMessage() for r in caplog.records if "not signed by alice's sender" in r.getMessage()]
+    assert named and "signed in as encoder-acme.alice or encoder-acme" in named[0]
     # The genuine speaker plays on: 24 fps or more over the run (live, then from verified
     # frames 0.2 s late, then live again without losing any), never 0.5 s without a frame.
     genuine_shown = [when for when, z in shown if abs(z - GENUINE_Z) < 1]
