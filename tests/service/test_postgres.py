@@ -163,7 +163,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
 
     empty = Store(tmp_path / "a", database_url=_fresh_database(postgres_url, "migrate_empty"))
     try:
-        assert empty.schema_version == "0006"
+        assert empty.schema_version == "0007"
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.db.engine).get_indexes("jobs")}
     finally:
         empty.close()
@@ -176,7 +176,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
     engine.dispose()
     old = Store(tmp_path / "b", database_url=url)
     try:
-        assert old.schema_version == "0006"
+        assert old.schema_version == "0007"
         assert [t.name for t in old.tenants.all()] == ["acme"]
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.db.engine).get_indexes("jobs")}
     finally:
