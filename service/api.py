@@ -27,6 +27,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.distribution import ModelDistributor
+from service.docs_pages import add_docs
 from service.event_streams import EventStreamLimiter
 from service.http_protocol import HeaderLimits
 from service.jobs import BuildRunner
@@ -50,7 +51,10 @@ def create_app(settings: ServiceSettings) -> FastAPI:
         version="1",
         summary="Enrol speakers: upload a capture corpus, build the speaker model, distribute it.",
         lifespan=partial(_lifespan, settings=settings, metrics_registry=metrics_registry),
+        docs_url=None,  # served from local files below: FastAPI's defaults need a CDN
+        redoc_url=None,
     )
+    add_docs(app)
     app.state.settings = settings
     app.state.admin_key_hash = hash_key(settings.admin_key)
     app.state.metrics_key_hash = hash_key(settings.metrics_key or settings.admin_key)

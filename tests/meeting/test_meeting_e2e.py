@@ -8,7 +8,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 import urllib.request
 from pathlib import Path
@@ -17,6 +16,7 @@ import numpy as np
 import pytest
 
 from proto.frame_record import FrameRecord, parse_frame_records
+from tests.helpers.browser import HeadlessChromium, find_chromium
 from tests.helpers.files import zip_folder
 from tests.helpers.processes import demo_data_dir, get_json, wait_speakers
 from tests.helpers.service import ADMIN_KEY
@@ -232,21 +232,13 @@ def _up(url: str) -> bool:
         return False
 
 
-def _chromium() -> str | None:
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
-
-
 def test_live_view_in_headless_chromium_and_the_fap_stream(
     procs, tmp_path, small_product_corpus, built_model_file
 ):
     """Peer-to-peer (no router, no service): an encoder with a local model and FAPs, a decoder whose
     cache holds the model; the live view is opened in a real headless Chromium, and the FAP stream
     is played onto a delegate."""
-    browser = _chromium()
+    browser = find_chromium()
     if browser is None:
         pytest.skip("Chromium is not installed (.ci/run installs Debian's chromium)")
     from transport.artifact_files import load_artifact
@@ -290,28 +282,10 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     )
     wait_speakers(view, lambda s: any(p["frames"] > 5 for p in s["speakers"]), timeout=60)
 
-    profile = tempfile.mkdtemp(dir=tmp_path)
-    flags = [
-        "--headless",
-        "--no-sandbox",
-        "--disable-gpu",
-        "--disable-quic",
-        "--no-first-run",
-        "--disable-background-networking",
-        "--disable-component-update",
-        "--disable-sync",
-        f"--user-data-dir={profile}",
-        "--window-size=1000,800",
-    ]
+    chromium = HeadlessChromium(browser, tmp_path)
 
     def dom() -> str:
-        out = subprocess.run(
-            [browser, *flags, "--virtual-time-budget=3000", "--dump-dom", view],
-            capture_output=True,
-            text=True,
-            timeout=60,
-        )
-        return out.stdout
+        return chromium.dom(view)
 
     first = dom()
     assert 'class="speaker"' in first and "demo-a" in first, first[-2000:]
@@ -321,11 +295,7 @@ def test_live_view_in_headless_chromium_and_the_fap_stream(
     frame_2 = int(second.split('data-frame="', 1)[1].split('"', 1)[0])
     assert frame_2 > frame_1, (frame_1, frame_2)  # frames keep arriving
     shot = tmp_path / "liveview.png"
-    subprocess.run(
-        [browser, *flags, "--virtual-time-budget=3000", f"--screenshot={shot}", view],
-        capture_output=True,
-        timeout=60,
-    )
+    chromium.screenshot(view, shot)
     assert shot.exists() and shot.stat().st_size > 5000  # kept in the test's tmp_path
     # The MJPEG stream itself delivers successive JPEG frames.
     with urllib.request.urlopen(view + "stream.mjpg", timeout=10) as stream:
