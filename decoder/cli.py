@@ -35,7 +35,7 @@ from proto.sframe import RoomKeyring
 from proto.speaker import neutral_posture
 from transport.options import add_zenoh_arguments, zenoh_options
 from transport.room_keys import RoomKeysUnavailableError, add_room_key_arguments, room_key_client
-from transport.session import Sample, open_zenoh
+from transport.session import RouterUnreachableError, Sample, open_zenoh
 
 
 def run_room(args: argparse.Namespace, stop: threading.Event) -> int:
@@ -262,6 +262,15 @@ def main(argv: list[str] | None = None) -> int:
     except VideoWriteError as exc:  # a video that cannot be written is an error, not a warning per frame
         print(f"facecodec-decoder: {exc}", file=sys.stderr)
         return 1
+    except RouterUnreachableError as exc:
+        print(f"facecodec-decoder: {exc}", file=sys.stderr)
+        return 2
+    except RoomKeysUnavailableError as exc:  # the service refused the API key
+        print(
+            f"facecodec-decoder: room keys: {exc} (check --api-key-file or FACECODEC_API_KEY)",
+            file=sys.stderr,
+        )
+        return 2
 
 
 if __name__ == "__main__":

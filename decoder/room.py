@@ -316,6 +316,8 @@ class RoomLoop:
         try:
             return RoomKeyring(keys_client.join())
         except RoomKeysUnavailableError as exc:
+            if exc.refused:
+                raise  # wrong credentials: asking again will not help (decoder/cli.py says so)
             # Nothing is shown until the keys come (the watcher asks every 2 s): a decoder started
             # while the service is away joins when it is back.
             self.say(f"room keys: {exc}; trying again every 2 s")

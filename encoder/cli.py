@@ -40,7 +40,7 @@ from transport.room_keys import (
     add_room_key_arguments,
     room_key_client,
 )
-from transport.session import open_zenoh
+from transport.session import RouterUnreachableError, open_zenoh
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -106,7 +106,18 @@ def _load_model(args: argparse.Namespace, session: Any) -> SpeakerModel:
         if args.model_file is not None:
             return load_artifact(args.model_file)
         return fetch_model(session, tenant=args.tenant, speaker=args.speaker, attempts=10)
-    except (ArtifactError, ModelUnavailableError) as exc:
+    except ModelUnavailableError as exc:
+        if exc.answered:
+            raise _Refused(
+                f"speaker {args.speaker} of tenant {args.tenant} has no model at the service ({exc}): enrol "
+                f"it first (POST /v1/speakers/{args.speaker}/enrolments with its corpus, docs/service.md), "
+                "or give --model-file"
+            ) from None
+        raise _Refused(
+            f"no model: {exc}; the service answers model queries over zenoh: is it running and connected "
+            "to this router?"
+        ) from None
+    except ArtifactError as exc:
         raise _Refused(f"no model: {exc}") from None
 
 
@@ -210,6 +221,26 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         watcher = RoomKeyWatcher(keys_client, first=first).start()
         say(f"room keys: epoch {first.epoch}, sealing with KID {first.own.kid if first.own else '?'}")
+    try:
+        return _publish(args, conf, stop, say, watcher=watcher, signing_key=signing_key)
+    except RouterUnreachableError as exc:
+        say(str(exc))
+        return 2
+    finally:
+        if watcher is not None:
+            watcher.close()
+
+
+def _publish(
+    args: argparse.Namespace,
+    conf: Any,
+    stop: threading.Event,
+    say: Callable[[str], None],
+    *,
+    watcher: RoomKeyWatcher | None,
+    signing_key: Ed25519PrivateKey,
+) -> int:
+    """Open the session, load the model and the source, publish until the end; the exit code."""
     with open_zenoh(conf) as session:
         try:
             model = _load_model(args, session)
@@ -235,8 +266,6 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         finally:
             source.close()
-            if watcher is not None:
-                watcher.close()
     say(f"stopped after {stats.total_frames} frames")
     # Offline, the end of the input is the normal end; live, a source that stops has given up.
     gave_up = not stop.is_set() and args.duration is None and not args.offline

@@ -221,6 +221,16 @@ def main(argv: list[str] | None = None) -> int:
     from service.api import create_app
     from transport.process_limits import raise_open_files_limit
 
+    if settings.zenoh is not None:
+        # The router is tried before the HTTP side starts: one line when it cannot be reached,
+        # not the app's start-up traceback.
+        from transport.session import RouterUnreachableError, open_zenoh_session
+
+        try:
+            open_zenoh_session(settings.zenoh.config()).close()
+        except RouterUnreachableError as exc:
+            print(f"facecodec-service: {exc} (or start the service with --no-zenoh)", file=sys.stderr)
+            return 2
     raise_open_files_limit()  # each connection, idle ones included, holds a file descriptor
     # uvicorn shuts down gracefully on SIGINT/SIGTERM, then re-raises the signal to the handler
     # that was installed before it; this one lets main() return, so a requested stop exits 0.

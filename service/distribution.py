@@ -16,6 +16,7 @@ from proto.keys import MODELS_QUERYABLE, model_key, parse_model_key, service_liv
 from service.metrics import Metrics
 from service.store import NotFoundError, Store
 from transport.options import ZenohOptions
+from transport.session import open_zenoh_session
 
 __all__ = ["MODEL_ENCODING", "NO_SUCH_MODEL", "ModelDistributor"]
 
@@ -40,9 +41,9 @@ class ModelDistributor:
         self._token: Any = None
 
     def start(self) -> None:
-        import zenoh
-
-        self._session = zenoh.open(self.settings.config())
+        """Open the session and declare the queryable and token; :class:`RouterUnreachableError`
+        (one line) when the router cannot be reached."""
+        self._session = open_zenoh_session(self.settings.config())
         try:
             self._queryable = self._session.declare_queryable(MODELS_QUERYABLE, self._on_query)
             self._token = self._session.liveliness().declare_token(service_liveliness_key(self.instance))

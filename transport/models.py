@@ -19,7 +19,12 @@ __all__ = ["ModelCache", "ModelUnavailableError", "fetch_model"]
 
 
 class ModelUnavailableError(RuntimeError):
-    """No model could be had (service absent, unknown speaker or version, bad bytes)."""
+    """No model could be had (service absent, unknown speaker or version, bad bytes).
+    ``answered``: the service answered (with an error or bad bytes), rather than nobody."""
+
+    def __init__(self, message: str, *, answered: bool = False) -> None:
+        super().__init__(message)
+        self.answered = answered
 
 
 def fetch_model(
@@ -34,21 +39,27 @@ def fetch_model(
 ) -> SpeakerModel:
     """Query the service's model queryable (``facecodec/<tenant>/models/<speaker>/<version>``).
 
-    Tries ``attempts`` times, waiting ``backoff_s``, doubling up to 5 s, between tries (bounded).
+    Tries up to ``attempts`` times while nobody answers, waiting ``backoff_s``, doubling up to 5 s,
+    between tries (bounded); an answer that is not a model (the service has none at this key)
+    ends the tries at once.
 
     Raises
     ------
     ModelUnavailableError
-        With the service's error message, or "no reply" when nobody answered.
+        With the service's error message (``answered``), or "no reply" when nobody answered.
     """
     key = model_key(tenant, speaker, version)
     reason = "no reply (is the service running and reachable?)"
+    answered = False
     wait = backoff_s
     for attempt in range(max(1, attempts)):
+        if answered:
+            break
         if attempt:
             time.sleep(wait)
             wait = min(2 * wait, 5.0)
         for reply in session.query_all(key, timeout_s=timeout_s):
+            answered = True
             if not reply.ok:
                 reason = reply.text()
                 continue
@@ -61,7 +72,7 @@ def fetch_model(
                 reason = f"asked for version {version}, got {model.version_id}"
                 continue
             return model
-    raise ModelUnavailableError(f"{key}: {reason}")
+    raise ModelUnavailableError(f"{key}: {reason}", answered=answered)
 
 
 class ModelCache:

@@ -50,7 +50,17 @@ FRUITLESS_ASK_BACKOFF_S = 2.0
 
 
 class RoomKeysUnavailableError(RuntimeError):
-    """The service did not hand out the room's keys (named why)."""
+    """The service did not hand out the room's keys (named why). ``status``: the HTTP status it
+    answered (``None``: it could not be reached, or its answer was not a bundle)."""
+
+    def __init__(self, message: str, *, status: int | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+
+    @property
+    def refused(self) -> bool:
+        """The service refused these credentials (401, 403): trying again will not help."""
+        return self.status in (401, 403)
 
 
 def check_plain_http(url: str, *, network: str | None = None) -> None:
@@ -105,7 +115,7 @@ def service_request(url: str, method: str, body: bytes | None, *, api_key: str, 
             return bytes(response.read(1 << 20))
     except urllib.error.HTTPError as exc:
         detail = exc.read(4096).decode("utf-8", "replace")
-        raise RoomKeysUnavailableError(f"service answered {exc.code}: {detail}") from None
+        raise RoomKeysUnavailableError(f"service answered {exc.code}: {detail}", status=exc.code) from None
     except (urllib.error.URLError, OSError, TimeoutError) as exc:
         raise RoomKeysUnavailableError(f"service at {url} unreachable: {exc}") from None
 

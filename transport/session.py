@@ -13,6 +13,7 @@ chunks (:func:`intersects` is the memory bus's matcher; ``proto/keys.py`` names 
 
 from __future__ import annotations
 
+import json
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -31,6 +32,8 @@ __all__ = [
     "MemorySession",
     "intersects",
     "open_zenoh",
+    "open_zenoh_session",
+    "RouterUnreachableError",
 ]
 
 
@@ -202,13 +205,44 @@ def _kind(sample: Any) -> str:
     return "put" if sample.kind == zenoh.SampleKind.PUT else "delete"
 
 
-@contextmanager
-def open_zenoh(config: Any) -> Iterator[ZenohSession]:
-    """A zenoh session of ``config`` (``transport.config.zenoh_config``), closed at the end."""
+class RouterUnreachableError(RuntimeError):
+    """No zenoh session could be opened: the message is one line naming the endpoints and what
+    to check."""
+
+
+def open_zenoh_session(config: Any) -> Any:
+    """``zenoh.open(config)``; :class:`RouterUnreachableError` (one line: the mode, the endpoints,
+    zenoh's reason, what to check) instead of zenoh's error."""
     import zenoh
 
-    with zenoh.open(config) as session:
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        try:
+            mode = json.loads(config.get_json("mode"))
+            endpoints = json.loads(config.get_json("connect/endpoints"))
+        except (zenoh.ZError, ValueError, AttributeError):
+            mode, endpoints = "?", []
+        if isinstance(endpoints, dict):  # zenoh's per-mode form
+            endpoints = endpoints.get(mode, [])
+        reason = str(exc).split(" at /", 1)[0].strip()
+        where = ", ".join(map(str, endpoints)) or "no endpoint (--zenoh-connect)"
+        raise RouterUnreachableError(
+            f"cannot open a zenoh session ({mode}) to {where}: {reason}; check that the router runs there "
+            "(facecodec-router or zenohd), the address and port, and the user name and password in "
+            "--zenoh-config (the router refuses a wrong one the same way)"
+        ) from None
+
+
+@contextmanager
+def open_zenoh(config: Any) -> Iterator[ZenohSession]:
+    """A zenoh session of ``config`` (``transport.config.zenoh_config``), closed at the end;
+    :class:`RouterUnreachableError` when it cannot be opened."""
+    session = open_zenoh_session(config)
+    try:
         yield ZenohSession(session)
+    finally:
+        session.close()
 
 
 # -- in memory --------------------------------------------------------------------------------------
