@@ -33,7 +33,7 @@ from proto.keys import RoomKeys, check_name
 from proto.parameters import FaceParameters
 from proto.sframe import RoomKeyring
 from proto.speaker import neutral_posture
-from transport.options import add_zenoh_arguments, zenoh_options
+from transport.options import add_version_argument, add_zenoh_arguments, zenoh_options
 from transport.room_keys import RoomKeysUnavailableError, add_room_key_arguments, room_key_client
 from transport.session import RouterUnreachableError, Sample, open_zenoh
 
@@ -190,6 +190,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="facecodec-decoder", description="facecodec decoder (zenoh -> delegates)"
     )
+    add_version_argument(p)
     sub = p.add_subparsers(dest="command")
     room = sub.add_parser("room", help="join a meeting room (the default command)")
     for q in (p, room):

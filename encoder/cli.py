@@ -33,7 +33,7 @@ from proto.keys import check_name
 from proto.signing import public_key_bytes
 from transport.artifact_files import load_artifact
 from transport.models import ModelUnavailableError, fetch_model
-from transport.options import add_zenoh_arguments, zenoh_options
+from transport.options import add_version_argument, add_zenoh_arguments, zenoh_options
 from transport.room_keys import (
     RoomKeysUnavailableError,
     RoomKeyWatcher,
@@ -45,6 +45,7 @@ from transport.session import RouterUnreachableError, open_zenoh
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="facecodec-encoder", description="facecodec encoder (camera -> zenoh)")
+    add_version_argument(p)
     p.add_argument("--tenant", required=True)
     p.add_argument("--room", required=True)
     p.add_argument("--speaker", required=True, help="speaker name (as enrolled in the service)")

@@ -22,7 +22,7 @@ from service.settings import (
     check_admin_key,
     development_admin_key,
 )
-from transport.options import ZenohOptions, add_zenoh_arguments, zenoh_options
+from transport.options import ZenohOptions, add_version_argument, add_zenoh_arguments, zenoh_options
 
 log = logging.getLogger("facecodec.service")
 
@@ -31,6 +31,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="facecodec-service", description="facecodec enrolment service (REST + zenoh)"
     )
+    add_version_argument(p)
     p.add_argument(
         "--data-dir", type=Path, default=Path("data/service"), help="database, blobs (default data/service)"
     )

@@ -176,3 +176,14 @@ def zenoh_options(args: argparse.Namespace, *, default_listen: Sequence[str] = (
     return ZenohOptions(
         mode=args.zenoh_mode, listen=listen, connect=tuple(args.zenoh_connect), config_file=config_file
     )
+
+
+def add_version_argument(parser: argparse.ArgumentParser) -> None:
+    """``--version``: the installed facecodec's version (every command has it)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        installed = version("facecodec")
+    except PackageNotFoundError:  # run from a source tree that is not installed
+        installed = "unknown (not installed)"
+    parser.add_argument("--version", action="version", version=f"%(prog)s (facecodec) {installed}")
