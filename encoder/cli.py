@@ -67,7 +67,18 @@ def _parser() -> argparse.ArgumentParser:
         choices=APPEARANCE_SLOTS,
         help="tracking appearance (default la_lin; the texture models are about 1 s a frame)",
     )
-    p.add_argument("--fps", type=float, default=25.0)
+    p.add_argument(
+        "--fps",
+        type=float,
+        help="frames a second (default: a video file's own rate, the demo sequence's, 25 for an image "
+        "folder, a camera or a stream)",
+    )
+    p.add_argument(
+        "--loop",
+        action="store_true",
+        help="a video file or an image folder: play it again from the start at its end (default: stop there "
+        "and exit 0)",
+    )
     p.add_argument("--key-interval", type=float, default=1.0, help="longest time between key frames, s")
     p.add_argument("--faps", action="store_true", help="also carry FAPs and publish the standard FAP stream")
     p.add_argument(
@@ -140,13 +151,23 @@ def _open_source(
             raise _Refused(f"demo camera: {exc}") from None
     try:
         if args.offline:
-            source = OfflineSource(args.source, fps=args.fps)
+            source = OfflineSource(args.source, fps=args.fps or 25.0)
             source.open()
+            args.fps = source.fps
             return source
         raw_source = open_source(
-            args.source, fps=args.fps, stop=stop, demo_sequence=demo_sequence, demo_config=generator
+            args.source,
+            fps=args.fps,
+            stop=stop,
+            loop=args.loop,
+            demo_sequence=demo_sequence,
+            demo_config=generator,
         )
-        return ResilientSource(raw_source, stop=stop, report=say)
+        args.fps = float(getattr(raw_source, "fps", None) or args.fps or 25.0)  # what the stream is timed by
+        resilient = ResilientSource(raw_source, stop=stop, report=say)
+        if args.source not in ("demo", "demo-live"):
+            resilient.open_first()  # a camera or file that cannot be opened: one error, before "publishing"
+        return resilient
     except (ValueError, OSError) as exc:
         raise _Refused(f"source: {exc}") from None
 
@@ -209,6 +230,9 @@ def main(argv: list[str] | None = None) -> int:
     # costs more than it gives and competes with the other processes (measured glass to glass
     # with the decoder on the same 2 cores: docs/meeting.md).
     cv2.setNumThreads(1)
+    # OpenCV's own warnings (a camera index it cannot open is tried by several back-ends, each
+    # warning) are not the operator's: the source's error says what failed, in one line.
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
 
     def say(message: str) -> None:
         print(f"facecodec-encoder [{args.speaker}]: {message}", file=sys.stderr, flush=True)
@@ -268,8 +292,12 @@ def _publish(
         finally:
             source.close()
     say(f"stopped after {stats.total_frames} frames")
-    # Offline, the end of the input is the normal end; live, a source that stops has given up.
-    gave_up = not stop.is_set() and args.duration is None and not args.offline
+    # Offline, or a file or folder played to its end, the end of the input is the normal end;
+    # live, a source that stops has given up.
+    ended = args.offline or (isinstance(source, ResilientSource) and source.ended)
+    if ended:
+        say(f"{source.description}: the end of the input")
+    gave_up = not stop.is_set() and args.duration is None and not ended
     return 1 if gave_up else 0
 
 

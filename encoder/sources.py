@@ -43,6 +43,8 @@ __all__ = [
     "OfflineSource",
     "ResilientSource",
     "VideoCaptureSource",
+    "VideoFileSource",
+    "file_frame_rate",
     "now_us",
     "open_source",
 ]
@@ -72,26 +74,40 @@ class FrameSource(Protocol):
     def close(self) -> None: ...
 
 
+#: A clock (monotonic seconds) and a wait (seconds; ``True`` when stopped): real ones by default,
+#: injected in tests.
+Clock = Callable[[], float]
+Wait = Callable[[float], bool]
+
+
 class _Pacer:
     """Real-time frame clock: which frame index is due now, and waiting for the next one."""
 
-    def __init__(self, fps: float, stop: threading.Event) -> None:
+    def __init__(
+        self, fps: float, stop: threading.Event, *, clock: Clock = time.monotonic, wait: Wait | None = None
+    ) -> None:
         if not 0 < fps <= 240:
             raise ValueError(f"fps must be in (0, 240], got {fps}")
         self.period = 1.0 / fps
         self.stop = stop
-        self.start = time.monotonic()
+        self.clock = clock
+        self.wait = wait or stop.wait
+        self.start = clock()
         self.last = -1
 
     def next_index(self) -> int | None:
         """Block until a frame after the last one is due; its index (None when stopped)."""
         while True:
-            due = int((time.monotonic() - self.start) / self.period)
+            if self.stop.is_set():
+                return None
+            # (1e-9 of a period: a wait that ends exactly on a frame's time is that frame's, when the
+            # clock's subtraction rounds just below it)
+            due = int((self.clock() - self.start) / self.period + 1e-9)
             if due > self.last:
                 self.last = due
                 return due
-            wait = self.start + (self.last + 1) * self.period - time.monotonic()
-            if self.stop.wait(max(wait, 0.0)):
+            wait = self.start + (self.last + 1) * self.period - self.clock()
+            if self.wait(max(wait, 0.0)):
                 return None
 
 
@@ -216,14 +232,26 @@ class LiveDemoCamera:
 
 
 class ImageFolderSource:
-    """The images of a folder (sorted by name) at ``fps``, looping when ``loop``."""
+    """The images of a folder (sorted by name) at ``fps``: at its end, again from the first when
+    ``loop``, else :attr:`ended` (the input is over; not a failure)."""
 
-    def __init__(self, folder: Path, *, fps: float, loop: bool, stop: threading.Event) -> None:
+    def __init__(
+        self,
+        folder: Path,
+        *,
+        fps: float,
+        loop: bool,
+        stop: threading.Event,
+        clock: Clock = time.monotonic,
+        wait: Wait | None = None,
+    ) -> None:
         self.folder = Path(folder)
         self.fps, self.loop, self.stop = fps, loop, stop
-        self.description = f"image folder {self.folder}"
+        self._clock, self._wait = clock, wait
+        self.description = f"image folder {self.folder} at {fps:g} fps{', looping' if loop else ''}"
         self._paths: list[Path] = []
         self._pacer: _Pacer | None = None
+        self.ended = False
 
     def open(self) -> None:
         if not self.folder.is_dir():
@@ -231,13 +259,16 @@ class ImageFolderSource:
         self._paths = sorted(p for p in self.folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
         if not self._paths:
             raise OSError(f"{self.folder}: no {', '.join(IMAGE_SUFFIXES)} images")
-        self._pacer = _Pacer(self.fps, self.stop)
+        self._pacer = _Pacer(self.fps, self.stop, clock=self._clock, wait=self._wait)
 
     def read(self) -> CapturedFrame | None:
         if self._pacer is None:
             return None
         due = self._pacer.next_index()
-        if due is None or (not self.loop and due >= len(self._paths)):
+        if due is None:
+            return None
+        if not self.loop and due >= len(self._paths):
+            self.ended = True
             return None
         index = due % len(self._paths)
         try:
@@ -251,20 +282,107 @@ class ImageFolderSource:
         self._pacer = None
 
 
+class VideoFileSource:
+    """A video file played in real time at its own frame rate (or ``fps``): at time ``t`` after
+    it opens it delivers frame ``floor(t * fps)``, so a slow consumer skips frames (grabbed, not
+    decoded) as with a camera. At the end, again from the start when ``loop``, else
+    :attr:`ended` (the input is over; not a failure). ``--offline`` is :class:`OfflineSource`."""
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        fps: float | None,
+        loop: bool,
+        stop: threading.Event,
+        clock: Clock = time.monotonic,
+        wait: Wait | None = None,
+    ) -> None:
+        self.path = Path(path)
+        self.loop, self.stop = loop, stop
+        self._clock, self._wait = clock, wait
+        self.fps = fps or file_frame_rate(self.path)
+        self.description = f"video file {self.path} at {self.fps:g} fps{', looping' if loop else ''}"
+        self._capture: cv2.VideoCapture | None = None
+        self._pacer: _Pacer | None = None
+        self._position = 0  # the frame of the file the capture returns next
+        self._pass_start = 0  # the delivered index at which the current pass began
+        self.ended = False
+
+    def open(self) -> None:
+        self._capture = _open_video(self.path)
+        self._position = self._pass_start = 0
+        self._pacer = _Pacer(self.fps, self.stop, clock=self._clock, wait=self._wait)
+
+    def read(self) -> CapturedFrame | None:
+        if self._pacer is None or self._capture is None:
+            return None
+        due = self._pacer.next_index()
+        if due is None:
+            return None
+        while self._position < due - self._pass_start:  # frames the consumer was too slow for
+            if not self._capture.grab():
+                break
+            self._position += 1
+        ok, bgr = self._capture.read()
+        if not ok or bgr is None:
+            if not self.loop:
+                self.ended = True
+                return None
+            self._capture.release()
+            self._capture = _open_video(self.path)
+            self._position, self._pass_start = 0, due
+            ok, bgr = self._capture.read()
+            if not ok or bgr is None:
+                return None
+        self._position += 1
+        rgb = np.asarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), dtype=np.uint8)
+        return CapturedFrame(rgb, now_us(), due)
+
+    def close(self) -> None:
+        if self._capture is not None:
+            self._capture.release()
+            self._capture = None
+        self._pacer = None
+
+
+def _open_video(path: Path) -> cv2.VideoCapture:
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        capture.release()
+        raise OSError(f"OpenCV cannot open the video {path}")
+    return capture
+
+
+def file_frame_rate(path: Path, *, default: float = 25.0) -> float:
+    """The frame rate a video file declares (``default`` when it declares none or a wrong one)."""
+    capture = cv2.VideoCapture(str(path))
+    try:
+        fps = float(capture.get(cv2.CAP_PROP_FPS)) if capture.isOpened() else 0.0
+    finally:
+        capture.release()
+    return fps if 0 < fps <= 240 else default
+
+
 class VideoCaptureSource:
     """A camera device index, a video file or a stream URL, through ``cv2.VideoCapture``."""
 
     def __init__(self, spec: str) -> None:
         self.spec = spec
-        self.description = f"video capture {spec!r}"
+        self.description = f"camera {spec}" if re.fullmatch(r"\d+", spec) else f"stream {spec!r}"
         self._capture: cv2.VideoCapture | None = None
         self._index = 0
 
     def open(self) -> None:
-        target: int | str = int(self.spec) if re.fullmatch(r"\d+", self.spec) else self.spec
-        capture = cv2.VideoCapture(target)
+        device = re.fullmatch(r"\d+", self.spec) is not None
+        capture = cv2.VideoCapture(int(self.spec) if device else self.spec)
         if not capture.isOpened():
             capture.release()
+            if device:
+                raise OSError(
+                    f"camera {self.spec} cannot be opened: is a camera connected at /dev/video{self.spec}, "
+                    "and may this user read it?"
+                )
             raise OSError(f"OpenCV cannot open {self.spec!r}")
         self._capture = capture
         self._index = 0
@@ -366,6 +484,17 @@ class ResilientSource:
     def description(self) -> str:
         return self.source.description
 
+    @property
+    def ended(self) -> bool:
+        """The input is over (a file or folder played to its end without ``loop``)."""
+        return bool(getattr(self.source, "ended", False))
+
+    def open_first(self) -> None:
+        """Open the source now: its error (``OSError``, named) when it cannot be, before anything
+        is published; later failures are retried."""
+        self.source.open()
+        self._open = True
+
     def read(self) -> CapturedFrame | None:
         """The next frame; None only when stopped or out of retries."""
         wait = 0.5
@@ -384,7 +513,7 @@ class ResilientSource:
             if frame is not None:
                 self.failures = 0
                 return frame
-            if self.stop.is_set():
+            if self.stop.is_set() or self.ended:
                 return None
             self.source.close()
             self._open = False
@@ -411,13 +540,15 @@ class ResilientSource:
 def open_source(
     spec: str,
     *,
-    fps: float,
+    fps: float | None,
     stop: threading.Event,
+    loop: bool = False,
     demo_sequence: CorpusSequence | None = None,
     demo_config: DemoConfig | None = None,
 ) -> FrameSource:
     """The source a ``--source`` argument names: ``demo`` or ``demo-live`` (need
-    ``demo_sequence``), a folder of images, or anything VideoCapture opens (device index, file, URL)."""
+    ``demo_sequence``), a folder of images or a video file (played at ``fps``, or the file's own
+    rate; once, or again and again with ``loop``), or a camera index or stream URL."""
     if spec in ("demo", "demo-live"):
         if demo_sequence is None:
             raise ValueError("the demo camera needs the demo corpus sequence")
@@ -427,5 +558,7 @@ def open_source(
             return LiveDemoCamera(demo_sequence, config=demo_config, fps=fps, stop=stop)
         return DemoCamera(demo_sequence, fps=fps, stop=stop)
     if Path(spec).is_dir():
-        return ImageFolderSource(Path(spec), fps=fps, loop=True, stop=stop)
+        return ImageFolderSource(Path(spec), fps=fps or 25.0, loop=loop, stop=stop)
+    if Path(spec).is_file():
+        return VideoFileSource(Path(spec), fps=fps, loop=loop, stop=stop)
     return VideoCaptureSource(spec)

@@ -111,3 +111,17 @@ def test_a_service_that_cannot_be_reached_and_a_wrong_api_key(tmp_path, start_se
     api, _, _ = start_service()
     decoder = run("decoder.cli", *common, "--service-url", api.url, "--cache-dir", str(tmp_path / "c"))
     assert_one_line(decoder, "401", "unknown or revoked API key")
+
+
+def test_a_camera_that_cannot_be_opened_is_named_before_anything_is_published(tmp_path) -> None:
+    from proto.artifact import artifact_to_bytes
+    from tests.helpers.factories import random_speaker_model
+
+    model = tmp_path / "alice.fcmodel"
+    model.write_bytes(artifact_to_bytes(random_speaker_model(5)))
+    encoder = run(
+        "encoder.cli", "--tenant", "acme", "--room", "r", "--speaker", "alice", "--source", "9",
+        "--model-file", str(model), "--zenoh-mode", "peer",
+    )  # fmt: skip
+    assert_one_line(encoder, "camera 9 cannot be opened", "/dev/video9")
+    assert "publishing" not in encoder.stderr and "WARN" not in encoder.stderr
