@@ -33,6 +33,7 @@ from proto.keys import RoomKeys, check_name
 from proto.parameters import FaceParameters
 from proto.sframe import RoomKeyring
 from proto.speaker import neutral_posture
+from transport.logs import add_log_arguments, configure_logging
 from transport.options import add_version_argument, add_zenoh_arguments, zenoh_options
 from transport.room_keys import RoomKeysUnavailableError, add_room_key_arguments, room_key_client
 from transport.session import RouterUnreachableError, Sample, open_zenoh
@@ -226,6 +227,8 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--stats-json", action="store_true", help="once a second, the counters as a JSON line")
         add_room_key_arguments(q)
     fap = sub.add_parser("play-fap", help="render a .fap file or a speaker's FAP stream onto a delegate")
+    for q in (p, room, fap):
+        add_log_arguments(q)
     fap.add_argument("--model-file", type=Path, required=True, help="the speaker model to animate")
     fap.add_argument("--fap", type=Path, help="a .fap file (else: the FAP stream of --speaker)")
     fap.add_argument("--tenant")
@@ -246,6 +249,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    where = getattr(args, "speaker", None) if args.command == "play-fap" else args.room
+    configure_logging(args.log_level, json_lines=args.log_json, prefix=f"facecodec-decoder [{where}]")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

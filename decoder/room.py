@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import gc
 import json
-import sys
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -29,6 +29,8 @@ from proto.sframe import RoomKeyring
 from transport.models import ModelCache
 from transport.room_keys import RoomKeyClient, RoomKeysUnavailableError, RoomKeyWatcher
 from transport.session import Session
+
+log = logging.getLogger("facecodec.decoder")
 
 __all__ = ["LayoutOutput", "RoomLoop", "RoomOptions", "SpeakerOutput", "run_room"]
 
@@ -308,7 +310,7 @@ class RoomLoop:
 
     # -- set-up and speakers --------------------------------------------------------------------
     def say(self, message: str) -> None:
-        print(f"facecodec-decoder [{self.args.room}]: {message}", file=sys.stderr, flush=True)
+        log.info(message)
 
     def _first_keyring(self, keys_client: RoomKeyClient | None) -> RoomKeyring | None:
         if keys_client is None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import signal
 import sys
 import threading
@@ -32,6 +33,7 @@ from proto.artifact import ArtifactError, SpeakerModel
 from proto.keys import check_name
 from proto.signing import public_key_bytes
 from transport.artifact_files import load_artifact
+from transport.logs import add_log_arguments, configure_logging
 from transport.models import ModelUnavailableError, fetch_model
 from transport.options import add_version_argument, add_zenoh_arguments, zenoh_options
 from transport.room_keys import (
@@ -98,6 +100,7 @@ def _parser() -> argparse.ArgumentParser:
         "their SFrame tags alone, which any room member can forge: for measuring what signatures cost)",
     )
     p.add_argument("--stats-json", action="store_true", help="statistics as JSON lines on stdout")
+    add_log_arguments(p)
     p.add_argument("--record", type=Path, help="write one JSON line per frame to this file")
     p.add_argument(
         "--offline",
@@ -234,8 +237,8 @@ def main(argv: list[str] | None = None) -> int:
     # warning) are not the operator's: the source's error says what failed, in one line.
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
 
-    def say(message: str) -> None:
-        print(f"facecodec-encoder [{args.speaker}]: {message}", file=sys.stderr, flush=True)
+    configure_logging(args.log_level, json_lines=args.log_json, prefix=f"facecodec-encoder [{args.speaker}]")
+    say = logging.getLogger("facecodec.encoder").info
 
     watcher: RoomKeyWatcher | None = None
     if keys_client is not None:

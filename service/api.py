@@ -33,6 +33,7 @@ from service.http_protocol import HeaderLimits
 from service.jobs import BuildRunner
 from service.metrics import Metrics
 from service.records import _disk_full
+from service.request_log import RequestLog
 from service.rooms import RoomKeyAuthority
 from service.routes import jobs, models, ops, speakers, tenants
 from service.routes import rooms as rooms_routes
@@ -60,6 +61,7 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     app.state.metrics_key_hash = hash_key(settings.metrics_key or settings.admin_key)
     _add_handlers(app, metrics_registry)
     app.add_middleware(HeaderLimits)
+    app.add_middleware(RequestLog)  # the outermost: every request's line, refused ones included
     for module in (tenants, speakers, jobs, models, rooms_routes, ops):
         app.include_router(module.router)
     return app

@@ -22,6 +22,7 @@ from service.settings import (
     check_admin_key,
     development_admin_key,
 )
+from transport.logs import add_log_arguments, configure_logging
 from transport.options import ZenohOptions, add_version_argument, add_zenoh_arguments, zenoh_options
 
 log = logging.getLogger("facecodec.service")
@@ -101,7 +102,7 @@ def _parser() -> argparse.ArgumentParser:
         "to a key per speaker (docs/deploy.md)",
     )
     p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
-    p.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    add_log_arguments(p)
     _add_connection_arguments(p)
     return p
 
@@ -171,9 +172,7 @@ def _metrics_key(args: argparse.Namespace) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(
-        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    configure_logging(args.log_level, json_lines=args.log_json)
     try:
         key = _admin_key(args)
         if args.dev:
@@ -269,7 +268,8 @@ def _uvicorn_config(args: argparse.Namespace, app: Any) -> Any:
         host=args.host,
         port=args.port,
         log_level=args.log_level,
-        access_log=False,
+        log_config=None,  # uvicorn's lines through this process's logging (transport/logs.py)
+        access_log=False,  # one line per request from service/request_log.py instead
         http=protocol,
         timeout_keep_alive=5,
         h11_max_incomplete_event_size=16 * 1024,

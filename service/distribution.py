@@ -60,7 +60,8 @@ class ModelDistributor:
             self._session.close()
         self._session = self._queryable = self._token = None
 
-    def _count(self, outcome: str) -> None:
+    def _count(self, outcome: str, key: str) -> None:
+        log.info("zenoh model query %s: %s", key, outcome)
         if self.metrics is not None:
             self.metrics.zenoh_query(outcome)
 
@@ -70,7 +71,7 @@ class ModelDistributor:
             try:
                 tenant, speaker, version = parse_model_key(key)
             except ValueError as exc:
-                self._count("bad_key")
+                self._count("bad_key", key)
                 query.reply_err(
                     f"{exc}; ask for a concrete key facecodec/<tenant>/models/<speaker>/<version|current>"
                 )
@@ -78,15 +79,15 @@ class ModelDistributor:
             try:
                 record, data = self.store.models.read(tenant, speaker, version)
             except NotFoundError:
-                self._count("not_found")
+                self._count("not_found", key)
                 query.reply_err(NO_SUCH_MODEL)
                 return
             except Exception:
                 log.exception("zenoh model query %s failed", key)
-                self._count("error")
+                self._count("error", key)
                 query.reply_err("the service could not read this model")
                 return
-            self._count("ok")
+            self._count("ok", key)
             query.reply(
                 model_key(tenant, speaker, version),
                 data,

@@ -25,6 +25,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from service.build_result import BuildResult
 from service.build_worker import memory_limit_message
@@ -76,6 +77,7 @@ class BuildRunner:
         self.store = store
         self._queue: queue.Queue[str | None] = queue.Queue(maxsize=queue_size)
         self._cancel: dict[str, threading.Event] = {}
+        self._stage_logged: dict[str, str] = {}  # the stage last logged per running job
         self._lock = threading.Lock()
         self._on_finished = on_finished
         self._threads = [
@@ -94,6 +96,7 @@ class BuildRunner:
             with self._lock:
                 self._cancel.pop(job_id, None)
             raise QueueFullError("the build queue is full; retry later") from None
+        log.info("build %s: queued (%d waiting)", job_id, self._queue.qsize())
 
     @property
     def queued(self) -> int:
@@ -110,9 +113,7 @@ class BuildRunner:
             event = self._cancel.get(job_id)
         if event is not None:
             event.set()
-        changed = self.store.jobs.update(
-            job_id, state="cancelled", stage="cancelled", log_line="cancelled by request"
-        )
+        changed = self._update(job_id, state="cancelled", stage="cancelled", log_line="cancelled by request")
         return changed or event is not None
 
     def close(self, timeout: float = 10.0) -> None:
@@ -146,7 +147,7 @@ class BuildRunner:
                 state = self._run(job_id)
             except Exception:  # a worker must survive any build; the job records why it failed
                 log.exception("build %s crashed", job_id)
-                self.store.jobs.update(
+                self._update(
                     job_id,
                     state="failed",
                     stage="failed",
@@ -157,34 +158,48 @@ class BuildRunner:
                 with self._lock:
                     self._cancel.pop(job_id, None)
                 shutil.rmtree(self.store.work_dir / job_id, ignore_errors=True)
+                self._stage_logged.pop(job_id, None)
+                took = time.monotonic() - started
+                log.info("build %s: %s in %.1f s", job_id, state, took)
                 if self._on_finished is not None:
-                    self._on_finished(job_id, state, time.monotonic() - started)
+                    self._on_finished(job_id, state, took)
+
+    def _update(self, job_id: str, **changes: Any) -> bool:
+        """Change the job's row, and log the change: its new state, stage or log line."""
+        changed = self.store.jobs.update(job_id, **changes)
+        said = changes.get("log_line") or changes.get("error")
+        if changed and (said or "state" in changes):
+            log.info(
+                "build %s: %s%s",
+                job_id,
+                changes.get("state", changes.get("stage", "")),
+                f": {said}" if said else "",
+            )
+        return changed
 
     def _run(self, job_id: str) -> str:
         with self._lock:
             event = self._cancel.get(job_id) or threading.Event()
         store = self.store
-        if event.is_set() or not store.jobs.update(
-            job_id, state="running", stage="reading corpus", percent=1.0
-        ):
+        if event.is_set() or not self._update(job_id, state="running", stage="reading corpus", percent=1.0):
             return "cancelled"
         job = store.jobs.by_id(job_id)
         if job is None:
             return "cancelled"
-        store.jobs.update(job_id, log_line="build started")
+        self._update(job_id, log_line="build started")
         work = store.work_dir / job_id
         if job.override_reason is not None:
-            store.jobs.update(
+            self._update(
                 job_id, log_line="the quality gate is overridden: its refusals are reported, not enforced"
             )
         result = self._build_process(job_id, work, event, override_reason=job.override_reason)
         if result is None:
-            store.jobs.update(job_id, log_line="build process stopped (cancelled)")
+            self._update(job_id, log_line="build process stopped (cancelled)")
             return "cancelled"
         peak = "" if result.peak_rss_mb is None else f" (peak memory {result.peak_rss_mb} MB)"
         if not result.succeeded:
             error = result.error or "the build failed"
-            store.jobs.update(
+            self._update(
                 job_id,
                 state="failed",
                 stage="quality check" if result.refused_by_the_gate else "failed",
@@ -196,7 +211,7 @@ class BuildRunner:
         assert result.version_id is not None and result.report is not None  # BuildResult checks
         if event.is_set():
             return "cancelled"
-        store.jobs.update(job_id, stage="storing", percent=97.0, log_line=f"storing the artifact{peak}")
+        self._update(job_id, stage="storing", percent=97.0, log_line=f"storing the artifact{peak}")
         try:
             record = store.models.add(
                 job.tenant,
@@ -208,7 +223,7 @@ class BuildRunner:
             )
         except NotFoundError:
             return "cancelled"  # the speaker was deleted while it built
-        if not store.jobs.update(
+        if not self._update(
             job_id,
             state="succeeded",
             stage="done",
@@ -330,6 +345,9 @@ class BuildRunner:
                 job_id, stage=stage, percent=round(100 * fraction, 1), log_line=stage
             ):
                 event.set()  # cancelled or deleted meanwhile
+            elif stage != self._stage_logged.get(job_id):  # one log line a stage, not a step
+                self._stage_logged[job_id] = stage
+                log.info("build %s: stage %s", job_id, stage)
 
 
 def _read_lines(proc: subprocess.Popen[bytes], lines: queue.Queue[bytes], limit: int = 10_000) -> None:

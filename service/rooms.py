@@ -21,6 +21,7 @@ a receiver tells from a KID alone that a newer epoch has begun.
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 import time
@@ -40,6 +41,8 @@ __all__ = [
     "RotationsLimitedError",
     "SpeakerTakenError",
 ]
+
+log = logging.getLogger("facecodec.service.rooms")
 
 #: A participant not heard from for this long has left (clients renew every 2 s).
 LEASE_S = 10.0
@@ -96,6 +99,8 @@ class _SenderSlot:
 
 @dataclass(slots=True)
 class _Room:
+    #: ``tenant/room``, for the log.
+    name: str = ""
     epoch: int = 0
     participants: dict[str, _Participant] = field(default_factory=dict)
     #: speaker -> its slot, key and signing key in the current epoch
@@ -175,7 +180,7 @@ class RoomKeyAuthority:
                     self._sweep(now)
                     if self._rooms_of(tenant) >= MAX_ROOMS_PER_TENANT:
                         raise RoomFullError(f"tenant {tenant} has {MAX_ROOMS_PER_TENANT} rooms open")
-                state = self._rooms[(tenant, room)] = _Room()
+                state = self._rooms[(tenant, room)] = _Room(name=f"{tenant}/{room}")
             self._expire(state, now)
             self._settle(state, now)
             known = state.participants.get(participant)
@@ -194,6 +199,15 @@ class RoomKeyAuthority:
                     raise RoomFullError(f"room {room} has {MAX_SENDERS} senders")
             if known is None and len(state.participants) >= MAX_PARTICIPANTS:
                 raise RoomFullError(f"room {room} has {MAX_PARTICIPANTS} participants")
+            if known is None:
+                log.info(
+                    "room %s: %s joined%s (epoch %d, %d participants)",
+                    state.name,
+                    participant,
+                    f" to send as {speaker}" if speaker else "",
+                    state.epoch,
+                    len(state.participants) + 1,
+                )
             state.participants[participant] = _Participant(
                 speaker=speaker, seen=now, caller=caller, signing_key=signing_key, speaker_key=takeover
             )
@@ -324,6 +338,8 @@ class RoomKeyAuthority:
 
     def _leave(self, state: _Room, participant: str, now: float) -> None:
         left = state.participants.pop(participant)
+        lapsed = now - left.seen > self.lease_s
+        log.info("room %s: %s %s", state.name, participant, "lapsed (no renewal)" if lapsed else "left")
         if left.speaker is not None:
             state.senders.pop(left.speaker, None)
         # Whoever left holds every key of this epoch: all of them are replaced, now or, within
@@ -336,6 +352,7 @@ class RoomKeyAuthority:
             return
         state.epoch += 1
         self.rotations += 1
+        log.info("room %s: keys rotated, epoch %d, %d senders", state.name, state.epoch, len(state.senders))
         state.rotated_at, state.rotation_due = now, False
         issued = self._wall()
         state.senders = {

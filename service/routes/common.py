@@ -138,6 +138,7 @@ def principal_of(request: Request) -> Principal:
     owner = services_of(request).store.tenants.owner_of(token)
     if owner is None:
         raise unauthorized("unknown or revoked API key")
+    request.state.tenant = owner.tenant  # for the request's log line (service/request_log.py)
     return Principal(tenant=owner.tenant, key_id=owner.key_id, speaker=owner.speaker, role=owner.role)
 
 
