@@ -296,9 +296,11 @@ def _arguments(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = _arguments(argv)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in ("rec", "cache"):
-        shutil.rmtree(out / stale, ignore_errors=True)
+    # Each run starts from an empty folder: logs and recordings of an earlier run (or of one
+    # interrupted with Ctrl-C) never mix with this one's.
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    print(f"facecodec demo: {out} emptied for this run", flush=True)
     bin_dir = Path(sys.executable).parent
     print("facecodec demo: preparing the demo speakers' corpora (generated once) ...", flush=True)
     corpora = {name: ensure_demo_corpus(args.data, name) for name in SPEAKERS}
@@ -410,7 +412,7 @@ def _service_command(bin_dir: Path, data: Path, http_port: int, router: str, zen
         "--zenoh-config",
         str(zenoh_file),
         "--log-level",
-        "warning",
+        "info",  # one line per request, build and room event (service.log)
     ]
 
 

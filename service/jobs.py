@@ -169,12 +169,8 @@ class BuildRunner:
         changed = self.store.jobs.update(job_id, **changes)
         said = changes.get("log_line") or changes.get("error")
         if changed and (said or "state" in changes):
-            log.info(
-                "build %s: %s%s",
-                job_id,
-                changes.get("state", changes.get("stage", "")),
-                f": {said}" if said else "",
-            )
+            parts = [str(p) for p in (changes.get("state"), said) if p]
+            log.info("build %s: %s", job_id, ": ".join(parts))
         return changed
 
     def _run(self, job_id: str) -> str:

@@ -21,7 +21,12 @@ __all__ = ["JsonFormatter", "add_log_arguments", "configure_logging"]
 
 #: Loggers quiet below WARNING at the default level (their INFO lines are not the operator's).
 QUIET = ("alembic", "alembic.runtime.migration", "alembic.runtime.plugins", "multipart", "PIL")
-_STANDARD = set(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {"message", "asctime"}
+#: A record's own attributes, and uvicorn's coloured copy of its message: not extras.
+_STANDARD = set(logging.LogRecord("", 0, "", 0, "", (), None).__dict__) | {
+    "message",
+    "asctime",
+    "color_message",
+}
 
 
 def _timestamp(record: logging.LogRecord) -> str:
