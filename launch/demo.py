@@ -285,6 +285,14 @@ def credentials(out: Path) -> dict[str, Path]:
     return files
 
 
+def _fresh_folder(out: Path) -> None:
+    """Each run starts from an empty folder: logs and recordings of an earlier run (or of one
+    interrupted with Ctrl-C) never mix with this one's."""
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    print(f"facecodec demo: {out} emptied for this run", flush=True)
+
+
 def _arguments(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m launch.demo", description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("data"))
@@ -296,11 +304,7 @@ def _arguments(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = _arguments(argv)
     out: Path = args.out
-    # Each run starts from an empty folder: logs and recordings of an earlier run (or of one
-    # interrupted with Ctrl-C) never mix with this one's.
-    shutil.rmtree(out, ignore_errors=True)
-    out.mkdir(parents=True)
-    print(f"facecodec demo: {out} emptied for this run", flush=True)
+    _fresh_folder(out)
     bin_dir = Path(sys.executable).parent
     print("facecodec demo: preparing the demo speakers' corpora (generated once) ...", flush=True)
     corpora = {name: ensure_demo_corpus(args.data, name) for name in SPEAKERS}
