@@ -195,8 +195,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command")
     room = sub.add_parser("room", help="join a meeting room (the default command)")
     for q in (p, room):
-        q.add_argument("--tenant")
-        q.add_argument("--room")
+        q.add_argument("--tenant", help="the tenant whose room to join (required)")
+        q.add_argument("--room", help="the meeting room to join (required)")
         add_zenoh_arguments(q)
         q.add_argument("--fps", type=float, default=25.0, help="output video frame rate")
         q.add_argument("--ring", type=int, default=16, help="frames buffered per speaker")

@@ -37,7 +37,7 @@ from proto.frame_record import FrameRecord, parse_frame_records
 from proto.geometry import delegate_shape, shape_from_alpha
 from proto.speaker import neutral_posture
 from transport.artifact_files import load_artifact
-from transport.options import add_version_argument
+from transport.options import add_version_argument, plain
 
 F64 = NDArray[np.float64]
 LOST_CM = 0.3
@@ -178,7 +178,7 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="facecodec-score", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="facecodec-score", description=plain(__doc__.splitlines()[0]))
     add_version_argument(p)
     p.add_argument("--record", type=Path, required=True, help="the encoder's --record file")
     p.add_argument("--corpus", type=Path, required=True, help="the corpus folder holding the sequence")

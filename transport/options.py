@@ -187,3 +187,12 @@ def add_version_argument(parser: argparse.ArgumentParser) -> None:
     except PackageNotFoundError:  # run from a source tree that is not installed
         installed = "unknown (not installed)"
     parser.add_argument("--version", action="version", version=f"%(prog)s (facecodec) {installed}")
+
+
+def plain(text: str) -> str:
+    """``text`` (a docstring's words) without its reST markup, for ``--help``: ````x```` and
+    ``:role:`x``` become ``x``."""
+    import re
+
+    text = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", text)
+    return text.replace("``", "")

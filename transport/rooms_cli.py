@@ -15,14 +15,14 @@ import urllib.parse
 from pathlib import Path
 
 from proto.keys import check_name
-from transport.options import add_version_argument
+from transport.options import add_version_argument, plain
 from transport.room_keys import RoomKeysUnavailableError, check_plain_http, read_api_key, service_request
 
 __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="facecodec-rooms", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="facecodec-rooms", description=plain(__doc__.splitlines()[0]))
     add_version_argument(p)
     p.add_argument(
         "--service-url", required=True, help="the enrolment service's URL (https://, or http:// to loopback)"

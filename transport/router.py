@@ -25,11 +25,11 @@ import signal
 import sys
 import threading
 
-from transport.options import add_version_argument, add_zenoh_arguments, zenoh_options
+from transport.options import add_version_argument, add_zenoh_arguments, plain, zenoh_options
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="facecodec-router", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="facecodec-router", description=plain(__doc__.splitlines()[0]))
     add_version_argument(p)
     add_zenoh_arguments(
         p,

@@ -290,12 +290,28 @@ def read_corpus(
     )
 
 
+def _missing_manifest(root_path: Path) -> str:
+    """Why the corpus has no manifest, with what its top level holds instead (names relative to
+    the corpus, never a server path)."""
+    entries = sorted(root_path.iterdir(), key=lambda p: p.name)
+    found = ", ".join(p.name + ("/" if p.is_dir() else "") for p in entries[:8]) or "nothing"
+    if len(entries) > 8:
+        found += f", ... ({len(entries)} entries)"
+    deeper = [p.name for p in entries if p.is_dir() and (p / "manifest.json").is_file()]
+    hint = (
+        f"; {deeper[0]}/manifest.json is one folder deeper: pack the contents of {deeper[0]}/, not the folder"
+        if deeper
+        else "; a corpus folder holds manifest.json, visemes/ and sequences/ (docs/enrolment-corpus.md)"
+    )
+    return f"manifest.json: not at the top of the corpus (found: {found}){hint}"
+
+
 def _read_manifest(root_path: Path, reader: _Reader) -> dict[str, Any]:
     """The manifest as a JSON object of this format and version, with known top-level keys."""
     if not root_path.is_dir():
         raise CorpusError(f"{root_path}: corpus folder does not exist")
     if not reader.manifest_path.is_file():
-        raise CorpusError("manifest.json: file is missing")
+        raise CorpusError(_missing_manifest(root_path))
     try:
         manifest = json.loads(reader.manifest_path.read_text(encoding="utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:

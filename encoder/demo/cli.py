@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 
 from encoder.demo.generate import DEMO_SPEAKERS, FAMILY_DEV_SEEDS, FAMILY_TEST_SEEDS, ensure_demo_corpus
-from transport.options import add_version_argument
+from transport.options import add_version_argument, plain
 
 
 def _names() -> list[str]:
@@ -30,7 +30,7 @@ def _names() -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="facecodec-demo-speaker", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="facecodec-demo-speaker", description=plain(__doc__.splitlines()[0]))
     add_version_argument(p)
     p.add_argument("name", nargs="?", help="demo-a, demo-b, paper-a, dev-<seed> or test-<seed>")
     p.add_argument("--data", type=Path, default=Path("data"), help="folder of the corpora (default data)")

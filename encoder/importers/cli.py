@@ -18,11 +18,11 @@ from pathlib import Path
 
 from encoder.corpus import CorpusError
 from encoder.importers.holdout import import_holdout_speaker
-from transport.options import add_version_argument
+from transport.options import add_version_argument, plain
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="facecodec-import", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="facecodec-import", description=plain(__doc__.splitlines()[0]))
     add_version_argument(p)
     p.add_argument("format", choices=("holdout",), help="the source format")
     p.add_argument("source", type=Path, help="the speaker folder to import")

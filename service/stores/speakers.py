@@ -73,7 +73,9 @@ class SpeakerStore:
             {"t": tenant, "n": name},
         ).first()
         if row is None:
-            raise NotFoundError(f"no speaker {name!r}")
+            raise NotFoundError(
+                f'no speaker {name!r}: create it first (POST /v1/speakers {{"name": "{name}"}})'
+            )
         return SpeakerRecord(row[0], row[1], float(row[2]), row[3], row[4])
 
     def delete(self, tenant: str, name: str, *, actor: str | None = None) -> None:

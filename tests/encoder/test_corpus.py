@@ -146,7 +146,15 @@ def test_image_errors(corpus_dir):
 def test_missing_folder_and_manifest(tmp_path):
     with pytest.raises(CorpusError, match="corpus folder does not exist"):
         read_corpus(tmp_path / "nope")
-    with pytest.raises(CorpusError, match="manifest.json: file is missing"):
+    with pytest.raises(CorpusError, match=r"manifest.json: not at the top of the corpus \(found: nothing\)"):
+        read_corpus(tmp_path)
+    # A zip of the folder instead of its contents: the message says where the manifest is.
+    (tmp_path / "alice").mkdir()
+    (tmp_path / "alice" / "manifest.json").write_text("{}")
+    (tmp_path / "notes.txt").write_text("x")
+    with pytest.raises(
+        CorpusError, match=r"found: alice/, notes.txt\); alice/manifest.json is one folder deeper"
+    ):
         read_corpus(tmp_path)
     (tmp_path / "manifest.json").write_text("[1, 2")
     with pytest.raises(CorpusError, match="manifest.json: not valid JSON"):

@@ -115,3 +115,12 @@ def test_the_command_line_invites_lists_and_withdraws(start_service, tmp_path) -
     assert json.loads(rooms("invitations", "board").stdout) == []
     bad = rooms("invitations", "Bad*Room")
     assert bad.returncode == 2 and "room 'Bad*Room'" in bad.stderr
+
+
+def test_an_unknown_speaker_is_answered_with_how_to_create_it(service) -> None:
+    manager = service.tenant("acme")
+    r = service.client.get("/v1/speakers/nobody", headers=manager)
+    assert r.status_code == 404
+    assert (
+        r.json()["detail"] == 'no speaker \'nobody\': create it first (POST /v1/speakers {"name": "nobody"})'
+    )
