@@ -48,7 +48,7 @@ from transport.session import RouterUnreachableError, open_zenoh
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="facecodec-encoder", description="facecodec encoder (camera -> zenoh)")
     add_version_argument(p)
-    p.add_argument("--tenant", required=True, help="the tenant the speaker belongs to (its name at the service)")
+    p.add_argument("--tenant", required=True, help="the speaker's tenant (its name at the service)")
     p.add_argument("--room", required=True, help="the meeting room to publish in")
     p.add_argument("--speaker", required=True, help="speaker name (as enrolled in the service)")
     p.add_argument(
