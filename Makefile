@@ -7,12 +7,14 @@ DATA   ?= data
 # complexity 25 (ruff's C901, below).
 PRODUCT := proto transport decoder encoder service launch
 # The Rust router, pinned to the Python package's release (transport/zenohd.py; a test keeps
-# them equal): `make zenohd` builds it into .zenohd/bin/ (about 9 min on 2 cores).
+# them equal): `make zenohd` builds it into $(ZENOHD_ROOT)/bin/ (about 9 min on 2 cores); .ci/run
+# builds it once into a versioned folder outside the clone and reuses it.
 ZENOHD_VERSION := 1.10.2
+ZENOHD_ROOT    ?= .zenohd
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: zenohd bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: zenohd zenohd-version bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -94,9 +96,12 @@ bench-fap: $(VENV)/.runtime
 
 zenohd: $(VENV)/.runtime
 	@command -v cargo >/dev/null || { echo "make zenohd needs cargo (https://rustup.rs)"; exit 1; }
-	test -x .zenohd/bin/zenohd && $(BIN)/python -m transport.zenohd --check .zenohd/bin/zenohd || \
-	  CARGO_TARGET_DIR=$${CARGO_TARGET_DIR:-.zenohd/target} cargo install zenohd --version $(ZENOHD_VERSION) --locked --root .zenohd
-	$(BIN)/python -m transport.zenohd --check .zenohd/bin/zenohd
+	test -x $(ZENOHD_ROOT)/bin/zenohd && $(BIN)/python -m transport.zenohd --check $(ZENOHD_ROOT)/bin/zenohd || \
+	  CARGO_TARGET_DIR=$${CARGO_TARGET_DIR:-$(ZENOHD_ROOT)/target} cargo install zenohd --version $(ZENOHD_VERSION) --locked --root $(ZENOHD_ROOT)
+	$(BIN)/python -m transport.zenohd --check $(ZENOHD_ROOT)/bin/zenohd
+
+zenohd-version:
+	@echo $(ZENOHD_VERSION)
 
 # Every attack of issue 25 at the documented deployment (nginx + TLS in front, the router's
 # admission limits): about 5 min; as root the service's data sits on a 1 GiB tmpfs (full disk).

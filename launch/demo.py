@@ -1,9 +1,10 @@
 """`make demo`: the product end to end on one machine, in about a minute.
 
 1. Generates (or reuses) the two demo speakers' corpora under ``data/``.
-2. Makes this run's credentials (a password per role in ``results/demo/zenoh-users.txt`` and
-   ``zenoh-<role>.json5``, readable by the owner only), starts a zenoh router (``facecodec-router``)
-   that authenticates every client and holds the tenant's ACL, and the enrolment service
+2. Writes the run as a ``facecodec-meeting`` deployment file (``results/demo/meeting.toml``,
+   :mod:`launch.deployment`) and runs it with the same supervisor: a CA of the run, a key pair
+   and certificate per device (mutual TLS; the common name is its ACL subject; keys 0600), a zenoh
+   router (``facecodec-router``) holding the tenant's ACL, and the enrolment service
    (``facecodec-service``, SQLite in ``data/demo-service``, a generated admin key, loopback ports).
 3. Enrols ``demo-a`` and ``demo-b`` over REST, with a progress bar.
 4. Starts a decoder and two encoders (each on the demo camera playing its speaker's bead-free
@@ -12,7 +13,8 @@
 5. Leaves in ``results/demo/``: ``side_by_side.mp4`` (camera input | re-synthesised delegate, one
    row per speaker), ``lips.png`` (lip aperture and width of the delegate against ground truth),
    ``summary.json`` (``frames``, ``rms_cm`` beside the oracle floor, ``latency_ms_p50``/``p99``,
-   ``kbit_per_s``, ``encoder_fps``, ``decoder_fps``, per speaker too), and the processes' logs.
+   ``kbit_per_s``, ``encoder_fps``, ``decoder_fps``, per speaker too), and the processes' logs
+   (``logs/``, timestamped, rotated past 10 MB).
 
 Everything it starts is stopped at the end, also on Ctrl-C.
 """
@@ -21,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import secrets
 import shutil
 import signal
 import sys
@@ -37,11 +38,11 @@ import numpy as np
 from encoder.corpus import EnrolmentCorpus, load_image, pack_corpus_archive
 from encoder.demo.generate import ensure_demo_corpus
 from encoder.metrics import lip_measures, oracle_floor, tracking_error
-from launch.processes import ProcessGroup
+from launch.certificates import write_private
+from launch.deployment import PreparedFiles, load_deployment, prepare, process_specs
+from launch.supervisor import Supervisor
 from proto.frame_record import FrameRecord
 from proto.geometry import delegate_shape
-from transport.access import subject_names
-from transport.config import free_loopback_port
 
 SPEAKERS = ("demo-a", "demo-b")
 TENANT, ROOM = "demo", "demo-room"
@@ -262,27 +263,46 @@ def _plot_lips(path: Path, lips: dict[str, dict[str, list[float]]]) -> None:
 
 def private_file(path: Path, text: str) -> Path:
     """``text`` in a file only its owner can read."""
-    path.unlink(missing_ok=True)
-    path.touch(mode=0o600)
-    path.write_text(text)
+    return write_private(path, text.encode())
+
+
+def demo_deployment(out: Path, data: Path, seconds: float) -> Path:
+    """The demo as a ``facecodec-meeting`` deployment file, ``<out>/meeting.toml`` (its run
+    folder is ``out``): free loopback ports, the service on its embedded defaults with its data in
+    ``data/demo-service``, a decoder that records, one encoder per speaker on the demo camera for
+    ``seconds``. No restarts: the demo reports every exit code."""
+    data = data.resolve()
+    lines = [
+        "# Written by make demo (launch/demo.py); `facecodec-meeting up` runs the same file.",
+        "[meeting]",
+        f'tenant = "{TENANT}"',
+        f'room = "{ROOM}"',
+        'run_dir = "."',
+        "[restart]",
+        'policy = "never"',
+        "[router]",
+        "port = 0",
+        "[service]",
+        "port = 0",
+        f"data_dir = {json.dumps(str(data / 'demo-service'))}",
+        "[[decoder]]",
+        'name = "viewer"',
+        'key_file = "api.key"',
+        'options = ["--record-dir", "rec", "--cache-dir", "cache", "--video", "meeting.mp4", '
+        '"--summary", "decoder-summary.json"]',
+    ]
+    for name in SPEAKERS:
+        lines += [
+            "[[encoder]]",
+            f'speaker = "{name}"',
+            'source = "demo"',
+            f'key_file = "{name}.key"',
+            f'options = ["--data", {json.dumps(str(data))}, "--duration", "{seconds:g}", '
+            f'"--record", "encoder-{name}.jsonl"]',
+        ]
+    path = out / "meeting.toml"
+    path.write_text("\n".join(lines) + "\n")
     return path
-
-
-def credentials(out: Path) -> dict[str, Path]:
-    """Fresh passwords for this run: the router's ``user:password`` file and one zenoh client
-    config per role and speaker (``encoder-demo.demo-a``, ``encoder-demo.demo-b``: each allowed
-    only under its speaker's keys, no shared encoder credential; ``decoder-demo``, ``service``:
-    the ACL's subjects)."""
-    users = {f"encoder-{name}": subject_names("encoder", TENANT, name)[0] for name in SPEAKERS}
-    users |= {"decoder": f"decoder-{TENANT}", "service": "service"}
-    passwords = {role: secrets.token_urlsafe(18) for role in users}
-    files = {
-        "users": private_file(out / "zenoh-users.txt", "".join(f"{users[r]}:{passwords[r]}\n" for r in users))
-    }
-    for role, user in users.items():
-        config = {"transport": {"auth": {"usrpwd": {"user": user, "password": passwords[role]}}}}
-        files[role] = private_file(out / f"zenoh-{role}.json5", json.dumps(config))
-    return files
 
 
 def _fresh_folder(out: Path) -> None:
@@ -295,9 +315,9 @@ def _fresh_folder(out: Path) -> None:
 
 def _arguments(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m launch.demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=Path("data"))
-    parser.add_argument("--out", type=Path, default=Path("results/demo"))
-    parser.add_argument("--seconds", type=float, default=10.0, help="how long the encoders run")
+    parser.add_argument("--data", type=Path, default=Path("data"), help="corpora folder (default data)")
+    parser.add_argument("--out", type=Path, default=Path("results/demo"), help="default results/demo")
+    parser.add_argument("--seconds", type=float, default=10.0, help="how long the encoders run (default 10)")
     return parser.parse_args(argv)
 
 
@@ -305,15 +325,17 @@ def main(argv: list[str] | None = None) -> int:
     args = _arguments(argv)
     out: Path = args.out
     _fresh_folder(out)
-    bin_dir = Path(sys.executable).parent
     print("facecodec demo: preparing the demo speakers' corpora (generated once) ...", flush=True)
     corpora = {name: ensure_demo_corpus(args.data, name) for name in SPEAKERS}
-    router_port, http_port = free_loopback_port(), free_loopback_port()
-    router = f"tcp/127.0.0.1:{router_port}"
-    admin_key = secrets.token_urlsafe(32)
-    zenoh_files = credentials(out)
-    procs = ProcessGroup(out, drop_env_prefix="FACECODEC_")
-    interrupted = False
+    config = demo_deployment(out, args.data, args.seconds)
+    deployment = load_deployment(config)
+    files = prepare(deployment)
+    supervisor = Supervisor(
+        process_specs(deployment, files, bin_dir=Path(sys.executable).parent),
+        restart=deployment.restart,
+        run_dir=out,
+        cwd=out,
+    )
 
     def on_signal(*_: Any) -> None:
         raise KeyboardInterrupt
@@ -321,59 +343,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)  # also when started with SIGINT ignored (a background job)
     try:
-        # Secured as deployed (docs/deploy.md): every client authenticates, the ACL confines
-        # each role of the tenant; the frames are sealed with the room keys of the service.
-        procs.start(
-            "router",
-            [str(bin_dir / "facecodec-router"), "--zenoh-listen", router]
-            + ["--users", str(zenoh_files["users"]), "--tenant", TENANT, "--no-tenant-encoders"]
-            + [f"--speaker={TENANT}/{name}" for name in SPEAKERS],
-        )
-        service = procs.start(
-            "service",
-            _service_command(bin_dir, args.data, http_port, router, zenoh_files["service"]),
-            env={"FACECODEC_ADMIN_KEY": admin_key},
-        )
-        procs.wait_http(service, f"http://127.0.0.1:{http_port}/healthz")
-        print(f"router {router}, service http://127.0.0.1:{http_port} (data {args.data / 'demo-service'})")
-        tenant_key = _fresh_tenant(Http(http_port, admin_key))
-        tenant = Http(http_port, tenant_key)
-        service_url = ["--service-url", f"http://127.0.0.1:{http_port}"]
-        room_keys = [*service_url, "--api-key-file", str(private_file(out / "api.key", tenant_key))]
-        print("enrolling demo-a and demo-b over REST:")
-        enrol(tenant, corpora)
-        speaker_keys = _speaker_keys(tenant, out, service_url)
-        decoder = procs.start(
-            "decoder", _decoder_command(bin_dir, out, router, zenoh_files["decoder"], room_keys)
-        )
-        time.sleep(1.0)
-        encoders = [
-            procs.start(
-                f"encoder-{name}",
-                _encoder_command(
-                    bin_dir, name, args, router, zenoh_files[f"encoder-{name}"], speaker_keys[name]
-                ),
-            )
-            for name in SPEAKERS
-        ]
-        print(
-            f"meeting: two encoders (demo camera, bead-free conversation) and a decoder in room {ROOM!r}, "
-            f"{args.seconds:g} s ..."
-        )
-        for proc in encoders:
-            proc.wait(timeout=args.seconds + 120)
-        time.sleep(0.5)
-        codes = {"decoder": procs.stop(decoder)}
-        codes.update({f"encoder-{n}": int(p.returncode) for n, p in zip(SPEAKERS, encoders, strict=True)})
+        codes = _run_meeting(supervisor, files, out, corpora, args.seconds)
     except KeyboardInterrupt:
-        interrupted = True
         print("\ninterrupted: stopping everything", flush=True)
-        codes = {}
-    finally:
-        codes_all = procs.stop_all()
-    if interrupted:
+        supervisor.stop()
         return 130
-    codes.update({k: v for k, v in codes_all.items() if k in ("router", "service")})
     summary = analyse(out, corpora, args.seconds)
     summary["exit_codes"] = codes
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -381,14 +355,58 @@ def main(argv: list[str] | None = None) -> int:
     return 0 if all(c == 0 for c in codes.values()) and not problems else 1
 
 
-def _speaker_keys(tenant: Http, out: Path, service_url: list[str]) -> dict[str, list[str]]:
-    """Each encoder's room-key options: it sends with its speaker's own key (the demo's service
-    admits no other sender, ``--senders-need-speaker-keys``)."""
-    options = {}
-    for name in SPEAKERS:
-        key = tenant.json("POST", f"/v1/speakers/{name}/keys")["key"]
-        options[name] = [*service_url, "--api-key-file", str(private_file(out / f"{name}.key", key))]
-    return options
+def _run_meeting(
+    supervisor: Supervisor,
+    files: PreparedFiles,
+    out: Path,
+    corpora: dict[str, EnrolmentCorpus],
+    seconds: float,
+) -> dict[str, int]:
+    """Router and service, enrolment, then the decoder and the encoders, through the supervisor
+    (each member starts when its key file is written); the exit codes."""
+    try:
+        supervisor.start_group("infrastructure")
+        print(
+            f"router {files.router_endpoint} (mutual TLS), service {files.service_url}, "
+            f"deployment {out / 'meeting.toml'}, logs in {out / 'logs'}"
+        )
+        admin = Http(files.service_port, files.admin_key.read_text().strip())
+        tenant_key = _fresh_tenant(admin)
+        tenant = Http(files.service_port, tenant_key)
+        print("enrolling demo-a and demo-b over REST:")
+        enrol(tenant, corpora)
+        private_file(out / "api.key", tenant_key)
+        _poll_for(supervisor, 1.0)  # the decoder joins first
+        for name in SPEAKERS:
+            private_file(out / f"{name}.key", tenant.json("POST", f"/v1/speakers/{name}/keys")["key"])
+        print(
+            f"meeting: two encoders (demo camera, bead-free conversation) and a decoder in room {ROOM!r}, "
+            f"{seconds:g} s ..."
+        )
+        encoders = [f"encoder-{name}" for name in SPEAKERS]
+        deadline = time.monotonic() + seconds + 120
+        while time.monotonic() < deadline:
+            _poll_for(supervisor, 0.2)
+            if all(supervisor.processes[n].state in ("exited", "failed") for n in encoders):
+                break
+        _poll_for(supervisor, 0.5)
+        member_codes = {n: supervisor.processes[n].exit_code for n in encoders}
+    finally:
+        stopped = supervisor.stop()
+    codes = {"decoder": stopped.get("decoder-viewer", -1)}
+    codes |= {n: -1 if c is None else c for n, c in member_codes.items()}
+    return codes | {k: v for k, v in stopped.items() if k in ("router", "service")}
+
+
+def _poll_for(supervisor: Supervisor, seconds: float) -> None:
+    """Let the supervisor start what became ready and note exits, for ``seconds``."""
+    end = time.monotonic() + seconds
+    while True:
+        for line in supervisor.poll():
+            print(line, flush=True)
+        if time.monotonic() >= end:
+            return
+        time.sleep(0.1)
 
 
 def _fresh_tenant(admin: Http) -> str:
@@ -400,76 +418,6 @@ def _fresh_tenant(admin: Http) -> str:
     for s in tenant.json("GET", "/v1/speakers"):
         tenant.call("DELETE", f"/v1/speakers/{s['name']}")
     return key
-
-
-def _service_command(bin_dir: Path, data: Path, http_port: int, router: str, zenoh_file: Path) -> list[str]:
-    return [
-        str(bin_dir / "facecodec-service"),
-        "--data-dir",
-        str(data / "demo-service"),
-        "--port",
-        str(http_port),
-        "--zenoh-mode",
-        "client",
-        "--zenoh-connect",
-        router,
-        "--zenoh-config",
-        str(zenoh_file),
-        "--log-level",
-        "info",  # one line per request, build and room event (service.log)
-    ]
-
-
-def _decoder_command(
-    bin_dir: Path, out: Path, router: str, zenoh_file: Path, room_keys: list[str]
-) -> list[str]:
-    return [
-        str(bin_dir / "facecodec-decoder"),
-        "--tenant",
-        TENANT,
-        "--room",
-        ROOM,
-        "--zenoh-connect",
-        router,
-        "--zenoh-config",
-        str(zenoh_file),
-        *room_keys,
-        "--record-dir",
-        str(out / "rec"),
-        "--cache-dir",
-        str(out / "cache"),
-        "--video",
-        str(out / "meeting.mp4"),
-        "--summary",
-        str(out / "decoder-summary.json"),
-    ]
-
-
-def _encoder_command(
-    bin_dir: Path, name: str, args: argparse.Namespace, router: str, zenoh_file: Path, room_keys: list[str]
-) -> list[str]:
-    return [
-        str(bin_dir / "facecodec-encoder"),
-        "--tenant",
-        TENANT,
-        "--room",
-        ROOM,
-        "--speaker",
-        name,
-        "--source",
-        "demo",
-        "--data",
-        str(args.data),
-        "--zenoh-connect",
-        router,
-        "--zenoh-config",
-        str(zenoh_file),
-        *room_keys,
-        "--duration",
-        str(args.seconds),
-        "--record",
-        str(args.out / f"encoder-{name}.jsonl"),
-    ]
 
 
 def _print_summary(summary: dict[str, Any], out: Path, codes: dict[str, int]) -> dict[str, Any]:

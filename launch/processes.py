@@ -25,7 +25,7 @@ from typing import Any
 
 from transport.process_limits import raise_open_files_limit
 
-__all__ = ["NGINX_TEMPLATE", "ProcessGroup", "executable", "find_nginx", "nginx_config"]
+__all__ = ["NGINX_TEMPLATE", "ProcessGroup", "executable", "find_nginx", "nginx_config", "rotate_log"]
 
 #: The reverse-proxy configuration of ``deploy/nginx/`` (in a source checkout).
 NGINX_TEMPLATE = Path(__file__).resolve().parents[1] / "deploy" / "nginx" / "facecodec-service.conf"
@@ -75,6 +75,29 @@ def nginx_config(
     path = Path(run_dir) / "nginx.conf"
     path.write_text(text)
     return path
+
+
+def rotate_log(path: Path, *, max_bytes: int, backups: int) -> bool:
+    """When ``path`` is larger than ``max_bytes``: ``path.N`` becomes ``path.N+1`` (the oldest
+    beyond ``backups`` is removed), a copy of ``path`` becomes ``path.1`` and ``path`` is
+    truncated in place (its writer keeps its descriptor; it appends, so it writes on at the new
+    end). What a process writes between the copy and the truncation is lost. Whether it rotated."""
+    try:
+        if path.stat().st_size <= max_bytes:
+            return False
+    except FileNotFoundError:
+        return False
+    import shutil
+
+    Path(f"{path}.{backups}").unlink(missing_ok=True)
+    for n in range(backups - 1, 0, -1):
+        older = Path(f"{path}.{n}")
+        if older.exists():
+            older.rename(f"{path}.{n + 1}")
+    shutil.copyfile(path, f"{path}.1")
+    with open(path, "r+b") as f:
+        f.truncate(0)
+    return True
 
 
 class ProcessGroup:

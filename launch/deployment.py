@@ -1,0 +1,427 @@
+"""A whole meeting deployment described in one TOML file, and the processes it runs.
+
+TOML, read with the standard library's :mod:`tomllib`: no dependency, comments for the operator,
+and one obvious type per value. zenoh's own JSON5 files are generated from it
+(``transport/access.py``), never written by hand. An example with every key is
+``deploy/meeting/meeting.toml``; ``docs/deploy.md`` describes it. Relative paths are relative to
+the file's folder.
+
+:func:`load_deployment` parses and checks the file (every problem is a ``ValueError`` naming
+the key); :func:`prepare` writes the run folder's secrets: a CA of the deployment and one key pair
+and certificate per device (mutual TLS to the router, the common name is the device's ACL
+subject), the router's config, one zenoh client config per device, the service's admin key,
+every secret 0600; :func:`process_specs` gives the command lines, in start order.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from launch.certificates import CertificateAuthority, write_private
+from proto.keys import check_name
+from transport.access import router_config, subject_names
+
+__all__ = [
+    "Deployment",
+    "EncoderSpec",
+    "DecoderSpec",
+    "PreparedFiles",
+    "ProcessSpec",
+    "RestartPolicy",
+    "load_deployment",
+    "parse_deployment",
+    "prepare",
+    "process_specs",
+]
+
+RESTART_POLICIES = ("never", "on-failure", "always")
+
+
+@dataclass(frozen=True)
+class RestartPolicy:
+    """When a process that exits is started again: ``never``; ``on-failure`` (a non-zero exit
+    or a signal); ``always``. At most ``max_restarts`` within ``window_s`` seconds, the n-th
+    restart after ``backoff_s * 2**(n-1)`` seconds (at most 30 s); beyond that the process stays
+    ``failed`` and the others keep running."""
+
+    policy: str = "on-failure"
+    max_restarts: int = 3
+    window_s: float = 60.0
+    backoff_s: float = 1.0
+
+    def wants_restart(self, exit_code: int) -> bool:
+        return self.policy == "always" or (self.policy == "on-failure" and exit_code != 0)
+
+    def delay(self, recent_restarts: int) -> float:
+        return float(min(30.0, self.backoff_s * 2 ** max(0, recent_restarts)))
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    speaker: str
+    source: str
+    key_file: Path
+    options: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class DecoderSpec:
+    name: str
+    key_file: Path
+    options: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """One machine's meeting: a zenoh router, the enrolment service, decoders and encoders of
+    one tenant's room. Ports 0 are free loopback ports chosen by :func:`prepare`."""
+
+    source: Path
+    run_dir: Path
+    tenant: str
+    room: str
+    restart: RestartPolicy
+    router_kind: str = "python"
+    router_port: int = 7447
+    service_port: int = 8750
+    service_data_dir: Path = Path("service-data")
+    service_options: tuple[str, ...] = ()
+    encoders: tuple[EncoderSpec, ...] = ()
+    decoders: tuple[DecoderSpec, ...] = ()
+    #: Each process's log is rotated past this size, ``log_backups`` old ones kept.
+    log_max_bytes: int = 10_000_000
+    log_backups: int = 3
+
+
+def load_deployment(path: Path) -> Deployment:
+    """Read and check a deployment file; ``ValueError`` naming the file and the key."""
+    path = Path(path)
+    try:
+        table = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read it: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    try:
+        return parse_deployment(table, base=path.resolve().parent, source=path)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+
+
+class _Table:
+    """One TOML table, read key by key with its type checked; unknown keys are an error."""
+
+    def __init__(self, value: Any, where: str) -> None:
+        if not isinstance(value, Mapping):
+            raise ValueError(f"{where} must be a table")
+        self.value, self.where, self.read = value, where, set[str]()
+
+    def get(
+        self, key: str, kind: type | tuple[type, ...], default: Any = None, *, required: bool = False
+    ) -> Any:
+        self.read.add(key)
+        if key not in self.value:
+            if required:
+                raise ValueError(f"{self.where} {key} is missing")
+            return default
+        value = self.value[key]
+        if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+            names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+            raise ValueError(f"{self.where} {key} must be a {names}, got {value!r}")
+        return value
+
+    def strings(self, key: str) -> tuple[str, ...]:
+        values = self.get(key, list, [])
+        if not all(isinstance(v, str) for v in values):
+            raise ValueError(f"{self.where} {key} must be a list of strings")
+        return tuple(values)
+
+    def port(self, key: str, default: int) -> int:
+        value = int(self.get(key, int, default))
+        if not 0 <= value <= 65535:
+            raise ValueError(f"{self.where} {key} must be a port (0 for a free one), got {value}")
+        return value
+
+    def done(self) -> None:
+        unknown = sorted(set(self.value) - self.read)
+        if unknown:
+            raise ValueError(f"{self.where} unknown key(s): {', '.join(unknown)}")
+
+
+def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> Deployment:
+    """The :class:`Deployment` of a parsed TOML document; relative paths under ``base``."""
+    top = _Table(table, "the top level")
+    meeting = _Table(top.get("meeting", dict, required=True), "[meeting]")
+    restart_t = _Table(top.get("restart", dict, {}), "[restart]")
+    router_t = _Table(top.get("router", dict, {}), "[router]")
+    service_t = _Table(top.get("service", dict, {}), "[service]")
+    logs_t = _Table(top.get("logs", dict, {}), "[logs]")
+    encoders_t = top.get("encoder", list, [])
+    decoders_t = top.get("decoder", list, [])
+    top.done()
+
+    def path(value: str) -> Path:
+        p = Path(value).expanduser()
+        return p if p.is_absolute() else base / p
+
+    tenant = meeting.get("tenant", str, required=True)
+    room = meeting.get("room", str, required=True)
+    check_name(tenant, what="tenant")
+    run_dir = path(meeting.get("run_dir", str, "run"))
+    meeting.done()
+    policy = restart_t.get("policy", str, "on-failure")
+    if policy not in RESTART_POLICIES:
+        raise ValueError(f"[restart] policy must be one of {', '.join(RESTART_POLICIES)}, got {policy!r}")
+    restart = RestartPolicy(
+        policy=policy,
+        max_restarts=int(restart_t.get("max_restarts", int, 3)),
+        window_s=float(restart_t.get("window_s", (int, float), 60.0)),
+        backoff_s=float(restart_t.get("backoff_s", (int, float), 1.0)),
+    )
+    restart_t.done()
+    kind = router_t.get("kind", str, "python")
+    if kind not in ("python", "zenohd"):
+        raise ValueError(f"[router] kind must be python or zenohd, got {kind!r}")
+    router_port = router_t.port("port", 7447)
+    router_t.done()
+    service_port = service_t.port("port", 8750)
+    data_dir = path(service_t.get("data_dir", str, "service-data"))
+    service_options = service_t.strings("options")
+    service_t.done()
+    log_max_bytes = int(logs_t.get("max_bytes", int, 10_000_000))
+    log_backups = int(logs_t.get("backups", int, 3))
+    if log_max_bytes < 4096 or log_backups < 1:
+        raise ValueError("[logs] max_bytes must be at least 4096 and backups at least 1")
+    logs_t.done()
+    encoders = []
+    for i, item in enumerate(encoders_t):
+        e = _Table(item, f"[[encoder]] #{i + 1}")
+        speaker = e.get("speaker", str, required=True)
+        check_name(speaker, what="speaker")
+        encoders.append(
+            EncoderSpec(
+                speaker=speaker,
+                source=e.get("source", str, "demo"),
+                key_file=path(e.get("key_file", str, required=True)),
+                options=e.strings("options"),
+            )
+        )
+        e.done()
+    decoders = []
+    for i, item in enumerate(decoders_t):
+        d = _Table(item, f"[[decoder]] #{i + 1}")
+        name = d.get("name", str, f"decoder-{i + 1}")
+        check_name(name, what="decoder name")
+        decoders.append(
+            DecoderSpec(
+                name=name, key_file=path(d.get("key_file", str, required=True)), options=d.strings("options")
+            )
+        )
+        d.done()
+    names = [e.speaker for e in encoders]
+    if len(set(names)) != len(names):
+        raise ValueError("[[encoder]] a speaker appears twice")
+    if len({d.name for d in decoders}) != len(decoders):
+        raise ValueError("[[decoder]] a name appears twice")
+    return Deployment(
+        source=source,
+        run_dir=run_dir,
+        tenant=tenant,
+        room=room,
+        restart=restart,
+        router_kind=kind,
+        router_port=router_port,
+        service_port=service_port,
+        service_data_dir=data_dir,
+        service_options=service_options,
+        encoders=tuple(encoders),
+        decoders=tuple(decoders),
+        log_max_bytes=log_max_bytes,
+        log_backups=log_backups,
+    )
+
+
+@dataclass(frozen=True)
+class PreparedFiles:
+    """What :func:`prepare` wrote in the run folder, and the ports it settled on."""
+
+    router_config: Path
+    admin_key: Path
+    client_configs: Mapping[str, Path]
+    router_port: int
+    service_port: int
+
+    @property
+    def router_endpoint(self) -> str:
+        return f"tls/localhost:{self.router_port}"
+
+    @property
+    def service_url(self) -> str:
+        return f"http://127.0.0.1:{self.service_port}"
+
+
+def _free_port() -> int:
+    from transport.config import free_loopback_port
+
+    return free_loopback_port()
+
+
+def prepare(deployment: Deployment, *, admin_key: str | None = None) -> PreparedFiles:
+    """Write the run folder's CA, certificates, zenoh configs and admin key (every secret
+    0600; the CA is reused when the folder has one, every device key is new)."""
+    run = deployment.run_dir
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "logs").mkdir(exist_ok=True)
+    ca = CertificateAuthority(run / "certs")
+    router_cert = ca.issue("router", "router.local", dns_names=("localhost",))
+    router_port = deployment.router_port or _free_port()
+    service_port = deployment.service_port or _free_port()
+    speakers = [f"{deployment.tenant}/{e.speaker}" for e in deployment.encoders]
+    config = router_config(
+        [deployment.tenant],
+        listen=[f"tls/127.0.0.1:{router_port}"],
+        certificate=str(router_cert.certificate),
+        private_key=str(router_cert.private_key),
+        ca=str(ca.certificate_path),
+        mtls=True,
+        speakers=speakers,
+        tenant_encoders=False,
+    )
+    router_path = run / "router.json5"
+    router_path.write_text(json.dumps(config, indent=2) + "\n")
+    devices: dict[str, str] = {"service": subject_names("service")[1]}
+    devices |= {
+        f"decoder-{d.name}": subject_names("decoder", deployment.tenant)[1] for d in deployment.decoders
+    }
+    devices |= {
+        f"encoder-{e.speaker}": subject_names("encoder", deployment.tenant, e.speaker)[1]
+        for e in deployment.encoders
+    }
+    clients = {}
+    for device, common_name in devices.items():
+        issued = ca.issue(device, common_name)
+        tls = {
+            "root_ca_certificate": str(ca.certificate_path),
+            "enable_mtls": True,
+            "connect_certificate": str(issued.certificate),
+            "connect_private_key": str(issued.private_key),
+        }
+        clients[device] = write_private(
+            run / f"zenoh-{device}.json5",
+            json.dumps({"transport": {"link": {"tls": tls}}}, indent=2).encode(),
+        )
+    key = admin_key or secrets.token_urlsafe(32)
+    admin = write_private(run / "admin.key", (key + "\n").encode())
+    return PreparedFiles(
+        router_config=router_path,
+        admin_key=admin,
+        client_configs=clients,
+        router_port=router_port,
+        service_port=service_port,
+    )
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One process of the deployment: its command line, what tells it is ready (``port``:
+    accepts on 127.0.0.1; ``http``: answers 200) and its group (``infrastructure`` starts
+    first and stops last; ``members``: decoders, then encoders)."""
+
+    name: str
+    args: tuple[str, ...]
+    group: str
+    ready_port: int | None = None
+    ready_url: str | None = None
+    env: Mapping[str, str] = field(default_factory=dict)
+    #: A file that must exist before the process starts (a member's API key file).
+    needs_file: Path | None = None
+
+
+def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path) -> list[ProcessSpec]:
+    """The deployment's processes in start order: router, service, decoders, encoders."""
+    from transport.zenohd import router_command
+
+    def tool(name: str) -> str:
+        return str(bin_dir / name)
+
+    zenoh = ["--zenoh-mode", "client", "--zenoh-connect", files.router_endpoint]
+    room = ["--tenant", deployment.tenant, "--room", deployment.room, "--service-url", files.service_url]
+    specs = [
+        ProcessSpec(
+            "router",
+            tuple(router_command(deployment.router_kind, files.router_config)),
+            "infrastructure",
+            ready_port=files.router_port,
+            env={"RUST_LOG": "warn"},
+        ),
+        ProcessSpec(
+            "service",
+            (
+                tool("facecodec-service"),
+                *("--data-dir", str(deployment.service_data_dir), "--host", "127.0.0.1"),
+                *("--port", str(files.service_port), "--admin-key-file", str(files.admin_key)),
+                *zenoh,
+                *("--zenoh-config", str(files.client_configs["service"]), "--log-level", "info"),
+                *deployment.service_options,
+            ),
+            "infrastructure",
+            ready_url=f"{files.service_url}/healthz",
+        ),
+    ]
+    for d in deployment.decoders:
+        config = files.client_configs[f"decoder-{d.name}"]
+        specs.append(
+            ProcessSpec(
+                f"decoder-{d.name}",
+                (
+                    tool("facecodec-decoder"),
+                    *room,
+                    *("--api-key-file", str(d.key_file), *zenoh, "--zenoh-config", str(config)),
+                    *d.options,
+                ),
+                "members",
+                needs_file=d.key_file,
+            )
+        )
+    for e in deployment.encoders:
+        config = files.client_configs[f"encoder-{e.speaker}"]
+        specs.append(
+            ProcessSpec(
+                f"encoder-{e.speaker}",
+                (
+                    tool("facecodec-encoder"),
+                    *room,
+                    *("--speaker", e.speaker, "--source", e.source, "--api-key-file", str(e.key_file)),
+                    *zenoh,
+                    *("--zenoh-config", str(config)),
+                    *e.options,
+                ),
+                "members",
+                needs_file=e.key_file,
+            )
+        )
+    return specs
+
+
+def missing_key_files(deployment: Deployment) -> Sequence[str]:
+    """The members whose API key file does not exist, each with how to make it."""
+    problems = []
+    for e in deployment.encoders:
+        if not e.key_file.is_file():
+            problems.append(
+                f"encoder-{e.speaker}: waiting for its key file {e.key_file} (the speaker's own key: "
+                f"POST /v1/speakers/{e.speaker}/keys with a key of tenant {deployment.tenant!r})"
+            )
+    for d in deployment.decoders:
+        if not d.key_file.is_file():
+            problems.append(
+                f"decoder-{d.name}: waiting for its key file {d.key_file} (a key of tenant "
+                f"{deployment.tenant!r}: POST /v1/tenants/{deployment.tenant}/keys with the admin key)"
+            )
+    return problems
