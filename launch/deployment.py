@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import secrets
 import tomllib
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -199,6 +199,29 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
     if log_max_bytes < 4096 or log_backups < 1:
         raise ValueError("[logs] max_bytes must be at least 4096 and backups at least 1")
     logs_t.done()
+    encoders, decoders = _members(encoders_t, decoders_t, path)
+    return Deployment(
+        source=source,
+        run_dir=run_dir,
+        tenant=tenant,
+        room=room,
+        restart=restart,
+        router_kind=kind,
+        router_port=router_port,
+        service_port=service_port,
+        service_data_dir=data_dir,
+        service_options=service_options,
+        encoders=tuple(encoders),
+        decoders=tuple(decoders),
+        log_max_bytes=log_max_bytes,
+        log_backups=log_backups,
+    )
+
+
+def _members(
+    encoders_t: list[Any], decoders_t: list[Any], path: Callable[[str], Path]
+) -> tuple[list[EncoderSpec], list[DecoderSpec]]:
+    """The ``[[encoder]]`` and ``[[decoder]]`` tables."""
     encoders = []
     for i, item in enumerate(encoders_t):
         e = _Table(item, f"[[encoder]] #{i + 1}")
@@ -229,22 +252,7 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
         raise ValueError("[[encoder]] a speaker appears twice")
     if len({d.name for d in decoders}) != len(decoders):
         raise ValueError("[[decoder]] a name appears twice")
-    return Deployment(
-        source=source,
-        run_dir=run_dir,
-        tenant=tenant,
-        room=room,
-        restart=restart,
-        router_kind=kind,
-        router_port=router_port,
-        service_port=service_port,
-        service_data_dir=data_dir,
-        service_options=service_options,
-        encoders=tuple(encoders),
-        decoders=tuple(decoders),
-        log_max_bytes=log_max_bytes,
-        log_backups=log_backups,
-    )
+    return encoders, decoders
 
 
 @dataclass(frozen=True)
