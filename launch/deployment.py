@@ -287,7 +287,7 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
     run.mkdir(parents=True, exist_ok=True)
     (run / "logs").mkdir(exist_ok=True)
     ca = CertificateAuthority(run / "certs")
-    router_cert = ca.issue("router", "router.local", dns_names=("localhost",))
+    router_cert = ca.issue("router", "router.local", dns_names=("localhost", "router"))
     router_port = deployment.router_port or _free_port()
     service_port = deployment.service_port or _free_port()
     speakers = [f"{deployment.tenant}/{e.speaker}" for e in deployment.encoders]

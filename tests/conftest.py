@@ -13,8 +13,8 @@ from encoder.demo.generate import DemoConfig, generate_demo_corpus
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
-#: Session fixtures that render a corpus or generate a speaker (seconds each): every test that
-#: uses one, directly or through another fixture, is ``slow`` (``make test-fast`` leaves it out).
+#: Session fixtures that render a corpus, generate a speaker or build container images (seconds
+#: each): every test that uses one, directly or through another fixture, is ``slow`` (``make test-fast`` leaves it out).
 SLOW_FIXTURES = frozenset(
     {
         "small_demo_corpus",
@@ -23,6 +23,7 @@ SLOW_FIXTURES = frozenset(
         "small_product_corpus_b",
         "outside_speaker",
         "three_demo_delegates",
+        "container_images",
     }
 )
 
