@@ -14,7 +14,8 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
 
 #: Session fixtures that render a corpus, generate a speaker or build container images (seconds
-#: each): every test that uses one, directly or through another fixture, is ``slow`` (``make test-fast`` leaves it out).
+#: each): every test that uses one, directly or through another fixture, is ``slow``
+#: (``make test-fast`` leaves it out).
 SLOW_FIXTURES = frozenset(
     {
         "small_demo_corpus",
