@@ -198,10 +198,13 @@ def _parser() -> argparse.ArgumentParser:
         q.add_argument("--tenant", help="the tenant whose room to join (required)")
         q.add_argument("--room", help="the meeting room to join (required)")
         add_zenoh_arguments(q)
-        q.add_argument("--fps", type=float, default=25.0, help="output video frame rate")
-        q.add_argument("--ring", type=int, default=16, help="frames buffered per speaker")
+        q.add_argument("--fps", type=float, default=25.0, help="output video frame rate (default 25)")
+        q.add_argument("--ring", type=int, default=16, help="frames buffered per speaker (default 16)")
         q.add_argument(
-            "--cache-dir", type=Path, default=Path("data/decoder-cache"), help="verified models by version"
+            "--cache-dir",
+            type=Path,
+            default=Path("data/decoder-cache"),
+            help="verified models by version (default data/decoder-cache)",
         )
         q.add_argument("--video", type=Path, help="write the meeting layout to this .mp4")
         q.add_argument(
@@ -217,10 +220,12 @@ def _parser() -> argparse.ArgumentParser:
             action=argparse.BooleanOptionalAction,
             default=True,
             help="with --record-dir, also the delegate .mp4 (rendered at the model's resolution); "
-            "--no-record-video keeps the per-frame .jsonl only",
+            "--no-record-video keeps the per-frame .jsonl only (default: with the .mp4)",
         )
         q.add_argument("--snapshot-dir", type=Path, help="PNG snapshots of the meeting")
-        q.add_argument("--snapshot-every", type=float, default=1.0, help="seconds between snapshots")
+        q.add_argument(
+            "--snapshot-every", type=float, default=1.0, help="seconds between snapshots (default 1)"
+        )
         q.add_argument("--http-port", type=int, help="serve the live view on 127.0.0.1:PORT (0: any)")
         q.add_argument("--duration", type=float, help="leave after this many seconds")
         q.add_argument("--summary", type=Path, help="write the totals as JSON here at the end")
@@ -231,8 +236,8 @@ def _parser() -> argparse.ArgumentParser:
         add_log_arguments(q)
     fap.add_argument("--model-file", type=Path, required=True, help="the speaker model to animate")
     fap.add_argument("--fap", type=Path, help="a .fap file (else: the FAP stream of --speaker)")
-    fap.add_argument("--tenant")
-    fap.add_argument("--room")
+    fap.add_argument("--tenant", help="stream: the tenant of the room (required with --speaker)")
+    fap.add_argument("--room", help="stream: the room the speaker is in (required with --speaker)")
     fap.add_argument("--speaker", help="whose FAP stream (…/rooms/<room>/<speaker>/fap) to play")
     add_zenoh_arguments(fap)
     fap.add_argument("--duration", type=float, help="stream: stop after this many seconds (default 10)")
@@ -241,9 +246,11 @@ def _parser() -> argparse.ArgumentParser:
         type=Path,
         help="also write the frames played as a .fap file (a stream's gaps held: it plays at its speed)",
     )
-    fap.add_argument("--video", type=Path)
+    fap.add_argument("--video", type=Path, help="write the animated delegate to this .mp4")
     add_room_key_arguments(fap)
-    fap.add_argument("--snapshot-dir", type=Path)
+    fap.add_argument(
+        "--snapshot-dir", type=Path, help="a PNG of the animated delegate once a second of the FAP frames"
+    )
     return p
 
 

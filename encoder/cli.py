@@ -55,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
         "--source",
         default="demo",
         help="'demo' (recorded demo camera), 'demo-live' (the demo speaker rendered live), "
-        "a camera index, a video file, a stream URL or an image folder",
+        "a camera index, a video file, a stream URL or an image folder (default demo)",
     )
     p.add_argument("--demo-speaker", default=None, help="demo camera: demo-a or demo-b (default: --speaker)")
     p.add_argument(
@@ -81,7 +81,9 @@ def _parser() -> argparse.ArgumentParser:
         help="a video file or an image folder: play it again from the start at its end (default: stop there "
         "and exit 0)",
     )
-    p.add_argument("--key-interval", type=float, default=1.0, help="longest time between key frames, s")
+    p.add_argument(
+        "--key-interval", type=float, default=1.0, help="longest time between key frames, s (default 1)"
+    )
     p.add_argument("--faps", action="store_true", help="also carry FAPs and publish the standard FAP stream")
     p.add_argument(
         "--wire-version",

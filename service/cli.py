@@ -101,7 +101,9 @@ def _parser() -> argparse.ArgumentParser:
         "default); --no-senders-need-speaker-keys lets tenant keys send too, while a deployment moves "
         "to a key per speaker (docs/deploy.md)",
     )
-    p.add_argument("--instance", default="main", help="name of this instance in its liveliness token")
+    p.add_argument(
+        "--instance", default="main", help="name of this instance in its liveliness token (default main)"
+    )
     add_log_arguments(p)
     _add_connection_arguments(p)
     return p

@@ -37,14 +37,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     commands = p.add_subparsers(dest="command", required=True)
     invite = commands.add_parser("invite", help="invite a speaker (to send) or a tenant key (to receive)")
-    invite.add_argument("room")
+    invite.add_argument("room", help="the room to invite to")
     who = invite.add_mutually_exclusive_group(required=True)
     who.add_argument("--speaker", help="the speaker whose own keys may join to send")
     who.add_argument("--key-id", help="the id of the tenant key that may join to receive")
     listing = commands.add_parser("invitations", help="list a room's invitations (none: open to the tenant)")
-    listing.add_argument("room")
+    listing.add_argument("room", help="the room whose invitations to list")
     uninvite = commands.add_parser("uninvite", help="withdraw an invitation: who it admitted leaves at once")
-    uninvite.add_argument("room")
+    uninvite.add_argument("room", help="the room of the invitation")
     uninvite.add_argument("invitation", help="the invitation's id (from invitations)")
     return p
 

@@ -28,7 +28,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("source", type=Path, help="the speaker folder to import")
     p.add_argument("destination", type=Path, help="the corpus folder to create (must not exist)")
     p.add_argument("--speaker-id", help="the corpus's speaker id (default: the source folder's name)")
-    p.add_argument("--sequence-name", default="conversation", help="name of the imported sequence")
+    p.add_argument(
+        "--sequence-name", default="conversation", help="name of the imported sequence (default conversation)"
+    )
     p.add_argument(
         "--drop-rows", action="store_true", help="a coarser topology: every second grid row dropped"
     )
