@@ -166,15 +166,38 @@ def plot(rows: list[dict[str, Any]], path: Path) -> None:
 
     lips = [r[k] for r in rows for k in ("lip_width_true_cm", "lip_aperture_true_cm")]
     hi = float(np.nanmax(lips)) * 1.1 if np.isfinite(lips).any() else 1.0
+    top_rms = max(0.5, float(np.max([r["rms_cm"] for r in rows])) * 1.1)
+    _axes(image, frames, margin=margin, panels=((20, 300, hi), (330, 500, top_rms)))
     curve([r["lip_aperture_true_cm"] for r in rows], 20, 300, 0.0, hi, (0, 0, 0))
     curve([r["lip_aperture_cm"] for r in rows], 20, 300, 0.0, hi, (0, 0, 220))
     curve([r["lip_width_true_cm"] for r in rows], 20, 300, 0.0, hi, (0, 0, 0))
     curve([r["lip_width_cm"] for r in rows], 20, 300, 0.0, hi, (220, 0, 0))
-    top_rms = max(0.5, float(np.max([r["rms_cm"] for r in rows])) * 1.1)
     curve([LOST_CM] * len(rows), 330, 500, 0.0, top_rms, (160, 160, 160))
     curve([r["rms_cm"] for r in rows], 330, 500, 0.0, top_rms, (0, 120, 0))
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), image)
+
+
+def _axes(
+    image: np.ndarray, frames: np.ndarray, *, margin: int, panels: tuple[tuple[int, int, float], ...]
+) -> None:
+    """Values on the plot's axes: five cm ticks on the left of each panel (``(top, bottom,
+    highest value)``, the lowest is 0, as :func:`plot` maps them), frame numbers under the last."""
+    font, black, grey = cv2.FONT_HERSHEY_SIMPLEX, (0, 0, 0), (225, 225, 225)
+    width = image.shape[1]
+    for top, bottom, hi in panels:
+        for value in np.linspace(0.0, hi, 5):
+            y = int(round(bottom - value / max(hi, 1e-9) * (bottom - top - 20)))
+            cv2.line(image, (margin, y), (width - margin, y), grey, 1)
+            cv2.line(image, (margin - 4, y), (margin, y), black, 1)
+            cv2.putText(image, f"{value:.2f}", (4, y + 4), font, 0.35, black, 1, cv2.LINE_AA)
+    bottom = panels[-1][1]
+    first, last = float(frames.min()), float(frames.max())
+    for value in np.linspace(first, last, 6):
+        x = int(round(margin + (value - first) / max(last - first, 1.0) * (width - 2 * margin)))
+        cv2.line(image, (x, bottom), (x, bottom + 4), black, 1)
+        cv2.putText(image, f"{value:.0f}", (x - 10, bottom + 15), font, 0.35, black, 1, cv2.LINE_AA)
+    cv2.putText(image, "frame", (width - margin + 14, bottom + 15), font, 0.35, black, 1, cv2.LINE_AA)
 
 
 def main(argv: list[str] | None = None) -> int:

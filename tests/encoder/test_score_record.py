@@ -44,3 +44,29 @@ def test_a_decoder_record_is_not_scored(tmp_path: Path) -> None:
     path.write_text(decoded.to_line() + "\n")
     with pytest.raises(ValueError, match=r"alice.jsonl:1: a decoder's frame record, expected the encoder's"):
         read_record(path)
+
+
+def test_the_plot_has_values_on_its_axes(tmp_path: Path) -> None:
+    """Both panels carry cm values in the left margin and frame numbers under the last one
+    (without them the margins are blank)."""
+    import cv2
+    import numpy as np
+
+    from encoder.score import plot
+
+    rows = [
+        {
+            "frame": f,
+            "rms_cm": 0.1 + 0.01 * (f % 7),
+            "lip_width_cm": 5.0,
+            "lip_width_true_cm": 5.1,
+            "lip_aperture_cm": 0.5 + 0.1 * (f % 5),
+            "lip_aperture_true_cm": 0.55 + 0.1 * (f % 5),
+        }
+        for f in range(100, 200)
+    ]
+    plot(rows, tmp_path / "plot.png")
+    image = cv2.imread(str(tmp_path / "plot.png"))
+    ink = image.min(axis=2) < 128
+    assert ink[20:300, :44].any() and ink[330:500, :44].any()  # cm values of each panel
+    assert ink[502:520, 50:850].any()  # frame numbers
