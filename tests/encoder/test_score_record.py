@@ -50,7 +50,6 @@ def test_the_plot_has_values_on_its_axes(tmp_path: Path) -> None:
     """Both panels carry cm values in the left margin and frame numbers under the last one
     (without them the margins are blank)."""
     import cv2
-    import numpy as np
 
     from encoder.score import plot
 
