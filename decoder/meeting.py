@@ -296,6 +296,10 @@ class Meeting:
                 self._done.put(("model", name, model))
 
     # -- presence -----------------------------------------------------------------------------
+    def present(self) -> set[str]:
+        """Every speaker seen in the room: joined, or whose info or model is still on its way."""
+        return set(self.speakers) | set(self._joining) | set(self._waiting)
+
     def _schedule(self, name: str) -> None:
         """Ask for ``name``'s info without waiting: replies come back through ``_done``; with
         :data:`MAX_JOINS_IN_FLIGHT` under way, ``name`` waits its turn."""

@@ -146,13 +146,34 @@ class LayoutOutput(Protocol):
     def close(self) -> None: ...
 
 
-class MeetingVideo:
-    """The layout as a video at ``fps`` (the last composed layout at every period)."""
+#: The meeting video waits at most this long (s, from the decoder's start) for every speaker in
+#: the room to be shown before it starts.
+MEETING_VIDEO_WAIT_S = 30.0
 
-    def __init__(self, path: Path, *, fps: float) -> None:
+
+class MeetingVideo:
+    """The layout as a video at ``fps`` (the last composed layout at every period).
+
+    It starts when every speaker in the room (``presence()``: those present, those shown) is
+    shown, or ``wait_s`` after ``started``, saying who is missing (``say``): a meeting video
+    does not open on "waiting for speakers" while the speakers' models are on their way."""
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        fps: float,
+        started: float,
+        presence: Callable[[], tuple[set[str], set[str]]],
+        say: Callable[[str], None],
+        wait_s: float = MEETING_VIDEO_WAIT_S,
+    ) -> None:
         self._video = VideoFile(path, fps=fps)
         self._period = 1.0 / fps
-        self._next = time.monotonic()
+        self._next = 0.0
+        self._started, self._wait_s = started, wait_s
+        self._presence, self._say = presence, say
+        self.recording = False
 
     def offer(
         self,
@@ -162,9 +183,24 @@ class MeetingVideo:
         fresh: bool,
         speakers: Callable[[], list[dict[str, Any]]],
     ) -> None:
+        if not self.recording and not self._ready(now):
+            return
         if now >= self._next:
             self._video.write(composite)
             self._next = max(self._next + self._period, now - self._period)
+
+    def _ready(self, now: float) -> bool:
+        present, shown = self._presence()
+        missing = sorted(present - shown)
+        if present and not missing:
+            self._say(f"meeting video: starts, every speaker shown ({', '.join(sorted(shown))})")
+        elif now - self._started >= self._wait_s:
+            absent = ", ".join(missing) if missing else "no speaker is in the room"
+            self._say(f"meeting video: starts after {self._wait_s:g} s; not shown yet: {absent}")
+        else:
+            return False
+        self.recording, self._next = True, now
+        return True
 
     def close(self) -> None:
         self._video.close()
@@ -270,7 +306,15 @@ class RoomLoop:
         self.builder = DelegateBuilder()
         self.layout_outputs: list[LayoutOutput] = []
         if args.video:
-            self.layout_outputs.append(MeetingVideo(args.video, fps=args.fps))
+            self.layout_outputs.append(
+                MeetingVideo(
+                    args.video,
+                    fps=args.fps,
+                    started=time.monotonic(),
+                    presence=lambda: (self.meeting.present(), set(self.tiles)),
+                    say=self.say,
+                )
+            )
         if args.http_port is not None:
             view = LiveViewOutput(port=args.http_port, room=args.room)
             self.layout_outputs.insert(0, view)

@@ -250,3 +250,51 @@ def test_a_video_file_source_reads_frames_and_reopens_at_the_end(tmp_path):
         VideoCaptureSource(str(tmp_path / "none.mp4")), stop=stop, report=reports.append, max_failures=1
     )
     assert missing.read() is None and "cannot open" in reports[-1]
+
+
+def _meeting_video(tmp_path, presence, said, wait_s=30.0):
+    from decoder.room import MeetingVideo
+
+    return MeetingVideo(
+        tmp_path / "m.mp4", fps=10, started=100.0, presence=presence, say=said.append, wait_s=wait_s
+    )
+
+
+def test_the_meeting_video_starts_when_every_speaker_in_the_room_is_shown(tmp_path):
+    import numpy as np
+
+    room = {"present": {"ann", "bob"}, "shown": set()}
+    said: list[str] = []
+    video = _meeting_video(tmp_path, lambda: (room["present"], room["shown"]), said)
+    frame = np.zeros((48, 64, 3), np.uint8)
+    for i in range(20):  # 2 s: nobody shown yet
+        video.offer(frame, now=100.0 + i / 10, fresh=True, speakers=list)
+    room["shown"] = {"ann"}
+    for i in range(20, 40):  # ann shown, bob's model still on its way
+        video.offer(frame, now=100.0 + i / 10, fresh=True, speakers=list)
+    assert not video.recording and video._video.frames == 0 and said == []
+    room["shown"] = {"ann", "bob"}
+    for i in range(40, 60):
+        video.offer(frame, now=100.0 + i / 10, fresh=True, speakers=list)
+    video.close()
+    assert video.recording and video._video.frames == 20
+    assert said == ["meeting video: starts, every speaker shown (ann, bob)"]
+
+
+def test_the_meeting_video_starts_after_its_wait_naming_who_is_missing(tmp_path):
+    import numpy as np
+
+    said: list[str] = []
+    video = _meeting_video(tmp_path, lambda: ({"ann", "bob"}, {"ann"}), said, wait_s=3.0)
+    frame = np.zeros((48, 64, 3), np.uint8)
+    for i in range(50):
+        video.offer(frame, now=100.0 + i / 10, fresh=True, speakers=list)
+    video.close()
+    assert video._video.frames == 20  # from 3.0 s to 4.9 s at 10 fps
+    assert said == ["meeting video: starts after 3 s; not shown yet: bob"]
+    nobody: list[str] = []
+    empty = _meeting_video(tmp_path, lambda: (set(), set()), nobody, wait_s=1.0)
+    empty.offer(frame, now=100.5, fresh=True, speakers=list)
+    empty.offer(frame, now=101.0, fresh=True, speakers=list)
+    empty.close()
+    assert nobody == ["meeting video: starts after 1 s; not shown yet: no speaker is in the room"]
