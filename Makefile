@@ -14,7 +14,7 @@ ZENOHD_ROOT    ?= .zenohd
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: zenohd zenohd-version bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -110,6 +110,10 @@ bench-hostile: $(VENV)/.runtime
 
 bench-signatures: $(VENV)/.bench
 	$(ONE_THREAD) $(BIN)/python bench/signatures.py --data $(DATA) --out results/signatures.json
+
+# The file sources' delivered rate (issue 27): paced video file and image folder, --offline.
+bench-sources: $(VENV)/.runtime
+	$(BIN)/python bench/sources.py --data $(DATA) --out results/sources.json
 
 bench-faults: $(VENV)/.runtime
 	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json
