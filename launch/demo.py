@@ -284,6 +284,7 @@ def demo_deployment(out: Path, data: Path, seconds: float) -> Path:
         "port = 0",
         "[service]",
         "port = 0",
+        "https = false  # loopback only: the demo does not need nginx",
         f"data_dir = {json.dumps(str(data / 'demo-service'))}",
         "[[decoder]]",
         'name = "viewer"',

@@ -92,6 +92,10 @@ class Deployment:
     service_port: int = 8750
     service_data_dir: Path = Path("service-data")
     service_options: tuple[str, ...] = ()
+    #: HTTPS in front of the service (deploy/nginx/, a certificate of the deployment's CA) on
+    #: 127.0.0.1:``service_https_port``; the members reach the service there.
+    service_https: bool = True
+    service_https_port: int = 8751
     encoders: tuple[EncoderSpec, ...] = ()
     decoders: tuple[DecoderSpec, ...] = ()
     #: Each process's log is rotated past this size, ``log_backups`` old ones kept.
@@ -191,6 +195,8 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
     router_port = router_t.port("port", 7447)
     router_t.done()
     service_port = service_t.port("port", 8750)
+    https = bool(service_t.get("https", bool, True))
+    https_port = service_t.port("https_port", 8751)
     data_dir = path(service_t.get("data_dir", str, "service-data"))
     service_options = service_t.strings("options")
     service_t.done()
@@ -211,6 +217,8 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
         service_port=service_port,
         service_data_dir=data_dir,
         service_options=service_options,
+        service_https=https,
+        service_https_port=https_port,
         encoders=tuple(encoders),
         decoders=tuple(decoders),
         log_max_bytes=log_max_bytes,
@@ -264,14 +272,25 @@ class PreparedFiles:
     client_configs: Mapping[str, Path]
     router_port: int
     service_port: int
+    ca_certificate: Path
+    #: nginx's config and HTTPS port, or ``None`` without ``[service] https``.
+    nginx_config: Path | None = None
+    https_port: int | None = None
 
     @property
     def router_endpoint(self) -> str:
         return f"tls/localhost:{self.router_port}"
 
     @property
-    def service_url(self) -> str:
+    def local_service_url(self) -> str:
+        """The service itself, plain HTTP on the loopback (its readiness is checked there)."""
         return f"http://127.0.0.1:{self.service_port}"
+
+    @property
+    def service_url(self) -> str:
+        """Where the members and the operator reach the service: HTTPS through nginx, else the
+        loopback's plain HTTP."""
+        return f"https://localhost:{self.https_port}" if self.https_port else self.local_service_url
 
 
 def _free_port() -> int:
@@ -326,12 +345,34 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
         )
     key = admin_key or secrets.token_urlsafe(32)
     admin = write_private(run / "admin.key", (key + "\n").encode())
+    nginx, https_port = None, None
+    if deployment.service_https:
+        from launch.processes import find_nginx, nginx_config
+
+        if find_nginx() is None:
+            raise ValueError(
+                "[service] https needs nginx (apt-get install -y nginx), or set https = false "
+                "(plain HTTP on the loopback)"
+            )
+        https_port = deployment.service_https_port or _free_port()
+        served = ca.issue("service-https", "localhost", dns_names=("localhost",))
+        (run / "nginx").mkdir(exist_ok=True)
+        nginx = nginx_config(
+            run / "nginx",
+            listen=https_port,
+            service=service_port,
+            certificate=served.certificate,
+            private_key=served.private_key,
+        )
     return PreparedFiles(
         router_config=router_path,
         admin_key=admin,
         client_configs=clients,
         router_port=router_port,
         service_port=service_port,
+        ca_certificate=ca.certificate_path,
+        nginx_config=nginx,
+        https_port=https_port,
     )
 
 
@@ -352,7 +393,8 @@ class ProcessSpec:
 
 
 def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path) -> list[ProcessSpec]:
-    """The deployment's processes in start order: router, service, decoders, encoders."""
+    """The deployment's processes in start order: router, service, nginx (with ``[service]
+    https``), decoders, encoders."""
     from transport.zenohd import router_command
 
     def tool(name: str) -> str:
@@ -379,9 +421,22 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
                 *deployment.service_options,
             ),
             "infrastructure",
-            ready_url=f"{files.service_url}/healthz",
+            ready_url=f"{files.local_service_url}/healthz",
         ),
     ]
+    # The members trust the deployment's CA for the service's HTTPS (Python's ssl reads it).
+    member_env = {"SSL_CERT_FILE": str(files.ca_certificate)} if files.nginx_config else {}
+    if files.nginx_config is not None:
+        from launch.processes import find_nginx
+
+        specs.append(
+            ProcessSpec(
+                "nginx",
+                (str(find_nginx()), "-c", str(files.nginx_config), "-g", "daemon off;"),
+                "infrastructure",
+                ready_port=files.https_port,
+            )
+        )
     for d in deployment.decoders:
         config = files.client_configs[f"decoder-{d.name}"]
         specs.append(
@@ -395,6 +450,7 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
                 ),
                 "members",
                 needs_file=d.key_file,
+                env=member_env,
             )
         )
     for e in deployment.encoders:
@@ -412,6 +468,7 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
                 ),
                 "members",
                 needs_file=e.key_file,
+                env=member_env,
             )
         )
     return specs

@@ -8,7 +8,7 @@
 router and the service (each waited for until ready), then the decoders and the encoders, each as
 soon as its API key file exists. It restarts a process that exits by the file's ``[restart]``
 policy, rotates the logs by ``[logs]``, and on Ctrl-C, SIGTERM or ``down`` stops the encoders,
-the decoders, the service and the router, in that order. The file's keys are described in
+the decoders, nginx, the service and the router, in that order. The file's keys are described in
 ``docs/deploy.md`` and in ``deploy/meeting/meeting.toml``.
 """
 
@@ -78,7 +78,7 @@ def _up(config: Path, *, admin_key_file: Path | None) -> int:
         print(f"facecodec-meeting: {exc}", file=sys.stderr)
         supervisor.stop()
         return 1
-    print("stopping: encoders, decoders, service, router", flush=True)
+    print("stopping: encoders, decoders, nginx, service, router", flush=True)
     codes = supervisor.stop()
     print(f"stopped; exit codes {codes}", flush=True)
     return 0

@@ -7,10 +7,12 @@ import json
 import os
 import re
 import signal
+import ssl
 import stat
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from pathlib import Path
 
@@ -19,7 +21,7 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from launch.deployment import ProcessSpec, RestartPolicy, load_deployment, prepare, process_specs
-from launch.processes import executable, rotate_log
+from launch.processes import executable, find_nginx, rotate_log
 from launch.supervisor import Supervisor
 
 MINIMAL = '[meeting]\ntenant = "acme"\nroom = "standup"\n'
@@ -77,7 +79,7 @@ def test_prepare_writes_per_device_certificates_named_as_the_acl_expects_and_sec
     path = write(
         tmp_path,
         MINIMAL
-        + "[router]\nport = 0\n[service]\nport = 0\n"
+        + "[router]\nport = 0\n[service]\nport = 0\nhttps = false\n"
         + '[[decoder]]\nname = "wall"\nkey_file = "t.key"\n'
         + '[[encoder]]\nspeaker = "ann"\nkey_file = "ann.key"\n',
     )
@@ -223,12 +225,15 @@ def _meeting(*args: str, timeout: float = 60) -> subprocess.CompletedProcess[str
 
 
 def test_facecodec_meeting_starts_restarts_a_killed_service_and_stops_in_order(tmp_path):
-    """The real command on a real router and service: ``up`` in the background, ``status``, the
-    service killed with SIGKILL and restarted by the policy, ``down``."""
+    """The real command on a real router, service and nginx: ``up`` in the background,
+    ``status``, HTTPS with the deployment's CA, the service killed with SIGKILL and restarted by
+    the policy, ``down``."""
+    if find_nginx() is None:
+        pytest.skip("nginx is not installed (deploy/install-test-deps.sh installs it)")
     config = write(
         tmp_path,
         MINIMAL
-        + "[restart]\nbackoff_s = 0.2\n[router]\nport = 0\n[service]\nport = 0\n"
+        + "[restart]\nbackoff_s = 0.2\n[router]\nport = 0\n[service]\nport = 0\nhttps_port = 0\n"
         + '[[decoder]]\nname = "wall"\nkey_file = "never-written.key"\n',
     )
     up = subprocess.Popen(
@@ -242,7 +247,7 @@ def test_facecodec_meeting_starts_restarts_a_killed_service_and_stops_in_order(t
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
             state = json.loads(state_file.read_text()) if state_file.exists() else {"processes": {}}
-            if state["processes"].get("service", {}).get("state") == "running":
+            if state["processes"].get("nginx", {}).get("state") == "running":
                 break
             assert up.poll() is None, "facecodec-meeting up exited early"
             time.sleep(0.3)
@@ -250,6 +255,17 @@ def test_facecodec_meeting_starts_restarts_a_killed_service_and_stops_in_order(t
         assert status.returncode == 0, status.stdout + status.stderr
         assert "up (supervisor pid" in status.stdout
         assert "waiting for" in status.stdout and "never-written.key" in status.stdout
+        # The members' way in: HTTPS through nginx with a certificate of the deployment's CA.
+        run = tmp_path / "run"
+        https_port = re.search(r"listen 127\.0\.0\.1:(\d+) ssl", (run / "nginx" / "nginx.conf").read_text())
+        assert https_port is not None
+        trust = ssl.create_default_context(cafile=str(run / "certs" / "ca.pem"))
+        with urllib.request.urlopen(
+            f"https://localhost:{https_port[1]}/healthz", timeout=10, context=trust
+        ) as r:
+            assert r.status == 200
+        with pytest.raises(urllib.error.URLError, match="CERTIFICATE_VERIFY_FAILED"):
+            urllib.request.urlopen(f"https://localhost:{https_port[1]}/healthz", timeout=10)
         service_pid = state["processes"]["service"]["pid"]
         os.kill(service_pid, signal.SIGKILL)
         deadline = time.monotonic() + 120
@@ -267,7 +283,7 @@ def test_facecodec_meeting_starts_restarts_a_killed_service_and_stops_in_order(t
         out = up.communicate(timeout=60)[0]
     assert up.returncode == 0, out
     assert "service: exited with -9; restarting in 0.2 s (restart 1 of 3)" in out
-    assert "stopping: encoders, decoders, service, router" in out
+    assert "stopping: encoders, decoders, nginx, service, router" in out
     final = json.loads(state_file.read_text())
     assert final["supervisor_pid"] is None
     assert {p["state"] for p in final["processes"].values()} == {"stopped"}
