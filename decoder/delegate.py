@@ -26,12 +26,13 @@ from proto.contact import lip_contact_pairs
 from proto.geometry import delegate_shape
 from proto.parameters import FaceParameters
 from proto.speaker import neutral_posture
-from proto.texture_slot import TEXTURE_KINDS, TextureSlot, parse_texture_slot
+from proto.texture_slot import SKIN_SLOT, TEXTURE_KINDS, TextureSlot, parse_texture_slot
 
 __all__ = ["BACKGROUND", "DelegateBuilder", "DelegateRenderer", "TEXTURE_SLOTS"]
 
-#: The texture slots a delegate is painted with, in order of preference.
-TEXTURE_SLOTS = TEXTURE_KINDS
+#: The texture slots a delegate is painted with, in order of preference: the skin-only texture,
+#: else (a model built before it) the tracking texture.
+TEXTURE_SLOTS = (SKIN_SLOT, *TEXTURE_KINDS)
 TEXTURE_SIZE = 256
 _SAMPLE_ROW = 1024
 FLAT_SKIN = (205, 160, 140)

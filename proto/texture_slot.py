@@ -21,9 +21,13 @@ from proto.artifact import AppearanceModel, ArtifactError
 
 F64 = NDArray[np.float64]
 
-__all__ = ["TEXTURE_KINDS", "TextureSlot", "parse_texture_slot", "synthesize_texture"]
+__all__ = ["SKIN_SLOT", "TEXTURE_KINDS", "TextureSlot", "parse_texture_slot", "synthesize_texture"]
 
 TEXTURE_KINDS = ("tex_lin", "tex_cst")
+#: The appearance slot (of kind ``tex_lin``) holding the delegate's texture: the face's own
+#: pixels only, no background or mouth (models built since issue 24). Older models have only the
+#: tracking texture, ``tex_lin``, whose silhouette carries the enrolment images' background.
+SKIN_SLOT = "skin"
 
 
 @dataclass(frozen=True, slots=True)

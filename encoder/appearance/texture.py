@@ -232,6 +232,70 @@ def sample_texture(
     return bilinear_sample(smoothed_image, uv[:, 0], uv[:, 1]), weights
 
 
+#: A skin-only texture's sample is its own where the images' weights sum to at least this (else
+#: the nearest such sample's), and its dependence on ``alpha`` is drawn towards 0 with the weight
+#: of ``SKIN_PRIOR_IMAGES`` images.
+SKIN_MIN_IMAGES = 2.0
+SKIN_PRIOR_IMAGES = 2.0
+
+
+def skin_coverage(
+    layout: TextureLayout,
+    *,
+    shape_head: ArrayLike,
+    pose: ArrayLike,
+    intrinsics: Intrinsics,
+    margin_px: float,
+    ramp_px: float = 2.0,
+) -> F64:
+    """How surely each sample's image neighbourhood is the face itself, ``(n_samples,)`` in [0, 1].
+
+    The posed mesh's front-facing triangles are rasterised into a coverage mask; a sample's
+    weight is 0 within ``margin_px`` of the mask's edge (the silhouette against the background,
+    and the inner lip edge against the mouth), rising to 1 over ``ramp_px``, times the cosine
+    between its triangle's normal and the viewing ray (0 at grazing angles). Training weights
+    from it keep background and mouth pixels out of the texture (issue 24): ``margin_px`` should
+    cover the pre-smoothing's support (:func:`smooth_for_texture`) and the mesh's fitting error.
+    """
+    p = np.asarray(pose, dtype=np.float64)
+    cam = camera_from_head(shape_head, translation=p[:3], rotation=p[3:])
+    uv_vertices = project_points(cam, intrinsics)
+    tris = layout.triangles
+    a, b, c = (uv_vertices[tris[:, k]] for k in range(3))
+    signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    front = (signed * layout.orientation > 0) & np.isfinite(signed)
+    mask = np.zeros((intrinsics.height, intrinsics.width), np.uint8)
+    shift = 4  # sub-pixel vertices: 1/16 px
+    polygons = np.rint(np.stack([a, b, c], axis=1)[front] * (1 << shift)).astype(np.int32)
+    cv2.fillPoly(mask, list(polygons), 1, lineType=cv2.LINE_8, shift=shift)
+    inside = np.asarray(cv2.distanceTransform(mask, cv2.DIST_L2, 5), dtype=np.float64)
+    uv = project_points(layout.positions(cam), intrinsics)
+    depth = bilinear_sample(inside[..., None], uv[:, 0], uv[:, 1])[:, 0]
+    coverage = np.clip((depth - margin_px) / ramp_px, 0.0, 1.0)
+    corners = cam[tris]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    rays = corners.mean(axis=1)
+    cosine = np.abs(np.einsum("tx,tx->t", normals, rays)) / np.maximum(
+        np.linalg.norm(normals, axis=1) * np.linalg.norm(rays, axis=1), 1e-12
+    )
+    facing = np.where(front, np.nan_to_num(cosine), 0.0)
+    weights: F64 = coverage * facing[layout.sample_triangle]
+    return weights
+
+
+def _fill_from_nearest(values: F64, known: NDArray[np.bool_], positions: F64) -> F64:
+    """``values`` (first axis: samples) with each unknown sample given its nearest known
+    sample's value (nearest on the mesh surface at ``positions``, ``(n_samples, 3)``)."""
+    if known.all() or not known.any():
+        return values
+    from scipy.spatial import cKDTree
+
+    _, nearest = cKDTree(positions[known]).query(positions[~known])
+    out = values.copy()
+    out[~known] = values[known][nearest]
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class TextureAppearance:
     """A trained texture model over a :class:`TextureLayout`.
@@ -332,8 +396,17 @@ def train_texture_appearance(
     linear: bool = True,
     density_px: float = 4.0,
     ridge: float = 1e-6,
+    skin_only: bool = False,
+    margin_px: float | None = None,
 ) -> TextureAppearance:
     """Warp training images into the referential and fit ``tex_lin`` or ``tex_cst``.
+
+    The paper's texture (for tracking) takes every sample an image shows, background blended in
+    at the silhouette included: it is part of what the tracker matches. With ``skin_only`` (the
+    delegate's texture, issue 24) each image contributes to a sample with the weight
+    :func:`skin_coverage` gives it (none near the silhouette or the inner lip edge, less at
+    grazing angles), so that no background or mouth pixel reaches the texture, and a sample no
+    image sees well takes the values of the nearest sample that one does.
 
     Parameters
     ----------
@@ -347,11 +420,15 @@ def train_texture_appearance(
     linear
         ``tex_lin`` when true; ``tex_cst`` (visibility-weighted mean texture) otherwise. A
         ``tex_cst`` from a single image is the paper's "first image" model.
+    skin_only, margin_px
+        With ``skin_only``, no pixel within ``margin_px`` of the mesh's projected edge is used
+        (default: the pre-smoothing's support, ``1.5 * density_px``, plus 2 px).
     """
     shapes = np.asarray(shapes_head, dtype=np.float64)
     pose = np.asarray(poses, dtype=np.float64)
     a = np.asarray(alpha, dtype=np.float64)
     n, k = a.shape
+    margin = 1.5 * density_px + 2.0 if margin_px is None else float(margin_px)
     textures = np.empty((n, layout.n_samples, 3))
     visible = np.empty((n, layout.n_samples))
     for f, image in enumerate(images):
@@ -360,13 +437,22 @@ def train_texture_appearance(
             smoothed, layout, shape_head=shapes[f], pose=pose[f], intrinsics=intrinsics
         )
         visible[f] = w > 0
+        if skin_only:
+            visible[f] *= skin_coverage(
+                layout, shape_head=shapes[f], pose=pose[f], intrinsics=intrinsics, margin_px=margin
+            )
     weight_sum = np.maximum(visible.sum(axis=0), 1e-12)
     mean = np.einsum("fs,fsc->sc", visible, textures) / weight_sum[:, None]
     if linear:
         if n <= k + 1:
             raise ValueError(f"tex_lin needs more than {k + 1} training images, got {n}")
         design = np.hstack([np.ones((n, 1)), a])  # (n, k+1)
-        normal = np.einsum("fs,fi,fj->sij", visible, design, design) + ridge * np.eye(k + 1)
+        prior = ridge * np.eye(k + 1)
+        if skin_only:
+            # A sample seen well in few images must not extrapolate: M_I is drawn towards 0 with
+            # the weight of SKIN_PRIOR_IMAGES images (negligible where dozens see it).
+            prior[1:, 1:] += SKIN_PRIOR_IMAGES * np.diag(np.mean(a**2, axis=0) + 1e-12)
+        normal = np.einsum("fs,fi,fj->sij", visible, design, design) + prior
         rhs = np.einsum("fs,fi,fsc->sic", visible, design, textures)
         coef = np.linalg.solve(normal, rhs)  # (s, k+1, 3)
         i0 = coef[:, 0, :]
@@ -374,6 +460,13 @@ def train_texture_appearance(
     else:
         i0 = mean
         m_i = np.zeros((layout.n_samples, 3, k))
+    # Samples no image sees away from an edge (the mesh's rim, an always-grazing strip): their
+    # nearest well-seen sample's texture rather than a background-tinted or empty one.
+    if skin_only:
+        known = visible.sum(axis=0) >= SKIN_MIN_IMAGES
+        positions = layout.positions(shapes.mean(axis=0))
+        i0 = _fill_from_nearest(i0, known, positions)
+        m_i = _fill_from_nearest(m_i, known, positions)
     predicted = i0[None] + np.einsum("sck,fk->fsc", m_i, a)
     total = (visible[..., None] * (textures - mean[None]) ** 2).sum()
     resid = (visible[..., None] * (textures - predicted) ** 2).sum()

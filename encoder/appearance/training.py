@@ -100,6 +100,8 @@ def train_appearance(
     point_indices: Sequence[int] | None = None,
     density_px: float = DEFAULT_TEXTURE_DENSITY_PX,
     descriptor: str = "gaussian",
+    texture_shapes: ArrayLike | None = None,
+    skin_only: bool = False,
 ) -> LocalAppearance | TextureAppearance:
     """Train one of ``la_lin``, ``la_cst``, ``tex_lin``, ``tex_cst``.
 
@@ -124,6 +126,13 @@ def train_appearance(
         Local-appearance descriptor filter
         (:data:`~encoder.appearance.image_ops.DESCRIPTOR_FILTERS`; the paper's ``"gaussian"`` by
         default, the product's tracking ladder uses ``"pyramid"``).
+    texture_shapes
+        ``(n, n_points, 3)`` head-frame shapes a texture is sampled on (default: the model's at
+        ``alpha``). The training images' true points, where known, put each texture sample on
+        the surface point it stands for, also where the model's fit of them misses (a lip
+        tucked under the teeth): its colour is that point's, not a neighbour's or the mouth's.
+    skin_only
+        A texture of the face's own pixels only (the delegate's; :func:`train_texture_appearance`).
     """
     if kind not in APPEARANCE_KINDS:
         raise ValueError(f"unknown appearance model {kind!r}; choose from {APPEARANCE_KINDS}")
@@ -158,12 +167,13 @@ def train_appearance(
     return train_texture_appearance(
         images,
         layout=layout,
-        shapes_head=shapes,
+        shapes_head=shapes if texture_shapes is None else np.asarray(texture_shapes, dtype=np.float64),
         poses=poses,
         alpha=a,
         intrinsics=model.intrinsics,
         linear=kind == "tex_lin",
         density_px=density_px,
+        skin_only=skin_only,
     )
 
 
@@ -211,7 +221,8 @@ def train_on_visemes(
 ) -> LocalAppearance | TextureAppearance:
     """Train ``kind`` on an enrolment corpus's visemes (all, or ``indices``): known parameters by
     least squares of the true points, the texture referential at the ``neutral`` viseme (the mean
-    posture when there is none). ``options`` go to :func:`train_appearance`."""
+    posture when there is none); a ``skin_only`` texture is sampled on the true points.
+    ``options`` go to :func:`train_appearance`."""
     all_points = np.asarray(points, dtype=np.float64)
     all_poses = np.asarray(poses, dtype=np.float64)
     alpha = known_parameters(model, all_points)
@@ -229,6 +240,7 @@ def train_on_visemes(
         alpha=alpha[idx],
         neutral_alpha=neutral_alpha,
         neutral_pose=neutral_pose,
+        texture_shapes=all_points[idx] if options.get("skin_only") else None,
         **options,
     )
 

@@ -47,6 +47,7 @@ from encoder.tracking.product import TrackerSettings, coarse_to_fine_tracker, fr
 from encoder.tracking.tracker import FaceParameters
 from proto.artifact import SpeakerModel
 from proto.geometry import fit_alpha_least_squares, shape_from_alpha
+from proto.texture_slot import SKIN_SLOT
 
 __all__ = [
     "BuildCancelledError",
@@ -470,7 +471,18 @@ def _appearance(
     texture = train_on_visemes(
         "tex_lin", model=model, images=images, points=v.points, poses=v.poses, labels=v.labels
     )
-    return ladder, texture, selection
+    # The delegate's texture: the face's own pixels only (no background, no mouth), on the true
+    # points; the tracking texture above keeps the paper's definition.
+    skin = train_on_visemes(
+        "tex_lin",
+        model=model,
+        images=images,
+        points=v.points,
+        poses=v.poses,
+        labels=v.labels,
+        skin_only=True,
+    )
+    return ladder, {"tex_lin": texture, SKIN_SLOT: skin}, selection
 
 
 def _stepper(progress: Progress | None, cancelled: Callable[[], bool] | None) -> Progress:
@@ -656,5 +668,6 @@ def build_speaker_model(
     metadata: dict[str, Any] = {"quality": report.to_dict(), "tracking_settings": selection}
     if override_reason is not None:
         metadata["quality_override"] = {"reason": override_reason, "refusals": reasons}
-    slots = {name: app.to_slot() for name, app in ladder.items()} | {"tex_lin": texture.to_slot()}
+    slots = {name: app.to_slot() for name, app in ladder.items()}
+    slots |= {name: app.to_slot() for name, app in texture.items()}
     return _packaged(model, slots, metadata, np.asarray(v.poses)), report

@@ -48,7 +48,7 @@ def test_delegate_texture_follows_alpha_and_renders_the_face(small_product_corpu
     model, _ = build_speaker_model(corpus, [load_image(p) for p in corpus.visemes.image_paths])
     seq = corpus.sequences[0]
     with DelegateRenderer(model) as delegate:
-        assert delegate.texture_kind == "tex_lin"
+        assert delegate.texture_kind == "skin"
         a0 = np.zeros(model.n_params)
         a1 = a0.copy()
         a1[0] = 2 * np.asarray(model.alpha_training)[:, 0].std()  # jaw open
