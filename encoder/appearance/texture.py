@@ -385,6 +385,60 @@ class TextureAppearance:
         )
 
 
+def _warped_images(
+    images: Sequence[ArrayLike],
+    layout: TextureLayout,
+    *,
+    shapes: F64,
+    poses: F64,
+    intrinsics: Intrinsics,
+    density_px: float,
+    skin_margin_px: float | None,
+) -> tuple[F64, F64]:
+    """Every training image warped into the referential, ``(n, n_samples, 3)``, and each
+    sample's weight in it, ``(n, n_samples)``: 1 where visible, times :func:`skin_coverage`
+    with a ``skin_margin_px``."""
+    textures = np.empty((len(shapes), layout.n_samples, 3))
+    visible = np.empty((len(shapes), layout.n_samples))
+    for f, image in enumerate(images):
+        smoothed = smooth_for_texture(image, density_px=density_px)
+        textures[f], w = sample_texture(
+            smoothed, layout, shape_head=shapes[f], pose=poses[f], intrinsics=intrinsics
+        )
+        visible[f] = w > 0
+        if skin_margin_px is not None:
+            visible[f] *= skin_coverage(
+                layout, shape_head=shapes[f], pose=poses[f], intrinsics=intrinsics, margin_px=skin_margin_px
+            )
+    return textures, visible
+
+
+def _weighted_linear_fit(
+    textures: F64, visible: F64, alpha: F64, *, ridge: float, prior_images: float
+) -> tuple[F64, F64]:
+    """Per sample, ``I0`` ``(n_samples, 3)`` and ``M_I`` ``(n_samples, 3, k)`` by weighted
+    least squares of ``textures`` ``(n, n_samples, 3)`` on ``alpha`` ``(n, k)`` (paper eq. 3),
+    ``M_I`` drawn towards 0 with the weight of ``prior_images`` images."""
+    n, k = alpha.shape
+    design = np.hstack([np.ones((n, 1)), alpha])  # (n, k+1)
+    prior = ridge * np.eye(k + 1)
+    prior[1:, 1:] += prior_images * np.diag(np.mean(alpha**2, axis=0) + 1e-12)
+    normal = np.einsum("fs,fi,fj->sij", visible, design, design) + prior
+    rhs = np.einsum("fs,fi,fsc->sic", visible, design, textures)
+    coef = np.linalg.solve(normal, rhs)  # (s, k+1, 3)
+    return coef[:, 0, :], coef[:, 1:, :].transpose(0, 2, 1)
+
+
+def _fit_figures(textures: F64, visible: F64, *, mean: F64, predicted: F64) -> tuple[float, float]:
+    """The weighted mean squared residual of the normalised descriptors, and the fraction of the
+    textures' variance the fit explains."""
+    total = (visible[..., None] * (textures - mean[None]) ** 2).sum()
+    resid = (visible[..., None] * (textures - predicted) ** 2).sum()
+    diff = luminance_normalised(textures) - luminance_normalised(predicted)
+    cost = float((visible[..., None] * diff**2).sum() / max(3.0 * visible.sum(), 1.0))
+    return cost, float(1.0 - resid / max(total, 1e-12))
+
+
 def train_texture_appearance(
     images: Sequence[ArrayLike],
     *,
@@ -401,12 +455,10 @@ def train_texture_appearance(
 ) -> TextureAppearance:
     """Warp training images into the referential and fit ``tex_lin`` or ``tex_cst``.
 
-    The paper's texture (for tracking) takes every sample an image shows, background blended in
-    at the silhouette included: it is part of what the tracker matches. With ``skin_only`` (the
-    delegate's texture, issue 24) each image contributes to a sample with the weight
-    :func:`skin_coverage` gives it (none near the silhouette or the inner lip edge, less at
-    grazing angles), so that no background or mouth pixel reaches the texture, and a sample no
-    image sees well takes the values of the nearest sample that one does.
+    The paper's texture (for tracking) takes every sample an image shows, the background blended
+    in at the silhouette included (the tracker matches it too). ``skin_only`` (the delegate's,
+    issue 24) weights each image's samples by :func:`skin_coverage`, so that no background or
+    mouth pixel reaches it; a sample no image sees well takes its nearest well-seen sample's.
 
     Parameters
     ----------
@@ -429,49 +481,35 @@ def train_texture_appearance(
     a = np.asarray(alpha, dtype=np.float64)
     n, k = a.shape
     margin = 1.5 * density_px + 2.0 if margin_px is None else float(margin_px)
-    textures = np.empty((n, layout.n_samples, 3))
-    visible = np.empty((n, layout.n_samples))
-    for f, image in enumerate(images):
-        smoothed = smooth_for_texture(image, density_px=density_px)
-        textures[f], w = sample_texture(
-            smoothed, layout, shape_head=shapes[f], pose=pose[f], intrinsics=intrinsics
-        )
-        visible[f] = w > 0
-        if skin_only:
-            visible[f] *= skin_coverage(
-                layout, shape_head=shapes[f], pose=pose[f], intrinsics=intrinsics, margin_px=margin
-            )
+    textures, visible = _warped_images(
+        images,
+        layout,
+        shapes=shapes,
+        poses=pose,
+        intrinsics=intrinsics,
+        density_px=density_px,
+        skin_margin_px=margin if skin_only else None,
+    )
     weight_sum = np.maximum(visible.sum(axis=0), 1e-12)
     mean = np.einsum("fs,fsc->sc", visible, textures) / weight_sum[:, None]
     if linear:
         if n <= k + 1:
             raise ValueError(f"tex_lin needs more than {k + 1} training images, got {n}")
-        design = np.hstack([np.ones((n, 1)), a])  # (n, k+1)
-        prior = ridge * np.eye(k + 1)
-        if skin_only:
-            # A sample seen well in few images must not extrapolate: M_I is drawn towards 0 with
-            # the weight of SKIN_PRIOR_IMAGES images (negligible where dozens see it).
-            prior[1:, 1:] += SKIN_PRIOR_IMAGES * np.diag(np.mean(a**2, axis=0) + 1e-12)
-        normal = np.einsum("fs,fi,fj->sij", visible, design, design) + prior
-        rhs = np.einsum("fs,fi,fsc->sic", visible, design, textures)
-        coef = np.linalg.solve(normal, rhs)  # (s, k+1, 3)
-        i0 = coef[:, 0, :]
-        m_i = coef[:, 1:, :].transpose(0, 2, 1)
+        # A skin-only sample seen well in few images must not extrapolate: M_I is drawn towards
+        # 0 with the weight of SKIN_PRIOR_IMAGES images (negligible where dozens see it).
+        i0, m_i = _weighted_linear_fit(
+            textures, visible, a, ridge=ridge, prior_images=SKIN_PRIOR_IMAGES if skin_only else 0.0
+        )
     else:
         i0 = mean
         m_i = np.zeros((layout.n_samples, 3, k))
     # Samples no image sees away from an edge (the mesh's rim, an always-grazing strip): their
     # nearest well-seen sample's texture rather than a background-tinted or empty one.
     if skin_only:
-        known = visible.sum(axis=0) >= SKIN_MIN_IMAGES
-        positions = layout.positions(shapes.mean(axis=0))
-        i0 = _fill_from_nearest(i0, known, positions)
-        m_i = _fill_from_nearest(m_i, known, positions)
+        known, positions = visible.sum(axis=0) >= SKIN_MIN_IMAGES, layout.positions(shapes.mean(axis=0))
+        i0, m_i = _fill_from_nearest(i0, known, positions), _fill_from_nearest(m_i, known, positions)
     predicted = i0[None] + np.einsum("sck,fk->fsc", m_i, a)
-    total = (visible[..., None] * (textures - mean[None]) ** 2).sum()
-    resid = (visible[..., None] * (textures - predicted) ** 2).sum()
-    diff = luminance_normalised(textures) - luminance_normalised(predicted)
-    cost = float((visible[..., None] * diff**2).sum() / max(3.0 * visible.sum(), 1.0))
+    cost, explained = _fit_figures(textures, visible, mean=mean, predicted=predicted)
     return TextureAppearance(
         kind="tex_lin" if linear else "tex_cst",
         layout=layout,
@@ -479,5 +517,5 @@ def train_texture_appearance(
         I0=i0,
         M_I=m_i,
         training_cost=cost,
-        explained_variance=float(1.0 - resid / max(total, 1e-12)),
+        explained_variance=explained,
     )

@@ -157,6 +157,25 @@ def train_appearance(
             point_indices=point_indices,
             descriptor=descriptor,
         )
+    on = shapes if texture_shapes is None else np.asarray(texture_shapes, dtype=np.float64)
+    return _train_texture(
+        kind, model, images, on, poses, a, neutral_alpha, neutral_pose, density_px, skin_only
+    )
+
+
+def _train_texture(
+    kind: str,
+    model: SpeakerModel,
+    images: Sequence[ArrayLike],
+    shapes: F64,
+    poses: ArrayLike,
+    alpha: F64,
+    neutral_alpha: ArrayLike,
+    neutral_pose: ArrayLike,
+    density_px: float,
+    skin_only: bool,
+) -> TextureAppearance:
+    """:func:`train_appearance` of ``tex_lin`` or ``tex_cst`` on these shapes."""
     layout = texture_layout(
         neutral_shape=shape_from_alpha(X0=model.X0, M_X=model.M_X, alpha=neutral_alpha),
         triangles=model.triangles,
@@ -167,9 +186,9 @@ def train_appearance(
     return train_texture_appearance(
         images,
         layout=layout,
-        shapes_head=shapes if texture_shapes is None else np.asarray(texture_shapes, dtype=np.float64),
+        shapes_head=shapes,
         poses=poses,
-        alpha=a,
+        alpha=alpha,
         intrinsics=model.intrinsics,
         linear=kind == "tex_lin",
         density_px=density_px,
