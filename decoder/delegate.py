@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from decoder.mouth import MouthInterior
 from decoder.renderer import Lighting, MeshRenderer
 from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head
@@ -70,8 +71,14 @@ class DelegateRenderer:
         # A coarser delegate needs no finer texture than its pixels (256 texels at full size).
         texture_size = max(texture_size // downscale, 64)
         self._renderer = MeshRenderer(model.intrinsics.downscaled(downscale), background=background)
-        self._renderer.set_mesh(triangles=model.triangles, uv=model.uv)
         self.texture_kind = next((k for k in TEXTURE_SLOTS if k in model.appearance), None)
+        # The mouth interior samples its colours from the texture's last row: only with a texture.
+        self.mouth = MouthInterior.from_model(model) if self.texture_kind is not None else None
+        triangles_all, uv_all = np.asarray(model.triangles), np.asarray(model.uv, dtype=np.float64)
+        if self.mouth is not None:
+            triangles_all = np.vstack([triangles_all, self.mouth.triangles + model.n_points])
+            uv_all = np.vstack([uv_all, self.mouth.uv(texture_size)])
+        self._renderer.set_mesh(triangles=triangles_all, uv=uv_all)
         self._slot: TextureSlot | None = None
         if self.texture_kind is None:
             self._renderer.set_texture(np.full((4, 4, 3), FLAT_SKIN, dtype=np.uint8))
@@ -133,6 +140,8 @@ class DelegateRenderer:
         self._sample_image[: len(colours), :3] = np.clip(colours, 0, 255)
         source = self._sample_image.reshape(self._sample_rows, _SAMPLE_ROW, 4)
         cv2.remap(source, self._map_x, self._map_y, cv2.INTER_NEAREST, dst=self._texture_out)
+        if self.mouth is not None:
+            self.mouth.paint(self._texture_out)
         return self._texture_out
 
     def render(self, parameters: FaceParameters) -> NDArray[np.uint8]:
@@ -149,11 +158,10 @@ class DelegateRenderer:
         :meth:`read` gives the image."""
         p = parameters
         model = self.model
-        vertices = camera_from_head(
-            delegate_shape(model, p.alpha, contact=self._contact),
-            translation=p.translation,
-            rotation=p.rotation,
-        )
+        shape = delegate_shape(model, p.alpha, contact=self._contact)
+        if self.mouth is not None:
+            shape = np.vstack([shape, self.mouth.vertices(shape)])
+        vertices = camera_from_head(shape, translation=p.translation, rotation=p.rotation)
         texture = self._synthesise(p.alpha) if self.varies else None
         lighting = (
             Lighting(direction=(0.3, -0.4, -1.0), ambient=0.4, diffuse=0.6)

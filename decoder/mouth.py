@@ -1,0 +1,158 @@
+"""The delegate's mouth interior: a cavity, upper and lower teeth and the tongue's mass, drawn
+behind the lips so that an open mouth never shows the tile's background (issue 24, Required 1).
+
+The speaker model has no mouth interior of its own yet: this is the documented default, built
+from the model's inner-lip points and scaled to the speaker's mouth (its width ``w`` at the mean
+shape). Head frame, cm (``docs/conventions.md``: x to the speaker's left, y down, z into the head).
+
+- **Cavity**: a tube from the inner-lip ring (the ``lip_inner`` points, in their current
+  positions, so it opens and closes with the lips) to a ring ``0.5 w`` deeper, narrowed to 70 %,
+  closed by a cap; dark red, darker at the back.
+- **Upper teeth**: a band rigid with the skull in x and y, behind the upper inner lip of the mean
+  shape (0.25 cm behind the lips' deepest point in the current shape, so that no lip surface,
+  retracted or not, is behind it; from 0.3 cm
+  above its edge to 0.12 cm below: their edge shows under the upper lip when the mouth opens),
+  85 % of the mouth's width.
+- **Lower teeth**: a band behind the lower inner lip of the mean shape (as deep), from 0.02 to 0.4 cm below
+  its edge (mostly hidden by the lower lip, as in a frontal camera), moved with the jaw (the mean
+  displacement of the ``jaw`` points from the mean shape).
+- **Tongue**: a patch from 0.3 to 1.3 cm behind the teeth, moved with the jaw.
+
+Colours are constants (:data:`INTERIOR_RGB`), painted into the last texel row of the delegate's
+texture, which the face's UVs never reach; every interior vertex samples its colour there.
+Pure: numpy only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from proto.artifact import SpeakerModel
+
+__all__ = ["INTERIOR_RGB", "MouthInterior"]
+
+F64 = NDArray[np.float64]
+
+#: RGB of the interior's parts, in the order of their texel blocks in the texture's last row.
+INTERIOR_RGB = {
+    "cavity": (72, 26, 30),
+    "deep": (44, 14, 18),
+    "teeth": (224, 218, 202),
+    "tongue": (150, 62, 66),
+}
+_BLOCKS = tuple(INTERIOR_RGB)
+
+
+@dataclass(frozen=True)
+class MouthInterior:
+    """The interior's topology and where its vertices come from (:meth:`from_model`)."""
+
+    ring: NDArray[np.intp]  # inner-lip points, in order around the mouth
+    upper: NDArray[np.intp]  # upper inner-lip points, from the speaker's right to left
+    lower: NDArray[np.intp]  # lower inner-lip points, likewise
+    jaw: NDArray[np.intp]
+    X0: F64
+    width_cm: float
+    lips: NDArray[np.intp]  # every lip point: the teeth stay behind them
+    triangles: NDArray[np.int32]  # into the interior's own vertices
+    parts: tuple[str, ...]  # per interior vertex, its colour block
+
+    @classmethod
+    def from_model(cls, model: SpeakerModel) -> MouthInterior | None:
+        """The default interior of ``model``; ``None`` when it has no inner-lip or jaw points."""
+        groups = model.point_groups
+        inner = np.array(sorted(int(i) for i in groups.get("lip_inner", ())), dtype=np.intp)
+        jaw = np.array(sorted(int(i) for i in groups.get("jaw", ())), dtype=np.intp)
+        if inner.size < 6 or jaw.size == 0:
+            return None
+        x0 = np.asarray(model.X0, dtype=np.float64)
+        centre = x0[inner].mean(axis=0)
+        angle = np.arctan2(x0[inner, 1] - centre[1], x0[inner, 0] - centre[0])
+        ring = inner[np.argsort(angle)]
+        upper = np.array(sorted(set(inner) & set(int(i) for i in groups.get("lip_upper", ()))), dtype=np.intp)
+        lower = np.array(sorted(set(inner) & set(int(i) for i in groups.get("lip_lower", ()))), dtype=np.intp)
+        if upper.size < 2 or lower.size < 2:
+            upper = inner[x0[inner, 1] <= centre[1]]
+            lower = inner[x0[inner, 1] > centre[1]]
+        upper = upper[np.argsort(x0[upper, 0])]
+        lower = lower[np.argsort(x0[lower, 0])]
+        triangles, parts = _topology(len(ring), len(upper), len(lower))
+        width = float(np.ptp(x0[inner, 0]))
+        lips = np.array(sorted(int(i) for i in groups.get("lips", ())) or inner, dtype=np.intp)
+        return cls(ring, upper, lower, jaw, x0, width, lips, triangles, parts)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.parts)
+
+    def uv(self, texture_size: int) -> F64:
+        """``(n_vertices, 2)`` texture coordinates: the centre of each part's block in the last
+        texel row (``texture_size`` texels a side)."""
+        v = 1.0 - 0.5 / texture_size
+        return np.array([((_BLOCKS.index(p) + 0.5) / len(_BLOCKS), v) for p in self.parts])
+
+    def paint(self, texture: NDArray[np.uint8]) -> None:
+        """Write the parts' colours into the last row of ``texture`` ``(size, size, 3 or 4)``."""
+        size = texture.shape[1]
+        for b, name in enumerate(_BLOCKS):
+            texture[-1, b * size // len(_BLOCKS) : (b + 1) * size // len(_BLOCKS), :3] = INTERIOR_RGB[name]
+
+    def vertices(self, shape: ArrayLike) -> F64:
+        """``(n_vertices, 3)`` head-frame interior vertices for a model shape ``(n_points, 3)``."""
+        x = np.asarray(shape, dtype=np.float64)
+        w = self.width_cm
+        ring = x[self.ring]
+        centre = ring.mean(axis=0)
+        back = np.array([0.0, 0.0, 0.5 * w])
+        deep = centre + 0.7 * (ring - centre) + back
+        cap = centre + np.array([0.0, 0.1 * w, 0.6 * w])
+        jaw = (x[self.jaw] - self.X0[self.jaw]).mean(axis=0)
+        teeth_z = float(x[self.lips, 2].max()) + 0.25  # behind every lip point, retracted or not
+        upper = self._band(self.X0[self.upper], top=-0.3, bottom=0.12, z=teeth_z)
+        lower = self._band(self.X0[self.lower], top=0.02, bottom=0.4, z=teeth_z) + jaw * [1, 1, 0]
+        mid = self.X0[self.lower].mean(axis=0) + jaw
+        mid[2] = teeth_z
+        tongue = mid + np.array(
+            [[-0.3 * w, 0.15, 0.3], [0.3 * w, 0.15, 0.3], [-0.25 * w, 0.05, 1.3], [0.25 * w, 0.05, 1.3]]
+        )
+        return np.vstack([ring, deep, cap[None], upper, lower, tongue])
+
+    def _band(self, edge: F64, *, top: float, bottom: float, z: float) -> F64:
+        """A teeth band behind an inner-lip edge ``(k, 3)``: ``top`` row then ``bottom`` row, at
+        depth ``z``, narrowed to 85 % of the edge's span."""
+        centre_x = edge[:, 0].mean()
+        narrowed = edge.copy()
+        narrowed[:, 0] = centre_x + 0.85 * (edge[:, 0] - centre_x)
+        narrowed[:, 2] = z
+        offsets = [np.array([0.0, top, 0.0]), np.array([0.0, bottom, 0.0])]
+        return np.vstack([narrowed + o for o in offsets])
+
+
+def _topology(n_ring: int, n_upper: int, n_lower: int) -> tuple[NDArray[np.int32], tuple[str, ...]]:
+    """Triangles and per-vertex parts of :meth:`MouthInterior.vertices`' vertex order."""
+    triangles: list[tuple[int, int, int]] = []
+    ring, deep, cap = 0, n_ring, 2 * n_ring
+    for k in range(n_ring):
+        j = (k + 1) % n_ring
+        triangles += [
+            (ring + k, ring + j, deep + k),
+            (ring + j, deep + j, deep + k),
+            (deep + k, deep + j, cap),
+        ]
+    start = cap + 1
+    for n in (n_upper, n_lower):
+        for k in range(n - 1):
+            a, b = start + k, start + k + 1
+            triangles += [(a, b, a + n), (b, b + n, a + n)]
+        start += 2 * n
+    triangles += [(start, start + 1, start + 2), (start + 1, start + 3, start + 2)]
+    parts = (
+        ("cavity",) * n_ring
+        + ("deep",) * (n_ring + 1)
+        + ("teeth",) * (2 * (n_upper + n_lower))
+        + ("tongue",) * 4
+    )
+    return np.array(triangles, dtype=np.int32), parts

@@ -1,0 +1,87 @@
+"""The delegate's mouth interior (decoder.mouth): an open mouth shows a cavity and teeth, never
+the tile's background, and the interior moves with the parameters."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from decoder.delegate import DelegateRenderer
+from decoder.mouth import INTERIOR_RGB, MouthInterior
+from encoder.appearance.training import known_parameters
+from encoder.metrics import lip_measures
+from proto.camera import camera_from_head, project_points
+from proto.contact import lip_contact_pairs
+from proto.geometry import delegate_shape
+from proto.parameters import FaceParameters
+from transport.artifact_files import load_artifact
+
+GREEN = (0.0, 255.0, 0.0)
+
+
+def _widest_open_viseme(model, corpus) -> int:
+    v = corpus.visemes
+    apertures = [lip_measures(p, feature_points=model.feature_points)[1] for p in v.points]
+    return int(np.argmax(apertures))
+
+
+def _mouth_pixels(model, alpha, pose, image_shape) -> np.ndarray:
+    """The inner-lip polygon of the delegate's shape, projected, eroded by 2 px."""
+    shape = delegate_shape(
+        model, alpha, contact=lip_contact_pairs(X0=model.X0, point_groups=model.point_groups)
+    )
+    mouth = MouthInterior.from_model(model)
+    assert mouth is not None
+    uv = project_points(
+        camera_from_head(shape[mouth.ring], translation=pose[:3], rotation=pose[3:]), model.intrinsics
+    )
+    mask = np.zeros(image_shape[:2], np.uint8)
+    cv2.fillPoly(mask, [np.rint(uv * 16).astype(np.int32)], 1, shift=4)
+    return cv2.erode(mask, np.ones((5, 5), np.uint8)) > 0
+
+
+def _render(model, alpha, pose):
+    parameters = FaceParameters(alpha=alpha, translation=pose[:3], rotation=pose[3:])
+    with DelegateRenderer(model, background=GREEN) as renderer:
+        return renderer.render(parameters), renderer.mouth
+
+
+def test_an_open_mouth_shows_its_interior_never_the_background(
+    built_model_file, small_product_corpus, monkeypatch
+):
+    model = load_artifact(built_model_file)
+    i = _widest_open_viseme(model, small_product_corpus)
+    pose = np.asarray(small_product_corpus.visemes.poses[i])
+    alpha = known_parameters(model, small_product_corpus.visemes.points[i][None])[0]
+    image, mouth = _render(model, alpha, pose)
+    assert mouth is not None
+    inside = _mouth_pixels(model, alpha, pose, image.shape)
+    assert inside.sum() > 100, "the viseme's mouth should be open"
+    pixels = image[inside].astype(float)
+    assert np.linalg.norm(pixels - GREEN, axis=1).min() > 60  # no background pixel in the mouth
+    cavity = np.linalg.norm(pixels - INTERIOR_RGB["cavity"], axis=1) < 60
+    assert cavity.mean() > 0.3  # mostly dark red: the cavity
+    # Without the interior the same mouth was the background (today's code before issue 24).
+    monkeypatch.setattr("decoder.delegate.MouthInterior.from_model", classmethod(lambda cls, m: None))
+    hole, none = _render(model, alpha, pose)
+    assert none is None
+    assert (np.linalg.norm(hole[inside].astype(float) - GREEN, axis=1) < 5).mean() > 0.5
+
+
+def test_the_lower_teeth_and_tongue_follow_the_jaw_the_upper_teeth_do_not(built_model_file):
+    model = load_artifact(built_model_file)
+    mouth = MouthInterior.from_model(model)
+    assert mouth is not None
+    x0 = np.asarray(model.X0)
+    jaw_open = x0.copy()
+    jaw_open[mouth.jaw, 1] += 0.8  # the jaw points 0.8 cm lower
+    rest, opened = mouth.vertices(x0), mouth.vertices(jaw_open)
+    parts = np.array(mouth.parts)
+    moved = (opened - rest)[:, 1]
+    teeth = np.nonzero(parts == "teeth")[0]
+    upper, lower = teeth[: 2 * len(mouth.upper)], teeth[2 * len(mouth.upper) :]
+    np.testing.assert_allclose(moved[upper], 0.0, atol=1e-9)
+    assert moved[lower] == pytest.approx(0.8)
+    assert moved[parts == "tongue"] == pytest.approx(0.8)
+    assert len(mouth.triangles) > 0 and mouth.triangles.max() < mouth.n_vertices
