@@ -1,9 +1,9 @@
 """The delegate's mouth interior: a cavity, upper and lower teeth and the tongue's mass, drawn
 behind the lips so that an open mouth never shows the tile's background (issue 24, Required 1).
 
-The speaker model has no mouth interior of its own yet: this is the documented default, built
-from the model's inner-lip points and scaled to the speaker's mouth (its width ``w`` at the mean
-shape). Head frame, cm (``docs/conventions.md``: x to the speaker's left, y down, z into the head).
+The geometry is the documented default, built from the model's inner-lip points and scaled to
+the speaker's mouth (its width ``w`` at the mean shape). Head frame, cm (``docs/conventions.md``:
+x to the speaker's left, y down, z into the head).
 
 - **Cavity**: a tube from the inner-lip ring (the ``lip_inner`` points, in their current
   positions, so it opens and closes with the lips) to a ring ``0.5 w`` deeper, narrowed to 70 %,
@@ -18,8 +18,10 @@ shape). Head frame, cm (``docs/conventions.md``: x to the speaker's left, y down
   displacement of the ``jaw`` points from the mean shape).
 - **Tongue**: a patch from 0.3 to 1.3 cm behind the teeth, moved with the jaw.
 
-Colours are constants (:data:`INTERIOR_RGB`), painted into the last texel row of the delegate's
-texture, which the face's UVs never reach; every interior vertex samples its colour there.
+Colours: the model's ``metadata["mouth_interior"]`` (measured on the corpus's open visemes,
+``encoder.appearance.mouth``), else the defaults (:data:`INTERIOR_RGB`); painted into the last
+texel row of the delegate's texture, which the face's UVs never reach; every interior vertex
+samples its colour there.
 Pure: numpy only.
 """
 
@@ -31,19 +33,15 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto.artifact import SpeakerModel
+from proto.mouth import DEFAULT_MOUTH_RGB, MOUTH_PARTS, inner_lip_ring, mouth_colours
 
 __all__ = ["INTERIOR_RGB", "MouthInterior"]
 
 F64 = NDArray[np.float64]
 
-#: RGB of the interior's parts, in the order of their texel blocks in the texture's last row.
-INTERIOR_RGB = {
-    "cavity": (72, 26, 30),
-    "deep": (44, 14, 18),
-    "teeth": (224, 218, 202),
-    "tongue": (150, 62, 66),
-}
-_BLOCKS = tuple(INTERIOR_RGB)
+#: RGB of the interior's parts when the model does not give them.
+INTERIOR_RGB = DEFAULT_MOUTH_RGB
+_BLOCKS = MOUTH_PARTS
 
 
 @dataclass(frozen=True)
@@ -59,6 +57,7 @@ class MouthInterior:
     lips: NDArray[np.intp]  # every lip point: the teeth stay behind them
     triangles: NDArray[np.int32]  # into the interior's own vertices
     parts: tuple[str, ...]  # per interior vertex, its colour block
+    colours: dict[str, tuple[int, int, int]]  # RGB per part (the model's, else the defaults)
 
     @classmethod
     def from_model(cls, model: SpeakerModel) -> MouthInterior | None:
@@ -70,8 +69,7 @@ class MouthInterior:
             return None
         x0 = np.asarray(model.X0, dtype=np.float64)
         centre = x0[inner].mean(axis=0)
-        angle = np.arctan2(x0[inner, 1] - centre[1], x0[inner, 0] - centre[0])
-        ring = inner[np.argsort(angle)]
+        ring = inner_lip_ring(x0, groups)
         upper = np.array(sorted(set(inner) & set(int(i) for i in groups.get("lip_upper", ()))), dtype=np.intp)
         lower = np.array(sorted(set(inner) & set(int(i) for i in groups.get("lip_lower", ()))), dtype=np.intp)
         if upper.size < 2 or lower.size < 2:
@@ -82,7 +80,7 @@ class MouthInterior:
         triangles, parts = _topology(len(ring), len(upper), len(lower))
         width = float(np.ptp(x0[inner, 0]))
         lips = np.array(sorted(int(i) for i in groups.get("lips", ())) or inner, dtype=np.intp)
-        return cls(ring, upper, lower, jaw, x0, width, lips, triangles, parts)
+        return cls(ring, upper, lower, jaw, x0, width, lips, triangles, parts, mouth_colours(model.metadata))
 
     @property
     def n_vertices(self) -> int:
@@ -98,7 +96,7 @@ class MouthInterior:
         """Write the parts' colours into the last row of ``texture`` ``(size, size, 3 or 4)``."""
         size = texture.shape[1]
         for b, name in enumerate(_BLOCKS):
-            texture[-1, b * size // len(_BLOCKS) : (b + 1) * size // len(_BLOCKS), :3] = INTERIOR_RGB[name]
+            texture[-1, b * size // len(_BLOCKS) : (b + 1) * size // len(_BLOCKS), :3] = self.colours[name]
 
     def vertices(self, shape: ArrayLike) -> F64:
         """``(n_vertices, 3)`` head-frame interior vertices for a model shape ``(n_points, 3)``."""

@@ -30,6 +30,7 @@ from encoder.appearance.local import (
     descriptors_of_training_images,
     train_local_appearance,
 )
+from encoder.appearance.mouth import measure_mouth_colours
 from encoder.appearance.texture import predicted_texture_samples
 from encoder.appearance.training import (
     PRODUCT_DESCRIPTOR,
@@ -485,6 +486,39 @@ def _appearance(
     return ladder, {"tex_lin": texture, SKIN_SLOT: skin}, selection
 
 
+def _built_metadata(
+    report: QualityReport,
+    selection: dict[str, Any],
+    mouth_interior: dict[str, Any],
+    override_reason: str | None,
+    reasons: list[str],
+) -> dict[str, Any]:
+    """What the build adds to the model's metadata."""
+    metadata: dict[str, Any] = {
+        "quality": report.to_dict(),
+        "tracking_settings": selection,
+        "mouth_interior": mouth_interior,
+    }
+    if override_reason is not None:
+        metadata["quality_override"] = {"reason": override_reason, "refusals": reasons}
+    return metadata
+
+
+def _mouth_interior(
+    model: SpeakerModel, corpus: EnrolmentCorpus, images: Sequence[ArrayLike]
+) -> dict[str, Any]:
+    """The mouth interior's colours, measured on the open visemes (:mod:`encoder.appearance.mouth`)."""
+    return measure_mouth_colours(
+        images,
+        points=corpus.visemes.points,
+        poses=corpus.visemes.poses,
+        intrinsics=model.intrinsics,
+        X0=model.X0,
+        point_groups=model.point_groups,
+        feature_points=model.feature_points,
+    )
+
+
 def _stepper(progress: Progress | None, cancelled: Callable[[], bool] | None) -> Progress:
     """The build's ``step(stage, fraction)``: stops a cancelled build, then reports progress."""
 
@@ -665,9 +699,8 @@ def build_speaker_model(
     report = report_with(fit, float(ladder["la_lin"].training_cost), _sequence_floors(model, corpus))
     reasons = _gate(report, appearance=True, override_reason=override_reason)
     step("packaging", 0.95)
-    metadata: dict[str, Any] = {"quality": report.to_dict(), "tracking_settings": selection}
-    if override_reason is not None:
-        metadata["quality_override"] = {"reason": override_reason, "refusals": reasons}
-    slots = {name: app.to_slot() for name, app in ladder.items()}
-    slots |= {name: app.to_slot() for name, app in texture.items()}
+    metadata = _built_metadata(
+        report, selection, _mouth_interior(model, corpus, images), override_reason, reasons
+    )
+    slots = {name: app.to_slot() for name, app in {**ladder, **texture}.items()}
     return _packaged(model, slots, metadata, np.asarray(v.poses)), report

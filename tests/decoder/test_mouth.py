@@ -85,3 +85,27 @@ def test_the_lower_teeth_and_tongue_follow_the_jaw_the_upper_teeth_do_not(built_
     assert moved[lower] == pytest.approx(0.8)
     assert moved[parts == "tongue"] == pytest.approx(0.8)
     assert len(mouth.triangles) > 0 and mouth.triangles.max() < mouth.n_vertices
+
+
+def test_the_interior_colours_are_measured_on_the_corpus_and_drawn(built_model_file):
+    model = load_artifact(built_model_file)
+    measured = model.metadata["mouth_interior"]
+    assert measured["source"] == "corpus" and measured["visemes"] >= 3
+    cavity, teeth = np.array(measured["cavity"]), np.array(measured["teeth"])
+    assert cavity.sum() < 300 and cavity[0] > cavity[1]  # dark and red
+    assert teeth.min() > 150 and np.ptp(teeth) < 60  # bright and nearly grey
+    mouth = MouthInterior.from_model(model)
+    assert mouth is not None and mouth.colours["cavity"] == tuple(measured["cavity"])
+    texture = np.zeros((64, 64, 4), np.uint8)
+    mouth.paint(texture)
+    assert tuple(texture[-1, 40, :3]) == tuple(measured["teeth"])  # the teeth's block: columns 32-47
+
+
+def test_malformed_interior_colours_fall_back_to_the_defaults():
+    from proto.mouth import DEFAULT_MOUTH_RGB, mouth_colours
+
+    assert mouth_colours({}) == DEFAULT_MOUTH_RGB
+    odd = {
+        "mouth_interior": {"cavity": [1, 2], "teeth": [300, 0, 0], "deep": [True, 0, 0], "tongue": [9, 8, 7]}
+    }
+    assert mouth_colours(odd) == {**DEFAULT_MOUTH_RGB, "tongue": (9, 8, 7)}
