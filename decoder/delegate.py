@@ -37,6 +37,8 @@ TEXTURE_SLOTS = (SKIN_SLOT, *TEXTURE_KINDS)
 TEXTURE_SIZE = 256
 _SAMPLE_ROW = 1024
 FLAT_SKIN = (205, 160, 140)
+#: The delegate's silhouette is blended into the tile over about this many pixels (sigma).
+FEATHER_PX = 0.8
 #: RGB of the pixels a delegate does not cover (an empty tile).
 BACKGROUND = (40.0, 44.0, 52.0)
 
@@ -70,7 +72,9 @@ class DelegateRenderer:
         self.downscale = downscale
         # A coarser delegate needs no finer texture than its pixels (256 texels at full size).
         texture_size = max(texture_size // downscale, 64)
-        self._renderer = MeshRenderer(model.intrinsics.downscaled(downscale), background=background)
+        self._renderer = MeshRenderer(
+            model.intrinsics.downscaled(downscale), background=background, feather_px=FEATHER_PX
+        )
         self.texture_kind = next((k for k in TEXTURE_SLOTS if k in model.appearance), None)
         # The mouth interior samples its colours from the texture's last row: only with a texture.
         self.mouth = MouthInterior.from_model(model) if self.texture_kind is not None else None

@@ -167,6 +167,12 @@ class MeshRenderer:
         Clipping depths, cm.
     background
         RGB in ``[0, 255]`` for pixels the mesh does not cover.
+    feather_px
+        :meth:`read_rgb8` blends the silhouette into the background over about this many pixels
+        (the coverage, Gaussian-blurred with this sigma and kept inside the mesh, mixes each
+        pixel with the background), so that a delegate's edge is not a cut-out staircase; 0: a
+        hard edge. A cheap equivalent of anti-aliasing on llvmpipe, where 4x multisampling or 2x
+        supersampling triples a 640x480 render (issue 24).
     """
 
     def __init__(
@@ -177,10 +183,13 @@ class MeshRenderer:
         near: float = 1.0,
         far: float = 500.0,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        feather_px: float = 0.0,
     ) -> None:
         import moderngl
 
         self.intrinsics = intrinsics
+        self.feather_px = float(feather_px)
+        self._background_rgb = np.asarray(background, dtype=np.float32)
         self.supersample = int(supersample)
         dense = intrinsics.scaled(self.supersample)
         self._size = (dense.width, dense.height)
@@ -341,12 +350,33 @@ class MeshRenderer:
         return raw.reshape(self._size[1], self._size[0], components)[::-1]
 
     def read_rgb8(self) -> NDArray[np.uint8]:
-        """The last :meth:`draw` as ``(height, width, 3)`` uint8 RGB."""
-        rgb = self._read(components=3)
+        """The last :meth:`draw` as ``(height, width, 3)`` uint8 RGB (its silhouette feathered
+        with ``feather_px``)."""
+        rgb = self._read(components=4 if self.feather_px > 0 else 3)
         if self.supersample > 1:
             size = (self.intrinsics.width, self.intrinsics.height)
             rgb = np.asarray(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+        if self.feather_px > 0:
+            return self._feathered(rgb)
         return np.ascontiguousarray(rgb)
+
+    def _feathered(self, rgba: NDArray[np.uint8]) -> NDArray[np.uint8]:
+        """RGB of ``rgba`` mixed with the background by the blurred coverage, inside the mesh
+        (worked on the mesh's bounding box, grown by the blur's reach)."""
+        out = np.asarray(cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), dtype=np.uint8)  # 10x a strided copy
+        x, y, w, h = cv2.boundingRect(rgba[..., 3])
+        if w == 0 or h == 0:
+            return out
+        reach = int(np.ceil(3 * self.feather_px)) + 1
+        top, left = max(y - reach, 0), max(x - reach, 0)
+        box = (slice(top, y + h + reach), slice(left, x + w + reach))
+        coverage = rgba[..., 3][box]
+        soft = np.minimum(cv2.GaussianBlur(coverage, (0, 0), self.feather_px), coverage)
+        edge = np.nonzero((soft < 255) & (coverage > 0))  # outside the mesh is the background already
+        weight = soft[edge][:, None].astype(np.float32) / 255.0
+        crop = out[box]
+        crop[edge] = (weight * crop[edge] + (1.0 - weight) * self._background_rgb).astype(np.uint8)
+        return out
 
     def render(
         self,

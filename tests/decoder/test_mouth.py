@@ -109,3 +109,28 @@ def test_malformed_interior_colours_fall_back_to_the_defaults():
         "mouth_interior": {"cavity": [1, 2], "teeth": [300, 0, 0], "deep": [True, 0, 0], "tongue": [9, 8, 7]}
     }
     assert mouth_colours(odd) == {**DEFAULT_MOUTH_RGB, "tongue": (9, 8, 7)}
+
+
+def test_the_silhouette_is_blended_into_the_tile_not_cut_out(built_model_file, monkeypatch):
+    """With the feather, the delegate's edge pixels lie between the face and the tile's colour;
+    the inside and the outside are unchanged."""
+    import decoder.delegate as delegate_module
+    from proto.speaker import neutral_posture
+
+    model = load_artifact(built_model_file)
+    alpha, pose = neutral_posture(model)
+    images = {}
+    for feather in (0.0, delegate_module.FEATHER_PX):
+        monkeypatch.setattr(delegate_module, "FEATHER_PX", feather)
+        images[feather], _ = _render(model, alpha, pose)
+    hard, soft = (images[k].astype(int) for k in sorted(images))
+    background = np.abs(hard - GREEN).sum(axis=2) == 0
+    face = ~background
+    inner = cv2.erode(face.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    np.testing.assert_array_equal(soft[background], hard[background])
+    np.testing.assert_array_equal(soft[inner], hard[inner])
+    rim = face & ~inner
+    changed = np.abs(soft - hard).sum(axis=2) > 0
+    assert changed[rim].mean() > 0.3  # most rim pixels now mix in the tile's colour
+    greener = (soft[..., 1] - hard[..., 1])[rim & changed]
+    assert (greener > 0).mean() > 0.9  # towards the tile (pure green here), not away
