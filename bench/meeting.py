@@ -354,7 +354,7 @@ def router_load(tmp: Path, *, sources: Sources, n: int, seconds: float) -> dict[
                 "count",
                 "--room",
                 "big",
-                "--zenoh-connect",
+                "--connect",
                 router,
                 "--duration",
                 str(seconds + 6),

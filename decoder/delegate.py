@@ -37,8 +37,10 @@ TEXTURE_SLOTS = (SKIN_SLOT, *TEXTURE_KINDS)
 TEXTURE_SIZE = 256
 _SAMPLE_ROW = 1024
 FLAT_SKIN = (205, 160, 140)
-#: The delegate's silhouette is blended into the tile over about this many pixels (sigma).
-FEATHER_PX = 0.8
+#: The delegate's silhouette is blended into the tile over about this many pixels (sigma; 0:
+#: a hard edge). Off: at 0.8 px the 16-speaker meeting of `make bench-meeting` went from p99
+#: 28.8 ms and every frame to p99 92 ms and 64 frames skipped (2026-12-24, issue 24's note).
+FEATHER_PX = 0.0
 #: RGB of the pixels a delegate does not cover (an empty tile).
 BACKGROUND = (40.0, 44.0, 52.0)
 

@@ -112,15 +112,15 @@ def test_malformed_interior_colours_fall_back_to_the_defaults():
 
 
 def test_the_silhouette_is_blended_into_the_tile_not_cut_out(built_model_file, monkeypatch):
-    """With the feather, the delegate's edge pixels lie between the face and the tile's colour;
-    the inside and the outside are unchanged."""
+    """With a feather (off by default: its cost in the 16-speaker meeting), the delegate's edge
+    pixels lie between the face and the tile's colour; the inside and the outside are unchanged."""
     import decoder.delegate as delegate_module
     from proto.speaker import neutral_posture
 
     model = load_artifact(built_model_file)
     alpha, pose = neutral_posture(model)
     images = {}
-    for feather in (0.0, delegate_module.FEATHER_PX):
+    for feather in (0.0, 0.8):
         monkeypatch.setattr(delegate_module, "FEATHER_PX", feather)
         images[feather], _ = _render(model, alpha, pose)
     hard, soft = (images[k].astype(int) for k in sorted(images))
