@@ -19,9 +19,9 @@ x to the speaker's left, y down, z into the head).
 - **Tongue**: a patch from 0.3 to 1.3 cm behind the teeth, moved with the jaw.
 
 Colours: the model's ``metadata["mouth_interior"]`` (measured on the corpus's open visemes,
-``encoder.appearance.mouth``), else the defaults (:data:`INTERIOR_RGB`); painted into the last
-texel row of the delegate's texture, which the face's UVs never reach; every interior vertex
-samples its colour there.
+``encoder.appearance.mouth``), else the defaults (:data:`proto.mouth.DEFAULT_MOUTH_RGB`);
+painted into the last texel row of the delegate's texture, which the face's UVs never reach;
+every interior vertex samples its colour there.
 Pure: numpy only.
 """
 
@@ -33,14 +33,12 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto.artifact import SpeakerModel
-from proto.mouth import DEFAULT_MOUTH_RGB, MOUTH_PARTS, inner_lip_ring, mouth_colours
+from proto.mouth import MOUTH_PARTS, inner_lip_ring, mouth_colours
 
-__all__ = ["INTERIOR_RGB", "MouthInterior"]
+__all__ = ["MouthInterior"]
 
 F64 = NDArray[np.float64]
 
-#: RGB of the interior's parts when the model does not give them.
-INTERIOR_RGB = DEFAULT_MOUTH_RGB
 _BLOCKS = MOUTH_PARTS
 
 

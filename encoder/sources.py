@@ -430,11 +430,7 @@ class OfflineSource:
             if not self._paths:
                 raise OSError(f"{path}: no {', '.join(IMAGE_SUFFIXES)} images")
         elif path.is_file():
-            capture = cv2.VideoCapture(str(path))
-            if not capture.isOpened():
-                capture.release()
-                raise OSError(f"OpenCV cannot open the video {path}")
-            self._capture = capture
+            self._capture = _open_video(path)
         else:
             raise OSError(f"{path}: no such folder or file")
         self._index = 0

@@ -261,11 +261,6 @@ def _plot_lips(path: Path, lips: dict[str, dict[str, list[float]]]) -> None:
     plt.close(fig)
 
 
-def private_file(path: Path, text: str) -> Path:
-    """``text`` in a file only its owner can read."""
-    return write_private(path, text.encode())
-
-
 def demo_deployment(out: Path, data: Path, seconds: float) -> Path:
     """The demo as a ``facecodec-meeting`` deployment file, ``<out>/meeting.toml`` (its run
     folder is ``out``): free loopback ports, the service on its embedded defaults with its data in
@@ -376,10 +371,12 @@ def _run_meeting(
         tenant = Http(files.service_port, tenant_key)
         print("enrolling demo-a and demo-b over REST:")
         enrol(tenant, corpora)
-        private_file(out / "api.key", tenant_key)
+        write_private(out / "api.key", tenant_key.encode())
         _poll_for(supervisor, 1.0)  # the decoder joins first
         for name in SPEAKERS:
-            private_file(out / f"{name}.key", tenant.json("POST", f"/v1/speakers/{name}/keys")["key"])
+            write_private(
+                out / f"{name}.key", tenant.json("POST", f"/v1/speakers/{name}/keys")["key"].encode()
+            )
         print(
             f"meeting: two encoders (demo camera, bead-free conversation) and a decoder in room {ROOM!r}, "
             f"{seconds:g} s ..."

@@ -90,9 +90,7 @@ class TextureLayout:
     def sample_weights(self, uv_vertices: ArrayLike) -> F64:
         """Image-area weight of each sample from projected mesh vertices ``(n_points, 2)``:
         projected triangle area over ``L^2``, zero for back-facing triangles."""
-        uv = np.asarray(uv_vertices, dtype=np.float64)
-        a, b, c = (uv[self.triangles[:, k]] for k in range(3))
-        signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+        signed = _signed_areas(np.asarray(uv_vertices, dtype=np.float64), self.triangles)
         area = np.where(signed * self.orientation > 0, np.abs(signed), 0.0)
         per_sample = np.divide(
             area,
@@ -102,6 +100,13 @@ class TextureLayout:
         )
         weights: F64 = np.nan_to_num(per_sample[self.sample_triangle], nan=0.0)
         return weights
+
+
+def _signed_areas(uv_vertices: F64, triangles: NDArray[np.int32]) -> F64:
+    """Signed areas ``(n_triangles,)`` of ``triangles`` over projected vertices ``(n_points, 2)``, px^2."""
+    a, b, c = (uv_vertices[triangles[:, k]] for k in range(3))
+    areas: F64 = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    return areas
 
 
 def _subdivision_centroids(level: int) -> F64:
@@ -128,9 +133,7 @@ def _subdivision_levels(
     the orientation (+1 or -1) of the front-facing triangles in the image."""
     pose = np.asarray(neutral_pose, dtype=np.float64)
     cam = camera_from_head(neutral_shape, translation=pose[:3], rotation=pose[3:])
-    uv = project_points(cam, intrinsics)
-    a, b, c = (uv[triangles[:, k]] for k in range(3))
-    signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    signed = _signed_areas(project_points(cam, intrinsics), triangles)
     orientation = 1.0 if np.median(signed) > 0 else -1.0
     front = signed * orientation > 0
     levels: NDArray[np.int_] = np.where(
@@ -218,10 +221,32 @@ def sample_texture(
 ) -> tuple[F64, F64]:
     """Warp an image into the referential: RGB ``(n_samples, 3)`` and area weights ``(n_samples,)``
     for a model shape ``(n_points, 3)`` seen with ``pose`` ``(6,)``."""
-    p = np.asarray(pose, dtype=np.float64)
-    cam = camera_from_head(shape_head, translation=p[:3], rotation=p[3:])
-    uv_vertices = project_points(cam, intrinsics)
-    uv = project_points(layout.positions(cam), intrinsics)
+    return _sample_posed(smoothed_image, layout, _Posed.of(layout, shape_head, pose, intrinsics), intrinsics)
+
+
+@dataclass(frozen=True, slots=True)
+class _Posed:
+    """A shape posed and projected once for the texture functions: camera-frame vertices
+    ``(n_points, 3)``, their projections ``(n_points, 2)`` and the samples' ``(n_samples, 2)``."""
+
+    cam: F64
+    uv_vertices: F64
+    uv_samples: F64
+
+    @classmethod
+    def of(
+        cls, layout: TextureLayout, shape_head: ArrayLike, pose: ArrayLike, intrinsics: Intrinsics
+    ) -> _Posed:
+        p = np.asarray(pose, dtype=np.float64)
+        cam = camera_from_head(shape_head, translation=p[:3], rotation=p[3:])
+        return cls(cam, project_points(cam, intrinsics), project_points(layout.positions(cam), intrinsics))
+
+
+def _sample_posed(
+    smoothed_image: ArrayLike, layout: TextureLayout, posed: _Posed, intrinsics: Intrinsics
+) -> tuple[F64, F64]:
+    """:func:`sample_texture` of an already posed shape."""
+    uv, uv_vertices = posed.uv_samples, posed.uv_vertices
     inside = (
         (uv[:, 0] >= 0)
         & (uv[:, 0] <= intrinsics.width - 1)
@@ -257,19 +282,23 @@ def skin_coverage(
     from it keep background and mouth pixels out of the texture (issue 24): ``margin_px`` should
     cover the pre-smoothing's support (:func:`smooth_for_texture`) and the mesh's fitting error.
     """
-    p = np.asarray(pose, dtype=np.float64)
-    cam = camera_from_head(shape_head, translation=p[:3], rotation=p[3:])
-    uv_vertices = project_points(cam, intrinsics)
-    tris = layout.triangles
-    a, b, c = (uv_vertices[tris[:, k]] for k in range(3))
-    signed = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    posed = _Posed.of(layout, shape_head, pose, intrinsics)
+    return _coverage_posed(layout, posed, intrinsics, margin_px=margin_px, ramp_px=ramp_px)
+
+
+def _coverage_posed(
+    layout: TextureLayout, posed: _Posed, intrinsics: Intrinsics, *, margin_px: float, ramp_px: float = 2.0
+) -> F64:
+    """:func:`skin_coverage` of an already posed shape."""
+    cam, tris = posed.cam, layout.triangles
+    signed = _signed_areas(posed.uv_vertices, tris)
     front = (signed * layout.orientation > 0) & np.isfinite(signed)
     mask = np.zeros((intrinsics.height, intrinsics.width), np.uint8)
     shift = 4  # sub-pixel vertices: 1/16 px
-    polygons = np.rint(np.stack([a, b, c], axis=1)[front] * (1 << shift)).astype(np.int32)
+    polygons = np.rint(posed.uv_vertices[tris[front]] * (1 << shift)).astype(np.int32)
     cv2.fillPoly(mask, list(polygons), 1, lineType=cv2.LINE_8, shift=shift)
     inside = np.asarray(cv2.distanceTransform(mask, cv2.DIST_L2, 5), dtype=np.float64)
-    uv = project_points(layout.positions(cam), intrinsics)
+    uv = posed.uv_samples
     depth = bilinear_sample(inside[..., None], uv[:, 0], uv[:, 1])[:, 0]
     coverage = np.clip((depth - margin_px) / ramp_px, 0.0, 1.0)
     corners = cam[tris]
@@ -402,14 +431,11 @@ def _warped_images(
     visible = np.empty((len(shapes), layout.n_samples))
     for f, image in enumerate(images):
         smoothed = smooth_for_texture(image, density_px=density_px)
-        textures[f], w = sample_texture(
-            smoothed, layout, shape_head=shapes[f], pose=poses[f], intrinsics=intrinsics
-        )
+        posed = _Posed.of(layout, shapes[f], poses[f], intrinsics)
+        textures[f], w = _sample_posed(smoothed, layout, posed, intrinsics)
         visible[f] = w > 0
         if skin_margin_px is not None:
-            visible[f] *= skin_coverage(
-                layout, shape_head=shapes[f], pose=poses[f], intrinsics=intrinsics, margin_px=skin_margin_px
-            )
+            visible[f] *= _coverage_posed(layout, posed, intrinsics, margin_px=skin_margin_px)
     return textures, visible
 
 

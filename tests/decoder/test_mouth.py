@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from decoder.delegate import DelegateRenderer
-from decoder.mouth import INTERIOR_RGB, MouthInterior
+from decoder.mouth import MouthInterior
 from encoder.appearance.training import known_parameters
 from encoder.metrics import lip_measures
 from proto.camera import camera_from_head, project_points
 from proto.contact import lip_contact_pairs
 from proto.geometry import delegate_shape
+from proto.mouth import DEFAULT_MOUTH_RGB
 from proto.parameters import FaceParameters
 from transport.artifact_files import load_artifact
 
@@ -60,7 +61,7 @@ def test_an_open_mouth_shows_its_interior_never_the_background(
     assert inside.sum() > 100, "the viseme's mouth should be open"
     pixels = image[inside].astype(float)
     assert np.linalg.norm(pixels - GREEN, axis=1).min() > 60  # no background pixel in the mouth
-    cavity = np.linalg.norm(pixels - INTERIOR_RGB["cavity"], axis=1) < 60
+    cavity = np.linalg.norm(pixels - DEFAULT_MOUTH_RGB["cavity"], axis=1) < 60
     assert cavity.mean() > 0.3  # mostly dark red: the cavity
     # Without the interior the same mouth was the background (today's code before issue 24).
     monkeypatch.setattr("decoder.delegate.MouthInterior.from_model", classmethod(lambda cls, m: None))
