@@ -59,6 +59,12 @@ class DelegateRenderer:
         RGB of pixels the face does not cover.
     downscale
         Render with :meth:`proto.camera.Intrinsics.downscaled` by this integer factor.
+    texture_slots
+        The appearance slots to paint with, in order of preference (the first the model has).
+    mouth_interior
+        Draw the mouth interior behind the lips (:mod:`decoder.mouth`); without it an open
+        mouth shows the background, as delegates did before issue 24 (``make bench-quality``'s
+        "before" figures).
     """
 
     def __init__(
@@ -68,6 +74,8 @@ class DelegateRenderer:
         texture_size: int = TEXTURE_SIZE,
         background: tuple[float, float, float] = BACKGROUND,
         downscale: int = 1,
+        texture_slots: tuple[str, ...] = TEXTURE_SLOTS,
+        mouth_interior: bool = True,
     ) -> None:
         self.model = model
         self._contact = lip_contact_pairs(X0=model.X0, point_groups=model.point_groups)
@@ -77,9 +85,10 @@ class DelegateRenderer:
         self._renderer = MeshRenderer(
             model.intrinsics.downscaled(downscale), background=background, feather_px=FEATHER_PX
         )
-        self.texture_kind = next((k for k in TEXTURE_SLOTS if k in model.appearance), None)
+        self.texture_kind = next((k for k in texture_slots if k in model.appearance), None)
         # The mouth interior samples its colours from the texture's last row: only with a texture.
-        self.mouth = MouthInterior.from_model(model) if self.texture_kind is not None else None
+        with_mouth = mouth_interior and self.texture_kind is not None
+        self.mouth = MouthInterior.from_model(model) if with_mouth else None
         triangles_all, uv_all = np.asarray(model.triangles), np.asarray(model.uv, dtype=np.float64)
         if self.mouth is not None:
             triangles_all = np.vstack([triangles_all, self.mouth.triangles + model.n_points])

@@ -300,12 +300,15 @@ class DemoSpeaker:
         rng: np.random.Generator,
         beads: str = "all",
         deformation: FloatArray | None = None,
+        noise: bool = True,
     ) -> NDArray[np.uint8]:
         """One camera image ``(height, width, 3)`` uint8 RGB before compression.
 
         Lambert shading with a light that drifts slowly with ``time_s`` around the scene's
         direction, the scene's background where the face does not cover, and Gaussian sensor
-        noise of variance ``a I + b`` (the scene's; the classic speakers: a constant sigma).
+        noise of variance ``a I + b`` (the scene's; the classic speakers: a constant sigma);
+        without ``noise`` the noise-free image (``rng`` unused: what ``make bench-quality``
+        compares the delegate's sharpness with).
         """
         renderer = self._get_renderer()
         if self._current_texture != beads:
@@ -326,8 +329,9 @@ class DemoSpeaker:
         image = rendering.image
         if scene.background is not None:
             image = image + (1.0 - rendering.coverage)[..., None] * scene.background
-        sigma = np.sqrt(scene.noise_b + scene.noise_a * np.clip(image, 0, 255))
-        image = image + sigma.astype(np.float32) * rng.standard_normal(image.shape, dtype=np.float32)
+        if noise:
+            sigma = np.sqrt(scene.noise_b + scene.noise_a * np.clip(image, 0, 255))
+            image = image + sigma.astype(np.float32) * rng.standard_normal(image.shape, dtype=np.float32)
         out: NDArray[np.uint8] = np.clip(np.rint(image), 0, 255).astype(np.uint8)
         return out
 
