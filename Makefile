@@ -14,7 +14,7 @@ ZENOHD_ROOT    ?= .zenohd
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -114,6 +114,11 @@ bench-signatures: $(VENV)/.bench
 # The file sources' delivered rate (issue 27): paced video file and image folder, --offline.
 bench-sources: $(VENV)/.runtime
 	$(BIN)/python bench/sources.py --data $(DATA) --out results/sources.json
+
+# How the delegate looks, measured as a codec is (issue 24): PSNR/SSIM in the face and mouth,
+# the mouth's colour error, sharpness, and x264/AV1 at the delegate's SSIM; about 25 min.
+bench-quality: $(VENV)/.bench
+	$(ONE_THREAD) $(BIN)/python bench/quality.py --data $(DATA) --out results/quality.json --plot results/quality.png
 
 bench-faults: $(VENV)/.runtime
 	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json

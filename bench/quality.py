@@ -179,7 +179,9 @@ class RegionMaker:
         self.renderer.set_mesh(triangles=model.triangles, uv=model.uv)
         self.renderer.set_texture(np.full((4, 4, 3), 255, dtype=np.uint8))
         groups = model.point_groups
-        self.lips = np.array(sorted({i for g, ids in groups.items() if "lip" in g for i in ids}), dtype=np.intp)
+        self.lips = np.array(
+            sorted({i for g, ids in groups.items() if "lip" in g for i in ids}), dtype=np.intp
+        )
         self.ring = inner_lip_ring(model.X0, groups)
         cheeks = np.array(sorted(groups.get("cheeks", groups.get("cheek", ()))), dtype=np.intp)
         x0 = np.asarray(model.X0)
@@ -207,7 +209,9 @@ class RegionMaker:
         inner = np.zeros(face.shape, dtype=np.uint8)
         if self.ring.size >= 3:
             cv2.fillPoly(inner, [np.round(truth[self.ring]).astype(np.int32)], 1)
-        return Regions(face=face, mouth=mouth & face, inner=inner.astype(bool), cheek=self._cheek(truth, face))
+        return Regions(
+            face=face, mouth=mouth & face, inner=inner.astype(bool), cheek=self._cheek(truth, face)
+        )
 
     def _cheek(self, truth: F64, face: NDArray[np.bool_]) -> tuple[slice, slice] | None:
         """A CHEEK_PATCH square centred on a cheek's projected centroid, wholly in the face
@@ -216,7 +220,12 @@ class RegionMaker:
         for side in self.cheek_sides:
             cx, cy = np.round(truth[side].mean(axis=0)).astype(int)
             box = (slice(cy - half, cy + half), slice(cx - half, cx + half))
-            if cy - half >= 0 and cx - half >= 0 and face[box].shape == (CHEEK_PATCH, CHEEK_PATCH) and face[box].all():
+            if (
+                cy - half >= 0
+                and cx - half >= 0
+                and face[box].shape == (CHEEK_PATCH, CHEEK_PATCH)
+                and face[box].all()
+            ):
                 return box
         return None
 
@@ -235,7 +244,9 @@ def source_digest() -> str:
     return h.hexdigest()[:16]
 
 
-def enrol_and_track(corpus: EnrolmentCorpus, seq: CorpusSequence, cache: Path) -> tuple[SpeakerModel, F64, float]:
+def enrol_and_track(
+    corpus: EnrolmentCorpus, seq: CorpusSequence, cache: Path
+) -> tuple[SpeakerModel, F64, float]:
     """The speaker model, the tracked ``[alpha, t, r]`` ``(n_frames, k + 6)`` and the build's
     seconds, cached under ``cache`` by the product's source digest."""
     key = cache / f"{corpus.speaker_id}-{source_digest()}"
@@ -265,7 +276,9 @@ def clean_renders(corpus: EnrolmentCorpus, seq: CorpusSequence, frames: list[int
     cfg = demo_config(corpus.speaker_id)
     rng = np.random.default_rng(0)
     out = {}
-    with DemoSpeaker(cfg.seed, supersample=cfg.supersample, look=cfg.look, noise_sigma=cfg.noise_sigma) as speaker:
+    with DemoSpeaker(
+        cfg.seed, supersample=cfg.supersample, look=cfg.look, noise_sigma=cfg.noise_sigma
+    ) as speaker:
         for f in frames:
             controls = np.asarray(seq.extras["controls"][f], dtype=np.float64)
             out[f] = speaker.render(
@@ -318,19 +331,25 @@ def wire_kbit_per_s(model: SpeakerModel, params: F64) -> dict[str, float]:
     }
 
 
-def texels_per_pixel(model: SpeakerModel, renderer: DelegateRenderer, true: FaceParameters) -> dict[str, float]:
+def texels_per_pixel(
+    model: SpeakerModel, renderer: DelegateRenderer, true: FaceParameters
+) -> dict[str, float]:
     """Texture sampling against the camera's on the visible face: per front-facing triangle, its
     area in texels of the delegate's texture over its area in camera pixels (median, p10 over
     triangles, weighted by pixel area); and the appearance samples per camera pixel."""
     size = renderer._texture_out.shape[0] if renderer._slot is not None else 0
     shape = delegate_shape(model, true.alpha)
-    xy = project_points(camera_from_head(shape, translation=true.translation, rotation=true.rotation), model.intrinsics)
+    xy = project_points(
+        camera_from_head(shape, translation=true.translation, rotation=true.rotation), model.intrinsics
+    )
     tri = np.asarray(model.triangles)
     uv = np.asarray(model.uv, dtype=np.float64)
 
     def area(p: F64) -> F64:
         a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
-        return np.asarray(0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])))
+        return np.asarray(
+            0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+        )
 
     pixels = np.abs(area(xy))
     front = pixels > 0.5
@@ -363,8 +382,16 @@ def measure_delegate(
     for variant, options in VARIANTS.items():
         with DelegateRenderer(model, background=GREEN, **options) as renderer:
             for which, plist in params.items():
-                rows: dict[str, list[float]] = {k: [] for k in ("face_psnr", "face_ssim", "mouth_psnr", "mouth_ssim")}
-                rows |= {"mouth_de": [], "near_green": [], "mouth_pixels": [], "sharpness": [], "camera_sharpness": []}
+                rows: dict[str, list[float]] = {
+                    k: [] for k in ("face_psnr", "face_ssim", "mouth_psnr", "mouth_ssim")
+                }
+                rows |= {
+                    "mouth_de": [],
+                    "near_green": [],
+                    "mouth_pixels": [],
+                    "sharpness": [],
+                    "camera_sharpness": [],
+                }
                 for f, (image, reg, p) in enumerate(zip(images, regions, plist, strict=True)):
                     shown = renderer.render(p)
                     cam_y, del_y = luma(image), luma(shown)
@@ -378,7 +405,9 @@ def measure_delegate(
                         lab_cam = rgb2lab(image[box].astype(np.float64) / 255.0)
                         lab_del = rgb2lab(shown[box].astype(np.float64) / 255.0)
                         rows["mouth_de"].append(float(deltaE_ciede2000(lab_cam, lab_del)[inside].mean()))
-                        rows["near_green"].append(int((green_distance(shown[box])[inside] < NEAR_GREEN_DE).sum()))
+                        rows["near_green"].append(
+                            int((green_distance(shown[box])[inside] < NEAR_GREEN_DE).sum())
+                        )
                         rows["mouth_pixels"].append(int(inside.sum()))
                     if clean is not None and f in clean and reg.cheek is not None:
                         reference = band_power(luma(clean[f])[reg.cheek])
@@ -406,7 +435,12 @@ def codec_frames(
     buffer = io.BytesIO()
     container = av.open(buffer, "w", format="matroska")
     if codec == "x264":
-        options = {"crf": str(crf), "preset": "medium", "tune": "zerolatency", "x264-params": "keyint=25:min-keyint=25"}
+        options = {
+            "crf": str(crf),
+            "preset": "medium",
+            "tune": "zerolatency",
+            "x264-params": "keyint=25:min-keyint=25",
+        }
         stream = container.add_stream("libx264", rate=int(FPS), options=options)
     else:
         stream = container.add_stream("libsvtav1", rate=int(FPS), options={"crf": str(crf), "preset": "8"})
@@ -431,7 +465,9 @@ def codec_frames(
     return decoded, total, keys
 
 
-def codec_sweep(images: list[U8], regions: list[Regions], *, crop: tuple[slice, slice] | None) -> dict[str, Any]:
+def codec_sweep(
+    images: list[U8], regions: list[Regions], *, crop: tuple[slice, slice] | None
+) -> dict[str, Any]:
     """Face-region SSIM and bitrate of x264 and AV1 at each CRF on these frames."""
     out: dict[str, Any] = {}
     refs = [luma(im) for im in images]
@@ -444,7 +480,14 @@ def codec_sweep(images: list[U8], regions: list[Regions], *, crop: tuple[slice, 
                 face = reg.face[crop] if crop is not None else reg.face
                 ssims.append(region_scores(ref[crop] if crop is not None else ref, luma(dec), face)[1])
             kbit = 8 * total / (len(images) / FPS) / 1000
-            points.append({"crf": crf, "kbit_per_s": round(kbit, 2), "face_ssim": round(float(np.mean(ssims)), 4), "key_frames": keys})
+            points.append(
+                {
+                    "crf": crf,
+                    "kbit_per_s": round(kbit, 2),
+                    "face_ssim": round(float(np.mean(ssims)), 4),
+                    "key_frames": keys,
+                }
+            )
         out[codec] = points
     return out
 
@@ -456,11 +499,18 @@ def bitrate_for(points: list[dict[str, Any]], target: float) -> dict[str, Any]:
     rates = [p["kbit_per_s"] for p in ordered]
     ssims = [p["face_ssim"] for p in ordered]
     if ssims[0] >= target:
-        return {"kbit_per_s": rates[0], "bound": "at most (the lowest bitrate of the sweep already reaches it)"}
-    for (r0, s0), (r1, s1) in zip(zip(rates, ssims), zip(rates[1:], ssims[1:])):
+        return {
+            "kbit_per_s": rates[0],
+            "bound": "at most (the lowest bitrate of the sweep already reaches it)",
+        }
+    for k in range(len(rates) - 1):
+        (r0, s0), (r1, s1) = (rates[k], ssims[k]), (rates[k + 1], ssims[k + 1])
         if s0 < target <= s1:
             w = (target - s0) / (s1 - s0)
-            return {"kbit_per_s": round(float(np.exp((1 - w) * np.log(r0) + w * np.log(r1))), 2), "bound": None}
+            return {
+                "kbit_per_s": round(float(np.exp((1 - w) * np.log(r0) + w * np.log(r1))), 2),
+                "bound": None,
+            }
     return {"kbit_per_s": rates[-1], "bound": "more than (the sweep does not reach it)"}
 
 
@@ -500,7 +550,6 @@ def summarise(rows: dict[str, list[float]]) -> dict[str, Any]:
 def measure_speaker(source: str, corpus: EnrolmentCorpus, args: argparse.Namespace) -> dict[str, Any]:
     seq = corpus.sequence("conversation")
     model, tracked, build_s = enrol_and_track(corpus, seq, args.data / "quality-cache")
-    k = model.n_params
     alpha_true = known_parameters(model, seq.points)
     n = min(len(seq.frame_paths), args.frames or len(seq.frame_paths))
     params = {
@@ -521,7 +570,10 @@ def measure_speaker(source: str, corpus: EnrolmentCorpus, args: argparse.Namespa
     union = np.logical_or.reduce([r.face for r in regions[:m]])
     ys, xs = box_of(union, margin=8)
     # Even sides for 4:2:0.
-    crop = (slice(ys.start, ys.start + 2 * ((ys.stop - ys.start) // 2)), slice(xs.start, xs.start + 2 * ((xs.stop - xs.start) // 2)))
+    crop = (
+        slice(ys.start, ys.start + 2 * ((ys.stop - ys.start) // 2)),
+        slice(xs.start, xs.start + 2 * ((xs.stop - xs.start) // 2)),
+    )
     wire = wire_kbit_per_s(model, tracked[:n])
     artifact_bytes = len(artifact_to_bytes(model))
     amortised = wire["sealed_signed_kbit_per_s"] + 8 * artifact_bytes / MEETING_S / 1000
@@ -538,7 +590,11 @@ def measure_speaker(source: str, corpus: EnrolmentCorpus, args: argparse.Namespa
     # The codecs on the first m frames, against the shipped delegate on the same frames.
     tracked_ssim = float(np.mean(measured["after"]["tracked"]["face_ssim"][:m]))
     true_ssim = float(np.mean(measured["after"]["true"]["face_ssim"][:m]))
-    codecs: dict[str, Any] = {"frames": m, "delegate_face_ssim_tracked": round(tracked_ssim, 4), "crop": [crop[1].start, crop[0].start, crop[1].stop - crop[1].start, crop[0].stop - crop[0].start]}
+    codecs: dict[str, Any] = {
+        "frames": m,
+        "delegate_face_ssim_tracked": round(tracked_ssim, 4),
+        "crop": [crop[1].start, crop[0].start, crop[1].stop - crop[1].start, crop[0].stop - crop[0].start],
+    }
     for label, where in (("full", None), ("face_crop", crop)):
         sweep = codec_sweep(images[:m], regions[:m], crop=where)
         for codec, points in sweep.items():
@@ -571,7 +627,9 @@ def aggregate(per_speaker: dict[str, Any]) -> dict[str, Any]:
                         row[f"{variant}_{which}_{key}_median"] = round(float(np.median(got)), 4)
                         row[f"{variant}_{which}_{key}_min"] = round(float(np.min(got)), 4)
                         row[f"{variant}_{which}_{key}_max"] = round(float(np.max(got)), 4)
-                row[f"{variant}_{which}_mouth_pixels_near_green"] = int(sum(v["mouth_pixels_near_green"] for v in vals))
+                row[f"{variant}_{which}_mouth_pixels_near_green"] = int(
+                    sum(v["mouth_pixels_near_green"] for v in vals)
+                )
         for label in ("full", "face_crop"):
             for codec in ("x264", "av1"):
                 ratios = [e["codecs"][label][codec]["ratio_to_delegate"] for e in entries]
@@ -589,15 +647,27 @@ def plot(per_speaker: dict[str, Any], path: Path) -> None:
 
     sources = sorted({e["source"] for e in per_speaker.values()})
     fig, axes = plt.subplots(1, len(sources), figsize=(5 * len(sources), 4), squeeze=False, sharey=True)
-    styles = {("x264", "full"): "C0-", ("x264", "face_crop"): "C0--", ("av1", "full"): "C1-", ("av1", "face_crop"): "C1--"}
+    styles = {
+        ("x264", "full"): "C0-",
+        ("x264", "face_crop"): "C0--",
+        ("av1", "full"): "C1-",
+        ("av1", "face_crop"): "C1--",
+    }
     for ax, source in zip(axes[0], sources, strict=True):
-        for name, e in per_speaker.items():
+        for e in per_speaker.values():
             if e["source"] != source:
                 continue
             for (codec, label), style in styles.items():
                 pts = e["codecs"][label][codec]["sweep"]
-                ax.plot([p["kbit_per_s"] for p in pts], [p["face_ssim"] for p in pts], style, lw=0.8, alpha=0.6)
-            ax.plot([e["wire"]["sealed_signed_kbit_per_s"]], [e["codecs"]["delegate_face_ssim_tracked"]], "k*", ms=9)
+                ax.plot(
+                    [p["kbit_per_s"] for p in pts], [p["face_ssim"] for p in pts], style, lw=0.8, alpha=0.6
+                )
+            ax.plot(
+                [e["wire"]["sealed_signed_kbit_per_s"]],
+                [e["codecs"]["delegate_face_ssim_tracked"]],
+                "k*",
+                ms=9,
+            )
         ax.set_xscale("log")
         ax.set_title(f"{source}: face-region SSIM against bitrate")
         ax.set_xlabel("kbit/s (log)")
@@ -605,7 +675,13 @@ def plot(per_speaker: dict[str, Any], path: Path) -> None:
     axes[0][0].set_ylabel("face-region SSIM (luma)")
     handles = [plt.Line2D([], [], color=s[:2], ls=s[2:]) for s in styles.values()]
     handles.append(plt.Line2D([], [], color="k", marker="*", ls=""))
-    labels = ["x264 640x480", "x264 face crop", "AV1 640x480", "AV1 face crop", "delegate (tracked), sealed+signed"]
+    labels = [
+        "x264 640x480",
+        "x264 face crop",
+        "AV1 640x480",
+        "AV1 face crop",
+        "delegate (tracked), sealed+signed",
+    ]
     axes[0][-1].legend(handles, labels, fontsize=7, loc="lower right")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -628,7 +704,10 @@ def main() -> int:
     per_speaker: dict[str, Any] = {}
     for source, corpus in speakers(args):
         per_speaker[corpus.speaker_id] = measure_speaker(source, corpus, args)
-        print(f"{corpus.speaker_id}: {json.dumps(per_speaker[corpus.speaker_id]['delegate']['after'])}", flush=True)
+        print(
+            f"{corpus.speaker_id}: {json.dumps(per_speaker[corpus.speaker_id]['delegate']['after'])}",
+            flush=True,
+        )
     result = {
         "method": __doc__,
         "thresholds": THRESHOLDS,

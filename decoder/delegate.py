@@ -17,7 +17,6 @@ from typing import Any
 import cv2
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.spatial import cKDTree
 
 from decoder.mouth import MouthInterior
 from decoder.renderer import Lighting, MeshRenderer
@@ -27,14 +26,22 @@ from proto.contact import lip_contact_pairs
 from proto.geometry import delegate_shape
 from proto.parameters import FaceParameters
 from proto.speaker import neutral_posture
-from proto.texture_slot import SKIN_SLOT, TEXTURE_KINDS, TextureSlot, parse_texture_slot
+from proto.texture_slot import (
+    BASE_TEXTURE_SIZE,
+    SKIN_SLOT,
+    TEXTURE_KINDS,
+    TextureSlot,
+    nearest_sample_map,
+    parse_texture_slot,
+    sample_uv,
+)
 
 __all__ = ["BACKGROUND", "DelegateBuilder", "DelegateRenderer", "TEXTURE_SLOTS"]
 
 #: The texture slots a delegate is painted with, in order of preference: the skin-only texture,
 #: else (a model built before it) the tracking texture.
 TEXTURE_SLOTS = (SKIN_SLOT, *TEXTURE_KINDS)
-TEXTURE_SIZE = 256
+TEXTURE_SIZE = BASE_TEXTURE_SIZE
 _SAMPLE_ROW = 1024
 FLAT_SKIN = (205, 160, 140)
 #: The delegate's silhouette is blended into the tile over about this many pixels (sigma; 0:
@@ -99,16 +106,13 @@ class DelegateRenderer:
             self._renderer.set_texture(np.full((4, 4, 3), FLAT_SKIN, dtype=np.uint8))
             self._texel_sample: NDArray[np.intp] | None = None
             return
-        triangles = np.asarray(model.triangles)
         slot = parse_texture_slot(
-            model.appearance[self.texture_kind], n_triangles=len(triangles), n_params=model.n_params
+            model.appearance[self.texture_kind], n_triangles=len(model.triangles), n_params=model.n_params
         )
-        corners = np.asarray(model.uv, dtype=np.float64)[triangles[slot.sample_triangle]]  # (m, 3, 2)
-        sample_uv = np.einsum("sc,scx->sx", slot.barycentric, corners)
-        centres = (np.arange(texture_size) + 0.5) / texture_size
-        grid = np.stack(np.meshgrid(centres, centres), axis=-1).reshape(-1, 2)  # (u, v), row = v
-        _, nearest = cKDTree(sample_uv).query(grid)
-        self._texel_sample = np.asarray(nearest, dtype=np.intp).reshape(texture_size, texture_size)
+        uvs = sample_uv(slot, triangles=model.triangles, uv=model.uv)
+        self._texel_sample = nearest_sample_map(uvs, texture_size)
+        if slot.detail is not None:
+            self._renderer.set_detail(slot.detail)
         # Per frame: one matrix-vector product over the flattened samples, then a nearest-texel
         # gather by cv2.remap into a preallocated texture (0.8 ms a frame with the 3-D product and
         # np.take into a fresh array). The samples are laid out as an image of rows of

@@ -42,6 +42,8 @@ void main() {
 _FRAGMENT_SHADER = """
 #version 330
 uniform sampler2D albedo;
+uniform sampler2D detail;
+uniform int detailed;
 uniform vec3 light_direction;
 uniform float ambient;
 uniform float diffuse;
@@ -51,6 +53,7 @@ in vec3 v_normal;
 out vec4 colour;
 void main() {
     vec3 rgb = texture(albedo, v_uv).rgb;
+    if (detailed == 1) rgb += texture(detail, v_uv).rgb - 128.0 / 255.0;
     if (lit == 1) {
         vec3 n = normalize(v_normal);
         if (n.z > 0.0) n = -n;  // face the camera whatever the winding
@@ -209,6 +212,7 @@ class MeshRenderer:
         self._buffers: dict[str, Any] = {}
         self._texture: Any = None
         self._spare: Any = None
+        self._detail: Any = None
         self._n_vertices = 0
         self._triangles = np.zeros((0, 3), dtype=np.int32)
 
@@ -277,6 +281,28 @@ class MeshRenderer:
         with self._current() as ctx:
             self._upload_texture(ctx, texture, mipmaps=mipmaps)
 
+    def set_detail(self, detail: ArrayLike) -> None:
+        """Add a static detail texture ``(rows, cols, 3)`` uint8 to the albedo: each pixel's colour
+        is the albedo plus ``(detail - 128) / 255``, sampled with mipmaps (a speaker model's
+        ``detail`` image, :mod:`proto.texture_slot`)."""
+        import moderngl
+
+        tex = np.ascontiguousarray(detail, dtype=np.uint8)
+        if tex.ndim != 3 or tex.shape[2] != 3:
+            raise ValueError(f"detail: expected shape (rows, cols, 3), got {tex.shape}")
+        rgba = np.ascontiguousarray(cv2.cvtColor(tex, cv2.COLOR_RGB2RGBA))
+        with self._current() as ctx:
+            if self._detail is not None:
+                self._detail.release()
+            self._detail = ctx.texture((tex.shape[1], tex.shape[0]), 4, rgba.data, alignment=1)
+            self._detail.repeat_x = False
+            self._detail.repeat_y = False
+            self._detail.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+            self._detail.build_mipmaps()
+            self._program["albedo"].value = 0
+            self._program["detail"].value = 1
+            self._program["detailed"].value = 1
+
     def _upload_texture(self, ctx: Any, texture: ArrayLike, *, mipmaps: bool) -> None:
         """:meth:`set_texture`, inside this renderer's current context ``ctx``."""
         import moderngl
@@ -340,6 +366,8 @@ class MeshRenderer:
             self._fbo.use()
             self._fbo.clear(*self._background, 0.0)
             self._texture.use(0)
+            if self._detail is not None:
+                self._detail.use(1)
             self._vao.render()
 
     def _read(self, *, components: int) -> NDArray[np.uint8]:

@@ -6,7 +6,14 @@ triangle ``sample_triangle[s]`` at barycentric coordinates ``barycentric[s]``; i
 ``I_tex = I0 + M_I @ alpha`` (``tex_lin``; paper eq. 4) or ``I0`` alone (``tex_cst``, whose
 ``M_I`` is zero).
 
-Pure: numpy and the artifact types.
+A slot may also hold a ``detail`` image (the skin slot of models built since issue 24's
+sharpness work): ``(D, D, 3)`` uint8 over the same UV layout as the model's mesh, the static
+residual of the enrolment images over the samples' texture, offset by 128. The delegate's
+colour is the samples' texture, splatted into a :data:`BASE_TEXTURE_SIZE` UV image
+(:func:`nearest_sample_map`) and sampled bilinearly, plus ``(detail - 128) / 255`` sampled with
+mipmaps: the camera's sharpness, with the samples' dependence on ``alpha`` kept.
+
+Pure: numpy, scipy and the artifact types.
 """
 
 from __future__ import annotations
@@ -21,13 +28,29 @@ from proto.artifact import AppearanceModel, ArtifactError
 
 F64 = NDArray[np.float64]
 
-__all__ = ["SKIN_SLOT", "TEXTURE_KINDS", "TextureSlot", "parse_texture_slot", "synthesize_texture"]
+__all__ = [
+    "BASE_TEXTURE_SIZE",
+    "DETAIL_OFFSET",
+    "SKIN_SLOT",
+    "TEXTURE_KINDS",
+    "TextureSlot",
+    "nearest_sample_map",
+    "parse_texture_slot",
+    "sample_uv",
+    "synthesize_texture",
+]
 
 TEXTURE_KINDS = ("tex_lin", "tex_cst")
 #: The appearance slot (of kind ``tex_lin``) holding the delegate's texture: the face's own
 #: pixels only, no background or mouth (models built since issue 24). Older models have only the
 #: tracking texture, ``tex_lin``, whose silhouette carries the enrolment images' background.
 SKIN_SLOT = "skin"
+#: Side (texels) of the UV image a slot's samples are splatted into for a full-size delegate.
+BASE_TEXTURE_SIZE = 256
+#: A detail texel's value for "no correction".
+DETAIL_OFFSET = 128
+#: Sides a detail image may have.
+DETAIL_SIZES = (64, 128, 256, 512, 1024, 2048)
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +73,9 @@ class TextureSlot:
         ``(m, 3, n_params)`` dependence on ``alpha``, RGB per unit.
     density_px, orientation, training_cost, explained_variance
         The slot's scalar parameters.
+    detail
+        ``(D, D, 3)`` uint8 static residual over the base texture (offset
+        :data:`DETAIL_OFFSET`), or ``None``.
     """
 
     kind: str
@@ -62,6 +88,7 @@ class TextureSlot:
     orientation: float
     training_cost: float
     explained_variance: float
+    detail: NDArray[np.uint8] | None = None
 
     def synthesize(self, alpha: ArrayLike) -> F64:
         """``I_tex = I0 + M_I alpha`` ``(m, 3)`` RGB (:func:`synthesize_texture`)."""
@@ -129,8 +156,43 @@ def parse_texture_slot(slot: AppearanceModel, *, n_triangles: int, n_params: int
             orientation=float(params["orientation"]),
             training_cost=float(params["training_cost"]),
             explained_variance=float(params["explained_variance"]),
+            detail=_parse_detail(arrays.get("detail")),
         )
     except KeyError as exc:
         raise ArtifactError(f"texture slot {slot.kind}: missing {exc.args[0]!r}") from None
     except (TypeError, ValueError) as exc:
         raise ArtifactError(f"texture slot {slot.kind}: {exc}") from None
+
+
+def _parse_detail(array: NDArray[np.generic] | None) -> NDArray[np.uint8] | None:
+    """A slot's optional ``detail`` image, checked: ``(D, D, 3)`` uint8 with D in DETAIL_SIZES."""
+    if array is None:
+        return None
+    a = np.asarray(array)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3 or a.shape[0] != a.shape[1]:
+        raise ValueError(f"detail must be (D, D, 3) uint8, got {a.shape} {a.dtype}")
+    if a.shape[0] not in DETAIL_SIZES:
+        raise ValueError(f"detail side {a.shape[0]} is not one of {DETAIL_SIZES}")
+    out: NDArray[np.uint8] = frozen_array(a, dtype=np.uint8, shape=a.shape, name="detail", finite=False)
+    return out
+
+
+def sample_uv(slot: TextureSlot, *, triangles: ArrayLike, uv: ArrayLike) -> F64:
+    """Each sample's texture coordinates ``(m, 2)``: the barycentric combination of its
+    triangle's vertex UVs (``triangles`` ``(n_triangles, 3)``, ``uv`` ``(n_vertices, 2)``)."""
+    corners = np.asarray(uv, dtype=np.float64)[np.asarray(triangles)[slot.sample_triangle]]  # (m, 3, 2)
+    out: F64 = np.einsum("sc,scx->sx", slot.barycentric, corners)
+    return out
+
+
+def nearest_sample_map(sample_uvs: ArrayLike, size: int) -> NDArray[np.intp]:
+    """The sample nearest in UV to each texel centre of a ``size`` x ``size`` UV image (row ``i``
+    is ``v = (i + 0.5) / size``, column ``j`` is ``u``): ``(size, size)`` sample indices. The
+    delegate's base texture is ``colours[map]``."""
+    from scipy.spatial import cKDTree
+
+    centres = (np.arange(size) + 0.5) / size
+    grid = np.stack(np.meshgrid(centres, centres), axis=-1).reshape(-1, 2)  # (u, v), row = v
+    _, nearest = cKDTree(np.asarray(sample_uvs, dtype=np.float64)).query(grid)
+    out: NDArray[np.intp] = np.asarray(nearest, dtype=np.intp).reshape(size, size)
+    return out

@@ -47,7 +47,9 @@ __all__ = [
     "luminance_normalised",
     "predicted_texture_samples",
     "sample_texture",
+    "skin_detail",
     "smooth_for_texture",
+    "texel_surface",
     "texture_layout",
     "train_texture_appearance",
 ]
@@ -290,26 +292,134 @@ def _coverage_posed(
     layout: TextureLayout, posed: _Posed, intrinsics: Intrinsics, *, margin_px: float, ramp_px: float = 2.0
 ) -> F64:
     """:func:`skin_coverage` of an already posed shape."""
-    cam, tris = posed.cam, layout.triangles
+    inside, facing = _edge_distance_and_facing(posed, layout.triangles, layout.orientation, intrinsics)
+    uv = posed.uv_samples
+    depth = bilinear_sample(inside[..., None], uv[:, 0], uv[:, 1])[:, 0]
+    coverage = np.clip((depth - margin_px) / ramp_px, 0.0, 1.0)
+    weights: F64 = coverage * facing[layout.sample_triangle]
+    return weights
+
+
+def _edge_distance_and_facing(
+    posed: _Posed, tris: NDArray[np.int32], orientation: float, intrinsics: Intrinsics
+) -> tuple[F64, F64]:
+    """The distance (px) of each pixel inside the posed mesh's front-facing triangles from the
+    edge of their union ``(height, width)`` (0 outside), and per triangle the cosine between its
+    normal and the viewing ray (0 for a triangle facing away) ``(n_triangles,)``."""
+    cam = posed.cam
     signed = _signed_areas(posed.uv_vertices, tris)
-    front = (signed * layout.orientation > 0) & np.isfinite(signed)
+    front = (signed * orientation > 0) & np.isfinite(signed)
     mask = np.zeros((intrinsics.height, intrinsics.width), np.uint8)
     shift = 4  # sub-pixel vertices: 1/16 px
     polygons = np.rint(posed.uv_vertices[tris[front]] * (1 << shift)).astype(np.int32)
     cv2.fillPoly(mask, list(polygons), 1, lineType=cv2.LINE_8, shift=shift)
     inside = np.asarray(cv2.distanceTransform(mask, cv2.DIST_L2, 5), dtype=np.float64)
-    uv = posed.uv_samples
-    depth = bilinear_sample(inside[..., None], uv[:, 0], uv[:, 1])[:, 0]
-    coverage = np.clip((depth - margin_px) / ramp_px, 0.0, 1.0)
     corners = cam[tris]
     normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     rays = corners.mean(axis=1)
     cosine = np.abs(np.einsum("tx,tx->t", normals, rays)) / np.maximum(
         np.linalg.norm(normals, axis=1) * np.linalg.norm(rays, axis=1), 1e-12
     )
-    facing = np.where(front, np.nan_to_num(cosine), 0.0)
-    weights: F64 = coverage * facing[layout.sample_triangle]
-    return weights
+    facing: F64 = np.where(front, np.nan_to_num(cosine), 0.0)
+    return inside, facing
+
+
+#: Side (texels) of the delegate's detail image (``skin_detail``): 512 gives 1.8 texels per
+#: camera pixel on the family's and the outside generator's faces (median; make bench-quality).
+DETAIL_SIZE = 512
+
+
+def texel_surface(triangles: ArrayLike, uv: ArrayLike, size: int) -> tuple[NDArray[np.intp], F64]:
+    """Where each texel centre of a ``size`` x ``size`` UV image lies on the mesh: its triangle
+    ``(size, size)`` (-1 where no triangle's UV covers it) and barycentric coordinates
+    ``(size, size, 3)``. Row ``i`` is ``v = (i + 0.5) / size``, column ``j`` is ``u``."""
+    tris = np.asarray(triangles, dtype=np.intp)
+    corners = np.asarray(uv, dtype=np.float64)[tris] * size - 0.5  # texel-centre coordinates
+    owner = np.full((size, size), -1, dtype=np.int32)
+    shift = 4
+    for index, corner in enumerate(np.rint(corners * (1 << shift)).astype(np.int32)):
+        cv2.fillConvexPoly(owner, corner, index, lineType=cv2.LINE_8, shift=shift)
+    rows, cols = np.nonzero(owner >= 0)
+    which = owner[rows, cols]
+    a, b, c = corners[which, 0], corners[which, 1], corners[which, 2]
+    p = np.stack([cols, rows], axis=1).astype(np.float64)
+    v0, v1, v2 = b - a, c - a, p - a
+    den = v0[:, 0] * v1[:, 1] - v1[:, 0] * v0[:, 1]
+    den = np.where(np.abs(den) < 1e-12, 1e-12, den)
+    w1 = (v2[:, 0] * v1[:, 1] - v1[:, 0] * v2[:, 1]) / den
+    w2 = (v0[:, 0] * v2[:, 1] - v2[:, 0] * v0[:, 1]) / den
+    bary = np.zeros((size, size, 3))
+    bary[rows, cols] = np.clip(np.stack([1 - w1 - w2, w1, w2], axis=1), 0.0, 1.0)
+    bary /= np.maximum(bary.sum(axis=-1, keepdims=True), 1e-12)
+    return owner.astype(np.intp), bary
+
+
+def skin_detail(
+    texture: TextureAppearance,
+    *,
+    uv: ArrayLike,
+    images: Sequence[ArrayLike],
+    shapes_head: ArrayLike,
+    poses: ArrayLike,
+    alpha: ArrayLike,
+    intrinsics: Intrinsics,
+    base_size: int,
+    size: int = DETAIL_SIZE,
+    margin_px: float,
+    ramp_px: float = 2.0,
+) -> NDArray[np.uint8]:
+    """The delegate's detail image ``(size, size, 3)`` uint8 (:mod:`proto.texture_slot`): per texel,
+    the enrolment images' colour at its surface point minus the texture's own prediction there
+    (``texture`` at each image's ``alpha``, splatted into a ``base_size`` UV image as the decoder
+    does and sampled bilinearly), averaged over the images with :func:`skin_coverage`'s weights
+    (no pixel within ``margin_px`` of the mesh's projected edge, grazing angles falling off), plus
+    128. Texels no triangle covers, or fewer than ``SKIN_MIN_IMAGES`` images' weight, and the
+    base's last texel row (the mouth interior's colours) get 128: no correction.
+
+    Parameters
+    ----------
+    texture
+        The delegate's samples' texture (the skin slot).
+    uv
+        ``(n_vertices, 2)`` the mesh's texture coordinates.
+    images, shapes_head, poses, alpha
+        The enrolment images ``(h, w, 3)`` RGB, their true head-frame shapes ``(n, n_points, 3)``
+        (cm), poses ``(n, 6)`` and known parameters ``(n, k)``.
+    """
+    from proto.texture_slot import nearest_sample_map
+
+    layout = texture.layout
+    owner, bary = texel_surface(layout.triangles, uv, size)
+    covered = owner >= 0
+    tri = layout.triangles[owner[covered]]  # (c, 3)
+    w_bary = bary[covered]  # (c, 3)
+    corners = np.asarray(uv, dtype=np.float64)[layout.triangles[layout.sample_triangle]]
+    sample_uvs = np.einsum("sc,scx->sx", layout.barycentric, corners)
+    base_map = nearest_sample_map(sample_uvs, base_size)
+    total = np.zeros((int(covered.sum()), 3))
+    weight = np.zeros(int(covered.sum()))
+    for image, shape, pose, a in zip(
+        images, np.asarray(shapes_head), np.asarray(poses), np.asarray(alpha), strict=True
+    ):
+        posed = _Posed.of(layout, shape, pose, intrinsics)
+        points = np.einsum("cv,cvx->cx", w_bary, posed.cam[tri])
+        xy = project_points(points, intrinsics)
+        inside, facing = _edge_distance_and_facing(posed, layout.triangles, layout.orientation, intrinsics)
+        depth = bilinear_sample(inside[..., None], xy[:, 0], xy[:, 1])[:, 0]
+        w = np.clip((depth - margin_px) / ramp_px, 0.0, 1.0) * facing[owner[covered]]
+        base = np.rint(np.clip(texture.synthesize(a), 0, 255)).astype(np.float32)[base_map]
+        base_hi = np.asarray(cv2.resize(base, (size, size), interpolation=cv2.INTER_LINEAR), dtype=np.float64)
+        colour = bilinear_sample(np.asarray(image, dtype=np.float32), xy[:, 0], xy[:, 1])
+        total += w[:, None] * (colour - base_hi[covered])
+        weight += w
+    residual = np.zeros((size, size, 3))
+    known = weight >= SKIN_MIN_IMAGES
+    residual_covered = np.zeros_like(total)
+    residual_covered[known] = total[known] / weight[known, None]
+    residual[covered] = residual_covered
+    residual[size - size // base_size - 1 :] = 0.0  # the mouth interior's texel row, and one more
+    out: NDArray[np.uint8] = np.clip(np.rint(residual + 128.0), 1, 255).astype(np.uint8)
+    return out
 
 
 def _fill_from_nearest(values: F64, known: NDArray[np.bool_], positions: F64) -> F64:
@@ -345,6 +455,8 @@ class TextureAppearance:
         Weighted mean squared residual of the normalised descriptors on the training images.
     explained_variance
         Fraction of the training textures' variance the model explains (paper: about 50 %).
+    detail
+        The delegate's static detail image over the samples (:func:`skin_detail`), or ``None``.
     """
 
     kind: str
@@ -354,6 +466,7 @@ class TextureAppearance:
     M_I: F64
     training_cost: float
     explained_variance: float
+    detail: NDArray[np.uint8] | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in ("tex_lin", "tex_cst"):
@@ -385,7 +498,8 @@ class TextureAppearance:
                 "samples_per_triangle": layout.samples_per_triangle,
                 "I0": self.I0,
                 "M_I": self.M_I,
-            },
+            }
+            | ({} if self.detail is None else {"detail": self.detail}),
         )
 
     @classmethod
@@ -410,6 +524,7 @@ class TextureAppearance:
             I0=parsed.I0,
             M_I=parsed.M_I,
             training_cost=parsed.training_cost,
+            detail=parsed.detail,
             explained_variance=parsed.explained_variance,
         )
 

@@ -31,7 +31,7 @@ from encoder.appearance.local import (
     train_local_appearance,
 )
 from encoder.appearance.mouth import measure_mouth_colours
-from encoder.appearance.texture import predicted_texture_samples
+from encoder.appearance.texture import TextureAppearance, predicted_texture_samples, skin_detail
 from encoder.appearance.training import (
     PRODUCT_DESCRIPTOR,
     TRACKING_LADDER,
@@ -48,7 +48,7 @@ from encoder.tracking.product import TrackerSettings, coarse_to_fine_tracker, fr
 from encoder.tracking.tracker import FaceParameters
 from proto.artifact import SpeakerModel
 from proto.geometry import fit_alpha_least_squares, shape_from_alpha
-from proto.texture_slot import SKIN_SLOT
+from proto.texture_slot import BASE_TEXTURE_SIZE, SKIN_SLOT
 
 __all__ = [
     "BuildCancelledError",
@@ -77,6 +77,9 @@ QUALITY_THRESHOLDS: dict[str, float] = {
     "max_label_disagreement": 0.15,
 }
 HELD_OUT_FOLDS = 5
+#: The delegate's detail image takes no pixel within this distance of the mesh's projected edge
+#: (px): its images are not pre-smoothed (the samples' texture keeps 1.5 x density + 2).
+DETAIL_MARGIN_PX = 3.0
 
 Progress = Callable[[str, float], None]
 
@@ -483,7 +486,20 @@ def _appearance(
         labels=v.labels,
         skin_only=True,
     )
-    return ladder, {"tex_lin": texture, SKIN_SLOT: skin}, selection
+    step("appearance: detail", 0.75)
+    assert isinstance(skin, TextureAppearance)
+    detail = skin_detail(
+        skin,
+        uv=model.uv,
+        images=images,
+        shapes_head=v.points,
+        poses=v.poses,
+        alpha=known_parameters(model, v.points),
+        intrinsics=model.intrinsics,
+        base_size=BASE_TEXTURE_SIZE,
+        margin_px=DETAIL_MARGIN_PX,
+    )
+    return ladder, {"tex_lin": texture, SKIN_SLOT: replace(skin, detail=detail)}, selection
 
 
 def _built_metadata(

@@ -93,3 +93,19 @@ def test_bad_inputs(renderer):
 def test_vertex_normals_of_a_plane():
     normals = vertex_normals(QUAD, TRIS)
     np.testing.assert_allclose(np.abs(normals[:, 2]), 1.0, atol=1e-6)
+
+
+def test_a_detail_texture_adds_its_offset_from_128_to_the_albedo():
+    with MeshRenderer(K, background=(10, 20, 30)) as r:
+        r.set_mesh(triangles=TRIS, uv=UV)
+        r.set_texture(np.full((8, 8, 3), 100, np.uint8))
+        centre = (K.height // 2, K.width // 2)
+        assert r.render_rgb8(vertices=QUAD)[centre].tolist() == [100, 100, 100]
+        detail = np.full((64, 64, 3), 128, np.uint8)
+        detail[..., 0], detail[..., 2] = 148, 98  # red +20, blue -30
+        r.set_detail(detail)
+        np.testing.assert_allclose(r.render_rgb8(vertices=QUAD)[centre], [120, 100, 70], atol=1)
+        # A detail texture keeps the background where the mesh does not cover.
+        assert r.render_rgb8(vertices=QUAD)[2, 2].tolist() == [10, 20, 30]
+        with pytest.raises(ValueError, match="detail"):
+            r.set_detail(np.zeros((8, 8), np.uint8))

@@ -6,11 +6,12 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from encoder.appearance.training import train_on_visemes
+from encoder.appearance.texture import DETAIL_SIZE, TextureAppearance, skin_detail
+from encoder.appearance.training import known_parameters, train_on_visemes
 from encoder.corpus import load_image
-from encoder.modelling.speaker import build_speaker_model
+from encoder.modelling.speaker import DETAIL_MARGIN_PX, build_speaker_model
 from proto.camera import camera_from_head, project_points
-from proto.texture_slot import SKIN_SLOT
+from proto.texture_slot import BASE_TEXTURE_SIZE, SKIN_SLOT
 
 GREEN = np.array([0.0, 255.0, 0.0])
 
@@ -62,3 +63,43 @@ def test_a_saturated_background_reaches_no_texel(small_product_corpus):
     excess = on_green[:, 1] - np.maximum(on_green[:, 0], on_green[:, 2])
     assert excess.max() < 20.0
     assert on_green.sum(axis=1).min() > 60.0
+
+
+def test_nor_does_it_reach_the_detail_image(small_product_corpus):
+    """The delegate's detail image (the static residual over the samples' texture) takes no
+    colour from a saturated background either; with no margin at the silhouette it would."""
+    corpus = small_product_corpus
+    v = corpus.visemes
+    images = [load_image(p) for p in v.image_paths]
+    model, _ = build_speaker_model(corpus, images)
+    green = [
+        behind_the_face(image, model=model, points=v.points[i], pose=v.poses[i], colour=GREEN)
+        for i, image in enumerate(images)
+    ]
+    skin = TextureAppearance.from_slot(model.appearance[SKIN_SLOT], triangles=model.triangles)
+    shipped = model.appearance[SKIN_SLOT].arrays["detail"]
+    assert shipped.shape == (DETAIL_SIZE, DETAIL_SIZE, 3) and shipped.dtype == np.uint8
+
+    def detail(imgs, **margin):
+        return skin_detail(
+            skin,
+            uv=model.uv,
+            images=imgs,
+            shapes_head=v.points,
+            poses=v.poses,
+            alpha=known_parameters(model, v.points),
+            intrinsics=model.intrinsics,
+            base_size=BASE_TEXTURE_SIZE,
+            **({"margin_px": DETAIL_MARGIN_PX} | margin),
+        ).astype(np.float64)
+
+    own = detail(images)
+    np.testing.assert_array_equal(own, shipped)  # what the build ships
+    assert np.abs(own - 128).max() > 20  # it carries detail at all
+
+    def greener(d):
+        change = d - own
+        return change[..., 1] - 0.5 * (change[..., 0] + change[..., 2])
+
+    assert greener(detail(green)).max() < 6.0
+    assert greener(detail(green, margin_px=0.0, ramp_px=0.01)).max() > 20.0
