@@ -62,7 +62,7 @@ from decoder.renderer import MeshRenderer
 from encoder.appearance.training import known_parameters
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import FAMILY_TEST_SEEDS, DemoSpeaker, demo_config, ensure_demo_corpus
-from encoder.metrics import lip_measures
+from encoder.metrics import lip_measures, oracle_floor
 from encoder.modelling.speaker import build_speaker_model
 from encoder.tracking.product import product_tracker
 from proto.artifact import SpeakerModel, artifact_from_bytes, artifact_to_bytes
@@ -386,6 +386,7 @@ def measure_delegate(
                     k: [] for k in ("face_psnr", "face_ssim", "mouth_psnr", "mouth_ssim")
                 }
                 rows |= {
+                    "luma_offset": [],
                     "mouth_de": [],
                     "near_green": [],
                     "mouth_pixels": [],
@@ -395,6 +396,7 @@ def measure_delegate(
                 for f, (image, reg, p) in enumerate(zip(images, regions, plist, strict=True)):
                     shown = renderer.render(p)
                     cam_y, del_y = luma(image), luma(shown)
+                    rows["luma_offset"].append(float(np.mean(cam_y[reg.face]) - np.mean(del_y[reg.face])))
                     for region, mask in (("face", reg.face), ("mouth", reg.mouth)):
                         psnr, ssim = region_scores(cam_y, del_y, mask)
                         rows[f"{region}_psnr"].append(psnr)
@@ -544,6 +546,44 @@ def summarise(rows: dict[str, list[float]]) -> dict[str, Any]:
         "mouth_pixels_measured": int(np.sum(rows["mouth_pixels"])) if rows["mouth_pixels"] else 0,
         "sharpness_ratio": mean("sharpness", 3),
         "camera_sharpness_ratio": mean("camera_sharpness", 3),
+        "face_ssim_p10": round(float(np.percentile(rows["face_ssim"], 10)), 4),
+        "face_luma_offset_mean": mean("luma_offset", 2),
+    }
+
+
+def jpeg_profile(clean: dict[int, U8], regions: list[Regions], quality: int) -> dict[str, Any]:
+    """What the corpus's JPEG leaves of the noise-free render's cheek grain: the 2-8 px band's
+    power after a round trip at the corpus's quality, over the noise-free power, and the part of
+    it that is still the render's (1 - power of the difference / power of the render)."""
+    kept, power = [], []
+    for f, image in clean.items():
+        box = regions[f].cheek
+        if box is None:
+            continue
+        ok, buffer = cv2.imencode(".jpg", image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality])
+        assert ok
+        round_trip = cv2.imdecode(buffer, cv2.IMREAD_COLOR)[..., ::-1]
+        reference, after = luma(image)[box], luma(round_trip)[box]
+        power.append(band_power(after) / band_power(reference))
+        kept.append(1.0 - band_power(after - reference) / band_power(reference))
+    return {
+        "jpeg_quality": quality,
+        "band_power_ratio": round(float(np.mean(power)), 3) if power else None,
+        "band_power_still_the_render": round(float(np.mean(kept)), 3) if kept else None,
+    }
+
+
+def floor_profile(model: SpeakerModel, seq: CorpusSequence, ssim: list[float]) -> dict[str, Any]:
+    """The oracle floor on the measured frames, and how the face SSIM at the true parameters
+    follows it (Spearman's rank correlation over frames)."""
+    from scipy.stats import spearmanr
+
+    n = len(ssim)
+    floor, _ = oracle_floor(X0=model.X0, M_X=model.M_X, points_head=seq.points[:n], poses=seq.poses[:n])
+    rho = spearmanr(floor, ssim).statistic
+    return {
+        "oracle_floor_cm_mean": round(float(np.mean(floor)), 4),
+        "ssim_vs_floor_spearman": round(float(rho), 3),
     }
 
 
@@ -585,6 +625,10 @@ def measure_speaker(source: str, corpus: EnrolmentCorpus, args: argparse.Namespa
         "artifact_bytes": artifact_bytes,
         "wire": wire | {"with_model_over_10_min_kbit_per_s": round(amortised, 3)},
         "texture": measured.pop("texture"),
+        "floor": floor_profile(model, seq, measured["after"]["true"]["face_ssim"]),
+        "jpeg": None
+        if clean is None
+        else jpeg_profile(clean, regions, int(corpus.generator.get("jpeg_quality", 90))),
         "delegate": {v: {w: summarise(rows) for w, rows in by.items()} for v, by in measured.items()},
     }
     # The codecs on the first m frames, against the shipped delegate on the same frames.
