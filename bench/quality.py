@@ -41,6 +41,7 @@ import argparse
 import hashlib
 import io
 import json
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -77,6 +78,9 @@ from proto.signing import FrameSigner
 from proto.speaker import model_fap_mapping, model_fap_predictor, quantisation_steps
 from proto.stream import StreamEncoder
 from proto.texture_slot import TEXTURE_KINDS
+
+# SVT-AV1 prints its configuration at every encoder's start unless told errors only.
+os.environ.setdefault("SVT_LOG", "1")
 
 GREEN = (0.0, 255.0, 0.0)
 ERODE_PX = 3
@@ -360,7 +364,16 @@ def texels_per_pixel(
     samples = 0
     if renderer._slot is not None:
         samples = renderer._slot.I0.shape[0]
+    detail = 0 if renderer._slot is None or renderer._slot.detail is None else renderer._slot.detail.shape[0]
+    scale = (detail / size) ** 2 if size else 0.0
     return {
+        "detail_size": detail,
+        "detail_texels_per_pixel_median": round(
+            float(ratio[order][np.searchsorted(cumulative, 0.5)] * scale), 3
+        ),
+        "detail_texels_per_pixel_p10": round(
+            float(ratio[order][np.searchsorted(cumulative, 0.1)] * scale), 3
+        ),
         "texture_size": size,
         "texels_per_pixel_median": round(float(ratio[order][np.searchsorted(cumulative, 0.5)]), 3),
         "texels_per_pixel_p10": round(float(ratio[order][np.searchsorted(cumulative, 0.1)]), 3),

@@ -1,9 +1,11 @@
 """The delegate's mouth interior: a cavity, upper and lower teeth and the tongue's mass, drawn
 behind the lips so that an open mouth never shows the tile's background (issue 24, Required 1).
 
-The geometry is the documented default, built from the model's inner-lip points and scaled to
-the speaker's mouth (its width ``w`` at the mean shape). Head frame, cm (``docs/conventions.md``:
-x to the speaker's left, y down, z into the head).
+The geometry is built from the model's inner-lip points and scaled to the speaker's mouth (its
+width ``w`` at the mean shape), with the depths and teeth edges of
+:func:`proto.mouth.mouth_geometry`: measured on the corpus's mouth interior section when it has
+one, else the documented defaults quoted below. Head frame, cm (``docs/conventions.md``: x to
+the speaker's left, y down, z into the head).
 
 - **Cavity**: a tube from the inner-lip ring (the ``lip_inner`` points, in their current
   positions, so it opens and closes with the lips) to a ring ``0.5 w`` deeper, narrowed to 70 %,
@@ -33,7 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto.artifact import SpeakerModel
-from proto.mouth import MOUTH_PARTS, inner_lip_ring, mouth_colours
+from proto.mouth import MOUTH_PARTS, inner_lip_ring, mouth_colours, mouth_geometry
 
 __all__ = ["MouthInterior"]
 
@@ -56,6 +58,7 @@ class MouthInterior:
     triangles: NDArray[np.int32]  # into the interior's own vertices
     parts: tuple[str, ...]  # per interior vertex, its colour block
     colours: dict[str, tuple[int, int, int]]  # RGB per part (the model's, else the defaults)
+    geometry: dict[str, float | None]  # proto.mouth.mouth_geometry of the model
 
     @classmethod
     def from_model(cls, model: SpeakerModel) -> MouthInterior | None:
@@ -78,7 +81,19 @@ class MouthInterior:
         triangles, parts = _topology(len(ring), len(upper), len(lower))
         width = float(np.ptp(x0[inner, 0]))
         lips = np.array(sorted(int(i) for i in groups.get("lips", ())) or inner, dtype=np.intp)
-        return cls(ring, upper, lower, jaw, x0, width, lips, triangles, parts, mouth_colours(model.metadata))
+        return cls(
+            ring,
+            upper,
+            lower,
+            jaw,
+            x0,
+            width,
+            lips,
+            triangles,
+            parts,
+            mouth_colours(model.metadata),
+            mouth_geometry(model.metadata),
+        )
 
     @property
     def n_vertices(self) -> int:
@@ -102,13 +117,21 @@ class MouthInterior:
         w = self.width_cm
         ring = x[self.ring]
         centre = ring.mean(axis=0)
-        back = np.array([0.0, 0.0, 0.5 * w])
+        g = self.geometry
+        depth = 0.5 * w if g["cavity_depth_cm"] is None else float(g["cavity_depth_cm"])
+        back = np.array([0.0, 0.0, depth])
         deep = centre + 0.7 * (ring - centre) + back
-        cap = centre + np.array([0.0, 0.1 * w, 0.6 * w])
+        cap = centre + np.array([0.0, 0.1 * w, 1.2 * depth])
         jaw = (x[self.jaw] - self.X0[self.jaw]).mean(axis=0)
-        teeth_z = float(x[self.lips, 2].max()) + 0.25  # behind every lip point, retracted or not
-        upper = self._band(self.X0[self.upper], top=-0.3, bottom=0.12, z=teeth_z)
-        lower = self._band(self.X0[self.lower], top=0.02, bottom=0.4, z=teeth_z) + jaw * [1, 1, 0]
+        # Behind every lip point, retracted or not.
+        teeth_z = float(x[self.lips, 2].max()) + float(g["teeth_behind_cm"] or 0.25)
+        upper_edge, lower_edge = (
+            float(g["upper_teeth_edge_cm"] or 0.0),
+            float(g["lower_teeth_edge_cm"] or 0.0),
+        )
+        upper = self._band(self.X0[self.upper], top=upper_edge - 0.42, bottom=upper_edge, z=teeth_z)
+        lower = self._band(self.X0[self.lower], top=lower_edge, bottom=lower_edge + 0.38, z=teeth_z)
+        lower = lower + jaw * [1, 1, 0]
         mid = self.X0[self.lower].mean(axis=0) + jaw
         mid[2] = teeth_z
         tongue = mid + np.array(

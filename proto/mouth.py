@@ -5,9 +5,13 @@ interior's colours, shared by the build (``encoder.appearance.mouth``) and the d
 A model built since issue 24 has ``metadata["mouth_interior"]``::
 
     {"source": "corpus" | "default", "visemes": <open visemes measured>,
-     "cavity": [r, g, b], "deep": [r, g, b], "teeth": [r, g, b], "tongue": [r, g, b]}
+     "cavity": [r, g, b], "deep": [r, g, b], "teeth": [r, g, b], "tongue": [r, g, b],
+     "geometry": {"source": "corpus interior" | "default", "teeth_behind_cm": ...,
+                  "upper_teeth_edge_cm": ..., "lower_teeth_edge_cm": ..., "cavity_depth_cm": ...}}
 
-(integers 0-255); older models have none, and the decoder uses :data:`DEFAULT_MOUTH_RGB`.
+(colours integers 0-255; ``geometry`` from the corpus's optional mouth interior section, models
+built since the section exists); older models have none, and the decoder uses
+:data:`DEFAULT_MOUTH_RGB` and :data:`DEFAULT_MOUTH_GEOMETRY`.
 Pure: numpy only.
 """
 
@@ -19,7 +23,15 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["DEFAULT_MOUTH_RGB", "MOUTH_PARTS", "inner_lip_ring", "mouth_colours"]
+__all__ = [
+    "DEFAULT_MOUTH_GEOMETRY",
+    "DEFAULT_MOUTH_RGB",
+    "MOUTH_GEOMETRY_RANGES",
+    "MOUTH_PARTS",
+    "inner_lip_ring",
+    "mouth_colours",
+    "mouth_geometry",
+]
 
 #: The interior's parts, in the order of their texel blocks (``decoder.mouth``).
 MOUTH_PARTS = ("cavity", "deep", "teeth", "tongue")
@@ -30,6 +42,41 @@ DEFAULT_MOUTH_RGB: Mapping[str, tuple[int, int, int]] = {
     "teeth": (224, 218, 202),
     "tongue": (150, 62, 66),
 }
+
+
+#: The interior's shape (cm; head frame, y down, z into the head), by default (``decoder.mouth``):
+#: the teeth's front this far behind the lips' deepest point; the upper teeth's edge this far
+#: below the upper inner lip's edge at rest, the lower teeth's this far below the lower inner
+#: lip's; the cavity's back this far behind the inner lips. ``None``: half the mouth's width.
+DEFAULT_MOUTH_GEOMETRY: Mapping[str, float | None] = {
+    "teeth_behind_cm": 0.25,
+    "upper_teeth_edge_cm": 0.12,
+    "lower_teeth_edge_cm": 0.02,
+    "cavity_depth_cm": None,
+}
+#: What a model's geometry values may be (outside: the default is used).
+MOUTH_GEOMETRY_RANGES: Mapping[str, tuple[float, float]] = {
+    "teeth_behind_cm": (0.05, 1.5),
+    "upper_teeth_edge_cm": (-0.5, 0.6),
+    "lower_teeth_edge_cm": (-0.6, 0.5),
+    "cavity_depth_cm": (0.5, 8.0),
+}
+
+
+def mouth_geometry(metadata: Mapping[str, Any]) -> dict[str, float | None]:
+    """The interior's shape from a model's metadata (``mouth_interior.geometry``), each value
+    that is missing, not a finite number or outside :data:`MOUTH_GEOMETRY_RANGES` from
+    :data:`DEFAULT_MOUTH_GEOMETRY`."""
+    out = dict(DEFAULT_MOUTH_GEOMETRY)
+    given = metadata.get("mouth_interior")
+    geometry = given.get("geometry") if isinstance(given, Mapping) else None
+    if not isinstance(geometry, Mapping):
+        return out
+    for key, (low, high) in MOUTH_GEOMETRY_RANGES.items():
+        value = geometry.get(key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and low <= float(value) <= high:
+            out[key] = float(value)
+    return out
 
 
 def inner_lip_ring(X0: ArrayLike, point_groups: Mapping[str, Sequence[int]]) -> NDArray[np.intp]:

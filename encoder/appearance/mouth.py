@@ -7,7 +7,16 @@ its 85th percentile, chroma below 60), when at least 2 % of the pixels are such;
 median of the others; the back of the cavity is the cavity at 90 % (what a camera sees of the
 mouth is mostly its back); the tongue stays
 the default (a frontal camera hardly sees it). Too few pixels (below 200): the defaults of
-:data:`proto.mouth.DEFAULT_MOUTH_RGB`, ``source`` "default". Pure: numpy and OpenCV arrays.
+:data:`proto.mouth.DEFAULT_MOUTH_RGB`, ``source`` "default".
+
+A corpus with a mouth interior section (``docs/enrolment-corpus.md``) also gives the interior's
+shape (:func:`measure_interior_section`): its vertices are split by colour into teeth (bright,
+unsaturated: luma at least 140, chroma below 60), the cavity (luma below 60) and the rest
+(tongue, gums, inner lips); the teeth's front depth behind the lips, their edges against the
+inner lips at rest, and the cavity's depth, measured against the corpus's neutral viseme. The
+tongue's colour is the rest's median (the visemes do not show it); teeth and cavity keep the
+visemes' colours when the visemes measured them (what the camera sees, lit), else the
+section's. Pure: numpy and OpenCV arrays.
 """
 
 from __future__ import annotations
@@ -23,7 +32,7 @@ from encoder.metrics import lip_measures
 from proto.camera import Intrinsics, camera_from_head, project_points
 from proto.mouth import DEFAULT_MOUTH_RGB, inner_lip_ring
 
-__all__ = ["MIN_APERTURE_CM", "measure_mouth_colours"]
+__all__ = ["MIN_APERTURE_CM", "measure_interior_section", "measure_mouth_colours"]
 
 MIN_APERTURE_CM = 0.4
 MIN_PIXELS = 200
@@ -69,3 +78,48 @@ def measure_mouth_colours(
     if bright.mean() >= 0.02:
         colours["teeth"] = [int(round(c)) for c in np.median(rgb[bright], axis=0)]
     return {"source": "corpus", "visemes": used, **colours}
+
+
+def measure_interior_section(
+    *,
+    points: ArrayLike,
+    colours: ArrayLike,
+    neutral_points: ArrayLike,
+    point_groups: Mapping[str, Sequence[int]],
+) -> tuple[dict[str, float], dict[str, list[int]]]:
+    """The interior's geometry (:data:`proto.mouth.DEFAULT_MOUTH_GEOMETRY`'s keys, those the
+    section shows) and colours (``teeth``, ``cavity``, ``deep``, ``tongue``: those it has) from
+    a corpus's mouth interior: vertices ``(M, 3)`` and RGB ``(M, 3)`` at rest, head frame, cm,
+    against the neutral viseme's points ``(n_points, 3)``."""
+    p = np.asarray(points, dtype=np.float64)
+    rgb = np.asarray(colours, dtype=np.float64)
+    x = np.asarray(neutral_points, dtype=np.float64)
+    luma = rgb @ np.array([0.299, 0.587, 0.114])
+    chroma = rgb.max(axis=1) - rgb.min(axis=1)
+    teeth = (luma >= 140) & (chroma < 60)
+    cavity = luma < 60
+    rest = ~teeth & ~cavity
+    colour: dict[str, list[int]] = {}
+    for name, chosen in (("teeth", teeth), ("cavity", cavity), ("tongue", rest)):
+        if chosen.sum() >= 3:
+            colour[name] = [int(round(c)) for c in np.median(rgb[chosen], axis=0)]
+    if cavity.sum() >= 3:
+        colour["deep"] = [int(round(c)) for c in np.percentile(rgb[cavity], 10, axis=0)]
+    geometry: dict[str, float] = {}
+    inner = np.array(sorted(int(i) for i in point_groups.get("lip_inner", ())), dtype=np.intp)
+    lips = np.array(sorted(int(i) for i in point_groups.get("lips", ())), dtype=np.intp)
+    if inner.size == 0 or lips.size == 0:
+        return geometry, colour
+    centre = x[inner].mean(axis=0)
+    upper_lip = inner[x[inner, 1] <= centre[1]]
+    lower_lip = inner[x[inner, 1] > centre[1]]
+    if teeth.sum() >= 3:
+        geometry["teeth_behind_cm"] = float(p[teeth, 2].min() - x[lips, 2].max())
+        upper_teeth = teeth & (p[:, 1] <= centre[1])
+        lower_teeth = teeth & (p[:, 1] > centre[1])
+        if upper_teeth.sum() >= 3 and upper_lip.size:
+            geometry["upper_teeth_edge_cm"] = float(p[upper_teeth, 1].max() - x[upper_lip, 1].mean())
+        if lower_teeth.sum() >= 3 and lower_lip.size:
+            geometry["lower_teeth_edge_cm"] = float(p[lower_teeth, 1].min() - x[lower_lip, 1].mean())
+    geometry["cavity_depth_cm"] = float(p[:, 2].max() - centre[2])
+    return {k: round(v, 4) for k, v in geometry.items()}, colour

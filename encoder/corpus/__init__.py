@@ -30,6 +30,7 @@ from encoder.corpus.types import (
     CorpusPoint,
     CorpusSequence,
     EnrolmentCorpus,
+    MouthInteriorSection,
     VisemeSet,
 )
 from encoder.corpus.writer import CorpusWriter
@@ -44,6 +45,7 @@ __all__ = [
     "CorpusSequence",
     "CorpusWriter",
     "EnrolmentCorpus",
+    "MouthInteriorSection",
     "VisemeSet",
     "load_image",
     "pack_corpus_archive",

@@ -27,6 +27,7 @@ from encoder.corpus.types import (
     MAX_ARRAY_BYTES,
     MAX_FRAMES,
     MAX_HEAD_OFFSET_CM,
+    MAX_MOUTH_VERTICES,
     MAX_POINT_COORDINATE_CM,
     MAX_POINTS,
     MIN_POINTS,
@@ -37,6 +38,7 @@ from encoder.corpus.types import (
     CorpusPoint,
     CorpusSequence,
     EnrolmentCorpus,
+    MouthInteriorSection,
     VisemeSet,
 )
 from proto._arrays import frozen_array
@@ -276,6 +278,7 @@ def read_corpus(
     generator = manifest.get("generator", {})
     if not isinstance(generator, dict):
         raise CorpusError("manifest.json: generator must be an object")
+    mouth = _read_mouth_interior(reader, manifest.get("mouth_interior"))
     return EnrolmentCorpus(
         root=root_path,
         speaker_id=speaker_id,
@@ -287,7 +290,34 @@ def read_corpus(
         uv=uv,
         fapu_cm=MappingProxyType(fapu),
         generator=MappingProxyType(generator),
+        mouth_interior=mouth,
     )
+
+
+def _read_mouth_interior(reader: _Reader, spec: Any) -> MouthInteriorSection | None:
+    """The optional mouth interior: vertices ``(M, 3)`` near the mouth, triangles over them,
+    colours ``(M, 3)`` uint8."""
+    if spec is None:
+        return None
+    if not isinstance(spec, dict):
+        raise CorpusError("manifest.json: mouth_interior must be an object or null")
+    _check_keys(spec, {"points", "triangles", "colours"}, "mouth_interior")
+    points = reader.array(spec.get("points"), "mouth_interior.points", shape=(None, 3), dtype=np.float64)
+    m = points.shape[0]
+    if not 3 <= m <= MAX_MOUTH_VERTICES:
+        raise CorpusError(f"{spec['points']}: {m} vertices; accepted 3 to {MAX_MOUTH_VERTICES}")
+    if np.abs(points).max() > MAX_POINT_COORDINATE_CM:
+        raise CorpusError(f"{spec['points']}: coordinates beyond {MAX_POINT_COORDINATE_CM} cm (not cm?)")
+    triangles = reader.array(
+        spec.get("triangles"), "mouth_interior.triangles", shape=(None, 3), dtype=np.int32
+    )
+    if triangles.shape[0] == 0 or triangles.min() < 0 or triangles.max() >= m:
+        raise CorpusError(f"{spec['triangles']}: needs triangles with indices in [0, {m})")
+    colours = reader.array(spec.get("colours"), "mouth_interior.colours", shape=(m, 3), dtype=np.int32)
+    if colours.min() < 0 or colours.max() > 255:
+        raise CorpusError(f"{spec['colours']}: colours must be 8-bit RGB (0-255)")
+    rgb = frozen_array(colours.astype(np.uint8), dtype=np.uint8, shape=(m, 3), name="mouth_interior.colours")
+    return MouthInteriorSection(points=points, triangles=triangles, colours=rgb)
 
 
 def _missing_manifest(root_path: Path) -> str:
@@ -339,6 +369,7 @@ def _read_manifest(root_path: Path, reader: _Reader) -> dict[str, Any]:
             "visemes",
             "sequences",
             "generator",
+            "mouth_interior",
         },
         "the top level",
     )

@@ -107,6 +107,31 @@ class CorpusSequence:
         return len(self.frame_paths)
 
 
+#: At most this many vertices in a corpus's mouth interior.
+MAX_MOUTH_VERTICES = 20_000
+
+
+@dataclass(frozen=True, slots=True)
+class MouthInteriorSection:
+    """The optional mouth interior of a corpus (``docs/enrolment-corpus.md``): a render-only
+    mesh of the inside of the mouth (teeth, gums, tongue, cavity, inner lips) at the neutral
+    posture, head frame, cm, with an RGB colour per vertex.
+
+    Attributes
+    ----------
+    points
+        ``(M, 3)`` vertices, head frame, cm.
+    triangles
+        ``(N, 3)`` indices into ``points``.
+    colours
+        ``(M, 3)`` uint8 RGB.
+    """
+
+    points: NDArray[np.float64]
+    triangles: NDArray[np.int32]
+    colours: NDArray[np.uint8]
+
+
 @dataclass(frozen=True, slots=True)
 class EnrolmentCorpus:
     """A validated enrolment corpus (see ``docs/enrolment-corpus.md``)."""
@@ -121,6 +146,7 @@ class EnrolmentCorpus:
     uv: NDArray[np.float64] | None = None
     fapu_cm: Mapping[str, float] = field(default_factory=dict)
     generator: Mapping[str, Any] = field(default_factory=dict)
+    mouth_interior: MouthInteriorSection | None = None
 
     @property
     def n_points(self) -> int:

@@ -24,6 +24,7 @@ from encoder.corpus.types import (
     CorpusError,
     CorpusPoint,
     EnrolmentCorpus,
+    MouthInteriorSection,
 )
 from proto.camera import Intrinsics
 
@@ -67,6 +68,7 @@ class CorpusWriter:
         fapu_cm: Mapping[str, float] | None = None,
         generator: Mapping[str, Any] | None = None,
         jpeg_quality: int | None = 90,
+        mouth_interior: MouthInteriorSection | None = None,
     ) -> None:
         self.root = Path(root)
         if self.root.exists():
@@ -82,6 +84,7 @@ class CorpusWriter:
         self.uv = None if uv is None else np.asarray(uv, dtype=np.float64)
         self.fapu_cm = dict(fapu_cm or {})
         self.generator = dict(generator or {})
+        self.mouth_interior = mouth_interior
         self.jpeg_quality = jpeg_quality
         self._viseme_labels: list[str] = []
         self._viseme_points: list[NDArray[np.float64]] = []
@@ -196,6 +199,13 @@ class CorpusWriter:
             manifest["mesh"] = {
                 "triangles": self._save("mesh/triangles.npy", self.triangles),
                 "uv": self._save("mesh/uv.npy", self.uv),
+            }
+        if self.mouth_interior is not None:
+            m = self.mouth_interior
+            manifest["mouth_interior"] = {
+                "points": self._save("mouth/points.npy", np.asarray(m.points, dtype=np.float64)),
+                "triangles": self._save("mouth/triangles.npy", np.asarray(m.triangles, dtype=np.int32)),
+                "colours": self._save("mouth/colours.npy", np.asarray(m.colours, dtype=np.uint8)),
             }
         for name, buffer in self._sequences.items():
             base = f"sequences/{name}"

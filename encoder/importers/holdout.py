@@ -44,10 +44,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from encoder.corpus import CorpusError, CorpusPoint, CorpusWriter, EnrolmentCorpus
+from encoder.corpus import CorpusError, CorpusPoint, CorpusWriter, EnrolmentCorpus, MouthInteriorSection
 from proto.camera import Intrinsics, rotation_matrix, rotation_vector
 
-__all__ = ["HoldoutMesh", "import_holdout_speaker", "read_holdout_mesh", "FLIP_YZ"]
+__all__ = ["FLIP_YZ", "HoldoutMesh", "import_holdout_speaker", "read_holdout_interior", "read_holdout_mesh"]
 
 F64 = NDArray[np.float64]
 
@@ -294,6 +294,28 @@ def _frames(folder: Path, pattern: str, count: int) -> list[Path]:
     return paths
 
 
+#: The folder's interior arrays (``mesh.npz``): the render-only mouth interior at rest.
+INTERIOR_KEYS = ("interior_neutral", "interior_triangles", "interior_colors")
+
+
+def read_holdout_interior(folder: str | Path) -> MouthInteriorSection | None:
+    """The folder's mouth interior (``interior_neutral`` in its head frame, ``interior_triangles``,
+    ``interior_colors`` RGB in [0, 1]) as a corpus section in our head frame with 8-bit colours;
+    ``None`` when ``mesh.npz`` has none."""
+    arrays = _load(Path(folder) / "mesh.npz", ())
+    if not all(k in arrays for k in INTERIOR_KEYS):
+        return None
+    points = np.asarray(arrays["interior_neutral"], dtype=np.float64)
+    colours = np.asarray(arrays["interior_colors"], dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3 or colours.shape != points.shape:
+        raise CorpusError(f"{folder}/mesh.npz: interior_neutral and interior_colors must be (M, 3) alike")
+    return MouthInteriorSection(
+        points=to_our_points(points),
+        triangles=np.asarray(arrays["interior_triangles"], dtype=np.int32),
+        colours=np.clip(np.rint(255.0 * colours), 0, 255).astype(np.uint8),
+    )
+
+
 def import_holdout_speaker(
     folder: str | Path,
     destination: str | Path,
@@ -353,6 +375,7 @@ def import_holdout_speaker(
             "topology": "every second grid row dropped" if drop_rows else "as generated",
             "lower_lip_edge_relabelled": len(mesh.moved_to_lower_lip),
         },
+        mouth_interior=read_holdout_interior(src),
     )
     try:
         ours = to_our_points(points[:, keep])

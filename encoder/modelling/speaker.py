@@ -30,7 +30,7 @@ from encoder.appearance.local import (
     descriptors_of_training_images,
     train_local_appearance,
 )
-from encoder.appearance.mouth import measure_mouth_colours
+from encoder.appearance.mouth import measure_interior_section, measure_mouth_colours
 from encoder.appearance.texture import TextureAppearance, predicted_texture_samples, skin_detail
 from encoder.appearance.training import (
     PRODUCT_DESCRIPTOR,
@@ -523,15 +523,34 @@ def _built_metadata(
 def _mouth_interior(
     model: SpeakerModel, corpus: EnrolmentCorpus, images: Sequence[ArrayLike]
 ) -> dict[str, Any]:
-    """The mouth interior's colours, measured on the open visemes (:mod:`encoder.appearance.mouth`)."""
-    return measure_mouth_colours(
+    """The mouth interior's colours, measured on the open visemes, and with the corpus's mouth
+    interior section its shape and the colours the visemes do not show
+    (:mod:`encoder.appearance.mouth`)."""
+    v = corpus.visemes
+    measured = measure_mouth_colours(
         images,
-        points=corpus.visemes.points,
-        poses=corpus.visemes.poses,
+        points=v.points,
+        poses=v.poses,
         intrinsics=model.intrinsics,
         X0=model.X0,
         point_groups=model.point_groups,
         feature_points=model.feature_points,
+    )
+    section = corpus.mouth_interior
+    if section is None:
+        return measured
+    rest = v.labels.index("neutral") if "neutral" in v.labels else 0
+    geometry, colours = measure_interior_section(
+        points=section.points,
+        colours=section.colours,
+        neutral_points=v.points[rest],
+        point_groups=model.point_groups,
+    )
+    seen = {"cavity", "deep", "teeth"} if measured["source"] == "corpus" else set()
+    return (
+        measured
+        | {k: c for k, c in colours.items() if k not in seen}
+        | {"geometry": {"source": "corpus interior", **geometry}}
     )
 
 

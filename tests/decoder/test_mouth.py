@@ -135,3 +135,72 @@ def test_the_silhouette_is_blended_into_the_tile_not_cut_out(built_model_file, m
     assert changed[rim].mean() > 0.3  # most rim pixels now mix in the tile's colour
     greener = (soft[..., 1] - hard[..., 1])[rim & changed]
     assert (greener > 0).mean() > 0.9  # towards the tile (pure green here), not away
+
+
+def test_the_interior_takes_the_models_geometry_within_bounds(built_model_file):
+    from dataclasses import replace
+
+    from proto.mouth import DEFAULT_MOUTH_GEOMETRY, mouth_geometry
+
+    model = load_artifact(built_model_file)
+    assert "geometry" not in model.metadata["mouth_interior"]  # demo-a's corpus has no interior section
+    assert mouth_geometry(model.metadata) == DEFAULT_MOUTH_GEOMETRY
+    shaped = {
+        "teeth_behind_cm": 0.6,
+        "upper_teeth_edge_cm": -0.1,
+        "lower_teeth_edge_cm": 0.2,
+        "cavity_depth_cm": 3.0,
+    }
+    metadata = {**model.metadata, "mouth_interior": {**model.metadata["mouth_interior"], "geometry": shaped}}
+    mouth = MouthInterior.from_model(replace(model, metadata=metadata))
+    default = MouthInterior.from_model(model)
+    assert mouth is not None and default is not None
+    x0 = np.asarray(model.X0)
+    parts = np.array(mouth.parts)
+    teeth = np.nonzero(parts == "teeth")[0]
+    upper = teeth[: 2 * len(mouth.upper)]
+    lips_z = x0[mouth.lips, 2].max()
+    np.testing.assert_allclose(mouth.vertices(x0)[teeth, 2], lips_z + 0.6)
+    np.testing.assert_allclose(default.vertices(x0)[teeth, 2], lips_z + 0.25)
+    # The upper teeth's edge row sits 0.1 cm above the upper inner lip's edge (y down).
+    edge_rows = mouth.vertices(x0)[upper[len(mouth.upper) :], 1]
+    np.testing.assert_allclose(edge_rows, x0[mouth.upper, 1] - 0.1)
+    ring = x0[mouth.ring]
+    deep = mouth.vertices(x0)[parts == "deep"][:-1]
+    np.testing.assert_allclose(
+        deep[:, 2], ring.mean(axis=0)[2] + 0.7 * (ring[:, 2] - ring.mean(axis=0)[2]) + 3.0
+    )
+    # Values out of bounds, or not numbers, are not used.
+    odd = {"mouth_interior": {"geometry": {"teeth_behind_cm": 40.0, "cavity_depth_cm": "deep"}}}
+    assert mouth_geometry(odd) == DEFAULT_MOUTH_GEOMETRY
+
+
+def test_an_interior_section_gives_the_shape_and_the_tongue():
+    from encoder.appearance.mouth import measure_interior_section
+
+    # Lips at rest: an inner ring at z = 0 around the origin (y down), lips reaching z = 0.3.
+    angles = np.linspace(0, 2 * np.pi, 12, endpoint=False) + np.pi / 12  # no point on y = 0
+    lips = np.stack([2.0 * np.cos(angles), 0.3 * np.sin(angles), np.zeros(12)], axis=1)
+    lips[:, 2] = np.where(np.arange(12) % 2 == 0, 0.0, 0.3)
+    groups = {"lip_inner": tuple(range(12)), "lips": tuple(range(12))}
+    # Teeth 0.2 cm behind the lips, upper edge 0.1 below the upper lip, lower top 0.05 below the lower lip.
+    upper_lip_y = lips[lips[:, 1] <= 0, 1].mean()
+    lower_lip_y = lips[lips[:, 1] > 0, 1].mean()
+    teeth = [[x, y, 0.5] for x in (-1, 0, 1) for y in (upper_lip_y + 0.1 - 0.4, upper_lip_y + 0.1)]
+    teeth += [[x, y, 0.5] for x in (-1, 0, 1) for y in (lower_lip_y + 0.05, lower_lip_y + 0.45)]
+    cavity = [[x, 0.0, z] for x in (-1, 1) for z in (1.0, 4.0)]
+    tongue = [[x, 0.3, 1.5] for x in (-1, 0, 1)]
+    points = np.array(teeth + cavity + tongue)
+    colours = np.array([[220, 215, 200]] * 12 + [[40, 12, 14]] * 4 + [[160, 70, 75]] * 3)
+    geometry, found = measure_interior_section(
+        points=points, colours=colours, neutral_points=lips, point_groups=groups
+    )
+    assert geometry["teeth_behind_cm"] == pytest.approx(0.2)
+    assert geometry["upper_teeth_edge_cm"] == pytest.approx(0.1)
+    assert geometry["lower_teeth_edge_cm"] == pytest.approx(0.05)
+    assert geometry["cavity_depth_cm"] == pytest.approx(4.0 - lips[:, 2].mean())
+    assert (
+        found["tongue"] == [160, 70, 75]
+        and found["teeth"] == [220, 215, 200]
+        and found["cavity"] == [40, 12, 14]
+    )

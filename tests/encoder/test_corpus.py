@@ -273,3 +273,76 @@ def test_texture_coordinates_outside_the_unit_square_are_refused(corpus_dir):
     np.save(corpus_dir / "mesh/uv.npy", uv)
     with pytest.raises(CorpusError, match=r"mesh/uv.npy: texture coordinates must be in \[0, 1\]"):
         read_corpus(corpus_dir)
+
+
+def write_mouth(root, *, points=None, triangles=None, colours=None):
+    (root / "mouth").mkdir(exist_ok=True)
+    pts = (
+        np.array([[-1.0, 0.0, 0.5], [1.0, 0.0, 0.5], [0.0, 0.5, 1.5], [0.0, -0.5, 1.5]])
+        if points is None
+        else points
+    )
+    np.save(root / "mouth/p.npy", pts)
+    np.save(
+        root / "mouth/t.npy",
+        np.array([[0, 1, 2], [0, 1, 3]], dtype=np.int32) if triangles is None else triangles,
+    )
+    np.save(root / "mouth/c.npy", np.full((len(pts), 3), 200, dtype=np.uint8) if colours is None else colours)
+    section = {"points": "mouth/p.npy", "triangles": "mouth/t.npy", "colours": "mouth/c.npy"}
+    edit_manifest(root, lambda m: m.update(mouth_interior=section))
+
+
+def test_the_optional_mouth_interior_is_read_and_written(corpus_dir, tmp_path):
+    assert read_corpus(corpus_dir).mouth_interior is None
+    write_mouth(corpus_dir)
+    corpus = read_corpus(corpus_dir)
+    m = corpus.mouth_interior
+    assert m is not None and m.points.shape == (4, 3) and m.colours.dtype == np.uint8
+    assert not m.points.flags.writeable
+    writer = CorpusWriter(
+        tmp_path / "again",
+        speaker_id="again",
+        intrinsics=corpus.intrinsics,
+        points=corpus.points,
+        mouth_interior=m,
+        jpeg_quality=None,
+    )
+    for label, points, pose, path in zip(
+        corpus.visemes.labels,
+        corpus.visemes.points,
+        corpus.visemes.poses,
+        corpus.visemes.image_paths,
+        strict=True,
+    ):
+        writer.add_viseme(label=label, points=points, pose=pose, image=load_image(path))
+    again = writer.finish().mouth_interior
+    assert again is not None
+    np.testing.assert_array_equal(again.points, m.points)
+    np.testing.assert_array_equal(again.triangles, m.triangles)
+    np.testing.assert_array_equal(again.colours, m.colours)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        (
+            {"triangles": np.array([[0, 1, 7]], dtype=np.int32)},
+            r"mouth/t.npy: needs triangles with indices in \[0, 4\)",
+        ),
+        ({"colours": np.full((4, 3), 300, dtype=np.int32)}, r"mouth/c.npy: colours must be 8-bit RGB"),
+        ({"colours": np.full((3, 3), 9, dtype=np.uint8)}, r"mouth/c.npy: expected shape \(4, 3\)"),
+        ({"points": np.full((4, 3), 900.0)}, r"mouth/p.npy: coordinates beyond"),
+        ({"points": np.array([[0.0, 0.0, np.nan]] * 4)}, "mouth/p.npy: contains NaN"),
+    ],
+)
+def test_a_bad_mouth_interior_is_refused_by_file(corpus_dir, kwargs, message):
+    write_mouth(corpus_dir, **kwargs)
+    with pytest.raises(CorpusError, match=message):
+        read_corpus(corpus_dir)
+
+
+def test_a_mouth_interior_with_unknown_fields_is_refused(corpus_dir):
+    write_mouth(corpus_dir)
+    edit_manifest(corpus_dir, lambda m: m["mouth_interior"].update(normals="mouth/n.npy"))
+    with pytest.raises(CorpusError, match="mouth_interior.*unknown fields.*normals"):
+        read_corpus(corpus_dir)

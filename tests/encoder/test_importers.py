@@ -82,3 +82,15 @@ def test_the_command_writes_a_valid_corpus(outside_speaker, tmp_path, capsys):
         corpus.visemes.image_paths[0].read_bytes()
         == (outside_speaker / "enrolment" / "img_000.png").read_bytes()
     )
+
+
+def test_the_mouth_interior_comes_along_in_our_head_frame(outside_speaker, imported):
+    mesh = np.load(outside_speaker / "mesh.npz")
+    m = imported.mouth_interior
+    assert m is not None and m.points.shape == mesh["interior_neutral"].shape
+    np.testing.assert_allclose(m.points, mesh["interior_neutral"] * [1.0, -1.0, -1.0])
+    np.testing.assert_array_equal(m.triangles, mesh["interior_triangles"])
+    assert np.abs(m.colours / 255.0 - mesh["interior_colors"]).max() <= 0.5 / 255.0 + 1e-9
+    # Behind the lips (our z points into the head).
+    lips = list(imported.point_groups["lips"])
+    assert np.median(m.points[:, 2]) > np.asarray(imported.visemes.points)[0][lips, 2].mean()
