@@ -213,6 +213,7 @@ class MeshRenderer:
         self._texture: Any = None
         self._spare: Any = None
         self._detail: Any = None
+        self._background_image: NDArray[np.uint8] | None = None
         self._n_vertices = 0
         self._triangles = np.zeros((0, 3), dtype=np.int32)
 
@@ -380,30 +381,38 @@ class MeshRenderer:
     def read_rgb8(self) -> NDArray[np.uint8]:
         """The last :meth:`draw` as ``(height, width, 3)`` uint8 RGB (its silhouette feathered
         with ``feather_px``)."""
-        rgb = self._read(components=4 if self.feather_px > 0 else 3)
+        # RGBA, then a conversion: llvmpipe reads 4 components 6x faster than 3 (0.02 against
+        # 0.13 ms at 320x240; the conversion 0.02 ms).
+        rgba = self._read(components=4)
         if self.supersample > 1:
             size = (self.intrinsics.width, self.intrinsics.height)
-            rgb = np.asarray(cv2.resize(rgb, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
+            rgba = np.asarray(cv2.resize(rgba, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
         if self.feather_px > 0:
-            return self._feathered(rgb)
-        return np.ascontiguousarray(rgb)
+            return self._feathered(rgba)
+        return np.asarray(cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), dtype=np.uint8)
 
     def _feathered(self, rgba: NDArray[np.uint8]) -> NDArray[np.uint8]:
         """RGB of ``rgba`` mixed with the background by the blurred coverage, inside the mesh
-        (worked on the mesh's bounding box, grown by the blur's reach)."""
+        (worked on the mesh's bounding box, grown by the blur's reach; one ``cv2.blendLinear``
+        over the box: 0.45 ms a 320x240 delegate with masked float arithmetic, 2026-12-24)."""
         out = np.asarray(cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), dtype=np.uint8)  # 10x a strided copy
-        x, y, w, h = cv2.boundingRect(rgba[..., 3])
+        alpha = np.ascontiguousarray(rgba[..., 3])
+        x, y, w, h = cv2.boundingRect(alpha)
         if w == 0 or h == 0:
             return out
         reach = int(np.ceil(3 * self.feather_px)) + 1
         top, left = max(y - reach, 0), max(x - reach, 0)
         box = (slice(top, y + h + reach), slice(left, x + w + reach))
-        coverage = rgba[..., 3][box]
-        soft = np.minimum(cv2.GaussianBlur(coverage, (0, 0), self.feather_px), coverage)
-        edge = np.nonzero((soft < 255) & (coverage > 0))  # outside the mesh is the background already
-        weight = soft[edge][:, None].astype(np.float32) / 255.0
-        crop = out[box]
-        crop[edge] = (weight * crop[edge] + (1.0 - weight) * self._background_rgb).astype(np.uint8)
+        coverage = alpha[box]
+        soft = cv2.GaussianBlur(coverage, (0, 0), self.feather_px)
+        np.minimum(soft, coverage, out=soft)  # outside the mesh is the background already
+        weight = soft.astype(np.float32) * np.float32(1.0 / 255.0)
+        if self._background_image is None or self._background_image.shape != out.shape:
+            self._background_image = np.empty_like(out)
+            self._background_image[:] = np.rint(self._background_rgb).astype(np.uint8)
+        out[box] = cv2.blendLinear(
+            np.ascontiguousarray(out[box]), np.ascontiguousarray(self._background_image[box]), weight, 1.0 - weight
+        )
         return out
 
     def render(
