@@ -411,7 +411,10 @@ class MeshRenderer:
             self._background_image = np.empty_like(out)
             self._background_image[:] = np.rint(self._background_rgb).astype(np.uint8)
         out[box] = cv2.blendLinear(
-            np.ascontiguousarray(out[box]), np.ascontiguousarray(self._background_image[box]), weight, 1.0 - weight
+            np.ascontiguousarray(out[box]),
+            np.ascontiguousarray(self._background_image[box]),
+            weight,
+            1.0 - weight,
         )
         return out
 

@@ -496,8 +496,10 @@ class TextureAppearance:
                 "sample_triangle": layout.sample_triangle.astype(np.int64),
                 "barycentric": layout.barycentric,
                 "samples_per_triangle": layout.samples_per_triangle,
-                "I0": self.I0,
-                "M_I": self.M_I,
+                # float32: half the artifact's largest arrays (a tex_lin slot's M_I was 0.95 MB
+                # of a 2.5 MB model), 1e-5 grey levels off at most.
+                "I0": self.I0.astype(np.float32),
+                "M_I": self.M_I.astype(np.float32),
             }
             | ({} if self.detail is None else {"detail": self.detail}),
         )

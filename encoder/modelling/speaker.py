@@ -488,6 +488,8 @@ def _appearance(
     )
     step("appearance: detail", 0.75)
     assert isinstance(skin, TextureAppearance)
+    # The residual over the texture as the artifact stores it (float32), which the decoder draws.
+    skin = TextureAppearance.from_slot(skin.to_slot(), triangles=model.triangles)
     detail = skin_detail(
         skin,
         uv=model.uv,

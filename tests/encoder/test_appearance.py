@@ -163,7 +163,9 @@ def test_texture_model_recovers_a_planted_linear_appearance():
     )
     np.testing.assert_allclose(cst.I0[0], np.mean([c0 + m @ a for a in alpha], axis=0), atol=1e-3)
     back = type(tex).from_slot(tex.to_slot(), triangles=tris)
-    np.testing.assert_array_equal(back.M_I, tex.M_I)
+    # Stored as float32 (half the artifact): within its precision, and exactly so a second time.
+    np.testing.assert_allclose(back.M_I, tex.M_I, rtol=1e-6, atol=1e-5)
+    np.testing.assert_array_equal(back.M_I, back.M_I.astype(np.float32))
     np.testing.assert_allclose(luminance_normalised([[10.0, 20.0, 70.0]]), [[0.1, 0.2, 0.7]])
 
 
