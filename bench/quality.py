@@ -696,6 +696,101 @@ def aggregate(per_speaker: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def targets(per_speaker: dict[str, Any]) -> dict[str, Any]:
+    """Issue 24's "Done when" figures, each with its worst speaker and whether it is met."""
+    after = {n: e["delegate"]["after"] for n, e in per_speaker.items()}
+    before = {n: e["delegate"]["before"] for n, e in per_speaker.items()}
+    ssim_true = {n: a["true"]["face_ssim"] for n, a in after.items()}
+    gap = {n: round(a["true"]["face_ssim"] - a["tracked"]["face_ssim"], 4) for n, a in after.items()}
+    sharp = {
+        n: a["true"]["sharpness_ratio"] for n, a in after.items() if a["true"]["sharpness_ratio"] is not None
+    }
+    mouth = {
+        n: round(a["true"]["mouth_ciede2000"] / before[n]["true"]["mouth_ciede2000"], 3)
+        for n, a in after.items()
+        if a["true"]["mouth_ciede2000"] is not None and before[n]["true"]["mouth_ciede2000"]
+    }
+    green = {n: a["true"]["mouth_pixels_near_green"] for n, a in after.items()}
+    x264 = {n: e["codecs"]["full"]["x264"]["ratio_to_delegate"] for n, e in per_speaker.items()}
+    low, high = THRESHOLDS["sharpness_ratio"]
+
+    def worst(values: dict[str, Any], *, low_is_bad: bool) -> dict[str, Any]:
+        if not values:
+            return {"speaker": None, "value": None}
+        name = (min if low_is_bad else max)(values, key=lambda k: values[k])
+        return {"speaker": name, "value": values[name]}
+
+    return {
+        "face_ssim_true_at_least_0.90": worst(ssim_true, low_is_bad=True)
+        | {"met": min(ssim_true.values()) >= THRESHOLDS["face_ssim_true_min"]},
+        "tracked_within_0.03_of_true": worst(gap, low_is_bad=False)
+        | {"met": max(gap.values()) <= THRESHOLDS["face_ssim_tracked_gap_max"]},
+        "sharpness_ratio_0.8_to_1.2": {
+            "min": min(sharp.values(), default=None),
+            "max": max(sharp.values(), default=None),
+            "met": bool(sharp) and all(low <= v <= high for v in sharp.values()),
+        },
+        "mouth_error_at_most_a_third_of_before": worst(mouth, low_is_bad=False)
+        | {"met": bool(mouth) and max(mouth.values()) <= THRESHOLDS["mouth_error_vs_before_max"]},
+        "no_mouth_pixel_near_green": {"pixels": int(sum(green.values())), "met": sum(green.values()) == 0},
+        "x264_at_least_30x_the_delegate": worst(x264, low_is_bad=True)
+        | {"met": min(x264.values()) >= THRESHOLDS["x264_bitrate_ratio_min"]},
+    }
+
+
+def table(per_speaker: dict[str, Any]) -> str:
+    """The README's table: one row per speaker."""
+    columns = [
+        "speaker",
+        "face SSIM true: before / after",
+        "tracked",
+        "face PSNR true (dB)",
+        "mouth SSIM true",
+        "mouth CIEDE2000 before / after (px near green)",
+        "sharpness (camera)",
+        "oracle floor (cm), SSIM-floor rank corr.",
+        "x264 / AV1 for the delegate's SSIM, x its bitrate: 640x480",
+        "face crop",
+        "x264 with the model download",
+    ]
+    head = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|\n"
+    rows = []
+    for name, e in per_speaker.items():
+        b, a = e["delegate"]["before"]["true"], e["delegate"]["after"]["true"]
+        c = e["codecs"]
+
+        def ratio(label: str, codec: str, c: dict[str, Any] = c) -> str:
+            entry = c[label][codec]
+            bound = entry["needed_for_delegate_ssim"]["bound"]
+            mark = "<=" if bound and bound.startswith("at most") else ">" if bound else ""
+            return f"{mark}{entry['ratio_to_delegate']}"
+
+        green = f"{b['mouth_pixels_near_green']} / {a['mouth_pixels_near_green']}"
+        mouth = (
+            "-"
+            if a["mouth_ciede2000"] is None
+            else f"{b['mouth_ciede2000']} / {a['mouth_ciede2000']} ({green})"
+        )
+        sharp = (
+            "-" if a["sharpness_ratio"] is None else f"{a['sharpness_ratio']} ({a['camera_sharpness_ratio']})"
+        )
+        cells = [
+            name,
+            f"{b['face_ssim']:.3f} / {a['face_ssim']:.3f}",
+            f"{e['delegate']['after']['tracked']['face_ssim']:.3f}",
+            f"{a['face_psnr_db']}",
+            f"{a['mouth_ssim']:.3f}",
+            mouth,
+            sharp,
+            f"{e['floor']['oracle_floor_cm_mean']}, {e['floor']['ssim_vs_floor_spearman']}",
+            f"{ratio('full', 'x264')} / {ratio('full', 'av1')}",
+            f"{ratio('face_crop', 'x264')} / {ratio('face_crop', 'av1')}",
+            f"{c['full']['x264']['ratio_with_model_download']}",
+        ]
+        rows.append("| " + " | ".join(cells) + " |")
+    return head + "\n".join(rows) + "\n"
+
+
 def plot(per_speaker: dict[str, Any], path: Path) -> None:
     import matplotlib
 
@@ -755,7 +850,15 @@ def main() -> int:
     parser.add_argument("--frames", type=int, help="only the first N frames of each conversation")
     parser.add_argument("--codec-frames", type=int, default=100, help="frames the video codecs encode")
     parser.add_argument("--sharpness-every", type=int, default=10, help="a clean render every N frames")
+    parser.add_argument("--table", type=Path, default=Path("results/quality.md"))
+    parser.add_argument("--from-json", action="store_true", help="only the table and plot of --out")
     args = parser.parse_args()
+    if args.from_json:
+        result = json.loads(args.out.read_text())
+        result["targets"] = targets(result["speakers"])
+        args.out.write_text(json.dumps(result, indent=1))
+        write_outputs(result, args)
+        return 0
     cv2.setNumThreads(1)
     started = time.monotonic()
     per_speaker: dict[str, Any] = {}
@@ -768,15 +871,22 @@ def main() -> int:
     result = {
         "method": __doc__,
         "thresholds": THRESHOLDS,
+        "targets": targets(per_speaker),
         "summary": aggregate(per_speaker),
         "speakers": per_speaker,
         "seconds": round(time.monotonic() - started, 1),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
-    plot(per_speaker, args.plot)
-    print(json.dumps(result["summary"], indent=1))
+    write_outputs(result, args)
     return 0
+
+
+def write_outputs(result: dict[str, Any], args: argparse.Namespace) -> None:
+    """The plot, the markdown table, and the targets on stdout."""
+    plot(result["speakers"], args.plot)
+    args.table.write_text(table(result["speakers"]))
+    print(json.dumps(result["targets"], indent=1))
 
 
 if __name__ == "__main__":
