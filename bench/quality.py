@@ -600,6 +600,24 @@ def floor_profile(model: SpeakerModel, seq: CorpusSequence, ssim: list[float]) -
     }
 
 
+def comparison_row(
+    model: SpeakerModel, image: U8, regions: Regions, parameters: FaceParameters, *, label: str
+) -> U8:
+    """Camera | before issue 24 | today's delegate at the true parameters, cropped to the face,
+    half size, with the speaker's name: one row of ``results/quality-frames.png``."""
+    shown = [image]
+    for options in (VARIANTS["before"], VARIANTS["after"]):
+        with DelegateRenderer(model, background=GREEN, **options) as renderer:
+            shown.append(renderer.render(parameters))
+    ys, xs = box_of(regions.face, margin=24)
+    row = np.hstack(
+        [cv2.resize(x[ys, xs], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) for x in shown]
+    )
+    cv2.putText(row, label, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    out: U8 = np.ascontiguousarray(row)
+    return out
+
+
 def measure_speaker(source: str, corpus: EnrolmentCorpus, args: argparse.Namespace) -> dict[str, Any]:
     seq = corpus.sequence("conversation")
     model, tracked, build_s = enrol_and_track(corpus, seq, args.data / "quality-cache")
@@ -616,6 +634,12 @@ def measure_speaker(source: str, corpus: EnrolmentCorpus, args: argparse.Namespa
     finally:
         maker.close()
     clean = clean_renders(corpus, seq, list(range(0, n, args.sharpness_every)))
+    if args.figure is not None:
+        apertures = [lip_measures(p, feature_points=model.feature_points)[1] for p in seq.points[:n]]
+        f = int(np.argmax(apertures))
+        args.rows.append(
+            comparison_row(model, images[f], regions[f], params["true"][f], label=f"{corpus.speaker_id} {f}")
+        )
     t0 = time.perf_counter()
     measured = measure_delegate(model, seq, images, regions, params, clean)
     render_s = time.perf_counter() - t0
@@ -852,7 +876,9 @@ def main() -> int:
     parser.add_argument("--sharpness-every", type=int, default=10, help="a clean render every N frames")
     parser.add_argument("--table", type=Path, default=Path("results/quality.md"))
     parser.add_argument("--from-json", action="store_true", help="only the table and plot of --out")
+    parser.add_argument("--figure", type=Path, help="camera | before | after at each widest-open frame")
     args = parser.parse_args()
+    args.rows = []
     if args.from_json:
         result = json.loads(args.out.read_text())
         result["targets"] = targets(result["speakers"])
@@ -879,6 +905,13 @@ def main() -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
     write_outputs(result, args)
+    if args.figure is not None and args.rows:
+        width = max(r.shape[1] for r in args.rows)
+        rows = [
+            cv2.copyMakeBorder(r, 0, 4, 0, width - r.shape[1], cv2.BORDER_CONSTANT, value=0)
+            for r in args.rows
+        ]
+        cv2.imwrite(str(args.figure), cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
     return 0
 
 

@@ -16,7 +16,11 @@ unsaturated: luma at least 140, chroma below 60), the cavity (luma below 60) and
 inner lips at rest, and the cavity's depth, measured against the corpus's neutral viseme. The
 tongue's colour is the rest's median (the visemes do not show it); teeth and cavity keep the
 visemes' colours when the visemes measured them (what the camera sees, lit), else the
-section's. Pure: numpy and OpenCV arrays.
+section's.
+
+Where the teeth's edges lie is measured on the open visemes themselves when they show teeth
+(:func:`measure_teeth_edges`): what the camera sees of them, which a corpus's section at rest
+cannot say (the lips cover the teeth at rest). Pure: numpy and OpenCV arrays.
 """
 
 from __future__ import annotations
@@ -26,13 +30,13 @@ from typing import Any
 
 import cv2
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from encoder.metrics import lip_measures
 from proto.camera import Intrinsics, camera_from_head, project_points
 from proto.mouth import DEFAULT_MOUTH_RGB, inner_lip_ring
 
-__all__ = ["MIN_APERTURE_CM", "measure_interior_section", "measure_mouth_colours"]
+__all__ = ["MIN_APERTURE_CM", "measure_interior_section", "measure_mouth_colours", "measure_teeth_edges"]
 
 MIN_APERTURE_CM = 0.4
 MIN_PIXELS = 200
@@ -123,3 +127,94 @@ def measure_interior_section(
             geometry["lower_teeth_edge_cm"] = float(p[lower_teeth, 1].min() - x[lower_lip, 1].mean())
     geometry["cavity_depth_cm"] = float(p[:, 2].max() - centre[2])
     return {k: round(v, 4) for k, v in geometry.items()}, colour
+
+
+#: The central part of the mouth's width whose columns measure the teeth (fraction).
+TEETH_COLUMNS = 0.4
+
+
+def measure_teeth_edges(
+    images: Sequence[ArrayLike],
+    *,
+    points: ArrayLike,
+    poses: ArrayLike,
+    intrinsics: Intrinsics,
+    X0: ArrayLike,
+    point_groups: Mapping[str, Sequence[int]],
+    feature_points: Mapping[str, int],
+    teeth_rgb: Sequence[int],
+    cavity_rgb: Sequence[int],
+) -> dict[str, float]:
+    """The teeth's edges as the open visemes show them: ``upper_teeth_edge_cm`` and
+    ``lower_teeth_edge_cm`` of :data:`proto.mouth.DEFAULT_MOUTH_GEOMETRY` (those measured).
+
+    On each open viseme (true aperture at least :data:`MIN_APERTURE_CM`), in the central
+    :data:`TEETH_COLUMNS` of the inner-lip polygon (true points, projected), each column's run of
+    teeth-coloured pixels (closer to ``teeth_rgb`` than to ``cavity_rgb``) from the upper lip down
+    and from the lower lip up; their medians, turned into cm at the mouth's depth, put the upper
+    teeth's edge (rigid with the skull) below the upper inner lip and the lower teeth's (moving
+    with the jaw) above the lower one. Each edge is the median over the visemes, relative to the
+    mean shape ``X0``'s inner lips (the lower one plus the viseme's mean ``jaw`` displacement), as
+    the decoder places them.
+    """
+    ring = inner_lip_ring(X0, point_groups)
+    x0 = np.asarray(X0, dtype=np.float64)
+    inner = np.array(sorted(int(i) for i in point_groups.get("lip_inner", ())), dtype=np.intp)
+    jaw = np.array(sorted(int(i) for i in point_groups.get("jaw", ())), dtype=np.intp)
+    if ring.size < 3 or inner.size == 0 or jaw.size == 0:
+        return {}
+    centre_y = x0[inner, 1].mean()
+    upper, lower = inner[x0[inner, 1] <= centre_y], inner[x0[inner, 1] > centre_y]
+    teeth, cavity = np.asarray(teeth_rgb, dtype=np.float64), np.asarray(cavity_rgb, dtype=np.float64)
+    pts, pose = np.asarray(points, dtype=np.float64), np.asarray(poses, dtype=np.float64)
+    up_edges, low_edges = [], []
+    for i, image in enumerate(images):
+        if lip_measures(pts[i], feature_points=feature_points)[1] < MIN_APERTURE_CM:
+            continue
+        cam = camera_from_head(pts[i][ring], translation=pose[i, :3], rotation=pose[i, 3:])
+        uv = project_points(cam, intrinsics)
+        img = np.asarray(image, dtype=np.float64)
+        polygon = np.zeros(img.shape[:2], np.uint8)
+        cv2.fillPoly(polygon, [np.rint(uv * 16).astype(np.int32)], 1, shift=4)
+        inside = cv2.erode(polygon, np.ones((3, 3), np.uint8)) > 0
+        is_teeth = np.linalg.norm(img - teeth, axis=-1) < np.linalg.norm(img - cavity, axis=-1)
+        runs = _teeth_runs(inside, is_teeth)
+        if runs is None:
+            continue
+        cm_per_px = float(cam[:, 2].mean()) / intrinsics.fy
+        shift = (pts[i][jaw] - x0[jaw]).mean(axis=0)[1]
+        up_edges.append(pts[i][upper, 1].mean() + runs[0] * cm_per_px - x0[upper, 1].mean())
+        low_edges.append(pts[i][lower, 1].mean() - runs[1] * cm_per_px - x0[lower, 1].mean() - shift)
+    if not up_edges:
+        return {}
+    return {
+        "upper_teeth_edge_cm": round(float(np.median(up_edges)), 4),
+        "lower_teeth_edge_cm": round(float(np.median(low_edges)), 4),
+    }
+
+
+def _teeth_runs(mask: NDArray[np.bool_], teeth: NDArray[np.bool_]) -> tuple[float, float] | None:
+    """Median lengths (px) of the teeth runs from the top and from the bottom of the mouth's
+    central columns; ``None`` when the mouth is under 6 px high there."""
+    cols = np.nonzero(mask.any(axis=0))[0]
+    if cols.size == 0:
+        return None
+    middle, half = 0.5 * (cols[0] + cols[-1]), 0.5 * TEETH_COLUMNS * (cols[-1] - cols[0])
+    tops, bottoms = [], []
+    for c in range(int(np.ceil(middle - half)), int(middle + half) + 1):
+        rows = np.nonzero(mask[:, c])[0]
+        if rows.size < 6:
+            continue
+        column = teeth[rows[0] : rows[-1] + 1, c]
+        tops.append(_run(column))
+        bottoms.append(_run(column[::-1]))
+    if not tops:
+        return None
+    return float(np.median(tops)), float(np.median(bottoms))
+
+
+def _run(column: NDArray[np.bool_]) -> int:
+    """The length of the leading run of True, allowing 1 False pixel first (the lip's edge)."""
+    start = 1 if column.size > 1 and not column[0] else 0
+    misses = np.nonzero(~column[start:])[0]
+    return int(misses[0]) if misses.size else int(column.size - start)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -484,6 +485,17 @@ class TextureAppearance:
     def to_slot(self) -> AppearanceModel:
         """The artifact slot form."""
         layout = self.layout
+        arrays: dict[str, NDArray[Any]] = {
+            "sample_triangle": layout.sample_triangle.astype(np.int64),
+            "barycentric": layout.barycentric,
+            "samples_per_triangle": layout.samples_per_triangle,
+            # float32: half the artifact's largest arrays (a tex_lin slot's M_I was 0.95 MB of a
+            # 2.5 MB model), 1e-5 grey levels off at most.
+            "I0": self.I0.astype(np.float32),
+            "M_I": self.M_I.astype(np.float32),
+        }
+        if self.detail is not None:
+            arrays["detail"] = self.detail
         return AppearanceModel(
             kind=self.kind,
             params={
@@ -492,16 +504,7 @@ class TextureAppearance:
                 "explained_variance": self.explained_variance,
                 "orientation": layout.orientation,
             },
-            arrays={
-                "sample_triangle": layout.sample_triangle.astype(np.int64),
-                "barycentric": layout.barycentric,
-                "samples_per_triangle": layout.samples_per_triangle,
-                # float32: half the artifact's largest arrays (a tex_lin slot's M_I was 0.95 MB
-                # of a 2.5 MB model), 1e-5 grey levels off at most.
-                "I0": self.I0.astype(np.float32),
-                "M_I": self.M_I.astype(np.float32),
-            }
-            | ({} if self.detail is None else {"detail": self.detail}),
+            arrays=arrays,
         )
 
     @classmethod

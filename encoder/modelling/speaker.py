@@ -30,7 +30,7 @@ from encoder.appearance.local import (
     descriptors_of_training_images,
     train_local_appearance,
 )
-from encoder.appearance.mouth import measure_interior_section, measure_mouth_colours
+from encoder.appearance.mouth import measure_interior_section, measure_mouth_colours, measure_teeth_edges
 from encoder.appearance.texture import TextureAppearance, predicted_texture_samples, skin_detail
 from encoder.appearance.training import (
     PRODUCT_DESCRIPTOR,
@@ -539,21 +539,38 @@ def _mouth_interior(
         feature_points=model.feature_points,
     )
     section = corpus.mouth_interior
-    if section is None:
-        return measured
-    rest = v.labels.index("neutral") if "neutral" in v.labels else 0
-    geometry, colours = measure_interior_section(
-        points=section.points,
-        colours=section.colours,
-        neutral_points=v.points[rest],
-        point_groups=model.point_groups,
-    )
-    seen = {"cavity", "deep", "teeth"} if measured["source"] == "corpus" else set()
-    return (
-        measured
-        | {k: c for k, c in colours.items() if k not in seen}
-        | {"geometry": {"source": "corpus interior", **geometry}}
-    )
+    geometry: dict[str, Any] = {}
+    if section is not None:
+        rest = v.labels.index("neutral") if "neutral" in v.labels else 0
+        shape, colours = measure_interior_section(
+            points=section.points,
+            colours=section.colours,
+            neutral_points=v.points[rest],
+            point_groups=model.point_groups,
+        )
+        seen = {"cavity", "deep", "teeth"} if measured["source"] == "corpus" else set()
+        measured |= {k: c for k, c in colours.items() if k not in seen}
+        geometry = {"source": "corpus interior", **shape}
+    if measured["source"] == "corpus":
+        edges = measure_teeth_edges(
+            images,
+            points=v.points,
+            poses=v.poses,
+            intrinsics=model.intrinsics,
+            X0=model.X0,
+            point_groups=model.point_groups,
+            feature_points=model.feature_points,
+            teeth_rgb=measured["teeth"],
+            cavity_rgb=measured["cavity"],
+        )
+        if edges:
+            source = (
+                "corpus interior, teeth edges from the visemes"
+                if geometry
+                else "teeth edges from the visemes"
+            )
+            geometry = {**geometry, **edges, "source": source}
+    return measured | ({"geometry": geometry} if geometry else {})
 
 
 def _stepper(progress: Progress | None, cancelled: Callable[[], bool] | None) -> Progress:

@@ -143,8 +143,15 @@ def test_the_interior_takes_the_models_geometry_within_bounds(built_model_file):
     from proto.mouth import DEFAULT_MOUTH_GEOMETRY, mouth_geometry
 
     model = load_artifact(built_model_file)
-    assert "geometry" not in model.metadata["mouth_interior"]  # demo-a's corpus has no interior section
-    assert mouth_geometry(model.metadata) == DEFAULT_MOUTH_GEOMETRY
+    # demo-a's corpus has no interior section: the teeth's edges come from its open visemes.
+    measured = model.metadata["mouth_interior"]["geometry"]
+    assert measured["source"] == "teeth edges from the visemes"
+    assert set(measured) == {"source", "upper_teeth_edge_cm", "lower_teeth_edge_cm"}
+    got = mouth_geometry(model.metadata)
+    assert got == {**DEFAULT_MOUTH_GEOMETRY, **{k: v for k, v in measured.items() if k != "source"}}
+    # demo-a's teeth show about 1.5 mm under the upper lip, the lower ones at the lower lip.
+    assert 0.05 < got["upper_teeth_edge_cm"] < 0.3 and -0.15 < got["lower_teeth_edge_cm"] < 0.15
+    model = replace(model, metadata={**model.metadata, "mouth_interior": {}})
     shaped = {
         "teeth_behind_cm": 0.6,
         "upper_teeth_edge_cm": -0.1,
@@ -204,3 +211,16 @@ def test_an_interior_section_gives_the_shape_and_the_tongue():
         and found["teeth"] == [220, 215, 200]
         and found["cavity"] == [40, 12, 14]
     )
+
+
+def test_the_teeth_runs_are_measured_from_each_lip_inwards():
+    from encoder.appearance.mouth import _teeth_runs
+
+    mask = np.zeros((40, 60), bool)
+    mask[10:30, 10:50] = True  # a 20 px high mouth
+    teeth = np.zeros_like(mask)
+    teeth[11:16] = True  # 5 px of upper teeth under a 1 px lip edge
+    teeth[27:30] = True  # 3 px of lower teeth on the lower lip
+    assert _teeth_runs(mask, teeth) == (5.0, 3.0)
+    assert _teeth_runs(mask, np.zeros_like(mask)) == (0.0, 0.0)
+    assert _teeth_runs(np.zeros_like(mask), teeth) is None
