@@ -118,7 +118,7 @@ bench-sources: $(VENV)/.runtime
 # How the delegate looks, measured as a codec is (issue 24): PSNR/SSIM in the face and mouth,
 # the mouth's colour error, sharpness, and x264/AV1 at the delegate's SSIM; about 25 min.
 bench-quality: $(VENV)/.bench
-	$(ONE_THREAD) $(BIN)/python bench/quality.py --data $(DATA) --out results/quality.json --plot results/quality.png --table results/quality.md
+	$(ONE_THREAD) $(BIN)/python bench/quality.py --data $(DATA) --out results/quality.json --plot results/quality.png --table results/quality.md --figure results/quality-frames.png
 
 bench-faults: $(VENV)/.runtime
 	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json
