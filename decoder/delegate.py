@@ -48,6 +48,11 @@ FLAT_SKIN = (205, 160, 140)
 #: a hard edge). Off: at 0.8 px the 16-speaker meeting of `make bench-meeting` went from p99
 #: 28.8 ms and every frame to p99 92 ms and 64 frames skipped (2026-12-24, issue 24's note).
 FEATHER_PX = 0.0
+#: The detail image is drawn on delegates rendered at most this many times coarser than the
+#: camera: at full size (layouts of up to 4 speakers at 1280x720), not on the 16-speaker layout's
+#: half-size delegates, where its second texture fetch tipped the 2-core decoder over (make
+#: bench-meeting, 2026-12-24: p99 72-128 ms and frames skipped, against 39.5 ms without).
+DETAIL_MAX_DOWNSCALE = 1
 #: RGB of the pixels a delegate does not cover (an empty tile).
 BACKGROUND = (40.0, 44.0, 52.0)
 
@@ -111,8 +116,14 @@ class DelegateRenderer:
         )
         uvs = sample_uv(slot, triangles=model.triangles, uv=model.uv)
         self._texel_sample = nearest_sample_map(uvs, texture_size)
-        if slot.detail is not None:
-            self._renderer.set_detail(slot.detail)
+        if slot.detail is not None and downscale <= DETAIL_MAX_DOWNSCALE:
+            # The one mipmap level this delegate's size needs, prefiltered here (a delegate is
+            # built anew for another size): the same texels per pixel as the full-size delegate.
+            side = max(slot.detail.shape[0] // downscale, 64)
+            detail = np.asarray(slot.detail)
+            if side != detail.shape[0]:
+                detail = np.asarray(cv2.resize(detail, (side, side), interpolation=cv2.INTER_AREA))
+            self._renderer.set_detail(detail, mipmaps=False)
         # Per frame: one matrix-vector product over the flattened samples, then a nearest-texel
         # gather by cv2.remap into a preallocated texture (0.8 ms a frame with the 3-D product and
         # np.take into a fresh array). The samples are laid out as an image of rows of

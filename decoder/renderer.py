@@ -282,10 +282,12 @@ class MeshRenderer:
         with self._current() as ctx:
             self._upload_texture(ctx, texture, mipmaps=mipmaps)
 
-    def set_detail(self, detail: ArrayLike) -> None:
+    def set_detail(self, detail: ArrayLike, *, mipmaps: bool = True) -> None:
         """Add a static detail texture ``(rows, cols, 3)`` uint8 to the albedo: each pixel's colour
-        is the albedo plus ``(detail - 128) / 255``, sampled with mipmaps (a speaker model's
-        ``detail`` image, :mod:`proto.texture_slot`)."""
+        is the albedo plus ``(detail - 128) / 255``, sampled bilinearly from the nearest mipmap
+        level, or without ``mipmaps`` from the texture as given (a caller that prefilters it to
+        the one level its image size needs: llvmpipe's first mipmap build in a context costs
+        about 90 ms, 150 ms more to build a delegate)."""
         import moderngl
 
         tex = np.ascontiguousarray(detail, dtype=np.uint8)
@@ -298,8 +300,12 @@ class MeshRenderer:
             self._detail = ctx.texture((tex.shape[1], tex.shape[0]), 4, rgba.data, alignment=1)
             self._detail.repeat_x = False
             self._detail.repeat_y = False
-            self._detail.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-            self._detail.build_mipmaps()
+            # The nearest level, sampled bilinearly: trilinear filtering cost llvmpipe +0.5 ms a
+            # 320x240 delegate (+30 %), the nearest level +0.1-0.4 ms (2026-12-24).
+            minify = moderngl.LINEAR_MIPMAP_NEAREST if mipmaps else moderngl.LINEAR
+            self._detail.filter = (minify, moderngl.LINEAR)
+            if mipmaps:
+                self._detail.build_mipmaps()
             self._program["albedo"].value = 0
             self._program["detail"].value = 1
             self._program["detailed"].value = 1
