@@ -634,7 +634,8 @@ def measure_speaker(source: str, corpus: EnrolmentCorpus, args: argparse.Namespa
     finally:
         maker.close()
     clean = clean_renders(corpus, seq, list(range(0, n, args.sharpness_every)))
-    if args.figure is not None:
+    if args.figure is not None and source not in args.drawn:  # one row per source
+        args.drawn.add(source)
         apertures = [lip_measures(p, feature_points=model.feature_points)[1] for p in seq.points[:n]]
         f = int(np.argmax(apertures))
         args.rows.append(
@@ -876,9 +877,13 @@ def main() -> int:
     parser.add_argument("--sharpness-every", type=int, default=10, help="a clean render every N frames")
     parser.add_argument("--table", type=Path, default=Path("results/quality.md"))
     parser.add_argument("--from-json", action="store_true", help="only the table and plot of --out")
-    parser.add_argument("--figure", type=Path, help="camera | before | after at each widest-open frame")
+    parser.add_argument(
+        "--figure",
+        type=Path,
+        help="camera | before | after at the widest-open frame of each source's first speaker",
+    )
     args = parser.parse_args()
-    args.rows = []
+    args.rows, args.drawn = [], set()
     if args.from_json:
         result = json.loads(args.out.read_text())
         result["targets"] = targets(result["speakers"])
