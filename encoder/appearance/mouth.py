@@ -60,12 +60,8 @@ def measure_mouth_colours(
     for i, image in enumerate(images):
         if ring.size < 3 or lip_measures(pts[i], feature_points=feature_points)[1] < MIN_APERTURE_CM:
             continue
-        cam = camera_from_head(pts[i][ring], translation=pose[i, :3], rotation=pose[i, 3:])
-        uv = project_points(cam, intrinsics)
         img = np.asarray(image)
-        mask = np.zeros(img.shape[:2], np.uint8)
-        cv2.fillPoly(mask, [np.rint(uv * 16).astype(np.int32)], 1, shift=4)
-        inside = cv2.erode(mask, np.ones((5, 5), np.uint8)) > 0
+        _, inside = _open_mouth(pts[i][ring], pose[i], intrinsics, img.shape[:2], erode_px=2)
         if inside.any():
             pixels.append(img[inside].reshape(-1, 3).astype(np.float64))
             used += 1
@@ -129,6 +125,25 @@ def measure_interior_section(
     return {k: round(v, 4) for k, v in geometry.items()}, colour
 
 
+def _open_mouth(
+    ring_head: NDArray[np.float64],
+    pose: NDArray[np.float64],
+    intrinsics: Intrinsics,
+    shape: tuple[int, ...],
+    *,
+    erode_px: int,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """The inner-lip ring's camera-frame points ``(k, 3)`` and the image pixels inside its
+    projected polygon ``shape[:2]``, eroded by ``erode_px`` (no lip pixel taken)."""
+    cam = camera_from_head(ring_head, translation=pose[:3], rotation=pose[3:])
+    uv = project_points(cam, intrinsics)
+    polygon = np.zeros(shape[:2], np.uint8)
+    cv2.fillPoly(polygon, [np.rint(uv * 16).astype(np.int32)], 1, shift=4)
+    side = 2 * erode_px + 1
+    inside: NDArray[np.bool_] = cv2.erode(polygon, np.ones((side, side), np.uint8)) > 0
+    return cam, inside
+
+
 #: The central part of the mouth's width whose columns measure the teeth (fraction).
 TEETH_COLUMNS = 0.4
 
@@ -171,12 +186,8 @@ def measure_teeth_edges(
     for i, image in enumerate(images):
         if lip_measures(pts[i], feature_points=feature_points)[1] < MIN_APERTURE_CM:
             continue
-        cam = camera_from_head(pts[i][ring], translation=pose[i, :3], rotation=pose[i, 3:])
-        uv = project_points(cam, intrinsics)
         img = np.asarray(image, dtype=np.float64)
-        polygon = np.zeros(img.shape[:2], np.uint8)
-        cv2.fillPoly(polygon, [np.rint(uv * 16).astype(np.int32)], 1, shift=4)
-        inside = cv2.erode(polygon, np.ones((3, 3), np.uint8)) > 0
+        cam, inside = _open_mouth(pts[i][ring], pose[i], intrinsics, img.shape[:2], erode_px=1)
         is_teeth = np.linalg.norm(img - teeth, axis=-1) < np.linalg.norm(img - cavity, axis=-1)
         runs = _teeth_runs(inside, is_teeth)
         if runs is None:

@@ -529,15 +529,15 @@ def _mouth_interior(
     interior section its shape and the colours the visemes do not show
     (:mod:`encoder.appearance.mouth`)."""
     v = corpus.visemes
-    measured = measure_mouth_colours(
-        images,
-        points=v.points,
-        poses=v.poses,
-        intrinsics=model.intrinsics,
-        X0=model.X0,
-        point_groups=model.point_groups,
-        feature_points=model.feature_points,
-    )
+    seen_by: dict[str, Any] = {
+        "points": v.points,
+        "poses": v.poses,
+        "intrinsics": model.intrinsics,
+        "X0": model.X0,
+        "point_groups": model.point_groups,
+        "feature_points": model.feature_points,
+    }
+    measured = measure_mouth_colours(images, **seen_by)
     section = corpus.mouth_interior
     geometry: dict[str, Any] = {}
     if section is not None:
@@ -553,15 +553,7 @@ def _mouth_interior(
         geometry = {"source": "corpus interior", **shape}
     if measured["source"] == "corpus":
         edges = measure_teeth_edges(
-            images,
-            points=v.points,
-            poses=v.poses,
-            intrinsics=model.intrinsics,
-            X0=model.X0,
-            point_groups=model.point_groups,
-            feature_points=model.feature_points,
-            teeth_rgb=measured["teeth"],
-            cavity_rgb=measured["cavity"],
+            images, **seen_by, teeth_rgb=measured["teeth"], cavity_rgb=measured["cavity"]
         )
         if edges:
             source = (
