@@ -58,8 +58,9 @@ from skimage.color import deltaE_ciede2000, rgb2lab
 from skimage.metrics import structural_similarity
 from speakers import PERMISSIVE
 
-from decoder.delegate import DelegateRenderer
+from decoder.delegate import TEXTURE_SIZE, DelegateRenderer
 from decoder.renderer import MeshRenderer
+from encoder.appearance.texture import signed_areas
 from encoder.appearance.training import known_parameters
 from encoder.corpus import CorpusSequence, EnrolmentCorpus, load_image
 from encoder.demo.generate import FAMILY_TEST_SEEDS, DemoSpeaker, demo_config, ensure_demo_corpus
@@ -77,7 +78,7 @@ from proto.sframe import Sealer, derive_key
 from proto.signing import FrameSigner
 from proto.speaker import model_fap_mapping, model_fap_predictor, quantisation_steps
 from proto.stream import StreamEncoder
-from proto.texture_slot import TEXTURE_KINDS
+from proto.texture_slot import TEXTURE_KINDS, parse_texture_slot
 
 # SVT-AV1 prints its configuration at every encoder's start unless told errors only.
 os.environ.setdefault("SVT_LOG", "1")
@@ -335,48 +336,44 @@ def wire_kbit_per_s(model: SpeakerModel, params: F64) -> dict[str, float]:
     }
 
 
-def texels_per_pixel(
-    model: SpeakerModel, renderer: DelegateRenderer, true: FaceParameters
-) -> dict[str, float]:
-    """Texture sampling against the camera's on the visible face: per front-facing triangle, its
-    area in texels of the delegate's texture over its area in camera pixels (median, p10 over
+def texels_per_pixel(model: SpeakerModel, texture_kind: str | None, true: FaceParameters) -> dict[str, float]:
+    """Texture sampling against the camera's on the visible face, for a full-size delegate
+    painted with ``texture_kind``: per front-facing triangle, its area in texels of the base
+    texture (and of the detail image) over its area in camera pixels (median and p10 over
     triangles, weighted by pixel area); and the appearance samples per camera pixel."""
-    size = renderer._texture_out.shape[0] if renderer._slot is not None else 0
+    slot = (
+        None
+        if texture_kind is None
+        else parse_texture_slot(
+            model.appearance[texture_kind], n_triangles=len(model.triangles), n_params=model.n_params
+        )
+    )
+    size = 0 if slot is None else TEXTURE_SIZE
+    detail = 0 if slot is None or slot.detail is None else slot.detail.shape[0]
     shape = delegate_shape(model, true.alpha)
     xy = project_points(
         camera_from_head(shape, translation=true.translation, rotation=true.rotation), model.intrinsics
     )
     tri = np.asarray(model.triangles)
-    uv = np.asarray(model.uv, dtype=np.float64)
-
-    def area(p: F64) -> F64:
-        a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
-        return np.asarray(
-            0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
-        )
-
-    pixels = np.abs(area(xy))
+    pixels = np.abs(signed_areas(xy, tri))
     front = pixels > 0.5
-    texels = np.abs(area(uv)) * size**2
+    texels = np.abs(signed_areas(np.asarray(model.uv, dtype=np.float64), tri)) * size**2
     ratio = texels[front] / pixels[front]
     order = np.argsort(ratio)
     cumulative = np.cumsum(pixels[front][order]) / pixels[front].sum()
-    samples = 0
-    if renderer._slot is not None:
-        samples = renderer._slot.I0.shape[0]
-    detail = 0 if renderer._slot is None or renderer._slot.detail is None else renderer._slot.detail.shape[0]
-    scale = (detail / size) ** 2 if size else 0.0
+
+    def quantile(q: float, scale: float = 1.0) -> float:
+        return round(float(ratio[order][np.searchsorted(cumulative, q)] * scale), 3)
+
+    detail_scale = (detail / size) ** 2 if size else 0.0
+    samples = 0 if slot is None else slot.I0.shape[0]
     return {
         "detail_size": detail,
-        "detail_texels_per_pixel_median": round(
-            float(ratio[order][np.searchsorted(cumulative, 0.5)] * scale), 3
-        ),
-        "detail_texels_per_pixel_p10": round(
-            float(ratio[order][np.searchsorted(cumulative, 0.1)] * scale), 3
-        ),
+        "detail_texels_per_pixel_median": quantile(0.5, detail_scale),
+        "detail_texels_per_pixel_p10": quantile(0.1, detail_scale),
         "texture_size": size,
-        "texels_per_pixel_median": round(float(ratio[order][np.searchsorted(cumulative, 0.5)]), 3),
-        "texels_per_pixel_p10": round(float(ratio[order][np.searchsorted(cumulative, 0.1)]), 3),
+        "texels_per_pixel_median": quantile(0.5),
+        "texels_per_pixel_p10": quantile(0.1),
         "samples_per_pixel": round(samples / float(pixels[front].sum()), 3),
     }
 
@@ -430,7 +427,7 @@ def measure_delegate(
                         rows["camera_sharpness"].append(band_power(cam_y[reg.cheek]) / reference)
                 out.setdefault(variant, {})[which] = rows
             if variant == "after":
-                out["texture"] = texels_per_pixel(model, renderer, params["true"][0])
+                out["texture"] = texels_per_pixel(model, renderer.texture_kind, params["true"][0])
     return out
 
 

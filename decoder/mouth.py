@@ -30,6 +30,7 @@ Pure: numpy only.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -123,12 +124,11 @@ class MouthInterior:
         deep = centre + 0.7 * (ring - centre) + back
         cap = centre + np.array([0.0, 0.1 * w, 1.2 * depth])
         jaw = (x[self.jaw] - self.X0[self.jaw]).mean(axis=0)
-        # Behind every lip point, retracted or not.
-        teeth_z = float(x[self.lips, 2].max()) + float(g["teeth_behind_cm"] or 0.25)
-        upper_edge, lower_edge = (
-            float(g["upper_teeth_edge_cm"] or 0.0),
-            float(g["lower_teeth_edge_cm"] or 0.0),
+        # Only the cavity's depth may be None (relative to the width); the rest always has a value.
+        behind, upper_edge, lower_edge = (
+            cast(float, g[k]) for k in ("teeth_behind_cm", "upper_teeth_edge_cm", "lower_teeth_edge_cm")
         )
+        teeth_z = float(x[self.lips, 2].max()) + behind  # behind every lip point, retracted or not
         upper = self._band(self.X0[self.upper], top=upper_edge - 0.42, bottom=upper_edge, z=teeth_z)
         lower = self._band(self.X0[self.lower], top=lower_edge, bottom=lower_edge + 0.38, z=teeth_z)
         lower = lower + jaw * [1, 1, 0]

@@ -6,11 +6,12 @@ A model built since issue 24 has ``metadata["mouth_interior"]``::
 
     {"source": "corpus" | "default", "visemes": <open visemes measured>,
      "cavity": [r, g, b], "deep": [r, g, b], "teeth": [r, g, b], "tongue": [r, g, b],
-     "geometry": {"source": "corpus interior" | "default", "teeth_behind_cm": ...,
+     "geometry": {"source": <what measured it>, "teeth_behind_cm": ...,
                   "upper_teeth_edge_cm": ..., "lower_teeth_edge_cm": ..., "cavity_depth_cm": ...}}
 
-(colours integers 0-255; ``geometry`` from the corpus's optional mouth interior section, models
-built since the section exists); older models have none, and the decoder uses
+(colours integers 0-255; ``geometry``'s values those measured: on the corpus's optional mouth
+interior section, and the teeth's edges on its open visemes); older models have none, and the
+decoder uses
 :data:`DEFAULT_MOUTH_RGB` and :data:`DEFAULT_MOUTH_GEOMETRY`.
 Pure: numpy only.
 """

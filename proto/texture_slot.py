@@ -10,8 +10,8 @@ A slot may also hold a ``detail`` image (the skin slot of models built since iss
 sharpness work): ``(D, D, 3)`` uint8 over the same UV layout as the model's mesh, the static
 residual of the enrolment images over the samples' texture, offset by 128. The delegate's
 colour is the samples' texture, splatted into a :data:`BASE_TEXTURE_SIZE` UV image
-(:func:`nearest_sample_map`) and sampled bilinearly, plus ``(detail - 128) / 255`` sampled with
-mipmaps: the camera's sharpness, with the samples' dependence on ``alpha`` kept.
+(:func:`nearest_sample_map`) and sampled bilinearly, plus ``(detail - DETAIL_OFFSET) / 255``:
+the camera's sharpness, with the samples' dependence on ``alpha`` kept.
 
 Pure: numpy, scipy and the artifact types.
 """
@@ -19,6 +19,7 @@ Pure: numpy, scipy and the artifact types.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -177,11 +178,21 @@ def _parse_detail(array: NDArray[np.generic] | None) -> NDArray[np.uint8] | None
     return out
 
 
-def sample_uv(slot: TextureSlot, *, triangles: ArrayLike, uv: ArrayLike) -> F64:
+class SurfaceSamples(Protocol):
+    """Where surface samples lie: a :class:`TextureSlot`, or the encoder's texture layout."""
+
+    @property
+    def sample_triangle(self) -> NDArray[np.intp]: ...
+
+    @property
+    def barycentric(self) -> F64: ...
+
+
+def sample_uv(samples: SurfaceSamples, *, triangles: ArrayLike, uv: ArrayLike) -> F64:
     """Each sample's texture coordinates ``(m, 2)``: the barycentric combination of its
     triangle's vertex UVs (``triangles`` ``(n_triangles, 3)``, ``uv`` ``(n_vertices, 2)``)."""
-    corners = np.asarray(uv, dtype=np.float64)[np.asarray(triangles)[slot.sample_triangle]]  # (m, 3, 2)
-    out: F64 = np.einsum("sc,scx->sx", slot.barycentric, corners)
+    corners = np.asarray(uv, dtype=np.float64)[np.asarray(triangles)[samples.sample_triangle]]  # (m, 3, 2)
+    out: F64 = np.einsum("sc,scx->sx", samples.barycentric, corners)
     return out
 
 

@@ -69,8 +69,7 @@ def measure_mouth_colours(
     if not pixels or sum(len(p) for p in pixels) < MIN_PIXELS:
         return {"source": "default", "visemes": used, **colours}
     rgb = np.vstack(pixels)
-    luma = rgb @ np.array([0.299, 0.587, 0.114])
-    chroma = rgb.max(axis=1) - rgb.min(axis=1)
+    luma, chroma = _luma_chroma(rgb)
     bright = (luma >= np.percentile(luma, 85)) & (chroma < 60)
     cavity = np.median(rgb[~bright], axis=0)
     colours["cavity"] = [int(round(c)) for c in cavity]
@@ -94,8 +93,7 @@ def measure_interior_section(
     p = np.asarray(points, dtype=np.float64)
     rgb = np.asarray(colours, dtype=np.float64)
     x = np.asarray(neutral_points, dtype=np.float64)
-    luma = rgb @ np.array([0.299, 0.587, 0.114])
-    chroma = rgb.max(axis=1) - rgb.min(axis=1)
+    luma, chroma = _luma_chroma(rgb)
     teeth = (luma >= 140) & (chroma < 60)
     cavity = luma < 60
     rest = ~teeth & ~cavity
@@ -123,6 +121,13 @@ def measure_interior_section(
             geometry["lower_teeth_edge_cm"] = float(p[lower_teeth, 1].min() - x[lower_lip, 1].mean())
     geometry["cavity_depth_cm"] = float(p[:, 2].max() - centre[2])
     return {k: round(v, 4) for k, v in geometry.items()}, colour
+
+
+def _luma_chroma(rgb: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """BT.601 luma and chroma (max - min of RGB) of colours ``(n, 3)``: how teeth are told apart."""
+    luma: NDArray[np.float64] = rgb @ np.array([0.299, 0.587, 0.114])
+    chroma: NDArray[np.float64] = rgb.max(axis=1) - rgb.min(axis=1)
+    return luma, chroma
 
 
 def _open_mouth(

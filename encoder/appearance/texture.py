@@ -38,7 +38,13 @@ from encoder.appearance.image_ops import bilinear_sample
 from proto._arrays import frozen_array
 from proto.artifact import AppearanceModel
 from proto.camera import Intrinsics, camera_from_head, project_points
-from proto.texture_slot import parse_texture_slot, synthesize_texture
+from proto.texture_slot import (
+    DETAIL_OFFSET,
+    nearest_sample_map,
+    parse_texture_slot,
+    sample_uv,
+    synthesize_texture,
+)
 
 F64 = NDArray[np.float64]
 
@@ -48,6 +54,7 @@ __all__ = [
     "luminance_normalised",
     "predicted_texture_samples",
     "sample_texture",
+    "signed_areas",
     "skin_detail",
     "smooth_for_texture",
     "texel_surface",
@@ -93,7 +100,7 @@ class TextureLayout:
     def sample_weights(self, uv_vertices: ArrayLike) -> F64:
         """Image-area weight of each sample from projected mesh vertices ``(n_points, 2)``:
         projected triangle area over ``L^2``, zero for back-facing triangles."""
-        signed = _signed_areas(np.asarray(uv_vertices, dtype=np.float64), self.triangles)
+        signed = signed_areas(np.asarray(uv_vertices, dtype=np.float64), self.triangles)
         area = np.where(signed * self.orientation > 0, np.abs(signed), 0.0)
         per_sample = np.divide(
             area,
@@ -105,7 +112,7 @@ class TextureLayout:
         return weights
 
 
-def _signed_areas(uv_vertices: F64, triangles: NDArray[np.int32]) -> F64:
+def signed_areas(uv_vertices: F64, triangles: NDArray[np.int32]) -> F64:
     """Signed areas ``(n_triangles,)`` of ``triangles`` over projected vertices ``(n_points, 2)``, px^2."""
     a, b, c = (uv_vertices[triangles[:, k]] for k in range(3))
     areas: F64 = 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
@@ -136,7 +143,7 @@ def _subdivision_levels(
     the orientation (+1 or -1) of the front-facing triangles in the image."""
     pose = np.asarray(neutral_pose, dtype=np.float64)
     cam = camera_from_head(neutral_shape, translation=pose[:3], rotation=pose[3:])
-    signed = _signed_areas(project_points(cam, intrinsics), triangles)
+    signed = signed_areas(project_points(cam, intrinsics), triangles)
     orientation = 1.0 if np.median(signed) > 0 else -1.0
     front = signed * orientation > 0
     levels: NDArray[np.int_] = np.where(
@@ -308,7 +315,7 @@ def _edge_distance_and_facing(
     edge of their union ``(height, width)`` (0 outside), and per triangle the cosine between its
     normal and the viewing ray (0 for a triangle facing away) ``(n_triangles,)``."""
     cam = posed.cam
-    signed = _signed_areas(posed.uv_vertices, tris)
+    signed = signed_areas(posed.uv_vertices, tris)
     front = (signed * orientation > 0) & np.isfinite(signed)
     mask = np.zeros((intrinsics.height, intrinsics.width), np.uint8)
     shift = 4  # sub-pixel vertices: 1/16 px
@@ -374,8 +381,9 @@ def skin_detail(
     (``texture`` at each image's ``alpha``, splatted into a ``base_size`` UV image as the decoder
     does and sampled bilinearly), averaged over the images with :func:`skin_coverage`'s weights
     (no pixel within ``margin_px`` of the mesh's projected edge, grazing angles falling off), plus
-    128. Texels no triangle covers, or fewer than ``SKIN_MIN_IMAGES`` images' weight, and the
-    base's last texel row (the mouth interior's colours) get 128: no correction.
+    :data:`~proto.texture_slot.DETAIL_OFFSET`. Texels no triangle covers, or fewer than
+    ``SKIN_MIN_IMAGES`` images' weight, and the base's last texel row (the mouth interior's
+    colours) get the offset alone: no correction.
 
     Parameters
     ----------
@@ -387,16 +395,12 @@ def skin_detail(
         The enrolment images ``(h, w, 3)`` RGB, their true head-frame shapes ``(n, n_points, 3)``
         (cm), poses ``(n, 6)`` and known parameters ``(n, k)``.
     """
-    from proto.texture_slot import nearest_sample_map
-
     layout = texture.layout
     owner, bary = texel_surface(layout.triangles, uv, size)
     covered = owner >= 0
     tri = layout.triangles[owner[covered]]  # (c, 3)
     w_bary = bary[covered]  # (c, 3)
-    corners = np.asarray(uv, dtype=np.float64)[layout.triangles[layout.sample_triangle]]
-    sample_uvs = np.einsum("sc,scx->sx", layout.barycentric, corners)
-    base_map = nearest_sample_map(sample_uvs, base_size)
+    base_map = nearest_sample_map(sample_uv(layout, triangles=layout.triangles, uv=uv), base_size)
     total = np.zeros((int(covered.sum()), 3))
     weight = np.zeros(int(covered.sum()))
     for image, shape, pose, a in zip(
@@ -419,7 +423,7 @@ def skin_detail(
     residual_covered[known] = total[known] / weight[known, None]
     residual[covered] = residual_covered
     residual[size - size // base_size - 1 :] = 0.0  # the mouth interior's texel row, and one more
-    out: NDArray[np.uint8] = np.clip(np.rint(residual + 128.0), 1, 255).astype(np.uint8)
+    out: NDArray[np.uint8] = np.clip(np.rint(residual + DETAIL_OFFSET), 1, 255).astype(np.uint8)
     return out
 
 

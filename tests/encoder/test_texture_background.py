@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from encoder.appearance.texture import DETAIL_SIZE, TextureAppearance, skin_detail
 from encoder.appearance.training import known_parameters, train_on_visemes
@@ -29,15 +30,23 @@ def behind_the_face(image, *, model, points, pose, colour):
     return out
 
 
-def test_a_saturated_background_reaches_no_texel(small_product_corpus):
-    corpus = small_product_corpus
-    v = corpus.visemes
+@pytest.fixture(scope="module")
+def on_green(small_product_corpus):
+    """The corpus's model, its enrolment images, and the same images with a pure green background
+    behind the face."""
+    v = small_product_corpus.visemes
     images = [load_image(p) for p in v.image_paths]
-    model, _ = build_speaker_model(corpus, images)
+    model, _ = build_speaker_model(small_product_corpus, images)
     green = [
         behind_the_face(image, model=model, points=v.points[i], pose=v.poses[i], colour=GREEN)
         for i, image in enumerate(images)
     ]
+    return model, images, green
+
+
+def test_a_saturated_background_reaches_no_texel(small_product_corpus, on_green):
+    v = small_product_corpus.visemes
+    model, images, green = on_green
     assert (np.asarray(green[0]) == GREEN).all(axis=-1).mean() > 0.3  # most of the frame is green
     # The delegate's texture, as the build trains it (its slot is what the decoder paints with).
     assert SKIN_SLOT in model.appearance
@@ -65,17 +74,11 @@ def test_a_saturated_background_reaches_no_texel(small_product_corpus):
     assert on_green.sum(axis=1).min() > 60.0
 
 
-def test_nor_does_it_reach_the_detail_image(small_product_corpus):
+def test_nor_does_it_reach_the_detail_image(small_product_corpus, on_green):
     """The delegate's detail image (the static residual over the samples' texture) takes no
     colour from a saturated background either; with no margin at the silhouette it would."""
-    corpus = small_product_corpus
-    v = corpus.visemes
-    images = [load_image(p) for p in v.image_paths]
-    model, _ = build_speaker_model(corpus, images)
-    green = [
-        behind_the_face(image, model=model, points=v.points[i], pose=v.poses[i], colour=GREEN)
-        for i, image in enumerate(images)
-    ]
+    v = small_product_corpus.visemes
+    model, images, green = on_green
     skin = TextureAppearance.from_slot(model.appearance[SKIN_SLOT], triangles=model.triangles)
     shipped = model.appearance[SKIN_SLOT].arrays["detail"]
     assert shipped.shape == (DETAIL_SIZE, DETAIL_SIZE, 3) and shipped.dtype == np.uint8
