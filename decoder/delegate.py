@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from decoder.mouth import MouthInterior
-from decoder.renderer import Lighting, MeshRenderer
+from decoder.renderer import Lighting, MeshRenderer, boundary_edges
 from proto.artifact import SpeakerModel
 from proto.camera import camera_from_head
 from proto.contact import lip_contact_pairs
@@ -44,10 +44,6 @@ TEXTURE_SLOTS = (SKIN_SLOT, *TEXTURE_KINDS)
 TEXTURE_SIZE = BASE_TEXTURE_SIZE
 _SAMPLE_ROW = 1024
 FLAT_SKIN = (205, 160, 140)
-#: The delegate's silhouette is blended into the tile over about this many pixels (sigma; 0:
-#: a hard edge). Off: at 0.8 px the 16-speaker meeting of `make bench-meeting` went from p99
-#: 28.8 ms and every frame to p99 92 ms and 64 frames skipped (2026-12-24, issue 24's note).
-FEATHER_PX = 0.0
 #: The detail image is drawn on delegates rendered at most this many times coarser than the
 #: camera: at full size (layouts of up to 4 speakers at 1280x720), not on the 16-speaker layout's
 #: half-size delegates, where its second texture fetch tipped the 2-core decoder over (make
@@ -94,9 +90,7 @@ class DelegateRenderer:
         self.downscale = downscale
         # A coarser delegate needs no finer texture than its pixels (256 texels at full size).
         texture_size = max(texture_size // downscale, 64)
-        self._renderer = MeshRenderer(
-            model.intrinsics.downscaled(downscale), background=background, feather_px=FEATHER_PX
-        )
+        self._renderer = MeshRenderer(model.intrinsics.downscaled(downscale), background=background)
         self.texture_kind = next((k for k in texture_slots if k in model.appearance), None)
         # The mouth interior samples its colours from the texture's last row: only with a texture.
         with_mouth = mouth_interior and self.texture_kind is not None
@@ -105,7 +99,9 @@ class DelegateRenderer:
         if self.mouth is not None:
             triangles_all = np.vstack([triangles_all, self.mouth.triangles + model.n_points])
             uv_all = np.vstack([uv_all, self.mouth.uv(texture_size)])
-        self._renderer.set_mesh(triangles=triangles_all, uv=uv_all)
+        self._renderer.set_mesh(
+            triangles=triangles_all, uv=uv_all, smooth_edges=self._outline(mouth_drawn=self.mouth is not None)
+        )
         self._slot: TextureSlot | None = None
         if self.texture_kind is None:
             self._renderer.set_texture(np.full((4, 4, 3), FLAT_SKIN, dtype=np.uint8))
@@ -138,6 +134,16 @@ class DelegateRenderer:
         self._slot = slot
         # A texture replaced every frame is sampled without mipmaps; building them here is waste.
         self._renderer.set_texture(self.texture(neutral_posture(model)[0]), mipmaps=not self.varies)
+
+    def _outline(self, *, mouth_drawn: bool) -> NDArray[np.int32]:
+        """The face mesh's boundary edges seen against the tile's background, to blend into it
+        (:meth:`MeshRenderer.set_mesh`): all of them, but the inner lips' rim when the mouth
+        interior is drawn behind it."""
+        edges = boundary_edges(self.model.triangles)
+        if mouth_drawn:
+            inner = np.isin(edges[:, :2], [int(i) for i in self.model.point_groups.get("lip_inner", ())])
+            edges = edges[~inner.all(axis=1)]
+        return edges
 
     @property
     def varies(self) -> bool:

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from proto.artifact import SpeakerModel
-from proto.mouth import MOUTH_PARTS, inner_lip_ring, mouth_colours, mouth_geometry
+from proto.mouth import MOUTH_PARTS, inner_lip_halves, inner_lip_ring, mouth_colours, mouth_geometry
 
 __all__ = ["MouthInterior"]
 
@@ -70,15 +70,8 @@ class MouthInterior:
         if inner.size < 6 or jaw.size == 0:
             return None
         x0 = np.asarray(model.X0, dtype=np.float64)
-        centre = x0[inner].mean(axis=0)
         ring = inner_lip_ring(x0, groups)
-        upper = np.array(sorted(set(inner) & set(int(i) for i in groups.get("lip_upper", ()))), dtype=np.intp)
-        lower = np.array(sorted(set(inner) & set(int(i) for i in groups.get("lip_lower", ()))), dtype=np.intp)
-        if upper.size < 2 or lower.size < 2:
-            upper = inner[x0[inner, 1] <= centre[1]]
-            lower = inner[x0[inner, 1] > centre[1]]
-        upper = upper[np.argsort(x0[upper, 0])]
-        lower = lower[np.argsort(x0[lower, 0])]
+        upper, lower = inner_lip_halves(x0, groups)
         triangles, parts = _topology(len(ring), len(upper), len(lower))
         width = float(np.ptp(x0[inner, 0]))
         lips = np.array(sorted(int(i) for i in groups.get("lips", ())) or inner, dtype=np.intp)

@@ -20,7 +20,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from proto.camera import Intrinsics
 
-__all__ = ["Lighting", "MeshRenderer", "RendererUnavailableError", "Rendering", "vertex_normals"]
+__all__ = [
+    "Lighting",
+    "MeshRenderer",
+    "RendererUnavailableError",
+    "Rendering",
+    "boundary_edges",
+    "vertex_normals",
+]
 
 DEBIAN_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
 
@@ -32,10 +39,78 @@ in vec2 in_uv;
 in vec3 in_normal;
 out vec2 v_uv;
 out vec3 v_normal;
+out float v_offset;
 void main() {
     gl_Position = projection * vec4(in_position, 1.0);
     v_uv = in_uv;
     v_normal = in_normal;
+    v_offset = 0.0;
+}
+"""
+
+# The edge blend (MeshRenderer.set_mesh's smooth_edges): each boundary edge, given as a triangle
+# (its two ends, then the third vertex of its face, which says where the inside is), becomes a
+# quad of edge_width px across the edge in the image, drawn depth_bias cm nearer the camera so
+# that it wins the depth test against its own face but not against geometry in front of it.
+_EDGE_VERTEX_SHADER = """
+#version 330
+in vec3 in_position;
+in vec2 in_uv;
+in vec3 in_normal;
+out vec3 g_position;
+out vec2 g_uv;
+out vec3 g_normal;
+void main() {
+    g_position = in_position;
+    g_uv = in_uv;
+    g_normal = in_normal;
+}
+"""
+
+_EDGE_GEOMETRY_SHADER = """
+#version 330
+layout(triangles) in;
+layout(triangle_strip, max_vertices = 4) out;
+uniform mat4 projection;
+uniform vec2 viewport;
+uniform float edge_width;
+uniform float depth_bias;
+in vec3 g_position[];
+in vec2 g_uv[];
+in vec3 g_normal[];
+out vec2 v_uv;
+out vec3 v_normal;
+out float v_offset;
+vec4 clip_of(int k) { return projection * vec4(g_position[k], 1.0); }
+float depth_of(int k) {  // normalised depth, depth_bias nearer the camera
+    vec4 p = projection * vec4(g_position[k] - vec3(0.0, 0.0, depth_bias), 1.0);
+    return p.z / p.w;
+}
+vec2 window_of(vec4 p) { return (p.xy / p.w * 0.5 + 0.5) * viewport; }
+void emit(vec4 p, vec2 shift, float offset, int k) {
+    vec2 w = window_of(p) + shift;
+    gl_Position = vec4((w / viewport * 2.0 - 1.0) * p.w, depth_of(k) * p.w, p.w);
+    v_uv = g_uv[k];
+    v_normal = g_normal[k];
+    v_offset = offset;
+    EmitVertex();
+}
+void main() {
+    vec4 a = clip_of(0), b = clip_of(1), c = clip_of(2);
+    if (a.w <= 0.0 || b.w <= 0.0 || c.w <= 0.0) return;
+    vec2 along = window_of(b) - window_of(a);
+    float len = length(along);
+    if (len < 1e-4) return;
+    along /= len;
+    vec2 out_dir = vec2(-along.y, along.x);
+    if (dot(out_dir, window_of(c) - window_of(a)) > 0.0) out_dir = -out_dir;
+    float h = 0.5 * edge_width;
+    // Not extended past the ends: at a convex corner that covered pixels outside the mesh.
+    emit(a, -out_dir * h, -h, 0);
+    emit(a, out_dir * h, h, 0);
+    emit(b, -out_dir * h, -h, 1);
+    emit(b, out_dir * h, h, 1);
+    EndPrimitive();
 }
 """
 
@@ -48,8 +123,12 @@ uniform vec3 light_direction;
 uniform float ambient;
 uniform float diffuse;
 uniform int lit;
+uniform int edge;
+uniform float edge_width;
+uniform vec3 background;
 in vec2 v_uv;
 in vec3 v_normal;
+in float v_offset;
 out vec4 colour;
 void main() {
     vec3 rgb = texture(albedo, v_uv).rgb;
@@ -59,9 +138,34 @@ void main() {
         if (n.z > 0.0) n = -n;  // face the camera whatever the winding
         rgb *= ambient + diffuse * max(dot(n, light_direction), 0.0);
     }
-    colour = vec4(rgb, 1.0);
+    if (edge == 1) {
+        // The fraction of the pixel inside the edge, for a box filter edge_width px wide.
+        float inside = clamp(0.5 - v_offset / edge_width, 0.0, 1.0);
+        colour = vec4(mix(background, rgb, inside), inside);
+    } else {
+        colour = vec4(rgb, 1.0);
+    }
 }
 """
+
+
+#: :meth:`MeshRenderer.set_mesh`'s ``smooth_edges`` blend the mesh into the background over this
+#: many output pixels across each edge (1: a box filter, an anti-aliased edge; more: softer).
+EDGE_WIDTH_PX = 1.5
+#: ... drawn this much nearer the camera (cm) than the edge, so that it wins the depth test
+#: against the edge's own face but not against geometry in front of it.
+EDGE_DEPTH_BIAS_CM = 0.5
+
+
+def boundary_edges(triangles: ArrayLike) -> NDArray[np.int32]:
+    """The boundary of a triangle mesh ``(n, 3)``: the edges that belong to one triangle only
+    (the outline and the rims of holes), as ``(n_edges, 3)`` rows ``(a, b, c)``: the edge's two
+    vertices, then the third vertex of its triangle (on the inside of the edge)."""
+    tri = np.asarray(triangles, dtype=np.int32).reshape(-1, 3)
+    rows = np.vstack([tri[:, [0, 1, 2]], tri[:, [1, 2, 0]], tri[:, [2, 0, 1]]])
+    key = np.sort(rows[:, :2], axis=1)
+    _, inverse, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return np.ascontiguousarray(rows[counts[inverse.ravel()] == 1], dtype=np.int32)
 
 
 class RendererUnavailableError(RuntimeError):
@@ -170,12 +274,6 @@ class MeshRenderer:
         Clipping depths, cm.
     background
         RGB in ``[0, 255]`` for pixels the mesh does not cover.
-    feather_px
-        :meth:`read_rgb8` blends the silhouette into the background over about this many pixels
-        (the coverage, Gaussian-blurred with this sigma and kept inside the mesh, mixes each
-        pixel with the background), so that a delegate's edge is not a cut-out staircase; 0: a
-        hard edge. A cheap equivalent of anti-aliasing on llvmpipe, where 4x multisampling or 2x
-        supersampling triples a 640x480 render (issue 24).
     """
 
     def __init__(
@@ -186,13 +284,10 @@ class MeshRenderer:
         near: float = 1.0,
         far: float = 500.0,
         background: tuple[float, float, float] = (0.0, 0.0, 0.0),
-        feather_px: float = 0.0,
     ) -> None:
         import moderngl
 
         self.intrinsics = intrinsics
-        self.feather_px = float(feather_px)
-        self._background_rgb = np.asarray(background, dtype=np.float32)
         self.supersample = int(supersample)
         dense = intrinsics.scaled(self.supersample)
         self._size = (dense.width, dense.height)
@@ -201,9 +296,22 @@ class MeshRenderer:
         with self._ctx:
             self._ctx.enable(moderngl.DEPTH_TEST)
             self._program = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-            self._program["projection"].write(
-                projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
+            self._edge_program = self._ctx.program(
+                vertex_shader=_EDGE_VERTEX_SHADER,
+                geometry_shader=_EDGE_GEOMETRY_SHADER,
+                fragment_shader=_FRAGMENT_SHADER,
             )
+            projection = projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
+            for program in self._programs:
+                program["projection"].write(projection)
+                program["albedo"].value = 0
+                program["detailed"].value = 0
+            self._program["edge"].value = 0
+            self._edge_program["edge"].value = 1
+            self._edge_program["viewport"].value = self._size
+            self._edge_program["edge_width"].value = EDGE_WIDTH_PX * self.supersample
+            self._edge_program["depth_bias"].value = EDGE_DEPTH_BIAS_CM
+            self._edge_program["background"].value = self._background
             self._fbo = self._ctx.framebuffer(
                 color_attachments=[self._ctx.renderbuffer(self._size, components=4)],
                 depth_attachment=self._ctx.depth_renderbuffer(self._size),
@@ -213,7 +321,7 @@ class MeshRenderer:
         self._texture: Any = None
         self._spare: Any = None
         self._detail: Any = None
-        self._background_image: NDArray[np.uint8] | None = None
+        self._edges: Any = None
         self._n_vertices = 0
         self._triangles = np.zeros((0, 3), dtype=np.int32)
 
@@ -234,14 +342,29 @@ class MeshRenderer:
             self._ctx.release()
             self._ctx = None
 
+    @property
+    def _programs(self) -> tuple[Any, Any]:
+        """The mesh's program and the edge blend's (they share the fragment shader's uniforms)."""
+        return (self._program, self._edge_program)
+
     def _current(self) -> Any:
         """Make this renderer's context current for a ``with`` block (the previous one after)."""
         if self._ctx is None:
             raise RuntimeError("MeshRenderer: used after close()")
         return self._ctx
 
-    def set_mesh(self, *, triangles: ArrayLike, uv: ArrayLike) -> None:
-        """Set the topology ``(n_triangles, 3)`` and texture coordinates ``(n_vertices, 2)``."""
+    def set_mesh(self, *, triangles: ArrayLike, uv: ArrayLike, smooth_edges: ArrayLike | None = None) -> None:
+        """Set the topology ``(n_triangles, 3)`` and texture coordinates ``(n_vertices, 2)``.
+
+        ``smooth_edges`` ``(n_edges, 3)``: boundary edges to blend into the background, as
+        :func:`boundary_edges` gives them (its rows, or some of them: edges seen against the
+        background, such as a delegate's outline). Each pixel within ``EDGE_WIDTH_PX / 2`` of
+        such an edge becomes the mix of the mesh's colour and the background by the fraction
+        of it inside the mesh (a box filter of that width across the edge), instead of the
+        staircase of whole pixels: an anti-aliased silhouette at about the cost of one more
+        small triangle per edge (llvmpipe: multisampling or supersampling tripled a 640x480
+        delegate's render, issue 24). The coverage of :meth:`render` is that fraction there.
+        """
         tri = np.ascontiguousarray(triangles, dtype=np.int32)
         uv_f = np.ascontiguousarray(uv, dtype=np.float32)
         if tri.ndim != 2 or tri.shape[1] != 3:
@@ -250,9 +373,16 @@ class MeshRenderer:
             raise ValueError(f"uv: expected shape (n, 2), got {uv_f.shape}")
         if tri.size and (tri.min() < 0 or tri.max() >= len(uv_f)):
             raise ValueError("triangles: index out of range of the vertices")
+        given = np.zeros((0, 3)) if smooth_edges is None else smooth_edges
+        edges = np.ascontiguousarray(given, dtype=np.int32)
+        if edges.ndim != 2 or edges.shape[1] != 3:
+            raise ValueError(f"smooth_edges: expected shape (n, 3), got {edges.shape}")
+        if edges.size and (edges.min() < 0 or edges.max() >= len(uv_f)):
+            raise ValueError("smooth_edges: index out of range of the vertices")
         with self._current() as ctx:
-            if self._vao is not None:
-                self._vao.release()
+            for vao in (self._vao, self._edges):
+                if vao is not None:
+                    vao.release()
             for buffer in self._buffers.values():
                 buffer.release()
             self._n_vertices = len(uv_f)
@@ -265,15 +395,18 @@ class MeshRenderer:
                 "uv": ctx.buffer(uv_f.tobytes()),
                 "index": ctx.buffer(tri.tobytes()),
             }
-            self._vao = ctx.vertex_array(
-                self._program,
-                [
-                    (self._buffers["position"], "3f", "in_position"),
-                    (self._buffers["uv"], "2f", "in_uv"),
-                    (self._buffers["normal"], "3f", "in_normal"),
-                ],
-                index_buffer=self._buffers["index"],
-            )
+            attributes = [
+                (self._buffers["position"], "3f", "in_position"),
+                (self._buffers["uv"], "2f", "in_uv"),
+                (self._buffers["normal"], "3f", "in_normal"),
+            ]
+            self._vao = ctx.vertex_array(self._program, attributes, index_buffer=self._buffers["index"])
+            self._edges = None
+            if len(edges):
+                self._buffers["edges"] = ctx.buffer(edges.tobytes())
+                self._edges = ctx.vertex_array(
+                    self._edge_program, attributes, index_buffer=self._buffers["edges"]
+                )
 
     def set_texture(self, texture: ArrayLike, *, mipmaps: bool = True) -> None:
         """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB or ``(rows, cols, 4)`` RGBA (the
@@ -306,9 +439,9 @@ class MeshRenderer:
             self._detail.filter = (minify, moderngl.LINEAR)
             if mipmaps:
                 self._detail.build_mipmaps()
-            self._program["albedo"].value = 0
-            self._program["detail"].value = 1
-            self._program["detailed"].value = 1
+            for program in self._programs:
+                program["detail"].value = 1
+                program["detailed"].value = 1
 
     def _upload_texture(self, ctx: Any, texture: ArrayLike, *, mipmaps: bool) -> None:
         """:meth:`set_texture`, inside this renderer's current context ``ctx``."""
@@ -363,19 +496,29 @@ class MeshRenderer:
             if texture is not None:
                 self._upload_texture(ctx, texture, mipmaps=False)
             self._buffers["position"].write(np.ascontiguousarray(pos).data)
-            self._program["lit"].value = 0 if lighting is None else 1
             if lighting is not None:
                 self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
-                direction = np.asarray(lighting.direction, dtype=np.float64)
-                self._program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
-                self._program["ambient"].value = lighting.ambient
-                self._program["diffuse"].value = lighting.diffuse
+            for program in self._programs if self._edges is not None else (self._program,):
+                program["lit"].value = 0 if lighting is None else 1
+                if lighting is not None:
+                    direction = np.asarray(lighting.direction, dtype=np.float64)
+                    program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
+                    program["ambient"].value = lighting.ambient
+                    program["diffuse"].value = lighting.diffuse
             self._fbo.use()
             self._fbo.clear(*self._background, 0.0)
             self._texture.use(0)
             if self._detail is not None:
                 self._detail.use(1)
             self._vao.render()
+            if self._edges is not None:
+                # Replacing, not blending: the fragment computes the mix with the background.
+                # Depth is tested (hidden edges stay hidden) but not written.
+                self._fbo.depth_mask = False
+                ctx.depth_func = "<="
+                self._edges.render()
+                ctx.depth_func = "<"
+                self._fbo.depth_mask = True
 
     def _read(self, *, components: int) -> NDArray[np.uint8]:
         """The framebuffer: ``(dense height, dense width, components)`` uint8, rows top to bottom."""
@@ -385,44 +528,14 @@ class MeshRenderer:
         return raw.reshape(self._size[1], self._size[0], components)[::-1]
 
     def read_rgb8(self) -> NDArray[np.uint8]:
-        """The last :meth:`draw` as ``(height, width, 3)`` uint8 RGB (its silhouette feathered
-        with ``feather_px``)."""
+        """The last :meth:`draw` as ``(height, width, 3)`` uint8 RGB."""
         # RGBA, then a conversion: llvmpipe reads 4 components 6x faster than 3 (0.02 against
         # 0.13 ms at 320x240; the conversion 0.02 ms).
         rgba = self._read(components=4)
         if self.supersample > 1:
             size = (self.intrinsics.width, self.intrinsics.height)
             rgba = np.asarray(cv2.resize(rgba, size, interpolation=cv2.INTER_AREA), dtype=np.uint8)
-        if self.feather_px > 0:
-            return self._feathered(rgba)
         return np.asarray(cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), dtype=np.uint8)
-
-    def _feathered(self, rgba: NDArray[np.uint8]) -> NDArray[np.uint8]:
-        """RGB of ``rgba`` mixed with the background by the blurred coverage, inside the mesh
-        (worked on the mesh's bounding box, grown by the blur's reach; one ``cv2.blendLinear``
-        over the box: 0.45 ms a 320x240 delegate with masked float arithmetic, 2026-12-24)."""
-        out = np.asarray(cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), dtype=np.uint8)  # 10x a strided copy
-        alpha = np.ascontiguousarray(rgba[..., 3])
-        x, y, w, h = cv2.boundingRect(alpha)
-        if w == 0 or h == 0:
-            return out
-        reach = int(np.ceil(3 * self.feather_px)) + 1
-        top, left = max(y - reach, 0), max(x - reach, 0)
-        box = (slice(top, y + h + reach), slice(left, x + w + reach))
-        coverage = alpha[box]
-        soft = cv2.GaussianBlur(coverage, (0, 0), self.feather_px)
-        np.minimum(soft, coverage, out=soft)  # outside the mesh is the background already
-        weight = soft.astype(np.float32) * np.float32(1.0 / 255.0)
-        if self._background_image is None or self._background_image.shape != out.shape:
-            self._background_image = np.empty_like(out)
-            self._background_image[:] = np.rint(self._background_rgb).astype(np.uint8)
-        out[box] = cv2.blendLinear(
-            np.ascontiguousarray(out[box]),
-            np.ascontiguousarray(self._background_image[box]),
-            weight,
-            1.0 - weight,
-        )
-        return out
 
     def render(
         self,

@@ -93,6 +93,24 @@ def inner_lip_ring(X0: ArrayLike, point_groups: Mapping[str, Sequence[int]]) -> 
     return ring
 
 
+def inner_lip_halves(
+    X0: ArrayLike, point_groups: Mapping[str, Sequence[int]]
+) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """The upper and the lower ``lip_inner`` points, each from the speaker's right to left (by x
+    in the mean shape ``X0`` ``(n_points, 3)``): those also in ``lip_upper`` and ``lip_lower``
+    (a corner may be in both), or, when either has fewer than 2, those above and below their
+    centroid (y down). The one split that the encoder measures the teeth's edges against and
+    the decoder places them by."""
+    x0 = np.asarray(X0, dtype=np.float64)
+    inner = np.array(sorted(int(i) for i in point_groups.get("lip_inner", ())), dtype=np.intp)
+    upper = np.intersect1d(inner, np.asarray(point_groups.get("lip_upper", ()), dtype=np.intp))
+    lower = np.intersect1d(inner, np.asarray(point_groups.get("lip_lower", ()), dtype=np.intp))
+    if upper.size < 2 or lower.size < 2:
+        centre_y = x0[inner, 1].mean() if inner.size else 0.0
+        upper, lower = inner[x0[inner, 1] <= centre_y], inner[x0[inner, 1] > centre_y]
+    return upper[np.argsort(x0[upper, 0], kind="stable")], lower[np.argsort(x0[lower, 0], kind="stable")]
+
+
 def mouth_colours(metadata: Mapping[str, Any]) -> dict[str, tuple[int, int, int]]:
     """The interior's RGB per part from a model's metadata, each part that is missing or
     malformed from :data:`DEFAULT_MOUTH_RGB`."""

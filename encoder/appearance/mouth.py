@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from encoder.metrics import lip_measures
 from proto.camera import Intrinsics, camera_from_head, project_points
-from proto.mouth import DEFAULT_MOUTH_RGB, inner_lip_ring
+from proto.mouth import DEFAULT_MOUTH_RGB, inner_lip_halves, inner_lip_ring
 
 __all__ = ["MIN_APERTURE_CM", "measure_interior_section", "measure_mouth_colours", "measure_teeth_edges"]
 
@@ -109,8 +109,7 @@ def measure_interior_section(
     if inner.size == 0 or lips.size == 0:
         return geometry, colour
     centre = x[inner].mean(axis=0)
-    upper_lip = inner[x[inner, 1] <= centre[1]]
-    lower_lip = inner[x[inner, 1] > centre[1]]
+    upper_lip, lower_lip = inner_lip_halves(x, point_groups)
     if teeth.sum() >= 3:
         geometry["teeth_behind_cm"] = float(p[teeth, 2].min() - x[lips, 2].max())
         upper_teeth = teeth & (p[:, 1] <= centre[1])
@@ -183,8 +182,7 @@ def measure_teeth_edges(
     jaw = np.array(sorted(int(i) for i in point_groups.get("jaw", ())), dtype=np.intp)
     if ring.size < 3 or inner.size == 0 or jaw.size == 0:
         return {}
-    centre_y = x0[inner, 1].mean()
-    upper, lower = inner[x0[inner, 1] <= centre_y], inner[x0[inner, 1] > centre_y]
+    upper, lower = inner_lip_halves(x0, point_groups)
     teeth, cavity = np.asarray(teeth_rgb, dtype=np.float64), np.asarray(cavity_rgb, dtype=np.float64)
     pts, pose = np.asarray(points, dtype=np.float64), np.asarray(poses, dtype=np.float64)
     up_edges, low_edges = [], []

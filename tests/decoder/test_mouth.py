@@ -113,28 +113,30 @@ def test_malformed_interior_colours_fall_back_to_the_defaults():
 
 
 def test_the_silhouette_is_blended_into_the_tile_not_cut_out(built_model_file, monkeypatch):
-    """With a feather (off by default: its cost in the 16-speaker meeting), the delegate's edge
-    pixels lie between the face and the tile's colour; the inside and the outside are unchanged."""
-    import decoder.delegate as delegate_module
+    """The delegate's outline pixels lie between the face and the tile's colour (against the same
+    delegate with a hard edge); away from the outline nothing changes, and the inner lips' rim,
+    in front of the mouth interior, is not blended with the tile."""
     from proto.speaker import neutral_posture
 
     model = load_artifact(built_model_file)
     alpha, pose = neutral_posture(model)
-    images = {}
-    for feather in (0.0, 0.8):
-        monkeypatch.setattr(delegate_module, "FEATHER_PX", feather)
-        images[feather], _ = _render(model, alpha, pose)
-    hard, soft = (images[k].astype(int) for k in sorted(images))
-    background = np.abs(hard - GREEN).sum(axis=2) == 0
-    face = ~background
-    inner = cv2.erode(face.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    np.testing.assert_array_equal(soft[background], hard[background])
-    np.testing.assert_array_equal(soft[inner], hard[inner])
-    rim = face & ~inner
-    changed = np.abs(soft - hard).sum(axis=2) > 0
-    assert changed[rim].mean() > 0.3  # most rim pixels now mix in the tile's colour
-    greener = (soft[..., 1] - hard[..., 1])[rim & changed]
+    smooth, _ = _render(model, alpha, pose)
+    monkeypatch.setattr(DelegateRenderer, "_outline", lambda self, **_: np.zeros((0, 3), np.int32))
+    hard, _ = _render(model, alpha, pose)
+    smooth, hard = smooth.astype(int), hard.astype(int)
+    face = (np.abs(hard - GREEN).sum(axis=2) > 0).astype(np.uint8)
+    far_outside = cv2.dilate(face, np.ones((5, 5), np.uint8)) == 0
+    inner = cv2.erode(face, np.ones((7, 7), np.uint8)) > 0
+    np.testing.assert_array_equal(smooth[far_outside], hard[far_outside])
+    np.testing.assert_array_equal(smooth[inner], hard[inner])
+    changed = np.abs(smooth - hard).sum(axis=2) > 0
+    rim = (face > 0) & (cv2.erode(face, np.ones((3, 3), np.uint8)) == 0)  # the face's last pixels
+    assert changed[rim].mean() > 0.5  # most outline pixels mix in the tile's colour
+    greener = (smooth[..., 1] - hard[..., 1])[rim & changed]
     assert (greener > 0).mean() > 0.9  # towards the tile (pure green here), not away
+    outside = (face == 0) & changed  # and the tile's pixels at the edge take some face colour
+    assert outside.sum() > 20
+    assert (smooth[outside, 1] < 255).all()
 
 
 def test_the_interior_takes_the_models_geometry_within_bounds(built_model_file):

@@ -1,7 +1,8 @@
+import cv2
 import numpy as np
 import pytest
 
-from decoder.renderer import Lighting, MeshRenderer, vertex_normals
+from decoder.renderer import Lighting, MeshRenderer, boundary_edges, vertex_normals
 from proto.camera import Intrinsics, project_points
 
 K = Intrinsics(160, 120, 200.0, 200.0, 79.5, 59.5)
@@ -109,3 +110,85 @@ def test_a_detail_texture_adds_its_offset_from_128_to_the_albedo():
         assert r.render_rgb8(vertices=QUAD)[2, 2].tolist() == [10, 20, 30]
         with pytest.raises(ValueError, match="detail"):
             r.set_detail(np.zeros((8, 8), np.uint8))
+
+
+def _star(n: int = 23, *, z: float = 30.0) -> tuple[np.ndarray, np.ndarray]:
+    """A wavy polygon (a fan around its centre), tilted in depth: edges at every angle."""
+    angle = np.linspace(0, 2 * np.pi, n, endpoint=False) + 0.1
+    radius = 3.1 + 0.6 * np.sin(3 * angle)
+    ring = np.c_[radius * np.cos(angle), radius * np.sin(angle), z + 0.5 * np.cos(angle)]
+    vertices = np.vstack([[0.2, 0.1, z], ring])
+    triangles = np.array([[0, 1 + i, 1 + (i + 1) % n] for i in range(n)])
+    return vertices, triangles
+
+
+def test_the_boundary_of_a_mesh_is_its_outline_with_the_inside_vertex():
+    vertices, triangles = _star(7)
+    edges = boundary_edges(triangles)
+    assert sorted(map(tuple, np.sort(edges[:, :2], axis=1))) == sorted(
+        (min(1 + i, 1 + (i + 1) % 7), max(1 + i, 1 + (i + 1) % 7)) for i in range(7)
+    )
+    assert (edges[:, 2] == 0).all()  # the fan's centre is inside every outline edge
+    assert len(boundary_edges(TRIS)) == 4  # a quad of two triangles: not the diagonal
+
+
+def test_smooth_edges_give_the_coverage_of_a_supersampled_render(monkeypatch):
+    """White on black: with a 1 px blend, the edge pixels' values are the fraction of the pixel
+    inside the mesh, as 16x supersampling measures it, to within a tenth of a hard edge's error,
+    and the edge has no bias (the same area); the default blend and a wider one keep the area."""
+    from decoder import renderer as renderer_module
+
+    vertices, triangles = _star()
+    uv = np.full((len(vertices), 2), 0.5)
+
+    def white(supersample: int, smooth: bool) -> np.ndarray:
+        with MeshRenderer(K, supersample=supersample) as r:
+            r.set_mesh(triangles=triangles, uv=uv, smooth_edges=boundary_edges(triangles) if smooth else None)
+            r.set_texture(np.full((4, 4, 3), 255, np.uint8))
+            out = r.render(vertices=vertices)
+            np.testing.assert_allclose(out.coverage, out.image[..., 0] / 255, atol=1 / 255)
+            return out.coverage
+
+    reference, hard, default = white(16, False), white(1, False), white(1, True)
+    band = cv2.dilate(((reference > 0.001) & (reference < 0.999)).astype(np.uint8), np.ones((3, 3))) > 0
+    hard_error = np.abs(hard - reference)[band].mean()
+    assert hard_error > 0.05
+    assert default.sum() == pytest.approx(reference.sum(), abs=3.0)
+    monkeypatch.setattr(renderer_module, "EDGE_WIDTH_PX", 1.0)
+    box = white(1, True)
+    assert np.abs(box - reference)[band].mean() < hard_error / 10
+    assert box.sum() == pytest.approx(reference.sum(), abs=3.0)
+    monkeypatch.setattr(renderer_module, "EDGE_WIDTH_PX", 3.0)
+    wide = white(1, True)
+    assert wide.sum() == pytest.approx(reference.sum(), abs=3.0)
+    partial = (reference > 0.01) & (reference < 0.99)
+    assert ((wide > 0.01) & (wide < 0.99)).sum() > 2 * partial.sum()
+
+
+def test_a_smooth_edge_behind_a_nearer_surface_stays_hidden():
+    """The edge blend passes the depth test only against its own face: a quad in front of the
+    outline keeps its colour."""
+    vertices, triangles = _star()
+    cover = np.array([[-6.0, -1.0, 20.0], [6.0, -1.0, 20.0], [6.0, 1.0, 20.0], [-6.0, 1.0, 20.0]])
+    verts = np.vstack([vertices, cover])
+    tris = np.vstack([triangles, TRIS + len(vertices)])
+    uv = np.vstack([np.full((len(vertices), 2), 0.25), np.full((4, 2), 0.75)])
+    with MeshRenderer(K, background=(0, 255, 0)) as r:
+        r.set_texture(half_texture())
+        r.set_mesh(triangles=tris, uv=uv, smooth_edges=boundary_edges(triangles))
+        smooth = r.render_rgb8(vertices=verts)
+        r.set_mesh(triangles=tris, uv=uv)
+        hard = r.render_rgb8(vertices=verts)
+    blue = (hard == [0, 0, 255]).all(axis=2)
+    inner_blue = cv2.erode(blue.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert inner_blue.sum() > 200
+    np.testing.assert_array_equal(smooth[inner_blue], hard[inner_blue])
+    assert (smooth != hard).any()  # the outline outside the quad is blended
+
+
+def test_smooth_edges_are_checked():
+    with MeshRenderer(K) as r:
+        with pytest.raises(ValueError, match=r"smooth_edges: expected shape \(n, 3\)"):
+            r.set_mesh(triangles=TRIS, uv=UV, smooth_edges=[[0, 1]])
+        with pytest.raises(ValueError, match="smooth_edges: index out of range"):
+            r.set_mesh(triangles=TRIS, uv=UV, smooth_edges=[[0, 1, 7]])
