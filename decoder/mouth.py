@@ -60,6 +60,7 @@ class MouthInterior:
     parts: tuple[str, ...]  # per interior vertex, its colour block
     colours: dict[str, tuple[int, int, int]]  # RGB per part (the model's, else the defaults)
     geometry: dict[str, float | None]  # proto.mouth.mouth_geometry of the model
+    affine: _AffineMap  # the vertices from the shape (:meth:`vertices`)
 
     @classmethod
     def from_model(cls, model: SpeakerModel) -> MouthInterior | None:
@@ -75,6 +76,7 @@ class MouthInterior:
         triangles, parts = _topology(len(ring), len(upper), len(lower))
         width = float(np.ptp(x0[inner, 0]))
         lips = np.array(sorted(int(i) for i in groups.get("lips", ())) or inner, dtype=np.intp)
+        geometry = mouth_geometry(model.metadata)
         return cls(
             ring,
             upper,
@@ -86,7 +88,8 @@ class MouthInterior:
             triangles,
             parts,
             mouth_colours(model.metadata),
-            mouth_geometry(model.metadata),
+            geometry,
+            _affine_map(ring=ring, upper=upper, lower=lower, jaw=jaw, X0=x0, width=width, geometry=geometry),
         )
 
     @property
@@ -106,41 +109,96 @@ class MouthInterior:
             texture[-1, b * size // len(_BLOCKS) : (b + 1) * size // len(_BLOCKS), :3] = self.colours[name]
 
     def vertices(self, shape: ArrayLike) -> F64:
-        """``(n_vertices, 3)`` head-frame interior vertices for a model shape ``(n_points, 3)``."""
+        """``(n_vertices, 3)`` head-frame interior vertices for a model shape ``(n_points, 3)``:
+        an affine function of the shape's ring and jaw points (:func:`_affine_map`), but for
+        the depth of the teeth and the tongue, set by the lips' deepest point."""
         x = np.asarray(shape, dtype=np.float64)
-        w = self.width_cm
-        ring = x[self.ring]
-        centre = ring.mean(axis=0)
-        g = self.geometry
-        depth = 0.5 * w if g["cavity_depth_cm"] is None else float(g["cavity_depth_cm"])
-        back = np.array([0.0, 0.0, depth])
-        deep = centre + 0.7 * (ring - centre) + back
-        cap = centre + np.array([0.0, 0.1 * w, 1.2 * depth])
-        jaw = (x[self.jaw] - self.X0[self.jaw]).mean(axis=0)
-        # Only the cavity's depth may be None (relative to the width); the rest always has a value.
-        behind, upper_edge, lower_edge = (
-            cast(float, g[k]) for k in ("teeth_behind_cm", "upper_teeth_edge_cm", "lower_teeth_edge_cm")
-        )
-        teeth_z = float(x[self.lips, 2].max()) + behind  # behind every lip point, retracted or not
-        upper = self._band(self.X0[self.upper], top=upper_edge - 0.42, bottom=upper_edge, z=teeth_z)
-        lower = self._band(self.X0[self.lower], top=lower_edge, bottom=lower_edge + 0.38, z=teeth_z)
-        lower = lower + jaw * [1, 1, 0]
-        mid = self.X0[self.lower].mean(axis=0) + jaw
-        mid[2] = teeth_z
-        tongue = mid + np.array(
-            [[-0.3 * w, 0.15, 0.3], [0.3 * w, 0.15, 0.3], [-0.25 * w, 0.05, 1.3], [0.25 * w, 0.05, 1.3]]
-        )
-        return np.vstack([ring, deep, cap[None], upper, lower, tongue])
+        m = self.affine
+        used = x[m.columns]
+        out = np.empty_like(m.constant)
+        out[:, :2] = m.linear_xy @ used[:, :2]
+        out[:, 2] = m.linear_z @ used[:, 2]
+        out += m.constant
+        out[m.behind_lips, 2] += x[self.lips, 2].max()  # behind every lip point, retracted or not
+        return out
 
-    def _band(self, edge: F64, *, top: float, bottom: float, z: float) -> F64:
-        """A teeth band behind an inner-lip edge ``(k, 3)``: ``top`` row then ``bottom`` row, at
-        depth ``z``, narrowed to 85 % of the edge's span."""
-        centre_x = edge[:, 0].mean()
-        narrowed = edge.copy()
-        narrowed[:, 0] = centre_x + 0.85 * (edge[:, 0] - centre_x)
-        narrowed[:, 2] = z
-        offsets = [np.array([0.0, top, 0.0]), np.array([0.0, bottom, 0.0])]
-        return np.vstack([narrowed + o for o in offsets])
+
+@dataclass(frozen=True)
+class _AffineMap:
+    """The interior's vertices from the shape's points ``columns``: ``linear_xy @ x[columns, :2]``
+    and ``linear_z @ x[columns, 2]``, plus ``constant`` ``(n_vertices, 3)``, plus the lips'
+    deepest z on the rows ``behind_lips``."""
+
+    columns: NDArray[np.intp]
+    linear_xy: F64
+    linear_z: F64
+    constant: F64
+    behind_lips: NDArray[np.bool_]
+
+
+def _affine_map(
+    *,
+    ring: NDArray[np.intp],
+    upper: NDArray[np.intp],
+    lower: NDArray[np.intp],
+    jaw: NDArray[np.intp],
+    X0: F64,
+    width: float,
+    geometry: dict[str, float | None],
+) -> _AffineMap:
+    """The geometry of this module's docstring as an affine map, in the vertex order of
+    :func:`_topology`: ring, deep ring, cap, upper teeth (top row, edge row), lower teeth (edge
+    row, bottom row), tongue. The cavity follows the current ring (its deep ring at 70 % around
+    the ring's centre, ``depth`` behind it; its cap 0.1 w lower and 1.2 ``depth`` behind);
+    the teeth bands are the mean shape's inner-lip edges narrowed to 85 %, the lower one and the
+    tongue moved by the jaw points' mean displacement from ``X0`` in x and y."""
+    w = width
+    depth = 0.5 * w if geometry["cavity_depth_cm"] is None else float(geometry["cavity_depth_cm"])
+    behind, upper_edge, lower_edge = (
+        cast(float, geometry[k]) for k in ("teeth_behind_cm", "upper_teeth_edge_cm", "lower_teeth_edge_cm")
+    )
+    columns = np.unique(np.concatenate([ring, jaw]))
+    column = {int(c): k for k, c in enumerate(columns)}
+    n_ring = len(ring)
+    on_ring = np.zeros((n_ring, len(columns)))
+    on_ring[np.arange(n_ring), [column[int(i)] for i in ring]] = 1.0
+    centre = on_ring.mean(axis=0)
+    jaw_mean = np.zeros(len(columns))
+    jaw_mean[[column[int(i)] for i in jaw]] = 1.0 / len(jaw)
+    jaw_rest = X0[jaw].mean(axis=0)
+
+    def band(edge: F64, top: float, bottom: float) -> F64:
+        narrowed = edge.mean(axis=0) + np.array([0.85, 1.0, 0.0]) * (edge - edge.mean(axis=0))
+        narrowed[:, 2] = behind
+        return np.vstack([narrowed + [0.0, top, 0.0], narrowed + [0.0, bottom, 0.0]])
+
+    mid = X0[lower].mean(axis=0) - jaw_rest
+    tongue = np.array(
+        [[-0.3 * w, 0.15, 0.3], [0.3 * w, 0.15, 0.3], [-0.25 * w, 0.05, 1.3], [0.25 * w, 0.05, 1.3]]
+    ) + [mid[0], mid[1], behind]
+    lower_band = band(X0[lower], lower_edge, lower_edge + 0.38) - [jaw_rest[0], jaw_rest[1], 0.0]
+    cavity = np.vstack([on_ring, 0.7 * on_ring + 0.3 * centre, centre[None]])
+    n_teeth = 2 * (len(upper) + len(lower))
+    still = np.zeros((2 * len(upper), len(columns)))
+    moved_by_jaw = np.vstack([still, np.tile(jaw_mean, (2 * len(lower) + 4, 1))])  # lower teeth, tongue
+    constant = np.vstack(
+        [
+            np.zeros((n_ring, 3)),
+            np.tile([0.0, 0.0, depth], (n_ring, 1)),
+            [[0.0, 0.1 * w, 1.2 * depth]],
+            band(X0[upper], upper_edge - 0.42, upper_edge),
+            lower_band,
+            tongue,
+        ]
+    )
+    behind_lips = np.r_[np.zeros(2 * n_ring + 1, bool), np.ones(n_teeth + 4, bool)]
+    return _AffineMap(
+        columns=columns,
+        linear_xy=np.vstack([cavity, moved_by_jaw]),
+        linear_z=np.vstack([cavity, np.zeros((n_teeth + 4, len(columns)))]),
+        constant=constant,
+        behind_lips=behind_lips,
+    )
 
 
 def _topology(n_ring: int, n_upper: int, n_lower: int) -> tuple[NDArray[np.int32], tuple[str, ...]]:

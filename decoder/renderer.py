@@ -31,91 +31,61 @@ __all__ = [
 
 DEBIAN_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
 
+# Mesh vertices are drawn where they are. The edge blend's quads (MeshRenderer.set_mesh's
+# smooth_edges) come after the mesh in the same draw: each quad vertex names its edge's two ends
+# and the third vertex of the edge's triangle (on the inside), and which corner it is; it reads
+# their current positions from the mesh's own vertex buffer (bound as a storage buffer) and
+# lands half the blend's width across the edge in the image, inside or outside, depth_bias cm
+# nearer the camera (so the quad wins the depth test against its own face, not against geometry
+# in front of it).
 _VERTEX_SHADER = """
-#version 330
-uniform mat4 projection;
-in vec3 in_position;
-in vec2 in_uv;
-in vec3 in_normal;
-out vec2 v_uv;
-out vec3 v_normal;
-out float v_offset;
-void main() {
-    gl_Position = projection * vec4(in_position, 1.0);
-    v_uv = in_uv;
-    v_normal = in_normal;
-    v_offset = 0.0;
-}
-"""
-
-# The edge blend (MeshRenderer.set_mesh's smooth_edges): each boundary edge, given as a triangle
-# (its two ends, then the third vertex of its face, which says where the inside is), becomes a
-# quad of edge_width px across the edge in the image, drawn depth_bias cm nearer the camera so
-# that it wins the depth test against its own face but not against geometry in front of it.
-_EDGE_VERTEX_SHADER = """
-#version 330
-in vec3 in_position;
-in vec2 in_uv;
-in vec3 in_normal;
-out vec3 g_position;
-out vec2 g_uv;
-out vec3 g_normal;
-void main() {
-    g_position = in_position;
-    g_uv = in_uv;
-    g_normal = in_normal;
-}
-"""
-
-_EDGE_GEOMETRY_SHADER = """
-#version 330
-layout(triangles) in;
-layout(triangle_strip, max_vertices = 4) out;
+#version 430
 uniform mat4 projection;
 uniform vec2 viewport;
 uniform float edge_width;
 uniform float depth_bias;
-in vec3 g_position[];
-in vec2 g_uv[];
-in vec3 g_normal[];
+layout(std430, binding = 0) readonly buffer Positions { float positions[]; };
+layout(std430, binding = 1) readonly buffer Normals { float normals[]; };
+in vec3 in_position;
+in vec2 in_uv;
+in vec3 in_normal;
+in ivec4 in_edge;
 out vec2 v_uv;
 out vec3 v_normal;
 out float v_offset;
-vec4 clip_of(int k) { return projection * vec4(g_position[k], 1.0); }
-float depth_of(int k) {  // normalised depth, depth_bias nearer the camera
-    vec4 p = projection * vec4(g_position[k] - vec3(0.0, 0.0, depth_bias), 1.0);
-    return p.z / p.w;
-}
+flat out int v_edge;
+vec3 position_of(int i) { return vec3(positions[3 * i], positions[3 * i + 1], positions[3 * i + 2]); }
 vec2 window_of(vec4 p) { return (p.xy / p.w * 0.5 + 0.5) * viewport; }
-void emit(vec4 p, vec2 shift, float offset, int k) {
-    vec2 w = window_of(p) + shift;
-    gl_Position = vec4((w / viewport * 2.0 - 1.0) * p.w, depth_of(k) * p.w, p.w);
-    v_uv = g_uv[k];
-    v_normal = g_normal[k];
-    v_offset = offset;
-    EmitVertex();
-}
 void main() {
-    vec4 a = clip_of(0), b = clip_of(1), c = clip_of(2);
-    if (a.w <= 0.0 || b.w <= 0.0 || c.w <= 0.0) return;
-    vec2 along = window_of(b) - window_of(a);
-    float len = length(along);
-    if (len < 1e-4) return;
-    along /= len;
-    vec2 out_dir = vec2(-along.y, along.x);
-    if (dot(out_dir, window_of(c) - window_of(a)) > 0.0) out_dir = -out_dir;
-    float h = 0.5 * edge_width;
-    // Not extended past the ends: at a convex corner that covered pixels outside the mesh.
-    emit(a, -out_dir * h, -h, 0);
-    emit(a, out_dir * h, h, 0);
-    emit(b, -out_dir * h, -h, 1);
-    emit(b, out_dir * h, h, 1);
-    EndPrimitive();
+    v_uv = in_uv;
+    if (in_edge.x < 0) {
+        gl_Position = projection * vec4(in_position, 1.0);
+        v_normal = in_normal;
+        v_offset = 0.0;
+        v_edge = 0;
+        return;
+    }
+    vec4 a = projection * vec4(position_of(in_edge.x), 1.0);
+    vec4 b = projection * vec4(position_of(in_edge.y), 1.0);
+    vec4 c = projection * vec4(position_of(in_edge.z), 1.0);
+    vec2 along = normalize(window_of(b) - window_of(a) + vec2(1e-9, 0.0));
+    vec2 outwards = vec2(-along.y, along.x);
+    if (dot(outwards, window_of(c) - window_of(a)) > 0.0) outwards = -outwards;
+    int end = in_edge.w < 2 ? in_edge.x : in_edge.y;
+    float offset = (in_edge.w % 2 == 0 ? -0.5 : 0.5) * edge_width;
+    vec3 p = position_of(end);
+    vec4 clip = projection * vec4(p, 1.0);
+    vec4 nearer = projection * vec4(p - vec3(0.0, 0.0, depth_bias), 1.0);
+    vec2 w = window_of(clip) + outwards * offset;
+    gl_Position = vec4((w / viewport * 2.0 - 1.0) * clip.w, nearer.z / nearer.w * clip.w, clip.w);
+    v_normal = vec3(normals[3 * end], normals[3 * end + 1], normals[3 * end + 2]);
+    v_offset = offset;
+    v_edge = 1;
 }
 """
 
 _FRAGMENT_SHADER = """
-#version 330
+#version 430
 uniform sampler2D albedo;
 uniform sampler2D detail;
 uniform int detailed;
@@ -123,12 +93,12 @@ uniform vec3 light_direction;
 uniform float ambient;
 uniform float diffuse;
 uniform int lit;
-uniform int edge;
 uniform float edge_width;
 uniform vec3 background;
 in vec2 v_uv;
 in vec3 v_normal;
 in float v_offset;
+flat in int v_edge;
 out vec4 colour;
 void main() {
     vec3 rgb = texture(albedo, v_uv).rgb;
@@ -138,7 +108,7 @@ void main() {
         if (n.z > 0.0) n = -n;  // face the camera whatever the winding
         rgb *= ambient + diffuse * max(dot(n, light_direction), 0.0);
     }
-    if (edge == 1) {
+    if (v_edge == 1) {
         // The fraction of the pixel inside the edge, for a box filter edge_width px wide.
         float inside = clamp(0.5 - v_offset / edge_width, 0.0, 1.0);
         colour = vec4(mix(background, rgb, inside), inside);
@@ -150,10 +120,11 @@ void main() {
 
 
 #: :meth:`MeshRenderer.set_mesh`'s ``smooth_edges`` blend the mesh into the background over this
-#: many output pixels across each edge (1: a box filter, an anti-aliased edge; more: softer).
+#: many output pixels across each edge (1: a box filter, an anti-aliased edge, within 0.005 of a
+#: 16x supersampled render's coverage where a hard edge is 0.065 off; more: softer, the area kept).
 EDGE_WIDTH_PX = 1.5
-#: ... drawn this much nearer the camera (cm) than the edge, so that it wins the depth test
-#: against the edge's own face but not against geometry in front of it.
+#: The edge quads are drawn this much nearer the camera (cm) than their edge, so that they win
+#: the depth test against the edge's own face but not against geometry in front of it.
 EDGE_DEPTH_BIAS_CM = 0.5
 
 
@@ -296,32 +267,23 @@ class MeshRenderer:
         with self._ctx:
             self._ctx.enable(moderngl.DEPTH_TEST)
             self._program = self._ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-            self._edge_program = self._ctx.program(
-                vertex_shader=_EDGE_VERTEX_SHADER,
-                geometry_shader=_EDGE_GEOMETRY_SHADER,
-                fragment_shader=_FRAGMENT_SHADER,
+            self._program["projection"].write(
+                projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
             )
-            projection = projection_matrix(dense, near=near, far=far).T.astype("f4").tobytes()
-            for program in self._programs:
-                program["projection"].write(projection)
-                program["albedo"].value = 0
-                program["detailed"].value = 0
-            self._program["edge"].value = 0
-            self._edge_program["edge"].value = 1
-            self._edge_program["viewport"].value = self._size
-            self._edge_program["edge_width"].value = EDGE_WIDTH_PX * self.supersample
-            self._edge_program["depth_bias"].value = EDGE_DEPTH_BIAS_CM
-            self._edge_program["background"].value = self._background
+            self._program["viewport"].value = self._size
+            self._program["edge_width"].value = EDGE_WIDTH_PX * self.supersample
+            self._program["depth_bias"].value = EDGE_DEPTH_BIAS_CM
+            self._program["background"].value = self._background
             self._fbo = self._ctx.framebuffer(
                 color_attachments=[self._ctx.renderbuffer(self._size, components=4)],
                 depth_attachment=self._ctx.depth_renderbuffer(self._size),
             )
+        self._dense = dense
         self._vao: Any = None
         self._buffers: dict[str, Any] = {}
         self._texture: Any = None
         self._spare: Any = None
         self._detail: Any = None
-        self._edges: Any = None
         self._n_vertices = 0
         self._triangles = np.zeros((0, 3), dtype=np.int32)
 
@@ -342,11 +304,6 @@ class MeshRenderer:
             self._ctx.release()
             self._ctx = None
 
-    @property
-    def _programs(self) -> tuple[Any, Any]:
-        """The mesh's program and the edge blend's (they share the fragment shader's uniforms)."""
-        return (self._program, self._edge_program)
-
     def _current(self) -> Any:
         """Make this renderer's context current for a ``with`` block (the previous one after)."""
         if self._ctx is None:
@@ -361,9 +318,10 @@ class MeshRenderer:
         background, such as a delegate's outline). Each pixel within ``EDGE_WIDTH_PX / 2`` of
         such an edge becomes the mix of the mesh's colour and the background by the fraction
         of it inside the mesh (a box filter of that width across the edge), instead of the
-        staircase of whole pixels: an anti-aliased silhouette at about the cost of one more
-        small triangle per edge (llvmpipe: multisampling or supersampling tripled a 640x480
-        delegate's render, issue 24). The coverage of :meth:`render` is that fraction there.
+        staircase of whole pixels: an anti-aliased silhouette for two thin triangles an edge,
+        placed by the vertex shader in the mesh's own draw (llvmpipe: multisampling or
+        supersampling tripled a 640x480 delegate's render, issue 24). The coverage of
+        :meth:`render` is that fraction there.
         """
         tri = np.ascontiguousarray(triangles, dtype=np.int32)
         uv_f = np.ascontiguousarray(uv, dtype=np.float32)
@@ -380,33 +338,41 @@ class MeshRenderer:
         if edges.size and (edges.min() < 0 or edges.max() >= len(uv_f)):
             raise ValueError("smooth_edges: index out of range of the vertices")
         with self._current() as ctx:
-            for vao in (self._vao, self._edges):
-                if vao is not None:
-                    vao.release()
+            if self._vao is not None:
+                self._vao.release()
             for buffer in self._buffers.values():
                 buffer.release()
             self._n_vertices = len(uv_f)
             self._triangles = tri
+            # The edge quads' vertices follow the mesh's (4 an edge: its first end inside, then
+            # outside, its second end likewise), their triangles the mesh's.
+            n, n_quads = self._n_vertices, len(edges)
+            ends = np.c_[edges[:, 0], edges[:, 0], edges[:, 1], edges[:, 1]].ravel()
+            corner = np.c_[edges[:, :3].repeat(4, axis=0), np.tile(np.arange(4, dtype=np.int32), n_quads)]
+            mesh_rows = np.tile(np.array([-1, 0, 0, 0], dtype=np.int32), (n, 1))
+            first = n + 4 * np.arange(n_quads, dtype=np.int32)[:, None]
+            quads = first + np.array([0, 1, 2, 1, 3, 2], dtype=np.int32)
             self._buffers = {
-                "position": ctx.buffer(reserve=self._n_vertices * 12),
+                "position": ctx.buffer(reserve=(n + 4 * n_quads) * 12),
                 "normal": ctx.buffer(
-                    np.tile(np.array([0, 0, -1], dtype=np.float32), (self._n_vertices, 1)).tobytes()
+                    np.tile(np.array([0, 0, -1], dtype=np.float32), (n + 4 * n_quads, 1)).tobytes()
                 ),
-                "uv": ctx.buffer(uv_f.tobytes()),
-                "index": ctx.buffer(tri.tobytes()),
+                "uv": ctx.buffer(np.ascontiguousarray(np.vstack([uv_f, uv_f[ends]])).tobytes()),
+                "edge": ctx.buffer(np.ascontiguousarray(np.vstack([mesh_rows, corner]), np.int32).tobytes()),
+                "index": ctx.buffer(np.ascontiguousarray(np.vstack([tri, quads.reshape(-1, 3)])).tobytes()),
             }
-            attributes = [
-                (self._buffers["position"], "3f", "in_position"),
-                (self._buffers["uv"], "2f", "in_uv"),
-                (self._buffers["normal"], "3f", "in_normal"),
-            ]
-            self._vao = ctx.vertex_array(self._program, attributes, index_buffer=self._buffers["index"])
-            self._edges = None
-            if len(edges):
-                self._buffers["edges"] = ctx.buffer(edges.tobytes())
-                self._edges = ctx.vertex_array(
-                    self._edge_program, attributes, index_buffer=self._buffers["edges"]
-                )
+            self._buffers["position"].bind_to_storage_buffer(0)
+            self._buffers["normal"].bind_to_storage_buffer(1)
+            self._vao = ctx.vertex_array(
+                self._program,
+                [
+                    (self._buffers["position"], "3f", "in_position"),
+                    (self._buffers["uv"], "2f", "in_uv"),
+                    (self._buffers["normal"], "3f", "in_normal"),
+                    (self._buffers["edge"], "4i", "in_edge"),
+                ],
+                index_buffer=self._buffers["index"],
+            )
 
     def set_texture(self, texture: ArrayLike, *, mipmaps: bool = True) -> None:
         """Set the albedo texture, ``(rows, cols, 3)`` uint8 RGB or ``(rows, cols, 4)`` RGBA (the
@@ -439,9 +405,8 @@ class MeshRenderer:
             self._detail.filter = (minify, moderngl.LINEAR)
             if mipmaps:
                 self._detail.build_mipmaps()
-            for program in self._programs:
-                program["detail"].value = 1
-                program["detailed"].value = 1
+            self._program["detail"].value = 1
+            self._program["detailed"].value = 1
 
     def _upload_texture(self, ctx: Any, texture: ArrayLike, *, mipmaps: bool) -> None:
         """:meth:`set_texture`, inside this renderer's current context ``ctx``."""
@@ -498,27 +463,18 @@ class MeshRenderer:
             self._buffers["position"].write(np.ascontiguousarray(pos).data)
             if lighting is not None:
                 self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
-            for program in self._programs if self._edges is not None else (self._program,):
-                program["lit"].value = 0 if lighting is None else 1
-                if lighting is not None:
-                    direction = np.asarray(lighting.direction, dtype=np.float64)
-                    program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
-                    program["ambient"].value = lighting.ambient
-                    program["diffuse"].value = lighting.diffuse
+            self._program["lit"].value = 0 if lighting is None else 1
+            if lighting is not None:
+                direction = np.asarray(lighting.direction, dtype=np.float64)
+                self._program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
+                self._program["ambient"].value = lighting.ambient
+                self._program["diffuse"].value = lighting.diffuse
             self._fbo.use()
             self._fbo.clear(*self._background, 0.0)
             self._texture.use(0)
             if self._detail is not None:
                 self._detail.use(1)
             self._vao.render()
-            if self._edges is not None:
-                # Replacing, not blending: the fragment computes the mix with the background.
-                # Depth is tested (hidden edges stay hidden) but not written.
-                self._fbo.depth_mask = False
-                ctx.depth_func = "<="
-                self._edges.render()
-                ctx.depth_func = "<"
-                self._fbo.depth_mask = True
 
     def _read(self, *, components: int) -> NDArray[np.uint8]:
         """The framebuffer: ``(dense height, dense width, components)`` uint8, rows top to bottom."""
