@@ -95,7 +95,7 @@ AV1_CRF = (24, 32, 40, 46, 52, 57, 61, 63)
 #: The delegate of today's product (``after``) and before issue 24 (``before``).
 VARIANTS = {
     "after": {},
-    "before": {"texture_slots": TEXTURE_KINDS, "mouth_interior": False},
+    "before": {"texture_slots": TEXTURE_KINDS, "mouth_interior": False, "smooth_outline": False},
 }
 THRESHOLDS = {
     "face_ssim_true_min": 0.90,

@@ -73,6 +73,9 @@ class DelegateRenderer:
         Draw the mouth interior behind the lips (:mod:`decoder.mouth`); without it an open
         mouth shows the background, as delegates did before issue 24 (``make bench-quality``'s
         "before" figures).
+    smooth_outline
+        Blend the face's outline into the background (:meth:`MeshRenderer.set_mesh`'s
+        ``smooth_edges``); without it the edge is a staircase of whole pixels, as before issue 24.
     """
 
     def __init__(
@@ -84,6 +87,7 @@ class DelegateRenderer:
         downscale: int = 1,
         texture_slots: tuple[str, ...] = TEXTURE_SLOTS,
         mouth_interior: bool = True,
+        smooth_outline: bool = True,
     ) -> None:
         self.model = model
         self._contact = lip_contact_pairs(X0=model.X0, point_groups=model.point_groups)
@@ -100,7 +104,9 @@ class DelegateRenderer:
             triangles_all = np.vstack([triangles_all, self.mouth.triangles + model.n_points])
             uv_all = np.vstack([uv_all, self.mouth.uv(texture_size)])
         self._renderer.set_mesh(
-            triangles=triangles_all, uv=uv_all, smooth_edges=self._outline(mouth_drawn=self.mouth is not None)
+            triangles=triangles_all,
+            uv=uv_all,
+            smooth_edges=self._outline(mouth_drawn=self.mouth is not None) if smooth_outline else None,
         )
         self._slot: TextureSlot | None = None
         if self.texture_kind is None:

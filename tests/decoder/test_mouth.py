@@ -42,9 +42,9 @@ def _mouth_pixels(model, alpha, pose, image_shape) -> np.ndarray:
     return cv2.erode(mask, np.ones((5, 5), np.uint8)) > 0
 
 
-def _render(model, alpha, pose):
+def _render(model, alpha, pose, **options):
     parameters = FaceParameters(alpha=alpha, translation=pose[:3], rotation=pose[3:])
-    with DelegateRenderer(model, background=GREEN) as renderer:
+    with DelegateRenderer(model, background=GREEN, **options) as renderer:
         return renderer.render(parameters), renderer.mouth
 
 
@@ -112,7 +112,7 @@ def test_malformed_interior_colours_fall_back_to_the_defaults():
     assert mouth_colours(odd) == {**DEFAULT_MOUTH_RGB, "tongue": (9, 8, 7)}
 
 
-def test_the_silhouette_is_blended_into_the_tile_not_cut_out(built_model_file, monkeypatch):
+def test_the_silhouette_is_blended_into_the_tile_not_cut_out(built_model_file):
     """The delegate's outline pixels lie between the face and the tile's colour (against the same
     delegate with a hard edge); away from the outline nothing changes, and the inner lips' rim,
     in front of the mouth interior, is not blended with the tile."""
@@ -121,8 +121,7 @@ def test_the_silhouette_is_blended_into_the_tile_not_cut_out(built_model_file, m
     model = load_artifact(built_model_file)
     alpha, pose = neutral_posture(model)
     smooth, _ = _render(model, alpha, pose)
-    monkeypatch.setattr(DelegateRenderer, "_outline", lambda self, **_: np.zeros((0, 3), np.int32))
-    hard, _ = _render(model, alpha, pose)
+    hard, _ = _render(model, alpha, pose, smooth_outline=False)
     smooth, hard = smooth.astype(int), hard.astype(int)
     face = (np.abs(hard - GREEN).sum(axis=2) > 0).astype(np.uint8)
     far_outside = cv2.dilate(face, np.ones((5, 5), np.uint8)) == 0
