@@ -111,6 +111,17 @@ def inner_lip_halves(
     return upper[np.argsort(x0[upper, 0], kind="stable")], lower[np.argsort(x0[lower, 0], kind="stable")]
 
 
+def middle_height(points: ArrayLike, half: NDArray[np.intp]) -> float:
+    """The y (cm, head frame) of an inner-lip half (as :func:`inner_lip_halves` gives it, from
+    right to left) at the middle of its x-extent, along its polyline, in a shape ``points``
+    ``(n_points, 3)``: where the encoder measures the teeth's edges (the mouth's central columns)
+    and where the decoder's teeth band, which follows every point of the half, has that edge."""
+    x = np.asarray(points, dtype=np.float64)[half]
+    order = np.argsort(x[:, 0], kind="stable")
+    xs, ys = x[order, 0], x[order, 1]
+    return float(np.interp(0.5 * (xs[0] + xs[-1]), xs, ys))
+
+
 def mouth_colours(metadata: Mapping[str, Any]) -> dict[str, tuple[int, int, int]]:
     """The interior's RGB per part from a model's metadata, each part that is missing or
     malformed from :data:`DEFAULT_MOUTH_RGB`."""

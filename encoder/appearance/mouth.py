@@ -34,7 +34,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from encoder.metrics import lip_measures
 from proto.camera import Intrinsics, camera_from_head, project_points
-from proto.mouth import DEFAULT_MOUTH_RGB, inner_lip_halves, inner_lip_ring
+from proto.mouth import DEFAULT_MOUTH_RGB, inner_lip_halves, inner_lip_ring, middle_height
 
 __all__ = ["MIN_APERTURE_CM", "measure_interior_section", "measure_mouth_colours", "measure_teeth_edges"]
 
@@ -115,9 +115,9 @@ def measure_interior_section(
         upper_teeth = teeth & (p[:, 1] <= centre[1])
         lower_teeth = teeth & (p[:, 1] > centre[1])
         if upper_teeth.sum() >= 3 and upper_lip.size:
-            geometry["upper_teeth_edge_cm"] = float(p[upper_teeth, 1].max() - x[upper_lip, 1].mean())
+            geometry["upper_teeth_edge_cm"] = float(p[upper_teeth, 1].max() - middle_height(x, upper_lip))
         if lower_teeth.sum() >= 3 and lower_lip.size:
-            geometry["lower_teeth_edge_cm"] = float(p[lower_teeth, 1].min() - x[lower_lip, 1].mean())
+            geometry["lower_teeth_edge_cm"] = float(p[lower_teeth, 1].min() - middle_height(x, lower_lip))
     geometry["cavity_depth_cm"] = float(p[:, 2].max() - centre[2])
     return {k: round(v, 4) for k, v in geometry.items()}, colour
 
@@ -173,8 +173,8 @@ def measure_teeth_edges(
     and from the lower lip up; their medians, turned into cm at the mouth's depth, put the upper
     teeth's edge (rigid with the skull) below the upper inner lip and the lower teeth's (moving
     with the jaw) above the lower one. Each edge is the median over the visemes, relative to the
-    mean shape ``X0``'s inner lips (the lower one plus the viseme's mean ``jaw`` displacement), as
-    the decoder places them.
+    mean shape ``X0``'s inner lips at the mouth's middle (:func:`proto.mouth.middle_height`; the
+    lower one plus the viseme's mean ``jaw`` displacement), as the decoder places them.
     """
     ring = inner_lip_ring(X0, point_groups)
     x0 = np.asarray(X0, dtype=np.float64)
@@ -197,8 +197,10 @@ def measure_teeth_edges(
             continue
         cm_per_px = float(cam[:, 2].mean()) / intrinsics.fy
         shift = (pts[i][jaw] - x0[jaw]).mean(axis=0)[1]
-        up_edges.append(pts[i][upper, 1].mean() + runs[0] * cm_per_px - x0[upper, 1].mean())
-        low_edges.append(pts[i][lower, 1].mean() - runs[1] * cm_per_px - x0[lower, 1].mean() - shift)
+        up_edges.append(middle_height(pts[i], upper) + runs[0] * cm_per_px - middle_height(x0, upper))
+        low_edges.append(
+            middle_height(pts[i], lower) - runs[1] * cm_per_px - middle_height(x0, lower) - shift
+        )
     if not up_edges:
         return {}
     return {

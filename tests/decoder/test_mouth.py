@@ -192,8 +192,8 @@ def test_an_interior_section_gives_the_shape_and_the_tongue():
     lips[:, 2] = np.where(np.arange(12) % 2 == 0, 0.0, 0.3)
     groups = {"lip_inner": tuple(range(12)), "lips": tuple(range(12))}
     # Teeth 0.2 cm behind the lips, upper edge 0.1 below the upper lip, lower top 0.05 below the lower lip.
-    upper_lip_y = lips[lips[:, 1] <= 0, 1].mean()
-    lower_lip_y = lips[lips[:, 1] > 0, 1].mean()
+    # The lips' edges at the mouth's middle (x = 0), half-way between the two points either side.
+    upper_lip_y, lower_lip_y = -0.3 * np.cos(np.pi / 12), 0.3 * np.cos(np.pi / 12)
     teeth = [[x, y, 0.5] for x in (-1, 0, 1) for y in (upper_lip_y + 0.1 - 0.4, upper_lip_y + 0.1)]
     teeth += [[x, y, 0.5] for x in (-1, 0, 1) for y in (lower_lip_y + 0.05, lower_lip_y + 0.45)]
     cavity = [[x, 0.0, z] for x in (-1, 1) for z in (1.0, 4.0)]

@@ -2,6 +2,7 @@
 against and the decoder draws it by."""
 
 import numpy as np
+import pytest
 
 from proto.mouth import inner_lip_halves, inner_lip_ring
 
@@ -39,3 +40,19 @@ def test_the_ring_goes_around_the_mouth():
     angles = np.unwrap(np.arctan2(x0[order][ring, 1], x0[order][ring, 0]))
     assert (np.diff(angles) > 0).all()
     assert inner_lip_ring(x0, {}).size == 0
+
+
+def test_the_middle_height_is_the_lip_line_at_the_mouths_middle():
+    """Not the mean over the half, which the corners pull up: the y along the half's polyline
+    half-way across it, where the teeth are measured and drawn."""
+    from proto.mouth import middle_height
+
+    x0 = _ellipse()  # the lower half (y > 0): corners at y = 0, the middle at y = 0.5
+    groups = {"lip_inner": list(range(8)), "lip_upper": [4, 5, 6, 7, 0], "lip_lower": [0, 1, 2, 3, 4]}
+    upper, lower = inner_lip_halves(x0, groups)
+    assert middle_height(x0, lower) == pytest.approx(0.5)
+    assert middle_height(x0, upper) == pytest.approx(-0.5)
+    assert x0[lower, 1].mean() < 0.4  # what the mean would have said
+    lowered = x0.copy()
+    lowered[2, 1] += 0.3  # the middle point 0.3 cm lower
+    assert middle_height(lowered, lower) == pytest.approx(0.8)
