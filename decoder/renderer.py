@@ -278,7 +278,6 @@ class MeshRenderer:
                 color_attachments=[self._ctx.renderbuffer(self._size, components=4)],
                 depth_attachment=self._ctx.depth_renderbuffer(self._size),
             )
-        self._dense = dense
         self._vao: Any = None
         self._buffers: dict[str, Any] = {}
         self._texture: Any = None
