@@ -53,14 +53,11 @@ class MouthInterior:
     upper: NDArray[np.intp]  # upper inner-lip points, from the speaker's right to left
     lower: NDArray[np.intp]  # lower inner-lip points, likewise
     jaw: NDArray[np.intp]
-    X0: F64
-    width_cm: float
     lips: NDArray[np.intp]  # every lip point: the teeth stay behind them
     triangles: NDArray[np.int32]  # into the interior's own vertices
     parts: tuple[str, ...]  # per interior vertex, its colour block
     colours: dict[str, tuple[int, int, int]]  # RGB per part (the model's, else the defaults)
-    geometry: dict[str, float | None]  # proto.mouth.mouth_geometry of the model
-    affine: _AffineMap  # the vertices from the shape (:meth:`vertices`)
+    affine: _AffineMap  # the vertices from the shape (:meth:`vertices`), by the model's geometry
 
     @classmethod
     def from_model(cls, model: SpeakerModel) -> MouthInterior | None:
@@ -74,23 +71,17 @@ class MouthInterior:
         ring = inner_lip_ring(x0, groups)
         upper, lower = inner_lip_halves(x0, groups)
         triangles, parts = _topology(len(ring), len(upper), len(lower))
-        width = float(np.ptp(x0[inner, 0]))
         lips = np.array(sorted(int(i) for i in groups.get("lips", ())) or inner, dtype=np.intp)
-        geometry = mouth_geometry(model.metadata)
-        return cls(
-            ring,
-            upper,
-            lower,
-            jaw,
-            x0,
-            width,
-            lips,
-            triangles,
-            parts,
-            mouth_colours(model.metadata),
-            geometry,
-            _affine_map(ring=ring, upper=upper, lower=lower, jaw=jaw, X0=x0, width=width, geometry=geometry),
+        affine = _affine_map(
+            ring=ring,
+            upper=upper,
+            lower=lower,
+            jaw=jaw,
+            X0=x0,
+            width=float(np.ptp(x0[inner, 0])),
+            geometry=mouth_geometry(model.metadata),
         )
+        return cls(ring, upper, lower, jaw, lips, triangles, parts, mouth_colours(model.metadata), affine)
 
     @property
     def n_vertices(self) -> int:
@@ -192,13 +183,11 @@ def _affine_map(
         ]
     )
     behind_lips = np.r_[np.zeros(2 * n_ring + 1, bool), np.ones(n_teeth + 4, bool)]
-    return _AffineMap(
-        columns=columns,
-        linear_xy=np.vstack([cavity, moved_by_jaw]),
-        linear_z=np.vstack([cavity, np.zeros((n_teeth + 4, len(columns)))]),
-        constant=constant,
-        behind_lips=behind_lips,
-    )
+    linear_xy = np.vstack([cavity, moved_by_jaw])
+    linear_z = np.vstack([cavity, np.zeros((n_teeth + 4, len(columns)))])
+    for array in (columns, linear_xy, linear_z, constant, behind_lips):
+        array.setflags(write=False)
+    return _AffineMap(columns, linear_xy, linear_z, constant, behind_lips)
 
 
 def _topology(n_ring: int, n_upper: int, n_lower: int) -> tuple[NDArray[np.int32], tuple[str, ...]]:

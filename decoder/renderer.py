@@ -344,7 +344,9 @@ class MeshRenderer:
             self._n_vertices = len(uv_f)
             self._triangles = tri
             # The edge quads' vertices follow the mesh's (4 an edge: its first end inside, then
-            # outside, its second end likewise), their triangles the mesh's.
+            # outside, its second end likewise), their triangles the mesh's. Their rows of the
+            # position and normal buffers are never written: the vertex shader reads their ends'
+            # rows instead; they exist because every attribute covers every vertex.
             n, n_quads = self._n_vertices, len(edges)
             ends = np.c_[edges[:, 0], edges[:, 0], edges[:, 1], edges[:, 1]].ravel()
             corner = np.c_[edges[:, :3].repeat(4, axis=0), np.tile(np.arange(4, dtype=np.int32), n_quads)]
@@ -460,10 +462,9 @@ class MeshRenderer:
             if texture is not None:
                 self._upload_texture(ctx, texture, mipmaps=False)
             self._buffers["position"].write(np.ascontiguousarray(pos).data)
-            if lighting is not None:
-                self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
             self._program["lit"].value = 0 if lighting is None else 1
             if lighting is not None:
+                self._buffers["normal"].write(np.ascontiguousarray(normals, dtype=np.float32).tobytes())
                 direction = np.asarray(lighting.direction, dtype=np.float64)
                 self._program["light_direction"].value = tuple(direction / np.linalg.norm(direction))
                 self._program["ambient"].value = lighting.ambient

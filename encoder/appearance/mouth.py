@@ -178,9 +178,8 @@ def measure_teeth_edges(
     """
     ring = inner_lip_ring(X0, point_groups)
     x0 = np.asarray(X0, dtype=np.float64)
-    inner = np.array(sorted(int(i) for i in point_groups.get("lip_inner", ())), dtype=np.intp)
     jaw = np.array(sorted(int(i) for i in point_groups.get("jaw", ())), dtype=np.intp)
-    if ring.size < 3 or inner.size == 0 or jaw.size == 0:
+    if ring.size < 3 or jaw.size == 0:
         return {}
     upper, lower = inner_lip_halves(x0, point_groups)
     teeth, cavity = np.asarray(teeth_rgb, dtype=np.float64), np.asarray(cavity_rgb, dtype=np.float64)

@@ -8,8 +8,8 @@ from proto.mouth import inner_lip_halves, inner_lip_ring
 
 
 def _ellipse(n: int = 8) -> np.ndarray:
-    """``n`` inner-lip points on an ellipse in the head frame (x to the left, y down), from the
-    right corner, clockwise in the image; the corners at indices 0 and n/2."""
+    """``n`` inner-lip points on an ellipse in the head frame (x to the speaker's left, y down),
+    from the left corner (x = +2); the corners at indices 0 and n/2."""
     angle = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
     return np.c_[2.0 * np.cos(angle), 0.5 * np.sin(angle), np.zeros(n)]
 
