@@ -29,7 +29,7 @@ from encoder.tracking.product import product_tracker, tracking_ladder
 from encoder.tracking.sequence import SequenceTracker
 from proto.artifact import SpeakerModel
 from proto.fap import ROTATION_FAPS, TRACKED_FAPS, faps_from_parameters, quantise_faps
-from proto.fap_file import format_stream_frame
+from proto.fap_file import StreamNumbering, format_stream_frame
 from proto.frame_record import FrameRecord
 from proto.keys import RoomKeys
 from proto.sframe import FrameSealer, RoomKeyBundle
@@ -200,7 +200,7 @@ class EncoderLoop:
         self.stats = EncoderStats()
         self._room_keys = room_keys
         self._sealer: FrameSealer | None = None
-        self._first_capture_us: int | None = None
+        self._fap_numbering = StreamNumbering(fps=options.fps)
         self._last_index: int | None = None
         self._info = json.dumps(
             {
@@ -342,14 +342,13 @@ class EncoderLoop:
         return self._sealer.seal(data, key_expr=key_expr)
 
     def _fap_message(self, frame: CapturedFrame, faps: Any) -> str | bytes:
-        # Numbered in nominal periods from the first frame: skipped camera frames leave gaps, so
-        # a file written from the stream plays at the captured speed.
-        if self._first_capture_us is None:
-            self._first_capture_us = frame.capture_us
-        fps = self.options.fps
-        number = max(0, round((frame.capture_us - self._first_capture_us) * fps / 1e6))
+        # Numbered in nominal periods from the first frame, never repeating: skipped camera
+        # frames leave gaps, so a file written from the stream plays at the captured speed.
         text = format_stream_frame(
-            number=number, timestamp_us=frame.capture_us, fps=fps, values=quantise_faps(faps)
+            number=self._fap_numbering.number(frame.capture_us),
+            timestamp_us=frame.capture_us,
+            fps=self.options.fps,
+            values=quantise_faps(faps),
         )
         return text if self._sealer is None else self._sealer.seal(text.encode(), key_expr=self.fap_key)
 

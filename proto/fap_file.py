@@ -15,8 +15,9 @@ tools read.
 
 The FAP stream (one zenoh message per frame, ``docs/fap.md``) is the same grammar without the
 header: a comment ``# facecodec fps=<fps> timestamp_us=<us>`` carries the frame rate and the
-capture time (players skip ``#`` lines), then the mask and value lines, the frame number counting
-nominal periods from the stream's first frame so that skipped camera frames leave gaps.
+capture time, then the mask and value lines, the frame number counting nominal periods from the
+stream's first frame so that skipped camera frames leave gaps, and never repeating
+(:class:`StreamNumbering`).
 :func:`frames_at_frame_rate` turns such numbered frames into the contiguous frames of a file.
 
 Pure text in, text out: the caller reads and writes the files.
@@ -33,6 +34,7 @@ __all__ = [
     "FapFile",
     "FapFileError",
     "FapFrame",
+    "StreamNumbering",
     "format_fap",
     "format_fap_frame",
     "format_fap_header",
@@ -261,6 +263,31 @@ def parse_stream_frame(text: str, *, default_fps: float = 25.0) -> StreamFrame:
     if len(parsed.frames) != 1:
         raise FapFileError(f"line 2: a FAP stream message holds one frame, got {len(parsed.frames)}")
     return StreamFrame(frame=parsed.frames[0], fps=fps, timestamp_us=timestamp)
+
+
+@dataclass(slots=True)
+class StreamNumbering:
+    """The frame numbers of a FAP stream: the nominal period nearest the capture time, counted
+    from the stream's first frame, or the number after the previous one when that is not later.
+
+    ``number = max(previous + 1, round((t - t0) * fps))``: numbers follow capture time (a skipped
+    camera frame leaves a gap) and never repeat, so that a file written from the stream keeps
+    every frame. A frame captured more than half a period late takes the next period's number;
+    the one after it, on time, then takes the number after that, and the lead closes at the next
+    gap (``proto/SPEC.md``, section 8.2).
+    """
+
+    fps: float
+    first_us: int | None = None
+    previous: int = -1
+
+    def number(self, capture_us: int) -> int:
+        """The number of the frame captured at ``capture_us`` (microseconds, non-decreasing)."""
+        if self.first_us is None:
+            self.first_us = capture_us
+        nominal = round((capture_us - self.first_us) * self.fps / 1e6)
+        self.previous = max(self.previous + 1, nominal)
+        return self.previous
 
 
 def frames_at_frame_rate(frames: Sequence[FapFrame], *, max_gap: int = 250) -> tuple[FapFrame, ...]:

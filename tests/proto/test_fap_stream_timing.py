@@ -2,11 +2,13 @@
 frame numbers count nominal periods, and a file written from a stream with gaps plays at the
 captured speed."""
 
+import numpy as np
 import pytest
 
 from proto.fap_file import (
     FapFileError,
     FapFrame,
+    StreamNumbering,
     format_stream_frame,
     frames_at_frame_rate,
     parse_fap,
@@ -52,3 +54,21 @@ def test_a_file_from_a_stream_with_skipped_frames_plays_at_the_captured_speed():
     # A repeated or late frame is dropped; a restart (a gap over max_gap) is closed up.
     again = frames_at_frame_rate([*frames[:3], frames[1], FapFrame(number=10_000, values={3: 1})])
     assert [dict(f.values) for f in again] == [{3: 0}, {3: 1}, {3: 2}, {3: 1}]
+
+
+def test_stream_numbers_follow_capture_time_and_never_repeat():
+    # 25 fps, the encoder skipping about 1 frame in 6, captures read up to 45 ms late (more than
+    # a period): round((t - t0) * fps) alone repeats numbers here, and a file drops those frames.
+    rng = np.random.default_rng(3)
+    index = np.array([i for i in range(450) if rng.random() > 0.18])
+    capture = 1_765_000_000_000_000 + index * 40_000 + rng.uniform(0, 45_000, len(index)).astype(np.int64)
+    capture = np.maximum.accumulate(capture)
+    nominal = [round((t - capture[0]) * 25 / 1e6) for t in capture]
+    assert sum(b == a for a, b in zip(nominal, nominal[1:])) > 20  # the case the numbering fixes
+    numbering = StreamNumbering(fps=25)
+    numbers = np.array([numbering.number(int(t)) for t in capture])
+    assert np.all(np.diff(numbers) >= 1)
+    # Within one period of the camera's own frame index: every skipped frame leaves its gap.
+    assert np.abs(numbers - (index - index[0])).max() <= 1
+    frames = [FapFrame(number=int(n), values={3: k}) for k, n in enumerate(numbers)]
+    assert {f.values[3] for f in frames_at_frame_rate(frames)} == set(range(len(frames)))
