@@ -64,7 +64,7 @@ def test_stream_numbers_follow_capture_time_and_never_repeat():
     capture = 1_765_000_000_000_000 + index * 40_000 + rng.uniform(0, 45_000, len(index)).astype(np.int64)
     capture = np.maximum.accumulate(capture)
     nominal = [round((t - capture[0]) * 25 / 1e6) for t in capture]
-    assert sum(b == a for a, b in zip(nominal, nominal[1:])) > 20  # the case the numbering fixes
+    assert int(np.sum(np.diff(nominal) == 0)) > 20  # the case the numbering fixes
     numbering = StreamNumbering(fps=25)
     numbers = np.array([numbering.number(int(t)) for t in capture])
     assert np.all(np.diff(numbers) >= 1)

@@ -15,12 +15,11 @@ from proto.stream import StreamDecoder, StreamEncoder
 from proto.wire import QuantisedFrame, StreamGapError, WireFormatError, decode_frame, encode_frame
 
 VECTORS = json.loads((Path(__file__).parents[1] / "vectors" / "v2" / "vectors.json").read_text())
-PREDICTOR = FapPredictor(
-    numbers=tuple(VECTORS["fap_predictor"]["numbers"]),
-    weights=tuple(tuple(r) for r in VECTORS["fap_predictor"]["weights"]),
-    bias=tuple(VECTORS["fap_predictor"]["bias"]),
-    shift=VECTORS["fap_predictor"]["shift"],
-)
+EXTENDED = json.loads((Path(__file__).parents[1] / "vectors" / "v2" / "extended.json").read_text())
+PREDICTOR = FapPredictor.from_json(VECTORS["fap_predictor"])
+assert FapPredictor.from_json(EXTENDED["fap_predictor"]) == PREDICTOR
+FRAME_CASES = VECTORS["frames"] + EXTENDED["frames"]
+ERROR_CASES = VECTORS["errors"] + EXTENDED["errors"]
 STEPS = (0.05, 0.05, 0.04, 0.04, 0.03, 0.03, 0.004, 0.004, 0.004, 0.0008, 0.0008, 0.0008)
 
 
@@ -31,7 +30,7 @@ def frame_from(d: dict) -> QuantisedFrame:
     )
 
 
-@pytest.mark.parametrize("case", VECTORS["frames"], ids=lambda c: c["name"])
+@pytest.mark.parametrize("case", FRAME_CASES, ids=lambda c: c["name"])
 def test_released_v2_vectors_decode_and_reencode_exactly(case):
     state_d = state_e = None
     for hex_frame, expected in zip(case["frames"], case["decoded"], strict=True):
@@ -42,10 +41,11 @@ def test_released_v2_vectors_decode_and_reencode_exactly(case):
         assert state_e == state_d
 
 
-@pytest.mark.parametrize("case", VECTORS["errors"], ids=lambda c: c["name"])
+@pytest.mark.parametrize("case", ERROR_CASES, ids=lambda c: c["name"])
 def test_released_broken_v2_vectors_give_their_exact_error(case):
     state = None
-    predictor = PREDICTOR if case["predictor"] else None
+    given = case["predictor"]
+    predictor = PREDICTOR if given is True else None if given is False else FapPredictor.from_json(given)
     with pytest.raises(WireFormatError) as info:
         for hex_frame in case["frames"]:
             _, state = decode_frame(bytes.fromhex(hex_frame), state, fap_predictor=predictor)
