@@ -25,6 +25,7 @@ Pure text in, text out: the caller reads and writes the files.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -270,10 +271,11 @@ class StreamNumbering:
     """The frame numbers of a FAP stream: the nominal period nearest the capture time, counted
     from the stream's first frame, or the number after the previous one when that is not later.
 
-    ``number = max(previous + 1, round((t - t0) * fps))``: numbers follow capture time (a skipped
-    camera frame leaves a gap) and never repeat, so that a file written from the stream keeps
-    every frame. A frame captured more than half a period late takes the next period's number;
-    the one after it, on time, then takes the number after that, and the lead closes at the next
+    ``number = max(previous + 1, floor((t - t0) * fps / 10^6 + 1/2))`` (float64, ``t`` in us):
+    numbers follow capture time (a skipped camera frame leaves a gap) and never repeat, so that a
+    file written from the stream keeps every frame. A frame captured more than half a period
+    late takes the next period's number; the one after it, on time, then takes the number after
+    that, and the lead closes at the next
     gap (``proto/SPEC.md``, section 8.2).
     """
 
@@ -285,7 +287,7 @@ class StreamNumbering:
         """The number of the frame captured at ``capture_us`` (microseconds, non-decreasing)."""
         if self.first_us is None:
             self.first_us = capture_us
-        nominal = round((capture_us - self.first_us) * self.fps / 1e6)
+        nominal = math.floor((capture_us - self.first_us) * self.fps / 1e6 + 0.5)  # half up
         self.previous = max(self.previous + 1, nominal)
         return self.previous
 
