@@ -14,7 +14,7 @@ ZENOHD_ROOT    ?= .zenohd
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: jstest bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -51,7 +51,12 @@ pytest: $(VENV)/.dev
 test-fast: $(VENV)/.dev
 	$(BIN)/python -m pytest -q -m "not slow"
 
-test: lint typecheck pytest
+# The JavaScript decoder (web/, written from proto/SPEC.md) against every released vector.
+jstest:
+	@command -v node >/dev/null || { echo "make jstest needs Node.js 20 or later"; exit 1; }
+	cd web && node --test test/
+
+test: lint typecheck jstest pytest
 
 bench-geometry: $(VENV)/.runtime
 	$(ONE_THREAD) $(BIN)/python bench/geometry.py --data $(DATA) --out results/geometry.json
