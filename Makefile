@@ -14,7 +14,7 @@ ZENOHD_ROOT    ?= .zenohd
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: jstest bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: jstest web bridge bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -56,7 +56,7 @@ jstest:
 	@command -v node >/dev/null || { echo "make jstest needs Node.js 20 or later"; exit 1; }
 	cd web && node --test test/
 
-test: lint typecheck jstest pytest
+test: lint typecheck jstest web pytest
 
 bench-geometry: $(VENV)/.runtime
 	$(ONE_THREAD) $(BIN)/python bench/geometry.py --data $(DATA) --out results/geometry.json
@@ -107,6 +107,24 @@ zenohd: $(VENV)/.runtime
 
 zenohd-version:
 	@echo $(ZENOHD_VERSION)
+
+# The zenoh remote-api bridge of the meeting page (transport/bridge.py), the router's version,
+# built like zenohd (about 6 min on 2 cores; .ci/run builds it once into its cache folder).
+bridge: $(VENV)/.runtime
+	@command -v cargo >/dev/null || { echo "make bridge needs cargo (https://rustup.rs)"; exit 1; }
+	test -x $(ZENOHD_ROOT)/bin/zenoh-bridge-remote-api && $(BIN)/python -m transport.bridge --check $(ZENOHD_ROOT)/bin/zenoh-bridge-remote-api || \
+	  CARGO_TARGET_DIR=$${CARGO_TARGET_DIR:-$(ZENOHD_ROOT)/target} cargo install zenoh-bridge-remote-api --version $(ZENOHD_VERSION) --locked --root $(ZENOHD_ROOT)
+	$(BIN)/python -m transport.bridge --check $(ZENOHD_ROOT)/bin/zenoh-bridge-remote-api
+
+# The meeting page (web/): its npm packages as locked, then the static assets into web/dist/,
+# which facecodec-service serves at /meet/.
+web/node_modules/.installed: web/package.json web/package-lock.json
+	@command -v npm >/dev/null || { echo "make web needs Node.js 20 and npm"; exit 1; }
+	cd web && npm ci --no-audit --no-fund --loglevel=error
+	@touch $@
+
+web: web/node_modules/.installed
+	cd web && node build.mjs
 
 # Every attack of issue 25 at the documented deployment (nginx + TLS in front, the router's
 # admission limits): about 5 min; as root the service's data sits on a 1 GiB tmpfs (full disk).

@@ -52,10 +52,12 @@ def nginx_config(
     private_key: Path,
     address: str = "127.0.0.1",
     template: Path = NGINX_TEMPLATE,
+    bridges: Mapping[str, int] | None = None,
 ) -> Path:
     """``deploy/nginx/facecodec-service.conf`` as a complete nginx.conf in ``run_dir``: its
     ``@...@`` placeholders filled in (TLS on ``address:listen`` with ``certificate`` and
-    ``private_key``, the service on 127.0.0.1:``service``; as root, workers run as root so that
+    ``private_key``, the service on 127.0.0.1:``service``, each tenant of ``bridges`` to its zenoh
+    bridge's WebSocket on 127.0.0.1:port; as root, workers run as root so that
     they can use a private temporary folder), for tests and benchmarks."""
     text = template.read_text()
     for key, value in (
@@ -65,6 +67,10 @@ def nginx_config(
         ("@SERVICE_PORT@", str(service)),
         ("@TLS_CERTIFICATE@", str(certificate)),
         ("@TLS_PRIVATE_KEY@", str(private_key)),
+        (
+            "@ZENOH_BRIDGES@",
+            "\n".join(f"        ~^/zenoh/{t}/ 127.0.0.1:{p};" for t, p in sorted((bridges or {}).items())),
+        ),
     ):
         text = text.replace(key, value)
     left = sorted(set(re.findall(r"@[A-Z_]+@", text)))
@@ -165,7 +171,14 @@ class ProcessGroup:
         return self.start(name, [sys.executable, "-m", module, *args], env=env)
 
     def start_nginx(
-        self, name: str, *, listen: int, service: int, certificate: Path, private_key: Path
+        self,
+        name: str,
+        *,
+        listen: int,
+        service: int,
+        certificate: Path,
+        private_key: Path,
+        bridges: Mapping[str, int] | None = None,
     ) -> subprocess.Popen[bytes]:
         """``deploy/nginx/`` in front of the service on 127.0.0.1:``service``, TLS on
         127.0.0.1:``listen`` (:func:`nginx_config`, its files in ``<log_dir>/<name>/``), once the
@@ -176,7 +189,12 @@ class ProcessGroup:
         run_dir = self.log_dir / name
         run_dir.mkdir(exist_ok=True)
         conf = nginx_config(
-            run_dir, listen=listen, service=service, certificate=certificate, private_key=private_key
+            run_dir,
+            listen=listen,
+            service=service,
+            certificate=certificate,
+            private_key=private_key,
+            bridges=bridges,
         )
         proc = self.start(name, [nginx, "-c", str(conf), "-g", "daemon off;"])
         self.wait_port(proc, listen, timeout=30)
@@ -193,6 +211,21 @@ class ProcessGroup:
         path.write_text(json.dumps(config, indent=2) + "\n")
         proc = self.start(name, router_command(kind, path), env={"RUST_LOG": "warn"})
         self.wait_port(proc, port)
+        return proc
+
+    def start_bridge(
+        self, name: str, *, tenant: str, connect: str, password: str, ws_port: int
+    ) -> subprocess.Popen[bytes]:
+        """``tenant``'s zenoh bridge for meeting pages (:mod:`transport.bridge`): a client of the
+        router at ``connect`` as ``decoder-<tenant>``, its WebSocket on 127.0.0.1:``ws_port``,
+        once that port accepts."""
+        from transport.bridge import bridge_command, bridge_config
+
+        path = self.log_dir / f"{name}.json5"
+        config = bridge_config(tenant=tenant, connect=connect, password=password)
+        path.write_text(json.dumps(config, indent=2))
+        proc = self.start(name, bridge_command(path, ws_port=ws_port), env={"RUST_LOG": "warn"})
+        self.wait_port(proc, ws_port)
         return proc
 
     def log(self, name: str) -> str:

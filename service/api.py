@@ -35,7 +35,7 @@ from service.metrics import Metrics
 from service.records import _disk_full
 from service.request_log import RequestLog
 from service.rooms import RoomKeyAuthority
-from service.routes import jobs, models, ops, speakers, tenants
+from service.routes import browser, jobs, models, ops, speakers, tenants
 from service.routes import rooms as rooms_routes
 from service.routes.common import Services, log
 from service.settings import ServiceSettings
@@ -62,8 +62,9 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     _add_handlers(app, metrics_registry)
     app.add_middleware(HeaderLimits)
     app.add_middleware(RequestLog)  # the outermost: every request's line, refused ones included
-    for module in (tenants, speakers, jobs, models, rooms_routes, ops):
+    for module in (tenants, speakers, jobs, models, rooms_routes, ops, browser):
         app.include_router(module.router)
+    browser.add_page(app, settings.web_dir)
     return app
 
 

@@ -143,10 +143,21 @@ def _add_connection_arguments(p: argparse.ArgumentParser) -> None:
         help="progress-event streams one tenant may hold open (beyond: 429; default 8)",
     )
     p.add_argument(
+        "--web-dir",
+        type=Path,
+        help="the built meeting page, served at /meet/ (default: web/dist of this checkout, when built)",
+    )
+    p.add_argument(
         "--metrics-key-file",
         type=Path,
         help="the bearer token of GET /metrics (else FACECODEC_METRICS_KEY; else the admin key reads them)",
     )
+
+
+def _built_page() -> Path | None:
+    """The meeting page ``make web`` built beside this checkout, if it did."""
+    built = Path(__file__).resolve().parents[1] / "web" / "dist"
+    return built if (built / "index.html").is_file() else None
 
 
 def _admin_key(args: argparse.Namespace) -> str | None:
@@ -213,6 +224,7 @@ def main(argv: list[str] | None = None) -> int:
             build_time_limit_s=args.build_time_limit,
             zenoh=zenoh,
             instance=args.instance,
+            web_dir=args.web_dir if args.web_dir is not None else _built_page(),
         )
     except (WeakAdminKeyError, ValueError) as exc:
         print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)

@@ -179,6 +179,12 @@ class RoomKeys(Strict):
     session: str = Field(description="the service instance that issued these keys (a restart changes it)")
 
 
+class ZenohTicket(Strict):
+    ticket: str = Field(description="opens the tenant's zenoh bridge: wss://<host><path>?ticket=<ticket>")
+    expires_at: int = Field(description="unix seconds after which the bridge refuses it")
+    path: str = Field(description="the tenant's bridge behind the HTTPS edge, e.g. /zenoh/acme/")
+
+
 class InvitationIn(Strict):
     speaker: Name | None = Field(
         default=None, description="invite this speaker: its own keys may join to send"

@@ -99,6 +99,9 @@ class ServiceSettings:
         Model distribution over zenoh; ``None`` disables it.
     instance
         This service's name in its liveliness token.
+    web_dir
+        The built meeting page (``make web``: ``web/dist``), served at ``/meet/``; ``None``: not
+        served.
     """
 
     data_dir: Path
@@ -124,6 +127,7 @@ class ServiceSettings:
     senders_need_speaker_keys: bool = True
     zenoh: ZenohOptions | None = None
     instance: str = "main"
+    web_dir: Path | None = None
 
     def __post_init__(self) -> None:
         if not self.dev:
