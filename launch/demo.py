@@ -267,6 +267,7 @@ def demo_deployment(out: Path, data: Path, seconds: float) -> Path:
     ``data/demo-service``, a decoder that records, one encoder per speaker on the demo camera for
     ``seconds``. No restarts: the demo reports every exit code."""
     data = data.resolve()
+    browser = _browser_possible()
     lines = [
         "# Written by make demo (launch/demo.py); `facecodec-meeting up` runs the same file.",
         "[meeting]",
@@ -279,8 +280,12 @@ def demo_deployment(out: Path, data: Path, seconds: float) -> Path:
         "port = 0",
         "[service]",
         "port = 0",
-        "https = false  # loopback only: the demo does not need nginx",
+        # The meeting page needs nginx in front (its zenoh WebSocket goes through it).
+        f"https = {'true' if browser else 'false'}",
+        "https_port = 0",
         f"data_dir = {json.dumps(str(data / 'demo-service'))}",
+        "[browser]",
+        f"enabled = {'true' if browser else 'false'}",
         "[[decoder]]",
         'name = "viewer"',
         'key_file = "api.key"',
@@ -299,6 +304,18 @@ def demo_deployment(out: Path, data: Path, seconds: float) -> Path:
     path = out / "meeting.toml"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _browser_possible() -> bool:
+    """Whether this machine can show the meeting in a browser (nginx and the zenoh bridge are
+    installed); the demo says what is missing otherwise."""
+    from launch.processes import find_nginx
+    from transport.bridge import find_bridge
+
+    missing = [what for what, found in (("nginx", find_nginx()), ("make bridge", find_bridge())) if not found]
+    if missing:
+        print(f"facecodec demo: no meeting page this time (needs {' and '.join(missing)})", flush=True)
+    return not missing
 
 
 def _fresh_folder(out: Path) -> None:
@@ -372,6 +389,12 @@ def _run_meeting(
         print("enrolling demo-a and demo-b over REST:")
         enrol(tenant, corpora)
         write_private(out / "api.key", tenant_key.encode())
+        if files.page_url is not None:
+            print(
+                f"meeting page: open {files.page_url}#key={tenant_key} in a browser (the run's CA "
+                f"is {files.ca_certificate}; the page runs while the encoders do)",
+                flush=True,
+            )
         _poll_for(supervisor, 1.0)  # the decoder joins first
         for name in SPEAKERS:
             write_private(

@@ -98,6 +98,10 @@ class Deployment:
     service_https_port: int = 8751
     encoders: tuple[EncoderSpec, ...] = ()
     decoders: tuple[DecoderSpec, ...] = ()
+    #: The meeting page (``[browser]``): the tenant's zenoh bridge on 127.0.0.1:``bridge_port``
+    #: behind nginx, the page at ``https://localhost:<https_port>/meet/`` (needs ``service_https``).
+    browser: bool = False
+    bridge_port: int = 0
     #: Each process's log is rotated past this size, ``log_backups`` old ones kept.
     log_max_bytes: int = 10_000_000
     log_backups: int = 3
@@ -166,6 +170,7 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
     router_t = _Table(top.get("router", dict, {}), "[router]")
     service_t = _Table(top.get("service", dict, {}), "[service]")
     logs_t = _Table(top.get("logs", dict, {}), "[logs]")
+    browser_t = _Table(top.get("browser", dict, {}), "[browser]")
     encoders_t = top.get("encoder", list, [])
     decoders_t = top.get("decoder", list, [])
     top.done()
@@ -205,6 +210,13 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
     if log_max_bytes < 4096 or log_backups < 1:
         raise ValueError("[logs] max_bytes must be at least 4096 and backups at least 1")
     logs_t.done()
+    browser = bool(browser_t.get("enabled", bool, False))
+    bridge_port = browser_t.port("bridge_port", 0)
+    browser_t.done()
+    if browser and not https:
+        raise ValueError(
+            "[browser] enabled needs [service] https = true: the page's zenoh goes through nginx"
+        )
     encoders, decoders = _members(encoders_t, decoders_t, path)
     return Deployment(
         source=source,
@@ -223,6 +235,8 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
         decoders=tuple(decoders),
         log_max_bytes=log_max_bytes,
         log_backups=log_backups,
+        browser=browser,
+        bridge_port=bridge_port,
     )
 
 
@@ -276,6 +290,10 @@ class PreparedFiles:
     #: nginx's config and HTTPS port, or ``None`` without ``[service] https``.
     nginx_config: Path | None = None
     https_port: int | None = None
+    #: The tenant's zenoh bridge (``[browser]``): its config and WebSocket port.
+    bridge_config: Path | None = None
+    bridge_port: int | None = None
+    page_url: str | None = None
 
     @property
     def router_endpoint(self) -> str:
@@ -330,6 +348,9 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
         f"encoder-{e.speaker}": subject_names("encoder", deployment.tenant, e.speaker)[1]
         for e in deployment.encoders
     }
+    if deployment.browser:
+        # The bridge is the tenant's pages' decoder at the router (transport/bridge.py).
+        devices["bridge"] = subject_names("decoder", deployment.tenant)[1]
     clients = {}
     for device, common_name in devices.items():
         issued = ca.issue(device, common_name)
@@ -345,6 +366,16 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
         )
     key = admin_key or secrets.token_urlsafe(32)
     admin = write_private(run / "admin.key", (key + "\n").encode())
+    bridge, bridge_port = None, None
+    if deployment.browser:
+        from transport.bridge import bridge_config, find_bridge
+
+        if find_bridge() is None:
+            raise ValueError("[browser] needs zenoh-bridge-remote-api (make bridge), or set enabled = false")
+        bridge_port = deployment.bridge_port or _free_port()
+        tls = json.loads(clients["bridge"].read_text())["transport"]["link"]["tls"]
+        settings = bridge_config(tenant=deployment.tenant, connect=f"tls/localhost:{router_port}", tls=tls)
+        bridge = write_private(run / "zenoh-bridge.json5", json.dumps(settings, indent=2).encode())
     nginx, https_port = None, None
     if deployment.service_https:
         from launch.processes import find_nginx, nginx_config
@@ -363,7 +394,11 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
             service=service_port,
             certificate=served.certificate,
             private_key=served.private_key,
+            bridges=None if bridge_port is None else {deployment.tenant: bridge_port},
         )
+    page = None
+    if bridge is not None:
+        page = f"https://localhost:{https_port}/meet/?tenant={deployment.tenant}&room={deployment.room}"
     return PreparedFiles(
         router_config=router_path,
         admin_key=admin,
@@ -373,6 +408,9 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
         ca_certificate=ca.certificate_path,
         nginx_config=nginx,
         https_port=https_port,
+        bridge_config=bridge,
+        bridge_port=bridge_port,
+        page_url=page,
     )
 
 
@@ -424,6 +462,18 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
             ready_url=f"{files.local_service_url}/healthz",
         ),
     ]
+    if files.bridge_config is not None and files.bridge_port is not None:
+        from transport.bridge import bridge_command
+
+        specs.append(
+            ProcessSpec(
+                "bridge",
+                tuple(bridge_command(files.bridge_config, ws_port=files.bridge_port)),
+                "infrastructure",
+                ready_port=files.bridge_port,
+                env={"RUST_LOG": "warn"},
+            )
+        )
     # The members trust the deployment's CA for the service's HTTPS (Python's ssl reads it).
     member_env = {"SSL_CERT_FILE": str(files.ca_certificate)} if files.nginx_config else {}
     if files.nginx_config is not None:

@@ -57,16 +57,25 @@ def bridge_version(path: Path) -> str:
     return match.group(1)
 
 
-def bridge_config(*, tenant: str, connect: str, password: str) -> dict[str, Any]:
-    """The bridge's zenoh config: a client of the router at ``connect`` (e.g. ``tcp/127.0.0.1:7447``
-    or ``tls/...``), authenticated as ``tenant``'s decoder, no scouting, listening on nothing."""
+def bridge_config(
+    *, tenant: str, connect: str, password: str | None = None, tls: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The bridge's zenoh config: a client of the router at ``connect`` (``tcp/...`` or
+    ``tls/...``) as ``tenant``'s decoder, by user name and ``password`` or by the mutual-TLS
+    client certificate of ``tls`` (a ``transport.link.tls`` table whose certificate's common name
+    is ``decoder.<tenant>``); no scouting, listening on nothing, no admin space."""
     user, _ = subject_names("decoder", tenant)
+    if (password is None) == (tls is None):
+        raise ValueError("the bridge authenticates by a password or by a TLS certificate, one of them")
+    transport: dict[str, Any] = (
+        {"auth": {"usrpwd": {"user": user, "password": password}}} if tls is None else {"link": {"tls": tls}}
+    )
     return {
         "mode": "client",
         "connect": {"endpoints": [connect]},
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-        "transport": {"auth": {"usrpwd": {"user": user, "password": password}}},
+        "transport": transport,
         "adminspace": {"enabled": False},
     }
 
