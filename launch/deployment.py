@@ -311,6 +311,49 @@ class PreparedFiles:
         return f"https://localhost:{self.https_port}" if self.https_port else self.local_service_url
 
 
+def _prepare_nginx(
+    deployment: Deployment, ca: CertificateAuthority, *, service_port: int, bridge_port: int | None
+) -> tuple[Path, int]:
+    """nginx's config in front of the service (a certificate of the run's CA for localhost) and
+    its HTTPS port; with the bridge, the tenant's ``/zenoh/`` route to it."""
+    from launch.processes import find_nginx, nginx_config
+
+    if find_nginx() is None:
+        raise ValueError(
+            "[service] https needs nginx (apt-get install -y nginx), or set https = false "
+            "(plain HTTP on the loopback)"
+        )
+    https_port = deployment.service_https_port or _free_port()
+    served = ca.issue("service-https", "localhost", dns_names=("localhost",))
+    (deployment.run_dir / "nginx").mkdir(exist_ok=True)
+    nginx = nginx_config(
+        deployment.run_dir / "nginx",
+        listen=https_port,
+        service=service_port,
+        certificate=served.certificate,
+        private_key=served.private_key,
+        bridges=None if bridge_port is None else {deployment.tenant: bridge_port},
+    )
+    return nginx, https_port
+
+
+def _prepare_bridge(
+    deployment: Deployment, clients: Mapping[str, Path], router_port: int
+) -> tuple[Path, int]:
+    """The tenant's zenoh bridge for meeting pages: its config (the decoder's mTLS certificate
+    of the ``bridge`` device) and its WebSocket port."""
+    from transport.bridge import bridge_config, find_bridge
+
+    if find_bridge() is None:
+        raise ValueError("[browser] needs zenoh-bridge-remote-api (make bridge), or set enabled = false")
+    port = deployment.bridge_port or _free_port()
+    tls = json.loads(clients["bridge"].read_text())["transport"]["link"]["tls"]
+    settings = bridge_config(tenant=deployment.tenant, connect=f"tls/localhost:{router_port}", tls=tls)
+    return write_private(
+        deployment.run_dir / "zenoh-bridge.json5", json.dumps(settings, indent=2).encode()
+    ), port
+
+
 def _free_port() -> int:
     from transport.config import free_loopback_port
 
@@ -366,36 +409,14 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
         )
     key = admin_key or secrets.token_urlsafe(32)
     admin = write_private(run / "admin.key", (key + "\n").encode())
-    bridge, bridge_port = None, None
-    if deployment.browser:
-        from transport.bridge import bridge_config, find_bridge
-
-        if find_bridge() is None:
-            raise ValueError("[browser] needs zenoh-bridge-remote-api (make bridge), or set enabled = false")
-        bridge_port = deployment.bridge_port or _free_port()
-        tls = json.loads(clients["bridge"].read_text())["transport"]["link"]["tls"]
-        settings = bridge_config(tenant=deployment.tenant, connect=f"tls/localhost:{router_port}", tls=tls)
-        bridge = write_private(run / "zenoh-bridge.json5", json.dumps(settings, indent=2).encode())
-    nginx, https_port = None, None
-    if deployment.service_https:
-        from launch.processes import find_nginx, nginx_config
-
-        if find_nginx() is None:
-            raise ValueError(
-                "[service] https needs nginx (apt-get install -y nginx), or set https = false "
-                "(plain HTTP on the loopback)"
-            )
-        https_port = deployment.service_https_port or _free_port()
-        served = ca.issue("service-https", "localhost", dns_names=("localhost",))
-        (run / "nginx").mkdir(exist_ok=True)
-        nginx = nginx_config(
-            run / "nginx",
-            listen=https_port,
-            service=service_port,
-            certificate=served.certificate,
-            private_key=served.private_key,
-            bridges=None if bridge_port is None else {deployment.tenant: bridge_port},
-        )
+    bridge, bridge_port = (
+        _prepare_bridge(deployment, clients, router_port) if deployment.browser else (None, None)
+    )
+    nginx, https_port = (
+        _prepare_nginx(deployment, ca, service_port=service_port, bridge_port=bridge_port)
+        if deployment.service_https
+        else (None, None)
+    )
     page = None
     if bridge is not None:
         page = f"https://localhost:{https_port}/meet/?tenant={deployment.tenant}&room={deployment.room}"
@@ -462,31 +483,9 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
             ready_url=f"{files.local_service_url}/healthz",
         ),
     ]
-    if files.bridge_config is not None and files.bridge_port is not None:
-        from transport.bridge import bridge_command
-
-        specs.append(
-            ProcessSpec(
-                "bridge",
-                tuple(bridge_command(files.bridge_config, ws_port=files.bridge_port)),
-                "infrastructure",
-                ready_port=files.bridge_port,
-                env={"RUST_LOG": "warn"},
-            )
-        )
     # The members trust the deployment's CA for the service's HTTPS (Python's ssl reads it).
     member_env = {"SSL_CERT_FILE": str(files.ca_certificate)} if files.nginx_config else {}
-    if files.nginx_config is not None:
-        from launch.processes import find_nginx
-
-        specs.append(
-            ProcessSpec(
-                "nginx",
-                (str(find_nginx()), "-c", str(files.nginx_config), "-g", "daemon off;"),
-                "infrastructure",
-                ready_port=files.https_port,
-            )
-        )
+    specs += _edge_specs(files)
     for d in deployment.decoders:
         config = files.client_configs[f"decoder-{d.name}"]
         specs.append(
@@ -519,6 +518,35 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
                 "members",
                 needs_file=e.key_file,
                 env=member_env,
+            )
+        )
+    return specs
+
+
+def _edge_specs(files: PreparedFiles) -> list[ProcessSpec]:
+    """nginx (with ``[service] https``) and the tenant's zenoh bridge (with ``[browser]``)."""
+    specs: list[ProcessSpec] = []
+    if files.nginx_config is not None:
+        from launch.processes import find_nginx
+
+        specs.append(
+            ProcessSpec(
+                "nginx",
+                (str(find_nginx()), "-c", str(files.nginx_config), "-g", "daemon off;"),
+                "infrastructure",
+                ready_port=files.https_port,
+            )
+        )
+    if files.bridge_config is not None and files.bridge_port is not None:
+        from transport.bridge import bridge_command
+
+        specs.append(
+            ProcessSpec(
+                "bridge",
+                tuple(bridge_command(files.bridge_config, ws_port=files.bridge_port)),
+                "infrastructure",
+                ready_port=files.bridge_port,
+                env={"RUST_LOG": "warn"},
             )
         )
     return specs

@@ -76,7 +76,6 @@ def bridge_config(
         "listen": {"endpoints": []},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
         "transport": transport,
-        "adminspace": {"enabled": False},
     }
 
 
@@ -85,7 +84,17 @@ def bridge_command(config_file: str | os.PathLike[str], *, ws_port: int) -> list
     path = find_bridge()
     if path is None:
         raise FileNotFoundError(f"{EXECUTABLE} is not installed (make bridge)")
-    return [str(path), "-c", str(config_file), "--ws-port", f"127.0.0.1:{int(ws_port)}"]
+    # The admin space closed: a page must not read the bridge's config (its credentials' paths,
+    # a password in user-name mode) or sessions.
+    return [
+        str(path),
+        "-c",
+        str(config_file),
+        "--ws-port",
+        f"127.0.0.1:{int(ws_port)}",
+        "--adminspace-permissions",
+        "none",
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:

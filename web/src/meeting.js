@@ -19,7 +19,9 @@ const KEYFRAME_REQUEST_INTERVAL_MS = 200;
 const HEALTH_INTERVAL_MS = 2000;
 const HEALTH_TIMEOUT_MS = 1500;
 const MAX_RECONNECT_S = 600;
-const MAX_QUEUED_FRAMES = 4;
+// Decoded frames waiting for an animation frame (one each): a second's worth at 60 Hz, so that
+// a burst (frames verified together, a stalled tab) plays out instead of being dropped.
+const MAX_QUEUED_FRAMES = 64;
 const MODEL_CACHE = "facecodec-models-v1";
 const MAX_MODEL_BYTES = 64 * 1024 * 1024;
 
@@ -394,6 +396,7 @@ export class Meeting {
       const item = { frame: out.frame, parameters: dequantise(out.frame.values, speaker.model.contract.steps), receivedMs, judged };
       if (judged) judged.item = item;
       if (speaker.verifier?.strict(performance.now() / 1000) && judged) return; // shown once verified
+      item.queued = true;
       speaker.queue.push(item);
       if (speaker.queue.length > MAX_QUEUED_FRAMES) {
         speaker.stats.dropped += speaker.queue.length - 1;
@@ -415,7 +418,12 @@ export class Meeting {
   reject(speaker, error) {
     speaker.stats.rejected += 1;
     this.rejected += 1;
-    speaker.lastError = `${error.name}: ${error.message}`;
+    this.noteError(speaker, `${error.name}: ${error.message}`);
+  }
+
+  noteError(speaker, text) {
+    speaker.lastError = text;
+    speaker.errors = [...(speaker.errors ?? []).slice(-31), text];
   }
 
   async onSignature(speaker, data) {
@@ -439,7 +447,12 @@ export class Meeting {
   settle(speaker, verdict) {
     for (const j of verdict.forged ?? []) this.withdraw(speaker, j, "forged");
     if (speaker.verifier?.strict(performance.now() / 1000)) {
-      for (const j of verdict.verified ?? []) if (j.item) speaker.queue.push(j.item);
+      for (const j of verdict.verified ?? []) {
+        if (j.item && !j.item.queued) {
+          j.item.queued = true;
+          speaker.queue.push(j.item);
+        }
+      }
     }
   }
 
@@ -453,7 +466,7 @@ export class Meeting {
   withdraw(speaker, judged, why) {
     speaker.stats.rejected += 1;
     this.rejected += 1;
-    speaker.lastError = `SFrameError: sealed frame: counter ${judged.ctr} of KID ${judged.kid} ${why}`;
+    this.noteError(speaker, `SFrameError: sealed frame: counter ${judged.ctr} of KID ${judged.kid} ${why}`);
     speaker.queue = speaker.queue.filter((item) => item !== judged.item);
     if (speaker.shown === judged.item) speaker.withdrawn = true;
   }

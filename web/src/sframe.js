@@ -66,7 +66,8 @@ export function parseHeader(data) {
   };
   const kid = config & 0x80 ? read(((config >> 4) & 7) + 1, "KID") : BigInt((config >> 4) & 7);
   const ctr = config & 0x08 ? read((config & 7) + 1, "CTR") : BigInt(config & 7);
-  return [Number(kid), ctr, pos];
+  // KIDs the service issues are small Numbers; a larger one (never a key held) stays exact.
+  return [kid <= BigInt(Number.MAX_SAFE_INTEGER) ? Number(kid) : kid, ctr, pos];
 }
 
 async function hkdf(baseKey, info, bytes) {
@@ -244,6 +245,7 @@ export class RoomKeyring {
     } catch {
       return false;
     }
+    if (typeof kid === "bigint") return false;
     return !this.keys.has(kid) && this.epoch < epochOf(kid) && epochOf(kid) <= this.epoch + 16;
   }
 

@@ -82,3 +82,10 @@ test("a frame not signed in time is unsigned, and its speaker shown strictly", a
   assert.equal(judged.state, "unsigned");
   assert.ok(verifier.strict(105) && !verifier.strict(112));
 });
+
+test("a KID beyond 2^53 is refused with its exact value", async () => {
+  const keyring = new RoomKeyring();
+  await keyring.update(bundles[0]);
+  const data = fromHex("f1a000007d00c8a842c0ea000032017c43e1655cfeb4cd90725e15007d0000dac459a0");
+  await assert.rejects(keyring.open(data, "demo-a", "x"), /KID 11529215582952532034 is not a key of this room \(epoch 3\)/);
+});

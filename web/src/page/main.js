@@ -44,6 +44,7 @@ class Page {
     this.tiles = new Map();
     this.presented = []; // [ms, speaker, glassToGlassMs]
     this.layoutKey = "";
+    this.shownSequences = new Map();
     this.frameTimes = [];
     meeting.onModel = async (speaker) => this.build(speaker);
     meeting.onSpeakers = () => this.relayout();
@@ -150,6 +151,11 @@ class Page {
         if (!speaker) continue;
         speaker.stats.shown += 1;
         speaker.shown = item;
+        // Kept past the speaker's leaving (for the tests): each shown frame's sequence number.
+        const shown = this.shownSequences.get(tile.name) ?? [];
+        shown.push(item.frame.sequence);
+        if (shown.length > 20000) shown.shift();
+        this.shownSequences.set(tile.name, shown);
         const glass = at - Number(item.frame.timestampUs / 1000n);
         this.presented.push([at, tile.name, glass, at - item.receivedMs]);
         keep(tile.times.render, finish / Math.max(drawn.length, 1), true);
@@ -258,7 +264,14 @@ async function main() {
   const participant = `page-${crypto.randomUUID().slice(0, 8)}`;
   const meeting = new Meeting({ origin: location.origin, tenant, room, key, participant });
   const page = new Page(meeting);
-  window.facecodec = { meeting, page, stats: () => page.stats(), readTile: (name) => page.readTile(name) };
+  window.facecodec = {
+    meeting,
+    page,
+    stats: () => page.stats(),
+    readTile: (name) => page.readTile(name),
+    shownSequences: (name) => page.shownSequences.get(name) ?? [],
+    errors: (name) => meeting.speakers.get(name)?.errors ?? [],
+  };
   try {
     await meeting.start();
     statusLine.textContent = `room ${room} of ${tenant}, as ${participant}`;
