@@ -14,7 +14,7 @@ ZENOHD_ROOT    ?= .zenohd
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: jstest web bridge bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: jstest web bridge bench-browser bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -142,6 +142,11 @@ bench-sources: $(VENV)/.runtime
 # the mouth's colour error, sharpness, and x264/AV1 at the delegate's SSIM; about 25 min.
 bench-quality: $(VENV)/.bench
 	$(ONE_THREAD) $(BIN)/python bench/quality.py --data $(DATA) --out results/quality.json --plot results/quality.png --table results/quality.md --figure results/quality-frames.png
+
+# The meeting page in headless Chromium (issue 28): 1, 4 and 16 replayed speakers through the
+# whole deployment (router, service behind nginx, the tenant's bridge); about 6 min.
+bench-browser: $(VENV)/.runtime web
+	$(BIN)/python bench/browser.py --data $(DATA) --out results/browser.json
 
 bench-faults: $(VENV)/.runtime
 	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json

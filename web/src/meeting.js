@@ -364,6 +364,7 @@ export class Meeting {
   }
 
   async open(speaker, sealed, receivedMs) {
+    const started = performance.now();
     const keyExpr = this.keys.params(speaker.name);
     let plaintext;
     let judged = null;
@@ -393,6 +394,7 @@ export class Meeting {
       }
       speaker.state = out.state;
       speaker.stats.decoded += 1;
+      speaker.decodeMs = [...(speaker.decodeMs ?? []).slice(-249), performance.now() - started];
       const item = { frame: out.frame, parameters: dequantise(out.frame.values, speaker.model.contract.steps), receivedMs, judged };
       if (judged) judged.item = item;
       if (speaker.verifier?.strict(performance.now() / 1000) && judged) return; // shown once verified

@@ -45,6 +45,7 @@ class Page {
     this.presented = []; // [ms, speaker, glassToGlassMs]
     this.layoutKey = "";
     this.shownSequences = new Map();
+    this.samples = []; // [speaker, glass-to-glass ms] of every frame presented (bounded)
     this.frameTimes = [];
     meeting.onModel = async (speaker) => this.build(speaker);
     meeting.onSpeakers = () => this.relayout();
@@ -158,6 +159,8 @@ class Page {
         this.shownSequences.set(tile.name, shown);
         const glass = at - Number(item.frame.timestampUs / 1000n);
         this.presented.push([at, tile.name, glass, at - item.receivedMs]);
+        this.samples.push([tile.name, glass]);
+        if (this.samples.length > 50000) this.samples.shift();
         keep(tile.times.render, finish / Math.max(drawn.length, 1), true);
       }
     }
@@ -180,6 +183,7 @@ class Page {
         latencyMs: undefined,
         fps: shown.length / (STATS_WINDOW_MS / 1000),
         glassToGlassMs: median(shown.map((p) => p[2])),
+        decodeMs: median(speaker.decodeMs ?? []),
         textureMs: tile ? median(tile.times.texture) : null,
         renderMs: tile ? median(tile.times.render) : null,
         modelFetchMs: speaker.fetchMs ?? null,
@@ -271,6 +275,9 @@ async function main() {
     readTile: (name) => page.readTile(name),
     shownSequences: (name) => page.shownSequences.get(name) ?? [],
     errors: (name) => meeting.speakers.get(name)?.errors ?? [],
+    // Glass-to-glass samples since `from` (an index into them; for the benchmark).
+    samples: (from = 0) => ({ next: page.samples.length, samples: page.samples.slice(from) }),
+    memory: () => (performance.memory ? performance.memory.usedJSHeapSize : null),
   };
   try {
     await meeting.start();
