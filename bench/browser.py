@@ -260,7 +260,9 @@ def prepare_speakers(ctx: dict[str, Any], data: Path) -> None:
 
     tenant = Http(ctx["service_port"], ctx["tenant_key"])
     corpora = {s: ensure_demo_corpus(data, s) for s in ctx["speakers"]}
-    enrol(tenant, corpora)
+    names = list(corpora)
+    for at in range(0, len(names), 6):  # the service queues 8 builds at most (its default)
+        enrol(tenant, {s: corpora[s] for s in names[at : at + 6]})
     for s, corpus in corpora.items():
         model_file = ctx["tmp"] / f"{s}.fcmodel"
         request = urllib.request.Request(
@@ -296,8 +298,8 @@ def main() -> int:
 
     import tempfile
 
-    from launch.deployment import load_deployment, prepare, process_specs
     from launch.demo import Http
+    from launch.deployment import load_deployment, prepare, process_specs
     from launch.supervisor import Supervisor
 
     speakers = list(MEETING_SPEAKERS)
