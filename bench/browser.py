@@ -201,7 +201,7 @@ def measure(ctx: dict[str, Any], n: int) -> dict[str, Any]:
                 raise RuntimeError("the page did not connect")
             time.sleep(0.3)
         args = [sys.executable, __file__, "replay", "--room", room, "--connect", ctx["router"]]
-        args += ["--service-url", ctx["service_url"], "--duration", str(WARMUP_S + MEASURE_S + 2)]
+        args += ["--service-url", ctx["service_url"], "--duration", str(WARMUP_S + MEASURE_S + 6)]
         for s in speakers:
             args += ["--speaker", ",".join(str(x) for x in ctx["sources"][s])]
         replay = ctx["group"].start(f"replay-{n}", args, env={"SSL_CERT_FILE": str(ctx["ca"])})
@@ -213,6 +213,8 @@ def measure(ctx: dict[str, Any], n: int) -> dict[str, Any]:
         after = page.eval("window.facecodec.stats()")
         wall = time.monotonic() - t0
         samples = page.eval(f"window.facecodec.samples({first}).samples")
+        # Where the page's main thread goes (the DevTools profiler, 3 s).
+        profile = page.profile(3.0)
         heap = page.eval("window.facecodec.memory()")
         chromium_mb = _chromium_memory_mb()
         replay.wait(timeout=60)
@@ -235,6 +237,11 @@ def measure(ctx: dict[str, Any], n: int) -> dict[str, Any]:
     glass = [g for _, g in samples]
     return {
         "speakers": n,
+        # Where an animation frame goes (medians over the page's last 250): the interval
+        # between two, the CPU side of drawing, and gl.finish.
+        "animation_frame_interval_ms": after.get("animationFrameMs"),
+        "draw_cpu_ms_per_animation_frame": after.get("drawMs"),
+        "gl_finish_ms_per_animation_frame": after.get("finishMs"),
         "shown_fps_per_speaker_min": min(p["shown_fps"] for p in per.values()),
         "shown_fps_per_speaker_median": _median([p["shown_fps"] for p in per.values()]),
         "decode_ms_median": _median([p["decode_ms"] for p in per.values()]),
@@ -246,6 +253,7 @@ def measure(ctx: dict[str, Any], n: int) -> dict[str, Any]:
         "page_js_heap_mb": None if heap is None else round(heap / 1e6, 1),
         "chromium_rss_mb": chromium_mb,
         "replayer_cpu_cores": replayed["cpu_cores"],
+        "main_thread_profile_3s": profile,
         "per_speaker": per,
     }
 

@@ -82,6 +82,11 @@ class BrowserPage:
     def screenshot(self, path: Path) -> None:
         self._request({"screenshot": str(path)})
 
+    def profile(self, seconds: float) -> list[list[Any]]:
+        """The page's main thread over ``seconds``: ``[self ms, function, file:line]``, top 25."""
+        result: list[list[Any]] = self._request({"profile_ms": int(seconds * 1000)})
+        return result
+
     def close(self) -> None:
         if self._proc.poll() is None:
             try:

@@ -5,6 +5,8 @@
 //   {"eval": "<expression>"}       -> {"ok": <its value, awaited>} or {"error": "..."}
 //   {"offline": true | false}      -> {"ok": null}: the page's network cut or restored
 //   {"screenshot": "<path.png>"}   -> {"ok": null}: the page as shown, written to that file
+//   {"profile_ms": <ms>}           -> {"ok": [[self ms, function, url:line], ...]}: the page's main
+//                                     thread sampled by the DevTools CPU profiler, top 25
 //   {"close": true}                -> closes the browser and exits
 // The page's console goes to stderr.
 import { createInterface } from "node:readline";
@@ -40,6 +42,26 @@ page.on("pageerror", (e) => process.stderr.write(`page error: ${e.message}\n`));
 await page.goto(url);
 process.stdout.write(JSON.stringify({ ok: "loaded" }) + "\n");
 
+/** Self time by function over `ms` of the page's main thread (DevTools Profiler). */
+async function profile(ms) {
+  const cdp = await page.context().newCDPSession(page);
+  await cdp.send("Profiler.enable");
+  await cdp.send("Profiler.setSamplingInterval", { interval: 500 });
+  await cdp.send("Profiler.start");
+  await new Promise((r) => setTimeout(r, ms));
+  const { profile: p } = await cdp.send("Profiler.stop");
+  const byNode = new Map(p.nodes.map((n) => [n.id, n]));
+  const self = new Map();
+  const dt = p.timeDeltas;
+  p.samples.forEach((id, i) => {
+    const f = byNode.get(id).callFrame;
+    const key = `${f.functionName || "(anonymous)"}\t${f.url.split("/").pop()}:${f.lineNumber + 1}`;
+    self.set(key, (self.get(key) ?? 0) + (dt[i] ?? 0) / 1000);
+  });
+  await cdp.detach();
+  return [...self].sort((a, b) => b[1] - a[1]).slice(0, 25).map(([k, v]) => [Math.round(v), ...k.split("\t")]);
+}
+
 const lines = createInterface({ input: process.stdin });
 for await (const line of lines) {
   let request;
@@ -54,6 +76,7 @@ for await (const line of lines) {
     let value = null;
     if ("offline" in request) await context.setOffline(Boolean(request.offline));
     else if (request.screenshot) await page.screenshot({ path: request.screenshot });
+    else if (request.profile_ms) value = await profile(request.profile_ms);
     else value = await page.evaluate(request.eval);
     process.stdout.write(JSON.stringify({ ok: value ?? null }) + "\n");
   } catch (e) {

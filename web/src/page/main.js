@@ -46,6 +46,11 @@ class Page {
     this.layoutKey = "";
     this.shownSequences = new Map();
     this.samples = []; // [speaker, glass-to-glass ms] of every frame presented (bounded)
+    // Where an animation frame's time goes: the interval between them, the CPU side of the
+    // drawing (geometry, texture, WebGL calls) and gl.finish (the rasteriser).
+    this.rafIntervals = [];
+    this.drawMs = [];
+    this.finishMs = [];
     this.frameTimes = [];
     meeting.onModel = async (speaker) => this.build(speaker);
     meeting.onSpeakers = () => this.relayout();
@@ -125,6 +130,9 @@ class Page {
   }
 
   frame(now) {
+    const entered = performance.now();
+    if (this.lastFrameAt !== undefined) keep(this.rafIntervals, now - this.lastFrameAt);
+    this.lastFrameAt = now;
     const frames = this.meeting.takeFrames();
     const drawn = [];
     for (const [name, item] of frames) {
@@ -142,10 +150,12 @@ class Page {
         any = true;
       }
     }
+    const drawnAt = performance.now();
     if (any) {
       const t0 = performance.now();
       this.renderer.gl.finish();
       const finish = performance.now() - t0;
+      keep(this.finishMs, finish);
       const at = Date.now();
       for (const [tile, item] of drawn) {
         const speaker = this.meeting.speakers.get(tile.name);
@@ -164,6 +174,7 @@ class Page {
         keep(tile.times.render, finish / Math.max(drawn.length, 1), true);
       }
     }
+    keep(this.drawMs, drawnAt - entered);
     const cutoff = Date.now() - STATS_WINDOW_MS;
     while (this.presented.length && this.presented[0][0] < cutoff) this.presented.shift();
     if (now - (this.statsAt ?? 0) > 500) {
@@ -193,6 +204,9 @@ class Page {
       };
     }
     return {
+      animationFrameMs: median(this.rafIntervals),
+      drawMs: median(this.drawMs),
+      finishMs: median(this.finishMs),
       status: this.meeting.status,
       reconnects: this.meeting.reconnects,
       rejected: this.meeting.rejected,
