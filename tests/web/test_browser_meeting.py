@@ -206,6 +206,27 @@ def _difference(image: np.ndarray, model, tile: dict) -> float:
     return float(np.abs(image.astype(int) - reference.astype(int)).mean(axis=2)[face].mean())
 
 
+def test_frames_shown_are_the_frames_published(meeting):
+    """Every frame an encoder published from the first the page could decode (its first key
+    frame after joining) is shown, once, in order: over 10 s of the meeting, first, before the
+    other tests load the machine (the Python renderer) or disturb the streams."""
+    _shown(meeting, 250)
+    for name in SPEAKERS:
+        shown = meeting.page.eval(f"window.facecodec.shownSequences({json.dumps(name)})")
+        records = parse_frame_records(
+            (meeting.run.parent / f"encoder-{name}.jsonl").read_text().splitlines(), source=name
+        )
+        last = min(shown[-1], records[-1].sequence)
+        published = [r.sequence for r in records if shown[0] <= r.sequence <= last]
+        assert len(published) > 200
+        missing = sorted(set(published) - set(shown))
+        assert [q for q in shown if q <= last] == published, (
+            name,
+            missing[:20],
+            meeting.stats()["speakers"][name],
+        )
+
+
 def test_each_tile_is_the_python_renderers_delegate_at_the_same_parameters(meeting, tmp_path):
     _shown(meeting, 25)
     models = {name: meeting.model(name) for name in SPEAKERS}
@@ -237,22 +258,6 @@ def _session(meeting: Meeting, device: str):
         config_file=meeting.files.client_configs[device],
     )
     return zenoh.open(config)
-
-
-def test_frames_shown_are_the_frames_published(meeting):
-    """Every frame an encoder published from the first the page could decode (its first key
-    frame after joining) is shown, once, in order: over 10 s of the meeting, before anything
-    disturbs it."""
-    _shown(meeting, 250)
-    for name in SPEAKERS:
-        shown = meeting.page.eval(f"window.facecodec.shownSequences({json.dumps(name)})")
-        records = parse_frame_records(
-            (meeting.run.parent / f"encoder-{name}.jsonl").read_text().splitlines(), source=name
-        )
-        last = min(shown[-1], records[-1].sequence)
-        published = [r.sequence for r in records if shown[0] <= r.sequence <= last]
-        assert len(published) > 200
-        assert [q for q in shown if q <= last] == published, name
 
 
 def _python_refusal(bundle: RoomKeyBundle, data: bytes, key_expr: str) -> str:

@@ -14,7 +14,8 @@ import { ArtifactError, loadModel } from "./artifact.js";
 import { parseBundle, parseHeader, RoomKeyring, SenderVerifier, SFrameError } from "./sframe.js";
 import { decodeFrame, dequantise, StreamGapError, WireFormatError } from "./wire.js";
 
-const RING = 16;
+// Frames received and not yet opened, per speaker (2.5 s at 25 fps): beyond, the oldest are dropped.
+const RING = 64;
 const KEYFRAME_REQUEST_INTERVAL_MS = 200;
 const HEALTH_INTERVAL_MS = 2000;
 const HEALTH_TIMEOUT_MS = 1500;

@@ -46,6 +46,8 @@ class Page {
     this.layoutKey = "";
     this.shownSequences = new Map();
     this.samples = []; // [speaker, glass-to-glass ms] of every frame presented (bounded)
+    this.reads = []; // readTile() requests, answered in the next animation frame that draws
+    this.redraw = true;
     // Where an animation frame's time goes: the interval between them, the CPU side of the
     // drawing (geometry, texture, WebGL calls) and gl.finish (the rasteriser).
     this.rafIntervals = [];
@@ -76,7 +78,10 @@ class Page {
     if (tile.gpu) this.renderer.release(tile.gpu);
     tile.delegate = new Delegate(model, { downscale });
     tile.gpu = this.renderer.prepare(tile.delegate, model.manifest.camera);
-    tile.dirty = true;
+    tile.textured = false;
+    if (tile.item) this.update(tile);
+    tile.fresh = true;
+    this.redraw = true;
   }
 
   relayout() {
@@ -106,27 +111,27 @@ class Page {
         width: `${tile.cell.width}px`,
         height: `${tile.cell.height}px`,
       });
-      tile.dirty = true;
     });
+    this.redraw = true;
   }
 
-  draw(tile) {
+  /** A tile's new frame: its camera-frame vertices and, when it changes, its texture. */
+  update(tile) {
     const item = tile.item;
-    if (!item || !tile.cell) return;
     const p = item.parameters;
-    let t0 = performance.now();
+    const t0 = performance.now();
     const positions = tile.delegate.shape(p.alpha);
     posed(positions, p.translation, p.rotation, tile.gpu.vertices);
-    const texture = tile.gpu.varies || !tile.textured ? tile.delegate.texture(p.alpha) : null;
+    tile.texture = tile.gpu.varies || !tile.textured ? tile.delegate.texture(p.alpha) : null;
     tile.textured = true;
-    const t1 = performance.now();
-    this.renderer.draw(tile.gpu, tile.cell, tile.gpu.vertices, texture, tile.delegate.textureSize);
-    const t2 = performance.now();
-    keep(tile.times.texture, t1 - t0);
-    keep(tile.times.render, t2 - t1);
+    keep(tile.times.texture, performance.now() - t0);
     const held = item.frame.confidence === 0;
-    tile.element.classList.toggle("held", held);
-    tile.label.textContent = held ? `${tile.name} (held)` : tile.name;
+    if (held !== tile.held) {
+      // The DOM only when the marking changes (a style recalculation a frame costs the page).
+      tile.held = held;
+      tile.element.classList.toggle("held", held);
+      tile.label.textContent = held ? `${tile.name} (held)` : tile.name;
+    }
   }
 
   frame(now) {
@@ -139,16 +144,27 @@ class Page {
       const tile = this.tiles.get(name);
       if (!tile) continue;
       tile.item = item;
-      tile.dirty = true;
+      this.update(tile);
+      tile.fresh = true;
       drawn.push([tile, item]);
     }
-    let any = false;
-    for (const tile of this.tiles.values()) {
-      if (tile.dirty) {
-        this.draw(tile);
-        tile.dirty = false;
-        any = true;
+    // The drawing buffer is preserved: an animation frame draws the tiles with a new frame only
+    // (all of them after a change of layout). Drawing every tile every time, on a buffer not
+    // preserved, was slower here (make bench-browser, 16 speakers: 10-12 against 16-21 frames/s).
+    const all = this.redraw;
+    const any = drawn.length > 0 || all || this.reads.length > 0;
+    if (any) {
+      this.redraw = false;
+      if (all) this.renderer.clear();
+      for (const tile of this.tiles.values()) {
+        if (!tile.item || !tile.cell || !(all || tile.fresh)) continue;
+        const t1 = performance.now();
+        const texture = tile.fresh ? tile.texture : null;
+        this.renderer.draw(tile.gpu, tile.cell, tile.gpu.vertices, texture, tile.delegate.textureSize);
+        tile.fresh = false;
+        keep(tile.times.render, performance.now() - t1);
       }
+      for (const { name, resolve } of this.reads.splice(0)) resolve(this.readNow(name));
     }
     const drawnAt = performance.now();
     if (any) {
@@ -227,8 +243,13 @@ class Page {
     ].join("\n");
   }
 
-  /** A tile's pixels and the parameters drawn (for the browser tests). */
+  /** A tile's pixels and the parameters drawn (for the browser tests), from the next animation
+   * frame (the drawing buffer is read while it holds the frame). */
   readTile(name) {
+    return new Promise((resolve) => this.reads.push({ name, resolve }));
+  }
+
+  readNow(name) {
     const tile = this.tiles.get(name);
     if (!tile?.cell || !tile.item) return null;
     const rgb = this.renderer.read(tile.cell);
