@@ -307,8 +307,8 @@ def main() -> int:
     import tempfile
 
     from launch.demo import Http
-    from launch.deployment import load_deployment, prepare, process_specs
-    from launch.supervisor import Supervisor
+    from launch.deployment import load_deployment, prepare
+    from launch.supervisor import running_deployment
 
     speakers = list(MEETING_SPEAKERS)
     result: dict[str, Any] = {"speakers": speakers}
@@ -316,22 +316,7 @@ def main() -> int:
         tmp = Path(name)
         deployment = load_deployment(_deployment(tmp, speakers))
         files = prepare(deployment)
-        supervisor = Supervisor(
-            process_specs(deployment, files, bin_dir=Path(sys.executable).parent),
-            restart=deployment.restart,
-            run_dir=deployment.run_dir,
-            cwd=deployment.run_dir,
-        )
-        stop = threading.Event()
-        try:
-            supervisor.start_group("infrastructure")
-
-            def watch() -> None:
-                while not stop.is_set():
-                    supervisor.poll()
-                    time.sleep(0.3)
-
-            threading.Thread(target=watch, daemon=True).start()
+        with running_deployment(deployment, files, poll_s=0.3) as supervisor:
             admin = Http(files.service_port, files.admin_key.read_text().strip())
             admin.json("POST", "/v1/tenants", {"name": TENANT})
             ctx: dict[str, Any] = {
@@ -354,9 +339,6 @@ def main() -> int:
                 result["runs"][str(n)] = measure(ctx, n)
                 summary = {k: v for k, v in result["runs"][str(n)].items() if k != "per_speaker"}
                 print(f"N={n}: {summary}", flush=True)
-        finally:
-            stop.set()
-            supervisor.stop()
     runs = result["runs"]
     result["targets"] = {
         "shown_fps_per_speaker_16": {

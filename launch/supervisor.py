@@ -23,17 +23,20 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from subprocess import Popen
 from typing import Any
 
-from launch.deployment import ProcessSpec, RestartPolicy
+from launch.deployment import Deployment, PreparedFiles, ProcessSpec, RestartPolicy, process_specs
 from launch.processes import ProcessGroup, rotate_log
 
-__all__ = ["Supervisor"]
+__all__ = ["Supervisor", "running_deployment"]
 
 
 @dataclass
@@ -227,3 +230,33 @@ def status_table(state: dict[str, Any], *, now: float | None = None) -> str:
     return "\n".join(
         "  ".join(c.ljust(w) for c, w in zip(r, widths, strict=False)) + "  " + r[-1] for r in rows
     )
+
+
+@contextmanager
+def running_deployment(
+    deployment: Deployment, files: PreparedFiles, *, poll_s: float = 0.2
+) -> Iterator[Supervisor]:
+    """A prepared deployment's processes under a :class:`Supervisor` (the console scripts beside
+    this interpreter), its infrastructure started, then polled on a thread of its own (restarts,
+    members whose key file appears) until the block ends, when everything is stopped: what the
+    browser tests and ``make bench-browser`` run their meetings in."""
+    supervisor = Supervisor(
+        process_specs(deployment, files, bin_dir=Path(sys.executable).parent),
+        restart=deployment.restart,
+        run_dir=deployment.run_dir,
+        cwd=deployment.run_dir,
+    )
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.is_set():
+            supervisor.poll()
+            stop.wait(poll_s)
+
+    try:
+        supervisor.start_group("infrastructure")
+        threading.Thread(target=watch, name="supervisor", daemon=True).start()
+        yield supervisor
+    finally:
+        stop.set()
+        supervisor.stop()

@@ -13,8 +13,6 @@ import json
 import os
 import signal
 import ssl
-import sys
-import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -25,9 +23,9 @@ import pytest
 
 from launch.browser import BrowserPage, find_chromium
 from launch.certificates import write_private
-from launch.deployment import load_deployment, prepare, process_specs
+from launch.deployment import load_deployment, prepare
 from launch.processes import find_nginx
-from launch.supervisor import Supervisor
+from launch.supervisor import Supervisor, running_deployment
 from proto.artifact import artifact_from_bytes
 from proto.frame_record import parse_frame_records
 from proto.parameters import FaceParameters
@@ -119,55 +117,43 @@ def meeting(tmp_path_factory, small_product_corpus, small_product_corpus_b):
     files = prepare(deployment, admin_key=ADMIN_KEY)
     env_before = dict(os.environ)
     os.environ.pop("FACECODEC_ADMIN_KEY", None)
-    supervisor = Supervisor(
-        process_specs(deployment, files, bin_dir=Path(sys.executable).parent),
-        restart=deployment.restart,
-        run_dir=deployment.run_dir,
-        cwd=deployment.run_dir,
-    )
-    stop = threading.Event()
-    page = None
     try:
-        supervisor.start_group("infrastructure")
-
-        def watch() -> None:
-            while not stop.is_set():
-                supervisor.poll()
-                time.sleep(0.2)
-
-        threading.Thread(target=watch, daemon=True).start()
-        admin = Meeting(deployment.run_dir, supervisor, files, ADMIN_KEY, None)  # type: ignore[arg-type]
-        admin.call("POST", "/v1/tenants", {"name": TENANT})
-        admin.call("POST", "/v1/tenants", {"name": "globex"})
-        key = admin.call("POST", f"/v1/tenants/{TENANT}/keys")["key"]
-        tenant = Meeting(deployment.run_dir, supervisor, files, key, None)  # type: ignore[arg-type]
-        for corpus in (small_product_corpus, small_product_corpus_b):
-            tenant.call("POST", "/v1/speakers", {"name": corpus.speaker_id})
-            job = tenant.call(
-                "POST",
-                f"/v1/speakers/{corpus.speaker_id}/enrolments",
-                zip_folder(Path(corpus.root)),
-                ctype="application/zip",
+        with running_deployment(deployment, files) as supervisor:
+            yield from _joined(
+                deployment, files, supervisor, tmp, (small_product_corpus, small_product_corpus_b)
             )
-            wait_for(
-                lambda job=job: tenant.call("GET", f"/v1/jobs/{job['id']}")["state"] == "succeeded",
-                timeout=240,
-            )
-        # The page joins first: it sees every frame from each encoder's first key frame on.
-        page = BrowserPage(f"{files.page_url}#key={key}", console_log=tmp / "page-console.log")
+    finally:
+        os.environ.clear()
+        os.environ.update(env_before)
+
+
+def _joined(deployment, files, supervisor, tmp: Path, corpora):
+    """Enrol the speakers, open the page, then let the encoders start: the meeting the tests see."""
+    admin = Meeting(deployment.run_dir, supervisor, files, ADMIN_KEY, None)  # type: ignore[arg-type]
+    admin.call("POST", "/v1/tenants", {"name": TENANT})
+    admin.call("POST", "/v1/tenants", {"name": "globex"})
+    key = admin.call("POST", f"/v1/tenants/{TENANT}/keys")["key"]
+    tenant = Meeting(deployment.run_dir, supervisor, files, key, None)  # type: ignore[arg-type]
+    for corpus in corpora:
+        tenant.call("POST", "/v1/speakers", {"name": corpus.speaker_id})
+        job = tenant.call(
+            "POST",
+            f"/v1/speakers/{corpus.speaker_id}/enrolments",
+            zip_folder(Path(corpus.root)),
+            ctype="application/zip",
+        )
+        wait_for(
+            lambda job=job: tenant.call("GET", f"/v1/jobs/{job['id']}")["state"] == "succeeded",
+            timeout=240,
+        )
+    # The page joins first: it sees every frame from each encoder's first key frame on.
+    with BrowserPage(f"{files.page_url}#key={key}", console_log=tmp / "page-console.log") as page:
         tenant.page = page
         wait_for(lambda: (tenant.stats().get("status") == "connected") or None, timeout=60)
         for encoder in deployment.encoders:
             speaker_key = tenant.call("POST", f"/v1/speakers/{encoder.speaker}/keys")["key"]
             write_private(encoder.key_file, speaker_key.encode())
         yield tenant
-    finally:
-        stop.set()
-        if page is not None:
-            page.close()
-        supervisor.stop()
-        os.environ.clear()
-        os.environ.update(env_before)
 
 
 def _shown(meeting: Meeting, frames: int) -> dict:
