@@ -97,6 +97,9 @@ class BrowserPage:
             except (OSError, subprocess.TimeoutExpired):
                 self._proc.kill()
                 self._proc.wait(timeout=10)
+        for pipe in (self._proc.stdin, self._proc.stdout):
+            if pipe is not None:
+                pipe.close()
         self._log.close()
 
     def __enter__(self) -> BrowserPage:

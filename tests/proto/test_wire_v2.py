@@ -161,6 +161,7 @@ def test_the_spec_example_is_the_released_vector():
     import re
 
     spec = (Path(__file__).parents[2] / "proto" / "SPEC.md").read_text().split("### 6.5 Worked example", 1)[1]
+    spec = spec.split("### 6.6", 1)[0]
     key_hex = "".join(re.findall(r"[0-9a-f]{2}", spec.split("```", 2)[1]))
     predicted = ["".join(m.split()) for m in re.findall(r"bytes `((?:[0-9a-f]{2} ?)+)`", spec)]
     assert [key_hex, *predicted] == VECTORS["frames"][0]["frames"]
