@@ -22,7 +22,7 @@ class BrowserError(RuntimeError):
 
 def find_chromium() -> str | None:
     """Debian's Chromium (``deploy/install-test-deps.sh`` installs it), or ``None``."""
-    for name in ("chromium", "chromium-browser"):
+    for name in ("chromium", "chromium-browser", "google-chrome"):
         found = shutil.which(name)
         if found:
             return found

@@ -3,21 +3,13 @@
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import tempfile
 from pathlib import Path
 
+from launch.browser import find_chromium
+
 __all__ = ["HeadlessChromium", "find_chromium"]
-
-
-def find_chromium() -> str | None:
-    """The Chromium executable, or ``None`` when none is installed."""
-    for name in ("chromium", "chromium-browser", "google-chrome"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
 
 
 class HeadlessChromium:
