@@ -206,7 +206,6 @@ export class Renderer {
       gl.bindTexture(gl.TEXTURE_2D, albedo);
       gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA8, 1, 1, 0, gl.RGBA, gl.UNSIGNED_BYTE, new Uint8Array([205, 160, 140, 255]));
     }
-    const texturedOnce = { done: false };
     return {
       vao,
       position,
@@ -217,7 +216,6 @@ export class Renderer {
       nVertices: n,
       camera: downscaled(camera, delegate.downscale),
       vertices: new Float32Array(3 * n),
-      texturedOnce,
       buffers: [position, uvBuffer, edgeBuffer, index],
       varies: delegate.slot?.varies ?? false,
     };

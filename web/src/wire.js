@@ -155,6 +155,12 @@ function readKeyFields(r) {
   return { sequence, timestampUs, period, modelId, nAlpha, confidence: r.u(8) };
 }
 
+/** A decoded key frame from its key fields (readKeyFields) and the rest. */
+function keyFrame(f, rest) {
+  const { sequence, timestampUs, period, confidence, modelId, nAlpha } = f;
+  return { key: true, sequence, timestampUs, periodUs100: period, confidence, modelId, nAlpha, ...rest };
+}
+
 function readMask(r) {
   const numbers = [];
   for (let n = 1; n <= 68; n++) if (r.bit()) numbers.push(n);
@@ -193,20 +199,7 @@ function decodeV1(r, state) {
       if (fapNumbers.length === 0) throw new WireFormatError("value out of range: empty FAP mask");
       faps = fapNumbers.map(() => r.se());
     }
-    const frame = {
-      key: true,
-      sequence: f.sequence,
-      timestampUs: f.timestampUs,
-      periodUs100: f.period,
-      confidence: f.confidence,
-      modelId: f.modelId,
-      values,
-      nAlpha: f.nAlpha,
-      fapNumbers,
-      faps,
-      version: 1,
-      secondOrder: [],
-    };
+    const frame = keyFrame(f, { values, fapNumbers, faps, version: 1, secondOrder: [] });
     return { frame, state: { last: frame, rice: fresh(values.length), fapRice: fresh(faps.length) } };
   }
   if (!state || state.last.version !== 1) throw new StreamGapError("predicted frame without a key frame");
@@ -279,20 +272,7 @@ function decodeV2(r, state, predictor) {
       const residuals = readSparse(r, fapNumbers.length);
       faps = predicted.map((p, i) => p + residuals[i]);
     }
-    const frame = {
-      key: true,
-      sequence: f.sequence,
-      timestampUs: f.timestampUs,
-      periodUs100: f.period,
-      confidence: f.confidence,
-      modelId: f.modelId,
-      values,
-      nAlpha: f.nAlpha,
-      fapNumbers,
-      faps,
-      version: 2,
-      secondOrder,
-    };
+    const frame = keyFrame(f, { values, fapNumbers, faps, version: 2, secondOrder });
     return { frame, state: { last: frame, rice: fresh(n), fapRice: [], before: null } };
   }
   if (!state || state.last.version !== 2) throw new StreamGapError("predicted frame without a key frame");

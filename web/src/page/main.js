@@ -32,8 +32,7 @@ class Tile {
     this.label.className = "name";
     this.element.append(this.label);
     stage.append(this.element);
-    this.dirty = false;
-    this.times = { texture: [], render: [], decode: [] };
+    this.times = { texture: [], render: [] };
   }
 }
 
@@ -43,7 +42,6 @@ class Page {
     this.renderer = new Renderer(canvas);
     this.tiles = new Map();
     this.presented = []; // [ms, speaker, glassToGlassMs]
-    this.layoutKey = "";
     this.shownSequences = new Map();
     this.samples = []; // [speaker, glass-to-glass ms] of every frame presented (bounded)
     this.reads = []; // readTile() requests, answered in the next animation frame that draws
@@ -53,7 +51,6 @@ class Page {
     this.rafIntervals = [];
     this.drawMs = [];
     this.finishMs = [];
-    this.frameTimes = [];
     meeting.onModel = async (speaker) => this.build(speaker);
     meeting.onSpeakers = () => this.relayout();
     this.renderer.clear();
