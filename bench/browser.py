@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import sys
 import threading
@@ -161,21 +162,76 @@ def _deployment(tmp: Path, speakers: list[str]) -> Path:
     return path
 
 
-def _chromium_memory_mb() -> float:
-    """The resident memory of every Chromium process (MB)."""
-    total = 0
+def _process_kind(cmdline: list[bytes]) -> str | None:
+    """Which part of the bench a process is, from its command line (None: not ours)."""
+    if not cmdline or not cmdline[0]:
+        return None
+    # Chromium's children rewrite their command line into one string: look for words in it.
+    text = b" ".join(cmdline)
+    exe = Path(text.split(b" ")[0].decode(errors="replace")).name
+    if "chromium" in exe or "chrome" in exe:
+        kind = re.search(rb"--type=([\w-]+)", text)
+        sub = re.search(rb"--utility-sub-type=([\w.]+)", text)
+        name = kind.group(1).decode() if kind else "browser"
+        return f"chromium {name}" + (f" {sub.group(1).decode().split('.')[0]}" if sub else "")
+    if exe.startswith("zenohd"):
+        return "zenoh router"
+    if exe.startswith("zenoh-bridge"):
+        return "zenoh bridge"
+    if exe.startswith("nginx"):
+        return "nginx"
+    if b"drive.mjs" in text:
+        return "page driver (node)"
+    if b"bench/browser.py replay" in text:
+        return "replayers"
+    if b"transport.router" in text:
+        return "zenoh router"
+    if b"facecodec-service" in text or b"service.cli" in text or b"uvicorn" in text:
+        return "service"
+    return None
+
+
+def _processes() -> dict[int, tuple[str, int, int]]:
+    """Every process of the bench: pid -> (kind, CPU clock ticks so far, resident kB)."""
+    out = {}
     for proc in Path("/proc").iterdir():
         if not proc.name.isdigit():
             continue
         try:
-            if b"chromium" not in (proc / "cmdline").read_bytes().split(b"\0")[0]:
+            kind = _process_kind((proc / "cmdline").read_bytes().split(b"\0"))
+            if kind is None:
                 continue
-            for line in (proc / "status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1])
-        except OSError:
+            fields = (proc / "stat").read_text().rsplit(")", 1)[1].split()
+            status = (proc / "status").read_text().splitlines()
+            rss = next((int(x.split()[1]) for x in status if x.startswith("VmRSS:")), 0)
+        except (OSError, IndexError, ValueError):
             continue
-    return round(total / 1024, 1)
+        out[int(proc.name)] = (kind, int(fields[11]) + int(fields[12]), rss)
+    return out
+
+
+def _machine_ticks() -> tuple[int, int]:
+    """The machine's (busy, total) CPU clock ticks so far (/proc/stat)."""
+    values = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    idle = values[3] + values[4]
+    return sum(values) - idle, sum(values)
+
+
+def _cpu_cores_by_kind(
+    before: dict[int, tuple[str, int, int]], after: dict[int, tuple[str, int, int]], wall_s: float
+) -> dict[str, float]:
+    """Cores each kind of process used between two snapshots (processes alive at both)."""
+    hz = os.sysconf("SC_CLK_TCK")
+    cores: dict[str, float] = {}
+    for pid, (kind, ticks, _) in after.items():
+        if pid in before and before[pid][0] == kind:
+            cores[kind] = cores.get(kind, 0.0) + (ticks - before[pid][1]) / hz / wall_s
+    return {k: round(v, 3) for k, v in sorted(cores.items(), key=lambda kv: -kv[1])}
+
+
+def _chromium_memory_mb(processes: dict[int, tuple[str, int, int]]) -> float:
+    """The resident memory of every Chromium process (MB)."""
+    return round(sum(rss for kind, _, rss in processes.values() if kind.startswith("chromium")) / 1024, 1)
 
 
 def _median(values: list[float]) -> float | None:
@@ -208,15 +264,17 @@ def measure(ctx: dict[str, Any], n: int) -> dict[str, Any]:
         time.sleep(WARMUP_S)
         first = page.eval("window.facecodec.samples(0).next")
         before = page.eval("window.facecodec.stats()")
+        processes_before, machine_before = _processes(), _machine_ticks()
         t0 = time.monotonic()
         time.sleep(MEASURE_S)
         after = page.eval("window.facecodec.stats()")
         wall = time.monotonic() - t0
+        processes_after, machine_after = _processes(), _machine_ticks()
         samples = page.eval(f"window.facecodec.samples({first}).samples")
         # Where the page's main thread goes (the DevTools profiler, 3 s).
         profile = page.profile(3.0)
         heap = page.eval("window.facecodec.memory()")
-        chromium_mb = _chromium_memory_mb()
+        chromium_mb = _chromium_memory_mb(processes_after)
         replay.wait(timeout=60)
         replayed = json.loads(ctx["group"].log(f"replay-{n}").strip().splitlines()[-1])
     finally:
@@ -253,6 +311,14 @@ def measure(ctx: dict[str, Any], n: int) -> dict[str, Any]:
         "page_js_heap_mb": None if heap is None else round(heap / 1e6, 1),
         "chromium_rss_mb": chromium_mb,
         "replayer_cpu_cores": replayed["cpu_cores"],
+        # Where the machine's cores go in the window: each kind of process, and the machine.
+        "cpu_cores_by_process": _cpu_cores_by_kind(processes_before, processes_after, wall),
+        "machine_busy_cores": round(
+            (os.cpu_count() or 1)
+            * (machine_after[0] - machine_before[0])
+            / max(machine_after[1] - machine_before[1], 1),
+            3,
+        ),
         "main_thread_profile_3s": profile,
         "per_speaker": per,
     }

@@ -135,6 +135,15 @@ class Page {
     const entered = performance.now();
     if (this.lastFrameAt !== undefined) keep(this.rafIntervals, now - this.lastFrameAt);
     this.lastFrameAt = now;
+    // Present no more often than the fastest speaker sends: every present of the canvas costs
+    // the compositor the same (about 19 ms of a core for 1280 x 720 under --disable-gpu here),
+    // and 16 speakers' frames, arriving at their own moments, had it presenting in every
+    // animation frame (60 a second) instead of 25. Frames wait in their queues meanwhile.
+    const soon = now - (this.presentedAt ?? -Infinity) < this.presentInterval();
+    if (soon && !this.redraw && this.reads.length === 0) {
+      requestAnimationFrame((t) => this.frame(t));
+      return;
+    }
     const frames = this.meeting.takeFrames();
     const drawn = [];
     for (const [name, item] of frames) {
@@ -164,6 +173,7 @@ class Page {
       for (const { name, resolve } of this.reads.splice(0)) resolve(this.readNow(name));
     }
     const drawnAt = performance.now();
+    if (any) this.presentedAt = now;
     if (any) {
       const t0 = performance.now();
       this.renderer.gl.finish();
@@ -195,6 +205,17 @@ class Page {
       this.showStats();
     }
     requestAnimationFrame((t) => this.frame(t));
+  }
+
+  /** The shortest time between two presents (ms): four fifths of the shortest frame period
+   * the speakers' streams declare (SPEC 6.2), so that each of their frames gets a present of
+   * its own (0 before any frame). */
+  presentInterval() {
+    let fastest = Infinity;
+    for (const tile of this.tiles.values()) {
+      if (tile.item) fastest = Math.min(fastest, tile.item.frame.periodUs100 / 10);
+    }
+    return Number.isFinite(fastest) ? 0.8 * fastest : 0;
   }
 
   stats() {
