@@ -34,12 +34,13 @@ from service.jobs import BuildRunner
 from service.metrics import Metrics
 from service.records import _disk_full
 from service.request_log import RequestLog
-from service.rooms import RoomKeyAuthority
+from service.rooms import RoomKeyAuthority, room_secret
 from service.routes import browser, jobs, models, ops, speakers, tenants
 from service.routes import rooms as rooms_routes
 from service.routes.common import Services, log
 from service.settings import ServiceSettings
 from service.store import NotFoundError, Store, hash_key
+from service.stores.rooms import RoomRows
 
 __all__ = ["create_app"]
 
@@ -111,7 +112,11 @@ async def _lifespan(
             except NotFoundError:
                 return None
 
-        rooms = RoomKeyAuthority(model_version_of=vouched)
+        rooms = RoomKeyAuthority(
+            model_version_of=vouched,
+            rows=RoomRows(store.db.engine),
+            secret=room_secret(settings.room_key_file or settings.data_dir / "room-keys.secret"),
+        )
         streams = EventStreamLimiter(
             per_tenant=settings.max_event_streams_per_tenant, total=settings.max_event_streams
         )

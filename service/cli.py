@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from service.rooms import room_secret
 from service.settings import (
     ServiceSettings,
     WeakAdminKeyError,
@@ -148,6 +149,13 @@ def _add_connection_arguments(p: argparse.ArgumentParser) -> None:
         help="the built meeting page, served at /meet/ (default: web/dist of this checkout, when built)",
     )
     p.add_argument(
+        "--room-key-file",
+        type=Path,
+        help="the room-key secret sealing the rooms' keys in the database (64 hex digits, owner-only; "
+        "made when missing; default <data-dir>/room-keys.secret): every instance on one database "
+        "needs the same file",
+    )
+    p.add_argument(
         "--metrics-key-file",
         type=Path,
         help="the bearer token of GET /metrics (else FACECODEC_METRICS_KEY; else the admin key reads them)",
@@ -225,7 +233,10 @@ def main(argv: list[str] | None = None) -> int:
             zenoh=zenoh,
             instance=args.instance,
             web_dir=args.web_dir if args.web_dir is not None else _built_page(),
+            room_key_file=args.room_key_file,
         )
+        if args.room_key_file is not None:
+            room_secret(args.room_key_file)  # a bad secret file is refused here, not at start-up
     except (WeakAdminKeyError, ValueError) as exc:
         print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)
         return 2

@@ -11,9 +11,15 @@ opens nothing sent from then on. A room rotates at most once every
 (a join and leave flood of 39 a second collapsed a meeting), so a leaver's keys open what is
 sent at most that long after it left. Lapsed participants are swept from every room, and rooms
 left empty deleted, at most once a second and whenever a tenant is at its room limit (rooms
-whose clients crashed no longer count against it). Keys live in this process only: a restarted
-service starts its epochs again under a new ``session`` name (participants renew within 2 s and
-carry on).
+whose clients crashed no longer count against it).
+
+Rooms live in the service's database (:class:`service.stores.rooms.RoomRows`), one row a room
+held by one call at a time, so that every instance on one PostgreSQL issues, renews and rotates
+the same rooms (a participant may join on one and renew on another, and losing an instance loses
+no room), and an SQLite service keeps its rooms over a restart. Sender keys are sealed in that
+row (AES-256-GCM, :class:`KeySealer`) with the room-key secret, a file every instance is given.
+Times are the wall clock's unix seconds (instances compare them). Each room has a ``session``
+name, new when the room is created: a receiver seeing another one starts afresh.
 
 KIDs are ``epoch * 256 + slot`` (:func:`proto.sframe.kid_of`): at most 256 senders a room, and
 a receiver tells from a KID alone that a newer epoch has begun.
@@ -22,24 +28,33 @@ a receiver tells from a KID alone that a newer epoch has begun.
 from __future__ import annotations
 
 import logging
+import math
 import os
-import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
 from proto.keys import check_name
 from proto.sframe import DEFAULT_SUITE, SENDERS_PER_EPOCH, RoomKeyBundle, SenderKey, kid_of
+from service.stores.rooms import HeldRoom, RoomRows
 
 __all__ = [
     "LEASE_S",
     "MIN_ROTATION_INTERVAL_S",
     "LEAVES_PER_S",
     "LEAVE_BURST",
+    "KeySealer",
     "RoomFullError",
     "RoomKeyAuthority",
     "RotationsLimitedError",
     "SpeakerTakenError",
+    "room_secret",
 ]
 
 log = logging.getLogger("facecodec.service.rooms")
@@ -55,6 +70,7 @@ BASE_KEY_BYTES = 32
 MIN_ROTATION_INTERVAL_S = 2.0
 #: How often a join sweeps lapsed participants and empty rooms (seconds).
 SWEEP_EVERY_S = 1.0
+SECRET_BYTES = 32
 
 
 class RoomFullError(RuntimeError):
@@ -74,6 +90,60 @@ class RotationsLimitedError(RuntimeError):
 
 class SpeakerTakenError(RuntimeError):
     """Another participant of the room already sends as this speaker."""
+
+
+class KeySealer:
+    """Seals the sender keys a room row holds: AES-256-GCM under the room-key secret, with the
+    room, speaker and epoch as associated data (a sealed key copied to another place opens
+    nothing). ``secret``: :data:`SECRET_BYTES` bytes."""
+
+    def __init__(self, secret: bytes) -> None:
+        if len(secret) != SECRET_BYTES:
+            raise ValueError(f"the room-key secret is {SECRET_BYTES} bytes, not {len(secret)}")
+        self._aead = AESGCM(secret)
+
+    def seal(self, key: bytes, *, context: str) -> str:
+        nonce = os.urandom(12)
+        return (nonce + self._aead.encrypt(nonce, key, context.encode())).hex()
+
+    def open(self, sealed: str, *, context: str) -> bytes:
+        raw = bytes.fromhex(sealed)
+        try:
+            return self._aead.decrypt(raw[:12], raw[12:], context.encode())
+        except InvalidTag:
+            raise ValueError(
+                f"a room key ({context}) does not open with this room-key secret: every service "
+                "instance on one database needs the same secret file"
+            ) from None
+
+
+def room_secret(path: Path) -> bytes:
+    """The room-key secret in ``path`` (64 hex digits), made (owner-only) when missing.
+
+    Raises
+    ------
+    ValueError
+        The file is readable by others than its owner, or does not hold 64 hex digits.
+    """
+    try:
+        fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600)
+    except FileExistsError:
+        pass
+    else:
+        with os.fdopen(fd, "w", encoding="ascii") as handle:
+            handle.write(os.urandom(SECRET_BYTES).hex() + "\n")
+            handle.flush()
+            os.fsync(handle.fileno())
+    if path.stat().st_mode & 0o077:
+        raise ValueError(f"the room-key secret {path} is readable by others: chmod 600 it")
+    text = path.read_text(encoding="ascii", errors="replace").strip()
+    try:
+        secret = bytes.fromhex(text)
+    except ValueError:
+        secret = b""
+    if len(secret) != SECRET_BYTES:
+        raise ValueError(f"the room-key secret {path} must hold {2 * SECRET_BYTES} hex digits")
+    return secret
 
 
 @dataclass(slots=True)
@@ -101,6 +171,7 @@ class _SenderSlot:
 class _Room:
     #: ``tenant/room``, for the log.
     name: str = ""
+    session: str = ""
     epoch: int = 0
     participants: dict[str, _Participant] = field(default_factory=dict)
     #: speaker -> its slot, key and signing key in the current epoch
@@ -109,24 +180,112 @@ class _Room:
     rotated_at: float = float("-inf")
     rotation_due: bool = False
 
+    def to_doc(self, sealer: KeySealer) -> dict[str, Any]:
+        """The room's row (``service/stores/rooms.py``): JSON, its sender keys sealed."""
+
+        def hexed(b: bytes | None) -> str | None:
+            return None if b is None else b.hex()
+
+        return {
+            "session": self.session,
+            "epoch": self.epoch,
+            "rotated_at": None if math.isinf(self.rotated_at) else self.rotated_at,
+            "rotation_due": self.rotation_due,
+            "participants": {
+                p: {
+                    "speaker": v.speaker,
+                    "seen": v.seen,
+                    "caller": v.caller,
+                    "signing_key": hexed(v.signing_key),
+                    "speaker_key": v.speaker_key,
+                }
+                for p, v in self.participants.items()
+            },
+            "senders": {
+                s: {
+                    "slot": v.slot,
+                    "key": sealer.seal(v.key, context=f"{self.name}/{s}/{self.epoch}"),
+                    "issued_at": v.issued_at,
+                    "signing_key": hexed(v.signing_key),
+                }
+                for s, v in self.senders.items()
+            },
+        }
+
+    @classmethod
+    def from_doc(cls, name: str, doc: dict[str, Any], sealer: KeySealer) -> _Room:
+        def unhexed(h: str | None) -> bytes | None:
+            return None if h is None else bytes.fromhex(h)
+
+        epoch = int(doc["epoch"])
+        return cls(
+            name=name,
+            session=str(doc["session"]),
+            epoch=epoch,
+            rotated_at=float("-inf") if doc["rotated_at"] is None else float(doc["rotated_at"]),
+            rotation_due=bool(doc["rotation_due"]),
+            participants={
+                p: _Participant(
+                    speaker=v["speaker"],
+                    seen=float(v["seen"]),
+                    caller=v["caller"],
+                    signing_key=unhexed(v["signing_key"]),
+                    speaker_key=bool(v["speaker_key"]),
+                )
+                for p, v in doc["participants"].items()
+            },
+            senders={
+                s: _SenderSlot(
+                    slot=int(v["slot"]),
+                    key=sealer.open(v["key"], context=f"{name}/{s}/{epoch}"),
+                    issued_at=float(v["issued_at"]),
+                    signing_key=unhexed(v["signing_key"]),
+                )
+                for s, v in doc["senders"].items()
+            },
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class _BundleView:
+    """A room's keys as one participant may have them, taken while the room was held (the
+    model versions are looked up after, outside the room's transaction)."""
+
+    tenant: str
+    room: str
+    epoch: int
+    session: str
+    senders: tuple[tuple[str, int, _SenderSlot], ...]
+    own: str | None
+
 
 class RoomKeyAuthority:
-    """The keys of every room of every tenant, in memory, safe to call from several threads.
+    """The keys of every room of every tenant, in the service's database (``rows``), safe to
+    call from several threads and several service instances.
 
     Parameters
     ----------
     model_version_of
         ``(tenant, speaker) -> version id or None``: what the service vouches for.
+    rows
+        Where rooms are kept; default an in-memory SQLite database of this authority's own
+        (for tests: a service passes its database's, :class:`~service.stores.rooms.RoomRows`).
+    secret
+        The room-key secret (:data:`SECRET_BYTES` bytes) sealing the keys in ``rows``; default
+        a random one (right only for the in-memory default).
     clock, random_bytes, wall_clock
-        Seams for tests (monotonic seconds, ``os.urandom``, unix seconds).
+        Seams for tests (lease seconds, ``os.urandom``, the keys' issue time); both clocks are
+        unix seconds by default.
     """
 
     def __init__(
         self,
         *,
         model_version_of: Callable[[str, str], str | None],
+        rows: RoomRows | None = None,
+        secret: bytes | None = None,
         lease_s: float = LEASE_S,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] = time.time,
         random_bytes: Callable[[int], bytes] = os.urandom,
         wall_clock: Callable[[], float] = time.time,
     ) -> None:
@@ -135,15 +294,34 @@ class RoomKeyAuthority:
         self.lease_s = lease_s
         self._clock = clock
         self._random = random_bytes
-        self._rooms: dict[tuple[str, str], _Room] = {}
-        self._lock = threading.Lock()
-        #: Rotations so far (for metrics and tests).
+        if rows is None:
+            rows = RoomRows.in_memory()
+        self._rows = rows
+        self._sealer = KeySealer(os.urandom(SECRET_BYTES) if secret is None else secret)
+        check = self._sealer.seal(b"facecodec room keys", context="check")
+        self._sealer.open(rows.secret_check(check), context="check")
+        #: Rotations this instance made (for metrics and tests).
         self.rotations = 0
         self._swept_at = float("-inf")
-        #: caller -> (leave tokens left, when counted)
-        self._leave_tokens: dict[str, tuple[float, float]] = {}
-        #: This instance's name in every bundle: a restarted service starts epochs again.
-        self.session = self._random(8).hex()
+
+    # -- one room held ----------------------------------------------------------------------
+    @contextmanager
+    def _held(self, tenant: str, room: str) -> Iterator[tuple[HeldRoom, _Room | None]]:
+        with self._rows.hold(tenant, room) as held:
+            name = f"{tenant}/{room}"
+            yield held, None if held.doc is None else _Room.from_doc(name, held.doc, self._sealer)
+
+    def _store(self, held: HeldRoom, state: _Room) -> None:
+        if not state.participants:
+            if held.doc is not None:
+                held.delete()
+            return
+        settle = state.rotated_at + MIN_ROTATION_INTERVAL_S if state.rotation_due else None
+        held.save(
+            state.to_doc(self._sealer),
+            oldest_seen=min(v.seen for v in state.participants.values()),
+            settle_at=None if settle is None or math.isinf(settle) else settle,
+        )
 
     def join(
         self,
@@ -170,17 +348,32 @@ class RoomKeyAuthority:
             check_name(speaker, what="speaker")
         if signing_key is not None and (speaker is None or len(signing_key) != 32):
             raise ValueError("a signing key is a sender's, 32 bytes (Ed25519)")
-        with self._lock:
-            now = self._clock()
-            if now - self._swept_at >= SWEEP_EVERY_S:
-                self._sweep(now)
-            state = self._rooms.get((tenant, room))
+        now = self._clock()
+        if now - self._swept_at >= SWEEP_EVERY_S:
+            self.sweep()
+        try:
+            view = self._join(tenant, room, participant, speaker, caller, takeover, signing_key, now)
+        except _TenantAtLimit:
+            self.sweep()  # rooms whose clients crashed free their places
+            view = self._join(tenant, room, participant, speaker, caller, takeover, signing_key, now)
+        return self._bundle(view)
+
+    def _join(
+        self,
+        tenant: str,
+        room: str,
+        participant: str,
+        speaker: str | None,
+        caller: str | None,
+        takeover: bool,
+        signing_key: bytes | None,
+        now: float,
+    ) -> _BundleView:
+        with self._held(tenant, room) as (held, state):
             if state is None:
-                if self._rooms_of(tenant) >= MAX_ROOMS_PER_TENANT:
-                    self._sweep(now)
-                    if self._rooms_of(tenant) >= MAX_ROOMS_PER_TENANT:
-                        raise RoomFullError(f"tenant {tenant} has {MAX_ROOMS_PER_TENANT} rooms open")
-                state = self._rooms[(tenant, room)] = _Room(name=f"{tenant}/{room}")
+                if held.count_rooms() >= MAX_ROOMS_PER_TENANT:
+                    raise _TenantAtLimit(tenant)
+                state = _Room(name=f"{tenant}/{room}", session=self._random(8).hex())
             self._expire(state, now)
             self._settle(state, now)
             known = state.participants.get(participant)
@@ -220,7 +413,17 @@ class RoomKeyAuthority:
                     issued_at=self._wall(),
                     signing_key=signing_key,
                 )
-            return self._bundle(tenant, room, state, own=speaker)
+            self._store(held, state)
+            return _BundleView(
+                tenant=tenant,
+                room=room,
+                epoch=state.epoch,
+                session=state.session,
+                senders=tuple(
+                    (name, kid_of(state.epoch, s.slot), s) for name, s in sorted(state.senders.items())
+                ),
+                own=speaker,
+            )
 
     def leave(self, tenant: str, room: str, participant: str, *, caller: str | None = None) -> bool:
         """``True`` when ``participant`` was in the room (which then rotates its keys).
@@ -230,47 +433,43 @@ class RoomKeyAuthority:
         RotationsLimitedError
             ``caller`` left rooms faster than :data:`LEAVES_PER_S` (burst :data:`LEAVE_BURST`).
         """
-        with self._lock:
-            state = self._rooms.get((tenant, room))
+        with self._held(tenant, room) as (held, state):
             if state is None or participant not in state.participants:
                 return False
             now = self._clock()
-            if caller is not None:
-                self._spend_leave(caller, now)
+            if caller is not None and not self._rows.spend_token(
+                caller, now=now, burst=float(LEAVE_BURST), per_s=LEAVES_PER_S
+            ):
+                raise RotationsLimitedError(
+                    f"this key left rooms more than {LEAVES_PER_S:g} times a second: each leave rotates a "
+                    "room's keys; its participants stay until their lease ends"
+                )
             self._leave(state, participant, now)
-            if not state.participants:
-                del self._rooms[(tenant, room)]
+            self._store(held, state)
             return True
 
     def participant_caller(self, tenant: str, room: str, participant: str) -> str | None:
         """The key id ``participant`` joined with (``None``: unknown, or not in the room)."""
-        with self._lock:
-            state = self._rooms.get((tenant, room))
+        with self._held(tenant, room) as (_, state):
             known = None if state is None else state.participants.get(participant)
             return None if known is None else known.caller
 
     def expel(self, tenant: str, caller: str) -> int:
         """Remove every participant of ``tenant``'s rooms that joined with the key ``caller``
         (it was revoked); their rooms rotate. How many were removed."""
-        with self._lock:
-            now, removed = self._clock(), 0
-            for (owner, room), state in list(self._rooms.items()):
-                if owner != tenant:
-                    continue
-                for participant in [p for p, v in state.participants.items() if v.caller == caller]:
-                    self._leave(state, participant, now)
-                    removed += 1
-                if not state.participants:
-                    del self._rooms[(owner, room)]
-            return removed
+        return sum(
+            self._expel(tenant, room, lambda _s, c, _k: c != caller) for room in self._rows.rooms_of(tenant)
+        )
 
     def expel_unless(
         self, tenant: str, room: str, admitted: Callable[[str | None, str | None, bool], bool]
     ) -> int:
         """Remove the participants of ``room`` that ``admitted(speaker, caller, speaker_key)``
         refuses now (its invitations changed); the room rotates. How many were removed."""
-        with self._lock:
-            state = self._rooms.get((tenant, room))
+        return self._expel(tenant, room, admitted)
+
+    def _expel(self, tenant: str, room: str, admitted: Callable[[str | None, str | None, bool], bool]) -> int:
+        with self._held(tenant, room) as (held, state):
             if state is None:
                 return 0
             now = self._clock()
@@ -279,58 +478,35 @@ class RoomKeyAuthority:
             ]
             for participant in gone:
                 self._leave(state, participant, now)
-            if not state.participants:
-                del self._rooms[(tenant, room)]
+            if gone:
+                self._store(held, state)
             return len(gone)
 
     def sweep(self) -> int:
-        """Remove lapsed participants from every room and the rooms left empty; how many rooms
-        were removed."""
-        with self._lock:
-            return self._sweep(self._clock())
+        """Remove lapsed participants from every room and the rooms left empty, and make the
+        rotations that fell due; how many rooms were removed."""
+        now = self._clock()
+        self._swept_at = now
+        removed = 0
+        for tenant, room in self._rows.due(lapsed_before=now - self.lease_s, now=now):
+            with self._held(tenant, room) as (held, state):
+                if state is None:
+                    continue
+                self._expire(state, now)
+                self._settle(state, now)
+                self._store(held, state)
+                removed += not state.participants
+        return removed
 
     def rooms(self, tenant: str) -> int:
         """Rooms of ``tenant`` open now."""
-        with self._lock:
-            return self._rooms_of(tenant)
+        return self._rows.count(tenant)
 
     def epoch(self, tenant: str, room: str) -> int | None:
-        with self._lock:
-            state = self._rooms.get((tenant, room))
+        with self._held(tenant, room) as (_, state):
             return None if state is None else state.epoch
 
-    # -- under the lock ---------------------------------------------------------------------
-    def _spend_leave(self, caller: str, now: float) -> None:
-        tokens, at = self._leave_tokens.get(caller, (float(LEAVE_BURST), now))
-        tokens = min(float(LEAVE_BURST), tokens + (now - at) * LEAVES_PER_S)
-        if tokens < 1.0:
-            raise RotationsLimitedError(
-                f"this key left rooms more than {LEAVES_PER_S:g} times a second: each leave rotates a room's "
-                "keys; its participants stay until their lease ends"
-            )
-        self._leave_tokens[caller] = (tokens - 1.0, now)
-        if len(self._leave_tokens) > 4 * MAX_PARTICIPANTS:  # forget full buckets
-            self._leave_tokens = {
-                c: (t, a)
-                for c, (t, a) in self._leave_tokens.items()
-                if t + (now - a) * LEAVES_PER_S < LEAVE_BURST
-            }
-
-    def _rooms_of(self, tenant: str) -> int:
-        return sum(1 for t, _ in self._rooms if t == tenant)
-
-    def _sweep(self, now: float) -> int:
-        self._swept_at = now
-        empty = []
-        for key, state in self._rooms.items():
-            self._expire(state, now)
-            self._settle(state, now)
-            if not state.participants:
-                empty.append(key)
-        for key in empty:
-            del self._rooms[key]
-        return len(empty)
-
+    # -- on a held room ---------------------------------------------------------------------
     def _expire(self, state: _Room, now: float) -> None:
         gone = [p for p, v in state.participants.items() if now - v.seen > self.lease_s]
         for participant in gone:
@@ -362,25 +538,32 @@ class RoomKeyAuthority:
             for speaker, s in state.senders.items()
         }
 
-    def _bundle(self, tenant: str, room: str, state: _Room, *, own: str | None) -> RoomKeyBundle:
+    def _bundle(self, view: _BundleView) -> RoomKeyBundle:
         senders = tuple(
             SenderKey(
                 speaker=speaker,
-                kid=kid_of(state.epoch, s.slot),
+                kid=kid,
                 base_key=s.key,
-                model_version=self._version_of(tenant, speaker),
+                model_version=self._version_of(view.tenant, speaker),
                 signing_key=s.signing_key,
                 issued_at=s.issued_at,
             )
-            for speaker, s in sorted(state.senders.items())
+            for speaker, kid, s in view.senders
         )
-        mine = next((s for s in senders if s.speaker == own), None) if own is not None else None
+        mine = next((s for s in senders if s.speaker == view.own), None) if view.own is not None else None
         return RoomKeyBundle(
-            tenant=tenant,
-            room=room,
-            epoch=state.epoch,
+            tenant=view.tenant,
+            room=view.room,
+            epoch=view.epoch,
             suite=DEFAULT_SUITE,
             senders=senders,
             own=mine,
-            session=self.session,
+            session=view.session,
         )
+
+
+class _TenantAtLimit(RoomFullError):
+    """A new room found its tenant at :data:`MAX_ROOMS_PER_TENANT` (a sweep may free places)."""
+
+    def __init__(self, tenant: str) -> None:
+        super().__init__(f"tenant {tenant} has {MAX_ROOMS_PER_TENANT} rooms open")

@@ -102,6 +102,10 @@ class ServiceSettings:
     web_dir
         The built meeting page (``make web``: ``web/dist``), served at ``/meet/``; ``None``: not
         served.
+    room_key_file
+        The room-key secret sealing the rooms' keys in the database (64 hex digits in an
+        owner-only file); ``None``: ``<data_dir>/room-keys.secret``, made at the first start.
+        Every instance on one database is given the same file.
     """
 
     data_dir: Path
@@ -128,6 +132,7 @@ class ServiceSettings:
     zenoh: ZenohOptions | None = None
     instance: str = "main"
     web_dir: Path | None = None
+    room_key_file: Path | None = None
 
     def __post_init__(self) -> None:
         if not self.dev:

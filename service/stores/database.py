@@ -50,6 +50,9 @@ class Database:
             connect_args={"check_same_thread": False, "timeout": REQUEST_LOCK_WAIT_S}
             if self.is_sqlite
             else {},
+            # A server that restarted left the pool's connections dead: each is tested before
+            # use, so the first request after it returns succeeds.
+            pool_pre_ping=not self.is_sqlite,
         )
         if self.is_sqlite:
 

@@ -3,14 +3,7 @@ for this module on a loopback port; skipped with a message when the server binar
 
 from __future__ import annotations
 
-import glob
 import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 import sqlalchemy as sa
@@ -20,59 +13,10 @@ from service.api import create_app
 from service.store import ConflictError, NotFoundError, Store
 from tests.helpers.files import files_under
 from tests.helpers.service import ADMIN_KEY, CheckedClient, settings_for
-from tests.helpers.waiting import free_port, wait_for
+from tests.helpers.waiting import wait_for
 from tests.service.test_upload_quota import MB, reserve_from_threads
 
 pytestmark = pytest.mark.slow
-
-
-def _pg_bin() -> Path | None:
-    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
-    return Path(found[-1]).parent if found else None
-
-
-@pytest.fixture(scope="module")
-def postgres_url() -> Iterator[str]:
-    bindir = _pg_bin()
-    if bindir is None or shutil.which("runuser") is None and os.geteuid() == 0:
-        pytest.skip("PostgreSQL server binaries are absent (.ci/run installs Debian's postgresql)")
-    root = Path(tempfile.mkdtemp(prefix="facecodec-pg-"))
-    data = root / "data"
-    port = free_port()
-    # initdb refuses to run as root: run the server as the 'postgres' user then.
-    as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
-    if as_user:
-        shutil.chown(root, user="postgres")
-    run = {"check": True, "capture_output": True, "timeout": 120}
-    subprocess.run(
-        [*as_user, str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"], **run
-    )
-    subprocess.run(
-        [
-            *as_user,
-            str(bindir / "pg_ctl"),
-            "-D",
-            str(data),
-            "-l",
-            str(root / "log"),
-            "-o",
-            f"-p {port} -h 127.0.0.1 -k {root}",
-            "-w",
-            "start",
-        ],
-        **run,
-    )
-    try:
-        subprocess.run(
-            [str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", "facecodec"],
-            **run,
-        )
-        yield f"postgresql+psycopg://postgres@127.0.0.1:{port}/facecodec"
-    finally:
-        subprocess.run(
-            [*as_user, str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "stop"], capture_output=True
-        )
-        shutil.rmtree(root, ignore_errors=True)
 
 
 def test_store_on_postgres(postgres_url, tmp_path):
@@ -163,7 +107,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
 
     empty = Store(tmp_path / "a", database_url=_fresh_database(postgres_url, "migrate_empty"))
     try:
-        assert empty.schema_version == "0007"
+        assert empty.schema_version == "0008"
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.db.engine).get_indexes("jobs")}
     finally:
         empty.close()
@@ -176,7 +120,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
     engine.dispose()
     old = Store(tmp_path / "b", database_url=url)
     try:
-        assert old.schema_version == "0007"
+        assert old.schema_version == "0008"
         assert [t.name for t in old.tenants.all()] == ["acme"]
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.db.engine).get_indexes("jobs")}
     finally:
