@@ -11,10 +11,14 @@ PRODUCT := proto transport decoder encoder service launch
 # builds it once into a versioned folder outside the clone and reuses it.
 ZENOHD_VERSION := 1.10.2
 ZENOHD_ROOT    ?= .zenohd
+# The object store of the scaled deployment (launch/objectstore.py: SEAWEEDFS_VERSION, a test
+# keeps the two equal), built with Go from the module proxy.
+SEAWEEDFS_VERSION := v0.0.0-20261109003541-7506e5f91cd6
+SEAWEEDFS_ROOT    ?= .seaweedfs
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: jstest web bridge bench-browser bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: jstest web bridge seaweedfs seaweedfs-version bench-browser bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -115,6 +119,15 @@ bridge: $(VENV)/.runtime
 	test -x $(ZENOHD_ROOT)/bin/zenoh-bridge-remote-api && $(BIN)/python -m transport.bridge --check $(ZENOHD_ROOT)/bin/zenoh-bridge-remote-api || \
 	  CARGO_TARGET_DIR=$${CARGO_TARGET_DIR:-$(ZENOHD_ROOT)/target} cargo install zenoh-bridge-remote-api --version $(ZENOHD_VERSION) --locked --root $(ZENOHD_ROOT)
 	$(BIN)/python -m transport.bridge --check $(ZENOHD_ROOT)/bin/zenoh-bridge-remote-api
+
+# SeaweedFS's weed (the S3-compatible object store), built once into $(SEAWEEDFS_ROOT)/bin; the
+# version it was built at is kept beside it and checked.
+seaweedfs:
+	test -x $(SEAWEEDFS_ROOT)/bin/weed && test "$$(cat $(SEAWEEDFS_ROOT)/VERSION 2>/dev/null)" = "$(SEAWEEDFS_VERSION)" || \
+	  deploy/build-seaweedfs.sh $(SEAWEEDFS_VERSION) $(SEAWEEDFS_ROOT)
+
+seaweedfs-version:
+	@echo $(SEAWEEDFS_VERSION)
 
 # The meeting page (web/): its npm packages as locked, then the static assets into web/dist/,
 # which facecodec-service serves at /meet/.

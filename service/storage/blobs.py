@@ -16,7 +16,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["BlobStore", "BlobTooLargeError", "CorruptBlobError"]
+__all__ = ["BlobStore", "BlobTooLargeError", "CorruptBlobError", "is_digest", "spool"]
 
 CHUNK = 1 << 20
 
@@ -29,7 +29,8 @@ class CorruptBlobError(OSError):
     """A stored blob's bytes no longer hash to its name; it has been moved to quarantine."""
 
 
-def _is_digest(value: str) -> bool:
+def is_digest(value: str) -> bool:
+    """Whether ``value`` is a sha256 in lower-case hex (a blob's name)."""
     return len(value) == 64 and all(c in "0123456789abcdef" for c in value)
 
 
@@ -42,7 +43,7 @@ class BlobStore:
 
     def path(self, digest: str) -> Path:
         """Where blob ``digest`` lives (whether or not it exists)."""
-        if not _is_digest(digest):
+        if not is_digest(digest):
             raise ValueError(f"not a sha256 hex digest: {digest!r}")
         return self.root / digest[:2] / digest[2:4] / digest
 
@@ -58,22 +59,10 @@ class BlobStore:
         BlobTooLargeError
             When the stream exceeds ``max_bytes``; nothing is stored.
         """
-        iterator = _chunks(chunks)
-        digest = hashlib.sha256()
         fd, tmp_name = tempfile.mkstemp(prefix=".incoming-", dir=self.root)
         tmp = Path(tmp_name)
         try:
-            size = 0
-            with os.fdopen(fd, "wb") as handle:
-                for chunk in iterator:
-                    size += len(chunk)
-                    if size > max_bytes:
-                        raise BlobTooLargeError(f"stream exceeds the limit of {max_bytes} bytes")
-                    digest.update(chunk)
-                    handle.write(chunk)
-                handle.flush()
-                os.fsync(handle.fileno())
-            name = digest.hexdigest()
+            name = spool(chunks, fd, max_bytes=max_bytes)
             target = self.path(name)
             target.parent.mkdir(parents=True, exist_ok=True)
             if target.exists():
@@ -127,7 +116,7 @@ class BlobStore:
     def digests(self) -> Iterator[str]:
         """Every stored blob (for consistency checks and garbage collection)."""
         for path in self.root.glob("??/??/*"):
-            if path.is_file() and _is_digest(path.name):
+            if path.is_file() and is_digest(path.name):
                 yield path.name
 
     def remove_incomplete(self) -> int:
@@ -137,6 +126,23 @@ class BlobStore:
             path.unlink(missing_ok=True)
             count += 1
         return count
+
+
+def spool(chunks: Iterable[bytes] | BinaryIO, fd: int, *, max_bytes: int) -> str:
+    """Write a stream of at most ``max_bytes`` to the open file ``fd`` (closed, fsynced);
+    returns its sha256. :class:`BlobTooLargeError` beyond the limit."""
+    digest = hashlib.sha256()
+    size = 0
+    with os.fdopen(fd, "wb") as handle:
+        for chunk in _chunks(chunks):
+            size += len(chunk)
+            if size > max_bytes:
+                raise BlobTooLargeError(f"stream exceeds the limit of {max_bytes} bytes")
+            digest.update(chunk)
+            handle.write(chunk)
+        handle.flush()
+        os.fsync(handle.fileno())
+    return digest.hexdigest()
 
 
 def _chunks(source: Iterable[bytes] | BinaryIO) -> Iterator[bytes]:

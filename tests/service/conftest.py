@@ -35,47 +35,60 @@ def _pg_bin() -> Path | None:
     return Path(found[-1]).parent if found else None
 
 
+class PostgresCluster:
+    """A throwaway PostgreSQL cluster on a loopback port (Debian's server binaries), started;
+    :meth:`stop` and :meth:`start` it for the outage tests."""
+
+    def __init__(self, bindir: Path) -> None:
+        self.bindir = bindir
+        self.root = Path(tempfile.mkdtemp(prefix="facecodec-pg-"))
+        self.data = self.root / "data"
+        self.port = free_port()
+        # initdb refuses to run as root: run the server as the 'postgres' user then.
+        self.as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+        if self.as_user:
+            shutil.chown(self.root, user="postgres")
+        self._run(self.as_user, "initdb", "-D", str(self.data), "-A", "trust", "-U", "postgres")
+        self.start()
+        self._run([], "createdb", "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres", "facecodec")
+        self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/facecodec"
+
+    def _run(self, prefix: list[str], tool: str, *args: str) -> None:
+        subprocess.run(
+            [*prefix, str(self.bindir / tool), *args], check=True, capture_output=True, timeout=120
+        )
+
+    def start(self) -> None:
+        options = f"-p {self.port} -h 127.0.0.1 -k {self.root}"
+        log = str(self.root / "log")
+        self._run(self.as_user, "pg_ctl", "-D", str(self.data), "-l", log, "-o", options, "-w", "start")
+
+    def stop(self) -> None:
+        self._run(self.as_user, "pg_ctl", "-D", str(self.data), "-m", "fast", "-w", "stop")
+
+    def remove(self) -> None:
+        subprocess.run(
+            [*self.as_user, str(self.bindir / "pg_ctl"), "-D", str(self.data), "-m", "fast", "stop"],
+            capture_output=True,
+        )
+        shutil.rmtree(self.root, ignore_errors=True)
+
+
 @pytest.fixture(scope="module")
-def postgres_url() -> Iterator[str]:
-    """A throwaway PostgreSQL cluster for the module (Debian's server binaries, a loopback port);
-    skipped with a message when they are absent."""
+def postgres() -> Iterator[PostgresCluster]:
+    """A PostgreSQL cluster for the module; skipped with a message when the server binaries are
+    absent."""
     bindir = _pg_bin()
     if bindir is None or shutil.which("runuser") is None and os.geteuid() == 0:
         pytest.skip("PostgreSQL server binaries are absent (.ci/run installs Debian's postgresql)")
-    root = Path(tempfile.mkdtemp(prefix="facecodec-pg-"))
-    data = root / "data"
-    port = free_port()
-    # initdb refuses to run as root: run the server as the 'postgres' user then.
-    as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
-    if as_user:
-        shutil.chown(root, user="postgres")
-    run = {"check": True, "capture_output": True, "timeout": 120}
-    subprocess.run(
-        [*as_user, str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"], **run
-    )
-    subprocess.run(
-        [
-            *as_user,
-            str(bindir / "pg_ctl"),
-            "-D",
-            str(data),
-            "-l",
-            str(root / "log"),
-            "-o",
-            f"-p {port} -h 127.0.0.1 -k {root}",
-            "-w",
-            "start",
-        ],
-        **run,
-    )
+    cluster = PostgresCluster(bindir)
     try:
-        subprocess.run(
-            [str(bindir / "createdb"), "-h", "127.0.0.1", "-p", str(port), "-U", "postgres", "facecodec"],
-            **run,
-        )
-        yield f"postgresql+psycopg://postgres@127.0.0.1:{port}/facecodec"
+        yield cluster
     finally:
-        subprocess.run(
-            [*as_user, str(bindir / "pg_ctl"), "-D", str(data), "-m", "fast", "stop"], capture_output=True
-        )
-        shutil.rmtree(root, ignore_errors=True)
+        cluster.remove()
+
+
+@pytest.fixture(scope="module")
+def postgres_url(postgres: PostgresCluster) -> str:
+    """The URL of the module's PostgreSQL database ``facecodec``."""
+    return postgres.url

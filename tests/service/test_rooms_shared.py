@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 import urllib.error
 import urllib.request
 from collections.abc import Callable, Iterator
@@ -194,3 +195,28 @@ def test_a_renewal_on_instance_b_after_instance_a_is_killed_keeps_keys_and_room(
     finally:
         for instance in (a, b):
             instance.group.stop_all()
+
+
+@pytest.mark.slow
+def test_while_postgres_is_down_renewals_fail_cleanly_and_succeed_at_once_on_its_return(
+    postgres, rows_on
+) -> None:
+    now = [time.time()]
+    authority = _authority(rows_on(postgres.url), now)
+    before = authority.join("acme", "outage", "enc-a", speaker="demo-a")
+    down_at = time.monotonic()
+    postgres.stop()
+    try:
+        # A renewal meanwhile fails as the database's fault (the service answers 503 with
+        # Retry-After); the participant keeps the keys it holds (transport/room_keys.py).
+        with pytest.raises(sa.exc.OperationalError):
+            authority.join("acme", "outage", "enc-a", speaker="demo-a")
+    finally:
+        postgres.start()
+    back_at = time.monotonic()
+    now[0] += back_at - down_at
+    renewed = authority.join("acme", "outage", "enc-a", speaker="demo-a")
+    # The first renewal after the server returned succeeds (the pool tests each connection
+    # before use), and within the lease nothing rotated.
+    assert time.monotonic() - back_at < 2.0
+    assert renewed.epoch == before.epoch and renewed.own == before.own

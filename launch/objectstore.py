@@ -1,0 +1,101 @@
+"""The S3-compatible object store of the scaled deployment: SeaweedFS (Apache-2.0), its ``weed``
+built from the Go module proxy at :data:`SEAWEEDFS_VERSION` by ``make seaweedfs`` (like ``make
+zenohd``), run as one ``weed server`` holding a master, a volume server, a filer and the S3
+gateway, every port on loopback unless told otherwise.
+
+Its S3 credentials are one identity (access key, secret key) in an owner-only JSON file the
+gateway reads (:func:`s3_identities`); the service reads the same pair from its own owner-only
+settings (:func:`service.storage.objects.object_store_settings`).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["SEAWEEDFS_MODULE", "SEAWEEDFS_VERSION", "WeedPorts", "find_weed", "s3_identities", "weed_command"]
+
+SEAWEEDFS_MODULE = "github.com/seaweedfs/seaweedfs/weed"
+#: The release ``make seaweedfs`` builds (the Go module proxy's pseudo-version of 2026-11-09).
+SEAWEEDFS_VERSION = "v0.0.0-20261109003541-7506e5f91cd6"
+LOCAL_BUILD = Path(__file__).resolve().parents[1] / ".seaweedfs" / "bin" / "weed"
+
+
+def find_weed() -> Path | None:
+    """``$FACECODEC_WEED``, else ``make seaweedfs``'s build, else ``weed`` on the PATH."""
+    given = os.environ.get("FACECODEC_WEED")
+    if given:
+        return Path(given)
+    if LOCAL_BUILD.is_file():
+        return LOCAL_BUILD
+    found = shutil.which("weed")
+    return None if found is None else Path(found)
+
+
+@dataclass(frozen=True, slots=True)
+class WeedPorts:
+    """The HTTP ports of one ``weed server`` (each gRPC port is its HTTP port + 10000)."""
+
+    master: int
+    volume: int
+    filer: int
+    s3: int
+
+
+def s3_identities(*, access_key: str, secret_key: str) -> dict[str, Any]:
+    """The gateway's ``-s3.config``: one identity allowed everything on every bucket."""
+    return {
+        "identities": [
+            {
+                "name": "facecodec",
+                "credentials": [{"accessKey": access_key, "secretKey": secret_key}],
+                "actions": ["Admin", "Read", "List", "Tagging", "Write"],
+            }
+        ]
+    }
+
+
+def write_s3_identities(path: Path, *, access_key: str, secret_key: str) -> Path:
+    """:func:`s3_identities` into ``path``, owner-only."""
+    fd = os.open(path, os.O_CREAT | os.O_TRUNC | os.O_WRONLY, 0o600)
+    with os.fdopen(fd, "w", encoding="utf-8") as handle:
+        json.dump(s3_identities(access_key=access_key, secret_key=secret_key), handle)
+    os.chmod(path, 0o600)
+    return path
+
+
+def weed_command(
+    *, data_dir: Path, s3_config: Path, ports: WeedPorts, host: str = "127.0.0.1", volume_mb: int = 64
+) -> list[str]:
+    """One ``weed server`` with a filer and the S3 gateway, its data under ``data_dir``.
+
+    Raises
+    ------
+    FileNotFoundError
+        ``weed`` is not installed (``make seaweedfs``).
+    """
+    weed = find_weed()
+    if weed is None:
+        raise FileNotFoundError("SeaweedFS's weed is not installed (make seaweedfs)")
+    return [
+        str(weed),
+        "server",
+        f"-dir={data_dir}",
+        f"-ip={host}",
+        f"-ip.bind={host}",
+        f"-master.port={ports.master}",
+        f"-master.volumeSizeLimitMB={volume_mb}",
+        f"-volume.port={ports.volume}",
+        "-filer",
+        f"-filer.port={ports.filer}",
+        "-s3",
+        f"-s3.port={ports.s3}",
+        f"-s3.config={s3_config}",
+        # The gateway's Iceberg and Lance catalogues would listen on fixed ports: off.
+        "-s3.port.iceberg=0",
+        "-s3.port.lance=0",
+    ]

@@ -1,0 +1,140 @@
+"""Blobs in a real S3-compatible object store: SeaweedFS's ``weed server`` (``make seaweedfs``,
+built by ``.ci/run``) on loopback ports, through boto3; the same contract as the local blob
+store (content addressed, whole or absent, checked on every read, corrupt blobs quarantined)."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import socket
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from launch.objectstore import SEAWEEDFS_VERSION, WeedPorts, find_weed, weed_command, write_s3_identities
+from launch.processes import ProcessGroup
+from service.storage.blobs import BlobTooLargeError, CorruptBlobError
+from tests.helpers.waiting import free_port, wait_for
+
+pytestmark = pytest.mark.slow
+
+ACCESS_KEY, SECRET_KEY = "facecodec-test", "a-secret-only-for-these-tests-0123456789"
+
+
+def _port_with_grpc() -> int:
+    """A free loopback port whose gRPC twin (+10000) is free too (weed uses both)."""
+    for _ in range(100):
+        port = free_port()
+        if port + 10000 > 65535:
+            continue
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port + 10000))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free port pair on the loopback")
+
+
+@pytest.fixture(scope="module")
+def object_store(tmp_path_factory):
+    """A running ``weed server`` with the S3 gateway and a bucket; its settings."""
+    from service.storage.objects import ObjectBlobStore, ObjectStoreSettings
+
+    if find_weed() is None:
+        pytest.skip("SeaweedFS's weed is absent (make seaweedfs; .ci/run builds it)")
+    root = tmp_path_factory.mktemp("seaweedfs")
+    ports = WeedPorts(*(_port_with_grpc() for _ in range(4)))
+    identities = write_s3_identities(root / "s3.json", access_key=ACCESS_KEY, secret_key=SECRET_KEY)
+    (root / "data").mkdir()
+    group = ProcessGroup(root, drop_env_prefix="FACECODEC_")
+    proc = group.start("weed", weed_command(data_dir=root / "data", s3_config=identities, ports=ports))
+    settings = ObjectStoreSettings(
+        endpoint=f"http://127.0.0.1:{ports.s3}",
+        bucket="facecodec",
+        access_key=ACCESS_KEY,
+        secret_key=SECRET_KEY,
+    )
+    try:
+        store = ObjectBlobStore(settings, spool_dir=root / "spool")
+
+        def ready() -> bool | None:
+            if proc.poll() is not None:
+                raise RuntimeError(f"weed exited: {(root / 'weed.log').read_text()[-2000:]}")
+            try:
+                store.ensure_bucket()
+            except Exception:
+                return None
+            return True
+
+        wait_for(ready, timeout=90, interval=0.5)
+        yield settings
+    finally:
+        group.stop_all()
+
+
+@pytest.fixture
+def blobs(object_store, tmp_path) -> Iterator:
+    from service.storage.objects import ObjectBlobStore
+
+    yield ObjectBlobStore(object_store, spool_dir=tmp_path / "spool", prefix=f"{tmp_path.name}/")
+
+
+def test_the_pinned_seaweedfs_is_the_makefiles() -> None:
+    makefile = (Path(__file__).resolve().parents[2] / "Makefile").read_text()
+    assert f"SEAWEEDFS_VERSION := {SEAWEEDFS_VERSION}\n" in makefile
+
+
+def test_blobs_are_content_addressed_whole_and_checked(blobs, tmp_path) -> None:
+    data = bytes(range(256)) * 5000  # 1.28 MB: a multi-chunk stream
+    digest = blobs.put_stream(io.BytesIO(data), max_bytes=len(data))
+    assert digest == hashlib.sha256(data).hexdigest()
+    assert blobs.put_bytes(data) == digest and list(blobs.digests()) == [digest]  # one copy
+    assert blobs.exists(digest) and blobs.read(digest) == data
+    target = tmp_path / "corpus.zip"
+    blobs.fetch_to(digest, target)
+    assert target.read_bytes() == data and not list(tmp_path.glob(".fetching-*"))
+    # A stream over its limit stores nothing, and leaves no spool file behind.
+    with pytest.raises(BlobTooLargeError):
+        blobs.put_stream(iter([b"x" * 10, b"y" * 10]), max_bytes=15)
+    assert list(blobs.digests()) == [digest] and not list(blobs.spool_dir.iterdir())
+    with pytest.raises(FileNotFoundError, match="not stored"):
+        blobs.read("0" * 64)
+    with pytest.raises(ValueError, match="not a sha256"):
+        blobs.read("../../etc/passwd")
+    assert blobs.delete(digest) and not blobs.exists(digest) and not blobs.delete(digest)
+
+
+def test_a_blob_whose_bytes_changed_in_the_store_is_quarantined_not_served(blobs, tmp_path) -> None:
+    digest = blobs.put_bytes(b"a genuine model")
+    # Someone with write access to the bucket replaces the bytes under the same name.
+    blobs._client.put_object(Bucket=blobs.settings.bucket, Key=blobs.key(digest), Body=b"a forged model")
+    with pytest.raises(CorruptBlobError, match="quarantined"):
+        blobs.read(digest)
+    assert not blobs.exists(digest)  # never served again
+    listed = blobs._client.list_objects_v2(Bucket=blobs.settings.bucket, Prefix="quarantine/")
+    assert any(item["Key"].startswith(f"quarantine/{digest}.") for item in listed.get("Contents", []))
+    digest2 = blobs.put_bytes(b"another genuine model")
+    blobs._client.put_object(Bucket=blobs.settings.bucket, Key=blobs.key(digest2), Body=b"forged again")
+    with pytest.raises(CorruptBlobError):
+        blobs.fetch_to(digest2, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_object_store_settings_file_is_owner_only_and_complete(tmp_path) -> None:
+    from service.storage.objects import object_store_settings
+
+    path = tmp_path / "objects.json"
+    path.write_text('{"endpoint": "http://127.0.0.1:1", "bucket": "b", "access_key": "k"}')
+    path.chmod(0o644)
+    with pytest.raises(ValueError, match="readable by others"):
+        object_store_settings(path)
+    path.chmod(0o600)
+    with pytest.raises(ValueError, match="lack secret_key"):
+        object_store_settings(path)
+    path.write_text('{"endpoint": "e", "bucket": "b", "access_key": "k", "secret_key": "s", "colour": 1}')
+    with pytest.raises(ValueError, match="unknown fields: colour"):
+        object_store_settings(path)
+    path.write_text('{"endpoint": "e", "bucket": "b", "access_key": "k", "secret_key": "s"}')
+    assert object_store_settings(path).bucket == "b"
