@@ -18,8 +18,11 @@ held by one call at a time, so that every instance on one PostgreSQL issues, ren
 the same rooms (a participant may join on one and renew on another, and losing an instance loses
 no room), and an SQLite service keeps its rooms over a restart. Sender keys are sealed in that
 row (AES-256-GCM, :class:`KeySealer`) with the room-key secret, a file every instance is given.
-Times are the wall clock's unix seconds (instances compare them). Each room has a ``session``
-name, new when the room is created: a receiver seeing another one starts afresh.
+Times are the wall clock's unix seconds (instances compare them). While the database does not
+answer, joins fail (the service answers 503) and participants keep the keys they hold; once it
+answers again, leases count from that moment, so an outage longer than a lease lapses nobody.
+Each room has a ``session`` name, new when the room is created: a receiver seeing another one
+starts afresh.
 
 KIDs are ``epoch * 256 + slot`` (:func:`proto.sframe.kid_of`): at most 256 senders a room, and
 a receiver tells from a KID alone that a newer epoch has begun.
@@ -37,6 +40,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import sqlalchemy as sa
 from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives.ciphers.aead import AESGCM
 
@@ -303,13 +307,37 @@ class RoomKeyAuthority:
         #: Rotations this instance made (for metrics and tests).
         self.rotations = 0
         self._swept_at = float("-inf")
+        #: Since when the database has not answered this instance (None: it answers), and
+        #: since when it answers again: a lease counts from the later of a renewal and that.
+        self._unreachable_since: float | None = None
+        self._answering_since = float("-inf")
 
     # -- one room held ----------------------------------------------------------------------
     @contextmanager
     def _held(self, tenant: str, room: str) -> Iterator[tuple[HeldRoom, _Room | None]]:
-        with self._rows.hold(tenant, room) as held:
+        with self._watching_store(), self._rows.hold(tenant, room) as held:
+            self._store_answered()
             name = f"{tenant}/{room}"
             yield held, None if held.doc is None else _Room.from_doc(name, held.doc, self._sealer)
+
+    @contextmanager
+    def _watching_store(self) -> Iterator[None]:
+        """Notes when the database stops answering (its error goes on to the caller: 503)."""
+        try:
+            yield
+        except sa.exc.OperationalError:
+            if self._unreachable_since is None:
+                self._unreachable_since = self._clock()
+                log.warning("rooms: the database does not answer; participants keep their keys meanwhile")
+            raise
+
+    def _store_answered(self) -> None:
+        """The database answered: if it had stopped, leases count again from now (nobody could
+        renew meanwhile)."""
+        if self._unreachable_since is not None:
+            now = self._clock()
+            log.warning("rooms: the database answers again after %.1f s", now - self._unreachable_since)
+            self._unreachable_since, self._answering_since = None, now
 
     def _store(self, held: HeldRoom, state: _Room) -> None:
         if not state.participants:
@@ -488,7 +516,10 @@ class RoomKeyAuthority:
         now = self._clock()
         self._swept_at = now
         removed = 0
-        for tenant, room in self._rows.due(lapsed_before=now - self.lease_s, now=now):
+        with self._watching_store():
+            due = self._rows.due(lapsed_before=now - self.lease_s, now=now)
+        self._store_answered()
+        for tenant, room in due:
             with self._held(tenant, room) as (held, state):
                 if state is None:
                     continue
@@ -508,7 +539,8 @@ class RoomKeyAuthority:
 
     # -- on a held room ---------------------------------------------------------------------
     def _expire(self, state: _Room, now: float) -> None:
-        gone = [p for p, v in state.participants.items() if now - v.seen > self.lease_s]
+        since = self._answering_since
+        gone = [p for p, v in state.participants.items() if now - max(v.seen, since) > self.lease_s]
         for participant in gone:
             self._leave(state, participant, now)
 

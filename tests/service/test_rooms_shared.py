@@ -201,22 +201,30 @@ def test_a_renewal_on_instance_b_after_instance_a_is_killed_keeps_keys_and_room(
 def test_while_postgres_is_down_renewals_fail_cleanly_and_succeed_at_once_on_its_return(
     postgres, rows_on
 ) -> None:
-    now = [time.time()]
+    now = [1000.0]
     authority = _authority(rows_on(postgres.url), now)
     before = authority.join("acme", "outage", "enc-a", speaker="demo-a")
-    down_at = time.monotonic()
+    authority.join("acme", "outage", "dec-1")
     postgres.stop()
     try:
         # A renewal meanwhile fails as the database's fault (the service answers 503 with
-        # Retry-After); the participant keeps the keys it holds (transport/room_keys.py).
+        # Retry-After); the participants keep the keys they hold (transport/room_keys.py).
+        now[0] += 5.0
         with pytest.raises(sa.exc.OperationalError):
             authority.join("acme", "outage", "enc-a", speaker="demo-a")
     finally:
         postgres.start()
     back_at = time.monotonic()
-    now[0] += back_at - down_at
+    now[0] += 2 * LEASE_S  # the outage outlasted the lease: nobody could renew
     renewed = authority.join("acme", "outage", "enc-a", speaker="demo-a")
     # The first renewal after the server returned succeeds (the pool tests each connection
-    # before use), and within the lease nothing rotated.
+    # before use); leases count again from the return, so nobody lapsed and nothing rotated.
     assert time.monotonic() - back_at < 2.0
     assert renewed.epoch == before.epoch and renewed.own == before.own
+    assert {s.speaker for s in authority.join("acme", "outage", "dec-1").senders} == {"demo-a"}
+    # From then on leases run as ever: a participant silent for a lease is gone.
+    now[0] += LEASE_S / 2
+    authority.join("acme", "outage", "enc-a", speaker="demo-a")
+    now[0] += LEASE_S / 2 + 1
+    after = authority.join("acme", "outage", "enc-a", speaker="demo-a")
+    assert after.epoch == before.epoch + 1 and after.session == before.session
