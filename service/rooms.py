@@ -317,8 +317,12 @@ class RoomKeyAuthority:
     def _held(self, tenant: str, room: str) -> Iterator[tuple[HeldRoom, _Room | None]]:
         with self._watching_store(), self._rows.hold(tenant, room) as held:
             self._store_answered()
-            name = f"{tenant}/{room}"
-            yield held, None if held.doc is None else _Room.from_doc(name, held.doc, self._sealer)
+            yield held, self._decoded(held)
+
+    def _decoded(self, held: HeldRoom) -> _Room | None:
+        """The held room's state (``None``: no such room), its keys unsealed."""
+        name = f"{held.tenant}/{held.room}"
+        return None if held.doc is None else _Room.from_doc(name, held.doc, self._sealer)
 
     @contextmanager
     def _watching_store(self) -> Iterator[None]:
@@ -519,8 +523,9 @@ class RoomKeyAuthority:
         with self._watching_store():
             due = self._rows.due(lapsed_before=now - self.lease_s, now=now)
         self._store_answered()
-        for tenant, room in due:
-            with self._held(tenant, room) as (held, state):
+        with self._watching_store(), self._rows.hold_each(due) as each:
+            for held in each:
+                state = self._decoded(held)
                 if state is None:
                     continue
                 self._expire(state, now)

@@ -105,13 +105,23 @@ class RoomRows:
         """The room, held until the block ends; the block's writes commit together at its end
         (and none of them when it raises)."""
         with self._tx() as conn:
-            if not self.is_sqlite:
-                key = f"{tenant}/{room}"
-                conn.execute(sa.text("SELECT pg_advisory_xact_lock(hashtextextended(:k, 1))"), {"k": key})
-            row = conn.execute(
-                sa.text("SELECT state FROM rooms WHERE tenant = :t AND room = :r"), {"t": tenant, "r": room}
-            ).first()
-            yield HeldRoom(self, conn, tenant, room, None if row is None else json.loads(row[0]))
+            yield self._held_in(conn, tenant, room)
+
+    @contextmanager
+    def hold_each(self, rooms: list[tuple[str, str]]) -> Iterator[Iterator[HeldRoom]]:
+        """Each of ``rooms`` (``(tenant, room)`` in that order) held in turn within one
+        transaction, every one until it commits (a sweep: one commit, not one a room)."""
+        with self._tx() as conn:
+            yield (self._held_in(conn, tenant, room) for tenant, room in sorted(rooms))
+
+    def _held_in(self, conn: Connection, tenant: str, room: str) -> HeldRoom:
+        if not self.is_sqlite:
+            key = f"{tenant}/{room}"
+            conn.execute(sa.text("SELECT pg_advisory_xact_lock(hashtextextended(:k, 1))"), {"k": key})
+        row = conn.execute(
+            sa.text("SELECT state FROM rooms WHERE tenant = :t AND room = :r"), {"t": tenant, "r": room}
+        ).first()
+        return HeldRoom(self, conn, tenant, room, None if row is None else json.loads(row[0]))
 
     def count(self, tenant: str, *, conn: Connection | None = None) -> int:
         """How many rooms ``tenant`` has open."""
