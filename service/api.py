@@ -39,6 +39,7 @@ from service.routes import browser, jobs, models, ops, speakers, tenants
 from service.routes import rooms as rooms_routes
 from service.routes.common import Services, log
 from service.settings import ServiceSettings
+from service.storage.objects import object_store_settings
 from service.store import NotFoundError, Store, hash_key
 from service.stores.rooms import RoomRows
 
@@ -75,7 +76,9 @@ async def _lifespan(
 ) -> AsyncIterator[None]:
     """The service's life: the store opened and cleaned after a crash, the build runner, the
     model distributor over zenoh, the room-key authority; all closed at the end."""
-    store = Store(settings.data_dir, database_url=settings.database_url)
+    where = settings.object_store_file
+    objects = None if where is None else object_store_settings(where)
+    store = Store(settings.data_dir, database_url=settings.database_url, object_store=objects)
     interrupted = store.jobs.fail_interrupted()
     if interrupted:
         log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))

@@ -23,6 +23,7 @@ from service.settings import (
     check_admin_key,
     development_admin_key,
 )
+from service.storage.objects import object_store_settings
 from transport.logs import add_log_arguments, configure_logging
 from transport.options import ZenohOptions, add_version_argument, add_zenoh_arguments, zenoh_options
 
@@ -156,6 +157,12 @@ def _add_connection_arguments(p: argparse.ArgumentParser) -> None:
         "needs the same file",
     )
     p.add_argument(
+        "--object-store-file",
+        type=Path,
+        help="keep blobs (corpora, models) in an S3-compatible bucket: its owner-only JSON settings "
+        '({"endpoint", "bucket", "access_key", "secret_key", ...}); default: files in the data dir',
+    )
+    p.add_argument(
         "--metrics-key-file",
         type=Path,
         help="the bearer token of GET /metrics (else FACECODEC_METRICS_KEY; else the admin key reads them)",
@@ -234,7 +241,10 @@ def main(argv: list[str] | None = None) -> int:
             instance=args.instance,
             web_dir=args.web_dir if args.web_dir is not None else _built_page(),
             room_key_file=args.room_key_file,
+            object_store_file=args.object_store_file,
         )
+        if args.object_store_file is not None:
+            object_store_settings(args.object_store_file)  # refused here, not at start-up
         if args.room_key_file is not None:
             room_secret(args.room_key_file)  # a bad secret file is refused here, not at start-up
     except (WeakAdminKeyError, ValueError) as exc:

@@ -252,9 +252,21 @@ def accept_upload(
     job: JobRecord | None = None
     try:
         accepted = f"corpus {corpus_sha} accepted ({size} bytes); queued"
-        job = store.jobs.create(
-            tenant, speaker, corpus_sha, corpus_bytes=size, log_line=accepted, upload_id=upload_id, note=note
-        )
+        with store.db.blob_lock:
+            # Stored outside the lock (it may take a while), so a clean-up may have removed
+            # it meanwhile as unreferenced: stored again then, before the row refers to it.
+            if not store.blobs.exists(corpus_sha):
+                with open(archive, "rb") as handle:
+                    store.blobs.put_stream(handle, max_bytes=size)
+            job = store.jobs.create(
+                tenant,
+                speaker,
+                corpus_sha,
+                corpus_bytes=size,
+                log_line=accepted,
+                upload_id=upload_id,
+                note=note,
+            )
         job_dir = store.work_dir / job.id
         job_dir.mkdir()
         os.replace(upload_dir / "corpus", job_dir / "corpus")
@@ -291,9 +303,21 @@ def override_refusal(
             f"job {job_id} was not refused by the quality gate (it is {refused.state} at {refused.stage!r}); "
             "only a quality-gate refusal can be overridden"
         )
-    archive = store.blobs.path(refused.corpus_sha256)
-    if not archive.is_file():
-        raise CorpusGoneError(f"the corpus of job {job_id} is no longer stored: upload it again")
+    archive = store.work_dir / f".override-{job_id}.zip"
+    try:
+        store.blobs.fetch_to(refused.corpus_sha256, archive)
+    except FileNotFoundError:
+        raise CorpusGoneError(f"the corpus of job {job_id} is no longer stored: upload it again") from None
+    try:
+        return _queue_override(store, runner, refused, archive, reason=reason, limits=limits)
+    finally:
+        archive.unlink(missing_ok=True)
+
+
+def _queue_override(
+    store: Store, runner: BuildRunner, refused: JobRecord, archive: Path, *, reason: str, limits: UploadLimits
+) -> JobRecord:
+    tenant, job_id = refused.tenant, refused.id
     reason = " ".join(reason.split())
     job = store.jobs.create(
         tenant,

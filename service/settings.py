@@ -106,6 +106,9 @@ class ServiceSettings:
         The room-key secret sealing the rooms' keys in the database (64 hex digits in an
         owner-only file); ``None``: ``<data_dir>/room-keys.secret``, made at the first start.
         Every instance on one database is given the same file.
+    object_store_file
+        The S3-compatible bucket of the blobs, its owner-only JSON settings
+        (``service/storage/objects.py``); ``None``: blobs are files under ``data_dir``.
     """
 
     data_dir: Path
@@ -133,6 +136,7 @@ class ServiceSettings:
     instance: str = "main"
     web_dir: Path | None = None
     room_key_file: Path | None = None
+    object_store_file: Path | None = None
 
     def __post_init__(self) -> None:
         if not self.dev:

@@ -35,15 +35,18 @@ from service.records import (
     TenantRecord,
     hash_key,
 )
-from service.storage.blobs import BlobStore
+from service.storage.objects import ObjectBlobStore, ObjectStoreSettings
 from service.stores.audit import AuditStore
-from service.stores.database import Database
+from service.stores.database import Blobs, Database
 from service.stores.invitations import InvitationStore
 from service.stores.jobs import JobStore
 from service.stores.models import ModelStore
 from service.stores.speakers import SpeakerStore
 from service.stores.tenants import TenantStore
 from service.stores.uploads import UploadStore
+
+#: How old an unreferenced blob in an object store must be for the start-up clean-up to remove it.
+ORPHAN_MIN_AGE_S = 3600.0
 
 __all__ = [
     "ConflictError",
@@ -75,10 +78,19 @@ class Store:
         Created if missing.
     database_url
         SQLAlchemy URL; default SQLite at ``<data_dir>/facecodec.sqlite3``.
+    object_store
+        The S3-compatible bucket of the blobs (``service/storage/objects.py``); default files
+        under ``<data_dir>/blobs``.
     """
 
-    def __init__(self, data_dir: str | Path, *, database_url: str | None = None) -> None:
-        self.db = Database(data_dir, database_url=database_url)
+    def __init__(
+        self,
+        data_dir: str | Path,
+        *,
+        database_url: str | None = None,
+        object_store: ObjectStoreSettings | None = None,
+    ) -> None:
+        self.db = Database(data_dir, database_url=database_url, object_store=object_store)
         self.tenants = TenantStore(self.db)
         self.speakers = SpeakerStore(self.db, self.tenants)
         self.jobs = JobStore(self.db, self.speakers)
@@ -95,7 +107,7 @@ class Store:
         return self.db.data_dir
 
     @property
-    def blobs(self) -> BlobStore:
+    def blobs(self) -> Blobs:
         return self.db.blobs
 
     @property
@@ -126,7 +138,9 @@ class Store:
         with self.db.blob_lock:
             incomplete = blobs.remove_incomplete()
             orphans = 0
-            for digest in list(blobs.digests()):
+            # In a shared bucket a blob whose row another instance has still to write is young.
+            min_age_s = ORPHAN_MIN_AGE_S if isinstance(blobs, ObjectBlobStore) else 0.0
+            for digest in list(blobs.digests(min_age_s=min_age_s)):
                 if not self.db.referenced(digest):
                     blobs.delete(digest)
                     orphans += 1

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 
 from fastapi import APIRouter, Request, Response, status
@@ -44,7 +43,7 @@ def healthz(request: Request, response: Response, services: ServicesDep) -> sche
     free_mb = shutil.disk_usage(store.data_dir).free / (1 << 20)
     if free_mb < settings.min_free_mb:
         problems.append(f"free space {free_mb:.1f} MB is below {settings.min_free_mb} MB")
-    blob_store = store.blobs.root.is_dir() and os.access(store.blobs.root, os.W_OK)
+    blob_store = store.blobs.writable()
     if not blob_store:
         problems.append("the blob store is missing or not writable")
     workers = services.runner.alive_workers

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+import time
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -75,6 +76,10 @@ class BlobStore:
             tmp.unlink(missing_ok=True)
             raise
 
+    def writable(self) -> bool:
+        """Whether the store's folder is there and writable (the health check)."""
+        return self.root.is_dir() and os.access(self.root, os.W_OK)
+
     def exists(self, digest: str) -> bool:
         return self.path(digest).is_file()
 
@@ -98,6 +103,22 @@ class BlobStore:
             )
         return data
 
+    def size(self, digest: str) -> int | None:
+        """The stored blob's length in bytes (``None``: not stored)."""
+        path = self.path(digest)
+        return path.stat().st_size if path.is_file() else None
+
+    def fetch_to(self, digest: str, target: Path) -> None:
+        """Write the blob to ``target``, verified, whole or not at all (``FileNotFoundError``
+        when it is not stored, :class:`CorruptBlobError` when its bytes hash elsewhere)."""
+        data = self.read(digest)
+        fd, tmp_name = tempfile.mkstemp(prefix=".fetching-", dir=target.parent)
+        try:
+            spool(iter([data]), fd, max_bytes=len(data))
+            os.replace(tmp_name, target)
+        finally:
+            Path(tmp_name).unlink(missing_ok=True)
+
     def delete(self, digest: str) -> bool:
         """Remove a blob; returns whether it existed. Empty fan-out directories are removed too."""
         target = self.path(digest)
@@ -113,10 +134,12 @@ class BlobStore:
                 break
         return True
 
-    def digests(self) -> Iterator[str]:
-        """Every stored blob (for consistency checks and garbage collection)."""
+    def digests(self, *, min_age_s: float = 0.0) -> Iterator[str]:
+        """Every stored blob at least ``min_age_s`` old (for consistency checks and garbage
+        collection)."""
+        newest = time.time() - min_age_s
         for path in self.root.glob("??/??/*"):
-            if path.is_file() and is_digest(path.name):
+            if path.is_file() and is_digest(path.name) and path.stat().st_mtime <= newest:
                 yield path.name
 
     def remove_incomplete(self) -> int:

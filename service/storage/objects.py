@@ -163,6 +163,14 @@ class ObjectBlobStore:
         finally:
             tmp.unlink(missing_ok=True)
 
+    def writable(self) -> bool:
+        """Whether the bucket answers (the health check; the credentials allow writing)."""
+        try:
+            self._client.head_bucket(Bucket=self.settings.bucket)
+        except Exception:  # any failure to reach it is the answer "no"
+            return False
+        return True
+
     def exists(self, digest: str) -> bool:
         try:
             self._client.head_object(Bucket=self.settings.bucket, Key=self.key(digest))
@@ -171,6 +179,16 @@ class ObjectBlobStore:
                 return False
             raise
         return True
+
+    def size(self, digest: str) -> int | None:
+        """The stored blob's length in bytes (``None``: not stored)."""
+        try:
+            head = self._client.head_object(Bucket=self.settings.bucket, Key=self.key(digest))
+        except self._client_error as exc:
+            if _is_missing(exc):
+                return None
+            raise
+        return int(head["ContentLength"])
 
     def read(self, digest: str) -> bytes:
         """The blob's bytes, verified against its name. ``FileNotFoundError`` when it is not
@@ -226,8 +244,12 @@ class ObjectBlobStore:
         self._client.delete_object(Bucket=self.settings.bucket, Key=self.key(digest))
         return True
 
-    def digests(self) -> Iterator[str]:
-        """Every stored blob (for consistency checks and garbage collection)."""
+    def digests(self, *, min_age_s: float = 0.0) -> Iterator[str]:
+        """Every stored blob at least ``min_age_s`` old (for consistency checks and garbage
+        collection: another instance's blob whose row is still to come is younger)."""
+        import datetime
+
+        newest = datetime.datetime.now(datetime.UTC) - datetime.timedelta(seconds=min_age_s)
         pages = self._client.get_paginator("list_objects_v2").paginate(
             Bucket=self.settings.bucket,
             Prefix=self.prefix,
@@ -236,18 +258,24 @@ class ObjectBlobStore:
         for page in pages:
             for item in page.get("Contents", []):
                 name = str(item["Key"]).rsplit("/", 1)[-1]
-                if is_digest(name) and item["Key"] == self.key(name):
+                if is_digest(name) and item["Key"] == self.key(name) and item["LastModified"] <= newest:
                     yield name
 
-    def remove_incomplete(self) -> int:
-        """Abort multipart uploads a crash left under the prefix and delete local spool files;
-        returns how many."""
+    def remove_incomplete(self, *, min_age_s: float = 3600.0) -> int:
+        """Delete this instance's local spool files and abort the multipart uploads under the
+        prefix begun at least ``min_age_s`` ago (a crash's; younger ones may be another
+        instance's, in flight); returns how many."""
+        import datetime
+
         count = 0
         for path in self.spool_dir.glob(".incoming-*"):
             path.unlink(missing_ok=True)
             count += 1
+        oldest = datetime.datetime.now(datetime.UTC) - datetime.timedelta(seconds=min_age_s)
         listing = self._client.list_multipart_uploads(Bucket=self.settings.bucket, Prefix=self.prefix)
         for upload in listing.get("Uploads", []):
+            if upload["Initiated"] > oldest:
+                continue
             self._client.abort_multipart_upload(
                 Bucket=self.settings.bucket, Key=upload["Key"], UploadId=upload["UploadId"]
             )

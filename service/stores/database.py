@@ -16,8 +16,12 @@ from sqlalchemy.engine import Connection, Engine
 
 from service.records import RESERVE_BYTES, RESERVE_NAME, T, _disk_full
 from service.storage.blobs import BlobStore
+from service.storage.objects import ObjectBlobStore, ObjectStoreSettings
 
-__all__ = ["BACKGROUND_LOCK_WAIT_S", "REQUEST_LOCK_WAIT_S", "Database"]
+#: Either blob store: local files or an S3-compatible bucket (one contract).
+Blobs = BlobStore | ObjectBlobStore
+
+__all__ = ["BACKGROUND_LOCK_WAIT_S", "REQUEST_LOCK_WAIT_S", "BlobLock", "Blobs", "Database"]
 
 #: How long a transaction waits for SQLite's lock by default (a request's): a database locked by
 #: another process or a long transaction answers 503 within a second instead of hanging
@@ -29,13 +33,60 @@ BACKGROUND_LOCK_WAIT_S = 30.0
 log = logging.getLogger("facecodec.service.store")
 
 
+#: The PostgreSQL advisory lock (one key, session level) that :class:`BlobLock` takes.
+BLOB_LOCK_KEY = 0x66636F64_65630001
+
+
+class BlobLock:
+    """A lock around adding and deleting blob references: a thread lock, and with ``shared``
+    also PostgreSQL's session advisory lock :data:`BLOB_LOCK_KEY` on a connection of its own,
+    held until the block ends (every instance of one database then takes turns)."""
+
+    def __init__(self, engine: Engine, *, shared: bool) -> None:
+        self._engine, self._shared = engine, shared
+        self._thread_lock = threading.Lock()
+        self._conn: Connection | None = None
+
+    def __enter__(self) -> BlobLock:
+        self._thread_lock.acquire()
+        if self._shared:
+            try:
+                conn = self._engine.connect()
+                conn.execute(sa.text("SELECT pg_advisory_lock(:k)"), {"k": BLOB_LOCK_KEY})
+                conn.commit()
+            except BaseException:
+                self._thread_lock.release()
+                raise
+            self._conn = conn
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        conn, self._conn = self._conn, None
+        try:
+            if conn is not None:
+                try:
+                    conn.execute(sa.text("SELECT pg_advisory_unlock(:k)"), {"k": BLOB_LOCK_KEY})
+                    conn.commit()
+                finally:
+                    conn.close()  # a connection that died has released the lock with it
+        finally:
+            self._thread_lock.release()
+
+
 class Database:
     """The engine (SQLite at ``<data_dir>/facecodec.sqlite3`` unless ``database_url`` is given),
-    the blob store under ``<data_dir>/blobs`` and the working directories under
-    ``<data_dir>/work``. The schema is the migrations' (:class:`service.store.Store` applies them).
+    the blob store (under ``<data_dir>/blobs``, or in ``object_store``'s bucket) and the working
+    directories under ``<data_dir>/work``. The schema is the migrations' (:class:`service.store.Store`
+    applies them).
     """
 
-    def __init__(self, data_dir: str | Path, *, database_url: str | None = None) -> None:
+    def __init__(
+        self,
+        data_dir: str | Path,
+        *,
+        database_url: str | None = None,
+        object_store: ObjectStoreSettings | None = None,
+    ) -> None:
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.database_path = self.data_dir / "facecodec.sqlite3"
@@ -65,11 +116,17 @@ class Database:
                 cursor.execute("PRAGMA journal_mode=DELETE")
                 cursor.close()
 
-        self.blobs = BlobStore(self.data_dir / "blobs")
+        self.blobs: Blobs
+        if object_store is None:
+            self.blobs = BlobStore(self.data_dir / "blobs")
+        else:
+            self.blobs = ObjectBlobStore(object_store, spool_dir=self.data_dir / "spool")
+            self.blobs.ensure_bucket()
         self.work_dir = self.data_dir / "work"
         self.work_dir.mkdir(exist_ok=True)
-        #: Serialises the reference-counting of blobs (add/delete) within this process.
-        self.blob_lock = threading.Lock()
+        #: Serialises the reference-counting of blobs (add/delete): within this process, and on
+        #: PostgreSQL across every instance of the database (whose blobs one object store holds).
+        self.blob_lock = BlobLock(self.engine, shared=not self.is_sqlite)
         #: Serialises a job's read-modify-write of its log within this process (two threads
         #: appending at once lost a line); across processes PostgreSQL locks the row.
         self.job_lock = threading.Lock()

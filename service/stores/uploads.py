@@ -51,8 +51,7 @@ class UploadStore:
             sa.text("SELECT DISTINCT corpus_sha256, corpus_bytes FROM jobs WHERE tenant = :t"), {"t": tenant}
         ).all():
             if size is None:
-                path = self.db.blobs.path(digest)
-                size = path.stat().st_size if path.is_file() else 0
+                size = self.db.blobs.size(digest) or 0
             sizes[digest] = int(size)
         for digest, size in conn.execute(
             sa.text("SELECT DISTINCT blob_sha256, size_bytes FROM models WHERE tenant = :t"), {"t": tenant}

@@ -138,3 +138,65 @@ def test_the_object_store_settings_file_is_owner_only_and_complete(tmp_path) -> 
         object_store_settings(path)
     path.write_text('{"endpoint": "e", "bucket": "b", "access_key": "k", "secret_key": "s"}')
     assert object_store_settings(path).bucket == "b"
+
+
+def _bucket(object_store, name: str):
+    """The test object store's settings with a bucket of this test's own."""
+    import dataclasses
+
+    return dataclasses.replace(object_store, bucket=name)
+
+
+def test_a_store_keeps_its_models_in_the_bucket_and_erases_them_there(object_store, tmp_path) -> None:
+    from service.storage.objects import ObjectBlobStore
+    from service.store import Store
+
+    settings = _bucket(object_store, "store-models")
+    store = Store(tmp_path / "data", object_store=settings)
+    try:
+        assert isinstance(store.blobs, ObjectBlobStore)
+        store.tenants.create("acme")
+        store.speakers.create("acme", "demo-a")
+        artifact = b"PK\x03\x04 not a real model, but bytes to keep" * 100
+        record = store.models.add(
+            "acme", "demo-a", artifact=artifact, version_id="ab" * 32, report={}, job_id=None
+        )
+        assert store.models.read("acme", "demo-a", "current") == (record, artifact)
+        assert list(store.blobs.digests()) == [record.blob_sha256]
+        assert not (tmp_path / "data" / "blobs").exists() or not any((tmp_path / "data" / "blobs").rglob("*"))
+        assert store.tenant_bytes("acme") == len(artifact)
+        # Erasing the speaker erases its model from the bucket.
+        store.speakers.delete("acme", "demo-a")
+        assert list(store.blobs.digests()) == [] and not store.blobs.exists(record.blob_sha256)
+    finally:
+        store.close()
+
+
+def test_instances_on_one_postgres_take_turns_at_blob_references(
+    postgres_url, object_store, tmp_path
+) -> None:
+    import threading
+    import time
+
+    from service.store import Store
+
+    settings = _bucket(object_store, "blob-lock")
+    a = Store(tmp_path / "a", database_url=postgres_url, object_store=settings)
+    b = Store(tmp_path / "b", database_url=postgres_url, object_store=settings)
+    entered = threading.Event()
+    try:
+        with a.db.blob_lock:
+
+            def other_instance() -> None:
+                with b.db.blob_lock:
+                    entered.set()
+
+            thread = threading.Thread(target=other_instance)
+            thread.start()
+            time.sleep(0.5)
+            assert not entered.is_set()  # instance B waits while A adds or deletes a reference
+        thread.join(timeout=10)
+        assert entered.is_set()
+    finally:
+        a.close()
+        b.close()
