@@ -198,6 +198,14 @@ def _metrics_key(args: argparse.Namespace) -> str | None:
     return os.environ.get("FACECODEC_METRICS_KEY") or None
 
 
+def _check_files(args: argparse.Namespace) -> None:
+    """Refuse a bad room-key secret or object-store file now (``ValueError``), not at start-up."""
+    if args.room_key_file is not None:
+        room_secret(args.room_key_file)
+    if args.object_store_file is not None:
+        object_store_settings(args.object_store_file)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     configure_logging(args.log_level, json_lines=args.log_json)
@@ -243,10 +251,7 @@ def main(argv: list[str] | None = None) -> int:
             room_key_file=args.room_key_file,
             object_store_file=args.object_store_file,
         )
-        if args.object_store_file is not None:
-            object_store_settings(args.object_store_file)  # refused here, not at start-up
-        if args.room_key_file is not None:
-            room_secret(args.room_key_file)  # a bad secret file is refused here, not at start-up
+        _check_files(args)
     except (WeakAdminKeyError, ValueError) as exc:
         print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)
         return 2
