@@ -200,10 +200,13 @@ def _metrics_key(args: argparse.Namespace) -> str | None:
 
 def _check_files(args: argparse.Namespace) -> None:
     """Refuse a bad room-key secret or object-store file now (``ValueError``), not at start-up."""
-    if args.room_key_file is not None:
-        room_secret(args.room_key_file)
-    if args.object_store_file is not None:
-        object_store_settings(args.object_store_file)
+    try:
+        if args.room_key_file is not None:
+            room_secret(args.room_key_file)
+        if args.object_store_file is not None:
+            object_store_settings(args.object_store_file)
+    except OSError as exc:
+        raise ValueError(f"cannot read {exc.filename}: {exc.strerror}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -228,3 +228,19 @@ def test_while_postgres_is_down_renewals_fail_cleanly_and_succeed_at_once_on_its
     now[0] += LEASE_S / 2 + 1
     after = authority.join("acme", "outage", "enc-a", speaker="demo-a")
     assert after.epoch == before.epoch + 1 and after.session == before.session
+
+
+def test_the_service_refuses_to_start_with_a_bad_secret_or_object_store_file(tmp_path, capsys) -> None:
+    from service.cli import main
+
+    key = tmp_path / "admin.key"
+    key.write_text(ADMIN_KEY + "\n")
+    common = ["--data-dir", str(tmp_path / "data"), "--admin-key-file", str(key), "--no-zenoh"]
+    shared = tmp_path / "room-keys.secret"
+    shared.write_text(SECRET.hex() + "\n")
+    shared.chmod(0o644)
+    assert main([*common, "--room-key-file", str(shared)]) == 2
+    assert "readable by others: chmod 600 it" in capsys.readouterr().err
+    assert main([*common, "--object-store-file", str(tmp_path / "missing.json")]) == 2
+    err = capsys.readouterr().err
+    assert "refusing to start: cannot read" in err and "missing.json" in err
