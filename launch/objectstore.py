@@ -69,9 +69,17 @@ def write_s3_identities(path: Path, *, access_key: str, secret_key: str) -> Path
 
 
 def weed_command(
-    *, data_dir: Path, s3_config: Path, ports: WeedPorts, host: str = "127.0.0.1", volume_mb: int = 64
+    *,
+    data_dir: Path,
+    s3_config: Path,
+    ports: WeedPorts,
+    host: str = "127.0.0.1",
+    volume_mb: int = 64,
+    max_volumes: int = 0,
 ) -> list[str]:
-    """One ``weed server`` with a filer and the S3 gateway, its data under ``data_dir``.
+    """One ``weed server`` with a filer and the S3 gateway, its data under ``data_dir``: volumes
+    of ``volume_mb``, at most ``max_volumes`` of them (0: as many as the free disk holds; each
+    bucket takes several, and weed's default of 8 refused writes to a third bucket).
 
     Raises
     ------
@@ -90,6 +98,7 @@ def weed_command(
         f"-master.port={ports.master}",
         f"-master.volumeSizeLimitMB={volume_mb}",
         f"-volume.port={ports.volume}",
+        f"-volume.max={max_volumes}",
         "-filer",
         f"-filer.port={ports.filer}",
         "-s3",

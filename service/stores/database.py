@@ -67,8 +67,11 @@ class BlobLock:
                 try:
                     conn.execute(sa.text("SELECT pg_advisory_unlock(:k)"), {"k": BLOB_LOCK_KEY})
                     conn.commit()
+                except BaseException:
+                    conn.invalidate()  # not back to the pool holding the lock: its session ends
+                    raise
                 finally:
-                    conn.close()  # a connection that died has released the lock with it
+                    conn.close()
         finally:
             self._thread_lock.release()
 

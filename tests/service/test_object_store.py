@@ -45,30 +45,39 @@ def object_store(tmp_path_factory):
     if find_weed() is None:
         pytest.skip("SeaweedFS's weed is absent (make seaweedfs; .ci/run builds it)")
     root = tmp_path_factory.mktemp("seaweedfs")
-    ports = WeedPorts(*(_port_with_grpc() for _ in range(4)))
     identities = write_s3_identities(root / "s3.json", access_key=ACCESS_KEY, secret_key=SECRET_KEY)
-    (root / "data").mkdir()
     group = ProcessGroup(root, drop_env_prefix="FACECODEC_")
-    proc = group.start("weed", weed_command(data_dir=root / "data", s3_config=identities, ports=ports))
-    settings = ObjectStoreSettings(
-        endpoint=f"http://127.0.0.1:{ports.s3}",
-        bucket="facecodec",
-        access_key=ACCESS_KEY,
-        secret_key=SECRET_KEY,
-    )
+    exits = []
     try:
-        store = ObjectBlobStore(settings, spool_dir=root / "spool")
+        # A port picked free can be taken before weed binds it (8 of them): then weed exits at
+        # once, and starts again on others.
+        for attempt in range(3):
+            ports = WeedPorts(*(_port_with_grpc() for _ in range(4)))
+            (root / f"data-{attempt}").mkdir()
+            command = weed_command(data_dir=root / f"data-{attempt}", s3_config=identities, ports=ports)
+            proc = group.start(f"weed-{attempt}", command)
+            settings = ObjectStoreSettings(
+                endpoint=f"http://127.0.0.1:{ports.s3}",
+                bucket="facecodec",
+                access_key=ACCESS_KEY,
+                secret_key=SECRET_KEY,
+            )
+            store = ObjectBlobStore(settings, spool_dir=root / "spool")
 
-        def ready() -> bool | None:
-            if proc.poll() is not None:
-                raise RuntimeError(f"weed exited: {(root / 'weed.log').read_text()[-2000:]}")
-            try:
-                store.ensure_bucket()
-            except Exception:
-                return None
-            return True
+            def ready(proc=proc, store=store) -> bool | None:
+                if proc.poll() is not None:
+                    return False
+                try:
+                    store.ensure_bucket()
+                except Exception:
+                    return None
+                return True
 
-        wait_for(ready, timeout=90, interval=0.5)
+            if wait_for(lambda: ready() is not None or None, timeout=90, interval=0.5) and ready():
+                break
+            exits.append((root / f"weed-{attempt}.log").read_text()[-1500:])
+        else:
+            raise RuntimeError(f"weed did not start: {exits}")
         yield settings
     finally:
         group.stop_all()
@@ -200,3 +209,55 @@ def test_instances_on_one_postgres_take_turns_at_blob_references(
     finally:
         a.close()
         b.close()
+
+
+def test_of_two_instances_one_answers_model_queries_and_the_other_takes_over(
+    postgres_url, object_store, tmp_path
+) -> None:
+    import time
+
+    import zenoh
+
+    from proto.keys import model_key
+    from service.distribution import LEASE_POLL_S, ModelDistributor
+    from service.store import Store
+    from transport.config import zenoh_config
+    from transport.options import ZenohOptions
+
+    settings = _bucket(object_store, "two-instances")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
+    stores = [Store(tmp_path / n, database_url=postgres_url, object_store=settings) for n in ("a", "b")]
+    client = ZenohOptions(mode="client", connect=(endpoint,))
+    distributors = [ModelDistributor(s, client, instance=n) for s, n in zip(stores, ("a", "b"), strict=True)]
+    querier = zenoh.open(zenoh_config(mode="client", connect=[endpoint]))
+    try:
+        stores[0].tenants.create("acme")
+        stores[0].speakers.create("acme", "demo-a")
+        artifact = b"a model both instances can read from the bucket" * 50
+        stores[0].models.add(
+            "acme", "demo-a", artifact=artifact, version_id="cd" * 32, report={}, job_id=None
+        )
+        for d in distributors:
+            d.start()
+        time.sleep(2 * LEASE_POLL_S)
+
+        def replies() -> list[bytes]:
+            key = model_key("acme", "demo-a", "current")
+            return [r.ok.payload.to_bytes() for r in querier.get(key, timeout=5.0) if r.ok is not None]
+
+        # Every queryable is asked (as decoders ask): one instance answers, once.
+        assert [d.answering for d in distributors].count(True) == 1
+        assert replies() == [artifact]
+        leader = next(d for d in distributors if d.answering)
+        other = next(d for d in distributors if not d.answering)
+        leader.close()  # its instance is gone: its connection, and so its lease, with it
+        assert wait_for(lambda: other.answering or None, timeout=5 * LEASE_POLL_S + 5, interval=0.2)
+        assert wait_for(lambda: replies() == [artifact] or None, timeout=10, interval=0.5)
+    finally:
+        for d in distributors:
+            d.close()
+        querier.close()
+        router.close()
+        for s in stores:
+            s.close()
