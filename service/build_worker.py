@@ -79,10 +79,14 @@ def run(
         from encoder.corpus import CorpusError, load_image, read_corpus
         from encoder.modelling.speaker import BuildQualityError, BuildResourceError, build_speaker_model
         from proto.artifact import artifact_to_bytes
-    except (MemoryError, ImportError) as exc:
+    except (MemoryError, ImportError, SystemError) as exc:
         # Under its memory limit a library's shared object can fail to load ("failed to map
-        # segment"): that is the limit too. Any other import error is a broken install.
+        # segment"), and an allocation in C can fail without saying so ("SystemError: error
+        # return without exception set", seen once in CI importing encoder.corpus): that is
+        # the limit too. Any other import error is a broken install.
         if isinstance(exc, ImportError) and not (memory_mb > 0 and _out_of_address_space(exc)):
+            raise
+        if isinstance(exc, SystemError) and memory_mb <= 0:
             raise
         _write_result(out, BuildResult.failure("memory", memory_limit_message(memory_mb)))
         return 0
