@@ -17,6 +17,7 @@ Where the store is and its credentials come from an owner-only JSON file
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import json
 import os
@@ -172,13 +173,7 @@ class ObjectBlobStore:
         return True
 
     def exists(self, digest: str) -> bool:
-        try:
-            self._client.head_object(Bucket=self.settings.bucket, Key=self.key(digest))
-        except self._client_error as exc:
-            if _is_missing(exc):
-                return False
-            raise
-        return True
+        return self.size(digest) is not None
 
     def size(self, digest: str) -> int | None:
         """The stored blob's length in bytes (``None``: not stored)."""
@@ -247,8 +242,6 @@ class ObjectBlobStore:
     def digests(self, *, min_age_s: float = 0.0) -> Iterator[str]:
         """Every stored blob at least ``min_age_s`` old (for consistency checks and garbage
         collection: another instance's blob whose row is still to come is younger)."""
-        import datetime
-
         newest = datetime.datetime.now(datetime.UTC) - datetime.timedelta(seconds=min_age_s)
         pages = self._client.get_paginator("list_objects_v2").paginate(
             Bucket=self.settings.bucket,
@@ -265,8 +258,6 @@ class ObjectBlobStore:
         """Delete this instance's local spool files and abort the multipart uploads under the
         prefix begun at least ``min_age_s`` ago (a crash's; younger ones may be another
         instance's, in flight); returns how many."""
-        import datetime
-
         count = 0
         for path in self.spool_dir.glob(".incoming-*"):
             path.unlink(missing_ok=True)
