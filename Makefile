@@ -18,7 +18,7 @@ SEAWEEDFS_ROOT    ?= .seaweedfs
 # Benchmarks and timings run on one thread (the llvmpipe renderer too).
 ONE_THREAD := OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 LP_NUM_THREADS=1
 
-.PHONY: jstest web bridge seaweedfs seaweedfs-version bench-browser bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
+.PHONY: jstest web bridge seaweedfs seaweedfs-version bench-browser bench-quality zenohd zenohd-version bench-sources bench-hostile bench-signatures bench-faults bench-scale mediapipe demo test test-fast lint typecheck pytest bench-geometry bench-paper paper bench-bitrate bench-fap bench-tracker bench-service bench-meeting bench-speakers bench-speakers-coarse bench-gate clean
 
 $(VENV)/.runtime: pyproject.toml
 	@PYTHON=$(PYTHON) deploy/check-system.sh
@@ -29,6 +29,10 @@ $(VENV)/.runtime: pyproject.toml
 
 $(VENV)/.dev: $(VENV)/.runtime
 	$(BIN)/pip install --quiet -e '.[dev]'
+	@touch $@
+
+$(VENV)/.scaled: $(VENV)/.runtime
+	$(BIN)/pip install --quiet -e '.[postgres,s3]'
 	@touch $@
 
 $(VENV)/.bench: $(VENV)/.runtime
@@ -163,6 +167,11 @@ bench-browser: $(VENV)/.runtime web
 
 bench-faults: $(VENV)/.runtime
 	$(BIN)/python bench/faults.py --data $(DATA) --out results/faults.json
+
+# The scaled service (issue 29): a PostgreSQL of its own (Debian's postgresql) and weed (make
+# seaweedfs), instances and 1, 2, 4 build workers on this machine; about 8 min.
+bench-scale: $(VENV)/.scaled
+	$(BIN)/python bench/scale.py --data $(DATA) --out results/scale.json
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

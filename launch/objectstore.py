@@ -13,11 +13,25 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import socket
+import subprocess
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SEAWEEDFS_MODULE", "SEAWEEDFS_VERSION", "WeedPorts", "find_weed", "s3_identities", "weed_command"]
+from launch.processes import ProcessGroup
+from service.storage.objects import ObjectBlobStore, ObjectStoreSettings
+
+__all__ = [
+    "SEAWEEDFS_MODULE",
+    "SEAWEEDFS_VERSION",
+    "ObjectStoreServer",
+    "WeedPorts",
+    "find_weed",
+    "s3_identities",
+    "weed_command",
+]
 
 SEAWEEDFS_MODULE = "github.com/seaweedfs/seaweedfs/weed"
 #: The release ``make seaweedfs`` builds (the Go module proxy's pseudo-version of 2026-11-09).
@@ -108,3 +122,89 @@ def weed_command(
         "-s3.port.iceberg=0",
         "-s3.port.lance=0",
     ]
+
+
+def _port_with_grpc() -> int:
+    """A free loopback port whose gRPC twin (+10000) is free too (weed uses both)."""
+    for _ in range(100):
+        with socket.socket() as probe:
+            probe.bind(("127.0.0.1", 0))
+            port = int(probe.getsockname()[1])
+        if port + 10000 > 65535:
+            continue
+        with socket.socket() as twin:
+            try:
+                twin.bind(("127.0.0.1", port + 10000))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free port pair on the loopback")
+
+
+class ObjectStoreServer:
+    """One ``weed server`` on loopback ports, in ``group``, with data under ``root``; started by
+    :meth:`start`, stopped (SIGTERM) by :meth:`stop` and started again on the same ports and data
+    (an outage) by :meth:`start`.
+
+    Attributes
+    ----------
+    settings
+        How the service reaches it (:class:`service.storage.objects.ObjectStoreSettings`),
+        bucket ``bucket``, once started.
+    """
+
+    def __init__(
+        self, group: ProcessGroup, root: Path, *, access_key: str, secret_key: str, bucket: str = "facecodec"
+    ) -> None:
+        self.group, self.root = group, root
+        self.access_key, self.secret_key, self.bucket = access_key, secret_key, bucket
+        self.identities = write_s3_identities(root / "s3.json", access_key=access_key, secret_key=secret_key)
+        self.ports: WeedPorts | None = None
+        self.proc: subprocess.Popen[bytes] | None = None
+        self._starts = 0
+
+    def start(self, *, timeout: float = 90.0) -> ObjectStoreSettings:
+        """Start weed (on new free ports the first time: a port picked free can be taken before
+        weed binds it, eight of them, and then weed exits at once and is started on others) and
+        wait until its bucket answers; its settings."""
+        failures = []
+        for _ in range(1 if self.ports is not None else 3):
+            ports = self.ports or WeedPorts(*(_port_with_grpc() for _ in range(4)))
+            self._starts += 1
+            name = f"weed-{self._starts}"
+            command = weed_command(data_dir=self.root / "data", s3_config=self.identities, ports=ports)
+            (self.root / "data").mkdir(exist_ok=True)
+            proc = self.group.start(name, command)
+            settings = ObjectStoreSettings(
+                endpoint=f"http://127.0.0.1:{ports.s3}",
+                bucket=self.bucket,
+                access_key=self.access_key,
+                secret_key=self.secret_key,
+            )
+            if self._wait_ready(proc, settings, timeout):
+                self.ports, self.proc, self.settings = ports, proc, settings
+                return settings
+            self.group.stop(proc)
+            failures.append((self.group.log_dir / f"{name}.log").read_text()[-1500:])
+        raise RuntimeError(f"weed did not start: {failures}")
+
+    def _wait_ready(
+        self, proc: subprocess.Popen[bytes], settings: ObjectStoreSettings, timeout: float
+    ) -> bool:
+        store = ObjectBlobStore(settings, spool_dir=self.root / "spool")
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                return False
+            try:
+                store.ensure_bucket()
+                return True
+            except Exception:  # not up yet: its S3 gateway starts last
+                time.sleep(0.5)
+        return False
+
+    def stop(self) -> None:
+        """Stop weed (SIGTERM, then SIGKILL after 20 s)."""
+        if self.proc is not None:
+            self.group.stop(self.proc)
+            self.proc = None

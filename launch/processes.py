@@ -83,6 +83,23 @@ def nginx_config(
     return path
 
 
+def build_processes_under(folder: Path) -> list[int]:
+    """The pids of the model build processes (``python -m service.build_worker``) working in
+    ``folder`` (a build worker's data directory), read from ``/proc``."""
+    where = str(folder) + "/"
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().decode("utf-8", "replace").split("\0")
+        except OSError:  # it ended meanwhile
+            continue
+        if "service.build_worker" in argv and any(arg.startswith(where) for arg in argv):
+            pids.append(int(entry.name))
+    return pids
+
+
 def rotate_log(path: Path, *, max_bytes: int, backups: int) -> bool:
     """When ``path`` is larger than ``max_bytes``: ``path.N`` becomes ``path.N+1`` (the oldest
     beyond ``backups`` is removed), a copy of ``path`` becomes ``path.1`` and ``path`` is

@@ -26,11 +26,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from service.builds import BuildLimits
 from service.distribution import ModelDistributor
 from service.docs_pages import add_docs
 from service.event_streams import EventStreamLimiter
 from service.http_protocol import HeaderLimits
-from service.jobs import BuildRunner
+from service.jobs import BuildRunner, Builds
 from service.metrics import Metrics
 from service.records import _disk_full
 from service.request_log import RequestLog
@@ -39,6 +40,7 @@ from service.routes import browser, jobs, models, ops, speakers, tenants
 from service.routes import rooms as rooms_routes
 from service.routes.common import Services, log
 from service.settings import ServiceSettings
+from service.storage.blobs import BlobStoreUnavailableError
 from service.storage.objects import object_store_settings
 from service.store import NotFoundError, Store, hash_key
 from service.stores.rooms import RoomRows
@@ -70,6 +72,32 @@ def create_app(settings: ServiceSettings) -> FastAPI:
     return app
 
 
+def build_limits(settings: ServiceSettings) -> BuildLimits:
+    """The bounds of each build the service's settings give."""
+    return BuildLimits(
+        memory_mb=settings.build_memory_mb,
+        time_limit_s=settings.build_time_limit_s,
+        max_archive_members=settings.max_archive_members,
+        max_unpacked_bytes=settings.max_unpacked_bytes,
+    )
+
+
+def _runner(settings: ServiceSettings, store: Store, finished: Callable[[str, str, float], None]) -> Builds:
+    """The builds of ``settings.builds``: this process's threads, or the task queue."""
+    if settings.builds == "queue":
+        from service.build_queue import QueuedBuilds
+
+        assert settings.database_url is not None  # ServiceSettings checks
+        return QueuedBuilds(store, database_url=settings.database_url, queue_size=settings.queue_size)
+    return BuildRunner(
+        store,
+        workers=settings.workers,
+        queue_size=settings.queue_size,
+        on_finished=finished,
+        limits=build_limits(settings),
+    )
+
+
 @asynccontextmanager
 async def _lifespan(
     app: FastAPI, *, settings: ServiceSettings, metrics_registry: Metrics
@@ -79,9 +107,10 @@ async def _lifespan(
     where = settings.object_store_file
     objects = None if where is None else object_store_settings(where)
     store = Store(settings.data_dir, database_url=settings.database_url, object_store=objects)
-    interrupted = store.jobs.fail_interrupted()
-    if interrupted:
-        log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
+    if settings.builds == "local":  # on the task queue, active jobs belong to the workers
+        interrupted = store.jobs.fail_interrupted()
+        if interrupted:
+            log.warning("marked %d interrupted build(s) failed: %s", len(interrupted), ", ".join(interrupted))
     cleaned = store.collect_garbage()
     cleaned["expired_jobs"] = store.jobs.expire_finished(settings.retention_days * 86400.0)
     if any(cleaned.values()):
@@ -93,14 +122,7 @@ async def _lifespan(
         if expired:
             log.info("retention: removed %d failed or cancelled job(s) and their corpora", expired)
 
-    runner = BuildRunner(
-        store,
-        workers=settings.workers,
-        queue_size=settings.queue_size,
-        on_finished=finished,
-        memory_mb=settings.build_memory_mb,
-        time_limit_s=settings.build_time_limit_s,
-    )
+    runner = _runner(settings, store, finished)
     distributor = None
     try:
         if settings.zenoh is not None:
@@ -153,9 +175,17 @@ def _insufficient_storage(request: Request, exc: BaseException, reason: str) -> 
 
 
 async def storage_fault(request: Request, exc: OSError) -> JSONResponse:
-    """``OSError`` out of a route: 507 for a full disk (or quota), else re-raised (a 500)."""
+    """``OSError`` out of a route: 507 for a full disk (or quota); 503 with ``Retry-After``
+    when the object store does not answer; else re-raised (a 500)."""
     if exc.errno in (errno.ENOSPC, errno.EDQUOT):
         return _insufficient_storage(request, exc, exc.strerror or str(exc))
+    if isinstance(exc, BlobStoreUnavailableError):
+        log.error("object store unavailable: %s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse(
+            status_code=503,
+            headers={"Retry-After": "5"},
+            content={"detail": "the blob store does not answer: retry in a moment"},
+        )
     raise exc
 
 

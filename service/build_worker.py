@@ -1,6 +1,6 @@
 """One model build in a process of its own: ``python -m service.build_worker``.
 
-:class:`service.jobs.BuildRunner` starts one per job (a build of a hostile corpus must not
+:class:`service.builds.JobBuilder` starts one per job (a build of a hostile corpus must not
 take the service's memory, and cancelling must stop it at once). The worker limits its own
 memory (``RLIMIT_DATA``, the heap and anonymous mappings) before it reads anything, reads the
 corpus the request validated, decodes its images, builds the model and writes into ``--out``:

@@ -1,4 +1,5 @@
-"""``facecodec-service``: run the enrolment service with uvicorn.
+"""``facecodec-service``: run the enrolment service with uvicorn; ``facecodec-service worker``:
+run a build worker of the task queue (``service/build_queue.py``).
 
 The admin key comes from ``--admin-key-file``, else ``FACECODEC_ADMIN_KEY_FILE``, else
 ``FACECODEC_ADMIN_KEY``; a missing or trivially weak key refuses to start unless ``--dev``, which
@@ -45,17 +46,7 @@ def _parser() -> argparse.ArgumentParser:
         "--database-url", help="SQLAlchemy URL (default: SQLite in the data dir; env DATABASE_URL)"
     )
     p.add_argument("--dev", action="store_true", help="development: accept a weak admin key, or generate one")
-    p.add_argument("--workers", type=int, default=2, help="concurrent model builds (default 2)")
-    p.add_argument("--queue-size", type=int, default=8, help="builds that may wait (default 8)")
-    p.add_argument(
-        "--build-memory-mb",
-        type=int,
-        default=2048,
-        help="memory limit of each build, MB (default 2048; 0: none)",
-    )
-    p.add_argument(
-        "--build-time-limit", type=float, default=120.0, help="time limit of each build, s (default 120)"
-    )
+    _add_build_arguments(p)
     p.add_argument(
         "--retention-days",
         type=float,
@@ -109,6 +100,28 @@ def _parser() -> argparse.ArgumentParser:
     add_log_arguments(p)
     _add_connection_arguments(p)
     return p
+
+
+def _add_build_arguments(p: argparse.ArgumentParser) -> None:
+    """Where and within which limits models are built (service/jobs.py)."""
+    p.add_argument("--workers", type=int, default=2, help="concurrent model builds (default 2)")
+    p.add_argument("--queue-size", type=int, default=8, help="builds that may wait (default 8)")
+    p.add_argument(
+        "--builds",
+        choices=("local", "queue"),
+        default="local",
+        help="where jobs are built: local, in this process's --workers threads (default); queue, on "
+        "the task queue in PostgreSQL, by facecodec-service worker processes on any host",
+    )
+    p.add_argument(
+        "--build-memory-mb",
+        type=int,
+        default=2048,
+        help="memory limit of each build, MB (default 2048; 0: none)",
+    )
+    p.add_argument(
+        "--build-time-limit", type=float, default=120.0, help="time limit of each build, s (default 120)"
+    )
 
 
 def _add_connection_arguments(p: argparse.ArgumentParser) -> None:
@@ -209,7 +222,41 @@ def _check_files(args: argparse.Namespace) -> None:
         raise ValueError(f"cannot read {exc.filename}: {exc.strerror}") from None
 
 
+def _settings(args: argparse.Namespace, key: str, zenoh: ZenohOptions | None) -> ServiceSettings:
+    """The service's settings from its command line (``ValueError`` for values out of range)."""
+    return ServiceSettings(
+        data_dir=args.data_dir,
+        admin_key=key,
+        database_url=args.database_url or os.environ.get("DATABASE_URL") or None,
+        dev=args.dev,
+        max_upload_bytes=args.max_upload_mb << 20,
+        workers=args.workers,
+        queue_size=args.queue_size,
+        metrics_key=_metrics_key(args),
+        retention_days=args.retention_days,
+        tenant_quota_mb=args.tenant_quota_mb,
+        max_uploads_per_tenant=args.max_uploads_per_tenant,
+        upload_idle_timeout_s=args.upload_idle_timeout,
+        upload_time_limit_s=args.upload_time_limit,
+        max_event_streams_per_tenant=args.max_event_streams,
+        max_event_streams=max(64, args.max_event_streams),
+        senders_need_speaker_keys=args.senders_need_speaker_keys,
+        min_free_mb=args.min_free_mb,
+        build_memory_mb=args.build_memory_mb,
+        build_time_limit_s=args.build_time_limit,
+        zenoh=zenoh,
+        instance=args.instance,
+        web_dir=args.web_dir if args.web_dir is not None else _built_page(),
+        room_key_file=args.room_key_file,
+        object_store_file=args.object_store_file,
+        builds=args.builds,
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["worker"]:
+        return worker_main(argv[1:])
     args = _parser().parse_args(argv)
     configure_logging(args.log_level, json_lines=args.log_json)
     try:
@@ -228,32 +275,7 @@ def main(argv: list[str] | None = None) -> int:
         zenoh: ZenohOptions | None = zenoh_options(args)  # the file checked even with --no-zenoh
         if args.no_zenoh:
             zenoh = None
-        settings = ServiceSettings(
-            data_dir=args.data_dir,
-            admin_key=key,
-            database_url=args.database_url or os.environ.get("DATABASE_URL") or None,
-            dev=args.dev,
-            max_upload_bytes=args.max_upload_mb << 20,
-            workers=args.workers,
-            queue_size=args.queue_size,
-            metrics_key=_metrics_key(args),
-            retention_days=args.retention_days,
-            tenant_quota_mb=args.tenant_quota_mb,
-            max_uploads_per_tenant=args.max_uploads_per_tenant,
-            upload_idle_timeout_s=args.upload_idle_timeout,
-            upload_time_limit_s=args.upload_time_limit,
-            max_event_streams_per_tenant=args.max_event_streams,
-            max_event_streams=max(64, args.max_event_streams),
-            senders_need_speaker_keys=args.senders_need_speaker_keys,
-            min_free_mb=args.min_free_mb,
-            build_memory_mb=args.build_memory_mb,
-            build_time_limit_s=args.build_time_limit,
-            zenoh=zenoh,
-            instance=args.instance,
-            web_dir=args.web_dir if args.web_dir is not None else _built_page(),
-            room_key_file=args.room_key_file,
-            object_store_file=args.object_store_file,
-        )
+        settings = _settings(args, key, zenoh)
         _check_files(args)
     except (WeakAdminKeyError, ValueError) as exc:
         print(f"facecodec-service: refusing to start: {exc}", file=sys.stderr)
@@ -287,6 +309,62 @@ def main(argv: list[str] | None = None) -> int:
     server = uvicorn.Server(config)
     server.run()
     return 0 if server.started else 1
+
+
+def _worker_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="facecodec-service worker",
+        description="a build worker: takes model builds from the task queue in PostgreSQL, one at a time",
+    )
+    add_version_argument(p)
+    p.add_argument(
+        "--data-dir",
+        type=Path,
+        default=Path("data/worker"),
+        help="the builds' working directories, and the blobs when there is no object store (then: the "
+        "service's data dir, on its host) (default data/worker)",
+    )
+    p.add_argument("--database-url", help="the service's PostgreSQL (SQLAlchemy URL; env DATABASE_URL)")
+    p.add_argument(
+        "--object-store-file",
+        type=Path,
+        help="the service's object store settings (owner-only JSON), the same file as its instances'",
+    )
+    p.add_argument(
+        "--build-memory-mb", type=int, default=2048, help="memory limit of each build, MB (default 2048)"
+    )
+    p.add_argument(
+        "--build-time-limit", type=float, default=120.0, help="time limit of each build, s (default 120)"
+    )
+    p.add_argument("--name", default="worker", help="this worker's name in the logs (default worker)")
+    add_log_arguments(p)
+    return p
+
+
+def worker_main(argv: list[str]) -> int:
+    """``facecodec-service worker``: build jobs from the queue until SIGINT or SIGTERM."""
+    args = _worker_parser().parse_args(argv)
+    configure_logging(args.log_level, json_lines=args.log_json)
+    from service.build_queue import libpq_conninfo
+    from service.builds import BuildLimits
+
+    database_url = args.database_url or os.environ.get("DATABASE_URL") or ""
+    try:
+        libpq_conninfo(database_url)
+        limits = BuildLimits(memory_mb=args.build_memory_mb, time_limit_s=args.build_time_limit)
+        objects = None if args.object_store_file is None else object_store_settings(args.object_store_file)
+    except (ValueError, OSError) as exc:
+        print(f"facecodec-service worker: refusing to start: {exc}", file=sys.stderr)
+        return 2
+    from service.build_queue import run_worker
+    from service.store import Store
+
+    store = Store(args.data_dir, database_url=database_url, object_store=objects)
+    try:
+        run_worker(store, database_url=database_url, limits=limits, work_dir=store.work_dir, name=args.name)
+    finally:
+        store.close()
+    return 0
 
 
 def _uvicorn_config(args: argparse.Namespace, app: Any) -> Any:

@@ -14,14 +14,13 @@ the routes map them to HTTP answers (:func:`service.routes.common.http_error`).
 from __future__ import annotations
 
 import asyncio
-import os
 import shutil
 from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from encoder.corpus import CorpusError, unpack_corpus_archive
-from service.jobs import BuildRunner
+from service.jobs import Builds
 from service.records import AuditNote, ConflictError, JobRecord, QuotaExceededError, TooManyUploadsError
 from service.store import Store
 
@@ -218,7 +217,7 @@ def _unpack(archive: Path, target: Path, limits: UploadLimits, *, label: str) ->
 
 def accept_upload(
     store: Store,
-    runner: BuildRunner,
+    runner: Builds,
     *,
     tenant: str,
     speaker: str,
@@ -228,10 +227,10 @@ def accept_upload(
     upload_id: str,
     note: AuditNote | None = None,
 ) -> JobRecord:
-    """Unpack and validate ``archive`` (into ``upload_dir/corpus``), then keep it: blob, job row
-    (which replaces the quota reservation ``upload_id``: the bytes were counted against the quota
-    while they arrived), working directory, queue. On any failure nothing is kept (the caller
-    releases the reservation).
+    """Unpack and validate ``archive`` (into ``upload_dir/corpus``, removed again), then keep it:
+    blob, job row (which replaces the quota reservation ``upload_id``: the bytes were counted
+    against the quota while they arrived), queue; the build fetches the blob wherever it runs.
+    On any failure nothing is kept (the caller releases the reservation).
 
     Raises
     ------
@@ -246,6 +245,8 @@ def accept_upload(
         _unpack(archive, upload_dir / "corpus", limits, label="corpus upload")
     except CorpusError as exc:
         raise CorpusRejectedError(str(exc)) from None
+    finally:
+        shutil.rmtree(upload_dir / "corpus", ignore_errors=True)
     size = archive.stat().st_size
     with open(archive, "rb") as handle:
         corpus_sha = store.blobs.put_stream(handle, max_bytes=size)
@@ -267,22 +268,16 @@ def accept_upload(
                 upload_id=upload_id,
                 note=note,
             )
-        job_dir = store.work_dir / job.id
-        job_dir.mkdir()
-        os.replace(upload_dir / "corpus", job_dir / "corpus")
         runner.submit(job.id)  # the job's first log line is written already
         return store.jobs.get(tenant, job.id)
     except BaseException:
         if job is not None:
             store.jobs.delete(job.id)
-            shutil.rmtree(store.work_dir / job.id, ignore_errors=True)
         store.discard_blob(corpus_sha)
         raise
 
 
-def override_refusal(
-    store: Store, runner: BuildRunner, *, tenant: str, job_id: str, reason: str, limits: UploadLimits
-) -> JobRecord:
+def override_refusal(store: Store, runner: Builds, *, tenant: str, job_id: str, reason: str) -> JobRecord:
     """Queue a new build of the corpus the quality gate refused in job ``job_id``, whose build
     reports the gate's checks without enforcing them; ``reason`` is kept with the job.
 
@@ -303,21 +298,8 @@ def override_refusal(
             f"job {job_id} was not refused by the quality gate (it is {refused.state} at {refused.stage!r}); "
             "only a quality-gate refusal can be overridden"
         )
-    archive = store.work_dir / f".override-{job_id}.zip"
-    try:
-        store.blobs.fetch_to(refused.corpus_sha256, archive)
-    except FileNotFoundError:
-        raise CorpusGoneError(f"the corpus of job {job_id} is no longer stored: upload it again") from None
-    try:
-        return _queue_override(store, runner, refused, archive, reason=reason, limits=limits)
-    finally:
-        archive.unlink(missing_ok=True)
-
-
-def _queue_override(
-    store: Store, runner: BuildRunner, refused: JobRecord, archive: Path, *, reason: str, limits: UploadLimits
-) -> JobRecord:
-    tenant, job_id = refused.tenant, refused.id
+    if not store.blobs.exists(refused.corpus_sha256):
+        raise CorpusGoneError(f"the corpus of job {job_id} is no longer stored: upload it again")
     reason = " ".join(reason.split())
     job = store.jobs.create(
         tenant,
@@ -329,13 +311,9 @@ def _queue_override(
         overrides_job=job_id,
         note=AuditNote("admin", "quality gate overridden", f"over job {job_id}: {reason}"),
     )
-    job_dir = store.work_dir / job.id
     try:
-        job_dir.mkdir()
-        _unpack(archive, job_dir / "corpus", limits, label="stored corpus")
         runner.submit(job.id)
     except BaseException:
         store.jobs.delete(job.id)
-        shutil.rmtree(job_dir, ignore_errors=True)
         raise
     return store.jobs.get(tenant, job.id)

@@ -106,6 +106,10 @@ class ServiceSettings:
         The room-key secret sealing the rooms' keys in the database (64 hex digits in an
         owner-only file); ``None``: ``<data_dir>/room-keys.secret``, made at the first start.
         Every instance on one database is given the same file.
+    builds
+        Where jobs are built: ``"local"``, in this process's threads (``workers`` at once);
+        ``"queue"``, on the task queue in PostgreSQL, by ``facecodec-service worker`` processes
+        on any host (``service/build_queue.py``; ``queue_size`` then bounds the shared queue).
     object_store_file
         The S3-compatible bucket of the blobs, its owner-only JSON settings
         (``service/storage/objects.py``); ``None``: blobs are files under ``data_dir``.
@@ -137,8 +141,15 @@ class ServiceSettings:
     web_dir: Path | None = None
     room_key_file: Path | None = None
     object_store_file: Path | None = None
+    builds: str = "local"
 
     def __post_init__(self) -> None:
+        if self.builds not in ("local", "queue"):
+            raise ValueError(f"builds must be 'local' or 'queue', not {self.builds!r}")
+        if self.builds == "queue" and not (self.database_url or "").startswith("postgresql"):
+            raise ValueError(
+                "builds on the task queue need PostgreSQL: give --database-url postgresql+psycopg://..."
+            )
         if not self.dev:
             check_admin_key(self.admin_key)
         elif not self.admin_key:

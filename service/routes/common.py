@@ -26,7 +26,7 @@ from service.enrolment import (
     UploadTooLargeError,
 )
 from service.event_streams import EventStreamLimiter
-from service.jobs import BuildRunner, QueueFullError
+from service.jobs import Builds, QueueFullError
 from service.metrics import Metrics
 from service.rooms import RoomKeyAuthority
 from service.settings import ServiceSettings
@@ -98,7 +98,7 @@ class Principal:
 @dataclass(slots=True)
 class Services:
     store: Store
-    runner: BuildRunner
+    runner: Builds
     metrics: Metrics
     distributor: ModelDistributor | None
     rooms: RoomKeyAuthority

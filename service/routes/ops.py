@@ -47,8 +47,9 @@ def healthz(request: Request, response: Response, services: ServicesDep) -> sche
     if not blob_store:
         problems.append("the blob store is missing or not writable")
     workers = services.runner.alive_workers
-    if workers < settings.workers:
-        problems.append(f"{settings.workers - workers} of {settings.workers} build workers are dead")
+    builds_problem = services.runner.health_problem()
+    if builds_problem is not None:
+        problems.append(builds_problem)
     if problems:
         response.status_code = status.HTTP_503_SERVICE_UNAVAILABLE
         log.warning("health: %s", "; ".join(problems))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 
-from fastapi import APIRouter, HTTPException, Request, status
+from fastapi import APIRouter, HTTPException, status
 
 from service import schemas
 from service.enrolment import override_refusal
@@ -20,7 +20,6 @@ from service.routes.common import (
     job_out,
     key_out,
     not_found,
-    upload_limits,
 )
 from service.store import ConflictError, NotFoundError
 
@@ -100,7 +99,6 @@ def override_quality_refusal(
     job_id: JobId,
     body: schemas.OverrideCreate,
     _: Admin,
-    request: Request,
     services: ServicesDep,
 ) -> schemas.Job:
     """Build a corpus the quality gate refused, anyway: a new job on the same stored corpus whose
@@ -114,7 +112,6 @@ def override_quality_refusal(
             tenant=tenant,
             job_id=job_id,
             reason=body.reason,
-            limits=upload_limits(request.app.state.settings),
         )
     except DOMAIN_ERRORS as exc:
         raise http_error(exc) from None

@@ -17,7 +17,14 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["BlobStore", "BlobTooLargeError", "CorruptBlobError", "is_digest", "spool"]
+__all__ = [
+    "BlobStore",
+    "BlobStoreUnavailableError",
+    "BlobTooLargeError",
+    "CorruptBlobError",
+    "is_digest",
+    "spool",
+]
 
 CHUNK = 1 << 20
 
@@ -28,6 +35,11 @@ class BlobTooLargeError(ValueError):
 
 class CorruptBlobError(OSError):
     """A stored blob's bytes no longer hash to its name; it has been moved to quarantine."""
+
+
+class BlobStoreUnavailableError(OSError):
+    """The blob store does not answer (an object store's outage): nothing was changed; retry
+    later."""
 
 
 def is_digest(value: str) -> bool:

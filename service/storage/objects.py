@@ -17,6 +17,7 @@ Where the store is and its credentials come from an owner-only JSON file
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import hashlib
 import json
@@ -27,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
-from service.storage.blobs import CHUNK, CorruptBlobError, is_digest, spool
+from service.storage.blobs import CHUNK, BlobStoreUnavailableError, CorruptBlobError, is_digest, spool
 
 __all__ = ["ObjectBlobStore", "ObjectStoreSettings", "object_store_settings"]
 
@@ -88,6 +89,39 @@ def _is_missing(exc: Exception) -> bool:
     return code in ("404", "NoSuchKey", "NotFound") or status == 404
 
 
+@contextlib.contextmanager
+def _reaching(endpoint: str) -> Iterator[None]:
+    """Failures to reach the store (no connection, a timeout, a 5xx answer after boto3's
+    retries) as :class:`BlobStoreUnavailableError`; its other answers as they are."""
+    from botocore.exceptions import BotoCoreError, ClientError
+
+    try:
+        yield
+    except ClientError as exc:
+        status = int(exc.response.get("ResponseMetadata", {}).get("HTTPStatusCode") or 0)
+        if status < 500:
+            raise
+        raise BlobStoreUnavailableError(f"the object store {endpoint} answers {status}: {exc}") from exc
+    except BotoCoreError as exc:
+        raise BlobStoreUnavailableError(f"the object store {endpoint} does not answer: {exc}") from exc
+
+
+class _ReachingClient:
+    """boto3's S3 client whose every call goes through :func:`_reaching`."""
+
+    def __init__(self, client: Any, endpoint: str) -> None:
+        self._client, self._endpoint = client, endpoint
+
+    def __getattr__(self, name: str) -> Any:
+        method = getattr(self._client, name)
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            with _reaching(self._endpoint):
+                return method(*args, **kwargs)
+
+        return call
+
+
 class ObjectBlobStore:
     """Blobs by sha256 in ``settings.bucket`` under ``prefix``; ``spool_dir`` holds a write's
     bytes while they are hashed (created if missing).
@@ -110,7 +144,7 @@ class ObjectBlobStore:
         self.prefix = prefix
         self.spool_dir = Path(spool_dir)
         self.spool_dir.mkdir(parents=True, exist_ok=True)
-        self._client: Any = boto3.session.Session().client(
+        client = boto3.session.Session().client(
             "s3",
             endpoint_url=settings.endpoint,
             region_name=settings.region,
@@ -128,6 +162,7 @@ class ObjectBlobStore:
                 response_checksum_validation="when_required",
             ),
         )
+        self._client: Any = _ReachingClient(client, settings.endpoint)
         from botocore.exceptions import ClientError
 
         self._client_error = ClientError
@@ -189,7 +224,7 @@ class ObjectBlobStore:
         """The blob's bytes, verified against its name. ``FileNotFoundError`` when it is not
         stored; :class:`CorruptBlobError` when its bytes hash elsewhere (it is then moved under
         ``quarantine/``)."""
-        with self._body(digest) as body:
+        with self._body(digest) as body, _reaching(self.settings.endpoint):
             data = body.read()
         if hashlib.sha256(data).hexdigest() != digest:
             self._quarantine(digest, len(data))
@@ -210,7 +245,8 @@ class ObjectBlobStore:
         tmp = Path(tmp_name)
         try:
             hasher, size = hashlib.sha256(), 0
-            with self._body(digest) as body, os.fdopen(fd, "wb") as handle:
+            reaching = _reaching(self.settings.endpoint)
+            with self._body(digest) as body, os.fdopen(fd, "wb") as handle, reaching:
                 while chunk := body.read(CHUNK):
                     hasher.update(chunk)
                     size += len(chunk)
@@ -248,11 +284,12 @@ class ObjectBlobStore:
             Prefix=self.prefix,
             PaginationConfig={"MaxItems": 1000 * MAX_LIST_PAGES},
         )
-        for page in pages:
-            for item in page.get("Contents", []):
-                name = str(item["Key"]).rsplit("/", 1)[-1]
-                if is_digest(name) and item["Key"] == self.key(name) and item["LastModified"] <= newest:
-                    yield name
+        with _reaching(self.settings.endpoint):
+            listed = [item for page in pages for item in page.get("Contents", [])]
+        for item in listed:  # at most MAX_LIST_PAGES pages of 1000
+            name = str(item["Key"]).rsplit("/", 1)[-1]
+            if is_digest(name) and item["Key"] == self.key(name) and item["LastModified"] <= newest:
+                yield name
 
     def remove_incomplete(self, *, min_age_s: float = 3600.0) -> int:
         """Delete this instance's local spool files and abort the multipart uploads under the

@@ -1,19 +1,17 @@
 from __future__ import annotations
 
-import glob
-import os
-import shutil
-import subprocess
-import tempfile
+import dataclasses
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
+from launch.objectstore import ObjectStoreServer, find_weed
+from launch.postgres import PostgresCluster, find_postgres_bin
+from launch.processes import ProcessGroup
 from service.api import create_app
 from tests.helpers.files import zip_folder
 from tests.helpers.service import ADMIN_KEY, CheckedClient, Service, settings_for
-from tests.helpers.waiting import free_port
 
 
 @pytest.fixture(scope="session")
@@ -30,56 +28,12 @@ def service(tmp_path) -> Iterator[Service]:
         yield Service(client, data_dir, {"Authorization": f"Bearer {ADMIN_KEY}"})
 
 
-def _pg_bin() -> Path | None:
-    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
-    return Path(found[-1]).parent if found else None
-
-
-class PostgresCluster:
-    """A throwaway PostgreSQL cluster on a loopback port (Debian's server binaries), started;
-    :meth:`stop` and :meth:`start` it for the outage tests."""
-
-    def __init__(self, bindir: Path) -> None:
-        self.bindir = bindir
-        self.root = Path(tempfile.mkdtemp(prefix="facecodec-pg-"))
-        self.data = self.root / "data"
-        self.port = free_port()
-        # initdb refuses to run as root: run the server as the 'postgres' user then.
-        self.as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
-        if self.as_user:
-            shutil.chown(self.root, user="postgres")
-        self._run(self.as_user, "initdb", "-D", str(self.data), "-A", "trust", "-U", "postgres")
-        self.start()
-        self._run([], "createdb", "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres", "facecodec")
-        self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/facecodec"
-
-    def _run(self, prefix: list[str], tool: str, *args: str) -> None:
-        subprocess.run(
-            [*prefix, str(self.bindir / tool), *args], check=True, capture_output=True, timeout=120
-        )
-
-    def start(self) -> None:
-        options = f"-p {self.port} -h 127.0.0.1 -k {self.root}"
-        log = str(self.root / "log")
-        self._run(self.as_user, "pg_ctl", "-D", str(self.data), "-l", log, "-o", options, "-w", "start")
-
-    def stop(self) -> None:
-        self._run(self.as_user, "pg_ctl", "-D", str(self.data), "-m", "fast", "-w", "stop")
-
-    def remove(self) -> None:
-        subprocess.run(
-            [*self.as_user, str(self.bindir / "pg_ctl"), "-D", str(self.data), "-m", "fast", "stop"],
-            capture_output=True,
-        )
-        shutil.rmtree(self.root, ignore_errors=True)
-
-
 @pytest.fixture(scope="module")
 def postgres() -> Iterator[PostgresCluster]:
     """A PostgreSQL cluster for the module; skipped with a message when the server binaries are
     absent."""
-    bindir = _pg_bin()
-    if bindir is None or shutil.which("runuser") is None and os.geteuid() == 0:
+    bindir = find_postgres_bin()
+    if bindir is None:
         pytest.skip("PostgreSQL server binaries are absent (.ci/run installs Debian's postgresql)")
     cluster = PostgresCluster(bindir)
     try:
@@ -92,3 +46,34 @@ def postgres() -> Iterator[PostgresCluster]:
 def postgres_url(postgres: PostgresCluster) -> str:
     """The URL of the module's PostgreSQL database ``facecodec``."""
     return postgres.url
+
+
+#: The test object store's S3 identity.
+ACCESS_KEY, SECRET_KEY = "facecodec-test", "a-secret-only-for-these-tests-0123456789"
+
+
+@pytest.fixture(scope="module")
+def object_store_server(tmp_path_factory) -> Iterator[ObjectStoreServer]:
+    """A running ``weed server`` with the S3 gateway and a bucket, for the module (it can be
+    stopped and started again: outages)."""
+    if find_weed() is None:
+        pytest.skip("SeaweedFS's weed is absent (make seaweedfs; .ci/run builds it)")
+    root = tmp_path_factory.mktemp("seaweedfs")
+    group = ProcessGroup(root / "logs", drop_env_prefix="FACECODEC_")
+    server = ObjectStoreServer(group, root, access_key=ACCESS_KEY, secret_key=SECRET_KEY)
+    try:
+        server.start()
+        yield server
+    finally:
+        group.stop_all()
+
+
+@pytest.fixture(scope="module")
+def object_store(object_store_server: ObjectStoreServer):
+    """The module's object store's settings (:class:`ObjectStoreSettings`)."""
+    return object_store_server.settings
+
+
+def bucket_of(object_store, name: str):
+    """The test object store's settings with a bucket of this test's own."""
+    return dataclasses.replace(object_store, bucket=name)

@@ -15,11 +15,11 @@ BEFORE_MIGRATIONS = importlib.import_module("service.migrations.versions.0001_ba
 
 def test_an_empty_database_is_migrated_to_the_newest_revision(tmp_path):
     store = Store(tmp_path)
-    assert store.schema_version == "0008"
+    assert store.schema_version == "0009"
     indexes = {i["name"] for i in sa.inspect(store.db.engine).get_indexes("jobs")}
     assert {"jobs_by_speaker", "jobs_by_state"} <= indexes
     store.close()
-    assert Store(tmp_path).schema_version == "0008"  # a second start changes nothing
+    assert Store(tmp_path).schema_version == "0009"  # a second start changes nothing
 
 
 def test_a_database_from_before_migrations_is_stamped_and_upgraded_keeping_its_rows(tmp_path):
@@ -32,7 +32,7 @@ def test_a_database_from_before_migrations_is_stamped_and_upgraded_keeping_its_r
         conn.execute(sa.text("INSERT INTO speakers (tenant, name, created_at) VALUES ('acme', 'bob', 1.0)"))
     engine.dispose()
     store = Store(tmp_path)
-    assert store.schema_version == "0008"
+    assert store.schema_version == "0009"
     assert [t.name for t in store.tenants.all()] == ["acme"]
     assert store.speakers.get("acme", "bob").name == "bob"
     assert "jobs_by_state" in {i["name"] for i in sa.inspect(store.db.engine).get_indexes("jobs")}

@@ -6,81 +6,17 @@ from __future__ import annotations
 
 import hashlib
 import io
-import socket
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
 
-from launch.objectstore import SEAWEEDFS_VERSION, WeedPorts, find_weed, weed_command, write_s3_identities
-from launch.processes import ProcessGroup
+from launch.objectstore import SEAWEEDFS_VERSION
 from service.storage.blobs import BlobTooLargeError, CorruptBlobError
 from tests.helpers.waiting import free_port, wait_for
+from tests.service.conftest import bucket_of
 
 pytestmark = pytest.mark.slow
-
-ACCESS_KEY, SECRET_KEY = "facecodec-test", "a-secret-only-for-these-tests-0123456789"
-
-
-def _port_with_grpc() -> int:
-    """A free loopback port whose gRPC twin (+10000) is free too (weed uses both)."""
-    for _ in range(100):
-        port = free_port()
-        if port + 10000 > 65535:
-            continue
-        with socket.socket() as probe:
-            try:
-                probe.bind(("127.0.0.1", port + 10000))
-            except OSError:
-                continue
-        return port
-    raise RuntimeError("no free port pair on the loopback")
-
-
-@pytest.fixture(scope="module")
-def object_store(tmp_path_factory):
-    """A running ``weed server`` with the S3 gateway and a bucket; its settings."""
-    from service.storage.objects import ObjectBlobStore, ObjectStoreSettings
-
-    if find_weed() is None:
-        pytest.skip("SeaweedFS's weed is absent (make seaweedfs; .ci/run builds it)")
-    root = tmp_path_factory.mktemp("seaweedfs")
-    identities = write_s3_identities(root / "s3.json", access_key=ACCESS_KEY, secret_key=SECRET_KEY)
-    group = ProcessGroup(root, drop_env_prefix="FACECODEC_")
-    exits = []
-    try:
-        # A port picked free can be taken before weed binds it (8 of them): then weed exits at
-        # once, and starts again on others.
-        for attempt in range(3):
-            ports = WeedPorts(*(_port_with_grpc() for _ in range(4)))
-            (root / f"data-{attempt}").mkdir()
-            command = weed_command(data_dir=root / f"data-{attempt}", s3_config=identities, ports=ports)
-            proc = group.start(f"weed-{attempt}", command)
-            settings = ObjectStoreSettings(
-                endpoint=f"http://127.0.0.1:{ports.s3}",
-                bucket="facecodec",
-                access_key=ACCESS_KEY,
-                secret_key=SECRET_KEY,
-            )
-            store = ObjectBlobStore(settings, spool_dir=root / "spool")
-
-            def ready(proc=proc, store=store) -> bool | None:
-                if proc.poll() is not None:
-                    return False
-                try:
-                    store.ensure_bucket()
-                except Exception:
-                    return None
-                return True
-
-            if wait_for(lambda: ready() is not None or None, timeout=90, interval=0.5) and ready():
-                break
-            exits.append((root / f"weed-{attempt}.log").read_text()[-1500:])
-        else:
-            raise RuntimeError(f"weed did not start: {exits}")
-        yield settings
-    finally:
-        group.stop_all()
 
 
 @pytest.fixture
@@ -149,18 +85,11 @@ def test_the_object_store_settings_file_is_owner_only_and_complete(tmp_path) -> 
     assert object_store_settings(path).bucket == "b"
 
 
-def _bucket(object_store, name: str):
-    """The test object store's settings with a bucket of this test's own."""
-    import dataclasses
-
-    return dataclasses.replace(object_store, bucket=name)
-
-
 def test_a_store_keeps_its_models_in_the_bucket_and_erases_them_there(object_store, tmp_path) -> None:
     from service.storage.objects import ObjectBlobStore
     from service.store import Store
 
-    settings = _bucket(object_store, "store-models")
+    settings = bucket_of(object_store, "store-models")
     store = Store(tmp_path / "data", object_store=settings)
     try:
         assert isinstance(store.blobs, ObjectBlobStore)
@@ -189,7 +118,7 @@ def test_instances_on_one_postgres_take_turns_at_blob_references(
 
     from service.store import Store
 
-    settings = _bucket(object_store, "blob-lock")
+    settings = bucket_of(object_store, "blob-lock")
     a = Store(tmp_path / "a", database_url=postgres_url, object_store=settings)
     b = Store(tmp_path / "b", database_url=postgres_url, object_store=settings)
     entered = threading.Event()
@@ -224,7 +153,7 @@ def test_of_two_instances_one_answers_model_queries_and_the_other_takes_over(
     from transport.config import zenoh_config
     from transport.options import ZenohOptions
 
-    settings = _bucket(object_store, "two-instances")
+    settings = bucket_of(object_store, "two-instances")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(zenoh_config(mode="router", listen=[endpoint]))
     stores = [Store(tmp_path / n, database_url=postgres_url, object_store=settings) for n in ("a", "b")]

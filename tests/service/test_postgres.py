@@ -107,8 +107,10 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
 
     empty = Store(tmp_path / "a", database_url=_fresh_database(postgres_url, "migrate_empty"))
     try:
-        assert empty.schema_version == "0008"
+        assert empty.schema_version == "0009"
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(empty.db.engine).get_indexes("jobs")}
+        tables = set(sa.inspect(empty.db.engine).get_table_names())
+        assert {"procrastinate_jobs", "procrastinate_workers"} <= tables  # the build queue's
     finally:
         empty.close()
     url = _fresh_database(postgres_url, "migrate_old")
@@ -120,7 +122,7 @@ def test_migrations_on_postgres_from_empty_and_from_the_schema_before_them(postg
     engine.dispose()
     old = Store(tmp_path / "b", database_url=url)
     try:
-        assert old.schema_version == "0008"
+        assert old.schema_version == "0009"
         assert [t.name for t in old.tenants.all()] == ["acme"]
         assert "jobs_by_state" in {i["name"] for i in sa.inspect(old.db.engine).get_indexes("jobs")}
     finally:
