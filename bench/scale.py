@@ -228,12 +228,11 @@ def main() -> None:
         ProcessGroup(Path(tmp) / "logs", drop_env_prefix="FACECODEC_") as group,
     ):
         root = Path(tmp)
-        postgres = PostgresCluster(bindir, root=root / "pg")
+        postgres = PostgresCluster(bindir)  # a folder of its own: the server may run as postgres
         try:
             weed = ObjectStoreServer(
                 group, root / "weed", access_key="bench", secret_key=secrets.token_hex(20)
             )
-            (root / "weed").mkdir(exist_ok=True)
             result = run(group, root, postgres, weed, upload, admin_key, args)
         finally:
             postgres.remove()
@@ -335,11 +334,13 @@ def outage(
     stopped = time.monotonic()
     stop()
     time.sleep(max(0.0, seconds - (time.monotonic() - stopped)))
-    start()
+    restarting = time.monotonic()
+    start()  # returns once it serves again (weed: a blob written and read back)
     back = time.monotonic()
     time.sleep(5.0)
     return {
         "down_s": round(back - stopped, 1),
+        "restart_s": round(back - restarting, 1),
         "answers_during": hammer.statuses_between(stopped, back),
         "first_success_after_return_s": hammer.first_ok_after(back),
         "answers_after": hammer.statuses_between(back, time.monotonic()),

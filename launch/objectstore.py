@@ -157,6 +157,7 @@ class ObjectStoreServer:
         self, group: ProcessGroup, root: Path, *, access_key: str, secret_key: str, bucket: str = "facecodec"
     ) -> None:
         self.group, self.root = group, root
+        root.mkdir(parents=True, exist_ok=True)
         self.access_key, self.secret_key, self.bucket = access_key, secret_key, bucket
         self.identities = write_s3_identities(root / "s3.json", access_key=access_key, secret_key=secret_key)
         self.ports: WeedPorts | None = None
@@ -191,20 +192,24 @@ class ObjectStoreServer:
     def _wait_ready(
         self, proc: subprocess.Popen[bytes], settings: ObjectStoreSettings, timeout: float
     ) -> bool:
-        store = ObjectBlobStore(settings, spool_dir=self.root / "spool")
+        """Until a blob is written and read back (after a restart the gateway answers about the
+        bucket some 15 s before the volume server serves reads again)."""
+        store = ObjectBlobStore(settings, spool_dir=self.root / "spool", prefix="readiness/")
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if proc.poll() is not None:
                 return False
             try:
                 store.ensure_bucket()
+                probe = store.put_bytes(b"ready %d" % self._starts)
+                store.read(probe)
                 return True
             except Exception:  # not up yet: its S3 gateway starts last
                 time.sleep(0.5)
         return False
 
     def stop(self) -> None:
-        """Stop weed (SIGTERM, then SIGKILL after 20 s)."""
+        """Stop weed: SIGTERM, then SIGKILL after 3 s (weed takes some 20 s to honour SIGTERM)."""
         if self.proc is not None:
-            self.group.stop(self.proc)
+            self.group.stop(self.proc, timeout=3.0)
             self.proc = None

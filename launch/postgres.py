@@ -44,6 +44,8 @@ class PostgresCluster:
     """
 
     def __init__(self, bindir: Path, *, root: Path | None = None) -> None:
+        """``root``: where the cluster lives (default a new temporary folder; as root, one the
+        ``postgres`` user can reach)."""
         self.bindir = bindir
         self.root = Path(tempfile.mkdtemp(prefix="facecodec-pg-")) if root is None else root
         self.root.mkdir(parents=True, exist_ok=True)

@@ -195,6 +195,9 @@ async def database_fault(request: Request, exc: sa.exc.OperationalError) -> JSON
     if _disk_full(exc):
         return _insufficient_storage(request, exc, "the database's disk is full")
     locked = "locked" in str(exc.orig)
+    services = getattr(request.app.state, "services", None)
+    if services is not None and not locked:
+        services.rooms.database_unreachable()  # nobody could renew meanwhile
     log.error(
         "database %s: %s %s: %s",
         "locked" if locked else "unavailable",

@@ -257,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["worker"]:
         return worker_main(argv[1:])
+    if argv[:1] == ["migrate"]:
+        return migrate_main(argv[1:])
     args = _parser().parse_args(argv)
     configure_logging(args.log_level, json_lines=args.log_json)
     try:
@@ -364,6 +366,58 @@ def worker_main(argv: list[str]) -> int:
         run_worker(store, database_url=database_url, limits=limits, work_dir=store.work_dir, name=args.name)
     finally:
         store.close()
+    return 0
+
+
+def migrate_main(argv: list[str]) -> int:
+    """``facecodec-service migrate``: an embedded deployment into a scaled one (service/migrate.py)."""
+    p = argparse.ArgumentParser(
+        prog="facecodec-service migrate",
+        description="copy a stopped embedded deployment (SQLite, blobs in its data dir) into an empty "
+        "scaled one (PostgreSQL, an object store)",
+    )
+    p.add_argument("--from-data-dir", type=Path, required=True, help="the embedded service's data dir")
+    p.add_argument("--from-database-url", help="its database, if not the SQLite in its data dir")
+    p.add_argument("--to-database-url", required=True, help="the scaled deployment's PostgreSQL")
+    p.add_argument("--to-object-store-file", type=Path, help="its object store's settings (owner-only JSON)")
+    p.add_argument(
+        "--to-data-dir",
+        type=Path,
+        default=Path("data/migrated"),
+        help="local files of the copy (default data/migrated)",
+    )
+    add_log_arguments(p)
+    args = p.parse_args(argv)
+    configure_logging(args.log_level, json_lines=args.log_json)
+    if not (args.from_data_dir / "facecodec.sqlite3").is_file() and args.from_database_url is None:
+        print(f"facecodec-service migrate: no embedded deployment in {args.from_data_dir}", file=sys.stderr)
+        return 2
+    try:
+        objects = (
+            None if args.to_object_store_file is None else object_store_settings(args.to_object_store_file)
+        )
+    except (ValueError, OSError) as exc:
+        print(f"facecodec-service migrate: refusing: {exc}", file=sys.stderr)
+        return 2
+    from service.migrate import MigrationError, migrate_deployment
+    from service.store import Store
+
+    source = Store(args.from_data_dir, database_url=args.from_database_url)
+    target = Store(args.to_data_dir, database_url=args.to_database_url, object_store=objects)
+    try:
+        report = migrate_deployment(source, target, progress=lambda line: print(line, file=sys.stderr))
+    except MigrationError as exc:
+        print(f"facecodec-service migrate: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        source.close()
+        target.close()
+    secret = args.from_data_dir / "room-keys.secret"
+    print(
+        f"migrated: {sum(report.rows.values())} rows, {report.blobs_sent} blobs sent "
+        f"({report.blobs_present} present). Give every instance --room-key-file {secret} "
+        "(the rooms' keys are sealed with it)."
+    )
     return 0
 
 

@@ -330,10 +330,15 @@ class RoomKeyAuthority:
         try:
             yield
         except sa.exc.OperationalError:
-            if self._unreachable_since is None:
-                self._unreachable_since = self._clock()
-                log.warning("rooms: the database does not answer; participants keep their keys meanwhile")
+            self.database_unreachable()
             raise
+
+    def database_unreachable(self) -> None:
+        """The database did not answer this instance (here, or in a request that failed before
+        it reached the rooms: a renewal's key check): leases count again from its return."""
+        if self._unreachable_since is None:
+            self._unreachable_since = self._clock()
+            log.warning("rooms: the database does not answer; participants keep their keys meanwhile")
 
     def _store_answered(self) -> None:
         """The database answered: if it had stopped, leases count again from now (nobody could

@@ -244,3 +244,34 @@ def test_the_service_refuses_to_start_with_a_bad_secret_or_object_store_file(tmp
     assert main([*common, "--object-store-file", str(tmp_path / "missing.json")]) == 2
     err = capsys.readouterr().err
     assert "refusing to start: cannot read" in err and "missing.json" in err
+
+
+@pytest.mark.slow
+def test_a_participant_silent_through_a_postgres_outage_longer_than_its_lease_keeps_its_room(
+    postgres, tmp_path
+) -> None:
+    # Through the service: its renewals during the outage fail at the key check, before they
+    # reach the rooms; the 503 they get still tells the rooms that nobody could renew.
+    from service.api import create_app
+    from tests.helpers.service import CheckedClient, settings_for
+
+    room_key = tmp_path / "room-keys.secret"
+    room_key.write_text(SECRET.hex() + "\n")
+    room_key.chmod(0o600)
+    settings = settings_for(tmp_path / "svc", database_url=postgres.url, room_key_file=room_key)
+    admin = {"Authorization": f"Bearer {ADMIN_KEY}"}
+    with CheckedClient(create_app(settings), raise_server_exceptions=True) as c:
+        assert c.post("/v1/tenants", json={"name": "quiet"}, headers=admin).status_code == 201
+        key = {"Authorization": f"Bearer {c.post('/v1/tenants/quiet/keys', headers=admin).json()['key']}"}
+        before = c.post("/v1/rooms/silent/participants/dec-1", json={}, headers=key).json()
+        joined = time.monotonic()
+        postgres.stop()
+        try:
+            refused = c.post("/v1/rooms/silent/participants/dec-1", json={}, headers=key)
+            assert refused.status_code == 503 and refused.headers["retry-after"]
+            time.sleep(max(0.0, LEASE_S + 1.0 - (time.monotonic() - joined)))
+        finally:
+            postgres.start()
+        after = c.post("/v1/rooms/silent/participants/dec-1", json={}, headers=key)
+        assert after.status_code == 200, after.text
+        assert (after.json()["session"], after.json()["epoch"]) == (before["session"], before["epoch"])
