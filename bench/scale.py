@@ -29,6 +29,7 @@ import argparse
 import json
 import secrets
 import signal
+import statistics
 import tempfile
 import threading
 import time
@@ -105,14 +106,14 @@ def wait_jobs(tenant: Tenant, job_ids: list[str], *, timeout: float = 900.0) -> 
 
 
 def embedded_throughput(
-    group: ProcessGroup, root: Path, upload: bytes, admin_key: str, jobs: int
+    group: ProcessGroup, root: Path, upload: bytes, admin_key: str, jobs: int, label: str
 ) -> dict[str, Any]:
     """The embedded default: SQLite, local blobs, one build thread."""
     port = free_loopback_port()
     proc = group.start_module(
-        "embedded",
+        label,
         "service",
-        *("--data-dir", str(root / "embedded"), "--port", str(port), "--no-zenoh"),
+        *("--data-dir", str(root / label), "--port", str(port), "--no-zenoh"),
         *("--workers", "1", "--queue-size", str(jobs + 1), "--log-level", "warning"),
         env={"FACECODEC_ADMIN_KEY": admin_key, **ONE_THREAD},
     )
@@ -131,14 +132,14 @@ def embedded_throughput(
 
 
 def queue_throughput(
-    scaled: ScaledProcesses, base: str, upload: bytes, admin_key: str, jobs: int, workers: int
+    scaled: ScaledProcesses, base: str, upload: bytes, admin_key: str, jobs: int, workers: int, label: str
 ) -> dict[str, Any]:
     """``jobs`` builds uploaded first, then ``workers`` workers started: the window."""
-    tenant = Tenant(base, admin_key, f"queue-{workers}")
+    tenant = Tenant(base, admin_key, label)
     speakers = [f"spk-{i}" for i in range(jobs)]
     tenant.speakers(speakers)
     job_ids = [tenant.enrol(s, upload) for s in speakers]
-    procs = [scaled.worker(f"w{workers}-{i}") for i in range(workers)]
+    procs = [scaled.worker(f"{label}-w{i}") for i in range(workers)]
     try:
         return wait_jobs(tenant, job_ids)
     finally:
@@ -210,6 +211,31 @@ def renewal(tenant: Tenant, rooms: int = 8) -> Callable[[str], int]:
     return one
 
 
+def enrolment_throughput(
+    group: ProcessGroup, root: Path, scaled: ScaledProcesses, upload: bytes, admin_key: str, jobs: int
+) -> dict[str, Any]:
+    """The embedded runner and one worker in turns, twice each (this machine is shared: the
+    medians are compared), then 2 and 4 workers."""
+    a = scaled.instance("svc-a", free_loopback_port(), extra=("--queue-size", "64"))
+    runs: dict[str, list[dict[str, Any]]] = {"embedded": [], "workers_1": []}
+    for turn in range(2):
+        runs["embedded"].append(embedded_throughput(group, root, upload, admin_key, jobs, f"embedded-{turn}"))
+        runs["workers_1"].append(queue_throughput(scaled, a, upload, admin_key, jobs, 1, f"one-{turn}"))
+    enrolment: dict[str, Any] = {
+        name: {"per_minute": statistics.median(r["per_minute"] for r in done), "runs": done}
+        for name, done in runs.items()
+    }
+    for workers in (2, 4):
+        run = queue_throughput(scaled, a, upload, admin_key, jobs, workers, f"many-{workers}")
+        enrolment[f"workers_{workers}"] = {"per_minute": run["per_minute"], "runs": [run]}
+    one = enrolment["workers_1"]["per_minute"]
+    enrolment["speedup_2_vs_1"] = round(enrolment["workers_2"]["per_minute"] / one, 2)
+    enrolment["speedup_4_vs_1"] = round(enrolment["workers_4"]["per_minute"] / one, 2)
+    enrolment["workers_1_vs_embedded"] = round(one / enrolment["embedded"]["per_minute"], 2)
+    enrolment["_instance"] = a
+    return enrolment
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--data", type=Path, default=Path("data"))
@@ -262,13 +288,8 @@ def run(
     scaled = ScaledProcesses(
         group, root / "scaled", database_url=postgres.url, object_store=settings, admin_key=admin_key
     )
-    enrolment: dict[str, Any] = {"embedded": embedded_throughput(group, root, upload, admin_key, args.jobs)}
-    a = scaled.instance("svc-a", free_loopback_port(), extra=("--queue-size", "64"))
-    for workers in (1, 2, 4):
-        enrolment[f"workers_{workers}"] = queue_throughput(scaled, a, upload, admin_key, args.jobs, workers)
-    one, two = enrolment["workers_1"]["per_minute"], enrolment["workers_2"]["per_minute"]
-    enrolment["speedup_2_vs_1"] = round(two / one, 2)
-    enrolment["workers_1_vs_embedded"] = round(one / enrolment["embedded"]["per_minute"], 2)
+    enrolment = enrolment_throughput(group, root, scaled, upload, admin_key, args.jobs)
+    a = enrolment.pop("_instance")
     b = scaled.instance("svc-b", free_loopback_port(), extra=("--queue-size", "64"))
     tenant = Tenant(a, admin_key, "meetings")
     tenant.speakers(["demo-a"])
@@ -338,9 +359,12 @@ def outage(
     start()  # returns once it serves again (weed: a blob written and read back)
     back = time.monotonic()
     time.sleep(5.0)
+    failed = [t for t, _, status in hammer.answers if t >= stopped and status != 200]
     return {
         "down_s": round(back - stopped, 1),
         "restart_s": round(back - restarting, 1),
+        "failing_for_s": round(max(failed) - min(failed), 1) if failed else 0.0,
+        "first_success_after_restart_began_s": hammer.first_ok_after(restarting),
         "answers_during": hammer.statuses_between(stopped, back),
         "first_success_after_return_s": hammer.first_ok_after(back),
         "answers_after": hammer.statuses_between(back, time.monotonic()),

@@ -78,6 +78,20 @@ class DecoderSpec:
 
 
 @dataclass(frozen=True)
+class ScaleSpec:
+    """``[scale]``: several service instances behind nginx, sharing one PostgreSQL, one object
+    store and one room-key secret, and build workers (``--builds queue``, docs/deploy.md).
+    ``database_url`` and ``object_store_file`` ``None``: a PostgreSQL (Debian's server binaries)
+    and a SeaweedFS ``weed server`` (``make seaweedfs``) of the deployment's own, started first."""
+
+    instances: int = 2
+    workers: int = 2
+    database_url: str | None = None
+    object_store_file: Path | None = None
+    worker_options: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
 class Deployment:
     """One machine's meeting: a zenoh router, the enrolment service, decoders and encoders of
     one tenant's room. Ports 0 are free loopback ports chosen by :func:`prepare`."""
@@ -105,6 +119,8 @@ class Deployment:
     #: Each process's log is rotated past this size, ``log_backups`` old ones kept.
     log_max_bytes: int = 10_000_000
     log_backups: int = 3
+    #: ``[scale]``; ``None``: one service on its embedded defaults.
+    scale: ScaleSpec | None = None
 
 
 def load_deployment(path: Path) -> Deployment:
@@ -171,6 +187,7 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
     service_t = _Table(top.get("service", dict, {}), "[service]")
     logs_t = _Table(top.get("logs", dict, {}), "[logs]")
     browser_t = _Table(top.get("browser", dict, {}), "[browser]")
+    scale_t = top.get("scale", dict, None)
     encoders_t = top.get("encoder", list, [])
     decoders_t = top.get("decoder", list, [])
     top.done()
@@ -218,6 +235,9 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
             "[browser] enabled needs [service] https = true: the page's zenoh goes through nginx"
         )
     encoders, decoders = _members(encoders_t, decoders_t, path)
+    scale = None if scale_t is None else _scale(_Table(scale_t, "[scale]"), path)
+    if scale is not None and not https and scale.instances > 1:
+        raise ValueError("[scale] instances > 1 needs [service] https = true: nginx spreads the requests")
     return Deployment(
         source=source,
         run_dir=run_dir,
@@ -237,6 +257,27 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
         log_backups=log_backups,
         browser=browser,
         bridge_port=bridge_port,
+        scale=scale,
+    )
+
+
+def _scale(table: _Table, path: Callable[[str], Path]) -> ScaleSpec:
+    instances = int(table.get("instances", int, 2))
+    workers = int(table.get("workers", int, 2))
+    if not 1 <= instances <= 16 or not 0 <= workers <= 64:
+        raise ValueError("[scale] instances must be 1 to 16 and workers 0 to 64")
+    database_url = table.get("database_url", str, None)
+    if database_url is not None and not database_url.startswith("postgresql"):
+        raise ValueError("[scale] database_url must be PostgreSQL's (postgresql+psycopg://...)")
+    objects = table.get("object_store_file", str, None)
+    options = table.strings("worker_options")
+    table.done()
+    return ScaleSpec(
+        instances=instances,
+        workers=workers,
+        database_url=database_url,
+        object_store_file=None if objects is None else path(objects),
+        worker_options=options,
     )
 
 
@@ -278,6 +319,21 @@ def _members(
 
 
 @dataclass(frozen=True)
+class ScaledFiles:
+    """What :func:`prepare` wrote and chose for ``[scale]``."""
+
+    service_ports: tuple[int, ...]
+    database_url: str
+    room_key_file: Path
+    object_store_file: Path
+    #: The deployment's own PostgreSQL and weed: their command lines and ports (``None``: given).
+    postgres_command: tuple[str, ...] | None = None
+    postgres_port: int | None = None
+    weed_command: tuple[str, ...] | None = None
+    weed_s3_port: int | None = None
+
+
+@dataclass(frozen=True)
 class PreparedFiles:
     """What :func:`prepare` wrote in the run folder, and the ports it settled on."""
 
@@ -294,6 +350,7 @@ class PreparedFiles:
     bridge_config: Path | None = None
     bridge_port: int | None = None
     page_url: str | None = None
+    scale: ScaledFiles | None = None
 
     @property
     def router_endpoint(self) -> str:
@@ -312,7 +369,11 @@ class PreparedFiles:
 
 
 def _prepare_nginx(
-    deployment: Deployment, ca: CertificateAuthority, *, service_port: int, bridge_port: int | None
+    deployment: Deployment,
+    ca: CertificateAuthority,
+    *,
+    service_ports: Sequence[int],
+    bridge_port: int | None,
 ) -> tuple[Path, int]:
     """nginx's config in front of the service (a certificate of the run's CA for localhost) and
     its HTTPS port; with the bridge, the tenant's ``/zenoh/`` route to it."""
@@ -329,7 +390,7 @@ def _prepare_nginx(
     nginx = nginx_config(
         deployment.run_dir / "nginx",
         listen=https_port,
-        service=service_port,
+        service=service_ports,
         certificate=served.certificate,
         private_key=served.private_key,
         bridges=None if bridge_port is None else {deployment.tenant: bridge_port},
@@ -352,6 +413,97 @@ def _prepare_bridge(
     return write_private(
         deployment.run_dir / "zenoh-bridge.json5", json.dumps(settings, indent=2).encode()
     ), port
+
+
+def _prepare_scale(
+    deployment: Deployment, scale: ScaleSpec, ca: CertificateAuthority, first_port: int
+) -> ScaledFiles:
+    """The room-key secret shared by the instances, and, unless given, a PostgreSQL cluster
+    (made once, in ``run/postgres``) and a weed server with its S3 identity of the deployment's
+    own, each speaking TLS with a certificate of the deployment's CA (the instances verify it)."""
+    from service.rooms import room_secret
+
+    run = deployment.run_dir
+    ports = (first_port, *(_free_port() for _ in range(scale.instances - 1)))
+    room_key = run / "room-keys.secret"
+    room_secret(room_key)  # made, owner-only, when missing
+    postgres_command = postgres_port = None
+    database_url = scale.database_url
+    if database_url is None:
+        postgres_command, postgres_port = _prepare_postgres(run, ca)
+        database_url = (
+            f"postgresql+psycopg://postgres@localhost:{postgres_port}/postgres"
+            f"?sslmode=verify-full&sslrootcert={ca.certificate_path}"
+        )
+    weed = s3_port = None
+    objects = scale.object_store_file
+    if objects is None:
+        weed, s3_port, objects = _prepare_weed(run, ca)
+    return ScaledFiles(
+        service_ports=ports,
+        database_url=database_url,
+        room_key_file=room_key,
+        object_store_file=objects,
+        postgres_command=postgres_command,
+        postgres_port=postgres_port,
+        weed_command=weed,
+        weed_s3_port=s3_port,
+    )
+
+
+def _prepare_postgres(run: Path, ca: CertificateAuthority) -> tuple[tuple[str, ...], int]:
+    """The deployment's own cluster (``initdb`` at the first ``up``): its server's command and
+    port. As root the server runs as ``postgres``, so the cluster lives in a folder of that user
+    under /tmp, named in ``run/postgres.json``."""
+    import os
+    import tempfile
+
+    from launch.postgres import find_postgres_bin, init_cluster, server_command, server_tls_files
+
+    bindir = find_postgres_bin()
+    if bindir is None:
+        raise ValueError(
+            "[scale] without database_url needs PostgreSQL's server binaries (apt-get install -y "
+            "postgresql), or give database_url"
+        )
+    record = run / "postgres.json"
+    if record.is_file():
+        data = Path(json.loads(record.read_text())["data"])
+    else:
+        base = Path(tempfile.mkdtemp(prefix="facecodec-pg-")) if os.geteuid() == 0 else run / "postgres"
+        data = base / "data"
+        record.write_text(json.dumps({"data": str(data)}) + "\n")
+    if not (data / "PG_VERSION").is_file():
+        init_cluster(bindir, data)
+    port = _free_port()
+    issued = ca.issue("postgres", "localhost", dns_names=("localhost",))
+    tls = server_tls_files(data, certificate=issued.certificate, private_key=issued.private_key)
+    return tuple(server_command(bindir, data, port=port, tls=tls)), port
+
+
+def _prepare_weed(run: Path, ca: CertificateAuthority) -> tuple[tuple[str, ...], int, Path]:
+    """The deployment's own weed server (data in ``run/weed``), its S3 identity new at each
+    ``up``: its command, S3 port and the service's object-store settings file."""
+    from launch.objectstore import find_weed, free_weed_ports, weed_command, write_s3_identities
+
+    if find_weed() is None:
+        raise ValueError("[scale] without object_store_file needs weed (make seaweedfs), or give the file")
+    (run / "weed" / "data").mkdir(parents=True, exist_ok=True)
+    access_key, secret_key = "facecodec", secrets.token_urlsafe(30)
+    identities = write_s3_identities(run / "weed" / "s3.json", access_key=access_key, secret_key=secret_key)
+    ports = free_weed_ports()
+    issued = ca.issue("weed-s3", "localhost", dns_names=("localhost",))
+    tls = (issued.certificate, issued.private_key)
+    command = weed_command(data_dir=run / "weed" / "data", s3_config=identities, ports=ports, tls=tls)
+    settings = {
+        "endpoint": f"https://localhost:{ports.s3}",
+        "bucket": "facecodec",
+        "access_key": access_key,
+        "secret_key": secret_key,
+        "ca_bundle": str(ca.certificate_path),
+    }
+    objects = write_private(run / "objects.json", json.dumps(settings).encode())
+    return tuple(command), ports.s3, objects
 
 
 def _free_port() -> int:
@@ -412,8 +564,12 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
     bridge, bridge_port = (
         _prepare_bridge(deployment, clients, router_port) if deployment.browser else (None, None)
     )
+    scaled = (
+        None if deployment.scale is None else _prepare_scale(deployment, deployment.scale, ca, service_port)
+    )
+    service_ports = (service_port,) if scaled is None else scaled.service_ports
     nginx, https_port = (
-        _prepare_nginx(deployment, ca, service_port=service_port, bridge_port=bridge_port)
+        _prepare_nginx(deployment, ca, service_ports=service_ports, bridge_port=bridge_port)
         if deployment.service_https
         else (None, None)
     )
@@ -432,6 +588,7 @@ def prepare(deployment: Deployment, *, admin_key: str | None = None) -> Prepared
         bridge_config=bridge,
         bridge_port=bridge_port,
         page_url=page,
+        scale=scaled,
     )
 
 
@@ -452,8 +609,8 @@ class ProcessSpec:
 
 
 def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path) -> list[ProcessSpec]:
-    """The deployment's processes in start order: router, service, nginx (with ``[service]
-    https``), decoders, encoders."""
+    """The deployment's processes in start order: router, service (with ``[scale]``: PostgreSQL,
+    weed, build workers, instances), nginx (with ``[service] https``), decoders, encoders."""
     from transport.zenohd import router_command
 
     def tool(name: str) -> str:
@@ -469,20 +626,8 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
             ready_port=files.router_port,
             env={"RUST_LOG": "warn"},
         ),
-        ProcessSpec(
-            "service",
-            (
-                tool("facecodec-service"),
-                *("--data-dir", str(deployment.service_data_dir), "--host", "127.0.0.1"),
-                *("--port", str(files.service_port), "--admin-key-file", str(files.admin_key)),
-                *zenoh,
-                *("--zenoh-config", str(files.client_configs["service"]), "--log-level", "info"),
-                *deployment.service_options,
-            ),
-            "infrastructure",
-            ready_url=f"{files.local_service_url}/healthz",
-        ),
     ]
+    specs += _service_specs(deployment, files, tool("facecodec-service"), zenoh)
     # The members trust the deployment's CA for the service's HTTPS (Python's ssl reads it).
     member_env = {"SSL_CERT_FILE": str(files.ca_certificate)} if files.nginx_config else {}
     specs += _edge_specs(files)
@@ -520,6 +665,65 @@ def process_specs(deployment: Deployment, files: PreparedFiles, *, bin_dir: Path
                 env=member_env,
             )
         )
+    return specs
+
+
+def _service_specs(
+    deployment: Deployment, files: PreparedFiles, service: str, zenoh: list[str]
+) -> list[ProcessSpec]:
+    """The service: one instance on its embedded defaults, or with ``[scale]`` the deployment's
+    PostgreSQL and weed (unless given), the build workers and the instances."""
+    common = ("--zenoh-config", str(files.client_configs["service"]), "--log-level", "info")
+
+    def instance(name: str, port: int, data_dir: Path, extra: tuple[str, ...]) -> ProcessSpec:
+        return ProcessSpec(
+            name,
+            (
+                service,
+                *("--data-dir", str(data_dir), "--host", "127.0.0.1", "--port", str(port)),
+                *("--admin-key-file", str(files.admin_key), *zenoh, *common, *extra),
+                *deployment.service_options,
+            ),
+            "infrastructure",
+            ready_url=f"http://127.0.0.1:{port}/healthz",
+        )
+
+    scaled = files.scale
+    if scaled is None:
+        return [instance("service", files.service_port, deployment.service_data_dir, ())]
+    specs = []
+    if scaled.postgres_command is not None:
+        specs.append(
+            ProcessSpec(
+                "postgres", scaled.postgres_command, "infrastructure", ready_port=scaled.postgres_port
+            )
+        )
+    if scaled.weed_command is not None:
+        specs.append(
+            ProcessSpec("weed", scaled.weed_command, "infrastructure", ready_port=scaled.weed_s3_port)
+        )
+    shared = ("--database-url", scaled.database_url, "--object-store-file", str(scaled.object_store_file))
+    assert deployment.scale is not None
+    for k in range(1, deployment.scale.workers + 1):
+        worker = (service, "worker", "--data-dir", str(deployment.run_dir / f"worker-{k}"), *shared)
+        specs.append(
+            ProcessSpec(
+                f"worker-{k}",
+                (*worker, "--name", f"worker-{k}", *deployment.scale.worker_options),
+                "infrastructure",
+            )
+        )
+    for k, port in enumerate(scaled.service_ports, start=1):
+        extra = (
+            *shared,
+            "--room-key-file",
+            str(scaled.room_key_file),
+            "--builds",
+            "queue",
+            "--instance",
+            f"service-{k}",
+        )
+        specs.append(instance(f"service-{k}", port, deployment.service_data_dir / f"instance-{k}", extra))
     return specs
 
 

@@ -29,6 +29,7 @@ __all__ = [
     "ObjectStoreServer",
     "WeedPorts",
     "find_weed",
+    "free_weed_ports",
     "s3_identities",
     "weed_command",
 ]
@@ -90,10 +91,12 @@ def weed_command(
     host: str = "127.0.0.1",
     volume_mb: int = 64,
     max_volumes: int = 0,
+    tls: tuple[Path, Path] | None = None,
 ) -> list[str]:
     """One ``weed server`` with a filer and the S3 gateway, its data under ``data_dir``: volumes
     of ``volume_mb``, at most ``max_volumes`` of them (0: as many as the free disk holds; each
-    bucket takes several, and weed's default of 8 refused writes to a third bucket).
+    bucket takes several, and weed's default of 8 refused writes to a third bucket). With
+    ``tls`` (certificate, key), the S3 gateway speaks HTTPS.
 
     Raises
     ------
@@ -121,6 +124,7 @@ def weed_command(
         # The gateway's Iceberg and Lance catalogues would listen on fixed ports: off.
         "-s3.port.iceberg=0",
         "-s3.port.lance=0",
+        *([] if tls is None else [f"-s3.cert.file={tls[0]}", f"-s3.key.file={tls[1]}"]),
     ]
 
 
@@ -139,6 +143,11 @@ def _port_with_grpc() -> int:
                 continue
         return port
     raise RuntimeError("no free port pair on the loopback")
+
+
+def free_weed_ports() -> WeedPorts:
+    """Four free loopback ports for one ``weed server``, each with its gRPC twin free too."""
+    return WeedPorts(*(_port_with_grpc() for _ in range(4)))
 
 
 class ObjectStoreServer:
@@ -170,7 +179,7 @@ class ObjectStoreServer:
         wait until its bucket answers; its settings."""
         failures = []
         for _ in range(1 if self.ports is not None else 3):
-            ports = self.ports or WeedPorts(*(_port_with_grpc() for _ in range(4)))
+            ports = self.ports or free_weed_ports()
             self._starts += 1
             name = f"weed-{self._starts}"
             command = weed_command(data_dir=self.root / "data", s3_config=self.identities, ports=ports)

@@ -13,7 +13,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 
-__all__ = ["PostgresCluster", "find_postgres_bin"]
+__all__ = ["PostgresCluster", "find_postgres_bin", "init_cluster", "server_command", "server_tls_files"]
 
 
 def find_postgres_bin() -> Path | None:
@@ -23,6 +23,64 @@ def find_postgres_bin() -> Path | None:
     if not found or (os.geteuid() == 0 and shutil.which("runuser") is None):
         return None
     return Path(found[-1]).parent
+
+
+def _as_postgres() -> list[str]:
+    """The prefix that runs a server tool as ``postgres`` when this process is root."""
+    return ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
+
+
+def init_cluster(bindir: Path, data: Path) -> None:
+    """``initdb`` a new cluster in ``data`` (trust authentication, superuser ``postgres``); as
+    root, ``data``'s parent is given to the ``postgres`` user, who runs the server."""
+    data.parent.mkdir(parents=True, exist_ok=True)
+    prefix = _as_postgres()
+    if prefix:
+        shutil.chown(data.parent, user="postgres")
+    subprocess.run(
+        [*prefix, str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres"],
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+
+
+def server_tls_files(data: Path, *, certificate: Path, private_key: Path) -> tuple[Path, Path]:
+    """The server's certificate and key copied beside ``data`` for its ``-c ssl_*`` settings
+    (owned by ``postgres`` when this process is root: the server refuses a key others can read)."""
+    cert, key = data.parent / "server.pem", data.parent / "server.key"
+    shutil.copyfile(certificate, cert)
+    fd = os.open(key, os.O_CREAT | os.O_TRUNC | os.O_WRONLY, 0o600)
+    with os.fdopen(fd, "wb") as handle:
+        handle.write(private_key.read_bytes())
+    os.chmod(key, 0o600)
+    if _as_postgres():
+        for path in (cert, key):
+            shutil.chown(path, user="postgres")
+    return cert, key
+
+
+def server_command(bindir: Path, data: Path, *, port: int, tls: tuple[Path, Path] | None = None) -> list[str]:
+    """The server in the foreground (a supervised process), on 127.0.0.1:``port``, its socket
+    beside ``data``; with ``tls`` (:func:`server_tls_files`), TLS on."""
+    settings = (
+        []
+        if tls is None
+        else ["-c", "ssl=on", "-c", f"ssl_cert_file={tls[0]}", "-c", f"ssl_key_file={tls[1]}"]
+    )
+    return [
+        *_as_postgres(),
+        str(bindir / "postgres"),
+        "-D",
+        str(data),
+        "-h",
+        "127.0.0.1",
+        "-p",
+        str(port),
+        "-k",
+        str(data.parent),
+        *settings,
+    ]
 
 
 def _free_port() -> int:
@@ -51,10 +109,8 @@ class PostgresCluster:
         self.root.mkdir(parents=True, exist_ok=True)
         self.data = self.root / "data"
         self.port = _free_port()
-        self.as_user = ["runuser", "-u", "postgres", "--"] if os.geteuid() == 0 else []
-        if self.as_user:
-            shutil.chown(self.root, user="postgres")
-        self._run(self.as_user, "initdb", "-D", str(self.data), "-A", "trust", "-U", "postgres")
+        self.as_user = _as_postgres()
+        init_cluster(bindir, self.data)
         self.start()
         self._run([], "createdb", "-h", "127.0.0.1", "-p", str(self.port), "-U", "postgres", "facecodec")
         self.url = f"postgresql+psycopg://postgres@127.0.0.1:{self.port}/facecodec"

@@ -47,7 +47,7 @@ def nginx_config(
     run_dir: Path,
     *,
     listen: int,
-    service: int,
+    service: int | Sequence[int],
     certificate: Path,
     private_key: Path,
     address: str = "127.0.0.1",
@@ -56,15 +56,21 @@ def nginx_config(
 ) -> Path:
     """``deploy/nginx/facecodec-service.conf`` as a complete nginx.conf in ``run_dir``: its
     ``@...@`` placeholders filled in (TLS on ``address:listen`` with ``certificate`` and
-    ``private_key``, the service on 127.0.0.1:``service``, each tenant of ``bridges`` to its zenoh
-    bridge's WebSocket on 127.0.0.1:port; as root, workers run as root so that
-    they can use a private temporary folder), for tests and benchmarks."""
+    ``private_key``, the service on 127.0.0.1:``service``, one port or each instance's, each
+    tenant of ``bridges`` to its zenoh bridge's WebSocket on 127.0.0.1:port; as root, workers
+    run as root so that they can use a private temporary folder), for tests and benchmarks."""
     text = template.read_text()
     for key, value in (
         ("@RUN_DIR@", str(run_dir)),
         ("@LISTEN_ADDRESS@", address),
         ("@LISTEN_PORT@", str(listen)),
-        ("@SERVICE_PORT@", str(service)),
+        (
+            "@SERVICE_SERVERS@",
+            "\n".join(
+                f"        server 127.0.0.1:{port} max_fails=1 fail_timeout=5s;"
+                for port in ([service] if isinstance(service, int) else service)
+            ),
+        ),
         ("@TLS_CERTIFICATE@", str(certificate)),
         ("@TLS_PRIVATE_KEY@", str(private_key)),
         (
