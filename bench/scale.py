@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import secrets
 import signal
 import statistics
@@ -114,7 +115,7 @@ def embedded_throughput(
         label,
         "service",
         *("--data-dir", str(root / label), "--port", str(port), "--no-zenoh"),
-        *("--workers", "1", "--queue-size", str(jobs + 1), "--log-level", "warning"),
+        *("--workers", "1", "--queue-size", str(jobs + 1), "--log-level", "info"),
         env={"FACECODEC_ADMIN_KEY": admin_key, **ONE_THREAD},
     )
     base = f"http://127.0.0.1:{port}"
@@ -128,6 +129,7 @@ def embedded_throughput(
     result = wait_jobs(tenant, job_ids)
     result["uploads_s"] = round(uploads_s, 2)
     group.stop(proc)
+    result["build_s"] = build_seconds(group, [label])
     return result
 
 
@@ -141,10 +143,24 @@ def queue_throughput(
     job_ids = [tenant.enrol(s, upload) for s in speakers]
     procs = [scaled.worker(f"{label}-w{i}") for i in range(workers)]
     try:
-        return wait_jobs(tenant, job_ids)
+        result = wait_jobs(tenant, job_ids)
     finally:
         for proc in procs:
             scaled.group.stop(proc)
+    result["build_s"] = build_seconds(scaled.group, [f"{label}-w{i}" for i in range(workers)])
+    return result
+
+
+def build_seconds(group: ProcessGroup, names: list[str]) -> dict[str, float]:
+    """The builds' own durations (from taking the job to recording its end, as their runner
+    logged them): median and sum, to tell the builds' cost from the time between them."""
+    took = []
+    for name in names:
+        text = (group.log_dir / f"{name}.log").read_text(errors="replace")
+        took += [float(m) for m in re.findall(r"build \w+: succeeded in ([\d.]+) s", text)]
+    if not took:
+        return {}
+    return {"median": round(statistics.median(took), 2), "sum": round(sum(took), 1), "count": len(took)}
 
 
 class Hammer:

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
 
+import sqlalchemy as sa
+
 from encoder.corpus import CorpusError, unpack_corpus_archive
 from service.build_result import BuildResult
 from service.build_worker import memory_limit_message
@@ -118,30 +120,47 @@ class JobBuilder:
             log.info("build %s: %s", job_id, ": ".join(parts))
         return changed
 
+    def say(self, job_id: str, line: str) -> None:
+        """A line in the job's log, if the database takes it (a progress note is not worth
+        waiting for)."""
+        try:
+            self.update(job_id, log_line=line)
+        except sa.exc.OperationalError:
+            log.info("build %s: %s (not in the job's log: the database does not answer)", job_id, line)
+
     def _patiently(self, job_id: str, what: str, action: Callable[[], T], stopped: Callable[[], bool]) -> T:
-        """``action()``, tried again every :data:`BLOB_STORE_RETRY_S` while the blob store does
-        not answer, for up to :data:`BLOB_STORE_PATIENCE_S` (then its error)."""
+        """``action()``, tried again every :data:`BLOB_STORE_RETRY_S` while the blob store or
+        the database does not answer, for up to :data:`BLOB_STORE_PATIENCE_S` (then its error)."""
         deadline = time.monotonic() + BLOB_STORE_PATIENCE_S
         said = False
         while True:
             try:
                 return action()
-            except BlobStoreUnavailableError as exc:
+            except (BlobStoreUnavailableError, sa.exc.OperationalError) as exc:
                 if time.monotonic() > deadline or stopped():
                     raise
                 if not said:
                     said = True
-                    self.update(
+                    which = "blob store" if isinstance(exc, BlobStoreUnavailableError) else "database"
+                    log.warning("build %s: %s: the %s does not answer: %s", job_id, what, which, exc)
+                    self.say(
                         job_id,
-                        log_line=f"{what}: the blob store does not answer; trying again for up to "
+                        f"{what}: the {which} does not answer; trying again for up to "
                         f"{BLOB_STORE_PATIENCE_S:g} s",
                     )
-                    log.warning("build %s: %s: %s", job_id, what, exc)
                 time.sleep(BLOB_STORE_RETRY_S)
+
+    def _record(self, job_id: str, stopped: Callable[[], bool], **changes: Any) -> bool:
+        """A change of the job's state, waited for through an outage (:meth:`_patiently`)."""
+        return self._patiently(
+            job_id, "recording the outcome", lambda: self.update(job_id, **changes), stopped
+        )
 
     def _build(self, job_id: str, work: Path, stopped: Callable[[], bool], stop: threading.Event) -> str:
         store = self.store
-        if stopped() or not self.update(job_id, state="running", stage="reading corpus", percent=1.0):
+        if stopped() or not self._record(
+            job_id, stopped, state="running", stage="reading corpus", percent=1.0
+        ):
             return "cancelled"
         job = store.jobs.by_id(job_id)
         if job is None:
@@ -151,21 +170,19 @@ class JobBuilder:
         except NotFoundError:
             return "cancelled"  # the speaker was deleted meanwhile
         if stored:  # built and stored by an attempt that did not live to say so
-            return self._succeeded(job_id, stored[0].version_id, stored[0].size_bytes, None)
-        self.update(job_id, log_line="build started")
+            return self._succeeded(job_id, stored[0].version_id, stored[0].size_bytes, None, stopped)
+        self.say(job_id, "build started")
         failure = self._patiently(
             job_id, "reading the corpus", lambda: self._fetch_corpus(job.corpus_sha256, work), stopped
         )
         if failure is not None:
-            self.update(job_id, state="failed", stage="failed", error=failure, log_line=failure)
+            self._record(job_id, stopped, state="failed", stage="failed", error=failure, log_line=failure)
             return "failed"
         if job.override_reason is not None:
-            self.update(
-                job_id, log_line="the quality gate is overridden: its refusals are reported, not enforced"
-            )
+            self.say(job_id, "the quality gate is overridden: its refusals are reported, not enforced")
         result = self._build_process(job_id, work, stopped, stop, override_reason=job.override_reason)
         if result is None:
-            self.update(job_id, log_line="build process stopped (cancelled)")
+            self.say(job_id, "build process stopped (cancelled)")
             return "cancelled"
         return self._keep(job_id, job.tenant, job.speaker, work, result, stopped)
 
@@ -204,8 +221,9 @@ class JobBuilder:
         peak = "" if result.peak_rss_mb is None else f" (peak memory {result.peak_rss_mb} MB)"
         if not result.succeeded:
             error = result.error or "the build failed"
-            self.update(
+            self._record(
                 job_id,
+                stopped,
                 state="failed",
                 stage="quality check" if result.refused_by_the_gate else "failed",
                 error=error,
@@ -216,7 +234,10 @@ class JobBuilder:
         assert result.version_id is not None and result.report is not None  # BuildResult checks
         if stopped():
             return "cancelled"
-        self.update(job_id, stage="storing", percent=97.0, log_line=f"storing the artifact{peak}")
+        try:
+            self.update(job_id, stage="storing", percent=97.0, log_line=f"storing the artifact{peak}")
+        except sa.exc.OperationalError:
+            pass  # a progress note: storing waits for the database below
         artifact = (work / "out" / "model.fcmodel").read_bytes()
         version_id, report = result.version_id, dict(result.report)
         try:
@@ -230,11 +251,19 @@ class JobBuilder:
             )
         except NotFoundError:
             return "cancelled"  # the speaker was deleted while it built
-        return self._succeeded(job_id, record.version_id, record.size_bytes, report)
+        return self._succeeded(job_id, record.version_id, record.size_bytes, report, stopped)
 
-    def _succeeded(self, job_id: str, version_id: str, size_bytes: int, report: dict[str, Any] | None) -> str:
-        if not self.update(
+    def _succeeded(
+        self,
+        job_id: str,
+        version_id: str,
+        size_bytes: int,
+        report: dict[str, Any] | None,
+        stopped: Callable[[], bool],
+    ) -> str:
+        if not self._record(
             job_id,
+            stopped,
             state="succeeded",
             stage="done",
             percent=100.0,
@@ -363,9 +392,13 @@ class JobBuilder:
                 stage, fraction = str(step["stage"]), float(step["fraction"])
             except (ValueError, KeyError, TypeError):
                 continue
-            if not self.store.jobs.update(
-                job_id, stage=stage, percent=round(100 * fraction, 1), log_line=stage
-            ):
+            try:
+                active = self.store.jobs.update(
+                    job_id, stage=stage, percent=round(100 * fraction, 1), log_line=stage
+                )
+            except sa.exc.OperationalError:
+                continue  # the database away: this step's progress is not shown, the build goes on
+            if not active:
                 stop.set()  # cancelled or deleted meanwhile
                 continue
             with self._lock:

@@ -244,3 +244,25 @@ def test_the_object_store_stopped_for_10_s_delays_a_build_and_fails_requests_cle
     assert status == 200 and len(artifact) > 0
     models = api_call(a, "GET", "/v1/speakers/demo-a/models", key)[1]
     assert [m["version_id"] for m in models] == [job["version_id"]]
+
+
+def test_postgres_stopped_for_10_s_mid_build_delays_the_build_and_keeps_it_once(
+    deployment, postgres, enrolment_zip
+) -> None:
+    a = deployment.start("svc-a")
+    key = _tenant_with_speakers(a, "demo-a")
+    deployment.worker("worker-1")
+    job_id = _enrol(a, key, "demo-a", enrolment_zip)
+    assert wait_for(lambda: deployment.building_in("worker-1") or None, timeout=60, interval=0.1)
+    postgres.stop()
+    try:
+        status, _ = api_call(a, "GET", f"/v1/jobs/{job_id}", key)
+        assert status == 503  # the database's fault, said so
+        time.sleep(10.0)
+    finally:
+        postgres.start()
+    job = wait_for(lambda: (j := _job(a, key, job_id))["state"] in ("succeeded", "failed") and j, timeout=240)
+    assert job and job["state"] == "succeeded", job
+    models = api_call(a, "GET", "/v1/speakers/demo-a/models", key)[1]
+    assert [m["version_id"] for m in models] == [job["version_id"]]
+    assert deployment.processes["worker-1"].poll() is None  # the worker outlived the outage
