@@ -235,9 +235,7 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
             "[browser] enabled needs [service] https = true: the page's zenoh goes through nginx"
         )
     encoders, decoders = _members(encoders_t, decoders_t, path)
-    scale = None if scale_t is None else _scale(_Table(scale_t, "[scale]"), path)
-    if scale is not None and not https and scale.instances > 1:
-        raise ValueError("[scale] instances > 1 needs [service] https = true: nginx spreads the requests")
+    scale = None if scale_t is None else _scale(_Table(scale_t, "[scale]"), path, https=https)
     return Deployment(
         source=source,
         run_dir=run_dir,
@@ -261,11 +259,13 @@ def parse_deployment(table: Mapping[str, Any], *, base: Path, source: Path) -> D
     )
 
 
-def _scale(table: _Table, path: Callable[[str], Path]) -> ScaleSpec:
+def _scale(table: _Table, path: Callable[[str], Path], *, https: bool) -> ScaleSpec:
     instances = int(table.get("instances", int, 2))
     workers = int(table.get("workers", int, 2))
     if not 1 <= instances <= 16 or not 0 <= workers <= 64:
         raise ValueError("[scale] instances must be 1 to 16 and workers 0 to 64")
+    if instances > 1 and not https:
+        raise ValueError("[scale] instances > 1 needs [service] https = true: nginx spreads the requests")
     database_url = table.get("database_url", str, None)
     if database_url is not None and not database_url.startswith("postgresql"):
         raise ValueError("[scale] database_url must be PostgreSQL's (postgresql+psycopg://...)")

@@ -5,10 +5,12 @@ HTTP status pages."""
 from __future__ import annotations
 
 import json
+import subprocess
+import time
 import urllib.request
 from pathlib import Path
 
-from launch.processes import ProcessGroup
+from launch.processes import ProcessGroup, executable
 from tests.helpers.waiting import wait_for
 
 
@@ -43,3 +45,26 @@ def wait_speakers(url: str, predicate, *, timeout: float) -> dict:
         return state if predicate(state) else None
 
     return wait_for(check, timeout=timeout, interval=0.05)
+
+
+def meeting_up(config: Path, *, timeout: float) -> tuple[subprocess.Popen[str], dict]:
+    """``facecodec-meeting up config`` in the background, until its nginx runs: the process and
+    the run's ``state.json`` then (``AssertionError`` if ``up`` exits first)."""
+    up = subprocess.Popen(
+        [executable("facecodec-meeting"), "up", str(config)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    state_file = config.parent / "run" / "state.json"
+    deadline = time.monotonic() + timeout
+    state: dict = {"processes": {}}
+    while time.monotonic() < deadline:
+        state = json.loads(state_file.read_text()) if state_file.exists() else {"processes": {}}
+        if state["processes"].get("nginx", {}).get("state") == "running":
+            return up, state
+        if up.poll() is not None:
+            raise AssertionError(f"facecodec-meeting up exited early:\n{up.communicate()[0]}")
+        time.sleep(0.3)
+    up.terminate()
+    raise AssertionError(f"the deployment's nginx was not running within {timeout} s: {state}")

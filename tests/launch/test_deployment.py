@@ -23,6 +23,7 @@ from cryptography.x509.oid import NameOID
 from launch.deployment import ProcessSpec, RestartPolicy, load_deployment, prepare, process_specs
 from launch.processes import executable, find_nginx, rotate_log
 from launch.supervisor import Supervisor
+from tests.helpers.processes import meeting_up
 
 MINIMAL = '[meeting]\ntenant = "acme"\nroom = "standup"\n'
 
@@ -236,21 +237,9 @@ def test_facecodec_meeting_starts_restarts_a_killed_service_and_stops_in_order(t
         + "[restart]\nbackoff_s = 0.2\n[router]\nport = 0\n[service]\nport = 0\nhttps_port = 0\n"
         + '[[decoder]]\nname = "wall"\nkey_file = "never-written.key"\n',
     )
-    up = subprocess.Popen(
-        [executable("facecodec-meeting"), "up", str(config)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    up, state = meeting_up(config, timeout=120)
     state_file = tmp_path / "run" / "state.json"
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            state = json.loads(state_file.read_text()) if state_file.exists() else {"processes": {}}
-            if state["processes"].get("nginx", {}).get("state") == "running":
-                break
-            assert up.poll() is None, "facecodec-meeting up exited early"
-            time.sleep(0.3)
         status = _meeting("status", str(config))
         assert status.returncode == 0, status.stdout + status.stderr
         assert "up (supervisor pid" in status.stdout

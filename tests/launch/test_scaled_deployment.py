@@ -22,6 +22,7 @@ from launch.objectstore import find_weed
 from launch.postgres import find_postgres_bin
 from launch.processes import executable, find_nginx
 from tests.helpers.files import zip_folder
+from tests.helpers.processes import meeting_up
 
 MINIMAL = '[meeting]\ntenant = "acme"\nroom = "standup"\n'
 EXAMPLE = Path(__file__).resolve().parents[2] / "deploy" / "meeting" / "scaled.toml"
@@ -92,22 +93,9 @@ def test_facecodec_meeting_runs_the_scaled_service_and_survives_losing_an_instan
         + "[restart]\nbackoff_s = 0.2\n[router]\nport = 0\n[service]\nport = 0\nhttps_port = 0\n"
         + "[scale]\ninstances = 2\nworkers = 2\n"
     )
-    up = subprocess.Popen(
-        [executable("facecodec-meeting"), "up", str(config)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
+    up, state = meeting_up(config, timeout=180)
     run = tmp_path / "run"
-    state_file = run / "state.json"
     try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            state = json.loads(state_file.read_text()) if state_file.exists() else {"processes": {}}
-            if state["processes"].get("nginx", {}).get("state") == "running":
-                break
-            assert up.poll() is None, "facecodec-meeting up exited early"
-            time.sleep(0.3)
         names = list(state["processes"])
         assert names[:8] == [
             "router",
