@@ -26,6 +26,7 @@ in for hosts: its 2 cores are shared by every worker, instance, PostgreSQL and w
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import re
 import secrets
@@ -44,7 +45,7 @@ from encoder.demo.generate import ensure_demo_corpus
 from launch.objectstore import ObjectStoreServer, find_weed
 from launch.postgres import PostgresCluster, find_postgres_bin
 from launch.processes import ProcessGroup, build_processes_under
-from launch.scaled import ScaledProcesses, api_call
+from launch.scaled import ScaledProcesses, api_call, partial_upload
 from transport.config import free_loopback_port
 
 FINAL = ("succeeded", "failed", "cancelled")
@@ -71,6 +72,12 @@ class Tenant:
         status, job = api_call(self.base, "POST", path, self.key, upload, "application/zip")
         assert status == 202, (status, job)
         return str(job["id"])
+
+    def via(self, base: str) -> Tenant:
+        """The same tenant, through another instance."""
+        other = copy.copy(self)
+        other.base = base
+        return other
 
     def job(self, job_id: str) -> dict[str, Any]:
         status, job = api_call(self.base, "GET", f"/v1/jobs/{job_id}", self.key)
@@ -324,7 +331,7 @@ def run(
         "worker_killed_mid_build": worker_killed(scaled, tenant, upload),
         "object_store_stopped_10s": object_store_outage(weed, [a, b], fetch),
         "postgres_stopped_10s": postgres_outage(postgres, [a, b], tenant),
-        "instance_killed_during_renewals": instance_killed(scaled, a, b, tenant),
+        "instance_killed_during_upload_build_renewals": instance_killed(scaled, a, b, tenant, upload),
     }
     return {
         "enrolment": enrolment,
@@ -404,7 +411,16 @@ def postgres_outage(postgres: PostgresCluster, bases: list[str], tenant: Tenant)
     return result
 
 
-def instance_killed(scaled: ScaledProcesses, a: str, b: str, tenant: Tenant) -> dict[str, Any]:
+def instance_killed(scaled: ScaledProcesses, a: str, b: str, tenant: Tenant, upload: bytes) -> dict[str, Any]:
+    """Instance A killed with a build it took running in a worker, an upload to it half sent,
+    and renewals going on on B."""
+    tenant.speakers(["a-build", "a-upload"])
+    worker = scaled.worker("w-third")
+    job_id = tenant.enrol("a-build", upload)
+    deadline = time.monotonic() + 60
+    while not build_processes_under(scaled.data_dir("w-third")) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    half = partial_upload(a, "/v1/speakers/a-upload/enrolments", tenant.key, upload, "application/zip")
     path = "/v1/rooms/killed/participants/dec-kill"
     before = api_call(a, "POST", path, tenant.key, b"{}", "application/json")[1]
     with Hammer([b], renewal(tenant), clients=2) as hammer:
@@ -413,10 +429,21 @@ def instance_killed(scaled: ScaledProcesses, a: str, b: str, tenant: Tenant) -> 
         scaled.processes["svc-a"].send_signal(signal.SIGKILL)
         time.sleep(5.0)
         during = hammer.statuses_between(killed, time.monotonic())
+    half.close()
     after = api_call(b, "POST", path, tenant.key, b"{}", "application/json")[1]
+    on_b = tenant.via(b)
+    build = wait_jobs(on_b, [job_id])
+    build["finished_s_after_the_kill"] = round(time.monotonic() - killed, 1)
+    left = api_call(b, "GET", "/v1/speakers/a-upload/jobs", tenant.key)[1]
+    again = on_b.enrol("a-upload", upload)
+    retried = wait_jobs(on_b, [again])
+    scaled.group.stop(worker)
     return {
         "answers_on_b_after_a_killed": during,
         "room_kept": _same_room(before, after),
+        "build_taken_by_a": build,
+        "half_upload_left_jobs": len(left),
+        "upload_again_on_b": retried["states"],
     }
 
 

@@ -10,6 +10,7 @@ import dataclasses
 import json
 import os
 import secrets
+import socket
 import subprocess
 import urllib.error
 import urllib.request
@@ -19,7 +20,7 @@ from typing import Any
 from launch.processes import ProcessGroup
 from service.storage.objects import ObjectStoreSettings
 
-__all__ = ["ScaledProcesses", "api_call"]
+__all__ = ["ScaledProcesses", "api_call", "partial_upload"]
 
 
 def api_call(
@@ -46,6 +47,19 @@ def api_call(
         return error.code, _body(error.headers.get("content-type", ""), error.read())
     except OSError:
         return 0, b""
+
+
+def partial_upload(base: str, path: str, key: str, body: bytes, content_type: str) -> socket.socket:
+    """A POST to ``base + path`` that has sent half of ``body`` (its connection left open, for
+    the caller to close): an upload in progress when its instance dies."""
+    host, port = base.removeprefix("http://").split(":")
+    conn = socket.create_connection((host, int(port)), timeout=10)
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: {host}\r\nAuthorization: Bearer {key}\r\n"
+        f"Content-Type: {content_type}\r\nContent-Length: {len(body)}\r\n\r\n"
+    )
+    conn.sendall(head.encode() + body[: len(body) // 2])
+    return conn
 
 
 def _body(content_type: str, raw: bytes) -> Any:

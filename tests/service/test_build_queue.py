@@ -8,15 +8,14 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import time
 from pathlib import Path
 
 import pytest
 
 from launch.processes import ProcessGroup, build_processes_under
-from launch.scaled import ScaledProcesses, api_call
-from service.build_queue import MAX_ATTEMPTS, REQUEUE_EVERY_S, STALLED_AFTER_S, libpq_conninfo
+from launch.scaled import ScaledProcesses, api_call, partial_upload
+from service.build_queue import REQUEUE_EVERY_S, STALLED_AFTER_S, libpq_conninfo
 from service.settings import ServiceSettings
 from tests.helpers.service import ADMIN_KEY
 from tests.helpers.waiting import free_port, wait_for
@@ -163,8 +162,8 @@ def test_a_build_whose_worker_is_killed_is_built_once_by_another_worker(deployme
     assert "attempt 2" in job["log"], job["log"]
     models = api_call(a, "GET", "/v1/speakers/demo-a/models", key)[1]
     assert [m["version_id"] for m in models] == [job["version_id"]]  # built once, kept once
-    print(f"killed worker's build finished by another in {took:.1f} s")
-    assert MAX_ATTEMPTS >= 2
+    # Noticed within STALLED_AFTER_S + REQUEUE_EVERY_S of the kill, then built again.
+    assert took < STALLED_AFTER_S + REQUEUE_EVERY_S + 120, took
 
 
 def test_builds_on_the_queue_need_postgresql(tmp_path, capsys) -> None:
@@ -179,19 +178,6 @@ def test_builds_on_the_queue_need_postgresql(tmp_path, capsys) -> None:
     assert "need PostgreSQL" in capsys.readouterr().err
 
 
-def _partial_upload(base: str, key: str, speaker: str, archive: bytes) -> socket.socket:
-    """An enrolment upload whose body has sent half its bytes (the connection left open)."""
-    host, port = base.removeprefix("http://").split(":")
-    conn = socket.create_connection((host, int(port)), timeout=10)
-    head = (
-        f"POST /v1/speakers/{speaker}/enrolments HTTP/1.1\r\nHost: {host}\r\n"
-        f"Authorization: Bearer {key}\r\nContent-Type: application/zip\r\n"
-        f"Content-Length: {len(archive)}\r\n\r\n"
-    )
-    conn.sendall(head.encode() + archive[: len(archive) // 2])
-    return conn
-
-
 def test_an_instance_killed_during_an_upload_and_a_build_loses_neither_and_keeps_nothing_half_made(
     deployment, enrolment_zip
 ) -> None:
@@ -200,7 +186,7 @@ def test_an_instance_killed_during_an_upload_and_a_build_loses_neither_and_keeps
     deployment.worker("worker-1")
     job_id = _enrol(a, key, "demo-a", enrolment_zip)
     assert wait_for(lambda: deployment.building_in("worker-1") or None, timeout=60, interval=0.1)
-    upload = _partial_upload(a, key, "demo-b", enrolment_zip)
+    upload = partial_upload(a, "/v1/speakers/demo-b/enrolments", key, enrolment_zip, "application/zip")
     time.sleep(0.5)
     deployment.processes["svc-a"].send_signal(signal.SIGKILL)  # mid-upload, mid-build
     deployment.processes["svc-a"].wait(timeout=10)
