@@ -387,8 +387,10 @@ def test_the_routers_access_matrix_holds_for_the_page(meeting):
     assert result["model"] == [f"facecodec/{TENANT}/models/demo-a/current"]  # it may fetch its models
     assert result["otherTenant"] == []
     # Only the bridge's own session answers its admin space (as a decoder's own session does):
-    # nothing of the router's or of any other session.
-    assert result["admin"] and {key.split("/")[1] for key in result["admin"]} == {result["bridge"]}, result
+    # nothing of the router's or of any other session. (The admin space writes a zenoh id
+    # without its leading zeros, the bridge with them: one id in 16 starts with a zero.)
+    answering = {key.split("/")[1].lstrip("0") for key in result["admin"]}
+    assert result["admin"] and answering == {result["bridge"].lstrip("0")}, result
 
 
 def test_the_page_reconnects_after_its_link_drops_and_keeps_its_models(meeting):
