@@ -8,10 +8,12 @@ from __future__ import annotations
 import glob
 import os
 import shutil
-import socket
 import subprocess
 import tempfile
 from pathlib import Path
+
+from launch.certificates import write_private
+from transport.config import free_loopback_port
 
 __all__ = ["PostgresCluster", "find_postgres_bin", "init_cluster", "server_command", "server_tls_files"]
 
@@ -50,10 +52,7 @@ def server_tls_files(data: Path, *, certificate: Path, private_key: Path) -> tup
     (owned by ``postgres`` when this process is root: the server refuses a key others can read)."""
     cert, key = data.parent / "server.pem", data.parent / "server.key"
     shutil.copyfile(certificate, cert)
-    fd = os.open(key, os.O_CREAT | os.O_TRUNC | os.O_WRONLY, 0o600)
-    with os.fdopen(fd, "wb") as handle:
-        handle.write(private_key.read_bytes())
-    os.chmod(key, 0o600)
+    write_private(key, private_key.read_bytes())
     if _as_postgres():
         for path in (cert, key):
             shutil.chown(path, user="postgres")
@@ -83,12 +82,6 @@ def server_command(bindir: Path, data: Path, *, port: int, tls: tuple[Path, Path
     ]
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
 class PostgresCluster:
     """A throwaway cluster (initialised, started, with a database ``facecodec``); :meth:`stop`
     and :meth:`start` it (outages), :meth:`remove` it at the end.
@@ -108,7 +101,7 @@ class PostgresCluster:
         self.root = Path(tempfile.mkdtemp(prefix="facecodec-pg-")) if root is None else root
         self.root.mkdir(parents=True, exist_ok=True)
         self.data = self.root / "data"
-        self.port = _free_port()
+        self.port = free_loopback_port()
         self.as_user = _as_postgres()
         init_cluster(bindir, self.data)
         self.start()

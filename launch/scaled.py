@@ -8,15 +8,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import secrets
 import socket
+import ssl
 import subprocess
 import urllib.error
 import urllib.request
 from pathlib import Path
 from typing import Any
 
+from launch.certificates import write_private
 from launch.processes import ProcessGroup
 from service.storage.objects import ObjectStoreSettings
 
@@ -32,16 +33,17 @@ def api_call(
     content_type: str = "",
     *,
     timeout: float = 60.0,
+    context: ssl.SSLContext | None = None,
 ) -> tuple[int, Any]:
     """One call of a service's HTTP API with a bearer key: ``(status, body)``, the body parsed
     when it is JSON (errors included), else its bytes (an artifact); status 0 when nothing
-    answered (the instance is down)."""
+    answered (the instance is down). ``context``: the TLS trust of an ``https`` base."""
     headers = {"Authorization": f"Bearer {key}"}
     if content_type:
         headers["Content-Type"] = content_type
     request = urllib.request.Request(base + path, data=body, method=method, headers=headers)
     try:
-        with urllib.request.urlopen(request, timeout=timeout) as answer:
+        with urllib.request.urlopen(request, timeout=timeout, context=context) as answer:
             return answer.status, _body(answer.headers.get("content-type", ""), answer.read())
     except urllib.error.HTTPError as error:
         return error.code, _body(error.headers.get("content-type", ""), error.read())
@@ -66,14 +68,6 @@ def _body(content_type: str, raw: bytes) -> Any:
     if content_type.startswith("application/json"):
         return json.loads(raw) if raw else {}
     return raw
-
-
-def _private_file(path: Path, text: str) -> Path:
-    fd = os.open(path, os.O_CREAT | os.O_TRUNC | os.O_WRONLY, 0o600)
-    with os.fdopen(fd, "w", encoding="utf-8") as handle:
-        handle.write(text)
-    os.chmod(path, 0o600)
-    return path
 
 
 class ScaledProcesses:
@@ -103,13 +97,13 @@ class ScaledProcesses:
     ) -> None:
         self.group, self.root, self.database_url = group, root, database_url
         root.mkdir(parents=True, exist_ok=True)
-        self.admin_key_file = _private_file(root / "admin.key", admin_key + "\n")
+        self.admin_key_file = write_private(root / "admin.key", (admin_key + "\n").encode())
         secret = room_secret_hex or secrets.token_hex(32)
-        self.room_key_file = _private_file(root / "room-keys.secret", secret + "\n")
+        self.room_key_file = write_private(root / "room-keys.secret", (secret + "\n").encode())
         self.objects_file = None
         if object_store is not None:
-            self.objects_file = _private_file(
-                root / "objects.json", json.dumps(dataclasses.asdict(object_store))
+            self.objects_file = write_private(
+                root / "objects.json", json.dumps(dataclasses.asdict(object_store)).encode()
             )
         self.processes: dict[str, subprocess.Popen[bytes]] = {}
 

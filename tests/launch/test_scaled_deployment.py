@@ -11,8 +11,6 @@ import ssl
 import subprocess
 import time
 import tomllib
-import urllib.error
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -21,6 +19,7 @@ from launch.deployment import load_deployment, parse_deployment, prepare, proces
 from launch.objectstore import find_weed
 from launch.postgres import find_postgres_bin
 from launch.processes import executable, find_nginx
+from launch.scaled import api_call
 from tests.helpers.files import zip_folder
 from tests.helpers.processes import meeting_up
 
@@ -69,18 +68,6 @@ def test_a_given_database_and_object_store_start_no_server_of_their_own(tmp_path
     assert (files.scale.room_key_file.stat().st_mode & 0o777) == 0o600
 
 
-def _https(base: str, trust: ssl.SSLContext, method: str, path: str, key: str, body=None, kind=""):
-    headers = {"Authorization": f"Bearer {key}"}
-    if kind:
-        headers["Content-Type"] = kind
-    request = urllib.request.Request(base + path, data=body, method=method, headers=headers)
-    try:
-        with urllib.request.urlopen(request, timeout=60, context=trust) as r:
-            return r.status, json.loads(r.read() or b"{}")
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read() or b"{}")
-
-
 @pytest.mark.slow
 def test_facecodec_meeting_runs_the_scaled_service_and_survives_losing_an_instance(
     tmp_path, small_product_corpus
@@ -110,31 +97,31 @@ def test_facecodec_meeting_runs_the_scaled_service_and_survives_losing_an_instan
         port = (run / "nginx" / "nginx.conf").read_text().split(" ssl;")[0].rsplit(":", 1)[1]
         base = f"https://localhost:{port}"
         trust = ssl.create_default_context(cafile=str(run / "certs" / "ca.pem"))
+
+        def call(*args):  # through nginx, trusting the deployment's CA
+            return api_call(base, *args, context=trust)
+
         admin = (run / "admin.key").read_text().strip()
         body = json.dumps({"name": "acme"}).encode()
-        assert _https(base, trust, "POST", "/v1/tenants", admin, body, "application/json")[0] == 201
-        key = _https(base, trust, "POST", "/v1/tenants/acme/keys", admin)[1]["key"]
+        assert call("POST", "/v1/tenants", admin, body, "application/json")[0] == 201
+        key = call("POST", "/v1/tenants/acme/keys", admin)[1]["key"]
         body = json.dumps({"name": "demo-a"}).encode()
-        assert _https(base, trust, "POST", "/v1/speakers", key, body, "application/json")[0] == 201
+        assert call("POST", "/v1/speakers", key, body, "application/json")[0] == 201
         archive = zip_folder(Path(small_product_corpus.root))
-        status, job = _https(
-            base, trust, "POST", "/v1/speakers/demo-a/enrolments", key, archive, "application/zip"
-        )
+        status, job = call("POST", "/v1/speakers/demo-a/enrolments", key, archive, "application/zip")
         assert status == 202, job
         # One instance lost: nginx sends everything to the other; the build goes on in its worker.
         os.kill(state["processes"]["service-1"]["pid"], signal.SIGKILL)
-        answers = [_https(base, trust, "GET", f"/v1/jobs/{job['id']}", key)[0] for _ in range(10)]
+        answers = [call("GET", f"/v1/jobs/{job['id']}", key)[0] for _ in range(10)]
         assert answers == [200] * 10, answers
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline:
-            done = _https(base, trust, "GET", f"/v1/jobs/{job['id']}", key)[1]
+            done = call("GET", f"/v1/jobs/{job['id']}", key)[1]
             if done.get("state") in ("succeeded", "failed", "cancelled"):
                 break
             time.sleep(0.5)
         assert done["state"] == "succeeded", done
-        room = _https(
-            base, trust, "POST", "/v1/rooms/standup/participants/wall", key, b"{}", "application/json"
-        )
+        room = call("POST", "/v1/rooms/standup/participants/wall", key, b"{}", "application/json")
         assert room[0] == 200, room
         down = subprocess.run(
             [executable("facecodec-meeting"), "down", str(config)],

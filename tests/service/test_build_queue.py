@@ -73,6 +73,14 @@ def _enrol(base: str, key: str, speaker: str, archive: bytes) -> str:
     return job["id"]
 
 
+def _finished(base: str, key: str, job_id: str, *, timeout: float = 240) -> dict:
+    """The job once it is final (seen through ``base``)."""
+    final = ("succeeded", "failed", "cancelled")
+    found = wait_for(lambda: (j := _job(base, key, job_id))["state"] in final and j, timeout=timeout)
+    assert isinstance(found, dict)
+    return found
+
+
 def _job(base: str, key: str, job_id: str) -> dict:
     status, job = api_call(base, "GET", f"/v1/jobs/{job_id}", key)
     assert status == 200, job
@@ -135,7 +143,7 @@ def test_a_build_cancelled_on_another_instance_stops_in_its_worker_at_once(deplo
     assert api_call(a, "GET", "/v1/speakers/demo-a/models", key)[1] == []
     # The worker takes the next build as ever.
     job_id = _enrol(b, key, "demo-a", enrolment_zip)
-    job = wait_for(lambda: (j := _job(a, key, job_id))["state"] in ("succeeded", "failed") and j, timeout=240)
+    job = _finished(a, key, job_id)
     assert job and job["state"] == "succeeded", job
 
 
@@ -152,11 +160,7 @@ def test_a_build_whose_worker_is_killed_is_built_once_by_another_worker(deployme
     assert wait_for(lambda: not deployment.building_in("worker-1") or None, timeout=5, interval=0.05)
     killed_at = time.monotonic()
     deployment.worker("worker-2")
-    job = wait_for(
-        lambda: (j := _job(a, key, job_id))["state"] in ("succeeded", "failed", "cancelled") and j,
-        timeout=STALLED_AFTER_S + REQUEUE_EVERY_S + 240,
-        interval=0.5,
-    )
+    job = _finished(a, key, job_id, timeout=STALLED_AFTER_S + REQUEUE_EVERY_S + 240)
     assert job and job["state"] == "succeeded", job
     took = time.monotonic() - killed_at
     assert "attempt 2" in job["log"], job["log"]
@@ -192,12 +196,12 @@ def test_an_instance_killed_during_an_upload_and_a_build_loses_neither_and_keeps
     deployment.processes["svc-a"].wait(timeout=10)
     upload.close()
     # The build A accepted carries on in its worker, and is seen from B.
-    job = wait_for(lambda: (j := _job(b, key, job_id))["state"] in ("succeeded", "failed") and j, timeout=240)
+    job = _finished(b, key, job_id)
     assert job and job["state"] == "succeeded", job
     # The half upload left no job, and B takes the speaker's upload whole.
     assert api_call(b, "GET", "/v1/speakers/demo-b/jobs", key)[1] == []
     second = _enrol(b, key, "demo-b", enrolment_zip)
-    job = wait_for(lambda: (j := _job(b, key, second))["state"] in ("succeeded", "failed") and j, timeout=240)
+    job = _finished(b, key, second)
     assert job and job["state"] == "succeeded", job
 
 
@@ -223,7 +227,7 @@ def test_the_object_store_stopped_for_10_s_delays_a_build_and_fails_requests_cle
         time.sleep(max(0.0, 10.0 - (time.monotonic() - stopped)))
     finally:
         object_store_server.start()
-    job = wait_for(lambda: (j := _job(a, key, job_id))["state"] in ("succeeded", "failed") and j, timeout=240)
+    job = _finished(a, key, job_id)
     assert job and job["state"] == "succeeded", job
     # The model is whole: fetched and checked against its hash.
     status, artifact = api_call(a, "GET", "/v1/speakers/demo-a/models/current", key)
@@ -247,7 +251,7 @@ def test_postgres_stopped_for_10_s_mid_build_delays_the_build_and_keeps_it_once(
         time.sleep(10.0)
     finally:
         postgres.start()
-    job = wait_for(lambda: (j := _job(a, key, job_id))["state"] in ("succeeded", "failed") and j, timeout=240)
+    job = _finished(a, key, job_id)
     assert job and job["state"] == "succeeded", job
     models = api_call(a, "GET", "/v1/speakers/demo-a/models", key)[1]
     assert [m["version_id"] for m in models] == [job["version_id"]]
